@@ -1,0 +1,1 @@
+//! Helpers for the hardware-in-the-loop tests live in tests/.

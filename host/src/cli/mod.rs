@@ -1,0 +1,200 @@
+//! The `rhocap` command line: argument parsing, progress, Ctrl-C, and
+//! turning library errors into messages (once, here).
+
+pub mod progress;
+
+use crate::lighting::Extractor;
+use crate::pipeline::{self, Backend, RunOptions};
+use crate::recon::{FusionRule, Settings};
+use anyhow::Context as _;
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "rhocap",
+    version,
+    about = "Measure diffuse reflectance (albedo) from HDR video under the light that is there"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Reconstruct the albedo atlas of a capture folder.
+    Reconstruct(ReconstructArgs),
+    /// Compare a reconstruction with the capture's ground truth.
+    Eval(EvalArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FusionArg {
+    /// Confidence-weighted running mean (default).
+    Mean,
+    /// The paper's exponential blend R ← (1−λc)R + λc·R_t.
+    Exponential,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReconstructArgs {
+    /// Capture folder (with capture.json).
+    pub capture: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub backend: Backend,
+    /// Atlas width and height in texels [default: the ground truth's size, else 512].
+    #[arg(long)]
+    pub atlas_size: Option<u32>,
+    /// Number of directional lights extracted per frame.
+    #[arg(long, default_value_t = 64)]
+    pub lights: usize,
+    #[arg(long, value_enum, default_value_t = Extractor::Inversion)]
+    pub extractor: Extractor,
+    #[arg(long, value_enum, default_value_t = FusionArg::Mean)]
+    pub fusion: FusionArg,
+    /// λ of the exponential blend.
+    #[arg(long, default_value_t = 0.02)]
+    pub lambda: f64,
+    /// Withhold ρ where E is below this fraction of the frame's largest possible E.
+    #[arg(long, default_value_t = 1e-3)]
+    pub min_irradiance_fraction: f64,
+    /// Process at most this many frames.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Output folder of `rhocap reconstruct` (with albedo.exr).
+    pub out: PathBuf,
+    /// The capture folder it was made from (with ground truth).
+    pub capture: PathBuf,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl ReconstructArgs {
+    pub fn run_options(&self) -> anyhow::Result<RunOptions> {
+        anyhow::ensure!(self.lights >= 1, "--lights must be at least 1");
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.lambda),
+            "--lambda must be within [0, 1]"
+        );
+        let mut settings = Settings {
+            lights: self.lights,
+            extractor: self.extractor,
+            ..Settings::default()
+        };
+        settings.fusion = match self.fusion {
+            FusionArg::Mean => FusionRule::Mean,
+            FusionArg::Exponential => FusionRule::Exponential {
+                lambda: self.lambda,
+            },
+        };
+        settings.reflectance.min_irradiance_fraction = self.min_irradiance_fraction;
+        Ok(RunOptions {
+            backend: self.backend,
+            atlas_size: self.atlas_size,
+            settings,
+            max_frames: self.max_frames,
+        })
+    }
+}
+
+/// Runs the parsed command line; errors go to `main`, which prints them.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Reconstruct(args) => reconstruct(&args),
+        Command::Eval(args) => eval(&args),
+    }
+}
+
+fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
+    let options = args.run_options()?;
+    let capture = crate::ingest::capture::read_capture(&args.capture)?;
+    for w in &capture.warnings {
+        tracing::warn!("{w}");
+    }
+    for r in &capture.rejected {
+        tracing::warn!("skipping frame {}: {}", r.index, r.reason);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // First Ctrl-C: finish the current frame and write what we have.
+        // Second: leave at once.
+        let _ = ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!(
+                "\nstopping after this frame; writing what has been fused (Ctrl-C again to abort)"
+            );
+        });
+    }
+    let mut progress = progress::for_terminal();
+    let outcome = pipeline::reconstruct_capture(&capture, &options, progress.as_mut(), &stop)?;
+    let written = crate::output::write_outcome(&args.out, &outcome)?;
+    let r = &outcome.report;
+    println!(
+        "{} frames read, {} rejected{}; coverage {:.1}% ({} texels); {:.1} ms/frame",
+        r.frames_read,
+        r.frames_rejected.len(),
+        if r.interrupted { ", interrupted" } else { "" },
+        r.coverage * 100.0,
+        r.estimated_texels,
+        r.mean_frame_millis.reconstruct + r.mean_frame_millis.ingest
+    );
+    if let Some(m) = &r.error {
+        println!("{}", crate::eval::format_metrics("albedo vs truth", m));
+    }
+    println!(
+        "wrote {}, {}, {}, {}",
+        written.albedo.display(),
+        written.uncertainty.display(),
+        written.confidence.display(),
+        written.report.display()
+    );
+    Ok(())
+}
+
+fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let capture = crate::ingest::capture::read_capture(&args.capture)?;
+    let albedo_path = args.out.join("albedo.exr");
+    let albedo = crate::image::RgbaImage::read_exr(&albedo_path)?;
+    let mesh = crate::scene::Mesh::load_obj(&capture.mesh_path)?;
+    let (metrics, patches) = pipeline::evaluate(&capture, &mesh, &albedo)?;
+    let metrics = metrics.with_context(|| {
+        format!(
+            "{}: the capture has no ground_truth.albedo to compare with",
+            args.capture.display()
+        )
+    })?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "error": metrics, "patches": patches })
+            )?
+        );
+        return Ok(());
+    }
+    println!(
+        "{}",
+        crate::eval::format_metrics(&capture.dir.display().to_string(), &metrics)
+    );
+    if let Some(rows) = patches {
+        println!(
+            "{}",
+            crate::eval::format_patch_table(&[("estimate".to_string(), rows)])
+        );
+    }
+    Ok(())
+}

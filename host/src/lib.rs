@@ -1,0 +1,10 @@
+//! rhocap's host library. See ARCHITECTURE.md for the code map.
+pub mod cli;
+pub mod eval;
+pub mod image;
+pub mod ingest;
+pub mod lighting;
+pub mod output;
+pub mod pipeline;
+pub mod recon;
+pub mod scene;

@@ -1,0 +1,439 @@
+//! Directional lights from a lat-long environment.
+//!
+//! Two extractors place the lights:
+//! - **importance inversion** (Havran et al. 2005): luminance × solid angle
+//!   is a 2-D density over the map; N Hammersley points go through its
+//!   inverse CDF (marginal over rows, conditional over columns), so bright
+//!   regions get more lights;
+//! - **median cut** (Debevec 2005): the map is split recursively into
+//!   regions of equal energy along their longer side (width measured with
+//!   the cos-latitude factor).
+//!
+//! Both then give every light the energy of the map region it stands for
+//! (inversion: the texels nearest to it; median cut: its rectangle), so the
+//! lights' total is exactly the map's. A light points along its region's
+//! first moment m = Σ L·d·dΩ and carries |m|: for a region wholly above a
+//! surface's horizon, the light's irradiance n·m is then the region's exact
+//! irradiance, not an approximation. Only regions that straddle a horizon or
+//! are partly shadowed are approximated.
+
+use super::envmap::{Environment, luminance};
+use glam::DVec3;
+use rhocap_shared::envmap;
+
+/// A distant light: radiance integrated over the solid angle it represents.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DirectionalLight {
+    /// Unit direction towards the light, world coordinates.
+    pub direction_world: DVec3,
+    /// Irradiance at normal incidence, per channel (radiance × sr).
+    pub irradiance: [f64; 3],
+}
+
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Extractor {
+    Inversion,
+    MedianCut,
+}
+
+/// Extraction works on a map at most this wide: 1.4° texels locate a sun
+/// well enough, and the cost stays independent of the camera's resolution.
+pub const EXTRACTION_MAX_WIDTH: u32 = 256;
+
+struct Texel {
+    direction: DVec3,
+    /// Radiance × solid angle, per channel.
+    power: [f64; 3],
+    /// Luminance × solid angle: the importance density.
+    weight: f64,
+}
+
+fn texels(env: &Environment) -> (Vec<Texel>, u32, u32) {
+    let img = &env.image;
+    let (w, h) = (img.width, img.height);
+    let mut out = Vec::with_capacity((w * h) as usize);
+    for row in 0..h {
+        let omega = envmap::texel_solid_angle(row, w, h);
+        for col in 0..w {
+            let l = img.get(col, row).map(|v| f64::from(v).max(0.0));
+            let l = if l.iter().all(|v| v.is_finite()) {
+                l
+            } else {
+                [0.0; 3]
+            };
+            let power = l.map(|v| v * omega);
+            out.push(Texel {
+                direction: envmap::texel_direction(col, row, w, h),
+                power,
+                weight: luminance(power),
+            });
+        }
+    }
+    (out, w, h)
+}
+
+/// Extracts up to `count` lights. Regions with no energy give no light, so a
+/// black map yields none.
+pub fn extract_lights(
+    env: &Environment,
+    count: usize,
+    extractor: Extractor,
+) -> Vec<DirectionalLight> {
+    let env = env.downsampled(EXTRACTION_MAX_WIDTH);
+    let (texels, w, h) = texels(&env);
+    let total: f64 = texels.iter().map(|t| t.weight).sum();
+    if count == 0 || !(total > 0.0) {
+        return Vec::new();
+    }
+    let region_of_texel: Vec<u32> = match extractor {
+        Extractor::Inversion => {
+            let seeds = inversion_directions(&texels, w, h, count);
+            nearest_partition(&texels, &seeds)
+        }
+        Extractor::MedianCut => median_cut_partition(&texels, w, h, count),
+    };
+    let regions = region_of_texel
+        .iter()
+        .copied()
+        .max()
+        .map_or(0, |m| m as usize + 1);
+    let mut moment_y = vec![DVec3::ZERO; regions];
+    let mut moment_rgb = vec![[DVec3::ZERO; 3]; regions];
+    let mut centre = vec![DVec3::ZERO; regions];
+    for (t, &r) in texels.iter().zip(&region_of_texel) {
+        let r = r as usize;
+        moment_y[r] += t.direction * t.weight;
+        for c in 0..3 {
+            moment_rgb[r][c] += t.direction * t.power[c];
+        }
+        centre[r] += t.direction;
+    }
+    let mut lights = Vec::with_capacity(regions);
+    for r in 0..regions {
+        if moment_y[r].length() <= total * 1e-12 {
+            continue;
+        }
+        // A region whose light cancels (it spans the sphere evenly) has no
+        // useful direction; fall back to its geometric centre.
+        let direction = moment_y[r]
+            .try_normalize()
+            .or_else(|| centre[r].try_normalize())
+            .unwrap_or(DVec3::Y);
+        let irradiance = [0, 1, 2].map(|c| moment_rgb[r][c].dot(direction).max(0.0));
+        lights.push(DirectionalLight {
+            direction_world: (env.world_from_environment * direction).normalize(),
+            irradiance,
+        });
+    }
+    lights
+}
+
+/// Radical inverse in base 2 (van der Corput), for Hammersley points.
+fn radical_inverse_2(mut i: u32) -> f64 {
+    i = i.reverse_bits();
+    i as f64 / 4_294_967_296.0
+}
+
+/// Importance inversion: N Hammersley points through the inverse CDF of
+/// luminance × solid angle. Directions in environment coordinates.
+fn inversion_directions(texels: &[Texel], w: u32, h: u32, count: usize) -> Vec<DVec3> {
+    let (w, h) = (w as usize, h as usize);
+    let row_sums: Vec<f64> = (0..h)
+        .map(|r| texels[r * w..(r + 1) * w].iter().map(|t| t.weight).sum())
+        .collect();
+    let marginal = cdf(&row_sums);
+    let mut out = Vec::with_capacity(count);
+    for i in 0..count {
+        let a = (i as f64 + 0.5) / count as f64;
+        let b = radical_inverse_2(i as u32);
+        let (row, row_f) = invert(&marginal, a);
+        let cond: Vec<f64> = texels[row * w..(row + 1) * w]
+            .iter()
+            .map(|t| t.weight)
+            .collect();
+        let (col, col_f) = invert(&cdf(&cond), b);
+        let uv = glam::DVec2::new(
+            (col as f64 + col_f) / w as f64,
+            (row as f64 + row_f) / h as f64,
+        );
+        out.push(envmap::direction_from_uv(uv));
+    }
+    out
+}
+
+/// Normalised cumulative sums with a leading 0 (len = values + 1).
+fn cdf(values: &[f64]) -> Vec<f64> {
+    let mut c = Vec::with_capacity(values.len() + 1);
+    let mut acc = 0.0;
+    c.push(0.0);
+    for v in values {
+        acc += v;
+        c.push(acc);
+    }
+    if acc > 0.0 {
+        for x in &mut c {
+            *x /= acc;
+        }
+    }
+    c
+}
+
+/// Index of the bin containing `x` and the fraction within it.
+fn invert(cdf: &[f64], x: f64) -> (usize, f64) {
+    let n = cdf.len() - 1;
+    let i = cdf.partition_point(|&c| c <= x).clamp(1, n) - 1;
+    let span = cdf[i + 1] - cdf[i];
+    let f = if span > 0.0 {
+        ((x - cdf[i]) / span).clamp(0.0, 1.0)
+    } else {
+        0.5
+    };
+    (i, f)
+}
+
+fn nearest_partition(texels: &[Texel], seeds: &[DVec3]) -> Vec<u32> {
+    use rayon::prelude::*;
+    texels
+        .par_iter()
+        .map(|t| {
+            let mut best = 0;
+            let mut best_dot = f64::NEG_INFINITY;
+            for (i, s) in seeds.iter().enumerate() {
+                let d = s.dot(t.direction);
+                if d > best_dot {
+                    best_dot = d;
+                    best = i as u32;
+                }
+            }
+            best
+        })
+        .collect()
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Rect {
+    c0: usize,
+    c1: usize,
+    r0: usize,
+    r1: usize,
+    energy: f64,
+}
+
+fn median_cut_partition(texels: &[Texel], w: u32, h: u32, count: usize) -> Vec<u32> {
+    let (w, h) = (w as usize, h as usize);
+    let energy = |c0: usize, c1: usize, r0: usize, r1: usize| -> f64 {
+        let mut e = 0.0;
+        for r in r0..r1 {
+            for c in c0..c1 {
+                e += texels[r * w + c].weight;
+            }
+        }
+        e
+    };
+    let mut rects = vec![Rect {
+        c0: 0,
+        c1: w,
+        r0: 0,
+        r1: h,
+        energy: energy(0, w, 0, h),
+    }];
+    while rects.len() < count {
+        // Split the region with the most energy that can still be split.
+        let Some((idx, _)) = rects
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| (r.c1 - r.c0 > 1 || r.r1 - r.r0 > 1) && r.energy > 0.0)
+            .max_by(|a, b| a.1.energy.total_cmp(&b.1.energy))
+        else {
+            break;
+        };
+        let r = rects[idx];
+        let mid_row = (r.r0 + r.r1) as f64 * 0.5 / h as f64;
+        let lat_scale = (std::f64::consts::PI * mid_row).sin().max(1e-3);
+        let width_rad = (r.c1 - r.c0) as f64 * 2.0 * std::f64::consts::PI / w as f64 * lat_scale;
+        let height_rad = (r.r1 - r.r0) as f64 * std::f64::consts::PI / h as f64;
+        let split_cols = (width_rad >= height_rad && r.c1 - r.c0 > 1) || r.r1 - r.r0 <= 1;
+        let (a, b) = if split_cols {
+            let sums: Vec<f64> = (r.c0..r.c1).map(|c| energy(c, c + 1, r.r0, r.r1)).collect();
+            let cut = r.c0 + median_index(&sums);
+            (
+                Rect {
+                    c1: cut,
+                    energy: energy(r.c0, cut, r.r0, r.r1),
+                    ..r
+                },
+                Rect {
+                    c0: cut,
+                    energy: energy(cut, r.c1, r.r0, r.r1),
+                    ..r
+                },
+            )
+        } else {
+            let sums: Vec<f64> = (r.r0..r.r1)
+                .map(|row| energy(r.c0, r.c1, row, row + 1))
+                .collect();
+            let cut = r.r0 + median_index(&sums);
+            (
+                Rect {
+                    r1: cut,
+                    energy: energy(r.c0, r.c1, r.r0, cut),
+                    ..r
+                },
+                Rect {
+                    r0: cut,
+                    energy: energy(r.c0, r.c1, cut, r.r1),
+                    ..r
+                },
+            )
+        };
+        rects[idx] = a;
+        rects.push(b);
+    }
+    let mut region = vec![0u32; w * h];
+    for (i, r) in rects.iter().enumerate() {
+        for row in r.r0..r.r1 {
+            for c in r.c0..r.c1 {
+                region[row * w + c] = i as u32;
+            }
+        }
+    }
+    region
+}
+
+/// Split point (1..len-1) where the cumulative energy first reaches half.
+fn median_index(sums: &[f64]) -> usize {
+    let total: f64 = sums.iter().sum();
+    let mut acc = 0.0;
+    for (i, s) in sums.iter().enumerate() {
+        acc += s;
+        if acc >= total * 0.5 {
+            // Put the bin that crosses the half on the lighter side.
+            let cut = if acc - s * 0.5 > total * 0.5 {
+                i
+            } else {
+                i + 1
+            };
+            return cut.clamp(1, sums.len() - 1);
+        }
+    }
+    sums.len() / 2
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::image::RgbImage;
+    use glam::DMat3;
+    use std::sync::Arc;
+
+    fn env_from(w: u32, f: impl Fn(DVec3) -> [f32; 3]) -> Environment {
+        let img = RgbImage::from_fn(w, w / 2, |c, r| f(envmap::texel_direction(c, r, w, w / 2)));
+        Environment::new(Arc::new(img), DMat3::IDENTITY)
+    }
+
+    /// Exact irradiance of the map on a normal, with no occlusion.
+    fn exact_irradiance(env: &Environment, n: DVec3) -> [f64; 3] {
+        let img = &env.image;
+        let mut e = [0.0; 3];
+        for row in 0..img.height {
+            let omega = envmap::texel_solid_angle(row, img.width, img.height);
+            for col in 0..img.width {
+                let d = envmap::texel_direction(col, row, img.width, img.height);
+                let cos = n.dot(d).max(0.0);
+                let l = img.get(col, row);
+                for c in 0..3 {
+                    e[c] += l[c] as f64 * cos * omega;
+                }
+            }
+        }
+        e
+    }
+
+    fn lights_irradiance(lights: &[DirectionalLight], n: DVec3) -> [f64; 3] {
+        let mut e = [0.0; 3];
+        for l in lights {
+            let cos = n.dot(l.direction_world).max(0.0);
+            for c in 0..3 {
+                e[c] += l.irradiance[c] * cos;
+            }
+        }
+        e
+    }
+
+    fn check(extractor: Extractor, env: &Environment, n_lights: usize, max_rel_error: f64) {
+        let lights = extract_lights(env, n_lights, extractor);
+        assert!(!lights.is_empty() && lights.len() <= n_lights);
+        for n in [
+            DVec3::Y,
+            DVec3::X,
+            -DVec3::Z,
+            DVec3::new(1.0, 1.0, 1.0).normalize(),
+            -DVec3::Y,
+        ] {
+            let exact = exact_irradiance(env, n);
+            let approx = lights_irradiance(&lights, n);
+            let scale = luminance(exact_irradiance(env, DVec3::Y)).max(luminance(exact));
+            let err = (luminance(approx) - luminance(exact)).abs() / scale;
+            assert!(
+                err < max_rel_error,
+                "{extractor:?} n={n}: exact {exact:?} approx {approx:?} err {err}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_single_sun_becomes_lights_at_the_sun() {
+        let sun = DVec3::new(0.3, 0.8, -0.5).normalize();
+        let env = env_from(128, |d| {
+            if d.dot(sun) > 0.995 {
+                [1000.0, 900.0, 800.0]
+            } else {
+                [0.0; 3]
+            }
+        });
+        for ex in [Extractor::Inversion, Extractor::MedianCut] {
+            let lights = extract_lights(&env, 16, ex);
+            for l in &lights {
+                assert!(l.direction_world.dot(sun) > 0.99, "{ex:?}: {l:?}");
+            }
+            check(ex, &env, 16, 0.01);
+        }
+    }
+
+    #[test]
+    fn total_energy_is_preserved_and_sky_irradiance_matches() {
+        // A smooth sky: brighter at the zenith, with colour.
+        let env = env_from(128, |d| {
+            let s = 1.0 + 2.0 * d.y.max(0.0) as f32;
+            [s, s * 0.9, s * 1.2]
+        });
+        check(Extractor::Inversion, &env, 64, 0.02);
+        check(Extractor::MedianCut, &env, 64, 0.02);
+    }
+
+    #[test]
+    fn black_map_gives_no_lights_and_world_rotation_applies() {
+        let env = env_from(64, |_| [0.0; 3]);
+        assert!(extract_lights(&env, 8, Extractor::Inversion).is_empty());
+        let sun = DVec3::Y;
+        let mut env = env_from(64, |d| {
+            if d.dot(sun) > 0.99 {
+                [10.0; 3]
+            } else {
+                [0.0; 3]
+            }
+        });
+        // Environment +y becomes world +x.
+        env.world_from_environment = DMat3::from_cols(-DVec3::Y, DVec3::X, DVec3::Z);
+        let lights = extract_lights(&env, 4, Extractor::MedianCut);
+        assert!(
+            lights
+                .iter()
+                .all(|l| l.direction_world.dot(DVec3::X) > 0.98),
+            "{lights:?}"
+        );
+    }
+}

@@ -1,0 +1,8 @@
+//! Light from the environment: the lat-long map in world coordinates, and the
+//! directional lights extracted from it (importance inversion, median cut).
+
+pub mod envmap;
+pub mod extract;
+
+pub use envmap::Environment;
+pub use extract::{DirectionalLight, Extractor, extract_lights};

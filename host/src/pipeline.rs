@@ -1,0 +1,270 @@
+//! The loop that drives the stages: the only place that knows their order.
+//! A capture (or, later, a live stream) becomes frames; each frame goes
+//! through the backend; the fused atlases and a report come out.
+
+use crate::eval::{self, Metrics, Patch, PatchRow};
+use crate::image::RgbaImage;
+use crate::ingest::capture::{Capture, EnvCache};
+use crate::lighting::Environment;
+use crate::recon::{Atlases, Frame, FrameStats, Reconstruction, Settings, cpu::CpuReconstruction};
+use crate::scene::{GeometryAtlas, Mesh};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// The reference: exact ray-cast visibility, f64.
+    Cpu,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Mesh(#[from] crate::scene::MeshError),
+    #[error(transparent)]
+    Image(#[from] crate::image::ImageError),
+    #[error("{0}")]
+    Settings(String),
+    #[error(transparent)]
+    Eval(#[from] eval::EvalError),
+}
+
+/// A frame that was not used, and why (names the file and frame).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Rejection {
+    pub frame: usize,
+    pub reason: String,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageMillis {
+    /// Reading and checking frame images.
+    pub ingest: f64,
+    /// Everything the backend does per frame (lights, inverse texturing,
+    /// irradiance with shadows, ratio, fusion).
+    pub reconstruct: f64,
+    /// Building the geometry atlas and BVH (once).
+    pub setup: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub format: String,
+    pub capture: String,
+    pub backend: Backend,
+    pub settings: Settings,
+    pub frames_in_capture: usize,
+    pub frames_read: usize,
+    pub frames_rejected: Vec<Rejection>,
+    /// True when the run was stopped (Ctrl-C) before the last frame.
+    pub interrupted: bool,
+    pub layout_texels: usize,
+    pub estimated_texels: usize,
+    pub coverage: f64,
+    /// Milliseconds per stage, summed over frames.
+    pub total_millis: StageMillis,
+    /// Milliseconds per frame, mean over the frames processed.
+    pub mean_frame_millis: StageMillis,
+    pub texel_totals: FrameStats,
+    pub warnings: Vec<String>,
+    /// Present where the capture has ground truth.
+    pub error: Option<Metrics>,
+    /// Present where the capture describes chart patches.
+    pub patches: Option<Vec<PatchRow>>,
+}
+
+/// Observes a run (progress bar, log lines). Called once per frame.
+pub trait Progress {
+    fn start(&mut self, frames: usize);
+    fn frame(&mut self, done: usize, index: usize, stats: Result<&FrameStats, &str>);
+    fn finish(&mut self);
+}
+
+/// Progress that reports nothing (tests, library use).
+#[derive(Debug, Default)]
+pub struct Quiet;
+impl Progress for Quiet {
+    fn start(&mut self, _: usize) {}
+    fn frame(&mut self, _: usize, _: usize, _: Result<&FrameStats, &str>) {}
+    fn finish(&mut self) {}
+}
+
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    pub backend: Backend,
+    /// None: the ground truth's size if the capture has one, else 512.
+    pub atlas_size: Option<u32>,
+    pub settings: Settings,
+    /// Process at most this many frames (None: all).
+    pub max_frames: Option<usize>,
+}
+
+#[derive(Debug)]
+pub struct Outcome {
+    pub atlases: Atlases,
+    pub report: Report,
+}
+
+/// The chart patches a capture describes (under `rhocap_synth.patches`).
+pub fn capture_patches(capture: &Capture) -> Option<Vec<Patch>> {
+    serde_json::from_value(capture.extra.get("patches")?.clone()).ok()
+}
+
+/// Reads the ground truth albedo of a capture, when it has one.
+pub fn read_truth(capture: &Capture) -> Result<Option<RgbaImage>, PipelineError> {
+    Ok(match &capture.ground_truth_albedo {
+        Some(p) => Some(RgbaImage::read_exr(p)?),
+        None => None,
+    })
+}
+
+/// Error figures of an albedo atlas against the capture's truth (None when
+/// the capture has no truth).
+pub fn evaluate(
+    capture: &Capture,
+    mesh: &Mesh,
+    albedo: &RgbaImage,
+) -> Result<(Option<Metrics>, Option<Vec<PatchRow>>), PipelineError> {
+    let Some(truth) = read_truth(capture)? else {
+        return Ok((None, None));
+    };
+    let layout: Vec<bool> = GeometryAtlas::build(mesh, albedo.width, albedo.height)
+        .texels
+        .iter()
+        .map(Option::is_some)
+        .collect();
+    let metrics = eval::compare(albedo, &truth, &layout)?;
+    let patches = capture_patches(capture).map(|p| eval::patch_table(albedo, &p));
+    Ok((Some(metrics), patches))
+}
+
+/// Runs a whole capture through the backend, in time order. Bad frames are
+/// reported and skipped; `stop` (set by Ctrl-C) ends the loop early and
+/// what was fused so far is still returned.
+pub fn reconstruct_capture(
+    capture: &Capture,
+    options: &RunOptions,
+    progress: &mut dyn Progress,
+    stop: &AtomicBool,
+) -> Result<Outcome, PipelineError> {
+    let t_setup = Instant::now();
+    let mesh = Mesh::load_obj(&capture.mesh_path)?;
+    let truth = read_truth(capture)?;
+    let mut settings = options.settings.clone();
+    settings.atlas_size = match (options.atlas_size, &truth) {
+        (Some(n), _) => n,
+        (None, Some(t)) if t.width == t.height => t.width,
+        (None, _) => 512,
+    };
+    if !(1..=8192).contains(&settings.atlas_size) {
+        return Err(PipelineError::Settings(format!(
+            "--atlas-size {} is outside 1..=8192",
+            settings.atlas_size
+        )));
+    }
+    let mut backend: Box<dyn Reconstruction> = match options.backend {
+        Backend::Cpu => Box::new(CpuReconstruction::new(mesh.clone(), settings.clone())),
+    };
+    let setup_ms = t_setup.elapsed().as_secs_f64() * 1e3;
+
+    let mut rejected: Vec<Rejection> = capture
+        .rejected
+        .iter()
+        .map(|r| Rejection {
+            frame: r.index,
+            reason: r.reason.clone(),
+        })
+        .collect();
+    let frames: Vec<_> = capture
+        .frames
+        .iter()
+        .take(options.max_frames.unwrap_or(usize::MAX))
+        .collect();
+    progress.start(frames.len());
+    let mut cache = EnvCache::default();
+    let mut totals = FrameStats::default();
+    let mut millis = StageMillis {
+        setup: setup_ms,
+        ..Default::default()
+    };
+    let mut read = 0usize;
+    let mut interrupted = false;
+    for (done, entry) in frames.iter().enumerate() {
+        if stop.load(Ordering::Relaxed) {
+            interrupted = true;
+            break;
+        }
+        let t0 = Instant::now();
+        let loaded = match capture.load_frame(entry, &mut cache) {
+            Ok(f) => f,
+            Err(e) => {
+                let reason = e.to_string();
+                progress.frame(done + 1, entry.index, Err(&reason));
+                rejected.push(Rejection {
+                    frame: entry.index,
+                    reason,
+                });
+                continue;
+            }
+        };
+        let t1 = Instant::now();
+        let environment =
+            Environment::new(loaded.environment.clone(), capture.world_from_environment);
+        let frame = Frame {
+            index: loaded.index,
+            time_secs: loaded.time_secs,
+            observation: &loaded.observation,
+            camera: &capture.observation_camera,
+            environment: &environment,
+            world_from_camera: loaded.world_from_camera,
+        };
+        let stats = backend.process(&frame);
+        let t2 = Instant::now();
+        millis.ingest += (t1 - t0).as_secs_f64() * 1e3;
+        millis.reconstruct += (t2 - t1).as_secs_f64() * 1e3;
+        read += 1;
+        totals.observed += stats.observed;
+        totals.fused += stats.fused;
+        totals.withheld_low_irradiance += stats.withheld_low_irradiance;
+        totals.withheld_implausible += stats.withheld_implausible;
+        totals.clamped += stats.clamped;
+        totals.lights = totals.lights.max(stats.lights);
+        progress.frame(done + 1, entry.index, Ok(&stats));
+    }
+    progress.finish();
+    let atlases = backend.atlases();
+    let layout_texels = backend.layout_texels();
+    let estimated_texels = atlases.albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
+    let (error, patches) = evaluate(capture, &mesh, &atlases.albedo)?;
+    let per = read.max(1) as f64;
+    let report = Report {
+        format: "rhocap-report/1".into(),
+        capture: capture.dir.display().to_string(),
+        backend: options.backend,
+        settings,
+        frames_in_capture: capture.frames.len() + capture.rejected.len(),
+        frames_read: read,
+        frames_rejected: rejected,
+        interrupted,
+        layout_texels,
+        estimated_texels,
+        coverage: if layout_texels > 0 {
+            estimated_texels as f64 / layout_texels as f64
+        } else {
+            0.0
+        },
+        mean_frame_millis: StageMillis {
+            ingest: millis.ingest / per,
+            reconstruct: millis.reconstruct / per,
+            setup: 0.0,
+        },
+        total_millis: millis,
+        texel_totals: totals,
+        warnings: capture.warnings.clone(),
+        error,
+        patches,
+    };
+    Ok(Outcome { atlases, report })
+}

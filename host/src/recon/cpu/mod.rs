@@ -1,0 +1,164 @@
+//! The CPU reference backend: exact ray-cast visibility for both the
+//! observation (texel → camera) and the shadows (texel → each light), f64
+//! arithmetic, rayon over texels. It is the accurate end of the
+//! speed/accuracy trade and the oracle the GPU backend is tested against.
+
+pub mod irradiance;
+pub mod texturing;
+
+use super::fusion::TexelAccumulator;
+use super::reflectance::Ratio;
+use super::{Atlases, Frame, FrameStats, Reconstruction, Settings, confidence::FrameContext};
+use crate::image::RgbaImage;
+use crate::lighting::extract_lights;
+use crate::scene::{GeometryAtlas, Mesh, RayCaster};
+use glam::{DMat4, DVec3};
+use rayon::prelude::*;
+
+#[derive(Debug)]
+pub struct CpuReconstruction {
+    settings: Settings,
+    mesh: Mesh,
+    caster: RayCaster,
+    geometry: GeometryAtlas,
+    object_centre: DVec3,
+    object_radius: f64,
+    accumulators: Vec<TexelAccumulator>,
+    previous_pose: Option<(f64, DMat4)>,
+}
+
+impl CpuReconstruction {
+    pub fn new(mesh: Mesh, settings: Settings) -> Self {
+        let caster = RayCaster::new(&mesh);
+        let geometry = GeometryAtlas::build(&mesh, settings.atlas_size, settings.atlas_size);
+        let (object_centre, object_radius) = mesh.bounding_sphere();
+        let texels = geometry.texels.len();
+        Self {
+            settings,
+            mesh,
+            caster,
+            geometry,
+            object_centre,
+            object_radius,
+            accumulators: vec![TexelAccumulator::default(); texels],
+            previous_pose: None,
+        }
+    }
+
+    pub fn geometry(&self) -> &GeometryAtlas {
+        &self.geometry
+    }
+
+    pub fn mesh(&self) -> &Mesh {
+        &self.mesh
+    }
+
+    pub fn caster(&self) -> &RayCaster {
+        &self.caster
+    }
+}
+
+impl Reconstruction for CpuReconstruction {
+    fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
+        let s = &self.settings;
+        let lights = extract_lights(frame.environment, s.lights, s.extractor);
+        let mut max_irradiance = [0.0f64; 3];
+        for l in &lights {
+            for c in 0..3 {
+                max_irradiance[c] += l.irradiance[c];
+            }
+        }
+        let ctx = FrameContext::new(
+            &frame.world_from_camera,
+            self.previous_pose,
+            frame.time_secs,
+            self.object_centre,
+            self.object_radius,
+            frame.camera.width,
+            frame.camera.height,
+        );
+        self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
+        let view = texturing::View::new(frame, &self.caster);
+        let (geometry, caster) = (&self.geometry, &self.caster);
+        let stats = self
+            .accumulators
+            .par_iter_mut()
+            .zip(geometry.texels.par_iter())
+            .map(|(acc, texel)| {
+                let mut st = FrameStats::default();
+                let Some(texel) = texel else { return st };
+                let Some(obs) = view.observe(texel, &ctx, &s.confidence) else {
+                    return st;
+                };
+                st.observed = 1;
+                let e = irradiance::irradiance(caster, texel, &lights);
+                match s.reflectance.ratio(obs.radiance, e, max_irradiance) {
+                    Ratio::Estimate { rho, clamped } => {
+                        acc.add(s.fusion, rho, obs.confidence);
+                        st.fused = 1;
+                        st.clamped = clamped as usize;
+                    }
+                    Ratio::LowIrradiance => st.withheld_low_irradiance = 1,
+                    Ratio::Implausible => st.withheld_implausible = 1,
+                }
+                st
+            })
+            .reduce(FrameStats::default, |a, b| FrameStats {
+                observed: a.observed + b.observed,
+                fused: a.fused + b.fused,
+                withheld_low_irradiance: a.withheld_low_irradiance + b.withheld_low_irradiance,
+                withheld_implausible: a.withheld_implausible + b.withheld_implausible,
+                clamped: a.clamped + b.clamped,
+                lights: 0,
+            });
+        FrameStats {
+            lights: lights.len(),
+            ..stats
+        }
+    }
+
+    fn atlases(&self) -> Atlases {
+        atlases_from_accumulators(
+            self.settings.atlas_size,
+            self.settings.atlas_size,
+            &self.accumulators,
+            self.settings.fusion,
+        )
+    }
+
+    fn layout_texels(&self) -> usize {
+        self.geometry.covered()
+    }
+}
+
+/// The output images of a set of per-texel accumulators.
+pub fn atlases_from_accumulators(
+    width: u32,
+    height: u32,
+    accumulators: &[TexelAccumulator],
+    rule: super::FusionRule,
+) -> Atlases {
+    let mut albedo = RgbaImage::new(width, height);
+    let mut uncertainty = RgbaImage::new(width, height);
+    let mut confidence = RgbaImage::new(width, height);
+    for (i, acc) in accumulators.iter().enumerate() {
+        if acc.count == 0 {
+            continue;
+        }
+        let m = acc.mean.map(|v| v as f32);
+        let se = acc.standard_error(rule).map(|v| v as f32);
+        albedo.pixels[i] = [m[0], m[1], m[2], 1.0];
+        uncertainty.pixels[i] = [se[0], se[1], se[2], 1.0];
+        confidence.pixels[i] = [
+            acc.weight as f32,
+            acc.count as f32,
+            (acc.weight / acc.count as f64) as f32,
+            1.0,
+        ];
+    }
+    Atlases {
+        albedo,
+        uncertainty,
+        confidence,
+    }
+}

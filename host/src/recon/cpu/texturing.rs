@@ -1,0 +1,120 @@
+//! Inverse texturing on the CPU: each covered texel is projected into the
+//! observation image (exact perspective: the texel's own 3-D point is
+//! projected), checked for visibility by a ray cast from the texel to the
+//! camera, and sampled bilinearly.
+//!
+//! Bilinear sampling reads four pixels; next to an occluding edge some of
+//! them show the occluder, not the texel. A per-frame depth image (one ray
+//! per pixel, the CPU counterpart of the paper's id buffer) rejects texels
+//! whose four taps do not all lie on the texel's surface.
+
+use super::super::{
+    Frame,
+    confidence::{ConfidenceWeights, FrameContext},
+};
+use crate::scene::{RayCaster, atlas::TexelGeometry};
+use glam::{DMat4, DVec2};
+use rayon::prelude::*;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Observation {
+    pub radiance: [f64; 3],
+    pub pixel: DVec2,
+    pub confidence: f64,
+}
+
+/// One frame's camera, image and depth image, ready to observe texels.
+#[derive(Debug)]
+pub struct View<'a> {
+    frame: &'a Frame<'a>,
+    caster: &'a RayCaster,
+    camera_from_world: DMat4,
+    /// Distance from the camera to the first surface through each pixel
+    /// centre, metres; infinity where the ray misses the object.
+    depth: Vec<f32>,
+}
+
+impl<'a> View<'a> {
+    pub fn new(frame: &'a Frame<'a>, caster: &'a RayCaster) -> Self {
+        let cam = frame.camera;
+        let origin = frame.world_from_camera.w_axis.truncate();
+        let (w, h) = (cam.width, cam.height);
+        let depth = (0..w * h)
+            .into_par_iter()
+            .map(|i| {
+                let px = DVec2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                let Some(dir_cam) = cam.unproject(px) else {
+                    return f32::INFINITY;
+                };
+                let dir = frame
+                    .world_from_camera
+                    .transform_vector3(dir_cam)
+                    .normalize();
+                caster
+                    .closest_hit(origin, dir, 0.0, f64::INFINITY)
+                    .map_or(f32::INFINITY, |hit| hit.distance as f32)
+            })
+            .collect();
+        Self {
+            frame,
+            caster,
+            camera_from_world: frame.world_from_camera.inverse(),
+            depth,
+        }
+    }
+
+    pub fn observe(
+        &self,
+        texel: &TexelGeometry,
+        ctx: &FrameContext,
+        weights: &ConfidenceWeights,
+    ) -> Option<Observation> {
+        let cam = self.frame.camera;
+        let p_cam = self.camera_from_world.transform_point3(texel.position);
+        let pixel = cam.project(p_cam)?;
+        let (w, h) = (cam.width as f64, cam.height as f64);
+        // Keep all four bilinear taps inside the image.
+        if !(pixel.x >= 0.5 && pixel.y >= 0.5 && pixel.x <= w - 0.5 && pixel.y <= h - 0.5) {
+            return None;
+        }
+        let confidence = weights.evaluate(ctx, texel.position, texel.normal, pixel);
+        if !(confidence > 0.0) {
+            return None;
+        }
+        if !self
+            .caster
+            .visible_point(texel.position, texel.normal, ctx.camera_position)
+        {
+            return None;
+        }
+        let distance = ctx.camera_position.distance(texel.position);
+        let cos_view = texel
+            .normal
+            .dot((ctx.camera_position - texel.position) / distance);
+        let footprint = distance / cam.fl_x.min(cam.fl_y);
+        let tolerance = 0.01 * distance + 4.0 * footprint / cos_view.max(0.1);
+        let x0 = ((pixel.x - 0.5).floor() as u32).min(cam.width - 1);
+        let y0 = ((pixel.y - 0.5).floor() as u32).min(cam.height - 1);
+        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            let x = (x0 + dx).min(cam.width - 1);
+            let y = (y0 + dy).min(cam.height - 1);
+            let d = self.depth[(y * cam.width + x) as usize] as f64;
+            if !((d - distance).abs() <= tolerance) {
+                return None;
+            }
+        }
+        let radiance = self
+            .frame
+            .observation
+            .sample_bilinear(pixel.x, pixel.y)
+            .map(f64::from);
+        if radiance.iter().any(|v| !v.is_finite() || *v < 0.0) {
+            return None;
+        }
+        Some(Observation {
+            radiance,
+            pixel,
+            confidence,
+        })
+    }
+}

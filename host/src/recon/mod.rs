@@ -1,0 +1,97 @@
+//! The reconstruction stages, frame by frame, as the paper orders them:
+//! inverse texturing (observed radiance L and confidence per texel), inverse
+//! lighting (irradiance E from extracted lights with shadows, ρ_t = πL/E)
+//! and fusion over frames. Nothing here reads or writes files: `ingest`
+//! brings frames in, `output` writes what [`Reconstruction::atlases`] returns.
+//!
+//! [`cpu`] is the reference implementation (f64 where it matters, exact ray
+//! cast visibility). A GPU backend implements the same [`Reconstruction`]
+//! trait, so tests can run one frame through both and compare.
+
+pub mod confidence;
+pub mod cpu;
+pub mod fusion;
+pub mod reflectance;
+
+use crate::image::{RgbImage, RgbaImage};
+use crate::lighting::{Environment, Extractor};
+use glam::DMat4;
+use rhocap_shared::camera::Calibration;
+use serde::{Deserialize, Serialize};
+
+pub use confidence::ConfidenceWeights;
+pub use fusion::FusionRule;
+pub use reflectance::ReflectanceRules;
+
+/// Everything that changes what the reconstruction computes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
+    pub atlas_size: u32,
+    pub lights: usize,
+    pub extractor: Extractor,
+    pub fusion: FusionRule,
+    pub confidence: ConfidenceWeights,
+    pub reflectance: ReflectanceRules,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            atlas_size: 512,
+            lights: 64,
+            extractor: Extractor::Inversion,
+            fusion: FusionRule::Mean,
+            confidence: ConfidenceWeights::default(),
+            reflectance: ReflectanceRules::default(),
+        }
+    }
+}
+
+/// One synchronised moment of the capture: what both cameras saw, and where
+/// the observation camera was.
+#[derive(Clone, Copy, Debug)]
+pub struct Frame<'a> {
+    pub index: usize,
+    pub time_secs: f64,
+    pub observation: &'a RgbImage,
+    pub camera: &'a Calibration,
+    pub environment: &'a Environment,
+    /// Camera to world, OpenGL camera axes (x right, y up, looking along −z).
+    pub world_from_camera: DMat4,
+}
+
+/// What happened to one frame's texels (for progress and the report).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FrameStats {
+    /// Texels with a usable observation (confidence > 0).
+    pub observed: usize,
+    /// Texels whose estimate was fused.
+    pub fused: usize,
+    /// Observed but withheld: irradiance too small for a stable ratio.
+    pub withheld_low_irradiance: usize,
+    /// Observed but withheld: ρ far above 1 (a missed shadow or highlight).
+    pub withheld_implausible: usize,
+    /// Estimates above 1 (up to the rejection limit) that were clamped.
+    pub clamped: usize,
+    pub lights: usize,
+}
+
+/// The outputs of a reconstruction, in the atlas layout of the capture spec.
+#[derive(Clone, Debug)]
+pub struct Atlases {
+    /// ρ per channel; A = 1 where estimated, else 0 (and RGB 0).
+    pub albedo: RgbaImage,
+    /// Standard error of the fused estimate per channel; A as albedo.
+    pub uncertainty: RgbaImage,
+    /// R = summed confidence, G = number of fused observations,
+    /// B = mean confidence; A as albedo.
+    pub confidence: RgbaImage,
+}
+
+/// A reconstruction backend: fed frames in time order.
+pub trait Reconstruction {
+    fn process(&mut self, frame: &Frame<'_>) -> FrameStats;
+    fn atlases(&self) -> Atlases;
+    /// Texels inside the UV layout (the denominator of coverage).
+    fn layout_texels(&self) -> usize;
+}

@@ -1,0 +1,319 @@
+//! Triangle meshes with a UV atlas, read from and written to Wavefront OBJ.
+
+use glam::{DVec2, DVec3};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MeshError {
+    #[error("{path}: cannot read mesh: {reason}")]
+    Read { path: PathBuf, reason: String },
+    #[error("{path}:{line}: face without texture coordinates (every face needs `vt`)")]
+    FaceWithoutUv { path: PathBuf, line: usize },
+    #[error("{path}: {reason}")]
+    Invalid { path: PathBuf, reason: String },
+    #[error("{path}: cannot write mesh: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// An indexed triangle mesh in world coordinates (metres). Every vertex has
+/// one position, one unit normal and one UV: vertices on UV seams are split.
+#[derive(Clone, Debug, Default)]
+pub struct Mesh {
+    pub positions: Vec<DVec3>,
+    pub normals: Vec<DVec3>,
+    pub uvs: Vec<DVec2>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl Mesh {
+    /// Loads an OBJ (polygons triangulated, all objects merged). Normals are
+    /// computed (area-weighted) when the file has none.
+    pub fn load_obj(path: &Path) -> Result<Self, MeshError> {
+        let text = std::fs::read_to_string(path).map_err(|e| MeshError::Read {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        // tobj silently tolerates faces without `vt`; the capture format
+        // requires them, and the user needs the line to fix the file.
+        for (i, line) in text.lines().enumerate() {
+            let mut tokens = line.split_whitespace();
+            if tokens.next() != Some("f") {
+                continue;
+            }
+            for vertex in tokens {
+                let mut parts = vertex.split('/');
+                let _position = parts.next();
+                if parts.next().is_none_or(str::is_empty) {
+                    return Err(MeshError::FaceWithoutUv {
+                        path: path.to_owned(),
+                        line: i + 1,
+                    });
+                }
+            }
+        }
+        let options = tobj::LoadOptions {
+            triangulate: true,
+            single_index: true,
+            ..Default::default()
+        };
+        let (models, _materials) = tobj::load_obj_buf(&mut text.as_bytes(), &options, |_| {
+            Err(tobj::LoadError::OpenFileFailed)
+        })
+        .map_err(|e| MeshError::Read {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        let mut mesh = Mesh::default();
+        let mut any_missing_normals = false;
+        for model in &models {
+            let m = &model.mesh;
+            let base = mesh.positions.len() as u32;
+            let count = m.positions.len() / 3;
+            if m.texcoords.len() / 2 != count {
+                return Err(MeshError::Invalid {
+                    path: path.to_owned(),
+                    reason: format!(
+                        "object `{}` has faces without texture coordinates",
+                        model.name
+                    ),
+                });
+            }
+            for i in 0..count {
+                mesh.positions.push(DVec3::new(
+                    m.positions[3 * i] as f64,
+                    m.positions[3 * i + 1] as f64,
+                    m.positions[3 * i + 2] as f64,
+                ));
+                mesh.uvs.push(DVec2::new(
+                    m.texcoords[2 * i] as f64,
+                    m.texcoords[2 * i + 1] as f64,
+                ));
+                if m.normals.len() / 3 == count {
+                    mesh.normals.push(DVec3::new(
+                        m.normals[3 * i] as f64,
+                        m.normals[3 * i + 1] as f64,
+                        m.normals[3 * i + 2] as f64,
+                    ));
+                } else {
+                    any_missing_normals = true;
+                    mesh.normals.push(DVec3::ZERO);
+                }
+            }
+            for t in m.indices.chunks_exact(3) {
+                mesh.triangles.push([base + t[0], base + t[1], base + t[2]]);
+            }
+        }
+        if mesh.triangles.is_empty() {
+            return Err(MeshError::Invalid {
+                path: path.to_owned(),
+                reason: "mesh has no faces".into(),
+            });
+        }
+        if any_missing_normals {
+            mesh.compute_normals();
+        }
+        mesh.validate().map_err(|reason| MeshError::Invalid {
+            path: path.to_owned(),
+            reason,
+        })?;
+        Ok(mesh)
+    }
+
+    /// Checks the invariants the reconstruction relies on.
+    pub fn validate(&self) -> Result<(), String> {
+        for (i, p) in self.positions.iter().enumerate() {
+            if !p.is_finite() {
+                return Err(format!("vertex {i}: position is not finite"));
+            }
+        }
+        for (i, uv) in self.uvs.iter().enumerate() {
+            if !uv.is_finite() || uv.min_element() < -1e-6 || uv.max_element() > 1.0 + 1e-6 {
+                return Err(format!("vertex {i}: UV {uv} outside [0,1]²"));
+            }
+        }
+        if self.normals.len() != self.positions.len() || self.uvs.len() != self.positions.len() {
+            return Err("vertex attribute counts differ".into());
+        }
+        for (i, t) in self.triangles.iter().enumerate() {
+            if t.iter().any(|&v| v as usize >= self.positions.len()) {
+                return Err(format!("face {i}: vertex index out of range"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Area-weighted vertex normals; degenerate triangles contribute nothing.
+    pub fn compute_normals(&mut self) {
+        let mut normals = vec![DVec3::ZERO; self.positions.len()];
+        for t in &self.triangles {
+            let [a, b, c] = t.map(|i| self.positions[i as usize]);
+            let n = (b - a).cross(c - a); // length = 2 × area
+            for &i in t {
+                normals[i as usize] += n;
+            }
+        }
+        self.normals = normals
+            .into_iter()
+            .map(|n| n.try_normalize().unwrap_or(DVec3::Y))
+            .collect();
+    }
+
+    /// Centre and radius of a bounding sphere (box centre, max distance).
+    pub fn bounding_sphere(&self) -> (DVec3, f64) {
+        let (min, max) = self.bounds();
+        let centre = (min + max) * 0.5;
+        let radius = self
+            .positions
+            .iter()
+            .map(|p| p.distance(centre))
+            .fold(0.0, f64::max);
+        (centre, radius)
+    }
+
+    pub fn bounds(&self) -> (DVec3, DVec3) {
+        self.positions.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+        )
+    }
+
+    /// Geometric (face) normal of a triangle, or None when degenerate.
+    pub fn face_normal(&self, triangle: usize) -> Option<DVec3> {
+        let [a, b, c] = self.triangles[triangle].map(|i| self.positions[i as usize]);
+        (b - a).cross(c - a).try_normalize()
+    }
+
+    /// Interpolated unit shading normal at barycentrics (w0, w1, w2).
+    pub fn shading_normal(&self, triangle: usize, bary: DVec3) -> DVec3 {
+        let [a, b, c] = self.triangles[triangle].map(|i| self.normals[i as usize]);
+        (a * bary.x + b * bary.y + c * bary.z)
+            .try_normalize()
+            .or_else(|| self.face_normal(triangle))
+            .unwrap_or(DVec3::Y)
+    }
+
+    pub fn position(&self, triangle: usize, bary: DVec3) -> DVec3 {
+        let [a, b, c] = self.triangles[triangle].map(|i| self.positions[i as usize]);
+        a * bary.x + b * bary.y + c * bary.z
+    }
+
+    pub fn uv(&self, triangle: usize, bary: DVec3) -> DVec2 {
+        let [a, b, c] = self.triangles[triangle].map(|i| self.uvs[i as usize]);
+        a * bary.x + b * bary.y + c * bary.z
+    }
+
+    /// Writes OBJ with `v`, `vt`, `vn` and 1-based `f v/vt/vn` faces.
+    pub fn write_obj(&self, path: &Path) -> Result<(), MeshError> {
+        let mut s = String::new();
+        let _ = writeln!(s, "# written by rhocap");
+        for p in &self.positions {
+            let _ = writeln!(s, "v {} {} {}", p.x, p.y, p.z);
+        }
+        for t in &self.uvs {
+            let _ = writeln!(s, "vt {} {}", t.x, t.y);
+        }
+        for n in &self.normals {
+            let _ = writeln!(s, "vn {} {} {}", n.x, n.y, n.z);
+        }
+        for t in &self.triangles {
+            let [a, b, c] = t.map(|i| i + 1);
+            let _ = writeln!(s, "f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}");
+        }
+        std::fs::write(path, s).map_err(|source| MeshError::Write {
+            path: path.to_owned(),
+            source,
+        })
+    }
+
+    /// Appends another mesh (for building scenes from parts).
+    pub fn append(&mut self, other: &Mesh) {
+        let base = self.positions.len() as u32;
+        self.positions.extend_from_slice(&other.positions);
+        self.normals.extend_from_slice(&other.normals);
+        self.uvs.extend_from_slice(&other.uvs);
+        self.triangles
+            .extend(other.triangles.iter().map(|t| t.map(|i| i + base)));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn quad_obj_reads_uvs_and_computes_normals() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(
+            dir.path(),
+            "q.obj",
+            "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nf 1/1 2/2 3/3 4/4\n",
+        );
+        let m = Mesh::load_obj(&p).unwrap();
+        assert_eq!(m.triangles.len(), 2);
+        // The OBJ UV of vertex 3 is (1,1): the hand-computed corner.
+        let i = m
+            .positions
+            .iter()
+            .position(|p| *p == DVec3::new(1.0, 1.0, 0.0))
+            .unwrap();
+        assert_eq!(m.uvs[i], DVec2::new(1.0, 1.0));
+        for n in &m.normals {
+            assert!((n.z - 1.0).abs() < 1e-12, "{n}");
+        }
+    }
+
+    #[test]
+    fn face_without_uv_is_an_error_naming_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(
+            dir.path(),
+            "bad.obj",
+            "v 0 0 0\nv 1 0 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nf 1/1 2/2 3/3\nf 1 2 3\n",
+        );
+        let e = Mesh::load_obj(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("bad.obj:8") && e.contains("texture coordinates"),
+            "{e}"
+        );
+        let p = write(
+            dir.path(),
+            "bad2.obj",
+            "v 0 0 0\nv 1 0 0\nv 1 1 0\nf 1//1 2//1 3//1\n",
+        );
+        assert!(
+            Mesh::load_obj(&p)
+                .unwrap_err()
+                .to_string()
+                .contains("bad2.obj:4")
+        );
+    }
+
+    #[test]
+    fn obj_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut m = Mesh {
+            positions: vec![DVec3::ZERO, DVec3::X, DVec3::Y],
+            normals: vec![DVec3::Z; 3],
+            uvs: vec![DVec2::ZERO, DVec2::X, DVec2::Y],
+            triangles: vec![[0, 1, 2]],
+        };
+        let p = dir.path().join("t.obj");
+        m.write_obj(&p).unwrap();
+        let back = Mesh::load_obj(&p).unwrap();
+        assert_eq!(back.triangles.len(), 1);
+        assert_eq!(back.uvs.len(), 3);
+        m.compute_normals();
+        assert_eq!(m.normals[0], DVec3::Z);
+    }
+}

@@ -1,0 +1,10 @@
+//! The object: its mesh (loaded with tobj), a ray caster over it (obvhs BVH),
+//! and the geometry atlas (world position and normal per atlas texel).
+
+pub mod atlas;
+pub mod mesh;
+pub mod raycast;
+
+pub use atlas::GeometryAtlas;
+pub use mesh::{Mesh, MeshError};
+pub use raycast::{Hit, RayCaster};

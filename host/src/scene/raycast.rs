@@ -1,0 +1,228 @@
+//! Ray casting against the mesh through an obvhs CWBVH.
+//!
+//! The BVH works in f32, so triangles are stored relative to the mesh's
+//! bounding-box centre: a 100 m object far from the origin keeps the same
+//! relative precision as a 1 mm one at the origin. Offsets that step a ray
+//! off its surface are relative to the mesh size for the same reason.
+
+use super::Mesh;
+use glam::{DVec3, Vec3A};
+use obvhs::{
+    BvhBuildParams, cwbvh::CwBvh, cwbvh::builder::build_cwbvh_from_tris, ray::Ray, ray::RayHit,
+    triangle::Triangle,
+};
+
+/// The closest intersection along a ray.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    /// Index into `Mesh::triangles`.
+    pub triangle: u32,
+    /// Distance along the (unit) ray direction, metres.
+    pub distance: f64,
+    /// Barycentric weights of the triangle's three vertices.
+    pub bary: DVec3,
+}
+
+#[derive(Debug)]
+pub struct RayCaster {
+    bvh: CwBvh,
+    tris: Vec<Triangle>,
+    centre: DVec3,
+    /// Offset used to leave a surface, metres (a fraction of the mesh size).
+    pub epsilon: f64,
+    empty: bool,
+}
+
+impl RayCaster {
+    pub fn new(mesh: &Mesh) -> Self {
+        let (lo, hi) = mesh.bounds();
+        let centre = (lo + hi) * 0.5;
+        let size = (hi - lo).max_element().max(f64::MIN_POSITIVE);
+        let to_local = |p: DVec3| -> Vec3A {
+            let q = p - centre;
+            Vec3A::new(q.x as f32, q.y as f32, q.z as f32)
+        };
+        let tris: Vec<Triangle> = mesh
+            .triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| to_local(mesh.positions[i as usize]));
+                Triangle {
+                    v0: a,
+                    v1: b,
+                    v2: c,
+                }
+            })
+            .collect();
+        let bvh = build_cwbvh_from_tris(
+            &tris,
+            BvhBuildParams::medium_build(),
+            &mut std::time::Duration::default(),
+        );
+        Self {
+            empty: tris.is_empty(),
+            bvh,
+            tris,
+            centre,
+            epsilon: size * 1e-4,
+        }
+    }
+
+    fn ray(&self, origin: DVec3, direction: DVec3, t_min: f64, t_max: f64) -> Ray {
+        let o = origin - self.centre;
+        Ray::new(
+            Vec3A::new(o.x as f32, o.y as f32, o.z as f32),
+            Vec3A::new(direction.x as f32, direction.y as f32, direction.z as f32),
+            t_min as f32,
+            t_max as f32,
+        )
+    }
+
+    /// Closest hit of the ray `origin + t·direction`, `t` in (t_min, t_max).
+    /// `direction` must be unit length.
+    pub fn closest_hit(
+        &self,
+        origin: DVec3,
+        direction: DVec3,
+        t_min: f64,
+        t_max: f64,
+    ) -> Option<Hit> {
+        if self.empty {
+            return None;
+        }
+        let ray = self.ray(origin, direction, t_min, t_max);
+        let mut hit = RayHit::none();
+        let tris = &self.tris;
+        let indices = &self.bvh.primitive_indices;
+        if !self.bvh.ray_traverse(ray, &mut hit, |r, id| {
+            tris[indices[id] as usize].intersect(r)
+        }) {
+            return None;
+        }
+        // The traversal reports the BVH's own primitive order.
+        let triangle = indices[hit.primitive_id as usize];
+        let t = &self.tris[triangle as usize];
+        // Barycentrics in f64 from the hit point, robust for slivers.
+        let p = ray.origin + ray.direction * hit.t;
+        let bary = barycentric(
+            t.v0.as_dvec3(),
+            t.v1.as_dvec3(),
+            t.v2.as_dvec3(),
+            DVec3::new(p.x as f64, p.y as f64, p.z as f64),
+        );
+        Some(Hit {
+            triangle,
+            distance: hit.t as f64,
+            bary,
+        })
+    }
+
+    /// Whether anything blocks the segment `origin + t·direction`, t in (t_min, t_max).
+    pub fn occluded(&self, origin: DVec3, direction: DVec3, t_min: f64, t_max: f64) -> bool {
+        if self.empty {
+            return false;
+        }
+        let ray = self.ray(origin, direction, t_min, t_max);
+        let tris = &self.tris;
+        let indices = &self.bvh.primitive_indices;
+        !self
+            .bvh
+            .ray_traverse_miss(ray, |r, id| tris[indices[id] as usize].intersect(r))
+    }
+
+    /// Whether a surface point sees direction `direction` unblocked (to infinity).
+    /// The origin is lifted off the surface along the normal `normal`.
+    pub fn visible_towards(&self, point: DVec3, normal: DVec3, direction: DVec3) -> bool {
+        let origin = point + normal * self.epsilon;
+        !self.occluded(origin, direction, self.epsilon, f64::INFINITY)
+    }
+
+    /// Whether the straight segment from a surface point to `target` is free.
+    pub fn visible_point(&self, point: DVec3, normal: DVec3, target: DVec3) -> bool {
+        let origin = point + normal * self.epsilon;
+        let d = target - origin;
+        let len = d.length();
+        if len <= self.epsilon {
+            return true;
+        }
+        !self.occluded(origin, d / len, self.epsilon, len - self.epsilon)
+    }
+}
+
+/// Barycentric weights of `p` (assumed in the triangle's plane).
+pub fn barycentric(a: DVec3, b: DVec3, c: DVec3, p: DVec3) -> DVec3 {
+    let v0 = b - a;
+    let v1 = c - a;
+    let v2 = p - a;
+    let d00 = v0.dot(v0);
+    let d01 = v0.dot(v1);
+    let d11 = v1.dot(v1);
+    let d20 = v2.dot(v0);
+    let d21 = v2.dot(v1);
+    let denom = d00 * d11 - d01 * d01;
+    if denom.abs() <= f64::MIN_POSITIVE {
+        return DVec3::new(1.0, 0.0, 0.0);
+    }
+    let v = (d11 * d20 - d01 * d21) / denom;
+    let w = (d00 * d21 - d01 * d20) / denom;
+    DVec3::new(1.0 - v - w, v, w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec2;
+
+    fn quad(z: f64, scale: f64, offset: DVec3) -> Mesh {
+        let p = |x: f64, y: f64| DVec3::new(x * scale, y * scale, z * scale) + offset;
+        Mesh {
+            positions: vec![p(-1.0, -1.0), p(1.0, -1.0), p(1.0, 1.0), p(-1.0, 1.0)],
+            normals: vec![DVec3::Z; 4],
+            uvs: vec![DVec2::ZERO, DVec2::X, DVec2::ONE, DVec2::Y],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+        }
+    }
+
+    #[test]
+    fn hits_report_distance_triangle_and_barycentrics() {
+        // A quad at z = 0 seen from z = 5 along -z.
+        for (scale, offset) in [
+            (1.0, DVec3::ZERO),
+            (1e-3, DVec3::ZERO),
+            (100.0, DVec3::new(1e4, 0.0, 0.0)),
+        ] {
+            let caster = RayCaster::new(&quad(0.0, scale, offset));
+            let origin = offset + DVec3::new(0.5, -0.5, 5.0) * scale;
+            let hit = caster
+                .closest_hit(origin, -DVec3::Z, 0.0, f64::INFINITY)
+                .unwrap();
+            assert!(
+                (hit.distance / scale - 5.0).abs() < 1e-4,
+                "{scale}: {hit:?}"
+            );
+            assert_eq!(hit.triangle, 0);
+            let mesh = quad(0.0, scale, offset);
+            let p = mesh.position(hit.triangle as usize, hit.bary);
+            assert!(
+                (p - (offset + DVec3::new(0.5, -0.5, 0.0) * scale)).length()
+                    < 1e-4 * scale.max(1.0) * 10.0
+            );
+            assert!(
+                caster
+                    .closest_hit(origin, DVec3::Z, 0.0, f64::INFINITY)
+                    .is_none()
+            );
+            assert!(caster.occluded(origin, -DVec3::Z, 0.0, 6.0 * scale));
+            assert!(!caster.occluded(origin, -DVec3::Z, 0.0, 4.0 * scale));
+        }
+    }
+
+    #[test]
+    fn surface_points_do_not_shadow_themselves() {
+        let caster = RayCaster::new(&quad(0.0, 1.0, DVec3::ZERO));
+        let p = DVec3::new(0.3, 0.2, 0.0);
+        let grazing = DVec3::new(1.0, 0.0, 0.01).normalize();
+        assert!(caster.visible_towards(p, DVec3::Z, grazing));
+        assert!(caster.visible_point(p, DVec3::Z, DVec3::new(0.0, 0.0, 3.0)));
+    }
+}

@@ -1,0 +1,95 @@
+//! `rhocap-tools`: ground-truth synthesis and the demo.
+
+use clap::{Parser, Subcommand};
+use rhocap_tools::demo::DemoArgs;
+use rhocap_tools::synth::{SceneKind, SynthOptions, synthesize};
+use std::path::PathBuf;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "rhocap-tools",
+    version,
+    about = "rhocap's ground truth, demo and benchmarks"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Write a synthetic capture folder with ground truth.
+    Synth(SynthArgs),
+    /// Synthesize the three scenes, reconstruct them, print the error tables.
+    Demo(DemoArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SynthArgs {
+    #[arg(long, value_enum)]
+    scene: SceneKind,
+    /// Output capture folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Lat-long HDR map to light the scene [default: one per scene, from data/envmaps].
+    #[arg(long)]
+    envmap: Option<PathBuf>,
+    #[arg(long, default_value_t = 256)]
+    atlas_size: u32,
+    #[arg(long, default_value_t = 36)]
+    frames: u32,
+    /// Environment frame width (and integration resolution), W × W/2.
+    #[arg(long, default_value_t = 128)]
+    env_width: u32,
+    /// Turns of the environment about +y over the sequence.
+    #[arg(long, default_value_t = 0.5)]
+    env_turns: f64,
+    /// Add shot noise with this many photons at the image mean.
+    #[arg(long)]
+    shot_noise_photons: Option<f64>,
+    /// Pose jitter (σ) of the written camera poses, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    pose_jitter_deg: f64,
+    /// Pose jitter (σ) of the written camera positions, metres.
+    #[arg(long, default_value_t = 0.0)]
+    pose_jitter_m: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(a) => {
+            let opts = SynthOptions {
+                envmap: a.envmap,
+                atlas_size: a.atlas_size,
+                frames: a.frames,
+                env_width: a.env_width,
+                env_turns: a.env_turns,
+                shot_noise_photons: a.shot_noise_photons,
+                pose_jitter_deg: a.pose_jitter_deg,
+                pose_jitter_m: a.pose_jitter_m,
+                seed: a.seed,
+                ..SynthOptions::new(a.scene)
+            };
+            synthesize(&opts, &a.out).map(|s| {
+                println!(
+                    "wrote {} ({} frames, {} atlas texels with truth) in {:.1} s",
+                    s.capture.display(),
+                    s.frames,
+                    s.covered_texels,
+                    s.seconds
+                );
+            })
+        }
+        Command::Demo(a) => rhocap_tools::demo::run(&a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,229 @@
+//! Ground-truth captures: an object with known albedo, filmed along a
+//! camera path under a rotating HDR environment, written as a capture
+//! folder (see `../shared/spec/capture-format.md`) with `truth/albedo.exr`.
+//!
+//! Observations integrate the whole environment map with ray-traced
+//! visibility ([`transfer`]), not the reconstruction's light model.
+
+pub mod render;
+pub mod scenes;
+pub mod transfer;
+
+use anyhow::Context as _;
+use glam::{DMat3, DVec3};
+use rand::SeedableRng;
+use rhocap_host::image::{RgbImage, RgbaImage};
+use rhocap_host::ingest::capture::CaptureWriter;
+use rhocap_host::lighting::Environment;
+use rhocap_host::scene::{GeometryAtlas, RayCaster};
+use rhocap_shared::camera::Calibration;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum SceneKind {
+    /// (a) a sphere with a smooth coloured albedo.
+    Convex,
+    /// (b) a plate with pillars: self-shadowing and self-occlusion.
+    Concave,
+    /// (c) a flat 24-patch colour-checker board.
+    Checker,
+}
+
+/// The data folder shipped with the project (environment maps, chart).
+pub fn data_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../data")
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SynthOptions {
+    pub scene: SceneKind,
+    /// Source HDR map (lat-long EXR); the scene's default when None.
+    pub envmap: Option<PathBuf>,
+    pub atlas_size: u32,
+    pub frames: u32,
+    /// Width of the environment frames written (and integrated): W × W/2.
+    pub env_width: u32,
+    pub image_width: u32,
+    pub image_height: u32,
+    pub focal_px: f64,
+    /// Full turns of the environment about +y over the sequence.
+    pub env_turns: f64,
+    /// Shot noise: photons at the image mean (None = noise off).
+    pub shot_noise_photons: Option<f64>,
+    /// Pose jitter written into transform_matrix: degrees and metres (σ).
+    pub pose_jitter_deg: f64,
+    pub pose_jitter_m: f64,
+    pub seconds_per_frame: f64,
+    pub seed: u64,
+}
+
+impl SynthOptions {
+    pub fn new(scene: SceneKind) -> Self {
+        Self {
+            scene,
+            envmap: None,
+            atlas_size: 256,
+            frames: 36,
+            env_width: 128,
+            image_width: 320,
+            image_height: 240,
+            focal_px: 300.0,
+            env_turns: 0.5,
+            shot_noise_photons: None,
+            pose_jitter_deg: 0.0,
+            pose_jitter_m: 0.0,
+            seconds_per_frame: 0.2,
+            seed: 1,
+        }
+    }
+
+    pub fn default_envmap(scene: SceneKind) -> PathBuf {
+        data_dir().join("envmaps").join(match scene {
+            SceneKind::Convex => "pmndrs_dawn.exr",
+            SceneKind::Concave => "pmndrs_sky.exr",
+            SceneKind::Checker => "pmndrs_lab.exr",
+        })
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SynthSummary {
+    pub capture: PathBuf,
+    pub frames: u32,
+    pub covered_texels: usize,
+    pub seconds: f64,
+}
+
+/// Camera position at sequence time `t` ∈ [0, 1): an orbit whose elevation
+/// swings so that tops and sides are both seen.
+fn camera_eye(scene: SceneKind, t: f64) -> (DVec3, DVec3) {
+    let tau = std::f64::consts::TAU;
+    let (dist, el_lo, el_hi, target) = match scene {
+        SceneKind::Convex => (3.2, -30.0f64, 45.0f64, DVec3::ZERO),
+        SceneKind::Concave => (3.8, 25.0, 65.0, DVec3::new(0.0, 0.3, 0.0)),
+        SceneKind::Checker => (1.8, 45.0, 80.0, DVec3::ZERO),
+    };
+    let swing = 0.5 - 0.5 * (tau * 1.5 * t).cos();
+    let el = (el_lo + (el_hi - el_lo) * swing).to_radians();
+    let az = tau * t + 0.3;
+    let eye = target + DVec3::new(el.cos() * az.cos(), el.sin(), -el.cos() * az.sin()) * dist;
+    (eye, target)
+}
+
+/// Rotates a lat-long map about +y by whole columns.
+fn rotate_columns(img: &RgbImage, shift: u32) -> RgbImage {
+    RgbImage::from_fn(img.width, img.height, |c, r| {
+        img.get((c + shift) % img.width, r)
+    })
+}
+
+pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummary> {
+    let start = std::time::Instant::now();
+    anyhow::ensure!(opts.frames > 0, "--frames must be at least 1");
+    anyhow::ensure!(
+        opts.env_width >= 8 && opts.env_width % 2 == 0,
+        "--env-width must be even and ≥ 8"
+    );
+    let object = match opts.scene {
+        SceneKind::Convex => scenes::convex_sphere(64),
+        SceneKind::Concave => scenes::concave_pillars(),
+        SceneKind::Checker => {
+            let path = data_dir().join("colorchecker.csv");
+            let csv =
+                std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+            scenes::checker_board(&scenes::colorchecker(&csv)?)
+        }
+    };
+    let env_path = opts
+        .envmap
+        .clone()
+        .unwrap_or_else(|| SynthOptions::default_envmap(opts.scene));
+    let source = RgbImage::read_exr(&env_path)?;
+    anyhow::ensure!(
+        source.width == 2 * source.height && source.width % opts.env_width == 0,
+        "{}: a lat-long map with W = 2H and W a multiple of --env-width {} is needed (got {}×{})",
+        env_path.display(),
+        opts.env_width,
+        source.width,
+        source.height
+    );
+    let base_env = Environment::new(Arc::new(source), DMat3::IDENTITY).downsampled(opts.env_width);
+    let base = base_env.image.as_ref().clone();
+
+    let n = opts.atlas_size;
+    let mesh = &object.mesh;
+    let caster = RayCaster::new(mesh);
+    let atlas = GeometryAtlas::build(mesh, n, n);
+    let transfer = transfer::Transfer::trace(&atlas, &caster, opts.env_width);
+    let covered: Vec<bool> = atlas.texels.iter().map(Option::is_some).collect();
+
+    let mut truth = RgbaImage::new(n, n);
+    for (i, t) in atlas.texels.iter().enumerate() {
+        if let Some(t) = t {
+            let uv = mesh.uv(t.triangle as usize, t.bary);
+            let rho = (object.albedo)(t.position, uv);
+            truth.pixels[i] = [rho[0] as f32, rho[1] as f32, rho[2] as f32, 1.0];
+        }
+    }
+
+    let camera = Calibration::pinhole(
+        opts.image_width,
+        opts.image_height,
+        opts.focal_px,
+        opts.focal_px,
+        opts.image_width as f64 / 2.0,
+        opts.image_height as f64 / 2.0,
+    );
+    let mut writer = CaptureWriter::create(out, "mesh.obj", &camera, DMat3::IDENTITY)?;
+    mesh.write_obj(&out.join("mesh.obj"))?;
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(opts.seed);
+    for i in 0..opts.frames {
+        let t = i as f64 / opts.frames as f64;
+        let shift = ((opts.env_turns * t * opts.env_width as f64).round() as i64)
+            .rem_euclid(opts.env_width as i64) as u32;
+        let env_img = rotate_columns(&base, shift);
+        let mut e = transfer.irradiance(&env_img, (n * n) as usize);
+        transfer::dilate(&mut e, &covered, n, n, 4);
+        let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
+        let (eye, target) = camera_eye(opts.scene, t);
+        let pose = render::look_at(eye, target);
+        let inputs = render::RenderInputs {
+            mesh,
+            caster: &caster,
+            albedo: &object.albedo,
+            irradiance: &e,
+            atlas_size: n,
+            environment: &environment,
+            camera: &camera,
+        };
+        let mut obs = render::render(&inputs, &pose);
+        if let Some(photons) = opts.shot_noise_photons {
+            render::add_shot_noise(&mut obs, photons, &mut rng);
+        }
+        let written_pose = if opts.pose_jitter_deg > 0.0 || opts.pose_jitter_m > 0.0 {
+            render::jitter_pose(&pose, opts.pose_jitter_deg, opts.pose_jitter_m, &mut rng)
+        } else {
+            pose
+        };
+        writer.add_frame(
+            i as f64 * opts.seconds_per_frame,
+            &obs,
+            Some(&environment.image),
+            &written_pose,
+        )?;
+    }
+    writer.set_ground_truth_albedo(&truth)?;
+    writer.set_extra("options", serde_json::to_value(opts)?);
+    writer.set_extra("envmap", serde_json::json!(env_path));
+    writer.set_extra("patches", serde_json::to_value(&object.patches)?);
+    let capture = writer.finish()?;
+    Ok(SynthSummary {
+        capture,
+        frames: opts.frames,
+        covered_texels: atlas.covered(),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}

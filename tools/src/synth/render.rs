@@ -1,0 +1,122 @@
+//! Observation frames: one ray per pixel into the scene; a hit shows
+//! ρ(x)·E(x)/π, a miss shows the environment behind the object.
+
+use super::scenes::AlbedoFn;
+use glam::{DMat4, DVec2, DVec3};
+use rand::Rng;
+use rand_distr::{Distribution, Normal};
+use rhocap_host::image::RgbImage;
+use rhocap_host::lighting::Environment;
+use rhocap_host::scene::{Mesh, RayCaster};
+use rhocap_shared::atlas::texel_coords_from_uv;
+use rhocap_shared::camera::Calibration;
+
+/// Camera to world for a camera at `eye` looking at `target`, +y up,
+/// OpenGL axes (the camera looks along its −z).
+pub fn look_at(eye: DVec3, target: DVec3) -> DMat4 {
+    let z = (eye - target).normalize();
+    let x = DVec3::Y.cross(z).try_normalize().unwrap_or(DVec3::X);
+    let y = z.cross(x);
+    DMat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), eye.extend(1.0))
+}
+
+/// Bilinear lookup of a per-texel atlas at a UV (centres at +0.5).
+pub fn sample_atlas(values: &[[f64; 3]], width: u32, height: u32, uv: DVec2) -> [f64; 3] {
+    let t = texel_coords_from_uv(uv, width, height) - DVec2::splat(0.5);
+    let fx = t.x.clamp(0.0, width as f64 - 1.0);
+    let fy = t.y.clamp(0.0, height as f64 - 1.0);
+    let (x0, y0) = (fx.floor() as u32, fy.floor() as u32);
+    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+    let (tx, ty) = (fx - x0 as f64, fy - y0 as f64);
+    let at = |x: u32, y: u32| values[(y * width + x) as usize];
+    let mut out = [0.0; 3];
+    for c in 0..3 {
+        let top = at(x0, y0)[c] * (1.0 - tx) + at(x1, y0)[c] * tx;
+        let bottom = at(x0, y1)[c] * (1.0 - tx) + at(x1, y1)[c] * tx;
+        out[c] = top * (1.0 - ty) + bottom * ty;
+    }
+    out
+}
+
+pub struct RenderInputs<'a> {
+    pub mesh: &'a Mesh,
+    pub caster: &'a RayCaster,
+    pub albedo: &'a AlbedoFn,
+    /// Irradiance per atlas texel (dilated into gutters).
+    pub irradiance: &'a [[f64; 3]],
+    /// Light reflected by the surface towards the camera beyond direct
+    /// light (interreflection), per atlas texel; empty when off.
+    pub atlas_size: u32,
+    pub environment: &'a Environment,
+    pub camera: &'a Calibration,
+}
+
+pub fn render(inputs: &RenderInputs<'_>, world_from_camera: &DMat4) -> RgbImage {
+    use rayon::prelude::*;
+    let cam = inputs.camera;
+    let origin = world_from_camera.w_axis.truncate();
+    let pixels: Vec<[f32; 3]> = (0..cam.width * cam.height)
+        .into_par_iter()
+        .map(|i| {
+            let px = DVec2::new((i % cam.width) as f64 + 0.5, (i / cam.width) as f64 + 0.5);
+            let Some(d_cam) = cam.unproject(px) else {
+                return [0.0; 3];
+            };
+            let dir = world_from_camera.transform_vector3(d_cam).normalize();
+            match inputs.caster.closest_hit(origin, dir, 0.0, f64::INFINITY) {
+                Some(hit) => {
+                    let t = hit.triangle as usize;
+                    let uv = inputs.mesh.uv(t, hit.bary);
+                    let p = inputs.mesh.position(t, hit.bary);
+                    let rho = (inputs.albedo)(p, uv);
+                    let e =
+                        sample_atlas(inputs.irradiance, inputs.atlas_size, inputs.atlas_size, uv);
+                    [0, 1, 2].map(|c| (rho[c] * e[c] / std::f64::consts::PI) as f32)
+                }
+                None => inputs.environment.radiance(dir).map(|v| v as f32),
+            }
+        })
+        .collect();
+    RgbImage {
+        width: cam.width,
+        height: cam.height,
+        pixels,
+    }
+}
+
+/// Shot noise: each channel is a Poisson count of photons, approximated by
+/// a Gaussian, where `photons_at_mean` photons make the image's mean value.
+pub fn add_shot_noise(img: &mut RgbImage, photons_at_mean: f64, rng: &mut impl Rng) {
+    let n = img.pixels.len() as f64 * 3.0;
+    let mean: f64 = img
+        .pixels
+        .iter()
+        .flat_map(|p| p.iter())
+        .map(|v| *v as f64)
+        .sum::<f64>()
+        / n;
+    if !(mean > 0.0) {
+        return;
+    }
+    let gain = mean / photons_at_mean; // radiance per photon
+    for p in &mut img.pixels {
+        for v in p.iter_mut() {
+            let photons = *v as f64 / gain;
+            let sigma = photons.max(0.0).sqrt();
+            let noisy = Normal::new(photons, sigma.max(1e-12)).map_or(photons, |d| d.sample(rng));
+            *v = (noisy.max(0.0) * gain) as f32;
+        }
+    }
+}
+
+/// A pose error like a tracker's: a small random rotation (degrees) and
+/// translation (metres) applied to the true camera pose.
+pub fn jitter_pose(pose: &DMat4, degrees: f64, metres: f64, rng: &mut impl Rng) -> DMat4 {
+    let normal = Normal::new(0.0, 1.0).unwrap();
+    let axis = DVec3::new(normal.sample(rng), normal.sample(rng), normal.sample(rng))
+        .try_normalize()
+        .unwrap_or(DVec3::Y);
+    let angle = normal.sample(rng) * degrees.to_radians();
+    let shift = DVec3::new(normal.sample(rng), normal.sample(rng), normal.sample(rng)) * metres;
+    DMat4::from_translation(shift) * *pose * DMat4::from_axis_angle(axis, angle)
+}

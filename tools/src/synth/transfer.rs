@@ -1,0 +1,151 @@
+//! Ground-truth irradiance: the whole environment map integrated with
+//! ray-traced visibility, per atlas texel.
+//!
+//! Every texel of the (small) integration map is a direction with its exact
+//! solid angle. Visibility of each direction from each texel is traced once
+//! (the object does not move) and kept as a bit mask; each frame then sums
+//! L(d)·cos·dΩ over the visible directions. This is exact quadrature of the
+//! map the capture contains, with no light model in between, so the
+//! reconstruction's lights-and-shadow-maps approximation is measured
+//! honestly against it.
+
+use glam::DVec3;
+use rayon::prelude::*;
+use rhocap_host::image::RgbImage;
+use rhocap_host::scene::{GeometryAtlas, RayCaster};
+use rhocap_shared::envmap;
+
+pub struct Transfer {
+    pub width: u32,
+    pub height: u32,
+    directions: Vec<DVec3>,
+    solid_angles: Vec<f64>,
+    words_per_texel: usize,
+    /// Per covered texel (in `texels` order): visibility bits over directions.
+    masks: Vec<u64>,
+    texels: Vec<u32>,
+    normals: Vec<DVec3>,
+}
+
+impl Transfer {
+    /// Traces visibility for every covered texel of `atlas` over a `width` ×
+    /// `width/2` direction grid (world = environment coordinates).
+    pub fn trace(atlas: &GeometryAtlas, caster: &RayCaster, width: u32) -> Self {
+        let height = width / 2;
+        let mut directions = Vec::new();
+        let mut solid_angles = Vec::new();
+        for row in 0..height {
+            for col in 0..width {
+                directions.push(envmap::texel_direction(col, row, width, height));
+                solid_angles.push(envmap::texel_solid_angle(row, width, height));
+            }
+        }
+        let words = directions.len().div_ceil(64);
+        let texels = atlas.covered_indices();
+        let geo: Vec<_> = texels
+            .iter()
+            .map(|&i| atlas.texels[i as usize].unwrap())
+            .collect();
+        let masks: Vec<u64> = geo
+            .par_iter()
+            .flat_map_iter(|t| {
+                let mut m = vec![0u64; words];
+                for (k, d) in directions.iter().enumerate() {
+                    if t.normal.dot(*d) > 0.0 && caster.visible_towards(t.position, t.normal, *d) {
+                        m[k / 64] |= 1 << (k % 64);
+                    }
+                }
+                m
+            })
+            .collect();
+        Self {
+            width,
+            height,
+            directions,
+            solid_angles,
+            words_per_texel: words,
+            masks,
+            normals: geo.iter().map(|t| t.normal).collect(),
+            texels,
+        }
+    }
+
+    /// Irradiance per atlas texel (row-major, atlas size) for environment
+    /// `env`, which must be `width × height`. Uncovered texels are 0.
+    pub fn irradiance(&self, env: &RgbImage, atlas_texels: usize) -> Vec<[f64; 3]> {
+        assert_eq!((env.width, env.height), (self.width, self.height));
+        let per: Vec<[f64; 3]> = (0..self.texels.len())
+            .into_par_iter()
+            .map(|i| {
+                let mask = &self.masks[i * self.words_per_texel..(i + 1) * self.words_per_texel];
+                let n = self.normals[i];
+                let mut e = [0.0; 3];
+                for (w, &bits) in mask.iter().enumerate() {
+                    let mut b = bits;
+                    while b != 0 {
+                        let k = w * 64 + b.trailing_zeros() as usize;
+                        b &= b - 1;
+                        let weight = n.dot(self.directions[k]) * self.solid_angles[k];
+                        let l = env.pixels[k];
+                        for c in 0..3 {
+                            e[c] += l[c] as f64 * weight;
+                        }
+                    }
+                }
+                e
+            })
+            .collect();
+        let mut out = vec![[0.0; 3]; atlas_texels];
+        for (i, &t) in self.texels.iter().enumerate() {
+            out[t as usize] = per[i];
+        }
+        out
+    }
+}
+
+/// Fills texels outside the layout from their covered neighbours, a few
+/// rings deep, so that bilinear lookups at chart borders never mix in zeros.
+pub fn dilate(values: &mut [[f64; 3]], covered: &[bool], width: u32, height: u32, rings: u32) {
+    let mut known = covered.to_vec();
+    for _ in 0..rings {
+        let mut next = known.clone();
+        let snapshot = values.to_vec();
+        for row in 0..height as i64 {
+            for col in 0..width as i64 {
+                let i = (row * width as i64 + col) as usize;
+                if known[i] {
+                    continue;
+                }
+                let mut sum = [0.0; 3];
+                let mut n = 0.0;
+                for (dr, dc) in [
+                    (-1, 0),
+                    (1, 0),
+                    (0, -1),
+                    (0, 1),
+                    (-1, -1),
+                    (1, 1),
+                    (-1, 1),
+                    (1, -1),
+                ] {
+                    let (r, c) = (row + dr, col + dc);
+                    if r < 0 || c < 0 || r >= height as i64 || c >= width as i64 {
+                        continue;
+                    }
+                    let j = (r * width as i64 + c) as usize;
+                    if known[j] {
+                        for k in 0..3 {
+                            sum[k] += snapshot[j][k];
+                        }
+                        n += 1.0;
+                    }
+                }
+                if n > 0.0 {
+                    values[i] = sum.map(|s| s / n);
+                    next[i] = true;
+                }
+            }
+        }
+        known = next;
+    }
+}
