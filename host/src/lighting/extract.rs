@@ -14,8 +14,15 @@
 //! lights' total is exactly the map's. A light points along its region's
 //! first moment m = Σ L·d·dΩ and carries |m|: for a region wholly above a
 //! surface's horizon, the light's irradiance n·m is then the region's exact
-//! irradiance, not an approximation. Only regions that straddle a horizon or
-//! are partly shadowed are approximated.
+//! irradiance, not an approximation.
+//!
+//! A region that straddles the horizon would still be all-or-nothing for a
+//! point light. So each light also keeps the angular size of its region: a
+//! uniform spherical cap with the same power P and moment |m| has
+//! cos α = 2|m|/P − 1, and the irradiance of a cap crossing the horizon has
+//! a closed form (Snyder 1996, as in Frostbite's sphere lights). With it the
+//! lights' irradiance is smooth across the terminator; only partly shadowed
+//! regions remain approximated (one shadow ray per light).
 
 use super::envmap::{Environment, luminance};
 use glam::DVec3;
@@ -28,6 +35,55 @@ pub struct DirectionalLight {
     pub direction_world: DVec3,
     /// Irradiance at normal incidence, per channel (radiance × sr).
     pub irradiance: [f64; 3],
+    /// sin² of the half-angle of the cap the light stands for (0: a point).
+    pub sin2_half_angle: f64,
+}
+
+impl DirectionalLight {
+    /// A point light (no angular extent).
+    pub fn point(direction_world: DVec3, irradiance: [f64; 3]) -> Self {
+        Self {
+            direction_world,
+            irradiance,
+            sin2_half_angle: 0.0,
+        }
+    }
+
+    /// The fraction of `irradiance` received by a surface whose normal makes
+    /// cos θ = `cos_theta` with the light: cos θ for a point light or a cap
+    /// wholly above the horizon, smooth and positive while the cap crosses
+    /// it, 0 below.
+    pub fn cosine_factor(&self, cos_theta: f64) -> f64 {
+        let s2 = self.sin2_half_angle;
+        if s2 <= 1e-12 || cos_theta * cos_theta >= s2 {
+            return cos_theta.max(0.0);
+        }
+        // Snyder's horizon-clipped sphere/disk irradiance for unit radiance,
+        // divided by its unclipped value π·sin²α.
+        let cos_theta = cos_theta.clamp(-1.0, 1.0);
+        let sin_theta = (1.0 - cos_theta * cos_theta).max(0.0).sqrt().max(1e-12);
+        let x = (1.0 / s2 - 1.0).max(0.0).sqrt();
+        let y = (-x * cos_theta / sin_theta).clamp(-1.0, 1.0);
+        let sin_theta_sqrt_y = sin_theta * (1.0 - y * y).max(0.0).sqrt();
+        let e = (cos_theta * y.acos() - x * sin_theta_sqrt_y) * s2
+            + (sin_theta_sqrt_y / x.max(1e-300)).atan();
+        (e / (std::f64::consts::PI * s2)).max(0.0)
+    }
+
+    /// The direction to trace a shadow ray along for a surface with normal
+    /// `normal`: the light's centre, or, where the centre is below the
+    /// horizon but part of the cap is above it, a direction just above.
+    pub fn shadow_direction(&self, normal: DVec3) -> DVec3 {
+        let cos = normal.dot(self.direction_world);
+        const MIN_ELEVATION: f64 = 0.02;
+        if cos >= MIN_ELEVATION {
+            return self.direction_world;
+        }
+        let tangent = (self.direction_world - normal * cos)
+            .try_normalize()
+            .unwrap_or(normal.any_orthonormal_vector());
+        (tangent + normal * MIN_ELEVATION).normalize()
+    }
 }
 
 #[derive(
@@ -103,8 +159,10 @@ pub fn extract_lights(
     let mut moment_y = vec![DVec3::ZERO; regions];
     let mut moment_rgb = vec![[DVec3::ZERO; 3]; regions];
     let mut centre = vec![DVec3::ZERO; regions];
+    let mut power_y = vec![0.0; regions];
     for (t, &r) in texels.iter().zip(&region_of_texel) {
         let r = r as usize;
+        power_y[r] += t.weight;
         moment_y[r] += t.direction * t.weight;
         for c in 0..3 {
             moment_rgb[r][c] += t.direction * t.power[c];
@@ -123,9 +181,12 @@ pub fn extract_lights(
             .or_else(|| centre[r].try_normalize())
             .unwrap_or(DVec3::Y);
         let irradiance = [0, 1, 2].map(|c| moment_rgb[r][c].dot(direction).max(0.0));
+        // The cap with this region's power and moment: cos α = 2|m|/P − 1.
+        let cos_alpha = (2.0 * moment_y[r].length() / power_y[r] - 1.0).clamp(0.0, 1.0);
         lights.push(DirectionalLight {
             direction_world: (env.world_from_environment * direction).normalize(),
             irradiance,
+            sin2_half_angle: 1.0 - cos_alpha * cos_alpha,
         });
     }
     lights
@@ -139,27 +200,49 @@ fn radical_inverse_2(mut i: u32) -> f64 {
 
 /// Importance inversion: N Hammersley points through the inverse CDF of
 /// luminance × solid angle. Directions in environment coordinates.
+///
+/// A compact sun would draw most of the points into the same one or two
+/// texels, where a single light is already exact; the extra lights are
+/// better spent on the sky that lights the shadows. So at most one light
+/// goes to a texel: points that land in an already-lit texel are dropped,
+/// those texels leave the density, and the missing points are drawn again
+/// from what remains (a few rounds).
 fn inversion_directions(texels: &[Texel], w: u32, h: u32, count: usize) -> Vec<DVec3> {
     let (w, h) = (w as usize, h as usize);
-    let row_sums: Vec<f64> = (0..h)
-        .map(|r| texels[r * w..(r + 1) * w].iter().map(|t| t.weight).sum())
-        .collect();
-    let marginal = cdf(&row_sums);
+    let mut weights: Vec<f64> = texels.iter().map(|t| t.weight).collect();
+    let mut taken = vec![false; w * h];
     let mut out = Vec::with_capacity(count);
-    for i in 0..count {
-        let a = (i as f64 + 0.5) / count as f64;
-        let b = radical_inverse_2(i as u32);
-        let (row, row_f) = invert(&marginal, a);
-        let cond: Vec<f64> = texels[row * w..(row + 1) * w]
-            .iter()
-            .map(|t| t.weight)
+    for _round in 0..8 {
+        let need = count - out.len();
+        if need == 0 {
+            break;
+        }
+        let row_sums: Vec<f64> = (0..h)
+            .map(|r| weights[r * w..(r + 1) * w].iter().sum())
             .collect();
-        let (col, col_f) = invert(&cdf(&cond), b);
-        let uv = glam::DVec2::new(
-            (col as f64 + col_f) / w as f64,
-            (row as f64 + row_f) / h as f64,
-        );
-        out.push(envmap::direction_from_uv(uv));
+        if !(row_sums.iter().sum::<f64>() > 0.0) {
+            break;
+        }
+        let marginal = cdf(&row_sums);
+        for i in 0..need {
+            let a = (i as f64 + 0.5) / need as f64;
+            let b = radical_inverse_2(i as u32);
+            let (row, row_f) = invert(&marginal, a);
+            let (col, col_f) = invert(&cdf(&weights[row * w..(row + 1) * w]), b);
+            if std::mem::replace(&mut taken[row * w + col], true) {
+                continue;
+            }
+            let uv = glam::DVec2::new(
+                (col as f64 + col_f) / w as f64,
+                (row as f64 + row_f) / h as f64,
+            );
+            out.push(envmap::direction_from_uv(uv));
+        }
+        for (weight, &t) in weights.iter_mut().zip(&taken) {
+            if t {
+                *weight = 0.0;
+            }
+        }
     }
     out
 }
@@ -355,7 +438,7 @@ mod tests {
     fn lights_irradiance(lights: &[DirectionalLight], n: DVec3) -> [f64; 3] {
         let mut e = [0.0; 3];
         for l in lights {
-            let cos = n.dot(l.direction_world).max(0.0);
+            let cos = l.cosine_factor(n.dot(l.direction_world));
             for c in 0..3 {
                 e[c] += l.irradiance[c] * cos;
             }
@@ -412,6 +495,51 @@ mod tests {
         });
         check(Extractor::Inversion, &env, 64, 0.02);
         check(Extractor::MedianCut, &env, 64, 0.02);
+    }
+
+    #[test]
+    fn cap_factor_is_continuous_and_matches_the_point_limit() {
+        let cap = DirectionalLight {
+            direction_world: DVec3::Y,
+            irradiance: [1.0; 3],
+            sin2_half_angle: 0.25,
+        };
+        // Wholly above (θ < 90° − 30°): plain cosine. Wholly below: 0.
+        assert!((cap.cosine_factor(0.9) - 0.9).abs() < 1e-12);
+        assert_eq!(cap.cosine_factor(-0.6), 0.0);
+        // Continuous at both ends of the crossing, positive at the horizon.
+        let s = 0.25f64.sqrt();
+        assert!((cap.cosine_factor(s + 1e-9) - cap.cosine_factor(s - 1e-9)).abs() < 1e-6);
+        assert!(cap.cosine_factor(-s + 1e-9).abs() < 1e-6);
+        assert!(cap.cosine_factor(0.0) > 0.05);
+        // Monotonic through the crossing.
+        let mut last = 0.0;
+        for i in 0..=100 {
+            let f = cap.cosine_factor(-s + 2.0 * s * i as f64 / 100.0);
+            assert!(f >= last - 1e-12);
+            last = f;
+        }
+        // Numerically exact: a cap of half-angle 30° centred on the horizon
+        // receives the integral of cos over its upper half.
+        let mut exact = 0.0;
+        let n = 400;
+        for i in 0..n {
+            for j in 0..n {
+                // Sample the cap around +y in polar coordinates.
+                let a = (i as f64 + 0.5) / n as f64 * std::f64::consts::FRAC_PI_6;
+                let b = (j as f64 + 0.5) / n as f64 * std::f64::consts::TAU;
+                let d = DVec3::new(a.sin() * b.cos(), a.cos(), a.sin() * b.sin());
+                let omega = a.sin()
+                    * (std::f64::consts::FRAC_PI_6 / n as f64)
+                    * (std::f64::consts::TAU / n as f64);
+                exact += d.x.max(0.0) * omega; // surface normal +x: the cap sits on its horizon
+            }
+        }
+        let approx = cap.cosine_factor(0.0) * std::f64::consts::PI * 0.25;
+        assert!(
+            (approx - exact).abs() < 1e-3 * exact.max(1e-9) * 10.0,
+            "{approx} vs {exact}"
+        );
     }
 
     #[test]

@@ -70,6 +70,10 @@ impl RayCaster {
 
     fn ray(&self, origin: DVec3, direction: DVec3, t_min: f64, t_max: f64) -> Ray {
         let o = origin - self.centre;
+        // obvhs picks slab ends by `direction < 0` but inverts -0.0 to a
+        // negative infinity-like value; the two disagree and the ray misses.
+        // Adding +0.0 turns -0.0 into +0.0 and changes nothing else.
+        let direction = direction + DVec3::ZERO;
         Ray::new(
             Vec3A::new(o.x as f32, o.y as f32, o.z as f32),
             Vec3A::new(direction.x as f32, direction.y as f32, direction.z as f32),
@@ -195,7 +199,7 @@ mod tests {
             let origin = offset + DVec3::new(0.5, -0.5, 5.0) * scale;
             let hit = caster
                 .closest_hit(origin, -DVec3::Z, 0.0, f64::INFINITY)
-                .unwrap();
+                .unwrap_or_else(|| panic!("no hit at scale {scale}"));
             assert!(
                 (hit.distance / scale - 5.0).abs() < 1e-4,
                 "{scale}: {hit:?}"
@@ -215,6 +219,18 @@ mod tests {
             assert!(caster.occluded(origin, -DVec3::Z, 0.0, 6.0 * scale));
             assert!(!caster.occluded(origin, -DVec3::Z, 0.0, 4.0 * scale));
         }
+    }
+
+    #[test]
+    fn axis_aligned_rays_with_negative_zero_components_hit() {
+        let caster = RayCaster::new(&quad(0.0, 1.0, DVec3::ZERO));
+        let d = -DVec3::Z; // (-0, -0, -1)
+        assert!(d.x.is_sign_negative());
+        assert!(
+            caster
+                .closest_hit(DVec3::new(0.5, -0.5, 5.0), d, 0.0, f64::INFINITY)
+                .is_some()
+        );
     }
 
     #[test]

@@ -185,7 +185,8 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         let shift = ((opts.env_turns * t * opts.env_width as f64).round() as i64)
             .rem_euclid(opts.env_width as i64) as u32;
         let env_img = rotate_columns(&base, shift);
-        let mut e = transfer.irradiance(&env_img, (n * n) as usize);
+        let bright = transfer.bright_directions(&env_img, 0.5, 32);
+        let mut e = transfer.irradiance(&env_img, &bright, (n * n) as usize);
         transfer::dilate(&mut e, &covered, n, n, 4);
         let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
         let (eye, target) = camera_eye(opts.scene, t);
@@ -195,6 +196,7 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
             caster: &caster,
             albedo: &object.albedo,
             irradiance: &e,
+            bright: &bright,
             atlas_size: n,
             environment: &environment,
             camera: &camera,

@@ -42,10 +42,11 @@ pub struct RenderInputs<'a> {
     pub mesh: &'a Mesh,
     pub caster: &'a RayCaster,
     pub albedo: &'a AlbedoFn,
-    /// Irradiance per atlas texel (dilated into gutters).
+    /// Irradiance per atlas texel (dilated into gutters) from every
+    /// direction but `bright`.
     pub irradiance: &'a [[f64; 3]],
-    /// Light reflected by the surface towards the camera beyond direct
-    /// light (interreflection), per atlas texel; empty when off.
+    /// The brightest directions, traced from every pixel's surface point.
+    pub bright: &'a [super::transfer::BrightDirection],
     pub atlas_size: u32,
     pub environment: &'a Environment,
     pub camera: &'a Calibration,
@@ -69,8 +70,19 @@ pub fn render(inputs: &RenderInputs<'_>, world_from_camera: &DMat4) -> RgbImage 
                     let uv = inputs.mesh.uv(t, hit.bary);
                     let p = inputs.mesh.position(t, hit.bary);
                     let rho = (inputs.albedo)(p, uv);
-                    let e =
+                    let mut e =
                         sample_atlas(inputs.irradiance, inputs.atlas_size, inputs.atlas_size, uv);
+                    // The brightest directions are traced from this very
+                    // point, so hard shadows are exact per pixel.
+                    let n = inputs.mesh.shading_normal(t, hit.bary);
+                    for b in inputs.bright {
+                        let cos = n.dot(b.direction);
+                        if cos > 0.0 && inputs.caster.visible_towards(p, n, b.direction) {
+                            for c in 0..3 {
+                                e[c] += b.radiance_solid_angle[c] * cos;
+                            }
+                        }
+                    }
                     [0, 1, 2].map(|c| (rho[c] * e[c] / std::f64::consts::PI) as f32)
                 }
                 None => inputs.environment.radiance(dir).map(|v| v as f32),

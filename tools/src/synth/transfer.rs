@@ -70,10 +70,56 @@ impl Transfer {
         }
     }
 
+    /// The directions that carry the most energy in `env` (a sun, lamps):
+    /// the smallest set holding `fraction` of the total luminance × solid
+    /// angle, at most `max` directions. The renderer traces these per pixel
+    /// so that hard shadows are exact, not interpolated between texels.
+    pub fn bright_directions(
+        &self,
+        env: &RgbImage,
+        fraction: f64,
+        max: usize,
+    ) -> Vec<BrightDirection> {
+        let power = |k: usize| {
+            let l = env.pixels[k];
+            (0.2126 * l[0] as f64 + 0.7152 * l[1] as f64 + 0.0722 * l[2] as f64)
+                * self.solid_angles[k]
+        };
+        let total: f64 = (0..self.directions.len()).map(power).sum();
+        let mut order: Vec<usize> = (0..self.directions.len()).collect();
+        order.sort_by(|&a, &b| power(b).total_cmp(&power(a)));
+        let mut acc = 0.0;
+        let mut out = Vec::new();
+        for k in order {
+            if acc >= fraction * total || out.len() >= max || !(power(k) > 0.0) {
+                break;
+            }
+            acc += power(k);
+            let l = env.pixels[k];
+            out.push(BrightDirection {
+                index: k,
+                direction: self.directions[k],
+                radiance_solid_angle: [0, 1, 2].map(|c| l[c] as f64 * self.solid_angles[k]),
+            });
+        }
+        out
+    }
+
     /// Irradiance per atlas texel (row-major, atlas size) for environment
-    /// `env`, which must be `width × height`. Uncovered texels are 0.
-    pub fn irradiance(&self, env: &RgbImage, atlas_texels: usize) -> Vec<[f64; 3]> {
+    /// `env`, which must be `width × height`, leaving out the directions in
+    /// `exclude`. Uncovered texels are 0.
+    pub fn irradiance(
+        &self,
+        env: &RgbImage,
+        exclude: &[BrightDirection],
+        atlas_texels: usize,
+    ) -> Vec<[f64; 3]> {
         assert_eq!((env.width, env.height), (self.width, self.height));
+        let mut env = env.clone();
+        for b in exclude {
+            env.pixels[b.index] = [0.0; 3];
+        }
+        let env = &env;
         let per: Vec<[f64; 3]> = (0..self.texels.len())
             .into_par_iter()
             .map(|i| {
@@ -101,6 +147,15 @@ impl Transfer {
         }
         out
     }
+}
+
+/// An environment direction traced per pixel by the renderer.
+#[derive(Clone, Copy, Debug)]
+pub struct BrightDirection {
+    pub index: usize,
+    pub direction: DVec3,
+    /// Radiance × solid angle of its texel, per channel.
+    pub radiance_solid_angle: [f64; 3],
 }
 
 /// Fills texels outside the layout from their covered neighbours, a few
@@ -147,5 +202,49 @@ pub fn dilate(values: &mut [[f64; 3]], covered: &[bool], width: u32, height: u32
             }
         }
         known = next;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::scenes;
+
+    #[test]
+    fn bright_split_adds_up_to_the_full_integral() {
+        let obj = scenes::convex_sphere(32);
+        let caster = RayCaster::new(&obj.mesh);
+        let atlas = GeometryAtlas::build(&obj.mesh, 32, 32);
+        let tr = Transfer::trace(&atlas, &caster, 32);
+        let env = RgbImage::from_fn(32, 16, |c, r| {
+            if (c, r) == (5, 4) {
+                [500.0; 3]
+            } else {
+                [1.0 + c as f32 * 0.1, 1.0, 2.0]
+            }
+        });
+        let full = tr.irradiance(&env, &[], 1024);
+        let bright = tr.bright_directions(&env, 0.5, 8);
+        assert!(!bright.is_empty());
+        let rest = tr.irradiance(&env, &bright, 1024);
+        for (i, t) in atlas.texels.iter().enumerate() {
+            let Some(t) = t else { continue };
+            let mut e = rest[i];
+            for b in &bright {
+                let cos = t.normal.dot(b.direction);
+                if cos > 0.0 && caster.visible_towards(t.position, t.normal, b.direction) {
+                    for c in 0..3 {
+                        e[c] += b.radiance_solid_angle[c] * cos;
+                    }
+                }
+            }
+            for c in 0..3 {
+                assert!(
+                    (e[c] - full[i][c]).abs() < 1e-9 * full[i][c].max(1.0),
+                    "texel {i}: {e:?} vs {:?}",
+                    full[i]
+                );
+            }
+        }
     }
 }

@@ -11,11 +11,15 @@ pub fn irradiance(
 ) -> [f64; 3] {
     let mut e = [0.0; 3];
     for light in lights {
-        let cos = texel.normal.dot(light.direction_world);
+        let cos = light.cosine_factor(texel.normal.dot(light.direction_world));
         if cos <= 0.0 {
             continue;
         }
-        if !caster.visible_towards(texel.position, texel.normal, light.direction_world) {
+        if !caster.visible_towards(
+            texel.position,
+            texel.normal,
+            light.shadow_direction(texel.normal),
+        ) {
             continue;
         }
         for c in 0..3 {
@@ -68,14 +72,9 @@ mod tests {
     fn shadowed_texels_lose_exactly_the_blocked_light() {
         let mesh = floor_and_wall();
         let caster = RayCaster::new(&mesh);
-        let from_front = DirectionalLight {
-            direction_world: DVec3::new(0.0, 1.0, 1.0).normalize(),
-            irradiance: [2.0, 1.0, 0.5],
-        };
-        let from_above = DirectionalLight {
-            direction_world: DVec3::Y,
-            irradiance: [1.0; 3],
-        };
+        let from_front =
+            DirectionalLight::point(DVec3::new(0.0, 1.0, 1.0).normalize(), [2.0, 1.0, 0.5]);
+        let from_above = DirectionalLight::point(DVec3::Y, [1.0; 3]);
         let texel = |z: f64| TexelGeometry {
             triangle: 0,
             bary: DVec3::ONE / 3.0,
@@ -91,10 +90,7 @@ mod tests {
         let e = irradiance(&caster, &texel(-0.5), &lights);
         assert!((e[0] - 1.0).abs() < 1e-9, "{e:?}");
         // Light behind the surface contributes nothing.
-        let below = DirectionalLight {
-            direction_world: -DVec3::Y,
-            irradiance: [1e9; 3],
-        };
+        let below = DirectionalLight::point(-DVec3::Y, [1e9; 3]);
         assert_eq!(irradiance(&caster, &texel(0.5), &[below]), [0.0; 3]);
     }
 }

@@ -78,7 +78,7 @@ impl Reconstruction for CpuReconstruction {
             frame.camera.height,
         );
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
-        let view = texturing::View::new(frame, &self.caster);
+        let view = texturing::View::new(frame, &self.caster, &self.mesh);
         let (geometry, caster) = (&self.geometry, &self.caster);
         let stats = self
             .accumulators

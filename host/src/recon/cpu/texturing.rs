@@ -3,16 +3,17 @@
 //! projected), checked for visibility by a ray cast from the texel to the
 //! camera, and sampled bilinearly.
 //!
-//! Bilinear sampling reads four pixels; next to an occluding edge some of
-//! them show the occluder, not the texel. A per-frame depth image (one ray
-//! per pixel, the CPU counterpart of the paper's id buffer) rejects texels
-//! whose four taps do not all lie on the texel's surface.
+//! Bilinear sampling reads four pixels; next to an occluding edge or a
+//! crease some of them show another surface. A per-frame id-and-depth image
+//! (one ray per pixel, the CPU counterpart of the paper's id buffer)
+//! rejects texels whose four taps do not all lie on the texel's own smooth
+//! surface: at the texel's depth, on facets within a few degrees of its own.
 
 use super::super::{
     Frame,
     confidence::{ConfidenceWeights, FrameContext},
 };
-use crate::scene::{RayCaster, atlas::TexelGeometry};
+use crate::scene::{Mesh, RayCaster, atlas::TexelGeometry};
 use glam::{DMat4, DVec2};
 use rayon::prelude::*;
 
@@ -28,14 +29,20 @@ pub struct Observation {
 pub struct View<'a> {
     frame: &'a Frame<'a>,
     caster: &'a RayCaster,
+    mesh: &'a Mesh,
     camera_from_world: DMat4,
-    /// Distance from the camera to the first surface through each pixel
-    /// centre, metres; infinity where the ray misses the object.
-    depth: Vec<f32>,
+    /// Per pixel centre: distance to the first surface (metres, infinity
+    /// where the ray misses) and that surface's facet.
+    depth: Vec<(f32, u32)>,
 }
 
+/// Facets whose normals differ by less than this (cosine) count as one
+/// smooth surface for the tap test: a tessellated sphere passes, a box
+/// edge does not.
+const SAME_SURFACE_COSINE: f64 = 0.966; // 15°
+
 impl<'a> View<'a> {
-    pub fn new(frame: &'a Frame<'a>, caster: &'a RayCaster) -> Self {
+    pub fn new(frame: &'a Frame<'a>, caster: &'a RayCaster, mesh: &'a Mesh) -> Self {
         let cam = frame.camera;
         let origin = frame.world_from_camera.w_axis.truncate();
         let (w, h) = (cam.width, cam.height);
@@ -44,7 +51,7 @@ impl<'a> View<'a> {
             .map(|i| {
                 let px = DVec2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
                 let Some(dir_cam) = cam.unproject(px) else {
-                    return f32::INFINITY;
+                    return (f32::INFINITY, u32::MAX);
                 };
                 let dir = frame
                     .world_from_camera
@@ -52,12 +59,15 @@ impl<'a> View<'a> {
                     .normalize();
                 caster
                     .closest_hit(origin, dir, 0.0, f64::INFINITY)
-                    .map_or(f32::INFINITY, |hit| hit.distance as f32)
+                    .map_or((f32::INFINITY, u32::MAX), |hit| {
+                        (hit.distance as f32, hit.triangle)
+                    })
             })
             .collect();
         Self {
             frame,
             caster,
+            mesh,
             camera_from_world: frame.world_from_camera.inverse(),
             depth,
         }
@@ -98,8 +108,11 @@ impl<'a> View<'a> {
         for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
             let x = (x0 + dx).min(cam.width - 1);
             let y = (y0 + dy).min(cam.height - 1);
-            let d = self.depth[(y * cam.width + x) as usize] as f64;
-            if !((d - distance).abs() <= tolerance) {
+            let (d, facet) = self.depth[(y * cam.width + x) as usize];
+            if !((d as f64 - distance).abs() <= tolerance) {
+                return None;
+            }
+            if facet != texel.triangle && !self.same_surface(facet, texel.triangle) {
                 return None;
             }
         }
@@ -116,5 +129,17 @@ impl<'a> View<'a> {
             pixel,
             confidence,
         })
+    }
+}
+
+impl View<'_> {
+    fn same_surface(&self, a: u32, b: u32) -> bool {
+        match (
+            self.mesh.face_normal(a as usize),
+            self.mesh.face_normal(b as usize),
+        ) {
+            (Some(na), Some(nb)) => na.dot(nb) >= SAME_SURFACE_COSINE,
+            _ => false,
+        }
     }
 }
