@@ -109,7 +109,8 @@ pub struct Outcome {
 
 /// The chart patches a capture describes (under `rhocap_synth.patches`).
 pub fn capture_patches(capture: &Capture) -> Option<Vec<Patch>> {
-    serde_json::from_value(capture.extra.get("patches")?.clone()).ok()
+    let patches: Vec<Patch> = serde_json::from_value(capture.extra.get("patches")?.clone()).ok()?;
+    (!patches.is_empty()).then_some(patches)
 }
 
 /// Reads the ground truth albedo of a capture, when it has one.

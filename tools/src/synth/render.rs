@@ -132,3 +132,14 @@ pub fn jitter_pose(pose: &DMat4, degrees: f64, metres: f64, rng: &mut impl Rng) 
     let shift = DVec3::new(normal.sample(rng), normal.sample(rng), normal.sample(rng)) * metres;
     DMat4::from_translation(shift) * *pose * DMat4::from_axis_angle(axis, angle)
 }
+
+impl std::fmt::Debug for RenderInputs<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RenderInputs")
+            .field("triangles", &self.mesh.triangles.len())
+            .field("bright", &self.bright.len())
+            .field("atlas_size", &self.atlas_size)
+            .field("camera", self.camera)
+            .finish_non_exhaustive()
+    }
+}

@@ -323,3 +323,12 @@ mod tests {
         }
     }
 }
+
+impl std::fmt::Debug for SceneObject {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SceneObject")
+            .field("triangles", &self.mesh.triangles.len())
+            .field("patches", &self.patches.len())
+            .finish_non_exhaustive()
+    }
+}

@@ -15,6 +15,7 @@ use rhocap_host::image::RgbImage;
 use rhocap_host::scene::{GeometryAtlas, RayCaster};
 use rhocap_shared::envmap;
 
+#[derive(Debug)]
 pub struct Transfer {
     pub width: u32,
     pub height: u32,

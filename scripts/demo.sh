@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The main job: synthesize the ground-truth scenes, reconstruct them with the
+# CPU reference, print the error tables and where the outputs are.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+cargo run --release --locked -p rhocap-tools -- demo "$@"

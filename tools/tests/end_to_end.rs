@@ -1,0 +1,147 @@
+//! End to end on the three synthetic scenes, sensor noise off: synthesize a
+//! capture folder with ground truth, reconstruct it with the CPU reference
+//! at its default settings (64 lights, importance inversion, mean fusion),
+//! and hold the error to the foundation issue's thresholds.
+
+use rhocap_host::ingest::capture::read_capture;
+use rhocap_host::pipeline::{Backend, Outcome, Quiet, RunOptions, reconstruct_capture};
+use rhocap_host::recon::Settings;
+use rhocap_tools::synth::{SceneKind, SynthOptions, synthesize};
+use std::sync::atomic::AtomicBool;
+
+/// Small enough for CI (2 cores), large enough to cover every surface.
+fn options(scene: SceneKind) -> SynthOptions {
+    SynthOptions {
+        atlas_size: 128,
+        frames: 24,
+        ..SynthOptions::new(scene)
+    }
+}
+
+fn run(opts: &SynthOptions, settings: Settings) -> Outcome {
+    let dir = tempfile::tempdir().unwrap();
+    let capture_dir = dir.path().join("capture");
+    synthesize(opts, &capture_dir).unwrap();
+    let capture = read_capture(&capture_dir).unwrap();
+    assert!(capture.rejected.is_empty(), "{:?}", capture.rejected);
+    let run = RunOptions {
+        backend: Backend::Cpu,
+        atlas_size: None,
+        settings,
+        max_frames: None,
+    };
+    reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap()
+}
+
+/// One scene, one threshold on albedo MAE, one minimum coverage.
+fn check(scene: SceneKind, max_mae: f64, min_coverage: f64) -> Outcome {
+    let outcome = run(&options(scene), Settings::default());
+    let r = &outcome.report;
+    let m = r.error.expect("synthetic captures have ground truth");
+    eprintln!("{scene:?}: {}", rhocap_host::eval::format_metrics("", &m));
+    assert_eq!(r.frames_read, 24);
+    assert!(r.frames_rejected.is_empty());
+    assert!(m.mae <= max_mae, "{scene:?}: MAE {:.4} > {max_mae}", m.mae);
+    assert!(
+        m.coverage >= min_coverage,
+        "{scene:?}: coverage {:.3} < {min_coverage}",
+        m.coverage
+    );
+    outcome
+}
+
+#[test]
+fn convex_sphere_albedo_within_0_01() {
+    check(SceneKind::Convex, 0.01, 0.95);
+}
+
+#[test]
+fn concave_pillars_albedo_within_0_03() {
+    // Pillar faces that touch the plate are never seen, and some plate
+    // texels are always hidden: coverage is lower by construction.
+    check(SceneKind::Concave, 0.03, 0.85);
+}
+
+#[test]
+fn every_colour_checker_patch_within_0_02() {
+    let outcome = check(SceneKind::Checker, 0.02, 0.99);
+    let rows = outcome
+        .report
+        .patches
+        .expect("the checker capture lists its patches");
+    assert_eq!(rows.len(), 24);
+    for row in &rows {
+        let est = row
+            .estimate
+            .unwrap_or_else(|| panic!("{}: no estimate", row.name));
+        for c in 0..3 {
+            assert!(
+                (est[c] - row.truth[c]).abs() <= 0.02,
+                "{}: channel {c}: estimate {:.4} truth {:.4}",
+                row.name,
+                est[c],
+                row.truth[c]
+            );
+        }
+    }
+}
+
+#[test]
+fn the_paper_exponential_blend_converges_too() {
+    // λ = 0.02 needs many frames to forget its first estimate; λ = 0.2 over
+    // 24 frames exercises the same code path within CI time.
+    let settings = Settings {
+        fusion: rhocap_host::recon::FusionRule::Exponential { lambda: 0.2 },
+        ..Settings::default()
+    };
+    let outcome = run(&options(SceneKind::Checker), settings);
+    let m = outcome.report.error.unwrap();
+    assert!(m.mae <= 0.03, "MAE {:.4}", m.mae);
+}
+
+#[test]
+fn median_cut_is_a_working_second_extractor() {
+    let settings = Settings {
+        extractor: rhocap_host::lighting::Extractor::MedianCut,
+        ..Settings::default()
+    };
+    let outcome = run(&options(SceneKind::Convex), settings);
+    let m = outcome.report.error.unwrap();
+    assert!(m.mae <= 0.02, "MAE {:.4}", m.mae);
+}
+
+#[test]
+fn noise_and_pose_jitter_degrade_gracefully() {
+    // With realistic sensor noise and tracker error the estimate is worse
+    // but still useful; the uncertainty output grows with the noise.
+    let clean = run(&options(SceneKind::Checker), Settings::default());
+    let noisy_opts = SynthOptions {
+        shot_noise_photons: Some(200.0),
+        pose_jitter_deg: 0.2,
+        pose_jitter_m: 0.002,
+        ..options(SceneKind::Checker)
+    };
+    let noisy = run(&noisy_opts, Settings::default());
+    let (mc, mn) = (clean.report.error.unwrap(), noisy.report.error.unwrap());
+    assert!(
+        mn.mae > mc.mae,
+        "noise should cost accuracy: {} vs {}",
+        mn.mae,
+        mc.mae
+    );
+    assert!(mn.mae < 0.05, "MAE {:.4}", mn.mae);
+    let mean_se = |o: &Outcome| {
+        let px = &o.atlases.uncertainty.pixels;
+        px.iter()
+            .filter(|p| p[3] > 0.0)
+            .map(|p| p[1] as f64)
+            .sum::<f64>()
+            / px.iter().filter(|p| p[3] > 0.0).count() as f64
+    };
+    assert!(
+        mean_se(&noisy) > 2.0 * mean_se(&clean),
+        "{} vs {}",
+        mean_se(&noisy),
+        mean_se(&clean)
+    );
+}

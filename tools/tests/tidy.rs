@@ -1,0 +1,207 @@
+//! Architecture invariants (see ARCHITECTURE.md), checked on the real
+//! dependency graph with `cargo tree` and on the sources.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_owned()
+}
+
+/// Names of the crates `package` depends on for normal builds.
+fn normal_dependencies(package: &str, features: &[&str]) -> Vec<String> {
+    let mut cmd = Command::new(env!("CARGO"));
+    cmd.current_dir(workspace()).args([
+        "tree",
+        "--offline",
+        "--locked",
+        "-e",
+        "normal",
+        "--prefix",
+        "none",
+        "--format",
+        "{p}",
+        "-p",
+        package,
+    ]);
+    cmd.args(features);
+    let out = cmd.output().expect("cargo tree runs");
+    assert!(
+        out.status.success(),
+        "cargo tree -p {package}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next().map(str::to_owned))
+        .collect()
+}
+
+fn check_absent(package: &str, features: &[&str], forbidden: &[&str]) {
+    let deps = normal_dependencies(package, features);
+    assert!(deps.len() > 1, "{package}: cargo tree listed nothing");
+    for f in forbidden {
+        assert!(
+            !deps.iter().any(|d| d == f),
+            "{package} must not depend on {f} (ARCHITECTURE.md); it does"
+        );
+    }
+}
+
+#[test]
+fn the_agent_never_links_the_gpu_or_the_host() {
+    check_absent(
+        "rhocap-agent",
+        &[],
+        &[
+            "wgpu",
+            "wgpu-core",
+            "naga",
+            "rhocap-host",
+            "obvhs",
+            "exr",
+            "tobj",
+        ],
+    );
+}
+
+#[test]
+fn the_host_knows_no_camera_stack() {
+    check_absent(
+        "rhocap-host",
+        &[],
+        &[
+            "v4l",
+            "v4l2-sys-mit",
+            "aravis",
+            "aravis-sys",
+            "rhocap-agent",
+            "rhocap-tools",
+        ],
+    );
+}
+
+#[test]
+fn the_protocol_crate_depends_on_no_io_crate() {
+    // Its whole dependency set, without std: what both ends may share.
+    let deps = normal_dependencies("rhocap-shared", &["--no-default-features"]);
+    let allowed = [
+        "rhocap-shared",
+        "serde",
+        "serde_core",
+        "serde_derive",
+        "postcard",
+        "cobs",
+        "crc",
+        "crc-catalog",
+        "half",
+        "glam",
+        "libm",
+        "cfg-if",
+        "heapless",
+        "hash32",
+        "byteorder",
+        "stable_deref_trait",
+        "embedded-io",
+        "proc-macro2",
+        "quote",
+        "syn",
+        "unicode-ident",
+        "thiserror",
+        "thiserror-impl",
+        "zerocopy",
+        "zerocopy-derive",
+        "crunchy",
+    ];
+    for d in &deps {
+        assert!(
+            allowed.contains(&d.as_str()),
+            "rhocap-shared depends on {d}: not on the list of I/O-free crates in tidy.rs"
+        );
+    }
+}
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// No file in `dir` mentions any of `needles` outside comments.
+fn check_sources(dir: &str, needles: &[&str], why: &str) {
+    let mut files = Vec::new();
+    rust_files(&workspace().join(dir), &mut files);
+    assert!(!files.is_empty(), "{dir}: no sources");
+    for f in files {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for n in needles {
+                assert!(!code.contains(n), "{}:{}: `{n}`: {why}", f.display(), i + 1);
+            }
+        }
+    }
+}
+
+#[test]
+fn shared_does_no_io() {
+    check_sources(
+        "shared/src",
+        &[
+            "std::fs",
+            "std::net",
+            "std::io",
+            "std::thread",
+            "std::process",
+            "std::time::Instant",
+        ],
+        "shared does no I/O and has no threads",
+    );
+}
+
+#[test]
+fn recon_reads_no_files() {
+    check_sources(
+        "host/src/recon",
+        &[
+            "std::fs",
+            "File::",
+            "read_exr",
+            "write_exr",
+            "load_obj",
+            "read_capture",
+        ],
+        "only ingest and output touch files",
+    );
+}
+
+#[test]
+fn the_protocol_crate_builds_without_std() {
+    let out = Command::new(env!("CARGO"))
+        .current_dir(workspace())
+        .args([
+            "check",
+            "--offline",
+            "--locked",
+            "-p",
+            "rhocap-shared",
+            "--no-default-features",
+            "--target-dir",
+        ])
+        .arg(workspace().join("target/tidy-no-std"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
