@@ -55,6 +55,9 @@ struct SynthArgs {
     pose_jitter_m: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Add one bounce of interreflection between parts of the object.
+    #[arg(long)]
+    interreflection: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -71,6 +74,7 @@ fn main() -> std::process::ExitCode {
                 pose_jitter_deg: a.pose_jitter_deg,
                 pose_jitter_m: a.pose_jitter_m,
                 seed: a.seed,
+                interreflection: a.interreflection,
                 ..SynthOptions::new(a.scene)
             };
             synthesize(&opts, &a.out).map(|s| {

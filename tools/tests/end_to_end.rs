@@ -145,3 +145,41 @@ fn noise_and_pose_jitter_degrade_gracefully() {
         mean_se(&clean)
     );
 }
+
+#[test]
+fn interreflection_shows_up_as_a_direct_only_overestimate() {
+    // Light bounced between plate and pillars is not in the direct-light
+    // model, so the estimate comes out too bright: the floor that the
+    // interreflection rung of the speed/accuracy ladder must remove.
+    let mean = |o: &Outcome| {
+        let px: Vec<_> = o
+            .atlases
+            .albedo
+            .pixels
+            .iter()
+            .filter(|p| p[3] > 0.0)
+            .collect();
+        px.iter()
+            .map(|p| (p[0] + p[1] + p[2]) as f64 / 3.0)
+            .sum::<f64>()
+            / px.len() as f64
+    };
+    let direct = run(&options(SceneKind::Concave), Settings::default());
+    let opts = SynthOptions {
+        interreflection: true,
+        ..options(SceneKind::Concave)
+    };
+    let bounced = run(&opts, Settings::default());
+    let m = bounced.report.error.unwrap();
+    assert!(
+        m.mae > 0.05,
+        "interreflection should bias a direct-only estimate: MAE {:.4}",
+        m.mae
+    );
+    assert!(
+        mean(&bounced) > mean(&direct) + 0.03,
+        "{} vs {}",
+        mean(&bounced),
+        mean(&direct)
+    );
+}

@@ -58,6 +58,9 @@ pub struct SynthOptions {
     pub pose_jitter_m: f64,
     pub seconds_per_frame: f64,
     pub seed: u64,
+    /// Add one bounce of light between parts of the object.
+    #[serde(default)]
+    pub interreflection: bool,
 }
 
 impl SynthOptions {
@@ -77,6 +80,7 @@ impl SynthOptions {
             pose_jitter_m: 0.0,
             seconds_per_frame: 0.2,
             seed: 1,
+            interreflection: false,
         }
     }
 
@@ -159,6 +163,9 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
     let atlas = GeometryAtlas::build(mesh, n, n);
     let transfer = transfer::Transfer::trace(&atlas, &caster, opts.env_width);
     let covered: Vec<bool> = atlas.texels.iter().map(Option::is_some).collect();
+    let bounce = opts
+        .interreflection
+        .then(|| transfer::Interreflection::trace(&atlas, &caster, mesh, 32));
 
     let mut truth = RgbaImage::new(n, n);
     for (i, t) in atlas.texels.iter().enumerate() {
@@ -187,6 +194,21 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         let env_img = rotate_columns(&base, shift);
         let bright = transfer.bright_directions(&env_img, 0.5, 32);
         let mut e = transfer.irradiance(&env_img, &bright, (n * n) as usize);
+        if let Some(bounce) = &bounce {
+            // One bounce: what the texels see of the object reflects their
+            // direct light, B = ρ·E_direct/π.
+            let direct = transfer.irradiance(&env_img, &[], (n * n) as usize);
+            let radiosity: Vec<[f64; 3]> = direct
+                .iter()
+                .zip(&truth.pixels)
+                .map(|(e, rho)| [0, 1, 2].map(|c| rho[c] as f64 * e[c] / std::f64::consts::PI))
+                .collect();
+            for (e, ind) in e.iter_mut().zip(bounce.irradiance(&radiosity)) {
+                for c in 0..3 {
+                    e[c] += ind[c];
+                }
+            }
+        }
         transfer::dilate(&mut e, &covered, n, n, 4);
         let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
         let (eye, target) = camera_eye(opts.scene, t);

@@ -224,17 +224,21 @@ pub fn colorchecker(csv: &str) -> anyhow::Result<Vec<(String, [f64; 3])>> {
     Ok(out)
 }
 
-/// A flat 1.2 m × 0.8 m board of 6 × 4 patches on black, facing +y.
+/// A flat 1.2 m × 0.8 m board of 6 × 4 patches on black, tilted 30° from
+/// facing +y towards +z, like a chart propped up for a photograph. The tilt
+/// puts the board's horizon across the environment, so that the rotating
+/// light changes its irradiance and part of the ground lights it.
 pub fn checker_board(patches: &[(String, [f64; 3])]) -> SceneObject {
     let (w, h) = (1.2, 0.8);
+    let tilt = glam::DMat3::from_rotation_x(30f64.to_radians());
     let mesh = Mesh {
         positions: vec![
-            DVec3::new(-w / 2.0, 0.0, h / 2.0),
-            DVec3::new(w / 2.0, 0.0, h / 2.0),
-            DVec3::new(w / 2.0, 0.0, -h / 2.0),
-            DVec3::new(-w / 2.0, 0.0, -h / 2.0),
+            tilt * DVec3::new(-w / 2.0, 0.0, h / 2.0),
+            tilt * DVec3::new(w / 2.0, 0.0, h / 2.0),
+            tilt * DVec3::new(w / 2.0, 0.0, -h / 2.0),
+            tilt * DVec3::new(-w / 2.0, 0.0, -h / 2.0),
         ],
-        normals: vec![DVec3::Y; 4],
+        normals: vec![tilt * DVec3::Y; 4],
         // Same texel density along both axes: v spans 0..2/3.
         uvs: vec![
             DVec2::ZERO,

@@ -206,6 +206,114 @@ pub fn dilate(values: &mut [[f64; 3]], covered: &[bool], width: u32, height: u32
     }
 }
 
+/// One bounce of light between parts of the object: for every texel, the
+/// directions (on a coarse grid: indirect light is smooth) in which it
+/// sees the object itself, and which texel it sees there.
+#[derive(Debug)]
+pub struct Interreflection {
+    /// Per covered texel (in the transfer's order): its entries' start.
+    offsets: Vec<u32>,
+    /// (texel seen, cos θ · dΩ of the direction).
+    entries: Vec<(u32, f32)>,
+    texels: Vec<u32>,
+}
+
+impl Interreflection {
+    pub fn trace(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        mesh: &rhocap_host::scene::Mesh,
+        grid_width: u32,
+    ) -> Self {
+        let grid_height = grid_width / 2;
+        let mut dirs = Vec::new();
+        for row in 0..grid_height {
+            for col in 0..grid_width {
+                dirs.push((
+                    envmap::texel_direction(col, row, grid_width, grid_height),
+                    envmap::texel_solid_angle(row, grid_width, grid_height),
+                ));
+            }
+        }
+        let texels = atlas.covered_indices();
+        let (w, h) = (atlas.width, atlas.height);
+        let per: Vec<Vec<(u32, f32)>> = texels
+            .par_iter()
+            .map(|&i| {
+                let t = atlas.texels[i as usize].unwrap();
+                let mut out = Vec::new();
+                for &(d, omega) in &dirs {
+                    let cos = t.normal.dot(d);
+                    // Below the facet's own plane the facet itself is in the
+                    // way; it reflects nothing onto itself.
+                    let below_facet = mesh
+                        .face_normal(t.triangle as usize)
+                        .is_none_or(|f| f.dot(d) <= 0.0);
+                    if cos <= 0.0 || below_facet {
+                        continue;
+                    }
+                    let origin = t.position + t.normal * caster.epsilon;
+                    let Some(hit) = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY)
+                    else {
+                        continue;
+                    };
+                    let uv = mesh.uv(hit.triangle as usize, hit.bary);
+                    let c = rhocap_shared::atlas::texel_coords_from_uv(uv, w, h);
+                    let col = (c.x.floor().max(0.0) as u32).min(w - 1);
+                    let row = (c.y.floor().max(0.0) as u32).min(h - 1);
+                    let seen = row * w + col;
+                    // Only the front of a surface reflects; the backs of
+                    // single-sided walls are inside closed volumes.
+                    let front = mesh
+                        .face_normal(hit.triangle as usize)
+                        .is_some_and(|n| n.dot(d) < 0.0);
+                    if front && atlas.texels[seen as usize].is_some() {
+                        out.push((seen, (cos * omega) as f32));
+                    }
+                }
+                out
+            })
+            .collect();
+        let mut offsets = Vec::with_capacity(per.len() + 1);
+        let mut entries = Vec::new();
+        for p in per {
+            offsets.push(entries.len() as u32);
+            entries.extend(p);
+        }
+        offsets.push(entries.len() as u32);
+        Self {
+            offsets,
+            entries,
+            texels,
+        }
+    }
+
+    /// Indirect irradiance per atlas texel from the radiosity B = ρE/π of
+    /// the texels each one sees.
+    pub fn irradiance(&self, radiosity: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        let mut out = vec![[0.0; 3]; radiosity.len()];
+        let per: Vec<[f64; 3]> = (0..self.texels.len())
+            .into_par_iter()
+            .map(|k| {
+                let mut e = [0.0; 3];
+                for &(seen, weight) in
+                    &self.entries[self.offsets[k] as usize..self.offsets[k + 1] as usize]
+                {
+                    let b = radiosity[seen as usize];
+                    for c in 0..3 {
+                        e[c] += b[c] * weight as f64;
+                    }
+                }
+                e
+            })
+            .collect();
+        for (k, &t) in self.texels.iter().enumerate() {
+            out[t as usize] = per[k];
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,5 +355,29 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_convex_object_sees_none_of_itself_and_pillars_see_the_plate() {
+        let sphere = scenes::convex_sphere(24);
+        let caster = RayCaster::new(&sphere.mesh);
+        let atlas = GeometryAtlas::build(&sphere.mesh, 32, 32);
+        let ir = Interreflection::trace(&atlas, &caster, &sphere.mesh, 16);
+        assert!(
+            ir.entries.is_empty(),
+            "{} self-hits on a sphere",
+            ir.entries.len()
+        );
+
+        let pillars = scenes::concave_pillars();
+        let caster = RayCaster::new(&pillars.mesh);
+        let atlas = GeometryAtlas::build(&pillars.mesh, 64, 64);
+        let ir = Interreflection::trace(&atlas, &caster, &pillars.mesh, 16);
+        assert!(!ir.entries.is_empty());
+        // A uniform radiosity of 1 everywhere gives each texel the cosine-
+        // weighted solid angle it sees of the object: between 0 and π.
+        let e = ir.irradiance(&vec![[1.0; 3]; 64 * 64]);
+        let max = e.iter().map(|v| v[0]).fold(0.0, f64::max);
+        assert!(max > 0.3 && max < std::f64::consts::PI, "{max}");
     }
 }
