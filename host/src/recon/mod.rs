@@ -11,6 +11,7 @@
 pub mod confidence;
 pub mod cpu;
 pub mod fusion;
+pub mod gpu;
 pub mod reflectance;
 
 use crate::image::{RgbImage, RgbaImage};

@@ -1,0 +1,141 @@
+//! The wgpu device the GPU backend runs on.
+//!
+//! Backends come from `WGPU_BACKEND` when set (CI sets `vulkan`, so that a
+//! lavapipe run can never silently become a GL run), else Vulkan, Metal
+//! or DX12: this build has no GL backend at all. No adapter is an error
+//! the caller turns into a message and the CPU backend, never a panic.
+
+use std::fmt;
+
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    #[error(
+        "no GPU adapter found ({0}); use --backend cpu, or install a Vulkan driver (Mesa's lavapipe: apt install mesa-vulkan-drivers)"
+    )]
+    NoAdapter(String),
+    #[error("the GPU adapter {adapter} refused a device: {reason}")]
+    Device { adapter: String, reason: String },
+    #[error("GPU: {0}")]
+    Unsupported(String),
+    #[error("GPU readback failed: {0}")]
+    Readback(String),
+}
+
+/// A device and queue with the adapter's description.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+}
+
+impl fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.adapter_name())
+            .finish_non_exhaustive()
+    }
+}
+
+impl GpuContext {
+    pub fn new() -> Result<Self, GpuError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        if std::env::var_os("WGPU_BACKEND").is_none() {
+            desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+        }
+        let instance = wgpu::Instance::new(desc);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+        let adapter_info = adapter.get_info();
+        let name = format!("{} ({:?})", adapter_info.name, adapter_info.backend);
+        let supported = adapter.limits();
+        // Ask for what the adapter has: big atlases need big textures and
+        // storage buffers.
+        let limits = wgpu::Limits {
+            max_texture_dimension_2d: supported.max_texture_dimension_2d,
+            max_storage_buffer_binding_size: supported.max_storage_buffer_binding_size,
+            max_buffer_size: supported.max_buffer_size,
+            max_storage_textures_per_shader_stage: supported
+                .max_storage_textures_per_shader_stage
+                .min(8),
+            max_color_attachments: supported.max_color_attachments.min(8),
+            max_compute_workgroup_storage_size: supported.max_compute_workgroup_storage_size,
+            max_compute_invocations_per_workgroup: supported.max_compute_invocations_per_workgroup,
+            max_compute_workgroup_size_x: supported.max_compute_workgroup_size_x,
+            ..wgpu::Limits::default()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("rhocap"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| GpuError::Device {
+            adapter: name.clone(),
+            reason: e.to_string(),
+        })?;
+        Ok(Self {
+            device,
+            queue,
+            adapter_info,
+            limits,
+        })
+    }
+
+    /// "name (backend)", for reports and the benchmark table.
+    pub fn adapter_name(&self) -> String {
+        format!(
+            "{} ({:?})",
+            self.adapter_info.name, self.adapter_info.backend
+        )
+    }
+
+    /// Blocks until the GPU has finished everything submitted.
+    pub fn wait(&self) {
+        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+    }
+
+    pub fn shader(&self, label: &str, source: &str) -> wgpu::ShaderModule {
+        self.device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(source.into()),
+            })
+    }
+
+    /// Reads a buffer back to the CPU (a copy through a mappable buffer).
+    /// Only used when results are written out: the frame loop never waits.
+    pub fn read_buffer(&self, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>, GpuError> {
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait();
+        rx.recv()
+            .map_err(|e| GpuError::Readback(e.to_string()))?
+            .map_err(|e| GpuError::Readback(e.to_string()))?;
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| GpuError::Readback(e.to_string()))?
+            .to_vec();
+        staging.unmap();
+        Ok(data)
+    }
+}
