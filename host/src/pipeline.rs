@@ -17,6 +17,8 @@ use std::time::Instant;
 pub enum Backend {
     /// The reference: exact ray-cast visibility, f64.
     Cpu,
+    /// wgpu: id buffer, packed shadow maps, f32.
+    Gpu,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -29,6 +31,8 @@ pub enum PipelineError {
     Settings(String),
     #[error(transparent)]
     Eval(#[from] eval::EvalError),
+    #[error(transparent)]
+    Gpu(#[from] crate::recon::gpu::GpuError),
 }
 
 /// A frame that was not used, and why (names the file and frame).
@@ -54,6 +58,8 @@ pub struct Report {
     pub format: String,
     pub capture: String,
     pub backend: Backend,
+    /// The GPU adapter used, for the GPU backend.
+    pub adapter: Option<String>,
     pub settings: Settings,
     pub frames_in_capture: usize,
     pub frames_read: usize,
@@ -93,7 +99,8 @@ impl Progress for Quiet {
 
 #[derive(Clone, Debug)]
 pub struct RunOptions {
-    pub backend: Backend,
+    /// None: the GPU where an adapter exists, else the CPU (with a warning).
+    pub backend: Option<Backend>,
     /// None: the ground truth's size if the capture has one, else 512.
     pub atlas_size: Option<u32>,
     pub settings: Settings,
@@ -141,6 +148,42 @@ pub fn evaluate(
     Ok((Some(metrics), patches))
 }
 
+/// The backend to run: the one asked for, or (None) the GPU where an
+/// adapter exists and the CPU otherwise.
+pub fn make_backend(
+    requested: Option<Backend>,
+    mesh: &Mesh,
+    settings: &Settings,
+    camera: &rhocap_shared::camera::Calibration,
+) -> Result<(Box<dyn Reconstruction>, Backend, Option<String>), PipelineError> {
+    use crate::recon::gpu::{GpuContext, GpuReconstruction};
+    let cpu = || {
+        Box::new(CpuReconstruction::new(mesh.clone(), settings.clone())) as Box<dyn Reconstruction>
+    };
+    match requested {
+        Some(Backend::Cpu) => Ok((cpu(), Backend::Cpu, None)),
+        Some(Backend::Gpu) => {
+            let ctx = GpuContext::new()?;
+            let name = ctx.adapter_name();
+            Ok((
+                Box::new(GpuReconstruction::new(ctx, mesh, settings.clone(), camera)?),
+                Backend::Gpu,
+                Some(name),
+            ))
+        }
+        None => match GpuContext::new().and_then(|ctx| {
+            let name = ctx.adapter_name();
+            GpuReconstruction::new(ctx, mesh, settings.clone(), camera).map(|g| (g, name))
+        }) {
+            Ok((g, name)) => Ok((Box::new(g), Backend::Gpu, Some(name))),
+            Err(e) => {
+                tracing::warn!("{e}; using the CPU backend");
+                Ok((cpu(), Backend::Cpu, None))
+            }
+        },
+    }
+}
+
 /// Runs a whole capture through the backend, in time order. Bad frames are
 /// reported and skipped; `stop` (set by Ctrl-C) ends the loop early and
 /// what was fused so far is still returned.
@@ -165,9 +208,12 @@ pub fn reconstruct_capture(
             settings.atlas_size
         )));
     }
-    let mut backend: Box<dyn Reconstruction> = match options.backend {
-        Backend::Cpu => Box::new(CpuReconstruction::new(mesh.clone(), settings.clone())),
-    };
+    let (mut backend, chosen, adapter) = make_backend(
+        options.backend,
+        &mesh,
+        &settings,
+        &capture.observation_camera,
+    )?;
     let setup_ms = t_setup.elapsed().as_secs_f64() * 1e3;
 
     let mut rejected: Vec<Rejection> = capture
@@ -235,6 +281,12 @@ pub fn reconstruct_capture(
         progress.frame(done + 1, entry.index, Ok(&stats));
     }
     progress.finish();
+    if let Some(t) = backend.totals() {
+        totals = FrameStats {
+            lights: totals.lights,
+            ..t
+        };
+    }
     let atlases = backend.atlases();
     let layout_texels = backend.layout_texels();
     let estimated_texels = atlases.albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
@@ -243,7 +295,8 @@ pub fn reconstruct_capture(
     let report = Report {
         format: "rhocap-report/1".into(),
         capture: capture.dir.display().to_string(),
-        backend: options.backend,
+        backend: chosen,
+        adapter,
         settings,
         frames_in_capture: capture.frames.len() + capture.rejected.len(),
         frames_read: read,

@@ -62,7 +62,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         );
         let capture = read_capture(&capture_dir)?;
         let run = RunOptions {
-            backend: Backend::Cpu,
+            backend: Some(Backend::Cpu),
             atlas_size: None,
             settings: Settings::default(),
             max_frames: None,

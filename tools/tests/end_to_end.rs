@@ -25,7 +25,7 @@ fn run(opts: &SynthOptions, settings: Settings) -> Outcome {
     let capture = read_capture(&capture_dir).unwrap();
     assert!(capture.rejected.is_empty(), "{:?}", capture.rejected);
     let run = RunOptions {
-        backend: Backend::Cpu,
+        backend: Some(Backend::Cpu),
         atlas_size: None,
         settings,
         max_frames: None,

@@ -46,8 +46,15 @@ pub struct ReconstructArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
-    pub backend: Backend,
+    /// Reconstruction backend [default: gpu where an adapter exists, else cpu].
+    #[arg(long, value_enum)]
+    pub backend: Option<Backend>,
+    /// GPU: texels per side of each light's shadow map.
+    #[arg(long, default_value_t = 128)]
+    pub shadow_tile: u32,
+    /// GPU: 3×3 percentage-closer filtering of shadow lookups.
+    #[arg(long)]
+    pub pcf: bool,
     /// Atlas width and height in texels [default: the ground truth's size, else 512].
     #[arg(long)]
     pub atlas_size: Option<u32>,
@@ -99,6 +106,12 @@ impl ReconstructArgs {
             },
         };
         settings.reflectance.min_irradiance_fraction = self.min_irradiance_fraction;
+        anyhow::ensure!(
+            (8..=1024).contains(&self.shadow_tile),
+            "--shadow-tile must be within 8..=1024"
+        );
+        settings.shadow_tile = self.shadow_tile;
+        settings.pcf = self.pcf;
         Ok(RunOptions {
             backend: self.backend,
             atlas_size: self.atlas_size,
@@ -144,7 +157,15 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
     let written = crate::output::write_outcome(&args.out, &outcome)?;
     let r = &outcome.report;
     println!(
-        "{} frames read, {} rejected{}; coverage {:.1}% ({} texels); {:.1} ms/frame",
+        "{} backend{}: {} frames read, {} rejected{}; coverage {:.1}% ({} texels); {:.1} ms/frame",
+        match r.backend {
+            Backend::Cpu => "cpu",
+            Backend::Gpu => "gpu",
+        },
+        r.adapter
+            .as_deref()
+            .map(|a| format!(" on {a}"))
+            .unwrap_or_default(),
         r.frames_read,
         r.frames_rejected.len(),
         if r.interrupted { ", interrupted" } else { "" },

@@ -33,6 +33,23 @@ pub struct Settings {
     pub fusion: FusionRule,
     pub confidence: ConfidenceWeights,
     pub reflectance: ReflectanceRules,
+    /// GPU: texels per side of each light's shadow map.
+    #[serde(default = "default_shadow_tile")]
+    pub shadow_tile: u32,
+    /// GPU: 3×3 percentage-closer filtering of shadow lookups.
+    #[serde(default)]
+    pub pcf: bool,
+    /// GPU: sample the observation through its mip chain.
+    #[serde(default = "default_true")]
+    pub mipmaps: bool,
+}
+
+fn default_shadow_tile() -> u32 {
+    128
+}
+
+fn default_true() -> bool {
+    true
 }
 
 impl Default for Settings {
@@ -44,6 +61,9 @@ impl Default for Settings {
             fusion: FusionRule::Mean,
             confidence: ConfidenceWeights::default(),
             reflectance: ReflectanceRules::default(),
+            shadow_tile: default_shadow_tile(),
+            pcf: false,
+            mipmaps: true,
         }
     }
 }
@@ -95,4 +115,9 @@ pub trait Reconstruction {
     fn atlases(&self) -> Atlases;
     /// Texels inside the UV layout (the denominator of coverage).
     fn layout_texels(&self) -> usize;
+    /// Texel counts over all frames, where the backend keeps them itself
+    /// (the GPU counts on the device instead of per frame).
+    fn totals(&self) -> Option<FrameStats> {
+        None
+    }
 }

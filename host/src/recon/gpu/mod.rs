@@ -1,5 +1,378 @@
 //! The GPU backend (wgpu, WGSL): the paper's passes on the graphics card.
+//!
+//! Per frame, in one submission and without waiting for the GPU:
+//! lights → packed shadow maps → observation upload and mips → id buffer →
+//! inverse texturing → irradiance atlas → ratio and fusion. The atlases are
+//! read back only when [`Reconstruction::atlases`] is called (when they are
+//! written out). Each pass lives in its own module and is tested against
+//! the CPU reference.
 
 pub mod context;
+pub mod fusion;
+pub mod geometry;
+pub mod idbuffer;
+pub mod irradiance;
+pub mod resources;
+pub mod shaders;
+pub mod shadows;
+pub mod texturing;
+pub mod uploaded_lights;
 
 pub use context::{GpuContext, GpuError};
+
+use super::confidence::speed_term;
+use super::cpu::atlases_from_accumulators;
+use super::{Atlases, Frame, FrameStats, Reconstruction, Settings};
+use crate::lighting::{DirectionalLight, extract_lights};
+use crate::scene::Mesh;
+use glam::{DMat4, DVec3};
+use resources::{Vertex, mat4_f32, storage_buffer_init, vec3_f32};
+use rhocap_shared::camera::{Calibration, CameraModel};
+use std::time::Instant;
+use wgpu::util::DeviceExt as _;
+
+/// Milliseconds per stage, summed over frames (filled when profiling:
+/// each stage is then submitted and waited for on its own).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageTimings {
+    pub lights: f64,
+    pub shadows: f64,
+    pub upload: f64,
+    pub id_buffer: f64,
+    pub texturing: f64,
+    pub irradiance: f64,
+    pub fusion: f64,
+    pub frames: usize,
+}
+
+#[derive(Debug)]
+pub struct GpuReconstruction {
+    ctx: GpuContext,
+    settings: Settings,
+    centre: DVec3,
+    radius: f64,
+    vertices: wgpu::Buffer,
+    vertex_count: u32,
+    pub geometry: geometry::GeometryTextures,
+    layout_texels: usize,
+    lights: uploaded_lights::LightBuffers,
+    shadows: shadows::ShadowAtlas,
+    id: idbuffer::IdBuffer,
+    texturing: texturing::InverseTexturing,
+    irradiance: irradiance::Irradiance,
+    fusion: fusion::Fusion,
+    previous_pose: Option<(f64, DMat4)>,
+    /// Lights to use instead of extracting them (tests: same lights as CPU).
+    pub fixed_lights: Option<Vec<DirectionalLight>>,
+    profile: bool,
+    pub timings: StageTimings,
+}
+
+impl GpuReconstruction {
+    pub fn new(
+        ctx: GpuContext,
+        mesh: &Mesh,
+        settings: Settings,
+        camera: &Calibration,
+    ) -> Result<Self, GpuError> {
+        if matches!(camera.model, CameraModel::OpenCvFisheye { .. }) {
+            return Err(GpuError::Unsupported(
+                "the GPU backend renders PINHOLE and OPENCV observation cameras; use --backend cpu for OPENCV_FISHEYE".into(),
+            ));
+        }
+        let n = settings.atlas_size;
+        if n > ctx.limits.max_texture_dimension_2d {
+            return Err(GpuError::Unsupported(format!(
+                "--atlas-size {n} is over this adapter's texture limit"
+            )));
+        }
+        let (centre, radius) = mesh.bounding_sphere();
+        let mut verts = Vec::with_capacity(mesh.triangles.len() * 3);
+        let mut face_normals = Vec::with_capacity(mesh.triangles.len() * 4);
+        for (t, tri) in mesh.triangles.iter().enumerate() {
+            for &i in tri {
+                let i = i as usize;
+                verts.push(Vertex {
+                    position: vec3_f32(mesh.positions[i] - centre),
+                    normal: vec3_f32(mesh.normals[i]),
+                    uv: [mesh.uvs[i].x as f32, mesh.uvs[i].y as f32],
+                });
+            }
+            let fnorm = mesh.face_normal(t).unwrap_or(DVec3::ZERO);
+            face_normals.extend_from_slice(&[fnorm.x as f32, fnorm.y as f32, fnorm.z as f32, 0.0]);
+        }
+        let vertices = ctx
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("mesh"),
+                contents: bytemuck::cast_slice(&verts),
+                usage: wgpu::BufferUsages::VERTEX,
+            });
+        let face_normals =
+            storage_buffer_init(&ctx, "face normals", bytemuck::cast_slice(&face_normals));
+        let vertex_count = verts.len() as u32;
+        let geometry = geometry::build(&ctx, &vertices, vertex_count, n);
+        // Once per mesh (setup, not the frame loop): the layout's size.
+        let layout_texels = geometry
+            .read_facets(&ctx)?
+            .iter()
+            .filter(|&&f| f != 0)
+            .count();
+        let lights = uploaded_lights::LightBuffers::new(&ctx);
+        let max_lights = settings.lights.clamp(1, uploaded_lights::MAX_LIGHTS) as u32;
+        let shadows = shadows::ShadowAtlas::new(
+            &ctx,
+            &lights.lights,
+            &lights.count,
+            max_lights,
+            settings.shadow_tile,
+            radius,
+            settings.pcf,
+        )?;
+        let id = idbuffer::IdBuffer::new(&ctx, camera.width, camera.height);
+        let texturing = texturing::InverseTexturing::new(
+            &ctx,
+            camera.width,
+            camera.height,
+            n,
+            &id.ids,
+            &id.depth,
+            &face_normals,
+            settings.mipmaps,
+        );
+        let irradiance = irradiance::Irradiance::new(
+            &ctx,
+            &lights.lights,
+            &lights.count,
+            &shadows.params_buffer,
+            &shadows.depth,
+            &geometry.position,
+            &geometry.normal,
+            n,
+        );
+        let fusion = fusion::Fusion::new(
+            &ctx,
+            &texturing.atlas,
+            &irradiance.irradiance,
+            &irradiance.light_total,
+            n,
+            settings.fusion,
+            &settings.reflectance,
+        );
+        Ok(Self {
+            ctx,
+            settings,
+            centre,
+            radius,
+            vertices,
+            vertex_count,
+            geometry,
+            layout_texels,
+            lights,
+            shadows,
+            id,
+            texturing,
+            irradiance,
+            fusion,
+            previous_pose: None,
+            fixed_lights: None,
+            profile: false,
+            timings: StageTimings::default(),
+        })
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// Submit and wait after every stage, and time each (benchmarks).
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profile = on;
+    }
+
+    /// Clip from mesh-centred world coordinates for the observation camera
+    /// (pinhole part of the calibration), and the near/far planes used.
+    fn id_view_proj(&self, camera: &Calibration, camera_from_world: &DMat4) -> (DMat4, f64, f64) {
+        let dist = (camera_from_world.inverse().w_axis.truncate()).length();
+        let near = (dist - 1.05 * self.radius).max(1e-3 * self.radius);
+        let far = dist + 1.05 * self.radius;
+        let (w, h) = (camera.width as f64, camera.height as f64);
+        let a = -far / (far - near);
+        let b = -far * near / (far - near);
+        let rows = [
+            [
+                2.0 * camera.fl_x / w,
+                0.0,
+                -(2.0 * camera.cx / w - 1.0),
+                0.0,
+            ],
+            [
+                0.0,
+                2.0 * camera.fl_y / h,
+                -(1.0 - 2.0 * camera.cy / h),
+                0.0,
+            ],
+            [0.0, 0.0, a, b],
+            [0.0, 0.0, -1.0, 0.0],
+        ];
+        (
+            DMat4::from_cols_array_2d(&rows).transpose() * *camera_from_world,
+            near,
+            far,
+        )
+    }
+
+    /// Runs `f` into the frame's encoder, or (profiling) into its own
+    /// submission, timed.
+    fn stage(
+        &mut self,
+        enc: &mut Option<wgpu::CommandEncoder>,
+        slot: fn(&mut StageTimings) -> &mut f64,
+        f: impl FnOnce(&Self, &mut wgpu::CommandEncoder),
+    ) {
+        if self.profile {
+            let t0 = Instant::now();
+            let mut e = self.ctx.device.create_command_encoder(&Default::default());
+            f(self, &mut e);
+            self.ctx.queue.submit([e.finish()]);
+            self.ctx.wait();
+            *slot(&mut self.timings) += t0.elapsed().as_secs_f64() * 1e3;
+        } else {
+            let e = enc
+                .get_or_insert_with(|| self.ctx.device.create_command_encoder(&Default::default()));
+            f(self, e);
+        }
+    }
+}
+
+impl Reconstruction for GpuReconstruction {
+    fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
+        let s = self.settings.clone();
+        let t0 = Instant::now();
+        let lights = match &self.fixed_lights {
+            Some(l) => l.clone(),
+            None => extract_lights(frame.environment, s.lights, s.extractor),
+        };
+        self.lights.upload(&self.ctx, &lights);
+        self.timings.lights += t0.elapsed().as_secs_f64() * 1e3;
+        let n_lights = lights.len() as u32;
+
+        let world_from_camera_rel = DMat4::from_translation(-self.centre) * frame.world_from_camera;
+        let camera_from_world = world_from_camera_rel.inverse();
+        let camera_position = world_from_camera_rel.w_axis.truncate();
+        let dist = camera_position.length();
+        let (view_proj, id_near, id_far) = self.id_view_proj(frame.camera, &camera_from_world);
+        let cam = frame.camera;
+        let distortion = match cam.model {
+            CameraModel::OpenCv { k1, k2, p1, p2 } => [k1 as f32, k2 as f32, p1 as f32, p2 as f32],
+            _ => [0.0; 4],
+        };
+        let speed = speed_term(
+            self.previous_pose,
+            frame.time_secs,
+            &frame.world_from_camera,
+            self.radius,
+        );
+        self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
+        let w = &s.confidence;
+
+        let mut enc = None;
+        self.stage(
+            &mut enc,
+            |t| &mut t.shadows,
+            |me, e| {
+                me.shadows
+                    .encode(e, &me.vertices, me.vertex_count, n_lights)
+            },
+        );
+        let mut radiance_scale = 1.0;
+        self.stage(
+            &mut enc,
+            |t| &mut t.upload,
+            |me, e| radiance_scale = me.texturing.upload(&me.ctx, e, frame.observation),
+        );
+        self.stage(
+            &mut enc,
+            |t| &mut t.id_buffer,
+            |me, e| {
+                me.id.encode(
+                    &me.ctx,
+                    e,
+                    mat4_f32(&view_proj),
+                    &me.vertices,
+                    me.vertex_count,
+                )
+            },
+        );
+        let uniform = texturing::FrameUniform {
+            camera_from_world: mat4_f32(&camera_from_world),
+            camera_position: vec3_f32(camera_position),
+            near: (dist - self.radius).max(dist * 1e-6) as f32,
+            intrinsics: [
+                cam.fl_x as f32,
+                cam.fl_y as f32,
+                cam.cx as f32,
+                cam.cy as f32,
+            ],
+            distortion,
+            image_size: [cam.width as f32, cam.height as f32],
+            far: (dist + self.radius) as f32,
+            speed_term: speed as f32,
+            weights: [
+                w.distance as f32,
+                w.angle as f32,
+                w.centre as f32,
+                w.speed as f32,
+            ],
+            grazing_cosine: w.grazing_cosine as f32,
+            radiance_scale,
+            same_surface_cosine: 0.966,
+            depth_tolerance: 0.01,
+            id_near: id_near as f32,
+            id_far: id_far as f32,
+            _pad: [0.0; 2],
+        };
+        self.stage(
+            &mut enc,
+            |t| &mut t.texturing,
+            |me, e| {
+                me.texturing
+                    .encode(&me.ctx, e, &uniform, &me.vertices, me.vertex_count)
+            },
+        );
+        self.stage(
+            &mut enc,
+            |t| &mut t.irradiance,
+            |me, e| me.irradiance.encode(e),
+        );
+        self.stage(&mut enc, |t| &mut t.fusion, |me, e| me.fusion.encode(e));
+        if let Some(e) = enc {
+            self.ctx.queue.submit([e.finish()]);
+        }
+        self.timings.frames += 1;
+        // Texel counts stay on the GPU until the end (see `totals`).
+        FrameStats {
+            lights: lights.len(),
+            ..FrameStats::default()
+        }
+    }
+
+    fn atlases(&self) -> Atlases {
+        let n = self.settings.atlas_size;
+        match self.fusion.read(&self.ctx) {
+            Ok(acc) => atlases_from_accumulators(n, n, &acc, self.settings.fusion),
+            Err(e) => {
+                tracing::error!("{e}");
+                atlases_from_accumulators(n, n, &[], self.settings.fusion)
+            }
+        }
+    }
+
+    fn layout_texels(&self) -> usize {
+        self.layout_texels
+    }
+
+    fn totals(&self) -> Option<FrameStats> {
+        self.fusion.read_stats(&self.ctx).ok()
+    }
+}

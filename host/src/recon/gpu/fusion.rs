@@ -1,0 +1,130 @@
+//! Ratio and fusion pass: ρ_t = πL/E with the reference's rules, fused into
+//! per-texel f32 accumulators on the GPU. Read back only when written out.
+
+use super::resources::{bind_group, compute_pipeline, storage_buffer, uniform_buffer, view};
+use super::{GpuContext, GpuError, shaders};
+use crate::recon::fusion::TexelAccumulator;
+use crate::recon::{FrameStats, FusionRule, ReflectanceRules};
+
+/// GPU layout of `Accumulator` in fusion.wgsl (48 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GpuAccumulator {
+    pub mean: [f32; 3],
+    pub weight: f32,
+    pub spread: [f32; 3],
+    pub weight_squared: f32,
+    pub count: u32,
+    pub _pad: [u32; 3],
+}
+
+/// GPU layout of `Fusion` in fusion.wgsl (32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FusionUniform {
+    pub rule: u32,
+    pub lambda: f32,
+    pub min_irradiance_fraction: f32,
+    pub reject_above: f32,
+    pub width: u32,
+    pub height: u32,
+    pub _pad: [u32; 2],
+}
+
+#[derive(Debug)]
+pub struct Fusion {
+    pipeline: wgpu::ComputePipeline,
+    bind: wgpu::BindGroup,
+    pub accumulators: wgpu::Buffer,
+    pub stats: wgpu::Buffer,
+    size: u32,
+}
+
+impl Fusion {
+    pub fn new(
+        ctx: &GpuContext,
+        observation_atlas: &wgpu::Texture,
+        irradiance: &wgpu::Buffer,
+        light_total: &wgpu::Buffer,
+        size: u32,
+        rule: FusionRule,
+        rules: &ReflectanceRules,
+    ) -> Self {
+        let pipeline = compute_pipeline(ctx, "fusion", shaders::FUSION, "cs_fusion");
+        let uniform = uniform_buffer(ctx, "fusion", 32);
+        let (rule_id, lambda) = match rule {
+            FusionRule::Mean => (0, 0.0),
+            FusionRule::Exponential { lambda } => (1, lambda as f32),
+        };
+        let u = FusionUniform {
+            rule: rule_id,
+            lambda,
+            min_irradiance_fraction: rules.min_irradiance_fraction as f32,
+            reject_above: rules.reject_above as f32,
+            width: size,
+            height: size,
+            _pad: [0; 2],
+        };
+        ctx.queue.write_buffer(&uniform, 0, bytemuck::bytes_of(&u));
+        let accumulators = storage_buffer(ctx, "accumulators", size as u64 * size as u64 * 48);
+        let stats = storage_buffer(ctx, "stats", 32);
+        let bind = bind_group(
+            ctx,
+            "fusion",
+            &pipeline.get_bind_group_layout(0),
+            &[
+                uniform.as_entire_binding(),
+                wgpu::BindingResource::TextureView(&view(observation_atlas)),
+                irradiance.as_entire_binding(),
+                light_total.as_entire_binding(),
+                accumulators.as_entire_binding(),
+                stats.as_entire_binding(),
+            ],
+        );
+        Self {
+            pipeline,
+            bind,
+            accumulators,
+            stats,
+            size,
+        }
+    }
+
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+        let groups = self.size.div_ceil(8);
+        pass.dispatch_workgroups(groups, groups, 1);
+    }
+
+    pub fn read(&self, ctx: &GpuContext) -> Result<Vec<TexelAccumulator>, GpuError> {
+        let bytes =
+            ctx.read_buffer(&self.accumulators, self.size as u64 * self.size as u64 * 48)?;
+        let gpu: &[GpuAccumulator] = bytemuck::cast_slice(&bytes);
+        Ok(gpu
+            .iter()
+            .map(|a| TexelAccumulator {
+                weight: a.weight as f64,
+                weight_squared: a.weight_squared as f64,
+                count: a.count,
+                mean: a.mean.map(f64::from),
+                spread: a.spread.map(f64::from),
+            })
+            .collect())
+    }
+
+    /// Texel counts summed over every frame so far.
+    pub fn read_stats(&self, ctx: &GpuContext) -> Result<FrameStats, GpuError> {
+        let bytes = ctx.read_buffer(&self.stats, 32)?;
+        let c: &[u32] = bytemuck::cast_slice(&bytes);
+        Ok(FrameStats {
+            observed: c[0] as usize,
+            fused: c[1] as usize,
+            withheld_low_irradiance: c[2] as usize,
+            withheld_implausible: c[3] as usize,
+            clamped: c[4] as usize,
+            lights: 0,
+        })
+    }
+}

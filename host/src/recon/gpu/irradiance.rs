@@ -1,0 +1,82 @@
+//! Irradiance atlas pass: E per texel from the lights and the packed shadow
+//! maps; and the lights' total (the frame's largest possible E).
+
+use super::resources::{bind_group, compute_pipeline, storage_buffer, view};
+use super::{GpuContext, shaders};
+
+#[derive(Debug)]
+pub struct Irradiance {
+    pipeline: wgpu::ComputePipeline,
+    bind: wgpu::BindGroup,
+    total_pipeline: wgpu::ComputePipeline,
+    total_bind: wgpu::BindGroup,
+    /// vec4 per texel (E rgb, 1 inside the layout).
+    pub irradiance: wgpu::Buffer,
+    /// One vec4: Σ_j I_j (rgb) and the light count.
+    pub light_total: wgpu::Buffer,
+    size: u32,
+}
+
+impl Irradiance {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        ctx: &GpuContext,
+        lights: &wgpu::Buffer,
+        light_count: &wgpu::Buffer,
+        shadow_params: &wgpu::Buffer,
+        shadow_depth: &wgpu::Texture,
+        position: &wgpu::Texture,
+        normal: &wgpu::Texture,
+        size: u32,
+    ) -> Self {
+        let pipeline = compute_pipeline(ctx, "irradiance", shaders::IRRADIANCE, "cs_irradiance");
+        let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
+        let bind = bind_group(
+            ctx,
+            "irradiance",
+            &pipeline.get_bind_group_layout(0),
+            &[
+                lights.as_entire_binding(),
+                light_count.as_entire_binding(),
+                shadow_params.as_entire_binding(),
+                wgpu::BindingResource::TextureView(&view(shadow_depth)),
+                wgpu::BindingResource::TextureView(&view(position)),
+                wgpu::BindingResource::TextureView(&view(normal)),
+                irradiance.as_entire_binding(),
+            ],
+        );
+        let total_pipeline =
+            compute_pipeline(ctx, "light total", shaders::LIGHT_TOTAL, "cs_light_total");
+        let light_total = storage_buffer(ctx, "light total", 16);
+        let total_bind = bind_group(
+            ctx,
+            "light total",
+            &total_pipeline.get_bind_group_layout(0),
+            &[
+                lights.as_entire_binding(),
+                light_count.as_entire_binding(),
+                light_total.as_entire_binding(),
+            ],
+        );
+        Self {
+            pipeline,
+            bind,
+            total_pipeline,
+            total_bind,
+            irradiance,
+            light_total,
+            size,
+        }
+    }
+
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(&self.total_pipeline);
+        pass.set_bind_group(0, &self.total_bind, &[]);
+        pass.dispatch_workgroups(1, 1, 1);
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+        let groups = self.size.div_ceil(8);
+        pass.dispatch_workgroups(groups, groups, 1);
+    }
+}

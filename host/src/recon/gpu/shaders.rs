@@ -1,0 +1,46 @@
+//! WGSL sources of the passes. Each pass's module is `common.wgsl` plus its
+//! own file(s), assembled here so that the naga test validates exactly what
+//! the device compiles.
+
+macro_rules! wgsl {
+    ($($file:literal),+) => { concat!($(include_str!(concat!("shaders/", $file)), "\n"),+) };
+}
+
+pub const GEOMETRY: &str = wgsl!("common.wgsl", "geometry.wgsl");
+pub const ID_BUFFER: &str = wgsl!("common.wgsl", "idbuffer.wgsl");
+pub const TEXTURING: &str = wgsl!("common.wgsl", "geometry.wgsl", "texturing.wgsl");
+pub const SHADOW: &str = wgsl!("common.wgsl", "shadow.wgsl");
+pub const IRRADIANCE: &str = wgsl!("common.wgsl", "shadow_lookup.wgsl", "irradiance.wgsl");
+pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
+pub const FUSION: &str = wgsl!("fusion.wgsl");
+pub const MIP: &str = wgsl!("mip.wgsl");
+
+/// Every module, by name (for validation and error messages).
+pub const ALL: &[(&str, &str)] = &[
+    ("geometry", GEOMETRY),
+    ("idbuffer", ID_BUFFER),
+    ("texturing", TEXTURING),
+    ("shadow", SHADOW),
+    ("irradiance", IRRADIANCE),
+    ("light_total", LIGHT_TOTAL),
+    ("fusion", FUSION),
+    ("mip", MIP),
+];
+
+#[cfg(test)]
+mod tests {
+    /// Every WGSL module parses and validates with naga, no device needed.
+    #[test]
+    fn every_wgsl_module_validates_with_naga() {
+        for (name, source) in super::ALL {
+            let module = naga::front::wgsl::parse_str(source)
+                .unwrap_or_else(|e| panic!("{name}.wgsl: {}", e.emit_to_string(source)));
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                naga::valid::Capabilities::all(),
+            )
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{name}.wgsl: {}", e.emit_to_string(source)));
+        }
+    }
+}

@@ -1,0 +1,97 @@
+// ρ_t = πL/E with the reference's rules, fused into per-texel accumulators
+// (the same update as recon::fusion::TexelAccumulator, in f32: the mean is
+// updated incrementally, never as a growing sum, so it does not drift).
+
+struct Accumulator {
+    mean: vec3<f32>,
+    weight: f32,
+    spread: vec3<f32>,
+    weight_squared: f32,
+    count: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+};
+
+struct Fusion {
+    // 0: confidence-weighted mean, 1: exponential blend
+    rule: u32,
+    lambda: f32,
+    min_irradiance_fraction: f32,
+    reject_above: f32,
+    width: u32,
+    height: u32,
+    pad0: u32,
+    pad1: u32,
+};
+
+// observed, fused, withheld (small E), withheld (implausible), clamped
+struct Stats {
+    counters: array<atomic<u32>, 8>,
+};
+
+@group(0) @binding(0) var<uniform> fusion: Fusion;
+@group(0) @binding(1) var observation_atlas: texture_2d<f32>;
+@group(0) @binding(2) var<storage, read> irradiance: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> light_total: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> accumulators: array<Accumulator>;
+@group(0) @binding(5) var<storage, read_write> stats: Stats;
+
+@compute @workgroup_size(8, 8)
+fn cs_fusion(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= fusion.width || gid.y >= fusion.height) {
+        return;
+    }
+    let obs = textureLoad(observation_atlas, vec2<i32>(gid.xy), 0);
+    let confidence = obs.w;
+    if (!(confidence > 0.0)) {
+        return;
+    }
+    atomicAdd(&stats.counters[0], 1u);
+    let index = gid.y * fusion.width + gid.x;
+    let e = irradiance[index].xyz;
+    let max_e = light_total[0].xyz;
+    var rho = vec3<f32>(0.0);
+    var clamped = false;
+    for (var c = 0; c < 3; c++) {
+        let floor_e = max(max_e[c] * fusion.min_irradiance_fraction, 1e-30);
+        if (!(e[c] > floor_e)) {
+            atomicAdd(&stats.counters[2], 1u);
+            return;
+        }
+        let r = 3.14159265358979 * obs[c] / e[c];
+        if (!(r <= fusion.reject_above)) {
+            atomicAdd(&stats.counters[3], 1u);
+            return;
+        }
+        clamped = clamped || r > 1.0;
+        rho[c] = clamp(r, 0.0, 1.0);
+    }
+    var acc = accumulators[index];
+    if (fusion.rule == 0u) {
+        let w_new = acc.weight + confidence;
+        let delta = rho - acc.mean;
+        let r = delta * (confidence / w_new);
+        acc.mean += r;
+        acc.spread += acc.weight * delta * r;
+        acc.weight = w_new;
+    } else {
+        let alpha = clamp(fusion.lambda * confidence, 0.0, 1.0);
+        if (acc.count == 0u) {
+            acc.mean = rho;
+            acc.spread = vec3<f32>(0.0);
+        } else {
+            let delta = rho - acc.mean;
+            acc.mean += alpha * delta;
+            acc.spread = (1.0 - alpha) * (acc.spread + alpha * delta * delta);
+        }
+        acc.weight += confidence;
+    }
+    acc.weight_squared += confidence * confidence;
+    acc.count += 1u;
+    accumulators[index] = acc;
+    atomicAdd(&stats.counters[1], 1u);
+    if (clamped) {
+        atomicAdd(&stats.counters[4], 1u);
+    }
+}

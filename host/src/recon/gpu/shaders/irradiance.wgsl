@@ -1,0 +1,38 @@
+// Irradiance atlas: per texel, E = Σ_j I_j · cap factor(n·ω_j) · V_j with
+// V_j from the packed shadow maps. Also sums the lights' normal-incidence
+// irradiance (the frame's largest possible E) for the ratio's rules.
+
+@group(0) @binding(0) var<storage, read> lights: array<Light>;
+@group(0) @binding(1) var<storage, read> light_count: array<u32>;
+@group(0) @binding(2) var<uniform> params: ShadowParams;
+@group(0) @binding(3) var shadow_atlas: texture_depth_2d;
+@group(0) @binding(4) var geometry_position: texture_2d<f32>;
+@group(0) @binding(5) var geometry_normal: texture_2d<f32>;
+@group(0) @binding(6) var<storage, read_write> irradiance: array<vec4<f32>>;
+
+@compute @workgroup_size(8, 8)
+fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let size = textureDimensions(geometry_position);
+    if (gid.x >= size.x || gid.y >= size.y) {
+        return;
+    }
+    let index = gid.y * size.x + gid.x;
+    let pos = textureLoad(geometry_position, vec2<i32>(gid.xy), 0);
+    if (pos.w == 0.0) {
+        irradiance[index] = vec4<f32>(0.0);
+        return;
+    }
+    let n = textureLoad(geometry_normal, vec2<i32>(gid.xy), 0).xyz;
+    var e = vec3<f32>(0.0);
+    let count = min(light_count[0], params.light_count_max);
+    for (var j = 0u; j < count; j++) {
+        let light = lights[j];
+        let f = cosine_factor(dot(n, light.direction), light.sin2_half_angle);
+        if (f <= 0.0) {
+            continue;
+        }
+        let v = shadow_visibility(shadow_atlas, params, j, light.direction, pos.xyz, n);
+        e += light.irradiance * (f * v);
+    }
+    irradiance[index] = vec4<f32>(e, 1.0);
+}

@@ -1,0 +1,25 @@
+// Visibility of point p (relative to the mesh centre) from light j, read
+// from the packed shadow atlas; 3×3 PCF within the light's tile when on.
+fn shadow_visibility(shadow_atlas: texture_depth_2d, params: ShadowParams, j: u32, w: vec3<f32>, p: vec3<f32>, n: vec3<f32>) -> f32 {
+    let q = p + n * params.normal_offset;
+    let ls = light_space(q, w, params.radius);
+    let t = f32(params.tile_size);
+    let origin = vec2<f32>(f32(j % params.tiles_x), f32(j / params.tiles_x)) * t;
+    let pixel = origin + vec2<f32>((ls.x * 0.5 + 0.5) * t, (0.5 - ls.y * 0.5) * t);
+    let lo = vec2<i32>(origin);
+    let hi = lo + vec2<i32>(i32(params.tile_size) - 1);
+    let centre = vec2<i32>(floor(pixel));
+    let depth = ls.z - params.depth_bias;
+    var lit = 0.0;
+    var taps = 0.0;
+    let r = select(0, 1, params.pcf != 0u);
+    for (var dy = -r; dy <= r; dy++) {
+        for (var dx = -r; dx <= r; dx++) {
+            let c = clamp(centre + vec2<i32>(dx, dy), lo, hi);
+            let stored = textureLoad(shadow_atlas, c, 0);
+            lit += select(0.0, 1.0, depth <= stored);
+            taps += 1.0;
+        }
+    }
+    return lit / taps;
+}

@@ -1,0 +1,173 @@
+//! Packed shadow maps: every light's orthographic depth map in one tile of
+//! one depth texture (8×8 tiles of 128² for 64 lights, as in the paper).
+
+use super::resources::{VERTEX_LAYOUT, bind_group, texture, uniform_buffer, view};
+use super::{GpuContext, GpuError, shaders};
+
+pub const FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+
+/// GPU layout of `ShadowParams` in common.wgsl (32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ShadowParams {
+    pub tiles_x: u32,
+    pub tile_size: u32,
+    pub pcf: u32,
+    pub light_count_max: u32,
+    pub radius: f32,
+    pub normal_offset: f32,
+    pub depth_bias: f32,
+    pub _pad: f32,
+}
+
+#[derive(Debug)]
+pub struct ShadowAtlas {
+    pipeline: wgpu::RenderPipeline,
+    bind: wgpu::BindGroup,
+    pub params: ShadowParams,
+    pub params_buffer: wgpu::Buffer,
+    pub depth: wgpu::Texture,
+    depth_view: wgpu::TextureView,
+    pub max_lights: u32,
+}
+
+impl ShadowAtlas {
+    /// Room for `max_lights` tiles of `tile_size`², around a bounding
+    /// sphere of `radius` (metres) at the mesh centre.
+    pub fn new(
+        ctx: &GpuContext,
+        lights: &wgpu::Buffer,
+        light_count: &wgpu::Buffer,
+        max_lights: u32,
+        tile_size: u32,
+        radius: f64,
+        pcf: bool,
+    ) -> Result<Self, GpuError> {
+        let tiles_x = (max_lights as f64).sqrt().ceil() as u32;
+        let tiles_y = max_lights.div_ceil(tiles_x);
+        let (w, h) = (tiles_x * tile_size, tiles_y * tile_size);
+        if w.max(h) > ctx.limits.max_texture_dimension_2d {
+            return Err(GpuError::Unsupported(format!(
+                "a shadow atlas of {max_lights} tiles of {tile_size}² needs {w}×{h} texels, over this adapter's {} limit",
+                ctx.limits.max_texture_dimension_2d
+            )));
+        }
+        let radius = radius * 1.01;
+        let texel = 2.0 * radius / tile_size as f64;
+        let params = ShadowParams {
+            tiles_x,
+            tile_size,
+            pcf: pcf as u32,
+            light_count_max: max_lights,
+            radius: radius as f32,
+            // Lift the lookup off the surface by 1.5 map texels and allow one
+            // texel of depth: enough against acne on slopes up to ~55°.
+            normal_offset: (1.5 * texel) as f32,
+            depth_bias: (1.0 / tile_size as f64) as f32,
+            _pad: 0.0,
+        };
+        let params_buffer = uniform_buffer(ctx, "shadow params", 32);
+        ctx.queue
+            .write_buffer(&params_buffer, 0, bytemuck::bytes_of(&params));
+        let module = ctx.shader("shadow", shaders::SHADOW);
+        let pipeline = ctx
+            .device
+            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some("shadow atlas"),
+                layout: None,
+                vertex: wgpu::VertexState {
+                    module: &module,
+                    entry_point: Some("vs_shadow"),
+                    compilation_options: Default::default(),
+                    buffers: &[Some(VERTEX_LAYOUT)],
+                },
+                primitive: wgpu::PrimitiveState {
+                    cull_mode: None,
+                    ..Default::default()
+                },
+                depth_stencil: Some(wgpu::DepthStencilState {
+                    format: FORMAT,
+                    depth_write_enabled: Some(true),
+                    depth_compare: Some(wgpu::CompareFunction::Less),
+                    stencil: Default::default(),
+                    bias: Default::default(),
+                }),
+                multisample: Default::default(),
+                fragment: None,
+                multiview_mask: None,
+                cache: None,
+            });
+        let bind = bind_group(
+            ctx,
+            "shadow",
+            &pipeline.get_bind_group_layout(0),
+            &[
+                lights.as_entire_binding(),
+                light_count.as_entire_binding(),
+                params_buffer.as_entire_binding(),
+            ],
+        );
+        let depth = texture(
+            ctx,
+            "shadow atlas",
+            w,
+            h,
+            FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT
+                | wgpu::TextureUsages::TEXTURE_BINDING
+                | wgpu::TextureUsages::COPY_SRC,
+            1,
+        );
+        Ok(Self {
+            depth_view: view(&depth),
+            pipeline,
+            bind,
+            params,
+            params_buffer,
+            depth,
+            max_lights,
+        })
+    }
+
+    pub fn view(&self) -> &wgpu::TextureView {
+        &self.depth_view
+    }
+
+    /// Draws the mesh once per light slot (slots past the frame's light
+    /// count draw nothing: the count stays on the GPU).
+    pub fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        vertices: &wgpu::Buffer,
+        vertex_count: u32,
+        lights: u32,
+    ) {
+        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("shadow atlas"),
+            color_attachments: &[],
+            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                view: &self.depth_view,
+                depth_ops: Some(wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(1.0),
+                    store: wgpu::StoreOp::Store,
+                }),
+                stencil_ops: None,
+            }),
+            timestamp_writes: None,
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+        pass.set_vertex_buffer(0, vertices.slice(..));
+        let t = self.params.tile_size as f32;
+        for j in 0..lights.min(self.max_lights) {
+            let (x, y) = (
+                (j % self.params.tiles_x) as f32 * t,
+                (j / self.params.tiles_x) as f32 * t,
+            );
+            pass.set_viewport(x, y, t, t, 0.0, 1.0);
+            pass.draw(0..vertex_count, j..j + 1);
+        }
+    }
+}

@@ -1,0 +1,299 @@
+//! Inverse texturing pass and the observation image it samples: uploaded
+//! as half floats with a per-frame power-of-two scale (so that 10⁹ never
+//! overflows f16's 65504), mip-mapped so that atlas triangles covering few
+//! pixels are averaged rather than aliased.
+
+use super::resources::{VERTEX_LAYOUT, bind_group, texture, uniform_buffer, view};
+use super::{GpuContext, shaders};
+use crate::image::RgbImage;
+
+pub const OBSERVATION_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba16Float;
+pub const ATLAS_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba32Float;
+
+/// GPU layout of `Frame` in texturing.wgsl (176 bytes, explicitly padded).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FrameUniform {
+    pub camera_from_world: [[f32; 4]; 4],
+    pub camera_position: [f32; 3],
+    pub near: f32,
+    pub intrinsics: [f32; 4],
+    pub distortion: [f32; 4],
+    pub image_size: [f32; 2],
+    pub far: f32,
+    pub speed_term: f32,
+    pub weights: [f32; 4],
+    pub grazing_cosine: f32,
+    pub radiance_scale: f32,
+    pub same_surface_cosine: f32,
+    pub depth_tolerance: f32,
+    pub id_near: f32,
+    pub id_far: f32,
+    pub _pad: [f32; 2],
+}
+
+const _: () = assert!(std::mem::size_of::<FrameUniform>() == 176);
+
+#[derive(Debug)]
+pub struct InverseTexturing {
+    pipeline: wgpu::RenderPipeline,
+    mip_pipeline: wgpu::RenderPipeline,
+    uniform: wgpu::Buffer,
+    bind: wgpu::BindGroup,
+    mip_binds: Vec<wgpu::BindGroup>,
+    mip_views: Vec<wgpu::TextureView>,
+    pub observation: wgpu::Texture,
+    pub atlas: wgpu::Texture,
+    atlas_view: wgpu::TextureView,
+    mips: u32,
+}
+
+impl InverseTexturing {
+    pub fn new(
+        ctx: &GpuContext,
+        image_width: u32,
+        image_height: u32,
+        atlas_size: u32,
+        ids: &wgpu::Texture,
+        depth: &wgpu::Texture,
+        face_normals: &wgpu::Buffer,
+        mipmaps: bool,
+    ) -> Self {
+        let mips = if mipmaps {
+            32 - image_width.max(image_height).leading_zeros()
+        } else {
+            1
+        };
+        let observation = texture(
+            ctx,
+            "observation",
+            image_width,
+            image_height,
+            OBSERVATION_FORMAT,
+            wgpu::TextureUsages::TEXTURE_BINDING
+                | wgpu::TextureUsages::COPY_DST
+                | wgpu::TextureUsages::RENDER_ATTACHMENT,
+            mips,
+        );
+        let atlas = texture(
+            ctx,
+            "observation atlas",
+            atlas_size,
+            atlas_size,
+            ATLAS_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT
+                | wgpu::TextureUsages::TEXTURE_BINDING
+                | wgpu::TextureUsages::COPY_SRC,
+            1,
+        );
+        let module = ctx.shader("texturing", shaders::TEXTURING);
+        let pipeline = ctx
+            .device
+            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some("inverse texturing"),
+                layout: None,
+                vertex: wgpu::VertexState {
+                    module: &module,
+                    entry_point: Some("vs_uv"),
+                    compilation_options: Default::default(),
+                    buffers: &[Some(VERTEX_LAYOUT)],
+                },
+                primitive: wgpu::PrimitiveState {
+                    cull_mode: None,
+                    ..Default::default()
+                },
+                depth_stencil: None,
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState {
+                    module: &module,
+                    entry_point: Some("fs_texturing"),
+                    compilation_options: Default::default(),
+                    targets: &[Some(wgpu::ColorTargetState {
+                        format: ATLAS_FORMAT,
+                        blend: None,
+                        write_mask: wgpu::ColorWrites::ALL,
+                    })],
+                }),
+                multiview_mask: None,
+                cache: None,
+            });
+        let sampler = ctx.device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("observation"),
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            mipmap_filter: wgpu::MipmapFilterMode::Linear,
+            ..Default::default()
+        });
+        let uniform = uniform_buffer(ctx, "frame", std::mem::size_of::<FrameUniform>() as u64);
+        let obs_view = view(&observation);
+        let bind = bind_group(
+            ctx,
+            "inverse texturing",
+            &pipeline.get_bind_group_layout(0),
+            &[
+                uniform.as_entire_binding(),
+                wgpu::BindingResource::TextureView(&obs_view),
+                wgpu::BindingResource::Sampler(&sampler),
+                wgpu::BindingResource::TextureView(&view(ids)),
+                wgpu::BindingResource::TextureView(&view(depth)),
+                face_normals.as_entire_binding(),
+            ],
+        );
+        // Mip chain: level k is drawn from level k−1.
+        let mip_module = ctx.shader("mip", shaders::MIP);
+        let mip_pipeline = ctx
+            .device
+            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some("observation mips"),
+                layout: None,
+                vertex: wgpu::VertexState {
+                    module: &mip_module,
+                    entry_point: Some("vs_fullscreen"),
+                    compilation_options: Default::default(),
+                    buffers: &[],
+                },
+                primitive: Default::default(),
+                depth_stencil: None,
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState {
+                    module: &mip_module,
+                    entry_point: Some("fs_downsample"),
+                    compilation_options: Default::default(),
+                    targets: &[Some(wgpu::ColorTargetState {
+                        format: OBSERVATION_FORMAT,
+                        blend: None,
+                        write_mask: wgpu::ColorWrites::ALL,
+                    })],
+                }),
+                multiview_mask: None,
+                cache: None,
+            });
+        let level_view = |level: u32| {
+            observation.create_view(&wgpu::TextureViewDescriptor {
+                base_mip_level: level,
+                mip_level_count: Some(1),
+                ..Default::default()
+            })
+        };
+        let mip_views: Vec<_> = (0..mips).map(level_view).collect();
+        let mip_sampler = ctx.device.create_sampler(&wgpu::SamplerDescriptor {
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            ..Default::default()
+        });
+        let mip_binds = (1..mips)
+            .map(|k| {
+                bind_group(
+                    ctx,
+                    "mip",
+                    &mip_pipeline.get_bind_group_layout(0),
+                    &[
+                        wgpu::BindingResource::TextureView(&mip_views[k as usize - 1]),
+                        wgpu::BindingResource::Sampler(&mip_sampler),
+                    ],
+                )
+            })
+            .collect();
+        Self {
+            atlas_view: view(&atlas),
+            pipeline,
+            mip_pipeline,
+            uniform,
+            bind,
+            mip_binds,
+            mip_views,
+            observation,
+            atlas,
+            mips,
+        }
+    }
+
+    /// Uploads the observation (scaled half floats) and records its mips.
+    /// Returns the scale that turns texture values back into radiance.
+    pub fn upload(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        image: &RgbImage,
+    ) -> f32 {
+        let flat: Vec<f32> = image
+            .pixels
+            .iter()
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect();
+        let encoded = rhocap_shared::radiance::encode_f16_scaled_report(&flat);
+        let mut rgba = Vec::with_capacity(image.pixels.len() * 4);
+        for px in encoded.values.chunks_exact(3) {
+            rgba.extend(px.iter().map(|v| v.to_bits()));
+            rgba.push(half::f16::ONE.to_bits());
+        }
+        ctx.queue.write_texture(
+            self.observation.as_image_copy(),
+            bytemuck::cast_slice(&rgba),
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(image.width * 8),
+                rows_per_image: Some(image.height),
+            },
+            wgpu::Extent3d {
+                width: image.width,
+                height: image.height,
+                depth_or_array_layers: 1,
+            },
+        );
+        for k in 1..self.mips as usize {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("mip"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &self.mip_views[k],
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: None,
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(&self.mip_pipeline);
+            pass.set_bind_group(0, &self.mip_binds[k - 1], &[]);
+            pass.draw(0..3, 0..1);
+        }
+        encoded.exposure_scale
+    }
+
+    pub fn encode(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        frame: &FrameUniform,
+        vertices: &wgpu::Buffer,
+        vertex_count: u32,
+    ) {
+        ctx.queue
+            .write_buffer(&self.uniform, 0, bytemuck::bytes_of(frame));
+        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("inverse texturing"),
+            color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                view: &self.atlas_view,
+                depth_slice: None,
+                resolve_target: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+                    store: wgpu::StoreOp::Store,
+                },
+            })],
+            depth_stencil_attachment: None,
+            timestamp_writes: None,
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+        pass.set_vertex_buffer(0, vertices.slice(..));
+        pass.draw(0..vertex_count, 0..1);
+    }
+}
