@@ -55,6 +55,9 @@ pub struct ReconstructArgs {
     /// GPU: 3×3 percentage-closer filtering of shadow lookups.
     #[arg(long)]
     pub pcf: bool,
+    /// GPU: sample the observation through a mip chain.
+    #[arg(long)]
+    pub mipmaps: bool,
     /// Atlas width and height in texels [default: the ground truth's size, else 512].
     #[arg(long)]
     pub atlas_size: Option<u32>,
@@ -112,6 +115,7 @@ impl ReconstructArgs {
         );
         settings.shadow_tile = self.shadow_tile;
         settings.pcf = self.pcf;
+        settings.mipmaps = self.mipmaps;
         Ok(RunOptions {
             backend: self.backend,
             atlas_size: self.atlas_size,

@@ -39,17 +39,17 @@ pub struct Settings {
     /// GPU: 3×3 percentage-closer filtering of shadow lookups.
     #[serde(default)]
     pub pcf: bool,
-    /// GPU: sample the observation through its mip chain.
-    #[serde(default = "default_true")]
+    /// GPU: sample the observation through its mip chain (the paper's
+    /// choice against aliasing where atlas texels cover several pixels).
+    /// Off by default: the wider footprint mixes in pixels of other
+    /// surfaces and the background at silhouettes and occlusion edges,
+    /// which the four-tap id check cannot see.
+    #[serde(default)]
     pub mipmaps: bool,
 }
 
 fn default_shadow_tile() -> u32 {
     128
-}
-
-fn default_true() -> bool {
-    true
 }
 
 impl Default for Settings {
@@ -63,7 +63,7 @@ impl Default for Settings {
             reflectance: ReflectanceRules::default(),
             shadow_tile: default_shadow_tile(),
             pcf: false,
-            mipmaps: true,
+            mipmaps: false,
         }
     }
 }

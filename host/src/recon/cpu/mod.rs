@@ -10,7 +10,7 @@ use super::fusion::TexelAccumulator;
 use super::reflectance::Ratio;
 use super::{Atlases, Frame, FrameStats, Reconstruction, Settings, confidence::FrameContext};
 use crate::image::RgbaImage;
-use crate::lighting::extract_lights;
+use crate::lighting::{DirectionalLight, extract_lights};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 use glam::{DMat4, DVec3};
 use rayon::prelude::*;
@@ -25,6 +25,8 @@ pub struct CpuReconstruction {
     object_radius: f64,
     accumulators: Vec<TexelAccumulator>,
     previous_pose: Option<(f64, DMat4)>,
+    /// Lights to use instead of extracting them (tests: same lights as GPU).
+    pub fixed_lights: Option<Vec<DirectionalLight>>,
 }
 
 impl CpuReconstruction {
@@ -42,6 +44,7 @@ impl CpuReconstruction {
             object_radius,
             accumulators: vec![TexelAccumulator::default(); texels],
             previous_pose: None,
+            fixed_lights: None,
         }
     }
 
@@ -56,12 +59,44 @@ impl CpuReconstruction {
     pub fn caster(&self) -> &RayCaster {
         &self.caster
     }
+
+    /// One frame's per-texel terms without fusing them (for comparing
+    /// stages with another backend): the observation where there is one,
+    /// and the irradiance from `lights`.
+    pub fn frame_terms(
+        &self,
+        frame: &Frame<'_>,
+        lights: &[DirectionalLight],
+    ) -> Vec<Option<(texturing::Observation, [f64; 3])>> {
+        let ctx = FrameContext::new(
+            &frame.world_from_camera,
+            self.previous_pose,
+            frame.time_secs,
+            self.object_centre,
+            self.object_radius,
+            frame.camera.width,
+            frame.camera.height,
+        );
+        let view = texturing::View::new(frame, &self.caster, &self.mesh);
+        self.geometry
+            .texels
+            .par_iter()
+            .map(|t| {
+                let t = t.as_ref()?;
+                let obs = view.observe(t, &ctx, &self.settings.confidence)?;
+                Some((obs, irradiance::irradiance(&self.caster, t, lights)))
+            })
+            .collect()
+    }
 }
 
 impl Reconstruction for CpuReconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
         let s = &self.settings;
-        let lights = extract_lights(frame.environment, s.lights, s.extractor);
+        let lights = match &self.fixed_lights {
+            Some(l) => l.clone(),
+            None => extract_lights(frame.environment, s.lights, s.extractor),
+        };
         let mut max_irradiance = [0.0f64; 3];
         for l in &lights {
             for c in 0..3 {

@@ -12,6 +12,7 @@ pub mod fusion;
 pub mod geometry;
 pub mod idbuffer;
 pub mod irradiance;
+pub mod lights;
 pub mod resources;
 pub mod shaders;
 pub mod shadows;
@@ -183,6 +184,21 @@ impl GpuReconstruction {
 
     pub fn context(&self) -> &GpuContext {
         &self.ctx
+    }
+
+    /// The last frame's observation atlas: radiance (rgb) and confidence (a).
+    pub fn read_observation_atlas(&self) -> Result<Vec<[f32; 4]>, GpuError> {
+        let bytes = resources::read_texture(&self.ctx, &self.texturing.atlas, 16)?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    /// The last frame's irradiance atlas (rgb; a = 1 inside the layout).
+    pub fn read_irradiance(&self) -> Result<Vec<[f32; 4]>, GpuError> {
+        let n = self.settings.atlas_size as u64;
+        let bytes = self
+            .ctx
+            .read_buffer(&self.irradiance.irradiance, n * n * 16)?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
     /// Submit and wait after every stage, and time each (benchmarks).
