@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# Installs what rhocap needs on a fresh Debian machine (idempotent).
-# Today: a C compiler for -sys crates and cargo-nextest for the test runner.
+# Installs what rhocap needs on a fresh Debian machine (idempotent): a C
+# compiler for -sys crates, the Vulkan loader and Mesa's lavapipe (a CPU
+# Vulkan driver, so the GPU backend and its tests run without a GPU), and
+# cargo-nextest for the test runner.
 set -euo pipefail
 
 need_apt=()
 command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+[ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] || [ -e /usr/share/vulkan/icd.d/lvp_icd.aarch64.json ] || need_apt+=(mesa-vulkan-drivers)
+ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || need_apt+=(libvulkan1)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get update -qq

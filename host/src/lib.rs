@@ -1,4 +1,5 @@
 //! rhocap's host library. See ARCHITECTURE.md for the code map.
+pub mod bench;
 pub mod cli;
 pub mod eval;
 pub mod image;

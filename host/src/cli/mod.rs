@@ -29,6 +29,35 @@ pub enum Command {
     Reconstruct(ReconstructArgs),
     /// Compare a reconstruction with the capture's ground truth.
     Eval(EvalArgs),
+    /// Benchmark both backends: per-stage ms and frames per second.
+    Bench(BenchArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BenchConfigArg {
+    /// (i) the paper's: 512² atlas, 64 lights, 128² shadow tiles, 320×240, ~100 facets.
+    Paper,
+    /// (ii) 2048² atlas, 256 lights, 100k triangles, 640×480.
+    Large,
+    Both,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    #[arg(long, value_enum, default_value_t = BenchConfigArg::Both)]
+    pub config: BenchConfigArg,
+    /// GPU frames per configuration [default: 20 paper, 5 large].
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// CPU frames per configuration [default: 5 paper, 1 large].
+    #[arg(long)]
+    pub cpu_frames: Option<usize>,
+    /// Leave the CPU backend out.
+    #[arg(long)]
+    pub no_cpu: bool,
+    /// Leave the GPU backend out.
+    #[arg(long)]
+    pub no_gpu: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -130,6 +159,25 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Reconstruct(args) => reconstruct(&args),
         Command::Eval(args) => eval(&args),
+        Command::Bench(args) => {
+            let mut configs = match args.config {
+                BenchConfigArg::Paper => vec![crate::bench::BenchConfig::paper()],
+                BenchConfigArg::Large => vec![crate::bench::BenchConfig::large()],
+                BenchConfigArg::Both => vec![
+                    crate::bench::BenchConfig::paper(),
+                    crate::bench::BenchConfig::large(),
+                ],
+            };
+            for c in &mut configs {
+                c.frames = args.frames.unwrap_or(c.frames).max(1);
+                c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
+            }
+            print!(
+                "{}",
+                crate::bench::run(&configs, !args.no_cpu, !args.no_gpu)?
+            );
+            Ok(())
+        }
     }
 }
 

@@ -4,6 +4,7 @@
 pub mod atlas;
 pub mod mesh;
 pub mod raycast;
+pub mod shapes;
 
 pub use atlas::GeometryAtlas;
 pub use mesh::{Mesh, MeshError};

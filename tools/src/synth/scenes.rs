@@ -17,38 +17,7 @@ pub struct SceneObject {
 /// A UV sphere of radius 1 at the origin with a smooth, coloured albedo
 /// that is a function of position (so it is continuous across the seam).
 pub fn convex_sphere(segments: u32) -> SceneObject {
-    let rings = segments / 2;
-    let mut mesh = Mesh::default();
-    for r in 0..=rings {
-        let v = 1.0 - r as f64 / rings as f64;
-        let theta = std::f64::consts::PI * r as f64 / rings as f64;
-        for s in 0..=segments {
-            let u = s as f64 / segments as f64;
-            let phi = 2.0 * std::f64::consts::PI * u;
-            let p = DVec3::new(
-                theta.sin() * phi.cos(),
-                theta.cos(),
-                -theta.sin() * phi.sin(),
-            );
-            mesh.positions.push(p);
-            mesh.normals.push(p);
-            mesh.uvs.push(DVec2::new(u, v));
-        }
-    }
-    let stride = segments + 1;
-    for r in 0..rings {
-        for s in 0..segments {
-            let a = r * stride + s;
-            let b = a + stride;
-            // Counter-clockwise seen from outside.
-            if r != 0 {
-                mesh.triangles.push([a, b, a + 1]);
-            }
-            if r != rings - 1 {
-                mesh.triangles.push([a + 1, b, b + 1]);
-            }
-        }
-    }
+    let mesh = rhocap_host::scene::shapes::uv_sphere(segments);
     let albedo: AlbedoFn = Box::new(|p, _uv| {
         [
             0.45 + 0.3 * (2.5 * p.x + 0.3).sin() * (1.5 * p.y).cos(),

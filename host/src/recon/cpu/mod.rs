@@ -27,6 +27,19 @@ pub struct CpuReconstruction {
     previous_pose: Option<(f64, DMat4)>,
     /// Lights to use instead of extracting them (tests: same lights as GPU).
     pub fixed_lights: Option<Vec<DirectionalLight>>,
+    /// Milliseconds per stage, summed over frames.
+    pub timings: CpuStageTimings,
+}
+
+/// Where the CPU backend's time goes (the texel pass fuses inverse
+/// texturing, shadowed irradiance, the ratio and fusion per texel).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CpuStageTimings {
+    pub lights: f64,
+    /// The per-pixel id-and-depth image.
+    pub id_buffer: f64,
+    pub texels: f64,
+    pub frames: usize,
 }
 
 impl CpuReconstruction {
@@ -45,6 +58,7 @@ impl CpuReconstruction {
             accumulators: vec![TexelAccumulator::default(); texels],
             previous_pose: None,
             fixed_lights: None,
+            timings: CpuStageTimings::default(),
         }
     }
 
@@ -92,6 +106,7 @@ impl CpuReconstruction {
 
 impl Reconstruction for CpuReconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
+        let t0 = std::time::Instant::now();
         let s = &self.settings;
         let lights = match &self.fixed_lights {
             Some(l) => l.clone(),
@@ -113,7 +128,9 @@ impl Reconstruction for CpuReconstruction {
             frame.camera.height,
         );
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
+        let t1 = std::time::Instant::now();
         let view = texturing::View::new(frame, &self.caster, &self.mesh);
+        let t2 = std::time::Instant::now();
         let (geometry, caster) = (&self.geometry, &self.caster);
         let stats = self
             .accumulators
@@ -146,6 +163,12 @@ impl Reconstruction for CpuReconstruction {
                 clamped: a.clamped + b.clamped,
                 lights: 0,
             });
+        let t3 = std::time::Instant::now();
+        let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+        self.timings.lights += ms(t0, t1);
+        self.timings.id_buffer += ms(t1, t2);
+        self.timings.texels += ms(t2, t3);
+        self.timings.frames += 1;
         FrameStats {
             lights: lights.len(),
             ..stats

@@ -139,3 +139,16 @@ impl GpuContext {
         Ok(data)
     }
 }
+
+/// A wgpu error with its whole `source()` chain (its Display alone can be
+/// just "Validation Error").
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}

@@ -27,10 +27,17 @@ impl Irradiance {
         shadow_depth: &wgpu::Texture,
         position: &wgpu::Texture,
         normal: &wgpu::Texture,
+        observation_atlas: &wgpu::Texture,
         size: u32,
     ) -> Self {
         let pipeline = compute_pipeline(ctx, "irradiance", shaders::IRRADIANCE, "cs_irradiance");
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
+        // mat3x3<f32> is 48 bytes in storage.
+        let light_frames = storage_buffer(
+            ctx,
+            "light frames",
+            (super::uploaded_lights::MAX_LIGHTS * 48) as u64,
+        );
         let bind = bind_group(
             ctx,
             "irradiance",
@@ -43,6 +50,8 @@ impl Irradiance {
                 wgpu::BindingResource::TextureView(&view(position)),
                 wgpu::BindingResource::TextureView(&view(normal)),
                 irradiance.as_entire_binding(),
+                wgpu::BindingResource::TextureView(&view(observation_atlas)),
+                light_frames.as_entire_binding(),
             ],
         );
         let total_pipeline =
@@ -56,6 +65,7 @@ impl Irradiance {
                 lights.as_entire_binding(),
                 light_count.as_entire_binding(),
                 light_total.as_entire_binding(),
+                light_frames.as_entire_binding(),
             ],
         );
         Self {

@@ -10,7 +10,8 @@
 //!      with claimed texels at zero; `draw`: the marginal CDF and the
 //!      `count − found` missing Hammersley points, each claiming its texel
 //!      with an atomicMin of (round, index), the winners appended in index
-//!      order), then `label`: each texel's nearest seed;
+//!      order), then `sort_seeds` (by y) and `label`: each texel's
+//!      nearest seed, searched outwards in y;
 //!    - median cut: a double-f32 summed-area table (`sat_rows`,
 //!      `sat_columns`), then the CPU's split loop in one workgroup
 //!      (`split_regions`).
@@ -106,7 +107,9 @@ const LAYOUT_PREPARE: &[Binding] = &[
 const LAYOUT_INVERSION: &[Binding] = &[
     Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
 ];
-const LAYOUT_VORONOI: &[Binding] = &[Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite];
+const LAYOUT_VORONOI: &[Binding] = &[
+    Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
+];
 const LAYOUT_MEDIAN_CUT: &[Binding] = &[Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite];
 const LAYOUT_REDUCE: &[Binding] = &[Uniform, Read, Read, Read, Read, Read, ReadWrite];
 const LAYOUT_COMPACT: &[Binding] = &[Uniform, Read, ReadWrite, ReadWrite];
@@ -223,6 +226,7 @@ pub struct GpuLightExtractor {
     compact: Stage,
     params: wgpu::Buffer,
     seeds: wgpu::Buffer,
+    sorted_seeds: wgpu::Buffer,
     bounds: wgpu::Buffer,
     state: wgpu::Buffer,
     region_lights: wgpu::Buffer,
@@ -263,7 +267,7 @@ impl GpuLightExtractor {
             "lights_voronoi",
             SHADER_VORONOI,
             LAYOUT_VORONOI,
-            &["label"],
+            &["sort_seeds", "label"],
         );
         let median_cut = Stage::new(
             ctx,
@@ -294,6 +298,7 @@ impl GpuLightExtractor {
         });
         let light_bytes = (MAX_LIGHTS * std::mem::size_of::<GpuLight>()) as u64;
         let seeds = storage(ctx, "light seeds", (MAX_LIGHTS * 16) as u64);
+        let sorted_seeds = storage(ctx, "sorted light seeds", (MAX_LIGHTS * 16) as u64);
         let bounds = storage(ctx, "light region bounds", (MAX_LIGHTS * 16) as u64);
         let state = storage(ctx, "light extraction state", 16);
         let region_lights = storage(ctx, "region lights", light_bytes);
@@ -313,6 +318,7 @@ impl GpuLightExtractor {
             compact,
             params,
             seeds,
+            sorted_seeds,
             bounds,
             state,
             region_lights,
@@ -403,6 +409,7 @@ impl GpuLightExtractor {
                 &self.state,
                 &labels,
                 &self.bounds,
+                &self.sorted_seeds,
             ],
         );
         let median_cut = self.median_cut.bind(
@@ -498,6 +505,13 @@ impl GpuLightExtractor {
         pass.dispatch_workgroups(groups, 1, 1);
         pass.set_pipeline(&self.prepare.pipelines[1]);
         pass.dispatch_workgroups(1, 1, 1);
+        let stop: u32 = std::env::var("LIGHTS_STOP")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(99);
+        if stop == 0 {
+            return;
+        }
         match extractor {
             Extractor::Inversion => {
                 pass.set_bind_group(0, &sized.inversion, &[]);
@@ -507,8 +521,13 @@ impl GpuLightExtractor {
                     pass.set_pipeline(&self.inversion.pipelines[1]);
                     pass.dispatch_workgroups(1, 1, 1);
                 }
+                if stop == 1 {
+                    return;
+                }
                 pass.set_bind_group(0, &sized.voronoi, &[]);
                 pass.set_pipeline(&self.voronoi.pipelines[0]);
+                pass.dispatch_workgroups((count as u32).div_ceil(64), 1, 1);
+                pass.set_pipeline(&self.voronoi.pipelines[1]);
                 pass.dispatch_workgroups(texels.div_ceil(WORKGROUP), 1, 1);
             }
             Extractor::MedianCut => {
@@ -520,6 +539,9 @@ impl GpuLightExtractor {
                 pass.set_pipeline(&self.median_cut.pipelines[2]);
                 pass.dispatch_workgroups(1, 1, 1);
             }
+        }
+        if stop == 2 {
+            return;
         }
         pass.set_bind_group(0, &sized.reduce, &[]);
         pass.set_pipeline(&self.reduce.pipelines[0]);
@@ -740,6 +762,23 @@ mod tests {
         }
         for n in [16, 64] {
             compare(&ctx, &mut ex, name, env, n, Extractor::MedianCut);
+        }
+    }
+
+    #[test]
+    fn debug_diff() {
+        let Some(ctx) = gpu() else { return };
+        let mut ex = GpuLightExtractor::new(&ctx);
+        for (name, env) in [("sun", sun_and_sky())] {
+            let cpu = extract_lights(&env, 64, Extractor::MedianCut);
+            let (g, _) = extract_gpu(&ctx, &mut ex, &env, 64, Extractor::MedianCut);
+            for (i, (a, b)) in cpu.iter().zip(&g).enumerate() {
+                let d = (a.direction_world - b.direction_world).length();
+                let e = rel(b.irradiance[1], a.irradiance[1]);
+                if d > 1e-5 || e > 1e-4 || (a.sin2_half_angle - b.sin2_half_angle).abs() > 1e-5 {
+                    println!("{name} {i}: cpu {a:?}\n      gpu {b:?}");
+                }
+            }
         }
     }
 

@@ -149,6 +149,7 @@ impl GpuReconstruction {
             &shadows.depth,
             &geometry.position,
             &geometry.normal,
+            &texturing.atlas,
             n,
         );
         let fusion = fusion::Fusion::new(

@@ -1,6 +1,7 @@
 // Irradiance atlas: per texel, E = Σ_j I_j · cap factor(n·ω_j) · V_j with
-// V_j from the packed shadow maps. Also sums the lights' normal-incidence
-// irradiance (the frame's largest possible E) for the ratio's rules.
+// V_j from the packed shadow maps. Only texels observed this frame are
+// computed (the others cannot be estimated anyway): on a typical view that
+// is a third of the atlas.
 
 @group(0) @binding(0) var<storage, read> lights: array<Light>;
 @group(0) @binding(1) var<storage, read> light_count: array<u32>;
@@ -9,6 +10,8 @@
 @group(0) @binding(4) var geometry_position: texture_2d<f32>;
 @group(0) @binding(5) var geometry_normal: texture_2d<f32>;
 @group(0) @binding(6) var<storage, read_write> irradiance: array<vec4<f32>>;
+@group(0) @binding(7) var observation_atlas: texture_2d<f32>;
+@group(0) @binding(8) var<storage, read> light_frames: array<mat3x3<f32>>;
 
 @compute @workgroup_size(8, 8)
 fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -18,7 +21,8 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let index = gid.y * size.x + gid.x;
     let pos = textureLoad(geometry_position, vec2<i32>(gid.xy), 0);
-    if (pos.w == 0.0) {
+    let observed = textureLoad(observation_atlas, vec2<i32>(gid.xy), 0).w > 0.0;
+    if (pos.w == 0.0 || !observed) {
         irradiance[index] = vec4<f32>(0.0);
         return;
     }
@@ -31,7 +35,7 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (f <= 0.0) {
             continue;
         }
-        let v = shadow_visibility(shadow_atlas, params, j, light.direction, pos.xyz, n);
+        let v = shadow_visibility(shadow_atlas, params, j, light_frames[j], pos.xyz, n);
         e += light.irradiance * (f * v);
     }
     irradiance[index] = vec4<f32>(e, 1.0);

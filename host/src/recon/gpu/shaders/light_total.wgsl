@@ -1,15 +1,18 @@
-// One invocation: Σ_j I_j per channel (the frame's largest possible E),
-// read by the fusion pass for the small-irradiance rule.
+// Once per frame: Σ_j I_j per channel (the frame's largest possible E, for
+// the small-irradiance rule) and each light's shadow-map basis, so that
+// the per-texel passes do not rebuild it for every texel.
 
 @group(0) @binding(0) var<storage, read> lights: array<Light>;
 @group(0) @binding(1) var<storage, read> light_count: array<u32>;
 @group(0) @binding(2) var<storage, read_write> light_total: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> light_frames: array<mat3x3<f32>>;
 
 @compute @workgroup_size(1)
 fn cs_light_total() {
     var total = vec3<f32>(0.0);
     for (var j = 0u; j < light_count[0]; j++) {
         total += lights[j].irradiance;
+        light_frames[j] = light_basis(lights[j].direction);
     }
     light_total[0] = vec4<f32>(total, f32(light_count[0]));
 }

@@ -143,9 +143,10 @@ fn median_index(b: vec4<u32>, cols: bool, len: u32, total: vec2<f32>) -> u32 {
 }
 
 var<workgroup> energies: array<vec2<f32>, 1024>;
-var<workgroup> red_energy: array<vec2<f32>, 256>;
-var<workgroup> red_index: array<u32, 256>;
+var<workgroup> candidate_energy: array<vec2<f32>, 64>;
+var<workgroup> candidate_index: array<u32, 64>;
 var<workgroup> wg_best: u32;
+var<workgroup> wg_tie: f32;
 
 // What the argmax sees: the energy of a rect that can still be split, else 0.
 fn selectable(b: vec4<u32>, e: vec2<f32>) -> vec2<f32> {
@@ -153,6 +154,26 @@ fn selectable(b: vec4<u32>, e: vec2<f32>) -> vec2<f32> {
         return e;
     }
     return vec2<f32>(0.0);
+}
+
+// Whether candidate a (energy ea, index ia) wins over b: more energy, or,
+// within `tie` (the table's rounding noise), the later index, as the
+// CPU's max_by does on its exact ties (symmetric maps have many).
+fn beats(ea: vec2<f32>, ia: u32, eb: vec2<f32>, ib: u32, tie: f32) -> bool {
+    if ia == NONE {
+        return false;
+    }
+    if ib == NONE {
+        return true;
+    }
+    let d = df_sub(ea, eb).x;
+    if d > tie {
+        return true;
+    }
+    if d < -tie {
+        return false;
+    }
+    return ia > ib;
 }
 
 fn split(best: u32, n: u32) {
@@ -182,62 +203,58 @@ fn split(best: u32, n: u32) {
     energies[n] = selectable(second, energy(second.x, second.y, second.z, second.w));
 }
 
-@compute @workgroup_size(256)
+// Invocation 0 does the splits (and alone touches `bounds`); all scan the
+// energies for the argmax candidates. Two barriers per split.
+@compute @workgroup_size(64)
 fn split_regions(@builtin(local_invocation_index) lid: u32) {
     let w = params.width;
     let h = params.height;
     if lid == 0u {
         let b = vec4<u32>(0u, w, 0u, h);
         bounds[0] = b;
-        energies[0] = selectable(b, energy(0u, w, 0u, h));
+        let e = energy(0u, w, 0u, h);
+        energies[0] = selectable(b, e);
+        // Rounding noise of the table, well above 2^-48 × depth.
+        wg_tie = max(e.x, 0.0) * 1e-11;
     }
-    storageBarrier();
-    workgroupBarrier();
+    let tie = workgroupUniformLoad(&wg_tie);
     var n = 1u;
     loop {
         if n >= params.count {
             break;
         }
-        // The region with the most energy that can still be split; the
-        // last such on a tie (Iterator::max_by).
+        // The region with the most energy that can still be split.
         var best_e = vec2<f32>(0.0);
         var best_i = NONE;
-        for (var i = lid; i < n; i += 256u) {
+        for (var i = lid; i < n; i += 64u) {
             let e = energies[i];
-            if e.x > 0.0 && (best_i == NONE || !df_gt(best_e, e)) {
+            if e.x > 0.0 && beats(e, i, best_e, best_i, tie) {
                 best_e = e;
                 best_i = i;
             }
         }
-        red_energy[lid] = best_e;
-        red_index[lid] = best_i;
+        candidate_energy[lid] = best_e;
+        candidate_index[lid] = best_i;
         workgroupBarrier();
-        for (var s = 128u; s > 0u; s >>= 1u) {
-            if lid < s {
-                let oi = red_index[lid + s];
-                let oe = red_energy[lid + s];
-                let mi = red_index[lid];
-                let me = red_energy[lid];
-                if oi != NONE && (mi == NONE || df_gt(oe, me) || (!df_gt(me, oe) && oi > mi)) {
-                    red_index[lid] = oi;
-                    red_energy[lid] = oe;
+        if lid == 0u {
+            for (var k = 1u; k < 64u; k++) {
+                let e = candidate_energy[k];
+                let i = candidate_index[k];
+                if beats(e, i, best_e, best_i, tie) {
+                    best_e = e;
+                    best_i = i;
                 }
             }
-            workgroupBarrier();
-        }
-        if lid == 0u {
-            wg_best = red_index[0];
+            if best_i != NONE {
+                split(best_i, n);
+            }
+            wg_best = best_i;
         }
         let best = workgroupUniformLoad(&wg_best);
         if best == NONE {
             break;
         }
-        if lid == 0u {
-            split(best, n);
-        }
         n += 1u;
-        storageBarrier();
-        workgroupBarrier();
     }
     if lid == 0u {
         state.regions = n;

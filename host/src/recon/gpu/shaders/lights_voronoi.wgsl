@@ -4,6 +4,9 @@
 //
 // Nearest by squared chord length |s − d|², which ranks like the CPU's
 // dot product but keeps f32 precision for seeds a texel apart.
+//
+// `sort_seeds` orders the seeds by y; `label` then searches outwards in y
+// from each texel and stops where no nearer seed can remain.
 
 struct Params {
     width: u32,
@@ -30,50 +33,90 @@ struct State {
 // (c0, c1, r0, r1) per region, as flat u32s.
 @group(0) @binding(5) var<storage, read_write> bounds: array<atomic<u32>>;
 
-const TILE: u32 = 256u;
-var<workgroup> tile: array<vec4<f32>, 256>;
-var<workgroup> wg_found: u32;
+// The seeds sorted by y (then index), with the index in w.
+@group(0) @binding(6) var<storage, read_write> sorted: array<vec4<f32>>;
 
-@compute @workgroup_size(256)
-fn label(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let w = params.width;
-    let h = params.height;
-    if lid == 0u {
-        wg_found = state.found;
-        // The regions to reduce are the seeds.
-        if gid.x == 0u {
-            state.regions = state.found;
+// Rank sort (N ≤ 1024: a million comparisons, no barriers).
+@compute @workgroup_size(64)
+fn sort_seeds(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let found = state.found;
+    let i = gid.x;
+    if i >= found {
+        return;
+    }
+    let s = seeds[i];
+    var rank = 0u;
+    for (var j = 0u; j < found; j++) {
+        let y = seeds[j].y;
+        if y < s.y || (y == s.y && j < i) {
+            rank += 1u;
         }
     }
-    let found = workgroupUniformLoad(&wg_found);
+    sorted[rank] = vec4<f32>(s.xyz, bitcast<f32>(i));
+}
+
+// The nearest seed, scanning outwards in y from the texel's own: a seed
+// with |Δy|² above the best squared distance so far cannot be nearer.
+// The same squared distances and the same tie rule (lowest index) as a
+// scan over all seeds.
+@compute @workgroup_size(256)
+fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let w = params.width;
+    let h = params.height;
+    let found = state.found;
     let i = gid.x;
-    let valid = i < w * h;
-    let row = min(i / w, h - 1u);
+    if gid.x == 0u {
+        // The regions to reduce are the seeds.
+        state.regions = found;
+    }
+    if i >= w * h || found == 0u {
+        return;
+    }
+    let row = i / w;
     let col = i % w;
     let rt = tables[row];
     let ct = tables[h + col];
     let d = vec3<f32>(rt.x * ct.x, rt.y, -rt.x * ct.y);
-    var best = 0u;
+    // First sorted seed with y ≥ d.y.
+    var lo = 0u;
+    var hi = found;
+    while lo < hi {
+        let mid = (lo + hi) / 2u;
+        if sorted[mid].y < d.y {
+            lo = mid + 1u;
+        } else {
+            hi = mid;
+        }
+    }
+    var best = 0xffffffffu;
     var best_d2 = 1e30;
-    for (var base = 0u; base < found; base += TILE) {
-        if base + lid < found {
-            tile[lid] = seeds[base + lid];
+    for (var k = lo; k < found; k++) {
+        let s = sorted[k];
+        let e = s.xyz - d;
+        if e.y * e.y > best_d2 {
+            break;
         }
-        workgroupBarrier();
-        let m = min(TILE, found - base);
-        for (var j = 0u; j < m; j++) {
-            let e = tile[j].xyz - d;
-            let d2 = dot(e, e);
-            if d2 < best_d2 {
-                best_d2 = d2;
-                best = base + j;
-            }
+        let d2 = dot(e, e);
+        let idx = bitcast<u32>(s.w);
+        if d2 < best_d2 || (d2 == best_d2 && idx < best) {
+            best_d2 = d2;
+            best = idx;
         }
-        workgroupBarrier();
     }
-    if valid && found > 0u {
-        labels[i] = best;
-        atomicMin(&bounds[4u * best + 2u], row);
-        atomicMax(&bounds[4u * best + 3u], row + 1u);
+    for (var k = lo; k > 0u; k--) {
+        let s = sorted[k - 1u];
+        let e = s.xyz - d;
+        if e.y * e.y > best_d2 {
+            break;
+        }
+        let d2 = dot(e, e);
+        let idx = bitcast<u32>(s.w);
+        if d2 < best_d2 || (d2 == best_d2 && idx < best) {
+            best_d2 = d2;
+            best = idx;
+        }
     }
+    labels[i] = best;
+    atomicMin(&bounds[4u * best + 2u], row);
+    atomicMax(&bounds[4u * best + 3u], row + 1u);
 }

@@ -1,8 +1,9 @@
 // Visibility of point p (relative to the mesh centre) from light j, read
 // from the packed shadow atlas; 3×3 PCF within the light's tile when on.
-fn shadow_visibility(shadow_atlas: texture_depth_2d, params: ShadowParams, j: u32, w: vec3<f32>, p: vec3<f32>, n: vec3<f32>) -> f32 {
+// `frame` is the light's basis (light_basis), computed once per frame.
+fn shadow_visibility(shadow_atlas: texture_depth_2d, params: ShadowParams, j: u32, frame: mat3x3<f32>, p: vec3<f32>, n: vec3<f32>) -> f32 {
     let q = p + n * params.normal_offset;
-    let ls = light_space(q, w, params.radius);
+    let ls = vec3<f32>(dot(q, frame[0]) / params.radius, dot(q, frame[1]) / params.radius, (params.radius - dot(q, frame[2])) / (2.0 * params.radius));
     let t = f32(params.tile_size);
     let origin = vec2<f32>(f32(j % params.tiles_x), f32(j / params.tiles_x)) * t;
     let pixel = origin + vec2<f32>((ls.x * 0.5 + 0.5) * t, (0.5 - ls.y * 0.5) * t);

@@ -1,0 +1,315 @@
+//! `rhocap bench`: per-stage milliseconds and frames per second of both
+//! backends on the same frames, in one run. A benchmark, not a test.
+//!
+//! Scenes are generated: a UV sphere with the configuration's triangle
+//! count, a procedural sky with a sun that turns from frame to frame, a
+//! camera orbiting the sphere, and observations rendered as ρ = 0.5 under
+//! the frame's lights (so the texel work is what a real capture causes).
+
+use crate::image::RgbImage;
+use crate::lighting::{Environment, Extractor, extract_lights};
+use crate::recon::cpu::CpuReconstruction;
+use crate::recon::gpu::{GpuContext, GpuReconstruction};
+use crate::recon::{Frame, Reconstruction, Settings};
+use crate::scene::{Mesh, RayCaster, shapes};
+use glam::{DMat3, DMat4, DVec2, DVec3};
+use rhocap_shared::camera::Calibration;
+use std::fmt::Write as _;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    pub name: &'static str,
+    pub atlas_size: u32,
+    pub lights: usize,
+    pub shadow_tile: u32,
+    pub width: u32,
+    pub height: u32,
+    pub triangles: usize,
+    pub frames: usize,
+    pub cpu_frames: usize,
+}
+
+impl BenchConfig {
+    /// The paper's: 512² atlas, 64 lights, 1024² shadow atlas of 128²
+    /// tiles, 320×240 observation, about 100 facets.
+    pub fn paper() -> Self {
+        Self {
+            name: "(i) paper",
+            atlas_size: 512,
+            lights: 64,
+            shadow_tile: 128,
+            width: 320,
+            height: 240,
+            triangles: 100,
+            frames: 20,
+            cpu_frames: 5,
+        }
+    }
+
+    /// 2048² atlas, 256 lights, 100k triangles, 640×480.
+    pub fn large() -> Self {
+        Self {
+            name: "(ii) large",
+            atlas_size: 2048,
+            lights: 256,
+            shadow_tile: 128,
+            width: 640,
+            height: 480,
+            triangles: 100_000,
+            frames: 5,
+            cpu_frames: 1,
+        }
+    }
+}
+
+/// A clear sky with a sun 30° high, turned by `angle` about +y.
+pub fn procedural_sky(width: u32, angle: f64) -> Environment {
+    let h = width / 2;
+    let sun = DVec3::new(0.0, 0.5, -(0.75f64).sqrt());
+    let img = RgbImage::from_fn(width, h, |c, r| {
+        let d = rhocap_shared::envmap::texel_direction(c, r, width, h);
+        let sky = if d.y > 0.0 {
+            [0.4 + 0.6 * d.y, 0.6 + 0.6 * d.y, 1.0 + 0.8 * d.y]
+        } else {
+            [0.25, 0.22, 0.2]
+        };
+        let s = if d.dot(sun) > 0.9995 { 30_000.0 } else { 0.0 };
+        [
+            (sky[0] + s) as f32,
+            (sky[1] + s * 0.95) as f32,
+            (sky[2] + s * 0.9) as f32,
+        ]
+    });
+    Environment::new(Arc::new(img), DMat3::from_rotation_y(angle))
+}
+
+fn look_at(eye: DVec3) -> DMat4 {
+    let z = eye.normalize();
+    let x = DVec3::Y.cross(z).normalize();
+    DMat4::from_cols(
+        x.extend(0.0),
+        z.cross(x).extend(0.0),
+        z.extend(0.0),
+        eye.extend(1.0),
+    )
+}
+
+/// ρ = 0.5 under unshadowed lights, background = the sky.
+fn render(
+    mesh: &Mesh,
+    caster: &RayCaster,
+    camera: &Calibration,
+    pose: &DMat4,
+    env: &Environment,
+    lights: &[crate::lighting::DirectionalLight],
+) -> RgbImage {
+    use rayon::prelude::*;
+    let origin = pose.w_axis.truncate();
+    let pixels = (0..camera.width * camera.height)
+        .into_par_iter()
+        .map(|i| {
+            let px = DVec2::new(
+                (i % camera.width) as f64 + 0.5,
+                (i / camera.width) as f64 + 0.5,
+            );
+            let dir = pose
+                .transform_vector3(camera.unproject(px).unwrap_or(-DVec3::Z))
+                .normalize();
+            match caster.closest_hit(origin, dir, 0.0, f64::INFINITY) {
+                Some(hit) => {
+                    let n = mesh.shading_normal(hit.triangle as usize, hit.bary);
+                    let mut e = [0.0; 3];
+                    for l in lights {
+                        let f = l.cosine_factor(n.dot(l.direction_world));
+                        for c in 0..3 {
+                            e[c] += l.irradiance[c] * f;
+                        }
+                    }
+                    e.map(|v| (0.5 * v / std::f64::consts::PI) as f32)
+                }
+                None => env.radiance(dir).map(|v| v as f32),
+            }
+        })
+        .collect();
+    RgbImage {
+        width: camera.width,
+        height: camera.height,
+        pixels,
+    }
+}
+
+struct Inputs {
+    mesh: Mesh,
+    camera: Calibration,
+    frames: Vec<(Environment, DMat4, RgbImage)>,
+}
+
+fn inputs(cfg: &BenchConfig) -> Inputs {
+    let mesh = shapes::uv_sphere(shapes::sphere_segments_for(cfg.triangles));
+    let caster = RayCaster::new(&mesh);
+    let f = cfg.width as f64 * 0.9;
+    let camera = Calibration::pinhole(
+        cfg.width,
+        cfg.height,
+        f,
+        f,
+        cfg.width as f64 / 2.0,
+        cfg.height as f64 / 2.0,
+    );
+    let frames = (0..cfg.frames)
+        .map(|i| {
+            let t = i as f64 / cfg.frames as f64;
+            let env = procedural_sky(256, std::f64::consts::TAU * t * 0.25);
+            let az = std::f64::consts::TAU * t;
+            let pose = look_at(DVec3::new(az.cos(), 0.4, -az.sin()) * 3.2);
+            let lights = extract_lights(&env, 64, Extractor::Inversion);
+            let img = render(&mesh, &caster, &camera, &pose, &env, &lights);
+            (env, pose, img)
+        })
+        .collect();
+    Inputs {
+        mesh,
+        camera,
+        frames,
+    }
+}
+
+fn settings(cfg: &BenchConfig) -> Settings {
+    Settings {
+        atlas_size: cfg.atlas_size,
+        lights: cfg.lights,
+        shadow_tile: cfg.shadow_tile,
+        ..Settings::default()
+    }
+}
+
+fn frame<'a>(inp: &'a Inputs, i: usize) -> Frame<'a> {
+    let (env, pose, img) = &inp.frames[i % inp.frames.len()];
+    Frame {
+        index: i,
+        time_secs: i as f64 / 30.0,
+        observation: img,
+        camera: &inp.camera,
+        environment: env,
+        world_from_camera: *pose,
+    }
+}
+
+/// Runs the benchmark and returns the printed table.
+pub fn run(configs: &[BenchConfig], with_cpu: bool, with_gpu: bool) -> anyhow::Result<String> {
+    let mut out = String::new();
+    let gpu_ctx = if with_gpu {
+        match GpuContext::new() {
+            Ok(c) => Some(c),
+            Err(e) => {
+                let _ = writeln!(out, "GPU: {e}");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let adapter = gpu_ctx
+        .as_ref()
+        .map(|c| c.adapter_name())
+        .unwrap_or_else(|| "none".into());
+    let _ = writeln!(
+        out,
+        "rhocap bench — GPU adapter: {adapter}; CPU: {} threads",
+        rayon::current_num_threads()
+    );
+    drop(gpu_ctx);
+    for cfg in configs {
+        eprintln!("{}: preparing {} frames …", cfg.name, cfg.frames);
+        let inp = inputs(cfg);
+        let tiles = (cfg.lights as f64).sqrt().ceil() as u32;
+        let _ = writeln!(
+            out,
+            "\n{}: {}² atlas, {} lights, {}² shadow atlas ({}×{} tiles of {}²), {}×{} observation, {} triangles",
+            cfg.name,
+            cfg.atlas_size,
+            cfg.lights,
+            tiles * cfg.shadow_tile,
+            tiles,
+            tiles,
+            cfg.shadow_tile,
+            cfg.width,
+            cfg.height,
+            inp.mesh.triangles.len()
+        );
+        let mut cpu_ms = None;
+        if with_cpu {
+            eprintln!("{}: CPU, {} frames …", cfg.name, cfg.cpu_frames);
+            let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
+            let t0 = Instant::now();
+            for i in 0..cfg.cpu_frames {
+                cpu.process(&frame(&inp, i));
+            }
+            let per = t0.elapsed().as_secs_f64() * 1e3 / cfg.cpu_frames as f64;
+            let t = &cpu.timings;
+            let n = t.frames.max(1) as f64;
+            let _ = writeln!(
+                out,
+                "  cpu ({} frames)   lights {:8.2}  id buffer {:8.2}  texel pass (texturing+shadow rays+fusion) {:9.2}   total {:9.2} ms = {:7.2} fps",
+                cfg.cpu_frames,
+                t.lights / n,
+                t.id_buffer / n,
+                t.texels / n,
+                per,
+                1e3 / per
+            );
+            cpu_ms = Some(per);
+        }
+        if with_gpu {
+            let ctx = match GpuContext::new() {
+                Ok(c) => c,
+                Err(_) => continue,
+            };
+            eprintln!("{}: GPU, {} frames …", cfg.name, cfg.frames);
+            let mut gpu = GpuReconstruction::new(ctx, &inp.mesh, settings(cfg), &inp.camera)?;
+            // Warm-up (pipeline compilation, first allocations), not timed.
+            gpu.process(&frame(&inp, 0));
+            gpu.context().wait();
+            // Pipelined: frames submitted back to back, one wait at the end.
+            let t0 = Instant::now();
+            for i in 0..cfg.frames {
+                gpu.process(&frame(&inp, i));
+            }
+            gpu.context().wait();
+            let per = t0.elapsed().as_secs_f64() * 1e3 / cfg.frames as f64;
+            // Per stage: each stage submitted and waited for on its own.
+            gpu.set_profiling(true);
+            gpu.timings = Default::default();
+            for i in 0..cfg.frames {
+                gpu.process(&frame(&inp, i));
+            }
+            let t = gpu.timings.clone();
+            let n = t.frames.max(1) as f64;
+            let _ = writeln!(
+                out,
+                "  gpu ({} frames)  lights {:8.2}  shadows {:8.2}  upload {:7.2}  id buffer {:7.2}  texturing {:7.2}  irradiance {:8.2}  fusion {:7.2}   total {:9.2} ms = {:7.2} fps (pipelined)",
+                cfg.frames,
+                t.lights / n,
+                t.shadows / n,
+                t.upload / n,
+                t.id_buffer / n,
+                t.texturing / n,
+                t.irradiance / n,
+                t.fusion / n,
+                per,
+                1e3 / per
+            );
+            if let Some(c) = cpu_ms {
+                let _ = writeln!(
+                    out,
+                    "  gpu/cpu time per frame: {:.3} (gpu {:.1}× faster)",
+                    per / c,
+                    c / per
+                );
+            }
+        }
+    }
+    Ok(out)
+}

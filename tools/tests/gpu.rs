@@ -1,0 +1,262 @@
+//! The GPU backend against the CPU reference, pass by pass, on the
+//! synthetic scenes; and the foundation thresholds on the GPU backend.
+//!
+//! These run on a real Vulkan device: Mesa's lavapipe in CI, with
+//! `WGPU_BACKEND=vulkan` (scripts/test.sh sets it) so that a run can never
+//! silently test a GL fallback instead.
+
+use rhocap_host::ingest::capture::{Capture, EnvCache, LoadedFrame, read_capture};
+use rhocap_host::lighting::{DirectionalLight, Environment, Extractor, extract_lights};
+use rhocap_host::pipeline::{Backend, Quiet, RunOptions, reconstruct_capture};
+use rhocap_host::recon::cpu::CpuReconstruction;
+use rhocap_host::recon::gpu::{GpuContext, GpuReconstruction};
+use rhocap_host::recon::{Frame, Reconstruction, Settings};
+use rhocap_host::scene::{GeometryAtlas, Mesh};
+use rhocap_tools::synth::{SceneKind, SynthOptions, synthesize};
+use std::sync::atomic::AtomicBool;
+
+fn gpu() -> GpuContext {
+    GpuContext::new()
+        .unwrap_or_else(|e| panic!("these tests need a GPU adapter (lavapipe in CI): {e}"))
+}
+
+struct Scene {
+    _dir: tempfile::TempDir,
+    capture: Capture,
+    mesh: Mesh,
+}
+
+fn scene(kind: SceneKind, frames: u32) -> Scene {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("capture");
+    synthesize(
+        &SynthOptions {
+            atlas_size: 128,
+            frames,
+            ..SynthOptions::new(kind)
+        },
+        &path,
+    )
+    .unwrap();
+    let capture = read_capture(&path).unwrap();
+    let mesh = Mesh::load_obj(&capture.mesh_path).unwrap();
+    Scene {
+        _dir: dir,
+        capture,
+        mesh,
+    }
+}
+
+fn settings() -> Settings {
+    Settings {
+        atlas_size: 128,
+        ..Settings::default()
+    }
+}
+
+fn load(s: &Scene, i: usize) -> (LoadedFrame, Environment, Vec<DirectionalLight>) {
+    let f = s
+        .capture
+        .load_frame(&s.capture.frames[i], &mut EnvCache::default())
+        .unwrap();
+    let env = Environment::new(f.environment.clone(), s.capture.world_from_environment);
+    let lights = extract_lights(&env, 64, Extractor::Inversion);
+    (f, env, lights)
+}
+
+#[test]
+fn geometry_atlas_matches_the_cpu_rasterization() {
+    for kind in [SceneKind::Convex, SceneKind::Concave] {
+        let s = scene(kind, 1);
+        let cpu = GeometryAtlas::build(&s.mesh, 128, 128);
+        let g = GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera)
+            .unwrap();
+        let pos = g.geometry.read_positions(g.context()).unwrap();
+        let (centre, _) = s.mesh.bounding_sphere();
+        let (mut both, mut differ, mut max_err) = (0usize, 0usize, 0.0f64);
+        for (c, p) in cpu.texels.iter().zip(&pos) {
+            match (c, p[3] > 0.0) {
+                (Some(t), true) => {
+                    both += 1;
+                    let q = glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) + centre;
+                    max_err = max_err.max(q.distance(t.position));
+                }
+                (None, false) => {}
+                _ => differ += 1,
+            }
+        }
+        // Only texels whose centre lies exactly on a chart edge may differ
+        // (the rasterizer's top-left rule against the CPU's inclusive test).
+        assert!(
+            differ as f64 <= 0.005 * both as f64,
+            "{kind:?}: {differ} of {both} texels differ"
+        );
+        assert!(max_err < 1e-4, "{kind:?}: position error {max_err} m");
+    }
+}
+
+/// Visibility, observed radiance and confidence of one frame, GPU against
+/// CPU: the id buffer against ray-cast visibility, the fragment projection
+/// against the CPU's, both sampling bilinearly (mip-mapping off).
+#[test]
+fn id_buffer_and_inverse_texturing_match_the_cpu() {
+    for kind in [SceneKind::Convex, SceneKind::Concave] {
+        let s = scene(kind, 4);
+        let (f, env, lights) = load(&s, 2);
+        let frame = Frame {
+            index: 2,
+            time_secs: f.time_secs,
+            observation: &f.observation,
+            camera: &s.capture.observation_camera,
+            environment: &env,
+            world_from_camera: f.world_from_camera,
+        };
+        let cpu = CpuReconstruction::new(s.mesh.clone(), settings());
+        let terms = cpu.frame_terms(&frame, &lights);
+        let mut g =
+            GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera)
+                .unwrap();
+        g.fixed_lights = Some(lights.clone());
+        g.process(&frame);
+        let obs = g.read_observation_atlas().unwrap();
+        let (mut both, mut differ, mut dl, mut dc) = (0usize, 0usize, 0.0f64, 0.0f64);
+        for (t, o) in terms.iter().zip(&obs) {
+            match (t, o[3] > 0.0) {
+                (Some((c, _)), true) => {
+                    both += 1;
+                    dl += (o[1] as f64 - c.radiance[1]).abs() / c.radiance[1].max(1e-9);
+                    dc += (o[3] as f64 - c.confidence).abs();
+                }
+                (None, false) => {}
+                _ => differ += 1,
+            }
+        }
+        let n = both as f64;
+        eprintln!(
+            "{kind:?}: {both} observed by both, {differ} by one; mean |ΔL|/L {:.2e}, mean |Δc| {:.2e}",
+            dl / n,
+            dc / n
+        );
+        assert!(both > 1000);
+        assert!(
+            differ as f64 <= 0.01 * n,
+            "{kind:?}: visibility differs on {differ} of {both}"
+        );
+        assert!(dl / n < 2e-3, "{kind:?}: radiance differs by {}", dl / n);
+        assert!(dc / n < 1e-3, "{kind:?}: confidence differs by {}", dc / n);
+    }
+}
+
+/// Irradiance from the same lights: shadow maps against shadow rays. On
+/// the convex sphere there are no shadows to miss; on the pillars the
+/// difference is the shadow maps' resolution, and it shrinks as the tiles
+/// grow.
+#[test]
+fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
+    let rel_err = |kind: SceneKind, tile: u32| -> f64 {
+        let s = scene(kind, 3);
+        let (f, env, lights) = load(&s, 1);
+        let frame = Frame {
+            index: 1,
+            time_secs: f.time_secs,
+            observation: &f.observation,
+            camera: &s.capture.observation_camera,
+            environment: &env,
+            world_from_camera: f.world_from_camera,
+        };
+        let terms = CpuReconstruction::new(s.mesh.clone(), settings()).frame_terms(&frame, &lights);
+        let mut g = GpuReconstruction::new(
+            gpu(),
+            &s.mesh,
+            Settings {
+                shadow_tile: tile,
+                ..settings()
+            },
+            &s.capture.observation_camera,
+        )
+        .unwrap();
+        g.fixed_lights = Some(lights.clone());
+        g.process(&frame);
+        let e = g.read_irradiance().unwrap();
+        let (mut sum, mut n) = (0.0, 0.0);
+        for (t, ge) in terms.iter().zip(&e) {
+            if let Some((_, ce)) = t {
+                sum += (ge[1] as f64 - ce[1]).abs() / ce[1].max(1e-9);
+                n += 1.0;
+            }
+        }
+        sum / n
+    };
+    let convex = rel_err(SceneKind::Convex, 128);
+    let concave_128 = rel_err(SceneKind::Concave, 128);
+    let concave_512 = rel_err(SceneKind::Concave, 512);
+    eprintln!(
+        "mean |ΔE|/E: convex {convex:.4}; concave {concave_128:.4} (128² tiles), {concave_512:.4} (512² tiles)"
+    );
+    assert!(convex < 0.005, "convex: {convex}");
+    assert!(concave_128 < 0.06, "concave 128: {concave_128}");
+    assert!(
+        concave_512 < concave_128,
+        "finer shadow maps must get closer to ray tracing: {concave_512} vs {concave_128}"
+    );
+}
+
+fn run(s: &Scene, backend: Backend, settings: Settings) -> rhocap_host::pipeline::Outcome {
+    let opts = RunOptions {
+        backend: Some(backend),
+        atlas_size: None,
+        settings,
+        max_frames: None,
+    };
+    reconstruct_capture(&s.capture, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap()
+}
+
+/// Whole runs on both backends (each extracting its own lights): the albedo
+/// atlases agree, and the GPU meets the foundation thresholds too.
+#[test]
+fn gpu_albedo_agrees_with_cpu_and_meets_the_thresholds() {
+    for (kind, max_mae, max_delta) in [
+        (SceneKind::Convex, 0.01, 0.005),
+        (SceneKind::Checker, 0.02, 0.005),
+        (SceneKind::Concave, 0.03, 0.02),
+    ] {
+        let s = scene(kind, 24);
+        let c = run(&s, Backend::Cpu, Settings::default());
+        let g = run(&s, Backend::Gpu, Settings::default());
+        assert_eq!(g.report.backend, Backend::Gpu);
+        assert!(g.report.adapter.is_some());
+        let (mut d, mut n) = (0.0, 0.0);
+        for (a, b) in c.atlases.albedo.pixels.iter().zip(&g.atlases.albedo.pixels) {
+            if a[3] > 0.0 && b[3] > 0.0 {
+                d += (0..3).map(|k| (a[k] - b[k]).abs() as f64).sum::<f64>() / 3.0;
+                n += 1.0;
+            }
+        }
+        let m = g.report.error.unwrap();
+        eprintln!(
+            "{kind:?}: mean |Δρ| gpu−cpu {:.4}; gpu MAE {:.4}, cpu MAE {:.4}",
+            d / n,
+            m.mae,
+            c.report.error.unwrap().mae
+        );
+        assert!(d / n <= max_delta, "{kind:?}: mean |Δρ| {}", d / n);
+        assert!(m.mae <= max_mae, "{kind:?}: GPU MAE {}", m.mae);
+        if let Some(rows) = &g.report.patches {
+            for r in rows {
+                let e = r.estimate.unwrap();
+                for k in 0..3 {
+                    assert!(
+                        (e[k] - r.truth[k]).abs() <= 0.02,
+                        "{}: {e:?} vs {:?}",
+                        r.name,
+                        r.truth
+                    );
+                }
+            }
+        }
+        assert!(
+            g.report.texel_totals.fused > 0,
+            "the GPU's texel counts are read back"
+        );
+    }
+}
