@@ -142,7 +142,9 @@ fn check_sources(dir: &str, needles: &[&str], why: &str) {
     assert!(!files.is_empty(), "{dir}: no sources");
     for f in files {
         let text = std::fs::read_to_string(&f).unwrap();
-        for (i, line) in text.lines().enumerate() {
+        // Unit tests may read fixtures; the rule is about the code they test.
+        let code_part = text.split("#[cfg(test)]").next().unwrap_or("");
+        for (i, line) in code_part.lines().enumerate() {
             let code = line.split("//").next().unwrap_or("");
             for n in needles {
                 assert!(!code.contains(n), "{}:{}: `{n}`: {why}", f.display(), i + 1);

@@ -33,11 +33,8 @@ impl Irradiance {
         let pipeline = compute_pipeline(ctx, "irradiance", shaders::IRRADIANCE, "cs_irradiance");
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
         // mat3x3<f32> is 48 bytes in storage.
-        let light_frames = storage_buffer(
-            ctx,
-            "light frames",
-            (super::uploaded_lights::MAX_LIGHTS * 48) as u64,
-        );
+        let light_frames =
+            storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
         let bind = bind_group(
             ctx,
             "irradiance",

@@ -12,9 +12,10 @@
 //!      with an atomicMin of (round, index), the winners appended in index
 //!      order), then `sort_seeds` (by y) and `label`: each texel's
 //!      nearest seed, searched outwards in y;
-//!    - median cut: a double-f32 summed-area table (`sat_rows`,
-//!      `sat_columns`), then the CPU's split loop in one workgroup
-//!      (`split_regions`).
+//!    - median cut: an exact summed-area table of importance quantised to
+//!      2^-52 of the total, as u64 (`sat_rows`, `sat_columns`), then the
+//!      CPU's split loop in one workgroup (`split_regions`): exact energy
+//!      comparisons, so exact ties split in the CPU's order.
 //! 3. `reduce_regions`: one workgroup per region, its power and first
 //!    moments, and its light (direction, irradiance, cap size), rotated
 //!    into the world.
@@ -474,7 +475,7 @@ impl GpuLightExtractor {
         let texels = w * h;
         let groups = texels.max(MAX_LIGHTS as u32).div_ceil(WORKGROUP);
         assert!(
-            groups <= ctx.limits.max_compute_workgroups_per_dimension,
+            groups.max(h) <= ctx.limits.max_compute_workgroups_per_dimension,
             "environment map {w}×{h} too large for light extraction; downsample it first"
         );
         self.ensure_size(ctx, w, h);
@@ -505,13 +506,6 @@ impl GpuLightExtractor {
         pass.dispatch_workgroups(groups, 1, 1);
         pass.set_pipeline(&self.prepare.pipelines[1]);
         pass.dispatch_workgroups(1, 1, 1);
-        let stop: u32 = std::env::var("LIGHTS_STOP")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(99);
-        if stop == 0 {
-            return;
-        }
         match extractor {
             Extractor::Inversion => {
                 pass.set_bind_group(0, &sized.inversion, &[]);
@@ -520,9 +514,6 @@ impl GpuLightExtractor {
                     pass.dispatch_workgroups(h, 1, 1);
                     pass.set_pipeline(&self.inversion.pipelines[1]);
                     pass.dispatch_workgroups(1, 1, 1);
-                }
-                if stop == 1 {
-                    return;
                 }
                 pass.set_bind_group(0, &sized.voronoi, &[]);
                 pass.set_pipeline(&self.voronoi.pipelines[0]);
@@ -539,9 +530,6 @@ impl GpuLightExtractor {
                 pass.set_pipeline(&self.median_cut.pipelines[2]);
                 pass.dispatch_workgroups(1, 1, 1);
             }
-        }
-        if stop == 2 {
-            return;
         }
         pass.set_bind_group(0, &sized.reduce, &[]);
         pass.set_pipeline(&self.reduce.pipelines[0]);
@@ -677,8 +665,8 @@ mod tests {
         let mut e = [0.0; 3];
         for l in lights {
             let cos = l.cosine_factor(n.dot(l.direction_world));
-            for c in 0..3 {
-                e[c] += l.irradiance[c] * cos;
+            for (e, i) in e.iter_mut().zip(l.irradiance) {
+                *e += i * cos;
             }
         }
         e
@@ -687,8 +675,8 @@ mod tests {
     fn total(lights: &[DirectionalLight]) -> [f64; 3] {
         let mut t = [0.0; 3];
         for l in lights {
-            for c in 0..3 {
-                t[c] += l.irradiance[c];
+            for (t, i) in t.iter_mut().zip(l.irradiance) {
+                *t += i;
             }
         }
         t
@@ -762,23 +750,6 @@ mod tests {
         }
         for n in [16, 64] {
             compare(&ctx, &mut ex, name, env, n, Extractor::MedianCut);
-        }
-    }
-
-    #[test]
-    fn debug_diff() {
-        let Some(ctx) = gpu() else { return };
-        let mut ex = GpuLightExtractor::new(&ctx);
-        for (name, env) in [("sun", sun_and_sky())] {
-            let cpu = extract_lights(&env, 64, Extractor::MedianCut);
-            let (g, _) = extract_gpu(&ctx, &mut ex, &env, 64, Extractor::MedianCut);
-            for (i, (a, b)) in cpu.iter().zip(&g).enumerate() {
-                let d = (a.direction_world - b.direction_world).length();
-                let e = rel(b.irradiance[1], a.irradiance[1]);
-                if d > 1e-5 || e > 1e-4 || (a.sin2_half_angle - b.sin2_half_angle).abs() > 1e-5 {
-                    println!("{name} {i}: cpu {a:?}\n      gpu {b:?}");
-                }
-            }
         }
     }
 

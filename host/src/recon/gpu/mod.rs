@@ -24,7 +24,8 @@ pub use context::{GpuContext, GpuError};
 use super::confidence::speed_term;
 use super::cpu::atlases_from_accumulators;
 use super::{Atlases, Frame, FrameStats, Reconstruction, Settings};
-use crate::lighting::{DirectionalLight, extract_lights};
+use crate::lighting::DirectionalLight;
+use crate::lighting::extract::EXTRACTION_MAX_WIDTH;
 use crate::scene::Mesh;
 use glam::{DMat4, DVec3};
 use resources::{Vertex, mat4_f32, storage_buffer_init, vec3_f32};
@@ -56,7 +57,7 @@ pub struct GpuReconstruction {
     vertex_count: u32,
     pub geometry: geometry::GeometryTextures,
     layout_texels: usize,
-    lights: uploaded_lights::LightBuffers,
+    lights: lights::GpuLightExtractor,
     shadows: shadows::ShadowAtlas,
     id: idbuffer::IdBuffer,
     texturing: texturing::InverseTexturing,
@@ -119,12 +120,12 @@ impl GpuReconstruction {
             .iter()
             .filter(|&&f| f != 0)
             .count();
-        let lights = uploaded_lights::LightBuffers::new(&ctx);
-        let max_lights = settings.lights.clamp(1, uploaded_lights::MAX_LIGHTS) as u32;
+        let lights = lights::GpuLightExtractor::new(&ctx);
+        let max_lights = settings.lights.clamp(1, lights::MAX_LIGHTS) as u32;
         let shadows = shadows::ShadowAtlas::new(
             &ctx,
-            &lights.lights,
-            &lights.count,
+            lights.lights_buffer(),
+            lights.count_buffer(),
             max_lights,
             settings.shadow_tile,
             radius,
@@ -143,8 +144,8 @@ impl GpuReconstruction {
         );
         let irradiance = irradiance::Irradiance::new(
             &ctx,
-            &lights.lights,
-            &lights.count,
+            lights.lights_buffer(),
+            lights.count_buffer(),
             &shadows.params_buffer,
             &shadows.depth,
             &geometry.position,
@@ -245,7 +246,7 @@ impl GpuReconstruction {
         &mut self,
         enc: &mut Option<wgpu::CommandEncoder>,
         slot: fn(&mut StageTimings) -> &mut f64,
-        f: impl FnOnce(&Self, &mut wgpu::CommandEncoder),
+        f: impl FnOnce(&mut Self, &mut wgpu::CommandEncoder),
     ) {
         if self.profile {
             let t0 = Instant::now();
@@ -265,14 +266,28 @@ impl GpuReconstruction {
 impl Reconstruction for GpuReconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
         let s = self.settings.clone();
-        let t0 = Instant::now();
-        let lights = match &self.fixed_lights {
-            Some(l) => l.clone(),
-            None => extract_lights(frame.environment, s.lights, s.extractor),
-        };
-        self.lights.upload(&self.ctx, &lights);
-        self.timings.lights += t0.elapsed().as_secs_f64() * 1e3;
-        let n_lights = lights.len() as u32;
+        let mut enc = None;
+        let fixed = self.fixed_lights.take();
+        self.stage(
+            &mut enc,
+            |t| &mut t.lights,
+            |me, e| match &fixed {
+                Some(l) => uploaded_lights::upload(
+                    &me.ctx,
+                    me.lights.lights_buffer(),
+                    me.lights.count_buffer(),
+                    l,
+                ),
+                None => {
+                    let env = frame.environment.downsampled(EXTRACTION_MAX_WIDTH);
+                    me.lights.encode(&me.ctx, e, &env, s.lights, s.extractor);
+                }
+            },
+        );
+        // Slots past the frame's light count draw nothing (the count stays
+        // on the GPU), so the shadow pass visits every slot.
+        let n_lights = fixed.as_ref().map_or(s.lights, Vec::len) as u32;
+        self.fixed_lights = fixed;
 
         let world_from_camera_rel = DMat4::from_translation(-self.centre) * frame.world_from_camera;
         let camera_from_world = world_from_camera_rel.inverse();
@@ -293,7 +308,6 @@ impl Reconstruction for GpuReconstruction {
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let w = &s.confidence;
 
-        let mut enc = None;
         self.stage(
             &mut enc,
             |t| &mut t.shadows,
@@ -367,9 +381,10 @@ impl Reconstruction for GpuReconstruction {
             self.ctx.queue.submit([e.finish()]);
         }
         self.timings.frames += 1;
-        // Texel counts stay on the GPU until the end (see `totals`).
+        // Texel counts stay on the GPU until the end (see `totals`); the
+        // light count is the most this frame can have.
         FrameStats {
-            lights: lights.len(),
+            lights: n_lights as usize,
             ..FrameStats::default()
         }
     }

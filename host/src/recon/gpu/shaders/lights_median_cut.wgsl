@@ -1,10 +1,14 @@
 // Light extraction, median cut: a summed-area table of importance, then
-// the CPU's split loop in one workgroup (the argmax over regions in
-// parallel, each split by one invocation reading the table).
+// the CPU's split loop in one workgroup (all invocations scan the regions
+// for the argmax candidates, invocation 0 splits).
 //
-// The table is double-f32 (hi + lo, error-free transformations): an f32
-// table would lose a small region's energy to cancellation against the
-// map's total, and the splits compare energies and half-energies.
+// The table is exact integer arithmetic: importance / total quantised to
+// 2^-52 and summed as u64 (two u32s with carry). Region energies and
+// half-energies then compare exactly, so the regions that tie exactly on
+// the CPU (congruent regions of a symmetric map) tie here too and split in
+// the CPU's order; an f32 table would lose small regions' energy to
+// cancellation against the total, and float tricks (double-f32) are
+// undone by drivers' algebraic optimisation.
 
 struct Params {
     width: u32,
@@ -28,37 +32,37 @@ const NONE: u32 = 0xffffffffu;
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> tables: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> texels: array<vec4<f32>>;
-// (h + 1) × (w + 1): sat[r][c] = Σ importance over rows < r, columns < c.
-@group(0) @binding(3) var<storage, read_write> sat: array<vec2<f32>>;
+// (h + 1) × (w + 1): sat[r][c] = Σ quantised importance over rows < r,
+// columns < c, as u64 (lo, hi).
+@group(0) @binding(3) var<storage, read_write> sat: array<vec2<u32>>;
 // (c0, c1, r0, r1) per region.
 @group(0) @binding(4) var<storage, read_write> bounds: array<vec4<u32>>;
 @group(0) @binding(5) var<storage, read_write> state: State;
 
-fn two_sum(a: f32, b: f32) -> vec2<f32> {
-    let s = a + b;
-    let bb = s - a;
-    return vec2<f32>(s, (a - (s - bb)) + (b - bb));
+fn u64_add(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
+    let lo = a.x + b.x;
+    return vec2<u32>(lo, a.y + b.y + select(0u, 1u, lo < a.x));
 }
 
-fn quick_two_sum(a: f32, b: f32) -> vec2<f32> {
-    let s = a + b;
-    return vec2<f32>(s, b - (s - a));
+// a − b, for a ≥ b.
+fn u64_sub(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
+    return vec2<u32>(a.x - b.x, a.y - b.y - select(0u, 1u, a.x < b.x));
 }
 
-fn df_add(a: vec2<f32>, b: vec2<f32>) -> vec2<f32> {
-    let s = two_sum(a.x, b.x);
-    let t = two_sum(a.y, b.y);
-    let u = quick_two_sum(s.x, s.y + t.x);
-    return quick_two_sum(u.x, u.y + t.y);
+fn u64_gt(a: vec2<u32>, b: vec2<u32>) -> bool {
+    return a.y > b.y || (a.y == b.y && a.x > b.x);
 }
 
-fn df_sub(a: vec2<f32>, b: vec2<f32>) -> vec2<f32> {
-    return df_add(a, -b);
+fn u64_is_zero(a: vec2<u32>) -> bool {
+    return a.x == 0u && a.y == 0u;
 }
 
-// a > b for normalised pairs.
-fn df_gt(a: vec2<f32>, b: vec2<f32>) -> bool {
-    return a.x > b.x || (a.x == b.x && a.y > b.y);
+// x ∈ [0, 1] (a little over from rounding) as floor(x · 2^52).
+fn quantise(x: f32) -> vec2<u32> {
+    let y = max(x, 0.0) * 1048576.0;
+    let hi = floor(y);
+    let lo = min((y - hi) * 4294967296.0, 4294967040.0);
+    return vec2<u32>(u32(lo), u32(hi));
 }
 
 @compute @workgroup_size(64)
@@ -69,12 +73,13 @@ fn sat_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     if r > h {
         return;
     }
+    let total = state.total;
     let stride = w + 1u;
-    sat[r * stride] = vec2<f32>(0.0);
-    var acc = vec2<f32>(0.0);
+    sat[r * stride] = vec2<u32>(0u);
+    var acc = vec2<u32>(0u);
     for (var c = 0u; c < w; c++) {
-        if r > 0u {
-            acc = df_add(acc, vec2<f32>(texels[(r - 1u) * w + c].w, 0.0));
+        if r > 0u && total > 0.0 {
+            acc = u64_add(acc, quantise(texels[(r - 1u) * w + c].w / total));
         }
         sat[r * stride + c + 1u] = acc;
     }
@@ -89,23 +94,23 @@ fn sat_columns(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let stride = w + 1u;
-    var acc = vec2<f32>(0.0);
+    var acc = vec2<u32>(0u);
     for (var r = 1u; r <= h; r++) {
-        acc = df_add(acc, sat[r * stride + c]);
+        acc = u64_add(acc, sat[r * stride + c]);
         sat[r * stride + c] = acc;
     }
 }
 
-fn sat_at(c: u32, r: u32) -> vec2<f32> {
+fn sat_at(c: u32, r: u32) -> vec2<u32> {
     return sat[r * (params.width + 1u) + c];
 }
 
-fn energy(c0: u32, c1: u32, r0: u32, r1: u32) -> vec2<f32> {
-    return df_add(df_sub(sat_at(c1, r1), sat_at(c1, r0)), df_sub(sat_at(c0, r0), sat_at(c0, r1)));
+fn energy(c0: u32, c1: u32, r0: u32, r1: u32) -> vec2<u32> {
+    return u64_sub(u64_add(sat_at(c1, r1), sat_at(c0, r0)), u64_add(sat_at(c1, r0), sat_at(c0, r1)));
 }
 
 // Energy of the first k + 1 bins along the split axis.
-fn prefix_energy(b: vec4<u32>, cols: bool, k: u32) -> vec2<f32> {
+fn prefix_energy(b: vec4<u32>, cols: bool, k: u32) -> vec2<u32> {
     if cols {
         return energy(b.x, b.x + k + 1u, b.z, b.w);
     }
@@ -114,13 +119,14 @@ fn prefix_energy(b: vec4<u32>, cols: bool, k: u32) -> vec2<f32> {
 
 // The CPU's median_index: the first bin where the cumulative energy
 // reaches half, that bin going to the lighter side; within 1..len−1.
-fn median_index(b: vec4<u32>, cols: bool, len: u32, total: vec2<f32>) -> u32 {
+fn median_index(b: vec4<u32>, cols: bool, len: u32, total: vec2<u32>) -> u32 {
     var lo = 0u;
     var hi = len;
     while lo < hi {
         let mid = (lo + hi) / 2u;
         let acc = prefix_energy(b, cols, mid);
-        if df_sub(df_add(acc, acc), total).x >= 0.0 {
+        // acc ≥ total/2
+        if !u64_gt(total, u64_add(acc, acc)) {
             hi = mid;
         } else {
             lo = mid + 1u;
@@ -130,47 +136,44 @@ fn median_index(b: vec4<u32>, cols: bool, len: u32, total: vec2<f32>) -> u32 {
         return len / 2u;
     }
     let acc = prefix_energy(b, cols, lo);
-    var prev = vec2<f32>(0.0);
+    var prev = vec2<u32>(0u);
     if lo > 0u {
         prev = prefix_energy(b, cols, lo - 1u);
     }
     // acc − s/2 > total/2, with s = acc − prev.
     var cut = lo + 1u;
-    if df_sub(df_add(acc, prev), total).x > 0.0 {
+    if u64_gt(u64_add(acc, prev), total) {
         cut = lo;
     }
     return clamp(cut, 1u, len - 1u);
 }
 
-var<workgroup> energies: array<vec2<f32>, 1024>;
-var<workgroup> candidate_energy: array<vec2<f32>, 64>;
+var<workgroup> energies: array<vec2<u32>, 1024>;
+var<workgroup> candidate_energy: array<vec2<u32>, 64>;
 var<workgroup> candidate_index: array<u32, 64>;
 var<workgroup> wg_best: u32;
-var<workgroup> wg_tie: f32;
 
 // What the argmax sees: the energy of a rect that can still be split, else 0.
-fn selectable(b: vec4<u32>, e: vec2<f32>) -> vec2<f32> {
+fn selectable(b: vec4<u32>, e: vec2<u32>) -> vec2<u32> {
     if b.y - b.x > 1u || b.w - b.z > 1u {
         return e;
     }
-    return vec2<f32>(0.0);
+    return vec2<u32>(0u);
 }
 
-// Whether candidate a (energy ea, index ia) wins over b: more energy, or,
-// within `tie` (the table's rounding noise), the later index, as the
-// CPU's max_by does on its exact ties (symmetric maps have many).
-fn beats(ea: vec2<f32>, ia: u32, eb: vec2<f32>, ib: u32, tie: f32) -> bool {
+// Whether candidate a (energy ea, index ia) wins over b: more energy, or
+// as much and a later index (Iterator::max_by keeps the last maximum).
+fn beats(ea: vec2<u32>, ia: u32, eb: vec2<u32>, ib: u32) -> bool {
     if ia == NONE {
         return false;
     }
     if ib == NONE {
         return true;
     }
-    let d = df_sub(ea, eb).x;
-    if d > tie {
+    if u64_gt(ea, eb) {
         return true;
     }
-    if d < -tie {
+    if u64_gt(eb, ea) {
         return false;
     }
     return ia > ib;
@@ -212,23 +215,20 @@ fn split_regions(@builtin(local_invocation_index) lid: u32) {
     if lid == 0u {
         let b = vec4<u32>(0u, w, 0u, h);
         bounds[0] = b;
-        let e = energy(0u, w, 0u, h);
-        energies[0] = selectable(b, e);
-        // Rounding noise of the table, well above 2^-48 × depth.
-        wg_tie = max(e.x, 0.0) * 1e-11;
+        energies[0] = selectable(b, energy(0u, w, 0u, h));
     }
-    let tie = workgroupUniformLoad(&wg_tie);
+    workgroupBarrier();
     var n = 1u;
     loop {
         if n >= params.count {
             break;
         }
         // The region with the most energy that can still be split.
-        var best_e = vec2<f32>(0.0);
+        var best_e = vec2<u32>(0u);
         var best_i = NONE;
         for (var i = lid; i < n; i += 64u) {
             let e = energies[i];
-            if e.x > 0.0 && beats(e, i, best_e, best_i, tie) {
+            if !u64_is_zero(e) && beats(e, i, best_e, best_i) {
                 best_e = e;
                 best_i = i;
             }
@@ -240,7 +240,7 @@ fn split_regions(@builtin(local_invocation_index) lid: u32) {
             for (var k = 1u; k < 64u; k++) {
                 let e = candidate_energy[k];
                 let i = candidate_index[k];
-                if beats(e, i, best_e, best_i, tie) {
+                if beats(e, i, best_e, best_i) {
                     best_e = e;
                     best_i = i;
                 }
