@@ -14,6 +14,10 @@ pub struct Irradiance {
     pub irradiance: wgpu::Buffer,
     /// One vec4: Σ_j I_j (rgb) and the light count.
     pub light_total: wgpu::Buffer,
+    lights: wgpu::Buffer,
+    light_frames: wgpu::Buffer,
+    lights_uniform: wgpu::Buffer,
+    frames_uniform: wgpu::Buffer,
     size: u32,
 }
 
@@ -24,7 +28,7 @@ impl Irradiance {
         lights: &wgpu::Buffer,
         light_count: &wgpu::Buffer,
         shadow_params: &wgpu::Buffer,
-        shadow_depth: &wgpu::Texture,
+        shadow_depths: &wgpu::Buffer,
         position: &wgpu::Texture,
         normal: &wgpu::Texture,
         observation_atlas: &wgpu::Texture,
@@ -32,6 +36,19 @@ impl Irradiance {
     ) -> Self {
         let pipeline = compute_pipeline(ctx, "irradiance", shaders::IRRADIANCE, "cs_irradiance");
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
+        let uniform = |label: &str, bytes: u64| {
+            ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: bytes,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        };
+        let lights_uniform = uniform("lights (uniform)", (super::lights::MAX_LIGHTS * 32) as u64);
+        let frames_uniform = uniform(
+            "light frames (uniform)",
+            (super::lights::MAX_LIGHTS * 48) as u64,
+        );
         // mat3x3<f32> is 48 bytes in storage.
         let light_frames =
             storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
@@ -40,15 +57,15 @@ impl Irradiance {
             "irradiance",
             &pipeline.get_bind_group_layout(0),
             &[
-                lights.as_entire_binding(),
+                lights_uniform.as_entire_binding(),
                 light_count.as_entire_binding(),
                 shadow_params.as_entire_binding(),
-                wgpu::BindingResource::TextureView(&view(shadow_depth)),
+                shadow_depths.as_entire_binding(),
                 wgpu::BindingResource::TextureView(&view(position)),
                 wgpu::BindingResource::TextureView(&view(normal)),
                 irradiance.as_entire_binding(),
                 wgpu::BindingResource::TextureView(&view(observation_atlas)),
-                light_frames.as_entire_binding(),
+                frames_uniform.as_entire_binding(),
             ],
         );
         let total_pipeline =
@@ -72,6 +89,10 @@ impl Irradiance {
             total_bind,
             irradiance,
             light_total,
+            lights: lights.clone(),
+            light_frames,
+            lights_uniform,
+            frames_uniform,
             size,
         }
     }
@@ -81,6 +102,17 @@ impl Irradiance {
         pass.set_pipeline(&self.total_pipeline);
         pass.set_bind_group(0, &self.total_bind, &[]);
         pass.dispatch_workgroups(1, 1, 1);
+        drop(pass);
+        let bytes = (super::lights::MAX_LIGHTS * 32) as u64;
+        enc.copy_buffer_to_buffer(&self.lights, 0, &self.lights_uniform, 0, bytes);
+        enc.copy_buffer_to_buffer(
+            &self.light_frames,
+            0,
+            &self.frames_uniform,
+            0,
+            bytes / 32 * 48,
+        );
+        let mut pass = enc.begin_compute_pass(&Default::default());
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind, &[]);
         let groups = self.size.div_ceil(8);

@@ -147,7 +147,7 @@ impl GpuReconstruction {
             lights.lights_buffer(),
             lights.count_buffer(),
             &shadows.params_buffer,
-            &shadows.depth,
+            &shadows.depth_buffer,
             &geometry.position,
             &geometry.normal,
             &texturing.atlas,

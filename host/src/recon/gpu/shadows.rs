@@ -17,7 +17,7 @@ pub struct ShadowParams {
     pub radius: f32,
     pub normal_offset: f32,
     pub depth_bias: f32,
-    pub _pad: f32,
+    pub row_pitch: u32,
 }
 
 #[derive(Debug)]
@@ -29,6 +29,8 @@ pub struct ShadowAtlas {
     pub depth: wgpu::Texture,
     depth_view: wgpu::TextureView,
     pub max_lights: u32,
+    /// The depth atlas copied row by row (row_pitch texels), f32.
+    pub depth_buffer: wgpu::Buffer,
 }
 
 impl ShadowAtlas {
@@ -64,7 +66,8 @@ impl ShadowAtlas {
             // texel of depth: enough against acne on slopes up to ~55°.
             normal_offset: (1.5 * texel) as f32,
             depth_bias: (1.0 / tile_size as f64) as f32,
-            _pad: 0.0,
+            // Buffer copies need rows of a multiple of 256 bytes.
+            row_pitch: (w * 4).div_ceil(256) * 64,
         };
         let params_buffer = uniform_buffer(ctx, "shadow params", 32);
         ctx.queue
@@ -118,6 +121,11 @@ impl ShadowAtlas {
                 | wgpu::TextureUsages::COPY_SRC,
             1,
         );
+        let depth_buffer = super::resources::storage_buffer(
+            ctx,
+            "shadow depths",
+            params.row_pitch as u64 * 4 * h as u64,
+        );
         Ok(Self {
             depth_view: view(&depth),
             pipeline,
@@ -126,6 +134,7 @@ impl ShadowAtlas {
             params_buffer,
             depth,
             max_lights,
+            depth_buffer,
         })
     }
 
@@ -169,5 +178,28 @@ impl ShadowAtlas {
             pass.set_viewport(x, y, t, t, 0.0, 1.0);
             pass.draw(0..vertex_count, j..j + 1);
         }
+        drop(pass);
+        let (w, h) = (self.depth.width(), self.depth.height());
+        enc.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo {
+                texture: &self.depth,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::DepthOnly,
+            },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &self.depth_buffer,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(self.params.row_pitch * 4),
+                    rows_per_image: Some(h),
+                },
+            },
+            wgpu::Extent3d {
+                width: w,
+                height: h,
+                depth_or_array_layers: 1,
+            },
+        );
     }
 }

@@ -19,7 +19,8 @@ struct ShadowParams {
     // Along the normal before the lookup (metres) and in depth units.
     normal_offset: f32,
     depth_bias: f32,
-    pad: f32,
+    // Texels per row of the shadow atlas as copied into a buffer.
+    row_pitch: u32,
 };
 
 // The fraction of a light's irradiance a surface receives at cos θ:

@@ -3,15 +3,18 @@
 // computed (the others cannot be estimated anyway): on a typical view that
 // is a third of the atlas.
 
-@group(0) @binding(0) var<storage, read> lights: array<Light>;
+// Lights and their shadow frames come as uniforms: every invocation reads
+// the same light at the same time, which a uniform load broadcasts (a
+// storage load would be gathered lane by lane on software rasterizers).
+@group(0) @binding(0) var<uniform> lights: array<Light, 1024>;
 @group(0) @binding(1) var<storage, read> light_count: array<u32>;
 @group(0) @binding(2) var<uniform> params: ShadowParams;
-@group(0) @binding(3) var shadow_atlas: texture_depth_2d;
+@group(0) @binding(3) var<storage, read> shadow_depths: array<f32>;
 @group(0) @binding(4) var geometry_position: texture_2d<f32>;
 @group(0) @binding(5) var geometry_normal: texture_2d<f32>;
 @group(0) @binding(6) var<storage, read_write> irradiance: array<vec4<f32>>;
 @group(0) @binding(7) var observation_atlas: texture_2d<f32>;
-@group(0) @binding(8) var<storage, read> light_frames: array<mat3x3<f32>>;
+@group(0) @binding(8) var<uniform> light_frames: array<mat3x3<f32>, 1024>;
 
 @compute @workgroup_size(8, 8)
 fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -35,7 +38,7 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (f <= 0.0) {
             continue;
         }
-        let v = shadow_visibility(shadow_atlas, params, j, light_frames[j], pos.xyz, n);
+        let v = shadow_visibility(params, j, light_frames[j], pos.xyz, n);
         e += light.irradiance * (f * v);
     }
     irradiance[index] = vec4<f32>(e, 1.0);
