@@ -8,4 +8,5 @@ pub mod lighting;
 pub mod output;
 pub mod pipeline;
 pub mod recon;
+pub mod render;
 pub mod scene;

@@ -106,12 +106,16 @@ pub struct RunOptions {
     pub settings: Settings,
     /// Process at most this many frames (None: all).
     pub max_frames: Option<usize>,
+    /// Render the virtual replica of the last frame.
+    pub replica: bool,
 }
 
 #[derive(Debug)]
 pub struct Outcome {
     pub atlases: Atlases,
     pub report: Report,
+    /// The virtual replica of the last frame processed (HDR).
+    pub replica: Option<crate::image::RgbImage>,
 }
 
 /// The chart patches a capture describes (under `rhocap_synth.patches`).
@@ -288,6 +292,11 @@ pub fn reconstruct_capture(
         };
     }
     let atlases = backend.atlases();
+    let replica = if options.replica {
+        backend.replica()
+    } else {
+        None
+    };
     let layout_texels = backend.layout_texels();
     let estimated_texels = atlases.albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
     let (error, patches) = evaluate(capture, &mesh, &atlases.albedo)?;
@@ -320,5 +329,9 @@ pub fn reconstruct_capture(
         error,
         patches,
     };
-    Ok(Outcome { atlases, report })
+    Ok(Outcome {
+        atlases,
+        report,
+        replica,
+    })
 }

@@ -66,6 +66,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             atlas_size: None,
             settings: Settings::default(),
             max_frames: None,
+            replica: true,
         };
         let outcome = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false))?;
         rhocap_host::output::write_outcome(&recon_dir, &outcome)?;

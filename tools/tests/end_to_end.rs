@@ -29,6 +29,7 @@ fn run(opts: &SynthOptions, settings: Settings) -> Outcome {
         atlas_size: None,
         settings,
         max_frames: None,
+        replica: false,
     };
     reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap()
 }

@@ -207,6 +207,7 @@ fn run(s: &Scene, backend: Backend, settings: Settings) -> rhocap_host::pipeline
         atlas_size: None,
         settings,
         max_frames: None,
+        replica: true,
     };
     reconstruct_capture(&s.capture, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap()
 }
@@ -259,4 +260,80 @@ fn gpu_albedo_agrees_with_cpu_and_meets_the_thresholds() {
             "the GPU's texel counts are read back"
         );
     }
+}
+
+/// Mean |Δ| (8-bit) and the fraction of pixels differing by more than 24.
+fn image_difference(a: &[u8], b: &[u8]) -> (f64, f64) {
+    assert_eq!(a.len(), b.len());
+    let mut sum = 0.0;
+    let mut big = 0usize;
+    for (pa, pb) in a.chunks_exact(3).zip(b.chunks_exact(3)) {
+        let d = (0..3)
+            .map(|k| (pa[k] as i32 - pb[k] as i32).unsigned_abs())
+            .max()
+            .unwrap();
+        sum += d as f64;
+        big += (d > 24) as usize;
+    }
+    let n = (a.len() / 3) as f64;
+    (sum / n, big as f64 / n)
+}
+
+/// The GPU replica (shadow maps) against the CPU replica (shadow rays) of
+/// the same estimate and lights, and against the golden image committed in
+/// tests/golden (regenerate with RHOCAP_BLESS=1 after an intended change).
+#[test]
+fn replica_matches_the_cpu_rendering_and_the_golden_image() {
+    use rhocap_host::render::{read_png, tone_map, write_png};
+    let s = scene(SceneKind::Concave, 6);
+    let mut cpu = CpuReconstruction::new(s.mesh.clone(), settings());
+    let mut g =
+        GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera).unwrap();
+    for i in 0..6 {
+        let (f, env, lights) = load(&s, i);
+        let frame = Frame {
+            index: i,
+            time_secs: f.time_secs,
+            observation: &f.observation,
+            camera: &s.capture.observation_camera,
+            environment: &env,
+            world_from_camera: f.world_from_camera,
+        };
+        cpu.fixed_lights = Some(lights.clone());
+        g.fixed_lights = Some(lights);
+        cpu.process(&frame);
+        g.process(&frame);
+    }
+    let (gi, ci) = (g.replica().unwrap(), cpu.replica().unwrap());
+    assert!(
+        gi.pixels
+            .iter()
+            .flatten()
+            .all(|v| v.is_finite() && *v >= 0.0)
+    );
+    let (gt, ct) = (tone_map(&gi), tone_map(&ci));
+    let (mean, frac) = image_difference(&gt, &ct);
+    eprintln!(
+        "replica gpu vs cpu: mean |Δ| {mean:.2}/255, {:.2}% of pixels off by > 24",
+        frac * 100.0
+    );
+    // Differences are shadow-map aliasing along shadow edges.
+    assert!(mean < 3.0 && frac < 0.03, "mean {mean}, fraction {frac}");
+
+    let golden =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/replica_concave.png");
+    if std::env::var_os("RHOCAP_BLESS").is_some() {
+        write_png(&golden, gi.width, gi.height, &gt).unwrap();
+    }
+    let (w, h, expected) = read_png(&golden).expect("golden image (RHOCAP_BLESS=1 writes it)");
+    assert_eq!((w, h), (gi.width, gi.height));
+    let (mean, frac) = image_difference(&gt, &expected);
+    eprintln!(
+        "replica vs golden: mean |Δ| {mean:.2}/255, {:.2}% off by > 24",
+        frac * 100.0
+    );
+    assert!(
+        mean < 1.5 && frac < 0.01,
+        "replica drifted from the golden image: mean {mean}, fraction {frac}"
+    );
 }

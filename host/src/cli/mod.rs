@@ -106,6 +106,9 @@ pub struct ReconstructArgs {
     /// Process at most this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
+    /// Do not render the virtual replica of the last frame.
+    #[arg(long)]
+    pub no_replica: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -150,6 +153,7 @@ impl ReconstructArgs {
             atlas_size: self.atlas_size,
             settings,
             max_frames: self.max_frames,
+            replica: !self.no_replica,
         })
     }
 }
@@ -235,6 +239,13 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
         written.confidence.display(),
         written.report.display()
     );
+    if let Some((exr, png)) = &written.replica {
+        println!(
+            "replica of the last frame: {}, {}",
+            exr.display(),
+            png.display()
+        );
+    }
     Ok(())
 }
 

@@ -30,6 +30,8 @@ pub struct Written {
     pub uncertainty: PathBuf,
     pub confidence: PathBuf,
     pub report: PathBuf,
+    /// `replica.exr` and `replica.png`, when a replica was rendered.
+    pub replica: Option<(PathBuf, PathBuf)>,
 }
 
 pub fn write_outcome(out: &Path, outcome: &Outcome) -> Result<Written, OutputError> {
@@ -42,10 +44,22 @@ pub fn write_outcome(out: &Path, outcome: &Outcome) -> Result<Written, OutputErr
         uncertainty: out.join("uncertainty.exr"),
         confidence: out.join("confidence.exr"),
         report: out.join("report.json"),
+        replica: outcome
+            .replica
+            .as_ref()
+            .map(|_| (out.join("replica.exr"), out.join("replica.png"))),
     };
     outcome.atlases.albedo.write_exr(&w.albedo)?;
     outcome.atlases.uncertainty.write_exr(&w.uncertainty)?;
     outcome.atlases.confidence.write_exr(&w.confidence)?;
+    if let (Some(img), Some((exr, png))) = (&outcome.replica, &w.replica) {
+        img.write_exr(exr)?;
+        crate::render::write_png(png, img.width, img.height, &crate::render::tone_map(img))
+            .map_err(|source| OutputError::Report {
+                path: png.clone(),
+                source,
+            })?;
+    }
     let json = serde_json::to_string_pretty(&outcome.report).expect("reports serialise");
     std::fs::write(&w.report, json + "\n").map_err(|source| OutputError::Report {
         path: w.report.clone(),

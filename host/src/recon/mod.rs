@@ -120,4 +120,10 @@ pub trait Reconstruction {
     fn totals(&self) -> Option<FrameStats> {
         None
     }
+    /// The virtual replica of the last frame processed: the mesh with the
+    /// estimated albedo under that frame's lights, with shadows, over the
+    /// observation (HDR, the observation's scale).
+    fn replica(&mut self) -> Option<RgbImage> {
+        None
+    }
 }

@@ -29,6 +29,16 @@ pub struct CpuReconstruction {
     pub fixed_lights: Option<Vec<DirectionalLight>>,
     /// Milliseconds per stage, summed over frames.
     pub timings: CpuStageTimings,
+    /// What the replica of the last frame needs.
+    last: Option<LastFrame>,
+}
+
+#[derive(Debug)]
+struct LastFrame {
+    lights: Vec<DirectionalLight>,
+    camera: rhocap_shared::camera::Calibration,
+    world_from_camera: DMat4,
+    observation: crate::image::RgbImage,
 }
 
 /// Where the CPU backend's time goes (the texel pass fuses inverse
@@ -59,6 +69,7 @@ impl CpuReconstruction {
             previous_pose: None,
             fixed_lights: None,
             timings: CpuStageTimings::default(),
+            last: None,
         }
     }
 
@@ -169,6 +180,12 @@ impl Reconstruction for CpuReconstruction {
         self.timings.id_buffer += ms(t1, t2);
         self.timings.texels += ms(t2, t3);
         self.timings.frames += 1;
+        self.last = Some(LastFrame {
+            lights: lights.clone(),
+            camera: *frame.camera,
+            world_from_camera: frame.world_from_camera,
+            observation: frame.observation.clone(),
+        });
         FrameStats {
             lights: lights.len(),
             ..stats
@@ -186,6 +203,20 @@ impl Reconstruction for CpuReconstruction {
 
     fn layout_texels(&self) -> usize {
         self.geometry.covered()
+    }
+
+    fn replica(&mut self) -> Option<crate::image::RgbImage> {
+        let last = self.last.as_ref()?;
+        let albedo = self.atlases().albedo;
+        Some(crate::render::cpu_replica(
+            &self.mesh,
+            &self.caster,
+            &albedo,
+            &last.lights,
+            &last.camera,
+            &last.world_from_camera,
+            &last.observation,
+        ))
     }
 }
 

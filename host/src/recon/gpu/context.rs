@@ -81,6 +81,10 @@ impl GpuContext {
             adapter: name.clone(),
             reason: e.to_string(),
         })?;
+        // Errors outside an error scope are logged, never a panic of the host.
+        device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
+            tracing::error!("GPU: {}", error_chain(&e));
+        }));
         Ok(Self {
             device,
             queue,

@@ -6,18 +6,6 @@ use super::{GpuContext, GpuError, shaders};
 use crate::recon::fusion::TexelAccumulator;
 use crate::recon::{FrameStats, FusionRule, ReflectanceRules};
 
-/// GPU layout of `Accumulator` in fusion.wgsl (48 bytes).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct GpuAccumulator {
-    pub mean: [f32; 3],
-    pub weight: f32,
-    pub spread: [f32; 3],
-    pub weight_squared: f32,
-    pub count: u32,
-    pub _pad: [u32; 3],
-}
-
 /// GPU layout of `Fusion` in fusion.wgsl (32 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
@@ -35,7 +23,12 @@ pub struct FusionUniform {
 pub struct Fusion {
     pipeline: wgpu::ComputePipeline,
     bind: wgpu::BindGroup,
-    pub accumulators: wgpu::Buffer,
+    /// Per texel: mean (rgb) and summed confidence.
+    pub mean: wgpu::Buffer,
+    /// Per texel: spread (rgb) and summed squared confidence.
+    pub spread: wgpu::Buffer,
+    /// Per texel: observations fused.
+    pub count: wgpu::Buffer,
     pub stats: wgpu::Buffer,
     size: u32,
 }
@@ -66,7 +59,10 @@ impl Fusion {
             _pad: [0; 2],
         };
         ctx.queue.write_buffer(&uniform, 0, bytemuck::bytes_of(&u));
-        let accumulators = storage_buffer(ctx, "accumulators", size as u64 * size as u64 * 48);
+        let texels = size as u64 * size as u64;
+        let mean = storage_buffer(ctx, "fused mean", texels * 16);
+        let spread = storage_buffer(ctx, "fused spread", texels * 16);
+        let count = storage_buffer(ctx, "fused count", texels * 4);
         let stats = storage_buffer(ctx, "stats", 32);
         let bind = bind_group(
             ctx,
@@ -77,14 +73,18 @@ impl Fusion {
                 wgpu::BindingResource::TextureView(&view(observation_atlas)),
                 irradiance.as_entire_binding(),
                 light_total.as_entire_binding(),
-                accumulators.as_entire_binding(),
+                mean.as_entire_binding(),
                 stats.as_entire_binding(),
+                spread.as_entire_binding(),
+                count.as_entire_binding(),
             ],
         );
         Self {
             pipeline,
             bind,
-            accumulators,
+            mean,
+            spread,
+            count,
             stats,
             size,
         }
@@ -99,17 +99,20 @@ impl Fusion {
     }
 
     pub fn read(&self, ctx: &GpuContext) -> Result<Vec<TexelAccumulator>, GpuError> {
-        let bytes =
-            ctx.read_buffer(&self.accumulators, self.size as u64 * self.size as u64 * 48)?;
-        let gpu: &[GpuAccumulator] = bytemuck::cast_slice(&bytes);
-        Ok(gpu
-            .iter()
-            .map(|a| TexelAccumulator {
-                weight: a.weight as f64,
-                weight_squared: a.weight_squared as f64,
-                count: a.count,
-                mean: a.mean.map(f64::from),
-                spread: a.spread.map(f64::from),
+        let texels = self.size as u64 * self.size as u64;
+        let mean = ctx.read_buffer(&self.mean, texels * 16)?;
+        let spread = ctx.read_buffer(&self.spread, texels * 16)?;
+        let count = ctx.read_buffer(&self.count, texels * 4)?;
+        let mean: &[[f32; 4]] = bytemuck::cast_slice(&mean);
+        let spread: &[[f32; 4]] = bytemuck::cast_slice(&spread);
+        let count: &[u32] = bytemuck::cast_slice(&count);
+        Ok((0..texels as usize)
+            .map(|i| TexelAccumulator {
+                weight: mean[i][3] as f64,
+                weight_squared: spread[i][3] as f64,
+                count: count[i],
+                mean: [0, 1, 2].map(|c| mean[i][c] as f64),
+                spread: [0, 1, 2].map(|c| spread[i][c] as f64),
             })
             .collect())
     }

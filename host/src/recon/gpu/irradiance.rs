@@ -16,8 +16,8 @@ pub struct Irradiance {
     pub light_total: wgpu::Buffer,
     lights: wgpu::Buffer,
     light_frames: wgpu::Buffer,
-    lights_uniform: wgpu::Buffer,
-    frames_uniform: wgpu::Buffer,
+    pub lights_uniform: wgpu::Buffer,
+    pub frames_uniform: wgpu::Buffer,
     size: u32,
 }
 

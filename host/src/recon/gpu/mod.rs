@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod idbuffer;
 pub mod irradiance;
 pub mod lights;
+pub mod replica;
 pub mod resources;
 pub mod shaders;
 pub mod shadows;
@@ -64,6 +65,9 @@ pub struct GpuReconstruction {
     irradiance: irradiance::Irradiance,
     fusion: fusion::Fusion,
     previous_pose: Option<(f64, DMat4)>,
+    replica: replica::ReplicaPass,
+    /// The last frame's replica uniform (camera and radiance scale).
+    last_replica: Option<replica::ReplicaUniform>,
     /// Lights to use instead of extracting them (tests: same lights as CPU).
     pub fixed_lights: Option<Vec<DirectionalLight>>,
     profile: bool,
@@ -72,6 +76,22 @@ pub struct GpuReconstruction {
 
 impl GpuReconstruction {
     pub fn new(
+        ctx: GpuContext,
+        mesh: &Mesh,
+        settings: Settings,
+        camera: &Calibration,
+    ) -> Result<Self, GpuError> {
+        // Validation errors while building (limits, formats) become an
+        // error the caller reports and falls back from, not a panic.
+        let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let built = Self::build(ctx, mesh, settings, camera);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(GpuError::Unsupported(format!("{e}")));
+        }
+        built
+    }
+
+    fn build(
         ctx: GpuContext,
         mesh: &Mesh,
         settings: Settings,
@@ -162,6 +182,21 @@ impl GpuReconstruction {
             settings.fusion,
             &settings.reflectance,
         );
+        let replica = replica::ReplicaPass::new(
+            &ctx,
+            camera.width,
+            camera.height,
+            &replica::ReplicaInputs {
+                observation: &texturing.observation,
+                fused_mean: &fusion.mean,
+                fused_count: &fusion.count,
+                lights_uniform: &irradiance.lights_uniform,
+                frames_uniform: &irradiance.frames_uniform,
+                light_count: lights.count_buffer(),
+                shadow_params: &shadows.params_buffer,
+                shadow_depths: &shadows.depth_buffer,
+            },
+        );
         Ok(Self {
             ctx,
             settings,
@@ -178,6 +213,8 @@ impl GpuReconstruction {
             irradiance,
             fusion,
             previous_pose: None,
+            replica,
+            last_replica: None,
             fixed_lights: None,
             profile: false,
             timings: StageTimings::default(),
@@ -377,6 +414,12 @@ impl Reconstruction for GpuReconstruction {
             |me, e| me.irradiance.encode(e),
         );
         self.stage(&mut enc, |t| &mut t.fusion, |me, e| me.fusion.encode(e));
+        self.last_replica = Some(replica::ReplicaUniform {
+            view_proj: mat4_f32(&view_proj),
+            atlas_size: s.atlas_size,
+            radiance_scale,
+            _pad: [0; 2],
+        });
         if let Some(e) = enc {
             self.ctx.queue.submit([e.finish()]);
         }
@@ -402,6 +445,20 @@ impl Reconstruction for GpuReconstruction {
 
     fn layout_texels(&self) -> usize {
         self.layout_texels
+    }
+
+    fn replica(&mut self) -> Option<crate::image::RgbImage> {
+        let u = self.last_replica?;
+        match self
+            .replica
+            .render(&self.ctx, &u, &self.vertices, self.vertex_count)
+        {
+            Ok(img) => Some(img),
+            Err(e) => {
+                tracing::error!("replica: {e}");
+                None
+            }
+        }
     }
 
     fn totals(&self) -> Option<FrameStats> {

@@ -14,6 +14,7 @@ pub const IRRADIANCE: &str = wgsl!("common.wgsl", "shadow_lookup.wgsl", "irradia
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
 pub const FUSION: &str = wgsl!("fusion.wgsl");
 pub const MIP: &str = wgsl!("mip.wgsl");
+pub const REPLICA: &str = wgsl!("common.wgsl", "shadow_lookup.wgsl", "replica.wgsl");
 
 /// Every module, by name (for validation and error messages).
 pub const ALL: &[(&str, &str)] = &[
@@ -25,6 +26,7 @@ pub const ALL: &[(&str, &str)] = &[
     ("light_total", LIGHT_TOTAL),
     ("fusion", FUSION),
     ("mip", MIP),
+    ("replica", REPLICA),
 ];
 
 #[cfg(test)]

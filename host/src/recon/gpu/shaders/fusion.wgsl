@@ -2,17 +2,9 @@
 // (the same update as recon::fusion::TexelAccumulator, in f32: the mean is
 // updated incrementally, never as a growing sum, so it does not drift).
 
-struct Accumulator {
-    mean: vec3<f32>,
-    weight: f32,
-    spread: vec3<f32>,
-    weight_squared: f32,
-    count: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-};
-
+// Per texel, split in three arrays so that each stays under the storage
+// binding limit (128 MiB on lavapipe) at a 2048² atlas:
+// mean.xyz + weight, spread.xyz + weight², observation count.
 struct Fusion {
     // 0: confidence-weighted mean, 1: exponential blend
     rule: u32,
@@ -34,8 +26,10 @@ struct Stats {
 @group(0) @binding(1) var observation_atlas: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read> irradiance: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> light_total: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> accumulators: array<Accumulator>;
+@group(0) @binding(4) var<storage, read_write> acc_mean: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> stats: Stats;
+@group(0) @binding(6) var<storage, read_write> acc_spread: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> acc_count: array<u32>;
 
 @compute @workgroup_size(8, 8)
 fn cs_fusion(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -67,29 +61,34 @@ fn cs_fusion(@builtin(global_invocation_id) gid: vec3<u32>) {
         clamped = clamped || r > 1.0;
         rho[c] = clamp(r, 0.0, 1.0);
     }
-    var acc = accumulators[index];
+    let m = acc_mean[index];
+    let sp = acc_spread[index];
+    let count = acc_count[index];
+    var mean = m.xyz;
+    var weight = m.w;
+    var spread = sp.xyz;
     if (fusion.rule == 0u) {
-        let w_new = acc.weight + confidence;
-        let delta = rho - acc.mean;
+        let w_new = weight + confidence;
+        let delta = rho - mean;
         let r = delta * (confidence / w_new);
-        acc.mean += r;
-        acc.spread += acc.weight * delta * r;
-        acc.weight = w_new;
+        mean += r;
+        spread += weight * delta * r;
+        weight = w_new;
     } else {
         let alpha = clamp(fusion.lambda * confidence, 0.0, 1.0);
-        if (acc.count == 0u) {
-            acc.mean = rho;
-            acc.spread = vec3<f32>(0.0);
+        if (count == 0u) {
+            mean = rho;
+            spread = vec3<f32>(0.0);
         } else {
-            let delta = rho - acc.mean;
-            acc.mean += alpha * delta;
-            acc.spread = (1.0 - alpha) * (acc.spread + alpha * delta * delta);
+            let delta = rho - mean;
+            mean += alpha * delta;
+            spread = (1.0 - alpha) * (spread + alpha * delta * delta);
         }
-        acc.weight += confidence;
+        weight += confidence;
     }
-    acc.weight_squared += confidence * confidence;
-    acc.count += 1u;
-    accumulators[index] = acc;
+    acc_mean[index] = vec4<f32>(mean, weight);
+    acc_spread[index] = vec4<f32>(spread, sp.w + confidence * confidence);
+    acc_count[index] = count + 1u;
     atomicAdd(&stats.counters[1], 1u);
     if (clamped) {
         atomicAdd(&stats.counters[4], 1u);

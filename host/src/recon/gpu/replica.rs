@@ -1,0 +1,199 @@
+//! Replica pass: the mesh with the estimated albedo under the frame's
+//! lights and packed shadow maps, composited over the observation frame.
+
+use super::resources::{VERTEX_LAYOUT, read_texture, texture, uniform_buffer, view};
+use super::{GpuContext, GpuError, shaders};
+use crate::image::RgbImage;
+
+const TARGET: wgpu::TextureFormat = wgpu::TextureFormat::Rgba32Float;
+const DEPTH: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+
+/// GPU layout of `Replica` in replica.wgsl (80 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ReplicaUniform {
+    pub view_proj: [[f32; 4]; 4],
+    pub atlas_size: u32,
+    pub radiance_scale: f32,
+    pub _pad: [u32; 2],
+}
+
+/// The buffers the replica reads, owned by the other passes.
+#[derive(Debug)]
+pub struct ReplicaInputs<'a> {
+    pub observation: &'a wgpu::Texture,
+    pub fused_mean: &'a wgpu::Buffer,
+    pub fused_count: &'a wgpu::Buffer,
+    pub lights_uniform: &'a wgpu::Buffer,
+    pub frames_uniform: &'a wgpu::Buffer,
+    pub light_count: &'a wgpu::Buffer,
+    pub shadow_params: &'a wgpu::Buffer,
+    pub shadow_depths: &'a wgpu::Buffer,
+}
+
+#[derive(Debug)]
+pub struct ReplicaPass {
+    background: wgpu::RenderPipeline,
+    mesh: wgpu::RenderPipeline,
+    background_bind: wgpu::BindGroup,
+    mesh_bind: wgpu::BindGroup,
+    uniform: wgpu::Buffer,
+    target: wgpu::Texture,
+    depth: wgpu::Texture,
+}
+
+fn entry(binding: u32, resource: wgpu::BindingResource<'_>) -> wgpu::BindGroupEntry<'_> {
+    wgpu::BindGroupEntry { binding, resource }
+}
+
+impl ReplicaPass {
+    pub fn new(ctx: &GpuContext, width: u32, height: u32, inputs: &ReplicaInputs<'_>) -> Self {
+        let module = ctx.shader("replica", shaders::REPLICA);
+        let pipeline = |vs: &str,
+                        fs: &str,
+                        buffers: &[Option<wgpu::VertexBufferLayout<'_>>],
+                        depth_write: bool,
+                        compare: wgpu::CompareFunction| {
+            ctx.device
+                .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                    label: Some("replica"),
+                    layout: None,
+                    vertex: wgpu::VertexState {
+                        module: &module,
+                        entry_point: Some(vs),
+                        compilation_options: Default::default(),
+                        buffers,
+                    },
+                    primitive: wgpu::PrimitiveState {
+                        cull_mode: None,
+                        ..Default::default()
+                    },
+                    depth_stencil: Some(wgpu::DepthStencilState {
+                        format: DEPTH,
+                        depth_write_enabled: Some(depth_write),
+                        depth_compare: Some(compare),
+                        stencil: Default::default(),
+                        bias: Default::default(),
+                    }),
+                    multisample: Default::default(),
+                    fragment: Some(wgpu::FragmentState {
+                        module: &module,
+                        entry_point: Some(fs),
+                        compilation_options: Default::default(),
+                        targets: &[Some(wgpu::ColorTargetState {
+                            format: TARGET,
+                            blend: None,
+                            write_mask: wgpu::ColorWrites::ALL,
+                        })],
+                    }),
+                    multiview_mask: None,
+                    cache: None,
+                })
+        };
+        let background = pipeline(
+            "vs_background",
+            "fs_background",
+            &[],
+            false,
+            wgpu::CompareFunction::Always,
+        );
+        let mesh = pipeline(
+            "vs_mesh",
+            "fs_mesh",
+            &[Some(VERTEX_LAYOUT)],
+            true,
+            wgpu::CompareFunction::Less,
+        );
+        let uniform = uniform_buffer(ctx, "replica", std::mem::size_of::<ReplicaUniform>() as u64);
+        let obs_view = view(inputs.observation);
+        let background_bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("replica background"),
+            layout: &background.get_bind_group_layout(0),
+            entries: &[
+                entry(0, uniform.as_entire_binding()),
+                entry(1, wgpu::BindingResource::TextureView(&obs_view)),
+            ],
+        });
+        let mesh_bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("replica mesh"),
+            layout: &mesh.get_bind_group_layout(0),
+            entries: &[
+                entry(0, uniform.as_entire_binding()),
+                entry(2, inputs.fused_mean.as_entire_binding()),
+                entry(3, inputs.lights_uniform.as_entire_binding()),
+                entry(4, inputs.frames_uniform.as_entire_binding()),
+                entry(5, inputs.light_count.as_entire_binding()),
+                entry(6, inputs.shadow_params.as_entire_binding()),
+                entry(7, inputs.shadow_depths.as_entire_binding()),
+                entry(8, inputs.fused_count.as_entire_binding()),
+            ],
+        });
+        let usage = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;
+        let target = texture(ctx, "replica", width, height, TARGET, usage, 1);
+        let depth = texture(ctx, "replica depth", width, height, DEPTH, usage, 1);
+        Self {
+            background,
+            mesh,
+            background_bind,
+            mesh_bind,
+            uniform,
+            target,
+            depth,
+        }
+    }
+
+    /// Renders and reads back the HDR replica (a readback: call when it is
+    /// written out, not every frame).
+    pub fn render(
+        &self,
+        ctx: &GpuContext,
+        uniform: &ReplicaUniform,
+        vertices: &wgpu::Buffer,
+        vertex_count: u32,
+    ) -> Result<RgbImage, GpuError> {
+        ctx.queue
+            .write_buffer(&self.uniform, 0, bytemuck::bytes_of(uniform));
+        let (tv, dv) = (view(&self.target), view(&self.depth));
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("replica"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &tv,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &dv,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Store,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(&self.background);
+            pass.set_bind_group(0, &self.background_bind, &[]);
+            pass.draw(0..3, 0..1);
+            pass.set_pipeline(&self.mesh);
+            pass.set_bind_group(0, &self.mesh_bind, &[]);
+            pass.set_vertex_buffer(0, vertices.slice(..));
+            pass.draw(0..vertex_count, 0..1);
+        }
+        ctx.queue.submit([enc.finish()]);
+        let bytes = read_texture(ctx, &self.target, 16)?;
+        let px: &[[f32; 4]] = bytemuck::cast_slice(&bytes);
+        Ok(RgbImage {
+            width: self.target.width(),
+            height: self.target.height(),
+            pixels: px.iter().map(|p| [p[0], p[1], p[2]]).collect(),
+        })
+    }
+}

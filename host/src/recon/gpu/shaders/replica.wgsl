@@ -1,0 +1,81 @@
+// The virtual replica: the mesh seen from the observation camera with the
+// estimated albedo, lit by the frame's lights with their shadow maps,
+// composited over the observation frame (texels never estimated let the
+// real frame show through).
+
+struct Replica {
+    view_proj: mat4x4<f32>,
+    atlas_size: u32,
+    radiance_scale: f32,
+    pad0: u32,
+    pad1: u32,
+};
+
+@group(0) @binding(0) var<uniform> replica: Replica;
+@group(0) @binding(1) var observation: texture_2d<f32>;
+@group(0) @binding(2) var<storage, read> acc_mean: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> acc_count: array<u32>;
+@group(0) @binding(3) var<uniform> lights: array<Light, 1024>;
+@group(0) @binding(4) var<uniform> light_frames: array<mat3x3<f32>, 1024>;
+@group(0) @binding(5) var<storage, read> light_count: array<u32>;
+@group(0) @binding(6) var<uniform> params: ShadowParams;
+@group(0) @binding(7) var<storage, read> shadow_depths: array<f32>;
+
+struct Background {
+    @builtin(position) clip: vec4<f32>,
+};
+
+@vertex
+fn vs_background(@builtin(vertex_index) vi: u32) -> Background {
+    let p = vec2<f32>(f32((vi << 1u) & 2u), f32(vi & 2u));
+    var out: Background;
+    out.clip = vec4<f32>(p * 2.0 - 1.0, 1.0, 1.0);
+    return out;
+}
+
+@fragment
+fn fs_background(in: Background) -> @location(0) vec4<f32> {
+    let texel = textureLoad(observation, vec2<i32>(in.clip.xy), 0).rgb;
+    return vec4<f32>(texel * replica.radiance_scale, 1.0);
+}
+
+struct MeshOut {
+    @builtin(position) clip: vec4<f32>,
+    @location(0) world: vec3<f32>,
+    @location(1) normal: vec3<f32>,
+    @location(2) uv: vec2<f32>,
+};
+
+@vertex
+fn vs_mesh(@location(0) position: vec3<f32>, @location(1) normal: vec3<f32>, @location(2) uv: vec2<f32>) -> MeshOut {
+    var out: MeshOut;
+    out.clip = replica.view_proj * vec4<f32>(position, 1.0);
+    out.world = position;
+    out.normal = normal;
+    out.uv = uv;
+    return out;
+}
+
+@fragment
+fn fs_mesh(in: MeshOut) -> @location(0) vec4<f32> {
+    // Nearest atlas texel (row 0 holds v ≈ 1).
+    let n_atlas = replica.atlas_size;
+    let col = min(u32(max(in.uv.x, 0.0) * f32(n_atlas)), n_atlas - 1u);
+    let row = min(u32(max(1.0 - in.uv.y, 0.0) * f32(n_atlas)), n_atlas - 1u);
+    let index = row * n_atlas + col;
+    if (acc_count[index] == 0u) {
+        discard;
+    }
+    let n = normalize(in.normal);
+    var e = vec3<f32>(0.0);
+    let count = min(light_count[0], params.light_count_max);
+    for (var j = 0u; j < count; j++) {
+        let light = lights[j];
+        let f = cosine_factor(dot(n, light.direction), light.sin2_half_angle);
+        if (f <= 0.0) {
+            continue;
+        }
+        e += light.irradiance * (f * shadow_visibility(params, j, light_frames[j], in.world, n));
+    }
+    return vec4<f32>(acc_mean[index].xyz * e / 3.14159265358979, 1.0);
+}
