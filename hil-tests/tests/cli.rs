@@ -205,3 +205,62 @@ fn the_agent_handshake_decodes_on_the_host_side() {
         m => panic!("expected a hello, got {m:?}"),
     }
 }
+
+#[test]
+fn no_gpu_adapter_means_a_clear_message_and_the_cpu() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cap, out) = (dir.path().join("cap"), dir.path().join("out"));
+    synth("checker", &cap, 32, 2);
+    // This build has no GL backend: asking for GL leaves no adapter at all.
+    let reconstruct = |extra: &[&str]| {
+        Command::new(binary("rhocap"))
+            .args([
+                std::ffi::OsStr::new("reconstruct"),
+                cap.as_os_str(),
+                "--out".as_ref(),
+                out.as_os_str(),
+            ])
+            .args(extra)
+            .env("WGPU_BACKEND", "gl")
+            .output()
+            .unwrap()
+    };
+    let auto = reconstruct(&[]);
+    assert!(
+        auto.status.success(),
+        "{}",
+        String::from_utf8_lossy(&auto.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&auto.stderr).contains("no GPU adapter"),
+        "{}",
+        String::from_utf8_lossy(&auto.stderr)
+    );
+    assert_eq!(report(&out)["backend"], "cpu");
+    let forced = reconstruct(&["--backend", "gpu"]);
+    assert!(!forced.status.success());
+    let err = String::from_utf8_lossy(&forced.stderr);
+    assert!(
+        err.contains("no GPU adapter") && err.contains("--backend cpu"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn gpu_backend_writes_a_replica() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cap, out) = (dir.path().join("cap"), dir.path().join("out"));
+    synth("convex", &cap, 64, 4);
+    let o = run(
+        "rhocap",
+        args!["reconstruct", cap, "--out", out, "--backend", "gpu"],
+        true,
+    );
+    assert!(String::from_utf8_lossy(&o.stdout).contains("gpu backend on"));
+    assert!(out.join("replica.png").exists() && out.join("replica.exr").exists());
+    let r = report(&out);
+    assert_eq!(r["backend"], "gpu");
+    assert!(r["adapter"].as_str().is_some());
+    assert!(r["texel_totals"]["fused"].as_u64().unwrap() > 0);
+}

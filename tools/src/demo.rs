@@ -43,11 +43,18 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             Some(envmaps.join("pmndrs_lab.exr")),
         ),
     ];
+    // The GPU backend joins where an adapter exists.
+    let (backends, adapter) = match rhocap_host::recon::gpu::GpuContext::new() {
+        Ok(ctx) => (vec![Backend::Cpu, Backend::Gpu], ctx.adapter_name()),
+        Err(e) => {
+            eprintln!("{e}");
+            (vec![Backend::Cpu], "no adapter".to_string())
+        }
+    };
     let mut lines = Vec::new();
     let mut tables = Vec::new();
     for (name, scene, envmap) in runs {
         let capture_dir = args.out.join(&name).join("capture");
-        let recon_dir = args.out.join(&name).join("reconstruction");
         eprintln!("{name}: synthesizing {} frames …", args.frames);
         let opts = SynthOptions {
             envmap,
@@ -61,29 +68,41 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             s.seconds
         );
         let capture = read_capture(&capture_dir)?;
-        let run = RunOptions {
-            backend: Some(Backend::Cpu),
-            atlas_size: None,
-            settings: Settings::default(),
-            max_frames: None,
-            replica: true,
-        };
-        let outcome = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false))?;
-        rhocap_host::output::write_outcome(&recon_dir, &outcome)?;
-        let r = &outcome.report;
-        eprintln!("{name}: {:.0} ms/frame", r.mean_frame_millis.reconstruct);
-        if let Some(m) = &r.error {
-            lines.push(format_metrics(&name, m));
-        }
-        if let Some(rows) = &r.patches {
-            tables.push((
-                name.trim_start_matches("checker-").to_string(),
-                rows.clone(),
-            ));
+        for &backend in &backends {
+            let run = RunOptions {
+                backend: Some(backend),
+                atlas_size: None,
+                settings: Settings::default(),
+                max_frames: None,
+                replica: true,
+            };
+            let outcome = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false))?;
+            let tag = match backend {
+                Backend::Cpu => "cpu",
+                Backend::Gpu => "gpu",
+            };
+            rhocap_host::output::write_outcome(
+                &args.out.join(&name).join(format!("reconstruction-{tag}")),
+                &outcome,
+            )?;
+            let r = &outcome.report;
+            eprintln!(
+                "{name} ({tag}): {:.0} ms/frame",
+                r.mean_frame_millis.reconstruct
+            );
+            if let Some(m) = &r.error {
+                lines.push(format_metrics(&format!("{name} ({tag})"), m));
+            }
+            if let (Some(rows), Backend::Cpu) = (&r.patches, backend) {
+                tables.push((
+                    name.trim_start_matches("checker-").to_string(),
+                    rows.clone(),
+                ));
+            }
         }
     }
     println!(
-        "\nAlbedo error against ground truth (CPU reference, {} lights, {}² atlas):",
+        "\nAlbedo error against ground truth ({} lights, {}² atlas; cpu = the reference, gpu = wgpu on {adapter}):",
         Settings::default().lights,
         args.atlas_size
     );
@@ -95,7 +114,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         print!("{}", format_patch_table(&tables));
     }
     println!(
-        "\nOutputs: {}/<scene>/{{capture,reconstruction}}/ (albedo.exr, uncertainty.exr, confidence.exr, report.json)",
+        "\nOutputs: {}/<scene>/{{capture,reconstruction-cpu,reconstruction-gpu}}/ (albedo.exr, uncertainty.exr, confidence.exr, replica.png, replica.exr, report.json)",
         args.out.display()
     );
     Ok(())

@@ -131,3 +131,83 @@ impl Fusion {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recon::gpu::resources::{storage_buffer_init, texture};
+
+    /// 10⁵ frames of fusion in f32 on the device: the running mean stays
+    /// where it belongs (no drift), the counts are exact.
+    #[test]
+    fn hundred_thousand_gpu_frames_do_not_drift() {
+        let ctx = GpuContext::new().expect("a GPU adapter (lavapipe in CI)");
+        let size = 8u32;
+        let n = (size * size) as usize;
+        // L = 0.4·E/π everywhere with confidence 0.37: ρ_t = 0.4 each frame.
+        let e = 3.0f32;
+        let l = 0.4 * e / std::f32::consts::PI;
+        let obs = texture(
+            &ctx,
+            "obs",
+            size,
+            size,
+            wgpu::TextureFormat::Rgba32Float,
+            wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            1,
+        );
+        let texels: Vec<[f32; 4]> = vec![[l, l, l, 0.37]; n];
+        ctx.queue.write_texture(
+            obs.as_image_copy(),
+            bytemuck::cast_slice(&texels),
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(size * 16),
+                rows_per_image: Some(size),
+            },
+            wgpu::Extent3d {
+                width: size,
+                height: size,
+                depth_or_array_layers: 1,
+            },
+        );
+        let irr = storage_buffer_init(&ctx, "e", bytemuck::cast_slice(&vec![[e, e, e, 1.0f32]; n]));
+        let total = storage_buffer_init(
+            &ctx,
+            "total",
+            bytemuck::cast_slice(&[[10.0f32, 10.0, 10.0, 1.0]]),
+        );
+        for rule in [FusionRule::Mean, FusionRule::Exponential { lambda: 0.02 }] {
+            let f = Fusion::new(
+                &ctx,
+                &obs,
+                &irr,
+                &total,
+                size,
+                rule,
+                &ReflectanceRules::default(),
+            );
+            const FRAMES: usize = 100_000;
+            for _ in 0..FRAMES / 5000 {
+                let mut enc = ctx.device.create_command_encoder(&Default::default());
+                for _ in 0..5000 {
+                    f.encode(&mut enc);
+                }
+                ctx.queue.submit([enc.finish()]);
+            }
+            let acc = f.read(&ctx).unwrap();
+            for a in &acc {
+                assert_eq!(a.count, FRAMES as u32, "{rule:?}");
+                for c in 0..3 {
+                    assert!(
+                        (a.mean[c] - 0.4).abs() < 1e-5,
+                        "{rule:?}: mean {:?}",
+                        a.mean
+                    );
+                    assert!(a.spread[c].abs() < 1e-6, "{rule:?}: spread {:?}", a.spread);
+                }
+            }
+            assert_eq!(f.read_stats(&ctx).unwrap().fused, FRAMES * n);
+        }
+    }
+}
