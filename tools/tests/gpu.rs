@@ -153,7 +153,7 @@ fn id_buffer_and_inverse_texturing_match_the_cpu() {
 /// grow.
 #[test]
 fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
-    let rel_err = |kind: SceneKind, tile: u32| -> f64 {
+    let rel_err = |kind: SceneKind, tile: u32, pcf: bool| -> f64 {
         let s = scene(kind, 3);
         let (f, env, lights) = load(&s, 1);
         let frame = Frame {
@@ -170,6 +170,7 @@ fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
             &s.mesh,
             Settings {
                 shadow_tile: tile,
+                pcf,
                 ..settings()
             },
             &s.capture.observation_camera,
@@ -187,14 +188,21 @@ fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
         }
         sum / n
     };
-    let convex = rel_err(SceneKind::Convex, 128);
-    let concave_128 = rel_err(SceneKind::Concave, 128);
-    let concave_512 = rel_err(SceneKind::Concave, 512);
+    let convex = rel_err(SceneKind::Convex, 128, false);
+    let concave_128 = rel_err(SceneKind::Concave, 128, false);
+    let concave_128_pcf = rel_err(SceneKind::Concave, 128, true);
+    let concave_512 = rel_err(SceneKind::Concave, 512, false);
     eprintln!(
         "mean |ΔE|/E: convex {convex:.4}; concave {concave_128:.4} (128² tiles), {concave_512:.4} (512² tiles)"
     );
     assert!(convex < 0.005, "convex: {convex}");
     assert!(concave_128 < 0.06, "concave 128: {concave_128}");
+    eprintln!("with 3×3 PCF at 128²: {concave_128_pcf:.4}");
+    // PCF blurs each shadow edge over 3×3 map texels: it differs from the
+    // hard lookup and, against hard point-light shadow rays, moves a little
+    // further away (a trade for smoother replica shadows).
+    assert!(concave_128_pcf != concave_128);
+    assert!(concave_128_pcf < 0.1, "pcf {concave_128_pcf}");
     assert!(
         concave_512 < concave_128,
         "finer shadow maps must get closer to ray tracing: {concave_512} vs {concave_128}"
