@@ -18,6 +18,8 @@ pub struct Irradiance {
     light_frames: wgpu::Buffer,
     pub lights_uniform: wgpu::Buffer,
     pub frames_uniform: wgpu::Buffer,
+    /// Per light: sin α and the cap factor sampled across the horizon band.
+    pub cap_lut: wgpu::Buffer,
     size: u32,
 }
 
@@ -50,6 +52,11 @@ impl Irradiance {
             (super::lights::MAX_LIGHTS * 48) as u64,
         );
         // mat3x3<f32> is 48 bytes in storage.
+        let cap_lut = storage_buffer(
+            ctx,
+            "cap factor tables",
+            (super::lights::MAX_LIGHTS * 34 * 4) as u64,
+        );
         let light_frames =
             storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
         let bind = bind_group(
@@ -66,6 +73,7 @@ impl Irradiance {
                 irradiance.as_entire_binding(),
                 wgpu::BindingResource::TextureView(&view(observation_atlas)),
                 frames_uniform.as_entire_binding(),
+                cap_lut.as_entire_binding(),
             ],
         );
         let total_pipeline =
@@ -80,6 +88,7 @@ impl Irradiance {
                 light_count.as_entire_binding(),
                 light_total.as_entire_binding(),
                 light_frames.as_entire_binding(),
+                cap_lut.as_entire_binding(),
             ],
         );
         Self {
@@ -93,6 +102,7 @@ impl Irradiance {
             light_frames,
             lights_uniform,
             frames_uniform,
+            cap_lut,
             size,
         }
     }

@@ -195,6 +195,7 @@ impl GpuReconstruction {
                 light_count: lights.count_buffer(),
                 shadow_params: &shadows.params_buffer,
                 shadow_depths: &shadows.depth_buffer,
+                cap_lut: &irradiance.cap_lut,
             },
         );
         Ok(Self {

@@ -29,6 +29,7 @@ pub struct ReplicaInputs<'a> {
     pub light_count: &'a wgpu::Buffer,
     pub shadow_params: &'a wgpu::Buffer,
     pub shadow_depths: &'a wgpu::Buffer,
+    pub cap_lut: &'a wgpu::Buffer,
 }
 
 #[derive(Debug)]
@@ -126,6 +127,7 @@ impl ReplicaPass {
                 entry(6, inputs.shadow_params.as_entire_binding()),
                 entry(7, inputs.shadow_depths.as_entire_binding()),
                 entry(8, inputs.fused_count.as_entire_binding()),
+                entry(9, inputs.cap_lut.as_entire_binding()),
             ],
         });
         let usage = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;

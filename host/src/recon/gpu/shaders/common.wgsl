@@ -54,3 +54,22 @@ fn light_space(p: vec3<f32>, w: vec3<f32>, radius: f32) -> vec3<f32> {
     let b = light_basis(w);
     return vec3<f32>(dot(p, b[0]) / radius, dot(p, b[1]) / radius, (radius - dot(p, w)) / (2.0 * radius));
 }
+
+// The cap factor through a per-light table: inside the band where the cap
+// crosses the horizon (|cos θ| < sin α) Snyder's formula costs an acos and
+// an atan per texel and light; the table, filled once per frame by
+// cs_light_total, holds CAP_LUT_STEPS + 1 samples over that band (linear
+// interpolation: relative error ~1e-4 on a smooth, monotonic curve).
+const CAP_LUT_STEPS: u32 = 32u;
+const CAP_LUT_STRIDE: u32 = 34u; // sin α, then the samples
+
+fn cap_lut_fill(lut_base: u32, s2: f32) -> array<f32, 34> {
+    var out: array<f32, 34>;
+    let s = sqrt(max(s2, 0.0));
+    out[0] = s;
+    for (var i = 0u; i <= CAP_LUT_STEPS; i++) {
+        let c = -s + 2.0 * s * f32(i) / f32(CAP_LUT_STEPS);
+        out[i + 1u] = cosine_factor(c, s2);
+    }
+    return out;
+}

@@ -15,6 +15,20 @@
 @group(0) @binding(6) var<storage, read_write> irradiance: array<vec4<f32>>;
 @group(0) @binding(7) var observation_atlas: texture_2d<f32>;
 @group(0) @binding(8) var<uniform> light_frames: array<mat3x3<f32>, 1024>;
+@group(0) @binding(9) var<storage, read> cap_lut: array<f32>;
+
+// cosine_factor through light j's table (see common.wgsl).
+fn cap_factor(j: u32, cos_theta: f32, s2: f32) -> f32 {
+    if (s2 <= 1e-12 || cos_theta * cos_theta >= s2) {
+        return max(cos_theta, 0.0);
+    }
+    let base = j * CAP_LUT_STRIDE;
+    let s = cap_lut[base];
+    let t = clamp((cos_theta + s) / (2.0 * s), 0.0, 1.0) * f32(CAP_LUT_STEPS);
+    let i = min(u32(t), CAP_LUT_STEPS - 1u);
+    let f = t - f32(i);
+    return mix(cap_lut[base + 1u + i], cap_lut[base + 2u + i], f);
+}
 
 @compute @workgroup_size(8, 8)
 fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -34,7 +48,7 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
     let count = min(light_count[0], params.light_count_max);
     for (var j = 0u; j < count; j++) {
         let light = lights[j];
-        let f = cosine_factor(dot(n, light.direction), light.sin2_half_angle);
+        let f = cap_factor(j, dot(n, light.direction), light.sin2_half_angle);
         if (f <= 0.0) {
             continue;
         }

@@ -6,6 +6,7 @@
 @group(0) @binding(1) var<storage, read> light_count: array<u32>;
 @group(0) @binding(2) var<storage, read_write> light_total: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> light_frames: array<mat3x3<f32>>;
+@group(0) @binding(4) var<storage, read_write> cap_lut: array<f32>;
 
 @compute @workgroup_size(1)
 fn cs_light_total() {
@@ -13,6 +14,10 @@ fn cs_light_total() {
     for (var j = 0u; j < light_count[0]; j++) {
         total += lights[j].irradiance;
         light_frames[j] = light_basis(lights[j].direction);
+        let table = cap_lut_fill(0u, lights[j].sin2_half_angle);
+        for (var k = 0u; k < CAP_LUT_STRIDE; k++) {
+            cap_lut[j * CAP_LUT_STRIDE + k] = table[k];
+        }
     }
     light_total[0] = vec4<f32>(total, f32(light_count[0]));
 }
