@@ -58,11 +58,25 @@ struct SynthArgs {
     /// Add one bounce of interreflection between parts of the object.
     #[arg(long)]
     interreflection: bool,
+    /// Scale the whole scene (object and camera path) by this factor.
+    #[arg(long, default_value_t = 1.0)]
+    scale: f64,
+    /// Move the whole scene by this offset, metres: X,Y,Z.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,0,0"
+    )]
+    offset_m: Vec<f64>,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Synth(a) if a.offset_m.len() != 3 => {
+            Err(anyhow::anyhow!("--offset-m takes three numbers: X,Y,Z"))
+        }
         Command::Synth(a) => {
             let opts = SynthOptions {
                 envmap: a.envmap,
@@ -75,6 +89,8 @@ fn main() -> std::process::ExitCode {
                 pose_jitter_m: a.pose_jitter_m,
                 seed: a.seed,
                 interreflection: a.interreflection,
+                scale: a.scale,
+                offset_m: [a.offset_m[0], a.offset_m[1], a.offset_m[2]],
                 ..SynthOptions::new(a.scene)
             };
             synthesize(&opts, &a.out).map(|s| {

@@ -184,3 +184,37 @@ fn interreflection_shows_up_as_a_direct_only_overestimate() {
         mean(&direct)
     );
 }
+
+#[test]
+fn a_1_mm_and_a_100_m_sphere_far_from_the_origin_give_the_same_estimate() {
+    // Every length scales: mesh, camera path, ray offsets, depth ranges.
+    // The light and the albedo do not, so neither may the estimate.
+    let base = run(&options(SceneKind::Convex), Settings::default())
+        .report
+        .error
+        .unwrap();
+    for (scale, offset) in [(1e-3, [0.0, 0.0, 0.0]), (100.0, [1000.0, -50.0, 2000.0])] {
+        let opts = SynthOptions {
+            scale,
+            offset_m: offset,
+            ..options(SceneKind::Convex)
+        };
+        let m = run(&opts, Settings::default()).report.error.unwrap();
+        eprintln!(
+            "scale {scale}: MAE {:.4} (scale 1: {:.4}), coverage {:.3}",
+            m.mae, base.mae, m.coverage
+        );
+        assert!(
+            (m.mae - base.mae).abs() < 0.002,
+            "scale {scale}: MAE {} vs {}",
+            m.mae,
+            base.mae
+        );
+        assert!(
+            (m.coverage - base.coverage).abs() < 0.01,
+            "scale {scale}: coverage {} vs {}",
+            m.coverage,
+            base.coverage
+        );
+    }
+}

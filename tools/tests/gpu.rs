@@ -345,3 +345,37 @@ fn replica_matches_the_cpu_rendering_and_the_golden_image() {
         "replica drifted from the golden image: mean {mean}, fraction {frac}"
     );
 }
+
+#[test]
+fn gpu_estimate_is_the_same_for_a_1_mm_and_a_100_m_object() {
+    let mae = |scale: f64, offset: [f64; 3]| {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("capture");
+        let opts = SynthOptions {
+            atlas_size: 128,
+            frames: 12,
+            scale,
+            offset_m: offset,
+            ..SynthOptions::new(SceneKind::Convex)
+        };
+        synthesize(&opts, &path).unwrap();
+        let capture = read_capture(&path).unwrap();
+        let mesh = Mesh::load_obj(&capture.mesh_path).unwrap();
+        let s = Scene {
+            _dir: dir,
+            capture,
+            mesh,
+        };
+        run(&s, Backend::Gpu, Settings::default())
+            .report
+            .error
+            .unwrap()
+            .mae
+    };
+    let base = mae(1.0, [0.0; 3]);
+    for (scale, offset) in [(1e-3, [0.0; 3]), (100.0, [1000.0, -50.0, 2000.0])] {
+        let m = mae(scale, offset);
+        eprintln!("gpu scale {scale}: MAE {m:.4} (scale 1: {base:.4})");
+        assert!((m - base).abs() < 0.002, "scale {scale}: {m} vs {base}");
+    }
+}

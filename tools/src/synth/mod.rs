@@ -61,6 +61,16 @@ pub struct SynthOptions {
     /// Add one bounce of light between parts of the object.
     #[serde(default)]
     pub interreflection: bool,
+    /// The whole scene (object and camera path) scaled by this factor and
+    /// moved to `offset_m`: for 1 mm and 100 m objects far from the origin.
+    #[serde(default = "one")]
+    pub scale: f64,
+    #[serde(default)]
+    pub offset_m: [f64; 3],
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl SynthOptions {
@@ -81,6 +91,8 @@ impl SynthOptions {
             seconds_per_frame: 0.2,
             seed: 1,
             interreflection: false,
+            scale: 1.0,
+            offset_m: [0.0; 3],
         }
     }
 
@@ -117,6 +129,28 @@ fn camera_eye(scene: SceneKind, t: f64) -> (DVec3, DVec3) {
     (eye, target)
 }
 
+/// The object scaled about the origin and moved; its albedo pattern moves
+/// with it (evaluated in the object's own coordinates).
+fn place(object: scenes::SceneObject, scale: f64, offset: DVec3) -> scenes::SceneObject {
+    if scale == 1.0 && offset == DVec3::ZERO {
+        return object;
+    }
+    let scenes::SceneObject {
+        mut mesh,
+        albedo,
+        patches,
+    } = object;
+    for p in &mut mesh.positions {
+        *p = *p * scale + offset;
+    }
+    let albedo: scenes::AlbedoFn = Box::new(move |p, uv| albedo((p - offset) / scale, uv));
+    scenes::SceneObject {
+        mesh,
+        albedo,
+        patches,
+    }
+}
+
 /// Rotates a lat-long map about +y by whole columns.
 fn rotate_columns(img: &RgbImage, shift: u32) -> RgbImage {
     RgbImage::from_fn(img.width, img.height, |c, r| {
@@ -141,6 +175,12 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
             scenes::checker_board(&scenes::colorchecker(&csv)?)
         }
     };
+    anyhow::ensure!(
+        opts.scale > 0.0 && opts.scale.is_finite(),
+        "--scale must be positive"
+    );
+    let offset = DVec3::from_array(opts.offset_m);
+    let object = place(object, opts.scale, offset);
     let env_path = opts
         .envmap
         .clone()
@@ -212,6 +252,7 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         transfer::dilate(&mut e, &covered, n, n, 4);
         let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
         let (eye, target) = camera_eye(opts.scene, t);
+        let (eye, target) = (eye * opts.scale + offset, target * opts.scale + offset);
         let pose = render::look_at(eye, target);
         let inputs = render::RenderInputs {
             mesh,
