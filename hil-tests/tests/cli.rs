@@ -264,3 +264,37 @@ fn gpu_backend_writes_a_replica() {
     assert!(r["adapter"].as_str().is_some());
     assert!(r["texel_totals"]["fused"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn a_recorded_stream_replays_through_rhocap_reconstruct() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cap, out, rec) = (
+        dir.path().join("cap"),
+        dir.path().join("out"),
+        dir.path().join("s.rhorec"),
+    );
+    synth("checker", &cap, 64, 4);
+    let o = run("rhocap", args!["record", cap, "--out", rec], true);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("4 frames"));
+    let e = run("rhocap", args!["reconstruct", rec, "--out", out], false);
+    assert!(String::from_utf8_lossy(&e.stderr).contains("needs --mesh"));
+    run(
+        "rhocap",
+        args![
+            "reconstruct",
+            rec,
+            "--out",
+            out,
+            "--mesh",
+            cap.join("mesh.obj"),
+            "--backend",
+            "cpu",
+            "--atlas-size",
+            "64"
+        ],
+        true,
+    );
+    let r = report(&out);
+    assert_eq!(r["frames_read"], 4);
+    assert!(r["estimated_texels"].as_u64().unwrap() > 0);
+}

@@ -142,14 +142,23 @@ pub fn evaluate(
     let Some(truth) = read_truth(capture)? else {
         return Ok((None, None));
     };
+    evaluate_against(mesh, albedo, &truth, capture_patches(capture).as_deref())
+}
+
+/// Error figures of an albedo atlas against a truth atlas.
+pub fn evaluate_against(
+    mesh: &Mesh,
+    albedo: &RgbaImage,
+    truth: &RgbaImage,
+    patches: Option<&[Patch]>,
+) -> Result<(Option<Metrics>, Option<Vec<PatchRow>>), PipelineError> {
     let layout: Vec<bool> = GeometryAtlas::build(mesh, albedo.width, albedo.height)
         .texels
         .iter()
         .map(Option::is_some)
         .collect();
-    let metrics = eval::compare(albedo, &truth, &layout)?;
-    let patches = capture_patches(capture).map(|p| eval::patch_table(albedo, &p));
-    Ok((Some(metrics), patches))
+    let metrics = eval::compare(albedo, truth, &layout)?;
+    Ok((Some(metrics), patches.map(|p| eval::patch_table(albedo, p))))
 }
 
 /// The backend to run: the one asked for, or (None) the GPU where an
@@ -188,6 +197,65 @@ pub fn make_backend(
     }
 }
 
+/// Frames from anywhere (a capture folder, a recording, later a live
+/// link), with what is known about them up front.
+pub struct FrameSource<'a> {
+    /// Where the frames come from, for the report.
+    pub name: String,
+    pub camera: rhocap_shared::camera::Calibration,
+    pub world_from_environment: glam::DMat3,
+    /// Frames in time order: (index, the frame or why it is unusable).
+    pub frames:
+        Box<dyn Iterator<Item = (usize, Result<crate::ingest::capture::LoadedFrame, String>)> + 'a>,
+    /// How many frames to expect (for progress).
+    pub expected: usize,
+    /// Frames already known to be bad.
+    pub rejected: Vec<Rejection>,
+    pub warnings: Vec<String>,
+    pub truth: Option<RgbaImage>,
+    pub patches: Option<Vec<Patch>>,
+}
+
+/// A capture folder as a frame source (images are read frame by frame).
+pub fn capture_source<'a>(
+    capture: &'a Capture,
+    max_frames: Option<usize>,
+) -> Result<FrameSource<'a>, PipelineError> {
+    let entries: Vec<_> = capture
+        .frames
+        .iter()
+        .take(max_frames.unwrap_or(usize::MAX))
+        .collect();
+    let expected = entries.len();
+    let mut cache = EnvCache::default();
+    let frames = entries.into_iter().map(move |entry| {
+        (
+            entry.index,
+            capture
+                .load_frame(entry, &mut cache)
+                .map_err(|e| e.to_string()),
+        )
+    });
+    Ok(FrameSource {
+        name: capture.dir.display().to_string(),
+        camera: capture.observation_camera,
+        world_from_environment: capture.world_from_environment,
+        frames: Box::new(frames),
+        expected,
+        rejected: capture
+            .rejected
+            .iter()
+            .map(|r| Rejection {
+                frame: r.index,
+                reason: r.reason.clone(),
+            })
+            .collect(),
+        warnings: capture.warnings.clone(),
+        truth: read_truth(capture)?,
+        patches: capture_patches(capture),
+    })
+}
+
 /// Runs a whole capture through the backend, in time order. Bad frames are
 /// reported and skipped; `stop` (set by Ctrl-C) ends the loop early and
 /// what was fused so far is still returned.
@@ -197,9 +265,36 @@ pub fn reconstruct_capture(
     progress: &mut dyn Progress,
     stop: &AtomicBool,
 ) -> Result<Outcome, PipelineError> {
-    let t_setup = Instant::now();
     let mesh = Mesh::load_obj(&capture.mesh_path)?;
-    let truth = read_truth(capture)?;
+    reconstruct(
+        &mesh,
+        capture_source(capture, options.max_frames)?,
+        options,
+        progress,
+        stop,
+    )
+}
+
+/// The frame loop: any source, any backend.
+pub fn reconstruct(
+    mesh: &Mesh,
+    source: FrameSource<'_>,
+    options: &RunOptions,
+    progress: &mut dyn Progress,
+    stop: &AtomicBool,
+) -> Result<Outcome, PipelineError> {
+    let t_setup = Instant::now();
+    let FrameSource {
+        name,
+        camera,
+        world_from_environment,
+        frames,
+        expected,
+        mut rejected,
+        warnings,
+        truth,
+        patches: patch_list,
+    } = source;
     let mut settings = options.settings.clone();
     settings.atlas_size = match (options.atlas_size, &truth) {
         (Some(n), _) => n,
@@ -212,29 +307,10 @@ pub fn reconstruct_capture(
             settings.atlas_size
         )));
     }
-    let (mut backend, chosen, adapter) = make_backend(
-        options.backend,
-        &mesh,
-        &settings,
-        &capture.observation_camera,
-    )?;
+    let (mut backend, chosen, adapter) = make_backend(options.backend, mesh, &settings, &camera)?;
     let setup_ms = t_setup.elapsed().as_secs_f64() * 1e3;
-
-    let mut rejected: Vec<Rejection> = capture
-        .rejected
-        .iter()
-        .map(|r| Rejection {
-            frame: r.index,
-            reason: r.reason.clone(),
-        })
-        .collect();
-    let frames: Vec<_> = capture
-        .frames
-        .iter()
-        .take(options.max_frames.unwrap_or(usize::MAX))
-        .collect();
-    progress.start(frames.len());
-    let mut cache = EnvCache::default();
+    let frames_in_source = expected + rejected.len();
+    progress.start(expected);
     let mut totals = FrameStats::default();
     let mut millis = StageMillis {
         setup: setup_ms,
@@ -242,32 +318,36 @@ pub fn reconstruct_capture(
     };
     let mut read = 0usize;
     let mut interrupted = false;
-    for (done, entry) in frames.iter().enumerate() {
+    let mut frames = frames;
+    let mut done = 0usize;
+    loop {
         if stop.load(Ordering::Relaxed) {
-            interrupted = true;
+            interrupted = done < expected;
             break;
         }
         let t0 = Instant::now();
-        let loaded = match capture.load_frame(entry, &mut cache) {
+        let Some((index, loaded)) = frames.next() else {
+            break;
+        };
+        done += 1;
+        let loaded = match loaded {
             Ok(f) => f,
-            Err(e) => {
-                let reason = e.to_string();
-                progress.frame(done + 1, entry.index, Err(&reason));
+            Err(reason) => {
+                progress.frame(done, index, Err(&reason));
                 rejected.push(Rejection {
-                    frame: entry.index,
+                    frame: index,
                     reason,
                 });
                 continue;
             }
         };
         let t1 = Instant::now();
-        let environment =
-            Environment::new(loaded.environment.clone(), capture.world_from_environment);
+        let environment = Environment::new(loaded.environment.clone(), world_from_environment);
         let frame = Frame {
             index: loaded.index,
             time_secs: loaded.time_secs,
             observation: &loaded.observation,
-            camera: &capture.observation_camera,
+            camera: &camera,
             environment: &environment,
             world_from_camera: loaded.world_from_camera,
         };
@@ -282,7 +362,7 @@ pub fn reconstruct_capture(
         totals.withheld_implausible += stats.withheld_implausible;
         totals.clamped += stats.clamped;
         totals.lights = totals.lights.max(stats.lights);
-        progress.frame(done + 1, entry.index, Ok(&stats));
+        progress.frame(done, index, Ok(&stats));
     }
     progress.finish();
     if let Some(t) = backend.totals() {
@@ -299,15 +379,18 @@ pub fn reconstruct_capture(
     };
     let layout_texels = backend.layout_texels();
     let estimated_texels = atlases.albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
-    let (error, patches) = evaluate(capture, &mesh, &atlases.albedo)?;
+    let (error, patches) = match &truth {
+        Some(t) => evaluate_against(mesh, &atlases.albedo, t, patch_list.as_deref())?,
+        None => (None, None),
+    };
     let per = read.max(1) as f64;
     let report = Report {
         format: "rhocap-report/1".into(),
-        capture: capture.dir.display().to_string(),
+        capture: name,
         backend: chosen,
         adapter,
         settings,
-        frames_in_capture: capture.frames.len() + capture.rejected.len(),
+        frames_in_capture: frames_in_source,
         frames_read: read,
         frames_rejected: rejected,
         interrupted,
@@ -325,7 +408,7 @@ pub fn reconstruct_capture(
         },
         total_millis: millis,
         texel_totals: totals,
-        warnings: capture.warnings.clone(),
+        warnings,
         error,
         patches,
     };
@@ -334,4 +417,14 @@ pub fn reconstruct_capture(
         report,
         replica,
     })
+}
+
+impl std::fmt::Debug for FrameSource<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FrameSource")
+            .field("name", &self.name)
+            .field("expected", &self.expected)
+            .field("rejected", &self.rejected.len())
+            .finish_non_exhaustive()
+    }
 }

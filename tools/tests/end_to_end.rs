@@ -218,3 +218,74 @@ fn a_1_mm_and_a_100_m_sphere_far_from_the_origin_give_the_same_estimate() {
         );
     }
 }
+
+#[test]
+fn a_recording_of_a_capture_reconstructs_like_the_capture() {
+    use rhocap_host::ingest::recording::{recording_source, write_recording};
+    use rhocap_host::pipeline::reconstruct;
+    use rhocap_host::scene::Mesh;
+    let dir = tempfile::tempdir().unwrap();
+    let capture_dir = dir.path().join("capture");
+    synthesize(
+        &SynthOptions {
+            frames: 12,
+            ..options(SceneKind::Convex)
+        },
+        &capture_dir,
+    )
+    .unwrap();
+    let capture = read_capture(&capture_dir).unwrap();
+    let rec = dir.path().join("capture.rhorec");
+    assert_eq!(write_recording(&capture, &rec).unwrap(), 12);
+    let run = RunOptions {
+        backend: Some(Backend::Cpu),
+        atlas_size: Some(128),
+        settings: Settings::default(),
+        max_frames: None,
+        replica: false,
+    };
+    let mesh = Mesh::load_obj(&capture.mesh_path).unwrap();
+    let direct = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    let replayed = reconstruct(
+        &mesh,
+        recording_source(&rec, None).unwrap(),
+        &run,
+        &mut Quiet,
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    assert_eq!(replayed.report.frames_read, 12);
+    let (mut d, mut n) = (0.0, 0.0);
+    for (a, b) in direct
+        .atlases
+        .albedo
+        .pixels
+        .iter()
+        .zip(&replayed.atlases.albedo.pixels)
+    {
+        if a[3] > 0.0 && b[3] > 0.0 {
+            d += (a[1] - b[1]).abs() as f64;
+            n += 1.0;
+        }
+    }
+    // The stream carries half floats: the estimate moves by their rounding only.
+    assert!(n > 1000.0 && d / n < 2e-3, "mean |Δρ| {} over {n}", d / n);
+
+    // Cut mid-frame: every complete frame before the cut is used, and the
+    // cut is reported.
+    let bytes = std::fs::read(&rec).unwrap();
+    let cut = dir.path().join("cut.rhorec");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let source = recording_source(&cut, None).unwrap();
+    assert!(
+        source.warnings.iter().any(|w| w.contains("cut mid-frame")),
+        "{:?}",
+        source.warnings
+    );
+    let partial = reconstruct(&mesh, source, &run, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    assert!(
+        (5..12).contains(&partial.report.frames_read),
+        "{}",
+        partial.report.frames_read
+    );
+}

@@ -31,6 +31,17 @@ pub enum Command {
     Eval(EvalArgs),
     /// Benchmark both backends: per-stage ms and frames per second.
     Bench(BenchArgs),
+    /// Write a capture folder as a recording (the agent's stream format).
+    Record(RecordArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    /// Capture folder (with capture.json).
+    pub capture: PathBuf,
+    /// Recording file to write.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -70,11 +81,14 @@ pub enum FusionArg {
 
 #[derive(Debug, clap::Args)]
 pub struct ReconstructArgs {
-    /// Capture folder (with capture.json).
+    /// Capture folder (with capture.json), or a recording file.
     pub capture: PathBuf,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
+    /// The object's mesh (OBJ), for a recording (a capture folder names its own).
+    #[arg(long)]
+    pub mesh: Option<PathBuf>,
     /// Reconstruction backend [default: gpu where an adapter exists, else cpu].
     #[arg(long, value_enum)]
     pub backend: Option<Backend>,
@@ -163,6 +177,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Reconstruct(args) => reconstruct(&args),
         Command::Eval(args) => eval(&args),
+        Command::Record(args) => {
+            let capture = crate::ingest::capture::read_capture(&args.capture)?;
+            let n = crate::ingest::recording::write_recording(&capture, &args.out)?;
+            println!("wrote {} ({n} frames)", args.out.display());
+            Ok(())
+        }
         Command::Bench(args) => {
             let mut configs = match args.config {
                 BenchConfigArg::Paper => vec![crate::bench::BenchConfig::paper()],
@@ -187,12 +207,30 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
     let options = args.run_options()?;
-    let capture = crate::ingest::capture::read_capture(&args.capture)?;
-    for w in &capture.warnings {
+    // A folder is a capture; a file is a recording of the agent's stream.
+    let capture;
+    let (mesh, source) = if args.capture.is_file() {
+        let mesh_path = args
+            .mesh
+            .as_ref()
+            .with_context(|| format!("{}: a recording needs --mesh OBJ", args.capture.display()))?;
+        (
+            crate::scene::Mesh::load_obj(mesh_path)?,
+            crate::ingest::recording::recording_source(&args.capture, options.max_frames)?,
+        )
+    } else {
+        capture = crate::ingest::capture::read_capture(&args.capture)?;
+        for r in &capture.rejected {
+            tracing::warn!("skipping frame {}: {}", r.index, r.reason);
+        }
+        let mesh = crate::scene::Mesh::load_obj(args.mesh.as_ref().unwrap_or(&capture.mesh_path))?;
+        (
+            mesh,
+            pipeline::capture_source(&capture, options.max_frames)?,
+        )
+    };
+    for w in &source.warnings {
         tracing::warn!("{w}");
-    }
-    for r in &capture.rejected {
-        tracing::warn!("skipping frame {}: {}", r.index, r.reason);
     }
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -209,7 +247,7 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
         });
     }
     let mut progress = progress::for_terminal();
-    let outcome = pipeline::reconstruct_capture(&capture, &options, progress.as_mut(), &stop)?;
+    let outcome = pipeline::reconstruct(&mesh, source, &options, progress.as_mut(), &stop)?;
     let written = crate::output::write_outcome(&args.out, &outcome)?;
     let r = &outcome.report;
     println!(

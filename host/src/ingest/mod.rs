@@ -4,3 +4,4 @@
 //! `shared/spec/capture-format.md`): `capture.json` plus the observation,
 //! environment and ground-truth EXR files it names.
 pub mod capture;
+pub mod recording;
