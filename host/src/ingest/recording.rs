@@ -348,7 +348,8 @@ mod tests {
         let m = pose_at(&poses, 200).unwrap();
         let (_, r, t) = m.to_scale_rotation_translation();
         assert!((t - DVec3::new(1.0, 0.0, 0.0)).length() < 1e-12);
-        assert!((r.angle_between(DQuat::from_rotation_y(0.5))).abs() < 1e-9);
+        // angle_between goes through acos: ~1e-8 resolution near 0.
+        assert!(r.angle_between(DQuat::from_rotation_y(0.5)).abs() < 1e-6);
         assert_eq!(pose_at(&poses, 300), Some(b));
         assert_eq!(pose_at(&poses, 50), None);
         assert_eq!(pose_at(&poses, 400), None);
