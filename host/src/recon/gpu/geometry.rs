@@ -2,7 +2,9 @@
 //! position (relative to the mesh centre) and normal per texel, and the
 //! facet id (+1; 0 outside the layout) in the position's w.
 
-use super::resources::{VERTEX_LAYOUT, texture, view};
+use super::resources::{
+    PipelineSpec, VERTEX_LAYOUT, clearing_pass, render_pipeline, target, texture, view,
+};
 use super::{GpuContext, GpuError, shaders};
 
 pub const POSITION_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba32Float;
@@ -37,69 +39,22 @@ pub fn build(
     );
     let normal = texture(ctx, "geometry normal", size, size, NORMAL_FORMAT, usage, 1);
     let module = ctx.shader("geometry", shaders::GEOMETRY);
-    let targets = [
-        Some(wgpu::ColorTargetState {
-            format: POSITION_FORMAT,
-            blend: None,
-            write_mask: wgpu::ColorWrites::ALL,
-        }),
-        Some(wgpu::ColorTargetState {
-            format: NORMAL_FORMAT,
-            blend: None,
-            write_mask: wgpu::ColorWrites::ALL,
-        }),
-    ];
-    let pipeline = ctx
-        .device
-        .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("geometry atlas"),
-            layout: None,
-            vertex: wgpu::VertexState {
-                module: &module,
-                entry_point: Some("vs_uv"),
-                compilation_options: Default::default(),
-                buffers: &[Some(VERTEX_LAYOUT)],
-            },
-            primitive: wgpu::PrimitiveState {
-                cull_mode: None,
-                ..Default::default()
-            },
-            depth_stencil: None,
-            multisample: Default::default(),
-            fragment: Some(wgpu::FragmentState {
-                module: &module,
-                entry_point: Some("fs_geometry"),
-                compilation_options: Default::default(),
-                targets: &targets,
-            }),
-            multiview_mask: None,
-            cache: None,
-        });
-    let views = [view(&position), view(&normal)];
+    let pipeline = render_pipeline(
+        ctx,
+        &PipelineSpec {
+            label: "geometry atlas",
+            module: &module,
+            vertex: "vs_uv",
+            fragment: Some("fs_geometry"),
+            buffers: &[Some(VERTEX_LAYOUT)],
+            targets: &[target(POSITION_FORMAT), target(NORMAL_FORMAT)],
+            depth: None,
+        },
+    );
+    let (pv, nv) = (view(&position), view(&normal));
     let mut enc = ctx.device.create_command_encoder(&Default::default());
     {
-        let attachments: Vec<Option<wgpu::RenderPassColorAttachment<'_>>> = views
-            .iter()
-            .map(|v| {
-                Some(wgpu::RenderPassColorAttachment {
-                    view: v,
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })
-            })
-            .collect();
-        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-            label: Some("geometry atlas"),
-            color_attachments: &attachments,
-            depth_stencil_attachment: None,
-            timestamp_writes: None,
-            occlusion_query_set: None,
-            multiview_mask: None,
-        });
+        let mut pass = clearing_pass(&mut enc, "geometry atlas", &[&pv, &nv], None);
         pass.set_pipeline(&pipeline);
         pass.set_vertex_buffer(0, vertices.slice(..));
         pass.draw(0..vertex_count, 0..1);

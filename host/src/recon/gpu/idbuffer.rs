@@ -1,6 +1,9 @@
 //! Id buffer pass: facet ids and depth seen from the observation camera.
 
-use super::resources::{VERTEX_LAYOUT, bind_group, texture, uniform_buffer, view};
+use super::resources::{
+    PipelineSpec, VERTEX_LAYOUT, bind_group, clearing_pass, render_pipeline, target, texture,
+    uniform_buffer, view,
+};
 use super::{GpuContext, shaders};
 
 pub const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
@@ -20,42 +23,18 @@ pub struct IdBuffer {
 impl IdBuffer {
     pub fn new(ctx: &GpuContext, width: u32, height: u32) -> Self {
         let module = ctx.shader("idbuffer", shaders::ID_BUFFER);
-        let pipeline = ctx
-            .device
-            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some("id buffer"),
-                layout: None,
-                vertex: wgpu::VertexState {
-                    module: &module,
-                    entry_point: Some("vs_id"),
-                    compilation_options: Default::default(),
-                    buffers: &[Some(VERTEX_LAYOUT)],
-                },
-                primitive: wgpu::PrimitiveState {
-                    cull_mode: None,
-                    ..Default::default()
-                },
-                depth_stencil: Some(wgpu::DepthStencilState {
-                    format: DEPTH_FORMAT,
-                    depth_write_enabled: Some(true),
-                    depth_compare: Some(wgpu::CompareFunction::Less),
-                    stencil: Default::default(),
-                    bias: Default::default(),
-                }),
-                multisample: Default::default(),
-                fragment: Some(wgpu::FragmentState {
-                    module: &module,
-                    entry_point: Some("fs_id"),
-                    compilation_options: Default::default(),
-                    targets: &[Some(wgpu::ColorTargetState {
-                        format: ID_FORMAT,
-                        blend: None,
-                        write_mask: wgpu::ColorWrites::ALL,
-                    })],
-                }),
-                multiview_mask: None,
-                cache: None,
-            });
+        let pipeline = render_pipeline(
+            ctx,
+            &PipelineSpec {
+                label: "id buffer",
+                module: &module,
+                vertex: "vs_id",
+                fragment: Some("fs_id"),
+                buffers: &[Some(VERTEX_LAYOUT)],
+                targets: &[target(ID_FORMAT)],
+                depth: Some((true, wgpu::CompareFunction::Less)),
+            },
+        );
         let usage = wgpu::TextureUsages::RENDER_ATTACHMENT
             | wgpu::TextureUsages::TEXTURE_BINDING
             | wgpu::TextureUsages::COPY_SRC;
@@ -90,29 +69,7 @@ impl IdBuffer {
     ) {
         ctx.queue
             .write_buffer(&self.uniform, 0, bytemuck::cast_slice(&view_proj));
-        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-            label: Some("id buffer"),
-            color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                view: &self.ids_view,
-                depth_slice: None,
-                resolve_target: None,
-                ops: wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                    store: wgpu::StoreOp::Store,
-                },
-            })],
-            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                view: &self.depth_view,
-                depth_ops: Some(wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(1.0),
-                    store: wgpu::StoreOp::Store,
-                }),
-                stencil_ops: None,
-            }),
-            timestamp_writes: None,
-            occlusion_query_set: None,
-            multiview_mask: None,
-        });
+        let mut pass = clearing_pass(enc, "id buffer", &[&self.ids_view], Some(&self.depth_view));
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind, &[]);
         pass.set_vertex_buffer(0, vertices.slice(..));

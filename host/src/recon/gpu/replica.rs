@@ -1,7 +1,10 @@
 //! Replica pass: the mesh with the estimated albedo under the frame's
 //! lights and packed shadow maps, composited over the observation frame.
 
-use super::resources::{VERTEX_LAYOUT, read_texture, texture, uniform_buffer, view};
+use super::resources::{
+    PipelineSpec, VERTEX_LAYOUT, clearing_pass, read_texture, render_pipeline, target, texture,
+    uniform_buffer, view,
+};
 use super::{GpuContext, GpuError, shaders};
 use crate::image::RgbImage;
 
@@ -50,60 +53,33 @@ fn entry(binding: u32, resource: wgpu::BindingResource<'_>) -> wgpu::BindGroupEn
 impl ReplicaPass {
     pub fn new(ctx: &GpuContext, width: u32, height: u32, inputs: &ReplicaInputs<'_>) -> Self {
         let module = ctx.shader("replica", shaders::REPLICA);
-        let pipeline = |vs: &str,
-                        fs: &str,
-                        buffers: &[Option<wgpu::VertexBufferLayout<'_>>],
-                        depth_write: bool,
-                        compare: wgpu::CompareFunction| {
-            ctx.device
-                .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                    label: Some("replica"),
-                    layout: None,
-                    vertex: wgpu::VertexState {
-                        module: &module,
-                        entry_point: Some(vs),
-                        compilation_options: Default::default(),
-                        buffers,
-                    },
-                    primitive: wgpu::PrimitiveState {
-                        cull_mode: None,
-                        ..Default::default()
-                    },
-                    depth_stencil: Some(wgpu::DepthStencilState {
-                        format: DEPTH,
-                        depth_write_enabled: Some(depth_write),
-                        depth_compare: Some(compare),
-                        stencil: Default::default(),
-                        bias: Default::default(),
-                    }),
-                    multisample: Default::default(),
-                    fragment: Some(wgpu::FragmentState {
-                        module: &module,
-                        entry_point: Some(fs),
-                        compilation_options: Default::default(),
-                        targets: &[Some(wgpu::ColorTargetState {
-                            format: TARGET,
-                            blend: None,
-                            write_mask: wgpu::ColorWrites::ALL,
-                        })],
-                    }),
-                    multiview_mask: None,
-                    cache: None,
-                })
+        let targets = [target(TARGET)];
+        let spec = |vertex, fragment, buffers, depth| PipelineSpec {
+            label: "replica",
+            module: &module,
+            vertex,
+            fragment: Some(fragment),
+            buffers,
+            targets: &targets,
+            depth: Some(depth),
         };
-        let background = pipeline(
-            "vs_background",
-            "fs_background",
-            &[],
-            false,
-            wgpu::CompareFunction::Always,
+        let background = render_pipeline(
+            ctx,
+            &spec(
+                "vs_background",
+                "fs_background",
+                &[],
+                (false, wgpu::CompareFunction::Always),
+            ),
         );
-        let mesh = pipeline(
-            "vs_mesh",
-            "fs_mesh",
-            &[Some(VERTEX_LAYOUT)],
-            true,
-            wgpu::CompareFunction::Less,
+        let mesh = render_pipeline(
+            ctx,
+            &spec(
+                "vs_mesh",
+                "fs_mesh",
+                &[Some(VERTEX_LAYOUT)],
+                (true, wgpu::CompareFunction::Less),
+            ),
         );
         let uniform = uniform_buffer(ctx, "replica", std::mem::size_of::<ReplicaUniform>() as u64);
         let obs_view = view(inputs.observation);
@@ -158,29 +134,7 @@ impl ReplicaPass {
         let (tv, dv) = (view(&self.target), view(&self.depth));
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         {
-            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("replica"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &tv,
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })],
-                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &dv,
-                    depth_ops: Some(wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(1.0),
-                        store: wgpu::StoreOp::Store,
-                    }),
-                    stencil_ops: None,
-                }),
-                timestamp_writes: None,
-                occlusion_query_set: None,
-                multiview_mask: None,
-            });
+            let mut pass = clearing_pass(&mut enc, "replica", &[&tv], Some(&dv));
             pass.set_pipeline(&self.background);
             pass.set_bind_group(0, &self.background_bind, &[]);
             pass.draw(0..3, 0..1);

@@ -170,3 +170,100 @@ pub fn read_texture(
     }
     Ok(out)
 }
+
+/// A colour target written as is (no blending).
+pub fn target(format: wgpu::TextureFormat) -> Option<wgpu::ColorTargetState> {
+    Some(wgpu::ColorTargetState {
+        format,
+        blend: None,
+        write_mask: wgpu::ColorWrites::ALL,
+    })
+}
+
+/// What differs between the passes' render pipelines.
+#[derive(Debug)]
+pub struct PipelineSpec<'a> {
+    pub label: &'a str,
+    pub module: &'a wgpu::ShaderModule,
+    pub vertex: &'a str,
+    pub fragment: Option<&'a str>,
+    pub buffers: &'a [Option<wgpu::VertexBufferLayout<'a>>],
+    pub targets: &'a [Option<wgpu::ColorTargetState>],
+    /// Depth32Float with (write, compare), or no depth.
+    pub depth: Option<(bool, wgpu::CompareFunction)>,
+}
+
+/// A render pipeline with an automatic layout and no culling (winding in UV
+/// space is arbitrary; depth decides visibility elsewhere).
+pub fn render_pipeline(ctx: &GpuContext, spec: &PipelineSpec<'_>) -> wgpu::RenderPipeline {
+    ctx.device
+        .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some(spec.label),
+            layout: None,
+            vertex: wgpu::VertexState {
+                module: spec.module,
+                entry_point: Some(spec.vertex),
+                compilation_options: Default::default(),
+                buffers: spec.buffers,
+            },
+            primitive: wgpu::PrimitiveState {
+                cull_mode: None,
+                ..Default::default()
+            },
+            depth_stencil: spec.depth.map(|(write, compare)| wgpu::DepthStencilState {
+                format: wgpu::TextureFormat::Depth32Float,
+                depth_write_enabled: Some(write),
+                depth_compare: Some(compare),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: spec.fragment.map(|fs| wgpu::FragmentState {
+                module: spec.module,
+                entry_point: Some(fs),
+                compilation_options: Default::default(),
+                targets: spec.targets,
+            }),
+            multiview_mask: None,
+            cache: None,
+        })
+}
+
+/// A render pass that clears its colour targets (transparent black) and its
+/// depth (to the far plane) and stores them.
+pub fn clearing_pass<'e>(
+    enc: &'e mut wgpu::CommandEncoder,
+    label: &str,
+    colors: &[&wgpu::TextureView],
+    depth: Option<&wgpu::TextureView>,
+) -> wgpu::RenderPass<'e> {
+    let color_attachments: Vec<Option<wgpu::RenderPassColorAttachment<'_>>> = colors
+        .iter()
+        .map(|v| {
+            Some(wgpu::RenderPassColorAttachment {
+                view: v,
+                depth_slice: None,
+                resolve_target: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+                    store: wgpu::StoreOp::Store,
+                },
+            })
+        })
+        .collect();
+    enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+        label: Some(label),
+        color_attachments: &color_attachments,
+        depth_stencil_attachment: depth.map(|view| wgpu::RenderPassDepthStencilAttachment {
+            view,
+            depth_ops: Some(wgpu::Operations {
+                load: wgpu::LoadOp::Clear(1.0),
+                store: wgpu::StoreOp::Store,
+            }),
+            stencil_ops: None,
+        }),
+        timestamp_writes: None,
+        occlusion_query_set: None,
+        multiview_mask: None,
+    })
+}

@@ -1,7 +1,10 @@
 //! Packed shadow maps: every light's orthographic depth map in one tile of
 //! one depth texture (8×8 tiles of 128² for 64 lights, as in the paper).
 
-use super::resources::{VERTEX_LAYOUT, bind_group, texture, uniform_buffer, view};
+use super::resources::{
+    PipelineSpec, VERTEX_LAYOUT, bind_group, clearing_pass, render_pipeline, texture,
+    uniform_buffer, view,
+};
 use super::{GpuContext, GpuError, shaders};
 
 pub const FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
@@ -73,33 +76,18 @@ impl ShadowAtlas {
         ctx.queue
             .write_buffer(&params_buffer, 0, bytemuck::bytes_of(&params));
         let module = ctx.shader("shadow", shaders::SHADOW);
-        let pipeline = ctx
-            .device
-            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some("shadow atlas"),
-                layout: None,
-                vertex: wgpu::VertexState {
-                    module: &module,
-                    entry_point: Some("vs_shadow"),
-                    compilation_options: Default::default(),
-                    buffers: &[Some(VERTEX_LAYOUT)],
-                },
-                primitive: wgpu::PrimitiveState {
-                    cull_mode: None,
-                    ..Default::default()
-                },
-                depth_stencil: Some(wgpu::DepthStencilState {
-                    format: FORMAT,
-                    depth_write_enabled: Some(true),
-                    depth_compare: Some(wgpu::CompareFunction::Less),
-                    stencil: Default::default(),
-                    bias: Default::default(),
-                }),
-                multisample: Default::default(),
+        let pipeline = render_pipeline(
+            ctx,
+            &PipelineSpec {
+                label: "shadow atlas",
+                module: &module,
+                vertex: "vs_shadow",
                 fragment: None,
-                multiview_mask: None,
-                cache: None,
-            });
+                buffers: &[Some(VERTEX_LAYOUT)],
+                targets: &[],
+                depth: Some((true, wgpu::CompareFunction::Less)),
+            },
+        );
         let bind = bind_group(
             ctx,
             "shadow",
@@ -151,21 +139,7 @@ impl ShadowAtlas {
         vertex_count: u32,
         lights: u32,
     ) {
-        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-            label: Some("shadow atlas"),
-            color_attachments: &[],
-            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                view: &self.depth_view,
-                depth_ops: Some(wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(1.0),
-                    store: wgpu::StoreOp::Store,
-                }),
-                stencil_ops: None,
-            }),
-            timestamp_writes: None,
-            occlusion_query_set: None,
-            multiview_mask: None,
-        });
+        let mut pass = clearing_pass(enc, "shadow atlas", &[], Some(&self.depth_view));
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind, &[]);
         pass.set_vertex_buffer(0, vertices.slice(..));

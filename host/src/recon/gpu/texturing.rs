@@ -3,7 +3,10 @@
 //! overflows f16's 65504), mip-mapped so that atlas triangles covering few
 //! pixels are averaged rather than aliased.
 
-use super::resources::{VERTEX_LAYOUT, bind_group, texture, uniform_buffer, view};
+use super::resources::{
+    PipelineSpec, VERTEX_LAYOUT, bind_group, clearing_pass, render_pipeline, target, texture,
+    uniform_buffer, view,
+};
 use super::{GpuContext, shaders};
 use crate::image::RgbImage;
 
@@ -87,36 +90,18 @@ impl InverseTexturing {
             1,
         );
         let module = ctx.shader("texturing", shaders::TEXTURING);
-        let pipeline = ctx
-            .device
-            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some("inverse texturing"),
-                layout: None,
-                vertex: wgpu::VertexState {
-                    module: &module,
-                    entry_point: Some("vs_uv"),
-                    compilation_options: Default::default(),
-                    buffers: &[Some(VERTEX_LAYOUT)],
-                },
-                primitive: wgpu::PrimitiveState {
-                    cull_mode: None,
-                    ..Default::default()
-                },
-                depth_stencil: None,
-                multisample: Default::default(),
-                fragment: Some(wgpu::FragmentState {
-                    module: &module,
-                    entry_point: Some("fs_texturing"),
-                    compilation_options: Default::default(),
-                    targets: &[Some(wgpu::ColorTargetState {
-                        format: ATLAS_FORMAT,
-                        blend: None,
-                        write_mask: wgpu::ColorWrites::ALL,
-                    })],
-                }),
-                multiview_mask: None,
-                cache: None,
-            });
+        let pipeline = render_pipeline(
+            ctx,
+            &PipelineSpec {
+                label: "inverse texturing",
+                module: &module,
+                vertex: "vs_uv",
+                fragment: Some("fs_texturing"),
+                buffers: &[Some(VERTEX_LAYOUT)],
+                targets: &[target(ATLAS_FORMAT)],
+                depth: None,
+            },
+        );
         let sampler = ctx.device.create_sampler(&wgpu::SamplerDescriptor {
             label: Some("observation"),
             mag_filter: wgpu::FilterMode::Linear,
@@ -141,33 +126,18 @@ impl InverseTexturing {
         );
         // Mip chain: level k is drawn from level k−1.
         let mip_module = ctx.shader("mip", shaders::MIP);
-        let mip_pipeline = ctx
-            .device
-            .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some("observation mips"),
-                layout: None,
-                vertex: wgpu::VertexState {
-                    module: &mip_module,
-                    entry_point: Some("vs_fullscreen"),
-                    compilation_options: Default::default(),
-                    buffers: &[],
-                },
-                primitive: Default::default(),
-                depth_stencil: None,
-                multisample: Default::default(),
-                fragment: Some(wgpu::FragmentState {
-                    module: &mip_module,
-                    entry_point: Some("fs_downsample"),
-                    compilation_options: Default::default(),
-                    targets: &[Some(wgpu::ColorTargetState {
-                        format: OBSERVATION_FORMAT,
-                        blend: None,
-                        write_mask: wgpu::ColorWrites::ALL,
-                    })],
-                }),
-                multiview_mask: None,
-                cache: None,
-            });
+        let mip_pipeline = render_pipeline(
+            ctx,
+            &PipelineSpec {
+                label: "observation mips",
+                module: &mip_module,
+                vertex: "vs_fullscreen",
+                fragment: Some("fs_downsample"),
+                buffers: &[],
+                targets: &[target(OBSERVATION_FORMAT)],
+                depth: None,
+            },
+        );
         let level_view = |level: u32| {
             observation.create_view(&wgpu::TextureViewDescriptor {
                 base_mip_level: level,
@@ -242,22 +212,7 @@ impl InverseTexturing {
             },
         );
         for k in 1..self.mips as usize {
-            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("mip"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &self.mip_views[k],
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })],
-                depth_stencil_attachment: None,
-                timestamp_writes: None,
-                occlusion_query_set: None,
-                multiview_mask: None,
-            });
+            let mut pass = clearing_pass(enc, "mip", &[&self.mip_views[k]], None);
             pass.set_pipeline(&self.mip_pipeline);
             pass.set_bind_group(0, &self.mip_binds[k - 1], &[]);
             pass.draw(0..3, 0..1);
@@ -275,22 +230,7 @@ impl InverseTexturing {
     ) {
         ctx.queue
             .write_buffer(&self.uniform, 0, bytemuck::bytes_of(frame));
-        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-            label: Some("inverse texturing"),
-            color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                view: &self.atlas_view,
-                depth_slice: None,
-                resolve_target: None,
-                ops: wgpu::Operations {
-                    load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                    store: wgpu::StoreOp::Store,
-                },
-            })],
-            depth_stencil_attachment: None,
-            timestamp_writes: None,
-            occlusion_query_set: None,
-            multiview_mask: None,
-        });
+        let mut pass = clearing_pass(enc, "inverse texturing", &[&self.atlas_view], None);
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind, &[]);
         pass.set_vertex_buffer(0, vertices.slice(..));
