@@ -75,12 +75,36 @@ struct Params {
     rot: [[f32; 4]; 3],
 }
 
-const SHADER_PREPARE: &str = include_str!("shaders/lights_prepare.wgsl");
-const SHADER_INVERSION: &str = include_str!("shaders/lights_inversion.wgsl");
-const SHADER_VORONOI: &str = include_str!("shaders/lights_voronoi.wgsl");
-const SHADER_MEDIAN_CUT: &str = include_str!("shaders/lights_median_cut.wgsl");
-const SHADER_REDUCE: &str = include_str!("shaders/lights_reduce.wgsl");
-const SHADER_COMPACT: &str = include_str!("shaders/lights_compact.wgsl");
+const SHADER_PREPARE: &str = concat!(
+    include_str!("shaders/lights_common.wgsl"),
+    "\n",
+    include_str!("shaders/lights_prepare.wgsl")
+);
+const SHADER_INVERSION: &str = concat!(
+    include_str!("shaders/lights_common.wgsl"),
+    "\n",
+    include_str!("shaders/lights_inversion.wgsl")
+);
+const SHADER_VORONOI: &str = concat!(
+    include_str!("shaders/lights_common.wgsl"),
+    "\n",
+    include_str!("shaders/lights_voronoi.wgsl")
+);
+const SHADER_MEDIAN_CUT: &str = concat!(
+    include_str!("shaders/lights_common.wgsl"),
+    "\n",
+    include_str!("shaders/lights_median_cut.wgsl")
+);
+const SHADER_REDUCE: &str = concat!(
+    include_str!("shaders/lights_common.wgsl"),
+    "\n",
+    include_str!("shaders/lights_reduce.wgsl")
+);
+const SHADER_COMPACT: &str = concat!(
+    include_str!("shaders/lights_common.wgsl"),
+    "\n",
+    include_str!("shaders/lights_compact.wgsl")
+);
 
 /// Every module, by name (the naga test validates each).
 pub const SHADERS: &[(&str, &str)] = &[

@@ -1,24 +1,6 @@
 // Light extraction, last pass (one workgroup): the regions that made a
 // light, in region order, into the light buffer; the rest zero; the count.
 
-struct Params {
-    width: u32,
-    height: u32,
-    count: u32,
-    extractor: u32,
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-}
-
-struct Light {
-    direction: vec3<f32>,
-    sin2_half_angle: f32,
-    irradiance: vec3<f32>,
-    pad: f32,
-}
-
-const MAX_LIGHTS: u32 = 1024u;
 const PER_THREAD: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> params: Params;

@@ -13,24 +13,6 @@
 // a few tens of f32 additions deep, and monotone (a zero-importance texel
 // gets an exactly empty CDF bin, so no point ever lands in one).
 
-struct Params {
-    width: u32,
-    height: u32,
-    count: u32,
-    extractor: u32,
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-}
-
-struct State {
-    found: u32,
-    round: u32,
-    regions: u32,
-    total: f32,
-}
-
-const FREE: u32 = 0xffffffffu;
 const PI: f32 = 3.14159265358979;
 
 @group(0) @binding(0) var<uniform> params: Params;

@@ -10,23 +10,6 @@
 // cancellation against the total, and float tricks (double-f32) are
 // undone by drivers' algebraic optimisation.
 
-struct Params {
-    width: u32,
-    height: u32,
-    count: u32,
-    extractor: u32,
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-}
-
-struct State {
-    found: u32,
-    round: u32,
-    regions: u32,
-    total: f32,
-}
-
 const NONE: u32 = 0xffffffffu;
 
 @group(0) @binding(0) var<uniform> params: Params;

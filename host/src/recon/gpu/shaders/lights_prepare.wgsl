@@ -7,25 +7,6 @@
 // `reduce_total` (one workgroup): Σ importance, hierarchically, and the
 // extraction state reset.
 
-struct Params {
-    width: u32,
-    height: u32,
-    count: u32,
-    extractor: u32,
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-}
-
-struct State {
-    found: u32,
-    round: u32,
-    regions: u32,
-    total: f32,
-}
-
-const FREE: u32 = 0xffffffffu;
-const MAX_LIGHTS: u32 = 1024u;
 const LUMINANCE: vec3<f32> = vec3<f32>(0.2126, 0.7152, 0.0722);
 
 @group(0) @binding(0) var<uniform> params: Params;

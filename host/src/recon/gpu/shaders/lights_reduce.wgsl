@@ -5,31 +5,7 @@
 // rotated into the world. Inversion regions are the texels labelled with
 // the region within its rows; median-cut regions are rectangles.
 
-struct Params {
-    width: u32,
-    height: u32,
-    count: u32,
-    extractor: u32,
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-}
-
-struct State {
-    found: u32,
-    round: u32,
-    regions: u32,
-    total: f32,
-}
-
 // `pad` is 1 for a region that makes a light, 0 otherwise.
-struct Light {
-    direction: vec3<f32>,
-    sin2_half_angle: f32,
-    irradiance: vec3<f32>,
-    pad: f32,
-}
-
 const EXTRACTOR_INVERSION: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> params: Params;

@@ -8,23 +8,6 @@
 // `sort_seeds` orders the seeds by y; `label` then searches outwards in y
 // from each texel and stops where no nearer seed can remain.
 
-struct Params {
-    width: u32,
-    height: u32,
-    count: u32,
-    extractor: u32,
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-}
-
-struct State {
-    found: u32,
-    round: u32,
-    regions: u32,
-    total: f32,
-}
-
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> tables: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> seeds: array<vec4<f32>>;
