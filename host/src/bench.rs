@@ -85,17 +85,6 @@ pub fn procedural_sky(width: u32, angle: f64) -> Environment {
     Environment::new(Arc::new(img), DMat3::from_rotation_y(angle))
 }
 
-fn look_at(eye: DVec3) -> DMat4 {
-    let z = eye.normalize();
-    let x = DVec3::Y.cross(z).normalize();
-    DMat4::from_cols(
-        x.extend(0.0),
-        z.cross(x).extend(0.0),
-        z.extend(0.0),
-        eye.extend(1.0),
-    )
-}
-
 /// ρ = 0.5 under unshadowed lights, background = the sky.
 fn render(
     mesh: &Mesh,
@@ -163,7 +152,10 @@ fn inputs(cfg: &BenchConfig) -> Inputs {
             let t = i as f64 / cfg.frames as f64;
             let env = procedural_sky(256, std::f64::consts::TAU * t * 0.25);
             let az = std::f64::consts::TAU * t;
-            let pose = look_at(DVec3::new(az.cos(), 0.4, -az.sin()) * 3.2);
+            let pose = rhocap_shared::pose::world_from_camera_looking_at(
+                DVec3::new(az.cos(), 0.4, -az.sin()) * 3.2,
+                DVec3::ZERO,
+            );
             let lights = extract_lights(&env, 64, Extractor::Inversion);
             let img = render(&mesh, &caster, &camera, &pose, &env, &lights);
             (env, pose, img)

@@ -1,7 +1,7 @@
 //! Pose matrices. nerfstudio's `transform_matrix` (camera-to-world, OpenGL camera axes) is a
 //! row-major 4×4 list of rows; glam stores columns, so every conversion goes through here.
 
-use glam::DMat4;
+use glam::{DMat4, DVec3};
 
 /// Matrix from a row-major `[[f64; 4]; 4]` (as in nerfstudio's `transform_matrix`).
 pub fn mat4_from_rows(rows: [[f64; 4]; 4]) -> DMat4 {
@@ -13,10 +13,18 @@ pub fn rows_from_mat4(m: &DMat4) -> [[f64; 4]; 4] {
     m.transpose().to_cols_array_2d()
 }
 
+/// Camera-to-world for a camera at `eye` looking at `target` with +y up,
+/// OpenGL camera axes (the camera looks along its −z).
+pub fn world_from_camera_looking_at(eye: DVec3, target: DVec3) -> DMat4 {
+    let z = (eye - target).normalize();
+    let x = DVec3::Y.cross(z).try_normalize().unwrap_or(DVec3::X);
+    let y = z.cross(x);
+    DMat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), eye.extend(1.0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::DVec3;
 
     #[test]
     fn nerfstudio_transform_matrix() {
@@ -53,5 +61,18 @@ mod tests {
         assert_eq!(m.row(1).z, 12.0);
         assert_eq!(m.col(3).x, 3.0);
         assert_eq!(rows_from_mat4(&m), rows);
+    }
+
+    #[test]
+    fn looking_at_puts_the_target_on_the_view_axis() {
+        let m = world_from_camera_looking_at(DVec3::new(3.0, 1.0, -2.0), DVec3::new(0.5, 0.0, 0.0));
+        let target_in_camera = m.inverse().transform_point3(DVec3::new(0.5, 0.0, 0.0));
+        assert!(
+            target_in_camera.x.abs() < 1e-12
+                && target_in_camera.y.abs() < 1e-12
+                && target_in_camera.z < 0.0
+        );
+        // +y stays up: the camera's y axis has a positive world y.
+        assert!(m.y_axis.y > 0.0);
     }
 }

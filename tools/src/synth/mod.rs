@@ -253,7 +253,7 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
         let (eye, target) = camera_eye(opts.scene, t);
         let (eye, target) = (eye * opts.scale + offset, target * opts.scale + offset);
-        let pose = render::look_at(eye, target);
+        let pose = rhocap_shared::pose::world_from_camera_looking_at(eye, target);
         let inputs = render::RenderInputs {
             mesh,
             caster: &caster,

@@ -11,15 +11,6 @@ use rhocap_host::scene::{Mesh, RayCaster};
 use rhocap_shared::atlas::texel_coords_from_uv;
 use rhocap_shared::camera::Calibration;
 
-/// Camera to world for a camera at `eye` looking at `target`, +y up,
-/// OpenGL axes (the camera looks along its −z).
-pub fn look_at(eye: DVec3, target: DVec3) -> DMat4 {
-    let z = (eye - target).normalize();
-    let x = DVec3::Y.cross(z).try_normalize().unwrap_or(DVec3::X);
-    let y = z.cross(x);
-    DMat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), eye.extend(1.0))
-}
-
 /// Bilinear lookup of a per-texel atlas at a UV (centres at +0.5).
 pub fn sample_atlas(values: &[[f64; 3]], width: u32, height: u32, uv: DVec2) -> [f64; 3] {
     let t = texel_coords_from_uv(uv, width, height) - DVec2::splat(0.5);
