@@ -3,6 +3,8 @@
 
 pub mod envmap;
 pub mod extract;
+pub mod sh;
+pub mod transfer;
 
 pub use envmap::Environment;
 pub use extract::{DirectionalLight, Extractor, extract_lights};

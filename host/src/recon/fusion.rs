@@ -27,6 +27,19 @@ pub struct TexelAccumulator {
 }
 
 impl TexelAccumulator {
+    /// Rounds what is kept between frames to precision `p`'s storage: the
+    /// estimate and its spread (the atlas a backend would store), and the
+    /// weights in the arithmetic type.
+    pub fn round_to(&mut self, p: super::Precision) {
+        if p == super::Precision::F64 {
+            return;
+        }
+        self.mean = self.mean.map(|v| p.storage(v));
+        self.spread = self.spread.map(|v| p.storage(v));
+        self.weight = p.arithmetic(self.weight);
+        self.weight_squared = p.arithmetic(self.weight_squared);
+    }
+
     pub fn add(&mut self, rule: FusionRule, rho: [f64; 3], confidence: f64) {
         if !(confidence > 0.0) || rho.iter().any(|v| !v.is_finite()) {
             return;

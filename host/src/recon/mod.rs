@@ -46,6 +46,122 @@ pub struct Settings {
     /// which the four-tap id check cannot see.
     #[serde(default)]
     pub mipmaps: bool,
+    /// The irradiance model (None: the backend's own, the paper's lights
+    /// with shadows: ray-traced on the CPU, shadow maps on the GPU).
+    #[serde(default)]
+    pub lighting: Option<LightingModel>,
+    /// Bounces of light between parts of the object, from the current
+    /// albedo estimate (0: direct light only).
+    #[serde(default)]
+    pub bounces: u32,
+    /// Direction grid width of the environment model and of the bounces
+    /// (height is half).
+    #[serde(default = "default_env_grid")]
+    pub env_grid: u32,
+    /// Arithmetic and storage precision (None: the backend's own, f64 on
+    /// the CPU, f32 on the GPU).
+    #[serde(default)]
+    pub precision: Option<Precision>,
+}
+
+fn default_env_grid() -> u32 {
+    64
+}
+
+/// The rungs of the lighting ladder, cheapest first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LightingModel {
+    /// Nine SH coefficients, no visibility (Ramamoorthi & Hanrahan 2001).
+    Sh9,
+    /// N directional lights, no visibility.
+    Lights,
+    /// N lights with one shadow map each (the paper).
+    ShadowMaps,
+    /// N lights with a shadow ray per texel and light.
+    RayTraced,
+    /// The whole environment on a direction grid, with traced visibility.
+    Environment,
+}
+
+impl LightingModel {
+    pub const LADDER: [LightingModel; 5] = [
+        LightingModel::Sh9,
+        LightingModel::Lights,
+        LightingModel::ShadowMaps,
+        LightingModel::RayTraced,
+        LightingModel::Environment,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            LightingModel::Sh9 => "sh9",
+            LightingModel::Lights => "lights",
+            LightingModel::ShadowMaps => "shadow-maps",
+            LightingModel::RayTraced => "ray-traced",
+            LightingModel::Environment => "environment",
+        }
+    }
+
+    /// Whether the model knows that the object is in its own way.
+    pub fn has_visibility(self) -> bool {
+        !matches!(self, LightingModel::Sh9 | LightingModel::Lights)
+    }
+
+    /// Whether it uses the N extracted lights.
+    pub fn uses_lights(self) -> bool {
+        matches!(
+            self,
+            LightingModel::Lights | LightingModel::ShadowMaps | LightingModel::RayTraced
+        )
+    }
+}
+
+impl std::fmt::Display for LightingModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Precision of the per-texel arithmetic and of what is kept between frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// Observations and the fused atlas stored as half floats (observations
+    /// with a per-frame power-of-two exposure scale), arithmetic in f32.
+    F16,
+    /// f32 arithmetic and accumulators.
+    F32,
+    /// f64 throughout (the reference).
+    F64,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F16 => "f16",
+            Precision::F32 => "f32",
+            Precision::F64 => "f64",
+        }
+    }
+
+    /// `v` rounded to this precision's arithmetic type (f16 arithmetic is
+    /// f32: only storage is half).
+    pub fn arithmetic(self, v: f64) -> f64 {
+        match self {
+            Precision::F64 => v,
+            Precision::F32 | Precision::F16 => v as f32 as f64,
+        }
+    }
+
+    /// `v` rounded to this precision's storage type.
+    pub fn storage(self, v: f64) -> f64 {
+        match self {
+            Precision::F64 => v,
+            Precision::F32 => v as f32 as f64,
+            Precision::F16 => half::f16::from_f64(v).to_f64(),
+        }
+    }
 }
 
 fn default_shadow_tile() -> u32 {
@@ -64,6 +180,10 @@ impl Default for Settings {
             shadow_tile: default_shadow_tile(),
             pcf: false,
             mipmaps: false,
+            lighting: None,
+            bounces: 0,
+            env_grid: default_env_grid(),
+            precision: None,
         }
     }
 }
@@ -126,4 +246,19 @@ pub trait Reconstruction {
     fn replica(&mut self) -> Option<RgbImage> {
         None
     }
+    /// The lighting model in use.
+    fn lighting(&self) -> LightingModel;
+    /// Whether this backend implements `model`.
+    fn supports(&self, model: LightingModel) -> bool;
+    /// Switches the lighting model and bounce count from the next frame on
+    /// (the adaptive choice calls this when the light changes).
+    fn set_lighting(&mut self, model: LightingModel, bounces: u32) -> Result<(), Unsupported>;
+}
+
+/// A setting the backend does not implement.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("the {backend} backend does not implement {what}")]
+pub struct Unsupported {
+    pub backend: &'static str,
+    pub what: String,
 }

@@ -29,6 +29,20 @@ pub fn irradiance(
     e
 }
 
+/// E = Σ_j I_j · max(0, n·ω_j): the lights with no visibility term.
+pub fn unshadowed(texel: &TexelGeometry, lights: &[DirectionalLight]) -> [f64; 3] {
+    let mut e = [0.0; 3];
+    for light in lights {
+        let cos = light.cosine_factor(texel.normal.dot(light.direction_world));
+        if cos > 0.0 {
+            for c in 0..3 {
+                e[c] += light.irradiance[c] * cos;
+            }
+        }
+    }
+    e
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

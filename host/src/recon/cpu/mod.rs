@@ -4,13 +4,19 @@
 //! speed/accuracy trade and the oracle the GPU backend is tested against.
 
 pub mod irradiance;
+pub mod shadowmap;
 pub mod texturing;
 
 use super::fusion::TexelAccumulator;
 use super::reflectance::Ratio;
-use super::{Atlases, Frame, FrameStats, Reconstruction, Settings, confidence::FrameContext};
+use super::{
+    Atlases, Frame, FrameStats, LightingModel, Precision, Reconstruction, Settings, Unsupported,
+    confidence::FrameContext,
+};
 use crate::image::RgbaImage;
-use crate::lighting::{DirectionalLight, extract_lights};
+use crate::lighting::sh::Sh9;
+use crate::lighting::transfer::{Interreflection, Transfer};
+use crate::lighting::{DirectionalLight, Environment, extract_lights};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 use glam::{DMat4, DVec3};
 use rayon::prelude::*;
@@ -31,6 +37,30 @@ pub struct CpuReconstruction {
     pub timings: CpuStageTimings,
     /// What the replica of the last frame needs.
     last: Option<LastFrame>,
+    model: LightingModel,
+    bounces: u32,
+    precision: Precision,
+    /// Visibility over the direction grid, traced when a model needs it.
+    transfer: Option<Transfer>,
+    interreflection: Option<Interreflection>,
+}
+
+/// One frame's light, in the form the chosen model integrates.
+enum FrameLight {
+    Sh(Sh9),
+    Lights {
+        lights: Vec<DirectionalLight>,
+        shadows: Visibility,
+    },
+    Environment {
+        weights: Vec<[f64; 3]>,
+    },
+}
+
+enum Visibility {
+    None,
+    ShadowMaps(shadowmap::ShadowMaps),
+    Rays,
 }
 
 #[derive(Debug)]
@@ -54,6 +84,8 @@ pub struct CpuStageTimings {
 
 impl CpuReconstruction {
     pub fn new(mesh: Mesh, settings: Settings) -> Self {
+        let (model, bounces) = (settings_model(&settings), settings.bounces);
+        let precision = settings.precision.unwrap_or(Precision::F64);
         let caster = RayCaster::new(&mesh);
         let geometry = GeometryAtlas::build(&mesh, settings.atlas_size, settings.atlas_size);
         let (object_centre, object_radius) = mesh.bounding_sphere();
@@ -70,6 +102,135 @@ impl CpuReconstruction {
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
+            model,
+            bounces,
+            precision,
+            transfer: None,
+            interreflection: None,
+        }
+        .with_settings_checked()
+    }
+
+    fn with_settings_checked(mut self) -> Self {
+        self.prepare_model();
+        self
+    }
+
+    /// Traces what the model and bounces need and do not have yet.
+    fn prepare_model(&mut self) {
+        let needs_transfer = self.model == LightingModel::Environment;
+        if needs_transfer && self.transfer.is_none() {
+            self.transfer = Some(Transfer::trace(
+                &self.geometry,
+                &self.caster,
+                self.settings.env_grid.max(4),
+            ));
+        }
+        if self.bounces > 0 && self.interreflection.is_none() {
+            self.interreflection = Some(Interreflection::trace(
+                &self.geometry,
+                &self.caster,
+                &self.mesh,
+                self.settings.env_grid.clamp(4, 32),
+            ));
+        }
+    }
+
+    /// The frame's light in the current model's form, and the largest
+    /// irradiance it can give (the reference for "E too small").
+    fn frame_light(&self, env: &Environment) -> (FrameLight, [f64; 3], Vec<DirectionalLight>) {
+        let s = &self.settings;
+        let lights = || match &self.fixed_lights {
+            Some(l) => l.clone(),
+            None => extract_lights(env, s.lights, s.extractor),
+        };
+        let total = |lights: &[DirectionalLight]| {
+            let mut t = [0.0f64; 3];
+            for l in lights {
+                for c in 0..3 {
+                    t[c] += l.irradiance[c];
+                }
+            }
+            t
+        };
+        match self.model {
+            LightingModel::Sh9 => {
+                let sh = Sh9::project(env);
+                // ∫L dΩ = L₀₀ / Y₀₀: the most any surface can receive.
+                let max = sh.coefficients[0].map(|v| v / 0.282_094_791_773_878_1);
+                (FrameLight::Sh(sh), max, Vec::new())
+            }
+            LightingModel::Environment => {
+                let tr = self.transfer.as_ref().expect("prepared");
+                let weights = tr.weights(&tr.grid_radiance(env));
+                let mut max = [0.0; 3];
+                for w in &weights {
+                    for c in 0..3 {
+                        max[c] += w[c];
+                    }
+                }
+                (FrameLight::Environment { weights }, max, Vec::new())
+            }
+            m => {
+                let lights = lights();
+                let shadows = match m {
+                    LightingModel::Lights => Visibility::None,
+                    LightingModel::ShadowMaps => {
+                        Visibility::ShadowMaps(shadowmap::ShadowMaps::render(
+                            &self.mesh,
+                            self.object_centre,
+                            self.object_radius,
+                            &lights,
+                            s.shadow_tile,
+                        ))
+                    }
+                    _ => Visibility::Rays,
+                };
+                let max = total(&lights);
+                (
+                    FrameLight::Lights {
+                        lights: lights.clone(),
+                        shadows,
+                    },
+                    max,
+                    lights,
+                )
+            }
+        }
+    }
+
+    /// Direct irradiance at covered texel `index` under `light`.
+    fn direct(
+        &self,
+        light: &FrameLight,
+        index: usize,
+        t: &crate::scene::atlas::TexelGeometry,
+    ) -> [f64; 3] {
+        match light {
+            FrameLight::Sh(sh) => sh.irradiance(t.normal),
+            FrameLight::Environment { weights } => {
+                let tr = self.transfer.as_ref().expect("prepared");
+                tr.row(index)
+                    .map_or([0.0; 3], |r| tr.texel_irradiance(r, weights))
+            }
+            FrameLight::Lights { lights, shadows } => match shadows {
+                Visibility::Rays => irradiance::irradiance(&self.caster, t, lights),
+                Visibility::None => irradiance::unshadowed(t, lights),
+                Visibility::ShadowMaps(maps) => {
+                    let mut e = [0.0; 3];
+                    for (j, l) in lights.iter().enumerate() {
+                        let f = l.cosine_factor(t.normal.dot(l.direction_world));
+                        if f <= 0.0 {
+                            continue;
+                        }
+                        let v = maps.visibility(j, t.position, t.normal);
+                        for c in 0..3 {
+                            e[c] += l.irradiance[c] * f * v;
+                        }
+                    }
+                    e
+                }
+            },
         }
     }
 
@@ -118,17 +279,7 @@ impl CpuReconstruction {
 impl Reconstruction for CpuReconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
         let t0 = std::time::Instant::now();
-        let s = &self.settings;
-        let lights = match &self.fixed_lights {
-            Some(l) => l.clone(),
-            None => extract_lights(frame.environment, s.lights, s.extractor),
-        };
-        let mut max_irradiance = [0.0f64; 3];
-        for l in &lights {
-            for c in 0..3 {
-                max_irradiance[c] += l.irradiance[c];
-            }
-        }
+        let (light, max_irradiance, lights) = self.frame_light(frame.environment);
         let ctx = FrameContext::new(
             &frame.world_from_camera,
             self.previous_pose,
@@ -142,22 +293,44 @@ impl Reconstruction for CpuReconstruction {
         let t1 = std::time::Instant::now();
         let view = texturing::View::new(frame, &self.caster, &self.mesh);
         let t2 = std::time::Instant::now();
-        let (geometry, caster) = (&self.geometry, &self.caster);
+        let precision = self.precision;
+        // f16 observations carry the frame's power-of-two exposure scale,
+        // as on the wire and in the GPU upload, so that 10⁹ does not
+        // overflow the half float.
+        let f16_scale =
+            (precision == Precision::F16).then(|| f16_exposure_scale(frame.observation));
+        let observations: Vec<Option<texturing::Observation>> = self
+            .geometry
+            .texels
+            .par_iter()
+            .map(|t| {
+                let mut obs = view.observe(t.as_ref()?, &ctx, &self.settings.confidence)?;
+                obs.radiance = obs.radiance.map(|l| match f16_scale {
+                    Some(k) => half::f16::from_f64(l * k).to_f64() / k,
+                    None => precision.arithmetic(l),
+                });
+                Some(obs)
+            })
+            .collect();
+        let irradiance = self.irradiance_atlas(&light, &observations, max_irradiance);
+        let s = &self.settings;
         let stats = self
             .accumulators
             .par_iter_mut()
-            .zip(geometry.texels.par_iter())
-            .map(|(acc, texel)| {
+            .zip(observations.par_iter().zip(irradiance.par_iter()))
+            .map(|(acc, (obs, e))| {
                 let mut st = FrameStats::default();
-                let Some(texel) = texel else { return st };
-                let Some(obs) = view.observe(texel, &ctx, &s.confidence) else {
-                    return st;
-                };
+                let Some(obs) = obs else { return st };
                 st.observed = 1;
-                let e = irradiance::irradiance(caster, texel, &lights);
+                let e = e.map(|v| precision.arithmetic(v));
                 match s.reflectance.ratio(obs.radiance, e, max_irradiance) {
                     Ratio::Estimate { rho, clamped } => {
-                        acc.add(s.fusion, rho, obs.confidence);
+                        acc.add(
+                            s.fusion,
+                            rho.map(|v| precision.arithmetic(v)),
+                            obs.confidence,
+                        );
+                        acc.round_to(precision);
                         st.fused = 1;
                         st.clamped = clamped as usize;
                     }
@@ -180,16 +353,32 @@ impl Reconstruction for CpuReconstruction {
         self.timings.id_buffer += ms(t1, t2);
         self.timings.texels += ms(t2, t3);
         self.timings.frames += 1;
+        let n_lights = lights.len();
         self.last = Some(LastFrame {
-            lights: lights.clone(),
+            lights,
             camera: *frame.camera,
             world_from_camera: frame.world_from_camera,
             observation: frame.observation.clone(),
         });
         FrameStats {
-            lights: lights.len(),
+            lights: n_lights,
             ..stats
         }
+    }
+
+    fn lighting(&self) -> LightingModel {
+        self.model
+    }
+
+    fn supports(&self, _model: LightingModel) -> bool {
+        true
+    }
+
+    fn set_lighting(&mut self, model: LightingModel, bounces: u32) -> Result<(), Unsupported> {
+        self.model = model;
+        self.bounces = bounces;
+        self.prepare_model();
+        Ok(())
     }
 
     fn atlases(&self) -> Atlases {
@@ -217,6 +406,134 @@ impl Reconstruction for CpuReconstruction {
             &last.world_from_camera,
             &last.observation,
         ))
+    }
+}
+
+fn settings_model(s: &Settings) -> LightingModel {
+    s.lighting.unwrap_or(LightingModel::RayTraced)
+}
+
+/// The power of two that brings the frame's brightest finite value to
+/// about 2¹⁴ in half floats (as `rhocap_shared::radiance` does on the wire).
+fn f16_exposure_scale(img: &crate::image::RgbImage) -> f64 {
+    let max = img
+        .pixels
+        .iter()
+        .flatten()
+        .filter(|v| v.is_finite())
+        .fold(0.0f32, |m, &v| m.max(v)) as f64;
+    if max > 0.0 {
+        2f64.powi(14 - max.log2().ceil() as i32)
+    } else {
+        1.0
+    }
+}
+
+impl CpuReconstruction {
+    /// Irradiance per atlas texel where it is needed: at the observed texels
+    /// for direct light only; with bounces, the direct light everywhere
+    /// (every texel reflects onto others) plus the light reflected from the
+    /// current albedo estimate, iterated `bounces` times.
+    fn irradiance_atlas(
+        &self,
+        light: &FrameLight,
+        observations: &[Option<texturing::Observation>],
+        max_irradiance: [f64; 3],
+    ) -> Vec<[f64; 3]> {
+        let texels = &self.geometry.texels;
+        let Some(ir) = self.interreflection.as_ref().filter(|_| self.bounces > 0) else {
+            return texels
+                .par_iter()
+                .zip(observations.par_iter())
+                .enumerate()
+                .map(|(i, (t, o))| match (t, o) {
+                    (Some(t), Some(_)) => self.direct(light, i, t),
+                    _ => [0.0; 3],
+                })
+                .collect();
+        };
+        let direct: Vec<[f64; 3]> = texels
+            .par_iter()
+            .enumerate()
+            .map(|(i, t)| t.as_ref().map_or([0.0; 3], |t| self.direct(light, i, t)))
+            .collect();
+        // The albedo that reflects: the fused estimate where there is one;
+        // else this frame's own estimate; else the mean of what is known
+        // (0.5 before anything is). A second pass refines this frame's own
+        // estimates with the first pass's indirect light.
+        let mut known = [0.0; 3];
+        let mut n = 0usize;
+        for a in self.accumulators.iter().filter(|a| a.count > 0) {
+            for c in 0..3 {
+                known[c] += a.mean[c];
+            }
+            n += 1;
+        }
+        let prior = if n > 0 {
+            known.map(|v| v / n as f64)
+        } else {
+            [0.5; 3]
+        };
+        let mut rho: Vec<[f64; 3]> = self
+            .accumulators
+            .iter()
+            .zip(observations)
+            .zip(&direct)
+            .map(|((a, o), e)| {
+                if a.count > 0 {
+                    return a.mean;
+                }
+                match o.as_ref().map(|o| {
+                    self.settings
+                        .reflectance
+                        .ratio(o.radiance, *e, max_irradiance)
+                }) {
+                    Some(Ratio::Estimate { rho, .. }) => rho,
+                    _ => prior,
+                }
+            })
+            .collect();
+        let young = self
+            .accumulators
+            .iter()
+            .zip(observations)
+            .any(|(a, o)| a.count == 0 && o.is_some());
+        let passes = if young { 2 } else { 1 };
+        let mut total = direct.clone();
+        for pass in 0..passes {
+            total.clone_from(&direct);
+            for _ in 0..self.bounces {
+                let radiosity: Vec<[f64; 3]> = total
+                    .iter()
+                    .zip(&rho)
+                    .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
+                    .collect();
+                let indirect = ir.irradiance(&radiosity);
+                for ((t, d), i) in total.iter_mut().zip(&direct).zip(&indirect) {
+                    for c in 0..3 {
+                        t[c] = d[c] + i[c];
+                    }
+                }
+            }
+            if pass + 1 < passes {
+                for ((r, (a, o)), e) in rho
+                    .iter_mut()
+                    .zip(self.accumulators.iter().zip(observations))
+                    .zip(&total)
+                {
+                    if a.count == 0
+                        && let Some(o) = o
+                        && let Ratio::Estimate { rho: est, .. } =
+                            self.settings
+                                .reflectance
+                                .ratio(o.radiance, *e, max_irradiance)
+                    {
+                        *r = est;
+                    }
+                }
+            }
+        }
+        total
     }
 }
 

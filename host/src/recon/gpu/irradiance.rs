@@ -1,13 +1,27 @@
 //! Irradiance atlas pass: E per texel from the lights and the packed shadow
 //! maps; and the lights' total (the frame's largest possible E).
 
-use super::resources::{bind_group, compute_pipeline, storage_buffer, view};
+use super::resources::{bind_group, compute_pipeline, compute_pipeline_with, storage_buffer, view};
 use super::{GpuContext, shaders};
+
+/// Which irradiance this pass computes (the GPU's rungs of the ladder).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Sh9,
+    Lights,
+    ShadowMaps,
+}
 
 #[derive(Debug)]
 pub struct Irradiance {
     pipeline: wgpu::ComputePipeline,
     bind: wgpu::BindGroup,
+    unshadowed_pipeline: wgpu::ComputePipeline,
+    unshadowed_bind: wgpu::BindGroup,
+    sh9_pipeline: wgpu::ComputePipeline,
+    sh9_bind: wgpu::BindGroup,
+    /// Nine vec4: the SH9 coefficients convolved with the clamped cosine.
+    pub sh9_uniform: wgpu::Buffer,
     total_pipeline: wgpu::ComputePipeline,
     total_bind: wgpu::BindGroup,
     /// vec4 per texel (E rgb, 1 inside the layout).
@@ -59,21 +73,54 @@ impl Irradiance {
         );
         let light_frames =
             storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
+        let (position_view, normal_view, observation_view) =
+            (view(position), view(normal), view(observation_atlas));
+        let entries = [
+            lights_uniform.as_entire_binding(),
+            light_count.as_entire_binding(),
+            shadow_params.as_entire_binding(),
+            shadow_depths.as_entire_binding(),
+            wgpu::BindingResource::TextureView(&position_view),
+            wgpu::BindingResource::TextureView(&normal_view),
+            irradiance.as_entire_binding(),
+            wgpu::BindingResource::TextureView(&observation_view),
+            frames_uniform.as_entire_binding(),
+            cap_lut.as_entire_binding(),
+        ];
         let bind = bind_group(
             ctx,
             "irradiance",
             &pipeline.get_bind_group_layout(0),
+            &entries,
+        );
+        // An auto layout belongs to its pipeline: the variant gets its own
+        // bind group over the same resources.
+        let unshadowed_pipeline = compute_pipeline_with(
+            ctx,
+            "irradiance (no shadows)",
+            shaders::IRRADIANCE,
+            "cs_irradiance",
+            &[("SHADOWS", 0.0)],
+        );
+        let unshadowed_bind = bind_group(
+            ctx,
+            "irradiance (no shadows)",
+            &unshadowed_pipeline.get_bind_group_layout(0),
+            &entries,
+        );
+        let sh9_pipeline =
+            compute_pipeline(ctx, "irradiance sh9", shaders::IRRADIANCE_SH9, "cs_sh9");
+        let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
+        let sh9_bind = bind_group(
+            ctx,
+            "irradiance sh9",
+            &sh9_pipeline.get_bind_group_layout(0),
             &[
-                lights_uniform.as_entire_binding(),
-                light_count.as_entire_binding(),
-                shadow_params.as_entire_binding(),
-                shadow_depths.as_entire_binding(),
-                wgpu::BindingResource::TextureView(&view(position)),
-                wgpu::BindingResource::TextureView(&view(normal)),
+                wgpu::BindingResource::TextureView(&position_view),
+                wgpu::BindingResource::TextureView(&normal_view),
+                wgpu::BindingResource::TextureView(&observation_view),
                 irradiance.as_entire_binding(),
-                wgpu::BindingResource::TextureView(&view(observation_atlas)),
-                frames_uniform.as_entire_binding(),
-                cap_lut.as_entire_binding(),
+                sh9_uniform.as_entire_binding(),
             ],
         );
         let total_pipeline =
@@ -94,6 +141,11 @@ impl Irradiance {
         Self {
             pipeline,
             bind,
+            unshadowed_pipeline,
+            unshadowed_bind,
+            sh9_pipeline,
+            sh9_bind,
+            sh9_uniform,
             total_pipeline,
             total_bind,
             irradiance,
@@ -107,7 +159,47 @@ impl Irradiance {
         }
     }
 
-    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+    /// SH9 mode: the frame's coefficients, and the frame's largest
+    /// possible irradiance ∫L dΩ in place of the lights' total.
+    pub fn upload_sh9(&self, ctx: &GpuContext, sh: &crate::lighting::sh::Sh9) {
+        let mut data = [0f32; 36];
+        for (k, c) in sh.convolved().iter().enumerate() {
+            data[k * 4..k * 4 + 3].copy_from_slice(&c.map(|v| v as f32));
+        }
+        ctx.queue
+            .write_buffer(&self.sh9_uniform, 0, bytemuck::cast_slice(&data));
+        let total = sh.coefficients[0].map(|v| (v / 0.282_094_791_773_878_1) as f32);
+        ctx.queue.write_buffer(
+            &self.light_total,
+            0,
+            bytemuck::cast_slice(&[total[0], total[1], total[2], 0.0]),
+        );
+    }
+
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, mode: Mode) {
+        let groups = self.size.div_ceil(8);
+        if mode == Mode::Sh9 {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.sh9_pipeline);
+            pass.set_bind_group(0, &self.sh9_bind, &[]);
+            pass.dispatch_workgroups(groups, groups, 1);
+            return;
+        }
+        self.encode_light_total(enc);
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        if mode == Mode::ShadowMaps {
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &self.bind, &[]);
+        } else {
+            pass.set_pipeline(&self.unshadowed_pipeline);
+            pass.set_bind_group(0, &self.unshadowed_bind, &[]);
+        }
+        pass.dispatch_workgroups(groups, groups, 1);
+    }
+
+    /// The lights' total, light frames and cap tables, and the copies of
+    /// lights and frames into the uniforms the texel passes read.
+    pub fn encode_light_total(&self, enc: &mut wgpu::CommandEncoder) {
         let mut pass = enc.begin_compute_pass(&Default::default());
         pass.set_pipeline(&self.total_pipeline);
         pass.set_bind_group(0, &self.total_bind, &[]);
@@ -122,10 +214,5 @@ impl Irradiance {
             0,
             bytes / 32 * 48,
         );
-        let mut pass = enc.begin_compute_pass(&Default::default());
-        pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, &self.bind, &[]);
-        let groups = self.size.div_ceil(8);
-        pass.dispatch_workgroups(groups, groups, 1);
     }
 }

@@ -24,7 +24,7 @@ pub use context::{GpuContext, GpuError};
 
 use super::confidence::speed_term;
 use super::cpu::atlases_from_accumulators;
-use super::{Atlases, Frame, FrameStats, Reconstruction, Settings};
+use super::{Atlases, Frame, FrameStats, LightingModel, Reconstruction, Settings, Unsupported};
 use crate::lighting::DirectionalLight;
 use crate::lighting::extract::EXTRACTION_MAX_WIDTH;
 use crate::scene::Mesh;
@@ -72,6 +72,38 @@ pub struct GpuReconstruction {
     pub fixed_lights: Option<Vec<DirectionalLight>>,
     profile: bool,
     pub timings: StageTimings,
+    model: LightingModel,
+    /// The last frame's environment, and whether its lights and shadow maps
+    /// are on the device (the replica needs them whatever the model).
+    last_environment: Option<(crate::lighting::Environment, bool)>,
+}
+
+/// The rungs this backend implements.
+const GPU_MODELS: [LightingModel; 3] = [
+    LightingModel::Sh9,
+    LightingModel::Lights,
+    LightingModel::ShadowMaps,
+];
+
+fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
+    let model = settings.lighting.unwrap_or(LightingModel::ShadowMaps);
+    if !GPU_MODELS.contains(&model) {
+        return Err(GpuError::Unsupported(format!(
+            "the GPU backend implements the sh9, lights and shadow-maps lighting models, not {model}; use --backend cpu"
+        )));
+    }
+    if settings.bounces > 0 {
+        return Err(GpuError::Unsupported(
+            "the GPU backend computes direct light only (--bounces 0); use --backend cpu for interreflection".into(),
+        ));
+    }
+    if let Some(p) = settings.precision.filter(|&p| p != super::Precision::F32) {
+        return Err(GpuError::Unsupported(format!(
+            "the GPU backend computes in f32, not {}; use --backend cpu",
+            p.name()
+        )));
+    }
+    Ok(model)
 }
 
 impl GpuReconstruction {
@@ -97,6 +129,7 @@ impl GpuReconstruction {
         settings: Settings,
         camera: &Calibration,
     ) -> Result<Self, GpuError> {
+        let model = check_settings(&settings)?;
         if matches!(camera.model, CameraModel::OpenCvFisheye { .. }) {
             return Err(GpuError::Unsupported(
                 "the GPU backend renders PINHOLE and OPENCV observation cameras; use --backend cpu for OPENCV_FISHEYE".into(),
@@ -219,6 +252,8 @@ impl GpuReconstruction {
             fixed_lights: None,
             profile: false,
             timings: StageTimings::default(),
+            model,
+            last_environment: None,
         })
     }
 
@@ -306,10 +341,24 @@ impl Reconstruction for GpuReconstruction {
         let s = self.settings.clone();
         let mut enc = None;
         let fixed = self.fixed_lights.take();
+        let model = self.model;
+        let mode = match model {
+            LightingModel::Sh9 => irradiance::Mode::Sh9,
+            LightingModel::Lights => irradiance::Mode::Lights,
+            _ => irradiance::Mode::ShadowMaps,
+        };
+        self.last_environment = Some((
+            frame.environment.clone(),
+            mode == irradiance::Mode::ShadowMaps,
+        ));
         self.stage(
             &mut enc,
             |t| &mut t.lights,
             |me, e| match &fixed {
+                _ if mode == irradiance::Mode::Sh9 => me.irradiance.upload_sh9(
+                    &me.ctx,
+                    &crate::lighting::sh::Sh9::project(frame.environment),
+                ),
                 Some(l) => uploaded_lights::upload(
                     &me.ctx,
                     me.lights.lights_buffer(),
@@ -324,7 +373,10 @@ impl Reconstruction for GpuReconstruction {
         );
         // Slots past the frame's light count draw nothing (the count stays
         // on the GPU), so the shadow pass visits every slot.
-        let n_lights = fixed.as_ref().map_or(s.lights, Vec::len) as u32;
+        let n_lights = match mode {
+            irradiance::Mode::Sh9 => 0,
+            _ => fixed.as_ref().map_or(s.lights, Vec::len) as u32,
+        };
         self.fixed_lights = fixed;
 
         let world_from_camera_rel = DMat4::from_translation(-self.centre) * frame.world_from_camera;
@@ -346,14 +398,16 @@ impl Reconstruction for GpuReconstruction {
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let w = &s.confidence;
 
-        self.stage(
-            &mut enc,
-            |t| &mut t.shadows,
-            |me, e| {
-                me.shadows
-                    .encode(e, &me.vertices, me.vertex_count, n_lights)
-            },
-        );
+        if mode == irradiance::Mode::ShadowMaps {
+            self.stage(
+                &mut enc,
+                |t| &mut t.shadows,
+                |me, e| {
+                    me.shadows
+                        .encode(e, &me.vertices, me.vertex_count, n_lights)
+                },
+            );
+        }
         let mut radiance_scale = 1.0;
         self.stage(
             &mut enc,
@@ -412,7 +466,7 @@ impl Reconstruction for GpuReconstruction {
         self.stage(
             &mut enc,
             |t| &mut t.irradiance,
-            |me, e| me.irradiance.encode(e),
+            |me, e| me.irradiance.encode(e, mode),
         );
         self.stage(&mut enc, |t| &mut t.fusion, |me, e| me.fusion.encode(e));
         self.last_replica = Some(replica::ReplicaUniform {
@@ -448,8 +502,45 @@ impl Reconstruction for GpuReconstruction {
         self.layout_texels
     }
 
+    fn lighting(&self) -> LightingModel {
+        self.model
+    }
+
+    fn supports(&self, model: LightingModel) -> bool {
+        GPU_MODELS.contains(&model)
+    }
+
+    fn set_lighting(&mut self, model: LightingModel, bounces: u32) -> Result<(), Unsupported> {
+        let unsupported = |what: String| Unsupported {
+            backend: "gpu",
+            what,
+        };
+        if bounces > 0 {
+            return Err(unsupported("interreflection".into()));
+        }
+        if !self.supports(model) {
+            return Err(unsupported(format!("the {model} lighting model")));
+        }
+        self.model = model;
+        Ok(())
+    }
+
     fn replica(&mut self) -> Option<crate::image::RgbImage> {
         let u = self.last_replica?;
+        // The replica is lit by the lights with shadows whatever model the
+        // estimate used; models without them leave them to do here.
+        if let Some((env, false)) = self.last_environment.clone() {
+            let s = self.settings.clone();
+            let mut e = self.ctx.device.create_command_encoder(&Default::default());
+            let env = env.downsampled(EXTRACTION_MAX_WIDTH);
+            self.lights
+                .encode(&self.ctx, &mut e, &env, s.lights, s.extractor);
+            self.irradiance.encode_light_total(&mut e);
+            self.shadows
+                .encode(&mut e, &self.vertices, self.vertex_count, s.lights as u32);
+            self.ctx.queue.submit([e.finish()]);
+            self.last_environment = Some((env, true));
+        }
         match self
             .replica
             .render(&self.ctx, &u, &self.vertices, self.vertex_count)

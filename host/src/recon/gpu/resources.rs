@@ -116,6 +116,17 @@ pub fn compute_pipeline(
     source: &str,
     entry: &str,
 ) -> wgpu::ComputePipeline {
+    compute_pipeline_with(ctx, label, source, entry, &[])
+}
+
+/// As [`compute_pipeline`], with values for the module's `override`s.
+pub fn compute_pipeline_with(
+    ctx: &GpuContext,
+    label: &str,
+    source: &str,
+    entry: &str,
+    constants: &[(&str, f64)],
+) -> wgpu::ComputePipeline {
     let module = ctx.shader(label, source);
     ctx.device
         .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -123,7 +134,10 @@ pub fn compute_pipeline(
             layout: None,
             module: &module,
             entry_point: Some(entry),
-            compilation_options: Default::default(),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants,
+                ..Default::default()
+            },
             cache: None,
         })
 }

@@ -17,6 +17,10 @@
 @group(0) @binding(8) var<uniform> light_frames: array<mat3x3<f32>, 1024>;
 @group(0) @binding(9) var<storage, read> cap_lut: array<f32>;
 
+// The "lights without shadows" rung of the lighting ladder is this pass
+// with SHADOWS = false (the shadow pass is not run then).
+override SHADOWS: bool = true;
+
 // cosine_factor through light j's table (see common.wgsl).
 fn cap_factor(j: u32, cos_theta: f32, s2: f32) -> f32 {
     if (s2 <= 1e-12 || cos_theta * cos_theta >= s2) {
@@ -52,7 +56,10 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (f <= 0.0) {
             continue;
         }
-        let v = shadow_visibility(params, j, light_frames[j], pos.xyz, n);
+        var v = 1.0;
+        if (SHADOWS) {
+            v = shadow_visibility(params, j, light_frames[j], pos.xyz, n);
+        }
         e += light.irradiance * (f * v);
     }
     irradiance[index] = vec4<f32>(e, 1.0);

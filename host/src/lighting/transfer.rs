@@ -1,0 +1,364 @@
+//! Exact irradiance: the whole environment map integrated with ray-traced
+//! visibility, per atlas texel (the synthesis's ground truth, and the two
+//! most accurate rungs of the reconstruction's lighting ladder).
+//!
+//! Every texel of the (small) integration map is a direction with its exact
+//! solid angle. Visibility of each direction from each texel is traced once
+//! (the object does not move) and kept as a bit mask; each frame then sums
+//! L(d)·cos·dΩ over the visible directions. This is exact quadrature of the
+//! map the capture contains, with no light model in between, so the
+//! reconstruction's lights-and-shadow-maps approximation is measured
+//! honestly against it.
+
+use crate::image::RgbImage;
+use crate::scene::{GeometryAtlas, RayCaster};
+use glam::DVec3;
+use rayon::prelude::*;
+use rhocap_shared::envmap;
+
+#[derive(Debug)]
+pub struct Transfer {
+    pub width: u32,
+    pub height: u32,
+    directions: Vec<DVec3>,
+    solid_angles: Vec<f64>,
+    words_per_texel: usize,
+    /// Per covered texel (in `texels` order): visibility bits over directions.
+    masks: Vec<u64>,
+    texels: Vec<u32>,
+    normals: Vec<DVec3>,
+    /// Per atlas texel: its row in `texels`, u32::MAX where not traced.
+    rows: Vec<u32>,
+}
+
+impl Transfer {
+    /// Traces visibility for every covered texel of `atlas` over a `width` ×
+    /// `width/2` direction grid (world = environment coordinates).
+    pub fn trace(atlas: &GeometryAtlas, caster: &RayCaster, width: u32) -> Self {
+        Self::trace_texels(atlas, caster, width, atlas.covered_indices())
+    }
+
+    /// As [`Transfer::trace`], for the covered texels `texels` (atlas
+    /// indices) only: scene analysis traces a sample.
+    pub fn trace_texels(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        width: u32,
+        texels: Vec<u32>,
+    ) -> Self {
+        let height = width / 2;
+        let mut directions = Vec::new();
+        let mut solid_angles = Vec::new();
+        for row in 0..height {
+            for col in 0..width {
+                directions.push(envmap::texel_direction(col, row, width, height));
+                solid_angles.push(envmap::texel_solid_angle(row, width, height));
+            }
+        }
+        let words = directions.len().div_ceil(64);
+        let mut rows = vec![u32::MAX; atlas.texels.len()];
+        for (k, &i) in texels.iter().enumerate() {
+            rows[i as usize] = k as u32;
+        }
+        let geo: Vec<_> = texels
+            .iter()
+            .map(|&i| atlas.texels[i as usize].unwrap())
+            .collect();
+        let masks: Vec<u64> = geo
+            .par_iter()
+            .flat_map_iter(|t| {
+                let mut m = vec![0u64; words];
+                for (k, d) in directions.iter().enumerate() {
+                    if t.normal.dot(*d) > 0.0 && caster.visible_towards(t.position, t.normal, *d) {
+                        m[k / 64] |= 1 << (k % 64);
+                    }
+                }
+                m
+            })
+            .collect();
+        Self {
+            width,
+            height,
+            directions,
+            solid_angles,
+            words_per_texel: words,
+            masks,
+            normals: geo.iter().map(|t| t.normal).collect(),
+            texels,
+            rows,
+        }
+    }
+
+    /// The environment resampled onto this transfer's direction grid, in
+    /// world directions: solid-angle box filtering where the map is an
+    /// integer multiple of the grid and unrotated, else nearest texels of
+    /// the finest such filtering.
+    pub fn grid_radiance(&self, env: &crate::lighting::Environment) -> RgbImage {
+        let coarse = env.downsampled(self.width);
+        if coarse.image.width == self.width
+            && coarse.image.height == self.height
+            && coarse.world_from_environment == glam::DMat3::IDENTITY
+        {
+            return coarse.image.as_ref().clone();
+        }
+        RgbImage::from_fn(self.width, self.height, |c, r| {
+            let d = self.directions[(r * self.width + c) as usize];
+            coarse.radiance(d).map(|v| v as f32)
+        })
+    }
+
+    /// Radiance × solid angle per grid direction, non-finite and negative
+    /// radiance counted as 0 (what [`Transfer::texel_irradiance`] sums).
+    pub fn weights(&self, grid: &RgbImage) -> Vec<[f64; 3]> {
+        assert_eq!((grid.width, grid.height), (self.width, self.height));
+        grid.pixels
+            .iter()
+            .zip(&self.solid_angles)
+            .map(|(l, &omega)| {
+                let l = l.map(|v| f64::from(v).max(0.0));
+                if l.iter().all(|v| v.is_finite()) {
+                    l.map(|v| v * omega)
+                } else {
+                    [0.0; 3]
+                }
+            })
+            .collect()
+    }
+
+    /// The row of atlas texel `index` (None: not traced).
+    pub fn row(&self, index: usize) -> Option<usize> {
+        self.rows
+            .get(index)
+            .filter(|&&r| r != u32::MAX)
+            .map(|&r| r as usize)
+    }
+
+    /// Exact irradiance of traced row `row` for grid `weights`.
+    pub fn texel_irradiance(&self, row: usize, weights: &[[f64; 3]]) -> [f64; 3] {
+        let mask = &self.masks[row * self.words_per_texel..(row + 1) * self.words_per_texel];
+        let n = self.normals[row];
+        let mut e = [0.0; 3];
+        for (w, &bits) in mask.iter().enumerate() {
+            let mut b = bits;
+            while b != 0 {
+                let k = w * 64 + b.trailing_zeros() as usize;
+                b &= b - 1;
+                let cos = n.dot(self.directions[k]);
+                for c in 0..3 {
+                    e[c] += weights[k][c] * cos;
+                }
+            }
+        }
+        e
+    }
+
+    /// Atlas indices of the traced texels, in row order.
+    pub fn texels(&self) -> &[u32] {
+        &self.texels
+    }
+
+    /// Bytes held for the visibility masks (for the trade table).
+    pub fn mask_bytes(&self) -> usize {
+        self.masks.len() * 8
+    }
+
+    /// The directions that carry the most energy in `env` (a sun, lamps):
+    /// the smallest set holding `fraction` of the total luminance × solid
+    /// angle, at most `max` directions. The renderer traces these per pixel
+    /// so that hard shadows are exact, not interpolated between texels.
+    pub fn bright_directions(
+        &self,
+        env: &RgbImage,
+        fraction: f64,
+        max: usize,
+    ) -> Vec<BrightDirection> {
+        let power = |k: usize| {
+            let l = env.pixels[k];
+            (0.2126 * l[0] as f64 + 0.7152 * l[1] as f64 + 0.0722 * l[2] as f64)
+                * self.solid_angles[k]
+        };
+        let total: f64 = (0..self.directions.len()).map(power).sum();
+        let mut order: Vec<usize> = (0..self.directions.len()).collect();
+        order.sort_by(|&a, &b| power(b).total_cmp(&power(a)));
+        let mut acc = 0.0;
+        let mut out = Vec::new();
+        for k in order {
+            if acc >= fraction * total || out.len() >= max || !(power(k) > 0.0) {
+                break;
+            }
+            acc += power(k);
+            let l = env.pixels[k];
+            out.push(BrightDirection {
+                index: k,
+                direction: self.directions[k],
+                radiance_solid_angle: [0, 1, 2].map(|c| l[c] as f64 * self.solid_angles[k]),
+            });
+        }
+        out
+    }
+
+    /// Irradiance per atlas texel (row-major, atlas size) for environment
+    /// `env`, which must be `width × height`, leaving out the directions in
+    /// `exclude`. Uncovered texels are 0.
+    pub fn irradiance(
+        &self,
+        env: &RgbImage,
+        exclude: &[BrightDirection],
+        atlas_texels: usize,
+    ) -> Vec<[f64; 3]> {
+        assert_eq!((env.width, env.height), (self.width, self.height));
+        let mut env = env.clone();
+        for b in exclude {
+            env.pixels[b.index] = [0.0; 3];
+        }
+        let env = &env;
+        let per: Vec<[f64; 3]> = (0..self.texels.len())
+            .into_par_iter()
+            .map(|i| {
+                let mask = &self.masks[i * self.words_per_texel..(i + 1) * self.words_per_texel];
+                let n = self.normals[i];
+                let mut e = [0.0; 3];
+                for (w, &bits) in mask.iter().enumerate() {
+                    let mut b = bits;
+                    while b != 0 {
+                        let k = w * 64 + b.trailing_zeros() as usize;
+                        b &= b - 1;
+                        let weight = n.dot(self.directions[k]) * self.solid_angles[k];
+                        let l = env.pixels[k];
+                        for c in 0..3 {
+                            e[c] += l[c] as f64 * weight;
+                        }
+                    }
+                }
+                e
+            })
+            .collect();
+        let mut out = vec![[0.0; 3]; atlas_texels];
+        for (i, &t) in self.texels.iter().enumerate() {
+            out[t as usize] = per[i];
+        }
+        out
+    }
+}
+
+/// An environment direction traced per pixel by the renderer.
+#[derive(Clone, Copy, Debug)]
+pub struct BrightDirection {
+    pub index: usize,
+    pub direction: DVec3,
+    /// Radiance × solid angle of its texel, per channel.
+    pub radiance_solid_angle: [f64; 3],
+}
+
+/// One bounce of light between parts of the object: for every texel, the
+/// directions (on a coarse grid: indirect light is smooth) in which it
+/// sees the object itself, and which texel it sees there.
+#[derive(Debug)]
+pub struct Interreflection {
+    /// Per covered texel (in the transfer's order): its entries' start.
+    offsets: Vec<u32>,
+    /// (texel seen, cos θ · dΩ of the direction).
+    entries: Vec<(u32, f32)>,
+    texels: Vec<u32>,
+}
+
+impl Interreflection {
+    pub fn trace(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        mesh: &crate::scene::Mesh,
+        grid_width: u32,
+    ) -> Self {
+        let grid_height = grid_width / 2;
+        let mut dirs = Vec::new();
+        for row in 0..grid_height {
+            for col in 0..grid_width {
+                dirs.push((
+                    envmap::texel_direction(col, row, grid_width, grid_height),
+                    envmap::texel_solid_angle(row, grid_width, grid_height),
+                ));
+            }
+        }
+        let texels = atlas.covered_indices();
+        let (w, h) = (atlas.width, atlas.height);
+        let per: Vec<Vec<(u32, f32)>> = texels
+            .par_iter()
+            .map(|&i| {
+                let t = atlas.texels[i as usize].unwrap();
+                let mut out = Vec::new();
+                for &(d, omega) in &dirs {
+                    let cos = t.normal.dot(d);
+                    // Below the facet's own plane the facet itself is in the
+                    // way; it reflects nothing onto itself.
+                    let below_facet = mesh
+                        .face_normal(t.triangle as usize)
+                        .is_none_or(|f| f.dot(d) <= 0.0);
+                    if cos <= 0.0 || below_facet {
+                        continue;
+                    }
+                    let origin = t.position + t.normal * caster.epsilon;
+                    let Some(hit) = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY)
+                    else {
+                        continue;
+                    };
+                    let uv = mesh.uv(hit.triangle as usize, hit.bary);
+                    let c = rhocap_shared::atlas::texel_coords_from_uv(uv, w, h);
+                    let col = (c.x.floor().max(0.0) as u32).min(w - 1);
+                    let row = (c.y.floor().max(0.0) as u32).min(h - 1);
+                    let seen = row * w + col;
+                    // Only the front of a surface reflects; the backs of
+                    // single-sided walls are inside closed volumes.
+                    let front = mesh
+                        .face_normal(hit.triangle as usize)
+                        .is_some_and(|n| n.dot(d) < 0.0);
+                    if front && atlas.texels[seen as usize].is_some() {
+                        out.push((seen, (cos * omega) as f32));
+                    }
+                }
+                out
+            })
+            .collect();
+        let mut offsets = Vec::with_capacity(per.len() + 1);
+        let mut entries = Vec::new();
+        for p in per {
+            offsets.push(entries.len() as u32);
+            entries.extend(p);
+        }
+        offsets.push(entries.len() as u32);
+        Self {
+            offsets,
+            entries,
+            texels,
+        }
+    }
+
+    /// How many (texel, texel seen) pairs there are: 0 for a convex object.
+    pub fn entry_count(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Indirect irradiance per atlas texel from the radiosity B = ρE/π of
+    /// the texels each one sees.
+    pub fn irradiance(&self, radiosity: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        let mut out = vec![[0.0; 3]; radiosity.len()];
+        let per: Vec<[f64; 3]> = (0..self.texels.len())
+            .into_par_iter()
+            .map(|k| {
+                let mut e = [0.0; 3];
+                for &(seen, weight) in
+                    &self.entries[self.offsets[k] as usize..self.offsets[k + 1] as usize]
+                {
+                    let b = radiosity[seen as usize];
+                    for c in 0..3 {
+                        e[c] += b[c] * weight as f64;
+                    }
+                }
+                e
+            })
+            .collect();
+        for (k, &t) in self.texels.iter().enumerate() {
+            out[t as usize] = per[k];
+        }
+        out
+    }
+}
