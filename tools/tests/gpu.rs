@@ -379,3 +379,91 @@ fn gpu_estimate_is_the_same_for_a_1_mm_and_a_100_m_object() {
         assert!((m - base).abs() < 0.002, "scale {scale}: {m} vs {base}");
     }
 }
+
+fn mean_abs_difference(
+    a: &rhocap_host::image::RgbaImage,
+    b: &rhocap_host::image::RgbaImage,
+) -> f64 {
+    let (mut d, mut n) = (0.0, 0.0f64);
+    for (a, b) in a.pixels.iter().zip(&b.pixels) {
+        if a[3] > 0.0 && b[3] > 0.0 {
+            d += (0..3).map(|k| (a[k] - b[k]).abs() as f64).sum::<f64>() / 3.0;
+            n += 1.0;
+        }
+    }
+    d / n.max(1.0)
+}
+
+/// The GPU's rungs of the lighting ladder against the CPU's, whole runs on
+/// both backends. Sun + SH9 shadows the sun with a shadow map on the GPU and
+/// a ray on the CPU: on the concave scene that is the shadow-map
+/// resolution difference of the paper's model, so its bound is wider.
+#[test]
+fn every_gpu_lighting_model_matches_the_cpu() {
+    use rhocap_host::recon::LightingModel::*;
+    let scenes = [
+        (SceneKind::Convex, scene(SceneKind::Convex, 6)),
+        (SceneKind::Concave, scene(SceneKind::Concave, 6)),
+    ];
+    for model in [Sh9, SunSh9, Lights, ShadowMaps] {
+        for (kind, s) in &scenes {
+            let settings = Settings {
+                lighting: Some(model),
+                ..Settings::default()
+            };
+            let c = run(s, Backend::Cpu, settings.clone());
+            let g = run(s, Backend::Gpu, settings);
+            assert_eq!(g.report.backend, Backend::Gpu, "{model}: fell back");
+            let d = mean_abs_difference(&c.atlases.albedo, &g.atlases.albedo);
+            let bound = match (model, kind) {
+                (SunSh9, SceneKind::Concave) => 0.02,
+                _ => 0.005,
+            };
+            eprintln!(
+                "{model} {kind:?}: mean |Δρ| gpu−cpu {d:.4}; MAE cpu {:.4} gpu {:.4}",
+                c.report.error.unwrap().mae,
+                g.report.error.unwrap().mae
+            );
+            assert!(d <= bound, "{model} {kind:?}: mean |Δρ| {d}");
+            assert!(
+                g.report.coverage > 0.3,
+                "{model} {kind:?}: coverage {}",
+                g.report.coverage
+            );
+        }
+    }
+}
+
+/// Models the GPU does not implement are refused with a reason, and the
+/// automatic backend choice then runs them on the CPU.
+#[test]
+fn models_the_gpu_lacks_fall_back_to_the_cpu_with_a_reason() {
+    use rhocap_host::recon::LightingModel::*;
+    let s = scene(SceneKind::Convex, 1);
+    for (model, bounces) in [(RayTraced, 0), (Environment, 0), (ShadowMaps, 1)] {
+        let settings = Settings {
+            lighting: Some(model),
+            bounces,
+            ..settings()
+        };
+        let err = GpuReconstruction::new(
+            gpu(),
+            &s.mesh,
+            settings.clone(),
+            &s.capture.observation_camera,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("--backend cpu"), "{model}: {err}");
+        let opts = RunOptions {
+            backend: None,
+            atlas_size: None,
+            settings,
+            max_frames: Some(1),
+            replica: false,
+        };
+        let out =
+            reconstruct_capture(&s.capture, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap();
+        assert_eq!(out.report.backend, Backend::Cpu, "{model}");
+    }
+}

@@ -99,15 +99,15 @@ pub enum Extractor {
 /// well enough, and the cost stays independent of the camera's resolution.
 pub const EXTRACTION_MAX_WIDTH: u32 = 256;
 
-struct Texel {
-    direction: DVec3,
+pub(super) struct Texel {
+    pub(super) direction: DVec3,
     /// Radiance × solid angle, per channel.
-    power: [f64; 3],
+    pub(super) power: [f64; 3],
     /// Luminance × solid angle: the importance density.
-    weight: f64,
+    pub(super) weight: f64,
 }
 
-fn texels(env: &Environment) -> (Vec<Texel>, u32, u32) {
+pub(super) fn texels(env: &Environment) -> (Vec<Texel>, u32, u32) {
     let img = &env.image;
     let (w, h) = (img.width, img.height);
     let mut out = Vec::with_capacity((w * h) as usize);
@@ -151,6 +151,17 @@ pub fn extract_lights(
         }
         Extractor::MedianCut => median_cut_partition(&texels, w, h, count),
     };
+    lights_from_partition(&env, &texels, &region_of_texel, total)
+}
+
+/// One light per region of a partition of the map's texels (regions
+/// numbered from 0), each carrying its region's moment and cap size.
+pub(super) fn lights_from_partition(
+    env: &Environment,
+    texels: &[Texel],
+    region_of_texel: &[u32],
+    total: f64,
+) -> Vec<DirectionalLight> {
     let regions = region_of_texel
         .iter()
         .copied()
@@ -160,7 +171,7 @@ pub fn extract_lights(
     let mut moment_rgb = vec![[DVec3::ZERO; 3]; regions];
     let mut centre = vec![DVec3::ZERO; regions];
     let mut power_y = vec![0.0; regions];
-    for (t, &r) in texels.iter().zip(&region_of_texel) {
+    for (t, &r) in texels.iter().zip(region_of_texel) {
         let r = r as usize;
         power_y[r] += t.weight;
         moment_y[r] += t.direction * t.weight;

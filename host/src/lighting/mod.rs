@@ -4,6 +4,7 @@
 pub mod envmap;
 pub mod extract;
 pub mod sh;
+pub mod sun;
 pub mod transfer;
 
 pub use envmap::Environment;

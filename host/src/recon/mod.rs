@@ -74,6 +74,9 @@ fn default_env_grid() -> u32 {
 pub enum LightingModel {
     /// Nine SH coefficients, no visibility (Ramamoorthi & Hanrahan 2001).
     Sh9,
+    /// The sun as its own light with a shadow, the rest of the sky as SH9
+    /// without visibility.
+    SunSh9,
     /// N directional lights, no visibility.
     Lights,
     /// N lights with one shadow map each (the paper).
@@ -85,8 +88,9 @@ pub enum LightingModel {
 }
 
 impl LightingModel {
-    pub const LADDER: [LightingModel; 5] = [
+    pub const LADDER: [LightingModel; 6] = [
         LightingModel::Sh9,
+        LightingModel::SunSh9,
         LightingModel::Lights,
         LightingModel::ShadowMaps,
         LightingModel::RayTraced,
@@ -96,6 +100,7 @@ impl LightingModel {
     pub fn name(self) -> &'static str {
         match self {
             LightingModel::Sh9 => "sh9",
+            LightingModel::SunSh9 => "sun-sh9",
             LightingModel::Lights => "lights",
             LightingModel::ShadowMaps => "shadow-maps",
             LightingModel::RayTraced => "ray-traced",

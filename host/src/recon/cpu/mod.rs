@@ -48,6 +48,10 @@ pub struct CpuReconstruction {
 /// One frame's light, in the form the chosen model integrates.
 enum FrameLight {
     Sh(Sh9),
+    SunSh {
+        sky: Sh9,
+        sun: DirectionalLight,
+    },
     Lights {
         lights: Vec<DirectionalLight>,
         shadows: Visibility,
@@ -160,6 +164,23 @@ impl CpuReconstruction {
                 let max = sh.coefficients[0].map(|v| v / 0.282_094_791_773_878_1);
                 (FrameLight::Sh(sh), max, Vec::new())
             }
+            LightingModel::SunSh9 => match crate::lighting::sun::split_sun(env) {
+                Some(sun) => {
+                    let sky = Sh9::project(&sun.sky);
+                    let max = [0, 1, 2].map(|c| {
+                        sky.coefficients[0][c] / 0.282_094_791_773_878_1 + sun.light.irradiance[c]
+                    });
+                    (
+                        FrameLight::SunSh {
+                            sky,
+                            sun: sun.light,
+                        },
+                        max,
+                        vec![sun.light],
+                    )
+                }
+                None => (FrameLight::Sh(Sh9::project(env)), [0.0; 3], Vec::new()),
+            },
             LightingModel::Environment => {
                 let tr = self.transfer.as_ref().expect("prepared");
                 let weights = tr.weights(&tr.grid_radiance(env));
@@ -208,6 +229,14 @@ impl CpuReconstruction {
     ) -> [f64; 3] {
         match light {
             FrameLight::Sh(sh) => sh.irradiance(t.normal),
+            FrameLight::SunSh { sky, sun } => {
+                let mut e = sky.irradiance(t.normal);
+                let direct = irradiance::irradiance(&self.caster, t, std::slice::from_ref(sun));
+                for c in 0..3 {
+                    e[c] += direct[c];
+                }
+                e
+            }
             FrameLight::Environment { weights } => {
                 let tr = self.transfer.as_ref().expect("prepared");
                 tr.row(index)

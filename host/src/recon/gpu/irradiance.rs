@@ -8,6 +8,7 @@ use super::{GpuContext, shaders};
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
     Sh9,
+    SunSh9,
     Lights,
     ShadowMaps,
 }
@@ -18,6 +19,10 @@ pub struct Irradiance {
     bind: wgpu::BindGroup,
     unshadowed_pipeline: wgpu::ComputePipeline,
     unshadowed_bind: wgpu::BindGroup,
+    sun_sky_pipeline: wgpu::ComputePipeline,
+    sun_sky_bind: wgpu::BindGroup,
+    /// Irradiance the lights do not carry, added to their total.
+    extra_total: wgpu::Buffer,
     sh9_pipeline: wgpu::ComputePipeline,
     sh9_bind: wgpu::BindGroup,
     /// Nine vec4: the SH9 coefficients convolved with the clamped cosine.
@@ -73,6 +78,8 @@ impl Irradiance {
         );
         let light_frames =
             storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
+        let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
+        let extra_total = uniform("extra light total", 16);
         let (position_view, normal_view, observation_view) =
             (view(position), view(normal), view(observation_atlas));
         let entries = [
@@ -86,6 +93,7 @@ impl Irradiance {
             wgpu::BindingResource::TextureView(&observation_view),
             frames_uniform.as_entire_binding(),
             cap_lut.as_entire_binding(),
+            sh9_uniform.as_entire_binding(),
         ];
         let bind = bind_group(
             ctx,
@@ -108,9 +116,21 @@ impl Irradiance {
             &unshadowed_pipeline.get_bind_group_layout(0),
             &entries,
         );
+        let sun_sky_pipeline = compute_pipeline_with(
+            ctx,
+            "irradiance (sun + sh9 sky)",
+            shaders::IRRADIANCE,
+            "cs_irradiance",
+            &[("SKY_SH9", 1.0)],
+        );
+        let sun_sky_bind = bind_group(
+            ctx,
+            "irradiance (sun + sh9 sky)",
+            &sun_sky_pipeline.get_bind_group_layout(0),
+            &entries,
+        );
         let sh9_pipeline =
             compute_pipeline(ctx, "irradiance sh9", shaders::IRRADIANCE_SH9, "cs_sh9");
-        let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
         let sh9_bind = bind_group(
             ctx,
             "irradiance sh9",
@@ -136,9 +156,13 @@ impl Irradiance {
                 light_total.as_entire_binding(),
                 light_frames.as_entire_binding(),
                 cap_lut.as_entire_binding(),
+                extra_total.as_entire_binding(),
             ],
         );
         Self {
+            sun_sky_pipeline,
+            sun_sky_bind,
+            extra_total,
             pipeline,
             bind,
             unshadowed_pipeline,
@@ -176,6 +200,26 @@ impl Irradiance {
         );
     }
 
+    /// Sun + SH9 mode: the sky's coefficients and its ∫L dΩ (added to the
+    /// sun's irradiance as the frame's largest possible E). Other modes
+    /// with lights: `None` (nothing added).
+    pub fn upload_sky(&self, ctx: &GpuContext, sky: Option<&crate::lighting::sh::Sh9>) {
+        let mut extra = [0f32; 4];
+        if let Some(sky) = sky {
+            let mut data = [0f32; 36];
+            for (k, c) in sky.convolved().iter().enumerate() {
+                data[k * 4..k * 4 + 3].copy_from_slice(&c.map(|v| v as f32));
+            }
+            ctx.queue
+                .write_buffer(&self.sh9_uniform, 0, bytemuck::cast_slice(&data));
+            for c in 0..3 {
+                extra[c] = (sky.coefficients[0][c] / 0.282_094_791_773_878_1) as f32;
+            }
+        }
+        ctx.queue
+            .write_buffer(&self.extra_total, 0, bytemuck::cast_slice(&extra));
+    }
+
     pub fn encode(&self, enc: &mut wgpu::CommandEncoder, mode: Mode) {
         let groups = self.size.div_ceil(8);
         if mode == Mode::Sh9 {
@@ -187,13 +231,13 @@ impl Irradiance {
         }
         self.encode_light_total(enc);
         let mut pass = enc.begin_compute_pass(&Default::default());
-        if mode == Mode::ShadowMaps {
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &self.bind, &[]);
-        } else {
-            pass.set_pipeline(&self.unshadowed_pipeline);
-            pass.set_bind_group(0, &self.unshadowed_bind, &[]);
-        }
+        let (pipeline, bind) = match mode {
+            Mode::ShadowMaps => (&self.pipeline, &self.bind),
+            Mode::SunSh9 => (&self.sun_sky_pipeline, &self.sun_sky_bind),
+            _ => (&self.unshadowed_pipeline, &self.unshadowed_bind),
+        };
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, bind, &[]);
         pass.dispatch_workgroups(groups, groups, 1);
     }
 

@@ -79,8 +79,9 @@ pub struct GpuReconstruction {
 }
 
 /// The rungs this backend implements.
-const GPU_MODELS: [LightingModel; 3] = [
+const GPU_MODELS: [LightingModel; 4] = [
     LightingModel::Sh9,
+    LightingModel::SunSh9,
     LightingModel::Lights,
     LightingModel::ShadowMaps,
 ];
@@ -89,7 +90,7 @@ fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
     let model = settings.lighting.unwrap_or(LightingModel::ShadowMaps);
     if !GPU_MODELS.contains(&model) {
         return Err(GpuError::Unsupported(format!(
-            "the GPU backend implements the sh9, lights and shadow-maps lighting models, not {model}; use --backend cpu"
+            "the GPU backend implements the sh9, sun-sh9, lights and shadow-maps lighting models, not {model}; use --backend cpu"
         )));
     }
     if settings.bounces > 0 {
@@ -344,9 +345,22 @@ impl Reconstruction for GpuReconstruction {
         let model = self.model;
         let mode = match model {
             LightingModel::Sh9 => irradiance::Mode::Sh9,
+            LightingModel::SunSh9 => irradiance::Mode::SunSh9,
             LightingModel::Lights => irradiance::Mode::Lights,
             _ => irradiance::Mode::ShadowMaps,
         };
+        // Sun + SH9: the sun is the one light (shadow-mapped), the sky
+        // nine coefficients. A black map has no sun: no light at all.
+        let sun = if mode == irradiance::Mode::SunSh9 {
+            crate::lighting::sun::split_sun(frame.environment)
+                .map(|s| (crate::lighting::sh::Sh9::project(&s.sky), s.light))
+        } else {
+            None
+        };
+        if mode != irradiance::Mode::Sh9 {
+            self.irradiance
+                .upload_sky(&self.ctx, sun.as_ref().map(|s| &s.0));
+        }
         self.last_environment = Some((
             frame.environment.clone(),
             mode == irradiance::Mode::ShadowMaps,
@@ -355,6 +369,14 @@ impl Reconstruction for GpuReconstruction {
             &mut enc,
             |t| &mut t.lights,
             |me, e| match &fixed {
+                _ if mode == irradiance::Mode::SunSh9 => uploaded_lights::upload(
+                    &me.ctx,
+                    me.lights.lights_buffer(),
+                    me.lights.count_buffer(),
+                    sun.as_ref()
+                        .map(|s| std::slice::from_ref(&s.1))
+                        .unwrap_or(&[]),
+                ),
                 _ if mode == irradiance::Mode::Sh9 => me.irradiance.upload_sh9(
                     &me.ctx,
                     &crate::lighting::sh::Sh9::project(frame.environment),
@@ -375,6 +397,7 @@ impl Reconstruction for GpuReconstruction {
         // on the GPU), so the shadow pass visits every slot.
         let n_lights = match mode {
             irradiance::Mode::Sh9 => 0,
+            irradiance::Mode::SunSh9 => 1,
             _ => fixed.as_ref().map_or(s.lights, Vec::len) as u32,
         };
         self.fixed_lights = fixed;
@@ -398,7 +421,10 @@ impl Reconstruction for GpuReconstruction {
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let w = &s.confidence;
 
-        if mode == irradiance::Mode::ShadowMaps {
+        if matches!(
+            mode,
+            irradiance::Mode::ShadowMaps | irradiance::Mode::SunSh9
+        ) {
             self.stage(
                 &mut enc,
                 |t| &mut t.shadows,

@@ -10,8 +10,13 @@ pub const GEOMETRY: &str = wgsl!("common.wgsl", "geometry.wgsl");
 pub const ID_BUFFER: &str = wgsl!("common.wgsl", "idbuffer.wgsl");
 pub const TEXTURING: &str = wgsl!("common.wgsl", "geometry.wgsl", "texturing.wgsl");
 pub const SHADOW: &str = wgsl!("common.wgsl", "shadow.wgsl");
-pub const IRRADIANCE: &str = wgsl!("common.wgsl", "shadow_lookup.wgsl", "irradiance.wgsl");
-pub const IRRADIANCE_SH9: &str = wgsl!("irradiance_sh9.wgsl");
+pub const IRRADIANCE: &str = wgsl!(
+    "common.wgsl",
+    "shadow_lookup.wgsl",
+    "sh9.wgsl",
+    "irradiance.wgsl"
+);
+pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
 pub const FUSION: &str = wgsl!("fusion.wgsl");
 pub const MIP: &str = wgsl!("mip.wgsl");

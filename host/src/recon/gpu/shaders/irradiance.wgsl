@@ -20,6 +20,10 @@
 // The "lights without shadows" rung of the lighting ladder is this pass
 // with SHADOWS = false (the shadow pass is not run then).
 override SHADOWS: bool = true;
+// The "sun + SH9" rung: the lights are the sun alone, with its shadow, and
+// the rest of the sky comes from nine coefficients without visibility.
+override SKY_SH9: bool = false;
+@group(0) @binding(10) var<uniform> sky_sh: array<vec4<f32>, 9>;
 
 // cosine_factor through light j's table (see common.wgsl).
 fn cap_factor(j: u32, cos_theta: f32, s2: f32) -> f32 {
@@ -61,6 +65,14 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
             v = shadow_visibility(params, j, light_frames[j], pos.xyz, n);
         }
         e += light.irradiance * (f * v);
+    }
+    if (SKY_SH9) {
+        let y = sh9_basis(n);
+        var sky = vec3<f32>(0.0);
+        for (var k = 0u; k < 9u; k++) {
+            sky += sky_sh[k].xyz * y[k];
+        }
+        e += max(sky, vec3<f32>(0.0));
     }
     irradiance[index] = vec4<f32>(e, 1.0);
 }

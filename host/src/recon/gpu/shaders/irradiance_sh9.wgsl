@@ -22,17 +22,7 @@ fn cs_sh9(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let n = textureLoad(geometry_normal, vec2<i32>(gid.xy), 0).xyz;
-    let y = array<f32, 9>(
-        0.282095,
-        0.488603 * n.y,
-        0.488603 * n.z,
-        0.488603 * n.x,
-        1.092548 * n.x * n.y,
-        1.092548 * n.y * n.z,
-        0.315392 * (3.0 * n.z * n.z - 1.0),
-        1.092548 * n.x * n.z,
-        0.546274 * (n.x * n.x - n.y * n.y),
-    );
+    let y = sh9_basis(n);
     var e = vec3<f32>(0.0);
     for (var k = 0u; k < 9u; k++) {
         e += sh[k].xyz * y[k];

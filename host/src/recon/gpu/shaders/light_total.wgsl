@@ -7,6 +7,8 @@
 @group(0) @binding(2) var<storage, read_write> light_total: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> light_frames: array<mat3x3<f32>>;
 @group(0) @binding(4) var<storage, read_write> cap_lut: array<f32>;
+// Light the lights do not carry (the sky of the sun + SH9 rung): ∫L dΩ.
+@group(0) @binding(5) var<uniform> extra_total: vec4<f32>;
 
 @compute @workgroup_size(1)
 fn cs_light_total() {
@@ -19,5 +21,5 @@ fn cs_light_total() {
             cap_lut[j * CAP_LUT_STRIDE + k] = table[k];
         }
     }
-    light_total[0] = vec4<f32>(total, f32(light_count[0]));
+    light_total[0] = vec4<f32>(total + extra_total.xyz, f32(light_count[0]));
 }
