@@ -79,6 +79,89 @@ pub struct Report {
     pub error: Option<Metrics>,
     /// Present where the capture describes chart patches.
     pub patches: Option<Vec<PatchRow>>,
+    /// Adaptive lighting: each choice made, when and why.
+    #[serde(default)]
+    pub lighting_choices: Vec<LightingChoice>,
+}
+
+/// One choice of the adaptive lighting model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LightingChoice {
+    /// The frame from which on it applies.
+    pub frame: usize,
+    pub backend: Backend,
+    pub model: crate::recon::LightingModel,
+    pub bounces: u32,
+    pub predicted_error: f64,
+    pub tolerance: f64,
+    pub reason: String,
+    pub features: crate::recon::adaptive::SceneFeatures,
+    /// Every rung's predicted error, cheapest first.
+    pub predictions: Vec<crate::recon::adaptive::Prediction>,
+}
+
+/// What the adaptive choice keeps between frames.
+struct Adaptive {
+    probe: crate::recon::adaptive::SceneProbe,
+    candidates: Vec<(bool, crate::recon::adaptive::Candidate)>,
+    tolerance: f64,
+    signature: crate::recon::adaptive::LightSignature,
+    albedo: f64,
+    matured: bool,
+}
+
+/// Frames after which the estimate's mean albedo replaces the prior in the
+/// prediction (interreflection grows with albedo).
+const ADAPTIVE_MATURE_FRAMES: usize = 8;
+
+impl Adaptive {
+    fn decide(
+        &mut self,
+        env: &Environment,
+        settings: &Settings,
+        frame: usize,
+        only: Option<bool>,
+    ) -> Option<LightingChoice> {
+        use crate::recon::adaptive::{choose, unique_rungs};
+        let cands: Vec<_> = self
+            .candidates
+            .iter()
+            .filter(|(gpu, _)| only.is_none_or(|g| g == *gpu))
+            .copied()
+            .collect();
+        let analysis = self
+            .probe
+            .analyse(env, settings, self.albedo, &unique_rungs(&cands));
+        let plain: Vec<_> = cands.iter().map(|(_, c)| *c).collect();
+        let choice = choose(&analysis, &plain, self.tolerance)?;
+        let on_gpu = cands
+            .iter()
+            .filter(|(_, c)| c.rung == choice.rung)
+            .min_by(|a, b| a.1.cost.total_cmp(&b.1.cost))
+            .is_some_and(|(g, _)| *g);
+        self.signature = crate::recon::adaptive::LightSignature::of(env);
+        Some(LightingChoice {
+            frame,
+            backend: if on_gpu { Backend::Gpu } else { Backend::Cpu },
+            model: choice.rung.model,
+            bounces: choice.rung.bounces,
+            predicted_error: choice.predicted_error,
+            tolerance: choice.tolerance,
+            reason: choice.reason,
+            features: analysis.features,
+            predictions: analysis.predictions,
+        })
+    }
+}
+
+/// Mean luminance of the estimated texels (None before any).
+fn mean_albedo(atlas: &RgbaImage) -> Option<f64> {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for p in atlas.pixels.iter().filter(|p| p[3] > 0.0) {
+        sum += crate::lighting::envmap::luminance([p[0] as f64, p[1] as f64, p[2] as f64]);
+        n += 1;
+    }
+    (n > 0).then(|| sum / n as f64)
 }
 
 /// Observes a run (progress bar, log lines). Called once per frame.
@@ -307,7 +390,50 @@ pub fn reconstruct(
             settings.atlas_size
         )));
     }
-    let (mut backend, chosen, adapter) = make_backend(options.backend, mesh, &settings, &camera)?;
+    let mut frames = frames;
+    // Adaptive lighting: look at the first usable frame's light before the
+    // backend exists, since the choice may need the CPU's rungs.
+    let mut pending = Vec::new();
+    let mut requested = options.backend;
+    let mut adaptive = None;
+    let mut lighting_choices = Vec::new();
+    if let (Some(tolerance), None) = (settings.tolerance, settings.lighting) {
+        let first = loop {
+            match frames.next() {
+                Some((i, Ok(f))) => break Some((i, f)),
+                Some(bad) => pending.push(bad),
+                None => break None,
+            }
+        };
+        if let Some((i, f)) = first {
+            let env = Environment::new(f.environment.clone(), world_from_environment);
+            let gpu_available = match requested {
+                Some(Backend::Gpu) => true,
+                Some(Backend::Cpu) => false,
+                None => crate::recon::gpu::GpuContext::new().is_ok(),
+            };
+            let cpu_allowed = requested != Some(Backend::Gpu);
+            let mut a = Adaptive {
+                probe: crate::recon::adaptive::SceneProbe::new(mesh),
+                candidates: crate::recon::adaptive::candidates(gpu_available, cpu_allowed),
+                tolerance,
+                signature: crate::recon::adaptive::LightSignature::of(&env),
+                albedo: 0.5,
+                matured: false,
+            };
+            if let Some(choice) = a.decide(&env, &settings, f.index, None) {
+                settings.lighting = Some(choice.model);
+                settings.bounces = choice.bounces;
+                requested = Some(choice.backend);
+                tracing::info!("lighting: {} ({})", choice.model, choice.reason);
+                lighting_choices.push(choice);
+            }
+            adaptive = Some(a);
+            pending.push((i, Ok(f)));
+        }
+    }
+    let mut frames = pending.into_iter().chain(frames);
+    let (mut backend, chosen, adapter) = make_backend(requested, mesh, &settings, &camera)?;
     let setup_ms = t_setup.elapsed().as_secs_f64() * 1e3;
     let frames_in_source = expected + rejected.len();
     progress.start(expected);
@@ -318,7 +444,6 @@ pub fn reconstruct(
     };
     let mut read = 0usize;
     let mut interrupted = false;
-    let mut frames = frames;
     let mut done = 0usize;
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -351,6 +476,46 @@ pub fn reconstruct(
             environment: &environment,
             world_from_camera: loaded.world_from_camera,
         };
+        if let Some(a) = adaptive.as_mut() {
+            // Choose again when the light changes, and once the estimate's
+            // own albedo can replace the prior. Only this backend's rungs:
+            // the run does not move between backends.
+            let mature = !a.matured && read == ADAPTIVE_MATURE_FRAMES;
+            if mature {
+                a.matured = true;
+                if let Some(m) = mean_albedo(&backend.atlases().albedo) {
+                    a.albedo = m;
+                }
+            }
+            let changed =
+                crate::recon::adaptive::LightSignature::of(&environment).changed_from(&a.signature);
+            if (mature || changed)
+                && let Some(choice) = a.decide(
+                    &environment,
+                    &settings,
+                    frame.index,
+                    Some(chosen == Backend::Gpu),
+                )
+            {
+                let current = (backend.lighting(), settings.bounces);
+                if (choice.model, choice.bounces) != current {
+                    match backend.set_lighting(choice.model, choice.bounces) {
+                        Ok(()) => {
+                            settings.lighting = Some(choice.model);
+                            settings.bounces = choice.bounces;
+                            tracing::info!(
+                                "frame {}: lighting now {} ({})",
+                                frame.index,
+                                choice.model,
+                                choice.reason
+                            );
+                            lighting_choices.push(choice);
+                        }
+                        Err(e) => tracing::warn!("{e}"),
+                    }
+                }
+            }
+        }
         let stats = backend.process(&frame);
         let t2 = Instant::now();
         millis.ingest += (t1 - t0).as_secs_f64() * 1e3;
@@ -411,6 +576,7 @@ pub fn reconstruct(
         warnings,
         error,
         patches,
+        lighting_choices,
     };
     Ok(Outcome {
         atlases,

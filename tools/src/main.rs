@@ -55,9 +55,12 @@ struct SynthArgs {
     pose_jitter_m: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Add one bounce of interreflection between parts of the object.
+    /// Add interreflection between parts of the object.
     #[arg(long)]
     interreflection: bool,
+    /// Bounces of interreflection.
+    #[arg(long, default_value_t = 3, requires = "interreflection")]
+    bounces: u32,
     /// Scale the whole scene (object and camera path) by this factor.
     #[arg(long, default_value_t = 1.0)]
     scale: f64,
@@ -89,6 +92,7 @@ fn main() -> std::process::ExitCode {
                 pose_jitter_m: a.pose_jitter_m,
                 seed: a.seed,
                 interreflection: a.interreflection,
+                bounces: a.bounces,
                 scale: a.scale,
                 offset_m: [a.offset_m[0], a.offset_m[1], a.offset_m[2]],
                 ..SynthOptions::new(a.scene)

@@ -183,6 +183,28 @@ fn interreflection_shows_up_as_a_direct_only_overestimate() {
         mean(&bounced),
         mean(&direct)
     );
+    // The interreflection rung removes that floor: the whole environment
+    // with traced visibility, plus bounces from the current estimate.
+    for (bounces, max_mae) in [(0, 0.05), (1, 0.03), (2, 0.02)] {
+        let rung = run(
+            &opts,
+            Settings {
+                lighting: Some(rhocap_host::recon::LightingModel::Environment),
+                bounces,
+                ..Settings::default()
+            },
+        );
+        let e = rung.report.error.unwrap().mae;
+        eprintln!(
+            "environment + {bounces} bounces: MAE {e:.4} (direct-only lights {:.4})",
+            m.mae
+        );
+        if bounces == 0 {
+            assert!(e > max_mae, "without bounces the floor stays: {e}");
+        } else {
+            assert!(e < max_mae, "{bounces} bounces: MAE {e}");
+        }
+    }
 }
 
 #[test]

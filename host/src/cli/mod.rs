@@ -123,6 +123,54 @@ pub struct ReconstructArgs {
     /// Do not render the virtual replica of the last frame.
     #[arg(long)]
     pub no_replica: bool,
+    #[command(flatten)]
+    pub lighting: LightingArgs,
+}
+
+/// The lighting model: chosen per scene by default, or fixed.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LightingArgs {
+    /// Irradiance model [default: chosen from the scene, the cheapest
+    /// predicted within --tolerance].
+    #[arg(long, value_enum)]
+    pub lighting: Option<crate::recon::LightingModel>,
+    /// Largest acceptable albedo error of the lighting model, in reflectance
+    /// units, for the automatic choice.
+    #[arg(long, default_value_t = 0.02)]
+    pub tolerance: f64,
+    /// Bounces of light within the object (with --lighting; CPU backend).
+    #[arg(long, requires = "lighting")]
+    pub bounces: Option<u32>,
+    /// Direction grid width of the environment model and the bounces.
+    #[arg(long, default_value_t = 64)]
+    pub env_grid: u32,
+    /// Arithmetic and storage precision [default: f64 on the CPU, f32 on the GPU].
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::recon::Precision>,
+}
+
+impl LightingArgs {
+    /// Writes these choices into `settings`.
+    pub fn apply(&self, settings: &mut Settings) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.tolerance > 0.0 && self.tolerance.is_finite(),
+            "--tolerance must be a positive number of reflectance units"
+        );
+        anyhow::ensure!(
+            (4..=512).contains(&self.env_grid) && self.env_grid % 2 == 0,
+            "--env-grid must be an even number within 4..=512"
+        );
+        anyhow::ensure!(
+            self.bounces.unwrap_or(0) <= 8,
+            "--bounces must be at most 8"
+        );
+        settings.lighting = self.lighting;
+        settings.bounces = self.bounces.unwrap_or(0);
+        settings.tolerance = self.lighting.is_none().then_some(self.tolerance);
+        settings.env_grid = self.env_grid;
+        settings.precision = self.precision;
+        Ok(())
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -162,6 +210,7 @@ impl ReconstructArgs {
         settings.shadow_tile = self.shadow_tile;
         settings.pcf = self.pcf;
         settings.mipmaps = self.mipmaps;
+        self.lighting.apply(&mut settings)?;
         Ok(RunOptions {
             backend: self.backend,
             atlas_size: self.atlas_size,

@@ -8,6 +8,7 @@
 //! cast visibility). A GPU backend implements the same [`Reconstruction`]
 //! trait, so tests can run one frame through both and compare.
 
+pub mod adaptive;
 pub mod confidence;
 pub mod cpu;
 pub mod fusion;
@@ -62,6 +63,10 @@ pub struct Settings {
     /// the CPU, f32 on the GPU).
     #[serde(default)]
     pub precision: Option<Precision>,
+    /// Adaptive lighting: choose the cheapest model predicted within this
+    /// many reflectance units of error (None: use `lighting` as given).
+    #[serde(default)]
+    pub tolerance: Option<f64>,
 }
 
 fn default_env_grid() -> u32 {
@@ -189,6 +194,7 @@ impl Default for Settings {
             bounces: 0,
             env_grid: default_env_grid(),
             precision: None,
+            tolerance: None,
         }
     }
 }

@@ -58,15 +58,23 @@ pub struct SynthOptions {
     pub pose_jitter_m: f64,
     pub seconds_per_frame: f64,
     pub seed: u64,
-    /// Add one bounce of light between parts of the object.
+    /// Add light reflected between parts of the object.
     #[serde(default)]
     pub interreflection: bool,
+    /// How many bounces of it (light converges geometrically: 3 leaves
+    /// ρ³ of the bounced light out).
+    #[serde(default = "three")]
+    pub bounces: u32,
     /// The whole scene (object and camera path) scaled by this factor and
     /// moved to `offset_m`: for 1 mm and 100 m objects far from the origin.
     #[serde(default = "one")]
     pub scale: f64,
     #[serde(default)]
     pub offset_m: [f64; 3],
+}
+
+fn three() -> u32 {
+    3
 }
 
 fn one() -> f64 {
@@ -91,6 +99,7 @@ impl SynthOptions {
             seconds_per_frame: 0.2,
             seed: 1,
             interreflection: false,
+            bounces: three(),
             scale: 1.0,
             offset_m: [0.0; 3],
         }
@@ -235,17 +244,26 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         let bright = transfer.bright_directions(&env_img, 0.5, 32);
         let mut e = transfer.irradiance(&env_img, &bright, (n * n) as usize);
         if let Some(bounce) = &bounce {
-            // One bounce: what the texels see of the object reflects their
-            // direct light, B = ρ·E_direct/π.
+            // Bounces: what the texels see of the object reflects what
+            // reaches it, B = ρ·E/π, starting from the direct light.
             let direct = transfer.irradiance(&env_img, &[], (n * n) as usize);
-            let radiosity: Vec<[f64; 3]> = direct
-                .iter()
-                .zip(&truth.pixels)
-                .map(|(e, rho)| [0, 1, 2].map(|c| rho[c] as f64 * e[c] / std::f64::consts::PI))
-                .collect();
-            for (e, ind) in e.iter_mut().zip(bounce.irradiance(&radiosity)) {
+            let mut total = direct.clone();
+            for _ in 0..opts.bounces {
+                let radiosity: Vec<[f64; 3]> = total
+                    .iter()
+                    .zip(&truth.pixels)
+                    .map(|(e, rho)| [0, 1, 2].map(|c| rho[c] as f64 * e[c] / std::f64::consts::PI))
+                    .collect();
+                let indirect = bounce.irradiance(&radiosity);
+                for ((t, d), i) in total.iter_mut().zip(&direct).zip(&indirect) {
+                    for c in 0..3 {
+                        t[c] = d[c] + i[c];
+                    }
+                }
+            }
+            for ((e, t), d) in e.iter_mut().zip(&total).zip(&direct) {
                 for c in 0..3 {
-                    e[c] += ind[c];
+                    e[c] += t[c] - d[c];
                 }
             }
         }

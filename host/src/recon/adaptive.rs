@@ -1,0 +1,685 @@
+//! Modelling only what the scene requires: the cheapest rung of the
+//! lighting ladder whose predicted albedo error is under a tolerance.
+//!
+//! The prediction is made from the scene itself, before and during the run.
+//! A probe traces the object's visibility once (a 64² atlas, a 32 × 16
+//! direction grid, and which texel each texel sees of the object). For an
+//! environment it then computes, at a sample of texels, the irradiance each
+//! rung would use and the exact one (the whole map with visibility and
+//! three bounces from the current albedo guess). A rung that gets E wrong by a
+//! factor k turns ρ into min(1, ρ/k), so its predicted error is
+//! mean |min(1, ρ·E_exact/E_rung) − ρ| over the texels where it would give
+//! an estimate. This counts only the lighting model's error: observation
+//! noise and texturing errors come on top, the same for every rung.
+//!
+//! The features the issue names are reported with every choice:
+//! convexity (no self-shadowing: visibility terms predict no gain), the
+//! environment's SH9 residual, the sun's share of the light, and how much of
+//! the light is reflected from the object itself at the current albedo.
+
+use super::cpu::irradiance::{irradiance as traced_irradiance, unshadowed};
+use super::cpu::shadowmap::ShadowMaps;
+use super::{LightingModel, Settings};
+use crate::lighting::sh::{Sh9, sh9_residual};
+use crate::lighting::transfer::{Interreflection, Transfer};
+use crate::lighting::{Environment, envmap::luminance, extract_lights, sun::split_sun};
+use crate::scene::{GeometryAtlas, Mesh, RayCaster};
+use serde::{Deserialize, Serialize};
+
+/// Probe atlas side, direction grid width and sample size: a second or
+/// two of tracing once per mesh, milliseconds per analysis.
+const PROBE_ATLAS: u32 = 64;
+const PROBE_GRID: u32 = 32;
+const PROBE_BOUNCE_GRID: u32 = 16;
+const PROBE_SAMPLES: usize = 384;
+
+/// Meshes up to this many face × vertex pairs get the exact convexity test;
+/// larger ones are judged by whether any probe texel sees the object.
+const EXACT_CONVEXITY_PAIRS: usize = 50_000_000;
+
+/// The lighting-model knobs a choice sets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Rung {
+    pub model: LightingModel,
+    pub bounces: u32,
+}
+
+impl std::fmt::Display for Rung {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.bounces {
+            0 => write!(f, "{}", self.model),
+            b => write!(
+                f,
+                "{} + {b} bounce{}",
+                self.model,
+                if b > 1 { "s" } else { "" }
+            ),
+        }
+    }
+}
+
+/// What the scene is like, as far as the choice is concerned.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SceneFeatures {
+    /// Every vertex behind or on every face's plane (or, for big meshes,
+    /// no probe texel sees the object).
+    pub convex: bool,
+    /// Share of the unshadowed irradiance the object blocks from itself.
+    pub self_occlusion: f64,
+    /// SH9's relative irradiance error for this environment.
+    pub sh9_residual: f64,
+    /// The sun's share of the environment's luminous power.
+    pub sun_fraction: f64,
+    /// Indirect over direct irradiance at the current albedo (one bounce).
+    pub interreflection_fraction: f64,
+    /// The albedo the prediction assumes (0.5 before an estimate exists).
+    pub albedo: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Prediction {
+    pub rung: Rung,
+    /// Predicted mean |Δρ| from the lighting model alone.
+    pub error: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Analysis {
+    pub features: SceneFeatures,
+    pub predictions: Vec<Prediction>,
+}
+
+/// Visibility of the object, traced once per mesh.
+#[derive(Debug)]
+pub struct SceneProbe {
+    mesh: Mesh,
+    caster: RayCaster,
+    atlas: GeometryAtlas,
+    transfer: Transfer,
+    interreflection: Interreflection,
+    sample: Vec<u32>,
+    convex: bool,
+    centre: glam::DVec3,
+    radius: f64,
+}
+
+/// Exact convexity: no vertex in front of any face's plane (beyond a
+/// relative tolerance); None where the mesh is too big to test this way.
+fn exactly_convex(mesh: &Mesh) -> Option<bool> {
+    if mesh.triangles.len().saturating_mul(mesh.positions.len()) > EXACT_CONVEXITY_PAIRS {
+        return None;
+    }
+    let (_, radius) = mesh.bounding_sphere();
+    let tol = 1e-6 * radius.max(f64::MIN_POSITIVE);
+    use rayon::prelude::*;
+    Some((0..mesh.triangles.len()).into_par_iter().all(|t| {
+        let Some(n) = mesh.face_normal(t) else {
+            return true;
+        };
+        let p = mesh.positions[mesh.triangles[t][0] as usize];
+        mesh.positions.iter().all(|v| (*v - p).dot(n) <= tol)
+    }))
+}
+
+impl SceneProbe {
+    pub fn new(mesh: &Mesh) -> Self {
+        let caster = RayCaster::new(mesh);
+        let atlas = GeometryAtlas::build(mesh, PROBE_ATLAS, PROBE_ATLAS);
+        let transfer = Transfer::trace(&atlas, &caster, PROBE_GRID);
+        let interreflection = Interreflection::trace(&atlas, &caster, mesh, PROBE_BOUNCE_GRID);
+        let covered = atlas.covered_indices();
+        let stride = covered.len().div_ceil(PROBE_SAMPLES).max(1);
+        let sample = covered.iter().step_by(stride).copied().collect();
+        let convex = exactly_convex(mesh).unwrap_or(interreflection.entry_count() == 0);
+        let (centre, radius) = mesh.bounding_sphere();
+        Self {
+            mesh: mesh.clone(),
+            caster,
+            atlas,
+            transfer,
+            interreflection,
+            sample,
+            convex,
+            centre,
+            radius,
+        }
+    }
+
+    pub fn convex(&self) -> bool {
+        self.convex
+    }
+
+    /// Predicted errors of `rungs` under `env`, for an object of albedo
+    /// `albedo` (a scalar: the luminance of the current mean estimate).
+    pub fn analyse(
+        &self,
+        env: &Environment,
+        settings: &Settings,
+        albedo: f64,
+        rungs: &[Rung],
+    ) -> Analysis {
+        let albedo = albedo.clamp(0.02, 1.0);
+        let tr = &self.transfer;
+        let weights = tr.weights(&tr.grid_radiance(env));
+        let n_atlas = self.atlas.texels.len();
+        // Exact direct light at every probe texel, then two bounces.
+        let mut direct = vec![[0.0; 3]; n_atlas];
+        for &i in tr.texels() {
+            let row = tr.row(i as usize).expect("traced");
+            direct[i as usize] = tr.texel_irradiance(row, &weights);
+        }
+        let bounce = |e: &[[f64; 3]]| -> Vec<[f64; 3]> {
+            let radiosity: Vec<[f64; 3]> = e
+                .iter()
+                .map(|v| v.map(|x| albedo * x / std::f64::consts::PI))
+                .collect();
+            let ind = self.interreflection.irradiance(&radiosity);
+            direct
+                .iter()
+                .zip(ind)
+                .map(|(d, i)| [0, 1, 2].map(|c| d[c] + i[c]))
+                .collect()
+        };
+        let one = bounce(&direct);
+        let two = bounce(&one);
+        let three = bounce(&two);
+        let y = |v: [f64; 3]| luminance(v);
+
+        let lights = extract_lights(env, settings.lights, settings.extractor);
+        let maps = rungs
+            .iter()
+            .any(|r| r.model == LightingModel::ShadowMaps)
+            .then(|| {
+                ShadowMaps::render(
+                    &self.mesh,
+                    self.centre,
+                    self.radius,
+                    &lights,
+                    settings.shadow_tile,
+                )
+            });
+        let sh = Sh9::project(env);
+        let sun = split_sun(env);
+        let sun_sky = sun.as_ref().map(|s| Sh9::project(&s.sky));
+
+        let texel = |i: u32| self.atlas.texels[i as usize].expect("covered");
+        let model_direct = |model: LightingModel, i: u32| -> f64 {
+            let t = texel(i);
+            match model {
+                LightingModel::Sh9 => y(sh.irradiance(t.normal)),
+                LightingModel::SunSh9 => match (&sun, &sun_sky) {
+                    (Some(s), Some(sky)) => {
+                        y(sky.irradiance(t.normal))
+                            + y(traced_irradiance(
+                                &self.caster,
+                                &t,
+                                std::slice::from_ref(&s.light),
+                            ))
+                    }
+                    _ => 0.0,
+                },
+                LightingModel::Lights => y(unshadowed(&t, &lights)),
+                LightingModel::ShadowMaps => {
+                    let maps = maps.as_ref().expect("rendered");
+                    lights
+                        .iter()
+                        .enumerate()
+                        .map(|(j, l)| {
+                            let f = l.cosine_factor(t.normal.dot(l.direction_world));
+                            if f <= 0.0 {
+                                0.0
+                            } else {
+                                luminance(l.irradiance)
+                                    * f
+                                    * maps.visibility(j, t.position, t.normal)
+                            }
+                        })
+                        .sum()
+                }
+                LightingModel::RayTraced => y(traced_irradiance(&self.caster, &t, &lights)),
+                LightingModel::Environment => y(direct[i as usize]),
+            }
+        };
+        let max_e: f64 = weights.iter().map(|w| luminance(*w)).sum();
+        let floor = max_e * settings.reflectance.min_irradiance_fraction;
+        let reject = settings.reflectance.reject_above;
+        let predictions = rungs
+            .iter()
+            .map(|&rung| {
+                let (mut sum, mut n) = (0.0, 0usize);
+                for &i in &self.sample {
+                    let exact = y(three[i as usize]);
+                    // Bounces add what they would add to the exact direct light.
+                    let bounced = match rung.bounces {
+                        0 => direct[i as usize],
+                        1 => one[i as usize],
+                        2 => two[i as usize],
+                        _ => three[i as usize],
+                    };
+                    let added = y(bounced) - y(direct[i as usize]);
+                    let e = model_direct(rung.model, i) + added;
+                    if !(e > floor) {
+                        continue;
+                    }
+                    let rho = albedo * exact / e;
+                    if rho > reject {
+                        continue;
+                    }
+                    sum += (rho.min(1.0) - albedo).abs();
+                    n += 1;
+                }
+                Prediction {
+                    rung,
+                    error: if n > 0 { sum / n as f64 } else { albedo },
+                }
+            })
+            .collect();
+
+        let unshadowed_total: f64 = self
+            .sample
+            .iter()
+            .map(|&i| {
+                let t = texel(i);
+                weights
+                    .iter()
+                    .enumerate()
+                    .map(|(k, w)| {
+                        let d = envmap_direction(tr, k);
+                        luminance(*w) * t.normal.dot(d).max(0.0)
+                    })
+                    .sum::<f64>()
+            })
+            .sum();
+        let direct_total: f64 = self.sample.iter().map(|&i| y(direct[i as usize])).sum();
+        let one_total: f64 = self.sample.iter().map(|&i| y(one[i as usize])).sum();
+        let features = SceneFeatures {
+            convex: self.convex,
+            self_occlusion: if unshadowed_total > 0.0 {
+                (1.0 - direct_total / unshadowed_total).max(0.0)
+            } else {
+                0.0
+            },
+            sh9_residual: sh9_residual(env),
+            sun_fraction: sun.as_ref().map_or(0.0, |s| s.fraction),
+            interreflection_fraction: if direct_total > 0.0 {
+                one_total / direct_total - 1.0
+            } else {
+                0.0
+            },
+            albedo,
+        };
+        Analysis {
+            features,
+            predictions,
+        }
+    }
+}
+
+fn envmap_direction(tr: &Transfer, k: usize) -> glam::DVec3 {
+    let (w, h) = (tr.width, tr.height);
+    rhocap_shared::envmap::texel_direction(k as u32 % w, k as u32 / w, w, h)
+}
+
+/// A rung a backend can run, with its relative cost per frame (from the
+/// trade table's measurements: only the order matters).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Candidate {
+    pub rung: Rung,
+    pub cost: f64,
+}
+
+/// The choice and why.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Choice {
+    pub rung: Rung,
+    pub predicted_error: f64,
+    pub tolerance: f64,
+    pub reason: String,
+}
+
+/// The cheapest candidate predicted within `tolerance`; if none is, the one
+/// with the smallest predicted error.
+pub fn choose(analysis: &Analysis, candidates: &[Candidate], tolerance: f64) -> Option<Choice> {
+    let predicted = |r: Rung| {
+        analysis
+            .predictions
+            .iter()
+            .find(|p| p.rung == r)
+            .map(|p| p.error)
+    };
+    let mut by_cost: Vec<(Candidate, f64)> = candidates
+        .iter()
+        .filter_map(|c| predicted(c.rung).map(|e| (*c, e)))
+        .collect();
+    by_cost.sort_by(|a, b| a.0.cost.total_cmp(&b.0.cost));
+    let f = &analysis.features;
+    let why = format!(
+        "{}; self-occlusion {:.1}%, SH9 residual {:.1}%, sun {:.0}% of the light, interreflection {:.1}% at albedo {:.2}",
+        if f.convex {
+            "convex mesh"
+        } else {
+            "concave mesh"
+        },
+        100.0 * f.self_occlusion,
+        100.0 * f.sh9_residual,
+        100.0 * f.sun_fraction,
+        100.0 * f.interreflection_fraction,
+        f.albedo
+    );
+    if let Some((c, e)) = by_cost.iter().find(|(_, e)| *e <= tolerance) {
+        let mut cheaper: Vec<String> = Vec::new();
+        for (o, e) in by_cost.iter().take_while(|(o, _)| o.rung != c.rung) {
+            let s = format!("{} {:.3}", o.rung, e);
+            if !cheaper.contains(&s) {
+                cheaper.push(s);
+            }
+        }
+        return Some(Choice {
+            rung: c.rung,
+            predicted_error: *e,
+            tolerance,
+            reason: format!(
+                "cheapest rung predicted within {tolerance}: {} at {e:.3}{}; {why}",
+                c.rung,
+                if cheaper.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (cheaper ones predicted: {})", cheaper.join(", "))
+                }
+            ),
+        });
+    }
+    let (c, e) = by_cost.iter().min_by(|a, b| a.1.total_cmp(&b.1)).copied()?;
+    Some(Choice {
+        rung: c.rung,
+        predicted_error: e,
+        tolerance,
+        reason: format!(
+            "no rung is predicted within {tolerance}; the most accurate available, {} at {e:.3}; {why}",
+            c.rung
+        ),
+    })
+}
+
+/// The rungs of the CPU and the GPU backends and their relative cost. GPU
+/// rungs are cheaper than any CPU rung (the bench and trade tables measure
+/// by how much); within a backend, the ladder's order.
+pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
+    let mut out = Vec::new();
+    if gpu {
+        for (k, m) in [
+            LightingModel::Sh9,
+            LightingModel::SunSh9,
+            LightingModel::Lights,
+            LightingModel::ShadowMaps,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            out.push((
+                true,
+                Candidate {
+                    rung: Rung {
+                        model: m,
+                        bounces: 0,
+                    },
+                    cost: k as f64,
+                },
+            ));
+        }
+    }
+    if cpu {
+        let base = 10.0;
+        for (k, m) in LightingModel::LADDER.into_iter().enumerate() {
+            out.push((
+                false,
+                Candidate {
+                    rung: Rung {
+                        model: m,
+                        bounces: 0,
+                    },
+                    cost: base + k as f64,
+                },
+            ));
+        }
+        for b in 1..=2 {
+            out.push((
+                false,
+                Candidate {
+                    rung: Rung {
+                        model: LightingModel::Environment,
+                        bounces: b,
+                    },
+                    cost: base + 10.0 + b as f64,
+                },
+            ));
+        }
+    }
+    out
+}
+
+/// The distinct rungs among `candidates`, in order.
+pub fn unique_rungs(candidates: &[(bool, Candidate)]) -> Vec<Rung> {
+    let mut out: Vec<Rung> = Vec::new();
+    for (_, c) in candidates {
+        if !out.contains(&c.rung) {
+            out.push(c.rung);
+        }
+    }
+    out
+}
+
+/// Whether the light changed enough to choose again: the SH9 irradiance
+/// (what a diffuse surface sees) moved by more than 25 %, or the sun's share
+/// by more than 0.2.
+#[derive(Clone, Debug)]
+pub struct LightSignature {
+    sh: [[f64; 3]; 9],
+    sun_fraction: f64,
+}
+
+impl LightSignature {
+    pub fn of(env: &Environment) -> Self {
+        Self {
+            sh: Sh9::project(env).coefficients,
+            sun_fraction: split_sun(env).map_or(0.0, |s| s.fraction),
+        }
+    }
+
+    pub fn changed_from(&self, earlier: &LightSignature) -> bool {
+        let norm = |sh: &[[f64; 3]; 9]| sh.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
+        let diff: f64 = self
+            .sh
+            .iter()
+            .flatten()
+            .zip(earlier.sh.iter().flatten())
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f64>()
+            .sqrt();
+        diff > 0.25 * norm(&earlier.sh).max(f64::MIN_POSITIVE)
+            || (self.sun_fraction - earlier.sun_fraction).abs() > 0.2
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::image::RgbImage;
+    use crate::scene::shapes::uv_sphere;
+    use glam::{DMat3, DVec2, DVec3};
+    use std::sync::Arc;
+
+    fn sky(sun: Option<DVec3>) -> Environment {
+        let (w, h) = (128, 64);
+        let img = RgbImage::from_fn(w, h, |c, r| {
+            let d = rhocap_shared::envmap::texel_direction(c, r, w, h);
+            match sun {
+                Some(s) if d.dot(s) > 0.998 => [3e4; 3],
+                _ => [(0.3 + 0.7 * d.y.max(0.0)) as f32; 3],
+            }
+        });
+        Environment::new(Arc::new(img), DMat3::IDENTITY)
+    }
+
+    /// A box with its lid off: concave, sees itself.
+    fn open_box() -> Mesh {
+        let mut m = Mesh::default();
+        let mut quad = |p: [DVec3; 4], n: DVec3, k: f64| {
+            let base = m.positions.len() as u32;
+            m.positions.extend(p);
+            m.normals.extend([n; 4]);
+            let o = DVec2::new(k * 0.2, 0.0);
+            m.uvs.extend([
+                o,
+                o + DVec2::new(0.19, 0.0),
+                o + DVec2::new(0.19, 0.19),
+                o + DVec2::new(0.0, 0.19),
+            ]);
+            m.triangles.push([base, base + 1, base + 2]);
+            m.triangles.push([base, base + 2, base + 3]);
+        };
+        let (a, b) = (-1.0, 1.0);
+        quad(
+            [
+                DVec3::new(a, a, b),
+                DVec3::new(b, a, b),
+                DVec3::new(b, a, a),
+                DVec3::new(a, a, a),
+            ],
+            DVec3::Y,
+            0.0,
+        );
+        quad(
+            [
+                DVec3::new(a, a, a),
+                DVec3::new(b, a, a),
+                DVec3::new(b, b, a),
+                DVec3::new(a, b, a),
+            ],
+            DVec3::Z,
+            1.0,
+        );
+        quad(
+            [
+                DVec3::new(b, a, b),
+                DVec3::new(a, a, b),
+                DVec3::new(a, b, b),
+                DVec3::new(b, b, b),
+            ],
+            -DVec3::Z,
+            2.0,
+        );
+        quad(
+            [
+                DVec3::new(a, a, b),
+                DVec3::new(a, a, a),
+                DVec3::new(a, b, a),
+                DVec3::new(a, b, b),
+            ],
+            DVec3::X,
+            3.0,
+        );
+        quad(
+            [
+                DVec3::new(b, a, a),
+                DVec3::new(b, a, b),
+                DVec3::new(b, b, b),
+                DVec3::new(b, b, a),
+            ],
+            -DVec3::X,
+            4.0,
+        );
+        m
+    }
+
+    fn rungs() -> Vec<Rung> {
+        unique_rungs(&candidates(true, true))
+    }
+
+    #[test]
+    fn a_convex_object_under_sky_needs_no_visibility() {
+        let probe = SceneProbe::new(&uv_sphere(24));
+        assert!(probe.convex());
+        let a = probe.analyse(&sky(None), &Settings::default(), 0.5, &rungs());
+        let err = |m| {
+            a.predictions
+                .iter()
+                .find(|p| {
+                    p.rung
+                        == Rung {
+                            model: m,
+                            bounces: 0,
+                        }
+                })
+                .unwrap()
+                .error
+        };
+        assert!(err(LightingModel::Lights) < 0.01, "{:?}", a.predictions);
+        // Shadow rays near the terminator of a faceted sphere clip the
+        // neighbouring facets: a small difference, not a visibility gain.
+        assert!((err(LightingModel::Lights) - err(LightingModel::RayTraced)).abs() < 3e-3);
+        assert!(a.features.self_occlusion < 0.01, "{:?}", a.features);
+        assert!(a.features.interreflection_fraction < 1e-9);
+        let choice = choose(
+            &a,
+            &candidates(true, true)
+                .into_iter()
+                .map(|(_, c)| c)
+                .collect::<Vec<_>>(),
+            0.02,
+        )
+        .unwrap();
+        assert!(
+            !choice.rung.model.has_visibility() || choice.rung.model == LightingModel::SunSh9,
+            "{choice:?}"
+        );
+    }
+
+    #[test]
+    fn a_concave_bright_object_needs_visibility_and_bounces() {
+        let probe = SceneProbe::new(&open_box());
+        assert!(!probe.convex());
+        let a = probe.analyse(&sky(None), &Settings::default(), 0.6, &rungs());
+        assert!(a.features.self_occlusion > 0.1, "{:?}", a.features);
+        assert!(
+            a.features.interreflection_fraction > 0.1,
+            "{:?}",
+            a.features
+        );
+        let err = |m, b| {
+            a.predictions
+                .iter()
+                .find(|p| {
+                    p.rung
+                        == Rung {
+                            model: m,
+                            bounces: b,
+                        }
+                })
+                .unwrap()
+                .error
+        };
+        // (Leaving visibility out over-estimates E and bounces add to it:
+        // the two errors partly cancel, so lights-without-shadows is not
+        // always worse than ray-traced lights here. Both are far off.)
+        assert!(err(LightingModel::RayTraced, 0) > 0.05, "{:?}", a.predictions);
+        let env = |b| err(LightingModel::Environment, b);
+        assert!(env(2) < env(1) && env(1) < env(0), "{:?}", a.predictions);
+        let all: Vec<Candidate> = candidates(true, true).into_iter().map(|(_, c)| c).collect();
+        let choice = choose(&a, &all, 0.01).unwrap();
+        assert!(choice.rung.bounces > 0, "{choice:?}");
+    }
+
+    #[test]
+    fn a_sun_is_seen_and_a_change_of_light_is_noticed() {
+        let sun = DVec3::new(0.3, 0.9, 0.3).normalize();
+        let probe = SceneProbe::new(&uv_sphere(24));
+        let a = probe.analyse(&sky(Some(sun)), &Settings::default(), 0.5, &rungs());
+        assert!(a.features.sun_fraction > 0.5, "{:?}", a.features);
+        assert!(a.features.sh9_residual > 0.05, "{:?}", a.features);
+        let overcast = LightSignature::of(&sky(None));
+        let sunny = LightSignature::of(&sky(Some(sun)));
+        assert!(sunny.changed_from(&overcast));
+        assert!(!LightSignature::of(&sky(None)).changed_from(&overcast));
+    }
+}
