@@ -10,3 +10,4 @@ pub mod pipeline;
 pub mod recon;
 pub mod render;
 pub mod scene;
+pub mod tradeoff;

@@ -33,6 +33,28 @@ pub enum Command {
     Bench(BenchArgs),
     /// Write a capture folder as a recording (the agent's stream format).
     Record(RecordArgs),
+    /// Measure speed against accuracy over the lighting ladder and the
+    /// other knobs, on captures with ground truth: a table and a plot.
+    Tradeoff(TradeoffArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TradeoffArgs {
+    /// Capture folders with ground truth.
+    #[arg(required = true)]
+    pub captures: Vec<PathBuf>,
+    /// Folder for tradeoff.md, tradeoff.csv, pareto.svg and pareto.png.
+    #[arg(long, default_value = "docs/tradeoff")]
+    pub out: PathBuf,
+    /// Use at most this many frames of each capture.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    /// Leave the CPU backend out.
+    #[arg(long)]
+    pub no_cpu: bool,
+    /// Leave the GPU backend out.
+    #[arg(long)]
+    pub no_gpu: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -230,6 +252,36 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let capture = crate::ingest::capture::read_capture(&args.capture)?;
             let n = crate::ingest::recording::write_recording(&capture, &args.out)?;
             println!("wrote {} ({n} frames)", args.out.display());
+            Ok(())
+        }
+        Command::Tradeoff(args) => {
+            let written = crate::tradeoff::run(
+                &args.captures,
+                &args.out,
+                args.max_frames,
+                (!args.no_cpu, !args.no_gpu),
+                |r| {
+                    eprintln!(
+                        "{:<16} {:<3} {:<28} {:>9.1} ms/frame  MAE {:.4}",
+                        r.capture,
+                        match r.backend {
+                            Backend::Cpu => "cpu",
+                            Backend::Gpu => "gpu",
+                        },
+                        r.label,
+                        r.ms_per_frame,
+                        r.mae
+                    )
+                },
+            )?;
+            println!(
+                "{} points; wrote {}, {}, {}, {}",
+                written.rows.len(),
+                written.markdown.display(),
+                written.csv.display(),
+                written.svg.display(),
+                written.png.display()
+            );
             Ok(())
         }
         Command::Bench(args) => {

@@ -662,7 +662,11 @@ mod tests {
         // (Leaving visibility out over-estimates E and bounces add to it:
         // the two errors partly cancel, so lights-without-shadows is not
         // always worse than ray-traced lights here. Both are far off.)
-        assert!(err(LightingModel::RayTraced, 0) > 0.05, "{:?}", a.predictions);
+        assert!(
+            err(LightingModel::RayTraced, 0) > 0.05,
+            "{:?}",
+            a.predictions
+        );
         let env = |b| err(LightingModel::Environment, b);
         assert!(env(2) < env(1) && env(1) < env(0), "{:?}", a.predictions);
         let all: Vec<Candidate> = candidates(true, true).into_iter().map(|(_, c)| c).collect();

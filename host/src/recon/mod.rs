@@ -257,6 +257,9 @@ pub trait Reconstruction {
     fn replica(&mut self) -> Option<RgbImage> {
         None
     }
+    /// Waits until the frames given so far are done (benchmarks time with
+    /// it; the frame loop never calls it).
+    fn sync(&mut self) {}
     /// The lighting model in use.
     fn lighting(&self) -> LightingModel;
     /// Whether this backend implements `model`.

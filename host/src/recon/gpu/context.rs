@@ -21,7 +21,8 @@ pub enum GpuError {
     Readback(String),
 }
 
-/// A device and queue with the adapter's description.
+/// A device and queue with the adapter's description (clones share them).
+#[derive(Clone)]
 pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,

@@ -528,6 +528,10 @@ impl Reconstruction for GpuReconstruction {
         self.layout_texels
     }
 
+    fn sync(&mut self) {
+        self.ctx.wait();
+    }
+
     fn lighting(&self) -> LightingModel {
         self.model
     }
