@@ -244,6 +244,9 @@ pub fn evaluate_against(
     Ok((Some(metrics), patches.map(|p| eval::patch_table(albedo, p))))
 }
 
+/// A backend, which one it is, and the GPU adapter's name.
+pub type MadeBackend = (Box<dyn Reconstruction>, Backend, Option<String>);
+
 /// The backend to run: the one asked for, or (None) the GPU where an
 /// adapter exists and the CPU otherwise.
 pub fn make_backend(
@@ -251,7 +254,7 @@ pub fn make_backend(
     mesh: &Mesh,
     settings: &Settings,
     camera: &rhocap_shared::camera::Calibration,
-) -> Result<(Box<dyn Reconstruction>, Backend, Option<String>), PipelineError> {
+) -> Result<MadeBackend, PipelineError> {
     use crate::recon::gpu::{GpuContext, GpuReconstruction};
     let cpu = || {
         Box::new(CpuReconstruction::new(mesh.clone(), settings.clone())) as Box<dyn Reconstruction>

@@ -179,7 +179,7 @@ impl LightingArgs {
             "--tolerance must be a positive number of reflectance units"
         );
         anyhow::ensure!(
-            (4..=512).contains(&self.env_grid) && self.env_grid % 2 == 0,
+            (4..=512).contains(&self.env_grid) && self.env_grid.is_multiple_of(2),
             "--env-grid must be an even number within 4..=512"
         );
         anyhow::ensure!(

@@ -46,7 +46,10 @@ impl Environment {
     pub fn downsampled(&self, max_width: u32) -> Environment {
         let w = self.image.width;
         let h = self.image.height;
-        if w <= max_width || w % max_width != 0 || h % (max_width / 2).max(1) != 0 {
+        if w <= max_width
+            || !w.is_multiple_of(max_width)
+            || !h.is_multiple_of((max_width / 2).max(1))
+        {
             return self.clone();
         }
         let k = w / max_width;

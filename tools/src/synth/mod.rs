@@ -171,7 +171,7 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
     let start = std::time::Instant::now();
     anyhow::ensure!(opts.frames > 0, "--frames must be at least 1");
     anyhow::ensure!(
-        opts.env_width >= 8 && opts.env_width % 2 == 0,
+        opts.env_width >= 8 && opts.env_width.is_multiple_of(2),
         "--env-width must be even and ≥ 8"
     );
     let object = match opts.scene {
