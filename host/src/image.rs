@@ -93,6 +93,23 @@ impl RgbImage {
         out
     }
 
+    /// As [`RgbImage::sample_bilinear`], or None where any of the four taps
+    /// is NaN, infinite or negative (a bad pixel must not leak into its
+    /// neighbours' samples).
+    pub fn sample_bilinear_valid(&self, x: f64, y: f64) -> Option<[f32; 3]> {
+        let fx = (x - 0.5).clamp(0.0, self.width as f64 - 1.0);
+        let fy = (y - 0.5).clamp(0.0, self.height as f64 - 1.0);
+        let x0 = fx.floor() as u32;
+        let y0 = fy.floor() as u32;
+        for (c, r) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
+            let p = self.get(c.min(self.width - 1), r.min(self.height - 1));
+            if !p.iter().all(|v| v.is_finite() && *v >= 0.0) {
+                return None;
+            }
+        }
+        Some(self.sample_bilinear(x, y))
+    }
+
     /// First pixel that is NaN, infinite or negative, as (col, row, value).
     pub fn first_invalid_pixel(&self) -> Option<(u32, u32, f32)> {
         self.pixels.iter().enumerate().find_map(|(i, p)| {

@@ -119,7 +119,7 @@ impl<'a> View<'a> {
         let radiance = self
             .frame
             .observation
-            .sample_bilinear(pixel.x, pixel.y)
+            .sample_bilinear_valid(pixel.x, pixel.y)?
             .map(f64::from);
         if radiance.iter().any(|v| !v.is_finite() || *v < 0.0) {
             return None;

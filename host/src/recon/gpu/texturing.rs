@@ -186,16 +186,25 @@ impl InverseTexturing {
         enc: &mut wgpu::CommandEncoder,
         image: &RgbImage,
     ) -> f32 {
+        // Invalid pixels (NaN, ±∞, negative) go up as 0 with alpha 0, so
+        // that no filtered tap mixes them in (NaN × 0 is still NaN).
+        let valid: Vec<bool> = image
+            .pixels
+            .iter()
+            .map(|p| p.iter().all(|v| v.is_finite() && *v >= 0.0))
+            .collect();
         let flat: Vec<f32> = image
             .pixels
             .iter()
-            .flat_map(|p| [p[0], p[1], p[2]])
+            .zip(&valid)
+            .flat_map(|(p, &ok)| if ok { [p[0], p[1], p[2]] } else { [0.0; 3] })
             .collect();
         let encoded = rhocap_shared::radiance::encode_f16_scaled_report(&flat);
         let mut rgba = Vec::with_capacity(image.pixels.len() * 4);
-        for px in encoded.values.chunks_exact(3) {
+        for (px, &ok) in encoded.values.chunks_exact(3).zip(&valid) {
             rgba.extend(px.iter().map(|v| v.to_bits()));
-            rgba.push(half::f16::ONE.to_bits());
+            let alpha = if ok { half::f16::ONE } else { half::f16::ZERO };
+            rgba.push(alpha.to_bits());
         }
         ctx.queue.write_texture(
             self.observation.as_image_copy(),

@@ -64,13 +64,19 @@ fn fs_texturing(in: UvOut) -> @location(0) vec4<f32> {
     let pixel = vec2<f32>(f.x * xd + f.z, f.y * yd + f.w);
     let undistorted = vec2<f32>(f.x * x + f.z, f.y * y + f.w);
     // Sample first: implicit derivatives need uniform control flow.
-    let sample = textureSample(observation, linear_sampler, pixel / frame.image_size).rgb;
+    // Alpha is 0 at invalid pixels (NaN, ±∞, negative; zeroed on upload):
+    // a filtered alpha below 1 means a tap touched one.
+    let tap = textureSample(observation, linear_sampler, pixel / frame.image_size);
+    let sample = tap.rgb;
 
     if (pc.z >= 0.0) {
         return vec4<f32>(0.0);
     }
     let size = frame.image_size;
     if (pixel.x < 0.5 || pixel.y < 0.5 || pixel.x > size.x - 0.5 || pixel.y > size.y - 0.5) {
+        return vec4<f32>(0.0);
+    }
+    if (!(tap.a >= 0.999)) {
         return vec4<f32>(0.0);
     }
     let n = normalize(in.normal);
