@@ -98,6 +98,11 @@ pub struct LightingChoice {
     pub features: crate::recon::adaptive::SceneFeatures,
     /// Every rung's predicted error, cheapest first.
     pub predictions: Vec<crate::recon::adaptive::Prediction>,
+    /// Whether this decision changed the model (false: the light changed
+    /// or the estimate matured, and the model in use still fits).
+    pub switched: bool,
+    /// Why the choice was made again (first frame, light, estimate).
+    pub trigger: String,
 }
 
 /// What the adaptive choice keeps between frames.
@@ -150,6 +155,8 @@ impl Adaptive {
             reason: choice.reason,
             features: analysis.features,
             predictions: analysis.predictions,
+            switched: true,
+            trigger: String::new(),
         })
     }
 }
@@ -424,7 +431,8 @@ pub fn reconstruct(
                 albedo: 0.5,
                 matured: false,
             };
-            if let Some(choice) = a.decide(&env, &settings, f.index, None) {
+            if let Some(mut choice) = a.decide(&env, &settings, f.index, None) {
+                choice.trigger = "first frame".into();
                 settings.lighting = Some(choice.model);
                 settings.bounces = choice.bounces;
                 requested = Some(choice.backend);
@@ -493,15 +501,24 @@ pub fn reconstruct(
             let changed =
                 crate::recon::adaptive::LightSignature::of(&environment).changed_from(&a.signature);
             if (mature || changed)
-                && let Some(choice) = a.decide(
+                && let Some(mut choice) = a.decide(
                     &environment,
                     &settings,
                     frame.index,
                     Some(chosen == Backend::Gpu),
                 )
             {
+                choice.trigger = if changed {
+                    "the light changed".into()
+                } else {
+                    format!(
+                        "the estimate's mean albedo ({:.2}) replaces the prior",
+                        a.albedo
+                    )
+                };
                 let current = (backend.lighting(), settings.bounces);
-                if (choice.model, choice.bounces) != current {
+                choice.switched = (choice.model, choice.bounces) != current;
+                if choice.switched {
                     match backend.set_lighting(choice.model, choice.bounces) {
                         Ok(()) => {
                             settings.lighting = Some(choice.model);
@@ -512,11 +529,14 @@ pub fn reconstruct(
                                 choice.model,
                                 choice.reason
                             );
-                            lighting_choices.push(choice);
                         }
-                        Err(e) => tracing::warn!("{e}"),
+                        Err(e) => {
+                            tracing::warn!("{e}");
+                            choice.switched = false;
+                        }
                     }
                 }
+                lighting_choices.push(choice);
             }
         }
         let stats = backend.process(&frame);

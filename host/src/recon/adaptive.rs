@@ -469,35 +469,45 @@ pub fn unique_rungs(candidates: &[(bool, Candidate)]) -> Vec<Rung> {
     out
 }
 
-/// Whether the light changed enough to choose again: the SH9 irradiance
-/// (what a diffuse surface sees) moved by more than 25 %, or the sun's share
-/// by more than 0.2.
+/// Whether the light changed enough to choose again: what a diffuse
+/// surface sees (the SH9 band energies, which do not change when the map
+/// turns) moved by more than 25 %, or the sun's share by more than 0.2, or
+/// a sun with at least a fifth of the light moved by more than 20° (its
+/// shadows move).
 #[derive(Clone, Debug)]
 pub struct LightSignature {
-    sh: [[f64; 3]; 9],
+    bands: [f64; 3],
     sun_fraction: f64,
+    sun_direction: glam::DVec3,
 }
 
 impl LightSignature {
     pub fn of(env: &Environment) -> Self {
+        let sh = Sh9::project(env).coefficients;
+        let mut bands = [0.0; 3];
+        for (k, c) in sh.iter().enumerate() {
+            let band = match k {
+                0 => 0,
+                1..=3 => 1,
+                _ => 2,
+            };
+            bands[band] += luminance(*c).powi(2);
+        }
+        let sun = split_sun(env);
         Self {
-            sh: Sh9::project(env).coefficients,
-            sun_fraction: split_sun(env).map_or(0.0, |s| s.fraction),
+            bands: bands.map(f64::sqrt),
+            sun_fraction: sun.as_ref().map_or(0.0, |s| s.fraction),
+            sun_direction: sun.map_or(glam::DVec3::ZERO, |s| s.light.direction_world),
         }
     }
 
     pub fn changed_from(&self, earlier: &LightSignature) -> bool {
-        let norm = |sh: &[[f64; 3]; 9]| sh.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
-        let diff: f64 = self
-            .sh
-            .iter()
-            .flatten()
-            .zip(earlier.sh.iter().flatten())
-            .map(|(a, b)| (a - b) * (a - b))
-            .sum::<f64>()
-            .sqrt();
-        diff > 0.25 * norm(&earlier.sh).max(f64::MIN_POSITIVE)
-            || (self.sun_fraction - earlier.sun_fraction).abs() > 0.2
+        let scale = earlier.bands[0].max(f64::MIN_POSITIVE);
+        let bands = (0..3).any(|l| (self.bands[l] - earlier.bands[l]).abs() > 0.25 * scale);
+        let sunny = self.sun_fraction.min(earlier.sun_fraction) > 0.2;
+        let sun_moved =
+            sunny && self.sun_direction.dot(earlier.sun_direction) < 20f64.to_radians().cos();
+        bands || (self.sun_fraction - earlier.sun_fraction).abs() > 0.2 || sun_moved
     }
 }
 

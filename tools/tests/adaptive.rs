@@ -1,0 +1,176 @@
+//! Modelling only what the scene requires, end to end: the adaptive choice
+//! on the synthetic scenes picks a cheaper rung for the convex sphere than
+//! for the concave, bright, interreflecting pillars, stays within its
+//! tolerance on both, and chooses again when the light changes.
+
+use rhocap_host::ingest::capture::{EnvCache, read_capture};
+use rhocap_host::pipeline::{
+    Backend, FrameSource, Outcome, Quiet, RunOptions, read_truth, reconstruct, reconstruct_capture,
+};
+use rhocap_host::recon::Settings;
+use rhocap_host::recon::adaptive::{Rung, candidates};
+use rhocap_host::scene::Mesh;
+use rhocap_tools::synth::{SceneKind, SynthOptions, synthesize};
+use std::sync::atomic::AtomicBool;
+
+const TOLERANCE: f64 = 0.02;
+
+fn adaptive() -> Settings {
+    Settings {
+        tolerance: Some(TOLERANCE),
+        ..Settings::default()
+    }
+}
+
+fn options(scene: SceneKind) -> SynthOptions {
+    SynthOptions {
+        atlas_size: 128,
+        frames: 24,
+        ..SynthOptions::new(scene)
+    }
+}
+
+fn run(opts: &SynthOptions) -> Outcome {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("capture");
+    synthesize(opts, &path).unwrap();
+    let capture = read_capture(&path).unwrap();
+    let run = RunOptions {
+        backend: None,
+        atlas_size: None,
+        settings: adaptive(),
+        max_frames: None,
+        replica: false,
+    };
+    reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap()
+}
+
+/// The rung's place in the cost order of every rung on every backend.
+fn cost(backend: Backend, rung: Rung) -> f64 {
+    candidates(true, true)
+        .into_iter()
+        .find(|(gpu, c)| *gpu == (backend == Backend::Gpu) && c.rung == rung)
+        .map(|(_, c)| c.cost)
+        .unwrap()
+}
+
+#[test]
+fn convex_gets_a_cheaper_model_than_concave_and_both_stay_within_tolerance() {
+    let convex = run(&options(SceneKind::Convex));
+    let concave = run(&SynthOptions {
+        interreflection: true,
+        ..options(SceneKind::Concave)
+    });
+    let mut costs = Vec::new();
+    for (name, o) in [("convex", &convex), ("concave", &concave)] {
+        let r = &o.report;
+        let first = r.lighting_choices.first().expect("a choice is reported");
+        for c in &r.lighting_choices {
+            eprintln!(
+                "{name} frame {} [{}] {:?} {} +{} bounces: predicted {:.4} ({})",
+                c.frame, c.trigger, c.backend, c.model, c.bounces, c.predicted_error, c.reason
+            );
+        }
+        let mae = r.error.unwrap().mae;
+        eprintln!("{name}: measured MAE {mae:.4}, tolerance {TOLERANCE}");
+        assert!(mae <= TOLERANCE, "{name}: MAE {mae} over the tolerance");
+        assert!(!first.reason.is_empty());
+        assert_eq!(r.backend, first.backend, "{name}: runs where it chose");
+        costs.push(cost(
+            first.backend,
+            Rung {
+                model: first.model,
+                bounces: first.bounces,
+            },
+        ));
+    }
+    assert!(
+        costs[0] < costs[1],
+        "convex {} should be cheaper than concave {}",
+        costs[0],
+        costs[1]
+    );
+    let f = &concave.report.lighting_choices[0].features;
+    assert!(
+        !f.convex && f.self_occlusion > 0.05 && f.interreflection_fraction > 0.02,
+        "{f:?}"
+    );
+    assert!(convex.report.lighting_choices[0].features.convex);
+}
+
+/// Half the frames under a studio's soft light, half under a sky with a
+/// sun: the choice is made again where the light changes, and its record
+/// says so.
+#[test]
+fn a_change_of_light_makes_it_choose_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = rhocap_tools::synth::data_dir();
+    let mut captures = Vec::new();
+    for (name, env) in [("studio", "pmndrs_studio.exr"), ("sky", "pmndrs_sky.exr")] {
+        let path = dir.path().join(name);
+        synthesize(
+            &SynthOptions {
+                envmap: Some(data.join("envmaps").join(env)),
+                frames: 12,
+                env_turns: 0.0,
+                ..options(SceneKind::Convex)
+            },
+            &path,
+        )
+        .unwrap();
+        captures.push(read_capture(&path).unwrap());
+    }
+    let mesh = Mesh::load_obj(&captures[0].mesh_path).unwrap();
+    let mut frames = Vec::new();
+    for (half, c) in captures.iter().enumerate() {
+        let mut cache = EnvCache::default();
+        for e in &c.frames {
+            let mut f = c.load_frame(e, &mut cache).unwrap();
+            f.index += 12 * half;
+            f.time_secs += 12.0 * half as f64;
+            frames.push((f.index, Ok(f)));
+        }
+    }
+    let source = FrameSource {
+        name: "studio then sky".into(),
+        camera: captures[0].observation_camera,
+        world_from_environment: captures[0].world_from_environment,
+        expected: frames.len(),
+        frames: Box::new(frames.into_iter()),
+        rejected: Vec::new(),
+        warnings: Vec::new(),
+        truth: read_truth(&captures[0]).unwrap(),
+        patches: None,
+    };
+    let opts = RunOptions {
+        backend: None,
+        atlas_size: None,
+        settings: adaptive(),
+        max_frames: None,
+        replica: false,
+    };
+    let out = reconstruct(&mesh, source, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    let choices = &out.report.lighting_choices;
+    for c in choices {
+        eprintln!(
+            "frame {} [{}] {} switched {}: sun {:.2}, SH9 residual {:.3}",
+            c.frame,
+            c.trigger,
+            c.model,
+            c.switched,
+            c.features.sun_fraction,
+            c.features.sh9_residual
+        );
+    }
+    let again = choices
+        .iter()
+        .find(|c| c.trigger == "the light changed")
+        .expect("a new choice when the light changes");
+    assert_eq!(again.frame, 12, "{choices:?}");
+    assert!(
+        (again.features.sh9_residual - choices[0].features.sh9_residual).abs() > 1e-3,
+        "the new light has other features"
+    );
+    let mae = out.report.error.unwrap().mae;
+    assert!(mae <= TOLERANCE, "MAE {mae}");
+}
