@@ -420,7 +420,13 @@ pub fn reconstruct(
             let gpu_available = match requested {
                 Some(Backend::Gpu) => true,
                 Some(Backend::Cpu) => false,
-                None => crate::recon::gpu::GpuContext::new().is_ok(),
+                None => match crate::recon::gpu::GpuContext::new() {
+                    Ok(_) => true,
+                    Err(e) => {
+                        tracing::warn!("{e}; using the CPU backend");
+                        false
+                    }
+                },
             };
             let cpu_allowed = requested != Some(Backend::Gpu);
             let mut a = Adaptive {

@@ -157,8 +157,9 @@ pub struct LightingArgs {
     #[arg(long, value_enum)]
     pub lighting: Option<crate::recon::LightingModel>,
     /// Largest acceptable albedo error of the lighting model, in reflectance
-    /// units, for the automatic choice.
-    #[arg(long, default_value_t = 0.02)]
+    /// units, for the automatic choice (observation noise and texturing
+    /// error come on top, the same for every model).
+    #[arg(long, default_value_t = 0.01)]
     pub tolerance: f64,
     /// Bounces of light within the object (with --lighting; CPU backend).
     #[arg(long, requires = "lighting")]
