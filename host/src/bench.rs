@@ -190,7 +190,14 @@ fn frame<'a>(inp: &'a Inputs, i: usize) -> Frame<'a> {
 }
 
 /// Runs the benchmark and returns the printed table.
-pub fn run(configs: &[BenchConfig], with_cpu: bool, with_gpu: bool) -> anyhow::Result<String> {
+/// `ladder`: also time the GPU's cheaper lighting rungs (SH9, sun + SH9,
+/// lights without shadows) on the same frames.
+pub fn run(
+    configs: &[BenchConfig],
+    with_cpu: bool,
+    with_gpu: bool,
+    ladder: bool,
+) -> anyhow::Result<String> {
     let mut out = String::new();
     let gpu_ctx = if with_gpu {
         match GpuContext::new() {
@@ -300,6 +307,33 @@ pub fn run(configs: &[BenchConfig], with_cpu: bool, with_gpu: bool) -> anyhow::R
                     per / c,
                     c / per
                 );
+            }
+            if ladder {
+                use crate::recon::LightingModel;
+                for model in [
+                    LightingModel::Sh9,
+                    LightingModel::SunSh9,
+                    LightingModel::Lights,
+                ] {
+                    gpu.set_profiling(false);
+                    gpu.set_lighting(model, 0)?;
+                    gpu.process(&frame(&inp, 0));
+                    gpu.context().wait();
+                    let t0 = Instant::now();
+                    for i in 0..cfg.frames {
+                        gpu.process(&frame(&inp, i));
+                    }
+                    gpu.context().wait();
+                    let m = t0.elapsed().as_secs_f64() * 1e3 / cfg.frames as f64;
+                    let _ = writeln!(
+                        out,
+                        "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time)",
+                        model.name(),
+                        m,
+                        1e3 / m,
+                        m / per
+                    );
+                }
             }
         }
     }

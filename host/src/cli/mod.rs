@@ -91,6 +91,9 @@ pub struct BenchArgs {
     /// Leave the GPU backend out.
     #[arg(long)]
     pub no_gpu: bool,
+    /// Also time the GPU's cheaper lighting models (sh9, sun-sh9, lights).
+    #[arg(long)]
+    pub ladder: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -300,7 +303,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             print!(
                 "{}",
-                crate::bench::run(&configs, !args.no_cpu, !args.no_gpu)?
+                crate::bench::run(&configs, !args.no_cpu, !args.no_gpu, args.ladder)?
             );
             Ok(())
         }
