@@ -91,7 +91,7 @@ pub struct BenchArgs {
     /// Leave the GPU backend out.
     #[arg(long)]
     pub no_gpu: bool,
-    /// Also time the GPU's cheaper lighting models (sh9, sun-sh9, lights).
+    /// Also time the GPU's other lighting models (sh9, sun-sh9, lights, environment).
     #[arg(long)]
     pub ladder: bool,
 }

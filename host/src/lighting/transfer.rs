@@ -157,6 +157,22 @@ impl Transfer {
         &self.texels
     }
 
+    /// The grid's unit directions (world), row-major over the grid.
+    pub fn directions(&self) -> &[DVec3] {
+        &self.directions
+    }
+
+    /// 64-bit mask words per traced texel.
+    pub fn words_per_texel(&self) -> usize {
+        self.words_per_texel
+    }
+
+    /// Visibility bits, `words_per_texel` words per traced texel in row
+    /// order; bit k of a texel's words: direction k is visible.
+    pub fn masks(&self) -> &[u64] {
+        &self.masks
+    }
+
     /// Bytes held for the visibility masks (for the trade table).
     pub fn mask_bytes(&self) -> usize {
         self.masks.len() * 8

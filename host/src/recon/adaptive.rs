@@ -412,6 +412,7 @@ pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
             LightingModel::SunSh9,
             LightingModel::Lights,
             LightingModel::ShadowMaps,
+            LightingModel::Environment,
         ]
         .into_iter()
         .enumerate()

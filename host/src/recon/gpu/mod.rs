@@ -8,6 +8,7 @@
 //! the CPU reference.
 
 pub mod context;
+pub mod environment;
 pub mod fusion;
 pub mod geometry;
 pub mod idbuffer;
@@ -73,24 +74,28 @@ pub struct GpuReconstruction {
     profile: bool,
     pub timings: StageTimings,
     model: LightingModel,
+    /// The environment rung's traced visibility (built when first used).
+    environment: Option<environment::EnvironmentPass>,
+    mesh: Mesh,
     /// The last frame's environment, and whether its lights and shadow maps
     /// are on the device (the replica needs them whatever the model).
     last_environment: Option<(crate::lighting::Environment, bool)>,
 }
 
 /// The rungs this backend implements.
-const GPU_MODELS: [LightingModel; 4] = [
+const GPU_MODELS: [LightingModel; 5] = [
     LightingModel::Sh9,
     LightingModel::SunSh9,
     LightingModel::Lights,
     LightingModel::ShadowMaps,
+    LightingModel::Environment,
 ];
 
 fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
     let model = settings.lighting.unwrap_or(LightingModel::ShadowMaps);
     if !GPU_MODELS.contains(&model) {
         return Err(GpuError::Unsupported(format!(
-            "the GPU backend implements the sh9, sun-sh9, lights and shadow-maps lighting models, not {model}; use --backend cpu"
+            "the GPU backend implements the sh9, sun-sh9, lights, shadow-maps and environment lighting models, not {model}; use --backend cpu"
         )));
     }
     if settings.bounces > 0 {
@@ -254,8 +259,31 @@ impl GpuReconstruction {
             profile: false,
             timings: StageTimings::default(),
             model,
+            environment: None,
+            mesh: mesh.clone(),
             last_environment: None,
         })
+        .and_then(|mut me| {
+            me.prepare_model()?;
+            Ok(me)
+        })
+    }
+
+    /// Traces what the model needs and does not have yet.
+    fn prepare_model(&mut self) -> Result<(), GpuError> {
+        if self.model == LightingModel::Environment && self.environment.is_none() {
+            self.environment = Some(environment::EnvironmentPass::new(
+                &self.ctx,
+                &self.mesh,
+                self.settings.env_grid,
+                self.settings.atlas_size,
+                &self.geometry.position,
+                &self.geometry.normal,
+                &self.texturing.atlas,
+                &self.irradiance.irradiance,
+            )?);
+        }
+        Ok(())
     }
 
     pub fn context(&self) -> &GpuContext {
@@ -363,12 +391,17 @@ impl Reconstruction for GpuReconstruction {
         }
         self.last_environment = Some((
             frame.environment.clone(),
-            mode == irradiance::Mode::ShadowMaps,
+            mode == irradiance::Mode::ShadowMaps && model != LightingModel::Environment,
         ));
         self.stage(
             &mut enc,
             |t| &mut t.lights,
             |me, e| match &fixed {
+                _ if model == LightingModel::Environment => {
+                    if let Some(env) = &me.environment {
+                        env.upload(&me.ctx, frame.environment, &me.irradiance.light_total);
+                    }
+                }
                 _ if mode == irradiance::Mode::SunSh9 => uploaded_lights::upload(
                     &me.ctx,
                     me.lights.lights_buffer(),
@@ -396,6 +429,7 @@ impl Reconstruction for GpuReconstruction {
         // Slots past the frame's light count draw nothing (the count stays
         // on the GPU), so the shadow pass visits every slot.
         let n_lights = match mode {
+            _ if model == LightingModel::Environment => 0,
             irradiance::Mode::Sh9 => 0,
             irradiance::Mode::SunSh9 => 1,
             _ => fixed.as_ref().map_or(s.lights, Vec::len) as u32,
@@ -421,10 +455,12 @@ impl Reconstruction for GpuReconstruction {
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let w = &s.confidence;
 
-        if matches!(
-            mode,
-            irradiance::Mode::ShadowMaps | irradiance::Mode::SunSh9
-        ) {
+        if model != LightingModel::Environment
+            && matches!(
+                mode,
+                irradiance::Mode::ShadowMaps | irradiance::Mode::SunSh9
+            )
+        {
             self.stage(
                 &mut enc,
                 |t| &mut t.shadows,
@@ -492,7 +528,10 @@ impl Reconstruction for GpuReconstruction {
         self.stage(
             &mut enc,
             |t| &mut t.irradiance,
-            |me, e| me.irradiance.encode(e, mode),
+            |me, e| match &me.environment {
+                Some(env) if model == LightingModel::Environment => env.encode(e),
+                _ => me.irradiance.encode(e, mode),
+            },
         );
         self.stage(&mut enc, |t| &mut t.fusion, |me, e| me.fusion.encode(e));
         self.last_replica = Some(replica::ReplicaUniform {
@@ -551,7 +590,11 @@ impl Reconstruction for GpuReconstruction {
         if !self.supports(model) {
             return Err(unsupported(format!("the {model} lighting model")));
         }
-        self.model = model;
+        let previous = std::mem::replace(&mut self.model, model);
+        if let Err(e) = self.prepare_model() {
+            self.model = previous;
+            return Err(unsupported(e.to_string()));
+        }
         Ok(())
     }
 

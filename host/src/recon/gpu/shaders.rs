@@ -17,6 +17,7 @@ pub const IRRADIANCE: &str = wgsl!(
     "irradiance.wgsl"
 );
 pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");
+pub const IRRADIANCE_ENV: &str = wgsl!("irradiance_env.wgsl");
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
 pub const FUSION: &str = wgsl!("fusion.wgsl");
 pub const MIP: &str = wgsl!("mip.wgsl");
@@ -30,6 +31,7 @@ pub const ALL: &[(&str, &str)] = &[
     ("shadow", SHADOW),
     ("irradiance", IRRADIANCE),
     ("irradiance_sh9", IRRADIANCE_SH9),
+    ("irradiance_env", IRRADIANCE_ENV),
     ("light_total", LIGHT_TOTAL),
     ("fusion", FUSION),
     ("mip", MIP),
