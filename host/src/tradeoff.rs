@@ -170,10 +170,15 @@ pub fn grid(atlas: u32, gpu: bool, cpu: bool) -> Vec<Config> {
             },
         );
     }
-    for b in 1..=2 {
+    for (backend, b) in [
+        (Backend::Gpu, 1),
+        (Backend::Gpu, 2),
+        (Backend::Cpu, 1),
+        (Backend::Cpu, 2),
+    ] {
         push(
             "model",
-            Backend::Cpu,
+            backend,
             Settings {
                 lighting: Some(LightingModel::Environment),
                 bounces: b,

@@ -440,7 +440,7 @@ fn every_gpu_lighting_model_matches_the_cpu() {
 fn models_the_gpu_lacks_fall_back_to_the_cpu_with_a_reason() {
     use rhocap_host::recon::LightingModel::*;
     let s = scene(SceneKind::Convex, 1);
-    for (model, bounces) in [(RayTraced, 0), (Environment, 1), (ShadowMaps, 1)] {
+    for (model, bounces) in [(RayTraced, 0), (ShadowMaps, 1)] {
         let settings = Settings {
             lighting: Some(model),
             bounces,
@@ -465,5 +465,58 @@ fn models_the_gpu_lacks_fall_back_to_the_cpu_with_a_reason() {
         let out =
             reconstruct_capture(&s.capture, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap();
         assert_eq!(out.report.backend, Backend::Cpu, "{model}");
+    }
+}
+
+/// Bounces on the GPU (the environment rung, radiosity and gather passes)
+/// against the CPU's, on pillars that reflect light onto each other. The
+/// GPU does one radiosity-and-gather step per bounce and takes 0.5 for
+/// texels never estimated; the CPU also refines a frame's new estimates
+/// once and takes the mean of the estimate: hence a wider bound than the
+/// direct rungs'.
+#[test]
+fn gpu_bounces_match_the_cpu_and_remove_the_floor() {
+    use rhocap_host::recon::LightingModel::Environment;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("capture");
+    synthesize(
+        &SynthOptions {
+            atlas_size: 128,
+            frames: 12,
+            interreflection: true,
+            ..SynthOptions::new(SceneKind::Concave)
+        },
+        &path,
+    )
+    .unwrap();
+    let capture = read_capture(&path).unwrap();
+    let mesh = Mesh::load_obj(&capture.mesh_path).unwrap();
+    let s = Scene {
+        _dir: dir,
+        capture,
+        mesh,
+    };
+    let mut direct_only = 0.0;
+    for bounces in [0, 2] {
+        let settings = Settings {
+            lighting: Some(Environment),
+            bounces,
+            ..Settings::default()
+        };
+        let c = run(&s, Backend::Cpu, settings.clone());
+        let g = run(&s, Backend::Gpu, settings);
+        assert_eq!(g.report.backend, Backend::Gpu);
+        let d = mean_abs_difference(&c.atlases.albedo, &g.atlases.albedo);
+        let (mc, mg) = (c.report.error.unwrap().mae, g.report.error.unwrap().mae);
+        eprintln!("environment + {bounces}: mean |Δρ| gpu−cpu {d:.4}; MAE cpu {mc:.4} gpu {mg:.4}");
+        assert!(d <= 0.01, "{bounces} bounces: mean |Δρ| {d}");
+        if bounces == 0 {
+            direct_only = mg;
+        } else {
+            assert!(
+                mg < 0.5 * direct_only,
+                "GPU bounces: MAE {mg} against {direct_only} without"
+            );
+        }
     }
 }

@@ -348,6 +348,17 @@ impl Interreflection {
         }
     }
 
+    /// Per traced texel (in row order), where its entries start; one more
+    /// at the end.
+    pub fn offsets(&self) -> &[u32] {
+        &self.offsets
+    }
+
+    /// (atlas index of the texel seen, cos θ · dΩ), grouped by texel.
+    pub fn entries(&self) -> &[(u32, f32)] {
+        &self.entries
+    }
+
     /// How many (texel, texel seen) pairs there are: 0 for a convex object.
     pub fn entry_count(&self) -> usize {
         self.entries.len()

@@ -428,6 +428,18 @@ pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
                 },
             ));
         }
+        for b in 1..=2 {
+            out.push((
+                true,
+                Candidate {
+                    rung: Rung {
+                        model: LightingModel::Environment,
+                        bounces: b,
+                    },
+                    cost: 4.0 + b as f64,
+                },
+            ));
+        }
     }
     if cpu {
         let base = 10.0;

@@ -4,11 +4,12 @@
 //! bit masks; per frame only the grid's radiance × solid angle goes up.
 
 use super::resources::{
-    bind_group, compute_pipeline, storage_buffer, storage_buffer_init, uniform_buffer, view,
+    bind_group, compute_pipeline, compute_pipeline_with, storage_buffer, storage_buffer_init,
+    uniform_buffer, view,
 };
 use super::{GpuContext, GpuError, shaders};
 use crate::lighting::Environment;
-use crate::lighting::transfer::Transfer;
+use crate::lighting::transfer::{Interreflection, Transfer};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 
 #[derive(Debug)]
@@ -18,7 +19,47 @@ pub struct EnvironmentPass {
     bind: wgpu::BindGroup,
     weights: wgpu::Buffer,
     size: u32,
+    /// What the pass needs again to add bounces later.
+    inputs: Inputs,
+    bounces: Option<Bounces>,
 }
+
+#[derive(Debug)]
+struct Inputs {
+    position: wgpu::TextureView,
+    normal: wgpu::TextureView,
+    observation: wgpu::TextureView,
+    irradiance: wgpu::Buffer,
+    params: wgpu::Buffer,
+    rows: wgpu::Buffer,
+    masks: wgpu::Buffer,
+    directions: wgpu::Buffer,
+}
+
+/// The bounce passes: direct light at every covered texel, radiosity,
+/// gather.
+#[derive(Debug)]
+struct Bounces {
+    all_pipeline: wgpu::ComputePipeline,
+    all_bind: wgpu::BindGroup,
+    direct: wgpu::Buffer,
+    radiosity_pipeline: wgpu::ComputePipeline,
+    radiosity_bind: wgpu::BindGroup,
+    gather_pipeline: wgpu::ComputePipeline,
+    gather_bind: wgpu::BindGroup,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BounceParams {
+    prior: [f32; 4],
+    width: u32,
+    height: u32,
+    _pad: [u32; 2],
+}
+
+/// The albedo of texels never estimated, for their reflected light.
+const PRIOR_ALBEDO: f32 = 0.5;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -43,7 +84,7 @@ impl EnvironmentPass {
         let atlas = GeometryAtlas::build(mesh, size, size);
         let transfer = Transfer::trace(&atlas, &RayCaster::new(mesh), grid.max(4));
         let mask_bytes = (transfer.mask_bytes() as u64).max(16);
-        if mask_bytes > ctx.limits.max_storage_buffer_binding_size as u64 {
+        if mask_bytes > ctx.limits.max_storage_buffer_binding_size {
             return Err(GpuError::Unsupported(format!(
                 "the environment model's visibility masks need {} MiB, over this adapter's {} MiB storage binding; use a smaller --env-grid or --atlas-size, or --backend cpu",
                 mask_bytes >> 20,
@@ -85,29 +126,149 @@ impl EnvironmentPass {
             shaders::IRRADIANCE_ENV,
             "cs_environment",
         );
-        let bind = bind_group(
-            ctx,
-            "irradiance (environment)",
-            &pipeline.get_bind_group_layout(0),
-            &[
-                wgpu::BindingResource::TextureView(&view(position)),
-                wgpu::BindingResource::TextureView(&view(normal)),
-                wgpu::BindingResource::TextureView(&view(observation_atlas)),
-                irradiance.as_entire_binding(),
-                params_buffer.as_entire_binding(),
-                rows.as_entire_binding(),
-                masks.as_entire_binding(),
-                dirs.as_entire_binding(),
-                weights.as_entire_binding(),
-            ],
-        );
+        let inputs = Inputs {
+            position: view(position),
+            normal: view(normal),
+            observation: view(observation_atlas),
+            irradiance: irradiance.clone(),
+            params: params_buffer,
+            rows,
+            masks,
+            directions: dirs,
+        };
+        let bind = Self::env_bind(ctx, &pipeline, &inputs, &weights, irradiance);
         Ok(Self {
             transfer,
             pipeline,
             bind,
             weights,
             size,
+            inputs,
+            bounces: None,
         })
+    }
+
+    fn env_bind(
+        ctx: &GpuContext,
+        pipeline: &wgpu::ComputePipeline,
+        i: &Inputs,
+        weights: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+    ) -> wgpu::BindGroup {
+        bind_group(
+            ctx,
+            "irradiance (environment)",
+            &pipeline.get_bind_group_layout(0),
+            &[
+                wgpu::BindingResource::TextureView(&i.position),
+                wgpu::BindingResource::TextureView(&i.normal),
+                wgpu::BindingResource::TextureView(&i.observation),
+                out.as_entire_binding(),
+                i.params.as_entire_binding(),
+                i.rows.as_entire_binding(),
+                i.masks.as_entire_binding(),
+                i.directions.as_entire_binding(),
+                weights.as_entire_binding(),
+            ],
+        )
+    }
+
+    /// Sets up the bounce passes (once): which texel each texel sees, and
+    /// the fused estimate's buffers for the albedo that reflects.
+    pub fn enable_bounces(
+        &mut self,
+        ctx: &GpuContext,
+        mesh: &Mesh,
+        grid: u32,
+        fused_mean: &wgpu::Buffer,
+        fused_count: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
+        if self.bounces.is_some() {
+            return Ok(());
+        }
+        let n = self.size;
+        let atlas = GeometryAtlas::build(mesh, n, n);
+        let ir = Interreflection::trace(&atlas, &RayCaster::new(mesh), mesh, grid.clamp(4, 32));
+        let entry_bytes = (ir.entries().len() as u64 * 8).max(16);
+        if entry_bytes > ctx.limits.max_storage_buffer_binding_size {
+            return Err(GpuError::Unsupported(format!(
+                "the bounces' {} MiB of texel-to-texel links are over this adapter's storage binding; use a smaller --atlas-size, or --backend cpu",
+                entry_bytes >> 20
+            )));
+        }
+        let mut entries: Vec<[u32; 2]> = ir
+            .entries()
+            .iter()
+            .map(|(seen, w)| [*seen, w.to_bits()])
+            .collect();
+        if entries.is_empty() {
+            entries.push([0, 0]);
+        }
+        let offsets =
+            storage_buffer_init(ctx, "bounce offsets", bytemuck::cast_slice(ir.offsets()));
+        let entries = storage_buffer_init(ctx, "bounce entries", bytemuck::cast_slice(&entries));
+        let texels = n as u64 * n as u64;
+        let direct = storage_buffer(ctx, "direct irradiance", texels * 16);
+        let radiosity = storage_buffer(ctx, "radiosity", texels * 16);
+        let params = uniform_buffer(ctx, "bounce params", 32);
+        let p = BounceParams {
+            prior: [PRIOR_ALBEDO, PRIOR_ALBEDO, PRIOR_ALBEDO, 0.0],
+            width: n,
+            height: n,
+            _pad: [0; 2],
+        };
+        ctx.queue.write_buffer(&params, 0, bytemuck::bytes_of(&p));
+        let gather_params = uniform_buffer(ctx, "gather params", 16);
+        ctx.queue
+            .write_buffer(&gather_params, 0, bytemuck::cast_slice(&[n, n, 0, 0]));
+        let all_pipeline = compute_pipeline_with(
+            ctx,
+            "irradiance (environment, every texel)",
+            shaders::IRRADIANCE_ENV,
+            "cs_environment",
+            &[("ALL_TEXELS", 1.0)],
+        );
+        let all_bind = Self::env_bind(ctx, &all_pipeline, &self.inputs, &self.weights, &direct);
+        let radiosity_pipeline =
+            compute_pipeline(ctx, "radiosity", shaders::BOUNCE, "cs_radiosity");
+        let radiosity_bind = bind_group(
+            ctx,
+            "radiosity",
+            &radiosity_pipeline.get_bind_group_layout(0),
+            &[
+                params.as_entire_binding(),
+                self.inputs.irradiance.as_entire_binding(),
+                fused_mean.as_entire_binding(),
+                fused_count.as_entire_binding(),
+                wgpu::BindingResource::TextureView(&self.inputs.observation),
+                radiosity.as_entire_binding(),
+            ],
+        );
+        let gather_pipeline = compute_pipeline(ctx, "gather", shaders::GATHER, "cs_gather");
+        let gather_bind = bind_group(
+            ctx,
+            "gather",
+            &gather_pipeline.get_bind_group_layout(0),
+            &[
+                gather_params.as_entire_binding(),
+                self.inputs.rows.as_entire_binding(),
+                offsets.as_entire_binding(),
+                entries.as_entire_binding(),
+                radiosity.as_entire_binding(),
+                direct.as_entire_binding(),
+                self.inputs.irradiance.as_entire_binding(),
+            ],
+        );
+        self.bounces = Some(Bounces {
+            all_pipeline,
+            all_bind,
+            direct,
+            radiosity_pipeline,
+            radiosity_bind,
+            gather_pipeline,
+            gather_bind,
+        });
+        Ok(())
     }
 
     /// The frame's grid radiance × solid angle, and its sum as the frame's
@@ -130,11 +291,28 @@ impl EnvironmentPass {
             .write_buffer(light_total, 0, bytemuck::cast_slice(&total));
     }
 
-    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) {
-        let mut pass = enc.begin_compute_pass(&Default::default());
-        pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, &self.bind, &[]);
+    /// Direct light at the observed texels; with `bounces` (once enabled),
+    /// direct light everywhere and that many radiosity-and-gather steps.
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, bounces: u32) {
         let groups = self.size.div_ceil(8);
-        pass.dispatch_workgroups(groups, groups, 1);
+        let dispatch =
+            |enc: &mut wgpu::CommandEncoder, p: &wgpu::ComputePipeline, b: &wgpu::BindGroup| {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                pass.set_pipeline(p);
+                pass.set_bind_group(0, b, &[]);
+                pass.dispatch_workgroups(groups, groups, 1);
+            };
+        match (&self.bounces, bounces) {
+            (Some(b), n) if n > 0 => {
+                dispatch(enc, &b.all_pipeline, &b.all_bind);
+                let bytes = self.size as u64 * self.size as u64 * 16;
+                enc.copy_buffer_to_buffer(&b.direct, 0, &self.inputs.irradiance, 0, bytes);
+                for _ in 0..n {
+                    dispatch(enc, &b.radiosity_pipeline, &b.radiosity_bind);
+                    dispatch(enc, &b.gather_pipeline, &b.gather_bind);
+                }
+            }
+            _ => dispatch(enc, &self.pipeline, &self.bind),
+        }
     }
 }

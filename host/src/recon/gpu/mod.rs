@@ -98,10 +98,10 @@ fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
             "the GPU backend implements the sh9, sun-sh9, lights, shadow-maps and environment lighting models, not {model}; use --backend cpu"
         )));
     }
-    if settings.bounces > 0 {
-        return Err(GpuError::Unsupported(
-            "the GPU backend computes direct light only (--bounces 0); use --backend cpu for interreflection".into(),
-        ));
+    if settings.bounces > 0 && model != LightingModel::Environment {
+        return Err(GpuError::Unsupported(format!(
+            "the GPU backend bounces light with the environment model only, not {model}; use --lighting environment or --backend cpu"
+        )));
     }
     if let Some(p) = settings.precision.filter(|&p| p != super::Precision::F32) {
         return Err(GpuError::Unsupported(format!(
@@ -271,6 +271,7 @@ impl GpuReconstruction {
 
     /// Traces what the model needs and does not have yet.
     fn prepare_model(&mut self) -> Result<(), GpuError> {
+        let bounces = self.settings.bounces;
         if self.model == LightingModel::Environment && self.environment.is_none() {
             self.environment = Some(environment::EnvironmentPass::new(
                 &self.ctx,
@@ -282,6 +283,17 @@ impl GpuReconstruction {
                 &self.texturing.atlas,
                 &self.irradiance.irradiance,
             )?);
+        }
+        if bounces > 0
+            && let Some(env) = self.environment.as_mut()
+        {
+            env.enable_bounces(
+                &self.ctx,
+                &self.mesh,
+                self.settings.env_grid,
+                &self.fusion.mean,
+                &self.fusion.count,
+            )?;
         }
         Ok(())
     }
@@ -529,7 +541,9 @@ impl Reconstruction for GpuReconstruction {
             &mut enc,
             |t| &mut t.irradiance,
             |me, e| match &me.environment {
-                Some(env) if model == LightingModel::Environment => env.encode(e),
+                Some(env) if model == LightingModel::Environment => {
+                    env.encode(e, me.settings.bounces)
+                }
                 _ => me.irradiance.encode(e, mode),
             },
         );
@@ -584,15 +598,19 @@ impl Reconstruction for GpuReconstruction {
             backend: "gpu",
             what,
         };
-        if bounces > 0 {
-            return Err(unsupported("interreflection".into()));
+        if bounces > 0 && model != LightingModel::Environment {
+            return Err(unsupported(format!(
+                "bounces with the {model} lighting model"
+            )));
         }
         if !self.supports(model) {
             return Err(unsupported(format!("the {model} lighting model")));
         }
-        let previous = std::mem::replace(&mut self.model, model);
+        let previous = (self.model, self.settings.bounces);
+        self.model = model;
+        self.settings.bounces = bounces;
         if let Err(e) = self.prepare_model() {
-            self.model = previous;
+            (self.model, self.settings.bounces) = previous;
             return Err(unsupported(e.to_string()));
         }
         Ok(())

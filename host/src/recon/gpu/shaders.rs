@@ -18,6 +18,8 @@ pub const IRRADIANCE: &str = wgsl!(
 );
 pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");
 pub const IRRADIANCE_ENV: &str = wgsl!("irradiance_env.wgsl");
+pub const BOUNCE: &str = wgsl!("bounce.wgsl");
+pub const GATHER: &str = wgsl!("gather.wgsl");
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
 pub const FUSION: &str = wgsl!("fusion.wgsl");
 pub const MIP: &str = wgsl!("mip.wgsl");
@@ -32,6 +34,8 @@ pub const ALL: &[(&str, &str)] = &[
     ("irradiance", IRRADIANCE),
     ("irradiance_sh9", IRRADIANCE_SH9),
     ("irradiance_env", IRRADIANCE_ENV),
+    ("bounce", BOUNCE),
+    ("gather", GATHER),
     ("light_total", LIGHT_TOTAL),
     ("fusion", FUSION),
     ("mip", MIP),

@@ -22,6 +22,10 @@ struct EnvParams {
 @group(0) @binding(7) var<storage, read> directions: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read> weights: array<vec4<f32>>;
 
+// With bounces every covered texel needs its direct light (each reflects
+// onto others), not only the observed ones.
+override ALL_TEXELS: bool = false;
+
 @compute @workgroup_size(8, 8)
 fn cs_environment(@builtin(global_invocation_id) gid: vec3<u32>) {
     let size = textureDimensions(geometry_position);
@@ -32,7 +36,7 @@ fn cs_environment(@builtin(global_invocation_id) gid: vec3<u32>) {
     let pos = textureLoad(geometry_position, vec2<i32>(gid.xy), 0);
     let observed = textureLoad(observation_atlas, vec2<i32>(gid.xy), 0).w > 0.0;
     let row = rows[index];
-    if (pos.w == 0.0 || !observed || row == 0xffffffffu) {
+    if (pos.w == 0.0 || !(observed || ALL_TEXELS) || row == 0xffffffffu) {
         irradiance[index] = vec4<f32>(0.0);
         return;
     }
