@@ -151,7 +151,7 @@ pub fn patch_table(estimate: &RgbaImage, patches: &[Patch]) -> Vec<PatchRow> {
 /// Plain-text table of metrics.
 pub fn format_metrics(label: &str, m: &Metrics) -> String {
     format!(
-        "{label:<24} MAE {:.4}  RMSE {:.4}  PSNR {:6.2} dB  max {:.3}  coverage {:5.1}% ({} of {} texels)",
+        "{label:<44} MAE {:.4}  RMSE {:.4}  PSNR {:6.2} dB  max {:.3}  coverage {:5.1}% ({} of {} texels)",
         m.mae,
         m.rmse,
         m.psnr_db,

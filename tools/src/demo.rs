@@ -22,6 +22,9 @@ pub struct DemoArgs {
     pub frames: u32,
 }
 
+/// The command line's default tolerance for the automatic model choice.
+const AUTO_TOLERANCE: f64 = 0.01;
+
 pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let envmaps = data_dir().join("envmaps");
     let runs: Vec<(String, SceneKind, Option<PathBuf>)> = vec![
@@ -68,18 +71,33 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             s.seconds
         );
         let capture = read_capture(&capture_dir)?;
-        for &backend in &backends {
+        // Each backend with the paper's model, then the automatic choice
+        // of lighting model (the command line's default).
+        let mut configs: Vec<(Option<Backend>, Settings)> = backends
+            .iter()
+            .map(|&b| (Some(b), Settings::default()))
+            .collect();
+        configs.push((
+            None,
+            Settings {
+                tolerance: Some(AUTO_TOLERANCE),
+                ..Settings::default()
+            },
+        ));
+        for (requested, settings) in configs {
             let run = RunOptions {
-                backend: Some(backend),
+                backend: requested,
                 atlas_size: None,
-                settings: Settings::default(),
+                settings,
                 max_frames: None,
                 replica: true,
             };
             let outcome = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false))?;
-            let tag = match backend {
-                Backend::Cpu => "cpu",
-                Backend::Gpu => "gpu",
+            let backend = outcome.report.backend;
+            let tag = match (requested, backend) {
+                (None, _) => "auto",
+                (_, Backend::Cpu) => "cpu",
+                (_, Backend::Gpu) => "gpu",
             };
             rhocap_host::output::write_outcome(
                 &args.out.join(&name).join(format!("reconstruction-{tag}")),
@@ -90,10 +108,30 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
                 "{name} ({tag}): {:.0} ms/frame",
                 r.mean_frame_millis.reconstruct
             );
+            let label = match r.lighting_choices.last() {
+                Some(c) if tag == "auto" => format!(
+                    "{name} (auto: {} {}{})",
+                    match c.backend {
+                        Backend::Cpu => "cpu",
+                        Backend::Gpu => "gpu",
+                    },
+                    c.model,
+                    if c.bounces > 0 {
+                        format!(" + {} bounces", c.bounces)
+                    } else {
+                        String::new()
+                    }
+                ),
+                _ => format!("{name} ({tag})"),
+            };
             if let Some(m) = &r.error {
-                lines.push(format_metrics(&format!("{name} ({tag})"), m));
+                lines.push(format!(
+                    "{}  {:6.1} ms/frame",
+                    format_metrics(&label, m),
+                    r.mean_frame_millis.reconstruct
+                ));
             }
-            if let (Some(rows), Backend::Cpu) = (&r.patches, backend) {
+            if let (Some(rows), "cpu") = (&r.patches, tag) {
                 tables.push((
                     name.trim_start_matches("checker-").to_string(),
                     rows.clone(),
@@ -102,7 +140,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         }
     }
     println!(
-        "\nAlbedo error against ground truth ({} lights, {}² atlas; cpu = the reference, gpu = wgpu on {adapter}):",
+        "\nAlbedo error against ground truth ({} lights, {}² atlas; cpu = the reference, gpu = wgpu on {adapter}; auto = the lighting model chosen for the scene within {AUTO_TOLERANCE}):",
         Settings::default().lights,
         args.atlas_size
     );
@@ -114,7 +152,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         print!("{}", format_patch_table(&tables));
     }
     println!(
-        "\nOutputs: {}/<scene>/{{capture,reconstruction-cpu,reconstruction-gpu}}/ (albedo.exr, uncertainty.exr, confidence.exr, replica.png, replica.exr, report.json)",
+        "\nOutputs: {}/<scene>/{{capture,reconstruction-cpu,reconstruction-gpu,reconstruction-auto}}/ (albedo.exr, uncertainty.exr, confidence.exr, replica.png, replica.exr, report.json)",
         args.out.display()
     );
     Ok(())
