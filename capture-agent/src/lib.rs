@@ -1,8 +1,20 @@
 //! The capture agent's library: what runs on the camera board between the
-//! sensors and the link. `linearise` (sensor codes → radiance, flagged
-//! ends, half floats with an exposure scale) and `reparam` (fisheye →
-//! lat-long lookup table, masked where the lens does not see). Camera
-//! sources, pose and the link are the agent issue's next steps.
+//! sensors and the link.
+//!
+//! - `source`: camera sources behind one trait (replay of a recording, V4L2)
+//!   and the pixel formats they deliver.
+//! - `linearise`: sensor codes → radiance, flagged ends, half floats with an
+//!   exposure scale.
+//! - `reparam`: fisheye → lat-long lookup table, masked where the lens does
+//!   not see.
+//! - `process`: a source's frame → the wire message, with both of the above.
+//! - `link`: transports (TCP, serial, memory), the bounded send queue and the
+//!   streaming loop with reconnects.
+//! - `bench`: per-frame cost and link throughput (`rhocap-agent bench`).
 
+pub mod bench;
 pub mod linearise;
+pub mod link;
+pub mod process;
 pub mod reparam;
+pub mod source;

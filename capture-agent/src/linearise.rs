@@ -200,6 +200,41 @@ pub fn unpack_mono12_packed(
     Ok(out)
 }
 
+impl std::str::FromStr for Response {
+    type Err = LineariseError;
+
+    /// `log:BITS:MIN:MAX` (radiance at code 0 and at the top code) or
+    /// `linear:BITS:BLACK:SCALE`, as on the agent's command line.
+    fn from_str(s: &str) -> Result<Self, LineariseError> {
+        let bad = || {
+            LineariseError::Response(format!(
+                "`{s}`: expected log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE"
+            ))
+        };
+        let parts: Vec<&str> = s.split(':').collect();
+        let [kind, bits, a, b] = parts[..] else {
+            return Err(bad());
+        };
+        let bits: u8 = bits.parse().map_err(|_| bad())?;
+        let response = match kind {
+            "log" => Response::Log(LogResponse {
+                bits,
+                min_radiance: a.parse().map_err(|_| bad())?,
+                max_radiance: b.parse().map_err(|_| bad())?,
+            }),
+            "linear" => Response::Linear {
+                bits,
+                black: a.parse().map_err(|_| bad())?,
+                scale: b.parse().map_err(|_| bad())?,
+            },
+            _ => return Err(bad()),
+        };
+        // Refuse what the table could not be built from now, not at the first frame.
+        Lineariser::new(&response)?;
+        Ok(response)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -274,6 +309,25 @@ mod tests {
             }))
             .is_err()
         );
+    }
+
+    #[test]
+    fn responses_parse_from_the_command_line() {
+        assert_eq!(
+            "log:12:0.001:1e9".parse::<Response>().unwrap(),
+            Response::Log(log12())
+        );
+        assert_eq!(
+            "linear:8:16:0.5".parse::<Response>().unwrap(),
+            Response::Linear {
+                bits: 8,
+                black: 16,
+                scale: 0.5
+            }
+        );
+        for bad in ["log:12:1", "gamma:8:1:1", "log:12:5:1", "linear:x:0:1"] {
+            assert!(bad.parse::<Response>().is_err(), "{bad}");
+        }
     }
 
     #[test]

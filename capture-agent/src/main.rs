@@ -1,14 +1,28 @@
 //! `rhocap-agent`: the capture agent on the camera board.
 //!
-//! This first version knows the protocol: it writes the handshake a host
-//! receives first, framed exactly as on the link, so a link or a recording
-//! can be checked byte for byte. Camera sources, linearisation, the
-//! fisheye reparametrisation, pose and streaming are the agent issue's.
+//! `stream` joins a camera source to a link (TCP or serial); `bench`
+//! measures the per-frame cost and the link; `hello` writes the framed
+//! handshake to stdout so a link or a recording can be checked byte for
+//! byte.
 
-use clap::{Parser, Subcommand};
+use anyhow::Context as _;
+use clap::{Parser, Subcommand, ValueEnum};
+use rhocap_agent::linearise::Response;
+use rhocap_agent::link::queue::QueueLimits;
+use rhocap_agent::link::stream::{StreamOptions, stream};
+use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
+use rhocap_agent::process::LightMapOptions;
+use rhocap_agent::source::replay::{Pace, ReplaySource};
+use rhocap_agent::source::{CameraInfo, CameraSource, SourceSpec};
 use rhocap_shared::framing::encode_envelope;
-use rhocap_shared::wire::{Capabilities, Envelope, HelloV1, Message, PROTOCOL_VERSION};
+use rhocap_shared::wire::{
+    CalibrationV1, CameraRole, Capabilities, Envelope, HelloV1, Message, PROTOCOL_VERSION,
+};
 use std::io::Write as _;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 #[derive(Debug, Parser)]
 #[command(name = "rhocap-agent", version, about = "rhocap's capture agent")]
@@ -26,32 +40,241 @@ enum Command {
         #[arg(long, default_value = "rhocap-agent")]
         name: String,
     },
+    /// Stream a camera source to the host.
+    Stream(StreamArgs),
+    /// Per-frame cost (linearisation, lat-long) and link throughput.
+    Bench(BenchArgs),
 }
 
-/// What this build can do; grows with the agent issue.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum PaceArg {
+    /// At the recorded capture times (times --speed).
+    Timestamps,
+    /// As fast as the agent can read.
+    Max,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum RoleArg {
+    Light,
+    Observation,
+}
+
+#[derive(Debug, clap::Args)]
+struct StreamArgs {
+    /// replay:RECORDING (from `rhocap record` or --record) or v4l2:/dev/videoN.
+    #[arg(long)]
+    source: SourceSpec,
+    /// How a replay is paced.
+    #[arg(long, value_enum, default_value_t = PaceArg::Timestamps)]
+    pace: PaceArg,
+    /// Replay this many times faster than recorded (with --pace timestamps).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// The host's `rhocap live` listener.
+    #[arg(long, value_name = "HOST:PORT", conflicts_with = "serial")]
+    tcp: Option<String>,
+    /// A serial device to the host.
+    #[arg(long, value_name = "DEV")]
+    serial: Option<String>,
+    #[arg(long, default_value_t = 115_200)]
+    baud: u32,
+    /// Also record every captured message (before any drop) to this file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Observation frames that may wait for the link; beyond, the oldest is dropped.
+    #[arg(long, default_value_t = 4)]
+    queue_frames: usize,
+    /// Give up when the link stays down this many seconds.
+    #[arg(long, default_value_t = 60.0)]
+    retry_secs: f64,
+    #[arg(long, default_value = "rhocap-agent")]
+    name: String,
+    /// V4L2: which camera the device is.
+    #[arg(long, value_enum, default_value_t = RoleArg::Observation)]
+    role: RoleArg,
+    /// V4L2: the camera's calibration (JSON, rhocap_shared::camera::Calibration).
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    /// V4L2: the sensor response, log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE.
+    #[arg(long, default_value = "linear:8:0:1")]
+    response: Response,
+    /// Width of the light camera's lat-long map (height is half).
+    #[arg(long, default_value_t = rhocap_agent::reparam::DEFAULT_WIDTH)]
+    lat_long_width: u32,
+}
+
+#[derive(Debug, clap::Args)]
+struct BenchArgs {
+    #[arg(long, default_value_t = 1280)]
+    width: u32,
+    #[arg(long, default_value_t = 1024)]
+    height: u32,
+    #[arg(long, default_value_t = 20)]
+    frames: usize,
+    /// Seconds each link is driven.
+    #[arg(long, default_value_t = 2.0)]
+    link_secs: f64,
+}
+
+/// What this build can do.
 fn capabilities() -> Capabilities {
     Capabilities {
+        light_camera: true,
+        observation_camera: true,
+        pose: true,
         f16_frames: true,
-        ..Capabilities::default()
+        recording: true,
     }
 }
 
-fn main() -> anyhow::Result<()> {
-    match Cli::parse().command {
+fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
+    Ok(match &args.source {
+        SourceSpec::Replay(path) => {
+            let pace = match args.pace {
+                PaceArg::Timestamps => {
+                    anyhow::ensure!(
+                        args.speed.is_finite() && args.speed > 0.0,
+                        "--speed must be positive"
+                    );
+                    Pace::Timestamps { speed: args.speed }
+                }
+                PaceArg::Max => Pace::AsFastAsPossible,
+            };
+            Box::new(ReplaySource::open(path, pace)?)
+        }
+        SourceSpec::V4l2(path) => {
+            let role = match args.role {
+                RoleArg::Light => CameraRole::Light,
+                RoleArg::Observation => CameraRole::Observation,
+            };
+            let calibration = args
+                .calibration
+                .as_ref()
+                .map(|p| -> anyhow::Result<_> {
+                    let text = std::fs::read_to_string(p)
+                        .with_context(|| format!("{}: cannot read", p.display()))?;
+                    let calibration = serde_json::from_str(&text)
+                        .with_context(|| format!("{}: not a calibration", p.display()))?;
+                    Ok(CalibrationV1 {
+                        camera: role,
+                        calibration,
+                        world_from_camera_rows: None,
+                    })
+                })
+                .transpose()?;
+            rhocap_agent::source::v4l2::open(
+                path,
+                CameraInfo {
+                    role,
+                    calibration,
+                    response: Some(args.response.clone()),
+                },
+            )?
+        }
+    })
+}
+
+fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
+    let mut transport: Box<dyn Transport> = match (&args.tcp, &args.serial) {
+        (Some(address), None) => Box::new(TcpTransport {
+            address: address.clone(),
+        }),
+        (None, Some(path)) => Box::new(SerialTransport {
+            path: path.clone(),
+            baud: args.baud,
+        }),
+        _ => anyhow::bail!("name the link: --tcp HOST:PORT or --serial DEV"),
+    };
+    let source = open_source(&args)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // First Ctrl-C: stop capturing, send what is queued and a goodbye.
+        let _ = ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("rhocap-agent: stopping; sending what is queued (Ctrl-C again to abort)");
+        });
+    }
+    let options = StreamOptions {
+        agent_name: args.name.clone(),
+        limits: QueueLimits {
+            max_observation_frames: args.queue_frames,
+            ..QueueLimits::default()
+        },
+        light: LightMapOptions {
+            width: args.lat_long_width,
+            ..LightMapOptions::default()
+        },
+        record: args.record.clone(),
+        retry_for: Duration::from_secs_f64(args.retry_secs.max(0.0)),
+        ..StreamOptions::default()
+    };
+    eprintln!(
+        "rhocap-agent: streaming {} to {}",
+        source.name(),
+        transport.describe()
+    );
+    let summary = stream(source, transport.as_mut(), &options, &stop)?;
+    eprintln!("rhocap-agent: {}", summary.line());
+    if let Some(path) = &args.record {
+        eprintln!(
+            "rhocap-agent: recorded {} messages to {}",
+            summary.recorded_messages,
+            path.display()
+        );
+    }
+    if let Some(e) = summary.source_error {
+        anyhow::bail!("{e}; everything captured before was sent");
+    }
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    let result = match Cli::parse().command {
         Command::Info => {
             println!("protocol version {PROTOCOL_VERSION}");
             println!("capabilities {:?}", capabilities());
+            println!(
+                "v4l2 {}",
+                if cfg!(feature = "v4l") {
+                    "built in"
+                } else {
+                    "not built (feature v4l)"
+                }
+            );
+            Ok(())
         }
         Command::Hello { name } => {
             let hello = HelloV1 {
                 protocol_version: PROTOCOL_VERSION,
                 agent_name: name,
                 capabilities: capabilities(),
-                max_frame_bytes: 16 << 20,
+                max_frame_bytes: rhocap_agent::link::stream::MAX_FRAME_BYTES,
             };
             let bytes = encode_envelope(&Envelope::new(0, Message::HelloV1(hello)));
-            std::io::stdout().write_all(&bytes)?;
+            std::io::stdout().write_all(&bytes).map_err(Into::into)
+        }
+        Command::Stream(args) => stream_command(args),
+        Command::Bench(args) => {
+            let o = rhocap_agent::bench::BenchOptions {
+                width: args.width,
+                height: args.height,
+                frames: args.frames.max(1),
+                link_secs: args.link_secs,
+                ..Default::default()
+            };
+            print!("{}", rhocap_agent::bench::run(&o));
+            Ok(())
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("rhocap-agent: error: {e:#}");
+            std::process::ExitCode::FAILURE
         }
     }
-    Ok(())
 }

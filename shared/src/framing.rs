@@ -506,13 +506,13 @@ mod tests {
             assert_eq!(got, vec![Ok(env)]);
         }
         let mut env = Envelope::new(0, Message::ByeV1);
-        env.protocol_version = 2;
+        env.protocol_version = PROTOCOL_VERSION + 1;
         let bytes = postcard::to_allocvec(&env).unwrap();
         assert_eq!(
             decode_envelope(&bytes),
             Err(ProtocolError::NewerVersion {
-                found: 2,
-                supported: 1
+                found: PROTOCOL_VERSION + 1,
+                supported: PROTOCOL_VERSION
             })
         );
         // A newer peer's unknown variant is still reported as a version problem.
@@ -532,9 +532,14 @@ mod tests {
             decode_envelope(&[1, 0, 6, 9]),
             Err(ProtocolError::TrailingBytes(1))
         );
+        // An older peer's envelope is still read.
         assert_eq!(
             decode_envelope(&[1, 0, 6]),
-            Ok(Envelope::new(0, Message::ByeV1))
+            Ok(Envelope {
+                protocol_version: 1,
+                seq: 0,
+                message: Message::ByeV1
+            })
         );
         let e = ProtocolError::NewerVersion {
             found: 2,

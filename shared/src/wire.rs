@@ -17,8 +17,8 @@ use serde::{Deserialize, Serialize};
 use crate::camera::Calibration;
 use crate::pose::mat4_from_rows;
 
-/// Version of the message set this build sends and understands.
-pub const PROTOCOL_VERSION: u16 = 1;
+/// Version of the message set this build sends and understands. 2 added [`LinkStatsV1`].
+pub const PROTOCOL_VERSION: u16 = 2;
 
 /// One message on the wire (or in a recording), with the sender's protocol version and a
 /// per-sender sequence number so the receiver can spot gaps.
@@ -51,6 +51,8 @@ pub enum Message {
     PoseV1(PoseV1),
     ErrorV1(WireError),
     ByeV1,
+    /// Since protocol version 2.
+    LinkStatsV1(LinkStatsV1),
 }
 
 /// First message from the agent.
@@ -177,6 +179,28 @@ impl PoseV1 {
     pub fn world_from_camera(&self) -> glam::DMat4 {
         mat4_from_rows(self.world_from_camera_rows)
     }
+}
+
+/// The agent's counters since it started, sent now and then and before [`Message::ByeV1`],
+/// so the host can log what the link could not carry. Counts are totals, not deltas, so a
+/// lost report costs nothing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LinkStatsV1 {
+    /// Agent clock when the counters were read.
+    pub capture_time_micros: u64,
+    pub observation_frames_captured: u64,
+    /// Observation frames dropped because the link was slower than the camera.
+    pub observation_frames_dropped: u64,
+    pub light_frames_captured: u64,
+    /// Light frames replaced by a newer one before they could be sent (the newest is never
+    /// dropped).
+    pub light_frames_superseded: u64,
+    /// Small messages (poses) dropped because the link was down for long.
+    pub other_messages_dropped: u64,
+    /// Envelopes written to the link, this one excluded.
+    pub messages_sent: u64,
+    /// Times the link was opened again after failing.
+    pub reconnects: u32,
 }
 
 /// An error reported by the agent.
@@ -492,6 +516,16 @@ pub(crate) mod tests {
                 detail: "observation camera unplugged".to_string(),
             }),
             Message::ByeV1,
+            Message::LinkStatsV1(LinkStatsV1 {
+                capture_time_micros: 7_000_000,
+                observation_frames_captured: 300,
+                observation_frames_dropped: 17,
+                light_frames_captured: 30,
+                light_frames_superseded: 2,
+                other_messages_dropped: 0,
+                messages_sent: 1234,
+                reconnects: 1,
+            }),
         ]
     }
 
@@ -516,7 +550,7 @@ pub(crate) mod tests {
         // postcard writes the variant index first: these numbers are the wire format.
         let msgs = sample_messages();
         let index = |m: &Message| postcard::to_allocvec(m).unwrap()[0];
-        let expected = [0u8, 1, 1, 2, 3, 4, 5, 6];
+        let expected = [0u8, 1, 1, 2, 3, 4, 5, 6, 7];
         for (m, e) in msgs.iter().zip(expected) {
             assert_eq!(index(m), e, "{m:?}");
         }

@@ -1,0 +1,286 @@
+//! `rhocap-agent bench`: what a frame costs on the board, and what the link
+//! carries. A measurement to print, never a timed test.
+
+use crate::linearise::{Lineariser, Response};
+use crate::link::transport::{SerialTransport, TcpTransport, Transport};
+use crate::reparam::LatLongTable;
+use crate::source::pixel::PixelFormat;
+use rhocap_shared::camera::{Calibration, CameraModel};
+use rhocap_shared::framing::{FrameDecoder, encode_envelope};
+use rhocap_shared::radiance::{LogResponse, encode_f16_scaled};
+use rhocap_shared::wire::{Envelope, Message, ObservationFrameV1, PixelsV1};
+use std::fmt::Write as _;
+use std::io::Read;
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub width: u32,
+    pub height: u32,
+    pub frames: usize,
+    pub lat_long_width: u32,
+    /// How long each link is driven.
+    pub link_secs: f64,
+    pub tcp: bool,
+    pub pty: bool,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            width: 1280,
+            height: 1024,
+            frames: 20,
+            lat_long_width: crate::reparam::DEFAULT_WIDTH,
+            link_secs: 2.0,
+            tcp: true,
+            pty: true,
+        }
+    }
+}
+
+fn ms(d: Duration, n: usize) -> f64 {
+    d.as_secs_f64() * 1e3 / n.max(1) as f64
+}
+
+/// A 12-bit frame with every code in use (a ramp with some texture).
+fn y12_frame(w: u32, h: u32) -> Vec<u8> {
+    (0..w * h)
+        .flat_map(|i| (((i * 2654435761u32) >> 7) as u16 & 0x0fff).to_le_bytes())
+        .collect()
+}
+
+/// Runs the benchmark and returns the table.
+pub fn run(o: &BenchOptions) -> String {
+    let (w, h) = (o.width, o.height);
+    let raw = y12_frame(w, h);
+    let lin = Lineariser::new(&Response::Log(LogResponse {
+        min_radiance: 1e-3,
+        max_radiance: 1e9,
+        bits: 12,
+    }))
+    .expect("valid response");
+    // An equidistant fisheye filling the short side, looking up.
+    let f = (h as f64 / 2.0) / (95f64.to_radians());
+    let cam = Calibration {
+        model: CameraModel::OpenCvFisheye {
+            k1: 0.0,
+            k2: 0.0,
+            k3: 0.0,
+            k4: 0.0,
+        },
+        ..Calibration::pinhole(w, h, f, f, w as f64 / 2.0, h as f64 / 2.0)
+    };
+    let up = glam::DMat3::from_cols(glam::DVec3::X, glam::DVec3::Z, -glam::DVec3::Y);
+    let t = Instant::now();
+    let table = LatLongTable::new(&cam, up, 95f64.to_radians(), o.lat_long_width);
+    let table_ms = ms(t.elapsed(), 1);
+
+    let (mut unpack, mut linearise, mut f16, mut reparam, mut reparam_f16) = (
+        Duration::ZERO,
+        Duration::ZERO,
+        Duration::ZERO,
+        Duration::ZERO,
+        Duration::ZERO,
+    );
+    let mut frame_bytes = 0;
+    for _ in 0..o.frames {
+        let t0 = Instant::now();
+        let codes = PixelFormat::Y12
+            .unpack(&raw, w, h, w as usize * 2)
+            .expect("sized");
+        let t1 = Instant::now();
+        let linear = lin.apply(&codes, w, h, 1);
+        let rgb: Vec<f32> = linear.values.iter().flat_map(|v| [*v, *v, *v]).collect();
+        let t2 = Instant::now();
+        let (obs, _) = encode_f16_scaled(&rgb);
+        let t3 = Instant::now();
+        let (map, _valid) = table.apply(&rgb);
+        let t4 = Instant::now();
+        let (env, _) = encode_f16_scaled(&map);
+        let t5 = Instant::now();
+        unpack += t1 - t0;
+        linearise += t2 - t1;
+        f16 += t3 - t2;
+        reparam += t4 - t3;
+        reparam_f16 += t5 - t4;
+        frame_bytes = obs.len() * 2 + env.len();
+    }
+    let n = o.frames;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "rhocap-agent bench: {w}×{h} 12-bit log frames (Y12), {n} frames, lat-long {}×{}",
+        table.width, table.height
+    );
+    let _ = writeln!(out, "{:<52} {:>9}", "stage", "ms/frame");
+    let rows = [
+        ("unpack Y12 → codes", ms(unpack, n)),
+        (
+            "linearise (4096-entry LUT, black/saturated flags)",
+            ms(linearise, n),
+        ),
+        ("half floats + exposure scale (observation)", ms(f16, n)),
+        ("lat-long reparametrisation (light camera)", ms(reparam, n)),
+        (
+            "half floats + exposure scale (lat-long)",
+            ms(reparam_f16, n),
+        ),
+    ];
+    for (name, v) in rows {
+        let _ = writeln!(out, "{name:<52} {v:>9.2}");
+    }
+    let total: f64 = rows.iter().map(|r| r.1).sum();
+    let _ = writeln!(out, "{:<52} {total:>9.2}", "total per frame pair");
+    let _ = writeln!(
+        out,
+        "{:<52} {table_ms:>9.2}",
+        "(lat-long table, built once)"
+    );
+    let _ = writeln!(
+        out,
+        "{:<52} {:>9}",
+        "marker detection", "n/a (pose from markers not built yet)"
+    );
+    let _ = frame_bytes;
+
+    // The link: observation frames as they go out, framed, end to end.
+    let obs = {
+        let codes = PixelFormat::Y12
+            .unpack(&raw, w, h, w as usize * 2)
+            .expect("sized");
+        let rgb: Vec<f32> = lin
+            .apply(&codes, w, h, 1)
+            .values
+            .iter()
+            .flat_map(|v| [*v, *v, *v])
+            .collect();
+        let (values, exposure_scale) = encode_f16_scaled(&rgb);
+        Message::ObservationFrameV1(ObservationFrameV1 {
+            frame_index: 0,
+            capture_time_micros: 0,
+            width: w,
+            height: h,
+            pixels: PixelsV1::F16 { values },
+            exposure_scale,
+        })
+    };
+    let t = Instant::now();
+    let framed = encode_envelope(&Envelope::new(0, obs.clone()));
+    let encode_ms = ms(t.elapsed(), 1);
+    let _ = writeln!(
+        out,
+        "\n{:<38} {:>10} {:>9} {:>9}",
+        "link (observation frames)", "bytes", "MB/s", "frames/s"
+    );
+    let _ = writeln!(
+        out,
+        "{:<38} {:>10} {:>9} {:>9}   ({encode_ms:.2} ms per frame)",
+        "postcard + COBS + CRC encode",
+        framed.len(),
+        format!("{:.0}", framed.len() as f64 / 1e6 / (encode_ms / 1e3)),
+        format!("{:.1}", 1e3 / encode_ms)
+    );
+    if o.tcp {
+        let row = match tcp_throughput(&obs, o.link_secs) {
+            Ok((mbs, fps)) => format!("{mbs:>9.0} {fps:>9.1}"),
+            Err(e) => format!("failed: {e}"),
+        };
+        let _ = writeln!(
+            out,
+            "{:<38} {:>10} {row}",
+            "tcp loopback (encode+send+decode)",
+            framed.len()
+        );
+    }
+    if o.pty {
+        let row = match pty_throughput(&obs, o.link_secs) {
+            Ok((mbs, fps)) => format!("{mbs:>9.1} {fps:>9.2}"),
+            Err(e) => format!("failed: {e}"),
+        };
+        let _ = writeln!(
+            out,
+            "{:<38} {:>10} {row}",
+            "pty serial line (encode+send+decode)",
+            framed.len()
+        );
+    }
+    out
+}
+
+/// Sends frames until `secs` have passed; a reader thread decodes them.
+/// Returns (MB/s, frames/s) as the receiver saw them.
+fn drive(
+    writer: &mut dyn std::io::Write,
+    mut reader: Box<dyn Read + Send>,
+    message: &Message,
+    secs: f64,
+) -> std::io::Result<(f64, f64)> {
+    let receiver = std::thread::spawn(move || {
+        let mut dec = FrameDecoder::new(64 << 20);
+        let mut buf = vec![0u8; 1 << 16];
+        let (mut frames, mut bytes) = (0u64, 0u64);
+        let t0 = Instant::now();
+        loop {
+            match reader.read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => {
+                    bytes += n as u64;
+                    let mut bye = false;
+                    dec.push(&buf[..n], |f| {
+                        if let Ok(p) = f {
+                            match rhocap_shared::framing::decode_envelope(p) {
+                                Ok(e) if e.message == Message::ByeV1 => bye = true,
+                                Ok(_) => frames += 1,
+                                Err(_) => {}
+                            }
+                        }
+                    });
+                    if bye {
+                        break;
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+                Err(_) => break,
+            }
+        }
+        (frames, bytes, t0.elapsed().as_secs_f64())
+    });
+    let t0 = Instant::now();
+    let mut seq = 0;
+    while t0.elapsed().as_secs_f64() < secs {
+        writer.write_all(&encode_envelope(&Envelope::new(seq, message.clone())))?;
+        seq += 1;
+    }
+    writer.write_all(&encode_envelope(&Envelope::new(seq, Message::ByeV1)))?;
+    writer.flush()?;
+    let (frames, bytes, elapsed) = receiver.join().expect("reader does not panic");
+    Ok((bytes as f64 / 1e6 / elapsed, frames as f64 / elapsed))
+}
+
+fn tcp_throughput(message: &Message, secs: f64) -> std::io::Result<(f64, f64)> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+    let mut t = TcpTransport {
+        address: listener.local_addr()?.to_string(),
+    };
+    let mut w = t.open()?;
+    let (r, _) = listener.accept()?;
+    drive(&mut w, Box::new(r), message, secs)
+}
+
+fn pty_throughput(message: &Message, secs: f64) -> std::io::Result<(f64, f64)> {
+    let (mut master, slave) = serialport::TTYPort::pair().map_err(std::io::Error::from)?;
+    use serialport::SerialPort as _;
+    master
+        .set_timeout(Duration::from_millis(200))
+        .map_err(std::io::Error::from)?;
+    let path = slave.name().unwrap_or_default();
+    let mut t = SerialTransport {
+        path,
+        baud: 4_000_000,
+    };
+    let mut w = t.open()?;
+    let r = drive(&mut w, Box::new(master), message, secs);
+    drop(slave);
+    r
+}

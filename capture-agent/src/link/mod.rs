@@ -1,0 +1,6 @@
+//! The link to the host: transports, the bounded send queue, and the
+//! streaming loop that joins a camera source to them.
+
+pub mod queue;
+pub mod stream;
+pub mod transport;

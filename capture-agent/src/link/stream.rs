@@ -1,0 +1,710 @@
+//! Streaming: a camera source on one thread, the link on another, a
+//! bounded [`SendQueue`] between them.
+//!
+//! Every (re)connection starts with a flush byte, the handshake
+//! ([`HelloV1`] with the protocol version), the calibrations, the latest
+//! light frame (a new host connection needs one before any observation is
+//! usable) and the counters; then messages in queue order. Sequence numbers
+//! run on across reconnects, so a gap on the host is a message the link
+//! lost. When the link fails the agent reconnects with exponential backoff
+//! while capture goes on (the queue sheds load), and gives up only when the
+//! link stays down for `retry_for`.
+
+use super::queue::{Popped, QueueLimits, SendQueue};
+use super::transport::{LinkWriter, Transport};
+use crate::process::{FrameProcessor, LightMapOptions, ProcessError};
+use crate::source::{CameraSource, SourceItem};
+use rhocap_shared::framing::encode_envelope;
+use rhocap_shared::recording::recording_header;
+use rhocap_shared::wire::{
+    CameraRole, Capabilities, Envelope, ErrorCode, HelloV1, LinkStatsV1, Message, PROTOCOL_VERSION,
+    WireError,
+};
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Largest framed payload the agent sends (a 2048² RGB f16 frame fits).
+pub const MAX_FRAME_BYTES: u32 = 32 << 20;
+
+#[derive(Clone, Debug)]
+pub struct StreamOptions {
+    pub agent_name: String,
+    pub limits: QueueLimits,
+    pub light: LightMapOptions,
+    /// Also write every captured message (before any drop) to this recording.
+    pub record: Option<PathBuf>,
+    /// Give up when the link stays down this long.
+    pub retry_for: Duration,
+    pub backoff_initial: Duration,
+    pub backoff_max: Duration,
+    /// How often the counters go to the host.
+    pub stats_interval: Duration,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        Self {
+            agent_name: "rhocap-agent".into(),
+            limits: QueueLimits::default(),
+            light: LightMapOptions::default(),
+            record: None,
+            retry_for: Duration::from_secs(60),
+            backoff_initial: Duration::from_millis(50),
+            backoff_max: Duration::from_secs(2),
+            stats_interval: Duration::from_secs(1),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StreamError {
+    #[error(transparent)]
+    Process(#[from] ProcessError),
+    #[error("{link}: the link stayed down for {secs:.0} s, giving up: {reason}")]
+    LinkGaveUp {
+        link: String,
+        secs: f64,
+        reason: String,
+    },
+    #[error("{path}: cannot record: {reason}")]
+    Record { path: PathBuf, reason: String },
+}
+
+/// How a stream went.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StreamSummary {
+    pub stats: LinkStatsV1,
+    /// Most frames that waited in the queue at once (the memory bound).
+    pub peak_queued_frames: usize,
+    /// The source's error when the camera went away mid-stream.
+    pub source_error: Option<String>,
+    /// Frames that could not be processed (named in warnings on stderr).
+    pub frames_failed: u64,
+    /// Messages written to `--record`.
+    pub recorded_messages: u64,
+}
+
+impl StreamSummary {
+    /// One line for stderr at the end.
+    pub fn line(&self) -> String {
+        let s = &self.stats;
+        format!(
+            "{} messages sent; observation frames: {} captured, {} dropped; light frames: {} captured, {} superseded; {} reconnects; at most {} frames queued",
+            s.messages_sent,
+            s.observation_frames_captured,
+            s.observation_frames_dropped,
+            s.light_frames_captured,
+            s.light_frames_superseded,
+            s.reconnects,
+            self.peak_queued_frames
+        )
+    }
+}
+
+fn capabilities(source: &dyn CameraSource, recording: bool) -> Capabilities {
+    let has = |r: CameraRole| source.cameras().iter().any(|c| c.role == r);
+    Capabilities {
+        light_camera: has(CameraRole::Light),
+        observation_camera: has(CameraRole::Observation),
+        // Poses come from the source today (a replay); marker tracking is next.
+        pose: has(CameraRole::Observation),
+        f16_frames: true,
+        recording,
+    }
+}
+
+/// Writes captured messages to a recording file beside the link.
+struct Recorder {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    seq: u32,
+}
+
+impl Recorder {
+    fn create(path: &PathBuf, preamble: &[Message]) -> Result<Self, StreamError> {
+        let err = |e: std::io::Error| StreamError::Record {
+            path: path.clone(),
+            reason: e.to_string(),
+        };
+        let file = std::fs::File::create(path).map_err(err)?;
+        let mut r = Self {
+            path: path.clone(),
+            out: std::io::BufWriter::new(file),
+            seq: 0,
+        };
+        r.out.write_all(&recording_header()).map_err(err)?;
+        for m in preamble {
+            r.write(m.clone()).map_err(err)?;
+        }
+        Ok(r)
+    }
+
+    fn write(&mut self, message: Message) -> std::io::Result<()> {
+        self.out
+            .write_all(&encode_envelope(&Envelope::new(self.seq, message)))?;
+        self.seq += 1;
+        Ok(())
+    }
+}
+
+/// Streams `source` over `transport` until the source ends (or `stop` is
+/// set), then sends the counters and a goodbye.
+pub fn stream(
+    mut source: Box<dyn CameraSource>,
+    transport: &mut dyn Transport,
+    options: &StreamOptions,
+    stop: &AtomicBool,
+) -> Result<StreamSummary, StreamError> {
+    let processor = FrameProcessor::new(source.cameras(), options.light)?;
+    let hello = Message::HelloV1(HelloV1 {
+        protocol_version: PROTOCOL_VERSION,
+        agent_name: options.agent_name.clone(),
+        capabilities: capabilities(source.as_ref(), options.record.is_some()),
+        max_frame_bytes: MAX_FRAME_BYTES,
+    });
+    let calibrations: Vec<Message> = source
+        .cameras()
+        .iter()
+        .filter_map(|c| c.calibration.map(Message::CalibrationV1))
+        .collect();
+    let mut preamble = vec![hello];
+    preamble.extend(calibrations);
+    let mut recorder = options
+        .record
+        .as_ref()
+        .map(|p| Recorder::create(p, &preamble))
+        .transpose()?;
+    let queue = Arc::new(SendQueue::new(options.limits));
+
+    std::thread::scope(|scope| {
+        let capture = {
+            let queue = queue.clone();
+            let source_name = source.name().to_owned();
+            scope.spawn(move || {
+                let mut failed = 0u64;
+                let mut recorded = 0u64;
+                let mut source_error = None;
+                let mut record = |m: &Message, recorder: &mut Option<Recorder>| {
+                    if let Some(r) = recorder {
+                        match r.write(m.clone()) {
+                            Ok(()) => recorded += 1,
+                            Err(e) => {
+                                eprintln!(
+                                    "rhocap-agent: warning: {}: recording stopped: {e}",
+                                    r.path.display()
+                                );
+                                *recorder = None;
+                            }
+                        }
+                    }
+                };
+                while !stop.load(Ordering::Relaxed) {
+                    let message = match source.next_item() {
+                        Ok(None) => break,
+                        Ok(Some(SourceItem::Pose(p))) => Message::PoseV1(p),
+                        Ok(Some(SourceItem::Frame(f))) => match processor.process(f) {
+                            Ok(m) => m,
+                            Err(e) => {
+                                failed += 1;
+                                eprintln!(
+                                    "rhocap-agent: warning: {source_name}: {e}; frame skipped"
+                                );
+                                continue;
+                            }
+                        },
+                        Err(e) => {
+                            let m = Message::ErrorV1(WireError {
+                                code: ErrorCode::CameraLost,
+                                detail: e.to_string(),
+                            });
+                            record(&m, &mut recorder);
+                            queue.push(m);
+                            source_error = Some(e.to_string());
+                            break;
+                        }
+                    };
+                    record(&message, &mut recorder);
+                    queue.push(message);
+                }
+                if let Some(mut r) = recorder {
+                    let ok = r.write(Message::ByeV1).and_then(|()| r.out.flush());
+                    if let Err(e) = ok {
+                        eprintln!("rhocap-agent: warning: {}: {e}", r.path.display());
+                    }
+                }
+                queue.close();
+                (failed, recorded, source_error)
+            })
+        };
+        let sent = send_loop(transport, &queue, &preamble, options);
+        // The sender only returns early when the link is given up: stop capture too.
+        stop.store(true, Ordering::Relaxed);
+        let (frames_failed, recorded_messages, source_error) =
+            capture.join().expect("the capture thread does not panic");
+        let (messages_sent, reconnects) = sent?;
+        Ok(StreamSummary {
+            stats: LinkStatsV1 {
+                messages_sent,
+                reconnects,
+                ..queue.stats()
+            },
+            peak_queued_frames: queue.peak_frames(),
+            source_error,
+            frames_failed,
+            recorded_messages,
+        })
+    })
+}
+
+struct Link<'a> {
+    transport: &'a mut dyn Transport,
+    writer: Option<LinkWriter>,
+    seq: u32,
+    sent: u64,
+    reconnects: u32,
+    ever_connected: bool,
+    down_since: Instant,
+    last_error: String,
+}
+
+impl Link<'_> {
+    /// Hands the message back either way, so that a light frame cut in
+    /// flight can open the next connection.
+    #[allow(clippy::result_large_err)]
+    fn send(&mut self, message: Message) -> Result<Message, (Message, std::io::Error)> {
+        let env = Envelope::new(self.seq, message);
+        let bytes = encode_envelope(&env);
+        self.seq = self.seq.wrapping_add(1);
+        let w = self.writer.as_mut().expect("connected");
+        match w.write_all(&bytes).and_then(|()| w.flush()) {
+            Ok(()) => {
+                self.sent += 1;
+                Ok(env.message)
+            }
+            Err(e) => Err((env.message, e)),
+        }
+    }
+
+    fn lost(&mut self, e: &std::io::Error) {
+        eprintln!(
+            "rhocap-agent: {}: link lost ({e}); reconnecting",
+            self.transport.describe()
+        );
+        self.writer = None;
+        self.down_since = Instant::now();
+        self.last_error = e.to_string();
+    }
+}
+
+fn stats_message(queue: &SendQueue, link: &Link<'_>, t0: Instant) -> Message {
+    Message::LinkStatsV1(LinkStatsV1 {
+        capture_time_micros: t0.elapsed().as_micros() as u64,
+        messages_sent: link.sent,
+        reconnects: link.reconnects,
+        ..queue.stats()
+    })
+}
+
+/// Sends until the queue is closed and drained. Returns (messages sent,
+/// reconnects).
+fn send_loop(
+    transport: &mut dyn Transport,
+    queue: &SendQueue,
+    preamble: &[Message],
+    options: &StreamOptions,
+) -> Result<(u64, u32), StreamError> {
+    let t0 = Instant::now();
+    let mut link = Link {
+        transport,
+        writer: None,
+        seq: 0,
+        sent: 0,
+        reconnects: 0,
+        ever_connected: false,
+        down_since: Instant::now(),
+        last_error: String::new(),
+    };
+    let mut backoff = options.backoff_initial;
+    let mut last_light: Option<Message> = None;
+    let mut last_stats = Instant::now();
+    loop {
+        if link.writer.is_none() {
+            match link.transport.open() {
+                Ok(mut w) => {
+                    // A lone delimiter ends whatever partial frame the peer holds.
+                    if w.write_all(&[0]).is_err() {
+                        continue;
+                    }
+                    link.writer = Some(w);
+                    if link.ever_connected {
+                        link.reconnects += 1;
+                    }
+                    let mut again = preamble.to_vec();
+                    again.extend(last_light.clone());
+                    again.push(stats_message(queue, &link, t0));
+                    let mut ok = true;
+                    for m in again {
+                        if let Err((_, e)) = link.send(m) {
+                            link.lost(&e);
+                            ok = false;
+                            break;
+                        }
+                    }
+                    if ok {
+                        eprintln!(
+                            "rhocap-agent: {}: connected{}",
+                            link.transport.describe(),
+                            if link.ever_connected { " again" } else { "" }
+                        );
+                        link.ever_connected = true;
+                        backoff = options.backoff_initial;
+                    }
+                }
+                Err(e) => {
+                    link.last_error = e.to_string();
+                    if link.down_since.elapsed() >= options.retry_for {
+                        return Err(StreamError::LinkGaveUp {
+                            link: link.transport.describe(),
+                            secs: link.down_since.elapsed().as_secs_f64(),
+                            reason: link.last_error,
+                        });
+                    }
+                    std::thread::sleep(backoff);
+                    backoff = (backoff * 2).min(options.backoff_max);
+                }
+            }
+            continue;
+        }
+        match queue.pop(Duration::from_millis(100)) {
+            Popped::Message(m) => {
+                let is_light = matches!(m, Message::EnvironmentFrameV1(_));
+                // The latest light frame is kept to open the next connection
+                // with; one cut in flight is thereby sent again.
+                match link.send(m) {
+                    Ok(m) => {
+                        if is_light {
+                            last_light = Some(m);
+                        }
+                    }
+                    Err((m, e)) => {
+                        if is_light {
+                            last_light = Some(m);
+                        }
+                        link.lost(&e);
+                    }
+                }
+            }
+            Popped::Empty => {}
+            Popped::Closed => {
+                let last = [stats_message(queue, &link, t0), Message::ByeV1];
+                let mut ok = true;
+                for m in last {
+                    if let Err((_, e)) = link.send(m) {
+                        link.lost(&e);
+                        ok = false;
+                        break;
+                    }
+                }
+                if ok {
+                    return Ok((link.sent, link.reconnects));
+                }
+                continue;
+            }
+        }
+        if link.writer.is_some() && last_stats.elapsed() >= options.stats_interval {
+            last_stats = Instant::now();
+            if let Err((_, e)) = link.send(stats_message(queue, &link, t0)) {
+                link.lost(&e);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::transport::MemoryTransport;
+    use crate::source::{CameraInfo, FramePixels, RawFrame, SourceError};
+    use rhocap_shared::camera::Calibration;
+    use rhocap_shared::framing::{FrameDecoder, decode_envelope};
+    use rhocap_shared::wire::{CalibrationV1, PixelsV1, PoseV1};
+    use std::collections::VecDeque;
+
+    /// A scripted source; `done` is set when it has handed out everything.
+    struct ScriptSource {
+        cameras: Vec<CameraInfo>,
+        items: VecDeque<Result<SourceItem, SourceError>>,
+        done: Arc<AtomicBool>,
+    }
+
+    impl CameraSource for ScriptSource {
+        fn name(&self) -> &str {
+            "script"
+        }
+        fn cameras(&self) -> &[CameraInfo] {
+            &self.cameras
+        }
+        fn next_item(&mut self) -> Result<Option<SourceItem>, SourceError> {
+            match self.items.pop_front() {
+                Some(i) => i.map(Some),
+                None => {
+                    self.done.store(true, Ordering::SeqCst);
+                    Ok(None)
+                }
+            }
+        }
+    }
+
+    fn frame(role: CameraRole, i: u32) -> SourceItem {
+        SourceItem::Frame(RawFrame {
+            role,
+            frame_index: i,
+            capture_time_micros: i as u64 * 1000,
+            width: 2,
+            height: 1,
+            pixels: FramePixels::Radiance {
+                pixels: PixelsV1::F32 {
+                    values: vec![0.25; 6],
+                },
+                exposure_scale: 1.0,
+                valid_mask: None,
+            },
+        })
+    }
+
+    fn script(frames: u32) -> (Box<dyn CameraSource>, Arc<AtomicBool>) {
+        let mut items = VecDeque::new();
+        for i in 0..frames {
+            items.push_back(Ok(SourceItem::Pose(PoseV1 {
+                capture_time_micros: i as u64 * 1000,
+                world_from_camera_rows: [[0.0; 4]; 4],
+                reprojection_error_px: 0.0,
+                markers_used: 0,
+            })));
+            items.push_back(Ok(frame(CameraRole::Light, i)));
+            items.push_back(Ok(frame(CameraRole::Observation, i)));
+        }
+        let done = Arc::new(AtomicBool::new(false));
+        let cameras = vec![
+            CameraInfo {
+                role: CameraRole::Observation,
+                calibration: Some(CalibrationV1 {
+                    camera: CameraRole::Observation,
+                    calibration: Calibration::pinhole(2, 1, 2.0, 2.0, 1.0, 0.5),
+                    world_from_camera_rows: None,
+                }),
+                response: None,
+            },
+            CameraInfo {
+                role: CameraRole::Light,
+                calibration: None,
+                response: None,
+            },
+        ];
+        let s = ScriptSource {
+            cameras,
+            items,
+            done: done.clone(),
+        };
+        (Box::new(s), done)
+    }
+
+    fn decode(bytes: &[u8]) -> (Vec<Envelope>, u64) {
+        let mut dec = FrameDecoder::new(1 << 20);
+        let mut out = Vec::new();
+        dec.push(bytes, |f| {
+            if let Ok(p) = f {
+                out.push(decode_envelope(p).unwrap());
+            }
+        });
+        (out, dec.stats().frames_corrupt)
+    }
+
+    fn kinds(envs: &[Envelope]) -> Vec<&'static str> {
+        envs.iter()
+            .map(|e| match &e.message {
+                Message::HelloV1(_) => "hello",
+                Message::CalibrationV1(_) => "calibration",
+                Message::EnvironmentFrameV1(_) => "env",
+                Message::ObservationFrameV1(_) => "obs",
+                Message::PoseV1(_) => "pose",
+                Message::LinkStatsV1(_) => "stats",
+                Message::ErrorV1(_) => "error",
+                Message::ByeV1 => "bye",
+            })
+            .collect()
+    }
+
+    fn quick() -> StreamOptions {
+        StreamOptions {
+            backoff_initial: Duration::from_millis(1),
+            backoff_max: Duration::from_millis(5),
+            ..StreamOptions::default()
+        }
+    }
+
+    #[test]
+    fn a_stream_starts_with_the_handshake_and_numbers_every_message() {
+        let (source, _) = script(2);
+        let mut t = MemoryTransport::default();
+        let s = stream(source, &mut t, &quick(), &AtomicBool::new(false)).unwrap();
+        let bytes = t.with(|s| s.connections.clone());
+        assert_eq!(bytes.len(), 1);
+        assert_eq!(bytes[0][0], 0, "a connection opens with a flush byte");
+        let (envs, corrupt) = decode(&bytes[0]);
+        assert_eq!(corrupt, 0);
+        let k = kinds(&envs);
+        assert_eq!(k[..3], ["hello", "calibration", "stats"]);
+        assert_eq!(k[k.len() - 2..], ["stats", "bye"]);
+        assert_eq!(k.iter().filter(|k| **k == "obs").count(), 2);
+        let Message::HelloV1(h) = &envs[0].message else {
+            unreachable!()
+        };
+        assert_eq!(h.protocol_version, PROTOCOL_VERSION);
+        assert!(h.capabilities.observation_camera && h.capabilities.f16_frames);
+        for (i, e) in envs.iter().enumerate() {
+            assert_eq!(e.seq, i as u32);
+        }
+        assert_eq!(s.stats.messages_sent, envs.len() as u64);
+        let Message::LinkStatsV1(last) = &envs[envs.len() - 2].message else {
+            unreachable!()
+        };
+        assert_eq!(last.observation_frames_captured, 2);
+        assert_eq!(last.observation_frames_dropped, 0);
+    }
+
+    #[test]
+    fn a_link_cut_mid_frame_reconnects_with_handshake_and_latest_light_frame() {
+        let (source, _) = script(6);
+        let mut t = MemoryTransport::default();
+        // Refuse the first reconnect too: backoff, then success.
+        t.with(|s| s.cut_after_bytes = Some(160));
+        let t2 = t.clone();
+        let s = std::thread::scope(|scope| {
+            let h = scope.spawn(|| stream(source, &mut t, &quick(), &AtomicBool::new(false)));
+            // Refusals only count once the cut happened.
+            while t2.with(|s| s.cut_after_bytes.is_some()) {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            t2.with(|s| s.refuse_opens = 1);
+            h.join().unwrap().unwrap()
+        });
+        assert_eq!(s.stats.reconnects, 1);
+        let conns = t.with(|s| s.connections.clone());
+        assert_eq!(conns.len(), 2);
+        let (first, _) = decode(&conns[0]);
+        let (second, corrupt) = decode(&conns[1]);
+        assert_eq!(corrupt, 0);
+        let k = kinds(&second);
+        assert_eq!(k[..2], ["hello", "calibration"]);
+        // Sequence numbers run on: the gap is what the cut lost.
+        assert!(second[0].seq > first.last().unwrap().seq);
+        assert_eq!(*k.last().unwrap(), "bye");
+        // The last light frame reaches the new connection.
+        let last_env = second.iter().rev().find_map(|e| match &e.message {
+            Message::EnvironmentFrameV1(f) => Some(f.frame_index),
+            _ => None,
+        });
+        assert_eq!(last_env, Some(5));
+    }
+
+    #[test]
+    fn a_stalled_link_never_blocks_capture_and_drops_observations() {
+        let (source, done) = script(40);
+        let mut t = MemoryTransport::default();
+        t.set_flowing(false);
+        let t2 = t.clone();
+        let options = StreamOptions {
+            limits: QueueLimits {
+                max_observation_frames: 3,
+                max_small_messages: 1000,
+            },
+            ..quick()
+        };
+        let s = std::thread::scope(|scope| {
+            let h = scope.spawn(|| stream(source, &mut t, &options, &AtomicBool::new(false)));
+            // Capture runs to the end while not one byte can leave.
+            let t0 = Instant::now();
+            while !done.load(Ordering::SeqCst) {
+                assert!(t0.elapsed() < Duration::from_secs(20), "capture blocked");
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            t2.set_flowing(true);
+            h.join().unwrap().unwrap()
+        });
+        let (envs, _) = decode(&t.with(|s| s.connections[0].clone()));
+        let obs = kinds(&envs).iter().filter(|k| **k == "obs").count() as u64;
+        assert!(s.stats.observation_frames_dropped > 0);
+        assert_eq!(s.stats.observation_frames_dropped + obs, 40);
+        assert!(s.peak_queued_frames <= 4, "{}", s.peak_queued_frames);
+        let last_env = envs.iter().rev().find_map(|e| match &e.message {
+            Message::EnvironmentFrameV1(f) => Some(f.frame_index),
+            _ => None,
+        });
+        assert_eq!(
+            last_env,
+            Some(39),
+            "the newest light frame is never dropped"
+        );
+        // The host is told.
+        let Some(Message::LinkStatsV1(last)) = envs.iter().rev().nth(1).map(|e| &e.message) else {
+            panic!("no stats before bye")
+        };
+        assert_eq!(
+            last.observation_frames_dropped,
+            s.stats.observation_frames_dropped
+        );
+        assert!(s.line().contains("dropped"));
+    }
+
+    #[test]
+    fn a_lost_camera_is_reported_after_what_it_sent() {
+        let (source, done) = script(0);
+        let cameras = source.cameras().to_vec();
+        let mut items: VecDeque<_> = [
+            Ok(frame(CameraRole::Light, 0)),
+            Ok(frame(CameraRole::Observation, 0)),
+        ]
+        .into();
+        items.push_back(Err(SourceError::Lost {
+            name: "script".into(),
+            frames: 2,
+            reason: "unplugged".into(),
+        }));
+        let source = Box::new(ScriptSource {
+            cameras,
+            items,
+            done,
+        });
+        let mut t = MemoryTransport::default();
+        let s = stream(source, &mut t, &quick(), &AtomicBool::new(false)).unwrap();
+        let err = s.source_error.expect("the loss is reported");
+        assert!(
+            err.contains("disappeared after 2 frames: unplugged"),
+            "{err}"
+        );
+        let (envs, _) = decode(&t.with(|s| s.connections[0].clone()));
+        let k = kinds(&envs);
+        assert_eq!(k[k.len() - 4..], ["obs", "error", "stats", "bye"]);
+    }
+
+    #[test]
+    fn a_link_that_stays_down_is_given_up_with_its_name() {
+        let (source, _) = script(1);
+        let mut t = MemoryTransport::default();
+        t.with(|s| s.refuse_opens = usize::MAX);
+        let options = StreamOptions {
+            retry_for: Duration::from_millis(30),
+            ..quick()
+        };
+        let e = stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap_err();
+        assert!(matches!(e, StreamError::LinkGaveUp { .. }));
+        assert!(
+            e.to_string().starts_with("memory: the link stayed down"),
+            "{e}"
+        );
+    }
+}

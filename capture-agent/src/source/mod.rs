@@ -1,0 +1,137 @@
+//! Camera sources: every way frames reach the agent, behind one trait.
+//!
+//! A source knows its cameras (role, calibration, response model) up front
+//! and then yields timestamped items: raw frames in a camera's pixel format,
+//! or — replaying a recording — frames that are already radiance, and poses.
+//! What happens to a frame next (linearisation, the light camera's lat-long
+//! map) is [`crate::process`]'s, the same for every source.
+//!
+//! - [`replay`]: a recording file (`rhocap record` or `--record`), at its
+//!   timestamps or as fast as possible.
+//! - [`v4l2`]: a V4L2 device (the device part behind the `v4l` feature);
+//!   its pixel formats are in [`pixel`], usable without a device.
+
+pub mod pixel;
+pub mod replay;
+pub mod v4l2;
+
+use crate::linearise::Response;
+use rhocap_shared::wire::{CalibrationV1, CameraRole, PixelsV1, PoseV1};
+use std::path::PathBuf;
+
+/// One camera of a source.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraInfo {
+    pub role: CameraRole,
+    /// Intrinsics (and, for the fixed light camera, its placement): sent to
+    /// the host in the handshake. `None` where the host needs none (a
+    /// replayed light camera, whose frames are lat-long already).
+    pub calibration: Option<CalibrationV1>,
+    /// How codes become radiance; `None` when frames arrive as radiance.
+    pub response: Option<Response>,
+}
+
+/// What a source yields.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SourceItem {
+    Frame(RawFrame),
+    /// The observation camera's pose at a capture time (replayed; marker
+    /// tracking is a later step of the agent issue).
+    Pose(PoseV1),
+}
+
+/// One frame as the camera delivered it, with its capture time.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawFrame {
+    pub role: CameraRole,
+    pub frame_index: u32,
+    pub capture_time_micros: u64,
+    pub width: u32,
+    pub height: u32,
+    pub pixels: FramePixels,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum FramePixels {
+    /// Sensor codes in a pixel format; rows `stride_bytes` apart.
+    Codes {
+        format: pixel::PixelFormat,
+        stride_bytes: usize,
+        bytes: Vec<u8>,
+    },
+    /// Linear RGB radiance, ready for the link (a replayed recording).
+    Radiance {
+        pixels: PixelsV1,
+        exposure_scale: f32,
+        valid_mask: Option<Vec<u8>>,
+    },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    #[error("no V4L2 device {path}{hint}")]
+    NoDevice { path: PathBuf, hint: &'static str },
+    #[error("{what}: this rhocap-agent was built without it; rebuild with `--features {feature}`")]
+    NotBuilt { what: String, feature: &'static str },
+    #[error("{name}: cannot open: {reason}")]
+    Open { name: String, reason: String },
+    /// The camera went away (unplugged, file cut, driver error) mid-stream.
+    #[error("{name}: the camera disappeared after {frames} frames: {reason}")]
+    Lost {
+        name: String,
+        frames: u64,
+        reason: String,
+    },
+    #[error("{name}: {reason}")]
+    Format { name: String, reason: String },
+    #[error("source `{0}`: expected replay:FILE or v4l2:/dev/videoN")]
+    BadSpec(String),
+}
+
+/// A camera source. `next_item` blocks until the camera has something;
+/// `Ok(None)` is a clean end (a replay's last frame).
+pub trait CameraSource: Send {
+    /// For messages: `replay:path`, `v4l2:/dev/video0`.
+    fn name(&self) -> &str;
+    fn cameras(&self) -> &[CameraInfo];
+    fn next_item(&mut self) -> Result<Option<SourceItem>, SourceError>;
+}
+
+/// Which kind of source a `--source` argument names.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum SourceSpec {
+    Replay(PathBuf),
+    V4l2(PathBuf),
+}
+
+impl std::str::FromStr for SourceSpec {
+    type Err = SourceError;
+    fn from_str(s: &str) -> Result<Self, SourceError> {
+        match s.split_once(':') {
+            Some(("replay", p)) if !p.is_empty() => Ok(Self::Replay(p.into())),
+            Some(("v4l2", p)) if !p.is_empty() => Ok(Self::V4l2(p.into())),
+            _ => Err(SourceError::BadSpec(s.to_owned())),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn source_specs_parse() {
+        assert_eq!(
+            "replay:/tmp/a.rhorec".parse::<SourceSpec>().unwrap(),
+            SourceSpec::Replay("/tmp/a.rhorec".into())
+        );
+        assert_eq!(
+            "v4l2:/dev/video3".parse::<SourceSpec>().unwrap(),
+            SourceSpec::V4l2("/dev/video3".into())
+        );
+        for bad in ["replay:", "usb:/dev/x", "file"] {
+            let e = bad.parse::<SourceSpec>().unwrap_err();
+            assert!(e.to_string().contains("replay:FILE"), "{e}");
+        }
+    }
+}

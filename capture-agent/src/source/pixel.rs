@@ -1,0 +1,281 @@
+//! Pixel formats cameras deliver, and their conversion to per-value sensor
+//! codes for the [`crate::linearise::Lineariser`].
+//!
+//! Kept apart from any device code so that every conversion is tested on
+//! hand-made buffers: the build machine has no V4L2 device at all.
+
+use crate::linearise::{self, LineariseError};
+
+/// A camera pixel format (V4L2 fourcc or its GenICam equivalent).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum PixelFormat {
+    /// `GREY` / Mono8: one 8-bit code a pixel.
+    Grey,
+    /// `Y16 ` / Mono16: one little-endian 16-bit code a pixel.
+    Y16,
+    /// `Y12 ` / Mono12: 12 bits in the low bits of a little-endian u16.
+    Y12,
+    /// `Y12P`: MIPI CSI-2 packing, two pixels in three bytes:
+    /// p0[11:4], p1[11:4], p1[3:0] << 4 | p0[3:0].
+    Y12Mipi,
+    /// GenICam Mono12Packed (a different order from MIPI's, see
+    /// [`linearise::unpack_mono12_packed`]).
+    Mono12Packed,
+    /// `YUYV`: 4:2:2 Y0 U Y1 V, BT.601 limited range; becomes 8-bit RGB.
+    Yuyv,
+    /// `RGB3`: 8-bit R, G, B.
+    Rgb24,
+}
+
+impl PixelFormat {
+    /// The V4L2 fourcc of each format (GenICam Mono12Packed has none).
+    pub fn fourcc(self) -> Option<[u8; 4]> {
+        Some(match self {
+            Self::Grey => *b"GREY",
+            Self::Y16 => *b"Y16 ",
+            Self::Y12 => *b"Y12 ",
+            Self::Y12Mipi => *b"Y12P",
+            Self::Yuyv => *b"YUYV",
+            Self::Rgb24 => *b"RGB3",
+            Self::Mono12Packed => return None,
+        })
+    }
+
+    pub fn from_fourcc(code: &[u8; 4]) -> Option<Self> {
+        [
+            Self::Grey,
+            Self::Y16,
+            Self::Y12,
+            Self::Y12Mipi,
+            Self::Yuyv,
+            Self::Rgb24,
+        ]
+        .into_iter()
+        .find(|f| f.fourcc().as_ref() == Some(code))
+    }
+
+    /// Bits of each code after unpacking (the response model's `bits`).
+    pub fn code_bits(self) -> u8 {
+        match self {
+            Self::Grey | Self::Yuyv | Self::Rgb24 => 8,
+            Self::Y12 | Self::Y12Mipi | Self::Mono12Packed => 12,
+            Self::Y16 => 16,
+        }
+    }
+
+    /// Codes per pixel after unpacking: 1 (mono) or 3 (RGB).
+    pub fn channels(self) -> u32 {
+        match self {
+            Self::Yuyv | Self::Rgb24 => 3,
+            _ => 1,
+        }
+    }
+
+    /// Bytes of one row without padding.
+    pub fn row_bytes(self, width: u32) -> usize {
+        let w = width as usize;
+        match self {
+            Self::Grey => w,
+            Self::Y16 | Self::Y12 | Self::Yuyv => w * 2,
+            Self::Rgb24 => w * 3,
+            Self::Y12Mipi | Self::Mono12Packed => w.div_ceil(2) * 3,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Grey => "GREY",
+            Self::Y16 => "Y16",
+            Self::Y12 => "Y12",
+            Self::Y12Mipi => "Y12P",
+            Self::Mono12Packed => "Mono12Packed",
+            Self::Yuyv => "YUYV",
+            Self::Rgb24 => "RGB3",
+        }
+    }
+
+    /// Unpacks a frame into codes, [`Self::channels`] per pixel, row-major.
+    /// `stride_bytes` is the driver's bytes per line (≥ the row's bytes;
+    /// V4L2 pads rows); buffers may be longer than the image (drivers
+    /// round up), never shorter.
+    pub fn unpack(
+        self,
+        bytes: &[u8],
+        width: u32,
+        height: u32,
+        stride_bytes: usize,
+    ) -> Result<Vec<u16>, LineariseError> {
+        let row = self.row_bytes(width);
+        let needed = if height == 0 {
+            0
+        } else {
+            stride_bytes * (height as usize - 1) + row
+        };
+        if stride_bytes < row || bytes.len() < needed {
+            return Err(LineariseError::Size {
+                format: self.name(),
+                width,
+                height,
+                expected: needed.max(row * height as usize),
+                got: bytes.len(),
+            });
+        }
+        let tight: Vec<u8> = if stride_bytes == row {
+            bytes[..needed].to_vec()
+        } else {
+            (0..height as usize)
+                .flat_map(|y| &bytes[y * stride_bytes..y * stride_bytes + row])
+                .copied()
+                .collect()
+        };
+        match self {
+            Self::Grey => linearise::unpack_8bit(&tight, width, height, 1),
+            Self::Rgb24 => linearise::unpack_8bit(&tight, width, height, 3),
+            Self::Y16 => linearise::unpack_16bit_le(&tight, width, height, 1),
+            // Stray high bits would read as codes above 4095: mask them.
+            Self::Y12 => Ok(linearise::unpack_16bit_le(&tight, width, height, 1)?
+                .into_iter()
+                .map(|c| c & 0x0fff)
+                .collect()),
+            Self::Mono12Packed => unpack_rows(&tight, width, height, row, |r| {
+                linearise::unpack_mono12_packed(r, width, 1)
+            }),
+            Self::Y12Mipi => unpack_rows(&tight, width, height, row, |r| {
+                Ok(unpack_y12_mipi_row(r, width))
+            }),
+            Self::Yuyv => Ok(yuyv_to_rgb(&tight, width, height)),
+        }
+    }
+}
+
+/// Packed formats pack each row on its own (an odd width pads the row).
+fn unpack_rows(
+    tight: &[u8],
+    width: u32,
+    height: u32,
+    row: usize,
+    f: impl Fn(&[u8]) -> Result<Vec<u16>, LineariseError>,
+) -> Result<Vec<u16>, LineariseError> {
+    let mut out = Vec::with_capacity((width * height) as usize);
+    for r in tight.chunks_exact(row) {
+        out.extend(f(r)?);
+    }
+    Ok(out)
+}
+
+fn unpack_y12_mipi_row(row: &[u8], width: u32) -> Vec<u16> {
+    let mut out = Vec::with_capacity(width as usize + 1);
+    for b in row.chunks_exact(3) {
+        out.push(((b[0] as u16) << 4) | (b[2] as u16 & 0x0f));
+        out.push(((b[1] as u16) << 4) | (b[2] as u16 >> 4));
+    }
+    out.truncate(width as usize);
+    out
+}
+
+/// BT.601 limited range (what UVC cameras send) to full-range 8-bit RGB.
+fn yuyv_to_rgb(bytes: &[u8], width: u32, height: u32) -> Vec<u16> {
+    let mut out = Vec::with_capacity((width * height * 3) as usize);
+    let row = PixelFormat::Yuyv.row_bytes(width);
+    for r in bytes.chunks_exact(row).take(height as usize) {
+        for x in 0..width as usize {
+            let pair = &r[(x / 2) * 4..(x / 2) * 4 + 4];
+            let y = pair[if x % 2 == 0 { 0 } else { 2 }] as f32;
+            let (u, v) = (pair[1] as f32 - 128.0, pair[3] as f32 - 128.0);
+            let c = 1.164 * (y - 16.0);
+            for value in [c + 1.596 * v, c - 0.392 * u - 0.813 * v, c + 2.017 * u] {
+                out.push(value.round().clamp(0.0, 255.0) as u16);
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fourccs_round_trip_and_unknown_ones_are_refused() {
+        for f in [
+            PixelFormat::Grey,
+            PixelFormat::Y16,
+            PixelFormat::Y12,
+            PixelFormat::Y12Mipi,
+            PixelFormat::Yuyv,
+            PixelFormat::Rgb24,
+        ] {
+            assert_eq!(PixelFormat::from_fourcc(&f.fourcc().unwrap()), Some(f));
+        }
+        assert_eq!(PixelFormat::from_fourcc(b"MJPG"), None);
+        assert_eq!(PixelFormat::Mono12Packed.fourcc(), None);
+    }
+
+    #[test]
+    fn grey_y16_and_y12_unpack_with_row_padding() {
+        // 2×2 GREY with a stride of 4: two padding bytes a row are skipped.
+        let grey = [1, 2, 0xEE, 0xEE, 3, 4, 0xEE, 0xEE];
+        assert_eq!(
+            PixelFormat::Grey.unpack(&grey, 2, 2, 4).unwrap(),
+            [1, 2, 3, 4]
+        );
+        // Y16 is little-endian.
+        assert_eq!(
+            PixelFormat::Y16
+                .unpack(&[0x34, 0x12, 0xff, 0xff], 2, 1, 4)
+                .unwrap(),
+            [0x1234, 0xffff]
+        );
+        // Y12's top four bits are not part of the code.
+        assert_eq!(
+            PixelFormat::Y12
+                .unpack(&[0xff, 0xff, 0x00, 0x08], 2, 1, 4)
+                .unwrap(),
+            [0x0fff, 0x0800]
+        );
+        // A short buffer names the format and the sizes.
+        let e = PixelFormat::Y16.unpack(&[0; 7], 2, 2, 4).unwrap_err();
+        assert!(e.to_string().contains("Y16"), "{e}");
+        // A stride below the row's bytes is a driver error, not padding.
+        assert!(PixelFormat::Grey.unpack(&grey, 2, 2, 1).is_err());
+    }
+
+    #[test]
+    fn mipi_and_genicam_12_bit_packings_differ() {
+        // p0 = 0xABC, p1 = 0x123.
+        assert_eq!(
+            PixelFormat::Y12Mipi
+                .unpack(&[0xAB, 0x12, 0x3C], 2, 1, 3)
+                .unwrap(),
+            [0xABC, 0x123]
+        );
+        assert_eq!(
+            PixelFormat::Mono12Packed
+                .unpack(&[0xAB, 0x3C, 0x12], 2, 1, 3)
+                .unwrap(),
+            [0xABC, 0x123]
+        );
+        // An odd width: each row is packed on its own (3 bytes for 1 pixel).
+        let two_rows = [0xFF, 0x00, 0x0F, 0x10, 0x00, 0x01];
+        assert_eq!(
+            PixelFormat::Y12Mipi.unpack(&two_rows, 1, 2, 3).unwrap(),
+            [0xFFF, 0x101]
+        );
+    }
+
+    #[test]
+    fn yuyv_becomes_rgb() {
+        // Limited-range black (16) and white (235) with neutral chroma,
+        // then a saturated red (Y 81, U 90, V 240 in BT.601).
+        let px = [16, 128, 235, 128, 81, 90, 81, 240];
+        let rgb = PixelFormat::Yuyv.unpack(&px, 4, 1, 8).unwrap();
+        assert_eq!(&rgb[..6], &[0, 0, 0, 255, 255, 255]);
+        let (r, g, b) = (rgb[6], rgb[7], rgb[8]);
+        assert!(r >= 250 && g <= 5 && b <= 5, "red came out {r} {g} {b}");
+        assert_eq!(PixelFormat::Yuyv.channels(), 3);
+        assert_eq!(
+            PixelFormat::Rgb24.unpack(&[9, 8, 7], 1, 1, 3).unwrap(),
+            [9, 8, 7]
+        );
+    }
+}
