@@ -5,6 +5,7 @@ pub mod eval;
 pub mod image;
 pub mod ingest;
 pub mod lighting;
+pub mod live;
 pub mod output;
 pub mod pipeline;
 pub mod recon;

@@ -86,6 +86,14 @@ pub trait Progress {
     fn start(&mut self, frames: usize);
     fn frame(&mut self, done: usize, index: usize, stats: Result<&FrameStats, &str>);
     fn finish(&mut self);
+    /// Asked after each fused frame: hand the atlases over now? (`rhocap
+    /// live` writes them at an interval.)
+    fn snapshot_due(&mut self, _frames_read: usize) -> bool {
+        false
+    }
+    /// The atlases so far and the replica of the last frame, when
+    /// [`Self::snapshot_due`] said so.
+    fn snapshot(&mut self, _atlases: &Atlases, _replica: Option<&crate::image::RgbImage>) {}
 }
 
 /// Progress that reports nothing (tests, library use).
@@ -363,6 +371,14 @@ pub fn reconstruct(
         totals.clamped += stats.clamped;
         totals.lights = totals.lights.max(stats.lights);
         progress.frame(done, index, Ok(&stats));
+        if progress.snapshot_due(read) {
+            let replica = if options.replica {
+                backend.replica()
+            } else {
+                None
+            };
+            progress.snapshot(&backend.atlases(), replica.as_ref());
+        }
     }
     progress.finish();
     if let Some(t) = backend.totals() {

@@ -192,8 +192,7 @@ pub struct LinkStatsV1 {
     /// Observation frames dropped because the link was slower than the camera.
     pub observation_frames_dropped: u64,
     pub light_frames_captured: u64,
-    /// Light frames replaced by a newer one before they could be sent (the newest is never
-    /// dropped).
+    /// Light frames dropped for newer ones waiting behind them (the newest is never dropped).
     pub light_frames_superseded: u64,
     /// Small messages (poses) dropped because the link was down for long.
     pub other_messages_dropped: u64,

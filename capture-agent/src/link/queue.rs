@@ -4,8 +4,10 @@
 //! is slower than the cameras the queue sheds load by kind:
 //! - observation frames: at most `max_observation_frames` wait; beyond, the
 //!   oldest is dropped (the freshest view is the most useful live);
-//! - light frames: only the newest waits — a newer one replaces an older
-//!   one still waiting, in its place — so the latest is never dropped;
+//! - light frames: at most `max_light_frames` wait; beyond, the oldest is
+//!   dropped, so the latest is never dropped (a bound rather than "only the
+//!   newest" keeps each observation's contemporary light frame when the
+//!   link is merely a little behind);
 //! - small messages (poses, calibrations, errors): kept, up to
 //!   `max_small_messages`; beyond, the oldest pose goes (only a link that
 //!   is down for very long gets there).
@@ -20,6 +22,7 @@ use std::time::Duration;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct QueueLimits {
     pub max_observation_frames: usize,
+    pub max_light_frames: usize,
     pub max_small_messages: usize,
 }
 
@@ -27,6 +30,7 @@ impl Default for QueueLimits {
     fn default() -> Self {
         Self {
             max_observation_frames: 4,
+            max_light_frames: 4,
             max_small_messages: 4096,
         }
     }
@@ -36,6 +40,7 @@ impl Default for QueueLimits {
 struct State {
     items: VecDeque<Message>,
     observations: usize,
+    lights: usize,
     closed: bool,
     stats: LinkStatsV1,
     /// Largest number of frames (both kinds) that ever waited at once.
@@ -66,6 +71,7 @@ impl SendQueue {
         Self {
             limits: QueueLimits {
                 max_observation_frames: limits.max_observation_frames.max(1),
+                max_light_frames: limits.max_light_frames.max(1),
                 max_small_messages: limits.max_small_messages.max(1),
             },
             state: Mutex::new(State::default()),
@@ -94,17 +100,18 @@ impl SendQueue {
             }
             Message::EnvironmentFrameV1(_) => {
                 s.stats.light_frames_captured += 1;
-                match s
-                    .items
-                    .iter()
-                    .position(|m| matches!(m, Message::EnvironmentFrameV1(_)))
-                {
-                    Some(older) => {
-                        s.items[older] = message;
-                        s.stats.light_frames_superseded += 1;
-                    }
-                    None => s.items.push_back(message),
+                if s.lights >= self.limits.max_light_frames {
+                    let oldest = s
+                        .items
+                        .iter()
+                        .position(|m| matches!(m, Message::EnvironmentFrameV1(_)))
+                        .expect("counted");
+                    s.items.remove(oldest);
+                    s.lights -= 1;
+                    s.stats.light_frames_superseded += 1;
                 }
+                s.lights += 1;
+                s.items.push_back(message);
             }
             _ => {
                 let small = s.items.iter().filter(|m| !is_frame(m)).count();
@@ -132,8 +139,10 @@ impl SendQueue {
             .unwrap();
         match s.items.pop_front() {
             Some(m) => {
-                if matches!(m, Message::ObservationFrameV1(_)) {
-                    s.observations -= 1;
+                match m {
+                    Message::ObservationFrameV1(_) => s.observations -= 1,
+                    Message::EnvironmentFrameV1(_) => s.lights -= 1,
+                    _ => {}
                 }
                 Popped::Message(m)
             }
@@ -227,6 +236,7 @@ mod tests {
     fn a_stalled_link_drops_old_observations_and_keeps_the_newest_light_frame() {
         let q = SendQueue::new(QueueLimits {
             max_observation_frames: 3,
+            max_light_frames: 2,
             max_small_messages: 100,
         });
         for i in 0..10 {
@@ -241,11 +251,11 @@ mod tests {
         );
         assert_eq!(
             (s.light_frames_captured, s.light_frames_superseded),
-            (10, 9)
+            (10, 8)
         );
-        assert_eq!(q.peak_frames(), 4);
+        assert_eq!(q.peak_frames(), 5);
         let out = drain(&q);
-        // Every pose, the newest light frame, the three newest observations.
+        // Every pose, the two newest light frames, the three newest observations.
         assert_eq!(
             out.iter()
                 .filter(|m| matches!(m, Message::PoseV1(_)))
@@ -260,7 +270,10 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert_eq!(frames, [("env", 9), ("obs", 7), ("obs", 8), ("obs", 9)]);
+        assert_eq!(
+            frames,
+            [("obs", 7), ("env", 8), ("obs", 8), ("env", 9), ("obs", 9)]
+        );
         assert_eq!(q.pop(Duration::ZERO), Popped::Closed);
     }
 
@@ -268,6 +281,7 @@ mod tests {
     fn small_messages_are_bounded_too_and_calibrations_are_kept() {
         let q = SendQueue::new(QueueLimits {
             max_observation_frames: 1,
+            max_light_frames: 1,
             max_small_messages: 3,
         });
         q.push(Message::ByeV1);

@@ -620,6 +620,7 @@ mod tests {
         let options = StreamOptions {
             limits: QueueLimits {
                 max_observation_frames: 3,
+                max_light_frames: 1,
                 max_small_messages: 1000,
             },
             ..quick()

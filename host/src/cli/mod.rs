@@ -33,6 +33,8 @@ pub enum Command {
     Bench(BenchArgs),
     /// Write a capture folder as a recording (the agent's stream format).
     Record(RecordArgs),
+    /// Reconstruct live from the agent's stream (TCP or serial).
+    Live(crate::live::LiveArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -177,6 +179,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Reconstruct(args) => reconstruct(&args),
         Command::Eval(args) => eval(&args),
+        Command::Live(args) => crate::live::run(&args),
         Command::Record(args) => {
             let capture = crate::ingest::capture::read_capture(&args.capture)?;
             let n = crate::ingest::recording::write_recording(&capture, &args.out)?;

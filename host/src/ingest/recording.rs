@@ -9,11 +9,11 @@
 //! to its capture time (translation linear, rotation slerp): tracking and
 //! frames do not arrive in lockstep on a real rig.
 
-use super::capture::{Capture, EnvCache, LoadedFrame};
+use super::assembler::Assembler;
+use super::capture::{Capture, EnvCache};
 use crate::image::RgbImage;
 use crate::pipeline::{FrameSource, Rejection};
-use glam::{DMat3, DMat4, DQuat};
-use rhocap_shared::camera::Calibration;
+use glam::DMat3;
 use rhocap_shared::framing::encode_envelope;
 use rhocap_shared::pose::rows_from_mat4;
 use rhocap_shared::recording::{RecordingDecoder, recording_header};
@@ -162,31 +162,6 @@ fn rotate_environment(env: &Arc<RgbImage>, world_from_environment: DMat3) -> Rgb
     })
 }
 
-struct Timed<T> {
-    micros: u64,
-    value: T,
-}
-
-/// Interpolates a pose to time `t` between the poses around it.
-fn pose_at(poses: &[Timed<DMat4>], t: u64) -> Option<DMat4> {
-    let i = poses.partition_point(|p| p.micros <= t);
-    let before = i.checked_sub(1).map(|k| &poses[k]);
-    let after = poses.get(i);
-    match (before, after) {
-        (Some(b), _) if b.micros == t => Some(b.value),
-        (Some(b), Some(a)) => {
-            let s = (t - b.micros) as f64 / (a.micros - b.micros) as f64;
-            let (_, rb, tb) = b.value.to_scale_rotation_translation();
-            let (_, ra, ta) = a.value.to_scale_rotation_translation();
-            Some(DMat4::from_rotation_translation(
-                DQuat::slerp(rb, ra, s),
-                tb.lerp(ta, s),
-            ))
-        }
-        _ => None,
-    }
-}
-
 /// Reads a recording into a frame source. A recording cut mid-frame gives
 /// every complete frame before the cut, with a warning naming the cut.
 pub fn recording_source(
@@ -199,10 +174,9 @@ pub fn recording_source(
     };
     let mut file = std::fs::File::open(path).map_err(io)?;
     let mut decoder = RecordingDecoder::new(MAX_FRAME_BYTES);
-    let mut camera: Option<Calibration> = None;
-    let mut poses: Vec<Timed<DMat4>> = Vec::new();
-    let mut envs: Vec<Timed<Arc<RgbImage>>> = Vec::new();
-    let mut observations: Vec<Timed<(u32, Result<RgbImage, String>)>> = Vec::new();
+    let name = path.display().to_string();
+    let mut assembler = Assembler::whole_file(name.clone());
+    let mut frames = Vec::new();
     let mut warnings = Vec::new();
     let mut buf = vec![0u8; 1 << 16];
     loop {
@@ -212,46 +186,8 @@ pub fn recording_source(
         }
         decoder
             .push(&buf[..n], |msg| match msg {
-                Ok(env) => match env.message {
-                    Message::CalibrationV1(c) if c.camera == CameraRole::Observation => {
-                        camera = Some(c.calibration)
-                    }
-                    Message::PoseV1(p) => poses.push(Timed {
-                        micros: p.capture_time_micros,
-                        value: p.world_from_camera(),
-                    }),
-                    Message::EnvironmentFrameV1(e) => {
-                        if e.validate().is_ok() {
-                            let v = e.pixels.to_radiance(e.exposure_scale);
-                            let img = RgbImage::from_fn(e.width, e.height, |c, r| {
-                                let i = ((r * e.width + c) * 3) as usize;
-                                [v[i], v[i + 1], v[i + 2]]
-                            });
-                            envs.push(Timed {
-                                micros: e.capture_time_micros,
-                                value: Arc::new(img),
-                            });
-                        }
-                    }
-                    Message::ObservationFrameV1(o) => {
-                        let img = o.validate().map_err(|e| e.to_string()).map(|()| {
-                            let v = o.pixels.to_radiance(o.exposure_scale);
-                            RgbImage::from_fn(o.width, o.height, |c, r| {
-                                let i = ((r * o.width + c) * 3) as usize;
-                                [v[i], v[i + 1], v[i + 2]]
-                            })
-                        });
-                        observations.push(Timed {
-                            micros: o.capture_time_micros,
-                            value: (o.frame_index, img),
-                        });
-                    }
-                    _ => {}
-                },
-                Err(e) => warnings.push(format!(
-                    "{}: undecodable message skipped: {e}",
-                    path.display()
-                )),
+                Ok(env) => assembler.push(env.message, &mut frames),
+                Err(e) => warnings.push(format!("{name}: undecodable message skipped: {e}")),
             })
             .map_err(|source| RecordingFileError::Format {
                 path: path.to_owned(),
@@ -264,94 +200,33 @@ pub fn recording_source(
             path: path.to_owned(),
             source,
         })?;
+    assembler.finish(&mut frames);
+    warnings.extend(assembler.take_warnings());
     if summary.truncated_bytes > 0 {
-        warnings.push(format!("{}: cut mid-frame ({} bytes of an incomplete frame at the end); every complete frame before the cut is used", path.display(), summary.truncated_bytes));
+        warnings.push(format!("{name}: cut mid-frame ({} bytes of an incomplete frame at the end); every complete frame before the cut is used", summary.truncated_bytes));
     }
     if summary.frames.frames_corrupt > 0 {
         warnings.push(format!(
-            "{}: {} corrupt frames skipped",
-            path.display(),
+            "{name}: {} corrupt frames skipped",
             summary.frames.frames_corrupt
         ));
     }
-    let camera = camera.ok_or_else(|| RecordingFileError::NoCalibration {
-        path: path.to_owned(),
-    })?;
-    poses.sort_by_key(|p| p.micros);
-    envs.sort_by_key(|e| e.micros);
-    observations.sort_by_key(|o| o.micros);
-    observations.truncate(max_frames.unwrap_or(usize::MAX));
-    let expected = observations.len();
-    let name = path.display().to_string();
-    let frames = observations.into_iter().map(move |o| {
-        let (index, img) = o.value;
-        let index = index as usize;
-        let frame = (|| {
-            let observation = img?;
-            if (observation.width, observation.height) != (camera.width, camera.height) {
-                return Err(format!(
-                    "frame {index}: observation {}×{} differs from the camera's {}×{}",
-                    observation.width, observation.height, camera.width, camera.height
-                ));
-            }
-            let k = envs.partition_point(|e| e.micros <= o.micros);
-            let env = envs
-                .get(k.saturating_sub(1))
-                .ok_or_else(|| format!("frame {index}: no environment frame in the recording"))?;
-            let world_from_camera = pose_at(&poses, o.micros)
-                .ok_or_else(|| format!("frame {index}: no pose around t = {} µs", o.micros))?;
-            Ok(LoadedFrame {
-                index,
-                time_secs: o.micros as f64 * 1e-6,
-                observation,
-                environment: env.value.clone(),
-                world_from_camera,
-            })
-        })();
-        (index, frame.map_err(|e| format!("{name}: {e}")))
-    });
+    let camera = assembler
+        .camera()
+        .ok_or_else(|| RecordingFileError::NoCalibration {
+            path: path.to_owned(),
+        })?;
+    frames.truncate(max_frames.unwrap_or(usize::MAX));
+    let expected = frames.len();
     Ok(FrameSource {
-        name: path.display().to_string(),
+        name,
         camera,
         world_from_environment: DMat3::IDENTITY,
-        frames: Box::new(frames),
+        frames: Box::new(frames.into_iter()),
         expected,
         rejected: Vec::<Rejection>::new(),
         warnings,
         truth: None,
         patches: None,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use glam::DVec3;
-
-    #[test]
-    fn poses_interpolate_between_their_timestamps() {
-        let a = DMat4::from_translation(DVec3::ZERO);
-        let b = DMat4::from_rotation_translation(
-            DQuat::from_rotation_y(1.0),
-            DVec3::new(2.0, 0.0, 0.0),
-        );
-        let poses = [
-            Timed {
-                micros: 100,
-                value: a,
-            },
-            Timed {
-                micros: 300,
-                value: b,
-            },
-        ];
-        let m = pose_at(&poses, 200).unwrap();
-        let (_, r, t) = m.to_scale_rotation_translation();
-        assert!((t - DVec3::new(1.0, 0.0, 0.0)).length() < 1e-12);
-        // angle_between goes through acos: ~1e-8 resolution near 0.
-        assert!(r.angle_between(DQuat::from_rotation_y(0.5)).abs() < 1e-6);
-        assert_eq!(pose_at(&poses, 300), Some(b));
-        assert_eq!(pose_at(&poses, 50), None);
-        assert_eq!(pose_at(&poses, 400), None);
-    }
 }

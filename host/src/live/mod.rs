@@ -1,0 +1,455 @@
+//! `rhocap live`: reconstruct while the agent streams.
+//!
+//! The link (TCP listener, loopback by default, or a serial device) is read
+//! on its own thread ([`link`]); its envelopes become frames through the
+//! same [`Assembler`] a recording uses, and those frames feed the ordinary
+//! pipeline as a [`FrameSource`] whose iterator waits on the link. The
+//! atlases and the replica are written at an interval (through the
+//! pipeline's snapshot hook) and at the end: the agent's goodbye, Ctrl-C,
+//! or an idle link. What arrives can be recorded for `rhocap reconstruct`.
+
+pub mod link;
+
+use crate::ingest::assembler::{AssembledFrame, Assembler};
+use crate::lighting::Extractor;
+use crate::pipeline::{self, Backend, FrameSource, Progress, RunOptions};
+use crate::recon::{Atlases, FrameStats, Settings};
+use anyhow::Context as _;
+use link::{LinkCounters, LinkEvent, LinkInput, StreamDecoder};
+use rhocap_shared::wire::Message;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Where `rhocap live` listens when neither --tcp nor --serial is given.
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:7077";
+
+/// Observations that may wait for the pose after them.
+const MAX_PENDING_OBSERVATIONS: usize = 8;
+
+/// `--write-every`: a number of frames, or seconds with an `s`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum WriteEvery {
+    Frames(usize),
+    Secs(f64),
+}
+
+impl std::str::FromStr for WriteEvery {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("`{s}`: expected a number of frames (10) or seconds (5s)");
+        match s.strip_suffix('s') {
+            Some(secs) => {
+                let v: f64 = secs.parse().map_err(|_| bad())?;
+                (v.is_finite() && v > 0.0)
+                    .then_some(Self::Secs(v))
+                    .ok_or_else(bad)
+            }
+            None => {
+                let n: usize = s.parse().map_err(|_| bad())?;
+                (n > 0).then_some(Self::Frames(n)).ok_or_else(bad)
+            }
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct LiveArgs {
+    /// Listen for the agent here [default: 127.0.0.1:7077 unless --serial];
+    /// port 0 picks a free one (printed on stderr).
+    #[arg(long, value_name = "HOST:PORT", conflicts_with = "serial")]
+    pub tcp: Option<String>,
+    /// Read the agent from a serial device instead.
+    #[arg(long, value_name = "DEV")]
+    pub serial: Option<String>,
+    #[arg(long, default_value_t = 115_200)]
+    pub baud: u32,
+    /// The object's mesh (OBJ).
+    #[arg(long)]
+    pub mesh: PathBuf,
+    /// Output folder (albedo.exr, …, report.json, live.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Reconstruction backend [default: gpu where an adapter exists, else cpu].
+    #[arg(long, value_enum)]
+    pub backend: Option<Backend>,
+    /// Atlas width and height in texels.
+    #[arg(long, default_value_t = 512)]
+    pub atlas_size: u32,
+    /// Number of directional lights extracted per frame.
+    #[arg(long, default_value_t = 64)]
+    pub lights: usize,
+    #[arg(long, value_enum, default_value_t = Extractor::Inversion)]
+    pub extractor: Extractor,
+    /// Write the atlases (and replica) every N frames, or every N seconds with `Ns`.
+    #[arg(long)]
+    pub write_every: Option<WriteEvery>,
+    /// Record the received stream to this file (replay: rhocap reconstruct FILE --mesh M).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// End when nothing arrives for this many seconds [default: wait].
+    #[arg(long)]
+    pub idle_timeout_secs: Option<f64>,
+    /// Refuse frames larger than this (MiB).
+    #[arg(long, default_value_t = 64)]
+    pub max_frame_mib: usize,
+    /// Do not render the virtual replica.
+    #[arg(long)]
+    pub no_replica: bool,
+}
+
+/// The frames of a live link, for the pipeline.
+struct LiveFrames {
+    rx: Receiver<LinkEvent>,
+    assembler: Assembler,
+    ready: VecDeque<AssembledFrame>,
+    stop: Arc<AtomicBool>,
+    idle_timeout: Option<Duration>,
+    last_event: Instant,
+    done: bool,
+    counters: Arc<Mutex<LinkCounters>>,
+}
+
+impl LiveFrames {
+    fn end(&mut self, why: String) {
+        let mut out = Vec::new();
+        self.assembler.finish(&mut out);
+        self.ready.extend(out);
+        self.counters.lock().unwrap().ended.get_or_insert(why);
+        self.done = true;
+    }
+
+    /// Takes in one event (or notices the end); false when there is no more.
+    fn step(&mut self) -> bool {
+        if self.done {
+            return false;
+        }
+        if self.stop.load(Ordering::Relaxed) {
+            self.end("stopped (Ctrl-C)".into());
+            return true;
+        }
+        match self.rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(LinkEvent::Message(env)) => {
+                self.last_event = Instant::now();
+                let mut c = self.counters.lock().unwrap();
+                match env.message {
+                    Message::HelloV1(h) => {
+                        c.agent_name = Some(h.agent_name);
+                    }
+                    Message::LinkStatsV1(s) => c.agent = Some(s),
+                    Message::ErrorV1(e) => {
+                        eprintln!("rhocap live: the agent reports: {e}");
+                        c.agent_errors.push(e.to_string());
+                    }
+                    Message::ByeV1 => {
+                        drop(c);
+                        self.end("the agent said goodbye".into());
+                        return true;
+                    }
+                    m => {
+                        drop(c);
+                        let mut out = Vec::new();
+                        self.assembler.push(m, &mut out);
+                        self.ready.extend(out);
+                        let w = self.assembler.take_warnings();
+                        self.counters.lock().unwrap().warnings.extend(w);
+                    }
+                }
+            }
+            Ok(LinkEvent::Closed(why)) => {
+                self.last_event = Instant::now();
+                eprintln!("rhocap live: link closed ({why}); waiting for the agent to reconnect");
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                if let Some(t) = self.idle_timeout
+                    && self.last_event.elapsed() >= t
+                {
+                    self.end(format!("nothing arrived for {:.0} s", t.as_secs_f64()));
+                }
+            }
+            Err(RecvTimeoutError::Disconnected) => self.end("the link ended".into()),
+        }
+        true
+    }
+}
+
+impl Iterator for LiveFrames {
+    type Item = AssembledFrame;
+    fn next(&mut self) -> Option<AssembledFrame> {
+        loop {
+            if let Some(f) = self.ready.pop_front() {
+                return Some(f);
+            }
+            if !self.step() {
+                return None;
+            }
+        }
+    }
+}
+
+/// Progress lines, plus the atlases written at the interval.
+struct LiveProgress {
+    out: PathBuf,
+    every: Option<WriteEvery>,
+    last_write: Instant,
+    snapshots: usize,
+}
+
+impl Progress for LiveProgress {
+    fn start(&mut self, _: usize) {}
+    fn frame(&mut self, done: usize, index: usize, stats: Result<&FrameStats, &str>) {
+        match stats {
+            Ok(s) => eprintln!(
+                "frame {done} (#{index}): {} observed, {} fused, {} withheld, {} lights",
+                s.observed,
+                s.fused,
+                s.withheld_low_irradiance + s.withheld_implausible,
+                s.lights
+            ),
+            Err(e) => eprintln!("frame {done} (#{index}) skipped: {e}"),
+        }
+    }
+    fn finish(&mut self) {}
+    fn snapshot_due(&mut self, frames_read: usize) -> bool {
+        match self.every {
+            None => false,
+            Some(WriteEvery::Frames(n)) => frames_read.is_multiple_of(n),
+            Some(WriteEvery::Secs(s)) => self.last_write.elapsed().as_secs_f64() >= s,
+        }
+    }
+    fn snapshot(&mut self, atlases: &Atlases, replica: Option<&crate::image::RgbImage>) {
+        self.last_write = Instant::now();
+        match write_snapshot(&self.out, atlases, replica) {
+            Ok(()) => {
+                self.snapshots += 1;
+                eprintln!(
+                    "rhocap live: wrote the atlases to {} (snapshot {})",
+                    self.out.display(),
+                    self.snapshots
+                );
+            }
+            // A full disk mid-session should not end the session.
+            Err(e) => eprintln!("rhocap live: warning: snapshot not written: {e:#}"),
+        }
+    }
+}
+
+/// Writes each file beside its final name and renames it, so a reader
+/// never sees half an atlas.
+fn write_snapshot(
+    out: &Path,
+    atlases: &Atlases,
+    replica: Option<&crate::image::RgbImage>,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    let place = |name: &str, write: &dyn Fn(&Path) -> anyhow::Result<()>| {
+        let tmp = out.join(format!(".{name}.partial"));
+        write(&tmp)?;
+        std::fs::rename(&tmp, out.join(name))
+            .with_context(|| format!("{}: cannot rename into place", tmp.display()))
+    };
+    place("albedo.exr", &|p| Ok(atlases.albedo.write_exr(p)?))?;
+    place("uncertainty.exr", &|p| {
+        Ok(atlases.uncertainty.write_exr(p)?)
+    })?;
+    place("confidence.exr", &|p| {
+        Ok(atlases.confidence.write_exr(p)?)
+    })?;
+    if let Some(img) = replica {
+        place("replica.exr", &|p| Ok(img.write_exr(p)?))?;
+        place("replica.png", &|p| {
+            crate::render::write_png(p, img.width, img.height, &crate::render::tone_map(img))
+                .with_context(|| format!("{}: cannot write", p.display()))
+        })?;
+    }
+    Ok(())
+}
+
+fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
+    anyhow::ensure!(args.lights >= 1, "--lights must be at least 1");
+    Ok(RunOptions {
+        backend: args.backend,
+        atlas_size: Some(args.atlas_size),
+        settings: Settings {
+            lights: args.lights,
+            extractor: args.extractor,
+            ..Settings::default()
+        },
+        max_frames: None,
+        replica: !args.no_replica,
+    })
+}
+
+/// Runs `rhocap live` to the end of the stream.
+pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
+    let options = run_options(args)?;
+    let mesh = crate::scene::Mesh::load_obj(&args.mesh)?;
+    let input = match &args.serial {
+        Some(path) => LinkInput::Serial {
+            path: path.clone(),
+            baud: args.baud,
+        },
+        None => {
+            let address = args.tcp.as_deref().unwrap_or(DEFAULT_LISTEN);
+            let listener = std::net::TcpListener::bind(address)
+                .with_context(|| format!("cannot listen on {address}"))?;
+            listener.set_nonblocking(true)?;
+            LinkInput::Tcp(listener)
+        }
+    };
+    let name = format!("live {}", input.describe());
+    // Tests and scripts read the port from this line.
+    eprintln!("rhocap live: listening on {}", input.describe());
+    let mut decoder = StreamDecoder::new(args.max_frame_mib.max(1) << 20);
+    if let Some(path) = &args.record {
+        decoder
+            .record_to(path)
+            .with_context(|| format!("{}: cannot record", path.display()))?;
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // First Ctrl-C: finish the current frame and write what we have.
+        let _ = ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!(
+                "\nstopping after this frame; writing what has been fused (Ctrl-C again to abort)"
+            );
+        });
+    }
+    let counters = Arc::new(Mutex::new(LinkCounters::default()));
+    let (tx, rx) = std::sync::mpsc::sync_channel(link::CHANNEL_DEPTH);
+    {
+        let (counters, stop) = (counters.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("rhocap-link".into())
+            .spawn(move || link::receive(input, decoder, tx, counters, stop))?;
+    }
+    let mut frames = LiveFrames {
+        rx,
+        assembler: Assembler::new(name.clone(), MAX_PENDING_OBSERVATIONS),
+        ready: VecDeque::new(),
+        stop: stop.clone(),
+        idle_timeout: args
+            .idle_timeout_secs
+            .map(|s| Duration::from_secs_f64(s.max(0.0))),
+        last_event: Instant::now(),
+        done: false,
+        counters: counters.clone(),
+    };
+    // The pipeline needs the observation camera before the first frame.
+    let camera = loop {
+        if let Some(c) = frames.assembler.camera() {
+            break c;
+        }
+        if !frames.step() {
+            let c = counters.lock().unwrap();
+            anyhow::bail!(
+                "{name}: the stream ended before the observation camera's calibration arrived ({})",
+                c.ended.as_deref().unwrap_or("no agent")
+            );
+        }
+    };
+    let source = FrameSource {
+        name: name.clone(),
+        camera,
+        world_from_environment: glam::DMat3::IDENTITY,
+        frames: Box::new(frames),
+        expected: 0,
+        rejected: Vec::new(),
+        warnings: Vec::new(),
+        truth: None,
+        patches: None,
+    };
+    let mut progress = LiveProgress {
+        out: args.out.clone(),
+        every: args.write_every,
+        last_write: Instant::now(),
+        snapshots: 0,
+    };
+    let mut outcome = pipeline::reconstruct(&mesh, source, &options, &mut progress, &stop)?;
+    let c = counters.lock().unwrap().clone();
+    let r = &mut outcome.report;
+    r.interrupted = stop.load(Ordering::Relaxed);
+    r.warnings.extend(c.warnings.iter().cloned());
+    r.warnings
+        .extend(c.agent_errors.iter().map(|e| format!("agent: {e}")));
+    let link_line = format!(
+        "link: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame",
+        c.connections,
+        c.messages,
+        c.frames_corrupt,
+        c.frames_oversize,
+        c.messages_undecodable,
+        c.messages_missing,
+        c.connections_cut_mid_frame
+    );
+    let agent_line = c.agent.map(|a| {
+        format!(
+            "agent: {} observation frames dropped of {} captured, {} light frames superseded, {} reconnects",
+            a.observation_frames_dropped,
+            a.observation_frames_captured,
+            a.light_frames_superseded,
+            a.reconnects
+        )
+    });
+    r.warnings.push(link_line.clone());
+    r.warnings.extend(agent_line.clone());
+    let written = crate::output::write_outcome(&args.out, &outcome)?;
+    let live_json = args.out.join("live.json");
+    std::fs::write(
+        &live_json,
+        serde_json::to_string_pretty(&c).expect("counters serialise") + "\n",
+    )
+    .with_context(|| format!("{}: cannot write", live_json.display()))?;
+    let r = &outcome.report;
+    println!(
+        "{} backend: {} frames read, {} rejected; coverage {:.1}% ({} texels); ended: {}",
+        match r.backend {
+            Backend::Cpu => "cpu",
+            Backend::Gpu => "gpu",
+        },
+        r.frames_read,
+        r.frames_rejected.len(),
+        r.coverage * 100.0,
+        r.estimated_texels,
+        c.ended.as_deref().unwrap_or("?")
+    );
+    println!("{link_line}");
+    if let Some(a) = agent_line {
+        println!("{a}");
+    }
+    if let Some(path) = &args.record {
+        println!(
+            "recorded {} messages to {}",
+            c.recorded_messages,
+            path.display()
+        );
+    }
+    println!(
+        "wrote {}, {}, {}",
+        written.albedo.display(),
+        written.report.display(),
+        live_json.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_every_parses_frames_and_seconds() {
+        assert_eq!("10".parse::<WriteEvery>(), Ok(WriteEvery::Frames(10)));
+        assert_eq!("2.5s".parse::<WriteEvery>(), Ok(WriteEvery::Secs(2.5)));
+        for bad in ["0", "0s", "-1s", "x", "s"] {
+            assert!(bad.parse::<WriteEvery>().is_err(), "{bad}");
+        }
+    }
+}
