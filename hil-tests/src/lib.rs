@@ -1,5 +1,6 @@
 //! Helpers for the hardware-in-the-loop tests: finding and running the real
-//! binaries built in this workspace's target folder.
+//! binaries built in this workspace's target folder, and the links between
+//! them (a faulty TCP proxy, a PTY pair standing in for a serial cable).
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -46,4 +47,277 @@ pub fn run(name: &str, args: &[&std::ffi::OsStr], expect_success: bool) -> Outpu
 #[macro_export]
 macro_rules! args {
     ($($a:expr),* $(,)?) => { &[$(std::ffi::OsStr::new(&$a)),*] };
+}
+
+/// A running binary whose stderr is collected on a thread (so its pipe
+/// never fills), with the lines so far readable at any time.
+#[derive(Debug)]
+pub struct Running {
+    pub child: std::process::Child,
+    stderr: std::sync::Arc<std::sync::Mutex<String>>,
+    stderr_done: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Running {
+    /// Starts a workspace binary with stdout and stderr captured.
+    pub fn start(name: &str, args: &[&std::ffi::OsStr]) -> Self {
+        use std::io::BufRead as _;
+        let mut child = Command::new(binary(name))
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("the binary starts");
+        let stderr = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let pipe = child.stderr.take().expect("piped");
+        let sink = stderr.clone();
+        let stderr_done = std::thread::spawn(move || {
+            for line in std::io::BufReader::new(pipe).lines().map_while(Result::ok) {
+                let mut s = sink.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+        });
+        Self {
+            child,
+            stderr,
+            stderr_done: Some(stderr_done),
+        }
+    }
+
+    pub fn stderr(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
+
+    /// Waits (up to `timeout`) for a stderr line containing `needle`; returns it.
+    pub fn wait_for_line(&self, needle: &str, timeout: std::time::Duration) -> String {
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(l) = self.stderr().lines().find(|l| l.contains(needle)) {
+                return l.to_owned();
+            }
+            assert!(
+                t0.elapsed() < timeout,
+                "no `{needle}` on stderr within {timeout:?}; stderr so far:\n{}",
+                self.stderr()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+
+    /// Waits for the exit (killing the process after `timeout`); returns
+    /// (status, stdout, stderr).
+    pub fn finish(
+        mut self,
+        timeout: std::time::Duration,
+    ) -> (std::process::ExitStatus, String, String) {
+        use std::io::Read as _;
+        let t0 = std::time::Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("wait works") {
+                break s;
+            }
+            if t0.elapsed() > timeout {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                panic!(
+                    "process did not exit within {timeout:?}; stderr:\n{}",
+                    self.stderr()
+                );
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        };
+        let mut stdout = String::new();
+        if let Some(mut o) = self.child.stdout.take() {
+            let _ = o.read_to_string(&mut stdout);
+        }
+        if let Some(h) = self.stderr_done.take() {
+            let _ = h.join();
+        }
+        (status, stdout, self.stderr())
+    }
+
+    /// Resident memory now (kB), from /proc.
+    pub fn rss_kib(&self) -> Option<u64> {
+        let s = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).ok()?;
+        s.lines()
+            .find(|l| l.starts_with("VmRSS:"))?
+            .split_whitespace()
+            .nth(1)?
+            .parse()
+            .ok()
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        // A failed test must not leave its processes behind.
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Starts `rhocap live` on an ephemeral loopback port; returns it and the port.
+pub fn start_live_tcp(extra: &[&std::ffi::OsStr]) -> (Running, u16) {
+    let mut args: Vec<&std::ffi::OsStr> =
+        vec!["live".as_ref(), "--tcp".as_ref(), "127.0.0.1:0".as_ref()];
+    args.extend_from_slice(extra);
+    let live = Running::start("rhocap", &args);
+    let line = live.wait_for_line("listening on tcp:", std::time::Duration::from_secs(30));
+    let port = line
+        .rsplit(':')
+        .next()
+        .and_then(|p| p.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no port in `{line}`"));
+    (live, port)
+}
+
+/// What a [`TcpProxy`] does to the bytes it forwards (agent → host).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ProxyFaults {
+    /// Close the first connection (both sides) after forwarding this many bytes.
+    pub cut_first_after_bytes: Option<usize>,
+}
+
+/// A loopback TCP proxy between the agent and `rhocap live`, accepting
+/// connection after connection, each forwarded to a fresh host connection.
+#[derive(Debug)]
+pub struct TcpProxy {
+    pub port: u16,
+    pub connections: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl TcpProxy {
+    pub fn start(target_port: u16, faults: ProxyFaults) -> Self {
+        use std::io::{Read as _, Write as _};
+        use std::sync::atomic::Ordering;
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = listener.local_addr().unwrap().port();
+        let connections = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let count = connections.clone();
+        std::thread::spawn(move || {
+            for incoming in listener.incoming() {
+                let Ok(mut from) = incoming else { continue };
+                let Ok(mut to) = std::net::TcpStream::connect(("127.0.0.1", target_port)) else {
+                    continue;
+                };
+                let n = count.fetch_add(1, Ordering::SeqCst);
+                let cut = if n == 0 {
+                    faults.cut_first_after_bytes
+                } else {
+                    None
+                };
+                std::thread::spawn(move || {
+                    let mut buf = vec![0u8; 16 << 10];
+                    let mut carried = 0usize;
+                    loop {
+                        let want = match cut {
+                            Some(c) => buf.len().min(c - carried),
+                            None => buf.len(),
+                        };
+                        let k = match from.read(&mut buf[..want.max(1)]) {
+                            Ok(0) | Err(_) => break,
+                            Ok(k) => k,
+                        };
+                        if to.write_all(&buf[..k]).is_err() {
+                            break;
+                        }
+                        carried += k;
+                        if cut.is_some_and(|c| carried >= c) {
+                            break;
+                        }
+                    }
+                    let _ = from.shutdown(std::net::Shutdown::Both);
+                    let _ = to.shutdown(std::net::Shutdown::Both);
+                });
+            }
+        });
+        Self { port, connections }
+    }
+}
+
+/// Two PTY pairs and a relay between their masters: the agent opens
+/// `agent_path`, the host `host_path`, as they would two ends of a serial
+/// cable. The relay can damage bytes on the way.
+#[derive(Debug)]
+pub struct PtyLine {
+    pub agent_path: String,
+    pub host_path: String,
+    /// Bytes the relay damaged.
+    pub damaged: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    // The slave ends stay open here so that neither master sees a hang-up
+    // while its program has not opened (or is reopening) the device.
+    _slaves: (serialport::TTYPort, serialport::TTYPort),
+}
+
+impl PtyLine {
+    /// `damage_at`: stream offsets (agent → host) whose byte is inverted.
+    pub fn start(damage_at: &[usize]) -> Self {
+        Self::start_with(damage_at, None)
+    }
+
+    /// As [`Self::start`], carrying at most `bytes_per_sec` (a host that
+    /// reads slowly; a PTY buffers little, so the agent feels it at once).
+    pub fn start_with(damage_at: &[usize], bytes_per_sec: Option<f64>) -> Self {
+        use serialport::SerialPort as _;
+        use std::io::{Read as _, Write as _};
+        let (mut agent_master, agent_slave) = serialport::TTYPort::pair().expect("a pty");
+        let (mut host_master, host_slave) = serialport::TTYPort::pair().expect("a pty");
+        agent_master
+            .set_timeout(std::time::Duration::from_millis(100))
+            .unwrap();
+        host_master
+            .set_timeout(std::time::Duration::from_secs(30))
+            .unwrap();
+        let damaged = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let count = damaged.clone();
+        let mut damage: Vec<usize> = damage_at.to_vec();
+        damage.sort_unstable();
+        let mut damage = damage.into_iter();
+        let mut next_damage = damage.next();
+        std::thread::spawn(move || {
+            let mut buf = vec![0u8; 16 << 10];
+            let mut offset = 0usize;
+            let t0 = std::time::Instant::now();
+            loop {
+                if let Some(rate) = bytes_per_sec {
+                    let due = std::time::Duration::from_secs_f64(offset as f64 / rate);
+                    if let Some(wait) = due.checked_sub(t0.elapsed()) {
+                        std::thread::sleep(wait);
+                    }
+                }
+                let k = match agent_master.read(&mut buf) {
+                    Ok(0) => break,
+                    Ok(k) => k,
+                    Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+                    // EIO while the agent has the device closed.
+                    Err(_) => {
+                        std::thread::sleep(std::time::Duration::from_millis(10));
+                        continue;
+                    }
+                };
+                // A damaged byte never becomes or replaces a frame delimiter
+                // (0x00), so each costs exactly the frame it is in.
+                for (j, b) in buf[..k].iter_mut().enumerate() {
+                    if next_damage.is_some_and(|d| offset + j >= d) && *b != 0 {
+                        *b = if *b == 0x55 { 0xaa } else { 0x55 };
+                        count.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        next_damage = damage.next();
+                    }
+                }
+                offset += k;
+                if host_master.write_all(&buf[..k]).is_err() {
+                    break;
+                }
+            }
+        });
+        Self {
+            agent_path: agent_slave.name().expect("a pty has a name"),
+            host_path: host_slave.name().expect("a pty has a name"),
+            damaged,
+            _slaves: (agent_slave, host_slave),
+        }
+    }
 }

@@ -1,0 +1,509 @@
+//! Live streaming, hardware in the loop: a synthetic capture recorded as the
+//! agent's stream, played by the real `rhocap-agent` (replay source) over
+//! loopback TCP or a PTY pair into the real `rhocap live`, with faults on
+//! the way. The atlases are held to the thresholds of the `rhocap eval`
+//! test in cli.rs (checker scene, 64² atlas: MAE below 0.05) and, where
+//! nothing was lost, to the offline reconstruction of the same recording.
+
+use rhocap_hil_tests::{ProxyFaults, PtyLine, Running, TcpProxy, args, run, start_live_tcp};
+use std::ffi::{OsStr, OsString};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+const WAIT: Duration = Duration::from_secs(120);
+
+/// The `rhocap eval` test's threshold for the checker scene at 64².
+const MAX_MAE: f64 = 0.05;
+
+struct Scene {
+    _dir: tempfile::TempDir,
+    dir: PathBuf,
+    cap: PathBuf,
+    mesh: PathBuf,
+    rec: PathBuf,
+}
+
+fn scene(frames: u32) -> Scene {
+    let dir = tempfile::tempdir().unwrap();
+    let (cap, rec) = (dir.path().join("cap"), dir.path().join("s.rhorec"));
+    run(
+        "rhocap-tools",
+        args![
+            "synth",
+            "--scene",
+            "checker",
+            "--out",
+            cap,
+            "--atlas-size",
+            "64",
+            "--frames",
+            frames.to_string()
+        ],
+        true,
+    );
+    run("rhocap", args!["record", cap, "--out", rec], true);
+    Scene {
+        dir: dir.path().to_owned(),
+        _dir: dir,
+        mesh: cap.join("mesh.obj"),
+        cap,
+        rec,
+    }
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).expect("JSON")
+}
+
+/// (MAE, coverage) of an output folder against the capture's truth.
+fn accuracy(out: &Path, cap: &Path) -> (f64, f64) {
+    let o = run("rhocap", args!["eval", out, cap, "--json"], true);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("eval --json");
+    (
+        v["error"]["mae"].as_f64().unwrap(),
+        v["error"]["coverage"].as_f64().unwrap(),
+    )
+}
+
+fn offline_mae(s: &Scene) -> f64 {
+    let out = s.dir.join("offline");
+    run(
+        "rhocap",
+        args![
+            "reconstruct",
+            s.rec,
+            "--mesh",
+            s.cap.join("mesh.obj"),
+            "--out",
+            out,
+            "--backend",
+            "cpu",
+            "--atlas-size",
+            "64"
+        ],
+        true,
+    );
+    accuracy(&out, &s.cap).0
+}
+
+/// `rhocap live` arguments shared by every test (CPU backend: deterministic).
+fn live_args(s: &Scene, out: &Path) -> Vec<OsString> {
+    let mut v: Vec<OsString> = ["--mesh"].map(OsString::from).to_vec();
+    v.push(s.mesh.clone().into());
+    v.push("--out".into());
+    v.push(out.into());
+    for a in [
+        "--backend",
+        "cpu",
+        "--atlas-size",
+        "64",
+        "--idle-timeout-secs",
+        "60",
+    ] {
+        v.push(a.into());
+    }
+    v
+}
+
+fn refs(v: &[OsString]) -> Vec<&OsStr> {
+    v.iter().map(OsString::as_os_str).collect()
+}
+
+fn agent(s: &Scene, link: &[&str], extra: &[&str]) -> Running {
+    let source = format!("replay:{}", s.rec.display());
+    let mut a: Vec<&std::ffi::OsStr> =
+        vec!["stream".as_ref(), "--source".as_ref(), source.as_ref()];
+    a.extend(link.iter().map(std::ffi::OsStr::new));
+    a.extend(extra.iter().map(std::ffi::OsStr::new));
+    Running::start("rhocap-agent", &a)
+}
+
+fn finish_ok(r: Running, what: &str) -> (String, String) {
+    let (status, stdout, stderr) = r.finish(WAIT);
+    assert!(
+        status.success(),
+        "{what}: {status:?}\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    (stdout, stderr)
+}
+
+#[test]
+fn live_over_loopback_tcp_matches_the_offline_reconstruction() {
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let (got, agent_rec) = (s.dir.join("got.rhorec"), s.dir.join("agent.rhorec"));
+    let mut extra = live_args(&s, &out);
+    extra.extend([
+        "--record".into(),
+        got.clone().into(),
+        "--write-every".into(),
+        "2".into(),
+    ]);
+    let (live, port) = start_live_tcp(&refs(&extra));
+    let a = agent(
+        &s,
+        &["--tcp", &format!("127.0.0.1:{port}")],
+        // Enough queue for the whole replay: nothing may be dropped here.
+        &[
+            "--pace",
+            "max",
+            "--queue-frames",
+            "16",
+            "--record",
+            agent_rec.to_str().unwrap(),
+        ],
+    );
+    let (_, agent_err) = finish_ok(a, "agent");
+    assert!(agent_err.contains("0 dropped"), "{agent_err}");
+    let (stdout, stderr) = finish_ok(live, "rhocap live");
+    assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
+    assert!(stdout.contains("ended: the agent said goodbye"), "{stdout}");
+    // Written at the interval (frames 2, 4, 6) and at the end.
+    assert_eq!(stderr.matches("wrote the atlases").count(), 3, "{stderr}");
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    assert!(
+        mae < MAX_MAE && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+    // The stream carried everything: the same atlas as offline.
+    let offline = offline_mae(&s);
+    assert!(
+        (mae - offline).abs() < 1e-6,
+        "live {mae} vs offline {offline}"
+    );
+    let l = json(&out.join("live.json"));
+    assert_eq!(l["frames_corrupt"], 0);
+    assert_eq!(l["messages_missing"], 0);
+    assert_eq!(l["agent"]["observation_frames_dropped"], 0);
+    assert_eq!(l["agent_name"], "rhocap-agent");
+    // Both recordings replay offline to the same result.
+    for rec in [&got, &agent_rec] {
+        let o = s.dir.join(format!(
+            "replayed-{}",
+            rec.file_name().unwrap().to_string_lossy()
+        ));
+        run(
+            "rhocap",
+            args![
+                "reconstruct",
+                rec,
+                "--mesh",
+                s.cap.join("mesh.obj"),
+                "--out",
+                o,
+                "--backend",
+                "cpu",
+                "--atlas-size",
+                "64"
+            ],
+            true,
+        );
+        assert_eq!(
+            json(&o.join("report.json"))["frames_read"],
+            6,
+            "{}",
+            rec.display()
+        );
+        assert!((accuracy(&o, &s.cap).0 - mae).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn live_over_a_pty_pair_matches_the_offline_reconstruction() {
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let line = PtyLine::start(&[]);
+    let mut a: Vec<OsString> = ["live", "--serial", &line.host_path, "--baud", "921600"]
+        .map(OsString::from)
+        .to_vec();
+    a.extend(live_args(&s, &out));
+    let live = Running::start("rhocap", &refs(&a));
+    live.wait_for_line("agent connected", WAIT);
+    let ag = agent(
+        &s,
+        &["--serial", &line.agent_path, "--baud", "921600"],
+        &["--pace", "max", "--queue-frames", "16"],
+    );
+    finish_ok(ag, "agent");
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    assert!(
+        mae < MAX_MAE && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+    assert!((mae - offline_mae(&s)).abs() < 1e-6);
+}
+
+#[test]
+fn live_corrupt_bytes_on_the_serial_line_are_counted_and_skipped() {
+    let s = scene(8);
+    let out = s.dir.join("live");
+    // Three damaged bytes well inside the stream (it is ~4 MB): each costs
+    // the frame it falls in, and nothing else.
+    let size = std::fs::metadata(&s.rec).unwrap().len() as usize;
+    let line = PtyLine::start(&[size / 4, size / 2, size * 3 / 4]);
+    let mut a: Vec<OsString> = ["live", "--serial", &line.host_path]
+        .map(OsString::from)
+        .to_vec();
+    a.extend(live_args(&s, &out));
+    let live = Running::start("rhocap", &refs(&a));
+    live.wait_for_line("agent connected", WAIT);
+    let ag = agent(
+        &s,
+        &["--serial", &line.agent_path],
+        &["--pace", "max", "--queue-frames", "16"],
+    );
+    finish_ok(ag, "agent");
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert_eq!(line.damaged.load(std::sync::atomic::Ordering::SeqCst), 3);
+    let l = json(&out.join("live.json"));
+    assert_eq!(l["frames_corrupt"], 3, "{l}");
+    assert_eq!(l["messages_missing"], 3, "{l}");
+    let r = json(&out.join("report.json"));
+    let read = r["frames_read"].as_u64().unwrap();
+    assert!((5..8).contains(&read), "{read} frames read\n{stdout}");
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    assert!(
+        mae < MAX_MAE && coverage > 0.95,
+        "MAE {mae}, coverage {coverage}"
+    );
+}
+
+#[test]
+fn live_link_cut_mid_frame_then_the_agent_reconnects() {
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
+    // Cut inside the second observation frame (frames are ~0.5 MB).
+    let size = std::fs::metadata(&s.rec).unwrap().len() as usize;
+    let proxy = TcpProxy::start(
+        port,
+        ProxyFaults {
+            cut_first_after_bytes: Some(size / 4 + 1234),
+        },
+    );
+    let ag = agent(
+        &s,
+        &["--tcp", &format!("127.0.0.1:{}", proxy.port)],
+        &["--pace", "max", "--queue-frames", "16"],
+    );
+    let (_, agent_err) = finish_ok(ag, "agent");
+    assert!(
+        agent_err.contains("link lost") && agent_err.contains("connected again"),
+        "{agent_err}"
+    );
+    assert!(agent_err.contains("1 reconnects"), "{agent_err}");
+    let (stdout, stderr) = finish_ok(live, "rhocap live");
+    assert!(
+        stderr.contains("waiting for the agent to reconnect"),
+        "{stderr}"
+    );
+    assert_eq!(
+        proxy.connections.load(std::sync::atomic::Ordering::SeqCst),
+        2
+    );
+    let l = json(&out.join("live.json"));
+    assert_eq!(l["connections"], 2);
+    assert_eq!(l["connections_cut_mid_frame"], 1, "{l}");
+    assert_eq!(l["agent"]["reconnects"], 1);
+    let read = json(&out.join("report.json"))["frames_read"]
+        .as_u64()
+        .unwrap();
+    // Lost: the frame cut, and what the agent wrote before it noticed.
+    eprintln!("{read} of 6 frames read; link {l}");
+    assert!(read >= 3, "{read} frames read\n{stdout}");
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    assert!(
+        mae < MAX_MAE && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+}
+
+#[test]
+fn live_slow_host_back_pressure_drops_observations_and_memory_stays_bounded() {
+    let s = scene(12);
+    let out = s.dir.join("live");
+    // 12 frames of ~0.5 MB at 4× speed (20 frames/s, ~10 MB/s) into a host
+    // that takes 1 MB/s.
+    let line = PtyLine::start_with(&[], Some(1e6));
+    let mut a: Vec<OsString> = ["live", "--serial", &line.host_path]
+        .map(OsString::from)
+        .to_vec();
+    a.extend(live_args(&s, &out));
+    let live = Running::start("rhocap", &refs(&a));
+    live.wait_for_line("agent connected", WAIT);
+    let ag = agent(
+        &s,
+        &["--serial", &line.agent_path],
+        &[
+            "--pace",
+            "timestamps",
+            "--speed",
+            "4",
+            "--queue-frames",
+            "2",
+        ],
+    );
+    let mut peak_rss_kib = 0;
+    while ag.child.id() > 0 {
+        match ag.rss_kib() {
+            Some(k) => peak_rss_kib = peak_rss_kib.max(k),
+            None => break,
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let (_, agent_err) = finish_ok(ag, "agent");
+    // The agent's own bound: 2 observation + 4 light frames waiting.
+    let queued: usize = agent_err
+        .split("at most ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no queue peak in {agent_err}"));
+    assert!(queued <= 6, "{agent_err}");
+    // Far below the 6 MB of frames the replay holds, on top of the program.
+    assert!(
+        peak_rss_kib < 64 * 1024,
+        "agent RSS peaked at {peak_rss_kib} kB"
+    );
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    let l = json(&out.join("live.json"));
+    let dropped = l["agent"]["observation_frames_dropped"].as_u64().unwrap();
+    assert!(dropped > 0, "{l}");
+    assert!(
+        agent_err.contains(&format!("{dropped} dropped")),
+        "{agent_err}"
+    );
+    assert!(
+        stdout.contains(&format!("agent: {dropped} observation frames dropped")),
+        "{stdout}"
+    );
+    let read = json(&out.join("report.json"))["frames_read"]
+        .as_u64()
+        .unwrap();
+    eprintln!(
+        "{read} frames fused, {dropped} dropped, agent RSS peak {peak_rss_kib} kB, at most {queued} frames queued"
+    );
+    assert_eq!(
+        read + dropped,
+        12,
+        "every frame was either fused or counted as dropped"
+    );
+    assert!(
+        json(&out.join("report.json"))["estimated_texels"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
+}
+
+#[test]
+fn live_camera_that_disappears_is_a_clear_error_and_what_was_sent_is_kept() {
+    let s = scene(6);
+    let out = s.dir.join("live");
+    // The camera goes away mid-stream: the replayed file ends inside a frame.
+    let bytes = std::fs::read(&s.rec).unwrap();
+    std::fs::write(&s.rec, &bytes[..bytes.len() * 3 / 5]).unwrap();
+    let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
+    let ag = agent(
+        &s,
+        &["--tcp", &format!("127.0.0.1:{port}")],
+        &["--pace", "max", "--queue-frames", "16"],
+    );
+    let (status, _, agent_err) = ag.finish(WAIT);
+    assert!(!status.success());
+    assert!(
+        agent_err.contains("the camera disappeared after") && agent_err.contains("ends mid-frame"),
+        "{agent_err}"
+    );
+    assert!(
+        agent_err.contains("everything captured before was sent"),
+        "{agent_err}"
+    );
+    let (stdout, stderr) = finish_ok(live, "rhocap live");
+    assert!(
+        stderr.contains("the agent reports") && stderr.contains("CameraLost"),
+        "{stderr}"
+    );
+    let r = json(&out.join("report.json"));
+    let read = r["frames_read"].as_u64().unwrap();
+    assert!((2..6).contains(&read), "{read}\n{stdout}");
+    assert!(r["estimated_texels"].as_u64().unwrap() > 0);
+    let warnings = r["warnings"].to_string();
+    assert!(warnings.contains("disappeared"), "{warnings}");
+}
+
+#[test]
+fn live_without_an_agent_ends_at_the_idle_timeout_with_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = dir.path().join("m.obj");
+    std::fs::write(
+        &mesh,
+        "v 0 0 0\nv 1 0 0\nv 1 0 -1\nvt 0 0\nvt 1 0\nvt 1 1\nf 1/1 2/2 3/3\n",
+    )
+    .unwrap();
+    let (live, _) = start_live_tcp(args![
+        "--mesh",
+        mesh,
+        "--out",
+        dir.path().join("o"),
+        "--idle-timeout-secs",
+        "0.5"
+    ]);
+    let (status, _, stderr) = live.finish(WAIT);
+    assert!(!status.success());
+    assert!(
+        stderr.contains("ended before the observation camera's calibration arrived")
+            && stderr.contains("nothing arrived for"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn the_agent_says_plainly_that_there_is_no_v4l2_device() {
+    let o = run(
+        "rhocap-agent",
+        args![
+            "stream",
+            "--source",
+            "v4l2:/dev/video0",
+            "--tcp",
+            "127.0.0.1:9"
+        ],
+        false,
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no V4L2 device /dev/video0"), "{err}");
+}
+
+#[test]
+fn the_agent_benchmark_prints_its_table() {
+    // A smoke run at a tiny size: the figures are for people, not asserted.
+    let o = run(
+        "rhocap-agent",
+        args![
+            "bench",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--frames",
+            "1",
+            "--link-secs",
+            "0.1"
+        ],
+        true,
+    );
+    let table = String::from_utf8_lossy(&o.stdout);
+    for row in [
+        "linearise",
+        "lat-long",
+        "tcp loopback",
+        "pty serial line",
+        "MB/s",
+    ] {
+        assert!(table.contains(row), "{row} missing:\n{table}");
+    }
+}
