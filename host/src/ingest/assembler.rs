@@ -49,12 +49,33 @@ fn pose_at(poses: &[Timed<DMat4>], t: u64) -> Option<DMat4> {
     }
 }
 
-fn to_image(width: u32, height: u32, pixels: &PixelsV1, exposure_scale: f32) -> RgbImage {
+/// The frame's radiance as an image; a value that is not a finite,
+/// non-negative radiance (NaN, ∞ from an absurd exposure scale, < 0) is
+/// refused, as the capture reader refuses it.
+fn to_image(
+    width: u32,
+    height: u32,
+    pixels: &PixelsV1,
+    exposure_scale: f32,
+) -> Result<RgbImage, String> {
     let v = pixels.to_radiance(exposure_scale);
-    RgbImage::from_fn(width, height, |c, r| {
+    if let Some((i, x)) = v
+        .iter()
+        .enumerate()
+        .find(|(_, x)| !(x.is_finite() && **x >= 0.0))
+    {
+        let px = i / 3;
+        return Err(format!(
+            "pixel ({}, {}) channel {} is {x}, not a finite non-negative radiance",
+            px % width as usize,
+            px / width as usize,
+            i % 3
+        ));
+    }
+    Ok(RgbImage::from_fn(width, height, |c, r| {
         let i = ((r * width + c) * 3) as usize;
         [v[i], v[i + 1], v[i + 2]]
-    })
+    }))
 }
 
 /// Builds frames from messages in stream order.
@@ -141,9 +162,22 @@ impl Assembler {
                     },
                 );
             }
-            Message::EnvironmentFrameV1(e) => match e.validate() {
-                Ok(()) => {
-                    let img = to_image(e.width, e.height, &e.pixels, e.exposure_scale);
+            Message::EnvironmentFrameV1(e) => match e
+                .validate()
+                .map_err(|err| err.to_string())
+                .and_then(|()| {
+                    if e.width == 2 * e.height {
+                        Ok(())
+                    } else {
+                        Err(format!(
+                            "{}×{} is not a 2:1 lat-long map",
+                            e.width, e.height
+                        ))
+                    }
+                })
+                .and_then(|()| to_image(e.width, e.height, &e.pixels, e.exposure_scale))
+            {
+                Ok(img) => {
                     let i = self
                         .envs
                         .partition_point(|q| q.micros <= e.capture_time_micros);
@@ -164,7 +198,7 @@ impl Assembler {
                 let img = o
                     .validate()
                     .map_err(|e| e.to_string())
-                    .map(|()| to_image(o.width, o.height, &o.pixels, o.exposure_scale));
+                    .and_then(|()| to_image(o.width, o.height, &o.pixels, o.exposure_scale));
                 self.pending.push_back(Timed {
                     micros: o.capture_time_micros,
                     value: (o.frame_index, img),

@@ -452,4 +452,118 @@ mod tests {
             assert!(bad.parse::<WriteEvery>().is_err(), "{bad}");
         }
     }
+
+    /// Whatever a well-framed but ill-meant stream carries, the pipeline
+    /// runs to its end: bad frames are rejections and warnings.
+    #[test]
+    fn hostile_messages_never_panic_the_pipeline() {
+        use rhocap_shared::camera::Calibration;
+        use rhocap_shared::pose::rows_from_mat4;
+        use rhocap_shared::wire::{
+            CalibrationV1, CameraRole, EnvironmentFrameV1, ObservationFrameV1, PixelsV1, PoseV1,
+        };
+        let f16 = |v: f32, n: usize| PixelsV1::F16 {
+            values: vec![half::f16::from_f32(v); n],
+        };
+        let env = |t: u64, w: u32, h: u32, pixels: PixelsV1, scale: f32| {
+            Message::EnvironmentFrameV1(EnvironmentFrameV1 {
+                frame_index: t as u32,
+                capture_time_micros: t,
+                width: w,
+                height: h,
+                pixels,
+                exposure_scale: scale,
+                valid_mask: None,
+            })
+        };
+        let obs = |t: u64, w: u32, pixels: PixelsV1| {
+            Message::ObservationFrameV1(ObservationFrameV1 {
+                frame_index: t as u32,
+                capture_time_micros: t,
+                width: w,
+                height: w,
+                pixels,
+                exposure_scale: 1.0,
+            })
+        };
+        let pose = |t: u64| {
+            Message::PoseV1(PoseV1 {
+                capture_time_micros: t,
+                world_from_camera_rows: rows_from_mat4(&glam::DMat4::from_translation(
+                    glam::DVec3::new(0.0, 0.0, 3.0),
+                )),
+                reprojection_error_px: 0.0,
+                markers_used: 0,
+            })
+        };
+        let n = 16 * 16 * 3;
+        let mut messages = vec![Message::CalibrationV1(CalibrationV1 {
+            camera: CameraRole::Observation,
+            calibration: Calibration::pinhole(16, 16, 16.0, 16.0, 8.0, 8.0),
+            world_from_camera_rows: None,
+        })];
+        let cases: Vec<(Message, Message)> = vec![
+            (env(0, 8, 4, f16(1.0, 96), 1.0), obs(0, 16, f16(0.2, n))),
+            (env(1, 2, 1, f16(1.0, 6), 1.0), obs(1, 16, f16(0.2, n))),
+            (env(2, 3, 1, f16(1.0, 9), 1.0), obs(2, 16, f16(f32::NAN, n))),
+            (
+                env(3, 8, 4, f16(60000.0, 96), 1e38),
+                obs(3, 16, f16(-1.0, n)),
+            ),
+            (
+                env(4, 8, 4, f16(f32::INFINITY, 96), 1.0),
+                obs(4, 8, f16(0.2, 192)),
+            ),
+            (
+                env(5, 8, 4, f16(0.0, 96), 1.0),
+                obs(5, 16, f16(f32::INFINITY, n)),
+            ),
+            (env(6, 8, 4, f16(1.0, 95), 1.0), obs(6, 16, f16(0.2, n))),
+        ];
+        for (t, (e, o)) in cases.into_iter().enumerate() {
+            messages.extend([pose(t as u64), e, o]);
+        }
+        let mut a = Assembler::new("hostile", 4);
+        let mut frames = Vec::new();
+        for m in messages {
+            a.push(m, &mut frames);
+        }
+        a.finish(&mut frames);
+        let warnings = a.take_warnings();
+        assert_eq!(warnings.len(), 4, "{warnings:#?}");
+        let rejected = frames.iter().filter(|f| f.1.is_err()).count();
+        assert_eq!(rejected, 4, "{frames:?}");
+        let source = FrameSource {
+            name: "hostile".into(),
+            camera: a.camera().unwrap(),
+            world_from_environment: glam::DMat3::IDENTITY,
+            frames: Box::new(frames.into_iter()),
+            expected: 0,
+            rejected: Vec::new(),
+            warnings,
+            truth: None,
+            patches: None,
+        };
+        let options = RunOptions {
+            backend: Some(Backend::Cpu),
+            atlas_size: Some(16),
+            settings: Settings {
+                lights: 4,
+                ..Settings::default()
+            },
+            max_frames: None,
+            replica: true,
+        };
+        let mesh = crate::scene::shapes::uv_sphere(8);
+        let outcome = pipeline::reconstruct(
+            &mesh,
+            source,
+            &options,
+            &mut pipeline::Quiet,
+            &AtomicBool::new(false),
+        )
+        .unwrap();
+        assert_eq!(outcome.report.frames_read, 3);
+        assert_eq!(outcome.report.frames_rejected.len(), 4);
+    }
 }
