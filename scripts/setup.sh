@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs what rhocap needs on a fresh Debian machine (idempotent): a C
 # compiler for -sys crates, the Vulkan loader and Mesa's lavapipe (a CPU
-# Vulkan driver, so the GPU backend and its tests run without a GPU), and
-# cargo-nextest for the test runner.
+# Vulkan driver, so the GPU backend and its tests run without a GPU),
+# libclang for the agent's V4L2 bindings (feature `v4l`, built by
+# scripts/test.sh), and cargo-nextest for the test runner.
 set -euo pipefail
 
 need_apt=()
@@ -10,6 +11,7 @@ command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] || [ -e /usr/share/vulkan/icd.d/lvp_icd.aarch64.json ] || need_apt+=(mesa-vulkan-drivers)
 ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || need_apt+=(libvulkan1)
+compgen -G '/usr/lib/llvm-*/lib/libclang.so' >/dev/null || need_apt+=(libclang-dev)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get update -qq
