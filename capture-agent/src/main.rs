@@ -85,6 +85,9 @@ struct StreamArgs {
     /// Observation frames that may wait for the link; beyond, the oldest is dropped.
     #[arg(long, default_value_t = 4)]
     queue_frames: usize,
+    /// Light frames that may wait; beyond, the oldest is dropped (never the newest).
+    #[arg(long, default_value_t = 4)]
+    queue_light_frames: usize,
     /// Give up when the link stays down this many seconds.
     #[arg(long, default_value_t = 60.0)]
     retry_secs: f64,
@@ -202,6 +205,7 @@ fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
         agent_name: args.name.clone(),
         limits: QueueLimits {
             max_observation_frames: args.queue_frames,
+            max_light_frames: args.queue_light_frames,
             ..QueueLimits::default()
         },
         light: LightMapOptions {

@@ -15,6 +15,17 @@ const WAIT: Duration = Duration::from_secs(120);
 /// The `rhocap eval` test's threshold for the checker scene at 64².
 const MAX_MAE: f64 = 0.05;
 
+/// Replay as fast as it reads, with queues longer than the replay, so that
+/// nothing is dropped however slow the link (the drops have their own test).
+const LOSSLESS: [&str; 6] = [
+    "--pace",
+    "max",
+    "--queue-frames",
+    "16",
+    "--queue-light-frames",
+    "16",
+];
+
 struct Scene {
     _dir: tempfile::TempDir,
     dir: PathBuf,
@@ -144,18 +155,13 @@ fn live_over_loopback_tcp_matches_the_offline_reconstruction() {
     let a = agent(
         &s,
         &["--tcp", &format!("127.0.0.1:{port}")],
-        // Enough queue for the whole replay: nothing may be dropped here.
-        &[
-            "--pace",
-            "max",
-            "--queue-frames",
-            "16",
-            "--record",
-            agent_rec.to_str().unwrap(),
-        ],
+        &[&LOSSLESS[..], &["--record", agent_rec.to_str().unwrap()]].concat(),
     );
     let (_, agent_err) = finish_ok(a, "agent");
-    assert!(agent_err.contains("0 dropped"), "{agent_err}");
+    assert!(
+        agent_err.contains("0 dropped") && agent_err.contains("0 superseded"),
+        "{agent_err}"
+    );
     let (stdout, stderr) = finish_ok(live, "rhocap live");
     assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
     assert!(stdout.contains("ended: the agent said goodbye"), "{stdout}");
@@ -223,9 +229,13 @@ fn live_over_a_pty_pair_matches_the_offline_reconstruction() {
     let ag = agent(
         &s,
         &["--serial", &line.agent_path, "--baud", "921600"],
-        &["--pace", "max", "--queue-frames", "16"],
+        &LOSSLESS,
     );
-    finish_ok(ag, "agent");
+    let (_, agent_err) = finish_ok(ag, "agent");
+    assert!(
+        agent_err.contains("0 dropped") && agent_err.contains("0 superseded"),
+        "{agent_err}"
+    );
     let (stdout, _) = finish_ok(live, "rhocap live");
     assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
     let (mae, coverage) = accuracy(&out, &s.cap);
@@ -250,11 +260,7 @@ fn live_corrupt_bytes_on_the_serial_line_are_counted_and_skipped() {
     a.extend(live_args(&s, &out));
     let live = Running::start("rhocap", &refs(&a));
     live.wait_for_line("agent connected", WAIT);
-    let ag = agent(
-        &s,
-        &["--serial", &line.agent_path],
-        &["--pace", "max", "--queue-frames", "16"],
-    );
+    let ag = agent(&s, &["--serial", &line.agent_path], &LOSSLESS);
     finish_ok(ag, "agent");
     let (stdout, _) = finish_ok(live, "rhocap live");
     assert_eq!(line.damaged.load(std::sync::atomic::Ordering::SeqCst), 3);
@@ -287,7 +293,7 @@ fn live_link_cut_mid_frame_then_the_agent_reconnects() {
     let ag = agent(
         &s,
         &["--tcp", &format!("127.0.0.1:{}", proxy.port)],
-        &["--pace", "max", "--queue-frames", "16"],
+        &LOSSLESS,
     );
     let (_, agent_err) = finish_ok(ag, "agent");
     assert!(
@@ -407,11 +413,7 @@ fn live_camera_that_disappears_is_a_clear_error_and_what_was_sent_is_kept() {
     let bytes = std::fs::read(&s.rec).unwrap();
     std::fs::write(&s.rec, &bytes[..bytes.len() * 3 / 5]).unwrap();
     let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
-    let ag = agent(
-        &s,
-        &["--tcp", &format!("127.0.0.1:{port}")],
-        &["--pace", "max", "--queue-frames", "16"],
-    );
+    let ag = agent(&s, &["--tcp", &format!("127.0.0.1:{port}")], &LOSSLESS);
     let (status, _, agent_err) = ag.finish(WAIT);
     assert!(!status.success());
     assert!(
