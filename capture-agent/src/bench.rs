@@ -83,7 +83,6 @@ pub fn run(o: &BenchOptions) -> String {
         Duration::ZERO,
         Duration::ZERO,
     );
-    let mut frame_bytes = 0;
     for _ in 0..o.frames {
         let t0 = Instant::now();
         let codes = PixelFormat::Y12
@@ -94,17 +93,18 @@ pub fn run(o: &BenchOptions) -> String {
         let rgb: Vec<f32> = linear.values.iter().flat_map(|v| [*v, *v, *v]).collect();
         let t2 = Instant::now();
         let (obs, _) = encode_f16_scaled(&rgb);
+        std::hint::black_box(&obs);
         let t3 = Instant::now();
         let (map, _valid) = table.apply(&rgb);
         let t4 = Instant::now();
         let (env, _) = encode_f16_scaled(&map);
+        std::hint::black_box(&env);
         let t5 = Instant::now();
         unpack += t1 - t0;
         linearise += t2 - t1;
         f16 += t3 - t2;
         reparam += t4 - t3;
         reparam_f16 += t5 - t4;
-        frame_bytes = obs.len() * 2 + env.len();
     }
     let n = o.frames;
     let mut out = String::new();
@@ -142,7 +142,6 @@ pub fn run(o: &BenchOptions) -> String {
         "{:<52} {:>9}",
         "marker detection", "n/a (pose from markers not built yet)"
     );
-    let _ = frame_bytes;
 
     // The link: observation frames as they go out, framed, end to end.
     let obs = {
@@ -166,8 +165,11 @@ pub fn run(o: &BenchOptions) -> String {
         })
     };
     let t = Instant::now();
-    let framed = encode_envelope(&Envelope::new(0, obs.clone()));
-    let encode_ms = ms(t.elapsed(), 1);
+    let mut framed = Vec::new();
+    for seq in 0..5 {
+        framed = encode_envelope(&Envelope::new(seq, obs.clone()));
+    }
+    let encode_ms = ms(t.elapsed(), 5);
     let _ = writeln!(
         out,
         "\n{:<38} {:>10} {:>9} {:>9}",
