@@ -2,7 +2,8 @@
 # Installs what rhocap needs on a fresh Debian machine (idempotent): a C
 # compiler for -sys crates, the Vulkan loader and Mesa's lavapipe (a CPU
 # Vulkan driver, so the GPU backend and its tests run without a GPU),
-# libclang for the agent's V4L2 bindings (feature `v4l`, built by
+# libclang for the agent's V4L2 bindings (feature `v4l`) and Aravis for its
+# GenICam source (feature `aravis`, tested on Aravis's fake camera by
 # scripts/test.sh), and cargo-nextest for the test runner.
 set -euo pipefail
 
@@ -12,6 +13,7 @@ command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] || [ -e /usr/share/vulkan/icd.d/lvp_icd.aarch64.json ] || need_apt+=(mesa-vulkan-drivers)
 ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || need_apt+=(libvulkan1)
 compgen -G '/usr/lib/llvm-*/lib/libclang.so' >/dev/null || need_apt+=(libclang-dev)
+pkg-config --exists aravis-0.8 2>/dev/null || need_apt+=(libaravis-dev libusb-1.0-0-dev)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get update -qq

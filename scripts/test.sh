@@ -11,8 +11,10 @@ export WGPU_BACKEND="${WGPU_BACKEND:-vulkan}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 # The HIL tests run the real binaries: build them first.
 cargo build --release --locked --workspace --bins
-# The agent's V4L2 source only compiles with its feature (bindings from
-# libclang); this machine has no V4L2 device to run it, so building it is
-# the check. Its own target folder keeps the default build feature-free.
-cargo build --release --locked -p rhocap-agent --features v4l --target-dir target/v4l
+# The agent's device sources, in a target folder of their own so the
+# default build stays feature-free: V4L2 (bindings from libclang; no device
+# here, so compiling it is the check) and GenICam, whose tests stream from
+# Aravis's fake camera.
+cargo nextest run --release --locked -p rhocap-agent --features v4l,aravis \
+  --target-dir target/devices --profile ci
 cargo nextest run --release --locked --workspace --profile ci "$@"

@@ -31,6 +31,8 @@ struct Cli {
     command: Command,
 }
 
+// Parsed once; boxing the big variant would only obscure the derive.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Print the protocol version and this build's capabilities.
@@ -62,7 +64,8 @@ enum RoleArg {
 
 #[derive(Debug, clap::Args)]
 struct StreamArgs {
-    /// replay:RECORDING (from `rhocap record` or --record) or v4l2:/dev/videoN.
+    /// replay:RECORDING (from `rhocap record` or --record), v4l2:/dev/videoN,
+    /// or aravis:ID (aravis:fake is Aravis's fake GenICam camera).
     #[arg(long)]
     source: SourceSpec,
     /// How a replay is paced.
@@ -93,13 +96,16 @@ struct StreamArgs {
     retry_secs: f64,
     #[arg(long, default_value = "rhocap-agent")]
     name: String,
-    /// V4L2: which camera the device is.
+    /// aravis: the GenICam pixel format to select (Mono8, Mono12, Mono16, …).
+    #[arg(long)]
+    pixel_format: Option<String>,
+    /// V4L2, aravis: which camera the device is.
     #[arg(long, value_enum, default_value_t = RoleArg::Observation)]
     role: RoleArg,
-    /// V4L2: the camera's calibration (JSON, rhocap_shared::camera::Calibration).
+    /// V4L2, aravis: the camera's calibration (JSON, rhocap_shared::camera::Calibration).
     #[arg(long)]
     calibration: Option<PathBuf>,
-    /// V4L2: the sensor response, log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE.
+    /// V4L2, aravis: the sensor response, log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE.
     #[arg(long, default_value = "linear:8:0:1")]
     response: Response,
     /// Width of the light camera's lat-long map (height is half).
@@ -131,6 +137,34 @@ fn capabilities() -> Capabilities {
     }
 }
 
+/// A device camera's role, calibration and response, from the command line.
+fn device_camera(args: &StreamArgs) -> anyhow::Result<CameraInfo> {
+    let role = match args.role {
+        RoleArg::Light => CameraRole::Light,
+        RoleArg::Observation => CameraRole::Observation,
+    };
+    let calibration = args
+        .calibration
+        .as_ref()
+        .map(|p| -> anyhow::Result<_> {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("{}: cannot read", p.display()))?;
+            let calibration = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a calibration", p.display()))?;
+            Ok(CalibrationV1 {
+                camera: role,
+                calibration,
+                world_from_camera_rows: None,
+            })
+        })
+        .transpose()?;
+    Ok(CameraInfo {
+        role,
+        calibration,
+        response: Some(args.response.clone()),
+    })
+}
+
 fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
     Ok(match &args.source {
         SourceSpec::Replay(path) => {
@@ -146,35 +180,12 @@ fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
             };
             Box::new(ReplaySource::open(path, pace)?)
         }
-        SourceSpec::V4l2(path) => {
-            let role = match args.role {
-                RoleArg::Light => CameraRole::Light,
-                RoleArg::Observation => CameraRole::Observation,
-            };
-            let calibration = args
-                .calibration
-                .as_ref()
-                .map(|p| -> anyhow::Result<_> {
-                    let text = std::fs::read_to_string(p)
-                        .with_context(|| format!("{}: cannot read", p.display()))?;
-                    let calibration = serde_json::from_str(&text)
-                        .with_context(|| format!("{}: not a calibration", p.display()))?;
-                    Ok(CalibrationV1 {
-                        camera: role,
-                        calibration,
-                        world_from_camera_rows: None,
-                    })
-                })
-                .transpose()?;
-            rhocap_agent::source::v4l2::open(
-                path,
-                CameraInfo {
-                    role,
-                    calibration,
-                    response: Some(args.response.clone()),
-                },
-            )?
-        }
+        SourceSpec::V4l2(path) => rhocap_agent::source::v4l2::open(path, device_camera(args)?)?,
+        SourceSpec::Aravis(id) => rhocap_agent::source::genicam::open(
+            id,
+            device_camera(args)?,
+            args.pixel_format.as_deref(),
+        )?,
     })
 }
 
@@ -247,6 +258,14 @@ fn main() -> std::process::ExitCode {
                     "built in"
                 } else {
                     "not built (feature v4l)"
+                }
+            );
+            println!(
+                "aravis {}",
+                if cfg!(feature = "aravis") {
+                    "built in"
+                } else {
+                    "not built (feature aravis)"
                 }
             );
             Ok(())

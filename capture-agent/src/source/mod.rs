@@ -10,7 +10,10 @@
 //!   timestamps or as fast as possible.
 //! - [`v4l2`]: a V4L2 device (the device part behind the `v4l` feature);
 //!   its pixel formats are in [`pixel`], usable without a device.
+//! - [`genicam`]: a GenICam device through Aravis (feature `aravis`),
+//!   including Aravis's fake camera.
 
+pub mod genicam;
 pub mod pixel;
 pub mod replay;
 pub mod v4l2;
@@ -84,7 +87,7 @@ pub enum SourceError {
     },
     #[error("{name}: {reason}")]
     Format { name: String, reason: String },
-    #[error("source `{0}`: expected replay:FILE or v4l2:/dev/videoN")]
+    #[error("source `{0}`: expected replay:FILE, v4l2:/dev/videoN or aravis:ID")]
     BadSpec(String),
 }
 
@@ -102,6 +105,8 @@ pub trait CameraSource: Send {
 pub enum SourceSpec {
     Replay(PathBuf),
     V4l2(PathBuf),
+    /// An Aravis device id, or `fake`.
+    Aravis(String),
 }
 
 impl std::str::FromStr for SourceSpec {
@@ -110,6 +115,7 @@ impl std::str::FromStr for SourceSpec {
         match s.split_once(':') {
             Some(("replay", p)) if !p.is_empty() => Ok(Self::Replay(p.into())),
             Some(("v4l2", p)) if !p.is_empty() => Ok(Self::V4l2(p.into())),
+            Some(("aravis", id)) if !id.is_empty() => Ok(Self::Aravis(id.into())),
             _ => Err(SourceError::BadSpec(s.to_owned())),
         }
     }
@@ -128,6 +134,10 @@ mod tests {
         assert_eq!(
             "v4l2:/dev/video3".parse::<SourceSpec>().unwrap(),
             SourceSpec::V4l2("/dev/video3".into())
+        );
+        assert_eq!(
+            "aravis:fake".parse::<SourceSpec>().unwrap(),
+            SourceSpec::Aravis("fake".into())
         );
         for bad in ["replay:", "usb:/dev/x", "file"] {
             let e = bad.parse::<SourceSpec>().unwrap_err();

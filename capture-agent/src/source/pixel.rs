@@ -54,6 +54,18 @@ impl PixelFormat {
         .find(|f| f.fourcc().as_ref() == Some(code))
     }
 
+    /// The format of a GenICam PFNC pixel-format value (as Aravis reports it).
+    pub fn from_pfnc(value: u32) -> Option<Self> {
+        Some(match value {
+            0x0108_0001 => Self::Grey,         // Mono8
+            0x0110_0005 => Self::Y12,          // Mono12 (in 16 bits)
+            0x010C_0006 => Self::Mono12Packed, // Mono12Packed
+            0x0110_0007 => Self::Y16,          // Mono16
+            0x0218_0014 => Self::Rgb24,        // RGB8 (RGB8Packed)
+            _ => return None,
+        })
+    }
+
     /// Bits of each code after unpacking (the response model's `bits`).
     pub fn code_bits(self) -> u8 {
         match self {
@@ -209,6 +221,13 @@ mod tests {
         }
         assert_eq!(PixelFormat::from_fourcc(b"MJPG"), None);
         assert_eq!(PixelFormat::Mono12Packed.fourcc(), None);
+        // GenICam PFNC: Mono12 is 12 bits in 16, Mono12Packed is 12.
+        assert_eq!(PixelFormat::from_pfnc(0x0110_0005), Some(PixelFormat::Y12));
+        assert_eq!(
+            PixelFormat::from_pfnc(0x010C_0006),
+            Some(PixelFormat::Mono12Packed)
+        );
+        assert_eq!(PixelFormat::from_pfnc(0x0108_0008), None); // BayerGR8
     }
 
     #[test]

@@ -1,0 +1,389 @@
+//! GenICam cameras through Aravis 0.8 (the device part behind the `aravis`
+//! feature; apt libaravis-dev). `aravis:fake` is Aravis's in-process fake
+//! camera, a complete GenICam device model (registers, XML, streaming);
+//! `aravis:ID` opens a real device (or `arv-fake-gv-camera-0.8`) by id.
+//!
+//! Aravis objects are GLib objects that must stay on one thread: a grab
+//! thread owns the camera and hands frames over a short channel.
+
+use super::{CameraInfo, CameraSource, SourceError};
+
+/// Opens a GenICam device (`fake` or an Aravis device id) for one camera;
+/// `pixel_format` is a GenICam name (`Mono8`, `Mono12`, `Mono16`, …).
+pub fn open(
+    device: &str,
+    camera: CameraInfo,
+    pixel_format: Option<&str>,
+) -> Result<Box<dyn CameraSource>, SourceError> {
+    open_device(device, camera, pixel_format)
+}
+
+#[cfg(not(feature = "aravis"))]
+fn open_device(
+    device: &str,
+    _camera: CameraInfo,
+    _pixel_format: Option<&str>,
+) -> Result<Box<dyn CameraSource>, SourceError> {
+    Err(SourceError::NotBuilt {
+        what: format!("GenICam device {device}"),
+        feature: "aravis",
+    })
+}
+
+#[cfg(feature = "aravis")]
+fn open_device(
+    device: &str,
+    camera: CameraInfo,
+    pixel_format: Option<&str>,
+) -> Result<Box<dyn CameraSource>, SourceError> {
+    Ok(Box::new(device::AravisSource::open(
+        device,
+        camera,
+        pixel_format,
+    )?))
+}
+
+#[cfg(all(test, not(feature = "aravis")))]
+mod tests {
+    #[test]
+    fn without_the_feature_the_agent_says_how_to_get_it() {
+        let camera = super::CameraInfo {
+            role: rhocap_shared::wire::CameraRole::Observation,
+            calibration: None,
+            response: None,
+        };
+        let Err(e) = super::open("fake", camera, None) else {
+            panic!("opened without Aravis")
+        };
+        assert!(e.to_string().contains("--features aravis"), "{e}");
+    }
+}
+
+#[cfg(feature = "aravis")]
+mod device {
+    use super::super::pixel::PixelFormat;
+    use super::super::{CameraInfo, CameraSource, FramePixels, RawFrame, SourceError, SourceItem};
+    use aravis::prelude::*;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::mpsc::{Receiver, sync_channel};
+
+    /// How long a frame may take before the camera counts as gone.
+    const FRAME_TIMEOUT_MICROS: u64 = 3_000_000;
+
+    #[derive(Debug)]
+    pub struct AravisSource {
+        name: String,
+        cameras: Vec<CameraInfo>,
+        rx: Receiver<Result<RawFrame, SourceError>>,
+        stop: Arc<AtomicBool>,
+        frames: u64,
+    }
+
+    struct Opened {
+        camera: aravis::Camera,
+        stream: aravis::Stream,
+        format: PixelFormat,
+        width: u32,
+        height: u32,
+    }
+
+    fn open_camera(
+        name: &str,
+        device: &str,
+        pixel_format: Option<&str>,
+    ) -> Result<Opened, SourceError> {
+        let err = |what: &str, e: glib::Error| SourceError::Open {
+            name: name.to_owned(),
+            reason: format!("{what}: {e}"),
+        };
+        let camera = if device == "fake" {
+            let fake = aravis::FakeDevice::new("rhocap-fake").map_err(|e| err("fake device", e))?;
+            aravis::Camera::with_device(&fake).map_err(|e| err("camera", e))?
+        } else {
+            aravis::Camera::new(Some(device)).map_err(|e| err("camera", e))?
+        };
+        if let Some(pf) = pixel_format {
+            let available = camera
+                .dup_available_pixel_formats_as_strings()
+                .map(|v| v.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+                .unwrap_or_default();
+            camera
+                .set_pixel_format_from_string(pf)
+                .ok()
+                .filter(|()| available.iter().any(|a| a == pf))
+                .ok_or_else(|| SourceError::Format {
+                    name: name.to_owned(),
+                    reason: format!(
+                        "pixel format {pf} is not offered (the device offers {})",
+                        available.join(", ")
+                    ),
+                })?;
+        }
+        let pfnc = camera
+            .pixel_format()
+            .map_err(|e| err("pixel format", e))?
+            .raw();
+        let format = PixelFormat::from_pfnc(pfnc).ok_or_else(|| SourceError::Format {
+            name: name.to_owned(),
+            reason: format!(
+                "GenICam pixel format {:#010x} ({}) is not one the agent reads (Mono8, Mono12, Mono12Packed, Mono16, RGB8)",
+                pfnc,
+                camera.pixel_format_as_string().map(|s| s.to_string()).unwrap_or_default()
+            ),
+        })?;
+        let (_, _, width, height) = camera.region().map_err(|e| err("region", e))?;
+        let payload = camera.payload().map_err(|e| err("payload", e))? as usize;
+        let stream = camera.create_stream().map_err(|e| err("stream", e))?;
+        for _ in 0..4 {
+            stream.push_buffer(aravis::Buffer::new_allocate(payload));
+        }
+        camera
+            .start_acquisition()
+            .map_err(|e| err("start acquisition", e))?;
+        Ok(Opened {
+            camera,
+            stream,
+            format,
+            width: width.max(0) as u32,
+            height: height.max(0) as u32,
+        })
+    }
+
+    impl AravisSource {
+        pub fn open(
+            device: &str,
+            camera: CameraInfo,
+            pixel_format: Option<&str>,
+        ) -> Result<Self, SourceError> {
+            let name = format!("aravis:{device}");
+            let stop = Arc::new(AtomicBool::new(false));
+            let (tx, rx) = sync_channel(2);
+            let (ready_tx, ready_rx) = sync_channel(1);
+            let role = camera.role;
+            let thread_error = |e: std::io::Error| SourceError::Open {
+                name: name.clone(),
+                reason: e.to_string(),
+            };
+            {
+                let (name, device, stop) = (name.clone(), device.to_owned(), stop.clone());
+                let pixel_format = pixel_format.map(str::to_owned);
+                std::thread::Builder::new()
+                    .name("rhocap-aravis".into())
+                    .spawn(move || {
+                        let o = match open_camera(&name, &device, pixel_format.as_deref()) {
+                            Ok(o) => {
+                                let _ = ready_tx.send(Ok(()));
+                                o
+                            }
+                            Err(e) => {
+                                let _ = ready_tx.send(Err(e));
+                                return;
+                            }
+                        };
+                        let mut frames = 0u64;
+                        let mut failed_in_a_row = 0;
+                        while !stop.load(Ordering::Relaxed) {
+                            let Some(buf) = o.stream.timeout_pop_buffer(FRAME_TIMEOUT_MICROS)
+                            else {
+                                let _ = tx.send(Err(SourceError::Lost {
+                                    name: name.clone(),
+                                    frames,
+                                    reason: format!(
+                                        "no frame within {} s",
+                                        FRAME_TIMEOUT_MICROS / 1_000_000
+                                    ),
+                                }));
+                                break;
+                            };
+                            if buf.status() != aravis::BufferStatus::Success {
+                                // A damaged frame (lost packets): try the next one.
+                                failed_in_a_row += 1;
+                                o.stream.push_buffer(buf);
+                                if failed_in_a_row > 10 {
+                                    let _ = tx.send(Err(SourceError::Lost {
+                                        name: name.clone(),
+                                        frames,
+                                        reason: "ten damaged frames in a row".into(),
+                                    }));
+                                    break;
+                                }
+                                continue;
+                            }
+                            failed_in_a_row = 0;
+                            // Device timestamps may be absent (0): the host clock then.
+                            let ns = match buf.timestamp() {
+                                0 => buf.system_timestamp(),
+                                t => t,
+                            };
+                            let frame = RawFrame {
+                                role,
+                                frame_index: buf.frame_id() as u32,
+                                capture_time_micros: ns / 1000,
+                                width: o.width,
+                                height: o.height,
+                                pixels: FramePixels::Codes {
+                                    format: o.format,
+                                    stride_bytes: o.format.row_bytes(o.width),
+                                    bytes: buf.image_data(),
+                                },
+                            };
+                            o.stream.push_buffer(buf);
+                            frames += 1;
+                            if tx.send(Ok(frame)).is_err() {
+                                break;
+                            }
+                        }
+                        let _ = o.camera.stop_acquisition();
+                    })
+                    .map_err(thread_error)?;
+            }
+            ready_rx.recv().map_err(|_| SourceError::Open {
+                name: name.clone(),
+                reason: "the grab thread ended".into(),
+            })??;
+            Ok(Self {
+                name,
+                cameras: vec![camera],
+                rx,
+                stop,
+                frames: 0,
+            })
+        }
+    }
+
+    impl Drop for AravisSource {
+        fn drop(&mut self) {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+    }
+
+    impl CameraSource for AravisSource {
+        fn name(&self) -> &str {
+            &self.name
+        }
+
+        fn cameras(&self) -> &[CameraInfo] {
+            &self.cameras
+        }
+
+        fn next_item(&mut self) -> Result<Option<SourceItem>, SourceError> {
+            match self.rx.recv() {
+                Ok(Ok(frame)) => {
+                    self.frames += 1;
+                    Ok(Some(SourceItem::Frame(frame)))
+                }
+                Ok(Err(e)) => Err(e),
+                Err(_) => Err(SourceError::Lost {
+                    name: self.name.clone(),
+                    frames: self.frames,
+                    reason: "the grab thread ended".into(),
+                }),
+            }
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+        use crate::linearise::Response;
+        use crate::process::{FrameProcessor, LightMapOptions};
+        use rhocap_shared::wire::{CameraRole, Message};
+
+        fn observation(response: Response) -> CameraInfo {
+            CameraInfo {
+                role: CameraRole::Observation,
+                calibration: None,
+                response: Some(response),
+            }
+        }
+
+        #[test]
+        fn the_fake_genicam_camera_streams_frames_the_agent_linearises() {
+            for (pf, bits) in [("Mono8", 8u8), ("Mono16", 16)] {
+                let info = observation(Response::Linear {
+                    bits,
+                    black: 0,
+                    scale: 1.0,
+                });
+                let mut s = AravisSource::open("fake", info.clone(), Some(pf)).unwrap();
+                let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
+                let mut last_time = 0;
+                for i in 0..3 {
+                    let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
+                        panic!("no frame")
+                    };
+                    assert!(f.capture_time_micros >= last_time, "{pf}: time goes back");
+                    last_time = f.capture_time_micros;
+                    assert!(f.width > 0 && f.height > 0);
+                    let Message::ObservationFrameV1(o) = p.process(f).unwrap() else {
+                        panic!("not an observation")
+                    };
+                    o.validate().unwrap();
+                    // The fake's test pattern is not flat.
+                    let r = o.pixels.to_radiance(o.exposure_scale);
+                    let (lo, hi) = r
+                        .iter()
+                        .fold((f32::MAX, 0f32), |(a, b), v| (a.min(*v), b.max(*v)));
+                    assert!(hi > lo, "{pf} frame {i}: flat {lo}..{hi}");
+                }
+            }
+        }
+
+        #[test]
+        fn a_pixel_format_the_device_lacks_is_named_with_what_it_offers() {
+            let info = observation(Response::Linear {
+                bits: 8,
+                black: 0,
+                scale: 1.0,
+            });
+            let e = AravisSource::open("fake", info, Some("Mono12")).unwrap_err();
+            let text = e.to_string();
+            assert!(
+                text.contains("Mono12 is not offered") && text.contains("Mono8"),
+                "{text}"
+            );
+        }
+
+        #[test]
+        fn the_fake_genicam_camera_streams_over_the_link_until_stopped() {
+            use crate::link::stream::{StreamOptions, stream};
+            use crate::link::transport::MemoryTransport;
+            use rhocap_shared::framing::{FrameDecoder, decode_envelope};
+            let info = observation(Response::Linear {
+                bits: 8,
+                black: 0,
+                scale: 1.0,
+            });
+            let source = Box::new(AravisSource::open("fake", info, Some("Mono8")).unwrap());
+            let mut t = MemoryTransport::default();
+            let stop = AtomicBool::new(false);
+            let summary = std::thread::scope(|scope| {
+                scope.spawn(|| {
+                    std::thread::sleep(std::time::Duration::from_millis(400));
+                    stop.store(true, Ordering::Relaxed);
+                });
+                stream(source, &mut t, &StreamOptions::default(), &stop).unwrap()
+            });
+            assert!(summary.source_error.is_none());
+            let bytes = t.with(|s| s.connections[0].clone());
+            let mut dec = FrameDecoder::new(64 << 20);
+            let mut observations = 0;
+            let mut last = None;
+            dec.push(&bytes, |f| {
+                let m = decode_envelope(f.unwrap()).unwrap().message;
+                if let Message::ObservationFrameV1(o) = &m {
+                    o.validate().unwrap();
+                    observations += 1;
+                }
+                last = Some(m);
+            });
+            assert!(observations >= 2, "{observations} frames in 0.4 s");
+            assert_eq!(last, Some(Message::ByeV1));
+            assert_eq!(
+                summary.stats.observation_frames_captured,
+                observations + summary.stats.observation_frames_dropped
+            );
+        }
+    }
+}
