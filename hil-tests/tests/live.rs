@@ -509,3 +509,55 @@ fn the_agent_benchmark_prints_its_table() {
         assert!(table.contains(row), "{row} missing:\n{table}");
     }
 }
+
+#[test]
+fn live_on_the_gpu_backend_meets_the_threshold() {
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let mut a = live_args(&s, &out);
+    // live_args names the CPU backend; the GPU (lavapipe in CI) instead.
+    let i = a.iter().position(|x| x == "cpu").unwrap();
+    a[i] = "gpu".into();
+    let (live, port) = start_live_tcp(&refs(&a));
+    let ag = agent(&s, &["--tcp", &format!("127.0.0.1:{port}")], &LOSSLESS);
+    finish_ok(ag, "agent");
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert!(stdout.starts_with("gpu backend: 6 frames read"), "{stdout}");
+    assert!(out.join("replica.png").exists());
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    assert!(
+        mae < MAX_MAE && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+}
+
+#[test]
+fn live_ctrl_c_writes_what_was_fused() {
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
+    // Real time: 0.2 s a frame, so Ctrl-C lands mid-stream.
+    let ag = agent(
+        &s,
+        &["--tcp", &format!("127.0.0.1:{port}")],
+        &["--pace", "timestamps", "--retry-secs", "2"],
+    );
+    live.wait_for_line("frame 2 ", WAIT);
+    let killed = std::process::Command::new("kill")
+        .args(["-INT", &live.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert!(stdout.contains("ended: stopped (Ctrl-C)"), "{stdout}");
+    let r = json(&out.join("report.json"));
+    assert_eq!(r["interrupted"], true);
+    let read = r["frames_read"].as_u64().unwrap();
+    assert!((2..6).contains(&read), "{read}");
+    assert!(r["estimated_texels"].as_u64().unwrap() > 0);
+    assert!(out.join("albedo.exr").exists());
+    // The agent, its host gone, gives up on the link and says so.
+    let (status, _, agent_err) = ag.finish(WAIT);
+    assert!(!status.success());
+    assert!(agent_err.contains("giving up"), "{agent_err}");
+}

@@ -373,6 +373,14 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         snapshots: 0,
     };
     let mut outcome = pipeline::reconstruct(&mesh, source, &options, &mut progress, &stop)?;
+    if stop.load(Ordering::Relaxed) {
+        // The pipeline sees Ctrl-C before it asks the link for more.
+        counters
+            .lock()
+            .unwrap()
+            .ended
+            .get_or_insert_with(|| "stopped (Ctrl-C)".into());
+    }
     let c = counters.lock().unwrap().clone();
     let r = &mut outcome.report;
     r.interrupted = stop.load(Ordering::Relaxed);
