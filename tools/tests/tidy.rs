@@ -64,6 +64,12 @@ fn the_agent_never_links_the_gpu_or_the_host() {
             "obvhs",
             "exr",
             "tobj",
+            // Camera stacks are features: the default build needs neither
+            // libclang nor Aravis.
+            "v4l",
+            "v4l2-sys-mit",
+            "aravis",
+            "aravis-sys",
         ],
     );
 }

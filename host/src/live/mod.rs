@@ -84,7 +84,8 @@ pub struct LiveArgs {
     pub lights: usize,
     #[arg(long, value_enum, default_value_t = Extractor::Inversion)]
     pub extractor: Extractor,
-    /// Write the atlases (and replica) every N frames, or every N seconds with `Ns`.
+    /// Write the atlases (and replica) every N frames, or every N seconds with `Ns`
+    /// (checked as frames are fused).
     #[arg(long)]
     pub write_every: Option<WriteEvery>,
     /// Record the received stream to this file (replay: rhocap reconstruct FILE --mesh M).
