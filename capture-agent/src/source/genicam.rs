@@ -196,7 +196,8 @@ mod device {
                                 }));
                                 break;
                             };
-                            if buf.status() != aravis::BufferStatus::Success {
+                            let status = buf.status();
+                            if status != aravis::BufferStatus::Success {
                                 // A damaged frame (lost packets): try the next one.
                                 failed_in_a_row += 1;
                                 o.stream.push_buffer(buf);
@@ -204,7 +205,9 @@ mod device {
                                     let _ = tx.send(Err(SourceError::Lost {
                                         name: name.clone(),
                                         frames,
-                                        reason: "ten damaged frames in a row".into(),
+                                        reason: format!(
+                                            "ten damaged frames in a row (the last: {status:?})"
+                                        ),
                                     }));
                                     break;
                                 }
@@ -384,6 +387,58 @@ mod device {
                 summary.stats.observation_frames_captured,
                 observations + summary.stats.observation_frames_dropped
             );
+        }
+
+        /// Aravis's GigE Vision fake camera as a separate process on
+        /// 127.0.0.1: discovery, GVCP control and GVSP streaming for real.
+        #[test]
+        fn a_gige_vision_fake_camera_on_loopback_streams_frames() {
+            struct Killed(std::process::Child);
+            impl Drop for Killed {
+                fn drop(&mut self) {
+                    let _ = self.0.kill();
+                    let _ = self.0.wait();
+                }
+            }
+            let _fake = Killed(
+                std::process::Command::new("arv-fake-gv-camera-0.8")
+                    .args(["-i", "127.0.0.1", "-s", "RHOCAPGV"])
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null())
+                    .spawn()
+                    .expect(
+                        "arv-fake-gv-camera-0.8 (apt aravis-tools; scripts/setup.sh installs it)",
+                    ),
+            );
+            let info = observation(Response::Linear {
+                bits: 16,
+                black: 0,
+                scale: 1.0,
+            });
+            // The fake answers once it has bound its port.
+            let mut opened = None;
+            for _ in 0..50 {
+                match AravisSource::open("127.0.0.1", info.clone(), Some("Mono16")) {
+                    Ok(s) => {
+                        opened = Some(s);
+                        break;
+                    }
+                    Err(_) => std::thread::sleep(std::time::Duration::from_millis(100)),
+                }
+            }
+            let mut s = opened.expect("the GigE Vision fake answers on 127.0.0.1");
+            let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
+            for _ in 0..3 {
+                let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
+                    panic!("no frame")
+                };
+                let Message::ObservationFrameV1(o) = p.process(f).unwrap() else {
+                    panic!("not an observation")
+                };
+                o.validate().unwrap();
+                let r = o.pixels.to_radiance(o.exposure_scale);
+                assert!(r.iter().any(|v| *v > 0.0), "an empty frame");
+            }
         }
     }
 }
