@@ -389,20 +389,24 @@ mod device {
             );
         }
 
-        /// Aravis's GigE Vision fake camera as a separate process on
-        /// 127.0.0.1: discovery, GVCP control and GVSP streaming for real.
-        #[test]
-        fn a_gige_vision_fake_camera_on_loopback_streams_frames() {
-            struct Killed(std::process::Child);
-            impl Drop for Killed {
-                fn drop(&mut self) {
-                    let _ = self.0.kill();
-                    let _ = self.0.wait();
-                }
+        struct Killed(std::process::Child);
+        impl Drop for Killed {
+            fn drop(&mut self) {
+                let _ = self.0.kill();
+                let _ = self.0.wait();
             }
-            let _fake = Killed(
+        }
+
+        /// Starts `arv-fake-gv-camera-0.8` on 127.0.0.1 and opens it.
+        fn gige_fake(
+            extra: &[&std::ffi::OsStr],
+            info: &CameraInfo,
+            pixel_format: &str,
+        ) -> (Killed, AravisSource) {
+            let fake = Killed(
                 std::process::Command::new("arv-fake-gv-camera-0.8")
-                    .args(["-i", "127.0.0.1", "-s", "RHOCAPGV"])
+                    .args(["-i", "127.0.0.1"])
+                    .args(extra)
                     .stdout(std::process::Stdio::null())
                     .stderr(std::process::Stdio::null())
                     .spawn()
@@ -410,23 +414,28 @@ mod device {
                         "arv-fake-gv-camera-0.8 (apt aravis-tools; scripts/setup.sh installs it)",
                     ),
             );
+            // The fake answers once it has bound its port.
+            let t0 = std::time::Instant::now();
+            loop {
+                match AravisSource::open("127.0.0.1", info.clone(), Some(pixel_format)) {
+                    Ok(s) => return (fake, s),
+                    Err(e) if t0.elapsed().as_secs() >= 10 => {
+                        panic!("the GigE Vision fake does not answer on 127.0.0.1: {e}")
+                    }
+                    Err(_) => std::thread::sleep(std::time::Duration::from_millis(100)),
+                }
+            }
+        }
+
+        /// Aravis's GigE Vision fake camera as a separate process on
+        /// 127.0.0.1: discovery, GVCP control and GVSP streaming for real.
+        fn stock_gige_fake_streams_mono16() {
             let info = observation(Response::Linear {
                 bits: 16,
                 black: 0,
                 scale: 1.0,
             });
-            // The fake answers once it has bound its port.
-            let mut opened = None;
-            for _ in 0..50 {
-                match AravisSource::open("127.0.0.1", info.clone(), Some("Mono16")) {
-                    Ok(s) => {
-                        opened = Some(s);
-                        break;
-                    }
-                    Err(_) => std::thread::sleep(std::time::Duration::from_millis(100)),
-                }
-            }
-            let mut s = opened.expect("the GigE Vision fake answers on 127.0.0.1");
+            let (_fake, mut s) = gige_fake(&[], &info, "Mono16");
             let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
             for _ in 0..3 {
                 let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
@@ -439,6 +448,55 @@ mod device {
                 let r = o.pixels.to_radiance(o.exposure_scale);
                 assert!(r.iter().any(|v| *v > 0.0), "an empty frame");
             }
+        }
+
+        /// The stock fake XML has no Mono12: extended with it, the GigE
+        /// fake streams 12-bit frames (12 bits in 16) that the agent reads
+        /// through the logarithmic response. (The fake's own fill pattern
+        /// knows no Mono12, so the pixel values are whatever it leaves.)
+        fn extended_gige_fake_streams_mono12() {
+            let (xml, _) = aravis::FakeCamera::new("rhocap-xml").genicam_xml();
+            let anchor = "<pValue>PixelFormatRegister</pValue>";
+            assert!(xml.contains(anchor), "the fake's XML changed");
+            let mono12 = "<EnumEntry Name=\"Mono12\" NameSpace=\"Standard\">\n\t\t\t<Value>17825797</Value>\n\t\t</EnumEntry>\n\t\t";
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("fake-mono12.xml");
+            std::fs::write(&path, xml.replacen(anchor, &format!("{mono12}{anchor}"), 1)).unwrap();
+            let info = observation(Response::Log(rhocap_shared::radiance::LogResponse {
+                min_radiance: 1e-3,
+                max_radiance: 1e9,
+                bits: 12,
+            }));
+            let (_fake, mut s) = gige_fake(&["-g".as_ref(), path.as_os_str()], &info, "Mono12");
+            let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
+            for _ in 0..3 {
+                let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
+                    panic!("no frame")
+                };
+                let FramePixels::Codes { format, bytes, .. } = &f.pixels else {
+                    panic!("codes expected")
+                };
+                assert_eq!(*format, PixelFormat::Y12);
+                assert_eq!(bytes.len(), (f.width * f.height * 2) as usize);
+                let Message::ObservationFrameV1(o) = p.process(f).unwrap() else {
+                    panic!("not an observation")
+                };
+                o.validate().unwrap();
+                let r = o.pixels.to_radiance(o.exposure_scale);
+                // Every code maps into the response's range.
+                assert!(
+                    r.iter().all(|v| (9e-4..=1.001e9).contains(v)),
+                    "out of range"
+                );
+            }
+        }
+
+        /// One test, so that only one fake holds the GigE Vision control
+        /// port (3956) on 127.0.0.1 at a time.
+        #[test]
+        fn gige_vision_fakes_on_loopback_stream_16_and_12_bit_frames() {
+            stock_gige_fake_streams_mono16();
+            extended_gige_fake_streams_mono12();
         }
     }
 }
