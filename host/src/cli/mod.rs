@@ -36,6 +36,8 @@ pub enum Command {
     /// Measure speed against accuracy over the lighting ladder and the
     /// other knobs, on captures with ground truth: a table and a plot.
     Tradeoff(TradeoffArgs),
+    /// Reconstruct live from the agent's stream (TCP or serial).
+    Live(crate::live::LiveArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -252,6 +254,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Reconstruct(args) => reconstruct(&args),
         Command::Eval(args) => eval(&args),
+        Command::Live(args) => crate::live::run(&args),
         Command::Record(args) => {
             let capture = crate::ingest::capture::read_capture(&args.capture)?;
             let n = crate::ingest::recording::write_recording(&capture, &args.out)?;
