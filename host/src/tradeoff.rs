@@ -255,6 +255,14 @@ pub fn grid(atlas: u32, gpu: bool, cpu: bool) -> Vec<Config> {
             },
         );
     }
+    push(
+        "precision",
+        Backend::Gpu,
+        Settings {
+            precision: Some(Precision::F16),
+            ..paper(Backend::Gpu)
+        },
+    );
     for g in [16, 32, 128] {
         push(
             "env grid",

@@ -202,7 +202,8 @@ fn scaled(frames: &[LoadedFrame], k: f32) -> Vec<LoadedFrame> {
 
 /// Night (10⁻³ of the synthetic scene's radiance) to direct sun (10⁹):
 /// no f16 overflow, no NaN, and the same albedo, since ρ = πL/E does not
-/// depend on the light's level. The CPU also runs in f16 and f32.
+/// depend on the light's level. The CPU also runs in f16 and f32, the GPU
+/// with f16 storage.
 #[test]
 fn radiance_from_night_to_sun_gives_the_same_albedo() {
     let s = scene(SceneKind::Convex);
@@ -227,6 +228,12 @@ fn radiance_from_night_to_sun_gives_the_same_albedo() {
             assert_finite(&r, &case);
             let d = mean_abs_difference(&r.atlases.albedo, &base[0].atlases.albedo);
             assert!(d < 2e-3, "{case} cpu {}: {d}", p.name());
+            if p == Precision::F16 {
+                let r = run(Which::Gpu, &s, &s.mesh, &frames, &st);
+                assert_finite(&r, &case);
+                let d = mean_abs_difference(&r.atlases.albedo, &base[1].atlases.albedo);
+                assert!(d < 2e-3, "{case} gpu f16: {d}");
+            }
         }
     }
 }

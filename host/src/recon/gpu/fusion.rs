@@ -1,7 +1,7 @@
 //! Ratio and fusion pass: ρ_t = πL/E with the reference's rules, fused into
 //! per-texel f32 accumulators on the GPU. Read back only when written out.
 
-use super::resources::{bind_group, compute_pipeline, storage_buffer, uniform_buffer, view};
+use super::resources::{bind_group, compute_pipeline_with, storage_buffer, uniform_buffer, view};
 use super::{GpuContext, GpuError, shaders};
 use crate::recon::fusion::TexelAccumulator;
 use crate::recon::{FrameStats, FusionRule, ReflectanceRules};
@@ -42,8 +42,15 @@ impl Fusion {
         size: u32,
         rule: FusionRule,
         rules: &ReflectanceRules,
+        storage_f16: bool,
     ) -> Self {
-        let pipeline = compute_pipeline(ctx, "fusion", shaders::FUSION, "cs_fusion");
+        let pipeline = compute_pipeline_with(
+            ctx,
+            "fusion",
+            shaders::FUSION,
+            "cs_fusion",
+            &[("STORAGE_F16", if storage_f16 { 1.0 } else { 0.0 })],
+        );
         let uniform = uniform_buffer(ctx, "fusion", 32);
         let (rule_id, lambda) = match rule {
             FusionRule::Mean => (0, 0.0),
@@ -177,7 +184,14 @@ mod tests {
             "total",
             bytemuck::cast_slice(&[[10.0f32, 10.0, 10.0, 1.0]]),
         );
-        for rule in [FusionRule::Mean, FusionRule::Exponential { lambda: 0.02 }] {
+        for (rule, f16) in [
+            (FusionRule::Mean, false),
+            (FusionRule::Exponential { lambda: 0.02 }, false),
+            (FusionRule::Mean, true),
+            (FusionRule::Exponential { lambda: 0.02 }, true),
+        ] {
+            // f16 storage: 0.4 is kept as the nearest half, 0.39990234.
+            let tol = if f16 { 3e-4 } else { 1e-5 };
             let f = Fusion::new(
                 &ctx,
                 &obs,
@@ -186,6 +200,7 @@ mod tests {
                 size,
                 rule,
                 &ReflectanceRules::default(),
+                f16,
             );
             const FRAMES: usize = 100_000;
             for _ in 0..FRAMES / 5000 {
@@ -200,8 +215,8 @@ mod tests {
                 assert_eq!(a.count, FRAMES as u32, "{rule:?}");
                 for c in 0..3 {
                     assert!(
-                        (a.mean[c] - 0.4).abs() < 1e-5,
-                        "{rule:?}: mean {:?}",
+                        (a.mean[c] - 0.4).abs() < tol,
+                        "{rule:?} f16 {f16}: mean {:?}",
                         a.mean
                     );
                     assert!(a.spread[c].abs() < 1e-6, "{rule:?}: spread {:?}", a.spread);

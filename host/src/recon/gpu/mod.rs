@@ -103,11 +103,10 @@ fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
             "the GPU backend bounces light with the environment model only, not {model}; use --lighting environment or --backend cpu"
         )));
     }
-    if let Some(p) = settings.precision.filter(|&p| p != super::Precision::F32) {
-        return Err(GpuError::Unsupported(format!(
-            "the GPU backend computes in f32, not {}; use --backend cpu",
-            p.name()
-        )));
+    if settings.precision == Some(super::Precision::F64) {
+        return Err(GpuError::Unsupported(
+            "the GPU backend computes in f32 (and stores in f16 with --precision f16), not f64; use --backend cpu".into(),
+        ));
     }
     Ok(model)
 }
@@ -220,6 +219,7 @@ impl GpuReconstruction {
             n,
             settings.fusion,
             &settings.reflectance,
+            settings.precision == Some(super::Precision::F16),
         );
         let replica = replica::ReplicaPass::new(
             &ctx,

@@ -31,6 +31,10 @@ struct Stats {
 @group(0) @binding(6) var<storage, read_write> acc_spread: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> acc_count: array<u32>;
 
+// --precision f16: the fused estimate and its spread are kept as half
+// floats between frames (arithmetic stays f32), as the CPU's f16 storage.
+override STORAGE_F16: bool = false;
+
 @compute @workgroup_size(8, 8)
 fn cs_fusion(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= fusion.width || gid.y >= fusion.height) {
@@ -85,6 +89,10 @@ fn cs_fusion(@builtin(global_invocation_id) gid: vec3<u32>) {
             spread = (1.0 - alpha) * (spread + alpha * delta * delta);
         }
         weight += confidence;
+    }
+    if (STORAGE_F16) {
+        mean = quantizeToF16(mean);
+        spread = quantizeToF16(spread);
     }
     acc_mean[index] = vec4<f32>(mean, weight);
     acc_spread[index] = vec4<f32>(spread, sp.w + confidence * confidence);
