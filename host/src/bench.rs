@@ -191,7 +191,8 @@ fn frame<'a>(inp: &'a Inputs, i: usize) -> Frame<'a> {
 
 /// Runs the benchmark and returns the printed table.
 /// `ladder`: also time the GPU's other lighting rungs (SH9, sun + SH9,
-/// lights without shadows, the whole environment) on the same frames.
+/// lights without shadows, ray-traced lights, the whole environment) on the
+/// same frames.
 pub fn run(
     configs: &[BenchConfig],
     with_cpu: bool,
@@ -314,6 +315,7 @@ pub fn run(
                     LightingModel::Sh9,
                     LightingModel::SunSh9,
                     LightingModel::Lights,
+                    LightingModel::RayTraced,
                     LightingModel::Environment,
                 ] {
                     gpu.set_profiling(false);

@@ -148,6 +148,7 @@ pub fn grid(atlas: u32, gpu: bool, cpu: bool) -> Vec<Config> {
         LightingModel::SunSh9,
         LightingModel::Lights,
         LightingModel::ShadowMaps,
+        LightingModel::RayTraced,
         LightingModel::Environment,
     ];
     for m in gpu_models {

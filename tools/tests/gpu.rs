@@ -405,7 +405,7 @@ fn every_gpu_lighting_model_matches_the_cpu() {
         (SceneKind::Convex, scene(SceneKind::Convex, 6)),
         (SceneKind::Concave, scene(SceneKind::Concave, 6)),
     ];
-    for model in [Sh9, SunSh9, Lights, ShadowMaps, Environment] {
+    for model in [Sh9, SunSh9, Lights, ShadowMaps, RayTraced, Environment] {
         for (kind, s) in &scenes {
             let settings = Settings {
                 lighting: Some(model),
@@ -440,7 +440,7 @@ fn every_gpu_lighting_model_matches_the_cpu() {
 fn models_the_gpu_lacks_fall_back_to_the_cpu_with_a_reason() {
     use rhocap_host::recon::LightingModel::*;
     let s = scene(SceneKind::Convex, 1);
-    for (model, bounces) in [(RayTraced, 0), (ShadowMaps, 1)] {
+    for (model, bounces) in [(RayTraced, 1), (ShadowMaps, 1)] {
         let settings = Settings {
             lighting: Some(model),
             bounces,

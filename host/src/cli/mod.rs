@@ -93,7 +93,7 @@ pub struct BenchArgs {
     /// Leave the GPU backend out.
     #[arg(long)]
     pub no_gpu: bool,
-    /// Also time the GPU's other lighting models (sh9, sun-sh9, lights, environment).
+    /// Also time the GPU's other lighting models (sh9, sun-sh9, lights, ray-traced, environment).
     #[arg(long)]
     pub ladder: bool,
 }

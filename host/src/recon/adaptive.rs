@@ -412,6 +412,7 @@ pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
             LightingModel::SunSh9,
             LightingModel::Lights,
             LightingModel::ShadowMaps,
+            LightingModel::RayTraced,
             LightingModel::Environment,
         ]
         .into_iter()
@@ -436,7 +437,7 @@ pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
                         model: LightingModel::Environment,
                         bounces: b,
                     },
-                    cost: 4.0 + b as f64,
+                    cost: 5.0 + b as f64,
                 },
             ));
         }

@@ -11,6 +11,7 @@ pub enum Mode {
     SunSh9,
     Lights,
     ShadowMaps,
+    RayTraced,
 }
 
 #[derive(Debug)]
@@ -19,6 +20,8 @@ pub struct Irradiance {
     bind: wgpu::BindGroup,
     unshadowed_pipeline: wgpu::ComputePipeline,
     unshadowed_bind: wgpu::BindGroup,
+    ray_pipeline: wgpu::ComputePipeline,
+    ray_bind: wgpu::BindGroup,
     sun_sky_pipeline: wgpu::ComputePipeline,
     sun_sky_bind: wgpu::BindGroup,
     /// Irradiance the lights do not carry, added to their total.
@@ -54,6 +57,7 @@ impl Irradiance {
         normal: &wgpu::Texture,
         observation_atlas: &wgpu::Texture,
         size: u32,
+        bvh: &super::bvh::GpuBvh,
     ) -> Self {
         let pipeline = compute_pipeline(ctx, "irradiance", shaders::IRRADIANCE, "cs_irradiance");
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
@@ -79,6 +83,16 @@ impl Irradiance {
         let light_frames =
             storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
         let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
+        let bvh_nodes = super::resources::storage_buffer_init(
+            ctx,
+            "bvh nodes",
+            bytemuck::cast_slice(&bvh.nodes),
+        );
+        let bvh_triangles = super::resources::storage_buffer_init(
+            ctx,
+            "bvh triangles",
+            bytemuck::cast_slice(&bvh.triangles),
+        );
         let extra_total = uniform("extra light total", 16);
         let (position_view, normal_view, observation_view) =
             (view(position), view(normal), view(observation_atlas));
@@ -94,6 +108,8 @@ impl Irradiance {
             frames_uniform.as_entire_binding(),
             cap_lut.as_entire_binding(),
             sh9_uniform.as_entire_binding(),
+            bvh_nodes.as_entire_binding(),
+            bvh_triangles.as_entire_binding(),
         ];
         let bind = bind_group(
             ctx,
@@ -114,6 +130,19 @@ impl Irradiance {
             ctx,
             "irradiance (no shadows)",
             &unshadowed_pipeline.get_bind_group_layout(0),
+            &entries,
+        );
+        let ray_pipeline = compute_pipeline_with(
+            ctx,
+            "irradiance (ray-traced)",
+            shaders::IRRADIANCE,
+            "cs_irradiance",
+            &[("RAY_TRACED", 1.0)],
+        );
+        let ray_bind = bind_group(
+            ctx,
+            "irradiance (ray-traced)",
+            &ray_pipeline.get_bind_group_layout(0),
             &entries,
         );
         let sun_sky_pipeline = compute_pipeline_with(
@@ -160,6 +189,8 @@ impl Irradiance {
             ],
         );
         Self {
+            ray_pipeline,
+            ray_bind,
             sun_sky_pipeline,
             sun_sky_bind,
             extra_total,
@@ -234,6 +265,7 @@ impl Irradiance {
         let (pipeline, bind) = match mode {
             Mode::ShadowMaps => (&self.pipeline, &self.bind),
             Mode::SunSh9 => (&self.sun_sky_pipeline, &self.sun_sky_bind),
+            Mode::RayTraced => (&self.ray_pipeline, &self.ray_bind),
             _ => (&self.unshadowed_pipeline, &self.unshadowed_bind),
         };
         pass.set_pipeline(pipeline);

@@ -7,6 +7,7 @@
 //! written out). Each pass lives in its own module and is tested against
 //! the CPU reference.
 
+pub mod bvh;
 pub mod context;
 pub mod environment;
 pub mod fusion;
@@ -83,11 +84,12 @@ pub struct GpuReconstruction {
 }
 
 /// The rungs this backend implements.
-const GPU_MODELS: [LightingModel; 5] = [
+const GPU_MODELS: [LightingModel; 6] = [
     LightingModel::Sh9,
     LightingModel::SunSh9,
     LightingModel::Lights,
     LightingModel::ShadowMaps,
+    LightingModel::RayTraced,
     LightingModel::Environment,
 ];
 
@@ -95,7 +97,7 @@ fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
     let model = settings.lighting.unwrap_or(LightingModel::ShadowMaps);
     if !GPU_MODELS.contains(&model) {
         return Err(GpuError::Unsupported(format!(
-            "the GPU backend implements the sh9, sun-sh9, lights, shadow-maps and environment lighting models, not {model}; use --backend cpu"
+            "the GPU backend does not implement the {model} lighting model; use --backend cpu"
         )));
     }
     if settings.bounces > 0 && model != LightingModel::Environment {
@@ -210,6 +212,8 @@ impl GpuReconstruction {
             &geometry.normal,
             &texturing.atlas,
             n,
+            // The shadow atlas's frame: radius with its 1 % margin.
+            &bvh::build(mesh, centre, radius * 1.01),
         );
         let fusion = fusion::Fusion::new(
             &ctx,
@@ -387,6 +391,7 @@ impl Reconstruction for GpuReconstruction {
             LightingModel::Sh9 => irradiance::Mode::Sh9,
             LightingModel::SunSh9 => irradiance::Mode::SunSh9,
             LightingModel::Lights => irradiance::Mode::Lights,
+            LightingModel::RayTraced => irradiance::Mode::RayTraced,
             _ => irradiance::Mode::ShadowMaps,
         };
         // Sun + SH9: the sun is the one light (shadow-mapped), the sky

@@ -14,6 +14,7 @@ pub const IRRADIANCE: &str = wgsl!(
     "common.wgsl",
     "shadow_lookup.wgsl",
     "sh9.wgsl",
+    "ray_trace.wgsl",
     "irradiance.wgsl"
 );
 pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");

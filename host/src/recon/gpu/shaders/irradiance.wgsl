@@ -23,6 +23,9 @@ override SHADOWS: bool = true;
 // The "sun + SH9" rung: the lights are the sun alone, with its shadow, and
 // the rest of the sky comes from nine coefficients without visibility.
 override SKY_SH9: bool = false;
+// The ray-traced rung: a shadow ray per texel and light through the BVH
+// instead of the shadow maps (ray_trace.wgsl).
+override RAY_TRACED: bool = false;
 @group(0) @binding(10) var<uniform> sky_sh: array<vec4<f32>, 9>;
 
 // cosine_factor through light j's table (see common.wgsl).
@@ -61,7 +64,13 @@ fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
             continue;
         }
         var v = 1.0;
-        if (SHADOWS) {
+        if (RAY_TRACED) {
+            // The CPU's origin offset: 10⁻⁴ of the mesh's size along n.
+            let o = pos.xyz / params.radius + n * 2e-4;
+            if (ray_occluded(o, shadow_ray_direction(light.direction, n))) {
+                v = 0.0;
+            }
+        } else if (SHADOWS) {
             v = shadow_visibility(params, j, light_frames[j], pos.xyz, n);
         }
         e += light.irradiance * (f * v);
