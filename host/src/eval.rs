@@ -148,6 +148,19 @@ pub fn patch_table(estimate: &RgbaImage, patches: &[Patch]) -> Vec<PatchRow> {
         .collect()
 }
 
+/// Mean over the texels estimated in both atlases of the per-channel mean
+/// |a − b| (comparing two reconstructions, e.g. two backends).
+pub fn mean_abs_difference(a: &RgbaImage, b: &RgbaImage) -> f64 {
+    let (mut d, mut n) = (0.0, 0.0f64);
+    for (a, b) in a.pixels.iter().zip(&b.pixels) {
+        if a[3] > 0.0 && b[3] > 0.0 {
+            d += (0..3).map(|k| (a[k] - b[k]).abs() as f64).sum::<f64>() / 3.0;
+            n += 1.0;
+        }
+    }
+    d / n.max(1.0)
+}
+
 /// Plain-text table of metrics.
 pub fn format_metrics(label: &str, m: &Metrics) -> String {
     format!(

@@ -425,21 +425,27 @@ pub fn reconstruct(
         };
         if let Some((i, f)) = first {
             let env = Environment::new(f.environment.clone(), world_from_environment);
-            let gpu_available = match requested {
-                Some(Backend::Gpu) => true,
-                Some(Backend::Cpu) => false,
-                None => match crate::recon::gpu::GpuContext::new() {
-                    Ok(_) => true,
+            use crate::recon::adaptive::GpuKind;
+            let gpu = match requested {
+                Some(Backend::Cpu) => GpuKind::None,
+                _ => match crate::recon::gpu::GpuContext::new() {
+                    Ok(ctx) if ctx.adapter_info.device_type == wgpu::DeviceType::Cpu => {
+                        GpuKind::Software
+                    }
+                    Ok(_) => GpuKind::Hardware,
                     Err(e) => {
-                        tracing::warn!("{e}; using the CPU backend");
-                        false
+                        // make_backend reports it where the GPU was asked for.
+                        if requested.is_none() {
+                            tracing::warn!("{e}; using the CPU backend");
+                        }
+                        GpuKind::None
                     }
                 },
             };
             let cpu_allowed = requested != Some(Backend::Gpu);
             let mut a = Adaptive {
                 probe: crate::recon::adaptive::SceneProbe::new(mesh),
-                candidates: crate::recon::adaptive::candidates(gpu_available, cpu_allowed),
+                candidates: crate::recon::adaptive::candidates_for(gpu, cpu_allowed),
                 tolerance,
                 signature: crate::recon::adaptive::LightSignature::of(&env),
                 albedo: 0.5,

@@ -143,49 +143,28 @@ pub fn grid(atlas: u32, gpu: bool, cpu: bool) -> Vec<Config> {
             });
         }
     };
-    let gpu_models = [
-        LightingModel::Sh9,
-        LightingModel::SunSh9,
-        LightingModel::Lights,
-        LightingModel::ShadowMaps,
-        LightingModel::RayTraced,
-        LightingModel::Environment,
-    ];
-    for m in gpu_models {
-        push(
-            "model",
-            Backend::Gpu,
-            Settings {
-                lighting: Some(m),
-                ..base.clone()
-            },
-        );
-    }
-    for m in LightingModel::LADDER {
-        push(
-            "model",
-            Backend::Cpu,
-            Settings {
-                lighting: Some(m),
-                ..base.clone()
-            },
-        );
-    }
-    for (backend, b) in [
-        (Backend::Gpu, 1),
-        (Backend::Gpu, 2),
-        (Backend::Cpu, 1),
-        (Backend::Cpu, 2),
-    ] {
-        push(
-            "model",
-            backend,
-            Settings {
-                lighting: Some(LightingModel::Environment),
-                bounces: b,
-                ..base.clone()
-            },
-        );
+    for backend in [Backend::Gpu, Backend::Cpu] {
+        for m in LightingModel::LADDER {
+            push(
+                "model",
+                backend,
+                Settings {
+                    lighting: Some(m),
+                    ..base.clone()
+                },
+            );
+        }
+        for bounces in 1..=2 {
+            push(
+                "model",
+                backend,
+                Settings {
+                    lighting: Some(LightingModel::Environment),
+                    bounces,
+                    ..base.clone()
+                },
+            );
+        }
     }
     // The paper's model on each backend: shadow maps (GPU) and ray-traced
     // lights (CPU), with one knob varied at a time.

@@ -12,6 +12,7 @@
 //! (end_to_end.rs, gpu.rs).
 
 use glam::{DVec2, DVec3};
+use rhocap_host::eval::mean_abs_difference;
 use rhocap_host::image::{RgbImage, RgbaImage};
 use rhocap_host::ingest::capture::{Capture, EnvCache, LoadedFrame, read_capture};
 use rhocap_host::lighting::Environment;
@@ -151,17 +152,6 @@ fn mae(scene: &Scene, mesh: &Mesh, r: &Run) -> f64 {
         .0
         .unwrap()
         .mae
-}
-
-fn mean_abs_difference(a: &RgbaImage, b: &RgbaImage) -> f64 {
-    let (mut d, mut n) = (0.0, 0.0f64);
-    for (a, b) in a.pixels.iter().zip(&b.pixels) {
-        if a[3] > 0.0 && b[3] > 0.0 {
-            d += (0..3).map(|k| (a[k] - b[k]).abs() as f64).sum::<f64>() / 3.0;
-            n += 1.0;
-        }
-    }
-    d / n.max(1.0)
 }
 
 /// Runs one case on both backends and hands each run to `expect`.

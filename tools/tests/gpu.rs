@@ -5,6 +5,7 @@
 //! `WGPU_BACKEND=vulkan` (scripts/test.sh sets it) so that a run can never
 //! silently test a GL fallback instead.
 
+use rhocap_host::eval::mean_abs_difference;
 use rhocap_host::ingest::capture::{Capture, EnvCache, LoadedFrame, read_capture};
 use rhocap_host::lighting::{DirectionalLight, Environment, Extractor, extract_lights};
 use rhocap_host::pipeline::{Backend, Quiet, RunOptions, reconstruct_capture};
@@ -378,20 +379,6 @@ fn gpu_estimate_is_the_same_for_a_1_mm_and_a_100_m_object() {
         eprintln!("gpu scale {scale}: MAE {m:.4} (scale 1: {base:.4})");
         assert!((m - base).abs() < 0.002, "scale {scale}: {m} vs {base}");
     }
-}
-
-fn mean_abs_difference(
-    a: &rhocap_host::image::RgbaImage,
-    b: &rhocap_host::image::RgbaImage,
-) -> f64 {
-    let (mut d, mut n) = (0.0, 0.0f64);
-    for (a, b) in a.pixels.iter().zip(&b.pixels) {
-        if a[3] > 0.0 && b[3] > 0.0 {
-            d += (0..3).map(|k| (a[k] - b[k]).abs() as f64).sum::<f64>() / 3.0;
-            n += 1.0;
-        }
-    }
-    d / n.max(1.0)
 }
 
 /// The GPU's rungs of the lighting ladder against the CPU's, whole runs on

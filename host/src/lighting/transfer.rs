@@ -227,27 +227,10 @@ impl Transfer {
         for b in exclude {
             env.pixels[b.index] = [0.0; 3];
         }
-        let env = &env;
+        let weights = self.weights(&env);
         let per: Vec<[f64; 3]> = (0..self.texels.len())
             .into_par_iter()
-            .map(|i| {
-                let mask = &self.masks[i * self.words_per_texel..(i + 1) * self.words_per_texel];
-                let n = self.normals[i];
-                let mut e = [0.0; 3];
-                for (w, &bits) in mask.iter().enumerate() {
-                    let mut b = bits;
-                    while b != 0 {
-                        let k = w * 64 + b.trailing_zeros() as usize;
-                        b &= b - 1;
-                        let weight = n.dot(self.directions[k]) * self.solid_angles[k];
-                        let l = env.pixels[k];
-                        for c in 0..3 {
-                            e[c] += l[c] as f64 * weight;
-                        }
-                    }
-                }
-                e
-            })
+            .map(|i| self.texel_irradiance(i, &weights))
             .collect();
         let mut out = vec![[0.0; 3]; atlas_texels];
         for (i, &t) in self.texels.iter().enumerate() {

@@ -401,75 +401,65 @@ pub fn choose(analysis: &Analysis, candidates: &[Candidate], tolerance: f64) -> 
     })
 }
 
-/// The rungs of the CPU and the GPU backends and their relative cost. GPU
-/// rungs are cheaper than any CPU rung (the bench and trade tables measure
-/// by how much); within a backend, the ladder's order.
-pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
+/// Which GPU the GPU backend's rungs would run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GpuKind {
+    None,
+    /// A hardware GPU: every GPU rung is cheaper than every CPU rung.
+    Hardware,
+    /// A software rasterizer (lavapipe): measured no faster than the CPU
+    /// backend rung for rung (docs/tradeoff), so ranked just after the
+    /// CPU's same rung.
+    Software,
+}
+
+/// The rungs of the CPU and the GPU backends and their relative cost: the
+/// ladder's order within a backend, the backends ranked by `gpu`.
+pub fn candidates_for(gpu: GpuKind, cpu: bool) -> Vec<(bool, Candidate)> {
     let mut out = Vec::new();
-    if gpu {
-        for (k, m) in [
-            LightingModel::Sh9,
-            LightingModel::SunSh9,
-            LightingModel::Lights,
-            LightingModel::ShadowMaps,
-            LightingModel::RayTraced,
-            LightingModel::Environment,
-        ]
-        .into_iter()
-        .enumerate()
-        {
+    let bases = [
+        (
+            true,
+            match gpu {
+                GpuKind::None => None,
+                GpuKind::Hardware => Some(0.0),
+                GpuKind::Software => Some(10.5),
+            },
+        ),
+        (false, cpu.then_some(10.0)),
+    ];
+    for (on_gpu, base) in bases {
+        let Some(base) = base else { continue };
+        let rungs = LightingModel::LADDER
+            .into_iter()
+            .map(|model| Rung { model, bounces: 0 })
+            .chain((1..=2).map(|bounces| Rung {
+                model: LightingModel::Environment,
+                bounces,
+            }));
+        for (k, rung) in rungs.enumerate() {
             out.push((
-                true,
+                on_gpu,
                 Candidate {
-                    rung: Rung {
-                        model: m,
-                        bounces: 0,
-                    },
-                    cost: k as f64,
-                },
-            ));
-        }
-        for b in 1..=2 {
-            out.push((
-                true,
-                Candidate {
-                    rung: Rung {
-                        model: LightingModel::Environment,
-                        bounces: b,
-                    },
-                    cost: 5.0 + b as f64,
-                },
-            ));
-        }
-    }
-    if cpu {
-        let base = 10.0;
-        for (k, m) in LightingModel::LADDER.into_iter().enumerate() {
-            out.push((
-                false,
-                Candidate {
-                    rung: Rung {
-                        model: m,
-                        bounces: 0,
-                    },
+                    rung,
                     cost: base + k as f64,
-                },
-            ));
-        }
-        for b in 1..=2 {
-            out.push((
-                false,
-                Candidate {
-                    rung: Rung {
-                        model: LightingModel::Environment,
-                        bounces: b,
-                    },
-                    cost: base + 10.0 + b as f64,
                 },
             ));
         }
     }
     out
+}
+
+/// [`candidates_for`] with a hardware GPU where `gpu`.
+pub fn candidates(gpu: bool, cpu: bool) -> Vec<(bool, Candidate)> {
+    candidates_for(
+        if gpu {
+            GpuKind::Hardware
+        } else {
+            GpuKind::None
+        },
+        cpu,
+    )
 }
 
 /// The distinct rungs among `candidates`, in order.

@@ -83,23 +83,8 @@ pub struct GpuReconstruction {
     last_environment: Option<(crate::lighting::Environment, bool)>,
 }
 
-/// The rungs this backend implements.
-const GPU_MODELS: [LightingModel; 6] = [
-    LightingModel::Sh9,
-    LightingModel::SunSh9,
-    LightingModel::Lights,
-    LightingModel::ShadowMaps,
-    LightingModel::RayTraced,
-    LightingModel::Environment,
-];
-
 fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
     let model = settings.lighting.unwrap_or(LightingModel::ShadowMaps);
-    if !GPU_MODELS.contains(&model) {
-        return Err(GpuError::Unsupported(format!(
-            "the GPU backend does not implement the {model} lighting model; use --backend cpu"
-        )));
-    }
     if settings.bounces > 0 && model != LightingModel::Environment {
         return Err(GpuError::Unsupported(format!(
             "the GPU backend bounces light with the environment model only, not {model}; use --lighting environment or --backend cpu"
@@ -595,7 +580,7 @@ impl Reconstruction for GpuReconstruction {
     }
 
     fn supports(&self, model: LightingModel) -> bool {
-        GPU_MODELS.contains(&model)
+        LightingModel::LADDER.contains(&model)
     }
 
     fn set_lighting(&mut self, model: LightingModel, bounces: u32) -> Result<(), Unsupported> {
