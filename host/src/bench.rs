@@ -189,6 +189,17 @@ fn frame<'a>(inp: &'a Inputs, i: usize) -> Frame<'a> {
     }
 }
 
+/// Milliseconds per frame with frames submitted back to back and one wait
+/// at the end (after a warm-up the caller has done).
+fn pipelined_millis(gpu: &mut GpuReconstruction, inp: &Inputs, frames: usize) -> f64 {
+    let t0 = Instant::now();
+    for i in 0..frames {
+        gpu.process(&frame(inp, i));
+    }
+    gpu.context().wait();
+    t0.elapsed().as_secs_f64() * 1e3 / frames as f64
+}
+
 /// Runs the benchmark and returns the printed table.
 /// `ladder`: also time the GPU's other lighting rungs (SH9, sun + SH9,
 /// lights without shadows, ray-traced lights, the whole environment) on the
@@ -272,13 +283,7 @@ pub fn run(
             // Warm-up (pipeline compilation, first allocations), not timed.
             gpu.process(&frame(&inp, 0));
             gpu.context().wait();
-            // Pipelined: frames submitted back to back, one wait at the end.
-            let t0 = Instant::now();
-            for i in 0..cfg.frames {
-                gpu.process(&frame(&inp, i));
-            }
-            gpu.context().wait();
-            let per = t0.elapsed().as_secs_f64() * 1e3 / cfg.frames as f64;
+            let per = pipelined_millis(&mut gpu, &inp, cfg.frames);
             // Per stage: each stage submitted and waited for on its own.
             gpu.set_profiling(true);
             gpu.timings = Default::default();
@@ -322,12 +327,7 @@ pub fn run(
                     gpu.set_lighting(model, 0)?;
                     gpu.process(&frame(&inp, 0));
                     gpu.context().wait();
-                    let t0 = Instant::now();
-                    for i in 0..cfg.frames {
-                        gpu.process(&frame(&inp, i));
-                    }
-                    gpu.context().wait();
-                    let m = t0.elapsed().as_secs_f64() * 1e3 / cfg.frames as f64;
+                    let m = pipelined_millis(&mut gpu, &inp, cfg.frames);
                     let _ = writeln!(
                         out,
                         "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time)",

@@ -14,7 +14,7 @@
 use crate::image::RgbaImage;
 use crate::ingest::capture::{EnvCache, LoadedFrame, read_capture};
 use crate::lighting::Environment;
-use crate::pipeline::{Backend, capture_patches, evaluate_against, read_truth};
+use crate::pipeline::{Backend, evaluate_against, read_truth};
 use crate::recon::cpu::CpuReconstruction;
 use crate::recon::gpu::{GpuContext, GpuReconstruction};
 use crate::recon::{Frame, FusionRule, LightingModel, Precision, Reconstruction, Settings};
@@ -45,7 +45,6 @@ impl TradeCapture {
                 dir.display()
             )
         })?;
-        let _ = capture_patches(&capture);
         let mesh = Mesh::load_obj(&capture.mesh_path)?;
         let mut cache = EnvCache::default();
         let mut frames = Vec::new();

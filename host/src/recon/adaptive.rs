@@ -606,6 +606,14 @@ mod tests {
         m
     }
 
+    fn predicted(a: &Analysis, model: LightingModel, bounces: u32) -> f64 {
+        a.predictions
+            .iter()
+            .find(|p| p.rung == Rung { model, bounces })
+            .unwrap()
+            .error
+    }
+
     fn rungs() -> Vec<Rung> {
         unique_rungs(&candidates(true, true))
     }
@@ -615,19 +623,7 @@ mod tests {
         let probe = SceneProbe::new(&uv_sphere(24));
         assert!(probe.convex());
         let a = probe.analyse(&sky(None), &Settings::default(), 0.5, &rungs());
-        let err = |m| {
-            a.predictions
-                .iter()
-                .find(|p| {
-                    p.rung
-                        == Rung {
-                            model: m,
-                            bounces: 0,
-                        }
-                })
-                .unwrap()
-                .error
-        };
+        let err = |m| predicted(&a, m, 0);
         assert!(err(LightingModel::Lights) < 0.01, "{:?}", a.predictions);
         // Shadow rays near the terminator of a faceted sphere clip the
         // neighbouring facets: a small difference, not a visibility gain.
@@ -660,19 +656,7 @@ mod tests {
             "{:?}",
             a.features
         );
-        let err = |m, b| {
-            a.predictions
-                .iter()
-                .find(|p| {
-                    p.rung
-                        == Rung {
-                            model: m,
-                            bounces: b,
-                        }
-                })
-                .unwrap()
-                .error
-        };
+        let err = |m, b| predicted(&a, m, b);
         // (Leaving visibility out over-estimates E and bounces add to it:
         // the two errors partly cancel, so lights-without-shadows is not
         // always worse than ray-traced lights here. Both are far off.)

@@ -94,7 +94,7 @@ impl CpuReconstruction {
         let geometry = GeometryAtlas::build(&mesh, settings.atlas_size, settings.atlas_size);
         let (object_centre, object_radius) = mesh.bounding_sphere();
         let texels = geometry.texels.len();
-        Self {
+        let mut me = Self {
             settings,
             mesh,
             caster,
@@ -111,13 +111,9 @@ impl CpuReconstruction {
             precision,
             transfer: None,
             interreflection: None,
-        }
-        .with_settings_checked()
-    }
-
-    fn with_settings_checked(mut self) -> Self {
-        self.prepare_model();
-        self
+        };
+        me.prepare_model();
+        me
     }
 
     /// Traces what the model and bounces need and do not have yet.
