@@ -50,6 +50,132 @@ fn y12_frame(w: u32, h: u32) -> Vec<u8> {
         .collect()
 }
 
+struct MarkerRows {
+    rows: Vec<(String, f64)>,
+    /// Map + detection at the default decimation + PnP.
+    default_ms: f64,
+    note: String,
+}
+
+/// Marker tracking on a rendered frame: eight tags of 12 cm in a ring on a
+/// table, seen from 1.8 m, at both decimations.
+fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
+    use crate::pose::detect::{DetectorOptions, Gray8, MarkerDetector, luminance_of_rgb};
+    use crate::pose::layout::{MarkerLayout, MarkerPlacement, PrintedMarkers};
+    use crate::pose::pnp::{Correspondence, solve};
+    use glam::{DMat4, DVec3};
+    let markers = (0..8)
+        .map(|i| {
+            let a = i as f64 * std::f64::consts::TAU / 8.0;
+            let m = DMat4::from_translation(DVec3::new(0.6 * a.cos(), 0.0, 0.6 * a.sin()))
+                * DMat4::from_rotation_y(-a)
+                * DMat4::from_rotation_x(-std::f64::consts::FRAC_PI_2);
+            MarkerPlacement {
+                id: i,
+                size_m: 0.12,
+                world_from_marker_rows: rhocap_shared::pose::rows_from_mat4(&m),
+            }
+        })
+        .collect();
+    let layout = MarkerLayout {
+        family: "tag36h11".into(),
+        markers,
+    };
+    let f = w as f64 * 0.8;
+    let camera = Calibration::pinhole(w, h, f, f, w as f64 / 2.0, h as f64 / 2.0);
+    let truth =
+        rhocap_shared::pose::world_from_camera_looking_at(DVec3::new(0.3, 1.5, 0.8), DVec3::ZERO);
+    let lum = crate::pose::render::render_luminance(
+        &PrintedMarkers::new(&layout),
+        &camera,
+        &truth,
+        3.0,
+        0.3,
+    );
+    let rgb: Vec<f32> = lum.iter().flat_map(|v| [*v, *v, *v]).collect();
+    let t = Instant::now();
+    let mut gray = None;
+    for _ in 0..n {
+        gray = Some(Gray8::from_luminance(&luminance_of_rgb(&rgb), w, h));
+    }
+    let map_ms = ms(t.elapsed(), n);
+    let gray = gray.expect("n ≥ 1");
+    let mut rows = vec![("markers: luminance → 8-bit log map".to_string(), map_ms)];
+    let mut default_ms = map_ms;
+    let mut found = Vec::new();
+    for decimate in [2.0f32, 1.0] {
+        let mut detector = MarkerDetector::new(DetectorOptions {
+            decimate,
+            ..DetectorOptions::default()
+        })
+        .expect("detector");
+        let t = Instant::now();
+        let mut detections = Vec::new();
+        for _ in 0..n {
+            detections = detector.detect(&gray).expect("sized");
+        }
+        let detect_ms = ms(t.elapsed(), n);
+        rows.push((
+            format!("markers: AprilTag detection, decimation {decimate}"),
+            detect_ms,
+        ));
+        if decimate == 2.0 {
+            default_ms += detect_ms;
+        }
+        found.push((decimate, detections));
+    }
+    let points: Vec<Correspondence> = found[0]
+        .1
+        .iter()
+        .filter_map(|d| Some((d, layout.find(d.id)?)))
+        .flat_map(|(d, m)| {
+            d.corners_px
+                .iter()
+                .zip(m.corners_world())
+                .map(|(&pixel, world)| Correspondence {
+                    marker_id: d.id,
+                    world,
+                    pixel,
+                })
+        })
+        .collect();
+    let t = Instant::now();
+    let mut fit = None;
+    for _ in 0..n {
+        fit = solve(&camera, &points);
+    }
+    let pnp_ms = ms(t.elapsed(), n);
+    rows.push((
+        "markers: SQPnP + reprojection refinement".to_string(),
+        pnp_ms,
+    ));
+    default_ms += pnp_ms;
+    let note = match fit {
+        Some(fit) => {
+            let got = fit.world_from_camera;
+            let deg = glam::DQuat::from_mat4(&got)
+                .angle_between(glam::DQuat::from_mat4(&truth))
+                .to_degrees();
+            let mm = (got.w_axis - truth.w_axis).truncate().length() * 1e3;
+            format!(
+                "(markers found: {} at decimation 2, {} at 1, of 8; pose {deg:.3}° and {mm:.1} mm off, {:.2} px RMS)",
+                found[0].1.len(),
+                found[1].1.len(),
+                fit.rms_reprojection_px
+            )
+        }
+        None => format!(
+            "(markers found: {} at decimation 2: no pose)",
+            found[0].1.len()
+        ),
+    };
+    MarkerRows {
+        rows,
+        default_ms,
+        note,
+    }
+}
+
 /// Runs the benchmark and returns the table.
 pub fn run(o: &BenchOptions) -> String {
     let (w, h) = (o.width, o.height);
@@ -130,18 +256,22 @@ pub fn run(o: &BenchOptions) -> String {
     for (name, v) in rows {
         let _ = writeln!(out, "{name:<52} {v:>9.2}");
     }
-    let total: f64 = rows.iter().map(|r| r.1).sum();
-    let _ = writeln!(out, "{:<52} {total:>9.2}", "total per frame pair");
+    let markers = marker_rows(w, h, n);
+    for (name, v) in &markers.rows {
+        let _ = writeln!(out, "{name:<52} {v:>9.2}");
+    }
+    let total: f64 = rows.iter().map(|r| r.1).sum::<f64>() + markers.default_ms;
+    let _ = writeln!(
+        out,
+        "{:<52} {total:>9.2}",
+        "total per frame pair (markers at decimation 2)"
+    );
     let _ = writeln!(
         out,
         "{:<52} {table_ms:>9.2}",
         "(lat-long table, built once)"
     );
-    let _ = writeln!(
-        out,
-        "{:<52} {:>9}",
-        "marker detection", "n/a (pose from markers not built yet)"
-    );
+    let _ = writeln!(out, "{}", markers.note);
 
     // The link: observation frames as they go out, framed, end to end.
     let obs = {

@@ -10,11 +10,14 @@
 //! - `process`: a source's frame → the wire message, with both of the above.
 //! - `link`: transports (TCP, serial, memory), the bounded send queue and the
 //!   streaming loop with reconnects.
+//! - `pose`: the observation camera's pose from AprilTag markers (detection,
+//!   PnP over every marker seen, reprojection error), stamped with the frame's time.
 //! - `bench`: per-frame cost and link throughput (`rhocap-agent bench`).
 
 pub mod bench;
 pub mod linearise;
 pub mod link;
+pub mod pose;
 pub mod process;
 pub mod reparam;
 pub mod source;

@@ -111,6 +111,44 @@ struct StreamArgs {
     /// Width of the light camera's lat-long map (height is half).
     #[arg(long, default_value_t = rhocap_agent::reparam::DEFAULT_WIDTH)]
     lat_long_width: u32,
+    #[command(flatten)]
+    markers: MarkerArgs,
+}
+
+#[derive(Debug, clap::Args)]
+struct MarkerArgs {
+    /// Track the observation camera with the AprilTag (tag36h11) markers of
+    /// this layout (JSON; see rhocap_agent::pose::layout). A replay's own
+    /// poses are then left out.
+    #[arg(long, value_name = "LAYOUT.json")]
+    markers: Option<PathBuf>,
+    /// Quads are searched on the frame decimated by this factor (faster, shorter range).
+    #[arg(long, default_value_t = 2.0)]
+    marker_decimate: f32,
+    /// Detector threads.
+    #[arg(long, default_value_t = 1)]
+    marker_threads: u8,
+    /// Poses with a larger RMS reprojection error (pixels) are not sent.
+    #[arg(long, default_value_t = 2.0)]
+    max_reprojection_px: f64,
+}
+
+impl MarkerArgs {
+    fn options(&self) -> anyhow::Result<Option<rhocap_agent::pose::TrackerOptions>> {
+        let Some(path) = &self.markers else {
+            return Ok(None);
+        };
+        anyhow::ensure!(
+            self.marker_decimate >= 1.0,
+            "--marker-decimate must be at least 1"
+        );
+        let layout = rhocap_agent::pose::layout::MarkerLayout::load(path)?;
+        let mut o = rhocap_agent::pose::TrackerOptions::new(layout);
+        o.detector.decimate = self.marker_decimate;
+        o.detector.threads = self.marker_threads.max(1);
+        o.max_rms_px = self.max_reprojection_px;
+        Ok(Some(o))
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -200,6 +238,8 @@ fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
         }),
         _ => anyhow::bail!("name the link: --tcp HOST:PORT or --serial DEV"),
     };
+    // A bad layout fails before any camera is opened.
+    let markers = args.markers.options()?;
     let source = open_source(&args)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -225,6 +265,7 @@ fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
         },
         record: args.record.clone(),
         retry_for: Duration::from_secs_f64(args.retry_secs.max(0.0)),
+        markers,
         ..StreamOptions::default()
     };
     eprintln!(
@@ -234,6 +275,9 @@ fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
     );
     let summary = stream(source, transport.as_mut(), &options, &stop)?;
     eprintln!("rhocap-agent: {}", summary.line());
+    if let Some(t) = &summary.tracking {
+        eprintln!("rhocap-agent: {}", t.line());
+    }
     if let Some(path) = &args.record {
         eprintln!(
             "rhocap-agent: recorded {} messages to {}",

@@ -72,6 +72,18 @@ struct SynthArgs {
         default_value = "0,0,0"
     )]
     offset_m: Vec<f64>,
+    /// Observation image width, pixels.
+    #[arg(long, default_value_t = 320)]
+    image_width: u32,
+    #[arg(long, default_value_t = 240)]
+    image_height: u32,
+    /// Focal length, pixels.
+    #[arg(long, default_value_t = 300.0)]
+    focal_px: f64,
+    /// Print AprilTags (tag36h11) around the object and write their layout
+    /// to markers.json (concave and checker scenes), for `rhocap-agent stream --markers`.
+    #[arg(long)]
+    markers: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -95,6 +107,10 @@ fn main() -> std::process::ExitCode {
                 bounces: a.bounces,
                 scale: a.scale,
                 offset_m: [a.offset_m[0], a.offset_m[1], a.offset_m[2]],
+                image_width: a.image_width,
+                image_height: a.image_height,
+                focal_px: a.focal_px,
+                markers: a.markers,
                 ..SynthOptions::new(a.scene)
             };
             synthesize(&opts, &a.out).map(|s| {

@@ -86,6 +86,9 @@ fn the_host_knows_no_camera_stack() {
             "aravis-sys",
             "rhocap-agent",
             "rhocap-tools",
+            // Markers are found on the board: poses arrive as PoseV1.
+            "apriltag",
+            "apriltag-sys",
         ],
     );
 }

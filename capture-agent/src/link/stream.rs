@@ -12,6 +12,7 @@
 
 use super::queue::{Popped, QueueLimits, SendQueue};
 use super::transport::{LinkWriter, Transport};
+use crate::pose::{PoseTracker, TrackOutcome, TrackerOptions, TrackerStats};
 use crate::process::{FrameProcessor, LightMapOptions, ProcessError};
 use crate::source::{CameraSource, SourceItem};
 use rhocap_shared::framing::encode_envelope;
@@ -42,6 +43,9 @@ pub struct StreamOptions {
     pub backoff_max: Duration,
     /// How often the counters go to the host.
     pub stats_interval: Duration,
+    /// Poses from markers in the observation frames; a source's own poses
+    /// (a replay's) are then left out.
+    pub markers: Option<TrackerOptions>,
 }
 
 impl Default for StreamOptions {
@@ -55,6 +59,7 @@ impl Default for StreamOptions {
             backoff_initial: Duration::from_millis(50),
             backoff_max: Duration::from_secs(2),
             stats_interval: Duration::from_secs(1),
+            markers: None,
         }
     }
 }
@@ -71,6 +76,8 @@ pub enum StreamError {
     },
     #[error("{path}: cannot record: {reason}")]
     Record { path: PathBuf, reason: String },
+    #[error("marker tracking: {0}")]
+    Markers(String),
 }
 
 /// How a stream went.
@@ -85,6 +92,8 @@ pub struct StreamSummary {
     pub frames_failed: u64,
     /// Messages written to `--record`.
     pub recorded_messages: u64,
+    /// Marker tracking's counters, when it ran.
+    pub tracking: Option<TrackerStats>,
 }
 
 impl StreamSummary {
@@ -109,7 +118,7 @@ fn capabilities(source: &dyn CameraSource, recording: bool) -> Capabilities {
     Capabilities {
         light_camera: has(CameraRole::Light),
         observation_camera: has(CameraRole::Observation),
-        // Poses come from the source today (a replay); marker tracking is next.
+        // From the source (a replay) or from markers in the observation frames.
         pose: has(CameraRole::Observation),
         f16_frames: true,
         recording,
@@ -159,6 +168,26 @@ pub fn stream(
     stop: &AtomicBool,
 ) -> Result<StreamSummary, StreamError> {
     let processor = FrameProcessor::new(source.cameras(), options.light)?;
+    let tracking = match &options.markers {
+        None => None,
+        Some(o) => {
+            let camera = source
+                .cameras()
+                .iter()
+                .find(|c| c.role == CameraRole::Observation)
+                .and_then(|c| c.calibration)
+                .ok_or_else(|| {
+                    StreamError::Markers(format!(
+                        "{}: needs the observation camera's calibration (--calibration)",
+                        source.name()
+                    ))
+                })?
+                .calibration;
+            // Checked here so a bad detector setting fails before the link opens.
+            PoseTracker::new(camera, o.clone()).map_err(|e| StreamError::Markers(e.to_string()))?;
+            Some((camera, o.clone()))
+        }
+    };
     let hello = Message::HelloV1(HelloV1 {
         protocol_version: PROTOCOL_VERSION,
         agent_name: options.agent_name.clone(),
@@ -184,6 +213,10 @@ pub fn stream(
             let queue = queue.clone();
             let source_name = source.name().to_owned();
             scope.spawn(move || {
+                // The detector holds C state that stays on this thread.
+                let mut tracker = tracking.map(|(camera, o)| {
+                    PoseTracker::new(camera, o).expect("the same settings worked above")
+                });
                 let mut failed = 0u64;
                 let mut recorded = 0u64;
                 let mut source_error = None;
@@ -204,6 +237,8 @@ pub fn stream(
                 while !stop.load(Ordering::Relaxed) {
                     let message = match source.next_item() {
                         Ok(None) => break,
+                        // Markers replace a source's own poses.
+                        Ok(Some(SourceItem::Pose(_))) if tracker.is_some() => continue,
                         Ok(Some(SourceItem::Pose(p))) => Message::PoseV1(p),
                         Ok(Some(SourceItem::Frame(f))) => match processor.process(f) {
                             Ok(m) => m,
@@ -226,6 +261,26 @@ pub fn stream(
                             break;
                         }
                     };
+                    if let (Some(t), Message::ObservationFrameV1(f)) = (&mut tracker, &message) {
+                        let rgb = f.pixels.to_radiance(f.exposure_scale);
+                        match t.track_rgb(&rgb, f.width, f.height, f.capture_time_micros) {
+                            // The pose goes first: the host pairs the frame with it at once.
+                            Ok(TrackOutcome::Pose { pose, .. }) => {
+                                let m = Message::PoseV1(pose);
+                                record(&m, &mut recorder);
+                                queue.push(m);
+                            }
+                            Ok(TrackOutcome::Rejected { reason }) => eprintln!(
+                                "rhocap-agent: warning: {source_name}: observation frame {}: no pose: {reason}",
+                                f.frame_index
+                            ),
+                            Ok(TrackOutcome::NoMarkers { .. }) => {}
+                            Err(e) => eprintln!(
+                                "rhocap-agent: warning: {source_name}: observation frame {}: {e}",
+                                f.frame_index
+                            ),
+                        }
+                    }
                     record(&message, &mut recorder);
                     queue.push(message);
                 }
@@ -236,13 +291,13 @@ pub fn stream(
                     }
                 }
                 queue.close();
-                (failed, recorded, source_error)
+                (failed, recorded, source_error, tracker.map(|t| t.stats))
             })
         };
         let sent = send_loop(transport, &queue, &preamble, options);
         // The sender only returns early when the link is given up: stop capture too.
         stop.store(true, Ordering::Relaxed);
-        let (frames_failed, recorded_messages, source_error) =
+        let (frames_failed, recorded_messages, source_error, tracking) =
             capture.join().expect("the capture thread does not panic");
         let (messages_sent, reconnects) = sent?;
         Ok(StreamSummary {
@@ -255,6 +310,7 @@ pub fn stream(
             source_error,
             frames_failed,
             recorded_messages,
+            tracking,
         })
     })
 }

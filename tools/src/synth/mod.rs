@@ -12,6 +12,7 @@ pub mod transfer;
 use anyhow::Context as _;
 use glam::{DMat3, DVec3};
 use rand::SeedableRng;
+use rhocap_agent::pose::layout::{MarkerLayout, MarkerPlacement, PrintedMarkers};
 use rhocap_host::image::{RgbImage, RgbaImage};
 use rhocap_host::ingest::capture::CaptureWriter;
 use rhocap_host::lighting::Environment;
@@ -71,6 +72,10 @@ pub struct SynthOptions {
     pub scale: f64,
     #[serde(default)]
     pub offset_m: [f64; 3],
+    /// Print AprilTags (tag36h11) on the object's support around it, and
+    /// write their layout as `markers.json` (scenes that stand on a plane).
+    #[serde(default)]
+    pub markers: bool,
 }
 
 fn three() -> u32 {
@@ -102,6 +107,7 @@ impl SynthOptions {
             bounces: three(),
             scale: 1.0,
             offset_m: [0.0; 3],
+            markers: false,
         }
     }
 
@@ -160,6 +166,60 @@ fn place(object: scenes::SceneObject, scale: f64, offset: DVec3) -> scenes::Scen
     }
 }
 
+/// Where the scene's markers lie: a ring of tags around the object on the
+/// plane it stands on (the plate's, the chart's), facing up from it.
+pub fn marker_layout(scene: SceneKind, scale: f64, offset: DVec3) -> anyhow::Result<MarkerLayout> {
+    // Plane orientation, tag edge, and the tags' centres in plane coordinates (x, −z).
+    let (plane, size_m, centres): (DMat3, f64, Vec<(f64, f64)>) = match scene {
+        SceneKind::Concave => {
+            let mut c = Vec::new();
+            for v in [-1.35, -0.45, 0.45, 1.35] {
+                c.push((-1.35, v));
+                c.push((1.35, v));
+            }
+            for u in [-0.45, 0.45] {
+                c.push((u, -1.35));
+                c.push((u, 1.35));
+            }
+            (DMat3::IDENTITY, 0.3, c)
+        }
+        SceneKind::Checker => {
+            let mut c = Vec::new();
+            for u in [-0.72, -0.24, 0.24, 0.72] {
+                c.push((u, -0.52));
+                c.push((u, 0.52));
+            }
+            c.push((-0.72, 0.0));
+            c.push((0.72, 0.0));
+            (DMat3::from_rotation_x(30f64.to_radians()), 0.1, c)
+        }
+        SceneKind::Convex => anyhow::bail!(
+            "--markers: the convex sphere stands on no plane to print them on; use --scene concave or checker"
+        ),
+    };
+    // Marker frame: z out of the paper = the plane's normal (+y), y = −z.
+    let marker_axes = plane * DMat3::from_rotation_x(-std::f64::consts::FRAC_PI_2);
+    let markers = centres
+        .iter()
+        .enumerate()
+        .map(|(i, &(u, v))| {
+            let centre = plane * DVec3::new(u, 0.0, -v) * scale + offset;
+            let m = glam::DMat4::from_mat3_translation(marker_axes, centre);
+            MarkerPlacement {
+                id: i as u32,
+                size_m: size_m * scale,
+                world_from_marker_rows: rhocap_shared::pose::rows_from_mat4(&m),
+            }
+        })
+        .collect();
+    let layout = MarkerLayout {
+        family: "tag36h11".into(),
+        markers,
+    };
+    layout.validate().map_err(anyhow::Error::msg)?;
+    Ok(layout)
+}
+
 /// Rotates a lat-long map about +y by whole columns.
 fn rotate_columns(img: &RgbImage, shift: u32) -> RgbImage {
     RgbImage::from_fn(img.width, img.height, |c, r| {
@@ -190,6 +250,19 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
     );
     let offset = DVec3::from_array(opts.offset_m);
     let object = place(object, opts.scale, offset);
+    let layout = opts
+        .markers
+        .then(|| marker_layout(opts.scene, opts.scale, offset))
+        .transpose()?;
+    let printed = layout.as_ref().map(PrintedMarkers::new);
+    // Every tag lies in one plane, lit by the whole sky above it (the
+    // object's shadow on the tags is not modelled).
+    let marker_normal = layout.as_ref().map(|l| {
+        l.markers[0]
+            .world_from_marker()
+            .transform_vector3(DVec3::Z)
+            .normalize()
+    });
     let env_path = opts
         .envmap
         .clone()
@@ -269,6 +342,9 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         }
         transfer::dilate(&mut e, &covered, n, n, 4);
         let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
+        let marker_irradiance = marker_normal.map(|n| {
+            rhocap_host::lighting::sh::unshadowed_irradiance(&environment, &[n], opts.env_width)[0]
+        });
         let (eye, target) = camera_eye(opts.scene, t);
         let (eye, target) = (eye * opts.scale + offset, target * opts.scale + offset);
         let pose = rhocap_shared::pose::world_from_camera_looking_at(eye, target);
@@ -281,6 +357,7 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
             atlas_size: n,
             environment: &environment,
             camera: &camera,
+            markers: printed.as_ref().zip(marker_irradiance),
         };
         let mut obs = render::render(&inputs, &pose);
         if let Some(photons) = opts.shot_noise_photons {
@@ -297,6 +374,12 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
             Some(&environment.image),
             &written_pose,
         )?;
+    }
+    if let Some(layout) = &layout {
+        let path = out.join("markers.json");
+        std::fs::write(&path, serde_json::to_string_pretty(layout)?)
+            .with_context(|| format!("{}", path.display()))?;
+        writer.set_extra("markers", serde_json::json!("markers.json"));
     }
     writer.set_ground_truth_albedo(&truth)?;
     writer.set_extra("options", serde_json::to_value(opts)?);

@@ -5,6 +5,8 @@ use super::scenes::AlbedoFn;
 use glam::{DMat4, DVec2, DVec3};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
+use rhocap_agent::pose::layout::{PaperHit, PrintedMarkers};
+use rhocap_agent::pose::render::{INK_BLACK, PAPER_WHITE};
 use rhocap_host::image::RgbImage;
 use rhocap_host::lighting::Environment;
 use rhocap_host::scene::{Mesh, RayCaster};
@@ -41,49 +43,101 @@ pub struct RenderInputs<'a> {
     pub atlas_size: u32,
     pub environment: &'a Environment,
     pub camera: &'a Calibration,
+    /// Printed AprilTags on the object's support, and the irradiance on them.
+    pub markers: Option<(&'a PrintedMarkers, [f64; 3])>,
 }
 
 pub fn render(inputs: &RenderInputs<'_>, world_from_camera: &DMat4) -> RgbImage {
     use rayon::prelude::*;
     let cam = inputs.camera;
     let origin = world_from_camera.w_axis.truncate();
+    let ray = |px: DVec2| -> Option<DVec3> {
+        Some(
+            world_from_camera
+                .transform_vector3(cam.unproject(px)?)
+                .normalize(),
+        )
+    };
     let pixels: Vec<[f32; 3]> = (0..cam.width * cam.height)
         .into_par_iter()
         .map(|i| {
-            let px = DVec2::new((i % cam.width) as f64 + 0.5, (i / cam.width) as f64 + 0.5);
-            let Some(d_cam) = cam.unproject(px) else {
+            let corner = DVec2::new((i % cam.width) as f64, (i / cam.width) as f64);
+            let Some(dir) = ray(corner + 0.5) else {
                 return [0.0; 3];
             };
-            let dir = world_from_camera.transform_vector3(d_cam).normalize();
-            match inputs.caster.closest_hit(origin, dir, 0.0, f64::INFINITY) {
-                Some(hit) => {
-                    let t = hit.triangle as usize;
-                    let uv = inputs.mesh.uv(t, hit.bary);
-                    let p = inputs.mesh.position(t, hit.bary);
-                    let rho = (inputs.albedo)(p, uv);
-                    let mut e =
-                        sample_atlas(inputs.irradiance, inputs.atlas_size, inputs.atlas_size, uv);
-                    // The brightest directions are traced from this very
-                    // point, so hard shadows are exact per pixel.
-                    let n = inputs.mesh.shading_normal(t, hit.bary);
-                    for b in inputs.bright {
-                        let cos = n.dot(b.direction);
-                        if cos > 0.0 && inputs.caster.visible_towards(p, n, b.direction) {
-                            for c in 0..3 {
-                                e[c] += b.radiance_solid_angle[c] * cos;
-                            }
-                        }
-                    }
-                    [0, 1, 2].map(|c| (rho[c] * e[c] / std::f64::consts::PI) as f32)
-                }
-                None => inputs.environment.radiance(dir).map(|v| v as f32),
+            let Some((printed, _)) = inputs.markers else {
+                return shade(inputs, origin, dir, None);
+            };
+            // Tag edges are anti-aliased (4×4 samples) as a lens would blur
+            // them: the detector's sub-pixel corners depend on it.
+            let paper = |d: Option<DVec3>| d.and_then(|d| printed.trace(origin, d));
+            let centre = paper(Some(dir));
+            let edge = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
+                .iter()
+                .any(|&(x, y)| paper(ray(corner + DVec2::new(x, y))) != centre);
+            if !edge {
+                return shade(inputs, origin, dir, centre);
             }
+            const N: u32 = 4;
+            let mut sum = [0.0f64; 3];
+            for s in 0..N * N {
+                let sub = DVec2::new(
+                    ((s % N) as f64 + 0.5) / N as f64,
+                    ((s / N) as f64 + 0.5) / N as f64,
+                );
+                if let Some(d) = ray(corner + sub) {
+                    let v = shade(inputs, origin, d, printed.trace(origin, d));
+                    for c in 0..3 {
+                        sum[c] += v[c] as f64;
+                    }
+                }
+            }
+            sum.map(|v| (v / (N * N) as f64) as f32)
         })
         .collect();
     RgbImage {
         width: cam.width,
         height: cam.height,
         pixels,
+    }
+}
+
+/// Radiance along one ray: the object, a printed tag in front of it, or
+/// the environment.
+fn shade(
+    inputs: &RenderInputs<'_>,
+    origin: DVec3,
+    dir: DVec3,
+    paper: Option<PaperHit>,
+) -> [f32; 3] {
+    let hit = inputs.caster.closest_hit(origin, dir, 0.0, f64::INFINITY);
+    if let (Some(p), Some((_, e))) = (paper, inputs.markers)
+        && hit.as_ref().is_none_or(|h| p.distance < h.distance)
+    {
+        let rho = if p.white { PAPER_WHITE } else { INK_BLACK };
+        return e.map(|e| (rho * e / std::f64::consts::PI) as f32);
+    }
+    match hit {
+        Some(hit) => {
+            let t = hit.triangle as usize;
+            let uv = inputs.mesh.uv(t, hit.bary);
+            let p = inputs.mesh.position(t, hit.bary);
+            let rho = (inputs.albedo)(p, uv);
+            let mut e = sample_atlas(inputs.irradiance, inputs.atlas_size, inputs.atlas_size, uv);
+            // The brightest directions are traced from this very
+            // point, so hard shadows are exact per pixel.
+            let n = inputs.mesh.shading_normal(t, hit.bary);
+            for b in inputs.bright {
+                let cos = n.dot(b.direction);
+                if cos > 0.0 && inputs.caster.visible_towards(p, n, b.direction) {
+                    for c in 0..3 {
+                        e[c] += b.radiance_solid_angle[c] * cos;
+                    }
+                }
+            }
+            [0, 1, 2].map(|c| (rho[c] * e[c] / std::f64::consts::PI) as f32)
+        }
+        None => inputs.environment.radiance(dir).map(|v| v as f32),
     }
 }
 
