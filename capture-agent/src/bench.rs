@@ -62,7 +62,7 @@ struct MarkerRows {
 fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
     use crate::pose::detect::{DetectorOptions, Gray8, MarkerDetector, luminance_of_rgb};
     use crate::pose::layout::{MarkerLayout, MarkerPlacement, PrintedMarkers};
-    use crate::pose::pnp::{Correspondence, solve};
+    use crate::pose::pnp::{correspondences, solve};
     use glam::{DMat4, DVec3};
     let markers = (0..8)
         .map(|i| {
@@ -124,21 +124,7 @@ fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
         }
         found.push((decimate, detections));
     }
-    let points: Vec<Correspondence> = found[0]
-        .1
-        .iter()
-        .filter_map(|d| Some((d, layout.find(d.id)?)))
-        .flat_map(|(d, m)| {
-            d.corners_px
-                .iter()
-                .zip(m.corners_world())
-                .map(|(&pixel, world)| Correspondence {
-                    marker_id: d.id,
-                    world,
-                    pixel,
-                })
-        })
-        .collect();
+    let points = correspondences(&found[0].1, &layout);
     let t = Instant::now();
     let mut fit = None;
     for _ in 0..n {

@@ -43,6 +43,26 @@ pub fn run(name: &str, args: &[&std::ffi::OsStr], expect_success: bool) -> Outpu
     out
 }
 
+/// (MAE, coverage) of an output folder against a capture's truth, from
+/// `rhocap eval --json`.
+pub fn accuracy(out: &std::path::Path, cap: &std::path::Path) -> (f64, f64) {
+    let o = run(
+        "rhocap",
+        &[
+            "eval".as_ref(),
+            out.as_os_str(),
+            cap.as_os_str(),
+            "--json".as_ref(),
+        ],
+        true,
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("eval --json");
+    (
+        v["error"]["mae"].as_f64().expect("mae"),
+        v["error"]["coverage"].as_f64().expect("coverage"),
+    )
+}
+
 /// Shorthand for `&OsStr` argument lists.
 #[macro_export]
 macro_rules! args {
@@ -103,6 +123,17 @@ impl Running {
             );
             std::thread::sleep(std::time::Duration::from_millis(20));
         }
+    }
+
+    /// Waits for a successful exit, failing the test with both outputs
+    /// otherwise; returns (stdout, stderr).
+    pub fn finish_ok(self, timeout: std::time::Duration, what: &str) -> (String, String) {
+        let (status, stdout, stderr) = self.finish(timeout);
+        assert!(
+            status.success(),
+            "{what}: {status:?}\nstdout:\n{stdout}\nstderr:\n{stderr}"
+        );
+        (stdout, stderr)
     }
 
     /// Waits for the exit (killing the process after `timeout`); returns

@@ -5,7 +5,9 @@
 //! test in cli.rs (checker scene, 64² atlas: MAE below 0.05) and, where
 //! nothing was lost, to the offline reconstruction of the same recording.
 
-use rhocap_hil_tests::{ProxyFaults, PtyLine, Running, TcpProxy, args, run, start_live_tcp};
+use rhocap_hil_tests::{
+    ProxyFaults, PtyLine, Running, TcpProxy, accuracy, args, run, start_live_tcp,
+};
 use std::ffi::{OsStr, OsString};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -67,16 +69,6 @@ fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("JSON")
 }
 
-/// (MAE, coverage) of an output folder against the capture's truth.
-fn accuracy(out: &Path, cap: &Path) -> (f64, f64) {
-    let o = run("rhocap", args!["eval", out, cap, "--json"], true);
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("eval --json");
-    (
-        v["error"]["mae"].as_f64().unwrap(),
-        v["error"]["coverage"].as_f64().unwrap(),
-    )
-}
-
 fn offline_mae(s: &Scene) -> f64 {
     let out = s.dir.join("offline");
     run(
@@ -131,12 +123,7 @@ fn agent(s: &Scene, link: &[&str], extra: &[&str]) -> Running {
 }
 
 fn finish_ok(r: Running, what: &str) -> (String, String) {
-    let (status, stdout, stderr) = r.finish(WAIT);
-    assert!(
-        status.success(),
-        "{what}: {status:?}\nstdout:\n{stdout}\nstderr:\n{stderr}"
-    );
-    (stdout, stderr)
+    r.finish_ok(WAIT, what)
 }
 
 #[test]

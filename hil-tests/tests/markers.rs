@@ -5,7 +5,7 @@
 //! out), into the real `rhocap live`. The poses are held against the
 //! truth and the atlas against the capture's ground truth.
 
-use rhocap_hil_tests::{Running, args, run, start_live_tcp};
+use rhocap_hil_tests::{Running, accuracy, args, run, start_live_tcp};
 use rhocap_shared::recording::RecordingDecoder;
 use rhocap_shared::wire::{Message, PoseV1};
 use std::ffi::OsStr;
@@ -55,16 +55,6 @@ fn chart_with_markers() -> Scene {
         cap,
         rec,
     }
-}
-
-/// (MAE, coverage) of an output folder against the capture's truth.
-fn accuracy(out: &Path, cap: &Path) -> (f64, f64) {
-    let o = run("rhocap", args!["eval", out, cap, "--json"], true);
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("eval --json");
-    (
-        v["error"]["mae"].as_f64().unwrap(),
-        v["error"]["coverage"].as_f64().unwrap(),
-    )
 }
 
 fn poses_in(recording: &Path) -> Vec<PoseV1> {
@@ -143,12 +133,7 @@ fn agent(s: &Scene, port: u16, layout: &Path) -> Running {
 }
 
 fn finish_ok(r: Running, what: &str) -> (String, String) {
-    let (status, stdout, stderr) = r.finish(WAIT);
-    assert!(
-        status.success(),
-        "{what}: {status:?}\nstdout:\n{stdout}\nstderr:\n{stderr}"
-    );
-    (stdout, stderr)
+    r.finish_ok(WAIT, what)
 }
 
 #[test]

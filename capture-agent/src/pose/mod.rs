@@ -19,7 +19,7 @@ pub mod tag;
 
 use detect::{DetectError, DetectorOptions, Gray8, MarkerDetection, MarkerDetector};
 use layout::MarkerLayout;
-use pnp::{Correspondence, PoseFit};
+use pnp::PoseFit;
 use rhocap_shared::camera::Calibration;
 use rhocap_shared::wire::PoseV1;
 
@@ -155,20 +155,7 @@ impl PoseTracker {
                 ),
             };
         }
-        let points: Vec<Correspondence> = detections
-            .iter()
-            .filter_map(|d| Some((d, self.options.layout.find(d.id)?)))
-            .flat_map(|(d, m)| {
-                d.corners_px
-                    .iter()
-                    .zip(m.corners_world())
-                    .map(|(&pixel, world)| Correspondence {
-                        marker_id: d.id,
-                        world,
-                        pixel,
-                    })
-            })
-            .collect();
+        let points = pnp::correspondences(detections, &self.options.layout);
         if points.is_empty() {
             return TrackOutcome::NoMarkers {
                 detected: detections.len(),

@@ -19,6 +19,28 @@ pub struct Correspondence {
     pub pixel: DVec2,
 }
 
+/// The corners of every detection whose id the layout places (other
+/// tags in view are ignored), in the layout's corner order.
+pub fn correspondences(
+    detections: &[super::detect::MarkerDetection],
+    layout: &super::layout::MarkerLayout,
+) -> Vec<Correspondence> {
+    detections
+        .iter()
+        .filter_map(|d| Some((d, layout.find(d.id)?)))
+        .flat_map(|(d, m)| {
+            d.corners_px
+                .iter()
+                .zip(m.corners_world())
+                .map(|(&pixel, world)| Correspondence {
+                    marker_id: d.id,
+                    world,
+                    pixel,
+                })
+        })
+        .collect()
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct PoseFit {
     /// Camera-to-world, OpenGL camera axes (as the capture format).
