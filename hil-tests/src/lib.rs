@@ -43,6 +43,58 @@ pub fn run(name: &str, args: &[&std::ffi::OsStr], expect_success: bool) -> Outpu
     out
 }
 
+/// A synthetic capture and its recording, in a temporary folder:
+/// `rhocap-tools synth --scene checker --atlas-size 64` with `synth_args`
+/// added, then `rhocap record`.
+#[derive(Debug)]
+pub struct RecordedScene {
+    _dir: tempfile::TempDir,
+    pub dir: PathBuf,
+    pub cap: PathBuf,
+    pub mesh: PathBuf,
+    pub rec: PathBuf,
+}
+
+impl RecordedScene {
+    pub fn checker(frames: u32, synth_args: &[&str]) -> Self {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let (cap, rec) = (dir.path().join("cap"), dir.path().join("s.rhorec"));
+        let frames = frames.to_string();
+        let mut a: Vec<&std::ffi::OsStr> = [
+            "synth",
+            "--scene",
+            "checker",
+            "--atlas-size",
+            "64",
+            "--frames",
+            &frames,
+            "--out",
+        ]
+        .map(std::ffi::OsStr::new)
+        .to_vec();
+        a.push(cap.as_os_str());
+        a.extend(synth_args.iter().map(std::ffi::OsStr::new));
+        run("rhocap-tools", &a, true);
+        run(
+            "rhocap",
+            &[
+                "record".as_ref(),
+                cap.as_os_str(),
+                "--out".as_ref(),
+                rec.as_os_str(),
+            ],
+            true,
+        );
+        Self {
+            dir: dir.path().to_owned(),
+            _dir: dir,
+            mesh: cap.join("mesh.obj"),
+            cap,
+            rec,
+        }
+    }
+}
+
 /// (MAE, coverage) of an output folder against a capture's truth, from
 /// `rhocap eval --json`.
 pub fn accuracy(out: &std::path::Path, cap: &std::path::Path) -> (f64, f64) {

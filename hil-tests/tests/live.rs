@@ -6,10 +6,11 @@
 //! nothing was lost, to the offline reconstruction of the same recording.
 
 use rhocap_hil_tests::{
-    ProxyFaults, PtyLine, Running, TcpProxy, accuracy, args, run, start_live_tcp,
+    ProxyFaults, PtyLine, RecordedScene as Scene, Running, TcpProxy, accuracy, args, run,
+    start_live_tcp,
 };
 use std::ffi::{OsStr, OsString};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 const WAIT: Duration = Duration::from_secs(120);
@@ -28,40 +29,8 @@ const LOSSLESS: [&str; 6] = [
     "16",
 ];
 
-struct Scene {
-    _dir: tempfile::TempDir,
-    dir: PathBuf,
-    cap: PathBuf,
-    mesh: PathBuf,
-    rec: PathBuf,
-}
-
 fn scene(frames: u32) -> Scene {
-    let dir = tempfile::tempdir().unwrap();
-    let (cap, rec) = (dir.path().join("cap"), dir.path().join("s.rhorec"));
-    run(
-        "rhocap-tools",
-        args![
-            "synth",
-            "--scene",
-            "checker",
-            "--out",
-            cap,
-            "--atlas-size",
-            "64",
-            "--frames",
-            frames.to_string()
-        ],
-        true,
-    );
-    run("rhocap", args!["record", cap, "--out", rec], true);
-    Scene {
-        dir: dir.path().to_owned(),
-        _dir: dir,
-        mesh: cap.join("mesh.obj"),
-        cap,
-        rec,
-    }
+    Scene::checker(frames, &[])
 }
 
 fn json(path: &Path) -> serde_json::Value {
@@ -465,36 +434,6 @@ fn the_agent_says_plainly_that_there_is_no_v4l2_device() {
     );
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("no V4L2 device /dev/video0"), "{err}");
-}
-
-#[test]
-fn the_agent_benchmark_prints_its_table() {
-    // A smoke run at a tiny size: the figures are for people, not asserted.
-    let o = run(
-        "rhocap-agent",
-        args![
-            "bench",
-            "--width",
-            "64",
-            "--height",
-            "48",
-            "--frames",
-            "1",
-            "--link-secs",
-            "0.1"
-        ],
-        true,
-    );
-    let table = String::from_utf8_lossy(&o.stdout);
-    for row in [
-        "linearise",
-        "lat-long",
-        "tcp loopback",
-        "pty serial line",
-        "MB/s",
-    ] {
-        assert!(table.contains(row), "{row} missing:\n{table}");
-    }
 }
 
 #[test]

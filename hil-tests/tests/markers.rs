@@ -5,56 +5,30 @@
 //! out), into the real `rhocap live`. The poses are held against the
 //! truth and the atlas against the capture's ground truth.
 
-use rhocap_hil_tests::{Running, accuracy, args, run, start_live_tcp};
+use rhocap_hil_tests::{RecordedScene as Scene, Running, accuracy, args, run, start_live_tcp};
 use rhocap_shared::recording::RecordingDecoder;
 use rhocap_shared::wire::{Message, PoseV1};
 use std::ffi::OsStr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 const WAIT: Duration = Duration::from_secs(120);
 const FRAMES: u32 = 24;
 
-struct Scene {
-    _dir: tempfile::TempDir,
-    dir: PathBuf,
-    cap: PathBuf,
-    rec: PathBuf,
-}
-
 /// The chart at 64², filmed at 640×480 (tags of 0.1 m need the pixels).
 fn chart_with_markers() -> Scene {
-    let dir = tempfile::tempdir().unwrap();
-    let (cap, rec) = (dir.path().join("cap"), dir.path().join("s.rhorec"));
-    run(
-        "rhocap-tools",
-        args![
-            "synth",
-            "--scene",
-            "checker",
-            "--out",
-            cap,
-            "--atlas-size",
-            "64",
-            "--frames",
-            FRAMES.to_string(),
+    Scene::checker(
+        FRAMES,
+        &[
             "--image-width",
             "640",
             "--image-height",
             "480",
             "--focal-px",
             "600",
-            "--markers"
+            "--markers",
         ],
-        true,
-    );
-    run("rhocap", args!["record", cap, "--out", rec], true);
-    Scene {
-        dir: dir.path().to_owned(),
-        _dir: dir,
-        cap,
-        rec,
-    }
+    )
 }
 
 fn poses_in(recording: &Path) -> Vec<PoseV1> {
@@ -93,7 +67,7 @@ fn true_poses(cap: &Path) -> Vec<(u64, [[f64; 4]; 4])> {
 fn live(s: &Scene, out: &Path, got: &Path) -> (Running, u16) {
     start_live_tcp(&[
         OsStr::new("--mesh"),
-        s.cap.join("mesh.obj").as_os_str(),
+        s.mesh.as_os_str(),
         OsStr::new("--out"),
         out.as_os_str(),
         OsStr::new("--backend"),
@@ -257,7 +231,7 @@ fn a_bad_layout_is_refused_before_the_link_opens() {
 }
 
 #[test]
-fn the_agent_benchmark_times_marker_tracking() {
+fn the_agent_benchmark_prints_its_table_with_marker_tracking() {
     // A smoke run: the figures are for people; that the rendered tags are
     // found and the pose fits is not a matter of timing.
     let o = run(
@@ -277,6 +251,11 @@ fn the_agent_benchmark_times_marker_tracking() {
     );
     let table = String::from_utf8_lossy(&o.stdout);
     for row in [
+        "linearise",
+        "lat-long",
+        "tcp loopback",
+        "pty serial line",
+        "MB/s",
         "markers: luminance → 8-bit log map",
         "markers: AprilTag detection, decimation 2",
         "markers: AprilTag detection, decimation 1",
