@@ -81,29 +81,33 @@ fn live(s: &Scene, out: &Path, got: &Path) -> (Running, u16) {
     ])
 }
 
-fn agent(s: &Scene, port: u16, layout: &Path) -> Running {
-    Running::start(
-        "rhocap-agent",
-        args![
-            "stream",
-            "--source",
-            format!("replay:{}", s.rec.display()),
-            "--tcp",
-            format!("127.0.0.1:{port}"),
-            "--pace",
-            "max",
-            "--queue-frames",
-            "32",
-            "--queue-light-frames",
-            "32",
-            "--markers",
-            layout,
-            // Full-resolution quads: the chart's far tags are small and
-            // foreshortened (decimation 2 loses them and the pose with them).
-            "--marker-decimate",
-            "1"
-        ],
-    )
+fn agent(s: &Scene, port: u16, layout: &Path, extra: &[&str]) -> Running {
+    let (source, tcp) = (
+        format!("replay:{}", s.rec.display()),
+        format!("127.0.0.1:{port}"),
+    );
+    let mut a: Vec<&OsStr> = args![
+        "stream",
+        "--source",
+        source,
+        "--tcp",
+        tcp,
+        "--pace",
+        "max",
+        "--queue-frames",
+        "32",
+        "--queue-light-frames",
+        "32",
+        "--markers",
+        layout,
+        // Full-resolution quads: the chart's far tags are small and
+        // foreshortened (decimation 2 loses them and the pose with them).
+        "--marker-decimate",
+        "1"
+    ]
+    .to_vec();
+    a.extend(extra.iter().map(OsStr::new));
+    Running::start("rhocap-agent", &a)
 }
 
 fn finish_ok(r: Running, what: &str) -> (String, String) {
@@ -115,7 +119,7 @@ fn marker_poses_match_the_truth_and_the_atlas_meets_the_threshold() {
     let s = chart_with_markers();
     let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
     let (host, port) = live(&s, &out, &got);
-    let (_, agent_err) = finish_ok(agent(&s, port, &s.cap.join("markers.json")), "agent");
+    let (_, agent_err) = finish_ok(agent(&s, port, &s.cap.join("markers.json"), &[]), "agent");
     assert!(
         agent_err.contains(&format!("marker poses: {FRAMES} of {FRAMES} frames")),
         "{agent_err}"
@@ -168,7 +172,7 @@ fn marker_poses_match_the_truth_and_the_atlas_meets_the_threshold() {
 }
 
 #[test]
-fn frames_without_the_layouts_markers_carry_no_pose_and_are_rejected_by_name() {
+fn frames_without_a_trusted_pose_are_rejected_by_name() {
     let s = chart_with_markers();
     // A layout of ids that are not printed: nothing to track.
     let text = std::fs::read_to_string(s.cap.join("markers.json")).unwrap();
@@ -185,7 +189,7 @@ fn frames_without_the_layouts_markers_carry_no_pose_and_are_rejected_by_name() {
     std::fs::write(&other, layout.to_string()).unwrap();
     let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
     let (host, port) = live(&s, &out, &got);
-    let (_, agent_err) = finish_ok(agent(&s, port, &other), "agent");
+    let (_, agent_err) = finish_ok(agent(&s, port, &other, &[]), "agent");
     assert!(
         agent_err.contains(&format!("marker poses: 0 of {FRAMES} frames"))
             && agent_err.contains(&format!("{FRAMES} without markers")),
@@ -197,6 +201,32 @@ fn frames_without_the_layouts_markers_carry_no_pose_and_are_rejected_by_name() {
         stdout.contains(&format!("0 frames read, {FRAMES} rejected"))
             && stderr.contains("frame 0: no pose around t = 0 µs"),
         "{status:?}\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+
+    // The printed tags, but a reprojection limit no fit meets (measured
+    // 0.33–0.39 px): every pose is refused, the first few with the reason.
+    let (out, got) = (s.dir.join("strict"), s.dir.join("strict.rhorec"));
+    let (host, port) = live(&s, &out, &got);
+    let (_, agent_err) = finish_ok(
+        agent(
+            &s,
+            port,
+            &s.cap.join("markers.json"),
+            &["--max-reprojection-px", "0.05"],
+        ),
+        "agent",
+    );
+    assert!(
+        agent_err.contains(&format!("0 without markers, {FRAMES} rejected")),
+        "{agent_err}"
+    );
+    let warned = agent_err.matches("no pose: reprojection error").count();
+    assert!((1..=6).contains(&warned), "{warned} warnings:\n{agent_err}");
+    let (stdout, _) = host.finish_ok(WAIT, "rhocap live");
+    assert!(poses_in(&got).is_empty());
+    assert!(
+        stdout.contains(&format!("0 frames read, {FRAMES} rejected")),
+        "{stdout}"
     );
 }
 

@@ -27,6 +27,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+/// Frames whose pose was rejected that get a warning of their own.
+const MAX_POSE_WARNINGS: u64 = 5;
+
 /// Largest framed payload the agent sends (a 2048² RGB f16 frame fits).
 pub const MAX_FRAME_BYTES: u32 = 32 << 20;
 
@@ -270,10 +273,16 @@ pub fn stream(
                                 record(&m, &mut recorder);
                                 queue.push(m);
                             }
-                            Ok(TrackOutcome::Rejected { reason }) => eprintln!(
-                                "rhocap-agent: warning: {source_name}: observation frame {}: no pose: {reason}",
-                                f.frame_index
-                            ),
+                            // The first few say why; the summary counts them all.
+                            Ok(TrackOutcome::Rejected { reason })
+                                if t.stats.rejected <= MAX_POSE_WARNINGS =>
+                            {
+                                eprintln!(
+                                    "rhocap-agent: warning: {source_name}: observation frame {}: no pose: {reason}",
+                                    f.frame_index
+                                )
+                            }
+                            Ok(TrackOutcome::Rejected { .. }) => {}
                             Ok(TrackOutcome::NoMarkers { .. }) => {}
                             Err(e) => eprintln!(
                                 "rhocap-agent: warning: {source_name}: observation frame {}: {e}",
