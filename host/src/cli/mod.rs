@@ -116,6 +116,20 @@ pub struct ReconstructArgs {
     /// The object's mesh (OBJ), for a recording (a capture folder names its own).
     #[arg(long)]
     pub mesh: Option<PathBuf>,
+    /// Atlas width and height in texels [default: the ground truth's size, else 512].
+    #[arg(long)]
+    pub atlas_size: Option<u32>,
+    /// Process at most this many frames.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    #[command(flatten)]
+    pub recon: ReconArgs,
+}
+
+/// How frames are reconstructed: what `rhocap reconstruct` and `rhocap
+/// live` share.
+#[derive(Debug, clap::Args)]
+pub struct ReconArgs {
     /// Reconstruction backend [default: gpu where an adapter exists, else cpu].
     #[arg(long, value_enum)]
     pub backend: Option<Backend>,
@@ -128,9 +142,6 @@ pub struct ReconstructArgs {
     /// GPU: sample the observation through a mip chain.
     #[arg(long)]
     pub mipmaps: bool,
-    /// Atlas width and height in texels [default: the ground truth's size, else 512].
-    #[arg(long)]
-    pub atlas_size: Option<u32>,
     /// Number of directional lights extracted per frame.
     #[arg(long, default_value_t = 64)]
     pub lights: usize,
@@ -144,10 +155,7 @@ pub struct ReconstructArgs {
     /// Withhold ρ where E is below this fraction of the frame's largest possible E.
     #[arg(long, default_value_t = 1e-3)]
     pub min_irradiance_fraction: f64,
-    /// Process at most this many frames.
-    #[arg(long)]
-    pub max_frames: Option<usize>,
-    /// Do not render the virtual replica of the last frame.
+    /// Do not render the virtual replica.
     #[arg(long)]
     pub no_replica: bool,
     #[command(flatten)]
@@ -212,8 +220,12 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-impl ReconstructArgs {
-    pub fn run_options(&self) -> anyhow::Result<RunOptions> {
+impl ReconArgs {
+    pub fn run_options(
+        &self,
+        atlas_size: Option<u32>,
+        max_frames: Option<usize>,
+    ) -> anyhow::Result<RunOptions> {
         anyhow::ensure!(self.lights >= 1, "--lights must be at least 1");
         anyhow::ensure!(
             (0.0..=1.0).contains(&self.lambda),
@@ -241,11 +253,17 @@ impl ReconstructArgs {
         self.lighting.apply(&mut settings)?;
         Ok(RunOptions {
             backend: self.backend,
-            atlas_size: self.atlas_size,
+            atlas_size,
             settings,
-            max_frames: self.max_frames,
+            max_frames,
             replica: !self.no_replica,
         })
+    }
+}
+
+impl ReconstructArgs {
+    pub fn run_options(&self) -> anyhow::Result<RunOptions> {
+        self.recon.run_options(self.atlas_size, self.max_frames)
     }
 }
 

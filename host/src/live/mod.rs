@@ -11,9 +11,8 @@
 pub mod link;
 
 use crate::ingest::assembler::{AssembledFrame, Assembler};
-use crate::lighting::Extractor;
 use crate::pipeline::{self, Backend, FrameSource, Progress, RunOptions};
-use crate::recon::{Atlases, FrameStats, Settings};
+use crate::recon::{Atlases, FrameStats};
 use anyhow::Context as _;
 use link::{LinkCounters, LinkEvent, LinkInput, StreamDecoder};
 use rhocap_shared::wire::Message;
@@ -73,17 +72,9 @@ pub struct LiveArgs {
     /// Output folder (albedo.exr, …, report.json, live.json).
     #[arg(long)]
     pub out: PathBuf,
-    /// Reconstruction backend [default: gpu where an adapter exists, else cpu].
-    #[arg(long, value_enum)]
-    pub backend: Option<Backend>,
     /// Atlas width and height in texels.
     #[arg(long, default_value_t = 512)]
     pub atlas_size: u32,
-    /// Number of directional lights extracted per frame.
-    #[arg(long, default_value_t = 64)]
-    pub lights: usize,
-    #[arg(long, value_enum, default_value_t = Extractor::Inversion)]
-    pub extractor: Extractor,
     /// Write the atlases (and replica) every N frames, or every N seconds with `Ns`
     /// (checked as frames are fused).
     #[arg(long)]
@@ -97,11 +88,8 @@ pub struct LiveArgs {
     /// Refuse frames larger than this (MiB).
     #[arg(long, default_value_t = 64)]
     pub max_frame_mib: usize,
-    /// Do not render the virtual replica.
-    #[arg(long)]
-    pub no_replica: bool,
     #[command(flatten)]
-    pub lighting: crate::cli::LightingArgs,
+    pub recon: crate::cli::ReconArgs,
 }
 
 /// The frames of a live link, for the pipeline.
@@ -272,20 +260,7 @@ fn write_snapshot(
 }
 
 fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
-    anyhow::ensure!(args.lights >= 1, "--lights must be at least 1");
-    let mut settings = Settings {
-        lights: args.lights,
-        extractor: args.extractor,
-        ..Settings::default()
-    };
-    args.lighting.apply(&mut settings)?;
-    Ok(RunOptions {
-        backend: args.backend,
-        atlas_size: Some(args.atlas_size),
-        settings,
-        max_frames: None,
-        replica: !args.no_replica,
-    })
+    args.recon.run_options(Some(args.atlas_size), None)
 }
 
 /// Runs `rhocap live` to the end of the stream.
@@ -456,6 +431,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::recon::Settings;
 
     #[test]
     fn write_every_parses_frames_and_seconds() {
