@@ -17,4 +17,10 @@ cargo build --release --locked --workspace --bins
 # Aravis's fake camera.
 cargo nextest run --release --locked -p rhocap-agent --features v4l,aravis \
   --target-dir target/devices --profile ci
+# The GenICam HIL test (hil-tests/tests/genicam.rs) runs that agent against
+# rhocap-gige-scene, a GigE Vision camera filming a recording: both from
+# target/devices.
+cargo build --release --locked -p rhocap-agent -p rhocap-hil-tests \
+  --features rhocap-agent/v4l,rhocap-agent/aravis,rhocap-hil-tests/aravis \
+  --bins --target-dir target/devices
 cargo nextest run --release --locked --workspace --profile ci "$@"

@@ -65,9 +65,11 @@ enum RoleArg {
 #[derive(Debug, clap::Args)]
 struct StreamArgs {
     /// replay:RECORDING (from `rhocap record` or --record), v4l2:/dev/videoN,
-    /// or aravis:ID (aravis:fake is Aravis's fake GenICam camera).
-    #[arg(long)]
-    source: SourceSpec,
+    /// or aravis:ID (aravis:fake is Aravis's fake GenICam camera). Given
+    /// more than once, the sources are merged in capture-time order: each
+    /// camera (and the poses) from the first source that has it.
+    #[arg(long, required = true)]
+    source: Vec<SourceSpec>,
     /// How a replay is paced.
     #[arg(long, value_enum, default_value_t = PaceArg::Timestamps)]
     pace: PaceArg,
@@ -166,7 +168,19 @@ fn device_camera(args: &StreamArgs) -> anyhow::Result<CameraInfo> {
 }
 
 fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
-    Ok(match &args.source {
+    let mut sources = args
+        .source
+        .iter()
+        .map(|spec| open_one_source(args, spec))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(match sources.len() {
+        1 => sources.pop().expect("one"),
+        _ => Box::new(rhocap_agent::source::merge::MergedSource::new(sources)?),
+    })
+}
+
+fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<dyn CameraSource>> {
+    Ok(match spec {
         SourceSpec::Replay(path) => {
             let pace = match args.pace {
                 PaceArg::Timestamps => {

@@ -24,6 +24,28 @@ pub fn binary(name: &str) -> PathBuf {
     path
 }
 
+/// A binary built with the camera stacks (the agent with `--features
+/// aravis`, `rhocap-gige-scene`) in `target/devices`, the target folder
+/// scripts/test.sh builds them in so that the default build stays
+/// feature-free.
+pub fn device_binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("the test knows its own path");
+    // target/<profile>/deps/<test> → target/devices/<profile>/<name>
+    let profile_dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("tests live in target/<profile>/deps");
+    let target = profile_dir.parent().expect("target/<profile>");
+    let profile = profile_dir.file_name().expect("a profile folder");
+    let path = target.join("devices").join(profile).join(name);
+    assert!(
+        path.exists(),
+        "{} is not built: run `cargo build --release --locked -p rhocap-agent -p rhocap-hil-tests --features rhocap-agent/v4l,rhocap-agent/aravis,rhocap-hil-tests/aravis --bins --target-dir target/devices` first (scripts/test.sh does)",
+        path.display()
+    );
+    path
+}
+
 /// Runs a binary to completion, failing the test with its output when it
 /// does not exit as `expect_success` says.
 pub fn run(name: &str, args: &[&std::ffi::OsStr], expect_success: bool) -> Output {
@@ -61,9 +83,16 @@ pub struct Running {
 impl Running {
     /// Starts a workspace binary with stdout and stderr captured.
     pub fn start(name: &str, args: &[&std::ffi::OsStr]) -> Self {
+        Self::start_path(&binary(name), args)
+    }
+
+    /// As [`Self::start`], for a binary at `path` (see [`device_binary`]).
+    /// Its stdin is a pipe held open until this is dropped.
+    pub fn start_path(path: &std::path::Path, args: &[&std::ffi::OsStr]) -> Self {
         use std::io::BufRead as _;
-        let mut child = Command::new(binary(name))
+        let mut child = Command::new(path)
             .args(args)
+            .stdin(std::process::Stdio::piped())
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
             .spawn()

@@ -127,7 +127,7 @@ mod device {
         let format = PixelFormat::from_pfnc(pfnc).ok_or_else(|| SourceError::Format {
             name: name.to_owned(),
             reason: format!(
-                "GenICam pixel format {:#010x} ({}) is not one the agent reads (Mono8, Mono12, Mono12Packed, Mono16, RGB8)",
+                "GenICam pixel format {:#010x} ({}) is not one the agent reads (Mono8, Mono12, Mono12Packed, Mono16, RGB8, RGB12)",
                 pfnc,
                 camera.pixel_format_as_string().map(|s| s.to_string()).unwrap_or_default()
             ),

@@ -12,8 +12,11 @@
 //!   its pixel formats are in [`pixel`], usable without a device.
 //! - [`genicam`]: a GenICam device through Aravis (feature `aravis`),
 //!   including Aravis's fake camera.
+//! - [`merge`]: several sources as one (a device for one camera, a replay
+//!   for the other and the poses), in capture-time order.
 
 pub mod genicam;
+pub mod merge;
 pub mod pixel;
 pub mod replay;
 pub mod v4l2;
@@ -98,6 +101,12 @@ pub trait CameraSource: Send {
     fn name(&self) -> &str;
     fn cameras(&self) -> &[CameraInfo];
     fn next_item(&mut self) -> Result<Option<SourceItem>, SourceError>;
+    /// Whether [`SourceItem::Pose`]s come from this source (a replay's
+    /// recorded poses); a [`merge::MergedSource`] takes them from the
+    /// first source that has them.
+    fn yields_poses(&self) -> bool {
+        false
+    }
 }
 
 /// Which kind of source a `--source` argument names.

@@ -25,6 +25,10 @@ pub enum PixelFormat {
     Yuyv,
     /// `RGB3`: 8-bit R, G, B.
     Rgb24,
+    /// GenICam RGB12 (GigE Vision's RGB12Packed): R, G, B, each 12 bits
+    /// in the low bits of a little-endian u16 (no V4L2 fourcc). The
+    /// colour form of Mono12, for a 12-bit HDR colour camera.
+    Rgb12,
 }
 
 impl PixelFormat {
@@ -37,7 +41,7 @@ impl PixelFormat {
             Self::Y12Mipi => *b"Y12P",
             Self::Yuyv => *b"YUYV",
             Self::Rgb24 => *b"RGB3",
-            Self::Mono12Packed => return None,
+            Self::Mono12Packed | Self::Rgb12 => return None,
         })
     }
 
@@ -62,6 +66,7 @@ impl PixelFormat {
             0x010C_0006 => Self::Mono12Packed, // Mono12Packed
             0x0110_0007 => Self::Y16,          // Mono16
             0x0218_0014 => Self::Rgb24,        // RGB8 (RGB8Packed)
+            0x0230_001A => Self::Rgb12,        // RGB12 (RGB12Packed)
             _ => return None,
         })
     }
@@ -70,7 +75,7 @@ impl PixelFormat {
     pub fn code_bits(self) -> u8 {
         match self {
             Self::Grey | Self::Yuyv | Self::Rgb24 => 8,
-            Self::Y12 | Self::Y12Mipi | Self::Mono12Packed => 12,
+            Self::Y12 | Self::Y12Mipi | Self::Mono12Packed | Self::Rgb12 => 12,
             Self::Y16 => 16,
         }
     }
@@ -78,7 +83,7 @@ impl PixelFormat {
     /// Codes per pixel after unpacking: 1 (mono) or 3 (RGB).
     pub fn channels(self) -> u32 {
         match self {
-            Self::Yuyv | Self::Rgb24 => 3,
+            Self::Yuyv | Self::Rgb24 | Self::Rgb12 => 3,
             _ => 1,
         }
     }
@@ -90,6 +95,7 @@ impl PixelFormat {
             Self::Grey => w,
             Self::Y16 | Self::Y12 | Self::Yuyv => w * 2,
             Self::Rgb24 => w * 3,
+            Self::Rgb12 => w * 6,
             Self::Y12Mipi | Self::Mono12Packed => w.div_ceil(2) * 3,
         }
     }
@@ -103,6 +109,7 @@ impl PixelFormat {
             Self::Mono12Packed => "Mono12Packed",
             Self::Yuyv => "YUYV",
             Self::Rgb24 => "RGB3",
+            Self::Rgb12 => "RGB12",
         }
     }
 
@@ -146,6 +153,10 @@ impl PixelFormat {
             Self::Y16 => linearise::unpack_16bit_le(&tight, width, height, 1),
             // Stray high bits would read as codes above 4095: mask them.
             Self::Y12 => Ok(linearise::unpack_16bit_le(&tight, width, height, 1)?
+                .into_iter()
+                .map(|c| c & 0x0fff)
+                .collect()),
+            Self::Rgb12 => Ok(linearise::unpack_16bit_le(&tight, width, height, 3)?
                 .into_iter()
                 .map(|c| c & 0x0fff)
                 .collect()),
@@ -228,6 +239,11 @@ mod tests {
             Some(PixelFormat::Mono12Packed)
         );
         assert_eq!(PixelFormat::from_pfnc(0x0108_0008), None); // BayerGR8
+        assert_eq!(
+            PixelFormat::from_pfnc(0x0230_001A),
+            Some(PixelFormat::Rgb12)
+        );
+        assert_eq!(PixelFormat::Rgb12.fourcc(), None);
     }
 
     #[test]
@@ -296,5 +312,19 @@ mod tests {
             PixelFormat::Rgb24.unpack(&[9, 8, 7], 1, 1, 3).unwrap(),
             [9, 8, 7]
         );
+    }
+
+    #[test]
+    fn rgb12_is_three_12_bit_codes_in_16_bits_each() {
+        // One pixel R 0xABC, G 0x001, B 0xFFF (a stray high bit on B), then
+        // two bytes of row padding.
+        let px = [0xBC, 0x0A, 0x01, 0x00, 0xFF, 0x1F, 0xEE, 0xEE];
+        let codes = PixelFormat::Rgb12.unpack(&px, 1, 1, 8).unwrap();
+        assert_eq!(codes, [0xABC, 0x001, 0xFFF]);
+        assert_eq!(PixelFormat::Rgb12.channels(), 3);
+        assert_eq!(PixelFormat::Rgb12.code_bits(), 12);
+        assert_eq!(PixelFormat::Rgb12.row_bytes(320), 1920);
+        let e = PixelFormat::Rgb12.unpack(&px[..5], 1, 1, 6).unwrap_err();
+        assert!(e.to_string().contains("RGB12"), "{e}");
     }
 }

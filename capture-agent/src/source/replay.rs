@@ -214,6 +214,10 @@ impl CameraSource for ReplaySource {
         &self.cameras
     }
 
+    fn yields_poses(&self) -> bool {
+        true
+    }
+
     fn next_item(&mut self) -> Result<Option<SourceItem>, SourceError> {
         loop {
             if let Some(item) = self.pending.pop_front() {

@@ -1,0 +1,341 @@
+//! `rhocap-gige-scene`: a GigE Vision camera on 127.0.0.1 that films a
+//! recording's observation frames — the synthetic scene as a 12-bit
+//! logarithmic colour sensor would deliver it — for the GenICam HIL test.
+//!
+//! ```text
+//! rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE]
+//! ```
+//!
+//! It hosts Aravis's `ArvGvFakeCamera` (GVCP control, GVSP streaming) with
+//! the stock fake XML extended by an `RGB12` pixel format, sets the
+//! sensor's Width, Height and PixelFormat registers to the recording's
+//! observation camera, and installs a fill-pattern callback that writes
+//! frame n of the recording into the n-th buffer the camera sends: each
+//! radiance as its code of the logarithmic response, and the frame's
+//! capture time as the buffer's timestamp, so the frames pair with the
+//! recording's poses and light frames by time (a camera on the scene's
+//! clock, as PTP puts a real one on the rig's). After the last frame it
+//! stops acquisition, as a take ends.
+//!
+//! Why a program of our own rather than `arv-fake-gv-camera-0.8`: the fill
+//! pattern can only be set in the process that hosts the fake camera.
+//! Why the GigE Vision fake and not Aravis's in-process Fake interface:
+//! `arv_fake_camera_fill_buffer` (arvfakecamera.c, 0.8.26) sets the
+//! buffer's part size from `buffer->priv->received_size` after the
+//! callback, and only the built-in pattern can set that private field;
+//! `ArvFakeStream` zeroes it before each fill, so a custom pattern's
+//! frames arrive empty. The GigE Vision fake instead sends the whole
+//! payload (Width·Height·bits/8) over GVSP whatever the callback set, and
+//! the receiving stream counts what arrives.
+//!
+//! It prints one line on stderr when it listens (tests wait for
+//! `serving`), one when the take is over, and exits when stdin closes.
+
+// The fill pattern has no safe binding in the aravis crate: the callback
+// and its registration go through aravis-sys, confined to this file.
+#![allow(unsafe_code)]
+
+use aravis_sys as ffi;
+use glib::object::ObjectType as _;
+use rhocap_shared::radiance::LogResponse;
+use rhocap_shared::recording::RecordingDecoder;
+use rhocap_shared::wire::Message;
+use std::ffi::c_void;
+use std::io::Read as _;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+/// PFNC RGB12 (RGB12Packed in GigE Vision 1.x): 3 × 12 bits in 16, 48 bits a pixel.
+const PFNC_RGB12: u32 = 0x0230_001A;
+/// GigE Vision's control port, which the fake binds on 127.0.0.1.
+const GVCP_PORT: u16 = 3956;
+
+struct Args {
+    recording: PathBuf,
+    response: LogResponse,
+    fps: f64,
+    serial: String,
+}
+
+fn parse_args() -> Result<Args, String> {
+    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE]";
+    let mut recording = None;
+    let mut response = None;
+    let mut fps = 10.0;
+    let mut serial = "RHOCAP-SCENE".to_owned();
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = |name: &str| args.next().ok_or(format!("{name} needs a value; {usage}"));
+        match a.as_str() {
+            "--response" => {
+                let v = value("--response")?;
+                let parts: Vec<&str> = v.split(':').collect();
+                let parsed = match parts[..] {
+                    ["log", "12", lo, hi] => lo.parse().ok().zip(hi.parse().ok()),
+                    _ => None,
+                };
+                let (min_radiance, max_radiance) = parsed.ok_or(format!(
+                    "--response {v}: expected log:12:MIN:MAX (the camera is a 12-bit log sensor)"
+                ))?;
+                let r = LogResponse {
+                    min_radiance,
+                    max_radiance,
+                    bits: 12,
+                };
+                r.validate().map_err(|e| format!("--response {v}: {e}"))?;
+                response = Some(r);
+            }
+            "--fps" => {
+                let v = value("--fps")?;
+                fps = v
+                    .parse()
+                    .ok()
+                    .filter(|f: &f64| f.is_finite() && *f > 0.0)
+                    .ok_or(format!("--fps {v}: expected frames per second above 0"))?;
+            }
+            "--serial" => serial = value("--serial")?,
+            _ if !a.starts_with('-') && recording.is_none() => recording = Some(PathBuf::from(a)),
+            _ => return Err(format!("unexpected argument {a}; {usage}")),
+        }
+    }
+    Ok(Args {
+        recording: recording.ok_or(usage.to_owned())?,
+        response: response.ok_or(format!("--response is required; {usage}"))?,
+        fps,
+        serial,
+    })
+}
+
+/// One frame as the sensor would read it out.
+struct Frame {
+    capture_time_micros: u64,
+    /// R, G, B codes a pixel, little-endian u16, row-major.
+    bytes: Vec<u8>,
+}
+
+/// What the fill callback reads (shared with the fake camera's thread).
+struct Scene {
+    width: u32,
+    height: u32,
+    frames: Vec<Frame>,
+    next: AtomicUsize,
+    /// The fake camera (kept alive by `main`), to stop acquisition with.
+    fake: *mut ffi::ArvFakeCamera,
+    warned: AtomicBool,
+}
+
+// The raw pointer is only used for register writes, which Aravis guards
+// itself; everything else is read-only or atomic.
+unsafe impl Sync for Scene {}
+
+/// The recording's observation frames as 12-bit log codes.
+fn load(path: &PathBuf, response: &LogResponse) -> Result<(u32, u32, Vec<Frame>), String> {
+    let name = path.display();
+    let mut file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
+    let mut decoder = RecordingDecoder::new(256 << 20);
+    let mut frames = Vec::new();
+    let mut size = None;
+    let mut problem = None;
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = file.read(&mut buf).map_err(|e| format!("{name}: {e}"))?;
+        if n == 0 {
+            break;
+        }
+        decoder
+            .push(&buf[..n], |m| {
+                let Ok(env) = m else { return };
+                let Message::ObservationFrameV1(o) = env.message else {
+                    return;
+                };
+                if let Err(e) = o.validate() {
+                    problem.get_or_insert(format!("{name}: observation {}: {e}", o.frame_index));
+                    return;
+                }
+                if *size.get_or_insert((o.width, o.height)) != (o.width, o.height) {
+                    problem.get_or_insert(format!(
+                        "{name}: observation {} is {}×{}, the first was {:?}",
+                        o.frame_index, o.width, o.height, size
+                    ));
+                    return;
+                }
+                let bytes = o
+                    .pixels
+                    .to_radiance(o.exposure_scale)
+                    .into_iter()
+                    .flat_map(|v| response.code_from_radiance(v).to_le_bytes())
+                    .collect();
+                frames.push(Frame {
+                    capture_time_micros: o.capture_time_micros,
+                    bytes,
+                });
+            })
+            .map_err(|e| format!("{name}: {e}"))?;
+    }
+    if let Some(p) = problem {
+        return Err(p);
+    }
+    let (width, height) = size.ok_or(format!("{name}: no observation frames"))?;
+    Ok((width, height, frames))
+}
+
+/// Aravis's fill pattern: frame n of the scene into the n-th buffer.
+///
+/// # Safety
+/// Called by `arv_fake_camera_fill_buffer` with a buffer whose image width,
+/// height and pixel format are the camera's registers and whose allocation
+/// holds at least the payload (width·height·bits/8; it checks that before
+/// calling), and with `data` the `Scene` registered in `main`, which lives
+/// as long as the process.
+unsafe extern "C" fn fill(
+    buffer: *mut ffi::ArvBuffer,
+    data: *mut c_void,
+    _exposure_time_us: u32,
+    _gain: u32,
+    pixel_format: ffi::ArvPixelFormat,
+) {
+    // SAFETY: `data` is the leaked `Scene` (see above).
+    let scene = unsafe { &*(data as *const Scene) };
+    let n = scene.next.fetch_add(1, Ordering::SeqCst);
+    let Some(frame) = scene.frames.get(n) else {
+        return;
+    };
+    // SAFETY: a valid buffer, as the caller guarantees.
+    let (w, h) = unsafe {
+        (
+            ffi::arv_buffer_get_image_width(buffer),
+            ffi::arv_buffer_get_image_height(buffer),
+        )
+    };
+    if pixel_format != PFNC_RGB12 || (w, h) != (scene.width as i32, scene.height as i32) {
+        if !scene.warned.swap(true, Ordering::SeqCst) {
+            eprintln!(
+                "rhocap-gige-scene: the client set {w}×{h} pixel format {pixel_format:#010x}; the scene is {}×{} RGB12 ({PFNC_RGB12:#010x}): frames not filled",
+                scene.width, scene.height
+            );
+        }
+        return;
+    }
+    // SAFETY: the allocation holds the payload, w·h·6 bytes for RGB12,
+    // and nothing else touches it during the fill.
+    let out = unsafe {
+        std::slice::from_raw_parts_mut(
+            ffi::arv_buffer_get_data(buffer, std::ptr::null_mut()),
+            frame.bytes.len(),
+        )
+    };
+    out.copy_from_slice(&frame.bytes);
+    // The agent reads device time 0 as "no timestamp" (and takes the host's
+    // clock); 1 ns more keeps a scene's first frame at 0 µs.
+    // SAFETY: a valid buffer.
+    unsafe { ffi::arv_buffer_set_timestamp(buffer, frame.capture_time_micros * 1000 + 1) };
+    if n + 1 == scene.frames.len() {
+        // The take is over: the camera's thread sends this frame, then sees
+        // acquisition stopped and sends no more.
+        // SAFETY: the fake camera outlives the callback (see `main`).
+        unsafe {
+            ffi::arv_fake_camera_write_register(
+                scene.fake,
+                ffi::ARV_FAKE_CAMERA_REGISTER_ACQUISITION as u32,
+                0,
+            )
+        };
+        eprintln!(
+            "rhocap-gige-scene: sent all {} frames; acquisition stopped",
+            scene.frames.len()
+        );
+    }
+}
+
+/// The stock fake camera's XML with an RGB12 entry in PixelFormat.
+fn extended_xml() -> Result<String, String> {
+    let (xml, _) = aravis::FakeCamera::new("rhocap-xml").genicam_xml();
+    let anchor = "<pValue>PixelFormatRegister</pValue>";
+    if !xml.contains(anchor) {
+        return Err(format!(
+            "Aravis's fake camera XML has no `{anchor}`: this Aravis is not the 0.8 this program knows"
+        ));
+    }
+    let entry = format!(
+        "<EnumEntry Name=\"RGB12\" NameSpace=\"Standard\">\n\t\t\t<Value>{PFNC_RGB12}</Value>\n\t\t</EnumEntry>\n\t\t"
+    );
+    Ok(xml.replacen(anchor, &format!("{entry}{anchor}"), 1))
+}
+
+fn run() -> Result<(), String> {
+    let args = parse_args()?;
+    let (width, height, frames) = load(&args.recording, &args.response)?;
+    // The fake does not report a failed bind: find out first.
+    std::net::UdpSocket::bind(("127.0.0.1", GVCP_PORT)).map_err(|e| {
+        format!(
+            "127.0.0.1:{GVCP_PORT} (GigE Vision control) is taken, another fake camera runs? {e}"
+        )
+    })?;
+    let xml_path =
+        std::env::temp_dir().join(format!("rhocap-gige-scene-{}.xml", std::process::id()));
+    std::fs::write(&xml_path, extended_xml()?)
+        .map_err(|e| format!("{}: {e}", xml_path.display()))?;
+    let gv = aravis::GvFakeCamera::new_full(
+        Some("127.0.0.1"),
+        Some(&args.serial),
+        Some(&xml_path.to_string_lossy()),
+    );
+    // Read at construction: not needed any more.
+    let _ = std::fs::remove_file(&xml_path);
+    if !gv.is_running() {
+        return Err("Aravis's GigE Vision fake camera did not start on 127.0.0.1".into());
+    }
+    let fake = gv
+        .fake_camera()
+        .ok_or("the GigE Vision fake camera has no fake camera")?;
+    for (register, value) in [
+        (ffi::ARV_FAKE_CAMERA_REGISTER_WIDTH, width),
+        (ffi::ARV_FAKE_CAMERA_REGISTER_HEIGHT, height),
+        (ffi::ARV_FAKE_CAMERA_REGISTER_PIXEL_FORMAT, PFNC_RGB12),
+        (
+            ffi::ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
+            (1e6 / args.fps).round() as u32,
+        ),
+    ] {
+        if !fake.write_register(register as u32, value) {
+            return Err(format!("fake camera register {register:#x}: not writable"));
+        }
+    }
+    let n = frames.len();
+    let scene: &'static Scene = Box::leak(Box::new(Scene {
+        width,
+        height,
+        frames,
+        next: AtomicUsize::new(0),
+        fake: fake.as_ptr(),
+        warned: AtomicBool::new(false),
+    }));
+    // SAFETY: `fill` matches ArvFakeCameraFillPattern; `scene` is leaked,
+    // and `fake` (owned by `gv`) lives until the process exits.
+    unsafe {
+        ffi::arv_fake_camera_set_fill_pattern(
+            fake.as_ptr(),
+            Some(fill),
+            scene as *const Scene as *mut c_void,
+        )
+    };
+    eprintln!(
+        "rhocap-gige-scene: serving {n} frames ({width}×{height} RGB12, log {}..{}) as GigE Vision camera {} on 127.0.0.1 at {} fps",
+        args.response.min_radiance, args.response.max_radiance, args.serial, args.fps
+    );
+    // Until the test (or the shell) closes stdin.
+    let mut sink = Vec::new();
+    let _ = std::io::stdin().read_to_end(&mut sink);
+    drop(gv);
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("rhocap-gige-scene: error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,139 @@
+//! What the HIL tests share: a synthetic scene recorded as the agent's
+//! stream, the real binaries' arguments, and the accuracy of their output.
+
+// Each test file uses a different part of it.
+#![allow(dead_code)]
+
+use rhocap_hil_tests::{Running, args, run};
+use std::ffi::{OsStr, OsString};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+pub const WAIT: Duration = Duration::from_secs(120);
+
+/// The `rhocap eval` test's threshold for the checker scene at 64².
+pub const MAX_MAE: f64 = 0.05;
+
+/// Replay as fast as it reads, with queues longer than the replay, so that
+/// nothing is dropped however slow the link (the drops have their own test).
+pub const LOSSLESS: [&str; 6] = [
+    "--pace",
+    "max",
+    "--queue-frames",
+    "16",
+    "--queue-light-frames",
+    "16",
+];
+
+pub struct Scene {
+    _dir: tempfile::TempDir,
+    pub dir: PathBuf,
+    pub cap: PathBuf,
+    pub mesh: PathBuf,
+    pub rec: PathBuf,
+}
+
+pub fn scene(frames: u32) -> Scene {
+    let dir = tempfile::tempdir().unwrap();
+    let (cap, rec) = (dir.path().join("cap"), dir.path().join("s.rhorec"));
+    run(
+        "rhocap-tools",
+        args![
+            "synth",
+            "--scene",
+            "checker",
+            "--out",
+            cap,
+            "--atlas-size",
+            "64",
+            "--frames",
+            frames.to_string()
+        ],
+        true,
+    );
+    run("rhocap", args!["record", cap, "--out", rec], true);
+    Scene {
+        dir: dir.path().to_owned(),
+        _dir: dir,
+        mesh: cap.join("mesh.obj"),
+        cap,
+        rec,
+    }
+}
+
+pub fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).expect("JSON")
+}
+
+/// (MAE, coverage) of an output folder against the capture's truth.
+pub fn accuracy(out: &Path, cap: &Path) -> (f64, f64) {
+    let o = run("rhocap", args!["eval", out, cap, "--json"], true);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("eval --json");
+    (
+        v["error"]["mae"].as_f64().unwrap(),
+        v["error"]["coverage"].as_f64().unwrap(),
+    )
+}
+
+pub fn offline_mae(s: &Scene) -> f64 {
+    let out = s.dir.join("offline");
+    run(
+        "rhocap",
+        args![
+            "reconstruct",
+            s.rec,
+            "--mesh",
+            s.cap.join("mesh.obj"),
+            "--out",
+            out,
+            "--backend",
+            "cpu",
+            "--atlas-size",
+            "64"
+        ],
+        true,
+    );
+    accuracy(&out, &s.cap).0
+}
+
+/// `rhocap live` arguments shared by every test (CPU backend: deterministic).
+pub fn live_args(s: &Scene, out: &Path) -> Vec<OsString> {
+    let mut v: Vec<OsString> = ["--mesh"].map(OsString::from).to_vec();
+    v.push(s.mesh.clone().into());
+    v.push("--out".into());
+    v.push(out.into());
+    for a in [
+        "--backend",
+        "cpu",
+        "--atlas-size",
+        "64",
+        "--idle-timeout-secs",
+        "60",
+    ] {
+        v.push(a.into());
+    }
+    v
+}
+
+pub fn refs(v: &[OsString]) -> Vec<&OsStr> {
+    v.iter().map(OsString::as_os_str).collect()
+}
+
+pub fn agent(s: &Scene, link: &[&str], extra: &[&str]) -> Running {
+    let source = format!("replay:{}", s.rec.display());
+    let mut a: Vec<&std::ffi::OsStr> =
+        vec!["stream".as_ref(), "--source".as_ref(), source.as_ref()];
+    a.extend(link.iter().map(std::ffi::OsStr::new));
+    a.extend(extra.iter().map(std::ffi::OsStr::new));
+    Running::start("rhocap-agent", &a)
+}
+
+pub fn finish_ok(r: Running, what: &str) -> (String, String) {
+    let (status, stdout, stderr) = r.finish(WAIT);
+    assert!(
+        status.success(),
+        "{what}: {status:?}\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    (stdout, stderr)
+}

@@ -1,0 +1,114 @@
+//! GenICam, hardware in the loop: the synthetic scene filmed by a GigE
+//! Vision camera on 127.0.0.1 (`rhocap-gige-scene`: Aravis's GigE Vision
+//! fake, its frames filled with the recording's observations as a 12-bit
+//! logarithmic RGB sensor reads them), grabbed by the real agent through
+//! Aravis (GVCP control, GVSP streaming, RGB12 codes linearised through
+//! the log response) and merged in capture-time order with the light
+//! frames and poses of the same recording, streamed to the real `rhocap
+//! live`. The atlas is held to the replay tests' thresholds (checker
+//! scene, 64² atlas: MAE below 0.05, coverage above 0.99) and to the
+//! offline reconstruction of the recording, which it may differ from only
+//! by the sensor's quantisation.
+//!
+//! Needs the binaries built with Aravis in target/devices (see
+//! `device_binary`; scripts/test.sh builds them).
+
+mod common;
+
+use common::*;
+use rhocap_hil_tests::{Running, device_binary, start_live_tcp};
+use rhocap_shared::wire::{CameraRole, Message};
+use std::ffi::OsStr;
+
+/// The sensor: 12-bit codes equally spaced in log radiance over twelve
+/// decades (each code 0.68 % above the one before).
+const RESPONSE: &str = "log:12:1e-3:1e9";
+
+/// The observation camera's calibration from the recording, as the
+/// agent's `--calibration` file.
+fn write_calibration(s: &Scene) -> std::path::PathBuf {
+    let bytes = std::fs::read(&s.rec).unwrap();
+    let mut decoder = rhocap_shared::recording::RecordingDecoder::new(256 << 20);
+    let mut calibration = None;
+    decoder
+        .push(&bytes, |m| {
+            if let Ok(env) = m
+                && let Message::CalibrationV1(c) = env.message
+                && c.camera == CameraRole::Observation
+            {
+                calibration = Some(c.calibration);
+            }
+        })
+        .unwrap();
+    let path = s.dir.join("observation-camera.json");
+    let c = calibration.expect("the recording has the observation camera's calibration");
+    std::fs::write(&path, serde_json::to_string(&c).unwrap()).unwrap();
+    path
+}
+
+#[test]
+fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() {
+    let s = scene(6);
+    let calibration = write_calibration(&s);
+    let camera = Running::start_path(
+        &device_binary("rhocap-gige-scene"),
+        &[
+            s.rec.as_os_str(),
+            "--response".as_ref(),
+            RESPONSE.as_ref(),
+            "--fps".as_ref(),
+            "10".as_ref(),
+        ],
+    );
+    camera.wait_for_line("rhocap-gige-scene: serving 6 frames", WAIT);
+    let out = s.dir.join("live");
+    let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
+    let replay = format!("replay:{}", s.rec.display());
+    let tcp = format!("127.0.0.1:{port}");
+    let agent_args: Vec<&OsStr> = [
+        "stream",
+        "--source",
+        "aravis:127.0.0.1",
+        "--pixel-format",
+        "RGB12",
+        "--response",
+        RESPONSE,
+        "--calibration",
+        calibration.to_str().unwrap(),
+        "--source",
+        &replay,
+        "--tcp",
+        &tcp,
+    ]
+    .into_iter()
+    .chain(LOSSLESS)
+    .map(OsStr::new)
+    .collect();
+    let agent = Running::start_path(&device_binary("rhocap-agent"), &agent_args);
+    let (_, agent_err) = finish_ok(agent, "agent");
+    assert!(
+        agent_err.contains("streaming merge(aravis:127.0.0.1 + replay:"),
+        "{agent_err}"
+    );
+    assert!(
+        agent_err.contains("observation frames: 6 captured, 0 dropped"),
+        "{agent_err}"
+    );
+    camera.wait_for_line("sent all 6 frames; acquisition stopped", WAIT);
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    let offline = offline_mae(&s);
+    eprintln!(
+        "GenICam-streamed atlas: MAE {mae:.7}, coverage {coverage:.4}; offline from the recording's radiance: MAE {offline:.7}"
+    );
+    assert!(
+        mae < MAX_MAE && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+    // The 12-bit log codes cost at most half a step, ±0.34 % of radiance.
+    assert!(
+        (mae - offline).abs() < 1e-3,
+        "GenICam {mae} vs offline {offline}"
+    );
+}
