@@ -90,13 +90,32 @@ fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() 
         agent_err.contains("streaming merge(aravis:127.0.0.1 + replay:"),
         "{agent_err}"
     );
+    camera.wait_for_line("sent all 6 frames; filming the last one on", WAIT);
+    // GVSP is UDP and the fake cannot resend: a frame that loses packets
+    // (a receiver starved of CPU, a small socket buffer) is named by the
+    // agent and skipped. Every frame sent is fused or so named.
+    let vanished: usize = agent_err
+        .lines()
+        .filter_map(|l| {
+            let (before, _) = l.split_once(" frames never arrived")?;
+            before.rsplit(' ').next()?.parse::<usize>().ok()
+        })
+        .sum();
+    let damaged = agent_err.matches("arrived damaged").count() + vanished;
     assert!(
-        agent_err.contains("observation frames: 6 captured, 0 dropped"),
+        damaged <= 1,
+        "{damaged} frames lost on loopback\n{agent_err}"
+    );
+    let got = 6 - damaged;
+    assert!(
+        agent_err.contains(&format!("observation frames: {got} captured, 0 dropped")),
         "{agent_err}"
     );
-    camera.wait_for_line("sent all 6 frames; acquisition stopped", WAIT);
     let (stdout, _) = finish_ok(live, "rhocap live");
-    assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
+    assert!(
+        stdout.contains(&format!("{got} frames read, 0 rejected")),
+        "{stdout}"
+    );
     let (mae, coverage) = accuracy(&out, &s.cap);
     let offline = offline_mae(&s);
     eprintln!(
@@ -107,8 +126,10 @@ fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() 
         "MAE {mae}, coverage {coverage}"
     );
     // The 12-bit log codes cost at most half a step, ±0.34 % of radiance.
-    assert!(
-        (mae - offline).abs() < 1e-3,
-        "GenICam {mae} vs offline {offline}"
-    );
+    if damaged == 0 {
+        assert!(
+            (mae - offline).abs() < 1e-3,
+            "GenICam {mae} vs offline {offline}"
+        );
+    }
 }

@@ -183,6 +183,7 @@ mod device {
                         };
                         let mut frames = 0u64;
                         let mut failed_in_a_row = 0;
+                        let mut last_id: Option<u64> = None;
                         while !stop.load(Ordering::Relaxed) {
                             let Some(buf) = o.stream.timeout_pop_buffer(FRAME_TIMEOUT_MICROS)
                             else {
@@ -197,8 +198,24 @@ mod device {
                                 break;
                             };
                             let status = buf.status();
+                            // Frame ids count up; a frame that lost every
+                            // packet leaves no buffer, only a gap (a wrap
+                            // of GigE Vision 1's 16-bit ids is not one).
+                            let id = buf.frame_id();
+                            if let Some(last) = last_id
+                                && id > last + 1
+                            {
+                                eprintln!(
+                                    "rhocap-agent: warning: {name}: {} frames never arrived (before frame {id})",
+                                    id - last - 1
+                                );
+                            }
+                            last_id = Some(id);
                             if status != aravis::BufferStatus::Success {
-                                // A damaged frame (lost packets): try the next one.
+                                // A damaged frame (lost packets): said, then the next one.
+                                eprintln!(
+                                    "rhocap-agent: warning: {name}: frame {id} arrived damaged ({status:?}); skipped"
+                                );
                                 failed_in_a_row += 1;
                                 o.stream.push_buffer(buf);
                                 if failed_in_a_row > 10 {

@@ -4,6 +4,7 @@
 //!
 //! ```text
 //! rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE]
+//!                   [--lost-packet-ratio R]
 //! ```
 //!
 //! It hosts Aravis's `ArvGvFakeCamera` (GVCP control, GVSP streaming) with
@@ -15,7 +16,11 @@
 //! capture time as the buffer's timestamp, so the frames pair with the
 //! recording's poses and light frames by time (a camera on the scene's
 //! clock, as PTP puts a real one on the rig's). After the last frame it
-//! stops acquisition, as a take ends.
+//! goes on filming the last one, stamped at the scene's frame spacing
+//! beyond its end, as a camera runs on after a take: a merged agent
+//! stream ends with the recording and never pairs these, and a last frame
+//! lost on the way does not leave the agent waiting for a camera that
+//! fell silent.
 //!
 //! Why a program of our own rather than `arv-fake-gv-camera-0.8`: the fill
 //! pattern can only be set in the process that hosts the fake camera.
@@ -55,14 +60,17 @@ struct Args {
     response: LogResponse,
     fps: f64,
     serial: String,
+    /// GVSP packets the fake drops on purpose (its `gvsp-lost-ratio`).
+    lost_packet_ratio: f64,
 }
 
 fn parse_args() -> Result<Args, String> {
-    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE]";
+    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE] [--lost-packet-ratio R]";
     let mut recording = None;
     let mut response = None;
     let mut fps = 10.0;
     let mut serial = "RHOCAP-SCENE".to_owned();
+    let mut lost_packet_ratio = 0.0;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |name: &str| args.next().ok_or(format!("{name} needs a value; {usage}"));
@@ -94,6 +102,14 @@ fn parse_args() -> Result<Args, String> {
                     .ok_or(format!("--fps {v}: expected frames per second above 0"))?;
             }
             "--serial" => serial = value("--serial")?,
+            "--lost-packet-ratio" => {
+                let v = value("--lost-packet-ratio")?;
+                lost_packet_ratio = v
+                    .parse()
+                    .ok()
+                    .filter(|r| (0.0..=1.0).contains(r))
+                    .ok_or(format!("--lost-packet-ratio {v}: expected 0 to 1"))?;
+            }
             _ if !a.starts_with('-') && recording.is_none() => recording = Some(PathBuf::from(a)),
             _ => return Err(format!("unexpected argument {a}; {usage}")),
         }
@@ -103,6 +119,7 @@ fn parse_args() -> Result<Args, String> {
         response: response.ok_or(format!("--response is required; {usage}"))?,
         fps,
         serial,
+        lost_packet_ratio,
     })
 }
 
@@ -118,15 +135,11 @@ struct Scene {
     width: u32,
     height: u32,
     frames: Vec<Frame>,
+    /// Time between frames after the take (the scene's spacing).
+    period_micros: u64,
     next: AtomicUsize,
-    /// The fake camera (kept alive by `main`), to stop acquisition with.
-    fake: *mut ffi::ArvFakeCamera,
     warned: AtomicBool,
 }
-
-// The raw pointer is only used for register writes, which Aravis guards
-// itself; everything else is read-only or atomic.
-unsafe impl Sync for Scene {}
 
 /// The recording's observation frames as 12-bit log codes.
 fn load(path: &PathBuf, response: &LogResponse) -> Result<(u32, u32, Vec<Frame>), String> {
@@ -197,9 +210,10 @@ unsafe extern "C" fn fill(
     // SAFETY: `data` is the leaked `Scene` (see above).
     let scene = unsafe { &*(data as *const Scene) };
     let n = scene.next.fetch_add(1, Ordering::SeqCst);
-    let Some(frame) = scene.frames.get(n) else {
-        return;
-    };
+    let last = scene.frames.len() - 1;
+    let frame = &scene.frames[n.min(last)];
+    let capture_time_micros =
+        frame.capture_time_micros + n.saturating_sub(last) as u64 * scene.period_micros;
     // SAFETY: a valid buffer, as the caller guarantees.
     let (w, h) = unsafe {
         (
@@ -228,20 +242,10 @@ unsafe extern "C" fn fill(
     // The agent reads device time 0 as "no timestamp" (and takes the host's
     // clock); 1 ns more keeps a scene's first frame at 0 µs.
     // SAFETY: a valid buffer.
-    unsafe { ffi::arv_buffer_set_timestamp(buffer, frame.capture_time_micros * 1000 + 1) };
-    if n + 1 == scene.frames.len() {
-        // The take is over: the camera's thread sends this frame, then sees
-        // acquisition stopped and sends no more.
-        // SAFETY: the fake camera outlives the callback (see `main`).
-        unsafe {
-            ffi::arv_fake_camera_write_register(
-                scene.fake,
-                ffi::ARV_FAKE_CAMERA_REGISTER_ACQUISITION as u32,
-                0,
-            )
-        };
+    unsafe { ffi::arv_buffer_set_timestamp(buffer, capture_time_micros * 1000 + 1) };
+    if n == last {
         eprintln!(
-            "rhocap-gige-scene: sent all {} frames; acquisition stopped",
+            "rhocap-gige-scene: sent all {} frames; filming the last one on",
             scene.frames.len()
         );
     }
@@ -285,6 +289,7 @@ fn run() -> Result<(), String> {
     if !gv.is_running() {
         return Err("Aravis's GigE Vision fake camera did not start on 127.0.0.1".into());
     }
+    gv.set_gvsp_lost_ratio(args.lost_packet_ratio);
     let fake = gv
         .fake_camera()
         .ok_or("the GigE Vision fake camera has no fake camera")?;
@@ -302,16 +307,30 @@ fn run() -> Result<(), String> {
         }
     }
     let n = frames.len();
+    let spacing = match &frames[..] {
+        [first, .., last] => {
+            (last
+                .capture_time_micros
+                .saturating_sub(first.capture_time_micros))
+                / (n as u64 - 1)
+        }
+        _ => 0,
+    };
+    let period_micros = if spacing > 0 {
+        spacing
+    } else {
+        (1e6 / args.fps) as u64
+    };
     let scene: &'static Scene = Box::leak(Box::new(Scene {
         width,
         height,
         frames,
+        period_micros,
         next: AtomicUsize::new(0),
-        fake: fake.as_ptr(),
         warned: AtomicBool::new(false),
     }));
-    // SAFETY: `fill` matches ArvFakeCameraFillPattern; `scene` is leaked,
-    // and `fake` (owned by `gv`) lives until the process exits.
+    // SAFETY: `fill` matches ArvFakeCameraFillPattern; `scene` is leaked
+    // (the callback may run until the process exits).
     unsafe {
         ffi::arv_fake_camera_set_fill_pattern(
             fake.as_ptr(),
