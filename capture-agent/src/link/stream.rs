@@ -4,11 +4,13 @@
 //! Every (re)connection starts with a flush byte, the handshake
 //! ([`HelloV1`] with the protocol version), the calibrations, the latest
 //! light frame (a new host connection needs one before any observation is
-//! usable) and the counters; then messages in queue order. Sequence numbers
-//! run on across reconnects, so a gap on the host is a message the link
-//! lost. When the link fails the agent reconnects with exponential backoff
-//! while capture goes on (the queue sheds load), and gives up only when the
-//! link stays down for `retry_for`.
+//! usable) and the counters; then the message whose write the link cut,
+//! if any, and messages in queue order. Sequence numbers run on across
+//! reconnects and are used up by successful writes only, so a gap on the
+//! host is a message the link took and lost. When the link fails the
+//! agent reconnects with exponential backoff while capture goes on (the
+//! queue sheds load), and gives up only when the link stays down for
+//! `retry_for`.
 
 use super::queue::{Popped, QueueLimits, SendQueue};
 use super::transport::{LinkWriter, Transport};
@@ -271,16 +273,18 @@ struct Link<'a> {
 }
 
 impl Link<'_> {
-    /// Hands the message back either way, so that a light frame cut in
-    /// flight can open the next connection.
+    /// Hands the message back either way, so that one cut in flight can be
+    /// sent again on the next connection. Its sequence number is only
+    /// used up when the write succeeds: a gap on the host is then a
+    /// message that was written and lost, not one that will come again.
     #[allow(clippy::result_large_err)]
     fn send(&mut self, message: Message) -> Result<Message, (Message, std::io::Error)> {
         let env = Envelope::new(self.seq, message);
         let bytes = encode_envelope(&env);
-        self.seq = self.seq.wrapping_add(1);
         let w = self.writer.as_mut().expect("connected");
         match w.write_all(&bytes).and_then(|()| w.flush()) {
             Ok(()) => {
+                self.seq = self.seq.wrapping_add(1);
                 self.sent += 1;
                 Ok(env.message)
             }
@@ -329,15 +333,20 @@ fn send_loop(
     };
     let mut backoff = options.backoff_initial;
     let mut last_light: Option<Message> = None;
+    // A frame or pose whose write the link cut: sent again after the next
+    // handshake, so that a cut costs only what the link had already taken.
+    let mut interrupted: Option<Message> = None;
     let mut last_stats = Instant::now();
     loop {
         if link.writer.is_none() {
-            match link.transport.open() {
-                Ok(mut w) => {
-                    // A lone delimiter ends whatever partial frame the peer holds.
-                    if w.write_all(&[0]).is_err() {
-                        continue;
-                    }
+            // A lone delimiter ends whatever partial frame the peer holds;
+            // a link that takes not even that is not open.
+            let opened = link
+                .transport
+                .open()
+                .and_then(|mut w| w.write_all(&[0]).map(|()| w));
+            match opened {
+                Ok(w) => {
                     link.writer = Some(w);
                     if link.ever_connected {
                         link.reconnects += 1;
@@ -352,6 +361,14 @@ fn send_loop(
                             ok = false;
                             break;
                         }
+                    }
+                    if ok
+                        && let Some(m) = interrupted.take()
+                        && let Err((m, e)) = link.send(m)
+                    {
+                        interrupted = Some(m);
+                        link.lost(&e);
+                        ok = false;
                     }
                     if ok {
                         eprintln!(
@@ -392,6 +409,8 @@ fn send_loop(
                     Err((m, e)) => {
                         if is_light {
                             last_light = Some(m);
+                        } else {
+                            interrupted = Some(m);
                         }
                         link.lost(&e);
                     }
@@ -609,6 +628,56 @@ mod tests {
             _ => None,
         });
         assert_eq!(last_env, Some(5));
+    }
+
+    #[test]
+    fn wherever_a_cut_falls_nothing_captured_is_lost_and_no_number_skipped() {
+        // One stream's bytes, to cut it inside each of its messages.
+        let lossless = StreamOptions {
+            limits: QueueLimits {
+                max_observation_frames: 16,
+                max_light_frames: 16,
+                max_small_messages: 1000,
+            },
+            ..quick()
+        };
+        let (source, _) = script(6);
+        let mut t = MemoryTransport::default();
+        stream(source, &mut t, &lossless, &AtomicBool::new(false)).unwrap();
+        let whole = t.with(|s| s.connections[0].clone());
+        // Flush byte, hello, calibration, counters: a cut inside them is a
+        // first connection that never came up, not a reconnect.
+        let handshake = 1 + decode(&whole).0[..3]
+            .iter()
+            .map(|e| encode_envelope(e).len())
+            .sum::<usize>();
+        for cut in (1..whole.len()).step_by(37) {
+            let (source, _) = script(6);
+            let mut t = MemoryTransport::default();
+            t.with(|s| s.cut_after_bytes = Some(cut));
+            let s = stream(source, &mut t, &lossless, &AtomicBool::new(false)).unwrap();
+            let conns = t.with(|s| s.connections.clone());
+            let reconnects = u32::from(cut >= handshake);
+            assert_eq!(
+                (conns.len(), s.stats.reconnects),
+                (2, reconnects),
+                "cut at {cut}"
+            );
+            let envs: Vec<Envelope> = conns.iter().flat_map(|c| decode(c).0).collect();
+            let mut observed: Vec<u32> = envs
+                .iter()
+                .filter_map(|e| match &e.message {
+                    Message::ObservationFrameV1(o) => Some(o.frame_index),
+                    _ => None,
+                })
+                .collect();
+            observed.sort_unstable();
+            assert_eq!(observed, [0, 1, 2, 3, 4, 5], "cut at {cut}");
+            // The message cut in flight kept its number for what came next.
+            for (i, e) in envs.iter().enumerate() {
+                assert_eq!(e.seq, i as u32, "cut at {cut}");
+            }
+        }
     }
 
     #[test]
