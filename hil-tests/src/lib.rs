@@ -267,18 +267,74 @@ impl TcpProxy {
     }
 }
 
+/// What a [`PtyLine`]'s relay does to the line (agent → host).
+#[derive(Clone, Debug, Default)]
+pub struct PtyFaults {
+    /// Stream offsets whose byte is inverted.
+    pub damage_at: Vec<usize>,
+    /// Carry at most this many bytes a second (a host that reads slowly; a
+    /// PTY buffers little, so the agent feels it at once).
+    pub bytes_per_sec: Option<f64>,
+    /// Unplug the agent's end once, after carrying this many bytes: the
+    /// relay closes that PTY (the agent's writes fail with EIO), removes
+    /// the device path, and after `unplugged_for` plugs a new PTY in at
+    /// the same path, as a USB serial adapter pulled out and put back.
+    pub unplug_after_bytes: Option<usize>,
+    pub unplugged_for: std::time::Duration,
+}
+
 /// Two PTY pairs and a relay between their masters: the agent opens
 /// `agent_path`, the host `host_path`, as they would two ends of a serial
-/// cable. The relay can damage bytes on the way.
+/// cable. The relay can damage bytes on the way, be slow, or unplug the
+/// agent's end (then `agent_path` is a link to the current PTY).
 #[derive(Debug)]
 pub struct PtyLine {
     pub agent_path: String,
     pub host_path: String,
     /// Bytes the relay damaged.
     pub damaged: std::sync::Arc<std::sync::atomic::AtomicUsize>,
-    // The slave ends stay open here so that neither master sees a hang-up
-    // while its program has not opened (or is reopening) the device.
-    _slaves: (serialport::TTYPort, serialport::TTYPort),
+    /// Times the agent's end was unplugged (and plugged in again).
+    pub unplugged: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    // The host's slave end stays open here so that its master never sees a
+    // hang-up while the host has not opened (or is reopening) the device;
+    // the relay holds the agent's for the same reason.
+    _host_slave: serialport::TTYPort,
+    /// Holds the agent's device link when it can be unplugged.
+    link_dir: Option<PathBuf>,
+}
+
+impl Drop for PtyLine {
+    fn drop(&mut self) {
+        if let Some(d) = &self.link_dir {
+            let _ = std::fs::remove_dir_all(d);
+        }
+    }
+}
+
+/// The PTY master as a file that programs the test starts do not inherit.
+/// serialport opens PTYs without O_CLOEXEC, so every child would hold the
+/// master open, and closing it here would hang up nothing: an unplugged
+/// agent would block on a full line instead of seeing EIO.
+#[allow(unsafe_code)]
+fn not_inherited(master: serialport::TTYPort) -> std::fs::File {
+    use std::os::fd::{AsRawFd as _, BorrowedFd};
+    // SAFETY: `master` owns the descriptor and is alive during the borrow;
+    // the copy (F_DUPFD_CLOEXEC) is owned by the file.
+    let copy = unsafe { BorrowedFd::borrow_raw(master.as_raw_fd()) }
+        .try_clone_to_owned()
+        .expect("a copy of the pty master");
+    drop(master);
+    std::fs::File::from(copy)
+}
+
+/// A PTY pair for the agent's end: its master (read blocking by the relay,
+/// which holds the slave open too so that the master never reads EIO), the
+/// slave, and the slave's path.
+fn agent_pty() -> (std::fs::File, serialport::TTYPort, String) {
+    use serialport::SerialPort as _;
+    let (master, slave) = serialport::TTYPort::pair().expect("a pty");
+    let name = slave.name().expect("a pty has a name");
+    (not_inherited(master), slave, name)
 }
 
 impl PtyLine {
@@ -287,37 +343,64 @@ impl PtyLine {
         Self::start_with(damage_at, None)
     }
 
-    /// As [`Self::start`], carrying at most `bytes_per_sec` (a host that
-    /// reads slowly; a PTY buffers little, so the agent feels it at once).
+    /// As [`Self::start`], carrying at most `bytes_per_sec`.
     pub fn start_with(damage_at: &[usize], bytes_per_sec: Option<f64>) -> Self {
+        Self::start_faulty(PtyFaults {
+            damage_at: damage_at.to_vec(),
+            bytes_per_sec,
+            ..PtyFaults::default()
+        })
+    }
+
+    pub fn start_faulty(faults: PtyFaults) -> Self {
         use serialport::SerialPort as _;
         use std::io::{Read as _, Write as _};
-        let (mut agent_master, agent_slave) = serialport::TTYPort::pair().expect("a pty");
+        use std::sync::atomic::Ordering;
+        let (mut agent_master, mut agent_slave, agent_pty_path) = agent_pty();
         let (mut host_master, host_slave) = serialport::TTYPort::pair().expect("a pty");
-        agent_master
-            .set_timeout(std::time::Duration::from_millis(100))
-            .unwrap();
         host_master
             .set_timeout(std::time::Duration::from_secs(30))
             .unwrap();
+        // Unpluggable: the agent opens a link that is removed and remade.
+        let link_dir = faults.unplug_after_bytes.map(|_| {
+            static LINES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+            let d = std::env::temp_dir().join(format!(
+                "rhocap-pty-{}-{}",
+                std::process::id(),
+                LINES.fetch_add(1, Ordering::SeqCst)
+            ));
+            std::fs::create_dir_all(&d).expect("a temporary folder");
+            d
+        });
+        let device = link_dir.as_ref().map(|d| d.join("ttyRHOCAP0"));
+        if let Some(device) = &device {
+            std::os::unix::fs::symlink(&agent_pty_path, device).expect("a link to the pty");
+        }
         let damaged = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let count = damaged.clone();
-        let mut damage: Vec<usize> = damage_at.to_vec();
+        let unplugged = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let (count, unplugs) = (damaged.clone(), unplugged.clone());
+        let mut damage = faults.damage_at.clone();
         damage.sort_unstable();
         let mut damage = damage.into_iter();
         let mut next_damage = damage.next();
+        let mut unplug_at = faults.unplug_after_bytes;
+        let relay_device = device.clone();
         std::thread::spawn(move || {
             let mut buf = vec![0u8; 16 << 10];
             let mut offset = 0usize;
             let t0 = std::time::Instant::now();
             loop {
-                if let Some(rate) = bytes_per_sec {
+                if let Some(rate) = faults.bytes_per_sec {
                     let due = std::time::Duration::from_secs_f64(offset as f64 / rate);
                     if let Some(wait) = due.checked_sub(t0.elapsed()) {
                         std::thread::sleep(wait);
                     }
                 }
-                let k = match agent_master.read(&mut buf) {
+                let want = match unplug_at {
+                    Some(at) => buf.len().min(at - offset).max(1),
+                    None => buf.len(),
+                };
+                let mut k = match agent_master.read(&mut buf[..want]) {
                     Ok(0) => break,
                     Ok(k) => k,
                     Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
@@ -327,12 +410,15 @@ impl PtyLine {
                         continue;
                     }
                 };
+                if let Some(at) = unplug_at {
+                    k = k.min(at - offset);
+                }
                 // A damaged byte never becomes or replaces a frame delimiter
                 // (0x00), so each costs exactly the frame it is in.
                 for (j, b) in buf[..k].iter_mut().enumerate() {
                     if next_damage.is_some_and(|d| offset + j >= d) && *b != 0 {
                         *b = if *b == 0x55 { 0xaa } else { 0x55 };
-                        count.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        count.fetch_add(1, Ordering::SeqCst);
                         next_damage = damage.next();
                     }
                 }
@@ -340,13 +426,31 @@ impl PtyLine {
                 if host_master.write_all(&buf[..k]).is_err() {
                     break;
                 }
+                if unplug_at == Some(offset) {
+                    unplug_at = None;
+                    let device = relay_device.as_ref().expect("an unpluggable line");
+                    // Both ends closed: the agent's next write fails, and
+                    // what it had written but the relay not read is gone.
+                    let (master, slave, path) = agent_pty();
+                    drop(std::mem::replace(&mut agent_master, master));
+                    drop(std::mem::replace(&mut agent_slave, slave));
+                    let _ = std::fs::remove_file(device);
+                    std::thread::sleep(faults.unplugged_for);
+                    std::os::unix::fs::symlink(&path, device).expect("a link to the new pty");
+                    unplugs.fetch_add(1, Ordering::SeqCst);
+                }
             }
+            drop(agent_slave);
         });
         Self {
-            agent_path: agent_slave.name().expect("a pty has a name"),
+            agent_path: device
+                .map(|d| d.to_string_lossy().into_owned())
+                .unwrap_or(agent_pty_path),
             host_path: host_slave.name().expect("a pty has a name"),
             damaged,
-            _slaves: (agent_slave, host_slave),
+            unplugged,
+            _host_slave: host_slave,
+            link_dir,
         }
     }
 }

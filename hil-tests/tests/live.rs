@@ -8,7 +8,9 @@
 mod common;
 
 use common::*;
-use rhocap_hil_tests::{ProxyFaults, PtyLine, Running, TcpProxy, args, run, start_live_tcp};
+use rhocap_hil_tests::{
+    ProxyFaults, PtyFaults, PtyLine, Running, TcpProxy, args, run, start_live_tcp,
+};
 use std::ffi::OsString;
 use std::time::Duration;
 
@@ -433,4 +435,113 @@ fn live_ctrl_c_writes_what_was_fused() {
     let (status, _, agent_err) = ag.finish(WAIT);
     assert!(!status.success());
     assert!(agent_err.contains("giving up"), "{agent_err}");
+}
+
+/// Stream offsets (as in the recording, after its header) of the middle of
+/// each observation frame: the only frames over 100 kB.
+fn observation_middles(rec: &std::path::Path) -> Vec<usize> {
+    let bytes = std::fs::read(rec).unwrap();
+    let body = &bytes[rhocap_shared::recording::RECORDING_HEADER_LEN..];
+    let mut middles = Vec::new();
+    let mut start = 0;
+    for (i, b) in body.iter().enumerate() {
+        if *b == 0 {
+            if i - start > 100_000 {
+                middles.push((start + i) / 2);
+            }
+            start = i + 1;
+        }
+    }
+    middles
+}
+
+/// The frames `rhocap live` fused, by index, from its progress lines.
+fn fused_frames(stderr: &str) -> Vec<usize> {
+    stderr
+        .lines()
+        .filter(|l| l.starts_with("frame ") && !l.contains("skipped"))
+        .filter_map(|l| l.split("(#").nth(1)?.split(')').next()?.parse().ok())
+        .collect()
+}
+
+#[test]
+fn live_serial_adapter_unplugged_mid_stream_then_the_agent_reconnects() {
+    let s = scene(12);
+    // Inside the fourth observation frame (each ~0.5 MB; the agent's stream
+    // differs from the recording by a few hundred bytes of handshake and
+    // counters): that frame is cut in flight.
+    let cut = observation_middles(&s.rec)[3];
+    let line = PtyLine::start_faulty(PtyFaults {
+        unplug_after_bytes: Some(cut),
+        unplugged_for: Duration::from_millis(800),
+        ..PtyFaults::default()
+    });
+    let out = s.dir.join("live");
+    let mut a: Vec<OsString> = ["live", "--serial", &line.host_path]
+        .map(OsString::from)
+        .to_vec();
+    a.extend(live_args(&s, &out));
+    let live = Running::start("rhocap", &refs(&a));
+    live.wait_for_line("agent connected", WAIT);
+    // Real time at 2× (a frame every 0.1 s): frames keep coming while the
+    // line is down, and a short queue sheds them.
+    let ag = agent(
+        &s,
+        &["--serial", &line.agent_path],
+        &[
+            "--pace",
+            "timestamps",
+            "--speed",
+            "2",
+            "--queue-frames",
+            "2",
+        ],
+    );
+    let (_, agent_err) = finish_ok(ag, "agent");
+    assert_eq!(line.unplugged.load(std::sync::atomic::Ordering::SeqCst), 1);
+    assert!(
+        agent_err.contains("link lost") && agent_err.contains("connected again"),
+        "{agent_err}"
+    );
+    assert!(agent_err.contains("1 reconnects"), "{agent_err}");
+    let (stdout, stderr) = finish_ok(live, "rhocap live");
+    let l = json(&out.join("live.json"));
+    eprintln!("link {l}");
+    // The host's end never closed: one connection, one reconnect by the agent.
+    assert_eq!(l["connections"], 1, "{l}");
+    assert_eq!(l["agent"]["reconnects"], 1, "{l}");
+    // The frame cut mid-way is the one damaged frame (its start, ended by
+    // the reconnect's flush byte).
+    assert_eq!(l["frames_corrupt"], 1, "{l}");
+    let dropped = l["agent"]["observation_frames_dropped"].as_u64().unwrap();
+    assert!(
+        dropped > 0,
+        "the queue shed nothing while the line was down: {l}"
+    );
+    let missing = l["messages_missing"].as_u64().unwrap();
+    let read = json(&out.join("report.json"))["frames_read"]
+        .as_u64()
+        .unwrap();
+    let fused = fused_frames(&stderr);
+    eprintln!(
+        "{read} frames fused {fused:?}; {dropped} dropped by the agent; {missing} messages missing by sequence number"
+    );
+    assert_eq!(fused.len() as u64, read, "{stderr}");
+    // Every frame was fused, dropped by the agent (its counters), or lost
+    // with what the line buffered when it was pulled (a PTY holds up to
+    // 640 kB, more than the rest of the frame being written; the host
+    // counts that as a sequence gap). The write the unplugging failed is
+    // sent again, so at most that one frame is lost.
+    let lost = 12 - read - dropped;
+    assert!(lost <= 1 && lost <= missing, "{lost} lost\n{l}\n{stdout}");
+    // What arrived before the cut is all in the atlas.
+    for f in 0..3 {
+        assert!(fused.contains(&f), "frame {f} not fused: {fused:?}");
+    }
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    eprintln!("MAE {mae}, coverage {coverage}");
+    assert!(
+        mae < MAX_MAE && coverage > 0.95,
+        "MAE {mae}, coverage {coverage}"
+    );
 }
