@@ -82,7 +82,30 @@ pub struct Report {
     /// Adaptive lighting: each choice made, when and why.
     #[serde(default)]
     pub lighting_choices: Vec<LightingChoice>,
+    /// Present where the light camera did not see the whole sphere.
+    #[serde(default)]
+    pub environment_masked: Option<EnvironmentMasking>,
 }
+
+/// How much of the sphere the light camera did not see (its environment
+/// frames' masks, filled in at ingest: `lighting::mask`), over the frames
+/// read whose environment had masked texels.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnvironmentMasking {
+    pub frames: usize,
+    /// Masked solid angle over 4π: the mean and the largest of them.
+    pub mean_fraction: f64,
+    pub max_fraction: f64,
+    pub max_frame: usize,
+    /// The largest share in latitude bands the camera saw none of, filled
+    /// by extrapolation (a fisheye's blind cap): a guess at the ground.
+    pub max_extrapolated_fraction: f64,
+}
+
+/// Above this masked share of the sphere the report warns: the filled-in
+/// light is then more guess than measurement. (A fisheye with a 95° half
+/// field misses 45.6 %, so a normal rig stays below.)
+pub const MASKED_FRACTION_WARNING: f64 = 0.5;
 
 /// One choice of the adaptive lighting model.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -392,7 +415,7 @@ pub fn reconstruct(
         frames,
         expected,
         mut rejected,
-        warnings,
+        mut warnings,
         truth,
         patches: patch_list,
     } = source;
@@ -476,6 +499,7 @@ pub fn reconstruct(
     let mut read = 0usize;
     let mut interrupted = false;
     let mut done = 0usize;
+    let mut masking: Option<EnvironmentMasking> = None;
     loop {
         if stop.load(Ordering::Relaxed) {
             interrupted = done < expected;
@@ -498,6 +522,24 @@ pub fn reconstruct(
             }
         };
         let t1 = Instant::now();
+        if loaded.environment_masked_fraction > 0.0 {
+            let f = loaded.environment_masked_fraction;
+            let m = masking.get_or_insert(EnvironmentMasking {
+                frames: 0,
+                mean_fraction: 0.0,
+                max_fraction: 0.0,
+                max_frame: loaded.index,
+                max_extrapolated_fraction: 0.0,
+            });
+            m.max_extrapolated_fraction = m
+                .max_extrapolated_fraction
+                .max(loaded.environment_extrapolated_fraction);
+            m.mean_fraction += (f - m.mean_fraction) / (m.frames + 1) as f64;
+            m.frames += 1;
+            if f > m.max_fraction {
+                (m.max_fraction, m.max_frame) = (f, loaded.index);
+            }
+        }
         let environment = Environment::new(loaded.environment.clone(), world_from_environment);
         let frame = Frame {
             index: loaded.index,
@@ -599,6 +641,16 @@ pub fn reconstruct(
         Some(t) => evaluate_against(mesh, &atlases.albedo, t, patch_list.as_deref())?,
         None => (None, None),
     };
+    if let Some(m) = &masking
+        && m.max_fraction > MASKED_FRACTION_WARNING
+    {
+        warnings.push(format!(
+            "frame {}: {:.0} % of the sphere was masked in its environment (filled from the nearest latitude bands); above {:.0} % the light is more guess than measurement",
+            m.max_frame,
+            m.max_fraction * 100.0,
+            MASKED_FRACTION_WARNING * 100.0
+        ));
+    }
     let per = read.max(1) as f64;
     let report = Report {
         format: "rhocap-report/1".into(),
@@ -628,6 +680,7 @@ pub fn reconstruct(
         error,
         patches,
         lighting_choices,
+        environment_masked: masking,
     };
     Ok(Outcome {
         atlases,

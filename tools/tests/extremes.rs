@@ -185,6 +185,8 @@ fn scaled(frames: &[LoadedFrame], k: f32) -> Vec<LoadedFrame> {
             time_secs: f.time_secs,
             observation: scale(&f.observation),
             environment: Arc::new(scale(&f.environment)),
+            environment_masked_fraction: f.environment_masked_fraction,
+            environment_extrapolated_fraction: f.environment_extrapolated_fraction,
             world_from_camera: f.world_from_camera,
         })
         .collect()
@@ -271,6 +273,8 @@ fn nan_and_inf_pixels_are_skipped_not_fused() {
                 time_secs: f.time_secs,
                 observation: obs,
                 environment: Arc::new(env),
+                environment_masked_fraction: f.environment_masked_fraction,
+                environment_extrapolated_fraction: f.environment_extrapolated_fraction,
                 world_from_camera: f.world_from_camera,
             }
         })

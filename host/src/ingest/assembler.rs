@@ -10,14 +10,23 @@
 //! arrived — at most `max_pending` observations wait; beyond that, or at the
 //! end of the stream, the oldest is resolved with what there is.
 //!
+//! An environment frame's `valid_mask` (the part of the sphere the light
+//! camera saw) is applied here, once for every backend and lighting model:
+//! masked texels are filled from their latitude band
+//! ([`crate::lighting::mask`]), and the masked share of the sphere goes
+//! with each frame to the report. A frame masked entirely is kept as what
+//! it is — the light camera saw nothing then — and the observations paired
+//! with it are rejected, naming it.
+//!
 //! Messages are trusted no further than their validation: a bad frame
 //! becomes a rejection naming the source and frame, never a panic.
 
 use super::capture::LoadedFrame;
 use crate::image::RgbImage;
+use crate::lighting::mask::{MaskError, MaskFill, fill_masked};
 use glam::{DMat4, DQuat};
 use rhocap_shared::camera::Calibration;
-use rhocap_shared::wire::{CameraRole, Message, PixelsV1};
+use rhocap_shared::wire::{CameraRole, EnvironmentFrameV1, Message, PixelsV1};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -51,14 +60,21 @@ fn pose_at(poses: &[Timed<DMat4>], t: u64) -> Option<DMat4> {
 
 /// The frame's radiance as an image; a value that is not a finite,
 /// non-negative radiance (NaN, ∞ from an absurd exposure scale, < 0) is
-/// refused, as the capture reader refuses it.
+/// refused, as the capture reader refuses it — except at pixels `valid`
+/// rules out, which become 0 (whatever a masked texel holds is not light).
 fn to_image(
     width: u32,
     height: u32,
     pixels: &PixelsV1,
     exposure_scale: f32,
+    valid: impl Fn(usize) -> bool,
 ) -> Result<RgbImage, String> {
-    let v = pixels.to_radiance(exposure_scale);
+    let mut v = pixels.to_radiance(exposure_scale);
+    for (i, x) in v.iter_mut().enumerate() {
+        if !valid(i / 3) {
+            *x = 0.0;
+        }
+    }
     if let Some((i, x)) = v
         .iter()
         .enumerate()
@@ -78,13 +94,41 @@ fn to_image(
     }))
 }
 
+/// A usable environment frame, or one the light camera saw nothing of.
+type EnvEntry = Result<(Arc<RgbImage>, MaskFill), (u32, MaskError)>;
+
+/// An environment frame's map with its mask applied.
+fn to_environment(e: &EnvironmentFrameV1) -> Result<EnvEntry, String> {
+    e.validate().map_err(|err| err.to_string())?;
+    if e.width != 2 * e.height {
+        return Err(format!(
+            "{}×{} is not a 2:1 lat-long map",
+            e.width, e.height
+        ));
+    }
+    let texel_valid = |i: usize| {
+        e.valid_mask
+            .as_deref()
+            .is_none_or(|m| rhocap_shared::wire::mask_bit(m, i))
+    };
+    let mut img = to_image(e.width, e.height, &e.pixels, e.exposure_scale, texel_valid)?;
+    Ok(
+        match fill_masked(&mut img, |c, r| {
+            texel_valid(r as usize * e.width as usize + c as usize)
+        }) {
+            Ok(fill) => Ok((Arc::new(img), fill)),
+            Err(err) => Err((e.frame_index, err)),
+        },
+    )
+}
+
 /// Builds frames from messages in stream order.
 pub struct Assembler {
     /// Names the stream in rejections and warnings.
     name: String,
     camera: Option<Calibration>,
     poses: Vec<Timed<DMat4>>,
-    envs: Vec<Timed<Arc<RgbImage>>>,
+    envs: Vec<Timed<EnvEntry>>,
     pending: VecDeque<Timed<(u32, Result<RgbImage, String>)>>,
     max_pending: usize,
     /// A file: resolve nothing before the end, then in time order with
@@ -162,22 +206,14 @@ impl Assembler {
                     },
                 );
             }
-            Message::EnvironmentFrameV1(e) => match e
-                .validate()
-                .map_err(|err| err.to_string())
-                .and_then(|()| {
-                    if e.width == 2 * e.height {
-                        Ok(())
-                    } else {
-                        Err(format!(
-                            "{}×{} is not a 2:1 lat-long map",
-                            e.width, e.height
-                        ))
+            Message::EnvironmentFrameV1(e) => match to_environment(&e) {
+                Ok(entry) => {
+                    if let Err((_, err)) = &entry {
+                        self.warnings.push(format!(
+                            "{}: environment frame {}: {err}; the observations it would light are rejected",
+                            self.name, e.frame_index
+                        ));
                     }
-                })
-                .and_then(|()| to_image(e.width, e.height, &e.pixels, e.exposure_scale))
-            {
-                Ok(img) => {
                     let i = self
                         .envs
                         .partition_point(|q| q.micros <= e.capture_time_micros);
@@ -185,7 +221,7 @@ impl Assembler {
                         i,
                         Timed {
                             micros: e.capture_time_micros,
-                            value: Arc::new(img),
+                            value: entry,
                         },
                     );
                 }
@@ -195,10 +231,9 @@ impl Assembler {
                 )),
             },
             Message::ObservationFrameV1(o) => {
-                let img = o
-                    .validate()
-                    .map_err(|e| e.to_string())
-                    .and_then(|()| to_image(o.width, o.height, &o.pixels, o.exposure_scale));
+                let img = o.validate().map_err(|e| e.to_string()).and_then(|()| {
+                    to_image(o.width, o.height, &o.pixels, o.exposure_scale, |_| true)
+                });
                 self.pending.push_back(Timed {
                     micros: o.capture_time_micros,
                     value: (o.frame_index, img),
@@ -247,17 +282,20 @@ impl Assembler {
                 ));
             }
             let k = self.envs.partition_point(|e| e.micros <= t);
-            let env = k
+            let (environment, fill) = k
                 .checked_sub(1)
                 .map(|k| self.envs[k].value.clone())
-                .ok_or_else(|| format!("frame {index}: no environment frame at or before it"))?;
+                .ok_or_else(|| format!("frame {index}: no environment frame at or before it"))?
+                .map_err(|(j, err)| format!("frame {index}: its environment frame {j}: {err}"))?;
             let world_from_camera = pose_at(&self.poses, t)
                 .ok_or_else(|| format!("frame {index}: no pose around t = {t} µs"))?;
             Ok(LoadedFrame {
                 index,
                 time_secs: t as f64 * 1e-6,
                 observation,
-                environment: env,
+                environment,
+                environment_masked_fraction: fill.masked_fraction,
+                environment_extrapolated_fraction: fill.extrapolated_fraction,
                 world_from_camera,
             })
         })();
@@ -417,6 +455,49 @@ mod tests {
         }
         a.push(e, &mut out);
         assert_eq!(a.take_warnings().len(), 1);
+    }
+
+    #[test]
+    fn a_masked_environment_is_filled_and_its_share_goes_with_the_frame() {
+        // 4×2: the bottom row unseen and NaN, one top texel unseen too.
+        let masked = |bad: usize| {
+            let mut values = vec![2.0f32; 4 * 2 * 3];
+            let mut valid = vec![true; 8];
+            for i in [1, 4, 5, 6, 7] {
+                values[3 * i..3 * i + 3].fill(f32::NAN);
+                valid[i] = false;
+            }
+            values[3 * bad] = f32::NAN;
+            Message::EnvironmentFrameV1(EnvironmentFrameV1 {
+                frame_index: 3,
+                capture_time_micros: 0,
+                width: 4,
+                height: 2,
+                pixels: PixelsV1::F32 { values },
+                exposure_scale: 1.0,
+                valid_mask: Some(rhocap_shared::wire::pack_mask(&valid)),
+            })
+        };
+        let mut a = Assembler::new("test", 4);
+        let mut out = Vec::new();
+        // A NaN where the mask says valid is refused, naming the frame.
+        a.push(masked(2), &mut out);
+        let w = a.take_warnings();
+        assert!(
+            w.len() == 1 && w[0].contains("environment frame 3 skipped") && w[0].contains("NaN"),
+            "{w:?}"
+        );
+        // NaNs under the mask are not light: filled from the band.
+        for m in [masked(5), calibration(), pose(0, 0.0), obs(1, 0, 2)] {
+            a.push(m, &mut out);
+        }
+        assert!(a.take_warnings().is_empty());
+        let f = out.pop().unwrap().1.unwrap();
+        assert!(f.environment.pixels.iter().all(|p| *p == [2.0; 3]));
+        // One of the four top texels (a quarter of the upper half), and
+        // the lower half, which is extrapolated.
+        assert!((f.environment_masked_fraction - (0.5 + 0.5 / 4.0)).abs() < 1e-12);
+        assert!((f.environment_extrapolated_fraction - 0.5).abs() < 1e-12);
     }
 
     #[test]

@@ -98,6 +98,13 @@ pub struct LoadedFrame {
     pub time_secs: f64,
     pub observation: RgbImage,
     pub environment: Arc<RgbImage>,
+    /// Share of the sphere (solid angle over 4π) the light camera did not
+    /// see and the environment was filled in ([`crate::lighting::mask`]);
+    /// 0 for capture folders, whose maps are whole.
+    pub environment_masked_fraction: f64,
+    /// The part of it in latitude bands with no valid texel at all, filled
+    /// by extrapolation from the nearest band that has some.
+    pub environment_extrapolated_fraction: f64,
     pub world_from_camera: DMat4,
 }
 
@@ -113,6 +120,14 @@ impl fmt::Debug for LoadedFrame {
             .field(
                 "environment",
                 &format_args!("{}x{}", self.environment.width, self.environment.height),
+            )
+            .field(
+                "environment_masked_fraction",
+                &self.environment_masked_fraction,
+            )
+            .field(
+                "environment_extrapolated_fraction",
+                &self.environment_extrapolated_fraction,
             )
             .field("world_from_camera", &self.world_from_camera)
             .finish()
@@ -714,6 +729,8 @@ impl Capture {
             time_secs: entry.time_secs,
             observation,
             environment,
+            environment_masked_fraction: 0.0,
+            environment_extrapolated_fraction: 0.0,
             world_from_camera: entry.world_from_camera,
         })
     }

@@ -3,6 +3,7 @@
 
 pub mod envmap;
 pub mod extract;
+pub mod mask;
 pub mod sh;
 pub mod sun;
 pub mod transfer;
