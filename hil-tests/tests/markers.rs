@@ -5,14 +5,15 @@
 //! out), into the real `rhocap live`. The poses are held against the
 //! truth and the atlas against the capture's ground truth.
 
-use rhocap_hil_tests::{RecordedScene as Scene, Running, accuracy, args, run, start_live_tcp};
+mod common;
+
+use common::{Scene, WAIT, accuracy, finish_ok};
+use rhocap_hil_tests::{Running, args, run, start_live_tcp};
 use rhocap_shared::recording::RecordingDecoder;
 use rhocap_shared::wire::{Message, PoseV1};
 use std::ffi::OsStr;
 use std::path::Path;
-use std::time::Duration;
 
-const WAIT: Duration = Duration::from_secs(120);
 const FRAMES: u32 = 24;
 
 /// The chart at 64², filmed at 640×480 (tags of 0.1 m need the pixels).
@@ -108,10 +109,6 @@ fn agent(s: &Scene, port: u16, layout: &Path, extra: &[&str]) -> Running {
     .to_vec();
     a.extend(extra.iter().map(OsStr::new));
     Running::start("rhocap-agent", &a)
-}
-
-fn finish_ok(r: Running, what: &str) -> (String, String) {
-    r.finish_ok(WAIT, what)
 }
 
 #[test]
