@@ -133,3 +133,111 @@ fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() 
         );
     }
 }
+
+/// The whole rig without a recorded pose: the GenICam camera films the
+/// chart with AprilTags around it, the agent tracks the tags in the frames
+/// it grabbed (RGB12 codes, linearised) and sends its own poses; only the
+/// light camera comes from the recording (its poses are left out).
+#[test]
+fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
+    const FRAMES: usize = 12;
+    let s = Scene::checker(
+        FRAMES as u32,
+        &[
+            "--image-width",
+            "640",
+            "--image-height",
+            "480",
+            "--focal-px",
+            "600",
+            "--markers",
+        ],
+    );
+    let calibration = write_calibration(&s);
+    let camera = Running::start_path(
+        &device_binary("rhocap-gige-scene"),
+        &[
+            s.rec.as_os_str(),
+            "--response".as_ref(),
+            RESPONSE.as_ref(),
+            "--fps".as_ref(),
+            "10".as_ref(),
+        ],
+    );
+    camera.wait_for_line(&format!("rhocap-gige-scene: serving {FRAMES} frames"), WAIT);
+    let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
+    let mut host_args = live_args(&s, &out);
+    host_args.extend(["--record".into(), got.clone().into()]);
+    let (live, port) = start_live_tcp(&refs(&host_args));
+    let replay = format!("replay:{}", s.rec.display());
+    let tcp = format!("127.0.0.1:{port}");
+    let markers = s.cap.join("markers.json");
+    let agent_args: Vec<&OsStr> = [
+        "stream",
+        "--source",
+        "aravis:127.0.0.1",
+        "--pixel-format",
+        "RGB12",
+        "--response",
+        RESPONSE,
+        "--calibration",
+        calibration.to_str().unwrap(),
+        "--source",
+        &replay,
+        "--tcp",
+        &tcp,
+        "--markers",
+        markers.to_str().unwrap(),
+        "--marker-decimate",
+        "1",
+    ]
+    .into_iter()
+    .chain(LOSSLESS)
+    .map(OsStr::new)
+    .collect();
+    let agent = Running::start_path(&device_binary("rhocap-agent"), &agent_args);
+    let (_, agent_err) = finish_ok(agent, "agent");
+    // At most one frame lost to UDP, named (as in the test above).
+    let damaged =
+        agent_err.matches("arrived damaged").count() + agent_err.matches("never arrived").count();
+    assert!(damaged <= 1, "{agent_err}");
+    let tracked = FRAMES - damaged;
+    assert!(
+        agent_err.contains(&format!("marker poses: {tracked} of {tracked} frames")),
+        "{agent_err}"
+    );
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    // The last frame has no pose after it to wait for when its own is
+    // there; every tracked frame is fused.
+    assert!(
+        stdout.contains(&format!("{tracked} frames read, 0 rejected")),
+        "{stdout}"
+    );
+    // Every pose the host got is the tracker's (the recording's have no
+    // markers and no reprojection error).
+    let bytes = std::fs::read(&got).unwrap();
+    let mut poses = Vec::new();
+    rhocap_shared::recording::RecordingDecoder::new(256 << 20)
+        .push(&bytes, |m| {
+            if let Ok(e) = m
+                && let Message::PoseV1(p) = e.message
+            {
+                poses.push(p);
+            }
+        })
+        .unwrap();
+    assert_eq!(poses.len(), tracked);
+    assert!(
+        poses
+            .iter()
+            .all(|p| p.markers_used >= 3 && p.reprojection_error_px > 0.0),
+        "{poses:?}"
+    );
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    eprintln!("GenICam + markers: MAE {mae:.4}, coverage {coverage:.4}");
+    // Replayed radiance with tracked poses measured 0.0043 on 24 frames.
+    assert!(
+        mae < 0.01 && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+}
