@@ -254,6 +254,15 @@ pub fn checker_board(patches: &[(String, [f64; 3])]) -> SceneObject {
     }
 }
 
+impl std::fmt::Debug for SceneObject {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SceneObject")
+            .field("triangles", &self.mesh.triangles.len())
+            .field("patches", &self.patches.len())
+            .finish_non_exhaustive()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -294,14 +303,5 @@ mod tests {
             // Side normals are horizontal and point away from the pillar axis; tops and plate up.
             assert!(t.normal.y >= 0.0);
         }
-    }
-}
-
-impl std::fmt::Debug for SceneObject {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SceneObject")
-            .field("triangles", &self.mesh.triangles.len())
-            .field("patches", &self.patches.len())
-            .finish_non_exhaustive()
     }
 }
