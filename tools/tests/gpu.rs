@@ -210,6 +210,85 @@ fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
     );
 }
 
+/// The irradiance pass with subgroups (lights culled and loaded per
+/// subgroup) gives the portable pass's E up to the order of the sum, for
+/// every model it computes; both leave exactly the texels not observed
+/// this frame at zero.
+#[test]
+fn irradiance_with_and_without_subgroups_agrees_on_the_observed_texels() {
+    use rhocap_host::recon::LightingModel::*;
+    let with = gpu();
+    let without = GpuContext::without_subgroups().unwrap();
+    eprintln!(
+        "subgroups: {} (adapter {})",
+        with.subgroups,
+        with.adapter_name()
+    );
+    assert!(!without.subgroups);
+    for kind in [SceneKind::Convex, SceneKind::Concave] {
+        let s = scene(kind, 2);
+        let (f, env, lights) = load(&s, 1);
+        let frame = Frame {
+            index: 1,
+            time_secs: f.time_secs,
+            observation: &f.observation,
+            camera: &s.capture.observation_camera,
+            environment: &env,
+            world_from_camera: f.world_from_camera,
+        };
+        for (model, pcf) in [
+            (Lights, false),
+            (ShadowMaps, false),
+            (ShadowMaps, true),
+            (SunSh9, false),
+            (RayTraced, false),
+        ] {
+            let irradiance = |ctx: &GpuContext| {
+                let settings = Settings {
+                    lighting: Some(model),
+                    pcf,
+                    ..settings()
+                };
+                let mut g = GpuReconstruction::new(
+                    ctx.clone(),
+                    &s.mesh,
+                    settings,
+                    &s.capture.observation_camera,
+                )
+                .unwrap();
+                g.fixed_lights = Some(lights.clone());
+                g.process(&frame);
+                (
+                    g.read_irradiance().unwrap(),
+                    g.read_observation_atlas().unwrap(),
+                )
+            };
+            let (a, obs) = irradiance(&with);
+            let (b, _) = irradiance(&without);
+            let peak = b.iter().map(|e| e[1]).fold(0.0f32, f32::max);
+            let mut worst = 0.0f32;
+            let mut observed = 0;
+            for ((ea, eb), o) in a.iter().zip(&b).zip(&obs) {
+                if o[3] > 0.0 {
+                    observed += 1;
+                    for c in 0..3 {
+                        worst = worst.max((ea[c] - eb[c]).abs() / peak);
+                    }
+                    assert_eq!(ea[3], eb[3], "{model} {kind:?}");
+                } else {
+                    assert_eq!(*ea, [0.0; 4], "{model} {kind:?}: unobserved texel");
+                    assert_eq!(*eb, [0.0; 4], "{model} {kind:?}: unobserved texel");
+                }
+            }
+            eprintln!(
+                "{model} {kind:?} pcf {pcf}: {observed} observed texels, max |ΔE| {worst:.1e} of the peak"
+            );
+            assert!(observed > 1000, "{model} {kind:?}: {observed} observed");
+            assert!(worst <= 1e-5, "{model} {kind:?} pcf {pcf}: {worst}");
+        }
+    }
+}
+
 fn run(s: &Scene, backend: Backend, settings: Settings) -> rhocap_host::pipeline::Outcome {
     let opts = RunOptions {
         backend: Some(backend),

@@ -28,6 +28,9 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub adapter_info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
+    /// The device has subgroup operations, with subgroups of at least 4
+    /// invocations (the irradiance pass then culls lights per subgroup).
+    pub subgroups: bool,
 }
 
 impl fmt::Debug for GpuContext {
@@ -40,6 +43,16 @@ impl fmt::Debug for GpuContext {
 
 impl GpuContext {
     pub fn new() -> Result<Self, GpuError> {
+        Self::open(true)
+    }
+
+    /// A device without subgroup operations even where the adapter has
+    /// them: the passes' portable variants (tests compare the two).
+    pub fn without_subgroups() -> Result<Self, GpuError> {
+        Self::open(false)
+    }
+
+    fn open(want_subgroups: bool) -> Result<Self, GpuError> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
         if std::env::var_os("WGPU_BACKEND").is_none() {
             desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
@@ -70,9 +83,17 @@ impl GpuContext {
             max_compute_workgroup_size_x: supported.max_compute_workgroup_size_x,
             ..wgpu::Limits::default()
         };
+        let subgroups = want_subgroups
+            && adapter.features().contains(wgpu::Features::SUBGROUP)
+            && adapter_info.subgroup_min_size >= 4;
+        let required_features = if subgroups {
+            wgpu::Features::SUBGROUP
+        } else {
+            wgpu::Features::empty()
+        };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("rhocap"),
-            required_features: wgpu::Features::empty(),
+            required_features,
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
@@ -91,6 +112,7 @@ impl GpuContext {
             queue,
             adapter_info,
             limits,
+            subgroups,
         })
     }
 

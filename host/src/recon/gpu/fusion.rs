@@ -2,6 +2,7 @@
 //! per-texel f32 accumulators on the GPU. Read back only when written out.
 
 use super::resources::{bind_group, compute_pipeline_with, storage_buffer, uniform_buffer, view};
+use super::texels::TexelList;
 use super::{GpuContext, GpuError, shaders};
 use crate::recon::fusion::TexelAccumulator;
 use crate::recon::{FrameStats, FusionRule, ReflectanceRules};
@@ -39,6 +40,7 @@ impl Fusion {
         observation_atlas: &wgpu::Texture,
         irradiance: &wgpu::Buffer,
         light_total: &wgpu::Buffer,
+        texel_list: &TexelList,
         size: u32,
         rule: FusionRule,
         rules: &ReflectanceRules,
@@ -84,6 +86,8 @@ impl Fusion {
                 stats.as_entire_binding(),
                 spread.as_entire_binding(),
                 count.as_entire_binding(),
+                texel_list.texels.as_entire_binding(),
+                texel_list.header.as_entire_binding(),
             ],
         );
         Self {
@@ -97,12 +101,12 @@ impl Fusion {
         }
     }
 
-    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+    /// Fuses this frame's observed texels (`texel_list`, already encoded).
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, texel_list: &TexelList) {
         let mut pass = enc.begin_compute_pass(&Default::default());
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind, &[]);
-        let groups = self.size.div_ceil(8);
-        pass.dispatch_workgroups(groups, groups, 1);
+        texel_list.dispatch(&mut pass);
     }
 
     pub fn read(&self, ctx: &GpuContext) -> Result<Vec<TexelAccumulator>, GpuError> {
@@ -192,11 +196,13 @@ mod tests {
         ] {
             // f16 storage: 0.4 is kept as the nearest half, 0.39990234.
             let tol = if f16 { 3e-4 } else { 1e-5 };
+            let list = TexelList::new(&ctx, &obs, size);
             let f = Fusion::new(
                 &ctx,
                 &obs,
                 &irr,
                 &total,
+                &list,
                 size,
                 rule,
                 &ReflectanceRules::default(),
@@ -205,8 +211,9 @@ mod tests {
             const FRAMES: usize = 100_000;
             for _ in 0..FRAMES / 5000 {
                 let mut enc = ctx.device.create_command_encoder(&Default::default());
+                list.encode(&mut enc);
                 for _ in 0..5000 {
-                    f.encode(&mut enc);
+                    f.encode(&mut enc, &list);
                 }
                 ctx.queue.submit([enc.finish()]);
             }

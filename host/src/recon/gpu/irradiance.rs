@@ -1,5 +1,6 @@
-//! Irradiance atlas pass: E per texel from the lights and the packed shadow
-//! maps; and the lights' total (the frame's largest possible E).
+//! Irradiance atlas pass: E per observed texel from the lights and the
+//! packed shadow maps; and the lights' total (the frame's largest possible
+//! E).
 
 use super::resources::{bind_group, compute_pipeline, compute_pipeline_with, storage_buffer, view};
 use super::{GpuContext, shaders};
@@ -32,7 +33,8 @@ pub struct Irradiance {
     pub sh9_uniform: wgpu::Buffer,
     total_pipeline: wgpu::ComputePipeline,
     total_bind: wgpu::BindGroup,
-    /// vec4 per texel (E rgb, 1 inside the layout).
+    /// vec4 per texel (E rgb, 1 inside the layout) where observed this
+    /// frame; zero elsewhere (SH9: every texel).
     pub irradiance: wgpu::Buffer,
     /// One vec4: Σ_j I_j (rgb) and the light count.
     pub light_total: wgpu::Buffer,
@@ -42,8 +44,17 @@ pub struct Irradiance {
     pub frames_uniform: wgpu::Buffer,
     /// Per light: sin α and the cap factor sampled across the horizon band.
     pub cap_lut: wgpu::Buffer,
+    /// Per light: the four vec4 of irradiance.wgsl's LightRecord, written
+    /// by the lights' total pass and copied into `records_uniform`.
+    records: wgpu::Buffer,
+    records_uniform: wgpu::Buffer,
     size: u32,
 }
+
+/// Bytes of one light's record (four vec4).
+const RECORD_BYTES: u64 = 64;
+/// Intervals of a light's cap table (CAP_LUT_STEPS in common.wgsl).
+const CAP_LUT_STEPS: u64 = 32;
 
 impl Irradiance {
     #[allow(clippy::too_many_arguments)]
@@ -56,10 +67,20 @@ impl Irradiance {
         position: &wgpu::Texture,
         normal: &wgpu::Texture,
         observation_atlas: &wgpu::Texture,
+        texel_list: &super::texels::TexelList,
         size: u32,
+        pcf: bool,
         bvh: &super::bvh::GpuBvh,
     ) -> Self {
-        let pipeline = compute_pipeline(ctx, "irradiance", shaders::IRRADIANCE, "cs_irradiance");
+        // With subgroups, lights are culled and loaded per subgroup.
+        let source = if ctx.subgroups {
+            shaders::IRRADIANCE_SUBGROUPS
+        } else {
+            shaders::IRRADIANCE
+        };
+        let pcf = if pcf { 1.0 } else { 0.0 };
+        let pipeline =
+            compute_pipeline_with(ctx, "irradiance", source, "cs_irradiance", &[("PCF", pcf)]);
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
         let uniform = |label: &str, bytes: u64| {
             ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -82,6 +103,14 @@ impl Irradiance {
         );
         let light_frames =
             storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
+        let record_bytes = super::lights::MAX_LIGHTS as u64 * RECORD_BYTES;
+        let records = storage_buffer(ctx, "light records", record_bytes);
+        let records_uniform = uniform("light records (uniform)", record_bytes);
+        let cap_pairs = storage_buffer(
+            ctx,
+            "cap table pairs",
+            super::lights::MAX_LIGHTS as u64 * CAP_LUT_STEPS * 8,
+        );
         let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
         let bvh_nodes = super::resources::storage_buffer_init(
             ctx,
@@ -97,16 +126,16 @@ impl Irradiance {
         let (position_view, normal_view, observation_view) =
             (view(position), view(normal), view(observation_atlas));
         let entries = [
-            lights_uniform.as_entire_binding(),
+            records_uniform.as_entire_binding(),
             light_count.as_entire_binding(),
             shadow_params.as_entire_binding(),
             shadow_depths.as_entire_binding(),
             wgpu::BindingResource::TextureView(&position_view),
             wgpu::BindingResource::TextureView(&normal_view),
             irradiance.as_entire_binding(),
-            wgpu::BindingResource::TextureView(&observation_view),
-            frames_uniform.as_entire_binding(),
-            cap_lut.as_entire_binding(),
+            texel_list.texels.as_entire_binding(),
+            texel_list.header.as_entire_binding(),
+            cap_pairs.as_entire_binding(),
             sh9_uniform.as_entire_binding(),
             bvh_nodes.as_entire_binding(),
             bvh_triangles.as_entire_binding(),
@@ -122,9 +151,9 @@ impl Irradiance {
         let unshadowed_pipeline = compute_pipeline_with(
             ctx,
             "irradiance (no shadows)",
-            shaders::IRRADIANCE,
+            source,
             "cs_irradiance",
-            &[("SHADOWS", 0.0)],
+            &[("SHADOWS", 0.0), ("PCF", pcf)],
         );
         let unshadowed_bind = bind_group(
             ctx,
@@ -135,9 +164,9 @@ impl Irradiance {
         let ray_pipeline = compute_pipeline_with(
             ctx,
             "irradiance (ray-traced)",
-            shaders::IRRADIANCE,
+            source,
             "cs_irradiance",
-            &[("RAY_TRACED", 1.0)],
+            &[("RAY_TRACED", 1.0), ("PCF", pcf)],
         );
         let ray_bind = bind_group(
             ctx,
@@ -148,9 +177,9 @@ impl Irradiance {
         let sun_sky_pipeline = compute_pipeline_with(
             ctx,
             "irradiance (sun + sh9 sky)",
-            shaders::IRRADIANCE,
+            source,
             "cs_irradiance",
-            &[("SKY_SH9", 1.0)],
+            &[("SKY_SH9", 1.0), ("PCF", pcf)],
         );
         let sun_sky_bind = bind_group(
             ctx,
@@ -186,6 +215,9 @@ impl Irradiance {
                 light_frames.as_entire_binding(),
                 cap_lut.as_entire_binding(),
                 extra_total.as_entire_binding(),
+                shadow_params.as_entire_binding(),
+                records.as_entire_binding(),
+                cap_pairs.as_entire_binding(),
             ],
         );
         Self {
@@ -210,6 +242,8 @@ impl Irradiance {
             lights_uniform,
             frames_uniform,
             cap_lut,
+            records,
+            records_uniform,
             size,
         }
     }
@@ -251,9 +285,16 @@ impl Irradiance {
             .write_buffer(&self.extra_total, 0, bytemuck::cast_slice(&extra));
     }
 
-    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, mode: Mode) {
-        let groups = self.size.div_ceil(8);
+    /// Records the pass; the modes with lights run over `texel_list` (this
+    /// frame's, already encoded) and leave the other texels at zero.
+    pub fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        mode: Mode,
+        texel_list: &super::texels::TexelList,
+    ) {
         if mode == Mode::Sh9 {
+            let groups = self.size.div_ceil(8);
             let mut pass = enc.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.sh9_pipeline);
             pass.set_bind_group(0, &self.sh9_bind, &[]);
@@ -261,6 +302,7 @@ impl Irradiance {
             return;
         }
         self.encode_light_total(enc);
+        enc.clear_buffer(&self.irradiance, 0, None);
         let mut pass = enc.begin_compute_pass(&Default::default());
         let (pipeline, bind) = match mode {
             Mode::ShadowMaps => (&self.pipeline, &self.bind),
@@ -270,7 +312,7 @@ impl Irradiance {
         };
         pass.set_pipeline(pipeline);
         pass.set_bind_group(0, bind, &[]);
-        pass.dispatch_workgroups(groups, groups, 1);
+        texel_list.dispatch(&mut pass);
     }
 
     /// The lights' total, light frames and cap tables, and the copies of
@@ -289,6 +331,13 @@ impl Irradiance {
             &self.frames_uniform,
             0,
             bytes / 32 * 48,
+        );
+        enc.copy_buffer_to_buffer(
+            &self.records,
+            0,
+            &self.records_uniform,
+            0,
+            bytes / 32 * RECORD_BYTES,
         );
     }
 }

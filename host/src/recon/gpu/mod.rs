@@ -2,7 +2,8 @@
 //!
 //! Per frame, in one submission and without waiting for the GPU:
 //! lights → packed shadow maps → observation upload and mips → id buffer →
-//! inverse texturing → irradiance atlas → ratio and fusion. The atlases are
+//! inverse texturing → the list of observed texels → irradiance atlas →
+//! ratio and fusion (the last two over the listed texels only). The atlases are
 //! read back only when [`Reconstruction::atlases`] is called (when they are
 //! written out). Each pass lives in its own module and is tested against
 //! the CPU reference.
@@ -19,6 +20,7 @@ pub mod replica;
 pub mod resources;
 pub mod shaders;
 pub mod shadows;
+pub mod texels;
 pub mod texturing;
 pub mod uploaded_lights;
 
@@ -64,6 +66,7 @@ pub struct GpuReconstruction {
     shadows: shadows::ShadowAtlas,
     id: idbuffer::IdBuffer,
     texturing: texturing::InverseTexturing,
+    texel_list: texels::TexelList,
     irradiance: irradiance::Irradiance,
     fusion: fusion::Fusion,
     previous_pose: Option<(f64, DMat4)>,
@@ -187,6 +190,7 @@ impl GpuReconstruction {
             &face_normals,
             settings.mipmaps,
         );
+        let texel_list = texels::TexelList::new(&ctx, &texturing.atlas, n);
         let irradiance = irradiance::Irradiance::new(
             &ctx,
             lights.lights_buffer(),
@@ -196,7 +200,9 @@ impl GpuReconstruction {
             &geometry.position,
             &geometry.normal,
             &texturing.atlas,
+            &texel_list,
             n,
+            settings.pcf,
             // The shadow atlas's frame: radius with its 1 % margin.
             &bvh::build(mesh, centre, radius * 1.01),
         );
@@ -205,6 +211,7 @@ impl GpuReconstruction {
             &texturing.atlas,
             &irradiance.irradiance,
             &irradiance.light_total,
+            &texel_list,
             n,
             settings.fusion,
             &settings.reflectance,
@@ -239,6 +246,7 @@ impl GpuReconstruction {
             shadows,
             id,
             texturing,
+            texel_list,
             irradiance,
             fusion,
             previous_pose: None,
@@ -524,7 +532,8 @@ impl Reconstruction for GpuReconstruction {
             |t| &mut t.texturing,
             |me, e| {
                 me.texturing
-                    .encode(&me.ctx, e, &uniform, &me.vertices, me.vertex_count)
+                    .encode(&me.ctx, e, &uniform, &me.vertices, me.vertex_count);
+                me.texel_list.encode(e);
             },
         );
         self.stage(
@@ -534,10 +543,14 @@ impl Reconstruction for GpuReconstruction {
                 Some(env) if model == LightingModel::Environment => {
                     env.encode(e, me.settings.bounces)
                 }
-                _ => me.irradiance.encode(e, mode),
+                _ => me.irradiance.encode(e, mode, &me.texel_list),
             },
         );
-        self.stage(&mut enc, |t| &mut t.fusion, |me, e| me.fusion.encode(e));
+        self.stage(
+            &mut enc,
+            |t| &mut t.fusion,
+            |me, e| me.fusion.encode(e, &me.texel_list),
+        );
         self.last_replica = Some(replica::ReplicaUniform {
             view_proj: mat4_f32(&view_proj),
             atlas_size: s.atlas_size,

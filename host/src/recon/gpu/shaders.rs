@@ -15,14 +15,29 @@ pub const IRRADIANCE: &str = wgsl!(
     "shadow_lookup.wgsl",
     "sh9.wgsl",
     "ray_trace.wgsl",
-    "irradiance.wgsl"
+    "irradiance.wgsl",
+    "texel_list.wgsl",
+    "irradiance_plain.wgsl"
 );
+/// The irradiance pass where the device has subgroup operations (naga
+/// takes subgroup built-ins without an `enable`; the device must have the
+/// feature).
+pub const IRRADIANCE_SUBGROUPS: &str = wgsl!(
+    "common.wgsl",
+    "shadow_lookup.wgsl",
+    "sh9.wgsl",
+    "ray_trace.wgsl",
+    "irradiance.wgsl",
+    "texel_list.wgsl",
+    "irradiance_subgroups.wgsl"
+);
+pub const TEXELS: &str = wgsl!("texels.wgsl");
 pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");
 pub const IRRADIANCE_ENV: &str = wgsl!("irradiance_env.wgsl");
 pub const BOUNCE: &str = wgsl!("bounce.wgsl");
 pub const GATHER: &str = wgsl!("gather.wgsl");
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
-pub const FUSION: &str = wgsl!("fusion.wgsl");
+pub const FUSION: &str = wgsl!("texel_list.wgsl", "fusion.wgsl");
 pub const MIP: &str = wgsl!("mip.wgsl");
 pub const REPLICA: &str = wgsl!("common.wgsl", "shadow_lookup.wgsl", "replica.wgsl");
 
@@ -33,6 +48,8 @@ pub const ALL: &[(&str, &str)] = &[
     ("texturing", TEXTURING),
     ("shadow", SHADOW),
     ("irradiance", IRRADIANCE),
+    ("irradiance_subgroups", IRRADIANCE_SUBGROUPS),
+    ("texels", TEXELS),
     ("irradiance_sh9", IRRADIANCE_SH9),
     ("irradiance_env", IRRADIANCE_ENV),
     ("bounce", BOUNCE),

@@ -1,21 +1,26 @@
 // Irradiance atlas: per texel, E = Σ_j I_j · cap factor(n·ω_j) · V_j with
 // V_j from the packed shadow maps. Only texels observed this frame are
-// computed (the others cannot be estimated anyway): on a typical view that
-// is a third of the atlas.
+// computed (the others cannot be estimated anyway): the pass runs over the
+// observed-texel list (texels.wgsl), and the other texels were cleared.
+// The entry points (one light at a time, or with subgroups a subgroup's
+// lights culled together) are in irradiance_plain.wgsl and
+// irradiance_subgroups.wgsl.
 
-// Lights and their shadow frames come as uniforms: every invocation reads
-// the same light at the same time, which a uniform load broadcasts (a
-// storage load would be gathered lane by lane on software rasterizers).
-@group(0) @binding(0) var<uniform> lights: array<Light, 1024>;
+// Per light, four vec4 written once per frame by cs_light_total (see
+// LightRecord). A uniform: on software rasterizers a uniform load is a
+// plain vector gather, a storage load a loop over the lanes.
+@group(0) @binding(0) var<uniform> records: array<vec4<f32>, 4096>;
 @group(0) @binding(1) var<storage, read> light_count: array<u32>;
 @group(0) @binding(2) var<uniform> params: ShadowParams;
 @group(0) @binding(3) var<storage, read> shadow_depths: array<f32>;
 @group(0) @binding(4) var geometry_position: texture_2d<f32>;
 @group(0) @binding(5) var geometry_normal: texture_2d<f32>;
 @group(0) @binding(6) var<storage, read_write> irradiance: array<vec4<f32>>;
-@group(0) @binding(7) var observation_atlas: texture_2d<f32>;
-@group(0) @binding(8) var<uniform> light_frames: array<mat3x3<f32>, 1024>;
-@group(0) @binding(9) var<storage, read> cap_lut: array<f32>;
+@group(0) @binding(7) var<storage, read> texels: array<u32>;
+@group(0) @binding(8) var<storage, read> texel_header: array<u32>;
+// Per light, its cap table (common.wgsl) as CAP_LUT_STEPS pairs of
+// neighbouring samples: one load per lookup.
+@group(0) @binding(9) var<storage, read> cap_pairs: array<vec2<f32>>;
 
 // The "lights without shadows" rung of the lighting ladder is this pass
 // with SHADOWS = false (the shadow pass is not run then).
@@ -26,62 +31,103 @@ override SKY_SH9: bool = false;
 // The ray-traced rung: a shadow ray per texel and light through the BVH
 // instead of the shadow maps (ray_trace.wgsl).
 override RAY_TRACED: bool = false;
+// 3×3 PCF (Settings::pcf), as a constant so that the taps unroll.
+override PCF: bool = false;
 @group(0) @binding(10) var<uniform> sky_sh: array<vec4<f32>, 9>;
 
-// cosine_factor through light j's table (see common.wgsl).
+// cosine_factor through light j's table (see common.wgsl); sin α as the
+// table has it (cap_lut_fill).
 fn cap_factor(j: u32, cos_theta: f32, s2: f32) -> f32 {
     if (s2 <= 1e-12 || cos_theta * cos_theta >= s2) {
         return max(cos_theta, 0.0);
     }
-    let base = j * CAP_LUT_STRIDE;
-    let s = cap_lut[base];
+    let s = sqrt(max(s2, 0.0));
     let t = clamp((cos_theta + s) / (2.0 * s), 0.0, 1.0) * f32(CAP_LUT_STEPS);
     let i = min(u32(t), CAP_LUT_STEPS - 1u);
     let f = t - f32(i);
-    return mix(cap_lut[base + 1u + i], cap_lut[base + 2u + i], f);
+    let pair = cap_pairs[j * CAP_LUT_STEPS + i];
+    return mix(pair.x, pair.y, f);
 }
 
-@compute @workgroup_size(8, 8)
-fn cs_irradiance(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let size = textureDimensions(geometry_position);
-    if (gid.x >= size.x || gid.y >= size.y) {
-        return;
-    }
-    let index = gid.y * size.x + gid.x;
-    let pos = textureLoad(geometry_position, vec2<i32>(gid.xy), 0);
-    let observed = textureLoad(observation_atlas, vec2<i32>(gid.xy), 0).w > 0.0;
-    if (pos.w == 0.0 || !observed) {
-        irradiance[index] = vec4<f32>(0.0);
-        return;
-    }
-    let n = textureLoad(geometry_normal, vec2<i32>(gid.xy), 0).xyz;
-    var e = vec3<f32>(0.0);
-    let count = min(light_count[0], params.light_count_max);
-    for (var j = 0u; j < count; j++) {
-        let light = lights[j];
-        let f = cap_factor(j, dot(n, light.direction), light.sin2_half_angle);
-        if (f <= 0.0) {
-            continue;
+// A light as the texel passes need it: records[4j..4j+4] hold
+// (w, sin²α), (I, c.x), (u', c.y), (v', 0), with (u, v, w) its shadow
+// map's basis (w the direction towards the light), u' = u·t/2R and
+// v' = v·t/2R (t the tile size, R the maps' radius), c the centre of its
+// tile in the atlas (texels): the shadow lookup at q is at texel
+// (c.x + q·u', c.y − q·v'), as shadow_visibility_at with fewer operations.
+struct LightRecord {
+    w: vec3<f32>,
+    sin2_half_angle: f32,
+    irradiance: vec3<f32>,
+    tile_centre: vec2<f32>,
+    u_texels: vec3<f32>,
+    v_texels: vec3<f32>,
+};
+
+fn light_record(a: vec4<f32>, b: vec4<f32>, c: vec4<f32>, d: vec4<f32>) -> LightRecord {
+    return LightRecord(a.xyz, a.w, b.xyz, vec2<f32>(b.w, c.w), c.xyz, d.xyz);
+}
+
+// shadow_visibility_at for a light record.
+fn record_visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
+    let q = p + n * params.normal_offset;
+    let pixel = vec2<f32>(r.tile_centre.x + dot(q, r.u_texels), r.tile_centre.y - dot(q, r.v_texels));
+    let depth = (0.5 - params.depth_bias) - dot(q, r.w) * (0.5 / params.radius);
+    let half_tile = 0.5 * f32(params.tile_size);
+    let lo = vec2<i32>(r.tile_centre - vec2<f32>(half_tile));
+    let hi = lo + vec2<i32>(i32(params.tile_size) - 1);
+    let centre = vec2<i32>(floor(pixel));
+    var lit = 0.0;
+    var taps = 0.0;
+    let radius = select(0, 1, PCF);
+    for (var dy = -radius; dy <= radius; dy++) {
+        for (var dx = -radius; dx <= radius; dx++) {
+            let c = clamp(centre + vec2<i32>(dx, dy), lo, hi);
+            let stored = shadow_depths[u32(c.y) * params.row_pitch + u32(c.x)];
+            lit += select(0.0, 1.0, depth <= stored);
+            taps += 1.0;
         }
-        var v = 1.0;
-        if (RAY_TRACED) {
-            // The CPU's origin offset: 10⁻⁴ of the mesh's size along n.
-            let o = pos.xyz / params.radius + n * 2e-4;
-            if (ray_occluded(o, shadow_ray_direction(light.direction, n))) {
-                v = 0.0;
-            }
-        } else if (SHADOWS) {
-            v = shadow_visibility(params, j, light_frames[j], pos.xyz, n);
-        }
-        e += light.irradiance * (f * v);
     }
+    return lit / taps;
+}
+
+// V_j at the texel (p relative to the mesh centre, normal n).
+fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
+    var v = 1.0;
+    if (RAY_TRACED) {
+        // The CPU's origin offset: 10⁻⁴ of the mesh's size along n.
+        let o = p / params.radius + n * 2e-4;
+        if (ray_occluded(o, shadow_ray_direction(r.w, n))) {
+            v = 0.0;
+        }
+    } else if (SHADOWS) {
+        v = record_visibility(r, p, n);
+    }
+    return v;
+}
+
+// What light j adds at the texel, with cap factor f.
+fn light_term_with(r: LightRecord, f: f32, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    var term = vec3<f32>(0.0);
+    if (f > 0.0) {
+        term = r.irradiance * (f * visibility(r, p, n));
+    }
+    return term;
+}
+
+fn light_term(r: LightRecord, j: u32, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    return light_term_with(r, cap_factor(j, dot(n, r.w), r.sin2_half_angle), p, n);
+}
+
+// The sky's SH9 irradiance of the sun + SH9 rung (0 in the other modes).
+fn sky_term(n: vec3<f32>) -> vec3<f32> {
+    var sky = vec3<f32>(0.0);
     if (SKY_SH9) {
         let y = sh9_basis(n);
-        var sky = vec3<f32>(0.0);
         for (var k = 0u; k < 9u; k++) {
             sky += sky_sh[k].xyz * y[k];
         }
-        e += max(sky, vec3<f32>(0.0));
+        sky = max(sky, vec3<f32>(0.0));
     }
-    irradiance[index] = vec4<f32>(e, 1.0);
+    return sky;
 }

@@ -4,10 +4,10 @@
 // rasterizers (lavapipe) buffer loads cost a fraction of texture fetches.
 // `frame` is the light's basis (light_basis), computed once per frame.
 fn shadow_visibility(params: ShadowParams, j: u32, frame: mat3x3<f32>, p: vec3<f32>, n: vec3<f32>) -> f32 {
+    let origin = vec2<f32>(f32(j % params.tiles_x), f32(j / params.tiles_x)) * f32(params.tile_size);
     let q = p + n * params.normal_offset;
     let ls = vec3<f32>(dot(q, frame[0]) / params.radius, dot(q, frame[1]) / params.radius, (params.radius - dot(q, frame[2])) / (2.0 * params.radius));
     let t = f32(params.tile_size);
-    let origin = vec2<f32>(f32(j % params.tiles_x), f32(j / params.tiles_x)) * t;
     let pixel = origin + vec2<f32>((ls.x * 0.5 + 0.5) * t, (0.5 - ls.y * 0.5) * t);
     let lo = vec2<i32>(origin);
     let hi = lo + vec2<i32>(i32(params.tile_size) - 1);

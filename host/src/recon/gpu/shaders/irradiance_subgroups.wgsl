@@ -1,0 +1,123 @@
+// The irradiance pass with subgroup operations (on lavapipe a subgroup is
+// one SIMD vector of texels, and code under a branch runs for all lanes,
+// masked; only a loop that no lane enters is skipped). What it saves, for
+// the result of irradiance_plain.wgsl up to the order of the sum:
+// - a cone around the subgroup's normals bounds n·ω for each light: a
+//   light whose cap lies wholly below every texel's horizon adds exactly
+//   nothing (cap factor 0) and is skipped; one wholly above every
+//   horizon has cap factor n·ω, and skips the table lookup of the lights
+//   that cross a horizon (its own loop);
+// - a light's record is loaded once per subgroup (lane k the k-th vec4)
+//   and broadcast, instead of gathered by every lane.
+
+// Slack on the cone test (as a cosine) for f32 rounding; only ever keeps
+// a light that adds nothing.
+const CULL_MARGIN: f32 = 1e-3;
+
+// Light j's record, loaded by lanes 0..3 (one vec4 each) and broadcast.
+fn broadcast_record(j: u32, lane: u32) -> LightRecord {
+    let mine = records[4u * j + (lane & 3u)];
+    return light_record(
+        subgroupBroadcast(mine, 0u),
+        subgroupBroadcast(mine, 1u),
+        subgroupBroadcast(mine, 2u),
+        subgroupBroadcast(mine, 3u),
+    );
+}
+
+@compute @workgroup_size(64)
+fn cs_irradiance(
+    @builtin(workgroup_id) group: vec3<u32>,
+    @builtin(num_workgroups) groups: vec3<u32>,
+    @builtin(local_invocation_index) local: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+    @builtin(subgroup_size) lanes: u32,
+) {
+    // No lane returns early: the broadcasts read other lanes.
+    let listed_count = texel_header[0];
+    let slot = texel_slot(group, groups, local);
+    let index = texels[min(slot, max(listed_count, 1u) - 1u)];
+    let size = textureDimensions(geometry_position);
+    let xy = vec2<i32>(vec2<u32>(index % size.x, index / size.x));
+    let pos = textureLoad(geometry_position, xy, 0);
+    let n = textureLoad(geometry_normal, xy, 0).xyz;
+    let in_use = slot < listed_count && pos.w != 0.0;
+
+    // Every listed normal is within the cone (axis, cos_cone).
+    let sum = subgroupAdd(select(vec3<f32>(0.0), n, in_use));
+    let len = length(sum);
+    let axis = sum / max(len, 1e-30);
+    let widest = subgroupMin(select(1.0, dot(n, axis), in_use));
+    let cos_cone = select(-1.0, clamp(widest, -1.0, 1.0), len > 1e-6);
+    let sin_cone = sqrt(max(1.0 - cos_cone * cos_cone, 0.0));
+    let any_in_use = subgroupAny(in_use);
+
+    let count = min(light_count[0], params.light_count_max);
+    // Lanes that classify lights at a time (ballot words are 32 bits).
+    let step = min(lanes, 32u);
+    var e = vec3<f32>(0.0);
+    // Lights are classified 32 at a time, then each class runs in its own
+    // loop: a loop in a branch no lane takes still runs once, masked, so
+    // there are few loops, each over many lights.
+    var word = 0u;
+    if (count > 0u) {
+        loop {
+            var whole_bits = 0u;
+            var band_bits = 0u;
+            var chunk = 0u;
+            loop {
+                // Lane k classifies light word + chunk + k against the
+                // cone: can any normal see part of its cap (n·ω > −sin α),
+                // do all see all of it (n·ω ≥ sin α, or a point light)?
+                let k = word + chunk + lane;
+                var needed = false;
+                var whole = false;
+                if (any_in_use && lane < step && k < count) {
+                    let a = records[4u * k];
+                    let cos_phi = dot(axis, a.xyz);
+                    let sin_phi = sqrt(max(1.0 - cos_phi * cos_phi, 0.0));
+                    let sin_alpha = sqrt(max(a.w, 0.0));
+                    needed = cos_phi >= cos_cone || cos_phi * cos_cone + sin_phi * sin_cone > -sin_alpha - CULL_MARGIN;
+                    // cos(φ + θ) bounds n·ω from below while φ + θ < π.
+                    whole = a.w <= 1e-12 || (cos_phi > 0.0 && cos_cone > 0.0 && cos_phi * cos_cone - sin_phi * sin_cone >= sin_alpha + CULL_MARGIN);
+                }
+                whole_bits |= subgroupBallot(needed && whole).x << chunk;
+                band_bits |= subgroupBallot(needed && !whole).x << chunk;
+                chunk += step;
+                // The test at the end: a loop's test at the top runs the
+                // body once more with every lane masked off.
+                continuing {
+                    break if chunk >= 32u;
+                }
+            }
+            if (whole_bits != 0u) {
+                loop {
+                    let j = word + firstTrailingBit(whole_bits);
+                    whole_bits &= whole_bits - 1u;
+                    let r = broadcast_record(j, lane);
+                    e += light_term_with(r, max(dot(n, r.w), 0.0), pos.xyz, n);
+                    continuing {
+                        break if whole_bits == 0u;
+                    }
+                }
+            }
+            if (band_bits != 0u) {
+                loop {
+                    let j = word + firstTrailingBit(band_bits);
+                    band_bits &= band_bits - 1u;
+                    e += light_term(broadcast_record(j, lane), j, pos.xyz, n);
+                    continuing {
+                        break if band_bits == 0u;
+                    }
+                }
+            }
+            word += 32u;
+            continuing {
+                break if word >= count;
+            }
+        }
+    }
+    if (in_use) {
+        irradiance[index] = vec4<f32>(e + sky_term(n), 1.0);
+    }
+}
