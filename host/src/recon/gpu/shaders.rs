@@ -32,6 +32,7 @@ pub const IRRADIANCE_SUBGROUPS: &str = wgsl!(
     "irradiance_subgroups.wgsl"
 );
 pub const TEXELS: &str = wgsl!("texels.wgsl");
+pub const TEXELS_SUBGROUPS: &str = wgsl!("texels.wgsl", "texels_subgroups.wgsl");
 pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");
 pub const IRRADIANCE_ENV: &str = wgsl!("irradiance_env.wgsl");
 pub const BOUNCE: &str = wgsl!("bounce.wgsl");
@@ -50,6 +51,7 @@ pub const ALL: &[(&str, &str)] = &[
     ("irradiance", IRRADIANCE),
     ("irradiance_subgroups", IRRADIANCE_SUBGROUPS),
     ("texels", TEXELS),
+    ("texels_subgroups", TEXELS_SUBGROUPS),
     ("irradiance_sh9", IRRADIANCE_SH9),
     ("irradiance_env", IRRADIANCE_ENV),
     ("bounce", BOUNCE),

@@ -38,7 +38,16 @@ impl TexelList {
             mapped_at_creation: false,
         });
         let texels = storage_buffer(ctx, "observed texels", size as u64 * size as u64 * 4);
-        let list_pipeline = compute_pipeline(ctx, "texel list", shaders::TEXELS, "cs_list");
+        let list_pipeline = if ctx.subgroups {
+            compute_pipeline(
+                ctx,
+                "texel list",
+                shaders::TEXELS_SUBGROUPS,
+                "cs_list_subgroups",
+            )
+        } else {
+            compute_pipeline(ctx, "texel list", shaders::TEXELS, "cs_list")
+        };
         let list_bind = bind_group(
             ctx,
             "texel list",

@@ -24,14 +24,19 @@ struct TexelListHeader {
 var<workgroup> group_count: atomic<u32>;
 var<workgroup> group_base: u32;
 
+fn observed_at(gid: vec2<u32>, size: vec2<u32>) -> bool {
+    var observed = false;
+    if (gid.x < size.x && gid.y < size.y) {
+        observed = textureLoad(observation_atlas, vec2<i32>(gid), 0).w > 0.0;
+    }
+    return observed;
+}
+
 // One atomic per workgroup on the global count, not one per texel.
 @compute @workgroup_size(8, 8)
 fn cs_list(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) local: u32) {
     let size = textureDimensions(observation_atlas);
-    var observed = false;
-    if (gid.x < size.x && gid.y < size.y) {
-        observed = textureLoad(observation_atlas, vec2<i32>(gid.xy), 0).w > 0.0;
-    }
+    let observed = observed_at(gid.xy, size);
     var slot = 0u;
     if (observed) {
         slot = atomicAdd(&group_count, 1u);
