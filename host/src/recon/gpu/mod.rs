@@ -156,7 +156,8 @@ impl GpuReconstruction {
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some("mesh"),
                 contents: bytemuck::cast_slice(&verts),
-                usage: wgpu::BufferUsages::VERTEX,
+                // Storage too: inverse texturing tests whole triangles.
+                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::STORAGE,
             });
         let face_normals =
             storage_buffer_init(&ctx, "face normals", bytemuck::cast_slice(&face_normals));
@@ -188,6 +189,7 @@ impl GpuReconstruction {
             &id.ids,
             &id.depth,
             &face_normals,
+            &vertices,
             settings.mipmaps,
         );
         let texel_list = texels::TexelList::new(&ctx, &texturing.atlas, n);

@@ -60,6 +60,7 @@ impl InverseTexturing {
         ids: &wgpu::Texture,
         depth: &wgpu::Texture,
         face_normals: &wgpu::Buffer,
+        vertices: &wgpu::Buffer,
         mipmaps: bool,
     ) -> Self {
         let mips = if mipmaps {
@@ -95,7 +96,7 @@ impl InverseTexturing {
             &PipelineSpec {
                 label: "inverse texturing",
                 module: &module,
-                vertex: "vs_uv",
+                vertex: "vs_texturing",
                 fragment: Some("fs_texturing"),
                 buffers: &[Some(VERTEX_LAYOUT)],
                 targets: &[target(ATLAS_FORMAT)],
@@ -122,6 +123,7 @@ impl InverseTexturing {
                 wgpu::BindingResource::TextureView(&view(ids)),
                 wgpu::BindingResource::TextureView(&view(depth)),
                 face_normals.as_entire_binding(),
+                vertices.as_entire_binding(),
             ],
         );
         // Mip chain: level k is drawn from level k−1.

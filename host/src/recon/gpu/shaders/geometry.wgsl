@@ -11,6 +11,10 @@ struct UvOut {
 
 @vertex
 fn vs_uv(@builtin(vertex_index) vi: u32, @location(0) position: vec3<f32>, @location(1) normal: vec3<f32>, @location(2) uv: vec2<f32>) -> UvOut {
+    return uv_vertex(vi, position, normal, uv);
+}
+
+fn uv_vertex(vi: u32, position: vec3<f32>, normal: vec3<f32>, uv: vec2<f32>) -> UvOut {
     var out: UvOut;
     // NDC y up; framebuffer row 0 at the top holds v ≈ 1 (the OBJ convention).
     out.clip = vec4<f32>(uv.x * 2.0 - 1.0, uv.y * 2.0 - 1.0, 0.5, 1.0);

@@ -34,6 +34,55 @@ struct Frame {
 @group(0) @binding(3) var id_facets: texture_2d<u32>;
 @group(0) @binding(4) var id_depth: texture_depth_2d;
 @group(0) @binding(5) var<storage, read> face_normals: array<vec4<f32>>;
+// The mesh's vertices (resources::Vertex: position, normal, uv; 8 f32),
+// for the vertex stage's test of its whole triangle.
+@group(0) @binding(6) var<storage, read> mesh_vertices: array<f32>;
+
+struct TexturingIn {
+    @builtin(position) clip: vec4<f32>,
+    @location(0) world: vec3<f32>,
+    @location(1) normal: vec3<f32>,
+    @location(2) @interpolate(flat) facet: u32,
+    // The facet's own normal (face_normals), so that the id taps load
+    // only the normal of the facet they see.
+    @location(3) @interpolate(flat) facet_normal: vec3<f32>,
+};
+
+// Triangle t cannot be observed if every vertex normal faces away from
+// the camera as seen from every vertex (n_i·(c − p_k) < 0 for all i, k):
+// the interpolated normal then faces away at every point of the triangle
+// and each texel would get 0, what it is cleared to. Such triangles are
+// not drawn (on a software rasterizer they cost as much as the others).
+// The margin keeps the triangles at the silhouette.
+fn faces_away(t: u32) -> bool {
+    var away = true;
+    for (var i = 0u; i < 3u; i++) {
+        let b = (3u * t + i) * 8u;
+        let n = vec3<f32>(mesh_vertices[b + 3u], mesh_vertices[b + 4u], mesh_vertices[b + 5u]);
+        for (var k = 0u; k < 3u; k++) {
+            let c = (3u * t + k) * 8u;
+            let to_camera = frame.camera_position - vec3<f32>(mesh_vertices[c], mesh_vertices[c + 1u], mesh_vertices[c + 2u]);
+            away = away && dot(n, to_camera) < -1e-3 * length(n) * length(to_camera);
+        }
+    }
+    return away;
+}
+
+@vertex
+fn vs_texturing(@builtin(vertex_index) vi: u32, @location(0) position: vec3<f32>, @location(1) normal: vec3<f32>, @location(2) uv: vec2<f32>) -> TexturingIn {
+    let base = uv_vertex(vi, position, normal, uv);
+    var out: TexturingIn;
+    out.clip = base.clip;
+    out.world = base.world;
+    out.normal = base.normal;
+    out.facet = base.facet;
+    out.facet_normal = face_normals[base.facet - 1u].xyz;
+    if (faces_away(vi / 3u)) {
+        // Outside the clip volume at every vertex: nothing is drawn.
+        out.clip = vec4<f32>(2.0, 2.0, 2.0, 0.0);
+    }
+    return out;
+}
 
 fn linear_depth(z: f32) -> f32 {
     let n = frame.id_near;
@@ -41,15 +90,17 @@ fn linear_depth(z: f32) -> f32 {
     return f * n / (f - z * (f - n));
 }
 
-fn same_surface(a: u32, b: u32) -> bool {
+// Does facet a (seen in the id buffer) belong to the smooth surface of
+// facet b, whose normal is b_normal?
+fn same_surface(a: u32, b: u32, b_normal: vec3<f32>) -> bool {
     if (a == b) {
         return true;
     }
-    return dot(face_normals[a - 1u].xyz, face_normals[b - 1u].xyz) >= frame.same_surface_cosine;
+    return dot(face_normals[a - 1u].xyz, b_normal) >= frame.same_surface_cosine;
 }
 
 @fragment
-fn fs_texturing(in: UvOut) -> @location(0) vec4<f32> {
+fn fs_texturing(in: TexturingIn) -> @location(0) vec4<f32> {
     let pc = (frame.camera_from_world * vec4<f32>(in.world, 1.0)).xyz;
     // Normalised image coordinates, OpenCV axes (y down), then distortion.
     let inv_z = 1.0 / max(-pc.z, 1e-20);
@@ -105,7 +156,7 @@ fn fs_texturing(in: UvOut) -> @location(0) vec4<f32> {
     for (var t = 0; t < 4; t++) {
         let tap = clamp(base + vec2<i32>(t & 1, t >> 1u), vec2<i32>(0), dims - vec2<i32>(1));
         let id = textureLoad(id_facets, tap, 0).r;
-        if (id == 0u || !same_surface(id, in.facet)) {
+        if (id == 0u || !same_surface(id, in.facet, in.facet_normal)) {
             return vec4<f32>(0.0);
         }
         let d = linear_depth(textureLoad(id_depth, tap, 0));
