@@ -130,10 +130,10 @@ const LAYOUT_PREPARE: &[Binding] = &[
     Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
 ];
 const LAYOUT_INVERSION: &[Binding] = &[
-    Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
+    Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
 ];
 const LAYOUT_VORONOI: &[Binding] = &[
-    Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
+    Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite, Uniform,
 ];
 const LAYOUT_MEDIAN_CUT: &[Binding] = &[Uniform, Read, Read, ReadWrite, ReadWrite, ReadWrite];
 const LAYOUT_REDUCE: &[Binding] = &[Uniform, Read, Read, Read, Read, Read, ReadWrite];
@@ -252,6 +252,8 @@ pub struct GpuLightExtractor {
     params: wgpu::Buffer,
     seeds: wgpu::Buffer,
     sorted_seeds: wgpu::Buffer,
+    /// `sorted_seeds` copied for `label`, which reads it as a uniform.
+    sorted_seeds_uniform: wgpu::Buffer,
     bounds: wgpu::Buffer,
     state: wgpu::Buffer,
     region_lights: wgpu::Buffer,
@@ -324,6 +326,12 @@ impl GpuLightExtractor {
         let light_bytes = (MAX_LIGHTS * std::mem::size_of::<GpuLight>()) as u64;
         let seeds = storage(ctx, "light seeds", (MAX_LIGHTS * 16) as u64);
         let sorted_seeds = storage(ctx, "sorted light seeds", (MAX_LIGHTS * 16) as u64);
+        let sorted_seeds_uniform = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("sorted light seeds (uniform)"),
+            size: (MAX_LIGHTS * 16) as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
         let bounds = storage(ctx, "light region bounds", (MAX_LIGHTS * 16) as u64);
         let state = storage(ctx, "light extraction state", 16);
         let region_lights = storage(ctx, "region lights", light_bytes);
@@ -344,6 +352,7 @@ impl GpuLightExtractor {
             params,
             seeds,
             sorted_seeds,
+            sorted_seeds_uniform,
             bounds,
             state,
             region_lights,
@@ -370,6 +379,7 @@ impl GpuLightExtractor {
         let claim = storage(ctx, "texel claims", texels * 4);
         let labels = storage(ctx, "texel regions", texels * 4);
         let row_cdf = storage(ctx, "row cdf", texels * 4);
+        let dirty_rows = storage(ctx, "rows to rescan", u64::from(h) * 4);
         let marginal = storage(ctx, "marginal cdf", u64::from(h) * 4);
         let sat = storage(
             ctx,
@@ -422,6 +432,7 @@ impl GpuLightExtractor {
                 &marginal,
                 &self.seeds,
                 &self.state,
+                &dirty_rows,
             ],
         );
         let voronoi = self.voronoi.bind(
@@ -435,6 +446,7 @@ impl GpuLightExtractor {
                 &labels,
                 &self.bounds,
                 &self.sorted_seeds,
+                &self.sorted_seeds_uniform,
             ],
         );
         let median_cut = self.median_cut.bind(
@@ -542,6 +554,20 @@ impl GpuLightExtractor {
                 pass.set_bind_group(0, &sized.voronoi, &[]);
                 pass.set_pipeline(&self.voronoi.pipelines[0]);
                 pass.dispatch_workgroups((count as u32).div_ceil(64), 1, 1);
+                // Copies happen between passes.
+                drop(pass);
+                encoder.copy_buffer_to_buffer(
+                    &self.sorted_seeds,
+                    0,
+                    &self.sorted_seeds_uniform,
+                    0,
+                    (MAX_LIGHTS * 16) as u64,
+                );
+                pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("light extraction (regions)"),
+                    timestamp_writes: None,
+                });
+                pass.set_bind_group(0, &sized.voronoi, &[]);
                 pass.set_pipeline(&self.voronoi.pipelines[1]);
                 pass.dispatch_workgroups(texels.div_ceil(WORKGROUP), 1, 1);
             }

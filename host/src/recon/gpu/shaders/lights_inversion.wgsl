@@ -2,7 +2,8 @@
 // points through the inverse CDF of importance, one light per texel.
 //
 // `row_scan` (one workgroup per row): the conditional CDF of the row,
-// taken texels counting zero. `draw` (one workgroup): the marginal CDF
+// taken texels counting zero; after the first round only for the rows
+// whose texels the last round claimed. `draw` (one workgroup): the marginal CDF
 // over the rows, then `count − found` points; a point claims its texel
 // with atomicMin of (round, index), so the lowest index of the earliest
 // round wins, exactly as the CPU's sequential loop; the winners are
@@ -25,6 +26,10 @@ const PI: f32 = 3.14159265358979;
 @group(0) @binding(5) var<storage, read_write> marginal: array<f32>;
 @group(0) @binding(6) var<storage, read_write> seeds: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> state: State;
+// Per row, the round whose row_scan must rescan it: only rows where the
+// previous round's points claimed texels change (the first round scans
+// every row).
+@group(0) @binding(8) var<storage, read_write> dirty: array<u32>;
 
 const ROW_CHUNKS: u32 = 64u;
 var<workgroup> row_offsets: array<f32, 64>;
@@ -36,8 +41,17 @@ fn free_weight(t: u32) -> f32 {
     return texels[t].w;
 }
 
+var<workgroup> wg_unchanged: bool;
+
 @compute @workgroup_size(64)
 fn row_scan(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    if lid == 0u {
+        let round = state.round;
+        wg_unchanged = round > 0u && (dirty[wid.x] != round || state.found >= params.count);
+    }
+    if workgroupUniformLoad(&wg_unchanged) {
+        return;
+    }
     let w = params.width;
     let base = wid.x * w;
     let per = (w + ROW_CHUNKS - 1u) / ROW_CHUNKS;
@@ -228,6 +242,7 @@ fn draw(@builtin(local_invocation_index) lid: u32) {
             if i < need {
                 points[k] = locate(i, need, total);
                 atomicMin(&claim[points[k].texel], key_base | i);
+                dirty[points[k].row] = round + 1u;
             }
         }
         storageBarrier();

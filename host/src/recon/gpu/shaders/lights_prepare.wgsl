@@ -3,7 +3,8 @@
 // `prepare` (one invocation per texel, and per light slot): radiance ×
 // solid angle per channel and its luminance (the importance density),
 // with the CPU's sanitising (a NaN or −∞ channel counts 0, a +∞ channel
-// zeroes the texel); every texel unclaimed; every region's bounds empty.
+// zeroes the texel); every texel unclaimed; every region's bounds empty
+// (in columns and rows).
 // `reduce_total` (one workgroup): Σ importance, hierarchically, and the
 // extraction state reset.
 
@@ -55,7 +56,7 @@ fn prepare(@builtin(global_invocation_id) gid: vec3<u32>) {
         claim[i] = FREE;
     }
     if i < MAX_LIGHTS {
-        bounds[i] = vec4<u32>(0u, w, FREE, 0u);
+        bounds[i] = vec4<u32>(FREE, 0u, FREE, 0u);
     }
 }
 

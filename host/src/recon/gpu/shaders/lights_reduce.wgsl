@@ -3,7 +3,8 @@
 // (strided per invocation, then a tree), and makes its light: direction
 // m/|m|, irradiance per channel m_c·direction, cap cos α = 2|m|/P − 1,
 // rotated into the world. Inversion regions are the texels labelled with
-// the region within its rows; median-cut regions are rectangles.
+// the region within its box of columns and rows; median-cut regions are
+// rectangles.
 
 // `pad` is 1 for a region that makes a light, 0 otherwise.
 const EXTRACTOR_INVERSION: u32 = 0u;
@@ -42,9 +43,14 @@ fn reduce_regions(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
     if region < regions && b.w > b.z && b.y > b.x {
         let cw = b.y - b.x;
         let n = cw * (b.w - b.z);
+        // Texel k of the box at (b.x + k % cw, b.z + k / cw), stepped by
+        // 128 without a division per texel (a loop of divisions over the
+        // lanes on a software rasterizer).
+        let step_rows = 128u / cw;
+        let step_cols = 128u % cw;
+        var row = b.z + lid / cw;
+        var col = b.x + lid % cw;
         for (var k = lid; k < n; k += 128u) {
-            let row = b.z + k / cw;
-            let col = b.x + k % cw;
             let t = row * w + col;
             if !labelled || labels[t] == region {
                 let tx = texels[t];
@@ -56,6 +62,12 @@ fn reduce_regions(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
                 g += vec4<f32>(d * tx.y, 0.0);
                 bl += vec4<f32>(d * tx.z, 0.0);
             }
+            col += step_cols;
+            if col >= b.y {
+                col -= cw;
+                row += 1u;
+            }
+            row += step_rows;
         }
     }
     sum_y[lid] = y;

@@ -1,6 +1,6 @@
 // Light extraction, importance inversion: every texel goes to its nearest
 // seed (the first on a tie, as on the CPU), and each seed's region records
-// the rows it spans (so that its reduction reads only those rows).
+// the columns and rows it spans (so that its reduction reads only those).
 //
 // Nearest by squared chord length |s − d|², which ranks like the CPU's
 // dot product but keeps f32 precision for seeds a texel apart.
@@ -18,6 +18,10 @@
 
 // The seeds sorted by y (then index), with the index in w.
 @group(0) @binding(6) var<storage, read_write> sorted: array<vec4<f32>>;
+// The same, copied into a uniform for `label`: every texel searches them,
+// and on a software rasterizer a uniform load is a vector gather where a
+// storage load is a loop over the lanes.
+@group(0) @binding(7) var<uniform> sorted_seeds: array<vec4<f32>, 1024>;
 
 // Rank sort (N ≤ 1024: a million comparisons, no barriers).
 @compute @workgroup_size(64)
@@ -41,9 +45,13 @@ fn sort_seeds(@builtin(global_invocation_id) gid: vec3<u32>) {
 // The nearest seed, scanning outwards in y from the texel's own: a seed
 // with |Δy|² above the best squared distance so far cannot be nearer.
 // The same squared distances and the same tie rule (lowest index) as a
-// scan over all seeds.
+// scan over all seeds. A region's bounds (columns and rows) grow once per
+// run of its texels within a row of the workgroup, not once per texel:
+// the atomics all go to few addresses.
+var<workgroup> wg_labels: array<u32, 256>;
+
 @compute @workgroup_size(256)
-fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn label(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let w = params.width;
     let h = params.height;
     let found = state.found;
@@ -52,9 +60,33 @@ fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
         // The regions to reduce are the seeds.
         state.regions = found;
     }
-    if i >= w * h || found == 0u {
-        return;
+    let inside = i < w * h && found > 0u;
+    var best = 0xffffffffu;
+    if inside {
+        best = nearest_seed(i, found);
+        labels[i] = best;
     }
+    wg_labels[lid] = best;
+    workgroupBarrier();
+    if inside {
+        let row = i / w;
+        let col = i % w;
+        let first = lid == 0u || col == 0u || wg_labels[lid - 1u] != best;
+        let last = lid == 255u || col == w - 1u || i + 1u == w * h || wg_labels[lid + 1u] != best;
+        if first {
+            atomicMin(&bounds[4u * best], col);
+            atomicMin(&bounds[4u * best + 2u], row);
+        }
+        if last {
+            atomicMax(&bounds[4u * best + 1u], col + 1u);
+            atomicMax(&bounds[4u * best + 3u], row + 1u);
+        }
+    }
+}
+
+fn nearest_seed(i: u32, found: u32) -> u32 {
+    let w = params.width;
+    let h = params.height;
     let row = i / w;
     let col = i % w;
     let rt = tables[row];
@@ -65,7 +97,7 @@ fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
     var hi = found;
     while lo < hi {
         let mid = (lo + hi) / 2u;
-        if sorted[mid].y < d.y {
+        if sorted_seeds[mid].y < d.y {
             lo = mid + 1u;
         } else {
             hi = mid;
@@ -74,7 +106,7 @@ fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
     var best = 0xffffffffu;
     var best_d2 = 1e30;
     for (var k = lo; k < found; k++) {
-        let s = sorted[k];
+        let s = sorted_seeds[k];
         let e = s.xyz - d;
         if e.y * e.y > best_d2 {
             break;
@@ -87,7 +119,7 @@ fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
     for (var k = lo; k > 0u; k--) {
-        let s = sorted[k - 1u];
+        let s = sorted_seeds[k - 1u];
         let e = s.xyz - d;
         if e.y * e.y > best_d2 {
             break;
@@ -99,7 +131,5 @@ fn label(@builtin(global_invocation_id) gid: vec3<u32>) {
             best = idx;
         }
     }
-    labels[i] = best;
-    atomicMin(&bounds[4u * best + 2u], row);
-    atomicMax(&bounds[4u * best + 3u], row + 1u);
+    return best;
 }
