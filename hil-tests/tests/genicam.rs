@@ -46,6 +46,38 @@ fn write_calibration(s: &Scene) -> std::path::PathBuf {
     path
 }
 
+/// The agent built with Aravis: the GenICam camera on 127.0.0.1 as the
+/// observation camera (RGB12 through the log response), merged with the
+/// recording `replay`, streamed losslessly to `tcp`.
+fn genicam_agent(
+    calibration: &std::path::Path,
+    replay: &str,
+    tcp: &str,
+    extra: &[&str],
+) -> Running {
+    let agent_args: Vec<&OsStr> = [
+        "stream",
+        "--source",
+        "aravis:127.0.0.1",
+        "--pixel-format",
+        "RGB12",
+        "--response",
+        RESPONSE,
+        "--calibration",
+        calibration.to_str().unwrap(),
+        "--source",
+        replay,
+        "--tcp",
+        tcp,
+    ]
+    .into_iter()
+    .chain(LOSSLESS)
+    .chain(extra.iter().copied())
+    .map(OsStr::new)
+    .collect();
+    Running::start_path(&device_binary("rhocap-agent"), &agent_args)
+}
+
 #[test]
 fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() {
     let s = scene(6);
@@ -65,26 +97,7 @@ fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() 
     let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
     let replay = format!("replay:{}", s.rec.display());
     let tcp = format!("127.0.0.1:{port}");
-    let agent_args: Vec<&OsStr> = [
-        "stream",
-        "--source",
-        "aravis:127.0.0.1",
-        "--pixel-format",
-        "RGB12",
-        "--response",
-        RESPONSE,
-        "--calibration",
-        calibration.to_str().unwrap(),
-        "--source",
-        &replay,
-        "--tcp",
-        &tcp,
-    ]
-    .into_iter()
-    .chain(LOSSLESS)
-    .map(OsStr::new)
-    .collect();
-    let agent = Running::start_path(&device_binary("rhocap-agent"), &agent_args);
+    let agent = genicam_agent(&calibration, &replay, &tcp, &[]);
     let (_, agent_err) = finish_ok(agent, "agent");
     assert!(
         agent_err.contains("streaming merge(aravis:127.0.0.1 + replay:"),
@@ -172,30 +185,17 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
     let replay = format!("replay:{}", s.rec.display());
     let tcp = format!("127.0.0.1:{port}");
     let markers = s.cap.join("markers.json");
-    let agent_args: Vec<&OsStr> = [
-        "stream",
-        "--source",
-        "aravis:127.0.0.1",
-        "--pixel-format",
-        "RGB12",
-        "--response",
-        RESPONSE,
-        "--calibration",
-        calibration.to_str().unwrap(),
-        "--source",
+    let agent = genicam_agent(
+        &calibration,
         &replay,
-        "--tcp",
         &tcp,
-        "--markers",
-        markers.to_str().unwrap(),
-        "--marker-decimate",
-        "1",
-    ]
-    .into_iter()
-    .chain(LOSSLESS)
-    .map(OsStr::new)
-    .collect();
-    let agent = Running::start_path(&device_binary("rhocap-agent"), &agent_args);
+        &[
+            "--markers",
+            markers.to_str().unwrap(),
+            "--marker-decimate",
+            "1",
+        ],
+    );
     let (_, agent_err) = finish_ok(agent, "agent");
     // At most one frame lost to UDP, named (as in the test above).
     let damaged =
@@ -215,17 +215,7 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
     );
     // Every pose the host got is the tracker's (the recording's have no
     // markers and no reprojection error).
-    let bytes = std::fs::read(&got).unwrap();
-    let mut poses = Vec::new();
-    rhocap_shared::recording::RecordingDecoder::new(256 << 20)
-        .push(&bytes, |m| {
-            if let Ok(e) = m
-                && let Message::PoseV1(p) = e.message
-            {
-                poses.push(p);
-            }
-        })
-        .unwrap();
+    let poses = poses_in(&got);
     assert_eq!(poses.len(), tracked);
     assert!(
         poses

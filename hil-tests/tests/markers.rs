@@ -7,10 +7,8 @@
 
 mod common;
 
-use common::{Scene, WAIT, accuracy, finish_ok};
+use common::{Scene, WAIT, accuracy, finish_ok, poses_in};
 use rhocap_hil_tests::{Running, args, run, start_live_tcp};
-use rhocap_shared::recording::RecordingDecoder;
-use rhocap_shared::wire::{Message, PoseV1};
 use std::ffi::OsStr;
 use std::path::Path;
 
@@ -30,22 +28,6 @@ fn chart_with_markers() -> Scene {
             "--markers",
         ],
     )
-}
-
-fn poses_in(recording: &Path) -> Vec<PoseV1> {
-    let bytes = std::fs::read(recording).unwrap();
-    let mut poses = Vec::new();
-    let mut decoder = RecordingDecoder::new(64 << 20);
-    decoder
-        .push(&bytes, |m| {
-            if let Ok(e) = m
-                && let Message::PoseV1(p) = e.message
-            {
-                poses.push(p);
-            }
-        })
-        .unwrap();
-    poses
 }
 
 /// The capture's true camera poses, by capture time (µs).

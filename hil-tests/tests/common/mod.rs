@@ -92,3 +92,20 @@ pub fn agent(s: &Scene, link: &[&str], extra: &[&str]) -> Running {
 pub fn finish_ok(r: Running, what: &str) -> (String, String) {
     r.finish_ok(WAIT, what)
 }
+
+/// The poses a recording carries, in order.
+pub fn poses_in(recording: &Path) -> Vec<rhocap_shared::wire::PoseV1> {
+    let bytes = std::fs::read(recording).unwrap();
+    let mut poses = Vec::new();
+    let mut decoder = rhocap_shared::recording::RecordingDecoder::new(64 << 20);
+    decoder
+        .push(&bytes, |m| {
+            if let Ok(e) = m
+                && let rhocap_shared::wire::Message::PoseV1(p) = e.message
+            {
+                poses.push(p);
+            }
+        })
+        .unwrap();
+    poses
+}
