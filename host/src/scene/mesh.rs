@@ -30,6 +30,14 @@ pub struct Mesh {
     pub triangles: Vec<[u32; 3]>,
 }
 
+/// Which way the triangles of a closed mesh face (counter-clockwise
+/// winding seen from the side they face).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Closure {
+    Outward,
+    Inward,
+}
+
 impl Mesh {
     /// Loads an OBJ (polygons triangulated, all objects merged). Normals are
     /// computed (area-weighted) when the file has none.
@@ -230,6 +238,75 @@ impl Mesh {
         })
     }
 
+    /// Whether every part of the mesh is a closed, consistently wound
+    /// surface, and which way it faces: each edge between welded positions
+    /// (UV seams split vertices, not the surface) is used exactly once in
+    /// each direction, degenerate triangles aside, and every part's signed
+    /// volume has the same sign. Along any ray from outside, the first
+    /// surface such a mesh meets faces the ray's origin (shadow maps draw
+    /// only those faces). `None` for anything else (open or non-manifold
+    /// edges, mixed or zero volumes).
+    pub fn closure(&self) -> Option<Closure> {
+        use std::collections::HashMap;
+        let (centre, radius) = self.bounding_sphere();
+        // Positions a billionth of the mesh's size apart are one (seams of
+        // generated meshes differ in the last bits); rounding puts exact
+        // values such as 0 at a cell's centre, not at its edge.
+        let cell = radius.max(f64::MIN_POSITIVE) * 1e-9;
+        let mut welded: HashMap<[i64; 3], u32> = HashMap::new();
+        let ids: Vec<u32> = self
+            .positions
+            .iter()
+            .map(|p| {
+                let d = (*p - centre) / cell;
+                let key = [d.x, d.y, d.z].map(|v| v.round() as i64);
+                let next = welded.len() as u32;
+                *welded.entry(key).or_insert(next)
+            })
+            .collect();
+        let mut edges: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut parent: Vec<u32> = (0..welded.len() as u32).collect();
+        fn root(parent: &mut [u32], mut i: u32) -> u32 {
+            while parent[i as usize] != i {
+                parent[i as usize] = parent[parent[i as usize] as usize];
+                i = parent[i as usize];
+            }
+            i
+        }
+        let mut kept = Vec::new();
+        for (t, tri) in self.triangles.iter().enumerate() {
+            let [a, b, c] = tri.map(|i| ids[i as usize]);
+            if a == b || b == c || c == a {
+                continue;
+            }
+            for (u, v) in [(a, b), (b, c), (c, a)] {
+                *edges.entry((u, v)).or_default() += 1;
+                let (ru, rv) = (root(&mut parent, u), root(&mut parent, v));
+                parent[ru as usize] = rv;
+            }
+            kept.push((t, a));
+        }
+        if edges.is_empty()
+            || edges
+                .iter()
+                .any(|(&(u, v), &n)| n != 1 || edges.get(&(v, u)) != Some(&1))
+        {
+            return None;
+        }
+        let mut volumes: HashMap<u32, f64> = HashMap::new();
+        for (t, a) in kept {
+            let [p, q, r] = self.triangles[t].map(|i| self.positions[i as usize] - centre);
+            *volumes.entry(root(&mut parent, a)).or_default() += p.dot(q.cross(r)) / 6.0;
+        }
+        if volumes.values().all(|&v| v > 0.0) {
+            Some(Closure::Outward)
+        } else if volumes.values().all(|&v| v < 0.0) {
+            Some(Closure::Inward)
+        } else {
+            None
+        }
+    }
+
     /// Appends another mesh (for building scenes from parts).
     pub fn append(&mut self, other: &Mesh) {
         let base = self.positions.len() as u32;
@@ -244,6 +321,40 @@ impl Mesh {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A closed UV sphere (its seam splits vertices) faces outward, the
+    /// same turned inside out inward; an open or a mixed mesh is neither.
+    #[test]
+    fn closure_of_closed_open_and_mixed_meshes() {
+        let sphere = crate::scene::shapes::uv_sphere(12);
+        assert_eq!(sphere.closure(), Some(Closure::Outward));
+        let mut inside_out = sphere.clone();
+        for t in &mut inside_out.triangles {
+            t.swap(1, 2);
+        }
+        assert_eq!(inside_out.closure(), Some(Closure::Inward));
+        let mut open = sphere.clone();
+        open.triangles.pop();
+        assert_eq!(open.closure(), None);
+        let mut mixed = sphere.clone();
+        let mut far = inside_out.clone();
+        for p in &mut far.positions {
+            *p += DVec3::new(5.0, 0.0, 0.0);
+        }
+        mixed.append(&far);
+        assert_eq!(mixed.closure(), None);
+        let mut two = sphere.clone();
+        let mut other = sphere.clone();
+        for p in &mut other.positions {
+            *p += DVec3::new(5.0, 0.0, 0.0);
+        }
+        two.append(&other);
+        assert_eq!(two.closure(), Some(Closure::Outward));
+        // A degenerate triangle changes nothing.
+        let mut degenerate = sphere.clone();
+        degenerate.triangles.push([0, 0, 1]);
+        assert_eq!(degenerate.closure(), Some(Closure::Outward));
+    }
 
     fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
         let p = dir.join(name);

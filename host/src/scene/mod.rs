@@ -7,5 +7,5 @@ pub mod raycast;
 pub mod shapes;
 
 pub use atlas::GeometryAtlas;
-pub use mesh::{Mesh, MeshError};
+pub use mesh::{Closure, Mesh, MeshError};
 pub use raycast::{Hit, RayCaster};

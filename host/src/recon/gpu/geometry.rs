@@ -49,6 +49,7 @@ pub fn build(
             buffers: &[Some(VERTEX_LAYOUT)],
             targets: &[target(POSITION_FORMAT), target(NORMAL_FORMAT)],
             depth: None,
+            cull: None,
         },
     );
     let (pv, nv) = (view(&position), view(&normal));

@@ -33,6 +33,7 @@ impl IdBuffer {
                 buffers: &[Some(VERTEX_LAYOUT)],
                 targets: &[target(ID_FORMAT)],
                 depth: Some((true, wgpu::CompareFunction::Less)),
+                cull: None,
             },
         );
         let usage = wgpu::TextureUsages::RENDER_ATTACHMENT

@@ -179,6 +179,7 @@ impl GpuReconstruction {
             settings.shadow_tile,
             radius,
             settings.pcf,
+            mesh.closure(),
         )?;
         let id = idbuffer::IdBuffer::new(&ctx, camera.width, camera.height);
         let texturing = texturing::InverseTexturing::new(

@@ -62,6 +62,7 @@ impl ReplicaPass {
             buffers,
             targets: &targets,
             depth: Some(depth),
+            cull: None,
         };
         let background = render_pipeline(
             ctx,

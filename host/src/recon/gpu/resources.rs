@@ -205,10 +205,13 @@ pub struct PipelineSpec<'a> {
     pub targets: &'a [Option<wgpu::ColorTargetState>],
     /// Depth32Float with (write, compare), or no depth.
     pub depth: Option<(bool, wgpu::CompareFunction)>,
+    /// Faces not drawn: none but where a pass knows the winding means
+    /// something (winding in UV space is arbitrary; depth decides
+    /// visibility elsewhere).
+    pub cull: Option<wgpu::Face>,
 }
 
-/// A render pipeline with an automatic layout and no culling (winding in UV
-/// space is arbitrary; depth decides visibility elsewhere).
+/// A render pipeline with an automatic layout.
 pub fn render_pipeline(ctx: &GpuContext, spec: &PipelineSpec<'_>) -> wgpu::RenderPipeline {
     ctx.device
         .create_render_pipeline(&wgpu::RenderPipelineDescriptor {
@@ -221,7 +224,7 @@ pub fn render_pipeline(ctx: &GpuContext, spec: &PipelineSpec<'_>) -> wgpu::Rende
                 buffers: spec.buffers,
             },
             primitive: wgpu::PrimitiveState {
-                cull_mode: None,
+                cull_mode: spec.cull,
                 ..Default::default()
             },
             depth_stencil: spec.depth.map(|(write, compare)| wgpu::DepthStencilState {

@@ -47,6 +47,7 @@ impl ShadowAtlas {
         tile_size: u32,
         radius: f64,
         pcf: bool,
+        closure: Option<crate::scene::Closure>,
     ) -> Result<Self, GpuError> {
         let tiles_x = (max_lights as f64).sqrt().ceil() as u32;
         let tiles_y = max_lights.div_ceil(tiles_x);
@@ -86,6 +87,13 @@ impl ShadowAtlas {
                 buffers: &[Some(VERTEX_LAYOUT)],
                 targets: &[],
                 depth: Some((true, wgpu::CompareFunction::Less)),
+                // A closed mesh's nearest surface along any ray from the
+                // light faces the light: the faces turned away cannot set
+                // a depth and are not drawn (half the fragments).
+                cull: closure.map(|c| match c {
+                    crate::scene::Closure::Outward => wgpu::Face::Back,
+                    crate::scene::Closure::Inward => wgpu::Face::Front,
+                }),
             },
         );
         let bind = bind_group(

@@ -101,6 +101,7 @@ impl InverseTexturing {
                 buffers: &[Some(VERTEX_LAYOUT)],
                 targets: &[target(ATLAS_FORMAT)],
                 depth: None,
+                cull: None,
             },
         );
         let sampler = ctx.device.create_sampler(&wgpu::SamplerDescriptor {
@@ -138,6 +139,7 @@ impl InverseTexturing {
                 buffers: &[],
                 targets: &[target(OBSERVATION_FORMAT)],
                 depth: None,
+                cull: None,
             },
         );
         let level_view = |level: u32| {
