@@ -48,13 +48,7 @@ pub fn encode_f16_scaled_report(linear: &[f32]) -> F16Encoded {
         .iter()
         .filter(|v| v.is_finite())
         .fold(0.0f32, |m, v| m.max(v.abs()));
-    let exposure_scale = if max_abs > 0.0 {
-        // max_abs = m·2^e with m in [0.5, 1), so max_abs / 2^(e−14) is in [2^13, 2^14).
-        let (_, e) = libm::frexpf(max_abs);
-        libm::ldexpf(1.0, (e - 14).clamp(-126, 127))
-    } else {
-        1.0
-    };
+    let exposure_scale = f16_exposure_scale(max_abs);
     let mut non_finite_replaced = 0;
     let values = linear
         .iter()
@@ -71,6 +65,18 @@ pub fn encode_f16_scaled_report(linear: &[f32]) -> F16Encoded {
         values,
         exposure_scale,
         non_finite_replaced,
+    }
+}
+
+/// The power-of-two scale of [`encode_f16_scaled_report`] for the largest
+/// finite |value| `max_abs` (1 when it is 0).
+pub fn f16_exposure_scale(max_abs: f32) -> f32 {
+    if max_abs > 0.0 {
+        // max_abs = m·2^e with m in [0.5, 1), so max_abs / 2^(e−14) is in [2^13, 2^14).
+        let (_, e) = libm::frexpf(max_abs);
+        libm::ldexpf(1.0, (e - 14).clamp(-126, 127))
+    } else {
+        1.0
     }
 }
 

@@ -190,26 +190,7 @@ impl InverseTexturing {
         enc: &mut wgpu::CommandEncoder,
         image: &RgbImage,
     ) -> f32 {
-        // Invalid pixels (NaN, ±∞, negative) go up as 0 with alpha 0, so
-        // that no filtered tap mixes them in (NaN × 0 is still NaN).
-        let valid: Vec<bool> = image
-            .pixels
-            .iter()
-            .map(|p| p.iter().all(|v| v.is_finite() && *v >= 0.0))
-            .collect();
-        let flat: Vec<f32> = image
-            .pixels
-            .iter()
-            .zip(&valid)
-            .flat_map(|(p, &ok)| if ok { [p[0], p[1], p[2]] } else { [0.0; 3] })
-            .collect();
-        let encoded = rhocap_shared::radiance::encode_f16_scaled_report(&flat);
-        let mut rgba = Vec::with_capacity(image.pixels.len() * 4);
-        for (px, &ok) in encoded.values.chunks_exact(3).zip(&valid) {
-            rgba.extend(px.iter().map(|v| v.to_bits()));
-            let alpha = if ok { half::f16::ONE } else { half::f16::ZERO };
-            rgba.push(alpha.to_bits());
-        }
+        let (rgba, exposure_scale) = observation_texels(image);
         ctx.queue.write_texture(
             self.observation.as_image_copy(),
             bytemuck::cast_slice(&rgba),
@@ -230,7 +211,7 @@ impl InverseTexturing {
             pass.set_bind_group(0, &self.mip_binds[k - 1], &[]);
             pass.draw(0..3, 0..1);
         }
-        encoded.exposure_scale
+        exposure_scale
     }
 
     pub fn encode(
@@ -248,5 +229,87 @@ impl InverseTexturing {
         pass.set_bind_group(0, &self.bind, &[]);
         pass.set_vertex_buffer(0, vertices.slice(..));
         pass.draw(0..vertex_count, 0..1);
+    }
+}
+
+/// The observation as the texture holds it: RGBA half floats (bits) with
+/// a power-of-two scale, and the scale. Invalid pixels (NaN, ±∞, negative)
+/// go up as 0 with alpha 0, so that no filtered tap mixes them in (NaN × 0
+/// is still NaN). The values are rhocap_shared::radiance::encode_f16_scaled
+/// of the valid pixels, converted in one pass (slice conversion: SIMD
+/// where the CPU has it).
+fn observation_texels(image: &RgbImage) -> (Vec<u16>, f32) {
+    let valid = |p: &[f32; 3]| {
+        (p[0] >= 0.0 && p[1] >= 0.0 && p[2] >= 0.0)
+            && (p[0].is_finite() && p[1].is_finite() && p[2].is_finite())
+    };
+    let mut max = 0.0f32;
+    for p in &image.pixels {
+        if valid(p) {
+            max = max.max(p[0].max(p[1]).max(p[2]));
+        }
+    }
+    let exposure_scale = rhocap_shared::radiance::f16_exposure_scale(max);
+    // A power of two: multiplying by its inverse is exact, as dividing.
+    let inverse = 1.0 / exposure_scale;
+    use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+    let mut rgba = vec![0u16; image.pixels.len() * 4];
+    let mut scaled = [0.0f32; 4 * 256];
+    for (pixels, out) in image.pixels.chunks(256).zip(rgba.chunks_mut(4 * 256)) {
+        for (p, s) in pixels.iter().zip(scaled.chunks_exact_mut(4)) {
+            s.copy_from_slice(&if valid(p) {
+                [p[0] * inverse, p[1] * inverse, p[2] * inverse, 1.0]
+            } else {
+                [0.0; 4]
+            });
+        }
+        let n = out.len();
+        out.reinterpret_cast_mut::<half::f16>()
+            .convert_from_f32_slice(&scaled[..n]);
+    }
+    (rgba, exposure_scale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The one-pass upload holds what encoding the valid pixels with
+    /// encode_f16_scaled does, with alpha 1, and 0 with alpha 0 elsewhere.
+    #[test]
+    fn observation_texels_are_the_shared_f16_encoding() {
+        let mut k = 0u32;
+        let image = RgbImage::from_fn(37, 11, |c, r| {
+            k = k.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            let v = (k >> 8) as f32 / (1 << 24) as f32 * 3e4 * (c + r) as f32;
+            match (c * 7 + r) % 23 {
+                0 => [f32::NAN, v, v],
+                1 => [v, -1.0, v],
+                2 => [v, v, f32::INFINITY],
+                3 => [-0.0, 1e-30, v],
+                _ => [v, v * 0.5, v * 1e-6],
+            }
+        });
+        let (rgba, scale) = observation_texels(&image);
+        let valid: Vec<bool> = image
+            .pixels
+            .iter()
+            .map(|p| p.iter().all(|v| v.is_finite() && *v >= 0.0))
+            .collect();
+        let flat: Vec<f32> = image
+            .pixels
+            .iter()
+            .zip(&valid)
+            .flat_map(|(p, &ok)| if ok { *p } else { [0.0; 3] })
+            .collect();
+        let (values, expected_scale) = rhocap_shared::radiance::encode_f16_scaled(&flat);
+        assert_eq!(scale, expected_scale);
+        for (i, ok) in valid.iter().enumerate() {
+            for c in 0..3 {
+                assert_eq!(rgba[4 * i + c], values[3 * i + c].to_bits(), "pixel {i}");
+            }
+            let alpha = if *ok { half::f16::ONE } else { half::f16::ZERO };
+            assert_eq!(rgba[4 * i + 3], alpha.to_bits());
+        }
     }
 }
