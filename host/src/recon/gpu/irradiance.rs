@@ -34,7 +34,8 @@ pub struct Irradiance {
     total_pipeline: wgpu::ComputePipeline,
     total_bind: wgpu::BindGroup,
     /// vec4 per texel (E rgb, 1 inside the layout) where observed this
-    /// frame; zero elsewhere (SH9: every texel).
+    /// frame (SH9 and the environment: every texel); elsewhere what an
+    /// earlier frame left.
     pub irradiance: wgpu::Buffer,
     /// One vec4: Σ_j I_j (rgb) and the light count.
     pub light_total: wgpu::Buffer,
@@ -302,7 +303,6 @@ impl Irradiance {
             return;
         }
         self.encode_light_total(enc);
-        enc.clear_buffer(&self.irradiance, 0, None);
         let mut pass = enc.begin_compute_pass(&Default::default());
         let (pipeline, bind) = match mode {
             Mode::ShadowMaps => (&self.pipeline, &self.bind),

@@ -308,13 +308,21 @@ impl GpuReconstruction {
         Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
-    /// The last frame's irradiance atlas (rgb; a = 1 inside the layout).
+    /// The last frame's irradiance atlas (rgb; a = 1 inside the layout),
+    /// zero where the frame observed nothing (the pass leaves those texels
+    /// alone).
     pub fn read_irradiance(&self) -> Result<Vec<[f32; 4]>, GpuError> {
         let n = self.settings.atlas_size as u64;
         let bytes = self
             .ctx
             .read_buffer(&self.irradiance.irradiance, n * n * 16)?;
-        Ok(bytemuck::cast_slice(&bytes).to_vec())
+        let mut e: Vec<[f32; 4]> = bytemuck::cast_slice(&bytes).to_vec();
+        for (e, o) in e.iter_mut().zip(self.read_observation_atlas()?) {
+            if !(o[3] > 0.0) {
+                *e = [0.0; 4];
+            }
+        }
+        Ok(e)
     }
 
     /// Submit and wait after every stage, and time each (benchmarks).

@@ -1,7 +1,8 @@
 // Irradiance atlas: per texel, E = Σ_j I_j · cap factor(n·ω_j) · V_j with
 // V_j from the packed shadow maps. Only texels observed this frame are
 // computed (the others cannot be estimated anyway): the pass runs over the
-// observed-texel list (texels.wgsl), and the other texels were cleared.
+// observed-texel list (texels.wgsl); the other texels keep what earlier
+// frames left (nothing reads them; readbacks zero them).
 // The entry points (one light at a time, or with subgroups a subgroup's
 // lights culled together) are in irradiance_plain.wgsl and
 // irradiance_subgroups.wgsl.

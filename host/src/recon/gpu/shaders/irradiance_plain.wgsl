@@ -12,6 +12,7 @@ fn cs_irradiance(@builtin(workgroup_id) group: vec3<u32>, @builtin(num_workgroup
     let xy = vec2<i32>(vec2<u32>(index % size.x, index / size.x));
     let pos = textureLoad(geometry_position, xy, 0);
     if (pos.w == 0.0) {
+        irradiance[index] = vec4<f32>(0.0);
         return;
     }
     let n = textureLoad(geometry_normal, xy, 0).xyz;

@@ -117,7 +117,7 @@ fn cs_irradiance(
             }
         }
     }
-    if (in_use) {
-        irradiance[index] = vec4<f32>(e + sky_term(n), 1.0);
+    if (slot < listed_count) {
+        irradiance[index] = select(vec4<f32>(0.0), vec4<f32>(e + sky_term(n), 1.0), in_use);
     }
 }
