@@ -6,12 +6,13 @@
 //! 1. `prepare`: per texel radiance × solid angle and its luminance (the
 //!    importance), sanitised as on the CPU; `reduce_total`: Σ importance.
 //! 2. Placing the lights:
-//!    - inversion: 8 rounds of (`row_scan`: each row's conditional CDF
-//!      with claimed texels at zero; `draw`: the marginal CDF and the
+//!    - inversion: `row_scan` (each row's conditional CDF), then `draw`,
+//!      one workgroup for all 8 rounds of (the marginal CDF and the
 //!      `count − found` missing Hammersley points, each claiming its texel
 //!      with an atomicMin of (round, index), the winners appended in index
-//!      order), then `sort_seeds` (by y) and `label`: each texel's
-//!      nearest seed, searched outwards in y;
+//!      order; the rows with newly claimed texels rescanned), then
+//!      `sort_seeds` (by y) and `label`: each texel's nearest seed,
+//!      searched outwards in y;
 //!    - median cut: an exact summed-area table of importance quantised to
 //!      2^-52 of the total, as u64 (`sat_rows`, `sat_columns`), then the
 //!      CPU's split loop in one workgroup (`split_regions`): exact energy
@@ -57,10 +58,6 @@ impl GpuLight {
 }
 
 pub const MAX_LIGHTS: usize = 1024;
-
-/// Rounds of re-drawing the points that fell into already-lit texels (the
-/// CPU's count).
-const INVERSION_ROUNDS: usize = 8;
 
 /// The uniform every pass reads.
 #[repr(C)]
@@ -544,13 +541,12 @@ impl GpuLightExtractor {
         pass.dispatch_workgroups(1, 1, 1);
         match extractor {
             Extractor::Inversion => {
+                // Every row's CDF, then all the rounds in one workgroup.
                 pass.set_bind_group(0, &sized.inversion, &[]);
-                for _ in 0..INVERSION_ROUNDS {
-                    pass.set_pipeline(&self.inversion.pipelines[0]);
-                    pass.dispatch_workgroups(h, 1, 1);
-                    pass.set_pipeline(&self.inversion.pipelines[1]);
-                    pass.dispatch_workgroups(1, 1, 1);
-                }
+                pass.set_pipeline(&self.inversion.pipelines[0]);
+                pass.dispatch_workgroups(h, 1, 1);
+                pass.set_pipeline(&self.inversion.pipelines[1]);
+                pass.dispatch_workgroups(1, 1, 1);
                 pass.set_bind_group(0, &sized.voronoi, &[]);
                 pass.set_pipeline(&self.voronoi.pipelines[0]);
                 pass.dispatch_workgroups((count as u32).div_ceil(64), 1, 1);

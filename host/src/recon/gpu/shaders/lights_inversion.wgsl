@@ -1,14 +1,17 @@
-// Light extraction, importance inversion: one round of drawing Hammersley
+// Light extraction, importance inversion: rounds of drawing Hammersley
 // points through the inverse CDF of importance, one light per texel.
 //
-// `row_scan` (one workgroup per row): the conditional CDF of the row,
-// taken texels counting zero; after the first round only for the rows
-// whose texels the last round claimed. `draw` (one workgroup): the marginal CDF
-// over the rows, then `count − found` points; a point claims its texel
-// with atomicMin of (round, index), so the lowest index of the earliest
-// round wins, exactly as the CPU's sequential loop; the winners are
-// appended in index order (a workgroup prefix sum), so the seed order and
-// therefore the light order are the CPU's.
+// `row_scan` (one workgroup per row): the conditional CDF of each row.
+// `draw` (one workgroup) then runs every round: the marginal CDF over the
+// rows, then `count − found` points; a point claims its texel with
+// atomicMin of (round, index), so the lowest index of the earliest round
+// wins, exactly as the CPU's sequential loop; the winners are appended in
+// index order (a workgroup prefix sum), so the seed order and therefore
+// the light order are the CPU's. Claimed texels count zero from the next
+// round on: the rows a round claimed texels in are rescanned within the
+// workgroup (one invocation per row, the row_scan's arithmetic), so the
+// rounds need no dispatch each (each costs as much as the work on a
+// software rasterizer).
 //
 // The prefix sums are serial within chunks and over the chunk totals:
 // a few tens of f32 additions deep, and monotone (a zero-importance texel
@@ -26,10 +29,13 @@ const PI: f32 = 3.14159265358979;
 @group(0) @binding(5) var<storage, read_write> marginal: array<f32>;
 @group(0) @binding(6) var<storage, read_write> seeds: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> state: State;
-// Per row, the round whose row_scan must rescan it: only rows where the
-// previous round's points claimed texels change (the first round scans
-// every row).
-@group(0) @binding(8) var<storage, read_write> dirty: array<u32>;
+// Per row, the last round + 1 that claimed one of its texels: the first
+// of the round's points in a row rescans it.
+@group(0) @binding(8) var<storage, read_write> dirty: array<atomic<u32>>;
+
+// The rounds of re-drawing the points that fell into already-claimed
+// texels (the CPU's count).
+const INVERSION_ROUNDS: u32 = 8u;
 
 const ROW_CHUNKS: u32 = 64u;
 var<workgroup> row_offsets: array<f32, 64>;
@@ -41,17 +47,8 @@ fn free_weight(t: u32) -> f32 {
     return texels[t].w;
 }
 
-var<workgroup> wg_unchanged: bool;
-
 @compute @workgroup_size(64)
 fn row_scan(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    if lid == 0u {
-        let round = state.round;
-        wg_unchanged = round > 0u && (dirty[wid.x] != round || state.found >= params.count);
-    }
-    if workgroupUniformLoad(&wg_unchanged) {
-        return;
-    }
     let w = params.width;
     let base = wid.x * w;
     let per = (w + ROW_CHUNKS - 1u) / ROW_CHUNKS;
@@ -81,12 +78,34 @@ fn row_scan(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     }
 }
 
+// row_scan of row `row` by one invocation, with the same additions in
+// the same order (each chunk's running sum, then the chunk's offset).
+fn rescan_row(row: u32) {
+    let w = params.width;
+    let base = row * w;
+    let per = (w + ROW_CHUNKS - 1u) / ROW_CHUNKS;
+    var off = 0.0;
+    for (var k = 0u; k < ROW_CHUNKS; k++) {
+        let start = k * per;
+        let end = min(start + per, w);
+        var acc = 0.0;
+        for (var c = start; c < end; c++) {
+            acc += free_weight(base + c);
+            if k == 0u {
+                row_cdf[base + c] = acc;
+            } else {
+                row_cdf[base + c] = off + acc;
+            }
+        }
+        off += acc;
+    }
+}
+
 const MARGINAL_CHUNKS: u32 = 16u;
 const POINTS_PER_THREAD: u32 = 4u;
 var<workgroup> marginal_offsets: array<f32, 16>;
 var<workgroup> wins: array<u32, 256>;
 var<workgroup> wg_found: u32;
-var<workgroup> wg_round: u32;
 var<workgroup> wg_total: f32;
 var<workgroup> wg_wins: u32;
 
@@ -195,46 +214,56 @@ fn point_direction(p: Point) -> vec3<f32> {
 fn draw(@builtin(local_invocation_index) lid: u32) {
     let w = params.width;
     let h = params.height;
-    if lid == 0u {
-        wg_found = state.found;
-        wg_round = state.round;
-    }
-    let found = workgroupUniformLoad(&wg_found);
-    let round = workgroupUniformLoad(&wg_round);
-
-    // Marginal CDF over the row totals.
-    let per = (h + MARGINAL_CHUNKS - 1u) / MARGINAL_CHUNKS;
-    let start = lid * per;
-    let end = min(start + per, h);
-    if lid < MARGINAL_CHUNKS {
-        var acc = 0.0;
-        for (var r = start; r < end; r++) {
-            acc += row_cdf[r * w + w - 1u];
-            marginal[r] = acc;
-        }
-        marginal_offsets[lid] = acc;
-    }
-    workgroupBarrier();
-    if lid == 0u {
-        var off = 0.0;
-        for (var k = 0u; k < MARGINAL_CHUNKS; k++) {
-            let t = marginal_offsets[k];
-            marginal_offsets[k] = off;
-            off += t;
-        }
-        wg_total = off;
-    }
-    let total = workgroupUniformLoad(&wg_total);
-    if lid > 0u && lid < MARGINAL_CHUNKS {
-        let off = marginal_offsets[lid];
-        for (var r = start; r < end; r++) {
-            marginal[r] = off + marginal[r];
-        }
+    for (var r = lid; r < h; r += 256u) {
+        atomicStore(&dirty[r], 0u);
     }
     storageBarrier();
+    for (var round = 0u; round < INVERSION_ROUNDS; round++) {
+        if lid == 0u {
+            wg_found = state.found;
+        }
+        let found = workgroupUniformLoad(&wg_found);
+        if found >= params.count {
+            break;
+        }
 
-    let need = params.count - found;
-    if need > 0u && total > 0.0 {
+        // Marginal CDF over the row totals.
+        let per = (h + MARGINAL_CHUNKS - 1u) / MARGINAL_CHUNKS;
+        let start = lid * per;
+        let end = min(start + per, h);
+        if lid < MARGINAL_CHUNKS {
+            var acc = 0.0;
+            for (var r = start; r < end; r++) {
+                acc += row_cdf[r * w + w - 1u];
+                marginal[r] = acc;
+            }
+            marginal_offsets[lid] = acc;
+        }
+        workgroupBarrier();
+        if lid == 0u {
+            var off = 0.0;
+            for (var k = 0u; k < MARGINAL_CHUNKS; k++) {
+                let t = marginal_offsets[k];
+                marginal_offsets[k] = off;
+                off += t;
+            }
+            wg_total = off;
+        }
+        let total = workgroupUniformLoad(&wg_total);
+        if lid > 0u && lid < MARGINAL_CHUNKS {
+            let off = marginal_offsets[lid];
+            for (var r = start; r < end; r++) {
+                marginal[r] = off + marginal[r];
+            }
+        }
+        storageBarrier();
+        workgroupBarrier();
+        if !(total > 0.0) {
+            // Nothing left to draw from (this round or any later one).
+            break;
+        }
+
+        let need = params.count - found;
         let key_base = round << 11u;
         var points: array<Point, 4>;
         for (var k = 0u; k < POINTS_PER_THREAD; k++) {
@@ -242,17 +271,22 @@ fn draw(@builtin(local_invocation_index) lid: u32) {
             if i < need {
                 points[k] = locate(i, need, total);
                 atomicMin(&claim[points[k].texel], key_base | i);
-                dirty[points[k].row] = round + 1u;
             }
         }
         storageBarrier();
         var mine = 0u;
         var won = 0u;
+        var rescans = 0u;
         for (var k = 0u; k < POINTS_PER_THREAD; k++) {
             let i = lid * POINTS_PER_THREAD + k;
-            if i < need && atomicLoad(&claim[points[k].texel]) == (key_base | i) {
-                won |= 1u << k;
-                mine += 1u;
+            if i < need {
+                if atomicLoad(&claim[points[k].texel]) == (key_base | i) {
+                    won |= 1u << k;
+                    mine += 1u;
+                }
+                if atomicExchange(&dirty[points[k].row], round + 1u) != round + 1u {
+                    rescans |= 1u << k;
+                }
             }
         }
         wins[lid] = mine;
@@ -273,12 +307,18 @@ fn draw(@builtin(local_invocation_index) lid: u32) {
                 seeds[slot] = vec4<f32>(point_direction(points[k]), 0.0);
                 slot += 1u;
             }
+            // The texels this round claimed count zero from the next.
+            if (rescans & (1u << k)) != 0u {
+                rescan_row(points[k].row);
+            }
         }
         if lid == 0u {
             state.found = found + wg_wins;
         }
+        storageBarrier();
+        workgroupBarrier();
     }
     if lid == 0u {
-        state.round = round + 1u;
+        state.round = INVERSION_ROUNDS;
     }
 }
