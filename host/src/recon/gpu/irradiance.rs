@@ -49,6 +49,10 @@ pub struct Irradiance {
     /// by the lights' total pass and copied into `records_uniform`.
     records: wgpu::Buffer,
     records_uniform: wgpu::Buffer,
+    /// The cap tables as neighbour pairs, and the uniform copy of the
+    /// first 128 lights' (read instead where the frame's slots fit).
+    cap_pairs: wgpu::Buffer,
+    cap_pairs_uniform: wgpu::Buffer,
     size: u32,
 }
 
@@ -56,6 +60,9 @@ pub struct Irradiance {
 const RECORD_BYTES: u64 = 64;
 /// Intervals of a light's cap table (CAP_LUT_STEPS in common.wgsl).
 const CAP_LUT_STEPS: u64 = 32;
+/// The uniform copy of the cap tables (irradiance.wgsl's array of 4096
+/// vec4): the first 128 lights.
+const CAP_PAIRS_UNIFORM_BYTES: u64 = 4096 * 16;
 
 impl Irradiance {
     #[allow(clippy::too_many_arguments)]
@@ -71,6 +78,7 @@ impl Irradiance {
         texel_list: &super::texels::TexelList,
         size: u32,
         pcf: bool,
+        light_slots: u32,
         bvh: &super::bvh::GpuBvh,
     ) -> Self {
         // With subgroups, lights are culled and loaded per subgroup.
@@ -79,9 +87,16 @@ impl Irradiance {
         } else {
             shaders::IRRADIANCE
         };
-        let pcf = if pcf { 1.0 } else { 0.0 };
+        let flag = |on: bool| if on { 1.0 } else { 0.0 };
+        // The tables of the frame's light slots fit the uniform copy (128).
+        let cap_uniform = light_slots as u64 * CAP_LUT_STEPS * 16 <= CAP_PAIRS_UNIFORM_BYTES;
+        let constants = |mode: &[(&'static str, f64)]| {
+            let mut all = vec![("PCF", flag(pcf)), ("CAP_PAIRS_UNIFORM", flag(cap_uniform))];
+            all.extend_from_slice(mode);
+            all
+        };
         let pipeline =
-            compute_pipeline_with(ctx, "irradiance", source, "cs_irradiance", &[("PCF", pcf)]);
+            compute_pipeline_with(ctx, "irradiance", source, "cs_irradiance", &constants(&[]));
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
         let uniform = |label: &str, bytes: u64| {
             ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -110,8 +125,9 @@ impl Irradiance {
         let cap_pairs = storage_buffer(
             ctx,
             "cap table pairs",
-            super::lights::MAX_LIGHTS as u64 * CAP_LUT_STEPS * 8,
+            super::lights::MAX_LIGHTS as u64 * CAP_LUT_STEPS * 16,
         );
+        let cap_pairs_uniform = uniform("cap table pairs (uniform)", CAP_PAIRS_UNIFORM_BYTES);
         let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
         let bvh_nodes = super::resources::storage_buffer_init(
             ctx,
@@ -140,6 +156,7 @@ impl Irradiance {
             sh9_uniform.as_entire_binding(),
             bvh_nodes.as_entire_binding(),
             bvh_triangles.as_entire_binding(),
+            cap_pairs_uniform.as_entire_binding(),
         ];
         let bind = bind_group(
             ctx,
@@ -154,7 +171,7 @@ impl Irradiance {
             "irradiance (no shadows)",
             source,
             "cs_irradiance",
-            &[("SHADOWS", 0.0), ("PCF", pcf)],
+            &constants(&[("SHADOWS", 0.0)]),
         );
         let unshadowed_bind = bind_group(
             ctx,
@@ -167,7 +184,7 @@ impl Irradiance {
             "irradiance (ray-traced)",
             source,
             "cs_irradiance",
-            &[("RAY_TRACED", 1.0), ("PCF", pcf)],
+            &constants(&[("RAY_TRACED", 1.0)]),
         );
         let ray_bind = bind_group(
             ctx,
@@ -180,7 +197,7 @@ impl Irradiance {
             "irradiance (sun + sh9 sky)",
             source,
             "cs_irradiance",
-            &[("SKY_SH9", 1.0), ("PCF", pcf)],
+            &constants(&[("SKY_SH9", 1.0)]),
         );
         let sun_sky_bind = bind_group(
             ctx,
@@ -245,6 +262,8 @@ impl Irradiance {
             cap_lut,
             records,
             records_uniform,
+            cap_pairs,
+            cap_pairs_uniform,
             size,
         }
     }
@@ -338,6 +357,13 @@ impl Irradiance {
             &self.records_uniform,
             0,
             bytes / 32 * RECORD_BYTES,
+        );
+        enc.copy_buffer_to_buffer(
+            &self.cap_pairs,
+            0,
+            &self.cap_pairs_uniform,
+            0,
+            CAP_PAIRS_UNIFORM_BYTES,
         );
     }
 }

@@ -206,6 +206,7 @@ impl GpuReconstruction {
             &texel_list,
             n,
             settings.pcf,
+            max_lights,
             // The shadow atlas's frame: radius with its 1 % margin.
             &bvh::build(mesh, centre, radius * 1.01),
         );

@@ -20,8 +20,13 @@
 @group(0) @binding(7) var<storage, read> texels: array<u32>;
 @group(0) @binding(8) var<storage, read> texel_header: array<u32>;
 // Per light, its cap table (common.wgsl) as CAP_LUT_STEPS pairs of
-// neighbouring samples: one load per lookup.
-@group(0) @binding(9) var<storage, read> cap_pairs: array<vec2<f32>>;
+// neighbouring samples (xy; zw unused): one load per lookup. Where the
+// lights' tables fit in a uniform (CAP_PAIRS_UNIFORM), they are read from
+// its copy: a uniform load is a vector gather on software rasterizers,
+// a storage load a loop over the lanes.
+@group(0) @binding(9) var<storage, read> cap_pairs: array<vec4<f32>>;
+@group(0) @binding(13) var<uniform> cap_pairs_uniform: array<vec4<f32>, 4096>;
+override CAP_PAIRS_UNIFORM: bool = false;
 
 // The "lights without shadows" rung of the lighting ladder is this pass
 // with SHADOWS = false (the shadow pass is not run then).
@@ -46,7 +51,12 @@ fn cap_factor(j: u32, cos_theta: f32, s2: f32) -> f32 {
     let t = clamp((cos_theta + s) / (2.0 * s), 0.0, 1.0) * f32(CAP_LUT_STEPS);
     let i = min(u32(t), CAP_LUT_STEPS - 1u);
     let f = t - f32(i);
-    let pair = cap_pairs[j * CAP_LUT_STEPS + i];
+    var pair: vec2<f32>;
+    if (CAP_PAIRS_UNIFORM) {
+        pair = cap_pairs_uniform[j * CAP_LUT_STEPS + i].xy;
+    } else {
+        pair = cap_pairs[j * CAP_LUT_STEPS + i].xy;
+    }
     return mix(pair.x, pair.y, f);
 }
 
@@ -108,9 +118,12 @@ fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
 }
 
 // What light j adds at the texel, with cap factor f.
+// With f = 0 the term is exactly 0 (I and V are finite): only a shadow
+// ray is worth a branch (its loop stops for the lanes that skip it; a
+// branch over straight code is run masked anyway).
 fn light_term_with(r: LightRecord, f: f32, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
     var term = vec3<f32>(0.0);
-    if (f > 0.0) {
+    if (!RAY_TRACED || f > 0.0) {
         term = r.irradiance * (f * visibility(r, p, n));
     }
     return term;

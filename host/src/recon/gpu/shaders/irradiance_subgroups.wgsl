@@ -8,21 +8,41 @@
 //   horizon has cap factor n·ω, and skips the table lookup of the lights
 //   that cross a horizon (its own loop);
 // - a light's record is loaded once per subgroup (lane k the k-th vec4)
-//   and broadcast, instead of gathered by every lane.
+//   and broadcast, instead of gathered by every lane; with 8 lanes or
+//   more, two lights' at a time (lanes 4..7 the second), each loop turn
+//   then adding both in the order of the sum.
 
 // Slack on the cone test (as a cosine) for f32 rounding; only ever keeps
 // a light that adds nothing.
 const CULL_MARGIN: f32 = 1e-3;
 
-// Light j's record, loaded by lanes 0..3 (one vec4 each) and broadcast.
-fn broadcast_record(j: u32, lane: u32) -> LightRecord {
-    let mine = records[4u * j + (lane & 3u)];
+// Lights j0 and j1's records: lanes 0..3 load j0's (one vec4 each),
+// lanes 4..7 j1's.
+fn load_records(j0: u32, j1: u32, lane: u32) -> vec4<f32> {
+    return records[4u * select(j0, j1, lane >= 4u) + (lane & 3u)];
+}
+
+fn first_record(mine: vec4<f32>) -> LightRecord {
     return light_record(
         subgroupBroadcast(mine, 0u),
         subgroupBroadcast(mine, 1u),
         subgroupBroadcast(mine, 2u),
         subgroupBroadcast(mine, 3u),
     );
+}
+
+fn second_record(mine: vec4<f32>) -> LightRecord {
+    return light_record(
+        subgroupBroadcast(mine, 4u),
+        subgroupBroadcast(mine, 5u),
+        subgroupBroadcast(mine, 6u),
+        subgroupBroadcast(mine, 7u),
+    );
+}
+
+// Wholly above every horizon: cap factor n·ω.
+fn whole_term(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    return light_term_with(r, max(dot(n, r.w), 0.0), p, n);
 }
 
 @compute @workgroup_size(64)
@@ -55,6 +75,8 @@ fn cs_irradiance(
     let count = min(light_count[0], params.light_count_max);
     // Lanes that classify lights at a time (ballot words are 32 bits).
     let step = min(lanes, 32u);
+    // Two records per load need lanes 4..7.
+    let pairs = lanes >= 8u;
     var e = vec3<f32>(0.0);
     // Lights are classified 32 at a time, then each class runs in its own
     // loop: a loop in a branch no lane takes still runs once, masked, so
@@ -84,18 +106,28 @@ fn cs_irradiance(
                 whole_bits |= subgroupBallot(needed && whole).x << chunk;
                 band_bits |= subgroupBallot(needed && !whole).x << chunk;
                 chunk += step;
-                // The test at the end: a loop's test at the top runs the
-                // body once more with every lane masked off.
                 continuing {
                     break if chunk >= 32u;
                 }
             }
             if (whole_bits != 0u) {
                 loop {
-                    let j = word + firstTrailingBit(whole_bits);
+                    let j0 = word + firstTrailingBit(whole_bits);
                     whole_bits &= whole_bits - 1u;
-                    let r = broadcast_record(j, lane);
-                    e += light_term_with(r, max(dot(n, r.w), 0.0), pos.xyz, n);
+                    let second = pairs && whole_bits != 0u;
+                    var j1 = j0;
+                    if (second) {
+                        j1 = word + firstTrailingBit(whole_bits);
+                        whole_bits &= whole_bits - 1u;
+                    }
+                    let mine = load_records(j0, j1, lane);
+                    e += whole_term(first_record(mine), pos.xyz, n);
+                    if (pairs) {
+                        let t = whole_term(second_record(mine), pos.xyz, n);
+                        e += select(vec3<f32>(0.0), t, second);
+                    }
+                    // The test at the end: a loop's test at the top runs the
+                    // body once more with every lane masked off.
                     continuing {
                         break if whole_bits == 0u;
                     }
@@ -103,9 +135,20 @@ fn cs_irradiance(
             }
             if (band_bits != 0u) {
                 loop {
-                    let j = word + firstTrailingBit(band_bits);
+                    let j0 = word + firstTrailingBit(band_bits);
                     band_bits &= band_bits - 1u;
-                    e += light_term(broadcast_record(j, lane), j, pos.xyz, n);
+                    let second = pairs && band_bits != 0u;
+                    var j1 = j0;
+                    if (second) {
+                        j1 = word + firstTrailingBit(band_bits);
+                        band_bits &= band_bits - 1u;
+                    }
+                    let mine = load_records(j0, j1, lane);
+                    e += light_term(first_record(mine), j0, pos.xyz, n);
+                    if (pairs) {
+                        let t = light_term(second_record(mine), j1, pos.xyz, n);
+                        e += select(vec3<f32>(0.0), t, second);
+                    }
                     continuing {
                         break if band_bits == 0u;
                     }

@@ -13,7 +13,7 @@
 @group(0) @binding(6) var<uniform> params: ShadowParams;
 @group(0) @binding(7) var<storage, read_write> records: array<vec4<f32>>;
 // The cap table again as pairs of neighbouring samples (irradiance.wgsl).
-@group(0) @binding(8) var<storage, read_write> cap_pairs: array<vec2<f32>>;
+@group(0) @binding(8) var<storage, read_write> cap_pairs: array<vec4<f32>>;
 
 @compute @workgroup_size(1)
 fn cs_light_total() {
@@ -28,7 +28,7 @@ fn cs_light_total() {
             cap_lut[j * CAP_LUT_STRIDE + k] = table[k];
         }
         for (var i = 0u; i < CAP_LUT_STEPS; i++) {
-            cap_pairs[j * CAP_LUT_STEPS + i] = vec2<f32>(table[1u + i], table[2u + i]);
+            cap_pairs[j * CAP_LUT_STEPS + i] = vec4<f32>(table[1u + i], table[2u + i], 0.0, 0.0);
         }
         // The shadow lookup's affine map, folded: pixel = (q·u', o'.x −
         // q·v') with u' = u·t/2R, o' = tile origin + t/2 (see LightRecord).
