@@ -1,4 +1,5 @@
-//! Id buffer pass: facet ids and depth seen from the observation camera.
+//! Id buffer pass: facet ids and depth seen from the observation camera
+//! (the id target holds each pixel's id and view depth).
 
 use super::resources::{
     PipelineSpec, VERTEX_LAYOUT, bind_group, clearing_pass, render_pipeline, target, texture,
@@ -6,7 +7,8 @@ use super::resources::{
 };
 use super::{GpuContext, shaders};
 
-pub const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
+/// Facet id (+1) and the bits of the view depth (−z in camera space).
+pub const ID_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rg32Uint;
 pub const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
 #[derive(Debug)]

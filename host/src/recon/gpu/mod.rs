@@ -188,7 +188,6 @@ impl GpuReconstruction {
             camera.height,
             n,
             &id.ids,
-            &id.depth,
             &face_normals,
             &vertices,
             settings.mipmaps,
@@ -332,8 +331,8 @@ impl GpuReconstruction {
     }
 
     /// Clip from mesh-centred world coordinates for the observation camera
-    /// (pinhole part of the calibration), and the near/far planes used.
-    fn id_view_proj(&self, camera: &Calibration, camera_from_world: &DMat4) -> (DMat4, f64, f64) {
+    /// (pinhole part of the calibration); clip w is −z in camera space.
+    fn id_view_proj(&self, camera: &Calibration, camera_from_world: &DMat4) -> DMat4 {
         let dist = (camera_from_world.inverse().w_axis.truncate()).length();
         let near = (dist - 1.05 * self.radius).max(1e-3 * self.radius);
         let far = dist + 1.05 * self.radius;
@@ -356,11 +355,7 @@ impl GpuReconstruction {
             [0.0, 0.0, a, b],
             [0.0, 0.0, -1.0, 0.0],
         ];
-        (
-            DMat4::from_cols_array_2d(&rows).transpose() * *camera_from_world,
-            near,
-            far,
-        )
+        DMat4::from_cols_array_2d(&rows).transpose() * *camera_from_world
     }
 
     /// Runs `f` into the frame's encoder, or (profiling) into its own
@@ -462,7 +457,7 @@ impl Reconstruction for GpuReconstruction {
         let camera_from_world = world_from_camera_rel.inverse();
         let camera_position = world_from_camera_rel.w_axis.truncate();
         let dist = camera_position.length();
-        let (view_proj, id_near, id_far) = self.id_view_proj(frame.camera, &camera_from_world);
+        let view_proj = self.id_view_proj(frame.camera, &camera_from_world);
         let cam = frame.camera;
         let distortion = match cam.model {
             CameraModel::OpenCv { k1, k2, p1, p2 } => [k1 as f32, k2 as f32, p1 as f32, p2 as f32],
@@ -535,9 +530,7 @@ impl Reconstruction for GpuReconstruction {
             radiance_scale,
             same_surface_cosine: 0.966,
             depth_tolerance: 0.01,
-            id_near: id_near as f32,
-            id_far: id_far as f32,
-            _pad: [0.0; 2],
+            _pad: [0.0; 4],
         };
         self.stage(
             &mut enc,

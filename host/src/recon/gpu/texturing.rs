@@ -30,9 +30,7 @@ pub struct FrameUniform {
     pub radiance_scale: f32,
     pub same_surface_cosine: f32,
     pub depth_tolerance: f32,
-    pub id_near: f32,
-    pub id_far: f32,
-    pub _pad: [f32; 2],
+    pub _pad: [f32; 4],
 }
 
 const _: () = assert!(std::mem::size_of::<FrameUniform>() == 176);
@@ -58,7 +56,6 @@ impl InverseTexturing {
         image_height: u32,
         atlas_size: u32,
         ids: &wgpu::Texture,
-        depth: &wgpu::Texture,
         face_normals: &wgpu::Buffer,
         vertices: &wgpu::Buffer,
         mipmaps: bool,
@@ -122,7 +119,6 @@ impl InverseTexturing {
                 wgpu::BindingResource::TextureView(&obs_view),
                 wgpu::BindingResource::Sampler(&sampler),
                 wgpu::BindingResource::TextureView(&view(ids)),
-                wgpu::BindingResource::TextureView(&view(depth)),
                 face_normals.as_entire_binding(),
                 vertices.as_entire_binding(),
             ],

@@ -22,21 +22,21 @@ struct Frame {
     radiance_scale: f32,
     same_surface_cosine: f32,
     depth_tolerance: f32,
-    id_near: f32,
-    id_far: f32,
     pad0: f32,
     pad1: f32,
+    pad2: f32,
+    pad3: f32,
 };
 
 @group(0) @binding(0) var<uniform> frame: Frame;
 @group(0) @binding(1) var observation: texture_2d<f32>;
 @group(0) @binding(2) var linear_sampler: sampler;
+// Per pixel: facet id (+1) and the bits of its view depth (idbuffer.wgsl).
 @group(0) @binding(3) var id_facets: texture_2d<u32>;
-@group(0) @binding(4) var id_depth: texture_depth_2d;
-@group(0) @binding(5) var<storage, read> face_normals: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> face_normals: array<vec4<f32>>;
 // The mesh's vertices (resources::Vertex: position, normal, uv; 8 f32),
 // for the vertex stage's test of its whole triangle.
-@group(0) @binding(6) var<storage, read> mesh_vertices: array<f32>;
+@group(0) @binding(5) var<storage, read> mesh_vertices: array<f32>;
 
 struct TexturingIn {
     @builtin(position) clip: vec4<f32>,
@@ -82,12 +82,6 @@ fn vs_texturing(@builtin(vertex_index) vi: u32, @location(0) position: vec3<f32>
         out.clip = vec4<f32>(2.0, 2.0, 2.0, 0.0);
     }
     return out;
-}
-
-fn linear_depth(z: f32) -> f32 {
-    let n = frame.id_near;
-    let f = frame.id_far;
-    return f * n / (f - z * (f - n));
 }
 
 // Does facet a (seen in the id buffer) belong to the smooth surface of
@@ -155,11 +149,12 @@ fn fs_texturing(in: TexturingIn) -> @location(0) vec4<f32> {
     let base = vec2<i32>(floor(undistorted - vec2<f32>(0.5)));
     for (var t = 0; t < 4; t++) {
         let tap = clamp(base + vec2<i32>(t & 1, t >> 1u), vec2<i32>(0), dims - vec2<i32>(1));
-        let id = textureLoad(id_facets, tap, 0).r;
+        let seen = textureLoad(id_facets, tap, 0);
+        let id = seen.r;
         if (id == 0u || !same_surface(id, in.facet, in.facet_normal)) {
             return vec4<f32>(0.0);
         }
-        let d = linear_depth(textureLoad(id_depth, tap, 0));
+        let d = bitcast<f32>(seen.g);
         if (!(abs(d - (-pc.z)) <= tolerance)) {
             return vec4<f32>(0.0);
         }
