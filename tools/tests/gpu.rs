@@ -213,7 +213,7 @@ fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
 /// The irradiance pass with subgroups (lights culled and loaded per
 /// subgroup) gives the portable pass's E up to the order of the sum, for
 /// every model it computes; both leave exactly the texels not observed
-/// this frame at zero.
+/// this frame at zero; fusion over the listed texels counts the same.
 #[test]
 fn irradiance_with_and_without_subgroups_agrees_on_the_observed_texels() {
     use rhocap_host::recon::LightingModel::*;
@@ -261,10 +261,14 @@ fn irradiance_with_and_without_subgroups_agrees_on_the_observed_texels() {
                 (
                     g.read_irradiance().unwrap(),
                     g.read_observation_atlas().unwrap(),
+                    g.totals().unwrap(),
                 )
             };
-            let (a, obs) = irradiance(&with);
-            let (b, _) = irradiance(&without);
+            let (a, obs, totals_a) = irradiance(&with);
+            let (b, _, totals_b) = irradiance(&without);
+            // The lists differ in order only.
+            assert_eq!(totals_a, totals_b, "{model} {kind:?}");
+            assert!(totals_a.fused > 1000, "{model} {kind:?}: {totals_a:?}");
             let peak = b.iter().map(|e| e[1]).fold(0.0f32, f32::max);
             let mut worst = 0.0f32;
             let mut observed = 0;
