@@ -2,10 +2,12 @@
 //! and the geometry atlas (world position and normal per atlas texel).
 
 pub mod atlas;
+pub mod cones;
 pub mod mesh;
 pub mod raycast;
 pub mod shapes;
 
 pub use atlas::GeometryAtlas;
+pub use cones::{UnoccludedCone, unoccluded_cones};
 pub use mesh::{Closure, Mesh, MeshError};
 pub use raycast::{Hit, RayCaster};

@@ -43,6 +43,8 @@ pub struct CpuReconstruction {
     /// Visibility over the direction grid, traced when a model needs it.
     transfer: Option<Transfer>,
     interreflection: Option<Interreflection>,
+    /// Per facet, its unoccluded cone (the shadow-map model, as the GPU).
+    cones: Option<Vec<crate::scene::UnoccludedCone>>,
 }
 
 /// One frame's light, in the form the chosen model integrates.
@@ -111,6 +113,7 @@ impl CpuReconstruction {
             precision,
             transfer: None,
             interreflection: None,
+            cones: None,
         };
         me.prepare_model();
         me
@@ -118,6 +121,9 @@ impl CpuReconstruction {
 
     /// Traces what the model and bounces need and do not have yet.
     fn prepare_model(&mut self) {
+        if self.model == LightingModel::ShadowMaps && self.cones.is_none() {
+            self.cones = Some(crate::scene::unoccluded_cones(&self.mesh));
+        }
         let needs_transfer = self.model == LightingModel::Environment;
         if needs_transfer && self.transfer.is_none() {
             self.transfer = Some(Transfer::trace(
@@ -248,7 +254,16 @@ impl CpuReconstruction {
                         if f <= 0.0 {
                             continue;
                         }
-                        let v = maps.visibility(j, t.position, t.normal);
+                        // As the GPU: a light inside the facet's unoccluded
+                        // cone is not looked up.
+                        let free = self.cones.as_ref().is_some_and(|c| {
+                            c[t.triangle as usize].frees(l.direction_world, l.sin2_half_angle)
+                        });
+                        let v = if free {
+                            1.0
+                        } else {
+                            maps.visibility(j, t.position, t.normal)
+                        };
                         for c in 0..3 {
                             e[c] += l.irradiance[c] * f * v;
                         }

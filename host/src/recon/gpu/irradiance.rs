@@ -63,6 +63,8 @@ const CAP_LUT_STEPS: u64 = 32;
 /// The uniform copy of the cap tables (irradiance.wgsl's array of 4096
 /// vec4): the first 128 lights.
 const CAP_PAIRS_UNIFORM_BYTES: u64 = 4096 * 16;
+/// Facets per row of the cone texture (irradiance.wgsl's CONE_ROW).
+const CONE_ROW: u32 = 4096;
 
 impl Irradiance {
     #[allow(clippy::too_many_arguments)]
@@ -80,6 +82,7 @@ impl Irradiance {
         pcf: bool,
         light_slots: u32,
         bvh: &super::bvh::GpuBvh,
+        cones: &[crate::scene::UnoccludedCone],
     ) -> Self {
         // With subgroups, lights are culled and loaded per subgroup.
         let source = if ctx.subgroups {
@@ -139,6 +142,44 @@ impl Irradiance {
             "bvh triangles",
             bytemuck::cast_slice(&bvh.triangles),
         );
+        // Per facet: normal and cos of the half-angle (one entry at least:
+        // a binding cannot be empty).
+        let mut cone_data: Vec<[f32; 4]> = cones
+            .iter()
+            .map(|c| {
+                let n = c.normal.as_vec3();
+                [n.x, n.y, n.z, c.half_angle.cos() as f32]
+            })
+            .collect();
+        // A texture, rows of CONE_ROW facets: the pass has all the storage
+        // buffers every adapter must support.
+        let width = (cone_data.len() as u32).clamp(1, CONE_ROW);
+        let height = (cone_data.len() as u32).div_ceil(CONE_ROW).max(1);
+        cone_data.resize((width * height) as usize, [0.0, 0.0, 1.0, 1.0]);
+        let facet_cones = super::resources::texture(
+            ctx,
+            "facet cones",
+            width,
+            height,
+            wgpu::TextureFormat::Rgba32Float,
+            wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            1,
+        );
+        ctx.queue.write_texture(
+            facet_cones.as_image_copy(),
+            bytemuck::cast_slice(&cone_data),
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(width * 16),
+                rows_per_image: Some(height),
+            },
+            wgpu::Extent3d {
+                width,
+                height,
+                depth_or_array_layers: 1,
+            },
+        );
+        let cones_view = view(&facet_cones);
         let extra_total = uniform("extra light total", 16);
         let (position_view, normal_view, observation_view) =
             (view(position), view(normal), view(observation_atlas));
@@ -157,6 +198,7 @@ impl Irradiance {
             bvh_nodes.as_entire_binding(),
             bvh_triangles.as_entire_binding(),
             cap_pairs_uniform.as_entire_binding(),
+            wgpu::BindingResource::TextureView(&cones_view),
         ];
         let bind = bind_group(
             ctx,

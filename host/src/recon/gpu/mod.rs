@@ -208,6 +208,7 @@ impl GpuReconstruction {
             max_lights,
             // The shadow atlas's frame: radius with its 1 % margin.
             &bvh::build(mesh, centre, radius * 1.01),
+            &crate::scene::unoccluded_cones(mesh),
         );
         let fusion = fusion::Fusion::new(
             &ctx,

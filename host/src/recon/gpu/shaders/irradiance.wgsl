@@ -27,6 +27,34 @@
 @group(0) @binding(9) var<storage, read> cap_pairs: array<vec4<f32>>;
 @group(0) @binding(13) var<uniform> cap_pairs_uniform: array<vec4<f32>, 4096>;
 override CAP_PAIRS_UNIFORM: bool = false;
+// Per facet, its unoccluded cone (scene::cones): unit geometric normal and
+// cos of the half-angle, CONE_ROW facets a row. A light whose cap lies
+// inside the texel's facet's cone lights it fully: no lookup, no ray.
+@group(0) @binding(14) var facet_cones: texture_2d<f32>;
+const CONE_ROW: u32 = 4096u;
+// scene::cones::COS_MARGIN.
+const CONE_COS_MARGIN: f32 = 1e-3;
+
+struct Cone {
+    normal: vec3<f32>,
+    cos_half: f32,
+    sin_half: f32,
+};
+
+// The cone of the facet a geometry-atlas texel lies on (position.w is its
+// facet id + 1).
+fn texel_cone(position_w: f32) -> Cone {
+    let facet = max(u32(position_w), 1u) - 1u;
+    let c = textureLoad(facet_cones, vec2<u32>(facet % CONE_ROW, facet / CONE_ROW), 0);
+    return Cone(c.xyz, c.w, sqrt(max(1.0 - c.w * c.w, 0.0)));
+}
+
+// UnoccludedCone::frees: the cap (w, sin² α) inside the cone, with margin.
+fn cone_frees(c: Cone, w: vec3<f32>, s2: f32) -> bool {
+    let sin_a = sqrt(max(s2, 0.0));
+    let cos_a = sqrt(max(1.0 - s2, 0.0));
+    return c.cos_half <= cos_a && dot(c.normal, w) >= c.cos_half * cos_a + c.sin_half * sin_a + CONE_COS_MARGIN;
+}
 
 // The "lights without shadows" rung of the lighting ladder is this pass
 // with SHADOWS = false (the shadow pass is not run then).
@@ -103,9 +131,12 @@ fn record_visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
 }
 
 // V_j at the texel (p relative to the mesh centre, normal n).
-fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
+fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>, cone: Cone) -> f32 {
     var v = 1.0;
-    if (RAY_TRACED) {
+    if (cone_frees(cone, r.w, r.sin2_half_angle)) {
+        // Nothing of the mesh can shadow it (lanes that take this branch
+        // skip their shadow-atlas load or ray).
+    } else if (RAY_TRACED) {
         // The CPU's origin offset: 10⁻⁴ of the mesh's size along n.
         let o = p / params.radius + n * 2e-4;
         if (ray_occluded(o, shadow_ray_direction(r.w, n))) {
@@ -121,16 +152,16 @@ fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
 // With f = 0 the term is exactly 0 (I and V are finite): only a shadow
 // ray is worth a branch (its loop stops for the lanes that skip it; a
 // branch over straight code is run masked anyway).
-fn light_term_with(r: LightRecord, f: f32, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+fn light_term_with(r: LightRecord, f: f32, p: vec3<f32>, n: vec3<f32>, cone: Cone) -> vec3<f32> {
     var term = vec3<f32>(0.0);
     if (!RAY_TRACED || f > 0.0) {
-        term = r.irradiance * (f * visibility(r, p, n));
+        term = r.irradiance * (f * visibility(r, p, n, cone));
     }
     return term;
 }
 
-fn light_term(r: LightRecord, j: u32, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
-    return light_term_with(r, cap_factor(j, dot(n, r.w), r.sin2_half_angle), p, n);
+fn light_term(r: LightRecord, j: u32, p: vec3<f32>, n: vec3<f32>, cone: Cone) -> vec3<f32> {
+    return light_term_with(r, cap_factor(j, dot(n, r.w), r.sin2_half_angle), p, n, cone);
 }
 
 // The sky's SH9 irradiance of the sun + SH9 rung (0 in the other modes).

@@ -16,11 +16,12 @@ fn cs_irradiance(@builtin(workgroup_id) group: vec3<u32>, @builtin(num_workgroup
         return;
     }
     let n = textureLoad(geometry_normal, xy, 0).xyz;
+    let cone = texel_cone(pos.w);
     var e = vec3<f32>(0.0);
     let count = min(light_count[0], params.light_count_max);
     for (var j = 0u; j < count; j++) {
         let r = light_record(records[4u * j], records[4u * j + 1u], records[4u * j + 2u], records[4u * j + 3u]);
-        e += light_term(r, j, pos.xyz, n);
+        e += light_term(r, j, pos.xyz, n, cone);
     }
     irradiance[index] = vec4<f32>(e + sky_term(n), 1.0);
 }

@@ -7,6 +7,9 @@
 //   nothing (cap factor 0) and is skipped; one wholly above every
 //   horizon has cap factor n·ω, and skips the table lookup of the lights
 //   that cross a horizon (its own loop);
+// - a light wholly above every horizon and inside the unoccluded cone
+//   every lane's facet cone contains (scene::cones) needs no visibility:
+//   its own loop has neither lookup nor ray;
 // - a light's record is loaded once per subgroup (lane k the k-th vec4)
 //   and broadcast, instead of gathered by every lane; with 8 lanes or
 //   more, two lights' at a time (lanes 4..7 the second), each loop turn
@@ -41,8 +44,14 @@ fn second_record(mine: vec4<f32>) -> LightRecord {
 }
 
 // Wholly above every horizon: cap factor n·ω.
-fn whole_term(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
-    return light_term_with(r, max(dot(n, r.w), 0.0), p, n);
+fn whole_term(r: LightRecord, p: vec3<f32>, n: vec3<f32>, cone: Cone) -> vec3<f32> {
+    return light_term_with(r, max(dot(n, r.w), 0.0), p, n, cone);
+}
+
+// Wholly above every horizon and inside every lane's unoccluded cone:
+// whole_term with visibility 1.
+fn free_term(r: LightRecord, n: vec3<f32>) -> vec3<f32> {
+    return r.irradiance * max(dot(n, r.w), 0.0);
 }
 
 @compute @workgroup_size(64)
@@ -62,6 +71,7 @@ fn cs_irradiance(
     let pos = textureLoad(geometry_position, xy, 0);
     let n = textureLoad(geometry_normal, xy, 0).xyz;
     let in_use = slot < listed_count && pos.w != 0.0;
+    let cone = texel_cone(pos.w);
 
     // Every listed normal is within the cone (axis, cos_cone).
     let sum = subgroupAdd(select(vec3<f32>(0.0), n, in_use));
@@ -71,6 +81,14 @@ fn cs_irradiance(
     let cos_cone = select(-1.0, clamp(widest, -1.0, 1.0), len > 1e-6);
     let sin_cone = sqrt(max(1.0 - cos_cone * cos_cone, 0.0));
     let any_in_use = subgroupAny(in_use);
+    // The cone around the axis inside every lane's unoccluded cone: a
+    // lane's cone, narrowed by its normal's angle to the axis. A light
+    // inside it (with twice the lanes' margin, so that each lane's own
+    // test frees it too) needs no visibility at any lane.
+    let lane_room = acos(cone.cos_half) - acos(clamp(dot(axis, cone.normal), -1.0, 1.0));
+    let room = subgroupMin(select(2.0, lane_room, in_use));
+    let cos_room = cos(room);
+    let sin_room = sin(room);
 
     let count = min(light_count[0], params.light_count_max);
     // Lanes that classify lights at a time (ballot words are 32 bits).
@@ -86,6 +104,7 @@ fn cs_irradiance(
         loop {
             var whole_bits = 0u;
             var band_bits = 0u;
+            var free_bits = 0u;
             var chunk = 0u;
             loop {
                 // Lane k classifies light word + chunk + k against the
@@ -94,6 +113,7 @@ fn cs_irradiance(
                 let k = word + chunk + lane;
                 var needed = false;
                 var whole = false;
+                var free = false;
                 if (any_in_use && lane < step && k < count) {
                     let a = records[4u * k];
                     let cos_phi = dot(axis, a.xyz);
@@ -102,12 +122,36 @@ fn cs_irradiance(
                     needed = cos_phi >= cos_cone || cos_phi * cos_cone + sin_phi * sin_cone > -sin_alpha - CULL_MARGIN;
                     // cos(φ + θ) bounds n·ω from below while φ + θ < π.
                     whole = a.w <= 1e-12 || (cos_phi > 0.0 && cos_cone > 0.0 && cos_phi * cos_cone - sin_phi * sin_cone >= sin_alpha + CULL_MARGIN);
+                    let cos_alpha = sqrt(max(1.0 - a.w, 0.0));
+                    free = room > 0.0 && cos_room <= cos_alpha && cos_phi >= cos_room * cos_alpha + sin_room * sin_alpha + 2.0 * CONE_COS_MARGIN;
                 }
-                whole_bits |= subgroupBallot(needed && whole).x << chunk;
+                free_bits |= subgroupBallot(needed && whole && free).x << chunk;
+                whole_bits |= subgroupBallot(needed && whole && !free).x << chunk;
                 band_bits |= subgroupBallot(needed && !whole).x << chunk;
                 chunk += step;
                 continuing {
                     break if chunk >= 32u;
+                }
+            }
+            if (free_bits != 0u) {
+                loop {
+                    let j0 = word + firstTrailingBit(free_bits);
+                    free_bits &= free_bits - 1u;
+                    let second = pairs && free_bits != 0u;
+                    var j1 = j0;
+                    if (second) {
+                        j1 = word + firstTrailingBit(free_bits);
+                        free_bits &= free_bits - 1u;
+                    }
+                    let mine = load_records(j0, j1, lane);
+                    e += free_term(first_record(mine), n);
+                    if (pairs) {
+                        let t = free_term(second_record(mine), n);
+                        e += select(vec3<f32>(0.0), t, second);
+                    }
+                    continuing {
+                        break if free_bits == 0u;
+                    }
                 }
             }
             if (whole_bits != 0u) {
@@ -121,9 +165,9 @@ fn cs_irradiance(
                         whole_bits &= whole_bits - 1u;
                     }
                     let mine = load_records(j0, j1, lane);
-                    e += whole_term(first_record(mine), pos.xyz, n);
+                    e += whole_term(first_record(mine), pos.xyz, n, cone);
                     if (pairs) {
-                        let t = whole_term(second_record(mine), pos.xyz, n);
+                        let t = whole_term(second_record(mine), pos.xyz, n, cone);
                         e += select(vec3<f32>(0.0), t, second);
                     }
                     // The test at the end: a loop's test at the top runs the
@@ -144,9 +188,9 @@ fn cs_irradiance(
                         band_bits &= band_bits - 1u;
                     }
                     let mine = load_records(j0, j1, lane);
-                    e += light_term(first_record(mine), j0, pos.xyz, n);
+                    e += light_term(first_record(mine), j0, pos.xyz, n, cone);
                     if (pairs) {
-                        let t = light_term(second_record(mine), j1, pos.xyz, n);
+                        let t = light_term(second_record(mine), j1, pos.xyz, n, cone);
                         e += select(vec3<f32>(0.0), t, second);
                     }
                     continuing {
