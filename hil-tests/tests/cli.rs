@@ -68,6 +68,24 @@ fn synth_reconstruct_eval() {
         table.contains("MAE") && table.contains("19 white") && table.contains("24 black"),
         "{table}"
     );
+
+    // A reader that closed its end before anything was written
+    // (`rhocap eval … | head -0`): a quiet, successful end, no panic.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let closed = Command::new(binary("rhocap"))
+        .args([
+            std::ffi::OsStr::new("eval"),
+            out.as_os_str(),
+            cap.as_os_str(),
+        ])
+        .stdout(writer)
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&closed.stderr);
+    assert!(closed.status.success(), "{:?}: {stderr}", closed.status);
+    assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
 #[test]

@@ -13,6 +13,10 @@ fn main() -> std::process::ExitCode {
     let cli = rhocap_host::cli::Cli::parse();
     match rhocap_host::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader has what it wanted (`| head`); the files are written.
+        Err(e) if e.is::<rhocap_host::cli::stdout::StdoutClosed>() => {
+            std::process::ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE

@@ -2,6 +2,7 @@
 //! turning library errors into messages (once, here).
 
 pub mod progress;
+pub mod stdout;
 
 use crate::lighting::Extractor;
 use crate::pipeline::{self, Backend, RunOptions};
@@ -276,7 +277,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Record(args) => {
             let capture = crate::ingest::capture::read_capture(&args.capture)?;
             let n = crate::ingest::recording::write_recording(&capture, &args.out)?;
-            println!("wrote {} ({n} frames)", args.out.display());
+            crate::say!("wrote {} ({n} frames)", args.out.display());
             Ok(())
         }
         Command::Tradeoff(args) => {
@@ -299,7 +300,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                     )
                 },
             )?;
-            println!(
+            crate::say!(
                 "{} points; wrote {}, {}, {}, {}",
                 written.rows.len(),
                 written.markdown.display(),
@@ -322,10 +323,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 c.frames = args.frames.unwrap_or(c.frames).max(1);
                 c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
             }
-            print!(
-                "{}",
-                crate::bench::run(&configs, !args.no_cpu, !args.no_gpu, args.ladder)?
-            );
+            let table = crate::bench::run(&configs, !args.no_cpu, !args.no_gpu, args.ladder)?;
+            crate::say!("{}", table.trim_end());
             Ok(())
         }
     }
@@ -376,7 +375,7 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
     let outcome = pipeline::reconstruct(&mesh, source, &options, progress.as_mut(), &stop)?;
     let written = crate::output::write_outcome(&args.out, &outcome)?;
     let r = &outcome.report;
-    println!(
+    crate::say!(
         "{} backend{}: {} frames read, {} rejected{}; coverage {:.1}% ({} texels); {:.1} ms/frame",
         match r.backend {
             Backend::Cpu => "cpu",
@@ -394,9 +393,9 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
         r.mean_frame_millis.reconstruct + r.mean_frame_millis.ingest
     );
     if let Some(m) = &r.error {
-        println!("{}", crate::eval::format_metrics("albedo vs truth", m));
+        crate::say!("{}", crate::eval::format_metrics("albedo vs truth", m));
     }
-    println!(
+    crate::say!(
         "wrote {}, {}, {}, {}",
         written.albedo.display(),
         written.uncertainty.display(),
@@ -404,7 +403,7 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
         written.report.display()
     );
     if let Some((exr, png)) = &written.replica {
-        println!(
+        crate::say!(
             "replica of the last frame: {}, {}",
             exr.display(),
             png.display()
@@ -426,7 +425,7 @@ fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         )
     })?;
     if args.json {
-        println!(
+        crate::say!(
             "{}",
             serde_json::to_string_pretty(
                 &serde_json::json!({ "error": metrics, "patches": patches })
@@ -434,12 +433,12 @@ fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    println!(
+    crate::say!(
         "{}",
         crate::eval::format_metrics(&capture.dir.display().to_string(), &metrics)
     );
     if let Some(rows) = patches {
-        println!(
+        crate::say!(
             "{}",
             crate::eval::format_patch_table(&[("estimate".to_string(), rows)])
         );

@@ -396,7 +396,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
     )
     .with_context(|| format!("{}: cannot write", live_json.display()))?;
     let r = &outcome.report;
-    println!(
+    crate::say!(
         "{} backend: {} frames read, {} rejected; coverage {:.1}% ({} texels); ended: {}",
         match r.backend {
             Backend::Cpu => "cpu",
@@ -408,18 +408,18 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         r.estimated_texels,
         c.ended.as_deref().unwrap_or("?")
     );
-    println!("{link_line}");
+    crate::say!("{link_line}");
     if let Some(a) = agent_line {
-        println!("{a}");
+        crate::say!("{a}");
     }
     if let Some(path) = &args.record {
-        println!(
+        crate::say!(
             "recorded {} messages to {}",
             c.recorded_messages,
             path.display()
         );
     }
-    println!(
+    crate::say!(
         "wrote {}, {}, {}",
         written.albedo.display(),
         written.report.display(),
