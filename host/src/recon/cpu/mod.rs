@@ -254,11 +254,13 @@ impl CpuReconstruction {
                         if f <= 0.0 {
                             continue;
                         }
-                        // As the GPU: a light inside the facet's unoccluded
-                        // cone is not looked up.
-                        let free = self.cones.as_ref().is_some_and(|c| {
-                            c[t.triangle as usize].frees(l.direction_world, l.sin2_half_angle)
-                        });
+                        // As the GPU: a light whose centre (the direction
+                        // the map is taken along) lies inside the facet's
+                        // unoccluded cone is not looked up.
+                        let free = self
+                            .cones
+                            .as_ref()
+                            .is_some_and(|c| c[t.triangle as usize].frees(l.direction_world, 0.0));
                         let v = if free {
                             1.0
                         } else {

@@ -131,9 +131,17 @@ fn record_visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>) -> f32 {
 }
 
 // V_j at the texel (p relative to the mesh centre, normal n).
+// Is light r's visibility 1 by the cone alone? A shadow map answers for the
+// light's centre direction (its depth is taken along it), so the centre
+// inside the cone is enough; a shadow ray may leave the centre (lifted
+// over the horizon), so the ray-traced rung asks for the whole cap.
+fn visibility_is_one(r: LightRecord, cone: Cone) -> bool {
+    return cone_frees(cone, r.w, select(0.0, r.sin2_half_angle, RAY_TRACED));
+}
+
 fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>, cone: Cone) -> f32 {
     var v = 1.0;
-    if (cone_frees(cone, r.w, r.sin2_half_angle)) {
+    if (visibility_is_one(r, cone)) {
         // Nothing of the mesh can shadow it (lanes that take this branch
         // skip their shadow-atlas load or ray).
     } else if (RAY_TRACED) {

@@ -7,9 +7,10 @@
 //   nothing (cap factor 0) and is skipped; one wholly above every
 //   horizon has cap factor n·ω, and skips the table lookup of the lights
 //   that cross a horizon (its own loop);
-// - a light wholly above every horizon and inside the unoccluded cone
-//   every lane's facet cone contains (scene::cones) needs no visibility:
-//   its own loop has neither lookup nor ray;
+// - a light inside the unoccluded cone every lane's facet cone contains
+//   (scene::cones; its centre for shadow maps, its whole cap for rays)
+//   needs no visibility: its loops (above every horizon, or crossing one)
+//   have neither lookup nor ray;
 // - a light's record is loaded once per subgroup (lane k the k-th vec4)
 //   and broadcast, instead of gathered by every lane; with 8 lanes or
 //   more, two lights' at a time (lanes 4..7 the second), each loop turn
@@ -54,6 +55,11 @@ fn free_term(r: LightRecord, n: vec3<f32>) -> vec3<f32> {
     return r.irradiance * max(dot(n, r.w), 0.0);
 }
 
+// Crossing a horizon, visibility 1: light_term's cap factor alone.
+fn band_free_term(r: LightRecord, j: u32, n: vec3<f32>) -> vec3<f32> {
+    return r.irradiance * (cap_factor(j, dot(n, r.w), r.sin2_half_angle) * 1.0);
+}
+
 @compute @workgroup_size(64)
 fn cs_irradiance(
     @builtin(workgroup_id) group: vec3<u32>,
@@ -81,11 +87,14 @@ fn cs_irradiance(
     let cos_cone = select(-1.0, clamp(widest, -1.0, 1.0), len > 1e-6);
     let sin_cone = sqrt(max(1.0 - cos_cone * cos_cone, 0.0));
     let any_in_use = subgroupAny(in_use);
-    // The cone around the axis inside every lane's unoccluded cone: a
-    // lane's cone, narrowed by its normal's angle to the axis. A light
-    // inside it (with twice the lanes' margin, so that each lane's own
-    // test frees it too) needs no visibility at any lane.
-    let lane_room = acos(cone.cos_half) - acos(clamp(dot(axis, cone.normal), -1.0, 1.0));
+    // The cone around the facets' mean normal inside every lane's
+    // unoccluded cone: a lane's cone, narrowed by its facet normal's angle
+    // to that axis. A light inside it (with twice the lanes' margin, so
+    // that each lane's own test frees it too) needs no visibility at any
+    // lane.
+    let facet_sum = subgroupAdd(select(vec3<f32>(0.0), cone.normal, in_use));
+    let facet_axis = facet_sum / max(length(facet_sum), 1e-30);
+    let lane_room = acos(cone.cos_half) - acos(clamp(dot(facet_axis, cone.normal), -1.0, 1.0));
     let room = subgroupMin(select(2.0, lane_room, in_use));
     let cos_room = cos(room);
     let sin_room = sin(room);
@@ -105,6 +114,7 @@ fn cs_irradiance(
             var whole_bits = 0u;
             var band_bits = 0u;
             var free_bits = 0u;
+            var band_free_bits = 0u;
             var chunk = 0u;
             loop {
                 // Lane k classifies light word + chunk + k against the
@@ -122,12 +132,17 @@ fn cs_irradiance(
                     needed = cos_phi >= cos_cone || cos_phi * cos_cone + sin_phi * sin_cone > -sin_alpha - CULL_MARGIN;
                     // cos(φ + θ) bounds n·ω from below while φ + θ < π.
                     whole = a.w <= 1e-12 || (cos_phi > 0.0 && cos_cone > 0.0 && cos_phi * cos_cone - sin_phi * sin_cone >= sin_alpha + CULL_MARGIN);
-                    let cos_alpha = sqrt(max(1.0 - a.w, 0.0));
-                    free = room > 0.0 && cos_room <= cos_alpha && cos_phi >= cos_room * cos_alpha + sin_room * sin_alpha + 2.0 * CONE_COS_MARGIN;
+                    // visibility_is_one for every lane: the centre (shadow
+                    // maps) or the whole cap (rays) inside the shared cone.
+                    let s2 = select(0.0, a.w, RAY_TRACED);
+                    let sin_a = sqrt(max(s2, 0.0));
+                    let cos_a = sqrt(max(1.0 - s2, 0.0));
+                    free = room > 0.0 && cos_room <= cos_a && dot(facet_axis, a.xyz) >= cos_room * cos_a + sin_room * sin_a + 2.0 * CONE_COS_MARGIN;
                 }
                 free_bits |= subgroupBallot(needed && whole && free).x << chunk;
                 whole_bits |= subgroupBallot(needed && whole && !free).x << chunk;
-                band_bits |= subgroupBallot(needed && !whole).x << chunk;
+                band_free_bits |= subgroupBallot(needed && !whole && free).x << chunk;
+                band_bits |= subgroupBallot(needed && !whole && !free).x << chunk;
                 chunk += step;
                 continuing {
                     break if chunk >= 32u;
@@ -151,6 +166,27 @@ fn cs_irradiance(
                     }
                     continuing {
                         break if free_bits == 0u;
+                    }
+                }
+            }
+            if (band_free_bits != 0u) {
+                loop {
+                    let j0 = word + firstTrailingBit(band_free_bits);
+                    band_free_bits &= band_free_bits - 1u;
+                    let second = pairs && band_free_bits != 0u;
+                    var j1 = j0;
+                    if (second) {
+                        j1 = word + firstTrailingBit(band_free_bits);
+                        band_free_bits &= band_free_bits - 1u;
+                    }
+                    let mine = load_records(j0, j1, lane);
+                    e += band_free_term(first_record(mine), j0, n);
+                    if (pairs) {
+                        let t = band_free_term(second_record(mine), j1, n);
+                        e += select(vec3<f32>(0.0), t, second);
+                    }
+                    continuing {
+                        break if band_free_bits == 0u;
                     }
                 }
             }
