@@ -37,13 +37,27 @@ pub struct UnoccludedCone {
     pub normal: DVec3,
     /// Half-angle (radians, 0 to π/2); 0 is an empty cone.
     pub half_angle: f64,
+    /// The mesh is closed and its inside lies below this facet (against
+    /// `normal`): a ray from the facet into that half-space must meet the
+    /// mesh again.
+    pub inside_below: bool,
 }
 
 impl UnoccludedCone {
     pub const EMPTY: Self = Self {
         normal: DVec3::Z,
         half_angle: 0.0,
+        inside_below: false,
     };
+
+    /// Does every ray from the facet into a light's cap (towards
+    /// `direction`, unit, sin² half-angle `sin2_half_angle`) certainly meet
+    /// the mesh: the whole cap below the facet into a closed mesh, with the
+    /// margin? The same arithmetic as irradiance.wgsl's `cone_darkens`.
+    pub fn darkens(&self, direction: DVec3, sin2_half_angle: f64) -> bool {
+        let sin_a = sin2_half_angle.max(0.0).sqrt();
+        self.inside_below && self.normal.dot(direction) <= -sin_a - COS_MARGIN
+    }
 
     /// Does a light towards `direction` (unit) whose cap has
     /// sin² half-angle `sin2_half_angle` lie wholly inside the cone, with
@@ -65,6 +79,7 @@ pub fn unoccluded_cones(mesh: &Mesh) -> Vec<UnoccludedCone> {
         return vec![UnoccludedCone::EMPTY; n];
     }
     let (_, radius) = mesh.bounding_sphere();
+    let closure = mesh.closure();
     let planar = PLANAR_HEIGHT * radius.max(f64::MIN_POSITIVE);
     let corners: Vec<[DVec3; 3]> = mesh
         .triangles
@@ -92,9 +107,17 @@ pub fn unoccluded_cones(mesh: &Mesh) -> Vec<UnoccludedCone> {
                 .iter()
                 .map(|&i| mesh.normals[i as usize])
                 .sum();
+            // The winding's normal points out of an outward closed mesh.
+            let winding_out = match closure {
+                Some(crate::scene::Closure::Outward) => Some(true),
+                Some(crate::scene::Closure::Inward) => Some(false),
+                None => None,
+            };
             if normal.dot(shading) < 0.0 {
                 normal = -normal;
             }
+            let along_winding = normal.dot(geometric) > 0.0;
+            let inside_below = winding_out == Some(along_winding);
             let (centre_f, r_f) = circles[f];
             let mut tan_min = f64::INFINITY;
             for (g, cg) in corners.iter().enumerate() {
@@ -120,6 +143,7 @@ pub fn unoccluded_cones(mesh: &Mesh) -> Vec<UnoccludedCone> {
             UnoccludedCone {
                 normal,
                 half_angle: tan_min.atan(),
+                inside_below,
             }
         })
         .collect()
@@ -171,15 +195,53 @@ mod tests {
     }
 
     #[test]
-    fn a_convex_mesh_has_hemispheres() {
+    fn a_convex_mesh_has_hemispheres_and_darkens_below_every_facet() {
         let mesh = shapes::uv_sphere(8);
-        for c in unoccluded_cones(&mesh) {
+        let cones = unoccluded_cones(&mesh);
+        for c in &cones {
             assert!(
                 (c.half_angle - std::f64::consts::FRAC_PI_2).abs() < 1e-12,
                 "{c:?}"
             );
+            assert!(c.inside_below, "{c:?}");
         }
         assert!(check_rays_escape(&mesh) > 1000);
+        // Rays into the closed sphere from its facets meet it again.
+        let caster = RayCaster::new(&mesh);
+        for (f, c) in cones.iter().enumerate() {
+            let t = mesh.triangles[f].map(|i| mesh.positions[i as usize]);
+            let p = (t[0] + t[1] + t[2]) / 3.0;
+            let u = c.normal.any_orthonormal_vector();
+            for k in 0..8 {
+                let phi = k as f64 * 0.785;
+                let dir =
+                    (-c.normal * 0.3 + (u * phi.cos() + c.normal.cross(u) * phi.sin())).normalize();
+                assert!(c.darkens(dir, 0.0));
+                assert!(!c.darkens(dir, 0.5));
+                assert!(
+                    caster
+                        .closest_hit(p + dir * 1e-6, dir, 0.0, f64::INFINITY)
+                        .is_some(),
+                    "facet {f}: a ray into the sphere escapes"
+                );
+            }
+            assert!(!c.darkens(c.normal, 0.0));
+        }
+        // The winding turned inward, normals still out: the enclosed volume
+        // is still below every facet.
+        let mut wound_in = mesh.clone();
+        for t in &mut wound_in.triangles {
+            t.swap(1, 2);
+        }
+        assert!(unoccluded_cones(&wound_in).iter().all(|c| c.inside_below));
+        // Normals turned inward (the inside of a room seen from within):
+        // below a facet is outside, nothing darkens, whatever the winding.
+        for mut m in [mesh.clone(), wound_in] {
+            for n in &mut m.normals {
+                *n = -*n;
+            }
+            assert!(unoccluded_cones(&m).iter().all(|c| !c.inside_below));
+        }
     }
 
     /// An n×n grid of quads spanning `origin` + [0,1]²·(u, v), normal u×v.
@@ -217,6 +279,8 @@ mod tests {
             .count();
         let open = cones.iter().filter(|c| c.half_angle > 0.2).count();
         assert!(narrow > 0 && open > 0, "narrow {narrow}, open {open}");
+        // Open: no facet has an inside.
+        assert!(cones.iter().all(|c| !c.inside_below));
         assert!(check_rays_escape(&mesh) > 100);
     }
 
@@ -225,6 +289,7 @@ mod tests {
         let cone = UnoccludedCone {
             normal: DVec3::Z,
             half_angle: 0.5,
+            inside_below: false,
         };
         assert!(cone.frees(DVec3::Z, 0.0));
         let at = |theta: f64| DVec3::new(theta.sin(), 0.0, theta.cos());

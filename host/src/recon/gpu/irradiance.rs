@@ -148,7 +148,10 @@ impl Irradiance {
             .iter()
             .map(|c| {
                 let n = c.normal.as_vec3();
-                [n.x, n.y, n.z, c.half_angle.cos() as f32]
+                // w: cos of the half-angle, + 4 where the mesh's inside
+                // lies below the facet (irradiance.wgsl's texel_cone).
+                let inside = if c.inside_below { 4.0 } else { 0.0 };
+                [n.x, n.y, n.z, c.half_angle.cos() as f32 + inside]
             })
             .collect();
         // A texture, rows of CONE_ROW facets: the pass has all the storage

@@ -39,14 +39,24 @@ struct Cone {
     normal: vec3<f32>,
     cos_half: f32,
     sin_half: f32,
+    // The mesh is closed and its inside lies below the facet.
+    inside_below: bool,
 };
 
 // The cone of the facet a geometry-atlas texel lies on (position.w is its
-// facet id + 1).
+// facet id + 1); w holds cos of the half-angle, + 4 with inside_below.
 fn texel_cone(position_w: f32) -> Cone {
     let facet = max(u32(position_w), 1u) - 1u;
     let c = textureLoad(facet_cones, vec2<u32>(facet % CONE_ROW, facet / CONE_ROW), 0);
-    return Cone(c.xyz, c.w, sqrt(max(1.0 - c.w * c.w, 0.0)));
+    let inside = c.w > 2.0;
+    let cos_half = select(c.w, c.w - 4.0, inside);
+    return Cone(c.xyz, cos_half, sqrt(max(1.0 - cos_half * cos_half, 0.0)), inside);
+}
+
+// UnoccludedCone::darkens: the cap (w, sin² α) wholly below the facet into
+// a closed mesh.
+fn cone_darkens(c: Cone, w: vec3<f32>, s2: f32) -> bool {
+    return c.inside_below && dot(c.normal, w) <= -sqrt(max(s2, 0.0)) - CONE_COS_MARGIN;
 }
 
 // UnoccludedCone::frees: the cap (w, sin² α) inside the cone, with margin.
@@ -139,11 +149,20 @@ fn visibility_is_one(r: LightRecord, cone: Cone) -> bool {
     return cone_frees(cone, r.w, select(0.0, r.sin2_half_angle, RAY_TRACED));
 }
 
+// Is it 0 by the facet alone? Every direction of a cap wholly below the
+// facet leads into the closed mesh: the true visibility is 0 (where the
+// lifted lookup of a map may say lit).
+fn visibility_is_zero(r: LightRecord, cone: Cone) -> bool {
+    return SHADOWS && !RAY_TRACED && cone_darkens(cone, r.w, r.sin2_half_angle);
+}
+
 fn visibility(r: LightRecord, p: vec3<f32>, n: vec3<f32>, cone: Cone) -> f32 {
     var v = 1.0;
     if (visibility_is_one(r, cone)) {
         // Nothing of the mesh can shadow it (lanes that take this branch
         // skip their shadow-atlas load or ray).
+    } else if (visibility_is_zero(r, cone)) {
+        v = 0.0;
     } else if (RAY_TRACED) {
         // The CPU's origin offset: 10⁻⁴ of the mesh's size along n.
         let o = p / params.radius + n * 2e-4;

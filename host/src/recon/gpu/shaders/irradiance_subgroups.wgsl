@@ -96,6 +96,14 @@ fn cs_irradiance(
     let facet_axis = facet_sum / max(length(facet_sum), 1e-30);
     let lane_room = acos(cone.cos_half) - acos(clamp(dot(facet_axis, cone.normal), -1.0, 1.0));
     let room = subgroupMin(select(2.0, lane_room, in_use));
+    // Below every lane's facet into a closed mesh: a light whose cap lies
+    // at least 90° + the widest facet normal's angle from the axis (twice
+    // the lanes' margin) is visibility_is_zero at every lane and adds
+    // exactly nothing.
+    let all_inside = subgroupAll(cone.inside_below || !in_use);
+    let widest_facet = subgroupMax(select(0.0, acos(clamp(dot(facet_axis, cone.normal), -1.0, 1.0)), in_use));
+    let sin_widest = sin(widest_facet);
+    let cos_widest = cos(widest_facet);
     let cos_room = cos(room);
     let sin_room = sin(room);
 
@@ -130,6 +138,11 @@ fn cs_irradiance(
                     let sin_phi = sqrt(max(1.0 - cos_phi * cos_phi, 0.0));
                     let sin_alpha = sqrt(max(a.w, 0.0));
                     needed = cos_phi >= cos_cone || cos_phi * cos_cone + sin_phi * sin_cone > -sin_alpha - CULL_MARGIN;
+                    // cos(90° + β + α) = −sin(β + α), while β + α < 90°.
+                    let cos_alpha = sqrt(max(1.0 - a.w, 0.0));
+                    let sin_sum = sin_widest * cos_alpha + cos_widest * sin_alpha;
+                    let dark = SHADOWS && !RAY_TRACED && all_inside && cos_widest * cos_alpha > sin_widest * sin_alpha && dot(facet_axis, a.xyz) <= -sin_sum - 2.0 * CONE_COS_MARGIN;
+                    needed = needed && !dark;
                     // cos(φ + θ) bounds n·ω from below while φ + θ < π.
                     whole = a.w <= 1e-12 || (cos_phi > 0.0 && cos_cone > 0.0 && cos_phi * cos_cone - sin_phi * sin_cone >= sin_alpha + CULL_MARGIN);
                     // visibility_is_one for every lane: the centre (shadow
