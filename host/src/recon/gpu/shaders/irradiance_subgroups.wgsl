@@ -26,6 +26,20 @@ fn load_records(j0: u32, j1: u32, lane: u32) -> vec4<f32> {
     return records[4u * select(j0, j1, lane >= 4u) + (lane & 3u)];
 }
 
+// The next lights of a class (`bits`, lights word..word + 31), removed
+// from it: (j0, j1, 1) for two, (j0, j0, 0) for one or without pairs.
+fn pop_lights(bits: ptr<function, u32>, word: u32, pairs: bool) -> vec3<u32> {
+    let j0 = word + firstTrailingBit(*bits);
+    *bits &= *bits - 1u;
+    let second = pairs && *bits != 0u;
+    var j1 = j0;
+    if (second) {
+        j1 = word + firstTrailingBit(*bits);
+        *bits &= *bits - 1u;
+    }
+    return vec3<u32>(j0, j1, select(0u, 1u, second));
+}
+
 fn first_record(mine: vec4<f32>) -> LightRecord {
     return light_record(
         subgroupBroadcast(mine, 0u),
@@ -163,20 +177,14 @@ fn cs_irradiance(
             }
             if (free_bits != 0u) {
                 loop {
-                    let j0 = word + firstTrailingBit(free_bits);
-                    free_bits &= free_bits - 1u;
-                    let second = pairs && free_bits != 0u;
-                    var j1 = j0;
-                    if (second) {
-                        j1 = word + firstTrailingBit(free_bits);
-                        free_bits &= free_bits - 1u;
-                    }
-                    let mine = load_records(j0, j1, lane);
+                    let p = pop_lights(&free_bits, word, pairs);
+                    let mine = load_records(p.x, p.y, lane);
                     e += free_term(first_record(mine), n);
                     if (pairs) {
-                        let t = free_term(second_record(mine), n);
-                        e += select(vec3<f32>(0.0), t, second);
+                        e += select(vec3<f32>(0.0), free_term(second_record(mine), n), p.z != 0u);
                     }
+                    // The test at the end: a loop's test at the top runs the
+                    // body once more with every lane masked off.
                     continuing {
                         break if free_bits == 0u;
                     }
@@ -184,19 +192,11 @@ fn cs_irradiance(
             }
             if (band_free_bits != 0u) {
                 loop {
-                    let j0 = word + firstTrailingBit(band_free_bits);
-                    band_free_bits &= band_free_bits - 1u;
-                    let second = pairs && band_free_bits != 0u;
-                    var j1 = j0;
-                    if (second) {
-                        j1 = word + firstTrailingBit(band_free_bits);
-                        band_free_bits &= band_free_bits - 1u;
-                    }
-                    let mine = load_records(j0, j1, lane);
-                    e += band_free_term(first_record(mine), j0, n);
+                    let p = pop_lights(&band_free_bits, word, pairs);
+                    let mine = load_records(p.x, p.y, lane);
+                    e += band_free_term(first_record(mine), p.x, n);
                     if (pairs) {
-                        let t = band_free_term(second_record(mine), j1, n);
-                        e += select(vec3<f32>(0.0), t, second);
+                        e += select(vec3<f32>(0.0), band_free_term(second_record(mine), p.y, n), p.z != 0u);
                     }
                     continuing {
                         break if band_free_bits == 0u;
@@ -205,22 +205,12 @@ fn cs_irradiance(
             }
             if (whole_bits != 0u) {
                 loop {
-                    let j0 = word + firstTrailingBit(whole_bits);
-                    whole_bits &= whole_bits - 1u;
-                    let second = pairs && whole_bits != 0u;
-                    var j1 = j0;
-                    if (second) {
-                        j1 = word + firstTrailingBit(whole_bits);
-                        whole_bits &= whole_bits - 1u;
-                    }
-                    let mine = load_records(j0, j1, lane);
+                    let p = pop_lights(&whole_bits, word, pairs);
+                    let mine = load_records(p.x, p.y, lane);
                     e += whole_term(first_record(mine), pos.xyz, n, cone);
                     if (pairs) {
-                        let t = whole_term(second_record(mine), pos.xyz, n, cone);
-                        e += select(vec3<f32>(0.0), t, second);
+                        e += select(vec3<f32>(0.0), whole_term(second_record(mine), pos.xyz, n, cone), p.z != 0u);
                     }
-                    // The test at the end: a loop's test at the top runs the
-                    // body once more with every lane masked off.
                     continuing {
                         break if whole_bits == 0u;
                     }
@@ -228,19 +218,11 @@ fn cs_irradiance(
             }
             if (band_bits != 0u) {
                 loop {
-                    let j0 = word + firstTrailingBit(band_bits);
-                    band_bits &= band_bits - 1u;
-                    let second = pairs && band_bits != 0u;
-                    var j1 = j0;
-                    if (second) {
-                        j1 = word + firstTrailingBit(band_bits);
-                        band_bits &= band_bits - 1u;
-                    }
-                    let mine = load_records(j0, j1, lane);
-                    e += light_term(first_record(mine), j0, pos.xyz, n, cone);
+                    let p = pop_lights(&band_bits, word, pairs);
+                    let mine = load_records(p.x, p.y, lane);
+                    e += light_term(first_record(mine), p.x, pos.xyz, n, cone);
                     if (pairs) {
-                        let t = light_term(second_record(mine), j1, pos.xyz, n, cone);
-                        e += select(vec3<f32>(0.0), t, second);
+                        e += select(vec3<f32>(0.0), light_term(second_record(mine), p.y, pos.xyz, n, cone), p.z != 0u);
                     }
                     continuing {
                         break if band_bits == 0u;
