@@ -146,7 +146,7 @@ impl Fusion {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::recon::gpu::resources::{storage_buffer_init, texture};
+    use crate::recon::gpu::resources::{storage_buffer_init, texture, write_texture};
 
     /// 10⁵ frames of fusion in f32 on the device: the running mean stays
     /// where it belongs (no drift), the counts are exact.
@@ -168,20 +168,7 @@ mod tests {
             1,
         );
         let texels: Vec<[f32; 4]> = vec![[l, l, l, 0.37]; n];
-        ctx.queue.write_texture(
-            obs.as_image_copy(),
-            bytemuck::cast_slice(&texels),
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(size * 16),
-                rows_per_image: Some(size),
-            },
-            wgpu::Extent3d {
-                width: size,
-                height: size,
-                depth_or_array_layers: 1,
-            },
-        );
+        write_texture(&ctx, &obs, 16, bytemuck::cast_slice(&texels));
         let irr = storage_buffer_init(&ctx, "e", bytemuck::cast_slice(&vec![[e, e, e, 1.0f32]; n]));
         let total = storage_buffer_init(
             &ctx,

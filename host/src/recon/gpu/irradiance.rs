@@ -142,8 +142,7 @@ impl Irradiance {
             "bvh triangles",
             bytemuck::cast_slice(&bvh.triangles),
         );
-        // Per facet: normal and cos of the half-angle (one entry at least:
-        // a binding cannot be empty).
+        // Per facet: normal and cos of the half-angle.
         let mut cone_data: Vec<[f32; 4]> = cones
             .iter()
             .map(|c| {
@@ -154,8 +153,8 @@ impl Irradiance {
                 [n.x, n.y, n.z, c.half_angle.cos() as f32 + inside]
             })
             .collect();
-        // A texture, rows of CONE_ROW facets: the pass has all the storage
-        // buffers every adapter must support.
+        // A texture, rows of CONE_ROW facets, one texel at least: the pass
+        // has all the storage buffers every adapter must support.
         let width = (cone_data.len() as u32).clamp(1, CONE_ROW);
         let height = (cone_data.len() as u32).div_ceil(CONE_ROW).max(1);
         cone_data.resize((width * height) as usize, [0.0, 0.0, 1.0, 1.0]);
@@ -168,20 +167,7 @@ impl Irradiance {
             wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
             1,
         );
-        ctx.queue.write_texture(
-            facet_cones.as_image_copy(),
-            bytemuck::cast_slice(&cone_data),
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(width * 16),
-                rows_per_image: Some(height),
-            },
-            wgpu::Extent3d {
-                width,
-                height,
-                depth_or_array_layers: 1,
-            },
-        );
+        super::resources::write_texture(ctx, &facet_cones, 16, bytemuck::cast_slice(&cone_data));
         let cones_view = view(&facet_cones);
         let extra_total = uniform("extra light total", 16);
         let (position_view, normal_view, observation_view) =

@@ -142,6 +142,26 @@ pub fn compute_pipeline_with(
         })
 }
 
+/// Writes `data` over the whole of mip level 0 of `texture`, whose texels
+/// are `texel_bytes` wide (rows tightly packed).
+pub fn write_texture(ctx: &GpuContext, texture: &wgpu::Texture, texel_bytes: u32, data: &[u8]) {
+    let (width, height) = (texture.width(), texture.height());
+    ctx.queue.write_texture(
+        texture.as_image_copy(),
+        data,
+        wgpu::TexelCopyBufferLayout {
+            offset: 0,
+            bytes_per_row: Some(width * texel_bytes),
+            rows_per_image: Some(height),
+        },
+        wgpu::Extent3d {
+            width,
+            height,
+            depth_or_array_layers: 1,
+        },
+    );
+}
+
 /// Reads a whole single-level texture whose texels are `texel_bytes` wide
 /// (rows padded to 256 bytes on the way, unpadded here).
 pub fn read_texture(

@@ -187,20 +187,7 @@ impl InverseTexturing {
         image: &RgbImage,
     ) -> f32 {
         let (rgba, exposure_scale) = observation_texels(image);
-        ctx.queue.write_texture(
-            self.observation.as_image_copy(),
-            bytemuck::cast_slice(&rgba),
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(image.width * 8),
-                rows_per_image: Some(image.height),
-            },
-            wgpu::Extent3d {
-                width: image.width,
-                height: image.height,
-                depth_or_array_layers: 1,
-            },
-        );
+        super::resources::write_texture(ctx, &self.observation, 8, bytemuck::cast_slice(&rgba));
         for k in 1..self.mips as usize {
             let mut pass = clearing_pass(enc, "mip", &[&self.mip_views[k]], None);
             pass.set_pipeline(&self.mip_pipeline);
