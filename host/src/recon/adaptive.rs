@@ -101,6 +101,8 @@ pub struct SceneProbe {
     convex: bool,
     centre: glam::DVec3,
     radius: f64,
+    /// Per facet (the shadow-map rung's lookups, as the backends do them).
+    cones: Vec<crate::scene::UnoccludedCone>,
 }
 
 /// Exact convexity: no vertex in front of any face's plane (beyond a
@@ -142,6 +144,7 @@ impl SceneProbe {
             convex,
             centre,
             radius,
+            cones: crate::scene::unoccluded_cones(mesh),
         }
     }
 
@@ -231,7 +234,13 @@ impl SceneProbe {
                             } else {
                                 luminance(l.irradiance)
                                     * f
-                                    * maps.visibility(j, t.position, t.normal)
+                                    * maps.visibility_at_facet(
+                                        j,
+                                        l,
+                                        self.cones.get(t.triangle as usize),
+                                        t.position,
+                                        t.normal,
+                                    )
                             }
                         })
                         .sum()

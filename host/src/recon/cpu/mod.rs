@@ -254,21 +254,8 @@ impl CpuReconstruction {
                         if f <= 0.0 {
                             continue;
                         }
-                        // As the GPU: a light whose centre (the direction
-                        // the map is taken along) lies inside the facet's
-                        // unoccluded cone is not looked up, nor one whose
-                        // cap lies wholly below the facet into a closed
-                        // mesh (every direction meets the mesh again).
-                        let cone = self.cones.as_ref().map(|c| c[t.triangle as usize]);
-                        let v = if cone.is_some_and(|c| c.frees(l.direction_world, 0.0)) {
-                            1.0
-                        } else if cone
-                            .is_some_and(|c| c.darkens(l.direction_world, l.sin2_half_angle))
-                        {
-                            0.0
-                        } else {
-                            maps.visibility(j, t.position, t.normal)
-                        };
+                        let cone = self.cones.as_ref().map(|c| &c[t.triangle as usize]);
+                        let v = maps.visibility_at_facet(j, l, cone, t.position, t.normal);
                         for c in 0..3 {
                             e[c] += l.irradiance[c] * f * v;
                         }

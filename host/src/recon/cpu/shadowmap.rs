@@ -5,7 +5,7 @@
 //! against ray-traced visibility on one backend.
 
 use crate::lighting::DirectionalLight;
-use crate::scene::Mesh;
+use crate::scene::{Mesh, UnoccludedCone};
 use glam::DVec3;
 use rayon::prelude::*;
 
@@ -71,6 +71,28 @@ impl ShadowMaps {
     }
 
     /// 1 where light `j` reaches point `p` with normal `n`, else 0.
+    /// `visibility` where the facet's unoccluded cone does not decide it,
+    /// as the GPU: 1 for a light whose centre (the direction the map is
+    /// taken along) lies inside the cone, 0 for one whose cap lies wholly
+    /// below the facet into a closed mesh (every direction meets the mesh
+    /// again).
+    pub fn visibility_at_facet(
+        &self,
+        j: usize,
+        light: &DirectionalLight,
+        cone: Option<&UnoccludedCone>,
+        p: DVec3,
+        n: DVec3,
+    ) -> f64 {
+        if cone.is_some_and(|c| c.frees(light.direction_world, 0.0)) {
+            1.0
+        } else if cone.is_some_and(|c| c.darkens(light.direction_world, light.sin2_half_angle)) {
+            0.0
+        } else {
+            self.visibility(j, p, n)
+        }
+    }
+
     pub fn visibility(&self, j: usize, p: DVec3, n: DVec3) -> f64 {
         let (b, depth) = &self.maps[j];
         let q = p + n * self.normal_offset - self.centre;
