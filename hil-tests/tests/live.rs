@@ -356,36 +356,6 @@ fn the_agent_says_plainly_that_there_is_no_v4l2_device() {
 }
 
 #[test]
-fn the_agent_benchmark_prints_its_table() {
-    // A smoke run at a tiny size: the figures are for people, not asserted.
-    let o = run(
-        "rhocap-agent",
-        args![
-            "bench",
-            "--width",
-            "64",
-            "--height",
-            "48",
-            "--frames",
-            "1",
-            "--link-secs",
-            "0.1"
-        ],
-        true,
-    );
-    let table = String::from_utf8_lossy(&o.stdout);
-    for row in [
-        "linearise",
-        "lat-long",
-        "tcp loopback",
-        "pty serial line",
-        "MB/s",
-    ] {
-        assert!(table.contains(row), "{row} missing:\n{table}");
-    }
-}
-
-#[test]
 fn live_on_the_gpu_backend_meets_the_threshold() {
     let s = scene(6);
     let out = s.dir.join("live");

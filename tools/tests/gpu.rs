@@ -65,6 +65,18 @@ fn load(s: &Scene, i: usize) -> (LoadedFrame, Environment, Vec<DirectionalLight>
     (f, env, lights)
 }
 
+/// Frame `index` of the scene's capture, as `load` gave it.
+fn frame_of<'a>(s: &'a Scene, index: usize, f: &'a LoadedFrame, env: &'a Environment) -> Frame<'a> {
+    Frame {
+        index,
+        time_secs: f.time_secs,
+        observation: &f.observation,
+        camera: &s.capture.observation_camera,
+        environment: env,
+        world_from_camera: f.world_from_camera,
+    }
+}
+
 #[test]
 fn geometry_atlas_matches_the_cpu_rasterization() {
     for kind in [SceneKind::Convex, SceneKind::Concave] {
@@ -104,14 +116,7 @@ fn id_buffer_and_inverse_texturing_match_the_cpu() {
     for kind in [SceneKind::Convex, SceneKind::Concave] {
         let s = scene(kind, 4);
         let (f, env, lights) = load(&s, 2);
-        let frame = Frame {
-            index: 2,
-            time_secs: f.time_secs,
-            observation: &f.observation,
-            camera: &s.capture.observation_camera,
-            environment: &env,
-            world_from_camera: f.world_from_camera,
-        };
+        let frame = frame_of(&s, 2, &f, &env);
         let cpu = CpuReconstruction::new(s.mesh.clone(), settings());
         let terms = cpu.frame_terms(&frame, &lights);
         let mut g =
@@ -157,14 +162,7 @@ fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
     let rel_err = |kind: SceneKind, tile: u32, pcf: bool| -> f64 {
         let s = scene(kind, 3);
         let (f, env, lights) = load(&s, 1);
-        let frame = Frame {
-            index: 1,
-            time_secs: f.time_secs,
-            observation: &f.observation,
-            camera: &s.capture.observation_camera,
-            environment: &env,
-            world_from_camera: f.world_from_camera,
-        };
+        let frame = frame_of(&s, 1, &f, &env);
         let terms = CpuReconstruction::new(s.mesh.clone(), settings()).frame_terms(&frame, &lights);
         let mut g = GpuReconstruction::new(
             gpu(),
@@ -228,14 +226,7 @@ fn irradiance_with_and_without_subgroups_agrees_on_the_observed_texels() {
     for kind in [SceneKind::Convex, SceneKind::Concave] {
         let s = scene(kind, 2);
         let (f, env, lights) = load(&s, 1);
-        let frame = Frame {
-            index: 1,
-            time_secs: f.time_secs,
-            observation: &f.observation,
-            camera: &s.capture.observation_camera,
-            environment: &env,
-            world_from_camera: f.world_from_camera,
-        };
+        let frame = frame_of(&s, 1, &f, &env);
         for (model, pcf) in [
             (Lights, false),
             (ShadowMaps, false),
@@ -383,14 +374,7 @@ fn replica_matches_the_cpu_rendering_and_the_golden_image() {
         GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera).unwrap();
     for i in 0..6 {
         let (f, env, lights) = load(&s, i);
-        let frame = Frame {
-            index: i,
-            time_secs: f.time_secs,
-            observation: &f.observation,
-            camera: &s.capture.observation_camera,
-            environment: &env,
-            world_from_camera: f.world_from_camera,
-        };
+        let frame = frame_of(&s, i, &f, &env);
         cpu.fixed_lights = Some(lights.clone());
         g.fixed_lights = Some(lights);
         cpu.process(&frame);
