@@ -93,33 +93,51 @@ fn cs_irradiance(
     let in_use = slot < listed_count && pos.w != 0.0;
     let cone = texel_cone(pos.w);
 
-    // Every listed normal is within the cone (axis, cos_cone).
-    let sum = subgroupAdd(select(vec3<f32>(0.0), n, in_use));
-    let len = length(sum);
-    let axis = sum / max(len, 1e-30);
-    let widest = subgroupMin(select(1.0, dot(n, axis), in_use));
+    // Every listed normal is within the cone (axis, cos_cone). The axis is
+    // the mean of lanes 0..7's normals (constant-lane broadcasts; on
+    // lavapipe every reduction is a loop over the lanes, and any axis is
+    // correct: the cone is widened to every lane in use). A lane not in
+    // use still holds a listed texel's normal (its index is clamped).
+    var axis_sum = subgroupBroadcast(n, 0u) + subgroupBroadcast(n, 1u) + subgroupBroadcast(n, 2u) + subgroupBroadcast(n, 3u);
+    let upper = subgroupBroadcast(n, 4u) + subgroupBroadcast(n, 5u) + subgroupBroadcast(n, 6u) + subgroupBroadcast(n, 7u);
+    axis_sum += select(vec3<f32>(0.0), upper, lanes >= 8u);
+    let len = length(axis_sum);
+    let axis = axis_sum / max(len, 1e-30);
+    // 2 where no lane is in use.
+    let widest = subgroupMin(select(2.0, dot(n, axis), in_use));
+    let any_in_use = widest < 1.5;
     let cos_cone = select(-1.0, clamp(widest, -1.0, 1.0), len > 1e-6);
     let sin_cone = sqrt(max(1.0 - cos_cone * cos_cone, 0.0));
-    let any_in_use = subgroupAny(in_use);
-    // The cone around the facets' mean normal inside every lane's
-    // unoccluded cone: a lane's cone, narrowed by its facet normal's angle
-    // to that axis. A light inside it (with twice the lanes' margin, so
-    // that each lane's own test frees it too) needs no visibility at any
-    // lane.
-    let facet_sum = subgroupAdd(select(vec3<f32>(0.0), cone.normal, in_use));
-    let facet_axis = facet_sum / max(length(facet_sum), 1e-30);
-    let lane_room = acos(cone.cos_half) - acos(clamp(dot(facet_axis, cone.normal), -1.0, 1.0));
-    let room = subgroupMin(select(2.0, lane_room, in_use));
-    // Below every lane's facet into a closed mesh: a light whose cap lies
-    // at least 90° + the widest facet normal's angle from the axis (twice
-    // the lanes' margin) is visibility_is_zero at every lane and adds
-    // exactly nothing.
-    let all_inside = subgroupAll(cone.inside_below || !in_use);
-    let widest_facet = subgroupMax(select(0.0, acos(clamp(dot(facet_axis, cone.normal), -1.0, 1.0)), in_use));
-    let sin_widest = sin(widest_facet);
-    let cos_widest = cos(widest_facet);
-    let cos_room = cos(room);
-    let sin_room = sin(room);
+    // The cone around the facets' axis inside every lane's unoccluded cone
+    // (room: its half-angle), the widest facet normal's angle to that axis,
+    // and whether every lane's facet has the closed mesh's inside below.
+    // A light inside the shared cone (with twice the lanes' margin, so that
+    // each lane's own test frees it too) needs no visibility at any lane;
+    // one whose cap lies at least 90° + the widest angle from the axis
+    // (twice the margin) is visibility_is_zero at every lane.
+    // Mostly every lane lies on lane 0's facet: its cone is the shared one,
+    // without reductions or trigonometry.
+    let one_facet = subgroupAll(!in_use || pos.w == subgroupBroadcast(pos.w, 0u));
+    var facet_axis = subgroupBroadcast(cone.normal, 0u);
+    var cos_room = subgroupBroadcast(cone.cos_half, 0u);
+    var sin_room = subgroupBroadcast(cone.sin_half, 0u);
+    var room_open = cos_room < 1.0;
+    var all_inside = subgroupBroadcast(select(0u, 1u, cone.inside_below), 0u) != 0u;
+    var sin_widest = 0.0;
+    var cos_widest = 1.0;
+    if (!one_facet) {
+        let facet_sum = subgroupAdd(select(vec3<f32>(0.0), cone.normal, in_use));
+        facet_axis = facet_sum / max(length(facet_sum), 1e-30);
+        let facet_angle = acos(clamp(dot(facet_axis, cone.normal), -1.0, 1.0));
+        let room = subgroupMin(select(2.0, acos(cone.cos_half) - facet_angle, in_use));
+        all_inside = subgroupAll(cone.inside_below || !in_use);
+        let widest_facet = subgroupMax(select(0.0, facet_angle, in_use));
+        sin_widest = sin(widest_facet);
+        cos_widest = cos(widest_facet);
+        cos_room = cos(room);
+        sin_room = sin(room);
+        room_open = room > 0.0;
+    }
 
     let count = min(light_count[0], params.light_count_max);
     // Lanes that classify lights at a time (ballot words are 32 bits).
@@ -133,10 +151,9 @@ fn cs_irradiance(
     var word = 0u;
     if (count > 0u) {
         loop {
+            var needed_bits = 0u;
             var whole_bits = 0u;
-            var band_bits = 0u;
             var free_bits = 0u;
-            var band_free_bits = 0u;
             var chunk = 0u;
             loop {
                 // Lane k classifies light word + chunk + k against the
@@ -164,17 +181,23 @@ fn cs_irradiance(
                     let s2 = select(0.0, a.w, RAY_TRACED);
                     let sin_a = sqrt(max(s2, 0.0));
                     let cos_a = sqrt(max(1.0 - s2, 0.0));
-                    free = room > 0.0 && cos_room <= cos_a && dot(facet_axis, a.xyz) >= cos_room * cos_a + sin_room * sin_a + 2.0 * CONE_COS_MARGIN;
+                    free = room_open && cos_room <= cos_a && dot(facet_axis, a.xyz) >= cos_room * cos_a + sin_room * sin_a + 2.0 * CONE_COS_MARGIN;
                 }
-                free_bits |= subgroupBallot(needed && whole && free).x << chunk;
-                whole_bits |= subgroupBallot(needed && whole && !free).x << chunk;
-                band_free_bits |= subgroupBallot(needed && !whole && free).x << chunk;
-                band_bits |= subgroupBallot(needed && !whole && !free).x << chunk;
+                // Three ballots (each a loop over the lanes on lavapipe)
+                // make the four classes below.
+                needed_bits |= subgroupBallot(needed).x << chunk;
+                whole_bits |= subgroupBallot(needed && whole).x << chunk;
+                free_bits |= subgroupBallot(needed && free).x << chunk;
                 chunk += step;
                 continuing {
                     break if chunk >= 32u;
                 }
             }
+            // Whole and free ⊂ needed.
+            var band_bits = needed_bits & ~(whole_bits | free_bits);
+            var band_free_bits = free_bits & ~whole_bits;
+            free_bits &= whole_bits;
+            whole_bits &= ~free_bits;
             if (free_bits != 0u) {
                 loop {
                     let p = pop_lights(&free_bits, word, pairs);
