@@ -46,11 +46,17 @@ impl Fusion {
         rules: &ReflectanceRules,
         storage_f16: bool,
     ) -> Self {
+        // With subgroups, counts by ballot instead of a workgroup barrier.
+        let (source, entry) = if ctx.subgroups {
+            (shaders::FUSION_SUBGROUPS, "cs_fusion_subgroups")
+        } else {
+            (shaders::FUSION, "cs_fusion")
+        };
         let pipeline = compute_pipeline_with(
             ctx,
             "fusion",
-            shaders::FUSION,
-            "cs_fusion",
+            source,
+            entry,
             &[("STORAGE_F16", if storage_f16 { 1.0 } else { 0.0 })],
         );
         let uniform = uniform_buffer(ctx, "fusion", 32);

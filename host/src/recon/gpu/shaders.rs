@@ -39,6 +39,7 @@ pub const BOUNCE: &str = wgsl!("bounce.wgsl");
 pub const GATHER: &str = wgsl!("gather.wgsl");
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
 pub const FUSION: &str = wgsl!("texel_list.wgsl", "fusion.wgsl");
+pub const FUSION_SUBGROUPS: &str = wgsl!("texel_list.wgsl", "fusion.wgsl", "fusion_subgroups.wgsl");
 pub const MIP: &str = wgsl!("mip.wgsl");
 pub const REPLICA: &str = wgsl!("common.wgsl", "shadow_lookup.wgsl", "replica.wgsl");
 
@@ -58,6 +59,7 @@ pub const ALL: &[(&str, &str)] = &[
     ("gather", GATHER),
     ("light_total", LIGHT_TOTAL),
     ("fusion", FUSION),
+    ("fusion_subgroups", FUSION_SUBGROUPS),
     ("mip", MIP),
     ("replica", REPLICA),
 ];
