@@ -10,7 +10,7 @@ use crate::image::RgbImage;
 use crate::lighting::{Environment, Extractor, extract_lights};
 use crate::recon::cpu::CpuReconstruction;
 use crate::recon::gpu::{GpuContext, GpuReconstruction};
-use crate::recon::{Frame, Reconstruction, Settings};
+use crate::recon::{Frame, LightExtraction, Reconstruction, Settings};
 use crate::scene::{Mesh, RayCaster, shapes};
 use glam::{DMat3, DMat4, DVec2, DVec3};
 use rhocap_shared::camera::Calibration;
@@ -189,6 +189,13 @@ fn frame<'a>(inp: &'a Inputs, i: usize) -> Frame<'a> {
     }
 }
 
+fn placed(extraction: LightExtraction) -> &'static str {
+    match extraction {
+        LightExtraction::Host => "on the host",
+        LightExtraction::Compute => "in compute passes",
+    }
+}
+
 /// Milliseconds per frame with frames submitted back to back and one wait
 /// at the end (after a warm-up the caller has done).
 fn pipelined_millis(gpu: &mut GpuReconstruction, inp: &Inputs, frames: usize) -> f64 {
@@ -284,6 +291,19 @@ pub fn run(
             gpu.process(&frame(&inp, 0));
             gpu.context().wait();
             let per = pipelined_millis(&mut gpu, &inp, cfg.frames);
+            // The same frames with the lights extracted the other way (on
+            // the host instead of in compute passes, or back), timed
+            // right after, as this machine's speed drifts.
+            let extraction = gpu.light_extraction();
+            let other = match extraction {
+                LightExtraction::Host => LightExtraction::Compute,
+                LightExtraction::Compute => LightExtraction::Host,
+            };
+            gpu.set_light_extraction(other);
+            gpu.process(&frame(&inp, 0));
+            gpu.context().wait();
+            let other_ms = pipelined_millis(&mut gpu, &inp, cfg.frames);
+            gpu.set_light_extraction(extraction);
             // Per stage: each stage submitted and waited for on its own.
             gpu.set_profiling(true);
             gpu.timings = Default::default();
@@ -294,8 +314,9 @@ pub fn run(
             let n = t.frames.max(1) as f64;
             let _ = writeln!(
                 out,
-                "  gpu ({} frames)  lights {:8.2}  shadows {:8.2}  upload {:7.2}  id buffer {:7.2}  texturing {:7.2}  irradiance {:8.2}  fusion {:7.2}   total {:9.2} ms = {:7.2} fps (pipelined)",
+                "  gpu ({} frames, lights {})  lights {:8.2}  shadows {:8.2}  upload {:7.2}  id buffer {:7.2}  texturing {:7.2}  irradiance {:8.2}  fusion {:7.2}   total {:9.2} ms = {:7.2} fps (pipelined)",
                 cfg.frames,
+                placed(extraction),
                 t.lights / n,
                 t.shadows / n,
                 t.upload / n,
@@ -305,6 +326,14 @@ pub fn run(
                 t.fusion / n,
                 per,
                 1e3 / per
+            );
+            let _ = writeln!(
+                out,
+                "  gpu, lights {}:  total {other_ms:9.2} ms = {:7.2} fps (pipelined; {:.2}× the time with lights {})",
+                placed(other),
+                1e3 / other_ms,
+                other_ms / per,
+                placed(extraction)
             );
             if let Some(c) = cpu_ms {
                 let _ = writeln!(

@@ -452,9 +452,7 @@ pub fn reconstruct(
             let gpu = match requested {
                 Some(Backend::Cpu) => GpuKind::None,
                 _ => match crate::recon::gpu::GpuContext::new() {
-                    Ok(ctx) if ctx.adapter_info.device_type == wgpu::DeviceType::Cpu => {
-                        GpuKind::Software
-                    }
+                    Ok(ctx) if ctx.is_cpu_rasterizer() => GpuKind::Software,
                     Ok(_) => GpuKind::Hardware,
                     Err(e) => {
                         // make_backend reports it where the GPU was asked for.

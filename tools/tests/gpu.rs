@@ -108,6 +108,56 @@ fn geometry_atlas_matches_the_cpu_rasterization() {
     }
 }
 
+/// On a CPU rasterizer (lavapipe) the GPU backend extracts each frame's
+/// lights on the host by default, elsewhere in compute passes; the two
+/// give the same atlas over a sequence of frames, so the compute
+/// extraction is still exercised end to end here when asked for.
+#[test]
+fn lights_extracted_on_the_host_or_in_compute_give_the_same_atlas() {
+    use rhocap_host::recon::LightExtraction::{Compute, Host};
+    let ctx = gpu();
+    let s = scene(SceneKind::Convex, 4);
+    let run = |on| {
+        let settings = Settings {
+            light_extraction: on,
+            ..settings()
+        };
+        let mut g = GpuReconstruction::new(
+            ctx.clone(),
+            &s.mesh,
+            settings,
+            &s.capture.observation_camera,
+        )
+        .unwrap();
+        for i in 0..4 {
+            let (f, env, _) = load(&s, i);
+            g.process(&frame_of(&s, i, &f, &env));
+        }
+        (g.light_extraction(), g.atlases().albedo)
+    };
+    let (auto, auto_albedo) = run(None);
+    let expected = if ctx.is_cpu_rasterizer() {
+        Host
+    } else {
+        Compute
+    };
+    assert_eq!(auto, expected, "adapter {}", ctx.adapter_name());
+    let (host_on, host) = run(Some(Host));
+    let (compute_on, compute) = run(Some(Compute));
+    assert_eq!((host_on, compute_on), (Host, Compute));
+    // The default is one of the two, up to the order of the irradiance
+    // sum (the texel list's order, hence its subgroups, varies by run).
+    let same = mean_abs_difference(&auto_albedo, if auto == Host { &host } else { &compute });
+    let estimated = host.pixels.iter().filter(|p| p[3] > 0.0).count();
+    let d = mean_abs_difference(&host, &compute);
+    eprintln!(
+        "{estimated} texels estimated; mean |Δρ| host − compute {d:.2e}, default − {auto:?} {same:.2e}"
+    );
+    assert!(estimated > 1000);
+    assert!(same < 1e-5, "default against {auto:?}: mean |Δρ| {same}");
+    assert!(d < 1e-3, "mean |Δρ| {d}");
+}
+
 /// Visibility, observed radiance and confidence of one frame, GPU against
 /// CPU: the id buffer against ray-cast visibility, the fragment projection
 /// against the CPU's, both sampling bilinearly (mip-mapping off).

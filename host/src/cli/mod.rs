@@ -148,6 +148,10 @@ pub struct ReconArgs {
     pub lights: usize,
     #[arg(long, value_enum, default_value_t = Extractor::Inversion)]
     pub extractor: Extractor,
+    /// GPU: where each frame's lights are extracted [default: host on a
+    /// CPU rasterizer such as lavapipe, compute on a GPU].
+    #[arg(long, value_enum)]
+    pub light_extraction: Option<crate::recon::LightExtraction>,
     #[arg(long, value_enum, default_value_t = FusionArg::Mean)]
     pub fusion: FusionArg,
     /// λ of the exponential blend.
@@ -251,6 +255,7 @@ impl ReconArgs {
         settings.shadow_tile = self.shadow_tile;
         settings.pcf = self.pcf;
         settings.mipmaps = self.mipmaps;
+        settings.light_extraction = self.light_extraction;
         self.lighting.apply(&mut settings)?;
         Ok(RunOptions {
             backend: self.backend,

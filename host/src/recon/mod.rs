@@ -67,6 +67,34 @@ pub struct Settings {
     /// many reflectance units of error (None: use `lighting` as given).
     #[serde(default)]
     pub tolerance: Option<f64>,
+    /// GPU: where each frame's lights are extracted (None: on the host
+    /// when the adapter is a CPU rasterizer, in compute passes otherwise).
+    #[serde(default)]
+    pub light_extraction: Option<LightExtraction>,
+}
+
+/// Where the GPU backend extracts each frame's lights from the
+/// environment. Both give the same lights up to f32 rounding (the compute
+/// passes are tested against the host's extractor).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LightExtraction {
+    /// Compute passes on the GPU, the lights left in its buffers (no
+    /// readback).
+    Compute,
+    /// The host's extractor (the CPU backend's), its lights uploaded. On a
+    /// CPU rasterizer (lavapipe) the compute passes share the host's cores
+    /// and cost more of them: their rounds run in one workgroup each.
+    Host,
+}
+
+impl std::fmt::Display for LightExtraction {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Compute => "compute",
+            Self::Host => "host",
+        })
+    }
 }
 
 fn default_env_grid() -> u32 {
@@ -195,6 +223,7 @@ impl Default for Settings {
             env_grid: default_env_grid(),
             precision: None,
             tolerance: None,
+            light_extraction: None,
         }
     }
 }

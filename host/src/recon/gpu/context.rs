@@ -117,6 +117,12 @@ impl GpuContext {
     }
 
     /// "name (backend)", for reports and the benchmark table.
+    /// The adapter rasterizes on the host's CPU (lavapipe, llvmpipe,
+    /// SwiftShader): its "GPU" work shares the host's cores.
+    pub fn is_cpu_rasterizer(&self) -> bool {
+        self.adapter_info.device_type == wgpu::DeviceType::Cpu
+    }
+
     pub fn adapter_name(&self) -> String {
         format!(
             "{} ({:?})",

@@ -28,7 +28,10 @@ pub use context::{GpuContext, GpuError};
 
 use super::confidence::speed_term;
 use super::cpu::atlases_from_accumulators;
-use super::{Atlases, Frame, FrameStats, LightingModel, Reconstruction, Settings, Unsupported};
+use super::{
+    Atlases, Frame, FrameStats, LightExtraction, LightingModel, Reconstruction, Settings,
+    Unsupported,
+};
 use crate::lighting::DirectionalLight;
 use crate::lighting::extract::EXTRACTION_MAX_WIDTH;
 use crate::scene::Mesh;
@@ -84,6 +87,9 @@ pub struct GpuReconstruction {
     /// The last frame's environment, and whether its lights and shadow maps
     /// are on the device (the replica needs them whatever the model).
     last_environment: Option<(crate::lighting::Environment, bool)>,
+    /// Where the frame's lights are extracted (Settings::light_extraction,
+    /// resolved for this adapter).
+    light_extraction: LightExtraction,
 }
 
 fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
@@ -169,6 +175,17 @@ impl GpuReconstruction {
             .iter()
             .filter(|&&f| f != 0)
             .count();
+        // A CPU rasterizer runs the compute passes on the host's own cores,
+        // where their one-workgroup rounds cost more than the host's
+        // extractor (paper configuration on lavapipe, 2 cores: 8.8 ms of
+        // core time per frame against 3.9).
+        let light_extraction = settings
+            .light_extraction
+            .unwrap_or(if ctx.is_cpu_rasterizer() {
+                LightExtraction::Host
+            } else {
+                LightExtraction::Compute
+            });
         let lights = lights::GpuLightExtractor::new(&ctx);
         let max_lights = settings.lights.clamp(1, lights::MAX_LIGHTS) as u32;
         let shadows = shadows::ShadowAtlas::new(
@@ -263,6 +280,7 @@ impl GpuReconstruction {
             environment: None,
             mesh: mesh.clone(),
             last_environment: None,
+            light_extraction,
         })
         .and_then(|mut me| {
             me.prepare_model()?;
@@ -301,6 +319,17 @@ impl GpuReconstruction {
 
     pub fn context(&self) -> &GpuContext {
         &self.ctx
+    }
+
+    /// Where this reconstruction extracts each frame's lights.
+    pub fn light_extraction(&self) -> LightExtraction {
+        self.light_extraction
+    }
+
+    /// Extracts the next frames' lights `on` the host or in compute
+    /// (benchmarks compare the two on the same frames).
+    pub fn set_light_extraction(&mut self, on: LightExtraction) {
+        self.light_extraction = on;
     }
 
     /// The last frame's observation atlas: radiance (rgb) and confidence (a).
@@ -437,6 +466,16 @@ impl Reconstruction for GpuReconstruction {
                     me.lights.lights_buffer(),
                     me.lights.count_buffer(),
                     l,
+                ),
+                None if me.light_extraction == LightExtraction::Host => uploaded_lights::upload(
+                    &me.ctx,
+                    me.lights.lights_buffer(),
+                    me.lights.count_buffer(),
+                    &crate::lighting::extract_lights(
+                        frame.environment,
+                        s.lights.min(lights::MAX_LIGHTS),
+                        s.extractor,
+                    ),
                 ),
                 None => {
                     let env = frame.environment.downsampled(EXTRACTION_MAX_WIDTH);
