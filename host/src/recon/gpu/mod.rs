@@ -177,8 +177,8 @@ impl GpuReconstruction {
             .count();
         // A CPU rasterizer runs the compute passes on the host's own cores,
         // where their one-workgroup rounds cost more than the host's
-        // extractor (paper configuration on lavapipe, 2 cores: 8.8 ms of
-        // core time per frame against 3.9).
+        // extractor (rhocap bench, paper configuration on lavapipe, 2
+        // cores: frames take 1.20–1.31× as long with them).
         let light_extraction = settings
             .light_extraction
             .unwrap_or(if ctx.is_cpu_rasterizer() {
