@@ -2,7 +2,8 @@
 //! lavapipe in CI). Each case is a transformation of a small synthetic
 //! capture's frames or mesh and what must hold afterwards; every case runs
 //! through one `check` helper that also asserts that no atlas value is NaN
-//! or infinite on either backend.
+//! or infinite on any backend (the GPU's with its lights extracted both
+//! ways: on the host, its default on lavapipe, and in compute passes).
 //!
 //! Cases that are unit tests elsewhere: E → 0 in the ratio rules
 //! (recon::reflectance), 12-bit codes 0 and 4095 (capture-agent
@@ -20,7 +21,7 @@ use rhocap_host::pipeline::evaluate_against;
 use rhocap_host::recon::cpu::CpuReconstruction;
 use rhocap_host::recon::fusion::{FusionRule, TexelAccumulator};
 use rhocap_host::recon::gpu::{GpuContext, GpuReconstruction};
-use rhocap_host::recon::{Frame, FrameStats, Precision, Reconstruction, Settings};
+use rhocap_host::recon::{Frame, FrameStats, LightExtraction, Precision, Reconstruction, Settings};
 use rhocap_host::scene::Mesh;
 use rhocap_tools::synth::{SceneKind, SynthOptions, synthesize};
 use std::sync::Arc;
@@ -66,8 +67,15 @@ fn scene(kind: SceneKind) -> Scene {
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Which {
     Cpu,
+    /// The GPU backend as it defaults on this adapter (on lavapipe its
+    /// lights are extracted on the host).
     Gpu,
+    /// The GPU backend with its lights extracted in compute passes.
+    GpuCompute,
 }
+
+/// Every backend `check` runs, in this order.
+const EVERY: [Which; 3] = [Which::Cpu, Which::Gpu, Which::GpuCompute];
 
 struct Run {
     which: Which,
@@ -92,11 +100,16 @@ fn run(
 ) -> Run {
     let mut backend: Box<dyn Reconstruction> = match which {
         Which::Cpu => Box::new(CpuReconstruction::new(mesh.clone(), settings.clone())),
-        Which::Gpu => Box::new(
+        Which::Gpu | Which::GpuCompute => Box::new(
             GpuReconstruction::new(
                 GpuContext::new().expect("these tests need a GPU adapter (lavapipe in CI)"),
                 mesh,
-                settings.clone(),
+                Settings {
+                    light_extraction: (which == Which::GpuCompute)
+                        .then_some(LightExtraction::Compute)
+                        .or(settings.light_extraction),
+                    ..settings.clone()
+                },
                 &scene.capture.observation_camera,
             )
             .unwrap(),
@@ -163,7 +176,7 @@ fn check(
     settings: &Settings,
     expect: impl Fn(&Run),
 ) -> Vec<Run> {
-    [Which::Cpu, Which::Gpu]
+    EVERY
         .into_iter()
         .map(|w| {
             let r = run(w, scene, mesh, frames, settings);
@@ -282,7 +295,11 @@ fn nan_and_inf_pixels_are_skipped_not_fused() {
     let clean = check("clean", &s, &s.mesh, &s.frames, &settings(), |_| {});
     check("nan/inf", &s, &s.mesh, &frames, &settings(), |r| {
         let e = mae(&s, &s.mesh, r);
-        let c = mae(&s, &s.mesh, &clean[(r.which == Which::Gpu) as usize]);
+        let c = mae(
+            &s,
+            &s.mesh,
+            &clean[EVERY.iter().position(|&w| w == r.which).unwrap()],
+        );
         eprintln!("{:?}: MAE {e:.4} with bad pixels, {c:.4} without", r.which);
         assert!(e < c + 0.01, "{:?}: {e} vs {c}", r.which);
         assert!(r.totals.fused > 0);
