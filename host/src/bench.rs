@@ -371,3 +371,58 @@ pub fn run(
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table of a small configuration on both backends with the
+    /// ladder: every row the command prints is there, with a finite,
+    /// positive rate (a smoke test of the command, not a timing).
+    #[test]
+    fn bench_prints_every_row_with_finite_rates() {
+        let tiny = BenchConfig {
+            name: "tiny",
+            atlas_size: 64,
+            lights: 8,
+            shadow_tile: 32,
+            width: 96,
+            height: 72,
+            triangles: 100,
+            frames: 3,
+            cpu_frames: 1,
+        };
+        let table = run(&[tiny], true, true, true).unwrap();
+        eprintln!("{table}");
+        assert!(table.starts_with("rhocap bench — GPU adapter: "), "{table}");
+        assert!(table.contains(
+            "tiny: 64² atlas, 8 lights, 96² shadow atlas (3×3 tiles of 32²), 96×72 observation"
+        ));
+        let row = |start: &str| -> f64 {
+            let line = table
+                .lines()
+                .find(|l| l.trim_start().starts_with(start))
+                .unwrap_or_else(|| panic!("no row {start:?} in\n{table}"));
+            let fps = line
+                .split(" fps")
+                .next()
+                .and_then(|s| s.rsplit(' ').next())
+                .and_then(|s| s.parse::<f64>().ok())
+                .unwrap_or_else(|| panic!("no rate in {line:?}"));
+            assert!(fps.is_finite() && fps > 0.0, "{line}");
+            fps
+        };
+        row("cpu (1 frames)");
+        let placed_default = if GpuContext::new().unwrap().is_cpu_rasterizer() {
+            "on the host"
+        } else {
+            "in compute passes"
+        };
+        row(&format!("gpu (3 frames, lights {placed_default})"));
+        row("gpu, lights ");
+        for model in ["sh9", "sun-sh9", "lights", "ray-traced", "environment"] {
+            row(&format!("gpu {model} "));
+        }
+        assert!(table.contains("gpu/cpu time per frame: "), "{table}");
+    }
+}
