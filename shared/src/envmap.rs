@@ -13,10 +13,26 @@ use glam::{DVec2, DVec3};
 
 /// Unit direction towards the light for map coordinates `uv` (u, v in [0, 1]).
 pub fn direction_from_uv(uv: DVec2) -> DVec3 {
-    let phi = 2.0 * PI * uv.x;
-    let theta = PI * uv.y;
-    let (sin_t, cos_t) = (libm::sin(theta), libm::cos(theta));
-    DVec3::new(sin_t * libm::sin(phi), cos_t, -sin_t * libm::cos(phi))
+    direction_from_angles(polar_sin_cos(uv.y), azimuth_sin_cos(uv.x))
+}
+
+/// (sin θ, cos θ) of the polar angle θ = πv.
+pub fn polar_sin_cos(v: f64) -> (f64, f64) {
+    let theta = PI * v;
+    (libm::sin(theta), libm::cos(theta))
+}
+
+/// (sin φ, cos φ) of the azimuth φ = 2πu.
+pub fn azimuth_sin_cos(u: f64) -> (f64, f64) {
+    let phi = 2.0 * PI * u;
+    (libm::sin(phi), libm::cos(phi))
+}
+
+/// The direction from the sines and cosines of θ and φ: what
+/// `direction_from_uv` gives, without the trigonometry (a map's rows share
+/// θ and its columns φ, so a whole map needs W + H pairs, not W·H).
+pub fn direction_from_angles((sin_t, cos_t): (f64, f64), (sin_p, cos_p): (f64, f64)) -> DVec3 {
+    DVec3::new(sin_t * sin_p, cos_t, -sin_t * cos_p)
 }
 
 /// Map coordinates of direction `d` (need not be normalised): u in [0, 1), v in [0, 1].

@@ -111,9 +111,15 @@ pub(super) fn texels(env: &Environment) -> (Vec<Texel>, u32, u32) {
     let img = &env.image;
     let (w, h) = (img.width, img.height);
     let mut out = Vec::with_capacity((w * h) as usize);
+    // Per column φ and per row θ: the same directions as texel_direction
+    // with W + H sines and cosines instead of W·H (this runs every frame).
+    let azimuths: Vec<(f64, f64)> = (0..w)
+        .map(|col| envmap::azimuth_sin_cos(envmap::texel_center_uv(col, 0, w, h).x))
+        .collect();
     for row in 0..h {
         let omega = envmap::texel_solid_angle(row, w, h);
-        for col in 0..w {
+        let polar = envmap::polar_sin_cos(envmap::texel_center_uv(0, row, w, h).y);
+        for (col, &azimuth) in (0..w).zip(&azimuths) {
             let l = img.get(col, row).map(|v| f64::from(v).max(0.0));
             let l = if l.iter().all(|v| v.is_finite()) {
                 l
@@ -122,7 +128,7 @@ pub(super) fn texels(env: &Environment) -> (Vec<Texel>, u32, u32) {
             };
             let power = l.map(|v| v * omega);
             out.push(Texel {
-                direction: envmap::texel_direction(col, row, w, h),
+                direction: envmap::direction_from_angles(polar, azimuth),
                 power,
                 weight: luminance(power),
             });
@@ -288,18 +294,49 @@ fn invert(cdf: &[f64], x: f64) -> (usize, f64) {
     (i, f)
 }
 
+/// Each texel's nearest seed (largest dot product, the first on a tie).
+/// The seeds are searched outwards in y from the texel's: for unit vectors
+/// s·d = 1 − |s − d|²/2 ≤ 1 − (s.y − d.y)²/2, so a seed whose bound is below
+/// the best dot so far (with a margin for rounding) cannot win or tie, nor
+/// can any seed further out in y. The same partition as comparing every
+/// seed, with a fraction of the products.
 fn nearest_partition(texels: &[Texel], seeds: &[DVec3]) -> Vec<u32> {
     use rayon::prelude::*;
+    // Far below the gap between distinct dot products that decide a tie.
+    const MARGIN: f64 = 1e-9;
+    let mut by_y: Vec<(f64, u32, DVec3)> = seeds
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.y, i as u32, *s))
+        .collect();
+    by_y.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     texels
         .par_iter()
         .map(|t| {
+            let d = t.direction;
             let mut best = 0;
             let mut best_dot = f64::NEG_INFINITY;
-            for (i, s) in seeds.iter().enumerate() {
-                let d = s.dot(t.direction);
-                if d > best_dot {
-                    best_dot = d;
-                    best = i as u32;
+            let mut consider = |&(y, i, s): &(f64, u32, DVec3)| {
+                let dy = y - d.y;
+                if 1.0 - 0.5 * dy * dy < best_dot - MARGIN {
+                    return false;
+                }
+                let dot = s.dot(d);
+                if dot > best_dot || (dot == best_dot && i < best) {
+                    best_dot = dot;
+                    best = i;
+                }
+                true
+            };
+            let start = by_y.partition_point(|s| s.0 < d.y);
+            for s in &by_y[start..] {
+                if !consider(s) {
+                    break;
+                }
+            }
+            for s in by_y[..start].iter().rev() {
+                if !consider(s) {
+                    break;
                 }
             }
             best
@@ -422,6 +459,63 @@ mod tests {
     use crate::image::RgbImage;
     use glam::DMat3;
     use std::sync::Arc;
+
+    /// The texels' directions from row and column tables are exactly
+    /// texel_direction's.
+    #[test]
+    fn texel_directions_from_tables_are_exact() {
+        for (w, h) in [(256, 128), (7, 3), (1, 1)] {
+            let env = Environment::new(Arc::new(RgbImage::new(w, h)), DMat3::IDENTITY);
+            let (texels, _, _) = texels(&env);
+            for (k, t) in texels.iter().enumerate() {
+                let (col, row) = (k as u32 % w, k as u32 / w);
+                assert_eq!(t.direction, envmap::texel_direction(col, row, w, h));
+            }
+        }
+    }
+
+    /// The pruned search gives the partition of comparing every seed, ties
+    /// (repeated seeds, seeds at the same height) to the lowest index.
+    #[test]
+    fn nearest_partition_equals_the_exhaustive_search() {
+        let w = 96;
+        let env = Environment::new(Arc::new(RgbImage::new(w, w / 2)), DMat3::IDENTITY);
+        let (texels, _, _) = texels(&env);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for count in [1, 2, 5, 64, 300] {
+            let mut seeds: Vec<DVec3> = (0..count)
+                .map(|_| envmap::direction_from_uv(glam::DVec2::new(next(), next())))
+                .collect();
+            // Ties: a repeated seed, and texel directions themselves.
+            seeds.push(seeds[0]);
+            seeds.push(texels[w as usize * 5 + 3].direction);
+            seeds.push(texels[w as usize * 5 + 3].direction);
+            let exhaustive: Vec<u32> = texels
+                .iter()
+                .map(|t| {
+                    let (mut best, mut best_dot) = (0, f64::NEG_INFINITY);
+                    for (i, s) in seeds.iter().enumerate() {
+                        let d = s.dot(t.direction);
+                        if d > best_dot {
+                            (best, best_dot) = (i as u32, d);
+                        }
+                    }
+                    best
+                })
+                .collect();
+            assert_eq!(
+                nearest_partition(&texels, &seeds),
+                exhaustive,
+                "{count} seeds"
+            );
+        }
+    }
 
     fn env_from(w: u32, f: impl Fn(DVec3) -> [f32; 3]) -> Environment {
         let img = RgbImage::from_fn(w, w / 2, |c, r| f(envmap::texel_direction(c, r, w, w / 2)));
