@@ -105,9 +105,11 @@ fn run(
                 GpuContext::new().expect("these tests need a GPU adapter (lavapipe in CI)"),
                 mesh,
                 Settings {
-                    light_extraction: (which == Which::GpuCompute)
-                        .then_some(LightExtraction::Compute)
-                        .or(settings.light_extraction),
+                    light_extraction: if which == Which::GpuCompute {
+                        Some(LightExtraction::Compute)
+                    } else {
+                        settings.light_extraction
+                    },
                     ..settings.clone()
                 },
                 &scene.capture.observation_camera,

@@ -65,6 +65,11 @@ fn load(s: &Scene, i: usize) -> (LoadedFrame, Environment, Vec<DirectionalLight>
     (f, env, lights)
 }
 
+/// The GPU backend for the scene's mesh and camera.
+fn reconstruction(ctx: GpuContext, s: &Scene, settings: Settings) -> GpuReconstruction {
+    GpuReconstruction::new(ctx, &s.mesh, settings, &s.capture.observation_camera).unwrap()
+}
+
 /// Frame `index` of the scene's capture, as `load` gave it.
 fn frame_of<'a>(s: &'a Scene, index: usize, f: &'a LoadedFrame, env: &'a Environment) -> Frame<'a> {
     Frame {
@@ -82,8 +87,7 @@ fn geometry_atlas_matches_the_cpu_rasterization() {
     for kind in [SceneKind::Convex, SceneKind::Concave] {
         let s = scene(kind, 1);
         let cpu = GeometryAtlas::build(&s.mesh, 128, 128);
-        let g = GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera)
-            .unwrap();
+        let g = reconstruction(gpu(), &s, settings());
         let pos = g.geometry.read_positions(g.context()).unwrap();
         let (centre, _) = s.mesh.bounding_sphere();
         let (mut both, mut differ, mut max_err) = (0usize, 0usize, 0.0f64);
@@ -122,13 +126,7 @@ fn lights_extracted_on_the_host_or_in_compute_give_the_same_atlas() {
             light_extraction: on,
             ..settings()
         };
-        let mut g = GpuReconstruction::new(
-            ctx.clone(),
-            &s.mesh,
-            settings,
-            &s.capture.observation_camera,
-        )
-        .unwrap();
+        let mut g = reconstruction(ctx.clone(), &s, settings);
         for i in 0..4 {
             let (f, env, _) = load(&s, i);
             g.process(&frame_of(&s, i, &f, &env));
@@ -169,9 +167,7 @@ fn id_buffer_and_inverse_texturing_match_the_cpu() {
         let frame = frame_of(&s, 2, &f, &env);
         let cpu = CpuReconstruction::new(s.mesh.clone(), settings());
         let terms = cpu.frame_terms(&frame, &lights);
-        let mut g =
-            GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera)
-                .unwrap();
+        let mut g = reconstruction(gpu(), &s, settings());
         g.fixed_lights = Some(lights.clone());
         g.process(&frame);
         let obs = g.read_observation_atlas().unwrap();
@@ -214,17 +210,15 @@ fn irradiance_atlas_matches_the_cpu_up_to_shadow_map_resolution() {
         let (f, env, lights) = load(&s, 1);
         let frame = frame_of(&s, 1, &f, &env);
         let terms = CpuReconstruction::new(s.mesh.clone(), settings()).frame_terms(&frame, &lights);
-        let mut g = GpuReconstruction::new(
+        let mut g = reconstruction(
             gpu(),
-            &s.mesh,
+            &s,
             Settings {
                 shadow_tile: tile,
                 pcf,
                 ..settings()
             },
-            &s.capture.observation_camera,
-        )
-        .unwrap();
+        );
         g.fixed_lights = Some(lights.clone());
         g.process(&frame);
         let e = g.read_irradiance().unwrap();
@@ -290,13 +284,7 @@ fn irradiance_with_and_without_subgroups_agrees_on_the_observed_texels() {
                     pcf,
                     ..settings()
                 };
-                let mut g = GpuReconstruction::new(
-                    ctx.clone(),
-                    &s.mesh,
-                    settings,
-                    &s.capture.observation_camera,
-                )
-                .unwrap();
+                let mut g = reconstruction(ctx.clone(), &s, settings);
                 g.fixed_lights = Some(lights.clone());
                 g.process(&frame);
                 (
@@ -420,8 +408,7 @@ fn replica_matches_the_cpu_rendering_and_the_golden_image() {
     use rhocap_host::render::{read_png, tone_map, write_png};
     let s = scene(SceneKind::Concave, 6);
     let mut cpu = CpuReconstruction::new(s.mesh.clone(), settings());
-    let mut g =
-        GpuReconstruction::new(gpu(), &s.mesh, settings(), &s.capture.observation_camera).unwrap();
+    let mut g = reconstruction(gpu(), &s, settings());
     for i in 0..6 {
         let (f, env, lights) = load(&s, i);
         let frame = frame_of(&s, i, &f, &env);

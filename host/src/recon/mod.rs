@@ -88,15 +88,6 @@ pub enum LightExtraction {
     Host,
 }
 
-impl std::fmt::Display for LightExtraction {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Compute => "compute",
-            Self::Host => "host",
-        })
-    }
-}
-
 fn default_env_grid() -> u32 {
     64
 }

@@ -55,11 +55,8 @@ var<workgroup> group_counts: array<atomic<u32>, 6>;
 fn cs_fusion(@builtin(workgroup_id) group: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>, @builtin(local_invocation_index) local: u32) {
     let listed = texel_header[0];
     let slot = texel_slot(group, groups, local);
-    var outcome = NOTHING;
     var clamped = false;
-    if (slot < listed) {
-        outcome = fuse(texels[slot], &clamped);
-    }
+    let outcome = fuse_slot(slot, &clamped);
     atomicAdd(&group_counts[outcome], 1u);
     if (outcome == FUSED && clamped) {
         atomicAdd(&group_counts[CLAMPED], 1u);
@@ -77,6 +74,14 @@ fn cs_fusion(@builtin(workgroup_id) group: vec3<u32>, @builtin(num_workgroups) g
             atomicAdd(&stats.counters[0], listed);
         }
     }
+}
+
+// What became of the texel in list slot `slot` (NOTHING past the list).
+fn fuse_slot(slot: u32, clamped: ptr<function, bool>) -> u32 {
+    if (slot < texel_header[0]) {
+        return fuse(texels[slot], clamped);
+    }
+    return NOTHING;
 }
 
 // The ratio's rules and the running mean for texel `index` (observed).

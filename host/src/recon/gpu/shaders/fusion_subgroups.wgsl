@@ -10,13 +10,9 @@ fn ballot_count(bits: vec4<u32>) -> u32 {
 
 @compute @workgroup_size(64)
 fn cs_fusion_subgroups(@builtin(workgroup_id) group: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>, @builtin(local_invocation_index) local: u32, @builtin(subgroup_invocation_id) lane: u32) {
-    let listed = texel_header[0];
     let slot = texel_slot(group, groups, local);
-    var outcome = NOTHING;
     var clamped = false;
-    if (slot < listed) {
-        outcome = fuse(texels[slot], &clamped);
-    }
+    let outcome = fuse_slot(slot, &clamped);
     let fused = ballot_count(subgroupBallot(outcome == FUSED));
     let low = ballot_count(subgroupBallot(outcome == WITHHELD_LOW));
     let implausible = ballot_count(subgroupBallot(outcome == WITHHELD_IMPLAUSIBLE));
@@ -37,6 +33,6 @@ fn cs_fusion_subgroups(@builtin(workgroup_id) group: vec3<u32>, @builtin(num_wor
     }
     // Every listed texel was observed.
     if (slot == 0u) {
-        atomicAdd(&stats.counters[0], listed);
+        atomicAdd(&stats.counters[0], texel_header[0]);
     }
 }
