@@ -9,14 +9,16 @@ use anyhow::Context as _;
 use clap::{Parser, Subcommand, ValueEnum};
 use rhocap_agent::linearise::Response;
 use rhocap_agent::link::queue::QueueLimits;
+use rhocap_agent::link::secure::{SecureTransport, read_key_file};
 use rhocap_agent::link::stream::{StreamOptions, stream};
 use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
 use rhocap_agent::process::LightMapOptions;
 use rhocap_agent::source::replay::{Pace, ReplaySource};
 use rhocap_agent::source::{CameraInfo, CameraSource, SourceSpec};
 use rhocap_shared::framing::encode_envelope;
+use rhocap_shared::secure::LinkKey;
 use rhocap_shared::wire::{
-    CalibrationV1, CameraRole, Capabilities, Envelope, HelloV1, Message, PROTOCOL_VERSION,
+    CalibrationV1, CameraRole, Capabilities, Envelope, HelloV2, Message, PROTOCOL_VERSION,
 };
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -84,6 +86,10 @@ struct StreamArgs {
     serial: Option<String>,
     #[arg(long, default_value_t = 115_200)]
     baud: u32,
+    /// Authenticate and encrypt the link with this key file (the host's
+    /// `rhocap live --key FILE --pair` makes one; copy it here).
+    #[arg(long, value_name = "FILE")]
+    key: Option<PathBuf>,
     /// Also record every captured message (before any drop) to this file.
     #[arg(long)]
     record: Option<PathBuf>,
@@ -241,15 +247,30 @@ fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<d
     })
 }
 
+/// The transport, encrypted under `key` when there is one.
+fn secured<T: Transport + 'static>(inner: T, key: Option<LinkKey>) -> Box<dyn Transport> {
+    match key {
+        Some(key) => Box::new(SecureTransport { inner, key }),
+        None => Box::new(inner),
+    }
+}
+
 fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
-    let mut transport: Box<dyn Transport> = match (&args.tcp, &args.serial) {
-        (Some(address), None) => Box::new(TcpTransport {
-            address: address.clone(),
-        }),
-        (None, Some(path)) => Box::new(SerialTransport {
-            path: path.clone(),
-            baud: args.baud,
-        }),
+    let key = args.key.as_deref().map(read_key_file).transpose()?;
+    let mut transport: Box<dyn Transport> = match (&args.tcp, &args.serial, key) {
+        (Some(address), None, key) => secured(
+            TcpTransport {
+                address: address.clone(),
+            },
+            key,
+        ),
+        (None, Some(path), key) => secured(
+            SerialTransport {
+                path: path.clone(),
+                baud: args.baud,
+            },
+            key,
+        ),
         _ => anyhow::bail!("name the link: --tcp HOST:PORT or --serial DEV"),
     };
     // A bad layout fails before any camera is opened.
@@ -329,13 +350,14 @@ fn main() -> std::process::ExitCode {
             Ok(())
         }
         Command::Hello { name } => {
-            let hello = HelloV1 {
+            let hello = HelloV2 {
                 protocol_version: PROTOCOL_VERSION,
                 agent_name: name,
                 capabilities: capabilities(),
                 max_frame_bytes: rhocap_agent::link::stream::MAX_FRAME_BYTES,
+                session_id: None,
             };
-            let bytes = encode_envelope(&Envelope::new(0, Message::HelloV1(hello)));
+            let bytes = encode_envelope(&Envelope::new(0, Message::HelloV2(hello)));
             std::io::stdout().write_all(&bytes).map_err(Into::into)
         }
         Command::Stream(args) => stream_command(args),

@@ -216,7 +216,7 @@ fn the_agent_handshake_decodes_on_the_host_side() {
     });
     assert_eq!(got.len(), 1);
     match &got[0].message {
-        Message::HelloV1(h) => {
+        Message::HelloV2(h) => {
             assert_eq!(h.protocol_version, PROTOCOL_VERSION);
             assert_eq!(h.agent_name, "board-7");
         }

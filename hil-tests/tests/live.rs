@@ -515,3 +515,88 @@ fn live_serial_adapter_unplugged_mid_stream_then_the_agent_reconnects() {
         "MAE {mae}, coverage {coverage}"
     );
 }
+
+/// Blocks until the host closes `s` (it refused the connection).
+fn closed_by_host(mut s: std::net::TcpStream) {
+    use std::io::Read as _;
+    s.set_read_timeout(Some(WAIT)).unwrap();
+    let mut buf = [0u8; 64];
+    while let Ok(n) = s.read(&mut buf) {
+        if n == 0 {
+            break;
+        }
+    }
+}
+
+#[test]
+fn live_encrypted_link_serves_the_agent_past_a_silent_client_and_a_stranger() {
+    use rhocap_shared::secure::{Initiator, KEY_FILE_TAG, LinkKey};
+    use std::io::Write as _;
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let key = s.dir.join("link.key");
+    let mut extra = live_args(&s, &out);
+    extra.extend(["--key".into(), key.clone().into(), "--pair".into()]);
+    let (live, port) = start_live_tcp(&refs(&extra));
+    // Pairing wrote the key, for its owner's eyes only.
+    let text = std::fs::read_to_string(&key).unwrap();
+    assert!(text.starts_with(KEY_FILE_TAG), "{text}");
+    use std::os::unix::fs::PermissionsExt as _;
+    assert_eq!(
+        std::fs::metadata(&key).unwrap().permissions().mode() & 0o777,
+        0o600
+    );
+    // Connects first and says nothing, for the whole session.
+    let silent = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    // Someone with another key: refused at the handshake.
+    let mut stranger = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let (_, init) = Initiator::start(&LinkKey::generate().unwrap()).unwrap();
+    stranger.write_all(&init).unwrap();
+    closed_by_host(stranger);
+    let a = agent(
+        &s,
+        &[
+            "--tcp",
+            &format!("127.0.0.1:{port}"),
+            "--key",
+            key.to_str().unwrap(),
+        ],
+        &LOSSLESS,
+    );
+    let (_, agent_err) = finish_ok(a, "agent");
+    assert!(agent_err.contains("(encrypted): connected"), "{agent_err}");
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
+    assert!(stdout.contains("ended: the agent said goodbye"), "{stdout}");
+    assert!(stdout.contains("link (encrypted)"), "{stdout}");
+    // Encryption changes nothing of what arrives.
+    let (mae, _) = accuracy(&out, &s.cap);
+    let offline = offline_mae(&s);
+    assert!(
+        (mae - offline).abs() < 1e-6,
+        "live {mae} vs offline {offline}"
+    );
+    let l = json(&out.join("live.json"));
+    assert_eq!(l["encrypted"], true);
+    assert_eq!(l["connections"], 1, "{l}");
+    assert_eq!(l["handshakes_failed"], 1, "{l}");
+    assert_eq!(l["messages_missing"], 0, "{l}");
+    assert!(l["session_id"].is_u64(), "{l}");
+    drop(silent);
+
+    // Beyond loopback only with a key; pairing never replaces a key.
+    let refused = |extra: &[&str], why: &str| {
+        let mut a: Vec<OsString> = ["live"].map(OsString::from).to_vec();
+        a.extend(extra.iter().map(OsString::from));
+        a.extend(live_args(&s, &s.dir.join("refused")));
+        let o = run("rhocap", &refs(&a), false);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(why), "{extra:?}: {err}");
+    };
+    refused(&["--tcp", "0.0.0.0:0"], "needs an authenticated link");
+    refused(
+        &["--key", key.to_str().unwrap(), "--pair"],
+        "never replaces a file",
+    );
+    assert_eq!(std::fs::read_to_string(&key).unwrap(), text);
+}

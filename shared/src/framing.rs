@@ -517,8 +517,8 @@ mod tests {
         );
         // A newer peer's unknown variant is still reported as a version problem.
         assert!(matches!(
-            decode_envelope(&[3, 0, 200]),
-            Err(ProtocolError::NewerVersion { found: 3, .. })
+            decode_envelope(&[PROTOCOL_VERSION as u8 + 1, 0, 200]),
+            Err(ProtocolError::NewerVersion { found, .. }) if found == PROTOCOL_VERSION + 1
         ));
         assert!(matches!(
             decode_envelope(&[1, 0, 200]),

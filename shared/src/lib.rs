@@ -12,6 +12,7 @@
 //! - [`wire`]: the versioned postcard message types.
 //! - [`framing`]: COBS + CRC-32 stream framing with a resynchronising decoder.
 //! - [`recording`]: the recording file format (header + the same framed stream).
+//! - `secure` (feature `secure`): the link's Noise handshake and encrypted records.
 #![cfg_attr(not(feature = "std"), no_std)]
 
 extern crate alloc;
@@ -23,4 +24,6 @@ pub mod framing;
 pub mod pose;
 pub mod radiance;
 pub mod recording;
+#[cfg(feature = "secure")]
+pub mod secure;
 pub mod wire;

@@ -17,8 +17,9 @@ use serde::{Deserialize, Serialize};
 use crate::camera::Calibration;
 use crate::pose::mat4_from_rows;
 
-/// Version of the message set this build sends and understands. 2 added [`LinkStatsV1`].
-pub const PROTOCOL_VERSION: u16 = 2;
+/// Version of the message set this build sends and understands. 2 added [`LinkStatsV1`],
+/// 3 [`HelloV2`] (the agent's session id).
+pub const PROTOCOL_VERSION: u16 = 3;
 
 /// One message on the wire (or in a recording), with the sender's protocol version and a
 /// per-sender sequence number so the receiver can spot gaps.
@@ -53,6 +54,25 @@ pub enum Message {
     ByeV1,
     /// Since protocol version 2.
     LinkStatsV1(LinkStatsV1),
+    /// Since protocol version 3: [`HelloV1`] with the agent's session id.
+    HelloV2(HelloV2),
+}
+
+impl Message {
+    /// The hello of either version, as the newest one (a [`HelloV1`] has no session id).
+    pub fn hello(&self) -> Option<HelloV2> {
+        match self {
+            Self::HelloV1(h) => Some(HelloV2 {
+                protocol_version: h.protocol_version,
+                agent_name: h.agent_name.clone(),
+                capabilities: h.capabilities,
+                max_frame_bytes: h.max_frame_bytes,
+                session_id: None,
+            }),
+            Self::HelloV2(h) => Some(h.clone()),
+            _ => None,
+        }
+    }
 }
 
 /// First message from the agent.
@@ -64,6 +84,21 @@ pub struct HelloV1 {
     /// Largest framed payload (postcard bytes) the agent will send; the host sizes its
     /// [`crate::framing::FrameDecoder`] with it.
     pub max_frame_bytes: u32,
+}
+
+/// First message from the agent, since protocol version 3.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HelloV2 {
+    pub protocol_version: u16,
+    pub agent_name: String,
+    pub capabilities: Capabilities,
+    /// As in [`HelloV1`].
+    pub max_frame_bytes: u32,
+    /// Drawn at random when the agent starts streaming and sent again on every reconnect:
+    /// the host's session belongs to the first id it hears, and a connection with another
+    /// id is a stranger's. Not a secret (the link key is): it tells one agent run from
+    /// another, so a restarted or second agent cannot join a session that is not its own.
+    pub session_id: Option<u64>,
 }
 
 /// What the agent can do (a struct of bools rather than bit flags so it reads in logs).
@@ -525,6 +560,13 @@ pub(crate) mod tests {
                 messages_sent: 1234,
                 reconnects: 1,
             }),
+            Message::HelloV2(HelloV2 {
+                protocol_version: PROTOCOL_VERSION,
+                agent_name: "board-7".to_string(),
+                capabilities: Capabilities::default(),
+                max_frame_bytes: 1 << 24,
+                session_id: Some(0x0123_4567_89ab_cdef),
+            }),
         ]
     }
 
@@ -549,7 +591,7 @@ pub(crate) mod tests {
         // postcard writes the variant index first: these numbers are the wire format.
         let msgs = sample_messages();
         let index = |m: &Message| postcard::to_allocvec(m).unwrap()[0];
-        let expected = [0u8, 1, 1, 2, 3, 4, 5, 6, 7];
+        let expected = [0u8, 1, 1, 2, 3, 4, 5, 6, 7, 8];
         for (m, e) in msgs.iter().zip(expected) {
             assert_eq!(index(m), e, "{m:?}");
         }

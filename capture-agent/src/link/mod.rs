@@ -2,5 +2,6 @@
 //! streaming loop that joins a camera source to them.
 
 pub mod queue;
+pub mod secure;
 pub mod stream;
 pub mod transport;

@@ -2,7 +2,8 @@
 //! bounded [`SendQueue`] between them.
 //!
 //! Every (re)connection starts with a flush byte, the handshake
-//! ([`HelloV1`] with the protocol version), the calibrations, the latest
+//! ([`HelloV2`] with the protocol version and this run's session id, the
+//! same on every reconnect, so the host knows its agent), the calibrations, the latest
 //! light frame (a new host connection needs one before any observation is
 //! usable) and the counters; then the message whose write the link cut,
 //! if any, and messages in queue order. Sequence numbers run on across
@@ -20,7 +21,7 @@ use crate::source::{CameraSource, SourceItem};
 use rhocap_shared::framing::encode_envelope;
 use rhocap_shared::recording::recording_header;
 use rhocap_shared::wire::{
-    CameraRole, Capabilities, Envelope, ErrorCode, HelloV1, LinkStatsV1, Message, PROTOCOL_VERSION,
+    CameraRole, Capabilities, Envelope, ErrorCode, HelloV2, LinkStatsV1, Message, PROTOCOL_VERSION,
     WireError,
 };
 use std::io::Write;
@@ -164,6 +165,19 @@ impl Recorder {
     }
 }
 
+/// A fresh id for this run's session: random, not secret (std's hasher keys come from the
+/// system's random source).
+fn new_session_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos()),
+    );
+    h.finish()
+}
+
 /// Streams `source` over `transport` until the source ends (or `stop` is
 /// set), then sends the counters and a goodbye.
 pub fn stream(
@@ -193,11 +207,12 @@ pub fn stream(
             Some((camera, o.clone()))
         }
     };
-    let hello = Message::HelloV1(HelloV1 {
+    let hello = Message::HelloV2(HelloV2 {
         protocol_version: PROTOCOL_VERSION,
         agent_name: options.agent_name.clone(),
         capabilities: capabilities(source.as_ref(), options.record.is_some()),
         max_frame_bytes: MAX_FRAME_BYTES,
+        session_id: Some(new_session_id()),
     });
     let calibrations: Vec<Message> = source
         .cameras()
@@ -610,7 +625,7 @@ mod tests {
     fn kinds(envs: &[Envelope]) -> Vec<&'static str> {
         envs.iter()
             .map(|e| match &e.message {
-                Message::HelloV1(_) => "hello",
+                Message::HelloV1(_) | Message::HelloV2(_) => "hello",
                 Message::CalibrationV1(_) => "calibration",
                 Message::EnvironmentFrameV1(_) => "env",
                 Message::ObservationFrameV1(_) => "obs",
@@ -644,10 +659,11 @@ mod tests {
         assert_eq!(k[..3], ["hello", "calibration", "stats"]);
         assert_eq!(k[k.len() - 2..], ["stats", "bye"]);
         assert_eq!(k.iter().filter(|k| **k == "obs").count(), 2);
-        let Message::HelloV1(h) = &envs[0].message else {
+        let Message::HelloV2(h) = &envs[0].message else {
             unreachable!()
         };
         assert_eq!(h.protocol_version, PROTOCOL_VERSION);
+        assert!(h.session_id.is_some());
         assert!(h.capabilities.observation_camera && h.capabilities.f16_frames);
         for (i, e) in envs.iter().enumerate() {
             assert_eq!(e.seq, i as u32);
@@ -686,6 +702,10 @@ mod tests {
         assert_eq!(k[..2], ["hello", "calibration"]);
         // Sequence numbers run on: the gap is what the cut lost.
         assert!(second[0].seq > first.last().unwrap().seq);
+        // The same session: the host tells its agent's reconnect from a stranger by it.
+        let id = |e: &Envelope| e.message.hello().and_then(|h| h.session_id);
+        assert!(id(&first[0]).is_some());
+        assert_eq!(id(&first[0]), id(&second[0]));
         assert_eq!(*k.last().unwrap(), "bye");
         // The last light frame reaches the new connection.
         let last_env = second.iter().rev().find_map(|e| match &e.message {
@@ -697,32 +717,39 @@ mod tests {
 
     #[test]
     fn wherever_a_cut_falls_nothing_captured_is_lost_and_no_number_skipped() {
-        // One stream's bytes, to cut it inside each of its messages.
+        // One stream's bytes, to cut it inside each of its messages. No
+        // periodic counters: how many a run sends would depend on its speed.
         let lossless = StreamOptions {
             limits: QueueLimits {
                 max_observation_frames: 16,
                 max_light_frames: 16,
                 max_small_messages: 1000,
             },
+            stats_interval: Duration::from_secs(3600),
             ..quick()
         };
         let (source, _) = script(6);
         let mut t = MemoryTransport::default();
         stream(source, &mut t, &lossless, &AtomicBool::new(false)).unwrap();
         let whole = t.with(|s| s.connections[0].clone());
-        // Flush byte, hello, calibration, counters: a cut inside them is a
-        // first connection that never came up, not a reconnect.
-        let handshake = 1 + decode(&whole).0[..3]
+        // The counters carry a timestamp whose varint may be a few bytes
+        // shorter in another run: cut only where every run still has bytes.
+        let (all, _) = decode(&whole);
+        let tail = all[all.len() - 2..]
             .iter()
             .map(|e| encode_envelope(e).len())
             .sum::<usize>();
-        for cut in (1..whole.len()).step_by(37) {
+        for cut in (1..whole.len() - tail).step_by(37) {
             let (source, _) = script(6);
             let mut t = MemoryTransport::default();
             t.with(|s| s.cut_after_bytes = Some(cut));
             let s = stream(source, &mut t, &lossless, &AtomicBool::new(false)).unwrap();
             let conns = t.with(|s| s.connections.clone());
-            let reconnects = u32::from(cut >= handshake);
+            // Flush byte, hello, calibration, counters: a cut inside them is
+            // a first connection that never came up, not a reconnect. Read
+            // from this run's own bytes, whose lengths are its own.
+            let (first, _) = decode(&conns[0]);
+            let reconnects = u32::from(first.len() >= 3);
             assert_eq!(
                 (conns.len(), s.stats.reconnects),
                 (2, reconnects),

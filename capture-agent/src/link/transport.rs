@@ -2,16 +2,30 @@
 //! tests) memory. A transport opens a fresh writer each time the link has
 //! to be (re)established.
 
-use std::io::{self, Write};
+use std::io::{self, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 pub type LinkWriter = Box<dyn Write + Send>;
+/// The link's way back, read only during an authenticated link's handshake.
+pub type LinkReader = Box<dyn Read + Send>;
+
+/// How long a link's reader waits for the host's answer in a handshake.
+pub const HANDSHAKE_READ_TIMEOUT: Duration = Duration::from_secs(5);
 
 pub trait Transport: Send {
     /// Opens the link (again). Errors are retried by the caller with backoff.
     fn open(&mut self) -> io::Result<LinkWriter>;
+    /// Opens the link with its way back, for a handshake the host answers
+    /// ([`super::secure::SecureTransport`]). Reads time out after
+    /// [`HANDSHAKE_READ_TIMEOUT`] or sooner.
+    fn open_duplex(&mut self) -> io::Result<(LinkWriter, LinkReader)> {
+        Err(io::Error::new(
+            io::ErrorKind::Unsupported,
+            format!("{}: this link has no way back", self.describe()),
+        ))
+    }
     /// For messages: `tcp:host:port`, `serial:/dev/ttyUSB0@115200`.
     fn describe(&self) -> String;
 }
@@ -21,20 +35,33 @@ pub struct TcpTransport {
     pub address: String,
 }
 
-impl Transport for TcpTransport {
-    fn open(&mut self) -> io::Result<LinkWriter> {
+impl TcpTransport {
+    fn connect(&self) -> io::Result<TcpStream> {
         let mut last = io::Error::new(io::ErrorKind::NotFound, "address resolves to nothing");
         for addr in self.address.to_socket_addrs()? {
             match TcpStream::connect_timeout(&addr, Duration::from_secs(3)) {
                 Ok(s) => {
                     // Frames are written whole; waiting to coalesce only adds latency.
                     s.set_nodelay(true)?;
-                    return Ok(Box::new(s));
+                    return Ok(s);
                 }
                 Err(e) => last = e,
             }
         }
         Err(last)
+    }
+}
+
+impl Transport for TcpTransport {
+    fn open(&mut self) -> io::Result<LinkWriter> {
+        Ok(Box::new(self.connect()?))
+    }
+
+    fn open_duplex(&mut self) -> io::Result<(LinkWriter, LinkReader)> {
+        let s = self.connect()?;
+        let r = s.try_clone()?;
+        r.set_read_timeout(Some(HANDSHAKE_READ_TIMEOUT))?;
+        Ok((Box::new(s), Box::new(r)))
     }
 
     fn describe(&self) -> String {
@@ -48,14 +75,27 @@ pub struct SerialTransport {
     pub baud: u32,
 }
 
+impl SerialTransport {
+    /// `timeout`: a write that makes no progress for this long means the line is gone.
+    fn port(&self, timeout: Duration) -> io::Result<serialport::TTYPort> {
+        serialport::new(&self.path, self.baud)
+            .timeout(timeout)
+            .open_native()
+            .map_err(io::Error::from)
+    }
+}
+
 impl Transport for SerialTransport {
     fn open(&mut self) -> io::Result<LinkWriter> {
-        let port = serialport::new(&self.path, self.baud)
-            // A write that makes no progress for this long means the line is gone.
-            .timeout(Duration::from_secs(10))
-            .open_native()
+        Ok(Box::new(self.port(Duration::from_secs(10))?))
+    }
+
+    fn open_duplex(&mut self) -> io::Result<(LinkWriter, LinkReader)> {
+        let w = self.port(Duration::from_secs(10))?;
+        let mut r = w.try_clone_native().map_err(io::Error::from)?;
+        serialport::SerialPort::set_timeout(&mut r, HANDSHAKE_READ_TIMEOUT)
             .map_err(io::Error::from)?;
-        Ok(Box::new(port))
+        Ok((Box::new(w), Box::new(r)))
     }
 
     fn describe(&self) -> String {

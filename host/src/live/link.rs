@@ -1,5 +1,5 @@
 //! The host's end of the agent's link: a TCP listener or a serial device,
-//! read on a thread of its own and decoded into envelopes.
+//! read on threads of its own and decoded into envelopes.
 //!
 //! Network input is untrusted: damaged frames are counted and skipped (the
 //! framing resynchronises at the next delimiter), frames over the size
@@ -8,25 +8,55 @@
 //! the pipeline through a bounded channel, so a host slower than the link
 //! stops reading and the back-pressure reaches the agent (which then drops
 //! observation frames rather than the host growing without bound).
+//!
+//! The session has one owner. With a link key (`--key`), every connection
+//! must complete the Noise handshake of [`rhocap_shared::secure`] and is
+//! read as encrypted records; without one (loopback, or serial, only) it is
+//! read as it comes. Either way a TCP connection is *admitted* only once its
+//! hello has arrived, within [`HANDSHAKE_DEADLINE`], on a thread of its own
+//! (at most [`MAX_PENDING_CONNECTIONS`] at once), so a client that connects
+//! and says nothing never holds the agent up. The first hello's session id
+//! owns the session; the owner's reconnect replaces its old connection
+//! (which may be half-open), and a connection or hello with another id is a
+//! stranger's: refused and counted, nothing of it reaches the session.
 
-use rhocap_shared::framing::{FrameDecoder, FrameError, decode_envelope, encode_frame};
+use rhocap_shared::framing::{
+    FrameDecoder, FrameError, ProtocolError, decode_envelope, encode_frame,
+};
 use rhocap_shared::recording::recording_header;
-use rhocap_shared::wire::{Envelope, LinkStatsV1, Message};
+use rhocap_shared::secure::{Channel, LinkKey, MAX_RECORD_BYTES, Record, parse_record, respond};
+use rhocap_shared::wire::{Envelope, HelloV2, LinkStatsV1, Message};
 use serde::Serialize;
 use std::io::{Read, Write};
-use std::net::TcpListener;
+use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::SyncSender;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{RecvTimeoutError, SyncSender, TryRecvError};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Envelopes waiting for the pipeline (a few frames: the back-pressure point).
 pub const CHANNEL_DEPTH: usize = 8;
+/// A TCP connection's time to authenticate and say hello.
+pub const HANDSHAKE_DEADLINE: Duration = Duration::from_secs(5);
+/// Connections in their handshake at once; more are closed at once, counted.
+pub const MAX_PENDING_CONNECTIONS: usize = 16;
+/// Plaintext a connection may send before its hello.
+const MAX_BYTES_BEFORE_HELLO: usize = 64 << 10;
+/// Characters kept of a peer's name and of each error it reports.
+pub const MAX_PEER_NAME_CHARS: usize = 64;
+pub const MAX_PEER_ERROR_CHARS: usize = 512;
+/// Errors the agent reported that are kept (the rest are counted).
+pub const MAX_AGENT_ERRORS: usize = 32;
+/// Warnings kept (the rest are counted).
+pub const MAX_WARNINGS: usize = 100;
+/// A jump in sequence numbers beyond this is a reset, not a count of lost messages.
+const MAX_PLAUSIBLE_GAP: u32 = 1 << 20;
 
 /// What the link saw, for the log, `live.json` and the report.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct LinkCounters {
+    /// The agent's connections admitted into the session.
     pub connections: u64,
     pub messages: u64,
     /// Frames whose COBS or CRC was wrong (damaged on the line).
@@ -37,28 +67,93 @@ pub struct LinkCounters {
     pub messages_undecodable: u64,
     /// Messages missing by sequence number (lost on the link).
     pub messages_missing: u64,
+    /// Sequence numbers that went back or jumped implausibly far (not counted as missing).
+    pub sequence_resets: u64,
     /// Connections that ended inside a frame.
     pub connections_cut_mid_frame: u64,
+    /// Whether the link is authenticated and encrypted (`--key`).
+    pub encrypted: bool,
+    /// The session's owner: the first hello's session id (none from a protocol-2 agent).
+    pub session_id: Option<u64>,
+    /// Connections refused: the Noise handshake failed (no key, another key, not Noise).
+    pub handshakes_failed: u64,
+    /// Connections refused: no hello within the deadline, or something else first.
+    pub connections_without_hello: u64,
+    /// Connections closed at once: too many were in their handshake.
+    pub connections_refused_busy: u64,
+    /// Connections refused: another agent session's hello.
+    pub strangers_refused: u64,
+    /// Messages refused on a line (serial) after another session's hello.
+    pub stranger_messages: u64,
+    /// Encrypted records refused: damaged, not decrypting, replayed, or before a handshake.
+    pub records_rejected: u64,
+    /// Connections of the owner replaced by its newer one (the old was likely half-open).
+    pub connections_replaced: u64,
+    /// The agent's name (control characters removed, shortened).
     pub agent_name: Option<String>,
     /// The agent's latest counters (its drops).
     pub agent: Option<LinkStatsV1>,
-    /// Errors the agent reported (a lost camera).
+    /// Errors the agent reported (a lost camera), cleaned like the name.
     pub agent_errors: Vec<String>,
+    /// Errors beyond [`MAX_AGENT_ERRORS`], counted only.
+    pub agent_errors_dropped: u64,
     /// Messages recorded to `--record`.
     pub recorded_messages: u64,
     pub warnings: Vec<String>,
+    /// Warnings beyond [`MAX_WARNINGS`], counted only.
+    pub warnings_dropped: u64,
     /// How the stream ended.
     pub ended: Option<String>,
 }
 
-/// Bytes → envelopes, counting what is wrong; optionally recording every
-/// intact frame as it came.
+impl LinkCounters {
+    /// Keeps the first [`MAX_WARNINGS`] warnings and counts the rest.
+    pub fn warn(&mut self, w: String) {
+        if self.warnings.len() < MAX_WARNINGS {
+            self.warnings.push(w);
+        } else {
+            self.warnings_dropped += 1;
+        }
+    }
+
+    /// An error the agent reported: cleaned, kept up to [`MAX_AGENT_ERRORS`].
+    pub fn agent_error(&mut self, e: &str) -> Option<String> {
+        if self.agent_errors.len() >= MAX_AGENT_ERRORS {
+            self.agent_errors_dropped += 1;
+            return None;
+        }
+        let e = peer_text(e, MAX_PEER_ERROR_CHARS);
+        self.agent_errors.push(e.clone());
+        Some(e)
+    }
+}
+
+/// A peer's text made safe for a terminal and a file: control characters
+/// (escape sequences, newlines) become spaces, and it is cut at `max_chars`.
+pub fn peer_text(s: &str, max_chars: usize) -> String {
+    let mut out: String = s
+        .chars()
+        .take(max_chars)
+        .map(|c| if c.is_control() { ' ' } else { c })
+        .collect();
+    if s.chars().nth(max_chars).is_some() {
+        out.push('…');
+    }
+    out
+}
+
+/// Bytes → envelopes, counting what is wrong; the session's gate (only its
+/// owner's messages pass); optionally recording every message that passes.
 pub struct StreamDecoder {
     frames: FrameDecoder,
     max_frame_bytes: usize,
     last_seq: Option<u32>,
     recorder: Option<(PathBuf, std::io::BufWriter<std::fs::File>)>,
     warned_version: bool,
+    /// The owner's session id, once a hello has named it.
+    owner: Option<Option<u64>>,
+    /// A stranger's hello came last on this connection: drop until the owner's.
+    refusing: bool,
 }
 
 impl std::fmt::Debug for StreamDecoder {
@@ -75,6 +170,8 @@ impl StreamDecoder {
             last_seq: None,
             recorder: None,
             warned_version: false,
+            owner: None,
+            refusing: false,
         }
     }
 
@@ -87,52 +184,78 @@ impl StreamDecoder {
         Ok(())
     }
 
-    /// Decodes bytes in any chunking; each envelope goes to `on_message`.
+    /// Whether `hello` belongs to the session (the first one makes its owner).
+    pub fn admits(&mut self, hello: &HelloV2, counters: &mut LinkCounters) -> bool {
+        match self.owner {
+            None => {
+                self.owner = Some(hello.session_id);
+                counters.session_id = hello.session_id;
+                true
+            }
+            Some(owner) => owner == hello.session_id,
+        }
+    }
+
+    /// Decodes bytes in any chunking; each envelope of the session's owner
+    /// goes to `on_message`.
     pub fn feed(
         &mut self,
         bytes: &[u8],
         counters: &mut LinkCounters,
         mut on_message: impl FnMut(Envelope),
     ) {
-        let (last_seq, recorder, warned) = (
-            &mut self.last_seq,
-            &mut self.recorder,
-            &mut self.warned_version,
-        );
+        let mut decoded = Vec::new();
+        let warned = &mut self.warned_version;
         self.frames.push(bytes, |frame| match frame {
             Ok(payload) => match decode_envelope(payload) {
-                Ok(env) => {
-                    counters.messages += 1;
-                    if let Some(last) = *last_seq
-                        && env.seq > last.wrapping_add(1)
-                    {
-                        counters.messages_missing += u64::from(env.seq - last - 1);
-                    }
-                    *last_seq = Some(env.seq);
-                    if let Some((path, out)) = recorder {
-                        match out.write_all(&encode_frame(payload)) {
-                            Ok(()) => counters.recorded_messages += 1,
-                            Err(e) => {
-                                counters
-                                    .warnings
-                                    .push(format!("{}: recording stopped: {e}", path.display()));
-                                *recorder = None;
-                            }
-                        }
-                    }
-                    on_message(env);
-                }
+                Ok(env) => decoded.push((env, payload.to_vec())),
                 Err(e) => {
                     counters.messages_undecodable += 1;
                     if !*warned {
                         *warned = true;
-                        counters.warnings.push(format!("undecodable message: {e}"));
+                        counters.warn(format!("undecodable message: {}", describe(&e)));
                     }
                 }
             },
             Err(FrameError::Oversize { .. }) => counters.frames_oversize += 1,
             Err(_) => counters.frames_corrupt += 1,
         });
+        for (env, payload) in decoded {
+            if let Some(hello) = env.message.hello() {
+                self.refusing = !self.admits(&hello, counters);
+                if self.refusing {
+                    counters.warn(format!(
+                        "refused another agent session's hello ({}, session {})",
+                        peer_text(&hello.agent_name, MAX_PEER_NAME_CHARS),
+                        session_name(hello.session_id)
+                    ));
+                }
+            }
+            if self.refusing {
+                counters.stranger_messages += 1;
+                continue;
+            }
+            counters.messages += 1;
+            if let Some(last) = self.last_seq {
+                let gap = env.seq.wrapping_sub(last).wrapping_sub(1);
+                if env.seq <= last || gap > MAX_PLAUSIBLE_GAP {
+                    counters.sequence_resets += 1;
+                } else {
+                    counters.messages_missing += u64::from(gap);
+                }
+            }
+            self.last_seq = Some(env.seq);
+            if let Some((path, out)) = &mut self.recorder {
+                match out.write_all(&encode_frame(&payload)) {
+                    Ok(()) => counters.recorded_messages += 1,
+                    Err(e) => {
+                        counters.warn(format!("{}: recording stopped: {e}", path.display()));
+                        self.recorder = None;
+                    }
+                }
+            }
+            on_message(env);
+        }
     }
 
     /// A connection ended: a partial frame is dropped (and counted), the
@@ -142,6 +265,7 @@ impl StreamDecoder {
             counters.connections_cut_mid_frame += 1;
         }
         self.frames = FrameDecoder::new(self.max_frame_bytes);
+        self.refusing = false;
     }
 
     /// Flushes the recording.
@@ -149,11 +273,18 @@ impl StreamDecoder {
         if let Some((path, out)) = &mut self.recorder
             && let Err(e) = out.flush()
         {
-            counters
-                .warnings
-                .push(format!("{}: recording incomplete: {e}", path.display()));
+            counters.warn(format!("{}: recording incomplete: {e}", path.display()));
         }
     }
+}
+
+/// A protocol error as a line: short, whatever the peer put in it.
+fn describe(e: &ProtocolError) -> String {
+    peer_text(&e.to_string(), MAX_PEER_ERROR_CHARS)
+}
+
+fn session_name(id: Option<u64>) -> String {
+    id.map_or_else(|| "without id".into(), |id| format!("{id:016x}"))
 }
 
 /// What the receiving thread hands the pipeline.
@@ -183,118 +314,407 @@ impl LinkInput {
     }
 }
 
-/// Reads connection after connection until the agent says goodbye, `stop`
-/// is set, or the pipeline hangs up.
+/// One connection's bytes as the plaintext message stream: opened from
+/// encrypted records when the link has a key, as they come otherwise.
+struct Conn {
+    peer: String,
+    io: Box<dyn Read + Send>,
+    /// For the handshake's reply.
+    back: Box<dyn Write + Send>,
+    secure: Option<Secure>,
+}
+
+struct Secure {
+    key: LinkKey,
+    records: FrameDecoder,
+    channel: Option<Channel>,
+    /// Handshakes on this connection that did not authenticate.
+    failed: u64,
+}
+
+fn transient(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock
+            | std::io::ErrorKind::TimedOut
+            | std::io::ErrorKind::Interrupted
+    )
+}
+
+impl Conn {
+    fn new(
+        peer: String,
+        io: Box<dyn Read + Send>,
+        back: Box<dyn Write + Send>,
+        key: Option<&LinkKey>,
+    ) -> Self {
+        Self {
+            peer,
+            io,
+            back,
+            secure: key.map(|k| Secure {
+                key: k.clone(),
+                records: FrameDecoder::new(MAX_RECORD_BYTES),
+                channel: None,
+                failed: 0,
+            }),
+        }
+    }
+
+    /// One read (up to the stream's read timeout): the plaintext that
+    /// arrived goes to `out`. `Ok(false)`: the connection ended.
+    fn read_some(
+        &mut self,
+        buf: &mut [u8],
+        out: &mut Vec<u8>,
+        counters: &Mutex<LinkCounters>,
+    ) -> std::io::Result<bool> {
+        let n = match self.io.read(buf) {
+            Ok(0) => return Ok(false),
+            Ok(n) => n,
+            Err(e) if transient(&e) => return Ok(true),
+            Err(e) => return Err(e),
+        };
+        let Some(s) = &mut self.secure else {
+            out.extend_from_slice(&buf[..n]);
+            return Ok(true);
+        };
+        let (mut replies, mut rejected) = (Vec::new(), 0u64);
+        let Secure {
+            key,
+            records,
+            channel,
+            failed,
+        } = s;
+        records.push(&buf[..n], |record| {
+            let Ok(payload) = record else {
+                rejected += 1;
+                return;
+            };
+            match parse_record(payload) {
+                // The agent's (re)connection: on a serial line it comes mid-stream.
+                Ok(Record::Init(_)) => match respond(key, payload) {
+                    Ok((c, reply)) => {
+                        *channel = Some(c);
+                        replies.push(reply);
+                    }
+                    Err(_) => *failed += 1,
+                },
+                Ok(Record::Data { .. }) => match channel.as_mut().map(|c| c.open(payload)) {
+                    Some(Ok(plain)) => out.extend_from_slice(&plain),
+                    _ => rejected += 1,
+                },
+                _ => rejected += 1,
+            }
+        });
+        if rejected > 0 {
+            counters.lock().unwrap().records_rejected += rejected;
+        }
+        for r in replies {
+            self.back.write_all(&r)?;
+            self.back.flush()?;
+        }
+        Ok(true)
+    }
+
+    fn authenticated(&self) -> bool {
+        self.secure.as_ref().is_none_or(|s| s.channel.is_some())
+    }
+}
+
+/// A connection past its handshake and hello, for the session.
+struct Admitted {
+    conn: Conn,
+    hello: HelloV2,
+    /// Everything it sent so far (the hello included), for the decoder.
+    plaintext: Vec<u8>,
+}
+
+/// Why a connection was not admitted.
+enum Refusal {
+    HandshakeFailed,
+    NoHello(String),
+}
+
+/// Reads a connection until its hello (authenticating first with a key),
+/// within [`HANDSHAKE_DEADLINE`].
+fn admit(
+    conn: &mut Conn,
+    counters: &Mutex<LinkCounters>,
+    stop: &AtomicBool,
+) -> Result<(HelloV2, Vec<u8>), Refusal> {
+    let t0 = Instant::now();
+    let mut probe = FrameDecoder::new(MAX_BYTES_BEFORE_HELLO);
+    let mut plaintext = Vec::new();
+    let mut buf = vec![0u8; 1 << 14];
+    let mut first: Option<Result<Envelope, String>> = None;
+    loop {
+        if t0.elapsed() >= HANDSHAKE_DEADLINE || stop.load(Ordering::Relaxed) {
+            return Err(if conn.authenticated() {
+                Refusal::NoHello(format!("no hello within {HANDSHAKE_DEADLINE:?}"))
+            } else {
+                Refusal::HandshakeFailed
+            });
+        }
+        let before = plaintext.len();
+        match conn.read_some(&mut buf, &mut plaintext, counters) {
+            Ok(true) => {}
+            Ok(false) => {
+                return Err(if conn.authenticated() {
+                    Refusal::NoHello("closed before its hello".into())
+                } else {
+                    Refusal::HandshakeFailed
+                });
+            }
+            Err(e) => return Err(Refusal::NoHello(e.to_string())),
+        }
+        if conn.secure.as_ref().is_some_and(|s| s.failed > 0) {
+            return Err(Refusal::HandshakeFailed);
+        }
+        probe.push(&plaintext[before..], |f| {
+            if first.is_none() {
+                first = Some(match f {
+                    Ok(p) => decode_envelope(p).map_err(|e| describe(&e)),
+                    Err(e) => Err(e.to_string()),
+                });
+            }
+        });
+        match first.take() {
+            None if plaintext.len() > MAX_BYTES_BEFORE_HELLO => {
+                return Err(Refusal::NoHello("no hello in its first 64 KiB".into()));
+            }
+            None => {}
+            Some(Ok(env)) => {
+                return match env.message.hello() {
+                    Some(hello) => Ok((hello, plaintext)),
+                    None => Err(Refusal::NoHello("its first message was not a hello".into())),
+                };
+            }
+            Some(Err(e)) => return Err(Refusal::NoHello(format!("its first frame: {e}"))),
+        }
+    }
+}
+
+/// Accepts TCP connections and admits each on a thread of its own.
+fn accept_loop(
+    listener: TcpListener,
+    key: Option<LinkKey>,
+    admitted: SyncSender<Admitted>,
+    counters: Arc<Mutex<LinkCounters>>,
+    stop: Arc<AtomicBool>,
+    session_over: Arc<AtomicBool>,
+) {
+    let pending = Arc::new(AtomicUsize::new(0));
+    while !(stop.load(Ordering::Relaxed) || session_over.load(Ordering::Relaxed)) {
+        let (s, peer) = match listener.accept() {
+            Ok(c) => c,
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            }
+            Err(e) => {
+                counters.lock().unwrap().warn(format!("accept: {e}"));
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
+            }
+        };
+        if pending.load(Ordering::SeqCst) >= MAX_PENDING_CONNECTIONS {
+            counters.lock().unwrap().connections_refused_busy += 1;
+            continue;
+        }
+        let Some(conn) = tcp_conn(s, peer.to_string(), key.as_ref()) else {
+            continue;
+        };
+        pending.fetch_add(1, Ordering::SeqCst);
+        let (in_flight, admitted, counters, stop) = (
+            pending.clone(),
+            admitted.clone(),
+            counters.clone(),
+            stop.clone(),
+        );
+        let spawned = std::thread::Builder::new()
+            .name("rhocap-handshake".into())
+            .spawn(move || {
+                let mut conn = conn;
+                let result = admit(&mut conn, &counters, &stop);
+                in_flight.fetch_sub(1, Ordering::SeqCst);
+                // Counted before the connection closes (when it is refused).
+                match result {
+                    // The session takes it (or has ended).
+                    Ok((hello, plaintext)) => drop(admitted.send(Admitted {
+                        conn,
+                        hello,
+                        plaintext,
+                    })),
+                    Err(Refusal::HandshakeFailed) => {
+                        let mut c = counters.lock().unwrap();
+                        c.handshakes_failed += 1;
+                        c.warn(format!(
+                            "{peer}: refused: the handshake did not authenticate"
+                        ));
+                    }
+                    Err(Refusal::NoHello(why)) => {
+                        let mut c = counters.lock().unwrap();
+                        c.connections_without_hello += 1;
+                        c.warn(format!("{peer}: refused: {why}"));
+                    }
+                }
+            });
+        if spawned.is_err() {
+            pending.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+}
+
+fn tcp_conn(s: TcpStream, peer: String, key: Option<&LinkKey>) -> Option<Conn> {
+    // Short timeouts let the threads notice deadlines and Ctrl-C.
+    let ok = s.set_nonblocking(false).is_ok()
+        && s.set_read_timeout(Some(Duration::from_millis(200))).is_ok()
+        && s.set_write_timeout(Some(Duration::from_secs(2))).is_ok();
+    let back = s.try_clone().ok().filter(|_| ok)?;
+    Some(Conn::new(peer, Box::new(s), Box::new(back), key))
+}
+
+fn serial_conn(path: &str, baud: u32, key: Option<&LinkKey>) -> serialport::Result<Conn> {
+    let port = serialport::new(path, baud)
+        .timeout(Duration::from_millis(200))
+        .open_native()?;
+    let back = port.try_clone_native()?;
+    Ok(Conn::new(
+        path.to_owned(),
+        Box::new(port),
+        Box::new(back),
+        key,
+    ))
+}
+
+/// How reading a connection went.
+enum Flow {
+    Go,
+    /// The agent said goodbye, or the pipeline hung up: the session is over.
+    Done,
+}
+
+/// Decodes plaintext and hands the owner's envelopes to the pipeline.
+fn forward(
+    plaintext: &[u8],
+    decoder: &mut StreamDecoder,
+    counters: &Mutex<LinkCounters>,
+    tx: &SyncSender<LinkEvent>,
+) -> Flow {
+    let mut envelopes = Vec::new();
+    decoder.feed(plaintext, &mut counters.lock().unwrap(), |env| {
+        envelopes.push(env)
+    });
+    for env in envelopes {
+        let bye = env.message == Message::ByeV1;
+        // Blocks while the pipeline is busy: the back-pressure.
+        if tx.send(LinkEvent::Message(Box::new(env))).is_err() || bye {
+            return Flow::Done;
+        }
+    }
+    Flow::Go
+}
+
+/// Serves the session until the agent says goodbye, `stop` is set, or the
+/// pipeline hangs up. `key`: the link's key; without one connections are
+/// read unauthenticated (the caller allows that on loopback and serial only).
 pub fn receive(
     input: LinkInput,
     mut decoder: StreamDecoder,
     tx: SyncSender<LinkEvent>,
     counters: Arc<Mutex<LinkCounters>>,
     stop: Arc<AtomicBool>,
+    key: Option<LinkKey>,
 ) {
+    counters.lock().unwrap().encrypted = key.is_some();
     let mut buf = vec![0u8; 1 << 16];
     let mut backoff = Duration::from_millis(20);
+    let (admitted_tx, admitted_rx) = std::sync::mpsc::sync_channel::<Admitted>(1);
+    let session_over = Arc::new(AtomicBool::new(false));
+    let serial = match input {
+        LinkInput::Tcp(listener) => {
+            let (key, c, stop, over) = (
+                key.clone(),
+                counters.clone(),
+                stop.clone(),
+                session_over.clone(),
+            );
+            let spawned = std::thread::Builder::new()
+                .name("rhocap-accept".into())
+                .spawn(move || accept_loop(listener, key, admitted_tx, c, stop, over));
+            if let Err(e) = spawned {
+                counters.lock().unwrap().warn(format!("accept thread: {e}"));
+                return;
+            }
+            None
+        }
+        LinkInput::Serial { path, baud } => Some((path, baud)),
+    };
+    let mut current: Option<Conn> = None;
+    let mut plaintext = Vec::new();
     loop {
         if stop.load(Ordering::Relaxed) {
             break;
         }
-        let (mut reader, peer): (Box<dyn Read>, String) = match &input {
-            LinkInput::Tcp(listener) => match listener.accept() {
-                Ok((s, peer)) => {
-                    // Short timeouts let the thread notice Ctrl-C.
-                    let ok = s.set_nonblocking(false).is_ok()
-                        && s.set_read_timeout(Some(Duration::from_millis(200))).is_ok();
-                    if !ok {
-                        continue;
-                    }
-                    (Box::new(s), peer.to_string())
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    std::thread::sleep(Duration::from_millis(20));
-                    continue;
+        // A newly admitted connection: the owner's replaces the current one.
+        let next = match (&serial, current.is_some()) {
+            (Some(_), _) => None,
+            (None, false) => match admitted_rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(a) => Some(a),
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => break,
+            },
+            (None, true) => match admitted_rx.try_recv() {
+                Ok(a) => Some(a),
+                Err(TryRecvError::Empty) => None,
+                Err(TryRecvError::Disconnected) => break,
+            },
+        };
+        if let Some(a) = next {
+            if let Flow::Done = take_over(a, &mut current, &mut decoder, &counters, &tx) {
+                break;
+            }
+            continue;
+        }
+        if current.is_none()
+            && let Some((path, baud)) = &serial
+        {
+            match serial_conn(path, *baud, key.as_ref()) {
+                Ok(c) => {
+                    backoff = Duration::from_millis(20);
+                    counters.lock().unwrap().connections += 1;
+                    eprintln!("rhocap live: agent connected ({path})");
+                    current = Some(c);
                 }
                 Err(e) => {
-                    counters
-                        .lock()
-                        .unwrap()
-                        .warnings
-                        .push(format!("accept: {e}"));
-                    std::thread::sleep(Duration::from_millis(100));
+                    let mut c = counters.lock().unwrap();
+                    let w = format!("serial:{path}: {e}; retrying");
+                    if c.warnings.last() != Some(&w) {
+                        eprintln!("rhocap live: {w}");
+                        c.warn(w);
+                    }
+                    drop(c);
+                    std::thread::sleep(backoff);
+                    backoff = (backoff * 2).min(Duration::from_secs(1));
                     continue;
                 }
-            },
-            LinkInput::Serial { path, baud } => {
-                match serialport::new(path, *baud)
-                    .timeout(Duration::from_millis(200))
-                    .open_native()
-                {
-                    Ok(p) => {
-                        backoff = Duration::from_millis(20);
-                        (Box::new(p), path.clone())
-                    }
-                    Err(e) => {
-                        let mut c = counters.lock().unwrap();
-                        let w = format!("serial:{path}: {e}; retrying");
-                        if c.warnings.last() != Some(&w) {
-                            eprintln!("rhocap live: {w}");
-                            c.warnings.push(w);
-                        }
-                        drop(c);
-                        std::thread::sleep(backoff);
-                        backoff = (backoff * 2).min(Duration::from_secs(1));
-                        continue;
-                    }
-                }
             }
-        };
-        counters.lock().unwrap().connections += 1;
-        eprintln!("rhocap live: agent connected ({peer})");
-        let mut said_bye = false;
-        let mut hung_up = false;
-        let why = loop {
-            if stop.load(Ordering::Relaxed) {
-                break "stopped".to_string();
-            }
-            let n = match reader.read(&mut buf) {
-                Ok(0) => break "closed by the agent".to_string(),
-                Ok(n) => n,
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::WouldBlock
-                            | std::io::ErrorKind::TimedOut
-                            | std::io::ErrorKind::Interrupted
-                    ) =>
-                {
-                    continue;
-                }
-                Err(e) => break e.to_string(),
-            };
-            let mut envelopes = Vec::new();
-            decoder.feed(&buf[..n], &mut counters.lock().unwrap(), |env| {
-                envelopes.push(env)
-            });
-            for env in envelopes {
-                said_bye |= env.message == Message::ByeV1;
-                // Blocks while the pipeline is busy: the back-pressure.
-                if tx.send(LinkEvent::Message(Box::new(env))).is_err() {
-                    hung_up = true;
-                }
-                if said_bye || hung_up {
+        }
+        let conn = current.as_mut().expect("a connection");
+        plaintext.clear();
+        let why = match conn.read_some(&mut buf, &mut plaintext, &counters) {
+            Ok(true) => {
+                if let Flow::Done = forward(&plaintext, &mut decoder, &counters, &tx) {
                     break;
                 }
+                continue;
             }
-            if said_bye || hung_up {
-                break String::new();
-            }
+            Ok(false) => "closed by the agent".to_string(),
+            Err(e) => e.to_string(),
         };
-        let mut c = counters.lock().unwrap();
-        decoder.end_connection(&mut c);
-        if said_bye || hung_up || stop.load(Ordering::Relaxed) {
-            decoder.finish(&mut c);
-            return;
-        }
-        drop(c);
+        let peer = current.take().expect("a connection").peer;
+        decoder.end_connection(&mut counters.lock().unwrap());
         if tx
             .send(LinkEvent::Closed(format!("{peer}: {why}")))
             .is_err()
@@ -302,13 +722,60 @@ pub fn receive(
             break;
         }
     }
-    decoder.finish(&mut counters.lock().unwrap());
+    session_over.store(true, Ordering::Relaxed);
+    let mut c = counters.lock().unwrap();
+    decoder.end_connection(&mut c);
+    decoder.finish(&mut c);
+}
+
+/// An admitted connection joins the session if it is the owner's.
+fn take_over(
+    a: Admitted,
+    current: &mut Option<Conn>,
+    decoder: &mut StreamDecoder,
+    counters: &Mutex<LinkCounters>,
+    tx: &SyncSender<LinkEvent>,
+) -> Flow {
+    let peer = a.conn.peer.clone();
+    {
+        let mut c = counters.lock().unwrap();
+        if !decoder.admits(&a.hello, &mut c) {
+            c.strangers_refused += 1;
+            let w = format!(
+                "{peer}: refused: another agent session ({}, session {}) than this one's ({})",
+                peer_text(&a.hello.agent_name, MAX_PEER_NAME_CHARS),
+                session_name(a.hello.session_id),
+                session_name(c.session_id)
+            );
+            c.warn(w);
+            return Flow::Go;
+        }
+        c.connections += 1;
+        if let Some(old) = current.take() {
+            c.connections_replaced += 1;
+            decoder.end_connection(&mut c);
+            drop(c);
+            if tx
+                .send(LinkEvent::Closed(format!(
+                    "{}: replaced by the agent's new connection",
+                    old.peer
+                )))
+                .is_err()
+            {
+                return Flow::Done;
+            }
+        }
+    }
+    eprintln!("rhocap live: agent connected ({peer})");
+    *current = Some(a.conn);
+    forward(&a.plaintext, decoder, counters, tx)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use rhocap_shared::framing::encode_envelope;
+    use rhocap_shared::wire::HelloV2;
 
     fn messages(n: u32) -> Vec<u8> {
         (0..n)
@@ -372,6 +839,233 @@ mod tests {
         d.feed(&messages(2), &mut c, |_| n += 1);
         assert_eq!(n, 4);
         assert_eq!((c.connections_cut_mid_frame, c.frames_corrupt), (1, 0));
+    }
+
+    fn hello(session_id: Option<u64>, name: &str) -> Message {
+        Message::HelloV2(HelloV2 {
+            protocol_version: rhocap_shared::wire::PROTOCOL_VERSION,
+            agent_name: name.into(),
+            capabilities: Default::default(),
+            max_frame_bytes: 1 << 20,
+            session_id,
+        })
+    }
+
+    fn stats(sent: u64) -> Message {
+        Message::LinkStatsV1(LinkStatsV1 {
+            messages_sent: sent,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn on_a_line_a_strangers_hello_and_what_follows_are_refused() {
+        let mut d = StreamDecoder::new(1 << 10);
+        let mut c = LinkCounters::default();
+        let seq = [
+            (0, hello(Some(1), "owner")),
+            (1, stats(1)),
+            // Another agent on the same line: its messages, Bye included, stop here.
+            (0, hello(Some(2), "stranger\u{1b}[2J")),
+            (1, stats(99)),
+            (2, Message::ByeV1),
+            // The owner again (its device reopened): its messages pass.
+            (5, hello(Some(1), "owner")),
+            (6, stats(2)),
+        ];
+        let bytes: Vec<u8> = seq
+            .into_iter()
+            .flat_map(|(s, m)| encode_envelope(&Envelope::new(s, m)))
+            .collect();
+        let mut got = Vec::new();
+        d.feed(&bytes, &mut c, |e| got.push(e.seq));
+        assert_eq!(got, [0, 1, 5, 6]);
+        assert_eq!(c.stranger_messages, 3);
+        assert_eq!(c.session_id, Some(1));
+        // The owner's gap is counted; nothing of the stranger's numbers is.
+        assert_eq!((c.messages, c.messages_missing), (4, 3));
+        assert!(!c.warnings[0].contains('\u{1b}'), "{:?}", c.warnings);
+    }
+
+    #[test]
+    fn forged_sequence_numbers_are_resets_not_missing_messages() {
+        let mut d = StreamDecoder::new(1 << 10);
+        let mut c = LinkCounters::default();
+        let bytes: Vec<u8> = [0u32, 4_000_000_000, 5, u32::MAX, 6, 8]
+            .into_iter()
+            .flat_map(|s| encode_envelope(&Envelope::new(s, stats(0))))
+            .collect();
+        d.feed(&bytes, &mut c, |_| {});
+        // 4e9 (jump), 5 (back), 2³²−1 (jump), 6 (back); then 8 after 6 is one lost.
+        assert_eq!((c.sequence_resets, c.messages_missing), (4, 1));
+    }
+
+    #[test]
+    fn peer_text_is_cleaned_and_bounded() {
+        assert_eq!(peer_text("a\u{1b}[31mb\nc", 64), "a [31mb c");
+        assert_eq!(peer_text(&"é".repeat(10), 4), "éééé…");
+        assert_eq!(peer_text("short", 5), "short");
+        let mut c = LinkCounters::default();
+        for i in 0..(MAX_WARNINGS + 7) {
+            c.warn(format!("w{i}"));
+        }
+        for _ in 0..(MAX_AGENT_ERRORS + 3) {
+            c.agent_error(&"x".repeat(1 << 20));
+        }
+        assert_eq!((c.warnings.len(), c.warnings_dropped), (MAX_WARNINGS, 7));
+        assert_eq!(c.agent_errors.len(), MAX_AGENT_ERRORS);
+        assert_eq!(c.agent_errors_dropped, 3);
+        assert!(c.agent_errors[0].chars().count() <= MAX_PEER_ERROR_CHARS + 1);
+    }
+
+    /// A client of the host's listener: the handshake when `key` is given,
+    /// then `messages` as the agent frames them, sealed with a key.
+    fn client(port: u16, key: Option<&LinkKey>, messages: &[Message]) -> TcpStream {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+        let mut plain = vec![0u8];
+        for (i, m) in messages.iter().enumerate() {
+            plain.extend(encode_envelope(&Envelope::new(i as u32, m.clone())));
+        }
+        let Some(key) = key else {
+            s.write_all(&plain).unwrap();
+            return s;
+        };
+        let (init, first) = rhocap_shared::secure::Initiator::start(key).unwrap();
+        s.write_all(&[0]).unwrap();
+        s.write_all(&first).unwrap();
+        let mut records = FrameDecoder::new(MAX_RECORD_BYTES);
+        let mut reply = None;
+        let mut buf = [0u8; 256];
+        while reply.is_none() {
+            let n = s.read(&mut buf).unwrap();
+            if n == 0 {
+                // Refused: the caller sees the closed connection.
+                return s;
+            }
+            records.push(&buf[..n], |f| reply = f.ok().map(<[u8]>::to_vec));
+        }
+        let mut channel = init.finish(&reply.unwrap()).unwrap();
+        s.write_all(&channel.seal(&plain).unwrap()).unwrap();
+        s
+    }
+
+    /// Blocks until the host closes `s` (it was refused, or the session ended).
+    fn closed_by_host(mut s: TcpStream) {
+        let mut buf = [0u8; 64];
+        loop {
+            match s.read(&mut buf) {
+                Ok(0) | Err(_) => return,
+                Ok(_) => {}
+            }
+        }
+    }
+
+    struct Host {
+        port: u16,
+        rx: std::sync::mpsc::Receiver<LinkEvent>,
+        counters: Arc<Mutex<LinkCounters>>,
+        thread: std::thread::JoinHandle<()>,
+    }
+
+    fn host(key: Option<LinkKey>) -> Host {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        listener.set_nonblocking(true).unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let (tx, rx) = std::sync::mpsc::sync_channel(CHANNEL_DEPTH);
+        let counters = Arc::new(Mutex::new(LinkCounters::default()));
+        let c = counters.clone();
+        let thread = std::thread::spawn(move || {
+            receive(
+                LinkInput::Tcp(listener),
+                StreamDecoder::new(1 << 20),
+                tx,
+                c,
+                Arc::new(AtomicBool::new(false)),
+                key,
+            )
+        });
+        Host {
+            port,
+            rx,
+            counters,
+            thread,
+        }
+    }
+
+    /// The next event, as a word ("hello 1", "stats 3", "bye", "closed").
+    fn next(rx: &std::sync::mpsc::Receiver<LinkEvent>) -> String {
+        match rx.recv_timeout(Duration::from_secs(60)).unwrap() {
+            LinkEvent::Message(e) => match e.message {
+                Message::HelloV2(h) => format!("hello {}", h.session_id.unwrap()),
+                Message::LinkStatsV1(s) => format!("stats {}", s.messages_sent),
+                Message::ByeV1 => "bye".into(),
+                m => format!("{m:?}"),
+            },
+            LinkEvent::Closed(_) => "closed".into(),
+        }
+    }
+
+    #[test]
+    fn a_silent_connection_never_holds_up_the_agent_and_is_dropped_at_its_deadline() {
+        let h = host(None);
+        // Connects first and says nothing.
+        let silent = TcpStream::connect(("127.0.0.1", h.port)).unwrap();
+        silent
+            .set_read_timeout(Some(Duration::from_secs(60)))
+            .unwrap();
+        let agent = client(
+            h.port,
+            None,
+            &[hello(Some(7), "agent"), stats(1), Message::ByeV1],
+        );
+        let got: Vec<String> = (0..3).map(|_| next(&h.rx)).collect();
+        assert_eq!(got, ["hello 7", "stats 1", "bye"]);
+        h.thread.join().unwrap();
+        closed_by_host(silent);
+        drop(agent);
+        let c = h.counters.lock().unwrap().clone();
+        assert_eq!(
+            (c.connections, c.connections_without_hello),
+            (1, 1),
+            "{c:?}"
+        );
+        assert!(!c.encrypted);
+    }
+
+    #[test]
+    fn strangers_and_wrong_keys_get_nothing_into_an_encrypted_session() {
+        let key = LinkKey::generate().unwrap();
+        let h = host(Some(key.clone()));
+        // Another key: the handshake fails and the connection is closed.
+        let other = LinkKey::generate().unwrap();
+        closed_by_host(client(h.port, Some(&other), &[hello(Some(1), "x")]));
+        // Plaintext to an encrypted host: never authenticates.
+        closed_by_host(client(h.port, None, &[hello(Some(1), "x"), Message::ByeV1]));
+        let owner = client(h.port, Some(&key), &[hello(Some(1), "agent"), stats(1)]);
+        assert_eq!([next(&h.rx), next(&h.rx)], ["hello 1", "stats 1"]);
+        // The same key but another session: refused, its goodbye ends nothing.
+        closed_by_host(client(
+            h.port,
+            Some(&key),
+            &[hello(Some(2), "stranger"), Message::ByeV1],
+        ));
+        // The owner reconnects: the new connection replaces the old.
+        let again = client(
+            h.port,
+            Some(&key),
+            &[hello(Some(1), "agent"), stats(2), Message::ByeV1],
+        );
+        let got: Vec<String> = (0..4).map(|_| next(&h.rx)).collect();
+        assert_eq!(got, ["closed", "hello 1", "stats 2", "bye"]);
+        drop((owner, again));
+        h.thread.join().unwrap();
+        let c = h.counters.lock().unwrap().clone();
+        assert!(c.encrypted);
+        assert_eq!(c.handshakes_failed, 2, "{c:?}");
+        assert_eq!(c.strangers_refused, 1, "{c:?}");
+        assert_eq!((c.connections, c.connections_replaced), (2, 1), "{c:?}");
+        assert_eq!(c.session_id, Some(1));
     }
 
     #[test]

@@ -14,7 +14,7 @@ use crate::ingest::assembler::{AssembledFrame, Assembler};
 use crate::pipeline::{self, Backend, FrameSource, Progress, RunOptions};
 use crate::recon::{Atlases, FrameStats};
 use anyhow::Context as _;
-use link::{LinkCounters, LinkEvent, LinkInput, StreamDecoder};
+use link::{LinkCounters, LinkEvent, LinkInput, MAX_PEER_NAME_CHARS, StreamDecoder, peer_text};
 use rhocap_shared::wire::Message;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -88,6 +88,13 @@ pub struct LiveArgs {
     /// Refuse frames larger than this (MiB).
     #[arg(long, default_value_t = 64)]
     pub max_frame_mib: usize,
+    /// Authenticate and encrypt the link with this key file (Noise, pre-shared key);
+    /// required to listen beyond loopback. The agent needs the same file (`--key`).
+    #[arg(long, value_name = "FILE")]
+    pub key: Option<PathBuf>,
+    /// Pairing: write a new key to --key FILE (it must not exist yet), then listen.
+    #[arg(long, requires = "key")]
+    pub pair: bool,
     #[command(flatten)]
     pub recon: crate::cli::ReconArgs,
 }
@@ -126,14 +133,16 @@ impl LiveFrames {
             Ok(LinkEvent::Message(env)) => {
                 self.last_event = Instant::now();
                 let mut c = self.counters.lock().unwrap();
+                if let Some(h) = env.message.hello() {
+                    c.agent_name = Some(peer_text(&h.agent_name, MAX_PEER_NAME_CHARS));
+                    return true;
+                }
                 match env.message {
-                    Message::HelloV1(h) => {
-                        c.agent_name = Some(h.agent_name);
-                    }
                     Message::LinkStatsV1(s) => c.agent = Some(s),
                     Message::ErrorV1(e) => {
-                        eprintln!("rhocap live: the agent reports: {e}");
-                        c.agent_errors.push(e.to_string());
+                        if let Some(e) = c.agent_error(&e.to_string()) {
+                            eprintln!("rhocap live: the agent reports: {e}");
+                        }
                     }
                     Message::ByeV1 => {
                         drop(c);
@@ -146,7 +155,10 @@ impl LiveFrames {
                         self.assembler.push(m, &mut out);
                         self.ready.extend(out);
                         let w = self.assembler.take_warnings();
-                        self.counters.lock().unwrap().warnings.extend(w);
+                        let mut c = self.counters.lock().unwrap();
+                        for w in w {
+                            c.warn(w);
+                        }
                     }
                 }
             }
@@ -259,6 +271,46 @@ fn write_snapshot(
     Ok(())
 }
 
+/// The link key from --key, made first with --pair.
+fn link_key(args: &LiveArgs) -> anyhow::Result<Option<rhocap_shared::secure::LinkKey>> {
+    use rhocap_shared::secure::LinkKey;
+    let Some(path) = &args.key else {
+        return Ok(None);
+    };
+    if args.pair {
+        let key = LinkKey::generate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        write_new_key_file(path, &key)?;
+        eprintln!(
+            "rhocap live: paired: wrote a new link key to {}; copy it to the agent's board and run \
+             rhocap-agent stream --key FILE …",
+            path.display()
+        );
+        return Ok(Some(key));
+    }
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the link key", path.display()))?;
+    let key = LinkKey::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(Some(key))
+}
+
+/// A key file readable by its owner only, never over an existing file.
+fn write_new_key_file(path: &Path, key: &rhocap_shared::secure::LinkKey) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+    let mut f = options.open(path).with_context(|| {
+        format!(
+            "{}: cannot create the link key (--pair makes a new one and never replaces a file)",
+            path.display()
+        )
+    })?;
+    f.write_all(key.to_text().as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    Ok(())
+}
+
 fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
     args.recon.run_options(Some(args.atlas_size), None)
 }
@@ -267,6 +319,7 @@ fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
 pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
     let options = run_options(args)?;
     let mesh = crate::scene::Mesh::load_obj(&args.mesh)?;
+    let key = link_key(args)?;
     let input = match &args.serial {
         Some(path) => LinkInput::Serial {
             path: path.clone(),
@@ -276,6 +329,13 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
             let address = args.tcp.as_deref().unwrap_or(DEFAULT_LISTEN);
             let listener = std::net::TcpListener::bind(address)
                 .with_context(|| format!("cannot listen on {address}"))?;
+            let local = listener.local_addr()?;
+            if key.is_none() && !local.ip().is_loopback() {
+                anyhow::bail!(
+                    "listening on {local} (beyond loopback) needs an authenticated link: \
+                     --key FILE (make one with --key FILE --pair, and give the agent the same file)"
+                );
+            }
             listener.set_nonblocking(true)?;
             LinkInput::Tcp(listener)
         }
@@ -308,7 +368,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         let (counters, stop) = (counters.clone(), stop.clone());
         std::thread::Builder::new()
             .name("rhocap-link".into())
-            .spawn(move || link::receive(input, decoder, tx, counters, stop))?;
+            .spawn(move || link::receive(input, decoder, tx, counters, stop, key))?;
     }
     let mut frames = LiveFrames {
         rx,
@@ -367,15 +427,27 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
     r.warnings.extend(c.warnings.iter().cloned());
     r.warnings
         .extend(c.agent_errors.iter().map(|e| format!("agent: {e}")));
+    if c.warnings_dropped + c.agent_errors_dropped > 0 {
+        r.warnings.push(format!(
+            "{} more link warnings and {} more agent errors not kept",
+            c.warnings_dropped, c.agent_errors_dropped
+        ));
+    }
     let link_line = format!(
-        "link: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame",
+        "link{}: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame; refused: {} failed handshakes, {} without a hello, {} strangers' connections and {} of their messages, {} while busy",
+        if c.encrypted { " (encrypted)" } else { "" },
         c.connections,
         c.messages,
         c.frames_corrupt,
         c.frames_oversize,
         c.messages_undecodable,
         c.messages_missing,
-        c.connections_cut_mid_frame
+        c.connections_cut_mid_frame,
+        c.handshakes_failed,
+        c.connections_without_hello,
+        c.strangers_refused,
+        c.stranger_messages,
+        c.connections_refused_busy
     );
     let agent_line = c.agent.map(|a| {
         format!(
