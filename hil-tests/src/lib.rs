@@ -2,6 +2,8 @@
 //! binaries built in this workspace's target folder, and the links between
 //! them (a faulty TCP proxy, a PTY pair standing in for a serial cable).
 
+pub mod flood;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -10,11 +12,12 @@ use std::process::{Command, Output};
 /// does so before the tests run).
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("the test knows its own path");
-    // target/<profile>/deps/<test> → target/<profile>/<name>
-    let dir = exe
-        .parent()
-        .and_then(|d| d.parent())
-        .expect("tests live in target/<profile>/deps");
+    // target/<profile>/deps/<test> → target/<profile>/<name>; a binary of
+    // this crate (rhocap-link-load) is in target/<profile> itself.
+    let mut dir = exe.parent().expect("an executable is in a folder");
+    if dir.ends_with("deps") {
+        dir = dir.parent().expect("deps is in target/<profile>");
+    }
     let path = dir.join(name);
     assert!(
         path.exists(),
@@ -368,8 +371,9 @@ pub struct PtyFaults {
 
 /// Two PTY pairs and a relay between their masters: the agent opens
 /// `agent_path`, the host `host_path`, as they would two ends of a serial
-/// cable. The relay can damage bytes on the way, be slow, or unplug the
-/// agent's end (then `agent_path` is a link to the current PTY).
+/// cable. The relay can damage bytes on the way (agent → host), be slow,
+/// or unplug the agent's end (then `agent_path` is a link to the current
+/// PTY); the way back carries the host's handshake replies as they are.
 #[derive(Debug)]
 pub struct PtyLine {
     pub agent_path: String,
@@ -468,6 +472,32 @@ impl PtyLine {
         let mut next_damage = damage.next();
         let mut unplug_at = faults.unplug_after_bytes;
         let relay_device = device.clone();
+        // The way back (host → agent), for the handshake of an encrypted
+        // link: undamaged, unthrottled, to whichever agent end is plugged in.
+        let agent_back = std::sync::Arc::new(std::sync::Mutex::new(agent_master.try_clone().ok()));
+        {
+            let agent_back = agent_back.clone();
+            let mut host_in = host_master
+                .try_clone_native()
+                .expect("a copy of the pty master");
+            std::thread::spawn(move || {
+                let mut buf = vec![0u8; 4 << 10];
+                loop {
+                    let k = match host_in.read(&mut buf) {
+                        Ok(0) => break,
+                        Ok(k) => k,
+                        Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+                        Err(_) => {
+                            std::thread::sleep(std::time::Duration::from_millis(10));
+                            continue;
+                        }
+                    };
+                    if let Some(a) = agent_back.lock().unwrap().as_mut() {
+                        let _ = a.write_all(&buf[..k]);
+                    }
+                }
+            });
+        }
         std::thread::spawn(move || {
             let mut buf = vec![0u8; 16 << 10];
             let mut offset = 0usize;
@@ -515,6 +545,7 @@ impl PtyLine {
                     // Both ends closed: the agent's next write fails, and
                     // what it had written but the relay not read is gone.
                     let (master, slave, path) = agent_pty();
+                    *agent_back.lock().unwrap() = master.try_clone().ok();
                     drop(std::mem::replace(&mut agent_master, master));
                     drop(std::mem::replace(&mut agent_slave, slave));
                     let _ = std::fs::remove_file(device);

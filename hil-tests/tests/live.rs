@@ -600,3 +600,120 @@ fn live_encrypted_link_serves_the_agent_past_a_silent_client_and_a_stranger() {
     );
     assert_eq!(std::fs::read_to_string(&key).unwrap(), text);
 }
+
+#[test]
+fn live_encrypted_over_a_pty_pair_matches_offline_and_damage_costs_records() {
+    let s = scene(8);
+    let key = s.dir.join("link.key");
+    let run_line = |damage: &[usize], out: &std::path::Path| {
+        let line = PtyLine::start(damage);
+        let mut a: Vec<OsString> = ["live", "--serial", &line.host_path, "--baud", "921600"]
+            .map(OsString::from)
+            .to_vec();
+        a.extend(live_args(&s, out));
+        a.extend(["--key".into(), key.clone().into()]);
+        if !key.exists() {
+            a.push("--pair".into());
+        }
+        let live = Running::start("rhocap", &refs(&a));
+        live.wait_for_line("agent connected", WAIT);
+        let ag = agent(
+            &s,
+            &[
+                "--serial",
+                &line.agent_path,
+                "--baud",
+                "921600",
+                "--key",
+                key.to_str().unwrap(),
+            ],
+            &LOSSLESS,
+        );
+        finish_ok(ag, "agent");
+        let (stdout, _) = finish_ok(live, "rhocap live");
+        (
+            stdout,
+            line.damaged.load(std::sync::atomic::Ordering::SeqCst),
+        )
+    };
+    let clean = s.dir.join("clean");
+    let (stdout, _) = run_line(&[], &clean);
+    assert!(stdout.contains("8 frames read, 0 rejected"), "{stdout}");
+    let l = json(&clean.join("live.json"));
+    assert_eq!(l["encrypted"], true);
+    assert_eq!(
+        (
+            l["records_rejected"].as_u64(),
+            l["messages_missing"].as_u64()
+        ),
+        (Some(0), Some(0)),
+        "{l}"
+    );
+    let (mae, _) = accuracy(&clean, &s.cap);
+    assert!((mae - offline_mae(&s)).abs() < 1e-6, "{mae}");
+    // Three damaged bytes: each costs the record it falls in (at most 64 KiB
+    // of the stream, so at most the frames in it), and the session goes on.
+    let damaged = s.dir.join("damaged");
+    let size = std::fs::metadata(&s.rec).unwrap().len() as usize;
+    let (stdout, n) = run_line(&[size / 4, size / 2, size * 3 / 4], &damaged);
+    assert_eq!(n, 3);
+    let l = json(&damaged.join("live.json"));
+    assert_eq!(l["records_rejected"], 3, "{l}");
+    let read = json(&damaged.join("report.json"))["frames_read"]
+        .as_u64()
+        .unwrap();
+    assert!((5..8).contains(&read), "{read} frames read\n{stdout}");
+    let (mae, coverage) = accuracy(&damaged, &s.cap);
+    assert!(
+        mae < MAX_MAE && coverage > 0.95,
+        "MAE {mae}, coverage {coverage}"
+    );
+}
+
+#[test]
+fn live_encrypted_link_holds_the_agents_stream_through_a_flood() {
+    use rhocap_hil_tests::flood::{Flood, FloodOptions};
+    let s = scene(6);
+    let out = s.dir.join("live");
+    let key = s.dir.join("link.key");
+    let mut extra = live_args(&s, &out);
+    extra.extend(["--key".into(), key.clone().into(), "--pair".into()]);
+    let (live, port) = start_live_tcp(&refs(&extra));
+    // Silent (more than the host's handshake slots), noisy, wrong-key and
+    // stranger clients, before and during the stream.
+    let flood = Flood::start(FloodOptions {
+        address: ([127, 0, 0, 1], port).into(),
+        silent: 80,
+        pause: Duration::from_millis(5),
+        duration: WAIT,
+        seed: 11,
+    });
+    let a = agent(
+        &s,
+        &[
+            "--tcp",
+            &format!("127.0.0.1:{port}"),
+            "--key",
+            key.to_str().unwrap(),
+        ],
+        &LOSSLESS,
+    );
+    let (_, agent_err) = finish_ok(a, "agent");
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    drop(flood);
+    assert!(stdout.contains("6 frames read, 0 rejected"), "{stdout}");
+    let (mae, _) = accuracy(&out, &s.cap);
+    assert!((mae - offline_mae(&s)).abs() < 1e-6, "{mae}");
+    let l = json(&out.join("live.json"));
+    // Every message the agent sent arrived, and nothing else.
+    let sent: u64 = agent_err
+        .split(" messages sent")
+        .next()
+        .and_then(|t| t.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count in {agent_err}"));
+    assert_eq!(l["messages"], sent, "{l}");
+    assert_eq!(l["connections"], 1, "{l}");
+    assert_eq!(l["strangers_refused"], 0, "{l}");
+    assert_eq!(l["agent_name"], "rhocap-agent", "{l}");
+}

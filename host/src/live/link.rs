@@ -14,8 +14,10 @@
 //! read as encrypted records; without one (loopback, or serial, only) it is
 //! read as it comes. Either way a TCP connection is *admitted* only once its
 //! hello has arrived, within [`HANDSHAKE_DEADLINE`], on a thread of its own
-//! (at most [`MAX_PENDING_CONNECTIONS`] at once), so a client that connects
-//! and says nothing never holds the agent up. The first hello's session id
+//! (at most [`MAX_PENDING_CONNECTIONS`] at once; a new one evicts the one
+//! that has waited longest), so clients that connect and say nothing never
+//! hold the agent up: to keep its connection out they would have to open
+//! that many connections during its handshake. The first hello's session id
 //! owns the session; the owner's reconnect replaces its old connection
 //! (which may be half-open), and a connection or hello with another id is a
 //! stranger's: refused and counted, nothing of it reaches the session.
@@ -27,10 +29,11 @@ use rhocap_shared::recording::recording_header;
 use rhocap_shared::secure::{Channel, LinkKey, MAX_RECORD_BYTES, Record, parse_record, respond};
 use rhocap_shared::wire::{Envelope, HelloV2, LinkStatsV1, Message};
 use serde::Serialize;
+use std::collections::VecDeque;
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{RecvTimeoutError, SyncSender, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -39,8 +42,8 @@ use std::time::{Duration, Instant};
 pub const CHANNEL_DEPTH: usize = 8;
 /// A TCP connection's time to authenticate and say hello.
 pub const HANDSHAKE_DEADLINE: Duration = Duration::from_secs(5);
-/// Connections in their handshake at once; more are closed at once, counted.
-pub const MAX_PENDING_CONNECTIONS: usize = 16;
+/// Connections in their handshake at once; beyond, the oldest is closed.
+pub const MAX_PENDING_CONNECTIONS: usize = 64;
 /// Plaintext a connection may send before its hello.
 const MAX_BYTES_BEFORE_HELLO: usize = 64 << 10;
 /// Characters kept of a peer's name and of each error it reports.
@@ -79,8 +82,8 @@ pub struct LinkCounters {
     pub handshakes_failed: u64,
     /// Connections refused: no hello within the deadline, or something else first.
     pub connections_without_hello: u64,
-    /// Connections closed at once: too many were in their handshake.
-    pub connections_refused_busy: u64,
+    /// Connections in their handshake closed to make room for a newer one.
+    pub connections_evicted: u64,
     /// Connections refused: another agent session's hello.
     pub strangers_refused: u64,
     /// Messages refused on a line (serial) after another session's hello.
@@ -434,6 +437,8 @@ struct Admitted {
 enum Refusal {
     HandshakeFailed,
     NoHello(String),
+    /// Closed to make room (counted when it was chosen).
+    Evicted,
 }
 
 /// Reads a connection until its hello (authenticating first with a key),
@@ -442,6 +447,7 @@ fn admit(
     conn: &mut Conn,
     counters: &Mutex<LinkCounters>,
     stop: &AtomicBool,
+    evicted: &AtomicBool,
 ) -> Result<(HelloV2, Vec<u8>), Refusal> {
     let t0 = Instant::now();
     let mut probe = FrameDecoder::new(MAX_BYTES_BEFORE_HELLO);
@@ -449,6 +455,9 @@ fn admit(
     let mut buf = vec![0u8; 1 << 14];
     let mut first: Option<Result<Envelope, String>> = None;
     loop {
+        if evicted.load(Ordering::SeqCst) {
+            return Err(Refusal::Evicted);
+        }
         if t0.elapsed() >= HANDSHAKE_DEADLINE || stop.load(Ordering::Relaxed) {
             return Err(if conn.authenticated() {
                 Refusal::NoHello(format!("no hello within {HANDSHAKE_DEADLINE:?}"))
@@ -504,7 +513,9 @@ fn accept_loop(
     stop: Arc<AtomicBool>,
     session_over: Arc<AtomicBool>,
 ) {
-    let pending = Arc::new(AtomicUsize::new(0));
+    // Connections in their handshake, oldest first, each with its eviction flag.
+    let pending: Arc<Mutex<VecDeque<(u64, Arc<AtomicBool>)>>> = Arc::default();
+    let mut next_id = 0u64;
     while !(stop.load(Ordering::Relaxed) || session_over.load(Ordering::Relaxed)) {
         let (s, peer) = match listener.accept() {
             Ok(c) => c,
@@ -518,26 +529,36 @@ fn accept_loop(
                 continue;
             }
         };
-        if pending.load(Ordering::SeqCst) >= MAX_PENDING_CONNECTIONS {
-            counters.lock().unwrap().connections_refused_busy += 1;
-            continue;
-        }
         let Some(conn) = tcp_conn(s, peer.to_string(), key.as_ref()) else {
             continue;
         };
-        pending.fetch_add(1, Ordering::SeqCst);
-        let (in_flight, admitted, counters, stop) = (
+        let (id, evicted) = (next_id, Arc::new(AtomicBool::new(false)));
+        next_id += 1;
+        {
+            let mut p = pending.lock().unwrap();
+            if p.len() >= MAX_PENDING_CONNECTIONS
+                && let Some((_, oldest)) = p.pop_front()
+            {
+                oldest.store(true, Ordering::SeqCst);
+                counters.lock().unwrap().connections_evicted += 1;
+            }
+            p.push_back((id, evicted.clone()));
+        }
+        let (waiting, admitted, counters, stop) = (
             pending.clone(),
             admitted.clone(),
             counters.clone(),
             stop.clone(),
         );
+        let forget = move |pending: &Mutex<VecDeque<(u64, Arc<AtomicBool>)>>| {
+            pending.lock().unwrap().retain(|(i, _)| *i != id);
+        };
         let spawned = std::thread::Builder::new()
             .name("rhocap-handshake".into())
             .spawn(move || {
                 let mut conn = conn;
-                let result = admit(&mut conn, &counters, &stop);
-                in_flight.fetch_sub(1, Ordering::SeqCst);
+                let result = admit(&mut conn, &counters, &stop, &evicted);
+                forget(&waiting);
                 // Counted before the connection closes (when it is refused).
                 match result {
                     // The session takes it (or has ended).
@@ -558,10 +579,11 @@ fn accept_loop(
                         c.connections_without_hello += 1;
                         c.warn(format!("{peer}: refused: {why}"));
                     }
+                    Err(Refusal::Evicted) => {}
                 }
             });
         if spawned.is_err() {
-            pending.fetch_sub(1, Ordering::SeqCst);
+            forget(&pending);
         }
     }
 }
@@ -1007,13 +1029,12 @@ mod tests {
     }
 
     #[test]
-    fn a_silent_connection_never_holds_up_the_agent_and_is_dropped_at_its_deadline() {
+    fn silent_connections_never_hold_up_the_agent_and_are_dropped() {
         let h = host(None);
-        // Connects first and says nothing.
-        let silent = TcpStream::connect(("127.0.0.1", h.port)).unwrap();
-        silent
-            .set_read_timeout(Some(Duration::from_secs(60)))
-            .unwrap();
+        // More than the handshake slots, before the agent, saying nothing.
+        let silent: Vec<TcpStream> = (0..MAX_PENDING_CONNECTIONS + 4)
+            .map(|_| TcpStream::connect(("127.0.0.1", h.port)).unwrap())
+            .collect();
         let agent = client(
             h.port,
             None,
@@ -1022,12 +1043,19 @@ mod tests {
         let got: Vec<String> = (0..3).map(|_| next(&h.rx)).collect();
         assert_eq!(got, ["hello 7", "stats 1", "bye"]);
         h.thread.join().unwrap();
-        closed_by_host(silent);
+        // The oldest five made room (four silent ones, then the agent); the
+        // rest are dropped at their deadline.
+        for s in silent {
+            s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+            closed_by_host(s);
+        }
         drop(agent);
         let c = h.counters.lock().unwrap().clone();
+        assert_eq!(c.connections, 1, "{c:?}");
+        assert_eq!(c.connections_evicted, 5, "{c:?}");
         assert_eq!(
-            (c.connections, c.connections_without_hello),
-            (1, 1),
+            c.connections_without_hello,
+            MAX_PENDING_CONNECTIONS as u64 - 1,
             "{c:?}"
         );
         assert!(!c.encrypted);

@@ -434,7 +434,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         ));
     }
     let link_line = format!(
-        "link{}: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame; refused: {} failed handshakes, {} without a hello, {} strangers' connections and {} of their messages, {} while busy",
+        "link{}: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame; refused: {} failed handshakes, {} without a hello, {} strangers' connections and {} of their messages, {} evicted while waiting",
         if c.encrypted { " (encrypted)" } else { "" },
         c.connections,
         c.messages,
@@ -447,7 +447,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         c.connections_without_hello,
         c.strangers_refused,
         c.stranger_messages,
-        c.connections_refused_busy
+        c.connections_evicted
     );
     let agent_line = c.agent.map(|a| {
         format!(
