@@ -270,11 +270,15 @@ fn gpu_backend_writes_a_replica() {
     let dir = tempfile::tempdir().unwrap();
     let (cap, out) = (dir.path().join("cap"), dir.path().join("out"));
     synth("convex", &cap, 64, 4);
-    let o = run(
-        "rhocap",
-        args!["reconstruct", cap, "--out", out, "--backend", "gpu"],
-        true,
-    );
+    // As a user runs it: no XDG_RUNTIME_DIR, and no noise about it.
+    let o = std::process::Command::new(rhocap_hil_tests::binary("rhocap"))
+        .args(args!["reconstruct", cap, "--out", out, "--backend", "gpu"])
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
     assert!(String::from_utf8_lossy(&o.stdout).contains("gpu backend on"));
     assert!(out.join("replica.png").exists() && out.join("replica.exr").exists());
     let r = report(&out);

@@ -2,7 +2,33 @@
 
 use clap::Parser as _;
 
+/// Vulkan's window-system code says `error: XDG_RUNTIME_DIR is invalid or not
+/// set` on stderr whenever it is unset, which a user reads as a failure: a
+/// private one (mode 700 under the temporary folder) keeps that noise away.
+#[allow(unsafe_code)]
+fn private_runtime_dir() {
+    use std::os::unix::fs::{DirBuilderExt as _, MetadataExt as _, PermissionsExt as _};
+    let set = std::env::var_os("XDG_RUNTIME_DIR");
+    if set.is_some_and(|d| std::path::Path::new(&d).is_dir()) {
+        return;
+    }
+    let Ok(uid) = std::fs::metadata("/proc/self").map(|m| m.uid()) else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("rhocap-runtime-{uid}"));
+    let _ = std::fs::DirBuilder::new().mode(0o700).create(&dir);
+    // Only a folder of ours that nobody else can enter will do.
+    let ours = std::fs::symlink_metadata(&dir)
+        .is_ok_and(|m| m.is_dir() && m.uid() == uid && m.permissions().mode() & 0o077 == 0);
+    if ours {
+        // SAFETY: the first thing `main` does, before any thread exists,
+        // so nothing reads the environment concurrently.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    private_runtime_dir();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

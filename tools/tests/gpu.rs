@@ -451,6 +451,90 @@ fn replica_matches_the_cpu_rendering_and_the_golden_image() {
     );
 }
 
+/// Inside the object's outline, Σ|replica − observation| / Σ observation
+/// (all channels): the replica re-renders the estimate under the frame's
+/// light, so it reproduces the frame it was estimated from.
+fn replica_error_inside_the_object(
+    s: &Scene,
+    frame: &LoadedFrame,
+    replica: &rhocap_host::image::RgbImage,
+) -> (f64, usize) {
+    let caster = rhocap_host::scene::RayCaster::new(&s.mesh);
+    let cam = &s.capture.observation_camera;
+    let origin = frame.world_from_camera.w_axis.truncate();
+    let (mut diff, mut total, mut n) = (0.0, 0.0, 0usize);
+    for row in 0..cam.height {
+        for col in 0..cam.width {
+            let px = glam::DVec2::new(col as f64 + 0.5, row as f64 + 0.5);
+            let Some(d) = cam.unproject(px) else { continue };
+            let dir = frame.world_from_camera.transform_vector3(d).normalize();
+            if caster
+                .closest_hit(origin, dir, 0.0, f64::INFINITY)
+                .is_none()
+            {
+                continue;
+            }
+            n += 1;
+            let (a, b) = (replica.get(col, row), frame.observation.get(col, row));
+            for c in 0..3 {
+                diff += (a[c] as f64 - b[c] as f64).abs();
+                total += b[c] as f64;
+            }
+        }
+    }
+    (diff / total.max(1e-30), n)
+}
+
+/// Every lighting rung's replica, on both backends, shows the object as it
+/// was filmed (no rung renders it black): on the CPU each rung renders
+/// with its own E model; the GPU renders every rung with its shadow-mapped
+/// lights.
+#[test]
+fn every_rung_renders_a_replica_close_to_the_observation() {
+    use rhocap_host::recon::LightingModel;
+    let mut rows = Vec::new();
+    for kind in [SceneKind::Convex, SceneKind::Concave] {
+        let s = scene(kind, 4);
+        let frames: Vec<_> = (0..4).map(|i| load(&s, i)).collect();
+        for model in LightingModel::LADDER {
+            for backend in ["cpu", "gpu"] {
+                let mut r: Box<dyn Reconstruction> = match backend {
+                    "cpu" => Box::new(CpuReconstruction::new(s.mesh.clone(), settings())),
+                    _ => Box::new(reconstruction(gpu(), &s, settings())),
+                };
+                r.set_lighting(model, 0).unwrap();
+                for (i, (f, env, _)) in frames.iter().enumerate() {
+                    r.process(&frame_of(&s, i, f, env));
+                }
+                let img = r.replica().expect("a replica after a frame");
+                let (err, pixels) = replica_error_inside_the_object(&s, &frames[3].0, &img);
+                rows.push((kind, model, backend, err, pixels));
+            }
+        }
+    }
+    for (kind, model, backend, err, pixels) in &rows {
+        eprintln!(
+            "{kind:?} {model} {backend}: replica vs observation {err:.4} over {pixels} pixels"
+        );
+    }
+    for (kind, model, backend, err, pixels) in rows {
+        assert!(pixels > 1000, "{pixels}");
+        // A black object is 1. On the sphere every rung's E is close, so its
+        // replica is too; in the concave object the rungs without
+        // visibility misjudge E by frame, and the fused ρ under this frame's
+        // E shows it (measured up to 0.26 there, 0.03–0.05 with visibility).
+        let bound = match (kind, model) {
+            (SceneKind::Convex, _) => 0.1,
+            (_, LightingModel::Sh9 | LightingModel::SunSh9 | LightingModel::Lights) => 0.4,
+            _ => 0.1,
+        };
+        assert!(
+            err < bound,
+            "{kind:?}, {model} on the {backend}: {err} ≥ {bound}"
+        );
+    }
+}
+
 #[test]
 fn gpu_estimate_is_the_same_for_a_1_mm_and_a_100_m_object() {
     let mae = |scale: f64, offset: [f64; 3]| {

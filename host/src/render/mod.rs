@@ -2,22 +2,23 @@
 //! tone mapping that turns an HDR frame into a viewable PNG.
 
 use crate::image::{RgbImage, RgbaImage};
-use crate::lighting::DirectionalLight;
-use crate::scene::{Mesh, RayCaster, atlas::TexelGeometry};
+use crate::scene::{Mesh, RayCaster};
 use glam::{DMat4, DVec2};
 use rhocap_shared::camera::Calibration;
 
-/// Renders the mesh with `albedo` (the estimate: texels with A = 0 let
-/// the observation show through) under `lights` with ray-traced shadows,
-/// over `observation`, from `world_from_camera`. One ray per pixel centre.
+/// The replica as the CPU renders it: a ray per pixel; where it meets the
+/// object, the albedo estimate at the hit's texel times the irradiance that
+/// `irradiance_at(col, row)` gives for that texel (the backend's own E
+/// model, so every lighting rung is shown as it estimated), over `π`; the
+/// observation where it misses or the texel has no estimate.
 pub fn cpu_replica(
     mesh: &Mesh,
     caster: &RayCaster,
     albedo: &RgbaImage,
-    lights: &[DirectionalLight],
     camera: &Calibration,
     world_from_camera: &DMat4,
     observation: &RgbImage,
+    irradiance_at: impl Fn(u32, u32) -> Option<[f64; 3]> + Sync,
 ) -> RgbImage {
     use rayon::prelude::*;
     let origin = world_from_camera.w_axis.truncate();
@@ -35,21 +36,16 @@ pub fn cpu_replica(
             let Some(hit) = caster.closest_hit(origin, dir, 0.0, f64::INFINITY) else {
                 return background;
             };
-            let t = hit.triangle as usize;
-            let uv = mesh.uv(t, hit.bary);
+            let uv = mesh.uv(hit.triangle as usize, hit.bary);
             let c = ((uv.x.max(0.0) * aw as f64) as u32).min(aw - 1);
             let r = (((1.0 - uv.y).max(0.0) * ah as f64) as u32).min(ah - 1);
             let rho = albedo.get(c, r);
             if !(rho[3] > 0.0) {
                 return background;
             }
-            let texel = TexelGeometry {
-                triangle: hit.triangle,
-                bary: hit.bary,
-                position: mesh.position(t, hit.bary),
-                normal: mesh.shading_normal(t, hit.bary),
+            let Some(e) = irradiance_at(c, r) else {
+                return background;
             };
-            let e = crate::recon::cpu::irradiance::irradiance(caster, &texel, lights);
             [0, 1, 2].map(|k| (rho[k] as f64 * e[k] / std::f64::consts::PI) as f32)
         })
         .collect();

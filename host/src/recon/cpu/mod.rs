@@ -69,12 +69,23 @@ enum Visibility {
     Rays,
 }
 
-#[derive(Debug)]
 struct LastFrame {
-    lights: Vec<DirectionalLight>,
+    /// The frame's light as its rung models it, for the replica.
+    light: FrameLight,
+    /// Its irradiance per atlas texel where the frame computed one (zero elsewhere).
+    irradiance: Vec<[f64; 3]>,
     camera: rhocap_shared::camera::Calibration,
     world_from_camera: DMat4,
     observation: crate::image::RgbImage,
+}
+
+impl std::fmt::Debug for LastFrame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LastFrame")
+            .field("camera", &self.camera)
+            .field("world_from_camera", &self.world_from_camera)
+            .finish_non_exhaustive()
+    }
 }
 
 /// Where the CPU backend's time goes (the texel pass fuses inverse
@@ -387,7 +398,8 @@ impl Reconstruction for CpuReconstruction {
         self.timings.frames += 1;
         let n_lights = lights.len();
         self.last = Some(LastFrame {
-            lights,
+            light,
+            irradiance,
             camera: *frame.camera,
             world_from_camera: frame.world_from_camera,
             observation: frame.observation.clone(),
@@ -427,16 +439,29 @@ impl Reconstruction for CpuReconstruction {
     }
 
     fn replica(&mut self) -> Option<crate::image::RgbImage> {
-        let last = self.last.as_ref()?;
         let albedo = self.atlases().albedo;
+        let this = &*self;
+        let last = this.last.as_ref()?;
+        let width = this.geometry.width;
+        // The frame's own E where it computed one (its observed texels, or
+        // every texel with bounces); elsewhere the same model at the texel.
+        let irradiance_at = |col: u32, row: u32| {
+            let i = (row * width + col) as usize;
+            let e = *last.irradiance.get(i)?;
+            if e != [0.0; 3] {
+                return Some(e);
+            }
+            let t = this.geometry.texels.get(i)?.as_ref()?;
+            Some(this.direct(&last.light, i, t))
+        };
         Some(crate::render::cpu_replica(
-            &self.mesh,
-            &self.caster,
+            &this.mesh,
+            &this.caster,
             &albedo,
-            &last.lights,
             &last.camera,
             &last.world_from_camera,
             &last.observation,
+            irradiance_at,
         ))
     }
 }
