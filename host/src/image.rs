@@ -3,8 +3,17 @@
 //! Every radiance image in the host (observation frames, environment maps,
 //! atlases) is an [`RgbImage`] or [`RgbaImage`] of `f32`, row 0 at the top.
 //! File I/O lives here and in `ingest`/`output`, never in `recon`.
+//!
+//! Reading an EXR reads its header first: the size it declares is checked
+//! against [`MAX_IMAGE_SIDE`] and [`MAX_IMAGE_PIXELS`] (and against what the
+//! caller expects, [`RgbaImage::read_exr_checked`]) before any pixel memory is
+//! allocated, so a 250-byte file declaring 60000² pixels is an error, not an
+//! abort.
 
+use std::io::{Seek, SeekFrom};
 use std::path::{Path, PathBuf};
+
+pub use rhocap_shared::camera::{MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE};
 
 /// Errors reading or writing an image file; always names the file.
 #[derive(Debug, thiserror::Error)]
@@ -15,12 +24,32 @@ pub enum ImageError {
         #[source]
         source: exr::error::Error,
     },
+    #[error("{path}: not a regular file")]
+    NotAFile { path: PathBuf },
+    /// The size the header declares is too large, or not what the caller
+    /// expects; found before any pixel is read.
+    #[error("{path}: {reason}")]
+    Size { path: PathBuf, reason: String },
     #[error("{path}: cannot write EXR: {source}")]
     Write {
         path: PathBuf,
         #[source]
         source: exr::error::Error,
     },
+}
+
+/// Whether a `width`×`height` image is within the caps every image the host
+/// reads or receives keeps to ([`MAX_IMAGE_SIDE`] per side, [`MAX_IMAGE_PIXELS`]
+/// in all); the error completes "W×H is …".
+pub fn check_size(width: usize, height: usize) -> Result<(), String> {
+    if width.max(height) > MAX_IMAGE_SIDE as usize
+        || (width as u64).saturating_mul(height as u64) > MAX_IMAGE_PIXELS
+    {
+        return Err(format!(
+            "more than an image may have ({MAX_IMAGE_SIDE} per side, {MAX_IMAGE_PIXELS} in all)"
+        ));
+    }
+    Ok(())
 }
 
 /// A linear RGB image, row-major, row 0 at the top.
@@ -120,7 +149,15 @@ impl RgbImage {
     }
 
     pub fn read_exr(path: &Path) -> Result<Self, ImageError> {
-        let rgba = RgbaImage::read_exr(path)?;
+        Self::read_exr_checked(path, |_, _| Ok(()))
+    }
+
+    /// As [`RgbaImage::read_exr_checked`], without the alpha channel.
+    pub fn read_exr_checked(
+        path: &Path,
+        check: impl FnOnce(u32, u32) -> Result<(), String>,
+    ) -> Result<Self, ImageError> {
+        let rgba = RgbaImage::read_exr_checked(path, check)?;
         Ok(Self {
             width: rgba.width,
             height: rgba.height,
@@ -156,27 +193,95 @@ impl RgbaImage {
 
     /// Reads the first RGB(A) layer; a missing alpha channel reads as 1.
     pub fn read_exr(path: &Path) -> Result<Self, ImageError> {
+        Self::read_exr_checked(path, |_, _| Ok(()))
+    }
+
+    /// Reads the first RGB(A) layer, after checking from the header alone
+    /// that its size is within [`MAX_IMAGE_SIDE`] and [`MAX_IMAGE_PIXELS`] and
+    /// passes `check` (width, height; its `Err` is the reason in
+    /// [`ImageError::Size`]). Nothing is allocated from a size that fails.
+    pub fn read_exr_checked(
+        path: &Path,
+        check: impl FnOnce(u32, u32) -> Result<(), String>,
+    ) -> Result<Self, ImageError> {
         use exr::prelude::{ReadChannels, ReadLayers};
+        let read_err = |source: exr::error::Error| ImageError::Read {
+            path: path.to_owned(),
+            source,
+        };
+        let size_err = |reason: String| ImageError::Size {
+            path: path.to_owned(),
+            reason,
+        };
+        // Before opening: opening a FIFO would block, a device never ends.
+        if !std::fs::metadata(path)
+            .map_err(|e| read_err(e.into()))?
+            .is_file()
+        {
+            return Err(ImageError::NotAFile {
+                path: path.to_owned(),
+            });
+        }
+        let file = std::fs::File::open(path).map_err(|e| read_err(e.into()))?;
+        let mut reader = std::io::BufReader::new(file);
+        let meta = exr::meta::MetaData::read_from_buffered(&mut reader, false).map_err(read_err)?;
+        for header in &meta.headers {
+            let (w, h) = (header.layer_size.width(), header.layer_size.height());
+            check_size(w, h)
+                .map_err(|e| size_err(format!("the header declares {w}x{h} pixels, {e}")))?;
+        }
+        // The layer `first_valid_layer` reads: the first with R, G and B.
+        let has = |header: &exr::meta::header::Header, name: &str| {
+            header.channels.list.iter().any(|c| c.name.eq(name))
+        };
+        let (width, height) = meta
+            .headers
+            .iter()
+            .find(|h| has(h, "R") && has(h, "G") && has(h, "B"))
+            .map(|h| (h.layer_size.width() as u32, h.layer_size.height() as u32))
+            .ok_or_else(|| size_err("no layer has R, G and B channels".to_owned()))?;
+        check(width, height).map_err(size_err)?;
+        reader
+            .seek(SeekFrom::Start(0))
+            .map_err(|e| read_err(e.into()))?;
         let image = exr::prelude::read()
             .no_deep_data()
             .largest_resolution_level()
             .rgba_channels(
-                |resolution, _| Self::new(resolution.width() as u32, resolution.height() as u32),
+                |resolution, _| {
+                    let (w, h) = (resolution.width(), resolution.height());
+                    // Only what was checked is allocated (the file could
+                    // have changed since).
+                    if (w, h) == (width as usize, height as usize) {
+                        Self::new(width, height)
+                    } else {
+                        Self {
+                            width: 0,
+                            height: 0,
+                            pixels: Vec::new(),
+                        }
+                    }
+                },
                 |img: &mut Self,
                  pos: exr::math::Vec2<usize>,
                  (r, g, b, a): (f32, f32, f32, f32)| {
                     let i = pos.y() * img.width as usize + pos.x();
-                    img.pixels[i] = [r, g, b, a];
+                    if let Some(p) = img.pixels.get_mut(i) {
+                        *p = [r, g, b, a];
+                    }
                 },
             )
             .first_valid_layer()
             .all_attributes()
-            .from_file(path)
-            .map_err(|source| ImageError::Read {
-                path: path.to_owned(),
-                source,
-            })?;
-        Ok(image.layer_data.channel_data.pixels)
+            .from_buffered(reader)
+            .map_err(read_err)?;
+        let image = image.layer_data.channel_data.pixels;
+        if (image.width, image.height) != (width, height) {
+            return Err(size_err(format!(
+                "the layer read is not the {width}x{height} one its header declares"
+            )));
+        }
+        Ok(image)
     }
 
     pub fn write_exr(&self, path: &Path) -> Result<(), ImageError> {
@@ -192,7 +297,7 @@ impl RgbaImage {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -211,6 +316,89 @@ mod tests {
     fn missing_file_error_names_the_file() {
         let err = RgbImage::read_exr(Path::new("/nonexistent/x.exr")).unwrap_err();
         assert!(err.to_string().contains("/nonexistent/x.exr"), "{err}");
+    }
+
+    /// A real EXR of 1×1 pixel whose header is patched to declare `width`×`height`
+    /// (its dataWindow): a few hundred bytes that would ask for gigabytes.
+    pub(crate) fn write_exr_declaring(path: &Path, width: u32, height: u32) {
+        RgbImage::new(1, 1).write_exr(path).unwrap();
+        let mut bytes = std::fs::read(path).unwrap();
+        let key = b"dataWindow\0box2i\0";
+        let at = bytes
+            .windows(key.len())
+            .position(|w| w == key)
+            .expect("an EXR header has a dataWindow")
+            + key.len()
+            + 4; // the attribute's size
+        // xMin, yMin, xMax, yMax (inclusive), little-endian i32.
+        for (k, v) in [0i32, 0, width as i32 - 1, height as i32 - 1]
+            .iter()
+            .enumerate()
+        {
+            bytes[at + 4 * k..at + 4 * k + 4].copy_from_slice(&v.to_le_bytes());
+        }
+        std::fs::write(path, bytes).unwrap();
+    }
+
+    /// The tester's EXRs (a header declaring a huge size, no pixels), and
+    /// what a caller's size check refuses: errors naming the file, before
+    /// anything is allocated.
+    #[test]
+    fn the_header_is_checked_before_any_pixel_is_allocated() {
+        fn check(width: u32, height: u32, expect: &str) {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("huge.exr");
+            write_exr_declaring(&path, width, height);
+            assert!(std::fs::metadata(&path).unwrap().len() < 1000);
+            let camera = |w: u32, h: u32| {
+                if (w, h) == (4, 3) {
+                    Ok(())
+                } else {
+                    Err(format!("image is {w}x{h}, but the camera is 4x3"))
+                }
+            };
+            let got = match RgbImage::read_exr_checked(&path, camera) {
+                Ok(img) => format!("ok {}x{}", img.width, img.height),
+                Err(e) => e.to_string(),
+            };
+            assert_eq!(
+                got.replace(&dir.path().display().to_string(), "$DIR"),
+                expect
+            );
+        }
+        let cap = "more than an image may have (16384 per side, 134217728 in all)";
+        for (w, h) in [
+            (30000, 30000),
+            (60000, 60000),
+            (1_000_000_000, 1),
+            (16385, 1),
+        ] {
+            check(
+                w,
+                h,
+                &format!("$DIR/huge.exr: the header declares {w}x{h} pixels, {cap}"),
+            );
+        }
+        check(
+            16384,
+            8192,
+            "$DIR/huge.exr: image is 16384x8192, but the camera is 4x3",
+        );
+        check(8, 4, "$DIR/huge.exr: image is 8x4, but the camera is 4x3");
+        // Within the caps and as expected: the header passes, the missing
+        // pixels are then exr's error.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("short.exr");
+        write_exr_declaring(&path, 4, 3);
+        let e = RgbImage::read_exr_checked(&path, |_, _| Ok(())).unwrap_err();
+        assert!(matches!(e, ImageError::Read { .. }), "{e}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_device_is_not_an_image() {
+        let e = RgbaImage::read_exr(Path::new("/dev/zero")).unwrap_err();
+        assert_eq!(e.to_string(), "/dev/zero: not a regular file");
     }
 
     #[test]

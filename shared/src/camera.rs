@@ -49,13 +49,70 @@ pub struct Calibration {
     pub cy: f64,
 }
 
-/// Why a [`Calibration`] is unusable.
+/// Largest width or height of a camera image, and of any image the host reads: 16384 (an 8K
+/// frame is 7680 wide; the widest common lat-long environment maps are 16384).
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+/// Largest pixel count of a camera image, and of any image the host reads: 2²⁷ = 16384 × 8192
+/// (an 8K frame has 33 M). As RGB f32 that is 1.5 GiB, so nothing bigger is ever allocated
+/// from a size a file or a message declares.
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 27;
+/// Focal lengths (pixels) must lie within these multiples of the image diagonal (pixels).
+/// 0.05× admits every real fisheye: an equidistant lens imaging θ_max off axis on a circle of
+/// radius r has f = r/θ_max, so a 280° lens whose circle fills the short side of a 16:9 frame
+/// has f ≈ 0.14× the diagonal, and one whose circle is half that size ≈ 0.07×. 100× admits a
+/// 1600 mm telephoto on a 1-inch sensor (f/diagonal is focal length over sensor diagonal,
+/// whatever the resolution). Below the range the pixel footprint of a surface point, distance
+/// over f, grows without bound (f = 1e-320 made it ∞); above it the camera sees nothing.
+pub const FOCAL_LENGTH_DIAGONALS: (f64, f64) = (0.05, 100.0);
+/// The principal point may lie up to one image size beyond each edge: cx in [−w, 2w],
+/// cy in [−h, 2h] (off-centre crops and shifted lenses stay well inside).
+pub const PRINCIPAL_POINT_MARGIN: f64 = 1.0;
+/// Largest magnitude of a distortion coefficient. Real lenses have |k| well below 10; the bound
+/// keeps θ_d and the radial polynomial finite everywhere `project` evaluates them (θ ≤ π).
+pub const MAX_DISTORTION_COEFFICIENT: f64 = 1000.0;
+
+/// Why a [`Calibration`] is unusable; each says which field and why.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum CameraError {
-    ZeroSize { width: u32, height: u32 },
-    BadFocalLength { fl_x: f64, fl_y: f64 },
-    NonFinitePrincipalPoint { cx: f64, cy: f64 },
+    ZeroSize {
+        width: u32,
+        height: u32,
+    },
+    /// Width or height above [`MAX_IMAGE_SIDE`], or more than [`MAX_IMAGE_PIXELS`] pixels.
+    ImageTooLarge {
+        width: u32,
+        height: u32,
+    },
+    /// A focal length that is not positive, or not finite.
+    BadFocalLength {
+        fl_x: f64,
+        fl_y: f64,
+    },
+    /// A positive focal length outside [`FOCAL_LENGTH_DIAGONALS`] × the image diagonal
+    /// (`field` is `fl_x` or `fl_y`; `min`, `max` in pixels).
+    FocalLengthOutOfRange {
+        field: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
+    NonFinitePrincipalPoint {
+        cx: f64,
+        cy: f64,
+    },
+    /// `cx` or `cy` more than [`PRINCIPAL_POINT_MARGIN`] image sizes beyond the image.
+    PrincipalPointOutsideImage {
+        field: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
     NonFiniteDistortion,
+    /// A distortion coefficient (`k1` … `p2`) beyond ±[`MAX_DISTORTION_COEFFICIENT`].
+    DistortionOutOfRange {
+        field: &'static str,
+        value: f64,
+    },
 }
 
 impl fmt::Display for CameraError {
@@ -64,14 +121,44 @@ impl fmt::Display for CameraError {
             Self::ZeroSize { width, height } => {
                 write!(f, "camera image size {width}x{height} is empty")
             }
+            Self::ImageTooLarge { width, height } => write!(
+                f,
+                "camera image size {width}x{height} is too large (at most {MAX_IMAGE_SIDE} \
+                 per side and {MAX_IMAGE_PIXELS} pixels)"
+            ),
             Self::BadFocalLength { fl_x, fl_y } => write!(
                 f,
                 "focal lengths must be positive and finite (fl_x = {fl_x}, fl_y = {fl_y})"
             ),
+            Self::FocalLengthOutOfRange {
+                field,
+                value,
+                min,
+                max,
+            } => write!(
+                f,
+                "{field} = {value:?} px is outside {}x to {}x the image diagonal \
+                 ({min:.3} to {max:.1} px)",
+                FOCAL_LENGTH_DIAGONALS.0, FOCAL_LENGTH_DIAGONALS.1
+            ),
             Self::NonFinitePrincipalPoint { cx, cy } => {
                 write!(f, "principal point is not finite (cx = {cx}, cy = {cy})")
             }
+            Self::PrincipalPointOutsideImage {
+                field,
+                value,
+                min,
+                max,
+            } => write!(
+                f,
+                "{field} = {value:?} px is outside {min} to {max} px (the principal point may \
+                 lie at most one image size beyond an edge)"
+            ),
             Self::NonFiniteDistortion => write!(f, "distortion coefficients are not finite"),
+            Self::DistortionOutOfRange { field, value } => write!(
+                f,
+                "distortion coefficient {field} = {value:?} is beyond ±{MAX_DISTORTION_COEFFICIENT}"
+            ),
         }
     }
 }
@@ -93,14 +180,22 @@ impl Calibration {
         }
     }
 
-    /// Checks the calibration can be used: nonzero size, positive finite focal lengths, finite
-    /// principal point and distortion.
+    /// Checks the calibration can be used, by the rules every entrance applies (capture
+    /// folders, recordings, the live link): a nonzero image of at most [`MAX_IMAGE_SIDE`] per
+    /// side and [`MAX_IMAGE_PIXELS`] pixels; finite focal lengths within
+    /// [`FOCAL_LENGTH_DIAGONALS`] × the image diagonal; a finite principal point at most
+    /// [`PRINCIPAL_POINT_MARGIN`] image sizes beyond each edge; finite distortion coefficients
+    /// within ±[`MAX_DISTORTION_COEFFICIENT`].
     pub fn validate(&self) -> Result<(), CameraError> {
-        if self.width == 0 || self.height == 0 {
-            return Err(CameraError::ZeroSize {
-                width: self.width,
-                height: self.height,
-            });
+        let (width, height) = (self.width, self.height);
+        if width == 0 || height == 0 {
+            return Err(CameraError::ZeroSize { width, height });
+        }
+        if width > MAX_IMAGE_SIDE
+            || height > MAX_IMAGE_SIDE
+            || u64::from(width) * u64::from(height) > MAX_IMAGE_PIXELS
+        {
+            return Err(CameraError::ImageTooLarge { width, height });
         }
         let good_fl = |f: f64| f.is_finite() && f > 0.0;
         if !good_fl(self.fl_x) || !good_fl(self.fl_y) {
@@ -109,23 +204,59 @@ impl Calibration {
                 fl_y: self.fl_y,
             });
         }
+        let diagonal = libm::hypot(f64::from(width), f64::from(height));
+        let (min, max) = (
+            FOCAL_LENGTH_DIAGONALS.0 * diagonal,
+            FOCAL_LENGTH_DIAGONALS.1 * diagonal,
+        );
+        for (field, value) in [("fl_x", self.fl_x), ("fl_y", self.fl_y)] {
+            if !(value >= min && value <= max) {
+                return Err(CameraError::FocalLengthOutOfRange {
+                    field,
+                    value,
+                    min,
+                    max,
+                });
+            }
+        }
         if !self.cx.is_finite() || !self.cy.is_finite() {
             return Err(CameraError::NonFinitePrincipalPoint {
                 cx: self.cx,
                 cy: self.cy,
             });
         }
-        let finite = match self.model {
-            CameraModel::Pinhole => true,
+        for (field, value, size) in [("cx", self.cx, width), ("cy", self.cy, height)] {
+            let size = f64::from(size);
+            let (min, max) = (
+                -PRINCIPAL_POINT_MARGIN * size,
+                (1.0 + PRINCIPAL_POINT_MARGIN) * size,
+            );
+            if !(value >= min && value <= max) {
+                return Err(CameraError::PrincipalPointOutsideImage {
+                    field,
+                    value,
+                    min,
+                    max,
+                });
+            }
+        }
+        let coefficients = match self.model {
+            CameraModel::Pinhole => [("k1", 0.0), ("k2", 0.0), ("p1", 0.0), ("p2", 0.0)],
             CameraModel::OpenCv { k1, k2, p1, p2 } => {
-                [k1, k2, p1, p2].iter().all(|v| v.is_finite())
+                [("k1", k1), ("k2", k2), ("p1", p1), ("p2", p2)]
             }
             CameraModel::OpenCvFisheye { k1, k2, k3, k4 } => {
-                [k1, k2, k3, k4].iter().all(|v| v.is_finite())
+                [("k1", k1), ("k2", k2), ("k3", k3), ("k4", k4)]
             }
         };
-        if !finite {
+        if coefficients.iter().any(|(_, v)| !v.is_finite()) {
             return Err(CameraError::NonFiniteDistortion);
+        }
+        if let Some(&(field, value)) = coefficients
+            .iter()
+            .find(|(_, v)| !(libm::fabs(*v) <= MAX_DISTORTION_COEFFICIENT))
+        {
+            return Err(CameraError::DistortionOutOfRange { field, value });
         }
         Ok(())
     }
@@ -519,6 +650,183 @@ mod tests {
             p2: 0.0,
         });
         assert_eq!(c.validate(), Err(CameraError::NonFiniteDistortion));
+    }
+
+    /// Every rule of `validate`, one case each: an edit of the 640×480 base camera (diagonal
+    /// 800 px) and the outcome, `ok` or the message.
+    #[test]
+    fn calibration_rules() {
+        fn check(model: CameraModel, edit: fn(&mut Calibration), expect: &str) {
+            let mut c = base(model);
+            edit(&mut c);
+            let got = match c.validate() {
+                Ok(()) => "ok".to_owned(),
+                Err(e) => e.to_string(),
+            };
+            assert_eq!(got, expect, "{c:?}");
+        }
+        let fisheye = CameraModel::OpenCvFisheye {
+            k1: 0.0,
+            k2: 0.0,
+            k3: 0.0,
+            k4: 0.0,
+        };
+        let opencv = CameraModel::OpenCv {
+            k1: 0.0,
+            k2: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+        };
+        let focal_range = "0.05x to 100x the image diagonal (40.000 to 80000.0 px)";
+        type Edit = fn(&mut Calibration);
+        let cases: &[(CameraModel, Edit, &str)] = &[
+            (CameraModel::Pinhole, |_| {}, "ok"),
+            // The tester's crashes: zero and subnormal focal lengths.
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_x = 0.0,
+                "focal lengths must be positive and finite (fl_x = 0, fl_y = 510)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_x = 1e-320,
+                "fl_x = 1e-320 px is outside $R",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_y = 5e-324,
+                "fl_y = 5e-324 px is outside $R",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_y = -500.0,
+                "focal lengths must be positive and finite (fl_x = 500, fl_y = -500)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_x = f64::NAN,
+                "focal lengths must be positive and finite (fl_x = NaN, fl_y = 510)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_x = f64::INFINITY,
+                "focal lengths must be positive and finite (fl_x = inf, fl_y = 510)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_x = 39.9,
+                "fl_x = 39.9 px is outside $R",
+            ),
+            (CameraModel::Pinhole, |c| c.fl_x = 40.0, "ok"),
+            (CameraModel::Pinhole, |c| c.fl_y = 80000.0, "ok"),
+            (
+                CameraModel::Pinhole,
+                |c| c.fl_y = 80000.5,
+                "fl_y = 80000.5 px is outside $R",
+            ),
+            // A 280° equidistant fisheye whose circle fills the short side, and one whose
+            // circle is half as big.
+            (fisheye, |c| c.fl_x = 240.0 / 140f64.to_radians(), "ok"),
+            (fisheye, |c| c.fl_y = 120.0 / 140f64.to_radians(), "ok"),
+            (
+                CameraModel::Pinhole,
+                |c| c.cy = f64::NAN,
+                "principal point is not finite (cx = 320.5, cy = NaN)",
+            ),
+            (CameraModel::Pinhole, |c| c.cx = -640.0, "ok"),
+            (CameraModel::Pinhole, |c| c.cy = 960.0, "ok"),
+            (
+                CameraModel::Pinhole,
+                |c| c.cx = 1280.5,
+                "cx = 1280.5 px is outside -640 to 1280 px (the principal point may lie at \
+                 most one image size beyond an edge)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.cy = -480.5,
+                "cy = -480.5 px is outside -480 to 960 px (the principal point may lie at \
+                 most one image size beyond an edge)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.height = 0,
+                "camera image size 640x0 is empty",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| c.width = 16385,
+                "camera image size 16385x480 is too large (at most 16384 per side and \
+                 134217728 pixels)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| {
+                    (c.width, c.height) = (16384, 16384);
+                    (c.cx, c.cy, c.fl_x, c.fl_y) = (8192.0, 8192.0, 9000.0, 9000.0);
+                },
+                "camera image size 16384x16384 is too large (at most 16384 per side and \
+                 134217728 pixels)",
+            ),
+            (
+                CameraModel::Pinhole,
+                |c| {
+                    (c.width, c.height) = (16384, 8192);
+                    (c.cx, c.cy, c.fl_x, c.fl_y) = (8192.0, 4096.0, 9000.0, 9000.0);
+                },
+                "ok",
+            ),
+            (
+                opencv,
+                |c| {
+                    c.model = CameraModel::OpenCv {
+                        k1: -0.3,
+                        k2: 0.1,
+                        p1: 1e-3,
+                        p2: -1e-3,
+                    }
+                },
+                "ok",
+            ),
+            (
+                opencv,
+                |c| {
+                    c.model = CameraModel::OpenCv {
+                        k1: 0.0,
+                        k2: f64::INFINITY,
+                        p1: 0.0,
+                        p2: 0.0,
+                    }
+                },
+                "distortion coefficients are not finite",
+            ),
+            (
+                opencv,
+                |c| {
+                    c.model = CameraModel::OpenCv {
+                        k1: 0.0,
+                        k2: 0.0,
+                        p1: 1000.5,
+                        p2: 0.0,
+                    }
+                },
+                "distortion coefficient p1 = 1000.5 is beyond ±1000",
+            ),
+            (
+                fisheye,
+                |c| {
+                    c.model = CameraModel::OpenCvFisheye {
+                        k1: 0.0,
+                        k2: 0.0,
+                        k3: 0.0,
+                        k4: -1e300,
+                    }
+                },
+                "distortion coefficient k4 = -1e300 is beyond ±1000",
+            ),
+        ];
+        for &(model, edit, expect) in cases {
+            check(model, edit, &expect.replace("$R", focal_range));
+        }
     }
 
     fn models() -> impl Strategy<Value = CameraModel> {

@@ -18,37 +18,102 @@
 //! it is — the light camera saw nothing then — and the observations paired
 //! with it are rejected, naming it.
 //!
-//! Messages are trusted no further than their validation: a bad frame
-//! becomes a rejection naming the source and frame, never a panic.
+//! Messages are trusted no further than their validation, by the rules a
+//! capture folder's are checked with: an observation calibration must pass
+//! [`Calibration::validate`] (else it is refused with a warning and not
+//! adopted), a pose [`check_world_from_camera_rows`] (else it is refused with
+//! a warning), frames the image caps of [`crate::image`]. A bad frame becomes
+//! a rejection naming the source and frame, never a panic.
+//!
+//! Memory is bounded whatever arrives: poses are kept in time order in a
+//! `BTreeMap` (O(log n) per pose, in any arrival order) and at most
+//! [`MAX_POSES`] of them; environment frames waiting for observations are
+//! capped by count and bytes ([`EnvironmentLimits`]); at most
+//! [`MAX_WARNINGS`] warnings are listed. What a cap drops is the oldest (by
+//! capture time), and it is counted ([`Assembler::dropped`]).
 
 use super::capture::LoadedFrame;
 use crate::image::RgbImage;
 use crate::lighting::mask::{MaskError, MaskFill, fill_masked};
 use glam::{DMat4, DQuat};
-use rhocap_shared::camera::Calibration;
+use rhocap_shared::camera::{Calibration, CameraError};
+use rhocap_shared::pose::check_world_from_camera_rows;
 use rhocap_shared::wire::{CameraRole, EnvironmentFrameV1, Message, PixelsV1};
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 
 /// A frame for the pipeline: (index, the frame or why it is unusable).
 pub type AssembledFrame = (usize, Result<LoadedFrame, String>);
+
+/// Poses kept at most, in either mode: 2¹⁸ = 262 144, 2.4 h of poses at
+/// 30 fps (a 30-minute recording at 30 fps has 54 000), about 40 MB.
+/// Beyond it the oldest pose is dropped. Poses have a fixed size, so this
+/// bounds their bytes too.
+pub const MAX_POSES: usize = 1 << 18;
+/// Warnings listed at most; the rest are counted, and [`Assembler::finish`]
+/// adds one line with their number.
+pub const MAX_WARNINGS: usize = 100;
+
+/// How many environment frames (each an RGB f32 map: 12 bytes a texel)
+/// may wait, and how many bytes of maps; beyond either, the oldest is
+/// dropped (counted), and an observation it would have lit is rejected
+/// saying so.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EnvironmentLimits {
+    pub frames: usize,
+    pub bytes: usize,
+}
+
+impl EnvironmentLimits {
+    /// A live link keeps an environment frame only until the observations
+    /// after it are resolved, so only frames stamped ahead of the
+    /// observations wait: 64 of them (6 s at 10 fps) and 256 MiB (170 maps
+    /// of 512×256).
+    pub const LIVE: Self = Self {
+        frames: 64,
+        bytes: 256 << 20,
+    };
+    /// A recording is resolved at its end, so it keeps all its environment
+    /// frames until then: 4 GiB of maps. A 30-minute recording at 10 fps
+    /// (18 000 frames) fits at 64×32 (24 KiB a map: 0.4 GiB) and 128×64
+    /// (1.7 GiB); at 512×256 (1.5 MiB a map, 27 GiB in all) the last 4.5
+    /// minutes are kept and the earlier observations are rejected, naming
+    /// the cause. The count (2²⁰) never binds first below 4 KiB a map.
+    pub const WHOLE_FILE: Self = Self {
+        frames: 1 << 20,
+        bytes: 4 << 30,
+    };
+}
+
+/// What the assembler's bounds dropped so far (for the live link's report).
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct AssemblerDrops {
+    /// Poses dropped beyond [`MAX_POSES`] (the oldest first).
+    pub poses: u64,
+    /// Environment frames dropped beyond the [`EnvironmentLimits`].
+    pub environment_frames: u64,
+    /// Warnings counted but not listed beyond [`MAX_WARNINGS`].
+    pub warnings: u64,
+}
 
 struct Timed<T> {
     micros: u64,
     value: T,
 }
 
-/// Interpolates a pose to time `t` between the poses around it.
-fn pose_at(poses: &[Timed<DMat4>], t: u64) -> Option<DMat4> {
-    let i = poses.partition_point(|p| p.micros <= t);
-    let before = i.checked_sub(1).map(|k| &poses[k]);
-    let after = poses.get(i);
+/// Interpolates a pose to time `t` between the poses around it (keyed by
+/// capture time in µs).
+fn pose_at(poses: &BTreeMap<u64, DMat4>, t: u64) -> Option<DMat4> {
+    let before = poses.range(..=t).next_back();
+    let after = poses
+        .range((std::ops::Bound::Excluded(t), std::ops::Bound::Unbounded))
+        .next();
     match (before, after) {
-        (Some(b), _) if b.micros == t => Some(b.value),
-        (Some(b), Some(a)) => {
-            let s = (t - b.micros) as f64 / (a.micros - b.micros) as f64;
-            let (_, rb, tb) = b.value.to_scale_rotation_translation();
-            let (_, ra, ta) = a.value.to_scale_rotation_translation();
+        (Some((&b, &value)), _) if b == t => Some(value),
+        (Some((&b, vb)), Some((&a, va))) => {
+            let s = (t - b) as f64 / (a - b) as f64;
+            let (_, rb, tb) = vb.to_scale_rotation_translation();
+            let (_, ra, ta) = va.to_scale_rotation_translation();
             Some(DMat4::from_rotation_translation(
                 DQuat::slerp(rb, ra, s),
                 tb.lerp(ta, s),
@@ -56,6 +121,12 @@ fn pose_at(poses: &[Timed<DMat4>], t: u64) -> Option<DMat4> {
         }
         _ => None,
     }
+}
+
+/// A frame's size within the caps of [`crate::image`].
+fn check_size(width: u32, height: u32) -> Result<(), String> {
+    crate::image::check_size(width as usize, height as usize)
+        .map_err(|e| format!("{width}×{height} is {e}"))
 }
 
 /// The frame's radiance as an image; a value that is not a finite,
@@ -100,6 +171,7 @@ type EnvEntry = Result<(Arc<RgbImage>, MaskFill), (u32, MaskError)>;
 /// An environment frame's map with its mask applied.
 fn to_environment(e: &EnvironmentFrameV1) -> Result<EnvEntry, String> {
     e.validate().map_err(|err| err.to_string())?;
+    check_size(e.width, e.height)?;
     if e.width != 2 * e.height {
         return Err(format!(
             "{}×{} is not a 2:1 lat-long map",
@@ -122,19 +194,49 @@ fn to_environment(e: &EnvironmentFrameV1) -> Result<EnvEntry, String> {
     )
 }
 
+/// "256 MiB", or "240 bytes" below a MiB.
+fn bytes_text(bytes: usize) -> String {
+    if bytes >= 1 << 20 {
+        format!("{} MiB", bytes >> 20)
+    } else {
+        format!("{bytes} bytes")
+    }
+}
+
+/// Bytes an environment entry holds (its map; a refused map holds none).
+fn env_bytes(entry: &EnvEntry) -> usize {
+    match entry {
+        Ok((img, _)) => img.pixels.len() * std::mem::size_of::<[f32; 3]>(),
+        Err(_) => 0,
+    }
+}
+
 /// Builds frames from messages in stream order.
 pub struct Assembler {
     /// Names the stream in rejections and warnings.
     name: String,
     camera: Option<Calibration>,
-    poses: Vec<Timed<DMat4>>,
-    envs: Vec<Timed<EnvEntry>>,
+    /// Why the last observation calibration was refused, while none is adopted.
+    refused_calibration: Option<CameraError>,
+    /// By capture time (µs); a pose at a time already held replaces it.
+    poses: BTreeMap<u64, DMat4>,
+    /// By (capture time, arrival): among equal times the latest arrival is
+    /// the one at or before an observation.
+    envs: BTreeMap<(u64, u64), EnvEntry>,
+    env_arrivals: u64,
+    env_bytes: usize,
+    env_limits: EnvironmentLimits,
+    /// The earliest capture time of an environment frame a bound dropped.
+    env_dropped_since: Option<u64>,
     pending: VecDeque<Timed<(u32, Result<RgbImage, String>)>>,
     max_pending: usize,
     /// A file: resolve nothing before the end, then in time order with
     /// every message known (so a file need not be in time order).
     whole_file: bool,
     warnings: Vec<String>,
+    /// Warnings listed so far (taken or not), at most [`MAX_WARNINGS`].
+    warnings_listed: usize,
+    drops: AssemblerDrops,
 }
 
 impl std::fmt::Debug for Assembler {
@@ -142,6 +244,9 @@ impl std::fmt::Debug for Assembler {
         f.debug_struct("Assembler")
             .field("name", &self.name)
             .field("pending", &self.pending.len())
+            .field("poses", &self.poses.len())
+            .field("envs", &self.envs.len())
+            .field("drops", &self.drops)
             .finish_non_exhaustive()
     }
 }
@@ -151,89 +256,150 @@ impl Assembler {
         Self {
             name: name.into(),
             camera: None,
-            poses: Vec::new(),
-            envs: Vec::new(),
+            refused_calibration: None,
+            poses: BTreeMap::new(),
+            envs: BTreeMap::new(),
+            env_arrivals: 0,
+            env_bytes: 0,
+            env_limits: EnvironmentLimits::LIVE,
+            env_dropped_since: None,
             pending: VecDeque::new(),
             max_pending: max_pending.max(1),
             whole_file: false,
             warnings: Vec::new(),
+            warnings_listed: 0,
+            drops: AssemblerDrops::default(),
         }
     }
 
     /// For a recording read whole: frames come out of [`Self::finish`],
     /// sorted by capture time, each resolved against all poses and
-    /// environment frames of the file.
+    /// environment frames of the file (within [`MAX_POSES`] and
+    /// [`EnvironmentLimits::WHOLE_FILE`]).
     pub fn whole_file(name: impl Into<String>) -> Self {
         Self {
             whole_file: true,
+            env_limits: EnvironmentLimits::WHOLE_FILE,
             ..Self::new(name, usize::MAX)
         }
     }
 
-    /// The observation camera, once its calibration has arrived.
+    /// The same with other environment limits (tests).
+    pub fn with_environment_limits(mut self, limits: EnvironmentLimits) -> Self {
+        self.env_limits = limits;
+        self
+    }
+
+    /// The observation camera, once a valid calibration has arrived.
     pub fn camera(&self) -> Option<Calibration> {
         self.camera
     }
 
-    /// Warnings so far (bad environment frames, a changed calibration).
+    /// Why the observation camera's calibration was refused, while no
+    /// valid one has been adopted.
+    pub fn refused_calibration(&self) -> Option<CameraError> {
+        self.refused_calibration
+    }
+
+    /// What the bounds dropped so far.
+    pub fn dropped(&self) -> AssemblerDrops {
+        self.drops.clone()
+    }
+
+    /// Warnings so far (bad environment frames, refused calibrations and
+    /// poses, a changed calibration, drops); at most [`MAX_WARNINGS`] over
+    /// the assembler's life, then the summary line of [`Self::finish`].
     pub fn take_warnings(&mut self) -> Vec<String> {
         std::mem::take(&mut self.warnings)
+    }
+
+    fn warn(&mut self, warning: String) {
+        if self.warnings_listed < MAX_WARNINGS {
+            self.warnings_listed += 1;
+            self.warnings.push(warning);
+        } else {
+            self.drops.warnings += 1;
+        }
     }
 
     /// Takes one message; frames that became complete go to `out`.
     pub fn push(&mut self, message: Message, out: &mut Vec<AssembledFrame>) {
         match message {
             Message::CalibrationV1(c) if c.camera == CameraRole::Observation => {
-                match self.camera {
-                    None => self.camera = Some(c.calibration),
+                match (c.calibration.validate(), self.camera) {
+                    (Err(e), _) => {
+                        self.warn(format!(
+                            "{}: the observation camera's calibration is refused: {e}",
+                            self.name
+                        ));
+                        if self.camera.is_none() {
+                            self.refused_calibration = Some(e);
+                        }
+                    }
+                    (Ok(()), None) => {
+                        self.camera = Some(c.calibration);
+                        self.refused_calibration = None;
+                    }
                     // A reconnecting agent sends it again: only a change matters.
-                    Some(old) if old != c.calibration => self.warnings.push(format!(
+                    (Ok(()), Some(old)) if old != c.calibration => self.warn(format!(
                         "{}: the observation camera's calibration changed mid-stream; the first one is kept",
                         self.name
                     )),
-                    Some(_) => {}
+                    (Ok(()), Some(_)) => {}
                 }
             }
-            Message::PoseV1(p) => {
-                let i = self
-                    .poses
-                    .partition_point(|q| q.micros <= p.capture_time_micros);
-                self.poses.insert(
-                    i,
-                    Timed {
-                        micros: p.capture_time_micros,
-                        value: p.world_from_camera(),
-                    },
-                );
-            }
+            Message::PoseV1(p) => match check_world_from_camera_rows(&p.world_from_camera_rows) {
+                Ok(()) => {
+                    self.poses
+                        .insert(p.capture_time_micros, p.world_from_camera());
+                    if self.poses.len() > MAX_POSES {
+                        self.poses.pop_first();
+                        self.drops.poses += 1;
+                        if self.drops.poses == 1 {
+                            self.warn(format!(
+                                "{}: more than {MAX_POSES} poses wait; the oldest are dropped",
+                                self.name
+                            ));
+                        }
+                    }
+                }
+                Err(e) => self.warn(format!(
+                    "{}: pose at t = {} µs refused: world_from_camera: {e}",
+                    self.name, p.capture_time_micros
+                )),
+            },
             Message::EnvironmentFrameV1(e) => match to_environment(&e) {
                 Ok(entry) => {
                     if let Err((_, err)) = &entry {
-                        self.warnings.push(format!(
+                        self.warn(format!(
                             "{}: environment frame {}: {err}; the observations it would light are rejected",
                             self.name, e.frame_index
                         ));
                     }
-                    let i = self
-                        .envs
-                        .partition_point(|q| q.micros <= e.capture_time_micros);
-                    self.envs.insert(
-                        i,
-                        Timed {
-                            micros: e.capture_time_micros,
-                            value: entry,
-                        },
-                    );
+                    self.insert_environment(e.capture_time_micros, entry);
                 }
-                Err(err) => self.warnings.push(format!(
+                Err(err) => self.warn(format!(
                     "{}: environment frame {} skipped: {err}",
                     self.name, e.frame_index
                 )),
             },
             Message::ObservationFrameV1(o) => {
-                let img = o.validate().map_err(|e| e.to_string()).and_then(|()| {
-                    to_image(o.width, o.height, &o.pixels, o.exposure_scale, |_| true)
-                });
+                let camera = self.camera;
+                let img = o
+                    .validate()
+                    .map_err(|e| e.to_string())
+                    .and_then(|()| check_size(o.width, o.height))
+                    .and_then(|()| match camera {
+                        // Refused before its image is made.
+                        Some(c) if (o.width, o.height) != (c.width, c.height) => Err(format!(
+                            "frame {}: observation {}×{} differs from the camera's {}×{}",
+                            o.frame_index, o.width, o.height, c.width, c.height
+                        )),
+                        _ => Ok(()),
+                    })
+                    .and_then(|()| {
+                        to_image(o.width, o.height, &o.pixels, o.exposure_scale, |_| true)
+                    });
                 self.pending.push_back(Timed {
                     micros: o.capture_time_micros,
                     value: (o.frame_index, img),
@@ -244,9 +410,39 @@ impl Assembler {
         self.drain(false, out);
     }
 
-    /// The end of the stream: every waiting observation is resolved.
+    fn insert_environment(&mut self, micros: u64, entry: EnvEntry) {
+        self.env_bytes += env_bytes(&entry);
+        self.envs.insert((micros, self.env_arrivals), entry);
+        self.env_arrivals += 1;
+        let limits = self.env_limits;
+        while self.envs.len() > limits.frames || self.env_bytes > limits.bytes {
+            let Some(((t, _), old)) = self.envs.pop_first() else {
+                break;
+            };
+            self.env_bytes -= env_bytes(&old);
+            self.env_dropped_since = Some(self.env_dropped_since.map_or(t, |d| d.min(t)));
+            self.drops.environment_frames += 1;
+            if self.drops.environment_frames == 1 {
+                self.warn(format!(
+                    "{}: more than {} environment frames or {} of them wait; the oldest are dropped",
+                    self.name,
+                    limits.frames,
+                    bytes_text(limits.bytes)
+                ));
+            }
+        }
+    }
+
+    /// The end of the stream: every waiting observation is resolved; then,
+    /// when warnings went unlisted, one line says how many.
     pub fn finish(&mut self, out: &mut Vec<AssembledFrame>) {
         self.drain(true, out);
+        if self.drops.warnings > 0 {
+            self.warnings.push(format!(
+                "{}: {} more warnings not listed (only the first {MAX_WARNINGS} are)",
+                self.name, self.drops.warnings
+            ));
+        }
     }
 
     fn drain(&mut self, all: bool, out: &mut Vec<AssembledFrame>) {
@@ -257,7 +453,10 @@ impl Assembler {
             self.pending.make_contiguous().sort_by_key(|o| o.micros);
         }
         while let Some(front) = self.pending.front() {
-            let pose_after = self.poses.last().is_some_and(|p| p.micros >= front.micros);
+            let pose_after = self
+                .poses
+                .last_key_value()
+                .is_some_and(|(&t, _)| t >= front.micros);
             if !(all || pose_after || self.pending.len() > self.max_pending) {
                 break;
             }
@@ -281,11 +480,20 @@ impl Assembler {
                     observation.width, observation.height, camera.width, camera.height
                 ));
             }
-            let k = self.envs.partition_point(|e| e.micros <= t);
-            let (environment, fill) = k
-                .checked_sub(1)
-                .map(|k| self.envs[k].value.clone())
-                .ok_or_else(|| format!("frame {index}: no environment frame at or before it"))?
+            let (environment, fill) = self
+                .envs
+                .range(..=(t, u64::MAX))
+                .next_back()
+                .map(|(_, e)| e.clone())
+                .ok_or_else(|| match self.env_dropped_since {
+                    Some(d) if d <= t => format!(
+                        "frame {index}: its environment frame was dropped (more than {} \
+                         environment frames or {} of them waited)",
+                        self.env_limits.frames,
+                        bytes_text(self.env_limits.bytes)
+                    ),
+                    _ => format!("frame {index}: no environment frame at or before it"),
+                })?
                 .map_err(|(j, err)| format!("frame {index}: its environment frame {j}: {err}"))?;
             let world_from_camera = pose_at(&self.poses, t)
                 .ok_or_else(|| format!("frame {index}: no pose around t = {t} µs"))?;
@@ -304,13 +512,13 @@ impl Assembler {
         }
         // Frames come in time order: what is older than the pair around t
         // is needed no more (a live stream would otherwise grow forever).
-        let k = self.envs.partition_point(|e| e.micros <= t);
-        if k > 1 {
-            self.envs.drain(..k - 1);
+        if let Some((&keep, _)) = self.envs.range(..=(t, u64::MAX)).next_back() {
+            let newer = self.envs.split_off(&keep);
+            let older = std::mem::replace(&mut self.envs, newer);
+            self.env_bytes -= older.values().map(env_bytes).sum::<usize>();
         }
-        let k = self.poses.partition_point(|p| p.micros <= t);
-        if k > 1 {
-            self.poses.drain(..k - 1);
+        if let Some((&keep, _)) = self.poses.range(..=t).next_back() {
+            self.poses = self.poses.split_off(&keep);
         }
         (index, frame.map_err(|e| format!("{}: {e}", self.name)))
     }
@@ -332,16 +540,7 @@ mod tests {
             DQuat::from_rotation_y(1.0),
             DVec3::new(2.0, 0.0, 0.0),
         );
-        let poses = [
-            Timed {
-                micros: 100,
-                value: a,
-            },
-            Timed {
-                micros: 300,
-                value: b,
-            },
-        ];
+        let poses = BTreeMap::from([(100, a), (300, b)]);
         let m = pose_at(&poses, 200).unwrap();
         let (_, r, t) = m.to_scale_rotation_translation();
         assert!((t - DVec3::new(1.0, 0.0, 0.0)).length() < 1e-12);
@@ -542,5 +741,199 @@ mod tests {
             })
             .collect();
         assert_eq!(order, [1, 2]);
+    }
+
+    /// The bounds, one case each: what is pushed (after a calibration), and
+    /// what is kept, dropped and warned. No case depends on timing: 100 000
+    /// poses in decreasing time order took 111 s with a sorted `Vec`.
+    #[test]
+    fn memory_is_bounded_whatever_arrives() {
+        struct Case {
+            what: &'static str,
+            whole_file: bool,
+            limits: Option<EnvironmentLimits>,
+            messages: fn() -> Vec<Message>,
+            kept: (usize, usize),
+            drops: AssemblerDrops,
+            warnings: &'static [&'static str],
+        }
+        let cases = [
+            Case {
+                what: "100 000 poses in decreasing time order",
+                whole_file: true,
+                limits: None,
+                messages: || (0..100_000u64).rev().map(|t| pose(t, 0.0)).collect(),
+                kept: (100_000, 0),
+                drops: AssemblerDrops::default(),
+                warnings: &[],
+            },
+            Case {
+                what: "poses beyond the cap: the oldest go",
+                whole_file: false,
+                limits: None,
+                messages: || {
+                    (0..MAX_POSES as u64 + 10)
+                        .map(|t| pose(1_000_000 + t, 0.0))
+                        .collect()
+                },
+                kept: (MAX_POSES, 0),
+                drops: AssemblerDrops {
+                    poses: 10,
+                    ..AssemblerDrops::default()
+                },
+                warnings: &["test: more than 262144 poses wait; the oldest are dropped"],
+            },
+            Case {
+                what: "environment frames ahead of every observation (live)",
+                whole_file: false,
+                limits: None,
+                messages: || (0..200).map(|i| env(1_000_000 + i)).collect(),
+                kept: (0, EnvironmentLimits::LIVE.frames),
+                drops: AssemblerDrops {
+                    environment_frames: 200 - EnvironmentLimits::LIVE.frames as u64,
+                    ..AssemblerDrops::default()
+                },
+                warnings: &[
+                    "test: more than 64 environment frames or 256 MiB of them wait; the oldest are dropped",
+                ],
+            },
+            Case {
+                what: "environment bytes (a 2×1 map is 24 bytes)",
+                whole_file: true,
+                limits: Some(EnvironmentLimits {
+                    frames: 100,
+                    bytes: 10 * 24,
+                }),
+                messages: || (0..30).map(env).collect(),
+                kept: (0, 10),
+                drops: AssemblerDrops {
+                    environment_frames: 20,
+                    ..AssemblerDrops::default()
+                },
+                warnings: &[
+                    "test: more than 100 environment frames or 240 bytes of them wait; the oldest are dropped",
+                ],
+            },
+            Case {
+                what: "warnings: the first 100, then a count",
+                whole_file: false,
+                limits: None,
+                messages: || {
+                    (0..250)
+                        .map(|i| {
+                            let mut e = env(i);
+                            if let Message::EnvironmentFrameV1(f) = &mut e {
+                                f.frame_index = i as u32;
+                                f.exposure_scale = f32::NAN;
+                            }
+                            e
+                        })
+                        .collect()
+                },
+                kept: (0, 0),
+                drops: AssemblerDrops {
+                    warnings: 150,
+                    ..AssemblerDrops::default()
+                },
+                warnings: &[],
+            },
+        ];
+        for case in cases {
+            let mut a = if case.whole_file {
+                Assembler::whole_file("test")
+            } else {
+                Assembler::new("test", 4)
+            };
+            if let Some(limits) = case.limits {
+                a = a.with_environment_limits(limits);
+            }
+            let mut out = Vec::new();
+            a.push(calibration(), &mut out);
+            for m in (case.messages)() {
+                a.push(m, &mut out);
+            }
+            assert_eq!((a.poses.len(), a.envs.len()), case.kept, "{}", case.what);
+            assert_eq!(a.dropped(), case.drops, "{}", case.what);
+            let warnings = a.take_warnings();
+            if case.drops.warnings > 0 {
+                assert_eq!(warnings.len(), MAX_WARNINGS, "{}", case.what);
+                assert!(
+                    warnings[99].starts_with("test: environment frame 99 skipped"),
+                    "{}",
+                    warnings[99]
+                );
+                a.finish(&mut out);
+                assert_eq!(
+                    a.take_warnings(),
+                    ["test: 150 more warnings not listed (only the first 100 are)"],
+                    "{}",
+                    case.what
+                );
+            } else {
+                assert_eq!(warnings, case.warnings, "{}", case.what);
+            }
+        }
+    }
+
+    /// Poses arriving in any order interpolate as in time order; a pose at
+    /// a time already held replaces it.
+    #[test]
+    fn poses_in_any_order_give_the_same_frames() {
+        let run = |order: &[u64]| {
+            let mut a = Assembler::whole_file("file");
+            let mut out = Vec::new();
+            for m in [calibration(), env(0), obs(1, 250, 2), obs(2, 600, 2)] {
+                a.push(m, &mut out);
+            }
+            for &t in order {
+                a.push(pose(t * 100, t as f64), &mut out);
+            }
+            a.finish(&mut out);
+            out.into_iter()
+                .map(|(_, f)| f.unwrap().world_from_camera.w_axis.x)
+                .collect::<Vec<_>>()
+        };
+        let sorted = run(&[0, 1, 2, 3, 4, 5, 6, 7]);
+        assert_eq!(sorted, [2.5, 6.0]);
+        assert_eq!(run(&[7, 6, 5, 4, 3, 2, 1, 0]), sorted);
+        assert_eq!(run(&[3, 0, 7, 1, 6, 2, 5, 4, 6]), sorted);
+    }
+
+    /// In a whole file, an observation whose environment frame a bound
+    /// dropped is rejected saying so; the later ones are paired as before.
+    #[test]
+    fn an_observation_whose_environment_was_dropped_says_so() {
+        let mut a = Assembler::whole_file("file").with_environment_limits(EnvironmentLimits {
+            frames: 2,
+            bytes: 1 << 30,
+        });
+        let mut out = Vec::new();
+        for m in [calibration(), pose(0, 0.0), pose(100, 0.0)] {
+            a.push(m, &mut out);
+        }
+        for t in [0, 10, 20, 30] {
+            a.push(env(t), &mut out);
+            a.push(obs(t as u32, t + 5, 2), &mut out);
+        }
+        a.finish(&mut out);
+        let got: Vec<String> = out
+            .iter()
+            .map(|(i, f)| match f {
+                Ok(f) => format!("{i}: environment {}", f.environment.pixels[0][0]),
+                Err(e) => format!("{i}: {e}"),
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                "0: file: frame 0: its environment frame was dropped (more than 2 environment \
+                 frames or 1024 MiB of them waited)",
+                "10: file: frame 10: its environment frame was dropped (more than 2 environment \
+                 frames or 1024 MiB of them waited)",
+                "20: environment 20",
+                "30: environment 30",
+            ]
+        );
+        assert_eq!(a.dropped().environment_frames, 2);
     }
 }

@@ -16,16 +16,27 @@
 //! camera-to-world with OpenGL camera axes, converted with
 //! [`mat4_from_rows`]; `environment.world_from_environment` is a 4×4 rotation
 //! (read into a [`DMat3`]); paths are relative to the capture folder.
+//!
+//! Paths are confined to the capture folder: an absolute path, a `..` that
+//! climbs out of it, or a path that resolves outside it through a symbolic
+//! link is refused, naming the field (for a frame's images, the frame is
+//! rejected). Images are checked from their EXR header (size within the caps
+//! of [`crate::image`], the observation camera's size, 2:1 for environments)
+//! before their pixels are read. The rules for the camera and the poses are
+//! shared with recordings and the live link: [`Calibration::validate`] and
+//! [`rhocap_shared::pose::check_world_from_camera_rows`].
 
 use std::collections::BTreeMap;
 use std::fmt;
 use std::io;
-use std::path::{Path, PathBuf};
+use std::path::{Component, Path, PathBuf};
 use std::sync::Arc;
 
 use glam::{DMat3, DMat4};
 use rhocap_shared::camera::{Calibration, CameraModel};
-use rhocap_shared::pose::{mat4_from_rows, rows_from_mat4};
+use rhocap_shared::pose::{
+    check_world_from_camera_rows, mat4_from_rows, rotation_deviation, rows_from_mat4,
+};
 use serde::Serialize;
 use serde_json::{Map, Value};
 
@@ -43,10 +54,12 @@ pub const EXTRA_KEY: &str = "rhocap_synth";
 /// an entry of `RᵀR − I`, and of `det R − 1`).
 pub const ENVIRONMENT_ROTATION_TOLERANCE: f64 = 1e-6;
 /// The same for the rotation part of a frame's `transform_matrix`; looser
-/// because poses from other tools are often printed with 6–7 digits.
-pub const POSE_ROTATION_TOLERANCE: f64 = 1e-4;
+/// because poses from other tools are often printed with 6–7 digits. The
+/// pose rule is shared with recordings and the live link
+/// ([`rhocap_shared::pose`]).
+pub const POSE_ROTATION_TOLERANCE: f64 = rhocap_shared::pose::ROTATION_TOLERANCE;
 /// How far the last row of a 4×4 may be from `[0, 0, 0, 1]`.
-const LAST_ROW_TOLERANCE: f64 = 1e-6;
+const LAST_ROW_TOLERANCE: f64 = rhocap_shared::pose::LAST_ROW_TOLERANCE;
 /// Environment images an [`EnvCache`] keeps by default.
 const ENV_CACHE_DEFAULT_LEN: usize = 4;
 
@@ -54,7 +67,8 @@ const ENV_CACHE_DEFAULT_LEN: usize = 4;
 #[derive(Clone, Debug, PartialEq)]
 pub struct Capture {
     pub dir: PathBuf,
-    /// `dir` joined with `mesh`. Not checked for existence here.
+    /// `dir` joined with `mesh`, confined to `dir`. Not checked for existence
+    /// here ([`crate::scene::Mesh::load_obj`] checks it is a regular file).
     pub mesh_path: PathBuf,
     pub observation_camera: Calibration,
     /// Maps environment directions to world; identity when absent.
@@ -63,7 +77,8 @@ pub struct Capture {
     pub frames: Vec<FrameEntry>,
     /// Entries of `frames` that were bad; skipped.
     pub rejected: Vec<FrameRejection>,
-    /// `dir` joined with `ground_truth.albedo`, when given. Not checked here.
+    /// `dir` joined with `ground_truth.albedo`, when given, confined to `dir`.
+    /// Not checked for existence here.
     pub ground_truth_albedo: Option<PathBuf>,
     /// Unknown keys and other oddities that were ignored.
     pub warnings: Vec<String>,
@@ -201,8 +216,13 @@ pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
         path: path.clone(),
         source,
     })?;
+    let resolved_dir = dir.canonicalize().map_err(|source| CaptureError::Read {
+        path: dir.to_owned(),
+        source,
+    })?;
     Parser {
         dir,
+        resolved_dir: &resolved_dir,
         path: &path,
         warnings: Vec::new(),
     }
@@ -211,6 +231,8 @@ pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
 
 struct Parser<'a> {
     dir: &'a Path,
+    /// `dir` with every symbolic link resolved.
+    resolved_dir: &'a Path,
     path: &'a Path,
     warnings: Vec<String>,
 }
@@ -259,6 +281,12 @@ impl Parser<'_> {
         }
     }
 
+    /// A path from capture.json joined to the folder, refused unless it
+    /// stays inside it ([`confined`]).
+    fn path(&self, value: &Value) -> Result<PathBuf, String> {
+        confined(self.dir, self.resolved_dir, path_string(value)?)
+    }
+
     /// Attaches `field` to a helper's bare reason.
     fn at<T>(&self, field: &str, r: Result<T, String>) -> Result<T, CaptureError> {
         r.map_err(|reason| self.err(field, reason))
@@ -305,8 +333,8 @@ impl Parser<'_> {
         }
         self.warn_unknown(top, "", TOP_KEYS);
 
-        let mesh = required(top, "mesh").and_then(path_string);
-        let mesh_path = self.dir.join(self.at("mesh", mesh)?);
+        let mesh = required(top, "mesh").and_then(|v| self.path(v));
+        let mesh_path = self.at("mesh", mesh)?;
 
         let observation_camera = self.camera(top.get("observation_camera"))?;
 
@@ -353,10 +381,7 @@ impl Parser<'_> {
                 self.warn_unknown(obj, "ground_truth.", GROUND_TRUTH_KEYS);
                 match obj.get("albedo") {
                     None => None,
-                    Some(v) => Some(
-                        self.dir
-                            .join(self.at("ground_truth.albedo", path_string(v))?),
-                    ),
+                    Some(v) => Some(self.at("ground_truth.albedo", self.path(v))?),
                 }
             }
         };
@@ -500,7 +525,7 @@ impl Parser<'_> {
         self.warn_unknown(obj, "environment.", ENVIRONMENT_KEYS);
         let image = match obj.get("image") {
             None => None,
-            Some(v) => Some(self.dir.join(self.at("environment.image", path_string(v))?)),
+            Some(v) => Some(self.at("environment.image", self.path(v))?),
         };
         let rotation = match obj.get("world_from_environment") {
             None => DMat3::IDENTITY,
@@ -539,13 +564,13 @@ impl Parser<'_> {
                 "missing (found nerfstudio's file_path; a capture names its image in observation)"
                     .to_owned(),
             ),
-            v => v.ok_or_else(|| "missing".to_owned()).and_then(path_string),
+            v => v
+                .ok_or_else(|| "missing".to_owned())
+                .and_then(|v| self.path(v)),
         }
         .map_err(|r| at("observation", r))?;
         let environment = match obj.get("environment") {
-            Some(v) => self
-                .dir
-                .join(path_string(v).map_err(|r| at("environment", r))?),
+            Some(v) => self.path(v).map_err(|r| at("environment", r))?,
             None => default_environment.map(Path::to_owned).ok_or_else(|| {
                 at(
                     "environment",
@@ -556,11 +581,11 @@ impl Parser<'_> {
         let rows = required(obj, "transform_matrix")
             .and_then(matrix_rows)
             .map_err(|r| at("transform_matrix", r))?;
-        check_pose_rows(&rows).map_err(|r| at("transform_matrix", r))?;
+        check_world_from_camera_rows(&rows).map_err(|e| at("transform_matrix", e.to_string()))?;
         Ok(FrameEntry {
             index,
             time_secs,
-            observation: self.dir.join(observation),
+            observation,
             environment,
             world_from_camera: mat4_from_rows(rows),
         })
@@ -599,6 +624,52 @@ fn dimension(v: &Value) -> Result<u32, String> {
     }
 }
 
+/// `rel` (a path from capture.json) joined to the capture folder `dir`, or
+/// why it is refused: it must be relative, must not climb out of the folder
+/// with `..`, and the part of it that exists must resolve, symbolic links
+/// followed, inside the folder (`resolved_dir` is `dir` resolved). So
+/// `/dev/zero`, `/etc/shadow`, `../x` and `mesh.obj -> /dev/zero` are
+/// refused; a file that does not exist yet is not (reading it fails later,
+/// naming it).
+fn confined(dir: &Path, resolved_dir: &Path, rel: &str) -> Result<PathBuf, String> {
+    let relative = Path::new(rel);
+    let mut depth = 0usize;
+    for component in relative.components() {
+        match component {
+            Component::Prefix(_) | Component::RootDir => {
+                return Err(format!(
+                    "{rel:?} is an absolute path (paths are relative to the capture folder)"
+                ));
+            }
+            Component::ParentDir if depth == 0 => {
+                return Err(format!("{rel:?} leaves the capture folder"));
+            }
+            Component::ParentDir => depth -= 1,
+            Component::Normal(_) => depth += 1,
+            Component::CurDir => {}
+        }
+    }
+    let joined = dir.join(relative);
+    // The deepest part of the path that exists (a dangling link counts).
+    let mut existing = joined.as_path();
+    while existing.symlink_metadata().is_err() {
+        match existing.parent() {
+            Some(parent) => existing = parent,
+            None => break,
+        }
+    }
+    let resolved = existing
+        .canonicalize()
+        .map_err(|e| format!("{rel:?}: cannot resolve {}: {e}", existing.display()))?;
+    if !resolved.starts_with(resolved_dir) {
+        return Err(format!(
+            "{rel:?} resolves to {}, outside the capture folder",
+            resolved.display()
+        ));
+    }
+    Ok(joined)
+}
+
 /// A non-empty relative-path string.
 fn path_string(v: &Value) -> Result<&str, String> {
     match v.as_str() {
@@ -621,14 +692,6 @@ fn matrix_rows(v: &Value) -> Result<[[f64; 4]; 4], String> {
     Ok(out)
 }
 
-/// Largest deviation of `m` from a rotation: entries of `mᵀm − I` and `det − 1`.
-fn rotation_deviation(m: &DMat3) -> f64 {
-    let e = m.transpose() * *m - DMat3::IDENTITY;
-    e.to_cols_array()
-        .iter()
-        .fold((m.determinant() - 1.0).abs(), |worst, x| worst.max(x.abs()))
-}
-
 fn check_last_row(rows: &[[f64; 4]; 4]) -> Result<(), String> {
     let expected = [0.0, 0.0, 0.0, 1.0];
     if rows[3]
@@ -646,19 +709,6 @@ fn check_last_row(rows: &[[f64; 4]; 4]) -> Result<(), String> {
 
 fn upper_left(rows: &[[f64; 4]; 4]) -> DMat3 {
     DMat3::from_mat4(mat4_from_rows(*rows))
-}
-
-/// Checks a camera-to-world matrix: last row `[0 0 0 1]`, rotation part a rotation.
-fn check_pose_rows(rows: &[[f64; 4]; 4]) -> Result<(), String> {
-    check_last_row(rows)?;
-    let deviation = rotation_deviation(&upper_left(rows));
-    if deviation.is_nan() || deviation > POSE_ROTATION_TOLERANCE {
-        return Err(format!(
-            "upper-left 3x3 is not a rotation (orthonormal, det +1; deviation {deviation:.2e} > \
-             {POSE_ROTATION_TOLERANCE:e})"
-        ));
-    }
-    Ok(())
 }
 
 /// `world_from_environment`: a pure rotation as a 4×4.
@@ -702,15 +752,14 @@ impl Capture {
             path: path.to_owned(),
             reason,
         };
-        let observation = read_checked(&entry.observation, |img| {
+        let observation = read_checked(&entry.observation, |width, height| {
             let (w, h) = (
                 self.observation_camera.width,
                 self.observation_camera.height,
             );
-            if (img.width, img.height) != (w, h) {
+            if (width, height) != (w, h) {
                 return Err(format!(
-                    "image is {}x{}, but observation_camera is {w}x{h}",
-                    img.width, img.height
+                    "image is {width}x{height}, but observation_camera is {w}x{h}"
                 ));
             }
             Ok(())
@@ -736,19 +785,20 @@ impl Capture {
     }
 }
 
-/// Reads an RGB EXR, runs `check` on its size, then checks its pixels.
+/// Reads an RGB EXR, runs `check` on the size its header declares (before
+/// any pixel is allocated or read), then checks its pixels.
 fn read_checked(
     path: &Path,
-    check: impl FnOnce(&RgbImage) -> Result<(), String>,
+    check: impl FnOnce(u32, u32) -> Result<(), String>,
 ) -> Result<RgbImage, String> {
     if !path.is_file() {
         return Err("file not found".to_owned());
     }
-    let image = RgbImage::read_exr(path).map_err(|e| match e {
+    let image = RgbImage::read_exr_checked(path, check).map_err(|e| match e {
         ImageError::Read { source, .. } => format!("cannot read EXR: {source}"),
+        ImageError::Size { reason, .. } => reason,
         other => other.to_string(),
     })?;
-    check(&image)?;
     check_pixels(&image)?;
     Ok(image)
 }
@@ -762,11 +812,10 @@ fn check_pixels(image: &RgbImage) -> Result<(), String> {
     }
 }
 
-fn check_equirectangular(image: &RgbImage) -> Result<(), String> {
-    if image.width != 2 * image.height {
+fn check_equirectangular(width: u32, height: u32) -> Result<(), String> {
+    if u64::from(width) != 2 * u64::from(height) {
         return Err(format!(
-            "image is {}x{}, but an equirectangular environment must have W = 2H",
-            image.width, image.height
+            "image is {width}x{height}, but an equirectangular environment must have W = 2H"
         ));
     }
     Ok(())
@@ -977,6 +1026,8 @@ impl CaptureWriter {
             let p = dir.join(sub);
             std::fs::create_dir_all(&p).map_err(io_err(&p))?;
         }
+        let resolved_dir = dir.canonicalize().map_err(io_err(dir))?;
+        confined(dir, &resolved_dir, mesh_file_name).map_err(|r| field_err("mesh", r))?;
         Ok(Self {
             dir: dir.to_owned(),
             mesh: mesh_file_name.to_owned(),
@@ -1032,7 +1083,8 @@ impl CaptureWriter {
                 "contains a non-finite number".to_owned(),
             ));
         }
-        check_pose_rows(&rows).map_err(|r| self.field_err(field("transform_matrix"), r))?;
+        check_world_from_camera_rows(&rows)
+            .map_err(|e| self.field_err(field("transform_matrix"), e.to_string()))?;
         let (w, h) = (self.camera.width, self.camera.height);
         if (observation.width, observation.height) != (w, h) {
             return Err(self.field_err(
@@ -1045,7 +1097,7 @@ impl CaptureWriter {
         }
         check_pixels(observation).map_err(|r| self.field_err(field("observation"), r))?;
         if let Some(env) = environment {
-            check_equirectangular(env)
+            check_equirectangular(env.width, env.height)
                 .and_then(|()| check_pixels(env))
                 .map_err(|r| self.field_err(field("environment"), r))?;
         }
@@ -1071,7 +1123,7 @@ impl CaptureWriter {
 
     /// Writes `env/default.exr` and records it as `environment.image`.
     pub fn set_default_environment(&mut self, environment: &RgbImage) -> Result<(), CaptureError> {
-        check_equirectangular(environment)
+        check_equirectangular(environment.width, environment.height)
             .and_then(|()| check_pixels(environment))
             .map_err(|r| self.field_err("environment.image".to_owned(), r))?;
         let rel = "env/default.exr";

@@ -6,6 +6,14 @@
 //! [`recording`] reads and writes recordings (the agent's framed stream in
 //! a file); [`assembler`] turns the agent's messages into frames, for a
 //! recording and a live link alike.
+//!
+//! All three entrances check what comes in by one set of rules: the
+//! observation camera by `Calibration::validate`, poses by
+//! `rhocap_shared::pose::check_world_from_camera_rows`, image sizes against
+//! the camera and the caps of [`crate::image`] before anything is allocated
+//! (`entrances` tests each rule at each entrance).
 pub mod assembler;
 pub mod capture;
+#[cfg(test)]
+mod entrances;
 pub mod recording;

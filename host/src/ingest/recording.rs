@@ -40,6 +40,15 @@ pub enum RecordingFileError {
     },
     #[error("{path}: the recording has no observation camera calibration")]
     NoCalibration { path: PathBuf },
+    /// Its only observation calibrations were refused ([`Calibration::validate`]).
+    ///
+    /// [`Calibration::validate`]: rhocap_shared::camera::Calibration::validate
+    #[error("{path}: the observation camera's calibration is refused: {source}")]
+    BadCalibration {
+        path: PathBuf,
+        #[source]
+        source: rhocap_shared::camera::CameraError,
+    },
     #[error(transparent)]
     Capture(#[from] super::capture::CaptureError),
 }
@@ -211,11 +220,13 @@ pub fn recording_source(
             summary.frames.frames_corrupt
         ));
     }
-    let camera = assembler
-        .camera()
-        .ok_or_else(|| RecordingFileError::NoCalibration {
-            path: path.to_owned(),
-        })?;
+    let camera = assembler.camera().ok_or_else(|| {
+        let path = path.to_owned();
+        match assembler.refused_calibration() {
+            Some(source) => RecordingFileError::BadCalibration { path, source },
+            None => RecordingFileError::NoCalibration { path },
+        }
+    })?;
     frames.truncate(max_frames.unwrap_or(usize::MAX));
     let expected = frames.len();
     Ok(FrameSource {

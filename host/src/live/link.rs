@@ -102,6 +102,9 @@ pub struct LinkCounters {
     pub agent_errors_dropped: u64,
     /// Messages recorded to `--record`.
     pub recorded_messages: u64,
+    /// What the assembler let go to stay bounded (poses and light frames
+    /// beyond its caps, warnings beyond its list).
+    pub assembler_drops: crate::ingest::assembler::AssemblerDrops,
     pub warnings: Vec<String>,
     /// Warnings beyond [`MAX_WARNINGS`], counted only.
     pub warnings_dropped: u64,

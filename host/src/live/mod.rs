@@ -116,8 +116,19 @@ impl LiveFrames {
         let mut out = Vec::new();
         self.assembler.finish(&mut out);
         self.ready.extend(out);
+        self.collect_assembler_news();
         self.counters.lock().unwrap().ended.get_or_insert(why);
         self.done = true;
+    }
+
+    /// The assembler's warnings and drop counts, into the link's counters.
+    fn collect_assembler_news(&mut self) {
+        let w = self.assembler.take_warnings();
+        let mut c = self.counters.lock().unwrap();
+        for w in w {
+            c.warn(w);
+        }
+        c.assembler_drops = self.assembler.dropped();
     }
 
     /// Takes in one event (or notices the end); false when there is no more.
@@ -154,11 +165,7 @@ impl LiveFrames {
                         let mut out = Vec::new();
                         self.assembler.push(m, &mut out);
                         self.ready.extend(out);
-                        let w = self.assembler.take_warnings();
-                        let mut c = self.counters.lock().unwrap();
-                        for w in w {
-                            c.warn(w);
-                        }
+                        self.collect_assembler_news();
                     }
                 }
             }
@@ -512,6 +519,50 @@ mod tests {
         for bad in ["0", "0s", "-1s", "x", "s"] {
             assert!(bad.parse::<WriteEvery>().is_err(), "{bad}");
         }
+    }
+
+    /// Light frames from the future pile up no further than the assembler's
+    /// cap, and what it let go reaches the link's counters (live.json).
+    #[test]
+    fn what_the_assembler_drops_is_counted_in_the_link_counters() {
+        use crate::ingest::assembler::EnvironmentLimits;
+        use rhocap_shared::wire::{Envelope, EnvironmentFrameV1, PixelsV1};
+        let (tx, rx) = std::sync::mpsc::sync_channel(4);
+        let counters = Arc::new(Mutex::new(LinkCounters::default()));
+        let mut frames = LiveFrames {
+            rx,
+            assembler: Assembler::new("live", MAX_PENDING_OBSERVATIONS),
+            ready: VecDeque::new(),
+            stop: Arc::new(AtomicBool::new(false)),
+            idle_timeout: None,
+            last_event: Instant::now(),
+            done: false,
+            counters: counters.clone(),
+        };
+        let extra = 6;
+        let sender = std::thread::spawn(move || {
+            for i in 0..EnvironmentLimits::LIVE.frames + extra {
+                let m = Message::EnvironmentFrameV1(EnvironmentFrameV1 {
+                    frame_index: i as u32,
+                    capture_time_micros: 1_000_000_000 + i as u64,
+                    width: 4,
+                    height: 2,
+                    pixels: PixelsV1::F32 {
+                        values: vec![1.0; 24],
+                    },
+                    exposure_scale: 1.0,
+                    valid_mask: None,
+                });
+                tx.send(LinkEvent::Message(Box::new(Envelope::new(i as u32, m))))
+                    .unwrap();
+            }
+        });
+        // No observation ever comes: the link ends, nothing is fused.
+        assert!(frames.next().is_none());
+        sender.join().unwrap();
+        let c = counters.lock().unwrap();
+        assert_eq!(c.assembler_drops.environment_frames, extra as u64, "{c:?}");
+        assert_eq!(c.ended.as_deref(), Some("the link ended"));
     }
 
     /// Whatever a well-framed but ill-meant stream carries, the pipeline

@@ -4,6 +4,38 @@ use glam::{DVec2, DVec3};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+/// Largest OBJ file [`Mesh::load_obj`] reads: 2 GiB (about 20 M triangles
+/// with UVs and normals; the text is held whole while it is parsed).
+pub const MAX_OBJ_BYTES: u64 = 2 << 30;
+
+/// The whole text of a regular file of at most [`MAX_OBJ_BYTES`], or why not.
+fn read_bounded(path: &Path) -> Result<String, String> {
+    use std::io::Read as _;
+    // Checked before opening: opening a FIFO blocks, and a device never ends.
+    let meta = std::fs::metadata(path).map_err(|e| e.to_string())?;
+    if !meta.is_file() {
+        return Err("not a regular file".to_owned());
+    }
+    if meta.len() > MAX_OBJ_BYTES {
+        return Err(format!(
+            "{} bytes, more than the {MAX_OBJ_BYTES} a mesh may have",
+            meta.len()
+        ));
+    }
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    // A file that grows while it is read stops at the cap all the same.
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    file.take(MAX_OBJ_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| e.to_string())?;
+    if bytes.len() as u64 > MAX_OBJ_BYTES {
+        return Err(format!(
+            "more than the {MAX_OBJ_BYTES} bytes a mesh may have"
+        ));
+    }
+    String::from_utf8(bytes).map_err(|_| "stream did not contain valid UTF-8".to_owned())
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum MeshError {
     #[error("{path}: cannot read mesh: {reason}")]
@@ -40,11 +72,12 @@ pub enum Closure {
 
 impl Mesh {
     /// Loads an OBJ (polygons triangulated, all objects merged). Normals are
-    /// computed (area-weighted) when the file has none.
+    /// computed (area-weighted) when the file has none. The file must be a
+    /// regular file (not a device or a FIFO) of at most [`MAX_OBJ_BYTES`].
     pub fn load_obj(path: &Path) -> Result<Self, MeshError> {
-        let text = std::fs::read_to_string(path).map_err(|e| MeshError::Read {
+        let text = read_bounded(path).map_err(|reason| MeshError::Read {
             path: path.to_owned(),
-            reason: e.to_string(),
+            reason,
         })?;
         // tobj silently tolerates faces without `vt`; the capture format
         // requires them, and the user needs the line to fix the file.
@@ -407,6 +440,59 @@ mod tests {
                 .unwrap_err()
                 .to_string()
                 .contains("bad2.obj:4")
+        );
+    }
+
+    /// What is not a mesh file is refused before it is read, naming it.
+    #[test]
+    fn only_a_regular_file_under_the_cap_is_read() {
+        fn check(path: &Path, expect: &str) {
+            let got = match Mesh::load_obj(path) {
+                Ok(m) => format!("ok, {} triangles", m.triangles.len()),
+                Err(e) => e.to_string(),
+            };
+            assert_eq!(got, expect);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        check(
+            &write(
+                d,
+                "t.obj",
+                "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\n",
+            ),
+            "ok, 1 triangles",
+        );
+        check(
+            d,
+            &format!("{}: cannot read mesh: not a regular file", d.display()),
+        );
+        #[cfg(unix)]
+        {
+            check(
+                Path::new("/dev/zero"),
+                "/dev/zero: cannot read mesh: not a regular file",
+            );
+            // A symbolic link to a device is the device.
+            let link = d.join("link.obj");
+            std::os::unix::fs::symlink("/dev/zero", &link).unwrap();
+            check(
+                &link,
+                &format!("{}: cannot read mesh: not a regular file", link.display()),
+            );
+        }
+        // A sparse file over the cap: its size is known without reading it.
+        let big = d.join("big.obj");
+        std::fs::File::create(&big)
+            .unwrap()
+            .set_len(MAX_OBJ_BYTES + 1)
+            .unwrap();
+        check(
+            &big,
+            &format!(
+                "{}: cannot read mesh: 2147483649 bytes, more than the 2147483648 a mesh may have",
+                big.display()
+            ),
         );
     }
 

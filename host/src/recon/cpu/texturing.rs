@@ -36,6 +36,10 @@ pub struct View<'a> {
     depth: Vec<(f32, u32)>,
 }
 
+/// The facet of a depth-image pixel whose ray met nothing (its depth is ∞).
+/// It is never a facet index: a tap on it is never the texel's surface.
+const NO_FACET: u32 = u32::MAX;
+
 /// Facets whose normals differ by less than this (cosine) count as one
 /// smooth surface for the tap test: a tessellated sphere passes, a box
 /// edge does not.
@@ -51,7 +55,7 @@ impl<'a> View<'a> {
             .map(|i| {
                 let px = DVec2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
                 let Some(dir_cam) = cam.unproject(px) else {
-                    return (f32::INFINITY, u32::MAX);
+                    return (f32::INFINITY, NO_FACET);
                 };
                 let dir = frame
                     .world_from_camera
@@ -59,7 +63,7 @@ impl<'a> View<'a> {
                     .normalize();
                 caster
                     .closest_hit(origin, dir, 0.0, f64::INFINITY)
-                    .map_or((f32::INFINITY, u32::MAX), |hit| {
+                    .map_or((f32::INFINITY, NO_FACET), |hit| {
                         (hit.distance as f32, hit.triangle)
                     })
             })
@@ -109,7 +113,9 @@ impl<'a> View<'a> {
             let x = (x0 + dx).min(cam.width - 1);
             let y = (y0 + dy).min(cam.height - 1);
             let (d, facet) = self.depth[(y * cam.width + x) as usize];
-            if !((d as f64 - distance).abs() <= tolerance) {
+            // Checked on its own: with an unbounded tolerance (a footprint of
+            // ∞ from a focal length of ~0) the depth test passes even for ∞.
+            if facet == NO_FACET || !((d as f64 - distance).abs() <= tolerance) {
                 return None;
             }
             if facet != texel.triangle && !self.same_surface(facet, texel.triangle) {
@@ -134,12 +140,64 @@ impl<'a> View<'a> {
 
 impl View<'_> {
     fn same_surface(&self, a: u32, b: u32) -> bool {
+        let facets = self.mesh.triangles.len();
+        if a as usize >= facets || b as usize >= facets {
+            return false;
+        }
         match (
             self.mesh.face_normal(a as usize),
             self.mesh.face_normal(b as usize),
         ) {
             (Some(na), Some(nb)) => na.dot(nb) >= SAME_SURFACE_COSINE,
             _ => false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::image::RgbImage;
+    use crate::lighting::Environment;
+    use crate::recon::cpu::CpuReconstruction;
+    use crate::recon::{Frame, Reconstruction, Settings};
+    use glam::{DMat3, DVec3};
+    use rhocap_shared::camera::Calibration;
+    use std::sync::Arc;
+
+    /// Focal lengths no entrance accepts any more (a tester's: 0 and
+    /// subnormals) make the pixel footprint ∞, so the depth test passes for
+    /// pixels that see nothing: their empty-pixel facet must never be looked
+    /// up (it panicked in `Mesh::face_normal`), and nothing is fused.
+    #[test]
+    fn a_pixel_that_sees_nothing_is_never_the_texels_surface() {
+        let mesh = crate::scene::shapes::uv_sphere(8);
+        let mut cpu = CpuReconstruction::new(
+            mesh,
+            Settings {
+                atlas_size: 16,
+                lights: 4,
+                ..Settings::default()
+            },
+        );
+        let environment = Environment::new(
+            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
+            DMat3::IDENTITY,
+        );
+        let observation = RgbImage::from_fn(16, 16, |_, _| [0.5; 3]);
+        for fl in [0.0, 1e-320, 5e-324] {
+            let camera = Calibration::pinhole(16, 16, fl, fl, 8.0, 8.0);
+            let stats = cpu.process(&Frame {
+                index: 0,
+                time_secs: 0.0,
+                observation: &observation,
+                camera: &camera,
+                environment: &environment,
+                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
+                    DVec3::new(0.0, 0.0, 3.0),
+                    DVec3::ZERO,
+                ),
+            });
+            assert_eq!(stats.fused, 0, "fl = {fl:e}: {stats:?}");
         }
     }
 }
