@@ -1,4 +1,6 @@
-//! `rhocap-tools`: ground-truth synthesis and the demo.
+//! `rhocap-tools`: ground-truth synthesis, the demo and the fuzz driver.
+
+mod fuzz;
 
 use clap::{Parser, Subcommand};
 use rhocap_tools::demo::DemoArgs;
@@ -22,6 +24,8 @@ enum Command {
     Synth(SynthArgs),
     /// Synthesize the three scenes, reconstruct them, print the error tables.
     Demo(DemoArgs),
+    /// Fuzz the decoders and loaders in process (wire, recording, capture, calibration).
+    Fuzz(fuzz::FuzzArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -124,6 +128,20 @@ fn main() -> std::process::ExitCode {
             })
         }
         Command::Demo(a) => rhocap_tools::demo::run(&a),
+        Command::Fuzz(a) => fuzz::run(&a)
+            .map_err(anyhow::Error::from)
+            .and_then(|report| {
+                anyhow::ensure!(
+                    report.ok(),
+                    "fuzzing failed: {} panics, memory high-water mark {} MiB (bound {} MiB)",
+                    report.panics,
+                    report
+                        .vm_hwm_mib
+                        .map_or("n/a".to_owned(), |m| format!("{m:.1}")),
+                    report.max_rss_mib
+                );
+                Ok(())
+            }),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
