@@ -424,6 +424,20 @@ fn agent_pty() -> (std::fs::File, serialport::TTYPort, String) {
     (not_inherited(master), slave, name)
 }
 
+/// One read of a PTY master for the relay: `None` at its end, `Some(0)` to
+/// try again (a timeout, or EIO while the other end has the device closed).
+fn relay_read(master: &mut impl std::io::Read, buf: &mut [u8]) -> Option<usize> {
+    match master.read(buf) {
+        Ok(0) => None,
+        Ok(k) => Some(k),
+        Err(e) if e.kind() == std::io::ErrorKind::TimedOut => Some(0),
+        Err(_) => {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+            Some(0)
+        }
+    }
+}
+
 impl PtyLine {
     /// `damage_at`: stream offsets (agent → host) whose byte is inverted.
     pub fn start(damage_at: &[usize]) -> Self {
@@ -441,7 +455,7 @@ impl PtyLine {
 
     pub fn start_faulty(faults: PtyFaults) -> Self {
         use serialport::SerialPort as _;
-        use std::io::{Read as _, Write as _};
+        use std::io::Write as _;
         use std::sync::atomic::Ordering;
         let (mut agent_master, mut agent_slave, agent_pty_path) = agent_pty();
         let (mut host_master, host_slave) = serialport::TTYPort::pair().expect("a pty");
@@ -483,14 +497,10 @@ impl PtyLine {
             std::thread::spawn(move || {
                 let mut buf = vec![0u8; 4 << 10];
                 loop {
-                    let k = match host_in.read(&mut buf) {
-                        Ok(0) => break,
-                        Ok(k) => k,
-                        Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
-                        Err(_) => {
-                            std::thread::sleep(std::time::Duration::from_millis(10));
-                            continue;
-                        }
+                    let k = match relay_read(&mut host_in, &mut buf) {
+                        None => break,
+                        Some(0) => continue,
+                        Some(k) => k,
                     };
                     if let Some(a) = agent_back.lock().unwrap().as_mut() {
                         let _ = a.write_all(&buf[..k]);
@@ -513,15 +523,10 @@ impl PtyLine {
                     Some(at) => buf.len().min(at - offset).max(1),
                     None => buf.len(),
                 };
-                let mut k = match agent_master.read(&mut buf[..want]) {
-                    Ok(0) => break,
-                    Ok(k) => k,
-                    Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
-                    // EIO while the agent has the device closed.
-                    Err(_) => {
-                        std::thread::sleep(std::time::Duration::from_millis(10));
-                        continue;
-                    }
+                let mut k = match relay_read(&mut agent_master, &mut buf[..want]) {
+                    None => break,
+                    Some(0) => continue,
+                    Some(k) => k,
                 };
                 if let Some(at) = unplug_at {
                     k = k.min(at - offset);
