@@ -328,6 +328,8 @@ struct Conn {
     /// For the handshake's reply.
     back: Box<dyn Write + Send>,
     secure: Option<Secure>,
+    /// Bytes read from it so far.
+    received: u64,
 }
 
 struct Secure {
@@ -358,6 +360,7 @@ impl Conn {
             peer,
             io,
             back,
+            received: 0,
             secure: key.map(|k| Secure {
                 key: k.clone(),
                 records: FrameDecoder::new(MAX_RECORD_BYTES),
@@ -381,6 +384,7 @@ impl Conn {
             Err(e) if transient(&e) => return Ok(true),
             Err(e) => return Err(e),
         };
+        self.received += n as u64;
         let Some(s) = &mut self.secure else {
             out.extend_from_slice(&buf[..n]);
             return Ok(true);
@@ -426,6 +430,16 @@ impl Conn {
     fn authenticated(&self) -> bool {
         self.secure.as_ref().is_none_or(|s| s.channel.is_some())
     }
+
+    /// Why a connection that ended (or ran out of time) before its hello is
+    /// refused: it sent something, but never authenticated; or it said nothing.
+    fn refusal(&self, nothing: &str) -> Refusal {
+        if self.authenticated() || self.received == 0 {
+            Refusal::NoHello(nothing.into())
+        } else {
+            Refusal::HandshakeFailed
+        }
+    }
 }
 
 /// A connection past its handshake and hello, for the session.
@@ -462,22 +476,12 @@ fn admit(
             return Err(Refusal::Evicted);
         }
         if t0.elapsed() >= HANDSHAKE_DEADLINE || stop.load(Ordering::Relaxed) {
-            return Err(if conn.authenticated() {
-                Refusal::NoHello(format!("no hello within {HANDSHAKE_DEADLINE:?}"))
-            } else {
-                Refusal::HandshakeFailed
-            });
+            return Err(conn.refusal(&format!("no hello within {HANDSHAKE_DEADLINE:?}")));
         }
         let before = plaintext.len();
         match conn.read_some(&mut buf, &mut plaintext, counters) {
             Ok(true) => {}
-            Ok(false) => {
-                return Err(if conn.authenticated() {
-                    Refusal::NoHello("closed before its hello".into())
-                } else {
-                    Refusal::HandshakeFailed
-                });
-            }
+            Ok(false) => return Err(conn.refusal("closed before its hello")),
             Err(e) => return Err(Refusal::NoHello(e.to_string())),
         }
         if conn.secure.as_ref().is_some_and(|s| s.failed > 0) {
@@ -1046,8 +1050,9 @@ mod tests {
         let got: Vec<String> = (0..3).map(|_| next(&h.rx)).collect();
         assert_eq!(got, ["hello 7", "stats 1", "bye"]);
         h.thread.join().unwrap();
-        // The oldest five made room (four silent ones, then the agent); the
-        // rest are dropped at their deadline.
+        // The oldest made room for newer ones (five, unless a deadline freed
+        // a slot first), the rest were dropped at their deadline: each
+        // silent connection once.
         for s in silent {
             s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
             closed_by_host(s);
@@ -1055,10 +1060,10 @@ mod tests {
         drop(agent);
         let c = h.counters.lock().unwrap().clone();
         assert_eq!(c.connections, 1, "{c:?}");
-        assert_eq!(c.connections_evicted, 5, "{c:?}");
+        assert!((1..=5).contains(&c.connections_evicted), "{c:?}");
         assert_eq!(
-            c.connections_without_hello,
-            MAX_PENDING_CONNECTIONS as u64 - 1,
+            c.connections_evicted + c.connections_without_hello,
+            MAX_PENDING_CONNECTIONS as u64 + 4,
             "{c:?}"
         );
         assert!(!c.encrypted);
@@ -1071,8 +1076,11 @@ mod tests {
         // Another key: the handshake fails and the connection is closed.
         let other = LinkKey::generate().unwrap();
         closed_by_host(client(h.port, Some(&other), &[hello(Some(1), "x")]));
+        // Says nothing: not a failed handshake, a connection without a hello.
+        let silent = TcpStream::connect(("127.0.0.1", h.port)).unwrap();
         // Plaintext to an encrypted host: never authenticates.
         closed_by_host(client(h.port, None, &[hello(Some(1), "x"), Message::ByeV1]));
+        closed_by_host(silent);
         let owner = client(h.port, Some(&key), &[hello(Some(1), "agent"), stats(1)]);
         assert_eq!([next(&h.rx), next(&h.rx)], ["hello 1", "stats 1"]);
         // The same key but another session: refused, its goodbye ends nothing.
@@ -1094,6 +1102,7 @@ mod tests {
         let c = h.counters.lock().unwrap().clone();
         assert!(c.encrypted);
         assert_eq!(c.handshakes_failed, 2, "{c:?}");
+        assert_eq!(c.connections_without_hello, 1, "{c:?}");
         assert_eq!(c.strangers_refused, 1, "{c:?}");
         assert_eq!((c.connections, c.connections_replaced), (2, 1), "{c:?}");
         assert_eq!(c.session_id, Some(1));
