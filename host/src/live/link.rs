@@ -212,9 +212,11 @@ impl StreamDecoder {
     ) {
         let mut decoded = Vec::new();
         let warned = &mut self.warned_version;
+        // Frames are megabytes: their bytes are kept only to be recorded.
+        let recording = self.recorder.is_some();
         self.frames.push(bytes, |frame| match frame {
             Ok(payload) => match decode_envelope(payload) {
-                Ok(env) => decoded.push((env, payload.to_vec())),
+                Ok(env) => decoded.push((env, recording.then(|| payload.to_vec()))),
                 Err(e) => {
                     counters.messages_undecodable += 1;
                     if !*warned {
@@ -251,8 +253,8 @@ impl StreamDecoder {
                 }
             }
             self.last_seq = Some(env.seq);
-            if let Some((path, out)) = &mut self.recorder {
-                match out.write_all(&encode_frame(&payload)) {
+            if let (Some((path, out)), Some(payload)) = (&mut self.recorder, &payload) {
+                match out.write_all(&encode_frame(payload)) {
                     Ok(()) => counters.recorded_messages += 1,
                     Err(e) => {
                         counters.warn(format!("{}: recording stopped: {e}", path.display()));
