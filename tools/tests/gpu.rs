@@ -458,6 +458,7 @@ fn replica_error_inside_the_object(
     s: &Scene,
     frame: &LoadedFrame,
     replica: &rhocap_host::image::RgbImage,
+    reference: &rhocap_host::image::RgbImage,
 ) -> (f64, usize) {
     let caster = rhocap_host::scene::RayCaster::new(&s.mesh);
     let cam = &s.capture.observation_camera;
@@ -475,7 +476,7 @@ fn replica_error_inside_the_object(
                 continue;
             }
             n += 1;
-            let (a, b) = (replica.get(col, row), frame.observation.get(col, row));
+            let (a, b) = (replica.get(col, row), reference.get(col, row));
             for c in 0..3 {
                 diff += (a[c] as f64 - b[c] as f64).abs();
                 total += b[c] as f64;
@@ -486,38 +487,50 @@ fn replica_error_inside_the_object(
 }
 
 /// Every lighting rung's replica, on both backends, shows the object as it
-/// was filmed (no rung renders it black): on the CPU each rung renders
-/// with its own E model; the GPU renders every rung with its shadow-mapped
-/// lights.
+/// was filmed (no rung renders it black), and each backend lights it with
+/// the rung's own E: the two backends' replicas of a rung agree more
+/// closely than either does with the observation where the rungs differ.
 #[test]
 fn every_rung_renders_a_replica_close_to_the_observation() {
     use rhocap_host::recon::LightingModel;
+    let rungs: Vec<(LightingModel, u32)> = LightingModel::LADDER
+        .iter()
+        .map(|&m| (m, 0))
+        .chain([(LightingModel::Environment, 1)])
+        .collect();
     let mut rows = Vec::new();
     for kind in [SceneKind::Convex, SceneKind::Concave] {
         let s = scene(kind, 4);
         let frames: Vec<_> = (0..4).map(|i| load(&s, i)).collect();
-        for model in LightingModel::LADDER {
+        let observation = &frames[3].0;
+        for &(model, bounces) in &rungs {
+            let mut images = Vec::new();
             for backend in ["cpu", "gpu"] {
                 let mut r: Box<dyn Reconstruction> = match backend {
                     "cpu" => Box::new(CpuReconstruction::new(s.mesh.clone(), settings())),
                     _ => Box::new(reconstruction(gpu(), &s, settings())),
                 };
-                r.set_lighting(model, 0).unwrap();
+                r.set_lighting(model, bounces).unwrap();
                 for (i, (f, env, _)) in frames.iter().enumerate() {
                     r.process(&frame_of(&s, i, f, env));
                 }
-                let img = r.replica().expect("a replica after a frame");
-                let (err, pixels) = replica_error_inside_the_object(&s, &frames[3].0, &img);
-                rows.push((kind, model, backend, err, pixels));
+                images.push(r.replica().expect("a replica after a frame"));
             }
+            let [cpu, gpu] = [&images[0], &images[1]];
+            let (cpu_err, pixels) =
+                replica_error_inside_the_object(&s, observation, cpu, &observation.observation);
+            let (gpu_err, _) =
+                replica_error_inside_the_object(&s, observation, gpu, &observation.observation);
+            let (between, _) = replica_error_inside_the_object(&s, observation, gpu, cpu);
+            rows.push((kind, model, bounces, cpu_err, gpu_err, between, pixels));
         }
     }
-    for (kind, model, backend, err, pixels) in &rows {
+    for (kind, model, bounces, cpu, gpu, between, pixels) in &rows {
         eprintln!(
-            "{kind:?} {model} {backend}: replica vs observation {err:.4} over {pixels} pixels"
+            "{kind:?} {model} +{bounces}: replica vs observation cpu {cpu:.4} gpu {gpu:.4}; gpu vs cpu {between:.4} over {pixels} pixels"
         );
     }
-    for (kind, model, backend, err, pixels) in rows {
+    for (kind, model, bounces, cpu, gpu, between, pixels) in rows {
         assert!(pixels > 1000, "{pixels}");
         // A black object is 1. On the sphere every rung's E is close, so its
         // replica is too; in the concave object the rungs without
@@ -528,9 +541,21 @@ fn every_rung_renders_a_replica_close_to_the_observation() {
             (_, LightingModel::Sh9 | LightingModel::SunSh9 | LightingModel::Lights) => 0.4,
             _ => 0.1,
         };
+        for (backend, err) in [("cpu", cpu), ("gpu", gpu)] {
+            assert!(
+                err < bound,
+                "{kind:?}, {model} +{bounces} on the {backend}: {err} ≥ {bound}"
+            );
+        }
+        // The same E model on both: their replicas differ by what the
+        // backends' estimates differ by (measured ≤ 0.034, on the concave
+        // object). Lit by shadow-mapped lights whatever the rung, as the
+        // GPU replica was before, the concave sh9 replica is ~0.05 off the
+        // observation while the CPU's is 0.26: they would differ by > 0.2.
+        const BETWEEN: f64 = 0.06;
         assert!(
-            err < bound,
-            "{kind:?}, {model} on the {backend}: {err} ≥ {bound}"
+            between < BETWEEN,
+            "{kind:?}, {model} +{bounces}: the backends' replicas differ by {between}"
         );
     }
 }

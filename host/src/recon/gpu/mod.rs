@@ -252,6 +252,8 @@ impl GpuReconstruction {
                 shadow_params: &shadows.params_buffer,
                 shadow_depths: &shadows.depth_buffer,
                 cap_lut: &irradiance.cap_lut,
+                irradiance: &irradiance.irradiance,
+                observation_atlas: &texturing.atlas,
             },
         );
         Ok(Self {
@@ -600,7 +602,10 @@ impl Reconstruction for GpuReconstruction {
             view_proj: mat4_f32(&view_proj),
             atlas_size: s.atlas_size,
             radiance_scale,
-            _pad: [0; 2],
+            every_texel: u32::from(
+                model == LightingModel::Environment || mode == irradiance::Mode::Sh9,
+            ),
+            _pad: 0,
         });
         if let Some(e) = enc {
             self.ctx.queue.submit([e.finish()]);
@@ -666,8 +671,9 @@ impl Reconstruction for GpuReconstruction {
 
     fn replica(&mut self) -> Option<crate::image::RgbImage> {
         let u = self.last_replica?;
-        // The replica is lit by the lights with shadows whatever model the
-        // estimate used; models without them leave them to do here.
+        // The replica is lit by the rung's own E where it has one; visible
+        // texels it has none for fall back to the lights with shadows,
+        // which models without them leave to do here.
         if let Some((env, false)) = self.last_environment.clone() {
             let s = self.settings.clone();
             let mut e = self.ctx.device.create_command_encoder(&Default::default());

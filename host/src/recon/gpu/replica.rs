@@ -1,5 +1,7 @@
-//! Replica pass: the mesh with the estimated albedo under the frame's
-//! lights and packed shadow maps, composited over the observation frame.
+//! Replica pass: the mesh with the estimated albedo under the irradiance
+//! the frame was estimated with (the frame's lights and packed shadow maps
+//! where the rung left a visible texel without one), composited over the
+//! observation frame.
 
 use super::resources::{
     PipelineSpec, VERTEX_LAYOUT, clearing_pass, read_texture, render_pipeline, target, texture,
@@ -18,8 +20,13 @@ pub struct ReplicaUniform {
     pub view_proj: [[f32; 4]; 4],
     pub atlas_size: u32,
     pub radiance_scale: f32,
-    pub _pad: [u32; 2],
+    /// 1: the rung wrote E for every layout texel this frame; 0: for the
+    /// observed texels only.
+    pub every_texel: u32,
+    pub _pad: u32,
 }
+
+const _: () = assert!(std::mem::size_of::<ReplicaUniform>() == 80);
 
 /// The buffers the replica reads, owned by the other passes.
 #[derive(Debug)]
@@ -33,6 +40,10 @@ pub struct ReplicaInputs<'a> {
     pub shadow_params: &'a wgpu::Buffer,
     pub shadow_depths: &'a wgpu::Buffer,
     pub cap_lut: &'a wgpu::Buffer,
+    /// The rung's per-texel E (vec4, w > 0 where written).
+    pub irradiance: &'a wgpu::Buffer,
+    /// This frame's observation atlas (A = confidence).
+    pub observation_atlas: &'a wgpu::Texture,
 }
 
 #[derive(Debug)]
@@ -84,6 +95,7 @@ impl ReplicaPass {
         );
         let uniform = uniform_buffer(ctx, "replica", std::mem::size_of::<ReplicaUniform>() as u64);
         let obs_view = view(inputs.observation);
+        let atlas_view = view(inputs.observation_atlas);
         let background_bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("replica background"),
             layout: &background.get_bind_group_layout(0),
@@ -105,6 +117,8 @@ impl ReplicaPass {
                 entry(7, inputs.shadow_depths.as_entire_binding()),
                 entry(8, inputs.fused_count.as_entire_binding()),
                 entry(9, inputs.cap_lut.as_entire_binding()),
+                entry(10, inputs.irradiance.as_entire_binding()),
+                entry(11, wgpu::BindingResource::TextureView(&atlas_view)),
             ],
         });
         let usage = wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC;

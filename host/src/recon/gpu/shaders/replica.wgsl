@@ -1,14 +1,20 @@
 // The virtual replica: the mesh seen from the observation camera with the
-// estimated albedo, lit by the frame's lights with their shadow maps,
-// composited over the observation frame (texels never estimated let the
-// real frame show through).
+// estimated albedo, lit by the E the frame was estimated with (the rung's
+// own per-texel irradiance, with its shadows, sky and bounces), composited
+// over the observation frame (texels never estimated let the real frame
+// show through). Where this frame computed no E for a texel (the rungs
+// that compute it for observed texels only; a visible texel can still go
+// unobserved at a grazing angle), the frame's lights with their shadow
+// maps light it instead.
 
 struct Replica {
     view_proj: mat4x4<f32>,
     atlas_size: u32,
     radiance_scale: f32,
+    // 1 where the rung writes E for every texel of the layout each frame
+    // (SH9, the environment), 0 where for this frame's observed texels.
+    every_texel: u32,
     pad0: u32,
-    pad1: u32,
 };
 
 @group(0) @binding(0) var<uniform> replica: Replica;
@@ -21,6 +27,9 @@ struct Replica {
 @group(0) @binding(6) var<uniform> params: ShadowParams;
 @group(0) @binding(7) var<storage, read> shadow_depths: array<f32>;
 @group(0) @binding(9) var<storage, read> cap_lut: array<f32>;
+@group(0) @binding(10) var<storage, read> irradiance: array<vec4<f32>>;
+// This frame's inverse texturing: A > 0 where the texel was observed.
+@group(0) @binding(11) var observation_atlas: texture_2d<f32>;
 
 // cosine_factor through light j's table (see common.wgsl).
 fn cap_factor(j: u32, cos_theta: f32, s2: f32) -> f32 {
@@ -79,6 +88,11 @@ fn fs_mesh(in: MeshOut) -> @location(0) vec4<f32> {
     let index = row * n_atlas + col;
     if (acc_count[index] == 0u) {
         discard;
+    }
+    let own = irradiance[index];
+    let observed = textureLoad(observation_atlas, vec2<i32>(i32(col), i32(row)), 0).w > 0.0;
+    if (own.w > 0.0 && (replica.every_texel != 0u || observed)) {
+        return vec4<f32>(acc_mean[index].xyz * own.xyz / 3.14159265358979, 1.0);
     }
     let n = normalize(in.normal);
     var e = vec3<f32>(0.0);
