@@ -4,7 +4,8 @@
 # Vulkan driver, so the GPU backend and its tests run without a GPU),
 # libclang for the agent's V4L2 bindings (feature `v4l`) and Aravis for its
 # GenICam source (feature `aravis`, tested on Aravis's fake camera by
-# scripts/test.sh), and cargo-nextest for the test runner.
+# scripts/test.sh), cargo-nextest for the test runner, and Node.js with the
+# Khronos glTF-Validator (scripts/gltf-validator) for the export test.
 set -euo pipefail
 
 need_apt=()
@@ -15,6 +16,9 @@ ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || need_apt+=(libvulkan1)
 compgen -G '/usr/lib/llvm-*/lib/libclang.so' >/dev/null || need_apt+=(libclang-dev)
 pkg-config --exists aravis-0.8 2>/dev/null || need_apt+=(libaravis-dev libusb-1.0-0-dev)
 command -v arv-fake-gv-camera-0.8 >/dev/null 2>&1 || need_apt+=(aravis-tools)
+# Node.js runs the Khronos glTF-Validator on the export test's .glb.
+command -v node >/dev/null 2>&1 || need_apt+=(nodejs)
+command -v npm >/dev/null 2>&1 || need_apt+=(npm)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get update -qq
@@ -28,4 +32,10 @@ fi
 
 if ! cargo nextest --version >/dev/null 2>&1; then
   cargo install --locked cargo-nextest
+fi
+
+# The glTF-Validator, at the version package-lock.json pins.
+validator_dir="$(dirname "$0")/gltf-validator"
+if [ ! -e "$validator_dir/node_modules/gltf-validator/package.json" ]; then
+  npm ci --prefix "$validator_dir" --no-audit --no-fund --loglevel=error
 fi

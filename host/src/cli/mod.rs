@@ -39,6 +39,98 @@ pub enum Command {
     Tradeoff(TradeoffArgs),
     /// Reconstruct live from the agent's stream (TCP or serial).
     Live(crate::live::LiveArgs),
+    /// Export a reconstruction as an AR asset: glTF 2.0 binary (mesh + albedo
+    /// texture) and albedo.png.
+    Export(ExportArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// A reconstruction's output folder (albedo.exr, uncertainty.exr,
+    /// confidence.exr, report.json).
+    pub out: PathBuf,
+    /// The glTF binary to write [default: OUT/model.glb].
+    #[arg(long, value_name = "FILE")]
+    pub glb: Option<PathBuf>,
+    /// The object's mesh (OBJ) [default: the mesh of the capture folder
+    /// that report.json names].
+    #[arg(long)]
+    pub mesh: Option<PathBuf>,
+    #[command(flatten)]
+    pub texture: TextureArgs,
+}
+
+/// How the albedo becomes a texture (`export`, and `--export` on
+/// `reconstruct` and `live`).
+#[derive(Clone, Debug, clap::Args)]
+pub struct TextureArgs {
+    /// Bits per sample of the base colour texture.
+    #[arg(long, value_enum, default_value_t = TextureBits::Eight)]
+    pub texture_bits: TextureBits,
+    /// Texels the estimate is grown across UV seams (so bilinear and
+    /// mipmapped sampling do not pull in the background).
+    #[arg(long, default_value_t = crate::output::texture::DEFAULT_DILATION_TEXELS)]
+    pub dilate_texels: u32,
+    /// What the atlas's colours are: the observation camera's own channels
+    /// (no colour calibration), or linear sRGB primaries (synthetic captures).
+    #[arg(long, value_enum, default_value_t = ColourSpaceArg::CameraRgb)]
+    pub colour_space: ColourSpaceArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TextureBits {
+    #[value(name = "8")]
+    Eight,
+    #[value(name = "16")]
+    Sixteen,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ColourSpaceArg {
+    CameraRgb,
+    Srgb,
+}
+
+impl TextureArgs {
+    pub fn options(&self) -> crate::output::gltf::ExportOptions {
+        use crate::output::{gltf::ColourSpace, texture::Depth};
+        crate::output::gltf::ExportOptions {
+            depth: match self.texture_bits {
+                TextureBits::Eight => Depth::Eight,
+                TextureBits::Sixteen => Depth::Sixteen,
+            },
+            dilation_texels: self.dilate_texels,
+            colour_space: match self.colour_space {
+                ColourSpaceArg::CameraRgb => ColourSpace::CameraRgb,
+                ColourSpaceArg::Srgb => ColourSpace::LinearSrgb,
+            },
+        }
+    }
+}
+
+/// Writes `glb` and `out/albedo.png` from a reconstruction in memory, and
+/// says so.
+pub fn export_outcome(
+    glb: &std::path::Path,
+    out: &std::path::Path,
+    mesh: &crate::scene::Mesh,
+    atlases: &crate::recon::Atlases,
+    texture: &TextureArgs,
+) -> anyhow::Result<()> {
+    let e = crate::output::gltf::write_export(
+        glb,
+        &out.join("albedo.png"),
+        mesh,
+        atlases,
+        &texture.options(),
+    )?;
+    crate::say!(
+        "exported {} ({} bytes) and {}",
+        e.glb.display(),
+        e.glb_bytes,
+        e.albedo_png.display()
+    );
+    Ok(())
 }
 
 #[derive(Debug, clap::Args)]
@@ -123,6 +215,11 @@ pub struct ReconstructArgs {
     /// Process at most this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
+    /// Also export the result as a glTF binary to this file (and OUT/albedo.png).
+    #[arg(long, value_name = "GLB")]
+    pub export: Option<PathBuf>,
+    #[command(flatten)]
+    pub texture: TextureArgs,
     #[command(flatten)]
     pub recon: ReconArgs,
 }
@@ -279,6 +376,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Reconstruct(args) => reconstruct(&args),
         Command::Eval(args) => eval(&args),
         Command::Live(args) => crate::live::run(&args),
+        Command::Export(args) => export(&args),
         Command::Record(args) => {
             let capture = crate::ingest::capture::read_capture(&args.capture)?;
             let n = crate::ingest::recording::write_recording(&capture, &args.out)?;
@@ -414,7 +512,46 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
             png.display()
         );
     }
+    if let Some(glb) = &args.export {
+        export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
+    }
     Ok(())
+}
+
+fn export(args: &ExportArgs) -> anyhow::Result<()> {
+    let read = |name: &str| crate::image::RgbaImage::read_exr(&args.out.join(name));
+    let atlases = crate::recon::Atlases {
+        albedo: read("albedo.exr")?,
+        uncertainty: read("uncertainty.exr")?,
+        confidence: read("confidence.exr")?,
+    };
+    let mesh_path = match &args.mesh {
+        Some(m) => m.clone(),
+        None => {
+            let report = args.out.join("report.json");
+            let text = std::fs::read_to_string(&report)
+                .with_context(|| format!("{}: cannot read (or pass --mesh)", report.display()))?;
+            let value: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not JSON", report.display()))?;
+            let capture = value["capture"]
+                .as_str()
+                .map(PathBuf::from)
+                .filter(|c| c.is_dir());
+            let capture = capture.with_context(|| {
+                format!(
+                    "{}: its `capture` is not a capture folder here (a live run or a recording): pass --mesh OBJ",
+                    report.display()
+                )
+            })?;
+            crate::ingest::capture::read_capture(&capture)?.mesh_path
+        }
+    };
+    let mesh = crate::scene::Mesh::load_obj(&mesh_path)?;
+    let glb = args
+        .glb
+        .clone()
+        .unwrap_or_else(|| args.out.join("model.glb"));
+    export_outcome(&glb, &args.out, &mesh, &atlases, &args.texture)
 }
 
 fn eval(args: &EvalArgs) -> anyhow::Result<()> {

@@ -95,6 +95,11 @@ pub struct LiveArgs {
     /// Pairing: write a new key to --key FILE (it must not exist yet), then listen.
     #[arg(long, requires = "key")]
     pub pair: bool,
+    /// At the end, also export the result as a glTF binary to this file (and OUT/albedo.png).
+    #[arg(long, value_name = "GLB")]
+    pub export: Option<PathBuf>,
+    #[command(flatten)]
+    pub texture: crate::cli::TextureArgs,
     #[command(flatten)]
     pub recon: crate::cli::ReconArgs,
 }
@@ -504,6 +509,9 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         written.report.display(),
         live_json.display()
     );
+    if let Some(glb) = &args.export {
+        crate::cli::export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
+    }
     Ok(())
 }
 

@@ -1,5 +1,10 @@
 //! Writing a reconstruction's results: `albedo.exr` (RGBA, the capture
-//! spec's output), `uncertainty.exr`, `confidence.exr` and `report.json`.
+//! spec's output), `uncertainty.exr`, `confidence.exr` and `report.json`;
+//! and, on request, the AR asset ([`gltf`]: a `.glb` with the mesh and the
+//! albedo texture, and the same texture as `albedo.png`).
+
+pub mod gltf;
+pub mod texture;
 
 use crate::image::ImageError;
 use crate::pipeline::Outcome;
