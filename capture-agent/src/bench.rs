@@ -1,14 +1,16 @@
 //! `rhocap-agent bench`: what a frame costs on the board, and what the link
 //! carries. A measurement to print, never a timed test.
 
-use crate::linearise::{Lineariser, Response};
+use crate::linearise::{Lineariser, Response, encode_f16_scaled_fast};
 use crate::link::transport::{SerialTransport, TcpTransport, Transport};
+use crate::process::{FrameProcessor, LightMapOptions};
 use crate::reparam::LatLongTable;
 use crate::source::pixel::PixelFormat;
+use crate::source::{CameraInfo, FramePixels, RawFrame};
 use rhocap_shared::camera::{Calibration, CameraModel};
 use rhocap_shared::framing::{FrameDecoder, encode_envelope};
-use rhocap_shared::radiance::{LogResponse, encode_f16_scaled};
-use rhocap_shared::wire::{Envelope, Message, ObservationFrameV1, PixelsV1};
+use rhocap_shared::radiance::LogResponse;
+use rhocap_shared::wire::{CalibrationV1, CameraRole, Envelope, Message, pack_mask};
 use std::fmt::Write as _;
 use std::io::Read;
 use std::time::{Duration, Instant};
@@ -50,6 +52,41 @@ fn y12_frame(w: u32, h: u32) -> Vec<u8> {
         .collect()
 }
 
+/// The response of the bench's frames: 12-bit log, 10⁻³ to 10⁹.
+fn log12() -> Response {
+    Response::Log(LogResponse {
+        min_radiance: 1e-3,
+        max_radiance: 1e9,
+        bits: 12,
+    })
+}
+
+/// A Y12 frame of what the log sensor reads for each luminance value.
+fn y12_of_luminance(luminance: &[f32]) -> Vec<u8> {
+    let Response::Log(r) = log12() else {
+        unreachable!("log12 is logarithmic")
+    };
+    luminance
+        .iter()
+        .flat_map(|&v| r.code_from_radiance(v).to_le_bytes())
+        .collect()
+}
+
+fn raw_frame(role: CameraRole, w: u32, h: u32, bytes: Vec<u8>) -> RawFrame {
+    RawFrame {
+        role,
+        frame_index: 0,
+        capture_time_micros: 0,
+        width: w,
+        height: h,
+        pixels: FramePixels::Codes {
+            format: PixelFormat::Y12,
+            stride_bytes: w as usize * 2,
+            bytes,
+        },
+    }
+}
+
 struct MarkerRows {
     rows: Vec<(String, f64)>,
     /// Map + detection at the default decimation + PnP.
@@ -58,9 +95,10 @@ struct MarkerRows {
 }
 
 /// Marker tracking on a rendered frame: eight tags of 12 cm in a ring on a
-/// table, seen from 1.8 m, at both decimations.
+/// table, seen from 1.8 m, read by the log sensor, at both decimations. The
+/// map is made as the agent makes it, from the frame's codes.
 fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
-    use crate::pose::detect::{DetectorOptions, Gray8, MarkerDetector, luminance_of_rgb};
+    use crate::pose::detect::{DetectorOptions, Gray8, MarkerDetector};
     use crate::pose::layout::{MarkerLayout, MarkerPlacement, PrintedMarkers};
     use crate::pose::pnp::{correspondences, solve};
     use glam::{DMat4, DVec3};
@@ -92,15 +130,24 @@ fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
         3.0,
         0.3,
     );
-    let rgb: Vec<f32> = lum.iter().flat_map(|v| [*v, *v, *v]).collect();
+    // The stages of FrameProcessor::process_frame's marker map.
+    let raw = y12_of_luminance(&lum);
+    let lin = Lineariser::new(&log12()).expect("valid response");
+    let codes = PixelFormat::Y12
+        .unpack(&raw, w, h, w as usize * 2)
+        .expect("sized");
+    let decoded = lin.f16_table(&codes).decoded();
     let t = Instant::now();
     let mut gray = None;
     for _ in 0..n {
-        gray = Some(Gray8::from_luminance(&luminance_of_rgb(&rgb), w, h));
+        gray = Some(Gray8::from_codes(&codes, 1, &decoded, w, h));
     }
     let map_ms = ms(t.elapsed(), n);
     let gray = gray.expect("n ≥ 1");
-    let mut rows = vec![("markers: luminance → 8-bit log map".to_string(), map_ms)];
+    let mut rows = vec![(
+        "markers: codes → 8-bit log map (4096-entry table)".to_string(),
+        map_ms,
+    )];
     let mut default_ms = map_ms;
     let mut found = Vec::new();
     for decimate in [2.0f32, 1.0] {
@@ -166,12 +213,7 @@ fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
 pub fn run(o: &BenchOptions) -> String {
     let (w, h) = (o.width, o.height);
     let raw = y12_frame(w, h);
-    let lin = Lineariser::new(&Response::Log(LogResponse {
-        min_radiance: 1e-3,
-        max_radiance: 1e9,
-        bits: 12,
-    }))
-    .expect("valid response");
+    let lin = Lineariser::new(&log12()).expect("valid response");
     // An equidistant fisheye filling the short side, looking up.
     let f = (h as f64 / 2.0) / (95f64.to_radians());
     let cam = Calibration {
@@ -187,37 +229,77 @@ pub fn run(o: &BenchOptions) -> String {
     let t = Instant::now();
     let table = LatLongTable::new(&cam, up, 95f64.to_radians(), o.lat_long_width);
     let table_ms = ms(t.elapsed(), 1);
+    let light = LightMapOptions {
+        width: o.lat_long_width,
+        half_fov_radians: 95f64.to_radians(),
+    };
+    let cameras = [
+        CameraInfo {
+            role: CameraRole::Observation,
+            calibration: None,
+            response: Some(log12()),
+        },
+        CameraInfo {
+            role: CameraRole::Light,
+            calibration: Some(CalibrationV1 {
+                camera: CameraRole::Light,
+                calibration: cam,
+                world_from_camera_rows: Some(rhocap_shared::pose::rows_from_mat4(
+                    &glam::DMat4::from_mat3(up),
+                )),
+            }),
+            response: Some(log12()),
+        },
+    ];
+    let processor = FrameProcessor::new(&cameras, light).expect("valid cameras");
 
-    let (mut unpack, mut linearise, mut f16, mut reparam, mut reparam_f16) = (
-        Duration::ZERO,
-        Duration::ZERO,
-        Duration::ZERO,
-        Duration::ZERO,
-        Duration::ZERO,
-    );
+    // Each stage as FrameProcessor::process_frame runs it, one after another.
+    let mut stage = [Duration::ZERO; 6];
     for _ in 0..o.frames {
         let t0 = Instant::now();
         let codes = PixelFormat::Y12
             .unpack(&raw, w, h, w as usize * 2)
             .expect("sized");
         let t1 = Instant::now();
-        let linear = lin.apply(&codes, w, h, 1);
-        let rgb: Vec<f32> = linear.values.iter().flat_map(|v| [*v, *v, *v]).collect();
+        let f16 = lin.f16_table(&codes);
         let t2 = Instant::now();
-        let (obs, _) = encode_f16_scaled(&rgb);
+        let obs = f16.rgb(&codes, 1);
         std::hint::black_box(&obs);
         let t3 = Instant::now();
-        let (map, _valid) = table.apply(&rgb);
+        let light_codes = PixelFormat::Y12
+            .unpack(&raw, w, h, w as usize * 2)
+            .expect("sized");
         let t4 = Instant::now();
-        let (env, _) = encode_f16_scaled(&map);
-        std::hint::black_box(&env);
+        let (map, valid) = table.apply_codes(&light_codes, 1, lin.table());
+        let mask = pack_mask(&valid);
+        std::hint::black_box(&mask);
         let t5 = Instant::now();
-        unpack += t1 - t0;
-        linearise += t2 - t1;
-        f16 += t3 - t2;
-        reparam += t4 - t3;
-        reparam_f16 += t5 - t4;
+        let (env, _) = encode_f16_scaled_fast(&map);
+        std::hint::black_box(&env);
+        let t6 = Instant::now();
+        for (s, d) in stage
+            .iter_mut()
+            .zip([t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5])
+        {
+            *s += d;
+        }
     }
+    // And whole frames through FrameProcessor::process (the bytes are
+    // copied outside the clock: a camera hands them over).
+    let end_to_end = |role: CameraRole| {
+        let mut total = Duration::ZERO;
+        let mut message = None;
+        for _ in 0..o.frames {
+            let frame = raw_frame(role, w, h, raw.clone());
+            let t = Instant::now();
+            message = Some(processor.process(frame).expect("a valid frame"));
+            total += t.elapsed();
+        }
+        (ms(total, o.frames), message.expect("frames ≥ 1"))
+    };
+    let (obs_ms, obs) = end_to_end(CameraRole::Observation);
+    let (light_ms, _) = end_to_end(CameraRole::Light);
+
     let n = o.frames;
     let mut out = String::new();
     let _ = writeln!(
@@ -227,17 +309,21 @@ pub fn run(o: &BenchOptions) -> String {
     );
     let _ = writeln!(out, "{:<52} {:>9}", "stage", "ms/frame");
     let rows = [
-        ("unpack Y12 → codes", ms(unpack, n)),
+        ("unpack Y12 → codes (observation)", ms(stage[0], n)),
         (
-            "linearise (4096-entry LUT, black/saturated flags)",
-            ms(linearise, n),
+            "max code → exposure scale, 4096-entry f16 table",
+            ms(stage[1], n),
         ),
-        ("half floats + exposure scale (observation)", ms(f16, n)),
-        ("lat-long reparametrisation (light camera)", ms(reparam, n)),
         (
-            "half floats + exposure scale (lat-long)",
-            ms(reparam_f16, n),
+            "codes → RGB half floats (one lookup a value)",
+            ms(stage[2], n),
         ),
+        ("unpack Y12 → codes (light camera)", ms(stage[3], n)),
+        (
+            "lat-long reparametrisation from codes + mask",
+            ms(stage[4], n),
+        ),
+        ("half floats + exposure scale (lat-long)", ms(stage[5], n)),
     ];
     for (name, v) in rows {
         let _ = writeln!(out, "{name:<52} {v:>9.2}");
@@ -246,7 +332,17 @@ pub fn run(o: &BenchOptions) -> String {
     for (name, v) in &markers.rows {
         let _ = writeln!(out, "{name:<52} {v:>9.2}");
     }
-    let total: f64 = rows.iter().map(|r| r.1).sum::<f64>() + markers.default_ms;
+    let _ = writeln!(
+        out,
+        "{:<52} {obs_ms:>9.2}",
+        "FrameProcessor::process, observation (end to end)"
+    );
+    let _ = writeln!(
+        out,
+        "{:<52} {light_ms:>9.2}",
+        "FrameProcessor::process, light camera (end to end)"
+    );
+    let total = obs_ms + light_ms + markers.default_ms;
     let _ = writeln!(
         out,
         "{:<52} {total:>9.2}",
@@ -258,28 +354,14 @@ pub fn run(o: &BenchOptions) -> String {
         "(lat-long table, built once)"
     );
     let _ = writeln!(out, "{}", markers.note);
+    let megapixels = (w as f64 * h as f64) / 1e6;
+    let _ = writeln!(
+        out,
+        "agent ms per megapixel (unpack + linearise + output): {:.2}",
+        obs_ms / megapixels
+    );
 
     // The link: observation frames as they go out, framed, end to end.
-    let obs = {
-        let codes = PixelFormat::Y12
-            .unpack(&raw, w, h, w as usize * 2)
-            .expect("sized");
-        let rgb: Vec<f32> = lin
-            .apply(&codes, w, h, 1)
-            .values
-            .iter()
-            .flat_map(|v| [*v, *v, *v])
-            .collect();
-        let (values, exposure_scale) = encode_f16_scaled(&rgb);
-        Message::ObservationFrameV1(ObservationFrameV1 {
-            frame_index: 0,
-            capture_time_micros: 0,
-            width: w,
-            height: h,
-            pixels: PixelsV1::F16 { values },
-            exposure_scale,
-        })
-    };
     let t = Instant::now();
     let mut framed = Vec::new();
     for seq in 0..5 {

@@ -9,11 +9,19 @@
 //! half floats with a per-frame exposure scale (`rhocap_shared::radiance`),
 //! so that direct sun (10⁹) does not overflow f16's 65504.
 //!
+//! Per frame the agent takes a shorter road to the same bits: the frame's
+//! largest code gives the exposure scale, an [`F16Table`] holds every
+//! code's half float under it, and each value is one lookup
+//! ([`Lineariser::apply`] and [`LinearFrame`] remain the reference the
+//! tests compare it with; nothing downstream reads the range flags).
+//!
 //! The logarithmic model (HDR video cameras such as the paper's) is the
 //! one of [`LogResponse`]: code c of an n-bit sensor reads
 //! L = L_min · (L_max / L_min)^(c / (2ⁿ − 1)).
 
-use rhocap_shared::radiance::{LogResponse, encode_f16_scaled_report};
+use half::f16;
+use half::slice::HalfFloatSliceExt;
+use rhocap_shared::radiance::{LogResponse, encode_f16_scaled_report, f16_exposure_scale};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum LineariseError {
@@ -73,6 +81,123 @@ impl LinearFrame {
 #[derive(Clone, Debug)]
 pub struct Lineariser {
     lut: Vec<f32>,
+    /// Every entry finite and |entry| non-decreasing with the code: then a
+    /// frame's largest |radiance| is its largest code's.
+    monotone: bool,
+}
+
+/// One frame's half floats, one entry per code: the exposure scale comes
+/// from the frame's largest code exactly as
+/// [`encode_f16_scaled_report`] derives it from the frame's largest value,
+/// so a lookup per value gives the same half floats as linearising and
+/// then encoding.
+#[derive(Clone, Debug, PartialEq)]
+pub struct F16Table {
+    /// radiance = value · exposure_scale (a power of two).
+    pub exposure_scale: f32,
+    /// Indexed by code; codes above the sensor's top read the top's entry.
+    values: Vec<f16>,
+}
+
+impl F16Table {
+    fn top(&self) -> u16 {
+        (self.values.len() - 1) as u16
+    }
+
+    /// The half float of one code.
+    pub fn get(&self, code: u16) -> f16 {
+        self.values[code.min(self.top()) as usize]
+    }
+
+    /// Half floats of interleaved codes as the wire carries them: RGB, mono
+    /// codes repeated into R, G and B.
+    pub fn rgb(&self, codes: &[u16], channels: u32) -> Vec<f16> {
+        let top = self.top();
+        if channels == 3 {
+            codes
+                .iter()
+                .map(|&c| self.values[c.min(top) as usize])
+                .collect()
+        } else {
+            // A table of triples, four pixels per step: `collect` over
+            // fixed-size chunks writes without per-element capacity checks.
+            let triples: Vec<[f16; 3]> = self.values.iter().map(|&v| [v, v, v]).collect();
+            let at = |c: u16| triples[c.min(top) as usize];
+            let (quads, rest) = codes.as_chunks::<4>();
+            // One more for the last few codes (a push past capacity would copy).
+            let mut rgb: Vec<[f16; 12]> = Vec::with_capacity(quads.len() + 1);
+            rgb.extend(quads.iter().map(|q| {
+                // Indexed, not `q.map(at)`: array `map` vectorises worse.
+                let a = triples[q[0].min(top) as usize];
+                let b = triples[q[1].min(top) as usize];
+                let c = triples[q[2].min(top) as usize];
+                let d = triples[q[3].min(top) as usize];
+                [
+                    a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2], d[0], d[1], d[2],
+                ]
+            }));
+            let mut last = [f16::ZERO; 12];
+            for (o, &c) in last.chunks_exact_mut(3).zip(rest) {
+                o.copy_from_slice(&at(c));
+            }
+            rgb.push(last);
+            let mut rgb = rgb.into_flattened();
+            rgb.truncate(codes.len() * 3);
+            rgb
+        }
+    }
+
+    /// Per code, the radiance the host decodes from its half float
+    /// (value · exposure_scale, as `PixelsV1::to_radiance` computes it).
+    pub fn decoded(&self) -> Vec<f32> {
+        self.values
+            .iter()
+            .map(|v| v.to_f32() * self.exposure_scale)
+            .collect()
+    }
+}
+
+/// The largest value; 0 for none. Chunked so that it vectorises.
+pub fn max_code(codes: &[u16]) -> u16 {
+    let mut lanes = [0u16; 32];
+    let chunks = codes.chunks_exact(lanes.len());
+    let rest = chunks.remainder().iter().copied().max().unwrap_or(0);
+    for chunk in chunks {
+        for (m, &c) in lanes.iter_mut().zip(chunk) {
+            *m = (*m).max(c);
+        }
+    }
+    lanes.into_iter().max().unwrap_or(0).max(rest)
+}
+
+/// [`rhocap_shared::radiance::encode_f16_scaled`], bit for bit, in passes
+/// that vectorise (a chunked max, then `half`'s slice conversion).
+pub fn encode_f16_scaled_fast(linear: &[f32]) -> (Vec<f16>, f32) {
+    // |v| < ∞ is false for NaN and ±∞: the encoder's finite values.
+    let finite_max = |m: f32, v: f32| {
+        let a = v.abs();
+        if a < f32::INFINITY && a > m { a } else { m }
+    };
+    let mut lanes = [0f32; 16];
+    let chunks = linear.chunks_exact(lanes.len());
+    let rest = chunks
+        .remainder()
+        .iter()
+        .fold(0.0, |m, &v| finite_max(m, v));
+    for chunk in chunks {
+        for (m, &v) in lanes.iter_mut().zip(chunk) {
+            *m = finite_max(*m, v);
+        }
+    }
+    let max_abs = lanes.into_iter().fold(rest, f32::max);
+    let scale = f16_exposure_scale(max_abs);
+    let scaled: Vec<f32> = linear
+        .iter()
+        .map(|&v| if v.is_finite() { v / scale } else { 0.0 })
+        .collect();
+    let mut values = vec![f16::ZERO; scaled.len()];
+    values.convert_from_f32_slice(&scaled);
+    (values, scale)
 }
 
 impl Lineariser {
@@ -94,7 +219,55 @@ impl Lineariser {
                 r.lookup_table()
             }
         };
-        Ok(Self { lut })
+        Ok(Self::from_lut(lut))
+    }
+
+    fn from_lut(lut: Vec<f32>) -> Self {
+        let monotone =
+            lut.iter().all(|v| v.is_finite()) && lut.windows(2).all(|w| w[0].abs() <= w[1].abs());
+        Self { lut, monotone }
+    }
+
+    /// Radiance of every code, indexed by code.
+    pub fn table(&self) -> &[f32] {
+        &self.lut
+    }
+
+    /// The frame's [`F16Table`]: one pass over the codes for the exposure
+    /// scale, then one entry per code of the sensor.
+    pub fn f16_table(&self, codes: &[u16]) -> F16Table {
+        let top = self.max_code();
+        let max_abs = if codes.is_empty() {
+            0.0
+        } else if self.monotone {
+            self.lut[max_code(codes).min(top) as usize].abs()
+        } else {
+            // Any table: the largest finite |value| of the codes present.
+            let mut seen = vec![false; self.lut.len()];
+            for &c in codes {
+                seen[c.min(top) as usize] = true;
+            }
+            seen.iter()
+                .zip(&self.lut)
+                .filter(|(s, v)| **s && v.is_finite())
+                .fold(0.0f32, |m, (_, v)| m.max(v.abs()))
+        };
+        let exposure_scale = f16_exposure_scale(max_abs);
+        let values = self
+            .lut
+            .iter()
+            .map(|&v| {
+                if v.is_finite() {
+                    f16::from_f32(v / exposure_scale)
+                } else {
+                    f16::ZERO
+                }
+            })
+            .collect();
+        F16Table {
+            exposure_scale,
+            values,
+        }
     }
 
     pub fn max_code(&self) -> u16 {
@@ -359,5 +532,207 @@ mod tests {
             }
         );
         assert!(e.to_string().contains("expected 4 bytes"));
+    }
+
+    /// The straightforward path the agent took before the per-frame
+    /// tables: linearise, repeat mono into RGB, encode the floats.
+    fn reference_f16(lin: &Lineariser, codes: &[u16], channels: u32) -> (Vec<f16>, f32) {
+        let n = codes.len() as u32 / channels;
+        let f = lin.apply(codes, n, 1, channels);
+        let rgb: Vec<f32> = if channels == 3 {
+            f.values
+        } else {
+            f.values.iter().flat_map(|v| [*v, *v, *v]).collect()
+        };
+        rhocap_shared::radiance::encode_f16_scaled(&rgb)
+    }
+
+    /// Random codes of `bits` bits with 0, the top and (corrupt) codes above
+    /// the top among them; `len` values.
+    fn random_codes(rng: &mut impl rand::Rng, bits: u8, len: usize, top: Option<u16>) -> Vec<u16> {
+        let max = ((1u32 << bits) - 1) as u16;
+        let hi = top.unwrap_or(max);
+        let mut codes: Vec<u16> = (0..len).map(|_| rng.random_range(0..=hi)).collect();
+        if len >= 3 {
+            codes[0] = 0;
+            codes[len / 2] = hi;
+        }
+        codes
+    }
+
+    fn assert_bits_equal(got: &(Vec<f16>, f32), want: &(Vec<f16>, f32), what: &str) {
+        assert_eq!(got.1.to_bits(), want.1.to_bits(), "{what}: exposure scale");
+        assert_eq!(got.0.len(), want.0.len(), "{what}: length");
+        for (i, (a, b)) in got.0.iter().zip(&want.0).enumerate() {
+            assert_eq!(a.to_bits(), b.to_bits(), "{what}: value {i}");
+        }
+    }
+
+    #[test]
+    fn the_f16_table_path_is_bit_identical_to_linearise_then_encode() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(15);
+        let responses = [
+            Response::Log(log12()),
+            Response::Log(LogResponse {
+                min_radiance: 0.05,
+                max_radiance: 2e4,
+                bits: 10,
+            }),
+            Response::Log(LogResponse {
+                min_radiance: 1e-6,
+                max_radiance: 3e38,
+                bits: 16,
+            }),
+            Response::Linear {
+                bits: 12,
+                black: 64,
+                scale: 0.37,
+            },
+            Response::Linear {
+                bits: 8,
+                black: 0,
+                scale: 1e-9,
+            },
+            Response::Linear {
+                bits: 16,
+                black: 3,
+                scale: 1e30,
+            },
+        ];
+        for response in &responses {
+            let lin = Lineariser::new(response).unwrap();
+            let bits = match response {
+                Response::Linear { bits, .. } => *bits,
+                Response::Log(r) => r.bits,
+            };
+            assert!(lin.monotone, "{response:?}");
+            for channels in [1, 3] {
+                // Full-range frames, dark frames (a small top code, so the
+                // scale differs), odd lengths, a frame of one code, and empty.
+                for (len, top) in [
+                    (3 * 1001, None),
+                    (3 * 257, Some(40)),
+                    (3 * 5, Some(1)),
+                    (3, Some(0)),
+                    (0, None),
+                ] {
+                    let mut codes = random_codes(&mut rng, bits, len, top);
+                    // Codes above the sensor's range read as its top.
+                    if len > 9 && bits < 16 {
+                        codes[7] = u16::MAX;
+                        codes[8] = (1 << bits) as u16;
+                    }
+                    let table = lin.f16_table(&codes);
+                    let got = (table.rgb(&codes, channels), table.exposure_scale);
+                    let want = reference_f16(&lin, &codes, channels);
+                    assert_bits_equal(
+                        &got,
+                        &want,
+                        &format!("{response:?}, {channels} channels, {len} codes, top {top:?}"),
+                    );
+                    // And what the host decodes, per code.
+                    let decoded = table.decoded();
+                    for &c in &codes {
+                        let v = table.get(c);
+                        assert_eq!(
+                            decoded[c.min(lin.max_code()) as usize].to_bits(),
+                            (v.to_f32() * table.exposure_scale).to_bits()
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_table_of_any_shape_gives_the_same_scale_as_the_encoder() {
+        // Not monotone, with non-finite entries: the codes present decide.
+        let lut = vec![
+            5.0,
+            -300.0,
+            f32::NAN,
+            1e-3,
+            f32::INFINITY,
+            7e5,
+            0.0,
+            -f32::INFINITY,
+        ];
+        let lin = Lineariser::from_lut(lut);
+        assert!(!lin.monotone);
+        for codes in [
+            vec![0u16, 3, 6],
+            vec![1, 0, 2],
+            vec![4, 7, 2],
+            vec![5, 1, 9, 0],
+            vec![2, 2, 2],
+            (0..8).collect(),
+        ] {
+            for channels in [1, 3] {
+                if codes.len() % channels as usize != 0 {
+                    continue;
+                }
+                let table = lin.f16_table(&codes);
+                let got = (table.rgb(&codes, channels), table.exposure_scale);
+                assert_bits_equal(
+                    &got,
+                    &reference_f16(&lin, &codes, channels),
+                    &format!("{codes:?}, {channels} channels"),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_fast_encoder_is_bit_identical_to_the_encoder() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(16);
+        let specials = [
+            0.0,
+            -0.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MIN_POSITIVE,
+            1e-45,
+            f32::MAX,
+            -f32::MAX,
+            65504.0,
+            1e9,
+            -5e8,
+        ];
+        for len in [0usize, 1, 15, 16, 17, 1000, 4099] {
+            for spread in [1.0f32, 1e6, 1e30] {
+                let mut v: Vec<f32> = (0..len)
+                    .map(|_| {
+                        let x: f32 = rng.random_range(-1.0..1.0);
+                        x * spread * rng.random_range(0.0f32..1.0).powi(8)
+                    })
+                    .collect();
+                for (i, s) in specials.iter().enumerate() {
+                    if i * 7 < len && rng.random_bool(0.5) {
+                        v[i * 7] = *s;
+                    }
+                }
+                let got = encode_f16_scaled_fast(&v);
+                let want = rhocap_shared::radiance::encode_f16_scaled(&v);
+                assert_bits_equal(&got, &want, &format!("{len} values, spread {spread}"));
+            }
+        }
+        // Only non-finite values: scale 1, zeros.
+        let got = encode_f16_scaled_fast(&[f32::NAN, f32::INFINITY]);
+        assert_eq!(got, (vec![f16::ZERO; 2], 1.0));
+    }
+
+    #[test]
+    fn max_code_is_the_largest_of_any_length() {
+        assert_eq!(max_code(&[]), 0);
+        for len in [1usize, 31, 32, 33, 100] {
+            for at in [0, len / 2, len - 1] {
+                let mut v = vec![7u16; len];
+                v[at] = 4095;
+                assert_eq!(max_code(&v), 4095, "{len} {at}");
+            }
+        }
     }
 }

@@ -20,6 +20,8 @@ pub struct LatLongTable {
     pub height: u32,
     /// Per texel, row-major: the fisheye pixel position, or None (masked).
     source: Vec<Option<DVec2>>,
+    /// The same texels' bilinear taps, worked out once.
+    taps: Vec<Option<Tap>>,
     image_width: u32,
     image_height: u32,
 }
@@ -50,10 +52,16 @@ impl LatLongTable {
                 );
             }
         }
+        let (iw, ih) = (camera.width as usize, camera.height as usize);
+        let taps = source
+            .iter()
+            .map(|s| s.map(|p| Tap::new(p, iw, ih)))
+            .collect();
         Self {
             width,
             height,
             source,
+            taps,
             image_width: camera.width,
             image_height: camera.height,
         }
@@ -73,24 +81,75 @@ impl LatLongTable {
             iw * ih * 3,
             "image size differs from the calibration's"
         );
-        let at = |x: usize, y: usize, c: usize| rgb[(y * iw + x) * 3 + c];
-        let mut out = vec![0.0; self.source.len() * 3];
-        let mut valid = vec![false; self.source.len()];
-        for (i, s) in self.source.iter().enumerate() {
-            let Some(p) = s else { continue };
-            let fx = (p.x - 0.5).clamp(0.0, iw as f64 - 1.0);
-            let fy = (p.y - 0.5).clamp(0.0, ih as f64 - 1.0);
-            let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
-            let (x1, y1) = ((x0 + 1).min(iw - 1), (y0 + 1).min(ih - 1));
-            let (tx, ty) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
+        self.resample(|p| [rgb[p * 3], rgb[p * 3 + 1], rgb[p * 3 + 2]])
+    }
+
+    /// [`Self::apply`] on the RGB image that `radiance[code]` makes of
+    /// interleaved codes (`channels` 1: mono, repeated into R, G, B; or 3),
+    /// reading only the pixels the taps need. Codes beyond the table read its
+    /// last entry, as [`crate::linearise::Lineariser::apply`] clamps them.
+    pub fn apply_codes(
+        &self,
+        codes: &[u16],
+        channels: u32,
+        radiance: &[f32],
+    ) -> (Vec<f32>, Vec<bool>) {
+        let (iw, ih) = (self.image_width as usize, self.image_height as usize);
+        assert_eq!(
+            codes.len(),
+            iw * ih * channels as usize,
+            "image size differs from the calibration's"
+        );
+        let top = radiance.len() - 1;
+        let at = |i: usize| radiance[(codes[i] as usize).min(top)];
+        if channels == 3 {
+            self.resample(|p| [at(p * 3), at(p * 3 + 1), at(p * 3 + 2)])
+        } else {
+            self.resample(|p| {
+                let v = at(p);
+                [v, v, v]
+            })
+        }
+    }
+
+    /// Bilinear resampling of an image given as `pixel(index)` → RGB.
+    fn resample(&self, pixel: impl Fn(usize) -> [f32; 3]) -> (Vec<f32>, Vec<bool>) {
+        let mut out = vec![0.0; self.taps.len() * 3];
+        let mut valid = vec![false; self.taps.len()];
+        for (i, t) in self.taps.iter().enumerate() {
+            let Some(t) = t else { continue };
+            let [p00, p10, p01, p11] = t.pixels.map(&pixel);
             for c in 0..3 {
-                let top = at(x0, y0, c) * (1.0 - tx) + at(x1, y0, c) * tx;
-                let bottom = at(x0, y1, c) * (1.0 - tx) + at(x1, y1, c) * tx;
-                out[i * 3 + c] = top * (1.0 - ty) + bottom * ty;
+                let top = p00[c] * (1.0 - t.tx) + p10[c] * t.tx;
+                let bottom = p01[c] * (1.0 - t.tx) + p11[c] * t.tx;
+                out[i * 3 + c] = top * (1.0 - t.ty) + bottom * t.ty;
             }
             valid[i] = true;
         }
         (out, valid)
+    }
+}
+
+/// A texel's four neighbouring pixels (row-major indices: (x0, y0), (x1,
+/// y0), (x0, y1), (x1, y1)) and its weights.
+#[derive(Clone, Copy, Debug)]
+struct Tap {
+    pixels: [usize; 4],
+    tx: f32,
+    ty: f32,
+}
+
+impl Tap {
+    fn new(p: DVec2, iw: usize, ih: usize) -> Self {
+        let fx = (p.x - 0.5).clamp(0.0, iw as f64 - 1.0);
+        let fy = (p.y - 0.5).clamp(0.0, ih as f64 - 1.0);
+        let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(iw - 1), (y0 + 1).min(ih - 1));
+        Self {
+            pixels: [y0 * iw + x0, y0 * iw + x1, y1 * iw + x0, y1 * iw + x1],
+            tx: (fx - x0 as f64) as f32,
+            ty: (fy - y0 as f64) as f32,
+        }
     }
 }
 
@@ -194,5 +253,39 @@ mod tests {
         let t = LatLongTable::new(&cam, down, std::f64::consts::FRAC_PI_2, 64);
         let bottom_row = (t.height - 1) * t.width;
         assert!(t.source[bottom_row as usize].is_some() && t.source[0].is_none());
+    }
+
+    #[test]
+    fn sampling_codes_gives_the_map_of_the_linearised_image() {
+        use crate::linearise::{Lineariser, Response};
+        use rhocap_shared::radiance::LogResponse;
+        let (cam, r) = upward_fisheye(96);
+        let t = LatLongTable::new(&cam, r, 1.6, 64);
+        let lin = Lineariser::new(&Response::Log(LogResponse {
+            min_radiance: 1e-3,
+            max_radiance: 1e9,
+            bits: 12,
+        }))
+        .unwrap();
+        for channels in [1usize, 3] {
+            // Every code, and some above the top (they read as the top).
+            let codes: Vec<u16> = (0..96 * 96 * channels)
+                .map(|i| match i % 1009 {
+                    7 => u16::MAX,
+                    _ => ((i * 2654435761) >> 9) as u16 & 0x0fff,
+                })
+                .collect();
+            let linear = lin.apply(&codes, 96, 96, channels as u32).values;
+            let rgb: Vec<f32> = if channels == 3 {
+                linear
+            } else {
+                linear.iter().flat_map(|v| [*v, *v, *v]).collect()
+            };
+            let want = t.apply(&rgb);
+            let got = t.apply_codes(&codes, channels as u32, lin.table());
+            assert_eq!(got.1, want.1);
+            let bits = |m: &[f32]| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got.0), bits(&want.0), "{channels} channels");
+        }
     }
 }

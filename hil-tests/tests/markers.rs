@@ -260,12 +260,15 @@ fn the_agent_benchmark_prints_its_table_with_marker_tracking() {
     );
     let table = String::from_utf8_lossy(&o.stdout);
     for row in [
-        "linearise",
+        "max code → exposure scale",
+        "codes → RGB half floats",
+        "FrameProcessor::process, observation (end to end)",
+        "agent ms per megapixel (unpack + linearise + output):",
         "lat-long",
         "tcp loopback",
         "pty serial line",
         "MB/s",
-        "markers: luminance → 8-bit log map",
+        "markers: codes → 8-bit log map",
         "markers: AprilTag detection, decimation 2",
         "markers: AprilTag detection, decimation 1",
         "markers: SQPnP + reprojection refinement",

@@ -255,13 +255,21 @@ pub fn stream(
                     }
                 };
                 while !stop.load(Ordering::Relaxed) {
+                    // The marker map comes from the frame's codes, made in
+                    // the same pass as its half floats.
+                    let mut marker_map = None;
                     let message = match source.next_item() {
                         Ok(None) => break,
                         // Markers replace a source's own poses.
                         Ok(Some(SourceItem::Pose(_))) if tracker.is_some() => continue,
                         Ok(Some(SourceItem::Pose(p))) => Message::PoseV1(p),
-                        Ok(Some(SourceItem::Frame(f))) => match processor.process(f) {
-                            Ok(m) => m,
+                        Ok(Some(SourceItem::Frame(f))) => match processor
+                            .process_frame(f, tracker.is_some())
+                        {
+                            Ok(p) => {
+                                marker_map = p.marker_map;
+                                p.message
+                            }
                             Err(e) => {
                                 failed += 1;
                                 eprintln!(
@@ -282,8 +290,14 @@ pub fn stream(
                         }
                     };
                     if let (Some(t), Message::ObservationFrameV1(f)) = (&mut tracker, &message) {
-                        let rgb = f.pixels.to_radiance(f.exposure_scale);
-                        match t.track_rgb(&rgb, f.width, f.height, f.capture_time_micros) {
+                        let tracked = match &marker_map {
+                            Some(gray) => t.track_gray(gray, f.capture_time_micros),
+                            None => {
+                                let rgb = f.pixels.to_radiance(f.exposure_scale);
+                                t.track_rgb(&rgb, f.width, f.height, f.capture_time_micros)
+                            }
+                        };
+                        match tracked {
                             // The pose goes first: the host pairs the frame with it at once.
                             Ok(TrackOutcome::Pose { pose, .. }) => {
                                 let m = Message::PoseV1(pose);

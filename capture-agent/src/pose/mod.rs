@@ -118,7 +118,7 @@ impl PoseTracker {
         height: u32,
         capture_time_micros: u64,
     ) -> Result<TrackOutcome, DetectError> {
-        let gray = Gray8::from_luminance(&detect::luminance_of_rgb(rgb), width, height);
+        let gray = Gray8::from_rgb(rgb, width, height);
         self.track_gray(&gray, capture_time_micros)
     }
 

@@ -4,7 +4,7 @@
 //! Kept apart from any device code so that every conversion is tested on
 //! hand-made buffers: the build machine has no V4L2 device at all.
 
-use crate::linearise::{self, LineariseError};
+use crate::linearise::LineariseError;
 
 /// A camera pixel format (V4L2 fourcc or its GenICam equivalent).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -19,7 +19,7 @@ pub enum PixelFormat {
     /// p0[11:4], p1[11:4], p1[3:0] << 4 | p0[3:0].
     Y12Mipi,
     /// GenICam Mono12Packed (a different order from MIPI's, see
-    /// [`linearise::unpack_mono12_packed`]).
+    /// [`crate::linearise::unpack_mono12_packed`]).
     Mono12Packed,
     /// `YUYV`: 4:2:2 Y0 U Y1 V, BT.601 limited range; becomes 8-bit RGB.
     Yuyv,
@@ -139,79 +139,83 @@ impl PixelFormat {
                 got: bytes.len(),
             });
         }
-        let tight: Vec<u8> = if stride_bytes == row {
-            bytes[..needed].to_vec()
-        } else {
-            (0..height as usize)
-                .flat_map(|y| &bytes[y * stride_bytes..y * stride_bytes + row])
-                .copied()
-                .collect()
-        };
+        // Each row straight from the driver's buffer into its codes.
+        let per_row = width as usize * self.channels() as usize;
+        let mut out = vec![0u16; per_row * height as usize];
+        if per_row == 0 {
+            return Ok(out);
+        }
+        for (y, dst) in out.chunks_exact_mut(per_row).enumerate() {
+            let src = &bytes[y * stride_bytes..y * stride_bytes + row];
+            self.unpack_row(src, dst);
+        }
+        Ok(out)
+    }
+
+    /// One row: `src` holds [`Self::row_bytes`], `dst` its codes. Bytes
+    /// are read as fixed-size arrays so the loops vectorise.
+    fn unpack_row(self, src: &[u8], dst: &mut [u16]) {
         match self {
-            Self::Grey => linearise::unpack_8bit(&tight, width, height, 1),
-            Self::Rgb24 => linearise::unpack_8bit(&tight, width, height, 3),
-            Self::Y16 => linearise::unpack_16bit_le(&tight, width, height, 1),
+            Self::Grey | Self::Rgb24 => {
+                for (d, &s) in dst.iter_mut().zip(src) {
+                    *d = s as u16;
+                }
+            }
+            Self::Y16 => {
+                for (d, s) in dst.iter_mut().zip(src.as_chunks::<2>().0) {
+                    *d = u16::from_le_bytes(*s);
+                }
+            }
             // Stray high bits would read as codes above 4095: mask them.
-            Self::Y12 => Ok(linearise::unpack_16bit_le(&tight, width, height, 1)?
-                .into_iter()
-                .map(|c| c & 0x0fff)
-                .collect()),
-            Self::Rgb12 => Ok(linearise::unpack_16bit_le(&tight, width, height, 3)?
-                .into_iter()
-                .map(|c| c & 0x0fff)
-                .collect()),
-            Self::Mono12Packed => unpack_rows(&tight, width, height, row, |r| {
-                linearise::unpack_mono12_packed(r, width, 1)
+            Self::Y12 | Self::Rgb12 => {
+                for (d, s) in dst.iter_mut().zip(src.as_chunks::<2>().0) {
+                    *d = u16::from_le_bytes(*s) & 0x0fff;
+                }
+            }
+            // Packed formats pack each row on its own (an odd width pads the row).
+            Self::Mono12Packed => unpack_12_packed_row(src, dst, |b| {
+                [
+                    ((b[0] as u16) << 4) | (b[1] as u16 & 0x0f),
+                    ((b[2] as u16) << 4) | (b[1] as u16 >> 4),
+                ]
             }),
-            Self::Y12Mipi => unpack_rows(&tight, width, height, row, |r| {
-                Ok(unpack_y12_mipi_row(r, width))
+            Self::Y12Mipi => unpack_12_packed_row(src, dst, |b| {
+                [
+                    ((b[0] as u16) << 4) | (b[2] as u16 & 0x0f),
+                    ((b[1] as u16) << 4) | (b[2] as u16 >> 4),
+                ]
             }),
-            Self::Yuyv => Ok(yuyv_to_rgb(&tight, width, height)),
+            Self::Yuyv => yuyv_row_to_rgb(src, dst),
         }
     }
 }
 
-/// Packed formats pack each row on its own (an odd width pads the row).
-fn unpack_rows(
-    tight: &[u8],
-    width: u32,
-    height: u32,
-    row: usize,
-    f: impl Fn(&[u8]) -> Result<Vec<u16>, LineariseError>,
-) -> Result<Vec<u16>, LineariseError> {
-    let mut out = Vec::with_capacity((width * height) as usize);
-    for r in tight.chunks_exact(row) {
-        out.extend(f(r)?);
+/// Two 12-bit codes from every three bytes; an odd width drops the last.
+fn unpack_12_packed_row(src: &[u8], dst: &mut [u16], pair: impl Fn([u8; 3]) -> [u16; 2]) {
+    let triples = src.as_chunks::<3>().0;
+    let (pairs, last) = dst.as_chunks_mut::<2>();
+    for (d, &b) in pairs.iter_mut().zip(triples) {
+        *d = pair(b);
     }
-    Ok(out)
-}
-
-fn unpack_y12_mipi_row(row: &[u8], width: u32) -> Vec<u16> {
-    let mut out = Vec::with_capacity(width as usize + 1);
-    for b in row.chunks_exact(3) {
-        out.push(((b[0] as u16) << 4) | (b[2] as u16 & 0x0f));
-        out.push(((b[1] as u16) << 4) | (b[2] as u16 >> 4));
+    if let (Some(d), Some(&b)) = (last.first_mut(), triples.get(pairs.len())) {
+        *d = pair(b)[0];
     }
-    out.truncate(width as usize);
-    out
 }
 
 /// BT.601 limited range (what UVC cameras send) to full-range 8-bit RGB.
-fn yuyv_to_rgb(bytes: &[u8], width: u32, height: u32) -> Vec<u16> {
-    let mut out = Vec::with_capacity((width * height * 3) as usize);
-    let row = PixelFormat::Yuyv.row_bytes(width);
-    for r in bytes.chunks_exact(row).take(height as usize) {
-        for x in 0..width as usize {
-            let pair = &r[(x / 2) * 4..(x / 2) * 4 + 4];
-            let y = pair[if x % 2 == 0 { 0 } else { 2 }] as f32;
-            let (u, v) = (pair[1] as f32 - 128.0, pair[3] as f32 - 128.0);
-            let c = 1.164 * (y - 16.0);
-            for value in [c + 1.596 * v, c - 0.392 * u - 0.813 * v, c + 2.017 * u] {
-                out.push(value.round().clamp(0.0, 255.0) as u16);
-            }
+fn yuyv_row_to_rgb(src: &[u8], dst: &mut [u16]) {
+    for (x, out) in dst.chunks_exact_mut(3).enumerate() {
+        let pair = &src[(x / 2) * 4..(x / 2) * 4 + 4];
+        let y = pair[if x % 2 == 0 { 0 } else { 2 }] as f32;
+        let (u, v) = (pair[1] as f32 - 128.0, pair[3] as f32 - 128.0);
+        let c = 1.164 * (y - 16.0);
+        for (o, value) in
+            out.iter_mut()
+                .zip([c + 1.596 * v, c - 0.392 * u - 0.813 * v, c + 2.017 * u])
+        {
+            *o = value.round().clamp(0.0, 255.0) as u16;
         }
     }
-    out
 }
 
 #[cfg(test)]
@@ -326,5 +330,97 @@ mod tests {
         assert_eq!(PixelFormat::Rgb12.row_bytes(320), 1920);
         let e = PixelFormat::Rgb12.unpack(&px[..5], 1, 1, 6).unwrap_err();
         assert!(e.to_string().contains("RGB12"), "{e}");
+    }
+
+    /// The unpacking as it was before rows were unpacked in place: a tight
+    /// copy of the rows, then a pass per format.
+    fn reference_unpack(
+        f: PixelFormat,
+        bytes: &[u8],
+        width: u32,
+        height: u32,
+        stride_bytes: usize,
+    ) -> Vec<u16> {
+        use crate::linearise::{unpack_8bit, unpack_16bit_le, unpack_mono12_packed};
+        let row = f.row_bytes(width);
+        let tight: Vec<u8> = (0..height as usize)
+            .flat_map(|y| &bytes[y * stride_bytes..y * stride_bytes + row])
+            .copied()
+            .collect();
+        let rows = |g: &dyn Fn(&[u8]) -> Vec<u16>| -> Vec<u16> {
+            tight.chunks_exact(row.max(1)).flat_map(g).collect()
+        };
+        match f {
+            PixelFormat::Grey => unpack_8bit(&tight, width, height, 1).unwrap(),
+            PixelFormat::Rgb24 => unpack_8bit(&tight, width, height, 3).unwrap(),
+            PixelFormat::Y16 => unpack_16bit_le(&tight, width, height, 1).unwrap(),
+            PixelFormat::Y12 => unpack_16bit_le(&tight, width, height, 1)
+                .unwrap()
+                .into_iter()
+                .map(|c| c & 0x0fff)
+                .collect(),
+            PixelFormat::Rgb12 => unpack_16bit_le(&tight, width, height, 3)
+                .unwrap()
+                .into_iter()
+                .map(|c| c & 0x0fff)
+                .collect(),
+            PixelFormat::Mono12Packed => rows(&|r| unpack_mono12_packed(r, width, 1).unwrap()),
+            PixelFormat::Y12Mipi => rows(&|r| {
+                let mut out = Vec::new();
+                for b in r.chunks_exact(3) {
+                    out.push(((b[0] as u16) << 4) | (b[2] as u16 & 0x0f));
+                    out.push(((b[1] as u16) << 4) | (b[2] as u16 >> 4));
+                }
+                out.truncate(width as usize);
+                out
+            }),
+            PixelFormat::Yuyv => rows(&|r| {
+                let mut out = Vec::new();
+                for x in 0..width as usize {
+                    let pair = &r[(x / 2) * 4..(x / 2) * 4 + 4];
+                    let y = pair[if x % 2 == 0 { 0 } else { 2 }] as f32;
+                    let (u, v) = (pair[1] as f32 - 128.0, pair[3] as f32 - 128.0);
+                    let c = 1.164 * (y - 16.0);
+                    for value in [c + 1.596 * v, c - 0.392 * u - 0.813 * v, c + 2.017 * u] {
+                        out.push(value.round().clamp(0.0, 255.0) as u16);
+                    }
+                }
+                out
+            }),
+        }
+    }
+
+    #[test]
+    fn every_format_unpacks_as_the_row_copying_unpacker_did() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(12);
+        let formats = [
+            PixelFormat::Grey,
+            PixelFormat::Y16,
+            PixelFormat::Y12,
+            PixelFormat::Y12Mipi,
+            PixelFormat::Mono12Packed,
+            PixelFormat::Yuyv,
+            PixelFormat::Rgb24,
+            PixelFormat::Rgb12,
+        ];
+        for f in formats {
+            for (width, height) in [(1, 1), (2, 3), (7, 5), (64, 9), (0, 4), (5, 0)] {
+                // YUYV pairs pixels: odd widths are not a YUYV image.
+                if f == PixelFormat::Yuyv && width % 2 == 1 {
+                    continue;
+                }
+                for padding in [0usize, 3] {
+                    let stride = f.row_bytes(width) + padding;
+                    // Drivers may hand over more than the image.
+                    let len = stride * height as usize + 5;
+                    let bytes: Vec<u8> = (0..len).map(|_| rng.random()).collect();
+                    let got = f.unpack(&bytes, width, height, stride).unwrap();
+                    let want = reference_unpack(f, &bytes, width, height, stride);
+                    assert_eq!(got, want, "{f:?} {width}×{height} stride {stride}");
+                    assert_eq!(got.len(), (width * height * f.channels()) as usize);
+                }
+            }
+        }
     }
 }
