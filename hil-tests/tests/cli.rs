@@ -62,12 +62,34 @@ fn synth_reconstruct_eval() {
     // Plain progress lines when stderr is not a terminal.
     assert!(String::from_utf8_lossy(&o.stderr).contains("frame 6/6"));
 
+    // The uncertainty's calibration against the truth, in the report.
+    let c = &r["uncertainty_calibration"];
+    assert_eq!(
+        c["samples"].as_u64().unwrap(),
+        3 * r["estimated_texels"].as_u64().unwrap(),
+        "{c}"
+    );
+    let shares =
+        ["within_1_sigma", "within_2_sigma", "within_3_sigma"].map(|k| c[k].as_f64().unwrap());
+    assert!(
+        shares[0] <= shares[1] && shares[1] <= shares[2] && shares[2] <= 1.0,
+        "{c}"
+    );
+    assert!(!c["bins"].as_array().unwrap().is_empty(), "{c}");
+
     let e = run("rhocap", args!["eval", out, cap], true);
     let table = String::from_utf8_lossy(&e.stdout);
     assert!(
         table.contains("MAE") && table.contains("19 white") && table.contains("24 black"),
         "{table}"
     );
+    // The same calibration from the files, and its reliability diagram.
+    assert!(
+        table.contains(&format!("2σ {:.1}%", shares[1] * 100.0)),
+        "{table}"
+    );
+    let png = std::fs::read(out.join("reliability.png")).expect("reliability.png written");
+    assert_eq!(&png[1..4], b"PNG");
 
     // A reader that closed its end before anything was written
     // (`rhocap eval … | head -0`): a quiet, successful end, no panic.

@@ -77,6 +77,11 @@ pub struct Report {
     pub warnings: Vec<String>,
     /// Present where the capture has ground truth.
     pub error: Option<Metrics>,
+    /// Where the capture has ground truth: the share of texel channels whose
+    /// true error `uncertainty.exr`'s σ covers (1σ, 2σ, 3σ) and the
+    /// reliability diagram's bins.
+    #[serde(default)]
+    pub uncertainty_calibration: Option<eval::UncertaintyCalibration>,
     /// Present where the capture describes chart patches.
     pub patches: Option<Vec<PatchRow>>,
     /// Adaptive lighting: each choice made, when and why.
@@ -280,6 +285,31 @@ pub fn evaluate_against(
         .collect();
     let metrics = eval::compare(albedo, truth, &layout)?;
     Ok((Some(metrics), patches.map(|p| eval::patch_table(albedo, p))))
+}
+
+/// How well `uncertainty` (σ per channel, `uncertainty.exr`) covers the true
+/// error of `albedo` against `truth`, over the estimated layout texels.
+pub fn calibration_against(
+    mesh: &Mesh,
+    albedo: &RgbaImage,
+    uncertainty: &RgbaImage,
+    truth: &RgbaImage,
+) -> Result<eval::UncertaintyCalibration, PipelineError> {
+    // The sizes: the estimate against the truth as `compare` checks them,
+    // the uncertainty against the estimate the same way.
+    eval::compare(albedo, truth, &[])?;
+    eval::compare(uncertainty, albedo, &[])?;
+    let layout: Vec<bool> = GeometryAtlas::build(mesh, albedo.width, albedo.height)
+        .texels
+        .iter()
+        .map(Option::is_some)
+        .collect();
+    Ok(eval::calibration::calibration(
+        albedo,
+        uncertainty,
+        truth,
+        &layout,
+    ))
 }
 
 /// A backend, which one it is, and the GPU adapter's name.
@@ -639,6 +669,15 @@ pub fn reconstruct(
         Some(t) => evaluate_against(mesh, &atlases.albedo, t, patch_list.as_deref())?,
         None => (None, None),
     };
+    let uncertainty_calibration = match &truth {
+        Some(t) => Some(calibration_against(
+            mesh,
+            &atlases.albedo,
+            &atlases.uncertainty,
+            t,
+        )?),
+        None => None,
+    };
     if let Some(m) = &masking
         && m.max_fraction > MASKED_FRACTION_WARNING
     {
@@ -676,6 +715,7 @@ pub fn reconstruct(
         texel_totals: totals,
         warnings,
         error,
+        uncertainty_calibration,
         patches,
         lighting_choices,
         environment_masked: masking,

@@ -566,12 +566,46 @@ fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             args.capture.display()
         )
     })?;
+    // The uncertainty's calibration and its reliability diagram, where the
+    // folder has uncertainty.exr (every reconstruction writes one).
+    let uncertainty_path = args.out.join("uncertainty.exr");
+    let calibration = if uncertainty_path.exists() {
+        let uncertainty = crate::image::RgbaImage::read_exr(&uncertainty_path)?;
+        if (uncertainty.width, uncertainty.height) != (albedo.width, albedo.height) {
+            anyhow::bail!(
+                "{}: {}x{}, but {} is {}x{}",
+                uncertainty_path.display(),
+                uncertainty.width,
+                uncertainty.height,
+                albedo_path.display(),
+                albedo.width,
+                albedo.height
+            );
+        }
+        let truth = pipeline::read_truth(&capture)?.expect("evaluate found the truth");
+        let c = pipeline::calibration_against(&mesh, &albedo, &uncertainty, &truth)?;
+        let svg =
+            crate::eval::reliability_svg(&c, &format!("uncertainty.exr of {}", args.out.display()));
+        let (svg_path, png_path) = (
+            args.out.join("reliability.svg"),
+            args.out.join("reliability.png"),
+        );
+        std::fs::write(&svg_path, &svg)
+            .with_context(|| format!("{}: cannot write", svg_path.display()))?;
+        std::fs::write(&png_path, crate::tradeoff::png(&svg)?)
+            .with_context(|| format!("{}: cannot write", png_path.display()))?;
+        Some((c, png_path))
+    } else {
+        None
+    };
     if args.json {
         crate::say!(
             "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({ "error": metrics, "patches": patches })
-            )?
+            serde_json::to_string_pretty(&serde_json::json!({
+                "error": metrics,
+                "patches": patches,
+                "uncertainty_calibration": calibration.as_ref().map(|c| &c.0),
+            }))?
         );
         return Ok(());
     }
@@ -579,6 +613,10 @@ fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         "{}",
         crate::eval::format_metrics(&capture.dir.display().to_string(), &metrics)
     );
+    if let Some((c, png)) = &calibration {
+        crate::say!("{}", crate::eval::format_calibration(c));
+        crate::say!("reliability diagram: {}", png.display());
+    }
     if let Some(rows) = patches {
         crate::say!(
             "{}",

@@ -2,6 +2,10 @@
 //! over the estimated texels, coverage of the UV layout, and a per-patch
 //! table for colour charts (the paper's Table 1).
 
+pub mod calibration;
+
+pub use calibration::{UncertaintyCalibration, format_calibration, reliability_svg};
+
 use crate::image::RgbaImage;
 use serde::{Deserialize, Serialize};
 
