@@ -405,6 +405,20 @@ pub fn run(o: &BenchOptions) -> String {
             framed.len()
         );
     }
+    // What each compaction would put on the wire instead (a measurement:
+    // the link above still carries today's messages).
+    let Response::Log(response) = log12() else {
+        unreachable!("log12 is logarithmic")
+    };
+    match crate::wire_budget::table(w, h, o.frames.min(5), &response, &processor) {
+        Ok(t) => out.push_str(&t),
+        Err(e) => {
+            // A representation that does not round-trip is a bug.
+            print!("{out}");
+            eprintln!("wire budget: {e}");
+            std::process::exit(1);
+        }
+    }
     out
 }
 

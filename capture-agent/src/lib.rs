@@ -21,3 +21,4 @@ pub mod pose;
 pub mod process;
 pub mod reparam;
 pub mod source;
+pub mod wire_budget;
