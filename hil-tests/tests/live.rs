@@ -20,11 +20,14 @@ fn live_over_loopback_tcp_matches_the_offline_reconstruction() {
     let out = s.dir.join("live");
     let (got, agent_rec) = (s.dir.join("got.rhorec"), s.dir.join("agent.rhorec"));
     let mut extra = live_args(&s, &out);
+    let glb = out.join("model.glb");
     extra.extend([
         "--record".into(),
         got.clone().into(),
         "--write-every".into(),
         "2".into(),
+        "--export".into(),
+        glb.clone().into(),
     ]);
     let (live, port) = start_live_tcp(&refs(&extra));
     let a = agent(
@@ -58,6 +61,16 @@ fn live_over_loopback_tcp_matches_the_offline_reconstruction() {
     assert_eq!(l["messages_missing"], 0);
     assert_eq!(l["agent"]["observation_frames_dropped"], 0);
     assert_eq!(l["agent_name"], "rhocap-agent");
+    // --export at the end: the glb's texture is the live atlas (albedo.png
+    // beside it byte for byte; export.rs validates such files).
+    let glb_bytes = std::fs::read(&glb).expect("--export wrote the glb");
+    assert!(stdout.contains("exported"), "{stdout}");
+    let (doc, bin) = rhocap_host::output::gltf::read_glb(&glb_bytes).unwrap();
+    let view = doc["images"][0]["bufferView"].as_u64().unwrap() as usize;
+    assert_eq!(
+        rhocap_host::output::gltf::view_bytes(&doc, &bin, view).unwrap(),
+        &std::fs::read(out.join("albedo.png")).unwrap()[..]
+    );
     // Both recordings replay offline to the same result.
     for rec in [&got, &agent_rec] {
         let o = s.dir.join(format!(
