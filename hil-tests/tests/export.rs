@@ -7,7 +7,7 @@
 
 use rhocap_hil_tests::{args, run};
 use rhocap_host::image::RgbaImage;
-use rhocap_host::output::gltf::{read_glb, view_bytes};
+use rhocap_host::output::gltf::{glb_from_parts, read_glb, view_bytes};
 use rhocap_host::output::texture::srgb_from_linear;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -269,20 +269,7 @@ fn the_validator_is_not_a_rubber_stamp() {
     let bytes = std::fs::read(&glb).unwrap();
     let (mut doc, bin) = read_glb(&bytes).unwrap();
     doc["textures"][0]["source"] = serde_json::json!(7);
-    let mut json = serde_json::to_vec(&doc).unwrap();
-    while json.len() % 4 != 0 {
-        json.push(b' ');
-    }
-    let mut broken = Vec::new();
-    broken.extend_from_slice(b"glTF");
-    broken.extend_from_slice(&2u32.to_le_bytes());
-    broken.extend_from_slice(&((12 + 8 + json.len() + 8 + bin.len()) as u32).to_le_bytes());
-    broken.extend_from_slice(&(json.len() as u32).to_le_bytes());
-    broken.extend_from_slice(b"JSON");
-    broken.extend_from_slice(&json);
-    broken.extend_from_slice(&(bin.len() as u32).to_le_bytes());
-    broken.extend_from_slice(b"BIN\0");
-    broken.extend_from_slice(&bin);
+    let broken = glb_from_parts(&doc, &bin).unwrap();
     let bad = dir.path().join("broken.glb");
     std::fs::write(&bad, broken).unwrap();
     let report = validate(&bad);

@@ -333,11 +333,17 @@ pub fn glb_bytes(
         "bufferViews": bin.views,
         "buffers": [{ "byteLength": bin.bytes.len() }],
     });
-    let mut json_bytes = serde_json::to_vec(&doc).expect("a JSON value serialises");
+    glb_from_parts(&doc, &bin.bytes)
+}
+
+/// A `.glb` of a JSON document and a binary chunk (4-byte aligned, as
+/// [`glb_bytes`] builds it): the inverse of [`read_glb`].
+pub fn glb_from_parts(doc: &Value, bin: &[u8]) -> Result<Vec<u8>, ExportError> {
+    let mut json_bytes = serde_json::to_vec(doc).expect("a JSON value serialises");
     while !json_bytes.len().is_multiple_of(4) {
         json_bytes.push(b' ');
     }
-    let total = 12 + 8 + json_bytes.len() + 8 + bin.bytes.len();
+    let total = 12 + 8 + json_bytes.len() + 8 + bin.len();
     let total = u32::try_from(total)
         .map_err(|_| ExportError::Mesh(format!("{total} bytes: over glTF's 4 GiB binary limit")))?;
     let mut out = Vec::with_capacity(total as usize);
@@ -347,9 +353,9 @@ pub fn glb_bytes(
     out.extend_from_slice(&(json_bytes.len() as u32).to_le_bytes());
     out.extend_from_slice(b"JSON");
     out.extend_from_slice(&json_bytes);
-    out.extend_from_slice(&(bin.bytes.len() as u32).to_le_bytes());
+    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
     out.extend_from_slice(b"BIN\0");
-    out.extend_from_slice(&bin.bytes);
+    out.extend_from_slice(bin);
     Ok(out)
 }
 
