@@ -3,7 +3,7 @@
 
 use crate::linearise::{Lineariser, Response, encode_f16_scaled_fast};
 use crate::link::transport::{SerialTransport, TcpTransport, Transport};
-use crate::process::{FrameProcessor, LightMapOptions};
+use crate::process::{FrameProcessor, LightMapOptions, ProcessOptions, RegionOptions, WireFormat};
 use crate::reparam::LatLongTable;
 use crate::source::pixel::PixelFormat;
 use crate::source::{CameraInfo, FramePixels, RawFrame};
@@ -209,6 +209,128 @@ fn marker_rows(w: u32, h: u32, n: usize) -> MarkerRows {
     }
 }
 
+struct CodesRows {
+    /// (name, ms per frame): whole frame first.
+    rows: Vec<(String, f64)>,
+    note: String,
+    /// The whole frame's message and its framed bytes.
+    whole: Message,
+    whole_wire: usize,
+    region_wire: usize,
+    /// postcard + COBS + CRC of the whole frame's message.
+    encode_ms: f64,
+}
+
+/// Observation frames as they go out by default (protocol 4: codes,
+/// row-delta, zstd), through the real [`FrameProcessor`], on the wire
+/// budget's noisy scene (a clean frame would flatter the compression):
+/// the whole frame, and the region of a bounding sphere centred in the
+/// view whose box (with the default margin) covers about 30 % of it.
+fn codes_rows(w: u32, h: u32, n: usize, light: LightMapOptions) -> CodesRows {
+    use crate::wire_budget::{ROI_FRACTION, SEED, noisy_scene_codes};
+    let Response::Log(response) = log12() else {
+        unreachable!("log12 is logarithmic")
+    };
+    let raw: Vec<u8> = noisy_scene_codes(w, h, &response, SEED)
+        .iter()
+        .flat_map(|c| c.to_le_bytes())
+        .collect();
+    let f = w as f64 * 0.8;
+    let camera = Calibration::pinhole(w, h, f, f, w as f64 / 2.0, h as f64 / 2.0);
+    let margin_px = crate::process::DEFAULT_ROI_MARGIN_PX;
+    // A sphere at the origin seen from 2 m along +z (OpenGL axes: the
+    // camera looks along −z): its outline's radius in pixels is f·tan α,
+    // sin α = R/D; the box is that radius and the margin on each side.
+    let side = (ROI_FRACTION * w as f64 * h as f64).sqrt();
+    let t = (side / 2.0 - margin_px as f64) / f;
+    let distance = 2.0;
+    let radius = distance * t / (1.0 + t * t).sqrt();
+    let pose = glam::DMat4::from_translation(glam::DVec3::new(0.0, 0.0, distance));
+    let cameras = [CameraInfo {
+        role: CameraRole::Observation,
+        calibration: Some(CalibrationV1 {
+            camera: CameraRole::Observation,
+            calibration: camera,
+            world_from_camera_rows: None,
+        }),
+        response: Some(log12()),
+    }];
+    let processor = FrameProcessor::new(
+        &cameras,
+        &ProcessOptions {
+            light,
+            wire: WireFormat::Codes,
+            region: Some(RegionOptions {
+                bounds: crate::process::ObjectBounds {
+                    centre: glam::DVec3::ZERO,
+                    radius,
+                },
+                margin_px,
+            }),
+        },
+    )
+    .expect("valid cameras");
+    let run = |pose: Option<&glam::DMat4>| {
+        let mut total = Duration::ZERO;
+        let mut message = None;
+        for _ in 0..n {
+            let frame = raw_frame(CameraRole::Observation, w, h, raw.clone());
+            let t = Instant::now();
+            let p = processor
+                .process_frame(frame, false)
+                .expect("a valid frame");
+            message = Some(p.into_message(pose).expect("compresses"));
+            total += t.elapsed();
+        }
+        (ms(total, n), message.expect("frames ≥ 1"))
+    };
+    let (whole_ms, whole) = run(None);
+    let (region_ms, in_region) = run(Some(&pose));
+    let t = Instant::now();
+    let mut framed = Vec::new();
+    for seq in 0..5 {
+        framed = encode_envelope(&Envelope::new(seq, whole.clone()));
+    }
+    let encode_ms = ms(t.elapsed(), 5);
+    let whole_wire = framed.len();
+    let region_wire = encode_envelope(&Envelope::new(0, in_region.clone())).len();
+    let note = match &in_region {
+        Message::ObservationFrameV2(f) => format!(
+            "(codes: noisy scene of the wire budget; region {}×{} at ({}, {}), {:.1} % of the frame: \
+             a {radius:.3} m sphere at {distance} m plus {margin_px} px; whole frame {:.3} of 16-bit codes, \
+             region {:.3})",
+            f.region.width,
+            f.region.height,
+            f.region.x,
+            f.region.y,
+            100.0 * f.region.pixels() as f64 / (w as f64 * h as f64),
+            whole_wire as f64 / (2.0 * w as f64 * h as f64),
+            region_wire as f64 / (2.0 * f.region.pixels() as f64)
+        ),
+        m => format!("(codes: not a frame of codes: {m:?})"),
+    };
+    CodesRows {
+        rows: vec![
+            (
+                "FrameProcessor, observation as codes (whole frame)".into(),
+                whole_ms,
+            ),
+            (
+                format!(
+                    "FrameProcessor, observation as codes ({:.0} % region)",
+                    ROI_FRACTION * 100.0
+                ),
+                region_ms,
+            ),
+        ],
+        note,
+        whole,
+        whole_wire,
+        region_wire,
+        encode_ms,
+    }
+}
+
 /// Runs the benchmark and returns the table.
 pub fn run(o: &BenchOptions) -> String {
     let (w, h) = (o.width, o.height);
@@ -251,7 +373,9 @@ pub fn run(o: &BenchOptions) -> String {
             response: Some(log12()),
         },
     ];
-    let processor = FrameProcessor::new(&cameras, light).expect("valid cameras");
+    // The V1 path (half floats): the stage rows and the wire budget's "today".
+    let processor =
+        FrameProcessor::new(&cameras, &ProcessOptions::f16(light)).expect("valid cameras");
 
     // Each stage as FrameProcessor::process_frame runs it, one after another.
     let mut stage = [Duration::ZERO; 6];
@@ -360,6 +484,26 @@ pub fn run(o: &BenchOptions) -> String {
         "agent ms per megapixel (unpack + linearise + output): {:.2}",
         obs_ms / megapixels
     );
+    let codes = codes_rows(w, h, o.frames, light);
+    for (name, v) in &codes.rows {
+        let _ = writeln!(out, "{name:<52} {v:>9.2}");
+    }
+    let _ = writeln!(
+        out,
+        "agent ms per megapixel (unpack + codes + zstd, whole frame): {:.2}",
+        codes.rows[0].1 / megapixels
+    );
+    let _ = writeln!(out, "{}", codes.note);
+    let _ = writeln!(
+        out,
+        "wire bytes per observation frame (codes, whole frame): {}",
+        codes.whole_wire
+    );
+    let _ = writeln!(
+        out,
+        "wire bytes per observation frame (codes, 30 % region): {}",
+        codes.region_wire
+    );
 
     // The link: observation frames as they go out, framed, end to end.
     let t = Instant::now();
@@ -381,6 +525,40 @@ pub fn run(o: &BenchOptions) -> String {
         format!("{:.0}", framed.len() as f64 / 1e6 / (encode_ms / 1e3)),
         format!("{:.1}", 1e3 / encode_ms)
     );
+    let _ = writeln!(
+        out,
+        "{:<38} {:>10} {:>9} {:>9}   ({:.2} ms per frame)",
+        "codes: postcard + COBS + CRC encode",
+        codes.whole_wire,
+        format!(
+            "{:.0}",
+            codes.whole_wire as f64 / 1e6 / (codes.encode_ms / 1e3)
+        ),
+        format!("{:.1}", 1e3 / codes.encode_ms),
+        codes.encode_ms
+    );
+    if o.tcp {
+        let row = match tcp_throughput(&codes.whole, o.link_secs) {
+            Ok((mbs, fps)) => format!("{mbs:>9.0} {fps:>9.1}"),
+            Err(e) => format!("failed: {e}"),
+        };
+        let _ = writeln!(
+            out,
+            "{:<38} {:>10} {row}",
+            "codes: tcp loopback", codes.whole_wire
+        );
+    }
+    if o.pty {
+        let row = match pty_throughput(&codes.whole, o.link_secs) {
+            Ok((mbs, fps)) => format!("{mbs:>9.1} {fps:>9.2}"),
+            Err(e) => format!("failed: {e}"),
+        };
+        let _ = writeln!(
+            out,
+            "{:<38} {:>10} {row}",
+            "codes: pty serial line", codes.whole_wire
+        );
+    }
     if o.tcp {
         let row = match tcp_throughput(&obs, o.link_secs) {
             Ok((mbs, fps)) => format!("{mbs:>9.0} {fps:>9.1}"),

@@ -12,7 +12,7 @@ use rhocap_agent::link::queue::QueueLimits;
 use rhocap_agent::link::secure::{SecureTransport, read_key_file};
 use rhocap_agent::link::stream::{StreamOptions, stream};
 use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
-use rhocap_agent::process::LightMapOptions;
+use rhocap_agent::process::{LightMapOptions, ObjectBounds, RegionOptions, WireFormat};
 use rhocap_agent::source::replay::{Pace, ReplaySource};
 use rhocap_agent::source::{CameraInfo, CameraSource, SourceSpec};
 use rhocap_shared::framing::encode_envelope;
@@ -119,8 +119,28 @@ struct StreamArgs {
     /// Width of the light camera's lat-long map (height is half).
     #[arg(long, default_value_t = rhocap_agent::reparam::DEFAULT_WIDTH)]
     lat_long_width: u32,
+    /// How observation frames of sensor codes go out: codes (protocol 4:
+    /// row-delta u16 codes + zstd, the sensor response sent once) or f16
+    /// (RGB half floats, protocol 1's frames). Replayed frames and light
+    /// frames go out as half floats either way.
+    #[arg(long, value_enum, default_value_t = WireArg::Codes)]
+    wire: WireArg,
+    /// The object's bounding sphere in the object frame, metres: with a
+    /// pose (the frame's from --markers, or the latest), only the pixels
+    /// it can project into (plus --roi-margin-px) are sent (--wire codes).
+    #[arg(long, value_name = "X,Y,Z,R")]
+    object_bounds: Option<ObjectBounds>,
+    /// Pixels added on every side of the object's projected bounding box.
+    #[arg(long, value_name = "N", default_value_t = rhocap_agent::process::DEFAULT_ROI_MARGIN_PX)]
+    roi_margin_px: u32,
     #[command(flatten)]
     markers: MarkerArgs,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum WireArg {
+    Codes,
+    F16,
 }
 
 #[derive(Debug, clap::Args)]
@@ -275,6 +295,12 @@ fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
     };
     // A bad layout fails before any camera is opened.
     let markers = args.markers.options()?;
+    if args.object_bounds.is_some() && args.wire == WireArg::F16 {
+        eprintln!(
+            "rhocap-agent: warning: --object-bounds only narrows frames of codes (--wire codes); \
+             with --wire f16 whole frames are sent"
+        );
+    }
     let source = open_source(&args)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -298,6 +324,14 @@ fn stream_command(args: StreamArgs) -> anyhow::Result<()> {
             width: args.lat_long_width,
             ..LightMapOptions::default()
         },
+        wire: match args.wire {
+            WireArg::Codes => WireFormat::Codes,
+            WireArg::F16 => WireFormat::F16,
+        },
+        region: args.object_bounds.map(|bounds| RegionOptions {
+            bounds,
+            margin_px: args.roi_margin_px,
+        }),
         record: args.record.clone(),
         retry_for: Duration::from_secs_f64(args.retry_secs.max(0.0)),
         markers,

@@ -1,6 +1,10 @@
 //! `rhocap-agent bench`'s wire budget: what each compaction of an observation
 //! frame would put on the wire, measured on a textured scene with sensor
 //! noise. A measurement only: nothing here changes what the agent streams.
+//! ("Today" is the half-float `ObservationFrameV1` path, `--wire f16`; the
+//! agent's default since protocol 4 is this table's "row-delta u16 codes +
+//! zstd-1", inside the object's region: `process::WireFormat::Codes`, whose
+//! real messages `bench` measures beside this table.)
 //!
 //! Every representation is framed the way the link frames today's messages
 //! (COBS + CRC-32 + delimiter) and carries today's message header, so its

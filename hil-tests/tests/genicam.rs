@@ -185,6 +185,11 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
     let replay = format!("replay:{}", s.rec.display());
     let tcp = format!("127.0.0.1:{port}");
     let markers = s.cap.join("markers.json");
+    // Only the chart's region goes on the wire: the sphere around the mesh,
+    // projected under each frame's tracked pose.
+    let mesh = rhocap_host::scene::Mesh::load_obj(&s.cap.join("mesh.obj")).unwrap();
+    let (centre, radius) = mesh.bounding_sphere();
+    let bounds = format!("{},{},{},{}", centre.x, centre.y, centre.z, radius);
     let agent = genicam_agent(
         &calibration,
         &replay,
@@ -194,6 +199,8 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
             markers.to_str().unwrap(),
             "--marker-decimate",
             "1",
+            "--object-bounds",
+            &bounds,
         ],
     );
     let (_, agent_err) = finish_ok(agent, "agent");
@@ -223,11 +230,59 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
             .all(|p| p.markers_used >= 3 && p.reprojection_error_px > 0.0),
         "{poses:?}"
     );
+    // The frames came as sensor codes, each only its region: smaller than
+    // the image, and compressed below the 2 bytes a code of the region.
+    let (frames, half_float_frames) = code_frames_in(&got);
+    assert_eq!((frames.len(), half_float_frames), (tracked, 0));
+    let image = 640 * 480;
+    for f in &frames {
+        let r = f.region;
+        assert!(r.fits(640, 480) && r.pixels() < image, "{r:?}");
+        let rhocap_shared::wire::CodesV1::RowDeltaZstd { bytes } = &f.codes else {
+            panic!("frame {}: codes not compressed", f.frame_index)
+        };
+        assert!(
+            bytes.len() < r.pixels() * 3 * 2,
+            "frame {}: {} bytes",
+            f.frame_index,
+            bytes.len()
+        );
+    }
+    let mean_region = frames.iter().map(|f| f.region.pixels()).sum::<usize>() as f64
+        / frames.len() as f64
+        / image as f64;
     let (mae, coverage) = accuracy(&out, &s.cap);
-    eprintln!("GenICam + markers: MAE {mae:.4}, coverage {coverage:.4}");
+    eprintln!(
+        "GenICam + markers: MAE {mae:.4}, coverage {coverage:.4}; regions {:.0} % of the image",
+        mean_region * 100.0
+    );
     // Replayed radiance with tracked poses measured 0.0043 on 24 frames.
     assert!(
         mae < 0.01 && coverage > 0.99,
         "MAE {mae}, coverage {coverage}"
+    );
+    // Offline from what the host received (codes, regions, responses): the
+    // same atlas as live.
+    let replayed = s.dir.join("replayed");
+    rhocap_hil_tests::run(
+        "rhocap",
+        rhocap_hil_tests::args![
+            "reconstruct",
+            got,
+            "--mesh",
+            s.cap.join("mesh.obj"),
+            "--out",
+            replayed,
+            "--backend",
+            "cpu",
+            "--atlas-size",
+            "64"
+        ],
+        true,
+    );
+    let (offline, _) = accuracy(&replayed, &s.cap);
+    assert!(
+        (offline - mae).abs() < 1e-6,
+        "offline {offline} vs live {mae}"
     );
 }

@@ -186,6 +186,7 @@ fn frame<'a>(inp: &'a Inputs, i: usize) -> Frame<'a> {
         camera: &inp.camera,
         environment: env,
         world_from_camera: *pose,
+        observed_region: None,
     }
 }
 

@@ -576,6 +576,7 @@ pub fn reconstruct(
             camera: &camera,
             environment: &environment,
             world_from_camera: loaded.world_from_camera,
+            observed_region: loaded.observed_region,
         };
         if let Some(a) = adaptive.as_mut() {
             // Choose again when the light changes, and once the estimate's

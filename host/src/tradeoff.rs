@@ -349,6 +349,7 @@ pub fn run_point(
             camera: &cap.camera,
             environment: &env,
             world_from_camera: f.world_from_camera,
+            observed_region: f.observed_region,
         };
         let t0 = Instant::now();
         backend.process(&frame);

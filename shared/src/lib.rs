@@ -10,6 +10,7 @@
 //! - [`pose`]: row-major (nerfstudio `transform_matrix`) ↔ column-major (glam) matrices.
 //! - [`radiance`]: per-frame scaled f16 encoding and the logarithmic sensor response.
 //! - [`wire`]: the versioned postcard message types.
+//! - [`codes`]: observation frames as sensor codes (region, row deltas), protocol 4.
 //! - [`framing`]: COBS + CRC-32 stream framing with a resynchronising decoder.
 //! - [`recording`]: the recording file format (header + the same framed stream).
 //! - `secure` (feature `secure`): the link's Noise handshake and encrypted records.
@@ -19,6 +20,7 @@ extern crate alloc;
 
 pub mod atlas;
 pub mod camera;
+pub mod codes;
 pub mod envmap;
 pub mod framing;
 pub mod pose;

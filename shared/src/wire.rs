@@ -18,8 +18,9 @@ use crate::camera::Calibration;
 use crate::pose::mat4_from_rows;
 
 /// Version of the message set this build sends and understands. 2 added [`LinkStatsV1`],
-/// 3 [`HelloV2`] (the agent's session id).
-pub const PROTOCOL_VERSION: u16 = 3;
+/// 3 [`HelloV2`] (the agent's session id), 4 [`SensorResponseV1`] and
+/// [`ObservationFrameV2`] (frames as sensor codes).
+pub const PROTOCOL_VERSION: u16 = 4;
 
 /// One message on the wire (or in a recording), with the sender's protocol version and a
 /// per-sender sequence number so the receiver can spot gaps.
@@ -56,6 +57,10 @@ pub enum Message {
     LinkStatsV1(LinkStatsV1),
     /// Since protocol version 3: [`HelloV1`] with the agent's session id.
     HelloV2(HelloV2),
+    /// Since protocol version 4: the radiance of every code of a camera's sensor.
+    SensorResponseV1(SensorResponseV1),
+    /// Since protocol version 4: an observation frame as sensor codes.
+    ObservationFrameV2(ObservationFrameV2),
 }
 
 impl Message {
@@ -199,6 +204,97 @@ pub struct ObservationFrameV1 {
     pub exposure_scale: f32,
 }
 
+/// The radiance of every code of one camera's sensor (linear, before the
+/// frame's `radiance_scale`), sent once before that camera's frames of codes
+/// and again after a reconnect. Entry c is code c's radiance.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SensorResponseV1 {
+    pub camera: CameraRole,
+    #[serde(with = "f32_bytes")]
+    pub radiance_per_code: Vec<f32>,
+}
+
+impl SensorResponseV1 {
+    /// 2 to 65536 entries, every one finite and ≥ 0.
+    pub fn validate(&self) -> Result<(), FrameValidationError> {
+        let n = self.radiance_per_code.len();
+        if !(2..=crate::codes::MAX_RESPONSE_ENTRIES).contains(&n)
+            || !self
+                .radiance_per_code
+                .iter()
+                .all(|v| v.is_finite() && *v >= 0.0)
+        {
+            return Err(FrameValidationError::BadResponse { entries: n });
+        }
+        Ok(())
+    }
+}
+
+/// How a frame's codes travel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum CodesV1 {
+    /// u16 little-endian codes, row-major within the region, channels interleaved.
+    U16 {
+        #[serde(with = "u8_bytes")]
+        bytes: Vec<u8>,
+    },
+    /// The same codes after [`crate::codes::row_delta_encode`], compressed as one zstd frame.
+    RowDeltaZstd {
+        #[serde(with = "u8_bytes")]
+        bytes: Vec<u8>,
+    },
+}
+
+/// One image from the observation camera as its sensor's codes, inside `region` only: the
+/// agent leaves out the pixels the object cannot project into, and the host does not
+/// observe there. Radiance = `radiance_per_code[code]` ([`SensorResponseV1`]) ·
+/// `radiance_scale`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObservationFrameV2 {
+    pub frame_index: u32,
+    pub capture_time_micros: u64,
+    /// The whole image's size (the camera's).
+    pub width: u32,
+    pub height: u32,
+    pub region: crate::codes::PixelRegion,
+    /// 1 (mono: R = G = B) or 3 (RGB).
+    pub channels: u8,
+    pub codes: CodesV1,
+    /// Exposure and gain folded in (1 for a fixed exposure).
+    pub radiance_scale: f32,
+}
+
+impl ObservationFrameV2 {
+    /// Checks the size, the region, the channels and the scale, before any pixel is
+    /// decoded; returns the number of codes the region holds.
+    pub fn validate(&self) -> Result<usize, FrameValidationError> {
+        texel_count(self.width, self.height)?;
+        if !self.region.fits(self.width, self.height) {
+            return Err(FrameValidationError::RegionOutside {
+                region: self.region,
+                width: self.width,
+                height: self.height,
+            });
+        }
+        if !matches!(self.channels, 1 | 3) {
+            return Err(FrameValidationError::BadChannels(self.channels));
+        }
+        if !(self.radiance_scale.is_finite() && self.radiance_scale > 0.0) {
+            return Err(FrameValidationError::BadExposureScale(self.radiance_scale));
+        }
+        let codes = self.region.pixels() * self.channels as usize;
+        if let CodesV1::U16 { bytes } = &self.codes
+            && bytes.len() != codes * 2
+        {
+            return Err(FrameValidationError::PixelCountMismatch {
+                expected: codes,
+                found: bytes.len() / 2,
+            });
+        }
+        Ok(codes)
+    }
+}
+
 /// Pose of the observation camera in the object frame at a capture time.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PoseV1 {
@@ -285,6 +381,17 @@ pub enum FrameValidationError {
         expected: usize,
         found: usize,
     },
+    /// A sensor response must have 2 to 65536 finite, non-negative entries.
+    BadResponse {
+        entries: usize,
+    },
+    RegionOutside {
+        region: crate::codes::PixelRegion,
+        width: u32,
+        height: u32,
+    },
+    /// Codes come 1 or 3 a pixel.
+    BadChannels(u8),
 }
 
 impl fmt::Display for FrameValidationError {
@@ -304,6 +411,20 @@ impl fmt::Display for FrameValidationError {
             Self::MaskLengthMismatch { expected, found } => {
                 write!(f, "valid mask has {found} bytes, expected {expected}")
             }
+            Self::BadResponse { entries } => write!(
+                f,
+                "sensor response of {entries} entries: it needs 2 to 65536, each finite and >= 0"
+            ),
+            Self::RegionOutside {
+                region,
+                width,
+                height,
+            } => write!(
+                f,
+                "region {}x{} at ({}, {}) is empty or outside the {width}x{height} image",
+                region.width, region.height, region.x, region.y
+            ),
+            Self::BadChannels(c) => write!(f, "{c} channels: codes come 1 or 3 a pixel"),
         }
     }
 }
@@ -455,6 +576,43 @@ le_bytes_adapter!(
     |v: half::f16| v.to_bits().to_le_bytes(),
     |b: [u8; 2]| half::f16::from_bits(u16::from_le_bytes(b))
 );
+/// Bytes as one byte string (postcard would otherwise write a sequence).
+mod u8_bytes {
+    use alloc::vec::Vec;
+    use core::fmt;
+    use serde::de::{SeqAccess, Visitor};
+    use serde::{Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(bytes: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(bytes)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        d.deserialize_bytes(BytesVisitor)
+    }
+
+    struct BytesVisitor;
+
+    impl<'de> Visitor<'de> for BytesVisitor {
+        type Value = Vec<u8>;
+
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            write!(f, "a byte string")
+        }
+
+        fn visit_bytes<E: serde::de::Error>(self, v: &[u8]) -> Result<Self::Value, E> {
+            Ok(v.to_vec())
+        }
+
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+            let mut bytes = Vec::new();
+            while let Some(b) = seq.next_element::<u8>()? {
+                bytes.push(b);
+            }
+            Ok(bytes)
+        }
+    }
+}
 le_bytes_adapter!(
     f32_bytes,
     f32,

@@ -127,6 +127,7 @@ fn run(
             camera: &scene.capture.observation_camera,
             environment: &env,
             world_from_camera: f.world_from_camera,
+            observed_region: f.observed_region,
         });
         totals.observed += st.observed;
         totals.fused += st.fused;
@@ -203,6 +204,7 @@ fn scaled(frames: &[LoadedFrame], k: f32) -> Vec<LoadedFrame> {
             environment_masked_fraction: f.environment_masked_fraction,
             environment_extrapolated_fraction: f.environment_extrapolated_fraction,
             world_from_camera: f.world_from_camera,
+            observed_region: f.observed_region,
         })
         .collect()
 }
@@ -291,6 +293,7 @@ fn nan_and_inf_pixels_are_skipped_not_fused() {
                 environment_masked_fraction: f.environment_masked_fraction,
                 environment_extrapolated_fraction: f.environment_extrapolated_fraction,
                 world_from_camera: f.world_from_camera,
+                observed_region: f.observed_region,
             }
         })
         .collect();

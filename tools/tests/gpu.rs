@@ -79,6 +79,7 @@ fn frame_of<'a>(s: &'a Scene, index: usize, f: &'a LoadedFrame, env: &'a Environ
         camera: &s.capture.observation_camera,
         environment: env,
         world_from_camera: f.world_from_camera,
+        observed_region: f.observed_region,
     }
 }
 
@@ -719,4 +720,93 @@ fn gpu_bounces_match_the_cpu_and_remove_the_floor() {
             );
         }
     }
+}
+
+/// A frame whose camera sent only part of the image (protocol 4's region):
+/// both backends observe nothing outside it, and a region of the whole
+/// image is no region at all.
+#[test]
+fn both_backends_observe_only_inside_the_region_sent() {
+    use rhocap_shared::codes::PixelRegion;
+    let s = scene(SceneKind::Convex, 1);
+    let (f, env, _) = load(&s, 0);
+    let cam = s.capture.observation_camera;
+    let left = PixelRegion {
+        x: 0,
+        y: 0,
+        width: cam.width / 2,
+        height: cam.height,
+    };
+    let mut counts = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let estimated = |region: Option<PixelRegion>| {
+            let mut r: Box<dyn Reconstruction> = match backend {
+                "cpu" => Box::new(CpuReconstruction::new(s.mesh.clone(), settings())),
+                _ => Box::new(reconstruction(gpu(), &s, settings())),
+            };
+            r.set_lighting(rhocap_host::recon::LightingModel::ShadowMaps, 0)
+                .unwrap();
+            r.process(&Frame {
+                observed_region: region,
+                ..frame_of(&s, 0, &f, &env)
+            });
+            r.atlases().albedo
+        };
+        let all = estimated(None);
+        let whole = estimated(Some(PixelRegion::whole(cam.width, cam.height)));
+        let half = estimated(Some(left));
+        let n = |a: &rhocap_host::image::RgbaImage| a.pixels.iter().filter(|p| p[3] > 0.0).count();
+        // Texels that differ: estimated in one and not the other, or by more
+        // than f32 rounding. On the GPU the order of the observed-texel list
+        // varies from run to run, and with it which texels share a subgroup
+        // (and its light culling): E moves in its last bits, and a texel
+        // right at the irradiance threshold may flip. At most 0.1 %.
+        let differ = |a: &rhocap_host::image::RgbaImage,
+                      b: &rhocap_host::image::RgbaImage,
+                      subset: bool| {
+            a.pixels
+                .iter()
+                .zip(&b.pixels)
+                .filter(|(x, y)| {
+                    let presence = if subset {
+                        x[3] > 0.0 && !(y[3] > 0.0)
+                    } else {
+                        (x[3] > 0.0) != (y[3] > 0.0)
+                    };
+                    presence
+                        || (x[3] > 0.0 && y[3] > 0.0 && (0..3).any(|c| (x[c] - y[c]).abs() > 1e-5))
+                })
+                .count()
+        };
+        let allowed = n(&all) / 1000;
+        let d = differ(&all, &whole, false);
+        assert!(
+            d <= allowed,
+            "{backend}: the whole image as a region: {d} texels differ"
+        );
+        // Every texel estimated from the left half was estimated from the
+        // whole image, to the same value (the same samples).
+        let d = differ(&half, &all, true);
+        assert!(
+            d <= allowed,
+            "{backend}: {d} texels of the half are not the whole's"
+        );
+        eprintln!(
+            "{backend}: {} texels from the whole image, {} from its left half",
+            n(&all),
+            n(&half)
+        );
+        assert!(
+            n(&half) > n(&all) / 4 && n(&half) < n(&all) * 3 / 4,
+            "{backend}: {} of {}",
+            n(&half),
+            n(&all)
+        );
+        counts.push(n(&half));
+    }
+    let (cpu, gpu) = (counts[0] as f64, counts[1] as f64);
+    assert!(
+        (cpu - gpu).abs() / cpu < 0.05,
+        "cpu {cpu} vs gpu {gpu} texels"
+    );
 }

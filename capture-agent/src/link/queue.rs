@@ -83,14 +83,10 @@ impl SendQueue {
     pub fn push(&self, message: Message) {
         let mut s = self.state.lock().unwrap();
         match &message {
-            Message::ObservationFrameV1(_) => {
+            m if is_observation(m) => {
                 s.stats.observation_frames_captured += 1;
                 if s.observations >= self.limits.max_observation_frames {
-                    let oldest = s
-                        .items
-                        .iter()
-                        .position(|m| matches!(m, Message::ObservationFrameV1(_)))
-                        .expect("counted");
+                    let oldest = s.items.iter().position(is_observation).expect("counted");
                     s.items.remove(oldest);
                     s.observations -= 1;
                     s.stats.observation_frames_dropped += 1;
@@ -140,8 +136,8 @@ impl SendQueue {
         match s.items.pop_front() {
             Some(m) => {
                 match m {
-                    Message::ObservationFrameV1(_) => s.observations -= 1,
                     Message::EnvironmentFrameV1(_) => s.lights -= 1,
+                    ref m if is_observation(m) => s.observations -= 1,
                     _ => {}
                 }
                 Popped::Message(m)
@@ -175,11 +171,16 @@ impl SendQueue {
     }
 }
 
-fn is_frame(m: &Message) -> bool {
+/// An observation frame of either version (half floats or codes).
+fn is_observation(m: &Message) -> bool {
     matches!(
         m,
-        Message::ObservationFrameV1(_) | Message::EnvironmentFrameV1(_)
+        Message::ObservationFrameV1(_) | Message::ObservationFrameV2(_)
     )
+}
+
+fn is_frame(m: &Message) -> bool {
+    is_observation(m) || matches!(m, Message::EnvironmentFrameV1(_))
 }
 
 #[cfg(test)]
@@ -306,5 +307,39 @@ mod tests {
         });
         assert_eq!(q.pop(Duration::from_secs(10)), Popped::Message(obs(1)));
         t.join().unwrap();
+    }
+
+    #[test]
+    fn frames_of_codes_are_observation_frames_to_the_queue() {
+        use rhocap_shared::codes::PixelRegion;
+        use rhocap_shared::wire::{CodesV1, ObservationFrameV2};
+        let codes = |i: u32| {
+            Message::ObservationFrameV2(ObservationFrameV2 {
+                frame_index: i,
+                capture_time_micros: i as u64,
+                width: 1,
+                height: 1,
+                region: PixelRegion::whole(1, 1),
+                channels: 1,
+                codes: CodesV1::U16 { bytes: vec![0, 0] },
+                radiance_scale: 1.0,
+            })
+        };
+        let q = SendQueue::new(QueueLimits {
+            max_observation_frames: 2,
+            max_light_frames: 1,
+            max_small_messages: 100,
+        });
+        q.push(obs(0));
+        for i in 1..5 {
+            q.push(codes(i));
+        }
+        let s = q.stats();
+        assert_eq!(
+            (s.observation_frames_captured, s.observation_frames_dropped),
+            (5, 3)
+        );
+        assert_eq!(q.peak_frames(), 2);
+        assert_eq!(drain(&q), [codes(3), codes(4)]);
     }
 }

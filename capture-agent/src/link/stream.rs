@@ -16,7 +16,9 @@
 use super::queue::{Popped, QueueLimits, SendQueue};
 use super::transport::{LinkWriter, Transport};
 use crate::pose::{PoseTracker, TrackOutcome, TrackerOptions, TrackerStats};
-use crate::process::{FrameProcessor, LightMapOptions, ProcessError};
+use crate::process::{
+    FrameProcessor, LightMapOptions, ProcessError, ProcessOptions, RegionOptions, WireFormat,
+};
 use crate::source::{CameraSource, SourceItem};
 use rhocap_shared::framing::encode_envelope;
 use rhocap_shared::recording::recording_header;
@@ -41,6 +43,11 @@ pub struct StreamOptions {
     pub agent_name: String,
     pub limits: QueueLimits,
     pub light: LightMapOptions,
+    /// How observation frames of codes go out (codes by default).
+    pub wire: WireFormat,
+    /// The object's bounds: only the pixels it can project into are sent
+    /// (frames of codes); `None`: whole frames.
+    pub region: Option<RegionOptions>,
     /// Also write every captured message (before any drop) to this recording.
     pub record: Option<PathBuf>,
     /// Give up when the link stays down this long.
@@ -60,6 +67,8 @@ impl Default for StreamOptions {
             agent_name: "rhocap-agent".into(),
             limits: QueueLimits::default(),
             light: LightMapOptions::default(),
+            wire: WireFormat::default(),
+            region: None,
             record: None,
             retry_for: Duration::from_secs(60),
             backoff_initial: Duration::from_millis(50),
@@ -186,7 +195,14 @@ pub fn stream(
     options: &StreamOptions,
     stop: &AtomicBool,
 ) -> Result<StreamSummary, StreamError> {
-    let processor = FrameProcessor::new(source.cameras(), options.light)?;
+    let processor = FrameProcessor::new(
+        source.cameras(),
+        &ProcessOptions {
+            light: options.light,
+            wire: options.wire,
+            region: options.region,
+        },
+    )?;
     let tracking = match &options.markers {
         None => None,
         Some(o) => {
@@ -214,13 +230,17 @@ pub fn stream(
         max_frame_bytes: MAX_FRAME_BYTES,
         session_id: Some(new_session_id()),
     });
-    let calibrations: Vec<Message> = source
-        .cameras()
-        .iter()
-        .filter_map(|c| c.calibration.map(Message::CalibrationV1))
-        .collect();
+    // Each camera's calibration and, when its frames go out as codes, its
+    // sensor response right after it: the host decodes no code before it.
     let mut preamble = vec![hello];
-    preamble.extend(calibrations);
+    for c in source.cameras() {
+        preamble.extend(c.calibration.map(Message::CalibrationV1));
+        preamble.extend(
+            processor
+                .sensor_response(c.role)
+                .map(Message::SensorResponseV1),
+        );
+    }
     let mut recorder = options
         .record
         .as_ref()
@@ -254,30 +274,35 @@ pub fn stream(
                         }
                     }
                 };
+                // The observation camera's latest pose (markers', or the
+                // source's): it places the region of a frame without its own.
+                let mut last_pose: Option<glam::DMat4> = None;
                 while !stop.load(Ordering::Relaxed) {
                     // The marker map comes from the frame's codes, made in
-                    // the same pass as its half floats.
-                    let mut marker_map = None;
-                    let message = match source.next_item() {
+                    // the same pass as what goes on the wire.
+                    let processed = match source.next_item() {
                         Ok(None) => break,
                         // Markers replace a source's own poses.
                         Ok(Some(SourceItem::Pose(_))) if tracker.is_some() => continue,
-                        Ok(Some(SourceItem::Pose(p))) => Message::PoseV1(p),
-                        Ok(Some(SourceItem::Frame(f))) => match processor
-                            .process_frame(f, tracker.is_some())
-                        {
-                            Ok(p) => {
-                                marker_map = p.marker_map;
-                                p.message
+                        Ok(Some(SourceItem::Pose(p))) => {
+                            last_pose = Some(p.world_from_camera());
+                            let m = Message::PoseV1(p);
+                            record(&m, &mut recorder);
+                            queue.push(m);
+                            continue;
+                        }
+                        Ok(Some(SourceItem::Frame(f))) => {
+                            match processor.process_frame(f, tracker.is_some()) {
+                                Ok(p) => p,
+                                Err(e) => {
+                                    failed += 1;
+                                    eprintln!(
+                                        "rhocap-agent: warning: {source_name}: {e}; frame skipped"
+                                    );
+                                    continue;
+                                }
                             }
-                            Err(e) => {
-                                failed += 1;
-                                eprintln!(
-                                    "rhocap-agent: warning: {source_name}: {e}; frame skipped"
-                                );
-                                continue;
-                            }
-                        },
+                        }
                         Err(e) => {
                             let m = Message::ErrorV1(WireError {
                                 code: ErrorCode::CameraLost,
@@ -289,17 +314,14 @@ pub fn stream(
                             break;
                         }
                     };
-                    if let (Some(t), Message::ObservationFrameV1(f)) = (&mut tracker, &message) {
-                        let tracked = match &marker_map {
-                            Some(gray) => t.track_gray(gray, f.capture_time_micros),
-                            None => {
-                                let rgb = f.pixels.to_radiance(f.exposure_scale);
-                                t.track_rgb(&rgb, f.width, f.height, f.capture_time_micros)
-                            }
-                        };
-                        match tracked {
+                    // Tracking runs before the message is made: the frame's
+                    // own pose places its region.
+                    if let (Some(t), Some(gray)) = (&mut tracker, &processed.marker_map) {
+                        let frame_index = processed.frame_index;
+                        match t.track_gray(gray, processed.capture_time_micros) {
                             // The pose goes first: the host pairs the frame with it at once.
                             Ok(TrackOutcome::Pose { pose, .. }) => {
+                                last_pose = Some(pose.world_from_camera());
                                 let m = Message::PoseV1(pose);
                                 record(&m, &mut recorder);
                                 queue.push(m);
@@ -309,18 +331,24 @@ pub fn stream(
                                 if t.stats.rejected <= MAX_POSE_WARNINGS =>
                             {
                                 eprintln!(
-                                    "rhocap-agent: warning: {source_name}: observation frame {}: no pose: {reason}",
-                                    f.frame_index
+                                    "rhocap-agent: warning: {source_name}: observation frame {frame_index}: no pose: {reason}"
                                 )
                             }
                             Ok(TrackOutcome::Rejected { .. }) => {}
                             Ok(TrackOutcome::NoMarkers { .. }) => {}
                             Err(e) => eprintln!(
-                                "rhocap-agent: warning: {source_name}: observation frame {}: {e}",
-                                f.frame_index
+                                "rhocap-agent: warning: {source_name}: observation frame {frame_index}: {e}"
                             ),
                         }
                     }
+                    let message = match processed.into_message(last_pose.as_ref()) {
+                        Ok(m) => m,
+                        Err(e) => {
+                            failed += 1;
+                            eprintln!("rhocap-agent: warning: {source_name}: {e}; frame skipped");
+                            continue;
+                        }
+                    };
                     record(&message, &mut recorder);
                     queue.push(message);
                 }
@@ -643,6 +671,8 @@ mod tests {
                 Message::CalibrationV1(_) => "calibration",
                 Message::EnvironmentFrameV1(_) => "env",
                 Message::ObservationFrameV1(_) => "obs",
+                Message::ObservationFrameV2(_) => "obs-codes",
+                Message::SensorResponseV1(_) => "response",
                 Message::PoseV1(_) => "pose",
                 Message::LinkStatsV1(_) => "stats",
                 Message::ErrorV1(_) => "error",
@@ -882,5 +912,173 @@ mod tests {
             e.to_string().starts_with("memory: the link stayed down"),
             "{e}"
         );
+    }
+
+    /// An observation camera delivering 12-bit log codes (8×6), with poses
+    /// from the source before each frame.
+    fn codes_script(frames: u32, pose: glam::DMat4) -> (Box<dyn CameraSource>, Arc<AtomicBool>) {
+        use crate::source::pixel::PixelFormat;
+        let (w, h) = (8u32, 6u32);
+        let mut items = VecDeque::new();
+        for i in 0..frames {
+            items.push_back(Ok(SourceItem::Pose(PoseV1 {
+                capture_time_micros: i as u64 * 1000,
+                world_from_camera_rows: rhocap_shared::pose::rows_from_mat4(&pose),
+                reprojection_error_px: 0.1,
+                markers_used: 4,
+            })));
+            items.push_back(Ok(SourceItem::Frame(RawFrame {
+                role: CameraRole::Observation,
+                frame_index: i,
+                capture_time_micros: i as u64 * 1000,
+                width: w,
+                height: h,
+                pixels: FramePixels::Codes {
+                    format: PixelFormat::Y12,
+                    stride_bytes: w as usize * 2,
+                    bytes: (0..w * h)
+                        .flat_map(|k| ((k * 97 + i * 13) as u16 % 4096).to_le_bytes())
+                        .collect(),
+                },
+            })));
+        }
+        let done = Arc::new(AtomicBool::new(false));
+        let cameras = vec![CameraInfo {
+            role: CameraRole::Observation,
+            calibration: Some(CalibrationV1 {
+                camera: CameraRole::Observation,
+                calibration: Calibration::pinhole(w, h, 8.0, 8.0, 4.0, 3.0),
+                world_from_camera_rows: None,
+            }),
+            response: Some(log12()),
+        }];
+        let s = ScriptSource {
+            cameras,
+            items,
+            done: done.clone(),
+        };
+        (Box::new(s), done)
+    }
+
+    fn log12() -> crate::linearise::Response {
+        crate::linearise::Response::Log(rhocap_shared::radiance::LogResponse {
+            min_radiance: 1e-3,
+            max_radiance: 1e9,
+            bits: 12,
+        })
+    }
+
+    #[test]
+    fn a_codes_stream_sends_the_sensor_response_after_the_calibration_on_every_connection() {
+        let table = crate::linearise::Lineariser::new(&log12())
+            .unwrap()
+            .table()
+            .to_vec();
+        let pose = rhocap_shared::pose::world_from_camera_looking_at(
+            glam::DVec3::new(0.0, 0.0, 4.0),
+            glam::DVec3::ZERO,
+        );
+        let bounds = crate::process::ObjectBounds {
+            centre: glam::DVec3::ZERO,
+            radius: 0.5,
+        };
+        // Nothing dropped, no periodic counters: every run sends the same.
+        let options = StreamOptions {
+            region: Some(RegionOptions {
+                bounds,
+                margin_px: 0,
+            }),
+            limits: QueueLimits {
+                max_observation_frames: 16,
+                max_light_frames: 16,
+                max_small_messages: 1000,
+            },
+            stats_interval: Duration::from_secs(3600),
+            ..quick()
+        };
+        // One whole run's length, to cut the next among its last frames.
+        let (source, _) = codes_script(6, pose);
+        let mut t = MemoryTransport::default();
+        stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap();
+        let whole = t.with(|s| s.connections[0].len());
+        let (source, _) = codes_script(6, pose);
+        let mut t = MemoryTransport::default();
+        t.with(|s| s.cut_after_bytes = Some(whole - 150));
+        let dir = tempfile::tempdir().unwrap();
+        let options = StreamOptions {
+            record: Some(dir.path().join("rec.rhocap")),
+            ..options
+        };
+        let s = stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap();
+        assert_eq!(s.frames_failed, 0);
+        let conns = t.with(|s| s.connections.clone());
+        assert_eq!(conns.len(), 2, "one reconnect");
+        let expected_region = crate::process::projected_region(
+            &Calibration::pinhole(8, 6, 8.0, 8.0, 4.0, 3.0),
+            &pose,
+            &bounds,
+            0,
+            8,
+            6,
+        );
+        assert!(expected_region.pixels() < 48, "{expected_region:?}");
+        for conn in &conns {
+            let (envs, corrupt) = decode(conn);
+            assert_eq!(corrupt, 0);
+            let k = kinds(&envs);
+            assert_eq!(
+                k[..4],
+                ["hello", "calibration", "response", "stats"],
+                "{k:?}"
+            );
+            let Message::SensorResponseV1(r) = &envs[2].message else {
+                unreachable!()
+            };
+            assert_eq!(r.camera, CameraRole::Observation);
+            assert_eq!(r.radiance_per_code, table);
+            for e in &envs {
+                assert!(!matches!(e.message, Message::ObservationFrameV1(_)));
+                if let Message::ObservationFrameV2(f) = &e.message {
+                    assert_eq!((f.channels, f.region), (1, expected_region));
+                }
+            }
+        }
+        let all: Vec<Envelope> = conns.iter().flat_map(|c| decode(c).0).collect();
+        let mut frames: Vec<u32> = all
+            .iter()
+            .filter_map(|e| match &e.message {
+                Message::ObservationFrameV2(f) => Some(f.frame_index),
+                _ => None,
+            })
+            .collect();
+        frames.dedup();
+        assert_eq!(frames, [0, 1, 2, 3, 4, 5]);
+        // The recording holds the response too, after the calibration.
+        let rec = std::fs::read(dir.path().join("rec.rhocap")).unwrap();
+        let (envs, _) = decode(&rec[rhocap_shared::recording::recording_header().len()..]);
+        assert_eq!(kinds(&envs)[..3], ["hello", "calibration", "response"]);
+
+        // --wire f16: half floats and no response; no bounds: whole frames.
+        let (source, _) = codes_script(2, pose);
+        let mut t = MemoryTransport::default();
+        let f16 = StreamOptions {
+            wire: WireFormat::F16,
+            ..quick()
+        };
+        stream(source, &mut t, &f16, &AtomicBool::new(false)).unwrap();
+        let (envs, _) = decode(&t.with(|s| s.connections[0].clone()));
+        let k = kinds(&envs);
+        assert_eq!(k[..3], ["hello", "calibration", "stats"]);
+        assert_eq!(k.iter().filter(|k| **k == "obs").count(), 2);
+        assert!(!k.contains(&"response") && !k.contains(&"obs-codes"));
+        let (source, _) = codes_script(2, pose);
+        let mut t = MemoryTransport::default();
+        stream(source, &mut t, &quick(), &AtomicBool::new(false)).unwrap();
+        let (envs, _) = decode(&t.with(|s| s.connections[0].clone()));
+        for e in &envs {
+            if let Message::ObservationFrameV2(f) = &e.message {
+                assert_eq!(f.region, rhocap_shared::codes::PixelRegion::whole(8, 6));
+            }
+        }
     }
 }

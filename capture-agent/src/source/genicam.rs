@@ -307,7 +307,7 @@ mod device {
     mod tests {
         use super::*;
         use crate::linearise::Response;
-        use crate::process::{FrameProcessor, LightMapOptions};
+        use crate::process::{FrameProcessor, LightMapOptions, ProcessOptions};
         use rhocap_shared::wire::{CameraRole, Message};
 
         fn observation(response: Response) -> CameraInfo {
@@ -327,7 +327,9 @@ mod device {
                     scale: 1.0,
                 });
                 let mut s = AravisSource::open("fake", info.clone(), Some(pf)).unwrap();
-                let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
+                let p =
+                    FrameProcessor::new(&[info], &ProcessOptions::f16(LightMapOptions::default()))
+                        .unwrap();
                 let mut last_time = 0;
                 for i in 0..3 {
                     let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
@@ -392,10 +394,12 @@ mod device {
             let mut last = None;
             dec.push(&bytes, |f| {
                 let m = decode_envelope(f.unwrap()).unwrap().message;
-                if let Message::ObservationFrameV1(o) = &m {
+                // Codes by default (protocol 4).
+                if let Message::ObservationFrameV2(o) = &m {
                     o.validate().unwrap();
                     observations += 1;
                 }
+                assert!(!matches!(m, Message::ObservationFrameV1(_)));
                 last = Some(m);
             });
             assert!(observations >= 2, "{observations} frames in 0.4 s");
@@ -453,7 +457,8 @@ mod device {
                 scale: 1.0,
             });
             let (_fake, mut s) = gige_fake(&[], &info, "Mono16");
-            let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
+            let p = FrameProcessor::new(&[info], &ProcessOptions::f16(LightMapOptions::default()))
+                .unwrap();
             for _ in 0..3 {
                 let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
                     panic!("no frame")
@@ -485,7 +490,8 @@ mod device {
                 bits: 12,
             }));
             let (_fake, mut s) = gige_fake(&["-g".as_ref(), path.as_os_str()], &info, "Mono12");
-            let p = FrameProcessor::new(&[info], LightMapOptions::default()).unwrap();
+            let p = FrameProcessor::new(&[info], &ProcessOptions::f16(LightMapOptions::default()))
+                .unwrap();
             for _ in 0..3 {
                 let Some(SourceItem::Frame(f)) = s.next_item().unwrap() else {
                     panic!("no frame")

@@ -109,3 +109,21 @@ pub fn poses_in(recording: &Path) -> Vec<rhocap_shared::wire::PoseV1> {
         .unwrap();
     poses
 }
+
+/// The observation frames of codes (protocol 4) a recording carries, in
+/// order; and how many observation frames of half floats it has.
+#[allow(dead_code)] // not every test binary that includes `common` reads them
+pub fn code_frames_in(recording: &Path) -> (Vec<rhocap_shared::wire::ObservationFrameV2>, usize) {
+    use rhocap_shared::wire::Message;
+    let bytes = std::fs::read(recording).unwrap();
+    let (mut v2, mut v1) = (Vec::new(), 0);
+    let mut decoder = rhocap_shared::recording::RecordingDecoder::new(64 << 20);
+    decoder
+        .push(&bytes, |m| match m.map(|e| e.message) {
+            Ok(Message::ObservationFrameV2(f)) => v2.push(f),
+            Ok(Message::ObservationFrameV1(_)) => v1 += 1,
+            _ => {}
+        })
+        .unwrap();
+    (v2, v1)
+}

@@ -37,6 +37,7 @@ use crate::image::RgbImage;
 use crate::lighting::mask::{MaskError, MaskFill, fill_masked};
 use glam::{DMat4, DQuat};
 use rhocap_shared::camera::{Calibration, CameraError};
+use rhocap_shared::codes::PixelRegion;
 use rhocap_shared::pose::check_world_from_camera_rows;
 use rhocap_shared::wire::{CameraRole, EnvironmentFrameV1, Message, PixelsV1};
 use std::collections::{BTreeMap, VecDeque};
@@ -101,6 +102,14 @@ struct Timed<T> {
     value: T,
 }
 
+/// An observation waiting for its pose: already radiance, or still the
+/// sensor's (compressed) codes, which are smaller and decoded once its
+/// pose and the sensor response are known.
+enum PendingImage {
+    Radiance(Result<RgbImage, String>),
+    Codes(Box<rhocap_shared::wire::ObservationFrameV2>),
+}
+
 /// Interpolates a pose to time `t` between the poses around it (keyed by
 /// capture time in µs).
 fn pose_at(poses: &BTreeMap<u64, DMat4>, t: u64) -> Option<DMat4> {
@@ -124,7 +133,7 @@ fn pose_at(poses: &BTreeMap<u64, DMat4>, t: u64) -> Option<DMat4> {
 }
 
 /// A frame's size within the caps of [`crate::image`].
-fn check_size(width: u32, height: u32) -> Result<(), String> {
+pub(super) fn check_size(width: u32, height: u32) -> Result<(), String> {
     crate::image::check_size(width as usize, height as usize)
         .map_err(|e| format!("{width}×{height} is {e}"))
 }
@@ -228,8 +237,11 @@ pub struct Assembler {
     env_limits: EnvironmentLimits,
     /// The earliest capture time of an environment frame a bound dropped.
     env_dropped_since: Option<u64>,
-    pending: VecDeque<Timed<(u32, Result<RgbImage, String>)>>,
+    pending: VecDeque<Timed<(u32, PendingImage)>>,
     max_pending: usize,
+    /// The observation sensor's radiance per code, once it has arrived
+    /// (frames of codes are decoded with it when they are resolved).
+    response: Option<Vec<f32>>,
     /// A file: resolve nothing before the end, then in time order with
     /// every message known (so a file need not be in time order).
     whole_file: bool,
@@ -265,6 +277,7 @@ impl Assembler {
             env_dropped_since: None,
             pending: VecDeque::new(),
             max_pending: max_pending.max(1),
+            response: None,
             whole_file: false,
             warnings: Vec::new(),
             warnings_listed: 0,
@@ -402,7 +415,35 @@ impl Assembler {
                     });
                 self.pending.push_back(Timed {
                     micros: o.capture_time_micros,
-                    value: (o.frame_index, img),
+                    value: (o.frame_index, PendingImage::Radiance(img)),
+                });
+            }
+            Message::SensorResponseV1(r) if r.camera == CameraRole::Observation => {
+                match r.validate() {
+                    Ok(()) => {
+                        // A reconnecting agent sends it again: only a change matters.
+                        if self
+                            .response
+                            .as_ref()
+                            .is_some_and(|old| *old != r.radiance_per_code)
+                        {
+                            self.warn(format!(
+                                "{}: the observation sensor's response changed mid-stream; frames from now on use the new one",
+                                self.name
+                            ));
+                        }
+                        self.response = Some(r.radiance_per_code);
+                    }
+                    Err(e) => self.warn(format!(
+                        "{}: the observation sensor's response is refused: {e}",
+                        self.name
+                    )),
+                }
+            }
+            Message::ObservationFrameV2(o) => {
+                self.pending.push_back(Timed {
+                    micros: o.capture_time_micros,
+                    value: (o.frame_index, PendingImage::Codes(Box::new(o))),
                 });
             }
             _ => {}
@@ -465,12 +506,37 @@ impl Assembler {
         }
     }
 
-    fn resolve(&mut self, o: Timed<(u32, Result<RgbImage, String>)>) -> AssembledFrame {
+    fn resolve(&mut self, o: Timed<(u32, PendingImage)>) -> AssembledFrame {
         let (index, img) = o.value;
         let index = index as usize;
         let t = o.micros;
         let frame = (|| {
-            let observation = img?;
+            let (observation, observed_region) = match img {
+                PendingImage::Radiance(img) => (img?, None),
+                PendingImage::Codes(codes) => {
+                    // Its size against the camera before the image is made:
+                    // a few bytes of codes may declare a huge image.
+                    if let Some(c) = self.camera
+                        && (codes.width, codes.height) != (c.width, c.height)
+                    {
+                        return Err(format!(
+                            "frame {index}: observation {}×{} differs from the camera's {}×{}",
+                            codes.width, codes.height, c.width, c.height
+                        ));
+                    }
+                    self.camera.ok_or_else(|| {
+                        format!("frame {index}: no observation camera calibration before it")
+                    })?;
+                    let response = self.response.as_deref().ok_or_else(|| {
+                        format!("frame {index}: sensor codes before any sensor response")
+                    })?;
+                    let (img, region) = super::codes::decode(&codes, response)
+                        .map_err(|e| format!("frame {index}: {e}"))?;
+                    // The whole image needs no region: the default path.
+                    let whole = region == PixelRegion::whole(img.width, img.height);
+                    (img, (!whole).then_some(region))
+                }
+            };
             let camera = self.camera.ok_or_else(|| {
                 format!("frame {index}: no observation camera calibration before it")
             })?;
@@ -505,6 +571,7 @@ impl Assembler {
                 environment_masked_fraction: fill.masked_fraction,
                 environment_extrapolated_fraction: fill.extrapolated_fraction,
                 world_from_camera,
+                observed_region,
             })
         })();
         if self.whole_file {
@@ -595,6 +662,83 @@ mod tests {
             calibration: Calibration::pinhole(2, 1, 2.0, 2.0, 1.0, 0.5),
             world_from_camera_rows: None,
         })
+    }
+
+    fn codes(i: u32, t: u64, region: PixelRegion, codes: &[u16]) -> Message {
+        use rhocap_shared::codes::{codes_to_le_bytes, row_delta_encode};
+        let mut c = codes.to_vec();
+        row_delta_encode(&mut c, region.width as usize, 1);
+        Message::ObservationFrameV2(rhocap_shared::wire::ObservationFrameV2 {
+            frame_index: i,
+            capture_time_micros: t,
+            width: 2,
+            height: 1,
+            region,
+            channels: 1,
+            codes: rhocap_shared::wire::CodesV1::RowDeltaZstd {
+                bytes: zstd::bulk::compress(&codes_to_le_bytes(&c), 1).unwrap(),
+            },
+            radiance_scale: 0.5,
+        })
+    }
+
+    fn response(table: &[f32]) -> Message {
+        Message::SensorResponseV1(rhocap_shared::wire::SensorResponseV1 {
+            camera: CameraRole::Observation,
+            radiance_per_code: table.to_vec(),
+        })
+    }
+
+    #[test]
+    fn frames_of_codes_become_radiance_through_the_sensor_response() {
+        let mut a = Assembler::new("test", 4);
+        let mut out = Vec::new();
+        let whole = PixelRegion::whole(2, 1);
+        let right = PixelRegion {
+            x: 1,
+            y: 0,
+            width: 1,
+            height: 1,
+        };
+        // A frame of codes before the response cannot be decoded; after it,
+        // code c reads table[c] × the frame's scale.
+        for m in [
+            calibration(),
+            env(0),
+            pose(0, 0.0),
+            codes(1, 0, whole, &[1, 2]),
+            response(&[0.0, 2.0, 4.0, 6.0]),
+            codes(2, 0, whole, &[1, 3]),
+            codes(3, 0, right, &[2]),
+            codes(4, 0, whole, &[1, 9]),
+        ] {
+            a.push(m, &mut out);
+        }
+        a.finish(&mut out);
+        let by_index: BTreeMap<usize, _> = out.into_iter().collect();
+        assert!(
+            by_index[&1]
+                .as_ref()
+                .unwrap_err()
+                .contains("before any sensor response"),
+            "{:?}",
+            by_index[&1]
+        );
+        let f = by_index[&2].as_ref().unwrap();
+        assert_eq!(f.observation.pixels, vec![[1.0; 3], [3.0; 3]]);
+        assert_eq!(f.observed_region, None, "the whole image needs no region");
+        let f = by_index[&3].as_ref().unwrap();
+        assert_eq!(f.observation.pixels, vec![[0.0; 3], [2.0; 3]]);
+        assert_eq!(f.observed_region, Some(right));
+        let e = by_index[&4].as_ref().unwrap_err();
+        assert!(
+            e.contains("frame 4") && e.contains("code 9 is beyond"),
+            "{e}"
+        );
+        // A bad response is refused and named; the good one stays.
+        let mut a = Assembler::new("test", 4);
+        a.push(response(&[0.0, f32::NAN]), &mut Vec::new());
+        assert!(a.take_warnings()[0].contains("sensor's response is refused"));
     }
 
     #[test]

@@ -121,6 +121,9 @@ pub struct LoadedFrame {
     /// by extrapolation from the nearest band that has some.
     pub environment_extrapolated_fraction: f64,
     pub world_from_camera: DMat4,
+    /// As [`crate::recon::Frame::observed_region`]: `None` for capture
+    /// folders, whose images are whole.
+    pub observed_region: Option<rhocap_shared::codes::PixelRegion>,
 }
 
 impl fmt::Debug for LoadedFrame {
@@ -781,6 +784,7 @@ impl Capture {
             environment_masked_fraction: 0.0,
             environment_extrapolated_fraction: 0.0,
             world_from_camera: entry.world_from_camera,
+            observed_region: None,
         })
     }
 }

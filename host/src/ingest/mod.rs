@@ -5,7 +5,8 @@
 //! environment and ground-truth EXR files it names.
 //! [`recording`] reads and writes recordings (the agent's framed stream in
 //! a file); [`assembler`] turns the agent's messages into frames, for a
-//! recording and a live link alike.
+//! recording and a live link alike, and [`codes`] frames of sensor codes
+//! (protocol 4) into radiance.
 //!
 //! All three entrances check what comes in by one set of rules: the
 //! observation camera by `Calibration::validate`, poses by
@@ -14,6 +15,7 @@
 //! (`entrances` tests each rule at each entrance).
 pub mod assembler;
 pub mod capture;
+pub mod codes;
 #[cfg(test)]
 mod entrances;
 pub mod recording;

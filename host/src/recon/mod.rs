@@ -230,6 +230,10 @@ pub struct Frame<'a> {
     pub environment: &'a Environment,
     /// Camera to world, OpenGL camera axes (x right, y up, looking along −z).
     pub world_from_camera: DMat4,
+    /// The pixels the camera sent, where it sent only part of the image
+    /// (the region the object projects into); nothing outside is observed.
+    /// `None`: the whole image.
+    pub observed_region: Option<rhocap_shared::codes::PixelRegion>,
 }
 
 /// What happened to one frame's texels (for progress and the report).

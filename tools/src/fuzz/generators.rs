@@ -265,7 +265,107 @@ struct Session {
     frame: u32,
 }
 
+/// A frame of sensor codes (protocol 4): a region that fits or not, 1 or 3
+/// channels or another count, codes raw or row-delta compressed, or bytes
+/// that lie (random, cut, a stream that would expand far beyond its
+/// region), codes within the response's table or past it.
+fn observation_codes(g: &mut Gen, s: &Session) -> Message {
+    use rhocap_shared::codes::{PixelRegion, codes_to_le_bytes, row_delta_encode};
+    let width = g.dimension(s.width);
+    let height = g.dimension(s.height);
+    let region = if g.sane() {
+        let x = g.int(0..=width.saturating_sub(1).min(64));
+        let y = g.int(0..=height.saturating_sub(1).min(64));
+        PixelRegion {
+            x,
+            y,
+            width: g.int(1..=width.saturating_sub(x).clamp(1, 64)),
+            height: g.int(1..=height.saturating_sub(y).clamp(1, 64)),
+        }
+    } else {
+        PixelRegion {
+            x: g.u32(),
+            y: g.pick(&[0, 1, u32::MAX]),
+            width: g.pick(&[0, 1, width, u32::MAX]),
+            height: g.int(0..=3),
+        }
+    };
+    let channels = if g.sane() {
+        g.pick(&[1u8, 3])
+    } else {
+        g.int(0u8..=255)
+    };
+    let n = region.pixels().min(4096) * channels as usize;
+    let top = if g.sane() {
+        4095
+    } else {
+        g.pick(&[255u16, u16::MAX])
+    };
+    let mut codes: Vec<u16> = (0..n).map(|_| g.int(0..=top)).collect();
+    let codes = match g.int(0u8..=5) {
+        0 | 1 => rhocap_shared::wire::CodesV1::U16 {
+            bytes: codes_to_le_bytes(&codes),
+        },
+        2 | 3 => {
+            row_delta_encode(
+                &mut codes,
+                region.width as usize * channels.max(1) as usize,
+                channels as usize,
+            );
+            rhocap_shared::wire::CodesV1::RowDeltaZstd {
+                bytes: zstd::bulk::compress(&codes_to_le_bytes(&codes), 1).unwrap_or_default(),
+            }
+        }
+        4 => rhocap_shared::wire::CodesV1::RowDeltaZstd { bytes: g.bytes(64) },
+        _ => rhocap_shared::wire::CodesV1::RowDeltaZstd {
+            // Zeros far beyond any region: a few bytes that would expand.
+            bytes: zstd::bulk::compress(&vec![0u8; 1 << 16], 3).unwrap_or_default(),
+        },
+    };
+    Message::ObservationFrameV2(rhocap_shared::wire::ObservationFrameV2 {
+        frame_index: s.frame,
+        capture_time_micros: s.micros,
+        width,
+        height,
+        region,
+        channels,
+        codes,
+        radiance_scale: g.exposure_scale(),
+    })
+}
+
+/// The observation sensor's response: a log table of 4096 entries, or a
+/// hostile one (too short, NaN, negative, huge).
+fn sensor_response(g: &mut Gen) -> Message {
+    let entries = if g.sane() {
+        4096
+    } else {
+        g.pick(&[0usize, 1, 2, 256, 70_000])
+    };
+    let hostile = !g.sane();
+    let radiance_per_code = (0..entries)
+        .map(|i| {
+            if hostile && i % 97 == 1 {
+                g.radiance()
+            } else {
+                1e-3 * (1e12f32).powf(i as f32 / 4095.0)
+            }
+        })
+        .collect();
+    Message::SensorResponseV1(rhocap_shared::wire::SensorResponseV1 {
+        camera: if g.sane() {
+            CameraRole::Observation
+        } else {
+            CameraRole::Light
+        },
+        radiance_per_code,
+    })
+}
+
 fn observation(g: &mut Gen, s: &Session) -> Message {
+    if g.ratio(1, 4) {
+        return observation_codes(g, s);
+    }
     let width = g.dimension(s.width);
     let height = g.dimension(s.height);
     let n = value_count(g, width, height);
@@ -472,6 +572,10 @@ pub fn stream(g: &mut Gen) -> Vec<u8> {
             },
             world_from_camera_rows: None,
         });
+        push(g, &mut out, &mut s, m);
+    }
+    if g.sane() {
+        let m = sensor_response(g);
         push(g, &mut out, &mut s, m);
     }
     let frames = g.int(0u32..=6);

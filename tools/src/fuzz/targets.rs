@@ -153,6 +153,8 @@ fn variant(m: &Message) -> &'static str {
         Message::ErrorV1(_) => "error",
         Message::ByeV1 => "bye",
         Message::LinkStatsV1(_) => "link stats",
+        Message::SensorResponseV1(_) => "sensor response",
+        Message::ObservationFrameV2(_) => "observation codes",
     }
 }
 
@@ -866,6 +868,7 @@ impl CalibrationTarget {
             environment_masked_fraction: 0.0,
             environment_extrapolated_fraction: 0.0,
             world_from_camera: pose,
+            observed_region: None,
         };
         let source = FrameSource {
             name: "fuzz".into(),

@@ -91,6 +91,18 @@ impl<'a> View<'a> {
         if !(pixel.x >= 0.5 && pixel.y >= 0.5 && pixel.x <= w - 0.5 && pixel.y <= h - 0.5) {
             return None;
         }
+        // And inside the part of the image that was sent, where only part was.
+        if let Some(r) = self.frame.observed_region {
+            let (x0, y0) = (r.x as f64, r.y as f64);
+            let (x1, y1) = (x0 + r.width as f64, y0 + r.height as f64);
+            if !(pixel.x >= x0 + 0.5
+                && pixel.y >= y0 + 0.5
+                && pixel.x <= x1 - 0.5
+                && pixel.y <= y1 - 0.5)
+            {
+                return None;
+            }
+        }
         let confidence = weights.evaluate(ctx, texel.position, texel.normal, pixel);
         if !(confidence > 0.0) {
             return None;
@@ -196,6 +208,7 @@ mod tests {
                     DVec3::new(0.0, 0.0, 3.0),
                     DVec3::ZERO,
                 ),
+                observed_region: None,
             });
             assert_eq!(stats.fused, 0, "fl = {fl:e}: {stats:?}");
         }

@@ -572,7 +572,15 @@ impl Reconstruction for GpuReconstruction {
             radiance_scale,
             same_surface_cosine: 0.966,
             depth_tolerance: 0.01,
-            _pad: [0.0; 4],
+            region: match frame.observed_region {
+                Some(r) => [
+                    r.x as f32,
+                    r.y as f32,
+                    (r.x + r.width) as f32,
+                    (r.y + r.height) as f32,
+                ],
+                None => [0.0, 0.0, cam.width as f32, cam.height as f32],
+            },
         };
         self.stage(
             &mut enc,

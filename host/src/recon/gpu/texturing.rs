@@ -30,7 +30,8 @@ pub struct FrameUniform {
     pub radiance_scale: f32,
     pub same_surface_cosine: f32,
     pub depth_tolerance: f32,
-    pub _pad: [f32; 4],
+    /// The pixels sent: x0, y0, x1, y1 (the whole image when it all was).
+    pub region: [f32; 4],
 }
 
 const _: () = assert!(std::mem::size_of::<FrameUniform>() == 176);

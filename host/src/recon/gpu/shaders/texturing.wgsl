@@ -22,10 +22,9 @@ struct Frame {
     radiance_scale: f32,
     same_surface_cosine: f32,
     depth_tolerance: f32,
-    pad0: f32,
-    pad1: f32,
-    pad2: f32,
-    pad3: f32,
+    // The pixels the camera sent (x0, y0, x1, y1): the whole image unless
+    // it sent only the object's region; nothing outside is observed.
+    region: vec4<f32>,
 };
 
 @group(0) @binding(0) var<uniform> frame: Frame;
@@ -119,6 +118,10 @@ fn fs_texturing(in: TexturingIn) -> @location(0) vec4<f32> {
     }
     let size = frame.image_size;
     if (pixel.x < 0.5 || pixel.y < 0.5 || pixel.x > size.x - 0.5 || pixel.y > size.y - 0.5) {
+        return vec4<f32>(0.0);
+    }
+    let region = frame.region;
+    if (pixel.x < region.x + 0.5 || pixel.y < region.y + 0.5 || pixel.x > region.z - 0.5 || pixel.y > region.w - 0.5) {
         return vec4<f32>(0.0);
     }
     if (!(tap.a >= 0.999)) {

@@ -1,0 +1,196 @@
+//! Observation frames that arrive as sensor codes (`ObservationFrameV2`,
+//! protocol 4) become radiance images here, through the sensor response the
+//! agent sent once (`SensorResponseV1`).
+//!
+//! Everything is checked before it is trusted: the frame's header
+//! (`ObservationFrameV2::validate`: size caps, region inside the image,
+//! channels) before anything is allocated; the compressed codes are
+//! decompressed into a buffer of exactly the size the header implies (a
+//! stream that would decompress to more is refused, so a small message
+//! cannot expand into gigabytes); a code beyond the response's table is
+//! refused, naming the pixel.
+
+use crate::image::RgbImage;
+use rhocap_shared::codes::{PixelRegion, codes_from_le_bytes, row_delta_decode};
+use rhocap_shared::wire::{CodesV1, ObservationFrameV2};
+
+/// The frame's radiance as a whole image (zero outside its region) and the
+/// region; errors name what is wrong.
+pub fn decode(
+    frame: &ObservationFrameV2,
+    radiance_per_code: &[f32],
+) -> Result<(RgbImage, PixelRegion), String> {
+    super::assembler::check_size(frame.width, frame.height)?;
+    let n = frame.validate().map_err(|e| e.to_string())?;
+    let channels = frame.channels as usize;
+    let region = frame.region;
+    let bytes = match &frame.codes {
+        CodesV1::U16 { bytes } => bytes.clone(),
+        CodesV1::RowDeltaZstd { bytes } => {
+            let out = zstd::bulk::decompress(bytes, n * 2)
+                .map_err(|e| format!("the codes do not decompress: {e}"))?;
+            if out.len() != n * 2 {
+                return Err(format!(
+                    "the codes decompress to {} bytes, not the {} of a {}x{} region of {channels} channels",
+                    out.len(),
+                    n * 2,
+                    region.width,
+                    region.height
+                ));
+            }
+            out
+        }
+    };
+    let mut codes = codes_from_le_bytes(&bytes).ok_or("an odd number of code bytes")?;
+    if matches!(frame.codes, CodesV1::RowDeltaZstd { .. }) {
+        row_delta_decode(&mut codes, region.width as usize * channels, channels);
+    }
+    let scale = frame.radiance_scale;
+    let mut img = RgbImage::new(frame.width, frame.height);
+    for (i, px) in codes.chunks_exact(channels).enumerate() {
+        let (col, row) = (
+            region.x + (i % region.width as usize) as u32,
+            region.y + (i / region.width as usize) as u32,
+        );
+        let mut rgb = [0.0f32; 3];
+        for c in 0..3 {
+            let code = px[if channels == 1 { 0 } else { c }];
+            let l = radiance_per_code.get(code as usize).ok_or_else(|| {
+                format!(
+                    "pixel ({col}, {row}): code {code} is beyond the sensor response's {} entries",
+                    radiance_per_code.len()
+                )
+            })?;
+            rgb[c] = l * scale;
+        }
+        if !rgb.iter().all(|v| v.is_finite()) {
+            return Err(format!(
+                "pixel ({col}, {row}): radiance × scale {scale} is not finite"
+            ));
+        }
+        img.pixels[(row * frame.width + col) as usize] = rgb;
+    }
+    Ok((img, region))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rhocap_shared::codes::{codes_to_le_bytes, row_delta_encode};
+
+    fn frame(region: PixelRegion, channels: u8, codes: &[u16], zstd: bool) -> ObservationFrameV2 {
+        let bytes = if zstd {
+            let mut c = codes.to_vec();
+            row_delta_encode(
+                &mut c,
+                region.width as usize * channels as usize,
+                channels as usize,
+            );
+            CodesV1::RowDeltaZstd {
+                bytes: zstd::bulk::compress(&codes_to_le_bytes(&c), 1).unwrap(),
+            }
+        } else {
+            CodesV1::U16 {
+                bytes: codes_to_le_bytes(codes),
+            }
+        };
+        ObservationFrameV2 {
+            frame_index: 0,
+            capture_time_micros: 0,
+            width: 4,
+            height: 3,
+            region,
+            channels,
+            codes: bytes,
+            radiance_scale: 2.0,
+        }
+    }
+
+    const LUT: [f32; 8] = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5];
+
+    #[test]
+    fn codes_become_the_response_s_radiance_inside_the_region_and_zero_outside() {
+        let region = PixelRegion {
+            x: 1,
+            y: 1,
+            width: 2,
+            height: 2,
+        };
+        for zstd in [false, true] {
+            // Mono: one code a pixel, R = G = B.
+            let (img, r) = decode(&frame(region, 1, &[1, 2, 3, 7], zstd), &LUT).unwrap();
+            assert_eq!(r, region);
+            assert_eq!(img.get(1, 1), [1.0; 3]);
+            assert_eq!(img.get(2, 1), [2.0; 3]);
+            assert_eq!(img.get(1, 2), [3.0; 3]);
+            assert_eq!(img.get(2, 2), [7.0; 3]);
+            assert_eq!(img.get(0, 0), [0.0; 3]);
+            assert_eq!(img.get(3, 2), [0.0; 3]);
+            // RGB: three codes a pixel.
+            let codes = [1, 2, 3, 4, 5, 6, 7, 6, 5, 4, 3, 2];
+            let (img, _) = decode(&frame(region, 3, &codes, zstd), &LUT).unwrap();
+            assert_eq!(img.get(2, 1), [4.0, 5.0, 6.0]);
+            assert_eq!(img.get(2, 2), [4.0, 3.0, 2.0]);
+            assert_eq!(img.get(1, 2), [7.0, 6.0, 5.0]);
+        }
+    }
+
+    #[test]
+    fn bad_frames_are_refused_with_a_reason() {
+        let whole = PixelRegion::whole(4, 3);
+        let outside = PixelRegion {
+            x: 3,
+            y: 0,
+            width: 2,
+            height: 1,
+        };
+        let cases: Vec<(ObservationFrameV2, &str)> = vec![
+            (frame(outside, 1, &[0, 0], false), "outside the 4x3 image"),
+            (frame(whole, 2, &[0; 24], false), "2 channels"),
+            (frame(whole, 1, &[0; 11], false), "expected"),
+            (frame(whole, 1, &[0; 11], true), "decompress"),
+            (frame(whole, 1, &[8; 12], false), "code 8 is beyond"),
+            (
+                ObservationFrameV2 {
+                    radiance_scale: f32::NAN,
+                    ..frame(whole, 1, &[0; 12], false)
+                },
+                "scale",
+            ),
+            (
+                ObservationFrameV2 {
+                    codes: CodesV1::RowDeltaZstd {
+                        bytes: vec![1, 2, 3],
+                    },
+                    ..frame(whole, 1, &[0; 12], true)
+                },
+                "decompress",
+            ),
+            (
+                ObservationFrameV2 {
+                    width: 100_000,
+                    region: PixelRegion::whole(100_000, 3),
+                    ..frame(whole, 1, &[0; 12], false)
+                },
+                "100000",
+            ),
+        ];
+        for (f, want) in cases {
+            let e = decode(&f, &LUT).unwrap_err();
+            assert!(e.contains(want), "{want:?} not in {e:?}");
+        }
+    }
+
+    #[test]
+    fn a_stream_that_would_decompress_beyond_the_region_is_refused() {
+        // A megabyte of zeros compresses to a few bytes: the frame claims 12
+        // codes, and the decoder stops at 24 bytes.
+        let bomb = zstd::bulk::compress(&vec![0u8; 1 << 20], 19).unwrap();
+        assert!(bomb.len() < 1000);
+        let f = ObservationFrameV2 {
+            codes: CodesV1::RowDeltaZstd { bytes: bomb },
+            ..frame(PixelRegion::whole(4, 3), 1, &[0; 12], true)
+        };
+        assert!(decode(&f, &LUT).unwrap_err().contains("decompress"));
+    }
+}
