@@ -216,3 +216,117 @@ fn the_protocol_crate_builds_without_std() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// Every source file of the workspace's crates (not `target`).
+fn workspace_sources() -> Vec<PathBuf> {
+    let mut files = Vec::new();
+    for dir in [
+        "shared/src",
+        "host/src",
+        "capture-agent/src",
+        "tools/src",
+        "tools/tests",
+        "hil-tests/src",
+        "hil-tests/tests",
+    ] {
+        rust_files(&workspace().join(dir), &mut files);
+    }
+    assert!(files.len() > 50, "only {} sources found", files.len());
+    files.sort();
+    files
+}
+
+fn relative(p: &Path) -> String {
+    p.strip_prefix(workspace()).unwrap().display().to_string()
+}
+
+/// GPU types are `#[repr(C)]`, and WGSL's layout rules can pad where Rust's
+/// do not: each such type's size is asserted at compile time in its file
+/// (`const _: () = assert!(std::mem::size_of::<T>() == N);`), so a field
+/// added on one side only is a build error, not garbage on the GPU.
+#[test]
+fn every_repr_c_type_has_a_size_assertion() {
+    let mut types = 0;
+    for f in workspace_sources() {
+        let text = std::fs::read_to_string(&f).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, line) in lines.iter().enumerate() {
+            if line.trim() != "#[repr(C)]" {
+                continue;
+            }
+            // The item after the attributes.
+            let item = lines[i + 1..]
+                .iter()
+                .find(|l| !l.trim_start().starts_with("#["))
+                .unwrap_or(&"");
+            let Some(name) = item
+                .split_whitespace()
+                .skip_while(|w| *w != "struct")
+                .nth(1)
+                .map(|n| n.trim_end_matches(['{', ';']).to_owned())
+            else {
+                continue;
+            };
+            types += 1;
+            let assertion = format!("const _: () = assert!(std::mem::size_of::<{name}>() ==");
+            assert!(
+                text.contains(&assertion),
+                "{}:{}: `{name}` is #[repr(C)] without `{assertion} N);` in its file (ARCHITECTURE.md)",
+                relative(&f),
+                i + 1
+            );
+        }
+    }
+    assert!(
+        types >= 10,
+        "only {types} #[repr(C)] types found: the scan is broken"
+    );
+}
+
+/// `unsafe` is denied workspace-wide; the files that allow it are the ones
+/// ARCHITECTURE.md lists, each with the reason there, and no others.
+#[test]
+fn unsafe_code_is_allowed_only_where_architecture_md_says() {
+    // Spelled in two pieces so that this file is not one of them.
+    const ALLOW_UNSAFE: &str = concat!("allow(", "unsafe_code)");
+    let doc = std::fs::read_to_string(workspace().join("ARCHITECTURE.md")).unwrap();
+    let listed: Vec<String> = doc
+        .lines()
+        .skip_while(|l| !l.contains("<!-- unsafe-allowed -->"))
+        .skip(1)
+        .take_while(|l| l.starts_with("  - `"))
+        .map(|l| {
+            l.trim_start_matches("  - `")
+                .split('`')
+                .next()
+                .unwrap()
+                .to_owned()
+        })
+        .collect();
+    assert!(
+        !listed.is_empty(),
+        "ARCHITECTURE.md has no list after <!-- unsafe-allowed -->"
+    );
+    let allowing: Vec<String> = workspace_sources()
+        .iter()
+        .filter(|f| {
+            std::fs::read_to_string(f)
+                .unwrap()
+                .lines()
+                .any(|l| l.split("//").next().unwrap_or("").contains(ALLOW_UNSAFE))
+        })
+        .map(|f| relative(f))
+        .collect();
+    for f in &allowing {
+        assert!(
+            listed.contains(f),
+            "{f} allows unsafe_code but ARCHITECTURE.md does not list it"
+        );
+    }
+    for f in &listed {
+        assert!(
+            allowing.contains(f),
+            "ARCHITECTURE.md lists {f}, which does not allow unsafe_code"
+        );
+    }
+}

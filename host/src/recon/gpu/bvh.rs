@@ -23,6 +23,8 @@ pub struct GpuBvhNode {
     pub count: u32,
 }
 
+const _: () = assert!(std::mem::size_of::<GpuBvhNode>() == 32);
+
 /// The flattened tree and the triangles (three vec4 corners each).
 #[derive(Debug)]
 pub struct GpuBvh {

@@ -58,6 +58,8 @@ struct BounceParams {
     _pad: [u32; 2],
 }
 
+const _: () = assert!(std::mem::size_of::<BounceParams>() == 32);
+
 /// The albedo of texels never estimated, for their reflected light.
 const PRIOR_ALBEDO: f32 = 0.5;
 
@@ -68,6 +70,8 @@ struct EnvParams {
     words_per_texel: u32,
     _pad: [u32; 2],
 }
+
+const _: () = assert!(std::mem::size_of::<EnvParams>() == 16);
 
 impl EnvironmentPass {
     #[allow(clippy::too_many_arguments)]

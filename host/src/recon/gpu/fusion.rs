@@ -20,6 +20,8 @@ pub struct FusionUniform {
     pub _pad: [u32; 2],
 }
 
+const _: () = assert!(std::mem::size_of::<FusionUniform>() == 32);
+
 #[derive(Debug)]
 pub struct Fusion {
     pipeline: wgpu::ComputePipeline,

@@ -47,6 +47,8 @@ pub struct GpuLight {
     pub _pad: f32,
 }
 
+const _: () = assert!(std::mem::size_of::<GpuLight>() == 32);
+
 impl GpuLight {
     pub fn to_directional(&self) -> DirectionalLight {
         DirectionalLight {
@@ -71,6 +73,8 @@ struct Params {
     /// Columns of world_from_environment (w unused).
     rot: [[f32; 4]; 3],
 }
+
+const _: () = assert!(std::mem::size_of::<Params>() == 64);
 
 const SHADER_PREPARE: &str = concat!(
     include_str!("shaders/lights_common.wgsl"),

@@ -15,6 +15,8 @@ pub struct Vertex {
     pub uv: [f32; 2],
 }
 
+const _: () = assert!(std::mem::size_of::<Vertex>() == 32);
+
 pub const VERTEX_LAYOUT: wgpu::VertexBufferLayout<'static> = wgpu::VertexBufferLayout {
     array_stride: 32,
     step_mode: wgpu::VertexStepMode::Vertex,

@@ -23,6 +23,8 @@ pub struct ShadowParams {
     pub row_pitch: u32,
 }
 
+const _: () = assert!(std::mem::size_of::<ShadowParams>() == 32);
+
 #[derive(Debug)]
 pub struct ShadowAtlas {
     pipeline: wgpu::RenderPipeline,
