@@ -5,6 +5,7 @@
 use crate::eval::{self, Metrics, Patch, PatchRow};
 use crate::image::RgbaImage;
 use crate::ingest::capture::{Capture, EnvCache};
+pub use crate::ingest::source::{FrameSource, Rejection};
 use crate::lighting::Environment;
 use crate::recon::{Atlases, Frame, FrameStats, Reconstruction, Settings, cpu::CpuReconstruction};
 use crate::scene::{GeometryAtlas, Mesh};
@@ -33,13 +34,6 @@ pub enum PipelineError {
     Eval(#[from] eval::EvalError),
     #[error(transparent)]
     Gpu(#[from] crate::recon::gpu::GpuError),
-}
-
-/// A frame that was not used, and why (names the file and frame).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Rejection {
-    pub frame: usize,
-    pub reason: String,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -349,25 +343,6 @@ pub fn make_backend(
             }
         },
     }
-}
-
-/// Frames from anywhere (a capture folder, a recording, later a live
-/// link), with what is known about them up front.
-pub struct FrameSource<'a> {
-    /// Where the frames come from, for the report.
-    pub name: String,
-    pub camera: rhocap_shared::camera::Calibration,
-    pub world_from_environment: glam::DMat3,
-    /// Frames in time order: (index, the frame or why it is unusable).
-    pub frames:
-        Box<dyn Iterator<Item = (usize, Result<crate::ingest::capture::LoadedFrame, String>)> + 'a>,
-    /// How many frames to expect (for progress).
-    pub expected: usize,
-    /// Frames already known to be bad.
-    pub rejected: Vec<Rejection>,
-    pub warnings: Vec<String>,
-    pub truth: Option<RgbaImage>,
-    pub patches: Option<Vec<Patch>>,
 }
 
 /// A capture folder as a frame source (images are read frame by frame).
@@ -726,14 +701,4 @@ pub fn reconstruct(
         report,
         replica,
     })
-}
-
-impl std::fmt::Debug for FrameSource<'_> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FrameSource")
-            .field("name", &self.name)
-            .field("expected", &self.expected)
-            .field("rejected", &self.rejected.len())
-            .finish_non_exhaustive()
-    }
 }

@@ -330,3 +330,40 @@ fn unsafe_code_is_allowed_only_where_architecture_md_says() {
         );
     }
 }
+
+/// Data flows one way: the entrances (`ingest`) know nothing of the frame
+/// loop that consumes them, the GPU backend takes nothing from the CPU
+/// backend (what both need lives in `recon`), and `render` takes nothing
+/// from `recon`. `ingest/entrances.rs` is a test module that drives the
+/// pipeline through every entrance, so it may.
+#[test]
+fn imports_run_one_way_between_the_rooms() {
+    let rules: [(&str, &[&str], &[&str]); 3] = [
+        ("host/src/ingest", &["crate::pipeline"], &["entrances.rs"]),
+        ("host/src/recon/gpu", &["super::cpu", "recon::cpu"], &[]),
+        ("host/src/render", &["crate::recon"], &[]),
+    ];
+    for (dir, needles, test_modules) in rules {
+        let mut files = Vec::new();
+        rust_files(&workspace().join(dir), &mut files);
+        assert!(!files.is_empty(), "{dir}: no sources");
+        for f in files {
+            if test_modules.iter().any(|m| f.ends_with(m)) {
+                continue;
+            }
+            let text = std::fs::read_to_string(&f).unwrap();
+            let code_part = text.split("#[cfg(test)]").next().unwrap_or("");
+            for (i, line) in code_part.lines().enumerate() {
+                let code = line.split("//").next().unwrap_or("");
+                for n in needles {
+                    assert!(
+                        !code.contains(n),
+                        "{}:{}: `{n}`: imports run one way (ARCHITECTURE.md)",
+                        relative(&f),
+                        i + 1
+                    );
+                }
+            }
+        }
+    }
+}

@@ -19,3 +19,4 @@ pub mod codes;
 #[cfg(test)]
 mod entrances;
 pub mod recording;
+pub mod source;

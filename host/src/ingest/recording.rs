@@ -11,8 +11,8 @@
 
 use super::assembler::Assembler;
 use super::capture::{Capture, EnvCache};
+use super::source::{FrameSource, Rejection};
 use crate::image::RgbImage;
-use crate::pipeline::{FrameSource, Rejection};
 use glam::DMat3;
 use rhocap_shared::framing::encode_envelope;
 use rhocap_shared::pose::rows_from_mat4;

@@ -91,6 +91,39 @@ impl TexelAccumulator {
     }
 }
 
+/// The output images of a set of per-texel accumulators (both backends
+/// end here: the GPU reads its accumulators back into the same type).
+pub fn atlases_from_accumulators(
+    width: u32,
+    height: u32,
+    accumulators: &[TexelAccumulator],
+    rule: super::FusionRule,
+) -> super::Atlases {
+    let mut albedo = crate::image::RgbaImage::new(width, height);
+    let mut uncertainty = crate::image::RgbaImage::new(width, height);
+    let mut confidence = crate::image::RgbaImage::new(width, height);
+    for (i, acc) in accumulators.iter().enumerate() {
+        if acc.count == 0 {
+            continue;
+        }
+        let m = acc.mean.map(|v| v as f32);
+        let se = acc.standard_error(rule).map(|v| v as f32);
+        albedo.pixels[i] = [m[0], m[1], m[2], 1.0];
+        uncertainty.pixels[i] = [se[0], se[1], se[2], 1.0];
+        confidence.pixels[i] = [
+            acc.weight as f32,
+            acc.count as f32,
+            (acc.weight / acc.count as f64) as f32,
+            1.0,
+        ];
+    }
+    super::Atlases {
+        albedo,
+        uncertainty,
+        confidence,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

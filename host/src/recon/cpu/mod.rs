@@ -7,13 +7,12 @@ pub mod irradiance;
 pub mod shadowmap;
 pub mod texturing;
 
-use super::fusion::TexelAccumulator;
+use super::fusion::{TexelAccumulator, atlases_from_accumulators};
 use super::reflectance::Ratio;
 use super::{
     Atlases, Frame, FrameStats, LightingModel, Precision, Reconstruction, Settings, Unsupported,
     confidence::FrameContext,
 };
-use crate::image::RgbaImage;
 use crate::lighting::sh::Sh9;
 use crate::lighting::transfer::{Interreflection, Transfer};
 use crate::lighting::{DirectionalLight, Environment, extract_lights};
@@ -591,37 +590,5 @@ impl CpuReconstruction {
             }
         }
         total
-    }
-}
-
-/// The output images of a set of per-texel accumulators.
-pub fn atlases_from_accumulators(
-    width: u32,
-    height: u32,
-    accumulators: &[TexelAccumulator],
-    rule: super::FusionRule,
-) -> Atlases {
-    let mut albedo = RgbaImage::new(width, height);
-    let mut uncertainty = RgbaImage::new(width, height);
-    let mut confidence = RgbaImage::new(width, height);
-    for (i, acc) in accumulators.iter().enumerate() {
-        if acc.count == 0 {
-            continue;
-        }
-        let m = acc.mean.map(|v| v as f32);
-        let se = acc.standard_error(rule).map(|v| v as f32);
-        albedo.pixels[i] = [m[0], m[1], m[2], 1.0];
-        uncertainty.pixels[i] = [se[0], se[1], se[2], 1.0];
-        confidence.pixels[i] = [
-            acc.weight as f32,
-            acc.count as f32,
-            (acc.weight / acc.count as f64) as f32,
-            1.0,
-        ];
-    }
-    Atlases {
-        albedo,
-        uncertainty,
-        confidence,
     }
 }

@@ -27,7 +27,7 @@ pub mod uploaded_lights;
 pub use context::{GpuContext, GpuError};
 
 use super::confidence::speed_term;
-use super::cpu::atlases_from_accumulators;
+use super::fusion::atlases_from_accumulators;
 use super::{
     Atlases, Frame, FrameStats, LightExtraction, LightingModel, Reconstruction, Settings,
     Unsupported,
