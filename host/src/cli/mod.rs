@@ -370,6 +370,24 @@ impl ReconstructArgs {
     }
 }
 
+/// The flag the frame loop checks: the first Ctrl-C sets it (finish the
+/// current frame and write what has been fused), a second leaves at once.
+pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    // A handler already installed (a second run in one process, as tests
+    // do) keeps the first flag; the run still ends at its own end.
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!(
+            "\nstopping after this frame; writing what has been fused (Ctrl-C again to abort)"
+        );
+    });
+    stop
+}
+
 /// Runs the parsed command line; errors go to `main`, which prints them.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
@@ -460,20 +478,7 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
     for w in &source.warnings {
         tracing::warn!("{w}");
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // First Ctrl-C: finish the current frame and write what we have.
-        // Second: leave at once.
-        let _ = ctrlc::set_handler(move || {
-            if stop.swap(true, Ordering::SeqCst) {
-                std::process::exit(130);
-            }
-            eprintln!(
-                "\nstopping after this frame; writing what has been fused (Ctrl-C again to abort)"
-            );
-        });
-    }
+    let stop = stop_on_ctrl_c();
     let mut progress = progress::for_terminal();
     let outcome = pipeline::reconstruct(&mesh, source, &options, progress.as_mut(), &stop)?;
     let written = crate::output::write_outcome(&args.out, &outcome)?;

@@ -361,19 +361,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
             .record_to(path)
             .with_context(|| format!("{}: cannot record", path.display()))?;
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // First Ctrl-C: finish the current frame and write what we have.
-        let _ = ctrlc::set_handler(move || {
-            if stop.swap(true, Ordering::SeqCst) {
-                std::process::exit(130);
-            }
-            eprintln!(
-                "\nstopping after this frame; writing what has been fused (Ctrl-C again to abort)"
-            );
-        });
-    }
+    let stop = crate::cli::stop_on_ctrl_c();
     let counters = Arc::new(Mutex::new(LinkCounters::default()));
     let (tx, rx) = std::sync::mpsc::sync_channel(link::CHANNEL_DEPTH);
     {
