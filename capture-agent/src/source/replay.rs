@@ -136,6 +136,7 @@ impl ReplaySource {
             &mut self.pending,
             &mut self.corrupt_frames,
         );
+        let mut first_codes_frame = None;
         decoder
             .push(&buf[..n], |m| match m {
                 Ok(env) => match env.message {
@@ -176,6 +177,12 @@ impl ReplaySource {
                             },
                         }))
                     }
+                    // Frames of sensor codes need their sensor response and
+                    // a region: not re-sent by a replay (yet). Refused by
+                    // name below, not dropped in silence.
+                    Message::ObservationFrameV2(o) => {
+                        first_codes_frame.get_or_insert(o.frame_index);
+                    }
                     // Handshakes, goodbyes, stats and errors of the recorded
                     // session are not this session's.
                     _ => {}
@@ -186,6 +193,15 @@ impl ReplaySource {
                 name: self.name.clone(),
                 reason: e.to_string(),
             })?;
+        if let Some(index) = first_codes_frame {
+            return Err(SourceError::Format {
+                name: self.name.clone(),
+                reason: format!(
+                    "observation frame {index} is sensor codes (protocol 4, a device stream recorded with --wire codes), which a replay cannot re-send; reconstruct the file on the host instead (rhocap reconstruct {} --mesh MESH.obj)",
+                    self.path.display()
+                ),
+            });
+        }
         Ok(true)
     }
 
@@ -376,5 +392,39 @@ pub(crate) mod tests {
         std::fs::write(&path, recording_header()).unwrap();
         let e = ReplaySource::open(&path, Pace::AsFastAsPossible).unwrap_err();
         assert!(e.to_string().contains("r.rhorec") && e.to_string().contains("calibration"));
+    }
+
+    #[test]
+    fn a_recording_of_sensor_codes_is_refused_by_name_not_dropped() {
+        use rhocap_shared::codes::PixelRegion;
+        use rhocap_shared::wire::{CodesV1, ObservationFrameV2};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("codes.rhorec");
+        let mut file = recording(1, 10_000);
+        file.extend(encode_envelope(&Envelope::new(
+            99,
+            Message::ObservationFrameV2(ObservationFrameV2 {
+                frame_index: 7,
+                capture_time_micros: 20_000,
+                width: 4,
+                height: 2,
+                region: PixelRegion::whole(4, 2),
+                channels: 1,
+                codes: CodesV1::U16 { bytes: vec![0; 16] },
+                radiance_scale: 1.0,
+            }),
+        )));
+        std::fs::write(&path, file).unwrap();
+        let e = match ReplaySource::open(&path, Pace::AsFastAsPossible) {
+            Err(e) => e,
+            Ok(mut s) => drain(&mut s).1.expect("the codes frame is refused"),
+        };
+        let text = e.to_string();
+        assert!(
+            text.contains("codes.rhorec")
+                && text.contains("observation frame 7 is sensor codes")
+                && text.contains("rhocap reconstruct"),
+            "{text}"
+        );
     }
 }
