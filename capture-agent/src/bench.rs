@@ -6,7 +6,7 @@ use crate::link::transport::{SerialTransport, TcpTransport, Transport};
 use crate::process::{FrameProcessor, LightMapOptions, ProcessOptions, RegionOptions, WireFormat};
 use crate::reparam::LatLongTable;
 use crate::source::pixel::PixelFormat;
-use crate::source::{CameraInfo, FramePixels, RawFrame};
+use crate::source::{CameraInfo, RawFrame};
 use rhocap_shared::camera::{Calibration, CameraModel};
 use rhocap_shared::framing::{FrameDecoder, encode_envelope};
 use rhocap_shared::radiance::LogResponse;
@@ -73,18 +73,7 @@ fn y12_of_luminance(luminance: &[f32]) -> Vec<u8> {
 }
 
 fn raw_frame(role: CameraRole, w: u32, h: u32, bytes: Vec<u8>) -> RawFrame {
-    RawFrame {
-        role,
-        frame_index: 0,
-        capture_time_micros: 0,
-        width: w,
-        height: h,
-        pixels: FramePixels::Codes {
-            format: PixelFormat::Y12,
-            stride_bytes: w as usize * 2,
-            bytes,
-        },
-    }
+    RawFrame::packed(role, PixelFormat::Y12, w, h, bytes)
 }
 
 struct MarkerRows {

@@ -1300,17 +1300,14 @@ mod tests {
             ..ProcessOptions::default()
         };
         let p = FrameProcessor::new(&cams, &options).unwrap();
-        let frame = |w: u32, h: u32| RawFrame {
-            role: CameraRole::Observation,
-            frame_index: 0,
-            capture_time_micros: 0,
-            width: w,
-            height: h,
-            pixels: FramePixels::Codes {
-                format: PixelFormat::Y12,
-                stride_bytes: w as usize * 2,
-                bytes: vec![0; (w * h * 2) as usize],
-            },
+        let frame = |w: u32, h: u32| {
+            RawFrame::packed(
+                CameraRole::Observation,
+                PixelFormat::Y12,
+                w,
+                h,
+                vec![0; (w * h * 2) as usize],
+            )
         };
         let got = p.process_frame(frame(w, h), false).unwrap();
         assert_eq!(got.region(None), Some(PixelRegion::whole(w, h)));

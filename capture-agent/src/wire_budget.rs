@@ -11,8 +11,8 @@
 //! bytes compare one to one with the bytes the link carries now.
 
 use crate::process::FrameProcessor;
+use crate::source::RawFrame;
 use crate::source::pixel::PixelFormat;
-use crate::source::{FramePixels, RawFrame};
 use rhocap_shared::framing::{encode_envelope, encode_frame};
 use rhocap_shared::radiance::LogResponse;
 use rhocap_shared::wire::{CameraRole, Envelope, Message, PixelsV1};
@@ -376,18 +376,7 @@ pub fn table(
     let scene_ms = t.elapsed().as_secs_f64() * 1e3;
     let npx = codes.len();
     let y12: Vec<u8> = u16_le(&codes);
-    let frame = |role| RawFrame {
-        role,
-        frame_index: 0,
-        capture_time_micros: 0,
-        width: w,
-        height: h,
-        pixels: FramePixels::Codes {
-            format: PixelFormat::Y12,
-            stride_bytes: w as usize * 2,
-            bytes: y12.clone(),
-        },
-    };
+    let frame = |role| RawFrame::packed(role, PixelFormat::Y12, w, h, y12.clone());
 
     // Today: the agent's own message for this frame, as the link frames it.
     let (today_ms, obs) = process_ms(processor, reps, || frame(CameraRole::Observation));

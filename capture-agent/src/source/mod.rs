@@ -57,6 +57,31 @@ pub struct RawFrame {
     pub pixels: FramePixels,
 }
 
+impl RawFrame {
+    /// A frame of codes in `format` with rows packed (no padding), at
+    /// index and time 0: what the bench and the tests feed the processor.
+    pub fn packed(
+        role: CameraRole,
+        format: pixel::PixelFormat,
+        width: u32,
+        height: u32,
+        bytes: Vec<u8>,
+    ) -> Self {
+        Self {
+            role,
+            frame_index: 0,
+            capture_time_micros: 0,
+            width,
+            height,
+            pixels: FramePixels::Codes {
+                format,
+                stride_bytes: format.row_bytes(width),
+                bytes,
+            },
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum FramePixels {
     /// Sensor codes in a pixel format; rows `stride_bytes` apart.
