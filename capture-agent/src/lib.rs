@@ -13,8 +13,11 @@
 //! - `pose`: the observation camera's pose from AprilTag markers (detection,
 //!   PnP over every marker seen, reprojection error), stamped with the frame's time.
 //! - `bench`: per-frame cost and link throughput (`rhocap-agent bench`).
+//! - `calibrate`: a camera's intrinsics from images of a printed AprilTag
+//!   board (`rhocap-agent calibrate intrinsics`), and the calibration file.
 
 pub mod bench;
+pub mod calibrate;
 pub mod linearise;
 pub mod link;
 pub mod pose;

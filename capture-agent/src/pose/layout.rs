@@ -137,6 +137,9 @@ impl MarkerLayout {
 #[derive(Clone, Debug)]
 pub struct PrintedMarkers {
     markers: Vec<(MarkerPlacement, DMat4, TagBitmap)>,
+    /// Each tag's centre and the radius of a sphere holding its paper: a
+    /// ray that misses the sphere is not transformed into the marker frame.
+    bounds: Vec<(DVec3, f64)>,
 }
 
 /// Where a ray meets a printed tag.
@@ -156,15 +159,30 @@ impl PrintedMarkers {
                 let bitmap = family.bitmap(m.id)?;
                 Some((m.clone(), m.world_from_marker().inverse(), bitmap))
             })
+            .collect::<Vec<_>>();
+        let bounds = markers
+            .iter()
+            .map(|(m, _, b)| {
+                let half = 0.5 * b.total_width as f64 / b.width_at_border as f64 * m.size_m;
+                // The paper's half-diagonal, a little more for rounding.
+                (m.world_from_marker().w_axis.truncate(), half * 1.5)
+            })
             .collect();
-        Self { markers }
+        Self { markers, bounds }
     }
 
     /// The nearest tag (its paper, quiet zone included) along a ray; tags
     /// are seen from their front only.
     pub fn trace(&self, origin: DVec3, dir: DVec3) -> Option<PaperHit> {
         let mut best: Option<PaperHit> = None;
-        for (m, marker_from_world, bitmap) in &self.markers {
+        let unit = dir.normalize();
+        for ((m, marker_from_world, bitmap), (centre, radius)) in
+            self.markers.iter().zip(&self.bounds)
+        {
+            let to = *centre - origin;
+            if (to - unit * to.dot(unit)).length_squared() > radius * radius {
+                continue;
+            }
             let o = marker_from_world.transform_point3(origin);
             let d = marker_from_world.transform_vector3(dir);
             if !(o.z > 0.0 && d.z < 0.0) {

@@ -4,7 +4,7 @@
 //! detector's sub-pixel edge refinement expects.
 
 use super::layout::PrintedMarkers;
-use glam::{DMat4, DVec2};
+use glam::{DMat4, DVec2, DVec3};
 use rhocap_shared::camera::Calibration;
 
 /// Reflectance of the printed tag's white and black.
@@ -20,9 +20,34 @@ pub fn render_luminance(
     irradiance: f64,
     background: f64,
 ) -> Vec<f32> {
+    render_luminance_with_rays(
+        printed,
+        camera.width,
+        camera.height,
+        |px| camera.unproject(px),
+        world_from_camera,
+        irradiance,
+        background,
+    )
+}
+
+/// [`render_luminance`] through any lens: `ray` gives the direction
+/// (OpenGL camera axes) through a pixel position, `None` where the lens
+/// sees nothing. A caller with a faster inverse than
+/// `Calibration::unproject` (whose fisheye branch searches the model's
+/// monotone range on every call) passes it here.
+pub fn render_luminance_with_rays(
+    printed: &PrintedMarkers,
+    width: u32,
+    height: u32,
+    ray: impl Fn(DVec2) -> Option<DVec3>,
+    world_from_camera: &DMat4,
+    irradiance: f64,
+    background: f64,
+) -> Vec<f32> {
     let origin = world_from_camera.w_axis.truncate();
     let shade = |px: DVec2| -> Option<f64> {
-        let d = camera.unproject(px)?;
+        let d = ray(px)?;
         let dir = world_from_camera.transform_vector3(d).normalize();
         printed.trace(origin, dir).map(|hit| {
             let rho = if hit.white { PAPER_WHITE } else { INK_BLACK };
@@ -30,15 +55,21 @@ pub fn render_luminance(
         })
     };
     const N: u32 = 4;
-    let (w, h) = (camera.width, camera.height);
+    let (w, h) = (width, height);
+    // Pixel corners are shared by four pixels: shaded once each.
+    let corners: Vec<Option<f64>> = (0..(w + 1) * (h + 1))
+        .map(|i| shade(DVec2::new((i % (w + 1)) as f64, (i / (w + 1)) as f64)))
+        .collect();
     (0..w * h)
         .map(|i| {
-            let corner = DVec2::new((i % w) as f64, (i / w) as f64);
+            let (x, y) = (i % w, i / w);
+            let corner = DVec2::new(x as f64, y as f64);
             let centre = shade(corner + 0.5);
             // Only pixels whose corners disagree need the subsamples.
-            let edge = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
+            let at = |dx: u32, dy: u32| corners[((y + dy) * (w + 1) + x + dx) as usize];
+            let edge = [(0, 0), (1, 0), (0, 1), (1, 1)]
                 .iter()
-                .any(|&(x, y)| shade(corner + DVec2::new(x, y)) != centre);
+                .any(|&(dx, dy)| at(dx, dy) != centre);
             if !edge {
                 return centre.unwrap_or(background) as f32;
             }

@@ -1,0 +1,301 @@
+//! `rhocap-agent stream`: a camera source (or several, merged) to the host
+//! over TCP or serial, optionally tracking the observation camera's markers.
+
+use clap::ValueEnum;
+use rhocap_agent::calibrate::file::read_calibration;
+use rhocap_agent::linearise::Response;
+use rhocap_agent::link::queue::QueueLimits;
+use rhocap_agent::link::secure::{SecureTransport, read_key_file};
+use rhocap_agent::link::stream::{StreamOptions, stream};
+use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
+use rhocap_agent::process::{LightMapOptions, ObjectBounds, RegionOptions, WireFormat};
+use rhocap_agent::source::replay::{Pace, ReplaySource};
+use rhocap_agent::source::{CameraInfo, CameraSource, SourceSpec};
+use rhocap_shared::secure::LinkKey;
+use rhocap_shared::wire::{CalibrationV1, CameraRole};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum PaceArg {
+    /// At the recorded capture times (times --speed).
+    Timestamps,
+    /// As fast as the agent can read.
+    Max,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum RoleArg {
+    Light,
+    Observation,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct StreamArgs {
+    /// replay:RECORDING (from `rhocap record` or --record), v4l2:/dev/videoN,
+    /// or aravis:ID (aravis:fake is Aravis's fake GenICam camera). Given
+    /// more than once, the sources are merged in capture-time order: each
+    /// camera (and the poses) from the first source that has it.
+    #[arg(long, required = true)]
+    source: Vec<SourceSpec>,
+    /// How a replay is paced.
+    #[arg(long, value_enum, default_value_t = PaceArg::Timestamps)]
+    pace: PaceArg,
+    /// Replay this many times faster than recorded (with --pace timestamps).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// The host's `rhocap live` listener.
+    #[arg(long, value_name = "HOST:PORT", conflicts_with = "serial")]
+    tcp: Option<String>,
+    /// A serial device to the host.
+    #[arg(long, value_name = "DEV")]
+    serial: Option<String>,
+    #[arg(long, default_value_t = 115_200)]
+    baud: u32,
+    /// Authenticate and encrypt the link with this key file (the host's
+    /// `rhocap live --key FILE --pair` makes one; copy it here).
+    #[arg(long, value_name = "FILE")]
+    key: Option<PathBuf>,
+    /// Also record every captured message (before any drop) to this file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Observation frames that may wait for the link; beyond, the oldest is dropped.
+    #[arg(long, default_value_t = 4)]
+    queue_frames: usize,
+    /// Light frames that may wait; beyond, the oldest is dropped (never the newest).
+    #[arg(long, default_value_t = 4)]
+    queue_light_frames: usize,
+    /// Give up when the link stays down this many seconds.
+    #[arg(long, default_value_t = 60.0)]
+    retry_secs: f64,
+    #[arg(long, default_value = "rhocap-agent")]
+    name: String,
+    /// aravis: the GenICam pixel format to select (Mono8, Mono12, Mono16, …).
+    #[arg(long)]
+    pixel_format: Option<String>,
+    /// V4L2, aravis: which camera the device is.
+    #[arg(long, value_enum, default_value_t = RoleArg::Observation)]
+    role: RoleArg,
+    /// V4L2, aravis: the camera's calibration (JSON, rhocap_shared::camera::Calibration).
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    /// V4L2, aravis: the sensor response, log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE.
+    #[arg(long, default_value = "linear:8:0:1")]
+    response: Response,
+    /// Width of the light camera's lat-long map (height is half).
+    #[arg(long, default_value_t = rhocap_agent::reparam::DEFAULT_WIDTH)]
+    lat_long_width: u32,
+    /// How observation frames of sensor codes go out: codes (protocol 4:
+    /// row-delta u16 codes + zstd, the sensor response sent once) or f16
+    /// (RGB half floats, protocol 1's frames). Replayed frames and light
+    /// frames go out as half floats either way.
+    #[arg(long, value_enum, default_value_t = WireArg::Codes)]
+    wire: WireArg,
+    /// The object's bounding sphere in the object frame, metres: with a
+    /// pose (the frame's from --markers, or the latest), only the pixels
+    /// it can project into (plus --roi-margin-px) are sent (--wire codes).
+    #[arg(long, value_name = "X,Y,Z,R")]
+    object_bounds: Option<ObjectBounds>,
+    /// Pixels added on every side of the object's projected bounding box.
+    #[arg(long, value_name = "N", default_value_t = rhocap_agent::process::DEFAULT_ROI_MARGIN_PX)]
+    roi_margin_px: u32,
+    #[command(flatten)]
+    markers: MarkerArgs,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum WireArg {
+    Codes,
+    F16,
+}
+
+#[derive(Debug, clap::Args)]
+struct MarkerArgs {
+    /// Track the observation camera with the AprilTag (tag36h11) markers of
+    /// this layout (JSON; see rhocap_agent::pose::layout). A replay's own
+    /// poses are then left out.
+    #[arg(long, value_name = "LAYOUT.json")]
+    markers: Option<PathBuf>,
+    /// Quads are searched on the frame decimated by this factor (faster, shorter range).
+    #[arg(long, default_value_t = 2.0)]
+    marker_decimate: f32,
+    /// Detector threads.
+    #[arg(long, default_value_t = 1)]
+    marker_threads: u8,
+    /// Poses with a larger RMS reprojection error (pixels) are not sent.
+    #[arg(long, default_value_t = 2.0)]
+    max_reprojection_px: f64,
+}
+
+impl MarkerArgs {
+    fn options(&self) -> anyhow::Result<Option<rhocap_agent::pose::TrackerOptions>> {
+        let Some(path) = &self.markers else {
+            return Ok(None);
+        };
+        anyhow::ensure!(
+            self.marker_decimate >= 1.0,
+            "--marker-decimate must be at least 1"
+        );
+        let layout = rhocap_agent::pose::layout::MarkerLayout::load(path)?;
+        let mut o = rhocap_agent::pose::TrackerOptions::new(layout);
+        o.detector.decimate = self.marker_decimate;
+        o.detector.threads = self.marker_threads.max(1);
+        o.max_rms_px = self.max_reprojection_px;
+        Ok(Some(o))
+    }
+}
+
+/// A device camera's role, calibration and response, from the command line.
+fn device_camera(args: &StreamArgs) -> anyhow::Result<CameraInfo> {
+    let role = match args.role {
+        RoleArg::Light => CameraRole::Light,
+        RoleArg::Observation => CameraRole::Observation,
+    };
+    let calibration = args
+        .calibration
+        .as_deref()
+        .map(|p| -> anyhow::Result<_> {
+            Ok(CalibrationV1 {
+                camera: role,
+                calibration: read_calibration(p)?,
+                world_from_camera_rows: None,
+            })
+        })
+        .transpose()?;
+    Ok(CameraInfo {
+        role,
+        calibration,
+        response: Some(args.response.clone()),
+    })
+}
+
+fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
+    let mut sources = args
+        .source
+        .iter()
+        .map(|spec| open_one_source(args, spec))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(match sources.len() {
+        1 => sources.pop().expect("one"),
+        _ => Box::new(rhocap_agent::source::merge::MergedSource::new(sources)?),
+    })
+}
+
+fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<dyn CameraSource>> {
+    Ok(match spec {
+        SourceSpec::Replay(path) => {
+            let pace = match args.pace {
+                PaceArg::Timestamps => {
+                    anyhow::ensure!(
+                        args.speed.is_finite() && args.speed > 0.0,
+                        "--speed must be positive"
+                    );
+                    Pace::Timestamps { speed: args.speed }
+                }
+                PaceArg::Max => Pace::AsFastAsPossible,
+            };
+            Box::new(ReplaySource::open(path, pace)?)
+        }
+        SourceSpec::V4l2(path) => rhocap_agent::source::v4l2::open(path, device_camera(args)?)?,
+        SourceSpec::Aravis(id) => rhocap_agent::source::genicam::open(
+            id,
+            device_camera(args)?,
+            args.pixel_format.as_deref(),
+        )?,
+    })
+}
+
+/// The transport, encrypted under `key` when there is one.
+fn secured<T: Transport + 'static>(inner: T, key: Option<LinkKey>) -> Box<dyn Transport> {
+    match key {
+        Some(key) => Box::new(SecureTransport { inner, key }),
+        None => Box::new(inner),
+    }
+}
+
+pub fn run(args: StreamArgs) -> anyhow::Result<()> {
+    let key = args.key.as_deref().map(read_key_file).transpose()?;
+    let mut transport: Box<dyn Transport> = match (&args.tcp, &args.serial, key) {
+        (Some(address), None, key) => secured(
+            TcpTransport {
+                address: address.clone(),
+            },
+            key,
+        ),
+        (None, Some(path), key) => secured(
+            SerialTransport {
+                path: path.clone(),
+                baud: args.baud,
+            },
+            key,
+        ),
+        _ => anyhow::bail!("name the link: --tcp HOST:PORT or --serial DEV"),
+    };
+    // A bad layout fails before any camera is opened.
+    let markers = args.markers.options()?;
+    if args.object_bounds.is_some() && args.wire == WireArg::F16 {
+        eprintln!(
+            "rhocap-agent: warning: --object-bounds only narrows frames of codes (--wire codes); \
+             with --wire f16 whole frames are sent"
+        );
+    }
+    let source = open_source(&args)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // First Ctrl-C: stop capturing, send what is queued and a goodbye.
+        let _ = ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("rhocap-agent: stopping; sending what is queued (Ctrl-C again to abort)");
+        });
+    }
+    let options = StreamOptions {
+        agent_name: args.name.clone(),
+        limits: QueueLimits {
+            max_observation_frames: args.queue_frames,
+            max_light_frames: args.queue_light_frames,
+            ..QueueLimits::default()
+        },
+        light: LightMapOptions {
+            width: args.lat_long_width,
+            ..LightMapOptions::default()
+        },
+        wire: match args.wire {
+            WireArg::Codes => WireFormat::Codes,
+            WireArg::F16 => WireFormat::F16,
+        },
+        region: args.object_bounds.map(|bounds| RegionOptions {
+            bounds,
+            margin_px: args.roi_margin_px,
+        }),
+        record: args.record.clone(),
+        retry_for: Duration::from_secs_f64(args.retry_secs.max(0.0)),
+        markers,
+        ..StreamOptions::default()
+    };
+    eprintln!(
+        "rhocap-agent: streaming {} to {}",
+        source.name(),
+        transport.describe()
+    );
+    let summary = stream(source, transport.as_mut(), &options, &stop)?;
+    eprintln!("rhocap-agent: {}", summary.line());
+    if let Some(t) = &summary.tracking {
+        eprintln!("rhocap-agent: {}", t.line());
+    }
+    if let Some(path) = &args.record {
+        eprintln!(
+            "rhocap-agent: recorded {} messages to {}",
+            summary.recorded_messages,
+            path.display()
+        );
+    }
+    if let Some(e) = summary.source_error {
+        anyhow::bail!("{e}; everything captured before was sent");
+    }
+    Ok(())
+}
