@@ -5,7 +5,8 @@
 # libclang for the agent's V4L2 bindings (feature `v4l`) and Aravis for its
 # GenICam source (feature `aravis`, tested on Aravis's fake camera by
 # scripts/test.sh), cargo-nextest for the test runner, and Node.js with the
-# Khronos glTF-Validator (scripts/gltf-validator) for the export test.
+# Khronos glTF-Validator (scripts/gltf-validator) for the export test, and
+# Xvfb with the X libraries for the viewer's screenshot test.
 set -euo pipefail
 
 need_apt=()
@@ -19,6 +20,15 @@ command -v arv-fake-gv-camera-0.8 >/dev/null 2>&1 || need_apt+=(aravis-tools)
 # Node.js runs the Khronos glTF-Validator on the export test's .glb.
 command -v node >/dev/null 2>&1 || need_apt+=(nodejs)
 command -v npm >/dev/null 2>&1 || need_apt+=(npm)
+# The viewer's screenshot test: a virtual X display, and the X libraries
+# winit loads at run time (x11-dl, xkbcommon-dl).
+command -v xvfb-run >/dev/null 2>&1 || need_apt+=(xvfb xauth)
+for lib in libX11.so.6 libX11-xcb.so.1 libXcursor.so.1 libXrandr.so.2 libXi.so.6 libxkbcommon-x11.so.0; do
+  if ! ldconfig -p 2>/dev/null | grep -q "$lib"; then
+    need_apt+=(libx11-6 libx11-xcb1 libxcursor1 libxrandr2 libxi6 libxkbcommon-x11-0)
+    break
+  fi
+done
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get update -qq

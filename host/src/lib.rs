@@ -12,3 +12,4 @@ pub mod recon;
 pub mod render;
 pub mod scene;
 pub mod tradeoff;
+pub mod view;

@@ -203,9 +203,25 @@ pub trait Progress {
     fn snapshot_due(&mut self, _frames_read: usize) -> bool {
         false
     }
-    /// The atlases so far and the replica of the last frame, when
+    /// The atlases so far, the frame just fused and its replica, when
     /// [`Self::snapshot_due`] said so.
-    fn snapshot(&mut self, _atlases: &Atlases, _replica: Option<&crate::image::RgbImage>) {}
+    fn snapshot(&mut self, _snapshot: &Snapshot<'_>) {}
+    /// The stage times of the frame about to be reported by [`Self::frame`].
+    fn timing(&mut self, _ingest_millis: f64, _reconstruct_millis: f64) {}
+}
+
+/// What a snapshot hands out: the state after one fused frame.
+#[derive(Debug)]
+pub struct Snapshot<'a> {
+    /// Frames fused so far (this one included).
+    pub frames_read: usize,
+    pub frame: &'a Frame<'a>,
+    pub stats: &'a FrameStats,
+    /// The lighting model this frame was estimated with.
+    pub lighting: crate::recon::LightingModel,
+    pub atlases: &'a Atlases,
+    /// The replica of this frame, where the run renders one.
+    pub replica: Option<&'a crate::image::RgbImage>,
 }
 
 /// Progress that reports nothing (tests, library use).
@@ -616,6 +632,7 @@ pub fn reconstruct(
         totals.withheld_implausible += stats.withheld_implausible;
         totals.clamped += stats.clamped;
         totals.lights = totals.lights.max(stats.lights);
+        progress.timing((t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3);
         progress.frame(done, index, Ok(&stats));
         if progress.snapshot_due(read) {
             let replica = if options.replica {
@@ -623,7 +640,14 @@ pub fn reconstruct(
             } else {
                 None
             };
-            progress.snapshot(&backend.atlases(), replica.as_ref());
+            progress.snapshot(&Snapshot {
+                frames_read: read,
+                frame: &frame,
+                stats: &stats,
+                lighting: backend.lighting(),
+                atlases: &backend.atlases(),
+                replica: replica.as_ref(),
+            });
         }
     }
     progress.finish();

@@ -338,10 +338,18 @@ fn unsafe_code_is_allowed_only_where_architecture_md_says() {
 /// pipeline through every entrance, so it may.
 #[test]
 fn imports_run_one_way_between_the_rooms() {
-    let rules: [(&str, &[&str], &[&str]); 3] = [
+    let rules: [(&str, &[&str], &[&str]); 5] = [
         ("host/src/ingest", &["crate::pipeline"], &["entrances.rs"]),
         ("host/src/recon/gpu", &["super::cpu", "recon::cpu"], &[]),
         ("host/src/render", &["crate::recon"], &[]),
+        // The window sees snapshots, never a backend or the command line.
+        (
+            "host/src/view",
+            &["recon::cpu", "recon::gpu", "crate::cli", "crate::live"],
+            &[],
+        ),
+        // Nothing below the window knows it exists.
+        ("host/src/recon", &["crate::view"], &[]),
     ];
     for (dir, needles, test_modules) in rules {
         let mut files = Vec::new();

@@ -42,6 +42,96 @@ pub enum Command {
     /// Export a reconstruction as an AR asset: glTF 2.0 binary (mesh + albedo
     /// texture) and albedo.png.
     Export(ExportArgs),
+    /// Reconstruct a capture with the operator's window open (as
+    /// `reconstruct --view`).
+    View(ReconstructArgs),
+}
+
+/// The operator's window (`--view` on `reconstruct` and `live`, and
+/// `rhocap view`).
+#[derive(Clone, Debug, clap::Args)]
+pub struct ViewArgs {
+    /// Open the operator's window: the AR composite, the object in 3-D,
+    /// the atlas, its uncertainty and coverage, where to film next, plots.
+    #[arg(long)]
+    pub view: bool,
+    /// In the window, estimated texels whose σ (worst channel) is above this
+    /// are shown as uncertain.
+    #[arg(long, default_value_t = 0.02)]
+    pub uncertain_above: f64,
+    /// Write screenshots of the window after the first and the last frame
+    /// (first.png, last.png, layout.json) into DIR, then close it. The run
+    /// waits for the window at every frame.
+    #[arg(long, value_name = "DIR")]
+    pub screenshots: Option<PathBuf>,
+}
+
+/// A window open over a run, after its frame loop.
+#[derive(Debug)]
+pub struct ViewSession {
+    viewer: crate::view::Viewer,
+    finisher: crate::view::feed::Finisher,
+    closes_itself: bool,
+}
+
+impl ViewSession {
+    /// Tells the window the run is over and waits for it to be closed.
+    pub fn finish(self, summary: String) -> anyhow::Result<()> {
+        self.finisher.finished(summary);
+        if !self.closes_itself {
+            crate::say!("the outputs are written; close the window to exit");
+        }
+        Ok(self.viewer.wait()?)
+    }
+}
+
+/// The frame loop, with the window when `view` asks for it.
+pub fn reconstruct_with_view(
+    view: &ViewArgs,
+    title: String,
+    mesh: &crate::scene::Mesh,
+    source: pipeline::FrameSource<'_>,
+    options: &RunOptions,
+    progress: &mut dyn pipeline::Progress,
+    stop: &Arc<AtomicBool>,
+    link_status: Option<Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync>>,
+) -> anyhow::Result<(pipeline::Outcome, Option<ViewSession>)> {
+    if !view.view {
+        return Ok((
+            pipeline::reconstruct(mesh, source, options, progress, stop)?,
+            None,
+        ));
+    }
+    anyhow::ensure!(
+        view.uncertain_above > 0.0 && view.uncertain_above.is_finite(),
+        "--uncertain-above must be a positive σ in reflectance units"
+    );
+    let (mut feed, rx) = crate::view::feed::channel(progress, view.screenshots.is_some());
+    let finisher = feed.finisher();
+    let viewer = crate::view::Viewer::open(
+        crate::view::ViewerOptions {
+            title,
+            uncertain_above: view.uncertain_above,
+            screenshots: view.screenshots.clone(),
+            lights: options.settings.lights,
+            extractor: options.settings.extractor,
+            link_status,
+            ..Default::default()
+        },
+        Arc::new(mesh.clone()),
+        source.truth.clone(),
+        rx,
+        stop.clone(),
+    )?;
+    let outcome = pipeline::reconstruct(mesh, source, options, &mut feed, stop)?;
+    Ok((
+        outcome,
+        Some(ViewSession {
+            viewer,
+            finisher,
+            closes_itself: view.screenshots.is_some(),
+        }),
+    ))
 }
 
 #[derive(Debug, clap::Args)]
@@ -222,6 +312,8 @@ pub struct ReconstructArgs {
     pub texture: TextureArgs,
     #[command(flatten)]
     pub recon: ReconArgs,
+    #[command(flatten)]
+    pub view: ViewArgs,
 }
 
 /// How frames are reconstructed: what `rhocap reconstruct` and `rhocap
@@ -392,6 +484,10 @@ pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Reconstruct(args) => reconstruct(&args),
+        Command::View(mut args) => {
+            args.view.view = true;
+            reconstruct(&args)
+        }
         Command::Eval(args) => eval(&args),
         Command::Live(args) => crate::live::run(&args),
         Command::Export(args) => export(&args),
@@ -480,7 +576,16 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
     }
     let stop = stop_on_ctrl_c();
     let mut progress = progress::for_terminal();
-    let outcome = pipeline::reconstruct(&mesh, source, &options, progress.as_mut(), &stop)?;
+    let (outcome, view) = reconstruct_with_view(
+        &args.view,
+        format!("rhocap: {}", args.capture.display()),
+        &mesh,
+        source,
+        &options,
+        progress.as_mut(),
+        &stop,
+        None,
+    )?;
     let written = crate::output::write_outcome(&args.out, &outcome)?;
     let r = &outcome.report;
     crate::say!(

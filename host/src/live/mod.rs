@@ -102,6 +102,8 @@ pub struct LiveArgs {
     pub texture: crate::cli::TextureArgs,
     #[command(flatten)]
     pub recon: crate::cli::ReconArgs,
+    #[command(flatten)]
+    pub view: crate::cli::ViewArgs,
 }
 
 /// The frames of a live link, for the pipeline.
@@ -235,9 +237,9 @@ impl Progress for LiveProgress {
             Some(WriteEvery::Secs(s)) => self.last_write.elapsed().as_secs_f64() >= s,
         }
     }
-    fn snapshot(&mut self, atlases: &Atlases, replica: Option<&crate::image::RgbImage>) {
+    fn snapshot(&mut self, s: &pipeline::Snapshot<'_>) {
         self.last_write = Instant::now();
-        match write_snapshot(&self.out, atlases, replica) {
+        match write_snapshot(&self.out, s.atlases, s.replica) {
             Ok(()) => {
                 self.snapshots += 1;
                 eprintln!(
@@ -412,7 +414,39 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         last_write: Instant::now(),
         snapshots: 0,
     };
-    let mut outcome = pipeline::reconstruct(&mesh, source, &options, &mut progress, &stop)?;
+    let link_status: Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync> = {
+        let counters = counters.clone();
+        Arc::new(move || {
+            let c = counters.lock().unwrap().clone();
+            let mut items = vec![
+                ("link: connections".into(), c.connections.to_string()),
+                ("messages".into(), c.messages.to_string()),
+                ("corrupt".into(), c.frames_corrupt.to_string()),
+                ("missing".into(), c.messages_missing.to_string()),
+            ];
+            if let Some(a) = c.agent {
+                items.push((
+                    "agent: dropped".into(),
+                    format!(
+                        "{} of {}",
+                        a.observation_frames_dropped, a.observation_frames_captured
+                    ),
+                ));
+                items.push(("reconnects".into(), a.reconnects.to_string()));
+            }
+            items
+        })
+    };
+    let (mut outcome, view) = crate::cli::reconstruct_with_view(
+        &args.view,
+        format!("rhocap live: {name}"),
+        &mesh,
+        source,
+        &options,
+        &mut progress,
+        &stop,
+        Some(link_status),
+    )?;
     if stop.load(Ordering::Relaxed) {
         // The pipeline sees Ctrl-C before it asks the link for more.
         counters
@@ -499,6 +533,14 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
     );
     if let Some(glb) = &args.export {
         crate::cli::export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
+    }
+    if let Some(view) = view {
+        view.finish(format!(
+            "{} frames, coverage {:.1} %; ended: {}",
+            r.frames_read,
+            r.coverage * 100.0,
+            c.ended.as_deref().unwrap_or("?")
+        ))?;
     }
     Ok(())
 }

@@ -1,0 +1,182 @@
+//! The operator's window (`rhocap view`, `--view` on `reconstruct` and
+//! `live`): the AR composite of the current frame, the object in 3-D with
+//! its current albedo, the atlas with its uncertainty and coverage, the
+//! environment with its lights; the guidance (what is still unobserved or
+//! uncertain, and where to film next); plots of the run.
+//!
+//! The frame loop stays where it is and hands snapshots through [`feed`];
+//! the window runs on its own thread and takes the next snapshot only when
+//! it has drawn the last, so a slow display drops display updates, never
+//! frames. `guidance` and `images` are plain functions of a snapshot; the
+//! 3-D panel is drawn by wgpu on the window's device (`orbit`).
+
+pub mod feed;
+pub mod guidance;
+pub mod images;
+pub mod orbit;
+mod window;
+
+use crate::image::RgbaImage;
+use crate::lighting::Extractor;
+use crate::scene::Mesh;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+/// What the window is told at start.
+#[derive(Clone)]
+pub struct ViewerOptions {
+    pub title: String,
+    /// σ (reflectance units, the worst channel) above which an estimated
+    /// texel is shown as uncertain.
+    pub uncertain_above: f64,
+    /// Take a screenshot after the first and after the last frame into this
+    /// folder (first.png, last.png, layout.json with each panel's
+    /// rectangle), then close. The frame loop waits for the window at every
+    /// frame, so the pictures do not depend on timing.
+    pub screenshots: Option<PathBuf>,
+    /// Window size, logical pixels.
+    pub size: [f32; 2],
+    /// The composite's width at most, pixels (the observation is averaged
+    /// down to it).
+    pub composite_width: u32,
+    /// The lights marked on the environment (as the run extracts them).
+    pub lights: usize,
+    pub extractor: Extractor,
+    /// Counters to show (the live link's), asked at every repaint.
+    pub link_status: Option<Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync>>,
+}
+
+impl std::fmt::Debug for ViewerOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ViewerOptions")
+            .field("title", &self.title)
+            .field("uncertain_above", &self.uncertain_above)
+            .field("screenshots", &self.screenshots)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Default for ViewerOptions {
+    fn default() -> Self {
+        Self {
+            title: "rhocap".into(),
+            uncertain_above: 0.02,
+            screenshots: None,
+            size: [1400.0, 900.0],
+            composite_width: 400,
+            lights: 64,
+            extractor: Extractor::Inversion,
+            link_status: None,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ViewError {
+    #[error(
+        "cannot open the window: {0} (is there a display? DISPLAY or WAYLAND_DISPLAY must be set; headless, run under xvfb-run)"
+    )]
+    Open(String),
+    #[error("the window has no wgpu device (eframe started without its wgpu renderer)")]
+    NoWgpu,
+    #[error("the window's thread ended without a word")]
+    Vanished,
+    #[error("{path}: cannot create the screenshot folder: {source}")]
+    Screenshots {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// A window running on its own thread.
+#[derive(Debug)]
+pub struct Viewer {
+    thread: std::thread::JoinHandle<Result<(), ViewError>>,
+}
+
+impl Viewer {
+    /// Opens the window for a run over `mesh` (with the capture's `truth`,
+    /// where it has one) and waits until it is up. Closing it sets `stop`.
+    pub fn open(
+        options: ViewerOptions,
+        mesh: Arc<Mesh>,
+        truth: Option<RgbaImage>,
+        rx: feed::ViewReceiver,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, ViewError> {
+        if let Some(dir) = &options.screenshots {
+            std::fs::create_dir_all(dir).map_err(|source| ViewError::Screenshots {
+                path: dir.clone(),
+                source,
+            })?;
+        }
+        let (up_tx, up_rx) = std::sync::mpsc::sync_channel::<Result<(), ViewError>>(1);
+        let thread = std::thread::Builder::new()
+            .name("rhocap-view".into())
+            .spawn(move || {
+                let native = eframe::NativeOptions {
+                    viewport: eframe::egui::ViewportBuilder::default()
+                        .with_title(options.title.clone())
+                        .with_inner_size(options.size),
+                    renderer: eframe::Renderer::Wgpu,
+                    // Exact colours in screenshots: what the panels show is
+                    // measured.
+                    dithering: false,
+                    event_loop_builder: Some(Box::new(|b| {
+                        // The frame loop owns the main thread.
+                        winit::platform::x11::EventLoopBuilderExtX11::with_any_thread(b, true);
+                        winit::platform::wayland::EventLoopBuilderExtWayland::with_any_thread(
+                            b, true,
+                        );
+                    })),
+                    ..Default::default()
+                };
+                let up = up_tx.clone();
+                let result = eframe::run_native(
+                    "rhocap",
+                    native,
+                    Box::new(move |cc| {
+                        match window::App::new(cc, rx, stop, options, mesh, truth) {
+                            Ok(app) => {
+                                let _ = up.send(Ok(()));
+                                Ok(Box::new(app))
+                            }
+                            Err(e) => {
+                                let text = e.to_string();
+                                let _ = up.send(Err(e));
+                                Err(text.into())
+                            }
+                        }
+                    }),
+                );
+                match result {
+                    Ok(()) => Ok(()),
+                    Err(e) => {
+                        let e = ViewError::Open(e.to_string());
+                        // Before the window was up: the opener hears it.
+                        let _ = up_tx.try_send(Err(ViewError::Open(e.to_string())));
+                        Err(e)
+                    }
+                }
+            })
+            .map_err(|e| ViewError::Open(e.to_string()))?;
+        match up_rx.recv() {
+            Ok(Ok(())) => Ok(Self { thread }),
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                Err(e)
+            }
+            Err(_) => Err(match thread.join() {
+                Ok(Err(e)) => e,
+                _ => ViewError::Vanished,
+            }),
+        }
+    }
+
+    /// Waits for the window to be closed (by the person, or after the last
+    /// screenshot).
+    pub fn wait(self) -> Result<(), ViewError> {
+        self.thread.join().unwrap_or(Err(ViewError::Vanished))
+    }
+}
