@@ -8,7 +8,9 @@
 //! the ground truth; the coverage panel growing; the guidance (unobserved
 //! surface, the next-view arrow); the lights on the environment; the plots.
 
-use rhocap_hil_tests::{binary, run};
+mod common;
+
+use rhocap_hil_tests::{Running, binary, run};
 use rhocap_host::image::RgbaImage;
 use rhocap_host::output::texture::srgb_from_linear;
 use rhocap_host::scene::{Mesh, RayCaster};
@@ -304,4 +306,60 @@ fn the_window_shows_the_run_converging_and_where_to_film_next() {
          3-D panel {:.1} % within 6/255 of albedo.exr, median {median}/255 from the truth",
         share * 100.0
     );
+}
+
+/// `rhocap live --view`: the window over the live link shows the link's
+/// counters, and the run ends and closes it as the agent says goodbye.
+#[test]
+fn the_live_window_shows_the_link() {
+    let s = common::scene(4);
+    let (out, shots) = (s.dir.join("live"), s.dir.join("shots"));
+    let runtime = tempfile::tempdir().unwrap();
+    let runtime_var = format!("XDG_RUNTIME_DIR={}", runtime.path().display());
+    let rhocap = binary("rhocap");
+    let mut a: Vec<std::ffi::OsString> = [
+        "-a",
+        "-s",
+        "-screen 0 1600x1000x24",
+        "env",
+        "WGPU_BACKEND=vulkan",
+        &runtime_var,
+    ]
+    .map(std::ffi::OsString::from)
+    .to_vec();
+    a.push(rhocap.into());
+    a.extend(["live", "--tcp", "127.0.0.1:0"].map(std::ffi::OsString::from));
+    a.extend(common::live_args(&s, &out));
+    a.extend([
+        "--view".into(),
+        "--screenshots".into(),
+        shots.clone().into(),
+    ]);
+    let live = Running::start_path(Path::new(xvfb_run()), &common::refs(&a));
+    let line = live.wait_for_line("listening on tcp:", common::WAIT);
+    let port: u16 = line.rsplit(':').next().unwrap().trim().parse().unwrap();
+    let agent = common::agent(
+        &s,
+        &["--tcp", &format!("127.0.0.1:{port}")],
+        &common::LOSSLESS,
+    );
+    common::finish_ok(agent, "agent");
+    let (stdout, _) = common::finish_ok(live, "rhocap live --view");
+    assert!(stdout.contains("4 frames read"), "{stdout}");
+    let layout = common::json(&shots.join("layout.json"));
+    let status: Vec<&str> = layout["status"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    let all = status.join("\n");
+    assert!(all.contains("frames 4 fused, 0 rejected"), "{all}");
+    assert!(all.contains("link: connections 1"), "{all}");
+    assert!(all.contains("corrupt 0"), "{all}");
+    assert!(all.contains("agent: dropped 0 of 4"), "{all}");
+    assert!(all.contains("finished: 4 frames"), "{all}");
+    for f in ["first.png", "last.png"] {
+        assert!(shots.join(f).exists(), "{f}");
+    }
 }

@@ -108,6 +108,8 @@ pub(super) struct App {
     shots: Option<Screenshots>,
     /// Where each panel's picture was drawn last, in physical pixels.
     layout: BTreeMap<&'static str, egui::Rect>,
+    /// The status lines drawn last (into layout.json with the screenshots).
+    status_lines: Vec<String>,
     failures: Vec<String>,
 }
 
@@ -154,6 +156,7 @@ impl App {
             finished: None,
             shots,
             layout: BTreeMap::new(),
+            status_lines: Vec::new(),
             failures: Vec::new(),
         })
     }
@@ -396,6 +399,8 @@ impl App {
                 line += &format!(" · MAE vs truth {m:.4}");
             }
         }
+        self.status_lines.clear();
+        self.status_lines.push(line.clone());
         ui.label(line);
         let mut hint = match self.panels.as_ref().and_then(|p| p.next.map(|n| (p, n))) {
             Some((p, n)) => format!(
@@ -409,17 +414,18 @@ impl App {
         if let Some(s) = &self.finished {
             hint += &format!(" · finished: {s}");
         }
+        self.status_lines.push(hint.clone());
         ui.label(hint);
         if let Some(status) = &self.options.link_status {
             let items = status();
             if !items.is_empty() {
-                ui.label(
-                    items
-                        .iter()
-                        .map(|(k, v)| format!("{k} {v}"))
-                        .collect::<Vec<_>>()
-                        .join(" · "),
-                );
+                let line = items
+                    .iter()
+                    .map(|(k, v)| format!("{k} {v}"))
+                    .collect::<Vec<_>>()
+                    .join(" · ");
+                self.status_lines.push(line.clone());
+                ui.label(line);
             }
         }
         for f in &self.failures {
@@ -771,6 +777,7 @@ impl App {
                 if let Err(e) = write_layout(
                     &s.dir.join("layout.json"),
                     &self.layout,
+                    &self.status_lines,
                     self.clip_from_local,
                     centre,
                 ) {
@@ -804,11 +811,12 @@ fn write_png(path: &std::path::Path, image: &egui::ColorImage) -> Result<(), Str
         .map_err(|e| format!("{}: cannot write the screenshot: {e}", path.display()))
 }
 
-/// The panels' rectangles (physical pixels), and the 3-D panel's camera
-/// so a test can trace what each of its pixels shows.
+/// The panels' rectangles (physical pixels), the status lines, and the 3-D
+/// panel's camera so a test can trace what each of its pixels shows.
 fn write_layout(
     path: &std::path::Path,
     layout: &BTreeMap<&str, egui::Rect>,
+    status: &[String],
     clip_from_local: DMat4,
     centre: DVec3,
 ) -> Result<(), String> {
@@ -825,6 +833,7 @@ fn write_layout(
         .collect();
     let text = serde_json::to_string_pretty(&serde_json::json!({
         "panels": panels,
+        "status": status,
         "object_view": {
             "clip_from_local_cols": clip_from_local.to_cols_array(),
             "centre": centre.to_array(),
