@@ -15,6 +15,8 @@
 //! - `bench`: per-frame cost and link throughput (`rhocap-agent bench`).
 //! - `calibrate`: a camera's intrinsics from images of a printed AprilTag
 //!   board (`rhocap-agent calibrate intrinsics`), and the calibration file.
+//! - `rig`: the rig file (every camera's source, role, calibration,
+//!   response and exposure; placement, markers, link) and `check`.
 
 pub mod bench;
 pub mod calibrate;
@@ -23,5 +25,6 @@ pub mod link;
 pub mod pose;
 pub mod process;
 pub mod reparam;
+pub mod rig;
 pub mod source;
 pub mod wire_budget;

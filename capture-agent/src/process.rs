@@ -387,11 +387,23 @@ impl FrameProcessor {
             width,
             height,
             pixels,
+            exposure,
         } = frame;
         let mismatch = |reason: String| ProcessError::Mismatch {
             role,
             frame_index,
             reason,
+        };
+        // Exposure and gain go into the frame's scale, never into the codes:
+        // a frame of codes keeps its codes, the host multiplies.
+        let k = match exposure {
+            None => 1.0,
+            Some(e) => e.radiance_scale().ok_or_else(|| {
+                mismatch(format!(
+                    "exposure {} µs × gain {} is not a positive exposure",
+                    e.exposure_micros, e.gain
+                ))
+            })?,
         };
         let marker_map = marker_map && role == CameraRole::Observation;
         let done = |width, height, pixels, exposure_scale, valid_mask, gray| {
@@ -434,7 +446,7 @@ impl FrameProcessor {
                     width,
                     height,
                     pixels,
-                    exposure_scale,
+                    exposure_scale * k,
                     valid_mask,
                     gray,
                 ))
@@ -471,7 +483,7 @@ impl FrameProcessor {
                             table.width,
                             table.height,
                             PixelsV1::F16 { values },
-                            scale,
+                            scale * k,
                             Some(pack_mask(&valid)),
                             None,
                         )
@@ -498,6 +510,7 @@ impl FrameProcessor {
                                 codes,
                                 top: lineariser.max_code(),
                                 region,
+                                radiance_scale: k,
                             }),
                         }
                     }
@@ -512,7 +525,7 @@ impl FrameProcessor {
                             width,
                             height,
                             PixelsV1::F16 { values },
-                            f16.exposure_scale,
+                            f16.exposure_scale * k,
                             None,
                             gray,
                         )
@@ -551,6 +564,8 @@ struct PendingCodes {
     top: u16,
     /// The object's bounds and the camera's calibration.
     region: Option<(RegionOptions, Calibration)>,
+    /// The frame's exposure folded in (1 without one).
+    radiance_scale: f32,
 }
 
 impl PendingCodes {
@@ -602,7 +617,7 @@ impl Processed {
             region,
             channels: p.channels as u8,
             codes: CodesV1::RowDeltaZstd { bytes },
-            radiance_scale: 1.0,
+            radiance_scale: p.radiance_scale,
         }))
     }
 }
@@ -641,6 +656,7 @@ mod tests {
                 role: CameraRole::Observation,
                 frame_index: 5,
                 capture_time_micros: 99,
+                exposure: None,
                 width: 3,
                 height: 1,
                 pixels: FramePixels::Codes {
@@ -665,6 +681,7 @@ mod tests {
                 role: CameraRole::Observation,
                 frame_index: 6,
                 capture_time_micros: 0,
+                exposure: None,
                 width: 3,
                 height: 1,
                 pixels: FramePixels::Codes {
@@ -727,6 +744,7 @@ mod tests {
                 role: CameraRole::Light,
                 frame_index: 0,
                 capture_time_micros: 0,
+                exposure: None,
                 width: size,
                 height: size,
                 pixels: FramePixels::Codes {
@@ -754,6 +772,125 @@ mod tests {
             .world_from_camera_rows = None;
         let e = FrameProcessor::new(&no_pose, &ProcessOptions::default()).unwrap_err();
         assert!(e.to_string().contains("world_from_camera"), "{e}");
+    }
+
+    /// Exposure × gain divides the radiance of every kind of frame, through
+    /// its scale: f16 observations, codes (radiance_scale), light maps and
+    /// replayed radiance.
+    #[test]
+    fn a_frames_exposure_divides_its_radiance() {
+        use crate::source::FrameExposure;
+        // 10 ms at gain 2: radiance × 1 / (0.01 s × 2) = × 50.
+        let exposure = Some(FrameExposure {
+            exposure_micros: 10_000.0,
+            gain: 2.0,
+        });
+        let linear = Response::Linear {
+            bits: 8,
+            black: 0,
+            scale: 1.0,
+        };
+        let obs = [CameraInfo {
+            role: CameraRole::Observation,
+            calibration: None,
+            response: Some(linear.clone()),
+        }];
+        let frame = |role, exposure| RawFrame {
+            exposure,
+            ..RawFrame::packed(role, PixelFormat::Grey, 2, 1, vec![10, 200])
+        };
+        let f16 =
+            FrameProcessor::new(&obs, &ProcessOptions::f16(LightMapOptions::default())).unwrap();
+        let radiance = |m: Message| match m {
+            Message::ObservationFrameV1(o) => o.pixels.to_radiance(o.exposure_scale),
+            Message::EnvironmentFrameV1(e) => e.pixels.to_radiance(e.exposure_scale),
+            m => panic!("{m:?}"),
+        };
+        let plain = radiance(f16.process(frame(CameraRole::Observation, None)).unwrap());
+        let exposed = radiance(
+            f16.process(frame(CameraRole::Observation, exposure))
+                .unwrap(),
+        );
+        for (a, b) in plain.iter().zip(&exposed) {
+            assert!((b / a - 50.0).abs() < 0.05, "{a} → {b}");
+        }
+        // Codes keep their codes; the scale carries the exposure.
+        let codes = FrameProcessor::new(&obs, &ProcessOptions::default()).unwrap();
+        for (e, k) in [(None, 1.0), (exposure, 50.0)] {
+            let Message::ObservationFrameV2(o) =
+                codes.process(frame(CameraRole::Observation, e)).unwrap()
+            else {
+                panic!("not codes")
+            };
+            o.validate().unwrap();
+            assert!((o.radiance_scale - k).abs() < 1e-4, "{}", o.radiance_scale);
+        }
+        // Replayed radiance too.
+        let replayed = |exposure| RawFrame {
+            pixels: FramePixels::Radiance {
+                pixels: PixelsV1::F32 {
+                    values: vec![1.0; 3],
+                },
+                exposure_scale: 2.0,
+                valid_mask: None,
+            },
+            ..frame(CameraRole::Observation, exposure)
+        };
+        let r = radiance(f16.process(replayed(exposure)).unwrap());
+        assert_eq!(r, vec![100.0; 3]);
+        // A nonsense exposure is the frame's error, named.
+        let bad = Some(FrameExposure {
+            exposure_micros: 0.0,
+            gain: 1.0,
+        });
+        let e = f16
+            .process(frame(CameraRole::Observation, bad))
+            .unwrap_err();
+        assert!(e.to_string().contains("not a positive exposure"), "{e}");
+        // The light camera's map: a fisheye looking straight up.
+        let size = 16;
+        let f = (size as f64 / 2.0) / std::f64::consts::FRAC_PI_2;
+        let fisheye = Calibration {
+            model: CameraModel::OpenCvFisheye {
+                k1: 0.0,
+                k2: 0.0,
+                k3: 0.0,
+                k4: 0.0,
+            },
+            ..Calibration::pinhole(size, size, f, f, 8.0, 8.0)
+        };
+        let up = [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, -1.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let light = [CameraInfo {
+            role: CameraRole::Light,
+            calibration: Some(CalibrationV1 {
+                camera: CameraRole::Light,
+                calibration: fisheye,
+                world_from_camera_rows: Some(up),
+            }),
+            response: Some(linear),
+        }];
+        let p = FrameProcessor::new(&light, &ProcessOptions::default()).unwrap();
+        let fisheye_frame = |exposure| RawFrame {
+            exposure,
+            ..RawFrame::packed(
+                CameraRole::Light,
+                PixelFormat::Grey,
+                size,
+                size,
+                vec![100; (size * size) as usize],
+            )
+        };
+        let plain = radiance(p.process(fisheye_frame(None)).unwrap());
+        let exposed = radiance(p.process(fisheye_frame(exposure)).unwrap());
+        assert!(plain.iter().any(|v| *v > 0.0));
+        for (a, b) in plain.iter().zip(&exposed) {
+            assert!((b - a * 50.0).abs() <= a * 1e-3, "{a} → {b}");
+        }
     }
 
     /// What the agent sent before the per-frame tables: unpack, linearise,
@@ -870,6 +1007,7 @@ mod tests {
                         role,
                         frame_index: 3,
                         capture_time_micros: 7,
+                        exposure: None,
                         width: size,
                         height: size,
                         pixels: FramePixels::Codes {
@@ -942,6 +1080,7 @@ mod tests {
                     role: CameraRole::Observation,
                     frame_index: 1,
                     capture_time_micros: 2,
+                    exposure: None,
                     width: 2,
                     height: 1,
                     pixels: FramePixels::Radiance {
@@ -1047,6 +1186,7 @@ mod tests {
                     role: CameraRole::Observation,
                     frame_index: 4,
                     capture_time_micros: 8,
+                    exposure: None,
                     width: w,
                     height: h,
                     pixels: FramePixels::Codes {

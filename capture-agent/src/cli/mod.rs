@@ -7,10 +7,12 @@
 //! - `hello` writes the framed handshake to stdout so a link or a recording
 //!   can be checked byte for byte;
 //! - `calibrate intrinsics` fits a camera's intrinsics to images of a
-//!   printed AprilTag board.
+//!   printed AprilTag board;
+//! - `check` opens every camera of a rig file and says what is wrong.
 
 mod bench;
 mod calibrate;
+mod check;
 mod hello;
 mod info;
 mod stream;
@@ -40,6 +42,9 @@ enum Command {
     Stream(stream::StreamArgs),
     /// Per-frame cost (linearisation, lat-long) and link throughput.
     Bench(bench::BenchArgs),
+    /// Open every camera of a rig file, grab a frame of each and say what is
+    /// right and what is wrong (exit status 1 when anything is).
+    Check(check::CheckArgs),
     /// Calibrate a camera from recorded images.
     #[command(subcommand)]
     Calibrate(calibrate::CalibrateCommand),
@@ -52,6 +57,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Stream(args) => stream::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Calibrate(command) => calibrate::run(command),
+        Command::Check(args) => check::run(args),
     }
 }
 

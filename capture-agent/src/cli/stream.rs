@@ -9,11 +9,12 @@ use rhocap_agent::link::secure::{SecureTransport, read_key_file};
 use rhocap_agent::link::stream::{StreamOptions, stream};
 use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
 use rhocap_agent::process::{LightMapOptions, ObjectBounds, RegionOptions, WireFormat};
+use rhocap_agent::rig::{LinkTo, Rig};
 use rhocap_agent::source::replay::{Pace, ReplaySource};
 use rhocap_agent::source::{CameraInfo, CameraSource, SourceSpec};
 use rhocap_shared::secure::LinkKey;
 use rhocap_shared::wire::{CalibrationV1, CameraRole};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -38,8 +39,15 @@ pub struct StreamArgs {
     /// or aravis:ID (aravis:fake is Aravis's fake GenICam camera). Given
     /// more than once, the sources are merged in capture-time order: each
     /// camera (and the poses) from the first source that has it.
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present = "rig", conflicts_with = "rig")]
     source: Vec<SourceSpec>,
+    /// Every camera from a rig file (docs/rig-file.md): each its own source,
+    /// role, pixel format, calibration, response and exposure. The flags
+    /// the rig also says (--source, --role, --calibration, --response,
+    /// --pixel-format; --markers and the link when the rig names them) are
+    /// refused beside it, never silently overridden.
+    #[arg(long, value_name = "RIG.toml")]
+    rig: Option<PathBuf>,
     /// How a replay is paced.
     #[arg(long, value_enum, default_value_t = PaceArg::Timestamps)]
     pace: PaceArg,
@@ -52,8 +60,9 @@ pub struct StreamArgs {
     /// A serial device to the host.
     #[arg(long, value_name = "DEV")]
     serial: Option<String>,
-    #[arg(long, default_value_t = 115_200)]
-    baud: u32,
+    /// The serial link's baud rate [default: 115200].
+    #[arg(long)]
+    baud: Option<u32>,
     /// Authenticate and encrypt the link with this key file (the host's
     /// `rhocap live --key FILE --pair` makes one; copy it here).
     #[arg(long, value_name = "FILE")]
@@ -73,16 +82,16 @@ pub struct StreamArgs {
     #[arg(long, default_value = "rhocap-agent")]
     name: String,
     /// aravis: the GenICam pixel format to select (Mono8, Mono12, Mono16, …).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "rig")]
     pixel_format: Option<String>,
     /// V4L2, aravis: which camera the device is.
-    #[arg(long, value_enum, default_value_t = RoleArg::Observation)]
+    #[arg(long, value_enum, default_value_t = RoleArg::Observation, conflicts_with = "rig")]
     role: RoleArg,
     /// V4L2, aravis: the camera's calibration (JSON, rhocap_shared::camera::Calibration).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "rig")]
     calibration: Option<PathBuf>,
     /// V4L2, aravis: the sensor response, log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE.
-    #[arg(long, default_value = "linear:8:0:1")]
+    #[arg(long, default_value = "linear:8:0:1", conflicts_with = "rig")]
     response: Response,
     /// Width of the light camera's lat-long map (height is half).
     #[arg(long, default_value_t = rhocap_agent::reparam::DEFAULT_WIDTH)]
@@ -130,8 +139,12 @@ struct MarkerArgs {
 }
 
 impl MarkerArgs {
-    fn options(&self) -> anyhow::Result<Option<rhocap_agent::pose::TrackerOptions>> {
-        let Some(path) = &self.markers else {
+    /// The tracker's options for the layout at `path` (--markers or the rig's).
+    fn options(
+        &self,
+        path: Option<&Path>,
+    ) -> anyhow::Result<Option<rhocap_agent::pose::TrackerOptions>> {
+        let Some(path) = path else {
             return Ok(None);
         };
         anyhow::ensure!(
@@ -171,6 +184,19 @@ fn device_camera(args: &StreamArgs) -> anyhow::Result<CameraInfo> {
     })
 }
 
+fn pace(args: &StreamArgs) -> anyhow::Result<Pace> {
+    Ok(match args.pace {
+        PaceArg::Timestamps => {
+            anyhow::ensure!(
+                args.speed.is_finite() && args.speed > 0.0,
+                "--speed must be positive"
+            );
+            Pace::Timestamps { speed: args.speed }
+        }
+        PaceArg::Max => Pace::AsFastAsPossible,
+    })
+}
+
 fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
     let mut sources = args
         .source
@@ -185,24 +211,15 @@ fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
 
 fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<dyn CameraSource>> {
     Ok(match spec {
-        SourceSpec::Replay(path) => {
-            let pace = match args.pace {
-                PaceArg::Timestamps => {
-                    anyhow::ensure!(
-                        args.speed.is_finite() && args.speed > 0.0,
-                        "--speed must be positive"
-                    );
-                    Pace::Timestamps { speed: args.speed }
-                }
-                PaceArg::Max => Pace::AsFastAsPossible,
-            };
-            Box::new(ReplaySource::open(path, pace)?)
+        SourceSpec::Replay(path) => Box::new(ReplaySource::open(path, pace(args)?)?),
+        SourceSpec::V4l2(path) => {
+            rhocap_agent::source::v4l2::open(path, device_camera(args)?, None)?
         }
-        SourceSpec::V4l2(path) => rhocap_agent::source::v4l2::open(path, device_camera(args)?)?,
         SourceSpec::Aravis(id) => rhocap_agent::source::genicam::open(
             id,
             device_camera(args)?,
             args.pixel_format.as_deref(),
+            None,
         )?,
     })
 }
@@ -215,9 +232,43 @@ fn secured<T: Transport + 'static>(inner: T, key: Option<LinkKey>) -> Box<dyn Tr
     }
 }
 
-pub fn run(args: StreamArgs) -> anyhow::Result<()> {
+/// The link from the flags, or from the rig's `[link]` (then no link flag
+/// may be given: refused, so that no one wonders which one won).
+fn transport(args: &StreamArgs, rig: Option<&Rig>) -> anyhow::Result<Box<dyn Transport>> {
+    if let Some(rig) = rig
+        && let Some(link) = &rig.link
+    {
+        for (given, flag) in [
+            (args.tcp.is_some(), "--tcp"),
+            (args.serial.is_some(), "--serial"),
+            (args.baud.is_some(), "--baud"),
+            (args.key.is_some(), "--key"),
+        ] {
+            anyhow::ensure!(
+                !given,
+                "{flag}: the rig file {} names the link ([link]); give it there or here, not both",
+                rig.path.display()
+            );
+        }
+        let key = link.key.as_deref().map(read_key_file).transpose()?;
+        return Ok(match &link.to {
+            LinkTo::Tcp(address) => secured(
+                TcpTransport {
+                    address: address.clone(),
+                },
+                key,
+            ),
+            LinkTo::Serial { path, baud } => secured(
+                SerialTransport {
+                    path: path.clone(),
+                    baud: *baud,
+                },
+                key,
+            ),
+        });
+    }
     let key = args.key.as_deref().map(read_key_file).transpose()?;
-    let mut transport: Box<dyn Transport> = match (&args.tcp, &args.serial, key) {
+    Ok(match (&args.tcp, &args.serial, key) {
         (Some(address), None, key) => secured(
             TcpTransport {
                 address: address.clone(),
@@ -227,21 +278,39 @@ pub fn run(args: StreamArgs) -> anyhow::Result<()> {
         (None, Some(path), key) => secured(
             SerialTransport {
                 path: path.clone(),
-                baud: args.baud,
+                baud: args.baud.unwrap_or(115_200),
             },
             key,
         ),
-        _ => anyhow::bail!("name the link: --tcp HOST:PORT or --serial DEV"),
-    };
+        _ => anyhow::bail!(
+            "name the link: --tcp HOST:PORT or --serial DEV (or [link] in a rig file)"
+        ),
+    })
+}
+
+pub fn run(args: StreamArgs) -> anyhow::Result<()> {
+    let rig = args.rig.as_deref().map(Rig::load).transpose()?;
+    let mut transport = transport(&args, rig.as_ref())?;
     // A bad layout fails before any camera is opened.
-    let markers = args.markers.options()?;
+    let markers_path = match (&rig, &args.markers.markers) {
+        (Some(rig), Some(_)) if rig.markers.is_some() => anyhow::bail!(
+            "--markers: the rig file {} names the marker layout (markers); give it there or here, not both",
+            rig.path.display()
+        ),
+        (Some(rig), None) => rig.markers.clone(),
+        (_, given) => given.clone(),
+    };
+    let markers = args.markers.options(markers_path.as_deref())?;
     if args.object_bounds.is_some() && args.wire == WireArg::F16 {
         eprintln!(
             "rhocap-agent: warning: --object-bounds only narrows frames of codes (--wire codes); \
              with --wire f16 whole frames are sent"
         );
     }
-    let source = open_source(&args)?;
+    let source = match &rig {
+        Some(rig) => rig.open(pace(&args)?)?,
+        None => open_source(&args)?,
+    };
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -260,9 +329,12 @@ pub fn run(args: StreamArgs) -> anyhow::Result<()> {
             max_light_frames: args.queue_light_frames,
             ..QueueLimits::default()
         },
-        light: LightMapOptions {
-            width: args.lat_long_width,
-            ..LightMapOptions::default()
+        light: match &rig {
+            Some(rig) => rig.light_options(args.lat_long_width),
+            None => LightMapOptions {
+                width: args.lat_long_width,
+                ..LightMapOptions::default()
+            },
         },
         wire: match args.wire {
             WireArg::Codes => WireFormat::Codes,

@@ -604,6 +604,7 @@ mod tests {
             role,
             frame_index: i,
             capture_time_micros: i as u64 * 1000,
+            exposure: None,
             width: 2,
             height: 1,
             pixels: FramePixels::Radiance {
@@ -931,6 +932,7 @@ mod tests {
                 role: CameraRole::Observation,
                 frame_index: i,
                 capture_time_micros: i as u64 * 1000,
+                exposure: None,
                 width: w,
                 height: h,
                 pixels: FramePixels::Codes {

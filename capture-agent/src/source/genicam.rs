@@ -6,16 +6,23 @@
 //! Aravis objects are GLib objects that must stay on one thread: a grab
 //! thread owns the camera and hands frames over a short channel.
 
-use super::{CameraInfo, CameraSource, SourceError};
+use super::{CameraInfo, CameraSource, ExposureSetting, SourceError};
 
 /// Opens a GenICam device (`fake` or an Aravis device id) for one camera;
-/// `pixel_format` is a GenICam name (`Mono8`, `Mono12`, `Mono16`, …).
+/// `pixel_format` is a GenICam name (`Mono8`, `Mono12`, `Mono16`, …). With
+/// [`ExposureSetting::PerFrame`], every frame carries the camera's
+/// `ExposureTime` and `Gain`, read after the frame arrives.
 pub fn open(
     device: &str,
     camera: CameraInfo,
     pixel_format: Option<&str>,
+    exposure: Option<ExposureSetting>,
 ) -> Result<Box<dyn CameraSource>, SourceError> {
-    open_device(device, camera, pixel_format)
+    let gain_unit = match exposure {
+        Some(ExposureSetting::PerFrame { gain_unit, .. }) => Some(gain_unit),
+        _ => None,
+    };
+    open_device(device, camera, pixel_format, gain_unit)
 }
 
 #[cfg(not(feature = "aravis"))]
@@ -23,6 +30,7 @@ fn open_device(
     device: &str,
     _camera: CameraInfo,
     _pixel_format: Option<&str>,
+    _per_frame: Option<super::GainUnit>,
 ) -> Result<Box<dyn CameraSource>, SourceError> {
     Err(SourceError::NotBuilt {
         what: format!("GenICam device {device}"),
@@ -35,11 +43,13 @@ fn open_device(
     device: &str,
     camera: CameraInfo,
     pixel_format: Option<&str>,
+    per_frame: Option<super::GainUnit>,
 ) -> Result<Box<dyn CameraSource>, SourceError> {
-    Ok(Box::new(device::AravisSource::open(
+    Ok(Box::new(device::AravisSource::open_with_exposure(
         device,
         camera,
         pixel_format,
+        per_frame,
     )?))
 }
 
@@ -52,7 +62,7 @@ mod tests {
             calibration: None,
             response: None,
         };
-        let Err(e) = super::open("fake", camera, None) else {
+        let Err(e) = super::open("fake", camera, None, None) else {
             panic!("opened without Aravis")
         };
         assert!(e.to_string().contains("--features aravis"), "{e}");
@@ -62,7 +72,10 @@ mod tests {
 #[cfg(feature = "aravis")]
 mod device {
     use super::super::pixel::PixelFormat;
-    use super::super::{CameraInfo, CameraSource, FramePixels, RawFrame, SourceError, SourceItem};
+    use super::super::{
+        CameraInfo, CameraSource, FrameExposure, FramePixels, GainUnit, RawFrame, SourceError,
+        SourceItem,
+    };
     use aravis::prelude::*;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
@@ -150,11 +163,38 @@ mod device {
         })
     }
 
+    /// `ExposureTime` (µs) and `Gain` as a factor.
+    fn read_exposure(camera: &aravis::Camera, unit: GainUnit) -> Result<FrameExposure, String> {
+        let exposure_micros = camera
+            .exposure_time()
+            .map_err(|e| format!("ExposureTime: {e}"))?;
+        let gain = camera.gain().map_err(|e| format!("Gain: {e}"))?;
+        let e = FrameExposure {
+            exposure_micros,
+            gain: unit.factor(gain),
+        };
+        e.radiance_scale().map(|_| e).ok_or_else(|| {
+            format!("ExposureTime {exposure_micros} µs, Gain {gain}: not a positive exposure")
+        })
+    }
+
     impl AravisSource {
+        /// Without exposure readings (the tests' way in).
+        #[cfg(test)]
         pub fn open(
             device: &str,
             camera: CameraInfo,
             pixel_format: Option<&str>,
+        ) -> Result<Self, SourceError> {
+            Self::open_with_exposure(device, camera, pixel_format, None)
+        }
+
+        /// With `per_frame`, every frame carries the camera's exposure.
+        pub fn open_with_exposure(
+            device: &str,
+            camera: CameraInfo,
+            pixel_format: Option<&str>,
+            per_frame: Option<GainUnit>,
         ) -> Result<Self, SourceError> {
             let name = format!("aravis:{device}");
             let stop = Arc::new(AtomicBool::new(false));
@@ -171,7 +211,19 @@ mod device {
                 std::thread::Builder::new()
                     .name("rhocap-aravis".into())
                     .spawn(move || {
-                        let o = match open_camera(&name, &device, pixel_format.as_deref()) {
+                        let opened = open_camera(&name, &device, pixel_format.as_deref())
+                            .and_then(|o| {
+                                // Refused at open, not at the first frame.
+                                let first = per_frame
+                                    .map(|unit| read_exposure(&o.camera, unit))
+                                    .transpose()
+                                    .map_err(|reason| SourceError::Exposure {
+                                        name: name.clone(),
+                                        reason,
+                                    })?;
+                                Ok((o, first))
+                            });
+                        let (o, mut last_exposure) = match opened {
                             Ok(o) => {
                                 let _ = ready_tx.send(Ok(()));
                                 o
@@ -236,10 +288,21 @@ mod device {
                                 0 => buf.system_timestamp(),
                                 t => t,
                             };
+                            // Read after the frame (no chunk data): an
+                            // auto-exposure change may land one frame late.
+                            if let Some(unit) = per_frame {
+                                match read_exposure(&o.camera, unit) {
+                                    Ok(e) => last_exposure = Some(e),
+                                    Err(e) => eprintln!(
+                                        "rhocap-agent: warning: {name}: frame {id}: {e}; the last exposure is used"
+                                    ),
+                                }
+                            }
                             let frame = RawFrame {
                                 role,
                                 frame_index: buf.frame_id() as u32,
                                 capture_time_micros: ns / 1000,
+                                exposure: last_exposure,
                                 width: o.width,
                                 height: o.height,
                                 pixels: FramePixels::Codes {

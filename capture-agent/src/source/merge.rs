@@ -319,6 +319,7 @@ mod tests {
             role,
             frame_index: index,
             capture_time_micros: t,
+            exposure: None,
             width: 1,
             height: 1,
             pixels: FramePixels::Radiance {

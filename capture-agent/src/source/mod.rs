@@ -19,6 +19,7 @@ pub mod genicam;
 pub mod merge;
 pub mod pixel;
 pub mod replay;
+pub mod select;
 pub mod v4l2;
 
 use crate::linearise::Response;
@@ -55,6 +56,63 @@ pub struct RawFrame {
     pub width: u32,
     pub height: u32,
     pub pixels: FramePixels,
+    /// The exposure the frame was taken at, where the rig states or the
+    /// camera reports it: folded into the frame's radiance scale by
+    /// [`crate::process`]. `None`: the response's radiance as it is.
+    pub exposure: Option<FrameExposure>,
+}
+
+/// A frame's exposure time and gain: radiance = linearised codes ÷
+/// (exposure in seconds × gain).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrameExposure {
+    pub exposure_micros: f64,
+    /// A factor (1 = no amplification), whatever unit the camera uses.
+    pub gain: f64,
+}
+
+impl FrameExposure {
+    /// What the linearised codes are multiplied by; `None` unless exposure
+    /// and gain are finite and positive.
+    pub fn radiance_scale(&self) -> Option<f32> {
+        let k = 1e6 / (self.exposure_micros * self.gain);
+        (self.exposure_micros > 0.0 && self.gain > 0.0 && k.is_finite() && (k as f32) > 0.0)
+            .then_some(k as f32)
+    }
+}
+
+/// How a camera's exposure is known (the rig file's `exposure`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ExposureSetting {
+    /// Stated: every frame is stamped with it; the camera is not changed.
+    Fixed(FrameExposure),
+    /// Read from the camera with every frame (GenICam `ExposureTime` and
+    /// `Gain`, V4L2 `exposure_time_absolute`).
+    PerFrame {
+        /// How the camera's `Gain` reads (GenICam; SFNC says dB).
+        gain_unit: GainUnit,
+        /// The gain factor where the camera reports none (V4L2, whose
+        /// `gain` control has no unit).
+        gain: f64,
+    },
+}
+
+/// What a GenICam `Gain` value is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GainUnit {
+    /// Decibels: factor = 10^(dB / 20).
+    Decibel,
+    /// A factor.
+    Factor,
+}
+
+impl GainUnit {
+    pub fn factor(self, value: f64) -> f64 {
+        match self {
+            Self::Decibel => 10f64.powf(value / 20.0),
+            Self::Factor => value,
+        }
+    }
 }
 
 impl RawFrame {
@@ -78,6 +136,7 @@ impl RawFrame {
                 stride_bytes: format.row_bytes(width),
                 bytes,
             },
+            exposure: None,
         }
     }
 }
@@ -115,6 +174,9 @@ pub enum SourceError {
     },
     #[error("{name}: {reason}")]
     Format { name: String, reason: String },
+    /// `per-frame` exposure on a camera that cannot report it.
+    #[error("{name}: cannot read its exposure: {reason}")]
+    Exposure { name: String, reason: String },
     #[error("source `{0}`: expected replay:FILE, v4l2:/dev/videoN or aravis:ID")]
     BadSpec(String),
 }

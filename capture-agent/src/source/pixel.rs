@@ -100,7 +100,8 @@ impl PixelFormat {
         }
     }
 
-    fn name(self) -> &'static str {
+    /// The fourcc or GenICam name, for messages.
+    pub fn name(self) -> &'static str {
         match self {
             Self::Grey => "GREY",
             Self::Y16 => "Y16",

@@ -154,6 +154,7 @@ impl ReplaySource {
                             role: CameraRole::Light,
                             frame_index: e.frame_index,
                             capture_time_micros: e.capture_time_micros,
+                            exposure: None,
                             width: e.width,
                             height: e.height,
                             pixels: FramePixels::Radiance {
@@ -168,6 +169,7 @@ impl ReplaySource {
                             role: CameraRole::Observation,
                             frame_index: o.frame_index,
                             capture_time_micros: o.capture_time_micros,
+                            exposure: None,
                             width: o.width,
                             height: o.height,
                             pixels: FramePixels::Radiance {

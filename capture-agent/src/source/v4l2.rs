@@ -2,7 +2,7 @@
 //! generated with libclang); without it, or without a device, opening says
 //! so plainly. Pixel formats are [`super::pixel`]'s.
 
-use super::{CameraInfo, CameraSource, SourceError};
+use super::{CameraInfo, CameraSource, ExposureSetting, SourceError};
 use std::path::Path;
 
 /// Why no device: this machine may have no V4L2 at all.
@@ -18,19 +18,33 @@ fn no_device_hint() -> &'static str {
     }
 }
 
-/// Opens a V4L2 capture device for one camera.
-pub fn open(path: &Path, camera: CameraInfo) -> Result<Box<dyn CameraSource>, SourceError> {
+/// The V4L2 control `exposure_time_absolute` (V4L2_CID_EXPOSURE_ABSOLUTE),
+/// in units of 100 µs.
+pub const EXPOSURE_TIME_ABSOLUTE: u32 = 0x009a_0902;
+
+/// Opens a V4L2 capture device for one camera; with
+/// [`ExposureSetting::PerFrame`], every frame carries the device's
+/// `exposure_time_absolute` (read after the frame) and the rig's gain.
+pub fn open(
+    path: &Path,
+    camera: CameraInfo,
+    exposure: Option<ExposureSetting>,
+) -> Result<Box<dyn CameraSource>, SourceError> {
     if !path.exists() {
         return Err(SourceError::NoDevice {
             path: path.to_owned(),
             hint: no_device_hint(),
         });
     }
-    open_device(path, camera)
+    open_device(path, camera, exposure)
 }
 
 #[cfg(not(feature = "v4l"))]
-fn open_device(path: &Path, _camera: CameraInfo) -> Result<Box<dyn CameraSource>, SourceError> {
+fn open_device(
+    path: &Path,
+    _camera: CameraInfo,
+    _exposure: Option<ExposureSetting>,
+) -> Result<Box<dyn CameraSource>, SourceError> {
     Err(SourceError::NotBuilt {
         what: format!("V4L2 device {}", path.display()),
         feature: "v4l",
@@ -38,14 +52,28 @@ fn open_device(path: &Path, _camera: CameraInfo) -> Result<Box<dyn CameraSource>
 }
 
 #[cfg(feature = "v4l")]
-fn open_device(path: &Path, camera: CameraInfo) -> Result<Box<dyn CameraSource>, SourceError> {
-    Ok(Box::new(device::V4l2Source::open(path, camera)?))
+fn open_device(
+    path: &Path,
+    camera: CameraInfo,
+    exposure: Option<ExposureSetting>,
+) -> Result<Box<dyn CameraSource>, SourceError> {
+    let per_frame_gain = match exposure {
+        Some(ExposureSetting::PerFrame { gain, .. }) => Some(gain),
+        _ => None,
+    };
+    Ok(Box::new(device::V4l2Source::open(
+        path,
+        camera,
+        per_frame_gain,
+    )?))
 }
 
 #[cfg(feature = "v4l")]
 mod device {
     use super::super::pixel::PixelFormat;
-    use super::super::{CameraInfo, CameraSource, FramePixels, RawFrame, SourceError, SourceItem};
+    use super::super::{
+        CameraInfo, CameraSource, FrameExposure, FramePixels, RawFrame, SourceError, SourceItem,
+    };
     use std::path::Path;
     use v4l::buffer::Type;
     use v4l::io::traits::CaptureStream as _;
@@ -62,6 +90,10 @@ mod device {
         height: u32,
         stride_bytes: usize,
         frames: u64,
+        /// Per-frame exposure: the gain factor stated beside the device's
+        /// exposure time, and the last reading (kept when one fails).
+        per_frame_gain: Option<f64>,
+        last_exposure: Option<FrameExposure>,
     }
 
     impl std::fmt::Debug for V4l2Source {
@@ -73,7 +105,11 @@ mod device {
     }
 
     impl V4l2Source {
-        pub fn open(path: &Path, camera: CameraInfo) -> Result<Self, SourceError> {
+        pub fn open(
+            path: &Path,
+            camera: CameraInfo,
+            per_frame_gain: Option<f64>,
+        ) -> Result<Self, SourceError> {
             let name = format!("v4l2:{}", path.display());
             let open = |e: std::io::Error| SourceError::Open {
                 name: name.clone(),
@@ -90,9 +126,20 @@ mod device {
                     ),
                 }
             })?;
+            // Refused now, not at the first frame, where it cannot be read.
+            let last_exposure = per_frame_gain
+                .map(|gain| {
+                    read_exposure(&device, gain).map_err(|reason| SourceError::Exposure {
+                        name: name.clone(),
+                        reason,
+                    })
+                })
+                .transpose()?;
             let stream = v4l::io::mmap::Stream::with_buffers(&device, Type::VideoCapture, 4)
                 .map_err(open)?;
             Ok(Self {
+                per_frame_gain,
+                last_exposure,
                 name,
                 cameras: vec![camera],
                 stream,
@@ -103,6 +150,22 @@ mod device {
                 stride_bytes: fmt.stride as usize,
                 frames: 0,
             })
+        }
+    }
+
+    /// `exposure_time_absolute` (100 µs units) and the stated gain.
+    fn read_exposure(device: &v4l::Device, gain: f64) -> Result<FrameExposure, String> {
+        let c = device
+            .control(super::EXPOSURE_TIME_ABSOLUTE)
+            .map_err(|e| format!("exposure_time_absolute: {e}"))?;
+        match c.value {
+            v4l::control::Value::Integer(v) if v > 0 => Ok(FrameExposure {
+                exposure_micros: v as f64 * 100.0,
+                gain,
+            }),
+            v => Err(format!(
+                "exposure_time_absolute reads {v:?}, not a positive time"
+            )),
         }
     }
 
@@ -124,16 +187,29 @@ mod device {
             self.frames += 1;
             let micros = meta.timestamp.sec as u64 * 1_000_000 + meta.timestamp.usec as u64;
             let used = (meta.bytesused as usize).min(buf.len());
+            let bytes = buf[..used].to_vec();
+            // Read after the frame: an auto-exposure change lands on the
+            // frame it was read with, at worst one frame late.
+            if let Some(gain) = self.per_frame_gain {
+                match read_exposure(&self._device, gain) {
+                    Ok(e) => self.last_exposure = Some(e),
+                    Err(e) => eprintln!(
+                        "rhocap-agent: warning: {}: frame {}: {e}; the last exposure is used",
+                        self.name, meta.sequence
+                    ),
+                }
+            }
             Ok(Some(SourceItem::Frame(RawFrame {
                 role: self.cameras[0].role,
                 frame_index: meta.sequence,
                 capture_time_micros: micros,
+                exposure: self.last_exposure,
                 width: self.width,
                 height: self.height,
                 pixels: FramePixels::Codes {
                     format: self.format,
                     stride_bytes: self.stride_bytes.max(self.format.row_bytes(self.width)),
-                    bytes: buf[..used].to_vec(),
+                    bytes,
                 },
             })))
         }
@@ -152,7 +228,7 @@ mod tests {
             calibration: None,
             response: None,
         };
-        let Err(e) = open(Path::new("/dev/video97"), camera) else {
+        let Err(e) = open(Path::new("/dev/video97"), camera, None) else {
             panic!("/dev/video97 opened")
         };
         let text = e.to_string();
