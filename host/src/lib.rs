@@ -1,5 +1,4 @@
 //! rhocap's host library. See ARCHITECTURE.md for the code map.
-pub mod bench;
 pub mod cli;
 pub mod eval;
 pub mod image;
@@ -11,5 +10,4 @@ pub mod pipeline;
 pub mod recon;
 pub mod render;
 pub mod scene;
-pub mod tradeoff;
 pub mod view;

@@ -134,6 +134,10 @@ fn the_protocol_crate_depends_on_no_io_crate() {
 }
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    if dir.is_file() {
+        out.push(dir.to_owned());
+        return;
+    }
     for entry in std::fs::read_dir(dir).unwrap() {
         let p = entry.unwrap().path();
         if p.is_dir() {
@@ -338,7 +342,7 @@ fn unsafe_code_is_allowed_only_where_architecture_md_says() {
 /// pipeline through every entrance, so it may.
 #[test]
 fn imports_run_one_way_between_the_rooms() {
-    let rules: [(&str, &[&str], &[&str]); 5] = [
+    let rules: [(&str, &[&str], &[&str]); 7] = [
         ("host/src/ingest", &["crate::pipeline"], &["entrances.rs"]),
         ("host/src/recon/gpu", &["super::cpu", "recon::cpu"], &[]),
         ("host/src/render", &["crate::recon"], &[]),
@@ -350,6 +354,9 @@ fn imports_run_one_way_between_the_rooms() {
         ),
         // Nothing below the window knows it exists.
         ("host/src/recon", &["crate::view"], &[]),
+        // The application layer sits above the library, not inside it.
+        ("host/src/live", &["crate::cli"], &[]),
+        ("host/src/pipeline.rs", &["crate::cli", "crate::live"], &[]),
     ];
     for (dir, needles, test_modules) in rules {
         let mut files = Vec::new();
@@ -371,6 +378,42 @@ fn imports_run_one_way_between_the_rooms() {
                         i + 1
                     );
                 }
+            }
+        }
+    }
+}
+
+/// thiserror in the libraries, anyhow only where a program reports errors
+/// to a person (ARCHITECTURE.md, "Errors").
+#[test]
+fn anyhow_lives_only_in_the_application_layers() {
+    let layers: [(&str, &[&str]); 2] = [
+        ("host/src", &["host/src/cli/", "host/src/main.rs"]),
+        (
+            "capture-agent/src",
+            &["capture-agent/src/cli/", "capture-agent/src/main.rs"],
+        ),
+    ];
+    for (dir, application) in layers {
+        let mut files = Vec::new();
+        rust_files(&workspace().join(dir), &mut files);
+        assert!(!files.is_empty(), "{dir}: no sources");
+        for f in files {
+            let rel = relative(&f);
+            if application.iter().any(|a| rel.starts_with(a)) {
+                continue;
+            }
+            let text = std::fs::read_to_string(&f).unwrap();
+            let code_part = text.split("#[cfg(test)]").next().unwrap_or("");
+            for (i, line) in code_part.lines().enumerate() {
+                let code = line.split("//").next().unwrap_or("");
+                assert!(
+                    !code.contains("anyhow"),
+                    "{rel}:{}: anyhow belongs to the application layer ({}), \
+                     a library returns thiserror errors",
+                    i + 1,
+                    application.join(", ")
+                );
             }
         }
     }

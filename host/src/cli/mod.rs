@@ -1,8 +1,11 @@
 //! The `rhocap` command line: argument parsing, progress, Ctrl-C, and
 //! turning library errors into messages (once, here).
 
+pub mod bench;
+pub mod live;
 pub mod progress;
 pub mod stdout;
+pub mod tradeoff;
 
 use crate::lighting::Extractor;
 use crate::pipeline::{self, Backend, RunOptions};
@@ -38,7 +41,7 @@ pub enum Command {
     /// other knobs, on captures with ground truth: a table and a plot.
     Tradeoff(TradeoffArgs),
     /// Reconstruct live from the agent's stream (TCP or serial).
-    Live(crate::live::LiveArgs),
+    Live(live::LiveArgs),
     /// Export a reconstruction as an AR asset: glTF 2.0 binary (mesh + albedo
     /// texture) and albedo.png.
     Export(ExportArgs),
@@ -489,7 +492,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             reconstruct(&args)
         }
         Command::Eval(args) => eval(&args),
-        Command::Live(args) => crate::live::run(&args),
+        Command::Live(args) => live::run(&args),
         Command::Export(args) => export(&args),
         Command::Record(args) => {
             let capture = crate::ingest::capture::read_capture(&args.capture)?;
@@ -498,7 +501,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Tradeoff(args) => {
-            let written = crate::tradeoff::run(
+            let written = tradeoff::run(
                 &args.captures,
                 &args.out,
                 args.max_frames,
@@ -529,18 +532,18 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Bench(args) => {
             let mut configs = match args.config {
-                BenchConfigArg::Paper => vec![crate::bench::BenchConfig::paper()],
-                BenchConfigArg::Large => vec![crate::bench::BenchConfig::large()],
+                BenchConfigArg::Paper => vec![bench::BenchConfig::paper()],
+                BenchConfigArg::Large => vec![bench::BenchConfig::large()],
                 BenchConfigArg::Both => vec![
-                    crate::bench::BenchConfig::paper(),
-                    crate::bench::BenchConfig::large(),
+                    bench::BenchConfig::paper(),
+                    bench::BenchConfig::large(),
                 ],
             };
             for c in &mut configs {
                 c.frames = args.frames.unwrap_or(c.frames).max(1);
                 c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
             }
-            let table = crate::bench::run(&configs, !args.no_cpu, !args.no_gpu, args.ladder)?;
+            let table = bench::run(&configs, !args.no_cpu, !args.no_gpu, args.ladder)?;
             crate::say!("{}", table.trim_end());
             Ok(())
         }
@@ -702,7 +705,7 @@ fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         );
         std::fs::write(&svg_path, &svg)
             .with_context(|| format!("{}: cannot write", svg_path.display()))?;
-        std::fs::write(&png_path, crate::tradeoff::png(&svg)?)
+        std::fs::write(&png_path, tradeoff::png(&svg)?)
             .with_context(|| format!("{}: cannot write", png_path.display()))?;
         Some((c, png_path))
     } else {
