@@ -126,6 +126,7 @@ fn main() -> std::process::ExitCode {
                     s.seconds
                 );
             })
+            .map_err(anyhow::Error::from)
         }
         Command::Demo(a) => rhocap_tools::demo::run(&a),
         Command::Fuzz(a) => fuzz::run(&a)

@@ -387,12 +387,15 @@ fn imports_run_one_way_between_the_rooms() {
 /// to a person (ARCHITECTURE.md, "Errors").
 #[test]
 fn anyhow_lives_only_in_the_application_layers() {
-    let layers: [(&str, &[&str]); 2] = [
+    let layers: [(&str, &[&str]); 3] = [
         ("host/src", &["host/src/cli/", "host/src/main.rs"]),
         (
             "capture-agent/src",
             &["capture-agent/src/cli/", "capture-agent/src/main.rs"],
         ),
+        // The synthesizer is a library the tests call; the programs are
+        // `main` and the demo.
+        ("tools/src", &["tools/src/main.rs", "tools/src/demo.rs"]),
     ];
     for (dir, application) in layers {
         let mut files = Vec::new();

@@ -9,7 +9,6 @@ pub mod render;
 pub mod scenes;
 pub mod transfer;
 
-use anyhow::Context as _;
 use glam::{DMat3, DVec3};
 use rand::SeedableRng;
 use rhocap_agent::pose::layout::{MarkerLayout, MarkerPlacement, PrintedMarkers};
@@ -166,9 +165,54 @@ fn place(object: scenes::SceneObject, scale: f64, offset: DVec3) -> scenes::Scen
     }
 }
 
+/// Why a capture could not be synthesized.
+#[derive(Debug, thiserror::Error)]
+pub enum SynthError {
+    #[error("--frames must be at least 1")]
+    NoFrames,
+    #[error("--env-width must be even and ≥ 8 (got {0})")]
+    EnvWidth(u32),
+    #[error("--scale must be positive (got {0})")]
+    Scale(f64),
+    #[error(
+        "{path}: a lat-long map with W = 2H and W a multiple of --env-width {env_width} is needed (got {width}×{height})"
+    )]
+    EnvironmentSize {
+        path: std::path::PathBuf,
+        env_width: u32,
+        width: u32,
+        height: u32,
+    },
+    #[error(
+        "--markers: the convex sphere stands on no plane to print them on; use --scene concave or checker"
+    )]
+    NoMarkerPlane,
+    #[error("the scene's marker layout: {0}")]
+    MarkerLayout(String),
+    #[error(transparent)]
+    Chart(#[from] scenes::ChartError),
+    #[error("{path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Image(#[from] rhocap_host::image::ImageError),
+    #[error(transparent)]
+    Capture(#[from] rhocap_host::ingest::capture::CaptureError),
+    #[error(transparent)]
+    Mesh(#[from] rhocap_host::scene::MeshError),
+    #[error("JSON: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
 /// Where the scene's markers lie: a ring of tags around the object on the
 /// plane it stands on (the plate's, the chart's), facing up from it.
-pub fn marker_layout(scene: SceneKind, scale: f64, offset: DVec3) -> anyhow::Result<MarkerLayout> {
+pub fn marker_layout(
+    scene: SceneKind,
+    scale: f64,
+    offset: DVec3,
+) -> Result<MarkerLayout, SynthError> {
     // Plane orientation, tag edge, and the tags' centres in plane coordinates (x, −z).
     let (plane, size_m, centres): (DMat3, f64, Vec<(f64, f64)>) = match scene {
         SceneKind::Concave => {
@@ -193,9 +237,7 @@ pub fn marker_layout(scene: SceneKind, scale: f64, offset: DVec3) -> anyhow::Res
             c.push((0.72, 0.0));
             (DMat3::from_rotation_x(30f64.to_radians()), 0.1, c)
         }
-        SceneKind::Convex => anyhow::bail!(
-            "--markers: the convex sphere stands on no plane to print them on; use --scene concave or checker"
-        ),
+        SceneKind::Convex => return Err(SynthError::NoMarkerPlane),
     };
     // Marker frame: z out of the paper = the plane's normal (+y), y = −z.
     let marker_axes = plane * DMat3::from_rotation_x(-std::f64::consts::FRAC_PI_2);
@@ -216,7 +258,7 @@ pub fn marker_layout(scene: SceneKind, scale: f64, offset: DVec3) -> anyhow::Res
         family: "tag36h11".into(),
         markers,
     };
-    layout.validate().map_err(anyhow::Error::msg)?;
+    layout.validate().map_err(SynthError::MarkerLayout)?;
     Ok(layout)
 }
 
@@ -227,27 +269,27 @@ fn rotate_columns(img: &RgbImage, shift: u32) -> RgbImage {
     })
 }
 
-pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummary> {
+pub fn synthesize(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthError> {
     let start = std::time::Instant::now();
-    anyhow::ensure!(opts.frames > 0, "--frames must be at least 1");
-    anyhow::ensure!(
-        opts.env_width >= 8 && opts.env_width.is_multiple_of(2),
-        "--env-width must be even and ≥ 8"
-    );
+    if opts.frames == 0 {
+        return Err(SynthError::NoFrames);
+    }
+    if !(opts.env_width >= 8 && opts.env_width.is_multiple_of(2)) {
+        return Err(SynthError::EnvWidth(opts.env_width));
+    }
     let object = match opts.scene {
         SceneKind::Convex => scenes::convex_sphere(64),
         SceneKind::Concave => scenes::concave_pillars(),
         SceneKind::Checker => {
             let path = data_dir().join("colorchecker.csv");
             let csv =
-                std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+                std::fs::read_to_string(&path).map_err(|source| SynthError::Io { path, source })?;
             scenes::checker_board(&scenes::colorchecker(&csv)?)
         }
     };
-    anyhow::ensure!(
-        opts.scale > 0.0 && opts.scale.is_finite(),
-        "--scale must be positive"
-    );
+    if !(opts.scale > 0.0 && opts.scale.is_finite()) {
+        return Err(SynthError::Scale(opts.scale));
+    }
     let offset = DVec3::from_array(opts.offset_m);
     let object = place(object, opts.scale, offset);
     let layout = opts
@@ -268,14 +310,14 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
         .clone()
         .unwrap_or_else(|| SynthOptions::default_envmap(opts.scene));
     let source = RgbImage::read_exr(&env_path)?;
-    anyhow::ensure!(
-        source.width == 2 * source.height && source.width % opts.env_width == 0,
-        "{}: a lat-long map with W = 2H and W a multiple of --env-width {} is needed (got {}×{})",
-        env_path.display(),
-        opts.env_width,
-        source.width,
-        source.height
-    );
+    if !(source.width == 2 * source.height && source.width.is_multiple_of(opts.env_width)) {
+        return Err(SynthError::EnvironmentSize {
+            path: env_path,
+            env_width: opts.env_width,
+            width: source.width,
+            height: source.height,
+        });
+    }
     let base_env = Environment::new(Arc::new(source), DMat3::IDENTITY).downsampled(opts.env_width);
     let base = base_env.image.as_ref().clone();
 
@@ -378,7 +420,7 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> anyhow::Result<SynthSummar
     if let Some(layout) = &layout {
         let path = out.join("markers.json");
         std::fs::write(&path, serde_json::to_string_pretty(layout)?)
-            .with_context(|| format!("{}", path.display()))?;
+            .map_err(|source| SynthError::Io { path, source })?;
         writer.set_extra("markers", serde_json::json!("markers.json"));
     }
     writer.set_ground_truth_albedo(&truth)?;

@@ -161,8 +161,19 @@ pub fn concave_pillars() -> SceneObject {
     }
 }
 
+/// What is wrong with colorchecker.csv.
+#[derive(Debug, thiserror::Error)]
+pub enum ChartError {
+    #[error("colorchecker.csv: no column `{0}`")]
+    Column(String),
+    #[error("colorchecker.csv: line {line}: bad number in column {column}")]
+    Number { line: usize, column: usize },
+    #[error("colorchecker.csv: expected 24 patches, found {0}")]
+    Patches(usize),
+}
+
 /// The ColorChecker reflectances: (name, linear sRGB).
-pub fn colorchecker(csv: &str) -> anyhow::Result<Vec<(String, [f64; 3])>> {
+pub fn colorchecker(csv: &str) -> Result<Vec<(String, [f64; 3])>, ChartError> {
     let mut out = Vec::new();
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
@@ -170,26 +181,27 @@ pub fn colorchecker(csv: &str) -> anyhow::Result<Vec<(String, [f64; 3])>> {
         header
             .iter()
             .position(|h| *h == name)
-            .ok_or_else(|| anyhow::anyhow!("colorchecker.csv: no column `{name}`"))
+            .ok_or_else(|| ChartError::Column(name.to_owned()))
     };
     let (ni, ri, gi, bi) = (col("name")?, col("R_lin")?, col("G_lin")?, col("B_lin")?);
     for (k, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
-        let num = |i: usize| -> anyhow::Result<f64> {
-            f.get(i).and_then(|s| s.trim().parse().ok()).ok_or_else(|| {
-                anyhow::anyhow!("colorchecker.csv: line {}: bad number in column {i}", k + 2)
-            })
+        let num = |i: usize| -> Result<f64, ChartError> {
+            f.get(i)
+                .and_then(|s| s.trim().parse().ok())
+                .ok_or(ChartError::Number {
+                    line: k + 2,
+                    column: i,
+                })
         };
         // Cyan's red is slightly negative in linear sRGB: clamp to a small
         // positive reflectance (as the data README says).
         let rgb = [num(ri)?, num(gi)?, num(bi)?].map(|v| v.max(0.005));
         out.push((f.get(ni).unwrap_or(&"").to_string(), rgb));
     }
-    anyhow::ensure!(
-        out.len() == 24,
-        "colorchecker.csv: expected 24 patches, found {}",
-        out.len()
-    );
+    if out.len() != 24 {
+        return Err(ChartError::Patches(out.len()));
+    }
     Ok(out)
 }
 
