@@ -18,9 +18,19 @@ use std::fmt::Write as _;
 use std::sync::Arc;
 use std::time::Instant;
 
+/// What the benchmark films.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BenchShape {
+    /// A UV sphere: convex, nothing shadows anything.
+    Sphere,
+    /// `shapes::shader_ball`: a bowl around a core, concave.
+    ShaderBall,
+}
+
 #[derive(Clone, Debug)]
 pub struct BenchConfig {
     pub name: &'static str,
+    pub shape: BenchShape,
     pub atlas_size: u32,
     pub lights: usize,
     pub shadow_tile: u32,
@@ -37,6 +47,7 @@ impl BenchConfig {
     pub fn paper() -> Self {
         Self {
             name: "(i) paper",
+            shape: BenchShape::Sphere,
             atlas_size: 512,
             lights: 64,
             shadow_tile: 128,
@@ -52,6 +63,7 @@ impl BenchConfig {
     pub fn large() -> Self {
         Self {
             name: "(ii) large",
+            shape: BenchShape::Sphere,
             atlas_size: 2048,
             lights: 256,
             shadow_tile: 128,
@@ -60,6 +72,25 @@ impl BenchConfig {
             triangles: 100_000,
             frames: 5,
             cpu_frames: 1,
+        }
+    }
+}
+
+impl BenchConfig {
+    /// A real object's size: a concave shader ball of 55k triangles,
+    /// 512² atlas, 64 lights, a 1280×1024 observation camera.
+    pub fn object() -> Self {
+        Self {
+            name: "(iii) object",
+            shape: BenchShape::ShaderBall,
+            atlas_size: 512,
+            lights: 64,
+            shadow_tile: 128,
+            width: 1280,
+            height: 1024,
+            triangles: 55_000,
+            frames: 8,
+            cpu_frames: 3,
         }
     }
 }
@@ -136,7 +167,10 @@ struct Inputs {
 }
 
 fn inputs(cfg: &BenchConfig) -> Inputs {
-    let mesh = shapes::uv_sphere(shapes::sphere_segments_for(cfg.triangles));
+    let mesh = match cfg.shape {
+        BenchShape::Sphere => shapes::uv_sphere(shapes::sphere_segments_for(cfg.triangles)),
+        BenchShape::ShaderBall => shapes::shader_ball(cfg.triangles),
+    };
     let caster = RayCaster::new(&mesh);
     let f = cfg.width as f64 * 0.9;
     let camera = Calibration::pinhole(
@@ -280,6 +314,44 @@ pub fn run(
                 1e3 / per
             );
             cpu_ms = Some(per);
+            if ladder {
+                use crate::recon::LightingModel;
+                // Every rung on its own reconstruction: the setup (the
+                // rung's precomputation), the first frame, the rest.
+                for model in [
+                    LightingModel::Sh9,
+                    LightingModel::SunSh9,
+                    LightingModel::Lights,
+                    LightingModel::ShadowMaps,
+                    LightingModel::RayTraced,
+                    LightingModel::Environment,
+                ] {
+                    eprintln!("{}: CPU {} …", cfg.name, model.name());
+                    let t0 = Instant::now();
+                    let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
+                    cpu.set_lighting(model, 0)?;
+                    let setup = t0.elapsed().as_secs_f64() * 1e3;
+                    let t1 = Instant::now();
+                    cpu.process(&frame(&inp, 0));
+                    let first = t1.elapsed().as_secs_f64() * 1e3;
+                    let rest = cfg.cpu_frames.max(2) - 1;
+                    let t2 = Instant::now();
+                    for i in 1..=rest {
+                        cpu.process(&frame(&inp, i));
+                    }
+                    let m = t2.elapsed().as_secs_f64() * 1e3 / rest as f64;
+                    let _ = writeln!(
+                        out,
+                        "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps",
+                        model.name(),
+                        setup,
+                        first,
+                        setup + first,
+                        m,
+                        1e3 / m
+                    );
+                }
+            }
         }
         if with_gpu {
             let ctx = match GpuContext::new() {
@@ -354,17 +426,23 @@ pub fn run(
                     LightingModel::Environment,
                 ] {
                     gpu.set_profiling(false);
+                    let t0 = Instant::now();
                     gpu.set_lighting(model, 0)?;
+                    let setup = t0.elapsed().as_secs_f64() * 1e3;
+                    let t1 = Instant::now();
                     gpu.process(&frame(&inp, 0));
                     gpu.context().wait();
+                    let first = t1.elapsed().as_secs_f64() * 1e3;
                     let m = pipelined_millis(&mut gpu, &inp, cfg.frames);
                     let _ = writeln!(
                         out,
-                        "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time)",
+                        "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time; setup {:.1} ms, first frame {:.1} ms)",
                         model.name(),
                         m,
                         1e3 / m,
-                        m / per
+                        m / per,
+                        setup,
+                        first
                     );
                 }
             }
@@ -384,6 +462,7 @@ mod tests {
     fn bench_prints_every_row_with_finite_rates() {
         let tiny = BenchConfig {
             name: "tiny",
+            shape: BenchShape::ShaderBall,
             atlas_size: 64,
             lights: 8,
             shadow_tile: 32,
@@ -414,6 +493,24 @@ mod tests {
             fps
         };
         row("cpu (1 frames)");
+        for model in [
+            "sh9",
+            "sun-sh9",
+            "lights",
+            "shadow-maps",
+            "ray-traced",
+            "environment",
+        ] {
+            let line = table
+                .lines()
+                .find(|l| l.trim_start().starts_with(&format!("cpu {model} ")))
+                .unwrap_or_else(|| panic!("no cpu {model} row in\n{table}"));
+            assert!(
+                line.contains("setup") && line.contains("first fused"),
+                "{line}"
+            );
+            row(&format!("cpu {model} "));
+        }
         let placed_default = if GpuContext::new().unwrap().is_cpu_rasterizer() {
             "on the host"
         } else {

@@ -260,7 +260,12 @@ pub enum BenchConfigArg {
     Paper,
     /// (ii) 2048² atlas, 256 lights, 100k triangles, 640×480.
     Large,
+    /// (i) and (ii).
     Both,
+    /// (iii) a concave 55k-triangle shader ball, 512² atlas, 64 lights, 1280×1024.
+    Object,
+    /// (i), (ii) and (iii).
+    All,
 }
 
 #[derive(Debug, clap::Args)]
@@ -279,7 +284,9 @@ pub struct BenchArgs {
     /// Leave the GPU backend out.
     #[arg(long)]
     pub no_gpu: bool,
-    /// Also time the GPU's other lighting models (sh9, sun-sh9, lights, ray-traced, environment).
+    /// Also time every lighting model: on the CPU each rung's setup, first
+    /// frame and steady rate; on the GPU the other rungs (sh9, sun-sh9,
+    /// lights, ray-traced, environment) with their setup.
     #[arg(long)]
     pub ladder: bool,
 }
@@ -534,9 +541,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let mut configs = match args.config {
                 BenchConfigArg::Paper => vec![bench::BenchConfig::paper()],
                 BenchConfigArg::Large => vec![bench::BenchConfig::large()],
-                BenchConfigArg::Both => vec![
+                BenchConfigArg::Both => {
+                    vec![bench::BenchConfig::paper(), bench::BenchConfig::large()]
+                }
+                BenchConfigArg::Object => vec![bench::BenchConfig::object()],
+                BenchConfigArg::All => vec![
                     bench::BenchConfig::paper(),
                     bench::BenchConfig::large(),
+                    bench::BenchConfig::object(),
                 ],
             };
             for c in &mut configs {
