@@ -76,6 +76,10 @@ pub struct Report {
     /// reliability diagram's bins.
     #[serde(default)]
     pub uncertainty_calibration: Option<eval::UncertaintyCalibration>,
+    /// The same for the statistical part alone
+    /// (`uncertainty_statistical.exr`).
+    #[serde(default)]
+    pub statistical_uncertainty_calibration: Option<eval::UncertaintyCalibration>,
     /// Present where the capture describes chart patches.
     pub patches: Option<Vec<PatchRow>>,
     /// Adaptive lighting: each choice made, when and why.
@@ -678,6 +682,15 @@ pub fn reconstruct(
         )?),
         None => None,
     };
+    let statistical_uncertainty_calibration = match &truth {
+        Some(t) => Some(calibration_against(
+            mesh,
+            &atlases.albedo,
+            &atlases.statistical_uncertainty,
+            t,
+        )?),
+        None => None,
+    };
     if let Some(m) = &masking
         && m.max_fraction > MASKED_FRACTION_WARNING
     {
@@ -716,6 +729,7 @@ pub fn reconstruct(
         warnings,
         error,
         uncertainty_calibration,
+        statistical_uncertainty_calibration,
         patches,
         lighting_choices,
         environment_masked: masking,

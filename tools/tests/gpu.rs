@@ -711,6 +711,27 @@ fn gpu_bounces_match_the_cpu_and_remove_the_floor() {
         let (mc, mg) = (c.report.error.unwrap().mae, g.report.error.unwrap().mae);
         eprintln!("environment + {bounces}: mean |Δρ| gpu−cpu {d:.4}; MAE cpu {mc:.4} gpu {mg:.4}");
         assert!(d <= 0.01, "{bounces} bounces: mean |Δρ| {d}");
+        // The total σ (its systematic terms computed on the host for the
+        // GPU at readback) agrees too: within a tenth of its mean.
+        let ds = mean_abs_difference(&c.atlases.uncertainty, &g.atlases.uncertainty);
+        let mean_sigma = mean_abs_difference(
+            &c.atlases.uncertainty,
+            &rhocap_host::image::RgbaImage {
+                pixels: c
+                    .atlases
+                    .uncertainty
+                    .pixels
+                    .iter()
+                    .map(|p| [0.0, 0.0, 0.0, p[3]])
+                    .collect(),
+                ..c.atlases.uncertainty.clone()
+            },
+        );
+        eprintln!("environment + {bounces}: mean |Δσ| gpu−cpu {ds:.4} of mean σ {mean_sigma:.4}");
+        assert!(
+            ds <= 0.1 * mean_sigma,
+            "{bounces} bounces: mean |Δσ| {ds} of {mean_sigma}"
+        );
         if bounces == 0 {
             direct_only = mg;
         } else {

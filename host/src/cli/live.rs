@@ -156,6 +156,9 @@ fn write_snapshot(
     place("uncertainty.exr", &|p| {
         Ok(atlases.uncertainty.write_exr(p)?)
     })?;
+    place("uncertainty_statistical.exr", &|p| {
+        Ok(atlases.statistical_uncertainty.write_exr(p)?)
+    })?;
     place("confidence.exr", &|p| {
         Ok(atlases.confidence.write_exr(p)?)
     })?;

@@ -640,14 +640,26 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
     if let Some(glb) = &args.export {
         export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
     }
+    if let Some(view) = view {
+        view.finish(format!(
+            "{} frames, coverage {:.1} %; wrote {}",
+            r.frames_read,
+            r.coverage * 100.0,
+            args.out.display()
+        ))?;
+    }
     Ok(())
 }
 
 fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let read = |name: &str| crate::image::RgbaImage::read_exr(&args.out.join(name));
+    let uncertainty = read("uncertainty.exr")?;
     let atlases = crate::recon::Atlases {
         albedo: read("albedo.exr")?,
-        uncertainty: read("uncertainty.exr")?,
+        // Not exported; folders written before it existed lack the file.
+        statistical_uncertainty: read("uncertainty_statistical.exr")
+            .unwrap_or_else(|_| uncertainty.clone()),
+        uncertainty,
         confidence: read("confidence.exr")?,
     };
     let mesh_path = match &args.mesh {

@@ -439,6 +439,7 @@ mod tests {
         albedo.pixels[0] = [0.5, 0.25, 0.125, 1.0];
         Atlases {
             uncertainty: RgbaImage::new(w, h),
+            statistical_uncertainty: RgbaImage::new(w, h),
             confidence: RgbaImage::new(w, h),
             albedo,
         }

@@ -1,5 +1,7 @@
 //! Writing a reconstruction's results: `albedo.exr` (RGBA, the capture
-//! spec's output), `uncertainty.exr`, `confidence.exr` and `report.json`;
+//! spec's output), `uncertainty.exr` (the total σ),
+//! `uncertainty_statistical.exr` (its statistical part alone),
+//! `confidence.exr` and `report.json`;
 //! and, on request, the AR asset ([`gltf`]: a `.glb` with the mesh and the
 //! albedo texture, and the same texture as `albedo.png`).
 
@@ -33,6 +35,7 @@ pub enum OutputError {
 pub struct Written {
     pub albedo: PathBuf,
     pub uncertainty: PathBuf,
+    pub statistical_uncertainty: PathBuf,
     pub confidence: PathBuf,
     pub report: PathBuf,
     /// `replica.exr` and `replica.png`, when a replica was rendered.
@@ -47,6 +50,7 @@ pub fn write_outcome(out: &Path, outcome: &Outcome) -> Result<Written, OutputErr
     let w = Written {
         albedo: out.join("albedo.exr"),
         uncertainty: out.join("uncertainty.exr"),
+        statistical_uncertainty: out.join("uncertainty_statistical.exr"),
         confidence: out.join("confidence.exr"),
         report: out.join("report.json"),
         replica: outcome
@@ -56,6 +60,10 @@ pub fn write_outcome(out: &Path, outcome: &Outcome) -> Result<Written, OutputErr
     };
     outcome.atlases.albedo.write_exr(&w.albedo)?;
     outcome.atlases.uncertainty.write_exr(&w.uncertainty)?;
+    outcome
+        .atlases
+        .statistical_uncertainty
+        .write_exr(&w.statistical_uncertainty)?;
     outcome.atlases.confidence.write_exr(&w.confidence)?;
     if let (Some(img), Some((exr, png))) = (&outcome.replica, &w.replica) {
         img.write_exr(exr)?;

@@ -33,6 +33,10 @@ const PROBE_GRID: u32 = 32;
 const PROBE_BOUNCE_GRID: u32 = 16;
 const PROBE_SAMPLES: usize = 384;
 
+/// Width of the map the per-texel prediction's reference light is
+/// integrated at (see [`SceneProbe::texel_ratios`]).
+pub const REFERENCE_WIDTH: u32 = 128;
+
 /// Meshes up to this many face × vertex pairs get the exact convexity test;
 /// larger ones are judged by whether any probe texel sees the object.
 const EXACT_CONVEXITY_PAIRS: usize = 50_000_000;
@@ -162,10 +166,146 @@ impl SceneProbe {
         rungs: &[Rung],
     ) -> Analysis {
         let albedo = albedo.clamp(0.02, 1.0);
+        let lit = self.light(env, settings, albedo, rungs);
+        let tr = &self.transfer;
+        let y = luminance;
+        let reject = settings.reflectance.reject_above;
+        let predictions = rungs
+            .iter()
+            .map(|&rung| {
+                let (mut sum, mut n) = (0.0, 0usize);
+                for &i in &self.sample {
+                    let Some(k) = lit.ratio(self, rung, i) else {
+                        continue;
+                    };
+                    let rho = albedo * k;
+                    if rho > reject {
+                        continue;
+                    }
+                    sum += (rho.min(1.0) - albedo).abs();
+                    n += 1;
+                }
+                Prediction {
+                    rung,
+                    error: if n > 0 { sum / n as f64 } else { albedo },
+                }
+            })
+            .collect();
+
+        let unshadowed_total: f64 = self
+            .sample
+            .iter()
+            .map(|&i| {
+                let t = self.texel(i);
+                lit.weights
+                    .iter()
+                    .enumerate()
+                    .map(|(k, w)| {
+                        let d = envmap_direction(tr, k);
+                        luminance(*w) * t.normal.dot(d).max(0.0)
+                    })
+                    .sum::<f64>()
+            })
+            .sum();
+        let direct_total: f64 = self.sample.iter().map(|&i| y(lit.direct[i as usize])).sum();
+        let one_total: f64 = self.sample.iter().map(|&i| y(lit.one[i as usize])).sum();
+        let features = SceneFeatures {
+            convex: self.convex,
+            self_occlusion: if unshadowed_total > 0.0 {
+                (1.0 - direct_total / unshadowed_total).max(0.0)
+            } else {
+                0.0
+            },
+            sh9_residual: sh9_residual(env),
+            sun_fraction: lit.sun.as_ref().map_or(0.0, |s| s.fraction),
+            interreflection_fraction: if direct_total > 0.0 {
+                one_total / direct_total - 1.0
+            } else {
+                0.0
+            },
+            albedo,
+        };
+        Analysis {
+            features,
+            predictions,
+        }
+    }
+
+    /// Per probe texel (row-major over [`Self::atlas`], None where not
+    /// covered or where the rung's E is under the ratio's floor): the
+    /// factor k = E_exact/E_rung by which `rung` scales ρ under `env`
+    /// (ρ_t = k·ρ). The same prediction as [`Self::analyse`], at every
+    /// covered texel instead of a sample: the per-texel lighting term of the
+    /// uncertainty (`recon::uncertainty`). Here the exact light is also
+    /// corrected for the probe grid's own quadrature error: at each texel,
+    /// by the unshadowed irradiance from the map at up to
+    /// [`REFERENCE_WIDTH`] over the same from the probe grid (on a plane
+    /// lit by a sharp sky, the 32-wide grid alone is off by about as much
+    /// as the cheap rungs are).
+    pub fn texel_ratios(
+        &self,
+        env: &Environment,
+        settings: &Settings,
+        albedo: f64,
+        rung: Rung,
+    ) -> Vec<Option<f64>> {
+        use rayon::prelude::*;
+        let albedo = albedo.clamp(0.02, 1.0);
+        let lit = self.light(env, settings, albedo, &[rung]);
+        let tr = &self.transfer;
+        let texels = tr.texels();
+        let normals: Vec<glam::DVec3> = texels.iter().map(|&i| self.texel(i).normal).collect();
+        let fine = crate::lighting::sh::unshadowed_irradiance(env, &normals, REFERENCE_WIDTH);
+        let dirs: Vec<(glam::DVec3, f64)> = lit
+            .weights
+            .iter()
+            .enumerate()
+            .map(|(k, w)| (envmap_direction(tr, k), luminance(*w)))
+            .collect();
+        // The environment rung integrates its own grid: its reference is
+        // corrected from that grid's quadrature instead of the probe's.
+        let own_grid = (rung.model == LightingModel::Environment).then(|| {
+            crate::lighting::sh::unshadowed_irradiance(env, &normals, settings.env_grid.max(4))
+        });
+        let ratios: Vec<Option<f64>> = texels
+            .par_iter()
+            .enumerate()
+            .zip(normals.par_iter().zip(fine.par_iter()))
+            .map(|((k, &i), (n, f))| {
+                let coarse: f64 = match &own_grid {
+                    Some(g) => luminance(g[k]),
+                    None => dirs.iter().map(|(d, w)| w * n.dot(*d).max(0.0)).sum(),
+                };
+                let q = if coarse > 0.0 {
+                    luminance(*f) / coarse
+                } else {
+                    1.0
+                };
+                lit.ratio(self, rung, i).map(|k| k * q)
+            })
+            .collect();
+        let mut out = vec![None; self.atlas.texels.len()];
+        for (&i, r) in texels.iter().zip(ratios) {
+            out[i as usize] = r;
+        }
+        out
+    }
+
+    /// The probe's geometry atlas (its texels are [`Self::texel_ratios`]'s).
+    pub fn atlas(&self) -> &GeometryAtlas {
+        &self.atlas
+    }
+
+    fn texel(&self, i: u32) -> crate::scene::atlas::TexelGeometry {
+        self.atlas.texels[i as usize].expect("covered")
+    }
+
+    /// What every rung and the exact light need of `env`, once per analysis.
+    fn light(&self, env: &Environment, settings: &Settings, albedo: f64, rungs: &[Rung]) -> Lit {
         let tr = &self.transfer;
         let weights = tr.weights(&tr.grid_radiance(env));
         let n_atlas = self.atlas.texels.len();
-        // Exact direct light at every probe texel, then two bounces.
+        // Exact direct light at every probe texel, then three bounces.
         let mut direct = vec![[0.0; 3]; n_atlas];
         for &i in tr.texels() {
             let row = tr.row(i as usize).expect("traced");
@@ -186,9 +326,11 @@ impl SceneProbe {
         let one = bounce(&direct);
         let two = bounce(&one);
         let three = bounce(&two);
-        let y = |v: [f64; 3]| luminance(v);
-
-        let lights = extract_lights(env, settings.lights, settings.extractor);
+        let lights = if rungs.iter().any(|r| r.model.uses_lights()) {
+            extract_lights(env, settings.lights, settings.extractor)
+        } else {
+            Vec::new()
+        };
         let maps = rungs
             .iter()
             .any(|r| r.model == LightingModel::ShadowMaps)
@@ -201,126 +343,103 @@ impl SceneProbe {
                     settings.shadow_tile,
                 )
             });
-        let sh = Sh9::project(env);
         let sun = split_sun(env);
-        let sun_sky = sun.as_ref().map(|s| Sh9::project(&s.sky));
-
-        let texel = |i: u32| self.atlas.texels[i as usize].expect("covered");
-        let model_direct = |model: LightingModel, i: u32| -> f64 {
-            let t = texel(i);
-            match model {
-                LightingModel::Sh9 => y(sh.irradiance(t.normal)),
-                LightingModel::SunSh9 => match (&sun, &sun_sky) {
-                    (Some(s), Some(sky)) => {
-                        y(sky.irradiance(t.normal))
-                            + y(traced_irradiance(
-                                &self.caster,
-                                &t,
-                                std::slice::from_ref(&s.light),
-                            ))
-                    }
-                    _ => 0.0,
-                },
-                LightingModel::Lights => y(unshadowed(&t, &lights)),
-                LightingModel::ShadowMaps => {
-                    let maps = maps.as_ref().expect("rendered");
-                    lights
-                        .iter()
-                        .enumerate()
-                        .map(|(j, l)| {
-                            let f = l.cosine_factor(t.normal.dot(l.direction_world));
-                            if f <= 0.0 {
-                                0.0
-                            } else {
-                                luminance(l.irradiance)
-                                    * f
-                                    * maps.visibility_at_facet(
-                                        j,
-                                        l,
-                                        self.cones.get(t.triangle as usize),
-                                        t.position,
-                                        t.normal,
-                                    )
-                            }
-                        })
-                        .sum()
-                }
-                LightingModel::RayTraced => y(traced_irradiance(&self.caster, &t, &lights)),
-                LightingModel::Environment => y(direct[i as usize]),
-            }
-        };
         let max_e: f64 = weights.iter().map(|w| luminance(*w)).sum();
-        let floor = max_e * settings.reflectance.min_irradiance_fraction;
-        let reject = settings.reflectance.reject_above;
-        let predictions = rungs
-            .iter()
-            .map(|&rung| {
-                let (mut sum, mut n) = (0.0, 0usize);
-                for &i in &self.sample {
-                    let exact = y(three[i as usize]);
-                    // Bounces add what they would add to the exact direct light.
-                    let bounced = match rung.bounces {
-                        0 => direct[i as usize],
-                        1 => one[i as usize],
-                        2 => two[i as usize],
-                        _ => three[i as usize],
-                    };
-                    let added = y(bounced) - y(direct[i as usize]);
-                    let e = model_direct(rung.model, i) + added;
-                    if !(e > floor) {
-                        continue;
-                    }
-                    let rho = albedo * exact / e;
-                    if rho > reject {
-                        continue;
-                    }
-                    sum += (rho.min(1.0) - albedo).abs();
-                    n += 1;
-                }
-                Prediction {
-                    rung,
-                    error: if n > 0 { sum / n as f64 } else { albedo },
-                }
-            })
-            .collect();
+        Lit {
+            sh: Sh9::project(env),
+            sun_sky: sun.as_ref().map(|s| Sh9::project(&s.sky)),
+            sun,
+            lights,
+            maps,
+            floor: max_e * settings.reflectance.min_irradiance_fraction,
+            weights,
+            direct,
+            one,
+            two,
+            three,
+        }
+    }
+}
 
-        let unshadowed_total: f64 = self
-            .sample
-            .iter()
-            .map(|&i| {
-                let t = texel(i);
-                weights
+/// One environment as every rung and the exact reference light the probe.
+struct Lit {
+    weights: Vec<[f64; 3]>,
+    /// Exact direct irradiance per probe texel, then with 1, 2, 3 bounces.
+    direct: Vec<[f64; 3]>,
+    one: Vec<[f64; 3]>,
+    two: Vec<[f64; 3]>,
+    three: Vec<[f64; 3]>,
+    lights: Vec<crate::lighting::DirectionalLight>,
+    maps: Option<ShadowMaps>,
+    sh: Sh9,
+    sun: Option<crate::lighting::sun::Sun>,
+    sun_sky: Option<Sh9>,
+    /// The ratio's "E too small" floor.
+    floor: f64,
+}
+
+impl Lit {
+    /// The rung's direct irradiance (luminance) at probe texel `i`.
+    fn model_direct(&self, probe: &SceneProbe, model: LightingModel, i: u32) -> f64 {
+        let t = probe.texel(i);
+        let y = luminance;
+        match model {
+            LightingModel::Sh9 => y(self.sh.irradiance(t.normal)),
+            LightingModel::SunSh9 => match (&self.sun, &self.sun_sky) {
+                (Some(s), Some(sky)) => {
+                    y(sky.irradiance(t.normal))
+                        + y(traced_irradiance(
+                            &probe.caster,
+                            &t,
+                            std::slice::from_ref(&s.light),
+                        ))
+                }
+                _ => 0.0,
+            },
+            LightingModel::Lights => y(unshadowed(&t, &self.lights)),
+            LightingModel::ShadowMaps => {
+                let maps = self.maps.as_ref().expect("rendered");
+                self.lights
                     .iter()
                     .enumerate()
-                    .map(|(k, w)| {
-                        let d = envmap_direction(tr, k);
-                        luminance(*w) * t.normal.dot(d).max(0.0)
+                    .map(|(j, l)| {
+                        let f = l.cosine_factor(t.normal.dot(l.direction_world));
+                        if f <= 0.0 {
+                            0.0
+                        } else {
+                            luminance(l.irradiance)
+                                * f
+                                * maps.visibility_at_facet(
+                                    j,
+                                    l,
+                                    probe.cones.get(t.triangle as usize),
+                                    t.position,
+                                    t.normal,
+                                )
+                        }
                     })
-                    .sum::<f64>()
-            })
-            .sum();
-        let direct_total: f64 = self.sample.iter().map(|&i| y(direct[i as usize])).sum();
-        let one_total: f64 = self.sample.iter().map(|&i| y(one[i as usize])).sum();
-        let features = SceneFeatures {
-            convex: self.convex,
-            self_occlusion: if unshadowed_total > 0.0 {
-                (1.0 - direct_total / unshadowed_total).max(0.0)
-            } else {
-                0.0
-            },
-            sh9_residual: sh9_residual(env),
-            sun_fraction: sun.as_ref().map_or(0.0, |s| s.fraction),
-            interreflection_fraction: if direct_total > 0.0 {
-                one_total / direct_total - 1.0
-            } else {
-                0.0
-            },
-            albedo,
-        };
-        Analysis {
-            features,
-            predictions,
+                    .sum()
+            }
+            LightingModel::RayTraced => y(traced_irradiance(&probe.caster, &t, &self.lights)),
+            LightingModel::Environment => y(self.direct[i as usize]),
         }
+    }
+
+    /// E_exact/E_rung at probe texel `i` (None: E_rung under the floor).
+    fn ratio(&self, probe: &SceneProbe, rung: Rung, i: u32) -> Option<f64> {
+        let y = luminance;
+        let i_ = i as usize;
+        let exact = y(self.three[i_]);
+        // Bounces add what they would add to the exact direct light.
+        let bounced = match rung.bounces {
+            0 => self.direct[i_],
+            1 => self.one[i_],
+            2 => self.two[i_],
+            _ => self.three[i_],
+        };
+        let added = y(bounced) - y(self.direct[i_]);
+        let e = self.model_direct(probe, rung.model, i) + added;
+        (e > self.floor).then(|| exact / e)
     }
 }
 

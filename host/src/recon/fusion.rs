@@ -92,7 +92,10 @@ impl TexelAccumulator {
 }
 
 /// The output images of a set of per-texel accumulators (both backends
-/// end here: the GPU reads its accumulators back into the same type).
+/// end here: the GPU reads its accumulators back into the same type). The
+/// uncertainty is the statistical one widened for few samples, with the
+/// resolution term (`super::uncertainty`); the lighting term is the
+/// backend's to add.
 pub fn atlases_from_accumulators(
     width: u32,
     height: u32,
@@ -100,26 +103,47 @@ pub fn atlases_from_accumulators(
     rule: super::FusionRule,
 ) -> super::Atlases {
     let mut albedo = crate::image::RgbaImage::new(width, height);
-    let mut uncertainty = crate::image::RgbaImage::new(width, height);
+    let mut statistical = crate::image::RgbaImage::new(width, height);
     let mut confidence = crate::image::RgbaImage::new(width, height);
-    for (i, acc) in accumulators.iter().enumerate() {
+    let mut spreads: Vec<Option<super::uncertainty::TexelSpread>> =
+        (0..albedo.pixels.len()).map(|_| None).collect();
+    for (i, acc) in accumulators.iter().enumerate().take(spreads.len()) {
         if acc.count == 0 {
             continue;
         }
         let m = acc.mean.map(|v| v as f32);
         let se = acc.standard_error(rule).map(|v| v as f32);
         albedo.pixels[i] = [m[0], m[1], m[2], 1.0];
-        uncertainty.pixels[i] = [se[0], se[1], se[2], 1.0];
+        statistical.pixels[i] = [se[0], se[1], se[2], 1.0];
         confidence.pixels[i] = [
             acc.weight as f32,
             acc.count as f32,
             (acc.weight / acc.count as f64) as f32,
             1.0,
         ];
+        let n_eff = if acc.weight_squared > 0.0 {
+            (acc.weight * acc.weight / acc.weight_squared).max(1.0)
+        } else {
+            1.0
+        };
+        spreads[i] = Some(super::uncertainty::TexelSpread {
+            n_eff,
+            variance: acc.spread.map(|s| {
+                if acc.weight > 0.0 {
+                    (s / acc.weight).max(0.0)
+                } else {
+                    0.0
+                }
+            }),
+            mean_rule: rule == FusionRule::Mean,
+        });
     }
+    let uncertainty =
+        super::uncertainty::statistical_and_resolution(&albedo, &statistical, &spreads);
     super::Atlases {
         albedo,
         uncertainty,
+        statistical_uncertainty: statistical,
         confidence,
     }
 }

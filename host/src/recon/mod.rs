@@ -14,6 +14,7 @@ pub mod cpu;
 pub mod fusion;
 pub mod gpu;
 pub mod reflectance;
+pub mod uncertainty;
 
 use crate::image::{RgbImage, RgbaImage};
 use crate::lighting::{Environment, Extractor};
@@ -257,8 +258,14 @@ pub struct FrameStats {
 pub struct Atlases {
     /// ρ per channel; A = 1 where estimated, else 0 (and RGB 0).
     pub albedo: RgbaImage,
-    /// Standard error of the fused estimate per channel; A as albedo.
+    /// The total σ per channel: the statistical part widened for few
+    /// samples, with the resolution and lighting terms
+    /// (`uncertainty`, docs/uncertainty.md); A as albedo. What every
+    /// consumer reads.
     pub uncertainty: RgbaImage,
+    /// The statistical part alone: the standard error of the fused samples
+    /// per channel (`uncertainty_statistical.exr`); A as albedo.
+    pub statistical_uncertainty: RgbaImage,
     /// R = summed confidence, G = number of fused observations,
     /// B = mean confidence; A as albedo.
     pub confidence: RgbaImage,

@@ -44,6 +44,8 @@ pub struct CpuReconstruction {
     interreflection: Option<Interreflection>,
     /// Per facet, its unoccluded cone (the shadow-map model, as the GPU).
     cones: Option<Vec<crate::scene::UnoccludedCone>>,
+    /// The lighting term of the uncertainty (sampled frames' light).
+    systematic: super::uncertainty::SystematicLighting,
 }
 
 /// One frame's light, in the form the chosen model integrates.
@@ -106,6 +108,7 @@ impl CpuReconstruction {
         let geometry = GeometryAtlas::build(&mesh, settings.atlas_size, settings.atlas_size);
         let (object_centre, object_radius) = mesh.bounding_sphere();
         let texels = geometry.texels.len();
+        let systematic = super::uncertainty::SystematicLighting::new(&mesh);
         let mut me = Self {
             settings,
             mesh,
@@ -124,6 +127,7 @@ impl CpuReconstruction {
             transfer: None,
             interreflection: None,
             cones: None,
+            systematic,
         };
         me.prepare_model();
         me
@@ -321,6 +325,13 @@ impl CpuReconstruction {
 impl Reconstruction for CpuReconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
         let t0 = std::time::Instant::now();
+        self.systematic.observe(
+            frame.environment,
+            super::adaptive::Rung {
+                model: self.model,
+                bounces: self.bounces,
+            },
+        );
         let (light, max_irradiance, lights) = self.frame_light(frame.environment);
         let ctx = FrameContext::new(
             &frame.world_from_camera,
@@ -425,12 +436,14 @@ impl Reconstruction for CpuReconstruction {
     }
 
     fn atlases(&self) -> Atlases {
-        atlases_from_accumulators(
+        let mut atlases = atlases_from_accumulators(
             self.settings.atlas_size,
             self.settings.atlas_size,
             &self.accumulators,
             self.settings.fusion,
-        )
+        );
+        self.systematic.add_to(&mut atlases, &self.settings);
+        atlases
     }
 
     fn layout_texels(&self) -> usize {
@@ -438,7 +451,14 @@ impl Reconstruction for CpuReconstruction {
     }
 
     fn replica(&mut self) -> Option<crate::image::RgbImage> {
-        let albedo = self.atlases().albedo;
+        // The albedo alone: the uncertainty's lighting term is not needed.
+        let albedo = atlases_from_accumulators(
+            self.settings.atlas_size,
+            self.settings.atlas_size,
+            &self.accumulators,
+            self.settings.fusion,
+        )
+        .albedo;
         let this = &*self;
         let last = this.last.as_ref()?;
         let width = this.geometry.width;

@@ -87,6 +87,9 @@ pub struct GpuReconstruction {
     /// The last frame's environment, and whether its lights and shadow maps
     /// are on the device (the replica needs them whatever the model).
     last_environment: Option<(crate::lighting::Environment, bool)>,
+    /// The lighting term of the uncertainty, on the host (sampled frames'
+    /// light; computed at readback).
+    systematic: crate::recon::uncertainty::SystematicLighting,
     /// Where the frame's lights are extracted (Settings::light_extraction,
     /// resolved for this adapter).
     light_extraction: LightExtraction,
@@ -281,6 +284,7 @@ impl GpuReconstruction {
             model,
             environment: None,
             mesh: mesh.clone(),
+            systematic: crate::recon::uncertainty::SystematicLighting::new(mesh),
             last_environment: None,
             light_extraction,
         })
@@ -419,6 +423,13 @@ impl Reconstruction for GpuReconstruction {
         let mut enc = None;
         let fixed = self.fixed_lights.take();
         let model = self.model;
+        self.systematic.observe(
+            frame.environment,
+            crate::recon::adaptive::Rung {
+                model,
+                bounces: s.bounces,
+            },
+        );
         let mode = match model {
             LightingModel::Sh9 => irradiance::Mode::Sh9,
             LightingModel::SunSh9 => irradiance::Mode::SunSh9,
@@ -630,7 +641,11 @@ impl Reconstruction for GpuReconstruction {
     fn atlases(&self) -> Atlases {
         let n = self.settings.atlas_size;
         match self.fusion.read(&self.ctx) {
-            Ok(acc) => atlases_from_accumulators(n, n, &acc, self.settings.fusion),
+            Ok(acc) => {
+                let mut atlases = atlases_from_accumulators(n, n, &acc, self.settings.fusion);
+                self.systematic.add_to(&mut atlases, &self.settings);
+                atlases
+            }
             Err(e) => {
                 tracing::error!("{e}");
                 atlases_from_accumulators(n, n, &[], self.settings.fusion)
