@@ -27,6 +27,21 @@ fn private_runtime_dir() {
     }
 }
 
+/// The error and its causes, each said once: a cause whose text the
+/// message already holds (thiserror messages often include their source)
+/// is not repeated.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !text.contains(&c) {
+            text.push_str(": ");
+            text.push_str(&c);
+        }
+    }
+    text
+}
+
 fn main() -> std::process::ExitCode {
     private_runtime_dir();
     tracing_subscriber::fmt()
@@ -44,7 +59,7 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             std::process::ExitCode::FAILURE
         }
     }

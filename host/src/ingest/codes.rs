@@ -12,36 +12,68 @@
 
 use crate::image::RgbImage;
 use rhocap_shared::codes::{PixelRegion, codes_from_le_bytes, row_delta_decode};
-use rhocap_shared::wire::{CodesV1, ObservationFrameV2};
+use rhocap_shared::wire::{CodesV1, FrameValidationError, ObservationFrameV2};
+
+/// Why a frame of codes cannot become an image; each names what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum CodesError {
+    /// Beyond the caps of [`crate::image`] ("W×H is more than …").
+    #[error("{0}")]
+    TooLarge(String),
+    #[error(transparent)]
+    Header(#[from] FrameValidationError),
+    #[error("the codes do not decompress: {0}")]
+    Decompress(#[source] std::io::Error),
+    #[error(
+        "the codes decompress to {found} bytes, not the {expected} of a {width}x{height} region of {channels} channels"
+    )]
+    Length {
+        found: usize,
+        expected: usize,
+        width: u32,
+        height: u32,
+        channels: usize,
+    },
+    #[error("an odd number of code bytes")]
+    OddBytes,
+    #[error("pixel ({col}, {row}): code {code} is beyond the sensor response's {entries} entries")]
+    BeyondResponse {
+        col: u32,
+        row: u32,
+        code: u16,
+        entries: usize,
+    },
+    #[error("pixel ({col}, {row}): radiance × scale {scale} is not finite")]
+    NotFinite { col: u32, row: u32, scale: f32 },
+}
 
 /// The frame's radiance as a whole image (zero outside its region) and the
 /// region; errors name what is wrong.
 pub fn decode(
     frame: &ObservationFrameV2,
     radiance_per_code: &[f32],
-) -> Result<(RgbImage, PixelRegion), String> {
-    super::assembler::check_size(frame.width, frame.height)?;
-    let n = frame.validate().map_err(|e| e.to_string())?;
+) -> Result<(RgbImage, PixelRegion), CodesError> {
+    super::assembler::check_size(frame.width, frame.height).map_err(CodesError::TooLarge)?;
+    let n = frame.validate()?;
     let channels = frame.channels as usize;
     let region = frame.region;
     let bytes = match &frame.codes {
         CodesV1::U16 { bytes } => bytes.clone(),
         CodesV1::RowDeltaZstd { bytes } => {
-            let out = zstd::bulk::decompress(bytes, n * 2)
-                .map_err(|e| format!("the codes do not decompress: {e}"))?;
+            let out = zstd::bulk::decompress(bytes, n * 2).map_err(CodesError::Decompress)?;
             if out.len() != n * 2 {
-                return Err(format!(
-                    "the codes decompress to {} bytes, not the {} of a {}x{} region of {channels} channels",
-                    out.len(),
-                    n * 2,
-                    region.width,
-                    region.height
-                ));
+                return Err(CodesError::Length {
+                    found: out.len(),
+                    expected: n * 2,
+                    width: region.width,
+                    height: region.height,
+                    channels,
+                });
             }
             out
         }
     };
-    let mut codes = codes_from_le_bytes(&bytes).ok_or("an odd number of code bytes")?;
+    let mut codes = codes_from_le_bytes(&bytes).ok_or(CodesError::OddBytes)?;
     if matches!(frame.codes, CodesV1::RowDeltaZstd { .. }) {
         row_delta_decode(&mut codes, region.width as usize * channels, channels);
     }
@@ -55,18 +87,19 @@ pub fn decode(
         let mut rgb = [0.0f32; 3];
         for c in 0..3 {
             let code = px[if channels == 1 { 0 } else { c }];
-            let l = radiance_per_code.get(code as usize).ok_or_else(|| {
-                format!(
-                    "pixel ({col}, {row}): code {code} is beyond the sensor response's {} entries",
-                    radiance_per_code.len()
-                )
-            })?;
+            let l =
+                radiance_per_code
+                    .get(code as usize)
+                    .ok_or_else(|| CodesError::BeyondResponse {
+                        col,
+                        row,
+                        code,
+                        entries: radiance_per_code.len(),
+                    })?;
             rgb[c] = l * scale;
         }
         if !rgb.iter().all(|v| v.is_finite()) {
-            return Err(format!(
-                "pixel ({col}, {row}): radiance × scale {scale} is not finite"
-            ));
+            return Err(CodesError::NotFinite { col, row, scale });
         }
         img.pixels[(row * frame.width + col) as usize] = rgb;
     }
@@ -176,7 +209,7 @@ mod tests {
             ),
         ];
         for (f, want) in cases {
-            let e = decode(&f, &LUT).unwrap_err();
+            let e = decode(&f, &LUT).unwrap_err().to_string();
             assert!(e.contains(want), "{want:?} not in {e:?}");
         }
     }
@@ -191,6 +224,11 @@ mod tests {
             codes: CodesV1::RowDeltaZstd { bytes: bomb },
             ..frame(PixelRegion::whole(4, 3), 1, &[0; 12], true)
         };
-        assert!(decode(&f, &LUT).unwrap_err().contains("decompress"));
+        assert!(
+            decode(&f, &LUT)
+                .unwrap_err()
+                .to_string()
+                .contains("decompress")
+        );
     }
 }

@@ -30,8 +30,12 @@ pub const MAX_FRAME_BYTES: usize = 256 << 20;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingFileError {
-    #[error("{path}: {reason}")]
-    Io { path: PathBuf, reason: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("{path}: {source}")]
     Format {
         path: PathBuf,
@@ -67,9 +71,9 @@ fn pixels(img: &RgbImage) -> (PixelsV1, f32) {
 /// a per-frame exposure scale, as the agent sends them). Returns the frames
 /// written; bad frames are skipped as the reader would skip them.
 pub fn write_recording(capture: &Capture, path: &Path) -> Result<usize, RecordingFileError> {
-    let io = |e: std::io::Error| RecordingFileError::Io {
+    let io = |source: std::io::Error| RecordingFileError::Io {
         path: path.to_owned(),
-        reason: e.to_string(),
+        source,
     };
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
     out.write_all(&recording_header()).map_err(io)?;
@@ -177,9 +181,9 @@ pub fn recording_source(
     path: &Path,
     max_frames: Option<usize>,
 ) -> Result<FrameSource<'static>, RecordingFileError> {
-    let io = |e: std::io::Error| RecordingFileError::Io {
+    let io = |source: std::io::Error| RecordingFileError::Io {
         path: path.to_owned(),
-        reason: e.to_string(),
+        source,
     };
     let mut file = std::fs::File::open(path).map_err(io)?;
     let mut decoder = RecordingDecoder::new(MAX_FRAME_BYTES);
