@@ -653,9 +653,12 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
 
 fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let read = |name: &str| crate::image::RgbaImage::read_exr(&args.out.join(name));
+    // albedo.exr first: it is what an export is of, and what a folder
+    // without atlases is told it lacks.
+    let albedo = read("albedo.exr")?;
     let uncertainty = read("uncertainty.exr")?;
     let atlases = crate::recon::Atlases {
-        albedo: read("albedo.exr")?,
+        albedo,
         // Not exported; folders written before it existed lack the file.
         statistical_uncertainty: read("uncertainty_statistical.exr")
             .unwrap_or_else(|_| uncertainty.clone()),
