@@ -117,16 +117,17 @@ fn main() -> std::process::ExitCode {
                 markers: a.markers,
                 ..SynthOptions::new(a.scene)
             };
-            synthesize(&opts, &a.out).map(|s| {
-                println!(
-                    "wrote {} ({} frames, {} atlas texels with truth) in {:.1} s",
-                    s.capture.display(),
-                    s.frames,
-                    s.covered_texels,
-                    s.seconds
-                );
-            })
-            .map_err(anyhow::Error::from)
+            synthesize(&opts, &a.out)
+                .map(|s| {
+                    println!(
+                        "wrote {} ({} frames, {} atlas texels with truth) in {:.1} s",
+                        s.capture.display(),
+                        s.frames,
+                        s.covered_texels,
+                        s.seconds
+                    );
+                })
+                .map_err(anyhow::Error::from)
         }
         Command::Demo(a) => rhocap_tools::demo::run(&a),
         Command::Fuzz(a) => fuzz::run(&a)
