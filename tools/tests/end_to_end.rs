@@ -114,7 +114,9 @@ fn median_cut_is_a_working_second_extractor() {
 #[test]
 fn noise_and_pose_jitter_degrade_gracefully() {
     // With realistic sensor noise and tracker error the estimate is worse
-    // but still useful; the uncertainty output grows with the noise.
+    // but still useful; the statistical part of the uncertainty grows with
+    // the noise (the total adds terms that do not: edges, the lighting
+    // model).
     let clean = run(&options(SceneKind::Checker), Settings::default());
     let noisy_opts = SynthOptions {
         shot_noise_photons: Some(200.0),
@@ -132,7 +134,7 @@ fn noise_and_pose_jitter_degrade_gracefully() {
     );
     assert!(mn.mae < 0.05, "MAE {:.4}", mn.mae);
     let mean_se = |o: &Outcome| {
-        let px = &o.atlases.uncertainty.pixels;
+        let px = &o.atlases.statistical_uncertainty.pixels;
         px.iter()
             .filter(|p| p[3] > 0.0)
             .map(|p| p[1] as f64)
