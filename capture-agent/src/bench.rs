@@ -582,7 +582,7 @@ pub fn run(o: &BenchOptions) -> String {
         Err(e) => {
             // A representation that does not round-trip is a bug.
             print!("{out}");
-            eprintln!("wire budget: {e}");
+            tracing::warn!("wire budget: {e}");
             std::process::exit(1);
         }
     }

@@ -28,8 +28,8 @@ pub enum PipelineError {
     Mesh(#[from] crate::scene::MeshError),
     #[error(transparent)]
     Image(#[from] crate::image::ImageError),
-    #[error("{0}")]
-    Settings(String),
+    #[error("--atlas-size {0} is outside 1..=8192")]
+    AtlasSize(u32),
     #[error(transparent)]
     Eval(#[from] eval::EvalError),
     #[error(transparent)]
@@ -451,10 +451,7 @@ pub fn reconstruct(
         (None, _) => 512,
     };
     if !(1..=8192).contains(&settings.atlas_size) {
-        return Err(PipelineError::Settings(format!(
-            "--atlas-size {} is outside 1..=8192",
-            settings.atlas_size
-        )));
+        return Err(PipelineError::AtlasSize(settings.atlas_size));
     }
     let mut frames = frames;
     // Adaptive lighting: look at the first usable frame's light before the

@@ -265,8 +265,8 @@ pub fn stream(
                         match r.write(m.clone()) {
                             Ok(()) => recorded += 1,
                             Err(e) => {
-                                eprintln!(
-                                    "rhocap-agent: warning: {}: recording stopped: {e}",
+                                tracing::warn!(
+                                    "{}: recording stopped: {e}",
                                     r.path.display()
                                 );
                                 *recorder = None;
@@ -296,8 +296,8 @@ pub fn stream(
                                 Ok(p) => p,
                                 Err(e) => {
                                     failed += 1;
-                                    eprintln!(
-                                        "rhocap-agent: warning: {source_name}: {e}; frame skipped"
+                                    tracing::warn!(
+                                        "{source_name}: {e}; frame skipped"
                                     );
                                     continue;
                                 }
@@ -330,14 +330,14 @@ pub fn stream(
                             Ok(TrackOutcome::Rejected { reason })
                                 if t.stats.rejected <= MAX_POSE_WARNINGS =>
                             {
-                                eprintln!(
-                                    "rhocap-agent: warning: {source_name}: observation frame {frame_index}: no pose: {reason}"
+                                tracing::warn!(
+                                    "{source_name}: observation frame {frame_index}: no pose: {reason}"
                                 )
                             }
                             Ok(TrackOutcome::Rejected { .. }) => {}
                             Ok(TrackOutcome::NoMarkers { .. }) => {}
-                            Err(e) => eprintln!(
-                                "rhocap-agent: warning: {source_name}: observation frame {frame_index}: {e}"
+                            Err(e) => tracing::warn!(
+                                "{source_name}: observation frame {frame_index}: {e}"
                             ),
                         }
                     }
@@ -345,7 +345,7 @@ pub fn stream(
                         Ok(m) => m,
                         Err(e) => {
                             failed += 1;
-                            eprintln!("rhocap-agent: warning: {source_name}: {e}; frame skipped");
+                            tracing::warn!("{source_name}: {e}; frame skipped");
                             continue;
                         }
                     };
@@ -355,7 +355,7 @@ pub fn stream(
                 if let Some(mut r) = recorder {
                     let ok = r.write(Message::ByeV1).and_then(|()| r.out.flush());
                     if let Err(e) = ok {
-                        eprintln!("rhocap-agent: warning: {}: {e}", r.path.display());
+                        tracing::warn!("{}: {e}", r.path.display());
                     }
                 }
                 queue.close();
@@ -415,8 +415,8 @@ impl Link<'_> {
     }
 
     fn lost(&mut self, e: &std::io::Error) {
-        eprintln!(
-            "rhocap-agent: {}: link lost ({e}); reconnecting",
+        tracing::info!(
+            "{}: link lost ({e}); reconnecting",
             self.transport.describe()
         );
         self.writer = None;
@@ -493,8 +493,8 @@ fn send_loop(
                         ok = false;
                     }
                     if ok {
-                        eprintln!(
-                            "rhocap-agent: {}: connected{}",
+                        tracing::info!(
+                            "{}: connected{}",
                             link.transport.describe(),
                             if link.ever_connected { " again" } else { "" }
                         );

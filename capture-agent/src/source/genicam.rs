@@ -211,8 +211,8 @@ mod device {
                 std::thread::Builder::new()
                     .name("rhocap-aravis".into())
                     .spawn(move || {
-                        let opened = open_camera(&name, &device, pixel_format.as_deref())
-                            .and_then(|o| {
+                        let opened =
+                            open_camera(&name, &device, pixel_format.as_deref()).and_then(|o| {
                                 // Refused at open, not at the first frame.
                                 let first = per_frame
                                     .map(|unit| read_exposure(&o.camera, unit))
@@ -257,16 +257,16 @@ mod device {
                             if let Some(last) = last_id
                                 && id > last + 1
                             {
-                                eprintln!(
-                                    "rhocap-agent: warning: {name}: {} frames never arrived (before frame {id})",
+                                tracing::warn!(
+                                    "{name}: {} frames never arrived (before frame {id})",
                                     id - last - 1
                                 );
                             }
                             last_id = Some(id);
                             if status != aravis::BufferStatus::Success {
                                 // A damaged frame (lost packets): said, then the next one.
-                                eprintln!(
-                                    "rhocap-agent: warning: {name}: frame {id} arrived damaged ({status:?}); skipped"
+                                tracing::warn!(
+                                    "{name}: frame {id} arrived damaged ({status:?}); skipped"
                                 );
                                 failed_in_a_row += 1;
                                 o.stream.push_buffer(buf);
@@ -293,8 +293,8 @@ mod device {
                             if let Some(unit) = per_frame {
                                 match read_exposure(&o.camera, unit) {
                                     Ok(e) => last_exposure = Some(e),
-                                    Err(e) => eprintln!(
-                                        "rhocap-agent: warning: {name}: frame {id}: {e}; the last exposure is used"
+                                    Err(e) => tracing::warn!(
+                                        "{name}: frame {id}: {e}; the last exposure is used"
                                     ),
                                 }
                             }

@@ -206,8 +206,8 @@ impl MergedSource {
             times.iter().max().copied().unwrap_or(0),
         );
         if hi - lo > CLOCK_OFFSET_WARNING_MICROS {
-            eprintln!(
-                "rhocap-agent: warning: {}: the sources' first items are {:.0} s apart; frames are paired by capture time, so the sources must share a clock",
+            tracing::warn!(
+                "{}: the sources' first items are {:.0} s apart; frames are paired by capture time, so the sources must share a clock",
                 self.name,
                 (hi - lo) as f64 * 1e-6
             );

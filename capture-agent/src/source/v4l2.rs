@@ -193,9 +193,10 @@ mod device {
             if let Some(gain) = self.per_frame_gain {
                 match read_exposure(&self._device, gain) {
                     Ok(e) => self.last_exposure = Some(e),
-                    Err(e) => eprintln!(
-                        "rhocap-agent: warning: {}: frame {}: {e}; the last exposure is used",
-                        self.name, meta.sequence
+                    Err(e) => tracing::warn!(
+                        "{}: frame {}: {e}; the last exposure is used",
+                        self.name,
+                        meta.sequence
                     ),
                 }
             }
