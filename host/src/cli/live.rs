@@ -418,12 +418,15 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         super::export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
     }
     if let Some(view) = view {
-        view.finish(format!(
-            "{} frames, coverage {:.1} %; ended: {}",
-            r.frames_read,
-            r.coverage * 100.0,
-            c.ended.as_deref().unwrap_or("?")
-        ))?;
+        view.finish(
+            format!(
+                "{} frames, coverage {:.1} %; ended: {}",
+                r.frames_read,
+                r.coverage * 100.0,
+                c.ended.as_deref().unwrap_or("?")
+            ),
+            &outcome,
+        )?;
     }
     Ok(())
 }

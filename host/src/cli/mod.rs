@@ -78,9 +78,14 @@ pub struct ViewSession {
 }
 
 impl ViewSession {
-    /// Tells the window the run is over and waits for it to be closed.
-    pub fn finish(self, summary: String) -> anyhow::Result<()> {
-        self.finisher.finished(summary);
+    /// Tells the window the run is over (with the final atlases) and waits
+    /// for it to be closed.
+    pub fn finish(self, summary: String, outcome: &pipeline::Outcome) -> anyhow::Result<()> {
+        self.finisher.finished(
+            summary,
+            outcome.report.frames_read,
+            Some(outcome.atlases.clone()),
+        );
         if !self.closes_itself {
             crate::say!("the outputs are written; close the window to exit");
         }
@@ -641,12 +646,15 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
         export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
     }
     if let Some(view) = view {
-        view.finish(format!(
-            "{} frames, coverage {:.1} %; wrote {}",
-            r.frames_read,
-            r.coverage * 100.0,
-            args.out.display()
-        ))?;
+        view.finish(
+            format!(
+                "{} frames, coverage {:.1} %; wrote {}",
+                r.frames_read,
+                r.coverage * 100.0,
+                args.out.display()
+            ),
+            &outcome,
+        )?;
     }
     Ok(())
 }

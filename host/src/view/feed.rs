@@ -66,8 +66,13 @@ impl ViewFrame {
 #[derive(Clone, Debug)]
 pub enum ViewEvent {
     Frame(FrameRecord),
-    /// The run is over: one line that says how it ended.
-    Finished(String),
+    /// The run is over: one line that says how it ended, and the final
+    /// atlases (the window may have skipped the last frames' snapshots).
+    Finished {
+        summary: String,
+        frames_read: usize,
+        atlases: Option<Box<Atlases>>,
+    },
 }
 
 /// Frame records the window may lag behind by before new ones are dropped
@@ -140,11 +145,6 @@ pub fn channel(inner: &mut dyn Progress, lockstep: bool) -> (ViewFeed<'_>, ViewR
 }
 
 impl ViewFeed<'_> {
-    /// Tells the window the run is over.
-    pub fn finished(&self, summary: String) {
-        self.finisher().finished(summary);
-    }
-
     /// What tells the window the run is over, once the feed is gone.
     pub fn finisher(&self) -> Finisher {
         Finisher(self.events.clone())
@@ -156,9 +156,13 @@ impl ViewFeed<'_> {
 pub struct Finisher(SyncSender<ViewEvent>);
 
 impl Finisher {
-    pub fn finished(&self, summary: String) {
+    pub fn finished(&self, summary: String, frames_read: usize, atlases: Option<Atlases>) {
         // A closed window has nothing to be told.
-        let _ = self.0.try_send(ViewEvent::Finished(summary));
+        let _ = self.0.try_send(ViewEvent::Finished {
+            summary,
+            frames_read,
+            atlases: atlases.map(Box::new),
+        });
     }
 }
 
@@ -232,11 +236,14 @@ mod tests {
             feed.frame(i + 1, i, Ok(&FrameStats::default()));
         }
         feed.frame(4, 3, Err("bad pose"));
-        feed.finished("done".into());
+        feed.finisher().finished("done".into(), 3, None);
         let events: Vec<ViewEvent> = rx.events.try_iter().collect();
         assert_eq!(events.len(), 5);
         assert!(matches!(&events[3], ViewEvent::Frame(r) if r.stats == Err("bad pose".into())));
-        assert!(matches!(&events[4], ViewEvent::Finished(s) if s == "done"));
+        assert!(matches!(
+            &events[4],
+            ViewEvent::Finished { summary, frames_read: 3, atlases: None } if summary == "done"
+        ));
     }
 
     #[test]

@@ -105,6 +105,10 @@ pub(super) struct App {
     records: Vec<FrameRecord>,
     points: Vec<AtlasPoint>,
     finished: Option<String>,
+    /// The run's final atlases, shown once every snapshot has been.
+    final_atlases: Option<(usize, Box<crate::recon::Atlases>)>,
+    /// The snapshot shown last (the final atlases are shown over it).
+    last_frame: Option<Box<ViewFrame>>,
     shots: Option<Screenshots>,
     /// Where each panel's picture was drawn last, in physical pixels.
     layout: BTreeMap<&'static str, egui::Rect>,
@@ -154,6 +158,8 @@ impl App {
             records: Vec::new(),
             points: Vec::new(),
             finished: None,
+            final_atlases: None,
+            last_frame: None,
             shots,
             layout: BTreeMap::new(),
             status_lines: Vec::new(),
@@ -173,7 +179,14 @@ impl App {
         for e in self.rx.events.try_iter() {
             match e {
                 ViewEvent::Frame(r) => self.records.push(r),
-                ViewEvent::Finished(s) => self.finished = Some(s),
+                ViewEvent::Finished {
+                    summary,
+                    frames_read,
+                    atlases,
+                } => {
+                    self.finished = Some(summary);
+                    self.final_atlases = atlases.map(|a| (frames_read, a));
+                }
             }
         }
         if !self.may_take_snapshot() {
@@ -182,6 +195,7 @@ impl App {
         match self.rx.snapshots.try_recv() {
             Ok(frame) => {
                 self.show(ctx, render, &frame);
+                self.last_frame = Some(frame);
                 self.rx.wanted.store(true, Ordering::Release);
                 if let Some(s) = &mut self.shots
                     && matches!(s.state, Shot::First)
@@ -190,7 +204,18 @@ impl App {
                 }
             }
             Err(TryRecvError::Empty | TryRecvError::Disconnected) => {
-                // The run is over and its last snapshot is shown.
+                // Every snapshot is shown: the final atlases go over the
+                // last one (a window that was behind skipped the last
+                // frames' snapshots).
+                if let (Some((frames_read, atlases)), Some(last)) =
+                    (self.final_atlases.take(), self.last_frame.as_ref())
+                {
+                    let mut f = (**last).clone();
+                    f.frames_read = frames_read;
+                    f.atlases = *atlases;
+                    self.show(ctx, render, &f);
+                }
+                // The run is over and its last state is shown.
                 if let Some(s) = &mut self.shots
                     && matches!(s.state, Shot::Running)
                     && self.finished.is_some()
