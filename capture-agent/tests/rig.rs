@@ -2,6 +2,7 @@
 //! replayed cameras streamed with each camera's own calibration and role,
 //! and `rhocap-agent check` on replay rigs. No device is needed.
 
+use rhocap_agent::link::queue::QueueLimits;
 use rhocap_agent::link::stream::{StreamOptions, stream};
 use rhocap_agent::link::transport::MemoryTransport;
 use rhocap_agent::rig::Rig;
@@ -526,13 +527,17 @@ fn a_rig_of_two_replays_streams_each_cameras_own_frames_and_calibration() {
     let rig = Rig::load(&write_rig(dir.path(), GOOD)).unwrap();
     let source = rig.open(Pace::AsFastAsPossible).unwrap();
     let mut t = MemoryTransport::default();
-    let summary = stream(
-        source,
-        &mut t,
-        &StreamOptions::default(),
-        &AtomicBool::new(false),
-    )
-    .unwrap();
+    // Queues longer than the replay: the replay runs as fast as it reads,
+    // and nothing may be shed however the threads are scheduled.
+    let options = StreamOptions {
+        limits: QueueLimits {
+            max_observation_frames: 4 * FRAMES as usize,
+            max_light_frames: 4 * FRAMES as usize,
+            ..QueueLimits::default()
+        },
+        ..StreamOptions::default()
+    };
+    let summary = stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap();
     assert!(summary.source_error.is_none(), "{:?}", summary.source_error);
     let bytes = t.with(|s| s.connections[0].clone());
     let mut dec = FrameDecoder::new(64 << 20);
