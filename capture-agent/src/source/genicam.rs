@@ -254,15 +254,19 @@ mod device {
                             // packet leaves no buffer, only a gap (a wrap
                             // of GigE Vision 1's 16-bit ids is not one).
                             let id = buf.frame_id();
-                            if let Some(last) = last_id
-                                && id > last + 1
-                            {
-                                tracing::warn!(
-                                    "{name}: {} frames never arrived (before frame {id})",
-                                    id - last - 1
-                                );
+                            // A buffer the stream cleared was never filled:
+                            // its id (0) says nothing about a gap.
+                            if status != aravis::BufferStatus::Cleared {
+                                if let Some(last) = last_id
+                                    && id > last + 1
+                                {
+                                    tracing::warn!(
+                                        "{name}: {} frames never arrived (before frame {id})",
+                                        id - last - 1
+                                    );
+                                }
+                                last_id = Some(id);
                             }
-                            last_id = Some(id);
                             if status != aravis::BufferStatus::Success {
                                 // A damaged frame (lost packets): said, then the next one.
                                 tracing::warn!(
