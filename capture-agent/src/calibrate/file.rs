@@ -37,6 +37,10 @@ pub enum CalibrationFileError {
 /// The calibration in a file, as `--calibration` reads it (the fields are
 /// not validated here: the host validates every calibration it receives).
 pub fn read_calibration(path: &Path) -> Result<Calibration, CalibrationFileError> {
+    read_json(path)
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, CalibrationFileError> {
     let text = std::fs::read_to_string(path).map_err(|error| CalibrationFileError::Read {
         path: path.to_owned(),
         error,
@@ -57,14 +61,7 @@ pub struct CalibrationFile {
 
 /// The report in a file the calibration command wrote.
 pub fn read_calibration_file(path: &Path) -> Result<CalibrationFile, CalibrationFileError> {
-    let text = std::fs::read_to_string(path).map_err(|error| CalibrationFileError::Read {
-        path: path.to_owned(),
-        error,
-    })?;
-    serde_json::from_str(&text).map_err(|error| CalibrationFileError::Parse {
-        path: path.to_owned(),
-        error,
-    })
+    read_json(path)
 }
 
 pub fn write_calibration_file(
