@@ -28,6 +28,11 @@ fn colour(c: [u8; 3]) -> egui::Color32 {
 /// texture upload and the 3-D pass are in the frame that is captured.
 const SETTLE_FRAMES: u32 = 3;
 
+/// The least time between two snapshots the window asks for: each costs
+/// the frame loop an atlas readback (and, for the total σ, the lighting
+/// term), so the window asks a few times a second, not at every repaint.
+const SNAPSHOT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(250);
+
 /// A point of the plots that needs the atlases (taken at snapshots).
 #[derive(Clone, Copy, Debug)]
 struct AtlasPoint {
@@ -115,6 +120,9 @@ pub(super) struct App {
     /// The status lines drawn last (into layout.json with the screenshots).
     status_lines: Vec<String>,
     failures: Vec<String>,
+    /// When the window took its last snapshot; it asks for the next one
+    /// [`SNAPSHOT_INTERVAL`] later.
+    taken_at: Option<std::time::Instant>,
 }
 
 impl App {
@@ -164,6 +172,7 @@ impl App {
             layout: BTreeMap::new(),
             status_lines: Vec::new(),
             failures: Vec::new(),
+            taken_at: None,
         })
     }
 
@@ -192,11 +201,20 @@ impl App {
         if !self.may_take_snapshot() {
             return;
         }
+        // Ask for the next snapshot once the interval is over (the lockstep
+        // of --screenshots hands over every frame regardless).
+        if self
+            .taken_at
+            .is_some_and(|t| t.elapsed() >= SNAPSHOT_INTERVAL)
+        {
+            self.taken_at = None;
+            self.rx.wanted.store(true, Ordering::Release);
+        }
         match self.rx.snapshots.try_recv() {
             Ok(frame) => {
                 self.show(ctx, render, &frame);
                 self.last_frame = Some(frame);
-                self.rx.wanted.store(true, Ordering::Release);
+                self.taken_at = Some(std::time::Instant::now());
                 if let Some(s) = &mut self.shots
                     && matches!(s.state, Shot::First)
                 {
