@@ -294,6 +294,10 @@ pub fn start_live_tcp(extra: &[&std::ffi::OsStr]) -> (Running, u16) {
 pub struct ProxyFaults {
     /// Close the first connection (both sides) after forwarding this many bytes.
     pub cut_first_after_bytes: Option<usize>,
+    /// Forward the agent's second connection to the host only after
+    /// [`TcpProxy::release_second`]: a test orders the host's two
+    /// connections by an event of its choice, not by a race.
+    pub hold_second: bool,
 }
 
 /// A loopback TCP proxy between the agent and `rhocap live`, accepting
@@ -302,6 +306,7 @@ pub struct ProxyFaults {
 pub struct TcpProxy {
     pub port: u16,
     pub connections: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    release: std::sync::mpsc::SyncSender<()>,
 }
 
 impl TcpProxy {
@@ -312,13 +317,32 @@ impl TcpProxy {
         let port = listener.local_addr().unwrap().port();
         let connections = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let count = connections.clone();
+        let (release, released) = std::sync::mpsc::sync_channel::<()>(1);
+        let mut released = Some(released);
         std::thread::spawn(move || {
             for incoming in listener.incoming() {
-                let Ok(mut from) = incoming else { continue };
-                let Ok(mut to) = std::net::TcpStream::connect(("127.0.0.1", target_port)) else {
-                    continue;
+                let mut from = match incoming {
+                    Ok(s) => s,
+                    Err(e) => {
+                        eprintln!("proxy: accept: {e}");
+                        continue;
+                    }
                 };
                 let n = count.fetch_add(1, Ordering::SeqCst);
+                if n == 1
+                    && faults.hold_second
+                    && let Some(r) = released.take()
+                {
+                    // A dropped proxy releases it too.
+                    let _ = r.recv();
+                }
+                let mut to = match std::net::TcpStream::connect(("127.0.0.1", target_port)) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        eprintln!("proxy: connecting to the host: {e}");
+                        continue;
+                    }
+                };
                 let cut = if n == 0 {
                     faults.cut_first_after_bytes
                 } else {
@@ -327,29 +351,40 @@ impl TcpProxy {
                 std::thread::spawn(move || {
                     let mut buf = vec![0u8; 16 << 10];
                     let mut carried = 0usize;
-                    loop {
+                    let why = loop {
                         let want = match cut {
                             Some(c) => buf.len().min(c - carried),
                             None => buf.len(),
                         };
                         let k = match from.read(&mut buf[..want.max(1)]) {
-                            Ok(0) | Err(_) => break,
+                            Ok(0) => break "the agent closed".to_string(),
+                            Err(e) => break format!("reading the agent: {e}"),
                             Ok(k) => k,
                         };
-                        if to.write_all(&buf[..k]).is_err() {
-                            break;
+                        if let Err(e) = to.write_all(&buf[..k]) {
+                            break format!("writing to the host: {e}");
                         }
                         carried += k;
                         if cut.is_some_and(|c| carried >= c) {
-                            break;
+                            break "cut".to_string();
                         }
-                    }
+                    };
+                    eprintln!("proxy: connection {n} ended after {carried} bytes: {why}");
                     let _ = from.shutdown(std::net::Shutdown::Both);
                     let _ = to.shutdown(std::net::Shutdown::Both);
                 });
             }
         });
-        Self { port, connections }
+        Self {
+            port,
+            connections,
+            release,
+        }
+    }
+
+    /// Lets the held second connection through to the host.
+    pub fn release_second(&self) {
+        let _ = self.release.try_send(());
     }
 }
 

@@ -172,10 +172,14 @@ fn live_link_cut_mid_frame_then_the_agent_reconnects() {
     let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
     // Cut inside the second observation frame (frames are ~0.5 MB).
     let size = std::fs::metadata(&s.rec).unwrap().len() as usize;
+    // The agent's second connection reaches the host only once the host has
+    // taken the first: accepted together, which handshake ended first (and
+    // so what is counted) would be a race.
     let proxy = TcpProxy::start(
         port,
         ProxyFaults {
             cut_first_after_bytes: Some(size / 4 + 1234),
+            hold_second: true,
         },
     );
     let ag = agent(
@@ -183,25 +187,30 @@ fn live_link_cut_mid_frame_then_the_agent_reconnects() {
         &["--tcp", &format!("127.0.0.1:{}", proxy.port)],
         &LOSSLESS,
     );
+    live.wait_for_line("agent connected", WAIT);
+    proxy.release_second();
     let (_, agent_err) = finish_ok(ag, "agent");
+    let (stdout, stderr) = finish_ok(live, "rhocap live");
+    let l = json(&out.join("live.json"));
+    // Everything both sides said, for any assertion that fails.
+    let told = format!("agent:\n{agent_err}\nhost:\n{stderr}\nlink: {l}");
     assert!(
         agent_err.contains("link lost") && agent_err.contains("connected again"),
-        "{agent_err}"
+        "{told}"
     );
-    assert!(agent_err.contains("1 reconnects"), "{agent_err}");
-    let (stdout, stderr) = finish_ok(live, "rhocap live");
+    assert!(agent_err.contains("1 reconnects"), "{told}");
     assert!(
         stderr.contains("waiting for the agent to reconnect"),
-        "{stderr}"
+        "{told}"
     );
     assert_eq!(
         proxy.connections.load(std::sync::atomic::Ordering::SeqCst),
-        2
+        2,
+        "{told}"
     );
-    let l = json(&out.join("live.json"));
-    assert_eq!(l["connections"], 2);
-    assert_eq!(l["connections_cut_mid_frame"], 1, "{l}");
-    assert_eq!(l["agent"]["reconnects"], 1);
+    assert_eq!(l["connections"], 2, "{told}");
+    assert_eq!(l["connections_cut_mid_frame"], 1, "{told}");
+    assert_eq!(l["agent"]["reconnects"], 1, "{told}");
     let read = json(&out.join("report.json"))["frames_read"]
         .as_u64()
         .unwrap();

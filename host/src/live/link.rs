@@ -92,6 +92,9 @@ pub struct LinkCounters {
     pub records_rejected: u64,
     /// Connections of the owner replaced by its newer one (the old was likely half-open).
     pub connections_replaced: u64,
+    /// Connections of the owner that passed their handshake after a newer
+    /// one had joined (both were accepted at once): closed, never replacing it.
+    pub connections_stale: u64,
     /// The agent's name (control characters removed, shortened).
     pub agent_name: Option<String>,
     /// The agent's latest counters (its drops).
@@ -160,6 +163,9 @@ pub struct StreamDecoder {
     owner: Option<Option<u64>>,
     /// A stranger's hello came last on this connection: drop until the owner's.
     refusing: bool,
+    /// The sequence number of the newest connection's hello: the agent
+    /// numbers what it writes across connections, so it orders them.
+    newest_hello_seq: Option<u32>,
 }
 
 impl std::fmt::Debug for StreamDecoder {
@@ -178,6 +184,7 @@ impl StreamDecoder {
             warned_version: false,
             owner: None,
             refusing: false,
+            newest_hello_seq: None,
         }
     }
 
@@ -264,6 +271,20 @@ impl StreamDecoder {
             }
             on_message(env);
         }
+    }
+
+    /// Whether a connection whose hello has sequence number `seq` is newer
+    /// than every one taken so far (and if so it is now the newest). Two
+    /// connections accepted together finish their handshakes in either
+    /// order; the older must not replace the newer.
+    pub fn is_newest_connection(&mut self, seq: u32) -> bool {
+        let newer = self
+            .newest_hello_seq
+            .is_none_or(|n| (seq.wrapping_sub(n) as i32) > 0);
+        if newer {
+            self.newest_hello_seq = Some(seq);
+        }
+        newer
     }
 
     /// A connection ended: a partial frame is dropped (and counted), the
@@ -448,6 +469,8 @@ impl Conn {
 struct Admitted {
     conn: Conn,
     hello: HelloV2,
+    /// The hello envelope's sequence number (orders the agent's connections).
+    hello_seq: u32,
     /// Everything it sent so far (the hello included), for the decoder.
     plaintext: Vec<u8>,
 }
@@ -467,7 +490,7 @@ fn admit(
     counters: &Mutex<LinkCounters>,
     stop: &AtomicBool,
     evicted: &AtomicBool,
-) -> Result<(HelloV2, Vec<u8>), Refusal> {
+) -> Result<(HelloV2, u32, Vec<u8>), Refusal> {
     let t0 = Instant::now();
     let mut probe = FrameDecoder::new(MAX_BYTES_BEFORE_HELLO);
     let mut plaintext = Vec::new();
@@ -504,7 +527,7 @@ fn admit(
             None => {}
             Some(Ok(env)) => {
                 return match env.message.hello() {
-                    Some(hello) => Ok((hello, plaintext)),
+                    Some(hello) => Ok((hello, env.seq, plaintext)),
                     None => Err(Refusal::NoHello("its first message was not a hello".into())),
                 };
             }
@@ -571,9 +594,10 @@ fn accept_loop(
                 // Counted before the connection closes (when it is refused).
                 match result {
                     // The session takes it (or has ended).
-                    Ok((hello, plaintext)) => drop(admitted.send(Admitted {
+                    Ok((hello, hello_seq, plaintext)) => drop(admitted.send(Admitted {
                         conn,
                         hello,
+                        hello_seq,
                         plaintext,
                     })),
                     Err(Refusal::HandshakeFailed) => {
@@ -781,6 +805,13 @@ fn take_over(
             c.warn(w);
             return Flow::Go;
         }
+        if !decoder.is_newest_connection(a.hello_seq) {
+            c.connections_stale += 1;
+            c.warn(format!(
+                "{peer}: closed: an older connection of this agent than the one it has since opened"
+            ));
+            return Flow::Go;
+        }
         c.connections += 1;
         if let Some(old) = current.take() {
             c.connections_replaced += 1;
@@ -952,11 +983,22 @@ mod tests {
     /// A client of the host's listener: the handshake when `key` is given,
     /// then `messages` as the agent frames them, sealed with a key.
     fn client(port: u16, key: Option<&LinkKey>, messages: &[Message]) -> TcpStream {
+        client_from(port, key, 0, messages)
+    }
+
+    /// A client whose first message has sequence number `first_seq` (an
+    /// agent numbers on across its connections).
+    fn client_from(
+        port: u16,
+        key: Option<&LinkKey>,
+        first_seq: u32,
+        messages: &[Message],
+    ) -> TcpStream {
         let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
         let mut plain = vec![0u8];
-        for (i, m) in messages.iter().enumerate() {
-            plain.extend(encode_envelope(&Envelope::new(i as u32, m.clone())));
+        for (i, m) in (first_seq..).zip(messages) {
+            plain.extend(encode_envelope(&Envelope::new(i, m.clone())));
         }
         let Some(key) = key else {
             s.write_all(&plain).unwrap();
@@ -1092,9 +1134,10 @@ mod tests {
             &[hello(Some(2), "stranger"), Message::ByeV1],
         ));
         // The owner reconnects: the new connection replaces the old.
-        let again = client(
+        let again = client_from(
             h.port,
             Some(&key),
+            2,
             &[hello(Some(1), "agent"), stats(2), Message::ByeV1],
         );
         let got: Vec<String> = (0..4).map(|_| next(&h.rx)).collect();
@@ -1108,6 +1151,41 @@ mod tests {
         assert_eq!(c.strangers_refused, 1, "{c:?}");
         assert_eq!((c.connections, c.connections_replaced), (2, 1), "{c:?}");
         assert_eq!(c.session_id, Some(1));
+    }
+
+    #[test]
+    fn an_older_connection_admitted_after_a_newer_one_never_replaces_it() {
+        let h = host(None);
+        // Accepted first, but its hello comes after the newer connection's:
+        // as when the agent reconnects faster than the host accepts, and
+        // the two handshakes finish in either order.
+        let mut older = TcpStream::connect(("127.0.0.1", h.port)).unwrap();
+        older
+            .set_read_timeout(Some(Duration::from_secs(60)))
+            .unwrap();
+        let mut newer = client_from(h.port, None, 5, &[hello(Some(3), "agent"), stats(5)]);
+        assert_eq!([next(&h.rx), next(&h.rx)], ["hello 3", "stats 5"]);
+        let mut first = vec![0u8];
+        for (i, m) in [hello(Some(3), "agent"), stats(1)].into_iter().enumerate() {
+            first.extend(encode_envelope(&Envelope::new(i as u32, m)));
+        }
+        older.write_all(&first).unwrap();
+        closed_by_host(older);
+        newer
+            .write_all(&encode_envelope(&Envelope::new(7, Message::ByeV1)))
+            .unwrap();
+        assert_eq!(next(&h.rx), "bye");
+        h.thread.join().unwrap();
+        let c = h.counters.lock().unwrap().clone();
+        assert_eq!(
+            (c.connections, c.connections_stale, c.connections_replaced),
+            (1, 1, 0),
+            "{c:?}"
+        );
+        assert!(
+            c.warnings.iter().any(|w| w.contains("older connection")),
+            "{c:?}"
+        );
     }
 
     #[test]
