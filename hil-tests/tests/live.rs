@@ -173,8 +173,9 @@ fn live_link_cut_mid_frame_then_the_agent_reconnects() {
     // Cut inside the second observation frame (frames are ~0.5 MB).
     let size = std::fs::metadata(&s.rec).unwrap().len() as usize;
     // The agent's second connection reaches the host only once the host has
-    // taken the first: accepted together, which handshake ended first (and
-    // so what is counted) would be a race.
+    // read the first to its end: accepted together, which handshake ended
+    // first would be a race, and taken while the first still held bytes, it
+    // would replace it unread (whether the cut was mid-frame, unknown).
     let proxy = TcpProxy::start(
         port,
         ProxyFaults {
@@ -187,7 +188,7 @@ fn live_link_cut_mid_frame_then_the_agent_reconnects() {
         &["--tcp", &format!("127.0.0.1:{}", proxy.port)],
         &LOSSLESS,
     );
-    live.wait_for_line("agent connected", WAIT);
+    live.wait_for_line("waiting for the agent to reconnect", WAIT);
     proxy.release_second();
     let (_, agent_err) = finish_ok(ag, "agent");
     let (stdout, stderr) = finish_ok(live, "rhocap live");
