@@ -294,120 +294,18 @@ pub fn run(
         );
         let mut cpu_ms = None;
         if with_cpu {
-            eprintln!("{}: CPU, {} frames …", cfg.name, cfg.cpu_frames);
-            let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
-            let t0 = Instant::now();
-            for i in 0..cfg.cpu_frames {
-                cpu.process(&frame(&inp, i));
-            }
-            let per = t0.elapsed().as_secs_f64() * 1e3 / cfg.cpu_frames as f64;
-            let t = &cpu.timings;
-            let n = t.frames.max(1) as f64;
-            let _ = writeln!(
-                out,
-                "  cpu ({} frames)   lights {:8.2}  id buffer {:8.2}  texel pass (texturing+shadow rays+fusion) {:9.2}   total {:9.2} ms = {:7.2} fps",
-                cfg.cpu_frames,
-                t.lights / n,
-                t.id_buffer / n,
-                t.texels / n,
-                per,
-                1e3 / per
-            );
-            cpu_ms = Some(per);
+            cpu_ms = Some(bench_cpu(cfg, &inp, &mut out));
             if ladder {
-                use crate::recon::LightingModel;
-                // Every rung on its own reconstruction: the setup (the
-                // rung's precomputation), the first frame, the rest.
-                for model in [
-                    LightingModel::Sh9,
-                    LightingModel::SunSh9,
-                    LightingModel::Lights,
-                    LightingModel::ShadowMaps,
-                    LightingModel::RayTraced,
-                    LightingModel::Environment,
-                ] {
-                    eprintln!("{}: CPU {} …", cfg.name, model.name());
-                    let t0 = Instant::now();
-                    let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
-                    cpu.set_lighting(model, 0)?;
-                    let setup = t0.elapsed().as_secs_f64() * 1e3;
-                    let t1 = Instant::now();
-                    cpu.process(&frame(&inp, 0));
-                    let first = t1.elapsed().as_secs_f64() * 1e3;
-                    let rest = cfg.cpu_frames.max(2) - 1;
-                    let t2 = Instant::now();
-                    for i in 1..=rest {
-                        cpu.process(&frame(&inp, i));
-                    }
-                    let m = t2.elapsed().as_secs_f64() * 1e3 / rest as f64;
-                    let _ = writeln!(
-                        out,
-                        "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps",
-                        model.name(),
-                        setup,
-                        first,
-                        setup + first,
-                        m,
-                        1e3 / m
-                    );
-                }
+                bench_cpu_ladder(cfg, &inp, &mut out)?;
             }
         }
         if with_gpu {
-            let ctx = match GpuContext::new() {
-                Ok(c) => c,
-                Err(_) => continue,
+            let Ok(ctx) = GpuContext::new() else {
+                continue;
             };
             eprintln!("{}: GPU, {} frames …", cfg.name, cfg.frames);
             let mut gpu = GpuReconstruction::new(ctx, &inp.mesh, settings(cfg), &inp.camera)?;
-            // Warm-up (pipeline compilation, first allocations), not timed.
-            gpu.process(&frame(&inp, 0));
-            gpu.context().wait();
-            let per = pipelined_millis(&mut gpu, &inp, cfg.frames);
-            // The same frames with the lights extracted the other way (on
-            // the host instead of in compute passes, or back), timed
-            // right after, as this machine's speed drifts.
-            let extraction = gpu.light_extraction();
-            let other = match extraction {
-                LightExtraction::Host => LightExtraction::Compute,
-                LightExtraction::Compute => LightExtraction::Host,
-            };
-            gpu.set_light_extraction(other);
-            gpu.process(&frame(&inp, 0));
-            gpu.context().wait();
-            let other_ms = pipelined_millis(&mut gpu, &inp, cfg.frames);
-            gpu.set_light_extraction(extraction);
-            // Per stage: each stage submitted and waited for on its own.
-            gpu.set_profiling(true);
-            gpu.timings = Default::default();
-            for i in 0..cfg.frames {
-                gpu.process(&frame(&inp, i));
-            }
-            let t = gpu.timings.clone();
-            let n = t.frames.max(1) as f64;
-            let _ = writeln!(
-                out,
-                "  gpu ({} frames, lights {})  lights {:8.2}  shadows {:8.2}  upload {:7.2}  id buffer {:7.2}  texturing {:7.2}  irradiance {:8.2}  fusion {:7.2}   total {:9.2} ms = {:7.2} fps (pipelined)",
-                cfg.frames,
-                placed(extraction),
-                t.lights / n,
-                t.shadows / n,
-                t.upload / n,
-                t.id_buffer / n,
-                t.texturing / n,
-                t.irradiance / n,
-                t.fusion / n,
-                per,
-                1e3 / per
-            );
-            let _ = writeln!(
-                out,
-                "  gpu, lights {}:  total {other_ms:9.2} ms = {:7.2} fps (pipelined; {:.2}× the time with lights {})",
-                placed(other),
-                1e3 / other_ms,
-                other_ms / per,
-                placed(extraction)
-            );
+            let per = bench_gpu(cfg, &inp, &mut gpu, &mut out);
             if let Some(c) = cpu_ms {
                 let _ = writeln!(
                     out,
@@ -417,38 +315,174 @@ pub fn run(
                 );
             }
             if ladder {
-                use crate::recon::LightingModel;
-                for model in [
-                    LightingModel::Sh9,
-                    LightingModel::SunSh9,
-                    LightingModel::Lights,
-                    LightingModel::RayTraced,
-                    LightingModel::Environment,
-                ] {
-                    gpu.set_profiling(false);
-                    let t0 = Instant::now();
-                    gpu.set_lighting(model, 0)?;
-                    let setup = t0.elapsed().as_secs_f64() * 1e3;
-                    let t1 = Instant::now();
-                    gpu.process(&frame(&inp, 0));
-                    gpu.context().wait();
-                    let first = t1.elapsed().as_secs_f64() * 1e3;
-                    let m = pipelined_millis(&mut gpu, &inp, cfg.frames);
-                    let _ = writeln!(
-                        out,
-                        "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time; setup {:.1} ms, first frame {:.1} ms)",
-                        model.name(),
-                        m,
-                        1e3 / m,
-                        m / per,
-                        setup,
-                        first
-                    );
-                }
+                bench_gpu_ladder(cfg, &inp, &mut gpu, per, &mut out)?;
             }
         }
     }
     Ok(out)
+}
+
+/// The CPU backend's rung on `cfg`'s frames, per stage; returns ms per frame.
+fn bench_cpu(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> f64 {
+    eprintln!("{}: CPU, {} frames …", cfg.name, cfg.cpu_frames);
+    let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
+    let t0 = Instant::now();
+    for i in 0..cfg.cpu_frames {
+        cpu.process(&frame(inp, i));
+    }
+    let per = t0.elapsed().as_secs_f64() * 1e3 / cfg.cpu_frames as f64;
+    let t = &cpu.timings;
+    let n = t.frames.max(1) as f64;
+    let _ = writeln!(
+        out,
+        "  cpu ({} frames)   lights {:8.2}  id buffer {:8.2}  texel pass (texturing+shadow rays+fusion) {:9.2}   total {:9.2} ms = {:7.2} fps",
+        cfg.cpu_frames,
+        t.lights / n,
+        t.id_buffer / n,
+        t.texels / n,
+        per,
+        1e3 / per
+    );
+    per
+}
+
+/// Every CPU rung on its own reconstruction: the setup (the rung's
+/// precomputation), the first frame, the rest.
+fn bench_cpu_ladder(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> anyhow::Result<()> {
+    use crate::recon::LightingModel;
+    for model in [
+        LightingModel::Sh9,
+        LightingModel::SunSh9,
+        LightingModel::Lights,
+        LightingModel::ShadowMaps,
+        LightingModel::RayTraced,
+        LightingModel::Environment,
+    ] {
+        eprintln!("{}: CPU {} …", cfg.name, model.name());
+        let t0 = Instant::now();
+        let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
+        cpu.set_lighting(model, 0)?;
+        let setup = t0.elapsed().as_secs_f64() * 1e3;
+        let t1 = Instant::now();
+        cpu.process(&frame(inp, 0));
+        let first = t1.elapsed().as_secs_f64() * 1e3;
+        let rest = cfg.cpu_frames.max(2) - 1;
+        let t2 = Instant::now();
+        for i in 1..=rest {
+            cpu.process(&frame(inp, i));
+        }
+        let m = t2.elapsed().as_secs_f64() * 1e3 / rest as f64;
+        let _ = writeln!(
+            out,
+            "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps",
+            model.name(),
+            setup,
+            first,
+            setup + first,
+            m,
+            1e3 / m
+        );
+    }
+    Ok(())
+}
+
+/// The GPU's shadow-mapped rung, pipelined, with the lights extracted both
+/// ways, then per stage; returns the pipelined ms per frame.
+fn bench_gpu(
+    cfg: &BenchConfig,
+    inp: &Inputs,
+    gpu: &mut GpuReconstruction,
+    out: &mut String,
+) -> f64 {
+    // Warm-up (pipeline compilation, first allocations), not timed.
+    gpu.process(&frame(inp, 0));
+    gpu.context().wait();
+    let per = pipelined_millis(gpu, inp, cfg.frames);
+    // The same frames with the lights extracted the other way (on the host
+    // instead of in compute passes, or back), timed right after, as this
+    // machine's speed drifts.
+    let extraction = gpu.light_extraction();
+    let other = match extraction {
+        LightExtraction::Host => LightExtraction::Compute,
+        LightExtraction::Compute => LightExtraction::Host,
+    };
+    gpu.set_light_extraction(other);
+    gpu.process(&frame(inp, 0));
+    gpu.context().wait();
+    let other_ms = pipelined_millis(gpu, inp, cfg.frames);
+    gpu.set_light_extraction(extraction);
+    // Per stage: each stage submitted and waited for on its own.
+    gpu.set_profiling(true);
+    gpu.timings = Default::default();
+    for i in 0..cfg.frames {
+        gpu.process(&frame(inp, i));
+    }
+    let t = gpu.timings.clone();
+    let n = t.frames.max(1) as f64;
+    let _ = writeln!(
+        out,
+        "  gpu ({} frames, lights {})  lights {:8.2}  shadows {:8.2}  upload {:7.2}  id buffer {:7.2}  texturing {:7.2}  irradiance {:8.2}  fusion {:7.2}   total {:9.2} ms = {:7.2} fps (pipelined)",
+        cfg.frames,
+        placed(extraction),
+        t.lights / n,
+        t.shadows / n,
+        t.upload / n,
+        t.id_buffer / n,
+        t.texturing / n,
+        t.irradiance / n,
+        t.fusion / n,
+        per,
+        1e3 / per
+    );
+    let _ = writeln!(
+        out,
+        "  gpu, lights {}:  total {other_ms:9.2} ms = {:7.2} fps (pipelined; {:.2}× the time with lights {})",
+        placed(other),
+        1e3 / other_ms,
+        other_ms / per,
+        placed(extraction)
+    );
+    per
+}
+
+/// The GPU's other rungs on the same reconstruction, against the
+/// shadow-mapped `shadow_mapped_ms`.
+fn bench_gpu_ladder(
+    cfg: &BenchConfig,
+    inp: &Inputs,
+    gpu: &mut GpuReconstruction,
+    shadow_mapped_ms: f64,
+    out: &mut String,
+) -> anyhow::Result<()> {
+    use crate::recon::LightingModel;
+    for model in [
+        LightingModel::Sh9,
+        LightingModel::SunSh9,
+        LightingModel::Lights,
+        LightingModel::RayTraced,
+        LightingModel::Environment,
+    ] {
+        gpu.set_profiling(false);
+        let t0 = Instant::now();
+        gpu.set_lighting(model, 0)?;
+        let setup = t0.elapsed().as_secs_f64() * 1e3;
+        let t1 = Instant::now();
+        gpu.process(&frame(inp, 0));
+        gpu.context().wait();
+        let first = t1.elapsed().as_secs_f64() * 1e3;
+        let m = pipelined_millis(gpu, inp, cfg.frames);
+        let _ = writeln!(
+            out,
+            "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time; setup {:.1} ms, first frame {:.1} ms)",
+            model.name(),
+            m,
+            1e3 / m,
+            m / shadow_mapped_ms,
+            setup,
+            first
+        );
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -216,31 +216,14 @@ fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
     args.recon.run_options(Some(args.atlas_size), None)
 }
 
-/// Runs `rhocap live` to the end of the stream.
+/// Runs `rhocap live` to the end of the stream: open the link, wait for
+/// the observation camera, reconstruct (with the window if asked), then
+/// fold the link's account into the report and write everything.
 pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
     let options = run_options(args)?;
     let mesh = crate::scene::Mesh::load_obj(&args.mesh)?;
     let key = link_key(args)?;
-    let input = match &args.serial {
-        Some(path) => LinkInput::Serial {
-            path: path.clone(),
-            baud: args.baud,
-        },
-        None => {
-            let address = args.tcp.as_deref().unwrap_or(DEFAULT_LISTEN);
-            let listener = std::net::TcpListener::bind(address)
-                .with_context(|| format!("cannot listen on {address}"))?;
-            let local = listener.local_addr()?;
-            if key.is_none() && !local.ip().is_loopback() {
-                anyhow::bail!(
-                    "listening on {local} (beyond loopback) needs an authenticated link: \
-                     --key FILE (make one with --key FILE --pair, and give the agent the same file)"
-                );
-            }
-            listener.set_nonblocking(true)?;
-            LinkInput::Tcp(listener)
-        }
-    };
+    let input = link_input(args, key.is_some())?;
     let name = format!("live {}", input.describe());
     // Tests and scripts read the port from this line.
     eprintln!("rhocap live: listening on {}", input.describe());
@@ -267,19 +250,7 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
             .map(|s| Duration::from_secs_f64(s.max(0.0))),
         counters.clone(),
     );
-    // The pipeline needs the observation camera before the first frame.
-    let camera = loop {
-        if let Some(c) = frames.camera() {
-            break c;
-        }
-        if !frames.step() {
-            let c = counters.lock().unwrap();
-            anyhow::bail!(
-                "{name}: the stream ended before the observation camera's calibration arrived ({})",
-                c.ended.as_deref().unwrap_or("no agent")
-            );
-        }
-    };
+    let camera = observation_camera(&mut frames, &name, &counters)?;
     let source = FrameSource {
         name: name.clone(),
         camera,
@@ -297,29 +268,6 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         last_write: Instant::now(),
         snapshots: 0,
     };
-    let link_status: Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync> = {
-        let counters = counters.clone();
-        Arc::new(move || {
-            let c = counters.lock().unwrap().clone();
-            let mut items = vec![
-                ("link: connections".into(), c.connections.to_string()),
-                ("messages".into(), c.messages.to_string()),
-                ("corrupt".into(), c.frames_corrupt.to_string()),
-                ("missing".into(), c.messages_missing.to_string()),
-            ];
-            if let Some(a) = c.agent {
-                items.push((
-                    "agent: dropped".into(),
-                    format!(
-                        "{} of {}",
-                        a.observation_frames_dropped, a.observation_frames_captured
-                    ),
-                ));
-                items.push(("reconnects".into(), a.reconnects.to_string()));
-            }
-            items
-        })
-    };
     let (mut outcome, view) = super::reconstruct_with_view(
         &args.view,
         format!("rhocap live: {name}"),
@@ -328,9 +276,10 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         &options,
         &mut progress,
         &stop,
-        Some(link_status),
+        Some(link_status(counters.clone())),
     )?;
-    if stop.load(Ordering::Relaxed) {
+    let interrupted = stop.load(Ordering::Relaxed);
+    if interrupted {
         // The pipeline sees Ctrl-C before it asks the link for more.
         counters
             .lock()
@@ -339,44 +288,8 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
             .get_or_insert_with(|| "stopped (Ctrl-C)".into());
     }
     let c = counters.lock().unwrap().clone();
-    let r = &mut outcome.report;
-    r.interrupted = stop.load(Ordering::Relaxed);
-    r.warnings.extend(c.warnings.iter().cloned());
-    r.warnings
-        .extend(c.agent_errors.iter().map(|e| format!("agent: {e}")));
-    if c.warnings_dropped + c.agent_errors_dropped > 0 {
-        r.warnings.push(format!(
-            "{} more link warnings and {} more agent errors not kept",
-            c.warnings_dropped, c.agent_errors_dropped
-        ));
-    }
-    let link_line = format!(
-        "link{}: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame; refused: {} failed handshakes, {} without a hello, {} strangers' connections and {} of their messages, {} evicted while waiting",
-        if c.encrypted { " (encrypted)" } else { "" },
-        c.connections,
-        c.messages,
-        c.frames_corrupt,
-        c.frames_oversize,
-        c.messages_undecodable,
-        c.messages_missing,
-        c.connections_cut_mid_frame,
-        c.handshakes_failed,
-        c.connections_without_hello,
-        c.strangers_refused,
-        c.stranger_messages,
-        c.connections_evicted
-    );
-    let agent_line = c.agent.map(|a| {
-        format!(
-            "agent: {} observation frames dropped of {} captured, {} light frames superseded, {} reconnects",
-            a.observation_frames_dropped,
-            a.observation_frames_captured,
-            a.light_frames_superseded,
-            a.reconnects
-        )
-    });
-    r.warnings.push(link_line.clone());
-    r.warnings.extend(agent_line.clone());
+    outcome.report.interrupted = interrupted;
+    let (link_line, agent_line) = add_link_account(&mut outcome.report, &c);
     let written = crate::output::write_outcome(&args.out, &outcome)?;
     let live_json = args.out.join("live.json");
     std::fs::write(
@@ -429,6 +342,115 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The serial device, or a TCP listener; beyond loopback only with a key.
+fn link_input(args: &LiveArgs, keyed: bool) -> anyhow::Result<LinkInput> {
+    if let Some(path) = &args.serial {
+        return Ok(LinkInput::Serial {
+            path: path.clone(),
+            baud: args.baud,
+        });
+    }
+    let address = args.tcp.as_deref().unwrap_or(DEFAULT_LISTEN);
+    let listener = std::net::TcpListener::bind(address)
+        .with_context(|| format!("cannot listen on {address}"))?;
+    let local = listener.local_addr()?;
+    if !keyed && !local.ip().is_loopback() {
+        anyhow::bail!(
+            "listening on {local} (beyond loopback) needs an authenticated link: \
+             --key FILE (make one with --key FILE --pair, and give the agent the same file)"
+        );
+    }
+    listener.set_nonblocking(true)?;
+    Ok(LinkInput::Tcp(listener))
+}
+
+/// The pipeline needs the observation camera before the first frame.
+fn observation_camera(
+    frames: &mut LiveFrames,
+    name: &str,
+    counters: &Mutex<LinkCounters>,
+) -> anyhow::Result<rhocap_shared::camera::Calibration> {
+    loop {
+        if let Some(c) = frames.camera() {
+            return Ok(c);
+        }
+        if !frames.step() {
+            let c = counters.lock().unwrap();
+            anyhow::bail!(
+                "{name}: the stream ended before the observation camera's calibration arrived ({})",
+                c.ended.as_deref().unwrap_or("no agent")
+            );
+        }
+    }
+}
+
+/// The window's link lines, read from the counters when it redraws.
+fn link_status(counters: Arc<Mutex<LinkCounters>>) -> crate::view::LinkStatus {
+    Arc::new(move || {
+        let c = counters.lock().unwrap().clone();
+        let mut items = vec![
+            ("link: connections".into(), c.connections.to_string()),
+            ("messages".into(), c.messages.to_string()),
+            ("corrupt".into(), c.frames_corrupt.to_string()),
+            ("missing".into(), c.messages_missing.to_string()),
+        ];
+        if let Some(a) = c.agent {
+            items.push((
+                "agent: dropped".into(),
+                format!(
+                    "{} of {}",
+                    a.observation_frames_dropped, a.observation_frames_captured
+                ),
+            ));
+            items.push(("reconnects".into(), a.reconnects.to_string()));
+        }
+        items
+    })
+}
+
+/// The link's warnings, the agent's errors and a line each for the link's
+/// and the agent's counters go into the report; the two lines are returned
+/// to be printed.
+fn add_link_account(r: &mut crate::pipeline::Report, c: &LinkCounters) -> (String, Option<String>) {
+    r.warnings.extend(c.warnings.iter().cloned());
+    r.warnings
+        .extend(c.agent_errors.iter().map(|e| format!("agent: {e}")));
+    if c.warnings_dropped + c.agent_errors_dropped > 0 {
+        r.warnings.push(format!(
+            "{} more link warnings and {} more agent errors not kept",
+            c.warnings_dropped, c.agent_errors_dropped
+        ));
+    }
+    let link_line = format!(
+        "link{}: {} connections, {} messages, {} corrupt frames skipped, {} oversize refused, {} undecodable, {} missing by sequence number, {} connections cut mid-frame; refused: {} failed handshakes, {} without a hello, {} strangers' connections and {} of their messages, {} evicted while waiting",
+        if c.encrypted { " (encrypted)" } else { "" },
+        c.connections,
+        c.messages,
+        c.frames_corrupt,
+        c.frames_oversize,
+        c.messages_undecodable,
+        c.messages_missing,
+        c.connections_cut_mid_frame,
+        c.handshakes_failed,
+        c.connections_without_hello,
+        c.strangers_refused,
+        c.stranger_messages,
+        c.connections_evicted
+    );
+    let agent_line = c.agent.map(|a| {
+        format!(
+            "agent: {} observation frames dropped of {} captured, {} light frames superseded, {} reconnects",
+            a.observation_frames_dropped,
+            a.observation_frames_captured,
+            a.light_frames_superseded,
+            a.reconnects
+        )
+    });
+    r.warnings.push(link_line.clone());
+    r.warnings.extend(agent_line.clone());
+    (link_line, agent_line)
 }
 
 #[cfg(test)]

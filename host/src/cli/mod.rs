@@ -102,7 +102,7 @@ pub fn reconstruct_with_view(
     options: &RunOptions,
     progress: &mut dyn pipeline::Progress,
     stop: &Arc<AtomicBool>,
-    link_status: Option<Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync>>,
+    link_status: Option<crate::view::LinkStatus>,
 ) -> anyhow::Result<(pipeline::Outcome, Option<ViewSession>)> {
     if !view.view {
         return Ok((

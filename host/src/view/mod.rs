@@ -44,8 +44,11 @@ pub struct ViewerOptions {
     pub lights: usize,
     pub extractor: Extractor,
     /// Counters to show (the live link's), asked at every repaint.
-    pub link_status: Option<Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync>>,
+    pub link_status: Option<LinkStatus>,
 }
+
+/// Labelled values the window shows, asked for at every repaint.
+pub type LinkStatus = Arc<dyn Fn() -> Vec<(String, String)> + Send + Sync>;
 
 impl std::fmt::Debug for ViewerOptions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
