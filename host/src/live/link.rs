@@ -536,6 +536,10 @@ fn admit(
     }
 }
 
+/// Connections in their handshake, oldest first, each with its accept
+/// number and eviction flag.
+type Pending = Mutex<VecDeque<(u64, Arc<AtomicBool>)>>;
+
 /// Accepts TCP connections and admits each on a thread of its own.
 fn accept_loop(
     listener: TcpListener,
@@ -545,8 +549,7 @@ fn accept_loop(
     stop: Arc<AtomicBool>,
     session_over: Arc<AtomicBool>,
 ) {
-    // Connections in their handshake, oldest first, each with its eviction flag.
-    let pending: Arc<Mutex<VecDeque<(u64, Arc<AtomicBool>)>>> = Arc::default();
+    let pending: Arc<Pending> = Arc::default();
     let mut next_id = 0u64;
     while !(stop.load(Ordering::Relaxed) || session_over.load(Ordering::Relaxed)) {
         let (s, peer) = match listener.accept() {
@@ -582,7 +585,7 @@ fn accept_loop(
             counters.clone(),
             stop.clone(),
         );
-        let forget = move |pending: &Mutex<VecDeque<(u64, Arc<AtomicBool>)>>| {
+        let forget = move |pending: &Pending| {
             pending.lock().unwrap().retain(|(i, _)| *i != id);
         };
         let spawned = std::thread::Builder::new()
