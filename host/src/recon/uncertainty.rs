@@ -110,15 +110,14 @@ pub(crate) fn statistical_and_resolution(
             // (pixel footprint, bilinear tap, pose error), so next to an
             // edge it mixes in the other side. From the estimate alone a
             // blurred step and a ramp look alike; half the largest step to
-            // a neighbour bounds what the mixing can have moved it by. The
-            // step's noise is taken off NOISE_MARGIN times over.
+            // a neighbour bounds what the mixing can have moved it by.
             let v = albedo.pixels[i][c] as f64;
             let si2 = (statistical.pixels[i][c] as f64).powi(2);
             let mut step2: f64 = 0.0;
             for &j in &nbrs {
                 let d = albedo.pixels[j][c] as f64 - v;
-                let sj2 = (statistical.pixels[j][c] as f64).powi(2);
-                step2 = step2.max(d * d - NOISE_MARGIN * (si2 + sj2));
+                let noise2 = si2 + (statistical.pixels[j][c] as f64).powi(2);
+                step2 = step2.max(step_squared_less_noise(d, noise2));
             }
             let res2 = 0.25 * step2;
             px[c] = (stat2 + res2).sqrt() as f32;
@@ -129,10 +128,26 @@ pub(crate) fn statistical_and_resolution(
     out
 }
 
-/// How many times a step's noise variance is taken off its square: noise
-/// alone then exceeds it with probability 4.6 % (|z| > 2) per neighbour,
-/// so the resolution term is rarely noise.
+/// How many times its noise variance a step's square must exceed to count:
+/// noise alone does with probability 4.6 % (|z| > 2) per neighbour, so the
+/// resolution term is rarely noise.
 const NOISE_MARGIN: f64 = 4.0;
+
+/// A step `d` to a neighbour with noise variance `noise2`, squared, less
+/// its noise: nothing up to NOISE_MARGIN times the noise, then taking off
+/// NOISE_MARGIN times the noise at the margin, easing to once (the unbiased
+/// square) for a step far above it. Taken off four times everywhere, more
+/// noise narrowed the total at a real edge (the statistics grow by less
+/// than what was taken off); taken off once from the margin on, the largest
+/// of four neighbours' noise alone widened a smooth surface.
+fn step_squared_less_noise(d: f64, noise2: f64) -> f64 {
+    let d2 = d * d;
+    if d2 <= NOISE_MARGIN * noise2 {
+        return 0.0;
+    }
+    let margin = (NOISE_MARGIN * noise2 / d2).sqrt();
+    (d2 - noise2 * (1.0 + (NOISE_MARGIN - 1.0) * margin)).max(0.0)
+}
 
 fn median(v: &mut [f64]) -> Option<f64> {
     if v.is_empty() {
@@ -419,6 +434,31 @@ mod tests {
         // Away from it: the statistics alone.
         for x in [0, 4] {
             assert!(sigma(x) < 0.01, "x {x}: {}", sigma(x));
+        }
+    }
+
+    #[test]
+    fn more_noise_never_narrows_a_texel_beside_a_step() {
+        // The same step under per-sample noise variances 1e-4 … 1e-2: the
+        // texel beside it may only widen (taking the step's noise off more
+        // than once made it narrow, the statistics growing slower than
+        // what was taken off).
+        let mut last = 0.0;
+        for scale in [1.0f32, 10.0, 40.0, 100.0] {
+            let (albedo, mut stat, mut spreads) =
+                patch([[10.0; 5]; 5], |x| if x < 2 { 0.2 } else { 0.6 });
+            for p in &mut stat.pixels {
+                for c in &mut p[..3] {
+                    *c *= scale.sqrt();
+                }
+            }
+            for s in spreads.iter_mut().flatten() {
+                s.variance = s.variance.map(|v| v * f64::from(scale));
+            }
+            let total = statistical_and_resolution(&albedo, &stat, &spreads);
+            let sigma = total.pixels[11][0] as f64;
+            assert!(sigma >= last, "noise ×{scale}: σ {sigma} < {last}");
+            last = sigma;
         }
     }
 
