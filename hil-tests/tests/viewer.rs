@@ -363,3 +363,61 @@ fn the_live_window_shows_the_link() {
         assert!(shots.join(f).exists(), "{f}");
     }
 }
+
+/// The process ids whose command line starts with `program` and holds `arg`.
+fn pids_of(program: &Path, arg: &str) -> Vec<u32> {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    dir.filter_map(|e| {
+        let pid: u32 = e.ok()?.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        let mut parts = cmd.split(|&b| b == 0).map(String::from_utf8_lossy);
+        let first = parts.next()?;
+        (Path::new(first.as_ref()) == program && parts.any(|p| p == arg)).then_some(pid)
+    })
+    .collect()
+}
+
+#[test]
+fn ctrl_c_once_the_run_is_over_closes_the_window() {
+    let s = common::scene(2);
+    let out = s.dir.join("out");
+    let runtime = tempfile::tempdir().unwrap();
+    let runtime_var = format!("XDG_RUNTIME_DIR={}", runtime.path().display());
+    let rhocap = binary("rhocap");
+    let out_arg = out.to_str().unwrap().to_owned();
+    let a: Vec<std::ffi::OsString> = vec![
+        "-a".into(),
+        "-s".into(),
+        "-screen 0 1200x800x24".into(),
+        "env".into(),
+        "WGPU_BACKEND=vulkan".into(),
+        runtime_var.into(),
+        rhocap.clone().into(),
+        "view".into(),
+        s.rec.clone().into(),
+        "--mesh".into(),
+        s.cap.join("mesh.obj").into(),
+        "--out".into(),
+        out_arg.clone().into(),
+        "--backend".into(),
+        "cpu".into(),
+        "--atlas-size".into(),
+        "64".into(),
+    ];
+    let view = Running::start_path(Path::new(xvfb_run()), &common::refs(&a));
+    // Printed once the outputs are written and Ctrl-C closes the window.
+    view.wait_for_line("press Ctrl-C to exit", common::WAIT);
+    assert!(out.join("albedo.exr").exists());
+    let pids = pids_of(&rhocap, &out_arg);
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    let sent = Command::new("kill")
+        .args(["-INT", &pids[0].to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(sent.success());
+    // One Ctrl-C: a clean exit (status 0), not the abort a second gives.
+    let (_, stderr) = common::finish_ok(view, "rhocap view after Ctrl-C");
+    assert!(!stderr.contains("stopping after this frame"), "{stderr}");
+}

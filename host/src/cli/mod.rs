@@ -75,19 +75,25 @@ pub struct ViewSession {
     viewer: crate::view::Viewer,
     finisher: crate::view::feed::Finisher,
     closes_itself: bool,
+    stop: Arc<AtomicBool>,
 }
 
 impl ViewSession {
     /// Tells the window the run is over (with the final atlases) and waits
     /// for it to be closed.
     pub fn finish(self, summary: String, outcome: &pipeline::Outcome) -> anyhow::Result<()> {
+        // The run is over: a Ctrl-C from here on closes the window (and is
+        // no longer a request to stop the frame loop). Cleared before the
+        // window hears of the end, so only a new one closes it.
+        RUN_OVER.store(true, Ordering::SeqCst);
+        self.stop.store(false, Ordering::SeqCst);
         self.finisher.finished(
             summary,
             outcome.report.frames_read,
             Some(outcome.atlases.clone()),
         );
         if !self.closes_itself {
-            crate::say!("the outputs are written; close the window to exit");
+            eprintln!("rhocap: the outputs are written; close the window or press Ctrl-C to exit");
         }
         Ok(self.viewer.wait()?)
     }
@@ -138,6 +144,7 @@ pub fn reconstruct_with_view(
             viewer,
             finisher,
             closes_itself: view.screenshots.is_some(),
+            stop: stop.clone(),
         }),
     ))
 }
@@ -479,6 +486,9 @@ impl ReconstructArgs {
 
 /// The flag the frame loop checks: the first Ctrl-C sets it (finish the
 /// current frame and write what has been fused), a second leaves at once.
+/// Set once the run's outputs are written and only a window is left open.
+static RUN_OVER: AtomicBool = AtomicBool::new(false);
+
 pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
@@ -487,6 +497,9 @@ pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     let _ = ctrlc::set_handler(move || {
         if flag.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
+        }
+        if RUN_OVER.load(Ordering::SeqCst) {
+            return;
         }
         eprintln!(
             "\nstopping after this frame; writing what has been fused (Ctrl-C again to abort)"

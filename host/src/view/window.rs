@@ -904,6 +904,11 @@ impl eframe::App for App {
             // Closing the window ends the run as Ctrl-C does: what has been
             // fused is written.
             self.stop.store(true, Ordering::SeqCst);
+        } else if self.finished.is_some() && self.stop.load(Ordering::SeqCst) {
+            // Ctrl-C once the run is over (the flag is cleared before the
+            // window hears of the end): close, so the window's thread ends
+            // before the process does.
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
         }
         // New frames arrive from another thread; look again soon.
         ctx.request_repaint_after(std::time::Duration::from_millis(50));
