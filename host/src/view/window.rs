@@ -33,6 +33,11 @@ const SETTLE_FRAMES: u32 = 3;
 /// term), so the window asks a few times a second, not at every repaint.
 const SNAPSHOT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(250);
 
+/// How often the window looks for news when nothing else wakes it: on a
+/// CPU rasterizer every repaint takes the frame loop's cores, and much
+/// faster than the snapshots come would draw the same pictures again.
+const REPAINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(200);
+
 /// A point of the plots that needs the atlases (taken at snapshots).
 #[derive(Clone, Copy, Debug)]
 struct AtlasPoint {
@@ -911,6 +916,6 @@ impl eframe::App for App {
             ctx.send_viewport_cmd(egui::ViewportCommand::Close);
         }
         // New frames arrive from another thread; look again soon.
-        ctx.request_repaint_after(std::time::Duration::from_millis(50));
+        ctx.request_repaint_after(REPAINT_INTERVAL);
     }
 }
