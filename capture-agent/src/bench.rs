@@ -320,8 +320,20 @@ fn codes_rows(w: u32, h: u32, n: usize, light: LightMapOptions) -> CodesRows {
     }
 }
 
-/// Runs the benchmark and returns the table.
-pub fn run(o: &BenchOptions) -> String {
+/// The bench's cameras and what is built from them once.
+struct Setup {
+    /// The frame every stage reads (Y12).
+    raw: Vec<u8>,
+    lin: Lineariser,
+    table: LatLongTable,
+    /// What building `table` took.
+    table_ms: f64,
+    light: LightMapOptions,
+    /// The V1 path (half floats): the stage rows and the wire budget's "today".
+    processor: FrameProcessor,
+}
+
+fn setup(o: &BenchOptions) -> Setup {
     let (w, h) = (o.width, o.height);
     let raw = y12_frame(w, h);
     let lin = Lineariser::new(&log12()).expect("valid response");
@@ -362,28 +374,38 @@ pub fn run(o: &BenchOptions) -> String {
             response: Some(log12()),
         },
     ];
-    // The V1 path (half floats): the stage rows and the wire budget's "today".
     let processor =
         FrameProcessor::new(&cameras, &ProcessOptions::f16(light)).expect("valid cameras");
+    Setup {
+        raw,
+        lin,
+        table,
+        table_ms,
+        light,
+        processor,
+    }
+}
 
-    // Each stage as FrameProcessor::process_frame runs it, one after another.
+/// Each stage as FrameProcessor::process_frame runs it, one after another:
+/// the time each took over all `frames`.
+fn stage_times(s: &Setup, w: u32, h: u32, frames: usize) -> [Duration; 6] {
     let mut stage = [Duration::ZERO; 6];
-    for _ in 0..o.frames {
+    for _ in 0..frames {
         let t0 = Instant::now();
         let codes = PixelFormat::Y12
-            .unpack(&raw, w, h, w as usize * 2)
+            .unpack(&s.raw, w, h, w as usize * 2)
             .expect("sized");
         let t1 = Instant::now();
-        let f16 = lin.f16_table(&codes);
+        let f16 = s.lin.f16_table(&codes);
         let t2 = Instant::now();
         let obs = f16.rgb(&codes, 1);
         std::hint::black_box(&obs);
         let t3 = Instant::now();
         let light_codes = PixelFormat::Y12
-            .unpack(&raw, w, h, w as usize * 2)
+            .unpack(&s.raw, w, h, w as usize * 2)
             .expect("sized");
         let t4 = Instant::now();
-        let (map, valid) = table.apply_codes(&light_codes, 1, lin.table());
+        let (map, valid) = s.table.apply_codes(&light_codes, 1, s.lin.table());
         let mask = pack_mask(&valid);
         std::hint::black_box(&mask);
         let t5 = Instant::now();
@@ -397,24 +419,31 @@ pub fn run(o: &BenchOptions) -> String {
             *s += d;
         }
     }
-    // And whole frames through FrameProcessor::process (the bytes are
-    // copied outside the clock: a camera hands them over).
-    let end_to_end = |role: CameraRole| {
-        let mut total = Duration::ZERO;
-        let mut message = None;
-        for _ in 0..o.frames {
-            let frame = raw_frame(role, w, h, raw.clone());
-            let t = Instant::now();
-            message = Some(processor.process(frame).expect("a valid frame"));
-            total += t.elapsed();
-        }
-        (ms(total, o.frames), message.expect("frames ≥ 1"))
-    };
-    let (obs_ms, obs) = end_to_end(CameraRole::Observation);
-    let (light_ms, _) = end_to_end(CameraRole::Light);
+    stage
+}
 
-    let n = o.frames;
-    let mut out = String::new();
+/// Whole frames through FrameProcessor::process (the bytes are copied
+/// outside the clock: a camera hands them over). Returns (ms per frame, the
+/// last message).
+fn end_to_end(s: &Setup, role: CameraRole, w: u32, h: u32, frames: usize) -> (f64, Message) {
+    let mut total = Duration::ZERO;
+    let mut message = None;
+    for _ in 0..frames {
+        let frame = raw_frame(role, w, h, s.raw.clone());
+        let t = Instant::now();
+        message = Some(s.processor.process(frame).expect("a valid frame"));
+        total += t.elapsed();
+    }
+    (ms(total, frames), message.expect("frames ≥ 1"))
+}
+
+fn write_stage_rows(
+    out: &mut String,
+    o: &BenchOptions,
+    table: &LatLongTable,
+    stage: &[Duration; 6],
+) {
+    let (w, h, n) = (o.width, o.height, o.frames);
     let _ = writeln!(
         out,
         "rhocap-agent bench: {w}×{h} 12-bit log frames (Y12), {n} frames, lat-long {}×{}",
@@ -441,21 +470,30 @@ pub fn run(o: &BenchOptions) -> String {
     for (name, v) in rows {
         let _ = writeln!(out, "{name:<52} {v:>9.2}");
     }
-    let markers = marker_rows(w, h, n);
+}
+
+/// End-to-end times of the half-float path, with marker tracking.
+struct FrameTimes {
+    obs_ms: f64,
+    light_ms: f64,
+    table_ms: f64,
+}
+
+fn write_marker_and_total_rows(out: &mut String, markers: &MarkerRows, t: &FrameTimes) {
     for (name, v) in &markers.rows {
         let _ = writeln!(out, "{name:<52} {v:>9.2}");
     }
     let _ = writeln!(
         out,
-        "{:<52} {obs_ms:>9.2}",
-        "FrameProcessor::process, observation (end to end)"
+        "{:<52} {:>9.2}",
+        "FrameProcessor::process, observation (end to end)", t.obs_ms
     );
     let _ = writeln!(
         out,
-        "{:<52} {light_ms:>9.2}",
-        "FrameProcessor::process, light camera (end to end)"
+        "{:<52} {:>9.2}",
+        "FrameProcessor::process, light camera (end to end)", t.light_ms
     );
-    let total = obs_ms + light_ms + markers.default_ms;
+    let total = t.obs_ms + t.light_ms + markers.default_ms;
     let _ = writeln!(
         out,
         "{:<52} {total:>9.2}",
@@ -463,17 +501,13 @@ pub fn run(o: &BenchOptions) -> String {
     );
     let _ = writeln!(
         out,
-        "{:<52} {table_ms:>9.2}",
-        "(lat-long table, built once)"
+        "{:<52} {:>9.2}",
+        "(lat-long table, built once)", t.table_ms
     );
     let _ = writeln!(out, "{}", markers.note);
-    let megapixels = (w as f64 * h as f64) / 1e6;
-    let _ = writeln!(
-        out,
-        "agent ms per megapixel (unpack + linearise + output): {:.2}",
-        obs_ms / megapixels
-    );
-    let codes = codes_rows(w, h, o.frames, light);
+}
+
+fn write_codes_rows(out: &mut String, codes: &CodesRows, megapixels: f64) {
     for (name, v) in &codes.rows {
         let _ = writeln!(out, "{name:<52} {v:>9.2}");
     }
@@ -493,8 +527,29 @@ pub fn run(o: &BenchOptions) -> String {
         "wire bytes per observation frame (codes, 30 % region): {}",
         codes.region_wire
     );
+}
 
-    // The link: observation frames as they go out, framed, end to end.
+/// One link's measured (MB/s, frames/s), or why it failed; MB/s with
+/// `decimals` places and frames/s with one more.
+fn write_throughput_row(
+    out: &mut String,
+    name: &str,
+    bytes: usize,
+    measured: std::io::Result<(f64, f64)>,
+    decimals: usize,
+) {
+    let row = match measured {
+        Ok((mbs, fps)) => {
+            let fps_decimals = decimals + 1;
+            format!("{mbs:>9.decimals$} {fps:>9.fps_decimals$}")
+        }
+        Err(e) => format!("failed: {e}"),
+    };
+    let _ = writeln!(out, "{name:<38} {bytes:>10} {row}");
+}
+
+/// The link: observation frames as they go out, framed, end to end.
+fn write_link_rows(out: &mut String, o: &BenchOptions, obs: &Message, codes: &CodesRows) {
     let t = Instant::now();
     let mut framed = Vec::new();
     for seq in 0..5 {
@@ -526,58 +581,59 @@ pub fn run(o: &BenchOptions) -> String {
         format!("{:.1}", 1e3 / codes.encode_ms),
         codes.encode_ms
     );
+    // TCP rows with whole MB/s, the slower pty with a decimal more.
     if o.tcp {
-        let row = match tcp_throughput(&codes.whole, o.link_secs) {
-            Ok((mbs, fps)) => format!("{mbs:>9.0} {fps:>9.1}"),
-            Err(e) => format!("failed: {e}"),
-        };
-        let _ = writeln!(
-            out,
-            "{:<38} {:>10} {row}",
-            "codes: tcp loopback", codes.whole_wire
-        );
+        let measured = tcp_throughput(&codes.whole, o.link_secs);
+        write_throughput_row(out, "codes: tcp loopback", codes.whole_wire, measured, 0);
     }
     if o.pty {
-        let row = match pty_throughput(&codes.whole, o.link_secs) {
-            Ok((mbs, fps)) => format!("{mbs:>9.1} {fps:>9.2}"),
-            Err(e) => format!("failed: {e}"),
-        };
-        let _ = writeln!(
-            out,
-            "{:<38} {:>10} {row}",
-            "codes: pty serial line", codes.whole_wire
-        );
+        let measured = pty_throughput(&codes.whole, o.link_secs);
+        write_throughput_row(out, "codes: pty serial line", codes.whole_wire, measured, 1);
     }
     if o.tcp {
-        let row = match tcp_throughput(&obs, o.link_secs) {
-            Ok((mbs, fps)) => format!("{mbs:>9.0} {fps:>9.1}"),
-            Err(e) => format!("failed: {e}"),
-        };
-        let _ = writeln!(
-            out,
-            "{:<38} {:>10} {row}",
-            "tcp loopback (encode+send+decode)",
-            framed.len()
-        );
+        let measured = tcp_throughput(obs, o.link_secs);
+        let name = "tcp loopback (encode+send+decode)";
+        write_throughput_row(out, name, framed.len(), measured, 0);
     }
     if o.pty {
-        let row = match pty_throughput(&obs, o.link_secs) {
-            Ok((mbs, fps)) => format!("{mbs:>9.1} {fps:>9.2}"),
-            Err(e) => format!("failed: {e}"),
-        };
-        let _ = writeln!(
-            out,
-            "{:<38} {:>10} {row}",
-            "pty serial line (encode+send+decode)",
-            framed.len()
-        );
+        let measured = pty_throughput(obs, o.link_secs);
+        let name = "pty serial line (encode+send+decode)";
+        write_throughput_row(out, name, framed.len(), measured, 1);
     }
+}
+
+/// Runs the benchmark and returns the table.
+pub fn run(o: &BenchOptions) -> String {
+    let (w, h) = (o.width, o.height);
+    let s = setup(o);
+    let stage = stage_times(&s, w, h, o.frames);
+    let (obs_ms, obs) = end_to_end(&s, CameraRole::Observation, w, h, o.frames);
+    let (light_ms, _) = end_to_end(&s, CameraRole::Light, w, h, o.frames);
+
+    let mut out = String::new();
+    write_stage_rows(&mut out, o, &s.table, &stage);
+    let markers = marker_rows(w, h, o.frames);
+    let times = FrameTimes {
+        obs_ms,
+        light_ms,
+        table_ms: s.table_ms,
+    };
+    write_marker_and_total_rows(&mut out, &markers, &times);
+    let megapixels = (w as f64 * h as f64) / 1e6;
+    let _ = writeln!(
+        out,
+        "agent ms per megapixel (unpack + linearise + output): {:.2}",
+        obs_ms / megapixels
+    );
+    let codes = codes_rows(w, h, o.frames, s.light);
+    write_codes_rows(&mut out, &codes, megapixels);
+    write_link_rows(&mut out, o, &obs, &codes);
     // What each compaction would put on the wire instead (a measurement:
     // the link above still carries today's messages).
     let Response::Log(response) = log12() else {
         unreachable!("log12 is logarithmic")
     };
-    match crate::wire_budget::table(w, h, o.frames.min(5), &response, &processor) {
+    match crate::wire_budget::table(w, h, o.frames.min(5), &response, &s.processor) {
         Ok(t) => out.push_str(&t),
         Err(e) => {
             // A representation that does not round-trip is a bug.

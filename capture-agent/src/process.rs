@@ -18,7 +18,7 @@
 use crate::linearise::{LineariseError, Lineariser, encode_f16_scaled_fast};
 use crate::pose::detect::Gray8;
 use crate::reparam::LatLongTable;
-use crate::source::{CameraInfo, FramePixels, RawFrame};
+use crate::source::{CameraInfo, FrameExposure, FramePixels, RawFrame};
 use glam::{DMat4, DVec3};
 use rhocap_shared::camera::Calibration;
 use rhocap_shared::codes::{PixelRegion, codes_to_le_bytes, row_delta_encode};
@@ -389,51 +389,13 @@ impl FrameProcessor {
             pixels,
             exposure,
         } = frame;
-        let mismatch = |reason: String| ProcessError::Mismatch {
+        let id = FrameId {
             role,
             frame_index,
-            reason,
+            capture_time_micros,
         };
-        // Exposure and gain go into the frame's scale, never into the codes:
-        // a frame of codes keeps its codes, the host multiplies.
-        let k = match exposure {
-            None => 1.0,
-            Some(e) => e.radiance_scale().ok_or_else(|| {
-                mismatch(format!(
-                    "exposure {} µs × gain {} is not a positive exposure",
-                    e.exposure_micros, e.gain
-                ))
-            })?,
-        };
+        let k = id.radiance_scale(exposure)?;
         let marker_map = marker_map && role == CameraRole::Observation;
-        let done = |width, height, pixels, exposure_scale, valid_mask, gray| {
-            let message = match role {
-                CameraRole::Light => Message::EnvironmentFrameV1(EnvironmentFrameV1 {
-                    frame_index,
-                    capture_time_micros,
-                    width,
-                    height,
-                    pixels,
-                    exposure_scale,
-                    valid_mask,
-                }),
-                CameraRole::Observation => Message::ObservationFrameV1(ObservationFrameV1 {
-                    frame_index,
-                    capture_time_micros,
-                    width,
-                    height,
-                    pixels,
-                    exposure_scale,
-                }),
-            };
-            Processed {
-                role,
-                frame_index,
-                capture_time_micros,
-                marker_map: gray,
-                body: Body::Message(message),
-            }
-        };
         match pixels {
             FramePixels::Radiance {
                 pixels,
@@ -442,97 +404,211 @@ impl FrameProcessor {
             } => {
                 let gray = marker_map
                     .then(|| Gray8::from_rgb(&pixels.to_radiance(exposure_scale), width, height));
-                Ok(done(
+                let image = FrameImage {
                     width,
                     height,
                     pixels,
-                    exposure_scale * k,
+                    exposure_scale: exposure_scale * k,
                     valid_mask,
-                    gray,
-                ))
+                };
+                Ok(id.done(image, gray))
             }
             FramePixels::Codes {
                 format,
                 stride_bytes,
                 bytes,
             } => {
-                let tables = self
-                    .cameras
-                    .iter()
-                    .find(|c| c.role == role)
-                    .ok_or_else(|| mismatch("no such camera in this source".into()))?;
-                let lineariser = tables
-                    .lineariser
-                    .as_ref()
-                    .ok_or_else(|| mismatch("the camera has no response model".into()))?;
-                let codes =
-                    format
-                        .unpack(&bytes, width, height, stride_bytes)
-                        .map_err(|source| ProcessError::Frame {
-                            role,
-                            frame_index,
-                            source,
-                        })?;
-                let channels = format.channels();
-                Ok(match &tables.lat_long {
-                    // The map reads four pixels a texel: only those are linearised.
-                    Some(table) => {
-                        let (map, valid) = table.apply_codes(&codes, channels, lineariser.table());
-                        let (values, scale) = encode_f16_scaled_fast(&map);
-                        done(
-                            table.width,
-                            table.height,
-                            PixelsV1::F16 { values },
-                            scale * k,
-                            Some(pack_mask(&valid)),
-                            None,
-                        )
-                    }
-                    // The codes themselves; the host linearises through the
-                    // same table, so the map is made through it too.
-                    None if role == CameraRole::Observation && self.wire == WireFormat::Codes => {
-                        let gray = marker_map.then(|| {
-                            Gray8::from_codes(&codes, channels, lineariser.table(), width, height)
-                        });
-                        let region = match (&self.region, tables.calibration) {
-                            (Some(r), Some(c)) => Some((*r, c)),
-                            _ => None,
-                        };
-                        Processed {
-                            role,
-                            frame_index,
-                            capture_time_micros,
-                            marker_map: gray,
-                            body: Body::Codes(PendingCodes {
-                                width,
-                                height,
-                                channels,
-                                codes,
-                                top: lineariser.max_code(),
-                                region,
-                                radiance_scale: k,
-                            }),
-                        }
-                    }
-                    // Codes → half floats in one lookup per value.
-                    None => {
-                        let f16 = lineariser.f16_table(&codes);
-                        let values = f16.rgb(&codes, channels);
-                        let gray = marker_map.then(|| {
-                            Gray8::from_codes(&codes, channels, &f16.decoded(), width, height)
-                        });
-                        done(
-                            width,
-                            height,
-                            PixelsV1::F16 { values },
-                            f16.exposure_scale * k,
-                            None,
-                            gray,
-                        )
-                    }
-                })
+                let frame = CodesFrame {
+                    format,
+                    stride_bytes,
+                    bytes,
+                    width,
+                    height,
+                };
+                self.process_codes(id, frame, k, marker_map)
             }
         }
+    }
+
+    /// A frame of sensor codes: unpacked, then a light camera's lat-long
+    /// map, an observation frame's codes themselves (for
+    /// [`WireFormat::Codes`]) or half floats.
+    fn process_codes(
+        &self,
+        id: FrameId,
+        frame: CodesFrame,
+        k: f32,
+        marker_map: bool,
+    ) -> Result<Processed, ProcessError> {
+        let CodesFrame {
+            format,
+            stride_bytes,
+            bytes,
+            width,
+            height,
+        } = frame;
+        let tables = self
+            .cameras
+            .iter()
+            .find(|c| c.role == id.role)
+            .ok_or_else(|| id.mismatch("no such camera in this source".into()))?;
+        let lineariser = tables
+            .lineariser
+            .as_ref()
+            .ok_or_else(|| id.mismatch("the camera has no response model".into()))?;
+        let codes = format
+            .unpack(&bytes, width, height, stride_bytes)
+            .map_err(|source| ProcessError::Frame {
+                role: id.role,
+                frame_index: id.frame_index,
+                source,
+            })?;
+        let channels = format.channels();
+        Ok(match &tables.lat_long {
+            // The map reads four pixels a texel: only those are linearised.
+            Some(table) => {
+                let (map, valid) = table.apply_codes(&codes, channels, lineariser.table());
+                let (values, scale) = encode_f16_scaled_fast(&map);
+                let image = FrameImage {
+                    width: table.width,
+                    height: table.height,
+                    pixels: PixelsV1::F16 { values },
+                    exposure_scale: scale * k,
+                    valid_mask: Some(pack_mask(&valid)),
+                };
+                id.done(image, None)
+            }
+            // The codes themselves; the host linearises through the same
+            // table, so the map is made through it too.
+            None if id.role == CameraRole::Observation && self.wire == WireFormat::Codes => {
+                let gray = marker_map.then(|| {
+                    Gray8::from_codes(&codes, channels, lineariser.table(), width, height)
+                });
+                let region = match (&self.region, tables.calibration) {
+                    (Some(r), Some(c)) => Some((*r, c)),
+                    _ => None,
+                };
+                id.processed(
+                    Body::Codes(PendingCodes {
+                        width,
+                        height,
+                        channels,
+                        codes,
+                        top: lineariser.max_code(),
+                        region,
+                        radiance_scale: k,
+                    }),
+                    gray,
+                )
+            }
+            // Codes → half floats in one lookup per value.
+            None => {
+                let f16 = lineariser.f16_table(&codes);
+                let values = f16.rgb(&codes, channels);
+                let gray = marker_map
+                    .then(|| Gray8::from_codes(&codes, channels, &f16.decoded(), width, height));
+                let image = FrameImage {
+                    width,
+                    height,
+                    pixels: PixelsV1::F16 { values },
+                    exposure_scale: f16.exposure_scale * k,
+                    valid_mask: None,
+                };
+                id.done(image, gray)
+            }
+        })
+    }
+}
+
+/// Which frame is being processed: what its message and errors name.
+#[derive(Clone, Copy, Debug)]
+struct FrameId {
+    role: CameraRole,
+    frame_index: u32,
+    capture_time_micros: u64,
+}
+
+/// A frame of codes as the camera handed it over.
+struct CodesFrame {
+    format: crate::source::pixel::PixelFormat,
+    stride_bytes: usize,
+    bytes: Vec<u8>,
+    width: u32,
+    height: u32,
+}
+
+/// A finished frame's pixels, as its message carries them.
+struct FrameImage {
+    width: u32,
+    height: u32,
+    pixels: PixelsV1,
+    exposure_scale: f32,
+    valid_mask: Option<Vec<u8>>,
+}
+
+impl FrameId {
+    fn mismatch(self, reason: String) -> ProcessError {
+        ProcessError::Mismatch {
+            role: self.role,
+            frame_index: self.frame_index,
+            reason,
+        }
+    }
+
+    /// Exposure and gain go into the frame's scale, never into the codes:
+    /// a frame of codes keeps its codes, the host multiplies.
+    fn radiance_scale(self, exposure: Option<FrameExposure>) -> Result<f32, ProcessError> {
+        match exposure {
+            None => Ok(1.0),
+            Some(e) => e.radiance_scale().ok_or_else(|| {
+                self.mismatch(format!(
+                    "exposure {} µs × gain {} is not a positive exposure",
+                    e.exposure_micros, e.gain
+                ))
+            }),
+        }
+    }
+
+    fn processed(self, body: Body, marker_map: Option<Gray8>) -> Processed {
+        Processed {
+            role: self.role,
+            frame_index: self.frame_index,
+            capture_time_micros: self.capture_time_micros,
+            marker_map,
+            body,
+        }
+    }
+
+    /// The camera's message for a finished frame.
+    fn done(self, image: FrameImage, marker_map: Option<Gray8>) -> Processed {
+        let FrameImage {
+            width,
+            height,
+            pixels,
+            exposure_scale,
+            valid_mask,
+        } = image;
+        let (frame_index, capture_time_micros) = (self.frame_index, self.capture_time_micros);
+        let message = match self.role {
+            CameraRole::Light => Message::EnvironmentFrameV1(EnvironmentFrameV1 {
+                frame_index,
+                capture_time_micros,
+                width,
+                height,
+                pixels,
+                exposure_scale,
+                valid_mask,
+            }),
+            CameraRole::Observation => Message::ObservationFrameV1(ObservationFrameV1 {
+                frame_index,
+                capture_time_micros,
+                width,
+                height,
+                pixels,
+                exposure_scale,
+            }),
+        };
+        self.processed(Body::Message(message), marker_map)
     }
 }
 

@@ -360,28 +360,39 @@ fn mbs(bytes: usize, fps: f64) -> f64 {
     bytes as f64 * fps / 1e6
 }
 
-/// The wire-budget table: every representation of one noisy observation
-/// frame and of the light camera's lat-long map. `Err` names a round trip
-/// that failed (a bug).
-pub fn table(
-    w: u32,
-    h: u32,
+/// Every codec's row for one representation.
+fn codec_rows(
+    name: &str,
+    data: &[u8],
+    header: usize,
+    prep_ms: f64,
     reps: usize,
-    response: &LogResponse,
-    processor: &FrameProcessor,
-) -> Result<String, String> {
-    let reps = reps.max(1);
-    let t = Instant::now();
-    let codes = noisy_scene_codes(w, h, response, SEED);
-    let scene_ms = t.elapsed().as_secs_f64() * 1e3;
-    let npx = codes.len();
-    let y12: Vec<u8> = u16_le(&codes);
-    let frame = |role| RawFrame::packed(role, PixelFormat::Y12, w, h, y12.clone());
+) -> Result<Vec<Row>, String> {
+    Codec::ALL
+        .into_iter()
+        .map(|codec| compressed_row(name, data, codec, header, prep_ms, reps))
+        .collect()
+}
 
-    // Today: the agent's own message for this frame, as the link frames it.
-    let (today_ms, obs) = process_ms(processor, reps, || frame(CameraRole::Observation));
+/// Today's observation message for the frame and the pixels it carries.
+struct TodayFrame {
+    ms: f64,
+    wire: usize,
+    rgb_bytes: Vec<u8>,
+    mono_bytes: Vec<u8>,
+    /// The message around the pixels (postcard header, lengths), measured.
+    header: usize,
+}
+
+/// Today: the agent's own message for this frame, as the link frames it.
+fn today_observation(
+    processor: &FrameProcessor,
+    reps: usize,
+    frame: impl Fn() -> RawFrame,
+) -> Result<TodayFrame, String> {
+    let (ms, obs) = process_ms(processor, reps, frame);
     let obs = obs.map_err(|e| format!("observation frame: {e}"))?;
-    let today_wire = encode_envelope(&Envelope::new(0, obs.clone())).len();
+    let wire = encode_envelope(&Envelope::new(0, obs.clone())).len();
     let Message::ObservationFrameV1(o) = &obs else {
         return Err("observation frame: not an ObservationFrameV1".into());
     };
@@ -389,131 +400,201 @@ pub fn table(
         return Err("observation frame: not half floats".into());
     };
     let rgb_bytes = f16_le(rgb);
-    // The message around the pixels (postcard header, lengths), measured.
-    let header = today_wire.saturating_sub(encode_frame(&rgb_bytes).len());
+    let header = wire.saturating_sub(encode_frame(&rgb_bytes).len());
     let mono: Vec<half::f16> = rgb.iter().step_by(3).copied().collect();
-    let mono_bytes = f16_le(&mono);
-    let (u16_ms, u16_bytes) = time_ms(reps, || u16_le(&codes));
-    let (pack_ms, packed) = time_ms(reps, || pack12(&codes));
-    match unpack12(&packed, npx) {
+    Ok(TodayFrame {
+        ms,
+        wire,
+        mono_bytes: f16_le(&mono),
+        rgb_bytes,
+        header,
+    })
+}
+
+/// The frame's codes as each uncompressed representation, with the ms it
+/// takes to make each; every one checked to round-trip.
+struct CodeForms {
+    u16_ms: f64,
+    u16_bytes: Vec<u8>,
+    pack_ms: f64,
+    packed: Vec<u8>,
+    delta_ms: f64,
+    delta: Vec<u8>,
+}
+
+fn code_forms(codes: &[u16], w: u32, reps: usize) -> Result<CodeForms, String> {
+    let (u16_ms, u16_bytes) = time_ms(reps, || u16_le(codes));
+    let (pack_ms, packed) = time_ms(reps, || pack12(codes));
+    match unpack12(&packed, codes.len()) {
         Some(back) if back == codes => {}
         _ => return Err("12-bit packing: round trip differs".into()),
     }
-    let (delta_ms, delta) = time_ms(reps, || u16_le(&delta_rows(&codes, w as usize)));
-    if undelta_rows(&delta_rows(&codes, w as usize), w as usize) != codes {
+    let (delta_ms, delta) = time_ms(reps, || u16_le(&delta_rows(codes, w as usize)));
+    if undelta_rows(&delta_rows(codes, w as usize), w as usize) != codes {
         return Err("row deltas: round trip differs".into());
     }
+    Ok(CodeForms {
+        u16_ms,
+        u16_bytes,
+        pack_ms,
+        packed,
+        delta_ms,
+        delta,
+    })
+}
 
+/// The whole frame's rows: today's, the uncompressed forms, then every
+/// codec over each.
+fn full_frame_rows(today: &TodayFrame, forms: &CodeForms, reps: usize) -> Result<Vec<Row>, String> {
+    let header = today.header;
     let mut rows = vec![
         Row {
             name: "today: RGB half floats (3 × f16 a pixel)".into(),
-            wire: today_wire,
-            encode_ms: today_ms,
+            wire: today.wire,
+            encode_ms: today.ms,
             decode_ms: None,
         },
         Row {
             name: "mono half floats (1 × f16 a pixel)".into(),
-            wire: wire_len(&mono_bytes, header),
-            encode_ms: today_ms / 3.0,
+            wire: wire_len(&today.mono_bytes, header),
+            encode_ms: today.ms / 3.0,
             decode_ms: None,
         },
         Row {
             name: "12-bit codes in 16-bit containers".into(),
-            wire: wire_len(&u16_bytes, header),
-            encode_ms: u16_ms,
+            wire: wire_len(&forms.u16_bytes, header),
+            encode_ms: forms.u16_ms,
             decode_ms: None,
         },
         Row {
             name: "12-bit codes packed (3 bytes / 2 px)".into(),
-            wire: wire_len(&packed, header),
-            encode_ms: pack_ms,
+            wire: wire_len(&forms.packed, header),
+            encode_ms: forms.pack_ms,
             decode_ms: None,
         },
     ];
-    for codec in Codec::ALL {
-        rows.push(compressed_row(
-            "u16 codes",
-            &u16_bytes,
-            codec,
-            header,
-            u16_ms,
-            reps,
-        )?);
-    }
-    for codec in Codec::ALL {
-        rows.push(compressed_row(
-            "packed codes",
-            &packed,
-            codec,
-            header,
-            pack_ms,
-            reps,
-        )?);
-    }
-    for codec in Codec::ALL {
-        rows.push(compressed_row(
-            "row-delta u16 codes",
-            &delta,
-            codec,
-            header,
-            delta_ms,
-            reps,
-        )?);
-    }
-    for codec in Codec::ALL {
-        rows.push(compressed_row(
-            "RGB f16 (today's pixels)",
-            &rgb_bytes,
-            codec,
-            header,
-            today_ms,
-            reps,
-        )?);
-    }
-    let full_frame_rows = rows.len();
+    rows.extend(codec_rows(
+        "u16 codes",
+        &forms.u16_bytes,
+        header,
+        forms.u16_ms,
+        reps,
+    )?);
+    rows.extend(codec_rows(
+        "packed codes",
+        &forms.packed,
+        header,
+        forms.pack_ms,
+        reps,
+    )?);
+    rows.extend(codec_rows(
+        "row-delta u16 codes",
+        &forms.delta,
+        header,
+        forms.delta_ms,
+        reps,
+    )?);
+    rows.extend(codec_rows(
+        "RGB f16 (today's pixels)",
+        &today.rgb_bytes,
+        header,
+        today.ms,
+        reps,
+    )?);
+    Ok(rows)
+}
 
-    // Region of interest: what the object's bounding volume covers.
+/// Region of interest: what the object's bounding volume covers.
+fn roi_rows(codes: &[u16], w: u32, h: u32, header: usize, reps: usize) -> Result<Vec<Row>, String> {
     let roi = centred_box(w, h, ROI_FRACTION);
     // The box travels too: four u32.
     let roi_header = header + 16;
-    let (crop_ms, roi_packed) = time_ms(reps, || pack12(&crop(&codes, w, roi)));
+    let (crop_ms, roi_packed) = time_ms(reps, || pack12(&crop(codes, w, roi)));
     let roi_name = format!(
         "ROI {:.0} % ({}×{} centred) packed",
         ROI_FRACTION * 100.0,
         roi.2,
         roi.3
     );
-    rows.push(Row {
+    let mut rows = vec![Row {
         name: roi_name.clone(),
         wire: wire_len(&roi_packed, roi_header),
         encode_ms: crop_ms,
         decode_ms: None,
-    });
-    for codec in Codec::ALL {
-        rows.push(compressed_row(
-            &roi_name,
-            &roi_packed,
-            codec,
-            roi_header,
-            crop_ms,
-            reps,
-        )?);
-    }
+    }];
+    rows.extend(codec_rows(
+        &roi_name,
+        &roi_packed,
+        roi_header,
+        crop_ms,
+        reps,
+    )?);
     let (roi_delta_ms, roi_delta) = time_ms(reps, || {
-        u16_le(&delta_rows(&crop(&codes, w, roi), roi.2 as usize))
+        u16_le(&delta_rows(&crop(codes, w, roi), roi.2 as usize))
     });
-    for codec in Codec::ALL {
-        rows.push(compressed_row(
-            &format!("ROI {:.0} % row-delta u16", ROI_FRACTION * 100.0),
-            &roi_delta,
-            codec,
-            roi_header,
-            roi_delta_ms,
-            reps,
-        )?);
-    }
+    rows.extend(codec_rows(
+        &format!("ROI {:.0} % row-delta u16", ROI_FRACTION * 100.0),
+        &roi_delta,
+        roi_header,
+        roi_delta_ms,
+        reps,
+    )?);
+    Ok(rows)
+}
 
-    let mut out = String::new();
+/// The light camera's lat-long map: today's message and every codec over
+/// its pixels and mask.
+struct LightRows {
+    rows: Vec<Row>,
+    /// Today's message, framed.
+    wire: usize,
+}
+
+fn light_rows(
+    processor: &FrameProcessor,
+    reps: usize,
+    frame: impl Fn() -> RawFrame,
+) -> Result<LightRows, String> {
+    let (light_ms, light) = process_ms(processor, reps, frame);
+    let light = light.map_err(|e| format!("light frame: {e}"))?;
+    let light_wire = encode_envelope(&Envelope::new(0, light.clone())).len();
+    let Message::EnvironmentFrameV1(e) = &light else {
+        return Err("light frame: not an EnvironmentFrameV1".into());
+    };
+    let PixelsV1::F16 { values } = &e.pixels else {
+        return Err("light frame: not half floats".into());
+    };
+    let mut light_bytes = f16_le(values);
+    light_bytes.extend_from_slice(e.valid_mask.as_deref().unwrap_or_default());
+    let light_header = light_wire.saturating_sub(encode_frame(&light_bytes).len());
+    let mut rows = vec![Row {
+        name: format!("today: lat-long {}×{} RGB f16 + mask", e.width, e.height),
+        wire: light_wire,
+        encode_ms: light_ms,
+        decode_ms: None,
+    }];
+    rows.extend(codec_rows(
+        "lat-long f16 + mask",
+        &light_bytes,
+        light_header,
+        light_ms,
+        reps,
+    )?);
+    Ok(LightRows {
+        rows,
+        wire: light_wire,
+    })
+}
+
+/// What the observation table measured: the scene, the noise, the framing.
+fn write_observation_heading(
+    out: &mut String,
+    w: u32,
+    h: u32,
+    scene_ms: f64,
+    header: usize,
+    reps: usize,
+) {
     let _ = writeln!(
         out,
         "\nwire budget, observation frame {w}×{h}: textured scene (wall, wood table, checkered sphere \
@@ -527,87 +608,56 @@ pub fn table(
          on this core, mean of {reps}; encode includes making the representation from codes; \
          every compressed row round-trips exactly)"
     );
-    let _ = writeln!(
-        out,
-        "{:<52} {:>10} {:>8} {:>9} {:>9} {:>9}",
-        "representation", "wire bytes", "of today", "MB/s@30", "enc ms", "dec ms"
-    );
-    let print = |out: &mut String, r: &Row| {
-        let _ = writeln!(
-            out,
-            "{:<52} {:>10} {:>8.3} {:>9.1} {:>9.2} {:>9}",
-            r.name,
-            r.wire,
-            r.wire as f64 / today_wire as f64,
-            mbs(r.wire, 30.0),
-            r.encode_ms,
-            r.decode_ms.map_or("-".into(), |d| format!("{d:.2}"))
-        );
-    };
-    for r in &rows {
-        print(&mut out, r);
-    }
+}
 
-    // The light camera's lat-long map.
-    let (light_ms, light) = process_ms(processor, reps, || frame(CameraRole::Light));
-    let light = light.map_err(|e| format!("light frame: {e}"))?;
-    let light_wire = encode_envelope(&Envelope::new(0, light.clone())).len();
-    let Message::EnvironmentFrameV1(e) = &light else {
-        return Err("light frame: not an EnvironmentFrameV1".into());
-    };
-    let PixelsV1::F16 { values } = &e.pixels else {
-        return Err("light frame: not half floats".into());
-    };
-    let mut light_bytes = f16_le(values);
-    light_bytes.extend_from_slice(e.valid_mask.as_deref().unwrap_or_default());
-    let light_header = light_wire.saturating_sub(encode_frame(&light_bytes).len());
-    let mut light_rows = vec![Row {
-        name: format!("today: lat-long {}×{} RGB f16 + mask", e.width, e.height),
-        wire: light_wire,
-        encode_ms: light_ms,
-        decode_ms: None,
-    }];
-    for codec in Codec::ALL {
-        light_rows.push(compressed_row(
-            "lat-long f16 + mask",
-            &light_bytes,
-            codec,
-            light_header,
-            light_ms,
-            reps,
-        )?);
-    }
+/// A table's column heads; `fps` is the rate its MB/s column assumes.
+fn write_columns(out: &mut String, first: &str, fps: u32) {
     let _ = writeln!(
         out,
         "{:<52} {:>10} {:>8} {:>9} {:>9} {:>9}",
-        "light camera (same scene as its fisheye frame)",
+        first,
         "wire bytes",
         "of today",
-        "MB/s@10",
+        format!("MB/s@{fps}"),
         "enc ms",
         "dec ms"
     );
-    for r in &light_rows {
+}
+
+/// The rows, each against `today_wire`, MB/s at `fps` with
+/// `mbs_decimals` places.
+fn write_rows(out: &mut String, rows: &[Row], today_wire: usize, fps: f64, mbs_decimals: usize) {
+    for r in rows {
         let _ = writeln!(
             out,
-            "{:<52} {:>10} {:>8.3} {:>9.2} {:>9.2} {:>9}",
+            "{:<52} {:>10} {:>8.3} {:>9.mbs_decimals$} {:>9.2} {:>9}",
             r.name,
             r.wire,
-            r.wire as f64 / light_wire as f64,
-            mbs(r.wire, 10.0),
+            r.wire as f64 / today_wire as f64,
+            mbs(r.wire, fps),
             r.encode_ms,
             r.decode_ms.map_or("-".into(), |d| format!("{d:.2}"))
         );
     }
+}
 
-    let best = rows
-        .iter()
+fn smallest(rows: &[Row]) -> &Row {
+    rows.iter()
         .min_by_key(|r| r.wire)
-        .expect("rows are not empty");
-    let best_full = rows[..full_frame_rows]
-        .iter()
-        .min_by_key(|r| r.wire)
-        .expect("rows are not empty");
+        .expect("rows are not empty")
+}
+
+/// The bottom lines: the smallest representations and the budget left
+/// on a 100 Mbit/s link.
+fn write_summary(
+    out: &mut String,
+    rows: &[Row],
+    full_frame_rows: usize,
+    today_wire: usize,
+    light: &LightRows,
+) {
+    let best = smallest(rows);
+    let best_full = smallest(&rows[..full_frame_rows]);
     let _ = writeln!(
         out,
         "wire bytes per observation frame (today): {today_wire}"
@@ -632,19 +682,54 @@ pub fn table(
     );
     let _ = writeln!(
         out,
-        "light bytes per frame (today): {light_wire} ({:.2} MB/s at 10 fps)",
-        mbs(light_wire, 10.0)
+        "light bytes per frame (today): {} ({:.2} MB/s at 10 fps)",
+        light.wire,
+        mbs(light.wire, 10.0)
     );
-    let best_light = light_rows
-        .iter()
-        .min_by_key(|r| r.wire)
-        .expect("rows are not empty");
+    let best_light = smallest(&light.rows);
     let budget = (12.5e6 - mbs(best_light.wire, 10.0) * 1e6) / 30.0;
     let _ = writeln!(
         out,
         "100 Mbit/s at 30 fps, less light frames at 10 fps ({}): {:.0} bytes per observation frame",
         best_light.name, budget
     );
+}
+
+/// The wire-budget table: every representation of one noisy observation
+/// frame and of the light camera's lat-long map. `Err` names a round trip
+/// that failed (a bug).
+pub fn table(
+    w: u32,
+    h: u32,
+    reps: usize,
+    response: &LogResponse,
+    processor: &FrameProcessor,
+) -> Result<String, String> {
+    let reps = reps.max(1);
+    let t = Instant::now();
+    let codes = noisy_scene_codes(w, h, response, SEED);
+    let scene_ms = t.elapsed().as_secs_f64() * 1e3;
+    let y12: Vec<u8> = u16_le(&codes);
+    let frame = |role| RawFrame::packed(role, PixelFormat::Y12, w, h, y12.clone());
+
+    let today = today_observation(processor, reps, || frame(CameraRole::Observation))?;
+    let forms = code_forms(&codes, w, reps)?;
+    let mut rows = full_frame_rows(&today, &forms, reps)?;
+    let full_frame_rows = rows.len();
+    rows.extend(roi_rows(&codes, w, h, today.header, reps)?);
+
+    let mut out = String::new();
+    write_observation_heading(&mut out, w, h, scene_ms, today.header, reps);
+    write_columns(&mut out, "representation", 30);
+    write_rows(&mut out, &rows, today.wire, 30.0, 1);
+    let light = light_rows(processor, reps, || frame(CameraRole::Light))?;
+    write_columns(
+        &mut out,
+        "light camera (same scene as its fisheye frame)",
+        10,
+    );
+    write_rows(&mut out, &light.rows, light.wire, 10.0, 2);
+    write_summary(&mut out, &rows, full_frame_rows, today.wire, &light);
     Ok(out)
 }
 

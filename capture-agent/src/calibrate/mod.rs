@@ -245,11 +245,8 @@ fn corners(view: &BoardView) -> (Vec<DVec2>, Vec<DVec2>) {
     view.points.iter().map(|p| (p.board, p.pixel)).unzip()
 }
 
-/// Fits the camera to the views (all of one camera, one image size).
-pub fn calibrate(
-    views: &[BoardView],
-    options: &CalibrateOptions,
-) -> Result<CalibrationResult, CalibrateError> {
+/// The image size every view must share: the first view's.
+fn common_size(views: &[BoardView]) -> Result<(u32, u32), CalibrateError> {
     let first = views.first().ok_or(CalibrateError::NoImages)?;
     let (width, height) = (first.width, first.height);
     if let Some(v) = views
@@ -265,84 +262,125 @@ pub fn calibrate(
             first_height: height,
         });
     }
-    let mut used: Vec<&BoardView> = Vec::new();
-    let mut data = Vec::new();
-    let mut homographies = Vec::new();
-    let mut skipped = Vec::new();
-    for v in views {
-        let refusal = if v.points.len() < options.min_corners_per_view {
-            Some(CalibrateError::TooFewCorners {
-                image: v.name.clone(),
-                corners: v.points.len(),
-                markers: v.markers(),
-                min: options.min_corners_per_view,
-            })
-        } else {
-            let (board, pixels) = corners(v);
-            match zhang::pixel_homography(&board, &pixels) {
-                Some(h) if h.conditioning >= options.min_view_conditioning => {
-                    used.push(v);
-                    data.push((board, pixels));
-                    homographies.push(h.h);
-                    None
-                }
-                h => Some(CalibrateError::DegenerateView {
-                    image: v.name.clone(),
-                    conditioning: h.map_or(0.0, |h| h.conditioning),
-                    min: options.min_view_conditioning,
-                }),
-            }
-        };
-        if let Some(e) = refusal {
-            if !options.skip_bad_views {
-                return Err(e);
-            }
-            let reason = e.to_string();
-            let reason = reason
-                .strip_prefix(&format!("{}: ", v.name))
-                .unwrap_or(&reason);
-            let reason = reason
-                .split(" (pass --skip-bad-views")
-                .next()
-                .unwrap_or(reason);
-            skipped.push(SkippedImage {
-                file: v.name.clone(),
-                reason: reason.to_owned(),
-            });
-        }
-    }
-    if used.len() < options.min_views.max(2) {
-        return Err(CalibrateError::TooFewViews {
-            usable: used.len(),
-            min: options.min_views.max(2),
-            skipped,
+    Ok((width, height))
+}
+
+/// A view's board points and their pixels.
+type ViewCorners = (Vec<DVec2>, Vec<DVec2>);
+
+/// The views the fit uses, each with its corners and pixel homography, and
+/// those left out.
+struct UsableViews<'a> {
+    used: Vec<&'a BoardView>,
+    data: Vec<ViewCorners>,
+    homographies: Vec<glam::DMat3>,
+    skipped: Vec<SkippedImage>,
+}
+
+/// Why `v` cannot be used, if it cannot: too few corners, or corners that
+/// leave its homography undetermined. Otherwise its corners and homography.
+fn check_view(
+    v: &BoardView,
+    options: &CalibrateOptions,
+) -> Result<(ViewCorners, glam::DMat3), CalibrateError> {
+    if v.points.len() < options.min_corners_per_view {
+        return Err(CalibrateError::TooFewCorners {
+            image: v.name.clone(),
+            corners: v.points.len(),
+            markers: v.markers(),
+            min: options.min_corners_per_view,
         });
     }
+    let (board, pixels) = corners(v);
+    match zhang::pixel_homography(&board, &pixels) {
+        Some(h) if h.conditioning >= options.min_view_conditioning => Ok(((board, pixels), h.h)),
+        h => Err(CalibrateError::DegenerateView {
+            image: v.name.clone(),
+            conditioning: h.map_or(0.0, |h| h.conditioning),
+            min: options.min_view_conditioning,
+        }),
+    }
+}
+
+/// A refused view as the report lists it: the refusal without the image's
+/// name (the report names it) or the hint to skip it (it was).
+fn skipped_image(v: &BoardView, refusal: &CalibrateError) -> SkippedImage {
+    let reason = refusal.to_string();
+    let reason = reason
+        .strip_prefix(&format!("{}: ", v.name))
+        .unwrap_or(&reason);
+    let reason = reason
+        .split(" (pass --skip-bad-views")
+        .next()
+        .unwrap_or(reason);
+    SkippedImage {
+        file: v.name.clone(),
+        reason: reason.to_owned(),
+    }
+}
+
+/// Checks every view; a refused one fails the calibration unless
+/// `skip_bad_views`, and too few usable views always do.
+fn usable_views<'a>(
+    views: &'a [BoardView],
+    options: &CalibrateOptions,
+) -> Result<UsableViews<'a>, CalibrateError> {
+    let mut usable = UsableViews {
+        used: Vec::new(),
+        data: Vec::new(),
+        homographies: Vec::new(),
+        skipped: Vec::new(),
+    };
+    for v in views {
+        match check_view(v, options) {
+            Ok((corners, h)) => {
+                usable.used.push(v);
+                usable.data.push(corners);
+                usable.homographies.push(h);
+            }
+            Err(e) if options.skip_bad_views => usable.skipped.push(skipped_image(v, &e)),
+            Err(e) => return Err(e),
+        }
+    }
+    if usable.used.len() < options.min_views.max(2) {
+        return Err(CalibrateError::TooFewViews {
+            usable: usable.used.len(),
+            min: options.min_views.max(2),
+            skipped: usable.skipped,
+        });
+    }
+    Ok(usable)
+}
+
+/// The closed-form start for the model, refused when the views leave the
+/// focal length undetermined.
+fn initial_guess(
+    usable: &UsableViews<'_>,
+    options: &CalibrateOptions,
+    (width, height): (u32, u32),
+) -> Result<zhang::Initial, CalibrateError> {
     let initial = match options.model {
         LensModel::OpenCv => {
             let k0_inv = zhang::preconditioner(width, height).inverse();
-            let conditioning = zhang::conditioning(&homographies, &k0_inv).unwrap_or(0.0);
+            let conditioning = zhang::conditioning(&usable.homographies, &k0_inv).unwrap_or(0.0);
             if !(conditioning >= options.min_conditioning) {
                 return Err(CalibrateError::Degenerate {
                     conditioning,
                     min: options.min_conditioning,
                 });
             }
-            zhang::initialise_pinhole(&data, &homographies, width, height).map_err(|reason| {
-                CalibrateError::NoClosedForm {
+            zhang::initialise_pinhole(&usable.data, &usable.homographies, width, height).map_err(
+                |reason| CalibrateError::NoClosedForm {
                     reason,
                     conditioning,
-                }
-            })?
+                },
+            )?
         }
-        LensModel::OpenCvFisheye => {
-            zhang::initialise_fisheye(&data, width, height).map_err(|reason| {
-                CalibrateError::NoClosedForm {
-                    reason,
-                    conditioning: f64::NAN,
-                }
-            })?
-        }
+        LensModel::OpenCvFisheye => zhang::initialise_fisheye(&usable.data, width, height)
+            .map_err(|reason| CalibrateError::NoClosedForm {
+                reason,
+                conditioning: f64::NAN,
+            })?,
     };
     if !(initial.conditioning >= options.min_conditioning) {
         return Err(CalibrateError::Degenerate {
@@ -350,7 +388,18 @@ pub fn calibrate(
             min: options.min_conditioning,
         });
     }
-    let view_corners: Vec<refine::ViewCorners> = data
+    Ok(initial)
+}
+
+/// Levenberg–Marquardt from the start, refused when the focal lengths
+/// come out too uncertain.
+fn refine_views(
+    usable: &UsableViews<'_>,
+    initial: &zhang::Initial,
+    options: &CalibrateOptions,
+) -> Result<refine::Refined, CalibrateError> {
+    let view_corners: Vec<refine::ViewCorners> = usable
+        .data
         .iter()
         .map(|(b, p)| (b.as_slice(), p.as_slice()))
         .collect();
@@ -358,7 +407,7 @@ pub fn calibrate(
         .map_err(|e| match e {
             refine::RefineError::InitialNotProjecting { view } => {
                 CalibrateError::InitialNotProjecting {
-                    image: used[view].name.clone(),
+                    image: usable.used[view].name.clone(),
                 }
             }
             e => CalibrateError::Refine(e),
@@ -377,12 +426,20 @@ pub fn calibrate(
             });
         }
     }
-    let calibration = refined.intrinsics.calibration(width, height);
-    calibration.validate().map_err(CalibrateError::Invalid)?;
-    // The errors as the agent will see them: through the shared camera.
-    let mut images = Vec::with_capacity(used.len());
+    Ok(refined)
+}
+
+/// Each image's reprojection errors as the agent will see them: through
+/// the shared camera. Returns the reports, the sum of squared errors and
+/// the corner count.
+fn image_reports(
+    usable: &UsableViews<'_>,
+    poses: &[ViewPose],
+    calibration: &Calibration,
+) -> Result<(Vec<ImageReport>, f64, usize), CalibrateError> {
+    let mut images = Vec::with_capacity(usable.used.len());
     let (mut total, mut count) = (0.0, 0);
-    for ((v, pose), (board, pixels)) in used.iter().zip(&refined.poses).zip(&data) {
+    for ((v, pose), (board, pixels)) in usable.used.iter().zip(poses).zip(&usable.data) {
         let mut sum = 0.0;
         let mut max: f64 = 0.0;
         for (b, p) in board.iter().zip(pixels) {
@@ -406,6 +463,21 @@ pub fn calibrate(
             max_px: max,
         });
     }
+    Ok((images, total, count))
+}
+
+/// Fits the camera to the views (all of one camera, one image size).
+pub fn calibrate(
+    views: &[BoardView],
+    options: &CalibrateOptions,
+) -> Result<CalibrationResult, CalibrateError> {
+    let (width, height) = common_size(views)?;
+    let usable = usable_views(views, options)?;
+    let initial = initial_guess(&usable, options, (width, height))?;
+    let refined = refine_views(&usable, &initial, options)?;
+    let calibration = refined.intrinsics.calibration(width, height);
+    calibration.validate().map_err(CalibrateError::Invalid)?;
+    let (images, total, count) = image_reports(&usable, &refined.poses, &calibration)?;
     let s = refined.standard_deviation;
     let k0 = initial.intrinsics;
     Ok(CalibrationResult {
@@ -413,7 +485,7 @@ pub fn calibrate(
         report: CalibrationReport {
             model: options.model.name().to_owned(),
             rms_reprojection_px: (total / count as f64).sqrt(),
-            views: used.len(),
+            views: usable.used.len(),
             corners: count,
             iterations: refined.iterations,
             zhang_conditioning: initial.conditioning,
@@ -431,7 +503,7 @@ pub fn calibrate(
                 distortion: [s[4], s[5], s[6], s[7]],
             },
             images,
-            skipped,
+            skipped: usable.skipped,
         },
         poses: refined.poses,
     })

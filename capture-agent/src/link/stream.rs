@@ -15,11 +15,14 @@
 
 use super::queue::{Popped, QueueLimits, SendQueue};
 use super::transport::{LinkWriter, Transport};
+use crate::pose::detect::DetectError;
 use crate::pose::{PoseTracker, TrackOutcome, TrackerOptions, TrackerStats};
 use crate::process::{
-    FrameProcessor, LightMapOptions, ProcessError, ProcessOptions, RegionOptions, WireFormat,
+    FrameProcessor, LightMapOptions, ProcessError, ProcessOptions, Processed, RegionOptions,
+    WireFormat,
 };
 use crate::source::{CameraSource, SourceItem};
+use rhocap_shared::camera::Calibration;
 use rhocap_shared::framing::encode_envelope;
 use rhocap_shared::recording::recording_header;
 use rhocap_shared::wire::{
@@ -89,10 +92,21 @@ pub enum StreamError {
         secs: f64,
         reason: String,
     },
-    #[error("{path}: cannot record: {reason}")]
-    Record { path: PathBuf, reason: String },
-    #[error("marker tracking: {0}")]
-    Markers(String),
+    // The cause is the source, not in the text: main prints the chain.
+    #[error("{path}: cannot record")]
+    Record {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Markers were asked for, but the source has no calibrated
+    /// observation camera to find them with.
+    #[error(
+        "marker tracking: {source_name}: needs the observation camera's calibration (--calibration)"
+    )]
+    MarkersNeedCalibration { source_name: String },
+    #[error("marker tracking")]
+    Markers(#[source] DetectError),
 }
 
 /// How a stream went.
@@ -149,9 +163,9 @@ struct Recorder {
 
 impl Recorder {
     fn create(path: &PathBuf, preamble: &[Message]) -> Result<Self, StreamError> {
-        let err = |e: std::io::Error| StreamError::Record {
+        let err = |source: std::io::Error| StreamError::Record {
             path: path.clone(),
-            reason: e.to_string(),
+            source,
         };
         let file = std::fs::File::create(path).map_err(err)?;
         let mut r = Self {
@@ -187,6 +201,57 @@ fn new_session_id() -> u64 {
     h.finish()
 }
 
+/// The observation camera's calibration and the tracker's settings, when
+/// markers are asked for. The tracker itself is made on the capture thread
+/// (its detector holds C state that stays there).
+fn marker_tracking(
+    source: &dyn CameraSource,
+    options: &StreamOptions,
+) -> Result<Option<(Calibration, TrackerOptions)>, StreamError> {
+    let Some(o) = &options.markers else {
+        return Ok(None);
+    };
+    let camera = source
+        .cameras()
+        .iter()
+        .find(|c| c.role == CameraRole::Observation)
+        .and_then(|c| c.calibration)
+        .ok_or_else(|| StreamError::MarkersNeedCalibration {
+            source_name: source.name().to_owned(),
+        })?
+        .calibration;
+    // Checked here so a bad detector setting fails before the link opens.
+    PoseTracker::new(camera, o.clone()).map_err(StreamError::Markers)?;
+    Ok(Some((camera, o.clone())))
+}
+
+/// What every (re)connection starts with: the handshake, then each
+/// camera's calibration and, when its frames go out as codes, its sensor
+/// response right after it (the host decodes no code before it).
+fn preamble(
+    source: &dyn CameraSource,
+    processor: &FrameProcessor,
+    options: &StreamOptions,
+) -> Vec<Message> {
+    let hello = Message::HelloV2(HelloV2 {
+        protocol_version: PROTOCOL_VERSION,
+        agent_name: options.agent_name.clone(),
+        capabilities: capabilities(source, options.record.is_some()),
+        max_frame_bytes: MAX_FRAME_BYTES,
+        session_id: Some(new_session_id()),
+    });
+    let mut preamble = vec![hello];
+    for c in source.cameras() {
+        preamble.extend(c.calibration.map(Message::CalibrationV1));
+        preamble.extend(
+            processor
+                .sensor_response(c.role)
+                .map(Message::SensorResponseV1),
+        );
+    }
+    preamble
+}
+
 /// Streams `source` over `transport` until the source ends (or `stop` is
 /// set), then sends the counters and a goodbye.
 pub fn stream(
@@ -203,45 +268,9 @@ pub fn stream(
             region: options.region,
         },
     )?;
-    let tracking = match &options.markers {
-        None => None,
-        Some(o) => {
-            let camera = source
-                .cameras()
-                .iter()
-                .find(|c| c.role == CameraRole::Observation)
-                .and_then(|c| c.calibration)
-                .ok_or_else(|| {
-                    StreamError::Markers(format!(
-                        "{}: needs the observation camera's calibration (--calibration)",
-                        source.name()
-                    ))
-                })?
-                .calibration;
-            // Checked here so a bad detector setting fails before the link opens.
-            PoseTracker::new(camera, o.clone()).map_err(|e| StreamError::Markers(e.to_string()))?;
-            Some((camera, o.clone()))
-        }
-    };
-    let hello = Message::HelloV2(HelloV2 {
-        protocol_version: PROTOCOL_VERSION,
-        agent_name: options.agent_name.clone(),
-        capabilities: capabilities(source.as_ref(), options.record.is_some()),
-        max_frame_bytes: MAX_FRAME_BYTES,
-        session_id: Some(new_session_id()),
-    });
-    // Each camera's calibration and, when its frames go out as codes, its
-    // sensor response right after it: the host decodes no code before it.
-    let mut preamble = vec![hello];
-    for c in source.cameras() {
-        preamble.extend(c.calibration.map(Message::CalibrationV1));
-        preamble.extend(
-            processor
-                .sensor_response(c.role)
-                .map(Message::SensorResponseV1),
-        );
-    }
-    let mut recorder = options
+    let tracking = marker_tracking(source.as_ref(), options)?;
+    let preamble = preamble(source.as_ref(), &processor, options);
+    let recorder = options
         .record
         .as_ref()
         .map(|p| Recorder::create(p, &preamble))
@@ -251,122 +280,33 @@ pub fn stream(
     std::thread::scope(|scope| {
         let capture = {
             let queue = queue.clone();
-            let source_name = source.name().to_owned();
+            let processor = &processor;
             scope.spawn(move || {
-                // The detector holds C state that stays on this thread.
-                let mut tracker = tracking.map(|(camera, o)| {
+                let tracker = tracking.map(|(camera, o)| {
                     PoseTracker::new(camera, o).expect("the same settings worked above")
                 });
-                let mut failed = 0u64;
-                let mut recorded = 0u64;
-                let mut source_error = None;
-                let mut record = |m: &Message, recorder: &mut Option<Recorder>| {
-                    if let Some(r) = recorder {
-                        match r.write(m.clone()) {
-                            Ok(()) => recorded += 1,
-                            Err(e) => {
-                                tracing::warn!(
-                                    "{}: recording stopped: {e}",
-                                    r.path.display()
-                                );
-                                *recorder = None;
-                            }
-                        }
-                    }
+                let capture = Capture {
+                    source_name: source.name().to_owned(),
+                    processor,
+                    tracker,
+                    outbox: Outbox {
+                        queue: &queue,
+                        recorder,
+                        recorded: 0,
+                    },
+                    last_pose: None,
+                    failed: 0,
+                    source_error: None,
                 };
-                // The observation camera's latest pose (markers', or the
-                // source's): it places the region of a frame without its own.
-                let mut last_pose: Option<glam::DMat4> = None;
-                while !stop.load(Ordering::Relaxed) {
-                    // The marker map comes from the frame's codes, made in
-                    // the same pass as what goes on the wire.
-                    let processed = match source.next_item() {
-                        Ok(None) => break,
-                        // Markers replace a source's own poses.
-                        Ok(Some(SourceItem::Pose(_))) if tracker.is_some() => continue,
-                        Ok(Some(SourceItem::Pose(p))) => {
-                            last_pose = Some(p.world_from_camera());
-                            let m = Message::PoseV1(p);
-                            record(&m, &mut recorder);
-                            queue.push(m);
-                            continue;
-                        }
-                        Ok(Some(SourceItem::Frame(f))) => {
-                            match processor.process_frame(f, tracker.is_some()) {
-                                Ok(p) => p,
-                                Err(e) => {
-                                    failed += 1;
-                                    tracing::warn!(
-                                        "{source_name}: {e}; frame skipped"
-                                    );
-                                    continue;
-                                }
-                            }
-                        }
-                        Err(e) => {
-                            let m = Message::ErrorV1(WireError {
-                                code: ErrorCode::CameraLost,
-                                detail: e.to_string(),
-                            });
-                            record(&m, &mut recorder);
-                            queue.push(m);
-                            source_error = Some(e.to_string());
-                            break;
-                        }
-                    };
-                    // Tracking runs before the message is made: the frame's
-                    // own pose places its region.
-                    if let (Some(t), Some(gray)) = (&mut tracker, &processed.marker_map) {
-                        let frame_index = processed.frame_index;
-                        match t.track_gray(gray, processed.capture_time_micros) {
-                            // The pose goes first: the host pairs the frame with it at once.
-                            Ok(TrackOutcome::Pose { pose, .. }) => {
-                                last_pose = Some(pose.world_from_camera());
-                                let m = Message::PoseV1(pose);
-                                record(&m, &mut recorder);
-                                queue.push(m);
-                            }
-                            // The first few say why; the summary counts them all.
-                            Ok(TrackOutcome::Rejected { reason })
-                                if t.stats.rejected <= MAX_POSE_WARNINGS =>
-                            {
-                                tracing::warn!(
-                                    "{source_name}: observation frame {frame_index}: no pose: {reason}"
-                                )
-                            }
-                            Ok(TrackOutcome::Rejected { .. }) => {}
-                            Ok(TrackOutcome::NoMarkers { .. }) => {}
-                            Err(e) => tracing::warn!(
-                                "{source_name}: observation frame {frame_index}: {e}"
-                            ),
-                        }
-                    }
-                    let message = match processed.into_message(last_pose.as_ref()) {
-                        Ok(m) => m,
-                        Err(e) => {
-                            failed += 1;
-                            tracing::warn!("{source_name}: {e}; frame skipped");
-                            continue;
-                        }
-                    };
-                    record(&message, &mut recorder);
-                    queue.push(message);
-                }
-                if let Some(mut r) = recorder {
-                    let ok = r.write(Message::ByeV1).and_then(|()| r.out.flush());
-                    if let Err(e) = ok {
-                        tracing::warn!("{}: {e}", r.path.display());
-                    }
-                }
+                let outcome = capture.run(source.as_mut(), stop);
                 queue.close();
-                (failed, recorded, source_error, tracker.map(|t| t.stats))
+                outcome
             })
         };
         let sent = send_loop(transport, &queue, &preamble, options);
         // The sender only returns early when the link is given up: stop capture too.
         stop.store(true, Ordering::Relaxed);
-        let (frames_failed, recorded_messages, source_error, tracking) =
-            capture.join().expect("the capture thread does not panic");
+        let outcome = capture.join().expect("the capture thread does not panic");
         let (messages_sent, reconnects) = sent?;
         Ok(StreamSummary {
             stats: LinkStatsV1 {
@@ -375,12 +315,153 @@ pub fn stream(
                 ..queue.stats()
             },
             peak_queued_frames: queue.peak_frames(),
-            source_error,
-            frames_failed,
-            recorded_messages,
-            tracking,
+            source_error: outcome.source_error,
+            frames_failed: outcome.failed,
+            recorded_messages: outcome.recorded,
+            tracking: outcome.tracking,
         })
     })
+}
+
+/// Where the capture thread's messages go: the recording (if any, before
+/// any drop) and the send queue.
+struct Outbox<'a> {
+    queue: &'a SendQueue,
+    recorder: Option<Recorder>,
+    recorded: u64,
+}
+
+impl Outbox<'_> {
+    fn send(&mut self, message: Message) {
+        if let Some(r) = &mut self.recorder {
+            match r.write(message.clone()) {
+                Ok(()) => self.recorded += 1,
+                Err(e) => {
+                    tracing::warn!("{}: recording stopped: {e}", r.path.display());
+                    // A failed recording does not stop the stream.
+                    self.recorder = None;
+                }
+            }
+        }
+        self.queue.push(message);
+    }
+
+    /// Ends the recording with a goodbye.
+    fn finish(self) {
+        if let Some(mut r) = self.recorder {
+            let ok = r.write(Message::ByeV1).and_then(|()| r.out.flush());
+            if let Err(e) = ok {
+                tracing::warn!("{}: {e}", r.path.display());
+            }
+        }
+    }
+}
+
+/// What the capture thread hands back.
+struct CaptureOutcome {
+    failed: u64,
+    recorded: u64,
+    source_error: Option<String>,
+    tracking: Option<TrackerStats>,
+}
+
+/// The capture thread: source → processing (→ marker tracking) → outbox.
+struct Capture<'a> {
+    source_name: String,
+    processor: &'a FrameProcessor,
+    tracker: Option<PoseTracker>,
+    outbox: Outbox<'a>,
+    /// The observation camera's latest pose (markers', or the source's):
+    /// it places the region of a frame without its own.
+    last_pose: Option<glam::DMat4>,
+    failed: u64,
+    source_error: Option<String>,
+}
+
+impl Capture<'_> {
+    fn run(mut self, source: &mut dyn CameraSource, stop: &AtomicBool) -> CaptureOutcome {
+        while !stop.load(Ordering::Relaxed) {
+            // The marker map comes from the frame's codes, made in the same
+            // pass as what goes on the wire.
+            let processed = match source.next_item() {
+                Ok(None) => break,
+                // Markers replace a source's own poses.
+                Ok(Some(SourceItem::Pose(_))) if self.tracker.is_some() => continue,
+                Ok(Some(SourceItem::Pose(p))) => {
+                    self.last_pose = Some(p.world_from_camera());
+                    self.outbox.send(Message::PoseV1(p));
+                    continue;
+                }
+                Ok(Some(SourceItem::Frame(f))) => {
+                    match self.processor.process_frame(f, self.tracker.is_some()) {
+                        Ok(p) => p,
+                        Err(e) => {
+                            self.skip(&e);
+                            continue;
+                        }
+                    }
+                }
+                Err(e) => {
+                    self.outbox.send(Message::ErrorV1(WireError {
+                        code: ErrorCode::CameraLost,
+                        detail: e.to_string(),
+                    }));
+                    self.source_error = Some(e.to_string());
+                    break;
+                }
+            };
+            // Tracking runs before the message is made: the frame's own
+            // pose places its region.
+            self.track(&processed);
+            match processed.into_message(self.last_pose.as_ref()) {
+                Ok(m) => self.outbox.send(m),
+                Err(e) => self.skip(&e),
+            }
+        }
+        let Self {
+            outbox,
+            failed,
+            source_error,
+            tracker,
+            ..
+        } = self;
+        let recorded = outbox.recorded;
+        outbox.finish();
+        CaptureOutcome {
+            failed,
+            recorded,
+            source_error,
+            tracking: tracker.map(|t| t.stats),
+        }
+    }
+
+    fn skip(&mut self, e: &ProcessError) {
+        self.failed += 1;
+        tracing::warn!("{}: {e}; frame skipped", self.source_name);
+    }
+
+    /// Finds the markers in an observation frame's map; a pose found goes
+    /// out first, so the host pairs the frame with it at once.
+    fn track(&mut self, processed: &Processed) {
+        let (Some(t), Some(gray)) = (&mut self.tracker, &processed.marker_map) else {
+            return;
+        };
+        let source_name = &self.source_name;
+        let frame_index = processed.frame_index;
+        match t.track_gray(gray, processed.capture_time_micros) {
+            Ok(TrackOutcome::Pose { pose, .. }) => {
+                self.last_pose = Some(pose.world_from_camera());
+                self.outbox.send(Message::PoseV1(pose));
+            }
+            // The first few say why; the summary counts them all.
+            Ok(TrackOutcome::Rejected { reason }) if t.stats.rejected <= MAX_POSE_WARNINGS => {
+                tracing::warn!("{source_name}: observation frame {frame_index}: no pose: {reason}")
+            }
+            Ok(TrackOutcome::Rejected { .. }) => {}
+            Ok(TrackOutcome::NoMarkers { .. }) => {}
+            Err(e) => tracing::warn!("{source_name}: observation frame {frame_index}: {e}"),
+        }
+    }
 }
 
 struct Link<'a> {
@@ -392,6 +473,13 @@ struct Link<'a> {
     ever_connected: bool,
     down_since: Instant,
     last_error: String,
+    /// When sending began: the counters' clock.
+    t0: Instant,
+    /// The latest light frame, to open the next connection with.
+    last_light: Option<Message>,
+    /// A frame or pose whose write the link cut: sent again after the next
+    /// handshake, so that a cut costs only what the link had already taken.
+    interrupted: Option<Message>,
 }
 
 impl Link<'_> {
@@ -414,6 +502,18 @@ impl Link<'_> {
         }
     }
 
+    /// Sends each in turn; `false` when the link was lost on one of them
+    /// (the rest are not sent).
+    fn send_all(&mut self, messages: impl IntoIterator<Item = Message>) -> bool {
+        for m in messages {
+            if let Err((_, e)) = self.send(m) {
+                self.lost(&e);
+                return false;
+            }
+        }
+        true
+    }
+
     fn lost(&mut self, e: &std::io::Error) {
         tracing::info!(
             "{}: link lost ({e}); reconnecting",
@@ -423,15 +523,75 @@ impl Link<'_> {
         self.down_since = Instant::now();
         self.last_error = e.to_string();
     }
-}
 
-fn stats_message(queue: &SendQueue, link: &Link<'_>, t0: Instant) -> Message {
-    Message::LinkStatsV1(LinkStatsV1 {
-        capture_time_micros: t0.elapsed().as_micros() as u64,
-        messages_sent: link.sent,
-        reconnects: link.reconnects,
-        ..queue.stats()
-    })
+    fn stats(&self, queue: &SendQueue) -> Message {
+        Message::LinkStatsV1(LinkStatsV1 {
+            capture_time_micros: self.t0.elapsed().as_micros() as u64,
+            messages_sent: self.sent,
+            reconnects: self.reconnects,
+            ..queue.stats()
+        })
+    }
+
+    /// Opens the transport. A lone delimiter ends whatever partial frame
+    /// the peer holds; a link that takes not even that is not open.
+    fn open(&mut self) -> std::io::Result<()> {
+        let w = self
+            .transport
+            .open()
+            .and_then(|mut w| w.write_all(&[0]).map(|()| w))?;
+        self.writer = Some(w);
+        if self.ever_connected {
+            self.reconnects += 1;
+        }
+        Ok(())
+    }
+
+    /// On a fresh connection: the preamble, the latest light frame, the
+    /// counters, then the message a cut interrupted. `true` when all went.
+    fn handshake(&mut self, queue: &SendQueue, preamble: &[Message]) -> bool {
+        let mut again = preamble.to_vec();
+        again.extend(self.last_light.clone());
+        again.push(self.stats(queue));
+        if !self.send_all(again) {
+            return false;
+        }
+        if let Some(m) = self.interrupted.take()
+            && let Err((m, e)) = self.send(m)
+        {
+            self.interrupted = Some(m);
+            self.lost(&e);
+            return false;
+        }
+        tracing::info!(
+            "{}: connected{}",
+            self.transport.describe(),
+            if self.ever_connected { " again" } else { "" }
+        );
+        self.ever_connected = true;
+        true
+    }
+
+    /// A message from the queue. The latest light frame is kept to open
+    /// the next connection with; one cut in flight is thereby sent again.
+    fn send_queued(&mut self, m: Message) {
+        let is_light = matches!(m, Message::EnvironmentFrameV1(_));
+        match self.send(m) {
+            Ok(m) => {
+                if is_light {
+                    self.last_light = Some(m);
+                }
+            }
+            Err((m, e)) => {
+                if is_light {
+                    self.last_light = Some(m);
+                } else {
+                    self.interrupted = Some(m);
+                }
+                self.lost(&e);
+            }
+        }
+    }
 }
 
 /// Sends until the queue is closed and drained. Returns (messages sent,
@@ -442,7 +602,6 @@ fn send_loop(
     preamble: &[Message],
     options: &StreamOptions,
 ) -> Result<(u64, u32), StreamError> {
-    let t0 = Instant::now();
     let mut link = Link {
         transport,
         writer: None,
@@ -452,53 +611,17 @@ fn send_loop(
         ever_connected: false,
         down_since: Instant::now(),
         last_error: String::new(),
+        t0: Instant::now(),
+        last_light: None,
+        interrupted: None,
     };
     let mut backoff = options.backoff_initial;
-    let mut last_light: Option<Message> = None;
-    // A frame or pose whose write the link cut: sent again after the next
-    // handshake, so that a cut costs only what the link had already taken.
-    let mut interrupted: Option<Message> = None;
     let mut last_stats = Instant::now();
     loop {
         if link.writer.is_none() {
-            // A lone delimiter ends whatever partial frame the peer holds;
-            // a link that takes not even that is not open.
-            let opened = link
-                .transport
-                .open()
-                .and_then(|mut w| w.write_all(&[0]).map(|()| w));
-            match opened {
-                Ok(w) => {
-                    link.writer = Some(w);
-                    if link.ever_connected {
-                        link.reconnects += 1;
-                    }
-                    let mut again = preamble.to_vec();
-                    again.extend(last_light.clone());
-                    again.push(stats_message(queue, &link, t0));
-                    let mut ok = true;
-                    for m in again {
-                        if let Err((_, e)) = link.send(m) {
-                            link.lost(&e);
-                            ok = false;
-                            break;
-                        }
-                    }
-                    if ok
-                        && let Some(m) = interrupted.take()
-                        && let Err((m, e)) = link.send(m)
-                    {
-                        interrupted = Some(m);
-                        link.lost(&e);
-                        ok = false;
-                    }
-                    if ok {
-                        tracing::info!(
-                            "{}: connected{}",
-                            link.transport.describe(),
-                            if link.ever_connected { " again" } else { "" }
-                        );
-                        link.ever_connected = true;
+            match link.open() {
+                Ok(()) => {
+                    if link.handshake(queue, preamble) {
                         backoff = options.backoff_initial;
                     }
                 }
@@ -518,38 +641,10 @@ fn send_loop(
             continue;
         }
         match queue.pop(Duration::from_millis(100)) {
-            Popped::Message(m) => {
-                let is_light = matches!(m, Message::EnvironmentFrameV1(_));
-                // The latest light frame is kept to open the next connection
-                // with; one cut in flight is thereby sent again.
-                match link.send(m) {
-                    Ok(m) => {
-                        if is_light {
-                            last_light = Some(m);
-                        }
-                    }
-                    Err((m, e)) => {
-                        if is_light {
-                            last_light = Some(m);
-                        } else {
-                            interrupted = Some(m);
-                        }
-                        link.lost(&e);
-                    }
-                }
-            }
+            Popped::Message(m) => link.send_queued(m),
             Popped::Empty => {}
             Popped::Closed => {
-                let last = [stats_message(queue, &link, t0), Message::ByeV1];
-                let mut ok = true;
-                for m in last {
-                    if let Err((_, e)) = link.send(m) {
-                        link.lost(&e);
-                        ok = false;
-                        break;
-                    }
-                }
-                if ok {
+                if link.send_all([link.stats(queue), Message::ByeV1]) {
                     return Ok((link.sent, link.reconnects));
                 }
                 continue;
@@ -557,7 +652,8 @@ fn send_loop(
         }
         if link.writer.is_some() && last_stats.elapsed() >= options.stats_interval {
             last_stats = Instant::now();
-            if let Err((_, e)) = link.send(stats_message(queue, &link, t0)) {
+            let stats = link.stats(queue);
+            if let Err((_, e)) = link.send(stats) {
                 link.lost(&e);
             }
         }

@@ -415,6 +415,60 @@ impl Reader<'_> {
         let prefix = format!("cameras[{index}]");
         let f = |name: &str| format!("{prefix}.{name}");
         self.known(t, &prefix, CAMERA_KEYS)?;
+        // The checks keep one order: a file with several problems is told
+        // the same one first every time.
+        let source = self.camera_source(t, &f)?;
+        let replay = matches!(source, SourceSpec::Replay(_));
+        let role = self.camera_role(t, &f)?;
+        self.refuse_misplaced_keys(t, &f, role, replay)?;
+        let pixel_format = self.pixel_format(t, &f, &source)?;
+        let calibration = self.camera_calibration(t, &f, replay)?;
+        let response = self.camera_response(t, &f, replay)?;
+        let exposure = match t.get("exposure") {
+            None => None,
+            Some(Value::Table(e)) => Some(self.exposure(e, &f("exposure"))?),
+            Some(v) => {
+                return Err(self.err(
+                    &f("exposure"),
+                    format!(
+                        "expected a table ({{ mode = \"fixed\", … }}), found {}",
+                        kind(v)
+                    ),
+                ));
+            }
+        };
+        let world_from_camera = self.placement(t, &f)?;
+        let fov_deg = self.fov_deg(t, &f)?;
+        if role == CameraRole::Light && !replay {
+            if world_from_camera.is_none() {
+                return Err(self.err(
+                    &f("world_from_camera"),
+                    "missing: a light camera device needs its rotation in the world (or world_from_camera_axis_angle)",
+                ));
+            }
+            if fov_deg.is_none() {
+                return Err(self.err(
+                    &f("fov_deg"),
+                    "missing: a light camera device needs its lens's field of view (e.g. 190)",
+                ));
+            }
+        }
+        Ok(RigCamera {
+            index,
+            source,
+            role,
+            pixel_format,
+            calibration,
+            response,
+            exposure,
+            world_from_camera,
+            fov_deg,
+        })
+    }
+
+    /// `source`, a replay's file resolved against the rig's folder (it is
+    /// the rig's too) and required to exist.
+    fn camera_source(&self, t: &Table, f: &dyn Fn(&str) -> String) -> Result<SourceSpec, RigError> {
         let source: SourceSpec = self
             .opt_str(t, "source", &f("source"))?
             .ok_or_else(|| {
@@ -425,8 +479,7 @@ impl Reader<'_> {
             })?
             .parse()
             .map_err(|e: crate::source::SourceError| self.err(&f("source"), e.to_string()))?;
-        // A replay's file is the rig's too: relative to its folder.
-        let source = match source {
+        Ok(match source {
             SourceSpec::Replay(p) => {
                 let p = self.resolve(&p.to_string_lossy());
                 if !p.is_file() {
@@ -438,22 +491,32 @@ impl Reader<'_> {
                 SourceSpec::Replay(p)
             }
             s => s,
-        };
-        let replay = matches!(source, SourceSpec::Replay(_));
-        let role = match self.opt_str(t, "role", &f("role"))? {
-            Some("light") => CameraRole::Light,
-            Some("observation") => CameraRole::Observation,
-            Some(other) => {
-                return Err(self.err(
-                    &f("role"),
-                    format!("\"{other}\": expected \"light\" or \"observation\""),
-                ));
-            }
-            None => return Err(self.err(&f("role"), "missing: \"light\" or \"observation\"")),
-        };
-        // A replay's frames are radiance already (and a replayed light
-        // camera's are lat-long maps): what would turn codes into them has
-        // nothing to act on, and is refused rather than ignored.
+        })
+    }
+
+    fn camera_role(&self, t: &Table, f: &dyn Fn(&str) -> String) -> Result<CameraRole, RigError> {
+        match self.opt_str(t, "role", &f("role"))? {
+            Some("light") => Ok(CameraRole::Light),
+            Some("observation") => Ok(CameraRole::Observation),
+            Some(other) => Err(self.err(
+                &f("role"),
+                format!("\"{other}\": expected \"light\" or \"observation\""),
+            )),
+            None => Err(self.err(&f("role"), "missing: \"light\" or \"observation\"")),
+        }
+    }
+
+    /// Keys that have nothing to act on for this camera are refused rather
+    /// than ignored: a replay's frames are radiance already (and a replayed
+    /// light camera's are lat-long maps), and only the light camera has a
+    /// placement and a field of view.
+    fn refuse_misplaced_keys(
+        &self,
+        t: &Table,
+        f: &dyn Fn(&str) -> String,
+        role: CameraRole,
+        replay: bool,
+    ) -> Result<(), RigError> {
         let replay_refuses = |key: &str, why: &str| -> Result<(), RigError> {
             if replay && t.contains_key(key) {
                 return Err(self.err(
@@ -489,10 +552,20 @@ impl Reader<'_> {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// `pixel_format`; for a V4L2 device, a fourcc the agent reads.
+    fn pixel_format(
+        &self,
+        t: &Table,
+        f: &dyn Fn(&str) -> String,
+        source: &SourceSpec,
+    ) -> Result<Option<String>, RigError> {
         let pixel_format = self
             .opt_str(t, "pixel_format", &f("pixel_format"))?
             .map(str::to_owned);
-        if let (Some(pf), SourceSpec::V4l2(_)) = (&pixel_format, &source) {
+        if let (Some(pf), SourceSpec::V4l2(_)) = (&pixel_format, source) {
             fourcc_format(pf).ok_or_else(|| {
                 self.err(
                     &f("pixel_format"),
@@ -500,6 +573,16 @@ impl Reader<'_> {
                 )
             })?;
         }
+        Ok(pixel_format)
+    }
+
+    /// `calibration`: the file, read and valid; a device camera needs one.
+    fn camera_calibration(
+        &self,
+        t: &Table,
+        f: &dyn Fn(&str) -> String,
+        replay: bool,
+    ) -> Result<Option<(PathBuf, Calibration)>, RigError> {
         let calibration = self
             .opt_str(t, "calibration", &f("calibration"))?
             .map(|p| -> Result<_, RigError> {
@@ -523,6 +606,16 @@ impl Reader<'_> {
                 "missing: a device camera needs its calibration (rhocap-agent calibrate intrinsics writes one)",
             ));
         }
+        Ok(calibration)
+    }
+
+    /// `response`; a device camera needs one.
+    fn camera_response(
+        &self,
+        t: &Table,
+        f: &dyn Fn(&str) -> String,
+        replay: bool,
+    ) -> Result<Option<Response>, RigError> {
         let response = self
             .opt_str(t, "response", &f("response"))?
             .map(|s| {
@@ -536,20 +629,11 @@ impl Reader<'_> {
                 "missing: a device camera needs its sensor response (log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE)",
             ));
         }
-        let exposure = match t.get("exposure") {
-            None => None,
-            Some(Value::Table(e)) => Some(self.exposure(e, &f("exposure"))?),
-            Some(v) => {
-                return Err(self.err(
-                    &f("exposure"),
-                    format!(
-                        "expected a table ({{ mode = \"fixed\", … }}), found {}",
-                        kind(v)
-                    ),
-                ));
-            }
-        };
-        let world_from_camera = self.placement(t, &f)?;
+        Ok(response)
+    }
+
+    /// `fov_deg`: the lens's whole field of view, when given.
+    fn fov_deg(&self, t: &Table, f: &dyn Fn(&str) -> String) -> Result<Option<f64>, RigError> {
         let fov_deg = self.opt_f64(t, "fov_deg", &f("fov_deg"))?;
         if let Some(fov) = fov_deg
             && !(fov > 0.0 && fov <= 360.0)
@@ -561,31 +645,7 @@ impl Reader<'_> {
                 ),
             ));
         }
-        if role == CameraRole::Light && !replay {
-            if world_from_camera.is_none() {
-                return Err(self.err(
-                    &f("world_from_camera"),
-                    "missing: a light camera device needs its rotation in the world (or world_from_camera_axis_angle)",
-                ));
-            }
-            if fov_deg.is_none() {
-                return Err(self.err(
-                    &f("fov_deg"),
-                    "missing: a light camera device needs its lens's field of view (e.g. 190)",
-                ));
-            }
-        }
-        Ok(RigCamera {
-            index,
-            source,
-            role,
-            pixel_format,
-            calibration,
-            response,
-            exposure,
-            world_from_camera,
-            fov_deg,
-        })
+        Ok(fov_deg)
     }
 
     fn exposure(&self, t: &Table, field: &str) -> Result<ExposureSetting, RigError> {

@@ -77,9 +77,10 @@ mod device {
         SourceItem,
     };
     use aravis::prelude::*;
+    use rhocap_shared::wire::CameraRole;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::mpsc::{Receiver, sync_channel};
+    use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
     /// How long a frame may take before the camera counts as gone.
     const FRAME_TIMEOUT_MICROS: u64 = 3_000_000;
@@ -178,6 +179,147 @@ mod device {
         })
     }
 
+    /// Opens the camera and, with `per_frame`, reads its exposure once:
+    /// a camera that cannot report it is refused at open, not at the
+    /// first frame.
+    fn open_for_grab(
+        name: &str,
+        device: &str,
+        pixel_format: Option<&str>,
+        per_frame: Option<GainUnit>,
+    ) -> Result<(Opened, Option<FrameExposure>), SourceError> {
+        let o = open_camera(name, device, pixel_format)?;
+        let first = per_frame
+            .map(|unit| read_exposure(&o.camera, unit))
+            .transpose()
+            .map_err(|reason| SourceError::Exposure {
+                name: name.to_owned(),
+                reason,
+            })?;
+        Ok((o, first))
+    }
+
+    /// The grab thread's side of the channel and what its frames carry.
+    struct Grab {
+        name: String,
+        role: CameraRole,
+        per_frame: Option<GainUnit>,
+        stop: Arc<AtomicBool>,
+        tx: SyncSender<Result<RawFrame, SourceError>>,
+    }
+
+    impl Grab {
+        /// Hands frames over until stopped, the receiver goes or the camera
+        /// is lost.
+        fn run(&self, o: &Opened, mut last_exposure: Option<FrameExposure>) {
+            let mut frames = 0u64;
+            let mut failed_in_a_row = 0;
+            let mut last_id: Option<u64> = None;
+            while !self.stop.load(Ordering::Relaxed) {
+                let Some(buf) = o.stream.timeout_pop_buffer(FRAME_TIMEOUT_MICROS) else {
+                    self.lost(
+                        frames,
+                        format!("no frame within {} s", FRAME_TIMEOUT_MICROS / 1_000_000),
+                    );
+                    break;
+                };
+                let status = buf.status();
+                let id = buf.frame_id();
+                self.note_gap(&mut last_id, status, id);
+                if status != aravis::BufferStatus::Success {
+                    // A damaged frame (lost packets): said, then the next one.
+                    tracing::warn!(
+                        "{}: frame {id} arrived damaged ({status:?}); skipped",
+                        self.name
+                    );
+                    failed_in_a_row += 1;
+                    o.stream.push_buffer(buf);
+                    if failed_in_a_row > 10 {
+                        self.lost(
+                            frames,
+                            format!("ten damaged frames in a row (the last: {status:?})"),
+                        );
+                        break;
+                    }
+                    continue;
+                }
+                failed_in_a_row = 0;
+                // Read after the frame (no chunk data): an auto-exposure
+                // change may land one frame late.
+                if let Some(unit) = self.per_frame {
+                    match read_exposure(&o.camera, unit) {
+                        Ok(e) => last_exposure = Some(e),
+                        Err(e) => tracing::warn!(
+                            "{}: frame {id}: {e}; the last exposure is used",
+                            self.name
+                        ),
+                    }
+                }
+                let frame = self.frame(o, &buf, last_exposure);
+                o.stream.push_buffer(buf);
+                frames += 1;
+                if self.tx.send(Ok(frame)).is_err() {
+                    break;
+                }
+            }
+            let _ = o.camera.stop_acquisition();
+        }
+
+        /// Frame ids count up; a frame that lost every packet leaves no
+        /// buffer, only a gap (a wrap of GigE Vision 1's 16-bit ids is not
+        /// one). A buffer the stream cleared was never filled: its id (0)
+        /// says nothing about a gap.
+        fn note_gap(&self, last_id: &mut Option<u64>, status: aravis::BufferStatus, id: u64) {
+            if status == aravis::BufferStatus::Cleared {
+                return;
+            }
+            if let Some(last) = *last_id
+                && id > last + 1
+            {
+                tracing::warn!(
+                    "{}: {} frames never arrived (before frame {id})",
+                    self.name,
+                    id - last - 1
+                );
+            }
+            *last_id = Some(id);
+        }
+
+        fn frame(
+            &self,
+            o: &Opened,
+            buf: &aravis::Buffer,
+            exposure: Option<FrameExposure>,
+        ) -> RawFrame {
+            // Device timestamps may be absent (0): the host clock then.
+            let ns = match buf.timestamp() {
+                0 => buf.system_timestamp(),
+                t => t,
+            };
+            RawFrame {
+                role: self.role,
+                frame_index: buf.frame_id() as u32,
+                capture_time_micros: ns / 1000,
+                exposure,
+                width: o.width,
+                height: o.height,
+                pixels: FramePixels::Codes {
+                    format: o.format,
+                    stride_bytes: o.format.row_bytes(o.width),
+                    bytes: buf.image_data(),
+                },
+            }
+        }
+
+        fn lost(&self, frames: u64, reason: String) {
+            let _ = self.tx.send(Err(SourceError::Lost {
+                name: self.name.clone(),
+                frames,
+                reason,
+            }));
+        }
+    }
+
     impl AravisSource {
         /// Without exposure readings (the tests' way in).
         #[cfg(test)]
@@ -200,131 +342,32 @@ mod device {
             let stop = Arc::new(AtomicBool::new(false));
             let (tx, rx) = sync_channel(2);
             let (ready_tx, ready_rx) = sync_channel(1);
-            let role = camera.role;
-            let thread_error = |e: std::io::Error| SourceError::Open {
+            let grab = Grab {
                 name: name.clone(),
-                reason: e.to_string(),
+                role: camera.role,
+                per_frame,
+                stop: stop.clone(),
+                tx,
             };
-            {
-                let (name, device, stop) = (name.clone(), device.to_owned(), stop.clone());
-                let pixel_format = pixel_format.map(str::to_owned);
-                std::thread::Builder::new()
-                    .name("rhocap-aravis".into())
-                    .spawn(move || {
-                        let opened =
-                            open_camera(&name, &device, pixel_format.as_deref()).and_then(|o| {
-                                // Refused at open, not at the first frame.
-                                let first = per_frame
-                                    .map(|unit| read_exposure(&o.camera, unit))
-                                    .transpose()
-                                    .map_err(|reason| SourceError::Exposure {
-                                        name: name.clone(),
-                                        reason,
-                                    })?;
-                                Ok((o, first))
-                            });
-                        let (o, mut last_exposure) = match opened {
-                            Ok(o) => {
-                                let _ = ready_tx.send(Ok(()));
-                                o
-                            }
-                            Err(e) => {
-                                let _ = ready_tx.send(Err(e));
-                                return;
-                            }
-                        };
-                        let mut frames = 0u64;
-                        let mut failed_in_a_row = 0;
-                        let mut last_id: Option<u64> = None;
-                        while !stop.load(Ordering::Relaxed) {
-                            let Some(buf) = o.stream.timeout_pop_buffer(FRAME_TIMEOUT_MICROS)
-                            else {
-                                let _ = tx.send(Err(SourceError::Lost {
-                                    name: name.clone(),
-                                    frames,
-                                    reason: format!(
-                                        "no frame within {} s",
-                                        FRAME_TIMEOUT_MICROS / 1_000_000
-                                    ),
-                                }));
-                                break;
-                            };
-                            let status = buf.status();
-                            // Frame ids count up; a frame that lost every
-                            // packet leaves no buffer, only a gap (a wrap
-                            // of GigE Vision 1's 16-bit ids is not one).
-                            let id = buf.frame_id();
-                            // A buffer the stream cleared was never filled:
-                            // its id (0) says nothing about a gap.
-                            if status != aravis::BufferStatus::Cleared {
-                                if let Some(last) = last_id
-                                    && id > last + 1
-                                {
-                                    tracing::warn!(
-                                        "{name}: {} frames never arrived (before frame {id})",
-                                        id - last - 1
-                                    );
-                                }
-                                last_id = Some(id);
-                            }
-                            if status != aravis::BufferStatus::Success {
-                                // A damaged frame (lost packets): said, then the next one.
-                                tracing::warn!(
-                                    "{name}: frame {id} arrived damaged ({status:?}); skipped"
-                                );
-                                failed_in_a_row += 1;
-                                o.stream.push_buffer(buf);
-                                if failed_in_a_row > 10 {
-                                    let _ = tx.send(Err(SourceError::Lost {
-                                        name: name.clone(),
-                                        frames,
-                                        reason: format!(
-                                            "ten damaged frames in a row (the last: {status:?})"
-                                        ),
-                                    }));
-                                    break;
-                                }
-                                continue;
-                            }
-                            failed_in_a_row = 0;
-                            // Device timestamps may be absent (0): the host clock then.
-                            let ns = match buf.timestamp() {
-                                0 => buf.system_timestamp(),
-                                t => t,
-                            };
-                            // Read after the frame (no chunk data): an
-                            // auto-exposure change may land one frame late.
-                            if let Some(unit) = per_frame {
-                                match read_exposure(&o.camera, unit) {
-                                    Ok(e) => last_exposure = Some(e),
-                                    Err(e) => tracing::warn!(
-                                        "{name}: frame {id}: {e}; the last exposure is used"
-                                    ),
-                                }
-                            }
-                            let frame = RawFrame {
-                                role,
-                                frame_index: buf.frame_id() as u32,
-                                capture_time_micros: ns / 1000,
-                                exposure: last_exposure,
-                                width: o.width,
-                                height: o.height,
-                                pixels: FramePixels::Codes {
-                                    format: o.format,
-                                    stride_bytes: o.format.row_bytes(o.width),
-                                    bytes: buf.image_data(),
-                                },
-                            };
-                            o.stream.push_buffer(buf);
-                            frames += 1;
-                            if tx.send(Ok(frame)).is_err() {
-                                break;
-                            }
+            let (device, pixel_format) = (device.to_owned(), pixel_format.map(str::to_owned));
+            std::thread::Builder::new()
+                .name("rhocap-aravis".into())
+                .spawn(move || {
+                    // The camera is opened on the thread that keeps it.
+                    match open_for_grab(&grab.name, &device, pixel_format.as_deref(), per_frame) {
+                        Ok((o, first)) => {
+                            let _ = ready_tx.send(Ok(()));
+                            grab.run(&o, first);
                         }
-                        let _ = o.camera.stop_acquisition();
-                    })
-                    .map_err(thread_error)?;
-            }
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                        }
+                    }
+                })
+                .map_err(|e| SourceError::Open {
+                    name: name.clone(),
+                    reason: e.to_string(),
+                })?;
             ready_rx.recv().map_err(|_| SourceError::Open {
                 name: name.clone(),
                 reason: "the grab thread ended".into(),
