@@ -74,17 +74,22 @@ struct EnvParams {
 const _: () = assert!(std::mem::size_of::<EnvParams>() == 16);
 
 impl EnvironmentPass {
-    #[allow(clippy::too_many_arguments)]
+    /// Traces the visibility of a `grid` of directions from every texel of
+    /// the atlas `textures` cover, whose E the pass writes into
+    /// `irradiance`.
     pub fn new(
         ctx: &GpuContext,
         mesh: &Mesh,
         grid: u32,
-        size: u32,
-        position: &wgpu::Texture,
-        normal: &wgpu::Texture,
-        observation_atlas: &wgpu::Texture,
+        textures: &super::irradiance::AtlasInputs<'_>,
         irradiance: &wgpu::Buffer,
     ) -> Result<Self, GpuError> {
+        let size = textures.size;
+        let views = (
+            view(textures.position),
+            view(textures.normal),
+            view(textures.observation),
+        );
         let atlas = GeometryAtlas::build(mesh, size, size);
         let transfer = Transfer::trace(&atlas, &RayCaster::new(mesh), grid.max(4));
         let mask_bytes = (transfer.mask_bytes() as u64).max(16);
@@ -131,9 +136,9 @@ impl EnvironmentPass {
             "cs_environment",
         );
         let inputs = Inputs {
-            position: view(position),
-            normal: view(normal),
-            observation: view(observation_atlas),
+            position: views.0,
+            normal: views.1,
+            observation: views.2,
             irradiance: irradiance.clone(),
             params: params_buffer,
             rows,

@@ -22,6 +22,28 @@ pub struct FusionUniform {
 
 const _: () = assert!(std::mem::size_of::<FusionUniform>() == 32);
 
+/// What the fusion pass reads: this frame's observation and irradiance.
+#[derive(Clone, Copy, Debug)]
+pub struct FusionInputs<'a> {
+    pub observation_atlas: &'a wgpu::Texture,
+    pub irradiance: &'a wgpu::Buffer,
+    /// The frame's largest possible E (the small-E rule's scale).
+    pub light_total: &'a wgpu::Buffer,
+    /// This frame's observed texels, the ones fused.
+    pub texel_list: &'a TexelList,
+}
+
+/// How the fusion pass fuses, and over how many texels.
+#[derive(Clone, Copy, Debug)]
+pub struct FusionSettings {
+    /// Atlas texels per side.
+    pub size: u32,
+    pub rule: FusionRule,
+    pub reflectance: ReflectanceRules,
+    /// Accumulators stored as half floats (`--precision f16`).
+    pub storage_f16: bool,
+}
+
 #[derive(Debug)]
 pub struct Fusion {
     pipeline: wgpu::ComputePipeline,
@@ -37,17 +59,19 @@ pub struct Fusion {
 }
 
 impl Fusion {
-    pub fn new(
-        ctx: &GpuContext,
-        observation_atlas: &wgpu::Texture,
-        irradiance: &wgpu::Buffer,
-        light_total: &wgpu::Buffer,
-        texel_list: &TexelList,
-        size: u32,
-        rule: FusionRule,
-        rules: &ReflectanceRules,
-        storage_f16: bool,
-    ) -> Self {
+    pub fn new(ctx: &GpuContext, inputs: &FusionInputs<'_>, settings: &FusionSettings) -> Self {
+        let FusionInputs {
+            observation_atlas,
+            irradiance,
+            light_total,
+            texel_list,
+        } = *inputs;
+        let FusionSettings {
+            size,
+            rule,
+            reflectance: rules,
+            storage_f16,
+        } = *settings;
         // With subgroups, counts by ballot instead of a workgroup barrier.
         let (source, entry) = if ctx.subgroups {
             (shaders::FUSION_SUBGROUPS, "cs_fusion_subgroups")
@@ -194,14 +218,18 @@ mod tests {
             let list = TexelList::new(&ctx, &obs, size);
             let f = Fusion::new(
                 &ctx,
-                &obs,
-                &irr,
-                &total,
-                &list,
-                size,
-                rule,
-                &ReflectanceRules::default(),
-                f16,
+                &FusionInputs {
+                    observation_atlas: &obs,
+                    irradiance: &irr,
+                    light_total: &total,
+                    texel_list: &list,
+                },
+                &FusionSettings {
+                    size,
+                    rule,
+                    reflectance: ReflectanceRules::default(),
+                    storage_f16: f16,
+                },
             );
             const FRAMES: usize = 100_000;
             for _ in 0..FRAMES / 5000 {

@@ -2,7 +2,10 @@
 //! packed shadow maps; and the lights' total (the frame's largest possible
 //! E).
 
-use super::resources::{bind_group, compute_pipeline, compute_pipeline_with, storage_buffer, view};
+use super::resources::{
+    bind_group, compute_pipeline, compute_pipeline_with, storage_buffer, storage_buffer_init,
+    texture, uniform_buffer, view, write_texture,
+};
 use super::{GpuContext, shaders};
 
 /// Which irradiance this pass computes (the GPU's rungs of the ladder).
@@ -17,22 +20,14 @@ pub enum Mode {
 
 #[derive(Debug)]
 pub struct Irradiance {
-    pipeline: wgpu::ComputePipeline,
-    bind: wgpu::BindGroup,
-    unshadowed_pipeline: wgpu::ComputePipeline,
-    unshadowed_bind: wgpu::BindGroup,
-    ray_pipeline: wgpu::ComputePipeline,
-    ray_bind: wgpu::BindGroup,
-    sun_sky_pipeline: wgpu::ComputePipeline,
-    sun_sky_bind: wgpu::BindGroup,
+    /// The texel pass by mode, one pipeline per set of overrides.
+    texel_passes: TexelPasses,
+    sh9_pass: Pass,
+    total_pass: Pass,
     /// Irradiance the lights do not carry, added to their total.
     extra_total: wgpu::Buffer,
-    sh9_pipeline: wgpu::ComputePipeline,
-    sh9_bind: wgpu::BindGroup,
     /// Nine vec4: the SH9 coefficients convolved with the clamped cosine.
     pub sh9_uniform: wgpu::Buffer,
-    total_pipeline: wgpu::ComputePipeline,
-    total_bind: wgpu::BindGroup,
     /// vec4 per texel (E rgb, 1 inside the layout) where observed this
     /// frame (SH9 and the environment: every texel); elsewhere what an
     /// earlier frame left.
@@ -56,6 +51,182 @@ pub struct Irradiance {
     size: u32,
 }
 
+/// What the irradiance passes read: made by the passes before them, and
+/// grouped by where it comes from.
+#[derive(Clone, Copy, Debug)]
+pub struct IrradianceInputs<'a> {
+    pub atlas: AtlasInputs<'a>,
+    /// This frame's observed texels: the modes with lights run over them.
+    pub texel_list: &'a super::texels::TexelList,
+    pub lights: LightInputs<'a>,
+    pub occluders: Occluders<'a>,
+}
+
+/// The atlas a pass writes E over (this one and the environment's): its
+/// size, the mesh rasterized in UV space, and this frame's observation.
+#[derive(Clone, Copy, Debug)]
+pub struct AtlasInputs<'a> {
+    /// Texels per side.
+    pub size: u32,
+    pub position: &'a wgpu::Texture,
+    pub normal: &'a wgpu::Texture,
+    /// The observation atlas (alpha: observed this frame).
+    pub observation: &'a wgpu::Texture,
+}
+
+/// The lighting model's inputs: the frame's lights and their shadow maps.
+#[derive(Clone, Copy, Debug)]
+pub struct LightInputs<'a> {
+    pub lights: &'a wgpu::Buffer,
+    pub count: &'a wgpu::Buffer,
+    pub shadow_params: &'a wgpu::Buffer,
+    pub shadow_depths: &'a wgpu::Buffer,
+    /// The most lights a frame has: whether their cap tables fit the
+    /// uniform copy.
+    pub slots: u32,
+    /// Percentage-closer filtering of the shadow lookups.
+    pub pcf: bool,
+}
+
+/// What may shadow a texel: the mesh's tree for shadow rays, and per facet
+/// the cone of directions nothing of the mesh can shadow.
+#[derive(Clone, Copy, Debug)]
+pub struct Occluders<'a> {
+    pub bvh: &'a super::bvh::GpuBvh,
+    pub cones: &'a [crate::scene::UnoccludedCone],
+}
+
+/// A compute pipeline and its bind group: an auto layout belongs to its
+/// pipeline, so each variant gets its own bind group over the same
+/// resources.
+#[derive(Debug)]
+struct Pass {
+    pipeline: wgpu::ComputePipeline,
+    bind: wgpu::BindGroup,
+}
+
+impl Pass {
+    fn new(
+        ctx: &GpuContext,
+        label: &str,
+        pipeline: wgpu::ComputePipeline,
+        entries: &[wgpu::BindingResource<'_>],
+    ) -> Self {
+        let bind = bind_group(ctx, label, &pipeline.get_bind_group_layout(0), entries);
+        Self { pipeline, bind }
+    }
+
+    fn set(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+    }
+}
+
+/// irradiance.wgsl's `cs_irradiance` per mode with lights.
+#[derive(Debug)]
+struct TexelPasses {
+    shadow_maps: Pass,
+    unshadowed: Pass,
+    ray_traced: Pass,
+    sun_sky: Pass,
+}
+
+/// The per-light tables the lights' total pass writes and the texel passes
+/// read, their uniform copies, and the totals.
+struct LightBuffers {
+    lights_uniform: wgpu::Buffer,
+    frames_uniform: wgpu::Buffer,
+    cap_lut: wgpu::Buffer,
+    light_frames: wgpu::Buffer,
+    records: wgpu::Buffer,
+    records_uniform: wgpu::Buffer,
+    cap_pairs: wgpu::Buffer,
+    cap_pairs_uniform: wgpu::Buffer,
+    sh9_uniform: wgpu::Buffer,
+    extra_total: wgpu::Buffer,
+    light_total: wgpu::Buffer,
+}
+
+impl LightBuffers {
+    fn new(ctx: &GpuContext) -> Self {
+        let max_lights = super::lights::MAX_LIGHTS as u64;
+        let record_bytes = max_lights * RECORD_BYTES;
+        Self {
+            lights_uniform: uniform_buffer(ctx, "lights (uniform)", max_lights * 32),
+            // mat3x3<f32> is 48 bytes in storage.
+            frames_uniform: uniform_buffer(ctx, "light frames (uniform)", max_lights * 48),
+            cap_lut: storage_buffer(ctx, "cap factor tables", max_lights * 34 * 4),
+            light_frames: storage_buffer(ctx, "light frames", max_lights * 48),
+            records: storage_buffer(ctx, "light records", record_bytes),
+            records_uniform: uniform_buffer(ctx, "light records (uniform)", record_bytes),
+            cap_pairs: storage_buffer(ctx, "cap table pairs", max_lights * CAP_LUT_STEPS * 16),
+            cap_pairs_uniform: uniform_buffer(
+                ctx,
+                "cap table pairs (uniform)",
+                CAP_PAIRS_UNIFORM_BYTES,
+            ),
+            sh9_uniform: uniform_buffer(ctx, "sh9 coefficients", 9 * 16),
+            extra_total: uniform_buffer(ctx, "extra light total", 16),
+            light_total: storage_buffer(ctx, "light total", 16),
+        }
+    }
+}
+
+/// The occluders on the device: the tree's nodes and triangles, and the
+/// facet cones as a texture.
+struct OccluderResources {
+    bvh_nodes: wgpu::Buffer,
+    bvh_triangles: wgpu::Buffer,
+    cones: wgpu::TextureView,
+}
+
+impl OccluderResources {
+    fn upload(ctx: &GpuContext, occluders: &Occluders<'_>) -> Self {
+        let bvh_nodes =
+            storage_buffer_init(ctx, "bvh nodes", bytemuck::cast_slice(&occluders.bvh.nodes));
+        let bvh_triangles = storage_buffer_init(
+            ctx,
+            "bvh triangles",
+            bytemuck::cast_slice(&occluders.bvh.triangles),
+        );
+        let (width, height, cone_data) = cone_texels(occluders.cones);
+        let facet_cones = texture(
+            ctx,
+            "facet cones",
+            width,
+            height,
+            wgpu::TextureFormat::Rgba32Float,
+            wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            1,
+        );
+        write_texture(ctx, &facet_cones, 16, bytemuck::cast_slice(&cone_data));
+        Self {
+            bvh_nodes,
+            bvh_triangles,
+            cones: view(&facet_cones),
+        }
+    }
+}
+
+/// Per facet its cone's normal and, in w, the cos of its half-angle, + 4
+/// where the mesh's inside lies below the facet (irradiance.wgsl's
+/// texel_cone); as rows of CONE_ROW facets, one texel at least, so the
+/// pass stays within the storage buffers every adapter must support.
+fn cone_texels(cones: &[crate::scene::UnoccludedCone]) -> (u32, u32, Vec<[f32; 4]>) {
+    let mut data: Vec<[f32; 4]> = cones
+        .iter()
+        .map(|c| {
+            let n = c.normal.as_vec3();
+            let inside = if c.inside_below { 4.0 } else { 0.0 };
+            [n.x, n.y, n.z, c.half_angle.cos() as f32 + inside]
+        })
+        .collect();
+    let width = (data.len() as u32).clamp(1, CONE_ROW);
+    let height = (data.len() as u32).div_ceil(CONE_ROW).max(1);
+    data.resize((width * height) as usize, [0.0, 0.0, 1.0, 1.0]);
+    (width, height, data)
+}
+
 /// Bytes of one light's record (four vec4).
 const RECORD_BYTES: u64 = 64;
 /// Intervals of a light's cap table (CAP_LUT_STEPS in common.wgsl).
@@ -67,226 +238,36 @@ const CAP_PAIRS_UNIFORM_BYTES: u64 = 4096 * 16;
 const CONE_ROW: u32 = 4096;
 
 impl Irradiance {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        ctx: &GpuContext,
-        lights: &wgpu::Buffer,
-        light_count: &wgpu::Buffer,
-        shadow_params: &wgpu::Buffer,
-        shadow_depths: &wgpu::Buffer,
-        position: &wgpu::Texture,
-        normal: &wgpu::Texture,
-        observation_atlas: &wgpu::Texture,
-        texel_list: &super::texels::TexelList,
-        size: u32,
-        pcf: bool,
-        light_slots: u32,
-        bvh: &super::bvh::GpuBvh,
-        cones: &[crate::scene::UnoccludedCone],
-    ) -> Self {
-        // With subgroups, lights are culled and loaded per subgroup.
-        let source = if ctx.subgroups {
-            shaders::IRRADIANCE_SUBGROUPS
-        } else {
-            shaders::IRRADIANCE
-        };
-        let flag = |on: bool| if on { 1.0 } else { 0.0 };
-        // The tables of the frame's light slots fit the uniform copy (128).
-        let cap_uniform = light_slots as u64 * CAP_LUT_STEPS * 16 <= CAP_PAIRS_UNIFORM_BYTES;
-        let constants = |mode: &[(&'static str, f64)]| {
-            let mut all = vec![("PCF", flag(pcf)), ("CAP_PAIRS_UNIFORM", flag(cap_uniform))];
-            all.extend_from_slice(mode);
-            all
-        };
-        let pipeline =
-            compute_pipeline_with(ctx, "irradiance", source, "cs_irradiance", &constants(&[]));
+    pub fn new(ctx: &GpuContext, inputs: &IrradianceInputs<'_>) -> Self {
+        let size = inputs.atlas.size;
+        let buffers = LightBuffers::new(ctx);
         let irradiance = storage_buffer(ctx, "irradiance", size as u64 * size as u64 * 16);
-        let uniform = |label: &str, bytes: u64| {
-            ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(label),
-                size: bytes,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            })
-        };
-        let lights_uniform = uniform("lights (uniform)", (super::lights::MAX_LIGHTS * 32) as u64);
-        let frames_uniform = uniform(
-            "light frames (uniform)",
-            (super::lights::MAX_LIGHTS * 48) as u64,
-        );
-        // mat3x3<f32> is 48 bytes in storage.
-        let cap_lut = storage_buffer(
-            ctx,
-            "cap factor tables",
-            (super::lights::MAX_LIGHTS * 34 * 4) as u64,
-        );
-        let light_frames =
-            storage_buffer(ctx, "light frames", (super::lights::MAX_LIGHTS * 48) as u64);
-        let record_bytes = super::lights::MAX_LIGHTS as u64 * RECORD_BYTES;
-        let records = storage_buffer(ctx, "light records", record_bytes);
-        let records_uniform = uniform("light records (uniform)", record_bytes);
-        let cap_pairs = storage_buffer(
-            ctx,
-            "cap table pairs",
-            super::lights::MAX_LIGHTS as u64 * CAP_LUT_STEPS * 16,
-        );
-        let cap_pairs_uniform = uniform("cap table pairs (uniform)", CAP_PAIRS_UNIFORM_BYTES);
-        let sh9_uniform = uniform("sh9 coefficients", 9 * 16);
-        let bvh_nodes = super::resources::storage_buffer_init(
-            ctx,
-            "bvh nodes",
-            bytemuck::cast_slice(&bvh.nodes),
-        );
-        let bvh_triangles = super::resources::storage_buffer_init(
-            ctx,
-            "bvh triangles",
-            bytemuck::cast_slice(&bvh.triangles),
-        );
-        // Per facet: normal and cos of the half-angle.
-        let mut cone_data: Vec<[f32; 4]> = cones
-            .iter()
-            .map(|c| {
-                let n = c.normal.as_vec3();
-                // w: cos of the half-angle, + 4 where the mesh's inside
-                // lies below the facet (irradiance.wgsl's texel_cone).
-                let inside = if c.inside_below { 4.0 } else { 0.0 };
-                [n.x, n.y, n.z, c.half_angle.cos() as f32 + inside]
-            })
-            .collect();
-        // A texture, rows of CONE_ROW facets, one texel at least: the pass
-        // has all the storage buffers every adapter must support.
-        let width = (cone_data.len() as u32).clamp(1, CONE_ROW);
-        let height = (cone_data.len() as u32).div_ceil(CONE_ROW).max(1);
-        cone_data.resize((width * height) as usize, [0.0, 0.0, 1.0, 1.0]);
-        let facet_cones = super::resources::texture(
-            ctx,
-            "facet cones",
-            width,
-            height,
-            wgpu::TextureFormat::Rgba32Float,
-            wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-            1,
-        );
-        super::resources::write_texture(ctx, &facet_cones, 16, bytemuck::cast_slice(&cone_data));
-        let cones_view = view(&facet_cones);
-        let extra_total = uniform("extra light total", 16);
-        let (position_view, normal_view, observation_view) =
-            (view(position), view(normal), view(observation_atlas));
-        let entries = [
-            records_uniform.as_entire_binding(),
-            light_count.as_entire_binding(),
-            shadow_params.as_entire_binding(),
-            shadow_depths.as_entire_binding(),
-            wgpu::BindingResource::TextureView(&position_view),
-            wgpu::BindingResource::TextureView(&normal_view),
-            irradiance.as_entire_binding(),
-            texel_list.texels.as_entire_binding(),
-            texel_list.header.as_entire_binding(),
-            cap_pairs.as_entire_binding(),
-            sh9_uniform.as_entire_binding(),
-            bvh_nodes.as_entire_binding(),
-            bvh_triangles.as_entire_binding(),
-            cap_pairs_uniform.as_entire_binding(),
-            wgpu::BindingResource::TextureView(&cones_view),
-        ];
-        let bind = bind_group(
-            ctx,
-            "irradiance",
-            &pipeline.get_bind_group_layout(0),
-            &entries,
-        );
-        // An auto layout belongs to its pipeline: the variant gets its own
-        // bind group over the same resources.
-        let unshadowed_pipeline = compute_pipeline_with(
-            ctx,
-            "irradiance (no shadows)",
-            source,
-            "cs_irradiance",
-            &constants(&[("SHADOWS", 0.0)]),
-        );
-        let unshadowed_bind = bind_group(
-            ctx,
-            "irradiance (no shadows)",
-            &unshadowed_pipeline.get_bind_group_layout(0),
-            &entries,
-        );
-        let ray_pipeline = compute_pipeline_with(
-            ctx,
-            "irradiance (ray-traced)",
-            source,
-            "cs_irradiance",
-            &constants(&[("RAY_TRACED", 1.0)]),
-        );
-        let ray_bind = bind_group(
-            ctx,
-            "irradiance (ray-traced)",
-            &ray_pipeline.get_bind_group_layout(0),
-            &entries,
-        );
-        let sun_sky_pipeline = compute_pipeline_with(
-            ctx,
-            "irradiance (sun + sh9 sky)",
-            source,
-            "cs_irradiance",
-            &constants(&[("SKY_SH9", 1.0)]),
-        );
-        let sun_sky_bind = bind_group(
-            ctx,
-            "irradiance (sun + sh9 sky)",
-            &sun_sky_pipeline.get_bind_group_layout(0),
-            &entries,
-        );
-        let sh9_pipeline =
-            compute_pipeline(ctx, "irradiance sh9", shaders::IRRADIANCE_SH9, "cs_sh9");
-        let sh9_bind = bind_group(
-            ctx,
-            "irradiance sh9",
-            &sh9_pipeline.get_bind_group_layout(0),
-            &[
-                wgpu::BindingResource::TextureView(&position_view),
-                wgpu::BindingResource::TextureView(&normal_view),
-                wgpu::BindingResource::TextureView(&observation_view),
-                irradiance.as_entire_binding(),
-                sh9_uniform.as_entire_binding(),
-            ],
-        );
-        let total_pipeline =
-            compute_pipeline(ctx, "light total", shaders::LIGHT_TOTAL, "cs_light_total");
-        let light_total = storage_buffer(ctx, "light total", 16);
-        let total_bind = bind_group(
-            ctx,
-            "light total",
-            &total_pipeline.get_bind_group_layout(0),
-            &[
-                lights.as_entire_binding(),
-                light_count.as_entire_binding(),
-                light_total.as_entire_binding(),
-                light_frames.as_entire_binding(),
-                cap_lut.as_entire_binding(),
-                extra_total.as_entire_binding(),
-                shadow_params.as_entire_binding(),
-                records.as_entire_binding(),
-                cap_pairs.as_entire_binding(),
-            ],
-        );
-        Self {
-            ray_pipeline,
-            ray_bind,
-            sun_sky_pipeline,
-            sun_sky_bind,
-            extra_total,
-            pipeline,
-            bind,
-            unshadowed_pipeline,
-            unshadowed_bind,
-            sh9_pipeline,
-            sh9_bind,
+        let occluders = OccluderResources::upload(ctx, &inputs.occluders);
+        let texel_passes = Self::texel_passes(ctx, inputs, &buffers, &irradiance, &occluders);
+        let sh9_pass = Self::sh9_pass(ctx, &inputs.atlas, &buffers, &irradiance);
+        let total_pass = Self::total_pass(ctx, &inputs.lights, &buffers);
+        let LightBuffers {
+            lights_uniform,
+            frames_uniform,
+            cap_lut,
+            light_frames,
+            records,
+            records_uniform,
+            cap_pairs,
+            cap_pairs_uniform,
             sh9_uniform,
-            total_pipeline,
-            total_bind,
+            extra_total,
+            light_total,
+        } = buffers;
+        Self {
+            texel_passes,
+            sh9_pass,
+            total_pass,
+            extra_total,
+            sh9_uniform,
             irradiance,
             light_total,
-            lights: lights.clone(),
+            lights: inputs.lights.lights.clone(),
             light_frames,
             lights_uniform,
             frames_uniform,
@@ -299,6 +280,109 @@ impl Irradiance {
         }
     }
 
+    /// The texel pass's variants, by pipeline overrides over one source and
+    /// one set of resources.
+    fn texel_passes(
+        ctx: &GpuContext,
+        inputs: &IrradianceInputs<'_>,
+        buffers: &LightBuffers,
+        irradiance: &wgpu::Buffer,
+        occluders: &OccluderResources,
+    ) -> TexelPasses {
+        let (atlas, lights) = (&inputs.atlas, &inputs.lights);
+        // With subgroups, lights are culled and loaded per subgroup.
+        let source = if ctx.subgroups {
+            shaders::IRRADIANCE_SUBGROUPS
+        } else {
+            shaders::IRRADIANCE
+        };
+        let flag = |on: bool| if on { 1.0 } else { 0.0 };
+        // The tables of the frame's light slots fit the uniform copy (128).
+        let cap_uniform = lights.slots as u64 * CAP_LUT_STEPS * 16 <= CAP_PAIRS_UNIFORM_BYTES;
+        let (position_view, normal_view) = (view(atlas.position), view(atlas.normal));
+        let entries = [
+            buffers.records_uniform.as_entire_binding(),
+            lights.count.as_entire_binding(),
+            lights.shadow_params.as_entire_binding(),
+            lights.shadow_depths.as_entire_binding(),
+            wgpu::BindingResource::TextureView(&position_view),
+            wgpu::BindingResource::TextureView(&normal_view),
+            irradiance.as_entire_binding(),
+            inputs.texel_list.texels.as_entire_binding(),
+            inputs.texel_list.header.as_entire_binding(),
+            buffers.cap_pairs.as_entire_binding(),
+            buffers.sh9_uniform.as_entire_binding(),
+            occluders.bvh_nodes.as_entire_binding(),
+            occluders.bvh_triangles.as_entire_binding(),
+            buffers.cap_pairs_uniform.as_entire_binding(),
+            wgpu::BindingResource::TextureView(&occluders.cones),
+        ];
+        let variant = |label: &str, mode: &[(&'static str, f64)]| {
+            let mut constants = vec![
+                ("PCF", flag(lights.pcf)),
+                ("CAP_PAIRS_UNIFORM", flag(cap_uniform)),
+            ];
+            constants.extend_from_slice(mode);
+            let pipeline = compute_pipeline_with(ctx, label, source, "cs_irradiance", &constants);
+            Pass::new(ctx, label, pipeline, &entries)
+        };
+        TexelPasses {
+            shadow_maps: variant("irradiance", &[]),
+            unshadowed: variant("irradiance (no shadows)", &[("SHADOWS", 0.0)]),
+            ray_traced: variant("irradiance (ray-traced)", &[("RAY_TRACED", 1.0)]),
+            sun_sky: variant("irradiance (sun + sh9 sky)", &[("SKY_SH9", 1.0)]),
+        }
+    }
+
+    /// SH9 alone, over every texel of the atlas.
+    fn sh9_pass(
+        ctx: &GpuContext,
+        atlas: &AtlasInputs<'_>,
+        buffers: &LightBuffers,
+        irradiance: &wgpu::Buffer,
+    ) -> Pass {
+        let label = "irradiance sh9";
+        let pipeline = compute_pipeline(ctx, label, shaders::IRRADIANCE_SH9, "cs_sh9");
+        let (position, normal, observation) = (
+            view(atlas.position),
+            view(atlas.normal),
+            view(atlas.observation),
+        );
+        Pass::new(
+            ctx,
+            label,
+            pipeline,
+            &[
+                wgpu::BindingResource::TextureView(&position),
+                wgpu::BindingResource::TextureView(&normal),
+                wgpu::BindingResource::TextureView(&observation),
+                irradiance.as_entire_binding(),
+                buffers.sh9_uniform.as_entire_binding(),
+            ],
+        )
+    }
+
+    /// The lights' total and their per-light tables.
+    fn total_pass(ctx: &GpuContext, lights: &LightInputs<'_>, buffers: &LightBuffers) -> Pass {
+        let label = "light total";
+        let pipeline = compute_pipeline(ctx, label, shaders::LIGHT_TOTAL, "cs_light_total");
+        Pass::new(
+            ctx,
+            label,
+            pipeline,
+            &[
+                lights.lights.as_entire_binding(),
+                lights.count.as_entire_binding(),
+                buffers.light_total.as_entire_binding(),
+                buffers.light_frames.as_entire_binding(),
+                buffers.cap_lut.as_entire_binding(),
+                buffers.extra_total.as_entire_binding(),
+                lights.shadow_params.as_entire_binding(),
+                buffers.records.as_entire_binding(),
+                buffers.cap_pairs.as_entire_binding(),
+            ],
+        )
+    }
     /// SH9 mode: the frame's coefficients, and the frame's largest
     /// possible irradiance ∫L dΩ in place of the lights' total.
     pub fn upload_sh9(&self, ctx: &GpuContext, sh: &crate::lighting::sh::Sh9) {
@@ -347,21 +431,20 @@ impl Irradiance {
         if mode == Mode::Sh9 {
             let groups = self.size.div_ceil(8);
             let mut pass = enc.begin_compute_pass(&Default::default());
-            pass.set_pipeline(&self.sh9_pipeline);
-            pass.set_bind_group(0, &self.sh9_bind, &[]);
+            self.sh9_pass.set(&mut pass);
             pass.dispatch_workgroups(groups, groups, 1);
             return;
         }
         self.encode_light_total(enc);
         let mut pass = enc.begin_compute_pass(&Default::default());
-        let (pipeline, bind) = match mode {
-            Mode::ShadowMaps => (&self.pipeline, &self.bind),
-            Mode::SunSh9 => (&self.sun_sky_pipeline, &self.sun_sky_bind),
-            Mode::RayTraced => (&self.ray_pipeline, &self.ray_bind),
-            _ => (&self.unshadowed_pipeline, &self.unshadowed_bind),
-        };
-        pass.set_pipeline(pipeline);
-        pass.set_bind_group(0, bind, &[]);
+        let passes = &self.texel_passes;
+        match mode {
+            Mode::ShadowMaps => &passes.shadow_maps,
+            Mode::SunSh9 => &passes.sun_sky,
+            Mode::RayTraced => &passes.ray_traced,
+            _ => &passes.unshadowed,
+        }
+        .set(&mut pass);
         texel_list.dispatch(&mut pass);
     }
 
@@ -369,8 +452,7 @@ impl Irradiance {
     /// lights and frames into the uniforms the texel passes read.
     pub fn encode_light_total(&self, enc: &mut wgpu::CommandEncoder) {
         let mut pass = enc.begin_compute_pass(&Default::default());
-        pass.set_pipeline(&self.total_pipeline);
-        pass.set_bind_group(0, &self.total_bind, &[]);
+        self.total_pass.set(&mut pass);
         pass.dispatch_workgroups(1, 1, 1);
         drop(pass);
         let bytes = (super::lights::MAX_LIGHTS * 32) as u64;

@@ -242,6 +242,62 @@ struct MapBuffers {
     reduce: wgpu::BindGroup,
 }
 
+/// The storage buffers sized by the map, before they are bound.
+struct MapStorage {
+    pixels: wgpu::Buffer,
+    tables: wgpu::Buffer,
+    texel_data: wgpu::Buffer,
+    claim: wgpu::Buffer,
+    labels: wgpu::Buffer,
+    row_cdf: wgpu::Buffer,
+    dirty_rows: wgpu::Buffer,
+    marginal: wgpu::Buffer,
+    sat: wgpu::Buffer,
+}
+
+impl MapStorage {
+    fn new(ctx: &GpuContext, w: u32, h: u32) -> Self {
+        let texels = u64::from(w) * u64::from(h);
+        Self {
+            pixels: storage(ctx, "environment pixels", texels * 12),
+            tables: storage(ctx, "environment tables", u64::from(3 * h + w + 1) * 16),
+            texel_data: storage(ctx, "environment texels", texels * 16),
+            claim: storage(ctx, "texel claims", texels * 4),
+            labels: storage(ctx, "texel regions", texels * 4),
+            row_cdf: storage(ctx, "row cdf", texels * 4),
+            dirty_rows: storage(ctx, "rows to rescan", u64::from(h) * 4),
+            marginal: storage(ctx, "marginal cdf", u64::from(h) * 4),
+            sat: storage(
+                ctx,
+                "summed-area table",
+                u64::from(w + 1) * u64::from(h + 1) * 8,
+            ),
+        }
+    }
+}
+
+/// The texel-centre geometry of a `w` × `h` map, in f64 rounded once: per
+/// row sin θ, cos θ and the solid angle; per column sin φ, cos φ; and
+/// median cut's latitude scale for r0 + r1 = k, as the CPU computes it.
+fn texel_tables(w: u32, h: u32) -> Vec<[f32; 4]> {
+    let mut table = Vec::with_capacity((3 * h + w + 1) as usize);
+    for row in 0..h {
+        let theta = std::f64::consts::PI * (f64::from(row) + 0.5) / f64::from(h);
+        let omega = envmap::texel_solid_angle(row, w, h);
+        table.push([theta.sin() as f32, theta.cos() as f32, omega as f32, 0.0]);
+    }
+    for col in 0..w {
+        let phi = 2.0 * std::f64::consts::PI * (f64::from(col) + 0.5) / f64::from(w);
+        table.push([phi.sin() as f32, phi.cos() as f32, 0.0, 0.0]);
+    }
+    for k in 0..=2 * h {
+        let mid_row = f64::from(k) * 0.5 / f64::from(h);
+        let lat = (std::f64::consts::PI * mid_row).sin().max(1e-3);
+        table.push([lat as f32, 0.0, 0.0, 0.0]);
+    }
+    table
+}
+
 /// Extracts directional lights from an environment map on the GPU.
 pub struct GpuLightExtractor {
     prepare: Stage,
@@ -373,41 +429,26 @@ impl GpuLightExtractor {
         {
             return;
         }
-        let texels = u64::from(w) * u64::from(h);
-        let pixels = storage(ctx, "environment pixels", texels * 12);
-        let tables = storage(ctx, "environment tables", u64::from(3 * h + w + 1) * 16);
-        let texel_data = storage(ctx, "environment texels", texels * 16);
-        let claim = storage(ctx, "texel claims", texels * 4);
-        let labels = storage(ctx, "texel regions", texels * 4);
-        let row_cdf = storage(ctx, "row cdf", texels * 4);
-        let dirty_rows = storage(ctx, "rows to rescan", u64::from(h) * 4);
-        let marginal = storage(ctx, "marginal cdf", u64::from(h) * 4);
-        let sat = storage(
-            ctx,
-            "summed-area table",
-            u64::from(w + 1) * u64::from(h + 1) * 8,
-        );
-
-        // Texel-centre geometry in f64, rounded once.
-        let mut table = Vec::with_capacity((3 * h + w + 1) as usize);
-        for row in 0..h {
-            let theta = std::f64::consts::PI * (f64::from(row) + 0.5) / f64::from(h);
-            let omega = envmap::texel_solid_angle(row, w, h);
-            table.push([theta.sin() as f32, theta.cos() as f32, omega as f32, 0.0]);
-        }
-        for col in 0..w {
-            let phi = 2.0 * std::f64::consts::PI * (f64::from(col) + 0.5) / f64::from(w);
-            table.push([phi.sin() as f32, phi.cos() as f32, 0.0, 0.0]);
-        }
-        // Median cut's latitude scale for r0 + r1 = k, as the CPU computes it.
-        for k in 0..=2 * h {
-            let mid_row = f64::from(k) * 0.5 / f64::from(h);
-            let lat = (std::f64::consts::PI * mid_row).sin().max(1e-3);
-            table.push([lat as f32, 0.0, 0.0, 0.0]);
-        }
+        let map = MapStorage::new(ctx, w, h);
         ctx.queue
-            .write_buffer(&tables, 0, bytemuck::cast_slice(&table));
+            .write_buffer(&map.tables, 0, bytemuck::cast_slice(&texel_tables(w, h)));
+        self.sized = Some(self.bind_map(ctx, w, h, map));
+    }
 
+    /// The stages' bind groups over the per-map buffers and the extractor's
+    /// own.
+    fn bind_map(&self, ctx: &GpuContext, w: u32, h: u32, map: MapStorage) -> MapBuffers {
+        let MapStorage {
+            pixels,
+            tables,
+            texel_data,
+            claim,
+            labels,
+            row_cdf,
+            dirty_rows,
+            marginal,
+            sat,
+        } = map;
         let prepare = self.prepare.bind(
             ctx,
             "lights_prepare",
@@ -475,7 +516,7 @@ impl GpuLightExtractor {
                 &self.region_lights,
             ],
         );
-        self.sized = Some(MapBuffers {
+        MapBuffers {
             width: w,
             height: h,
             pixels,
@@ -484,7 +525,7 @@ impl GpuLightExtractor {
             voronoi,
             median_cut,
             reduce,
-        });
+        }
     }
 
     /// Records the extraction of `count` (1..=MAX_LIGHTS) lights from `env`

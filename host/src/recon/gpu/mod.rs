@@ -110,6 +110,150 @@ fn check_settings(settings: &Settings) -> Result<LightingModel, GpuError> {
     Ok(model)
 }
 
+/// What the adapter cannot do with these settings and this camera.
+fn check_fits(ctx: &GpuContext, settings: &Settings, camera: &Calibration) -> Result<(), GpuError> {
+    if matches!(camera.model, CameraModel::OpenCvFisheye { .. }) {
+        return Err(GpuError::Unsupported(
+            "the GPU backend renders PINHOLE and OPENCV observation cameras; use --backend cpu for OPENCV_FISHEYE".into(),
+        ));
+    }
+    let n = settings.atlas_size;
+    if n > ctx.limits.max_texture_dimension_2d {
+        return Err(GpuError::Unsupported(format!(
+            "--atlas-size {n} is over this adapter's texture limit"
+        )));
+    }
+    Ok(())
+}
+
+/// The mesh on the device, relative to its centre: three vertices per
+/// triangle, and per triangle its face normal.
+struct MeshBuffers {
+    vertices: wgpu::Buffer,
+    vertex_count: u32,
+    face_normals: wgpu::Buffer,
+}
+
+impl MeshBuffers {
+    fn upload(ctx: &GpuContext, mesh: &Mesh, centre: DVec3) -> Self {
+        let mut verts = Vec::with_capacity(mesh.triangles.len() * 3);
+        let mut face_normals = Vec::with_capacity(mesh.triangles.len() * 4);
+        for (t, tri) in mesh.triangles.iter().enumerate() {
+            for &i in tri {
+                let i = i as usize;
+                verts.push(Vertex {
+                    position: vec3_f32(mesh.positions[i] - centre),
+                    normal: vec3_f32(mesh.normals[i]),
+                    uv: [mesh.uvs[i].x as f32, mesh.uvs[i].y as f32],
+                });
+            }
+            let fnorm = mesh.face_normal(t).unwrap_or(DVec3::ZERO);
+            face_normals.extend_from_slice(&[fnorm.x as f32, fnorm.y as f32, fnorm.z as f32, 0.0]);
+        }
+        let vertices = ctx
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("mesh"),
+                contents: bytemuck::cast_slice(&verts),
+                // Storage too: inverse texturing tests whole triangles.
+                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::STORAGE,
+            });
+        Self {
+            vertices,
+            vertex_count: verts.len() as u32,
+            face_normals: storage_buffer_init(
+                ctx,
+                "face normals",
+                bytemuck::cast_slice(&face_normals),
+            ),
+        }
+    }
+}
+
+/// The layout's size in texels: read back once per mesh (setup, not the
+/// frame loop).
+fn count_layout_texels(
+    ctx: &GpuContext,
+    geometry: &geometry::GeometryTextures,
+) -> Result<usize, GpuError> {
+    Ok(geometry
+        .read_facets(ctx)?
+        .iter()
+        .filter(|&&f| f != 0)
+        .count())
+}
+
+/// Where the frame's lights are extracted, unless the settings say.
+fn resolve_light_extraction(ctx: &GpuContext, settings: &Settings) -> LightExtraction {
+    // A CPU rasterizer runs the compute passes on the host's own cores,
+    // where their one-workgroup rounds cost more than the host's
+    // extractor (rhocap bench, paper configuration on lavapipe, 2
+    // cores: frames take 1.20–1.31× as long with them).
+    settings
+        .light_extraction
+        .unwrap_or(if ctx.is_cpu_rasterizer() {
+            LightExtraction::Host
+        } else {
+            LightExtraction::Compute
+        })
+}
+
+/// The fusion pass over the observation, its irradiance and the texel list.
+fn fusion_pass(
+    ctx: &GpuContext,
+    settings: &Settings,
+    texturing: &texturing::InverseTexturing,
+    irradiance: &irradiance::Irradiance,
+    texel_list: &texels::TexelList,
+) -> fusion::Fusion {
+    fusion::Fusion::new(
+        ctx,
+        &fusion::FusionInputs {
+            observation_atlas: &texturing.atlas,
+            irradiance: &irradiance.irradiance,
+            light_total: &irradiance.light_total,
+            texel_list,
+        },
+        &fusion::FusionSettings {
+            size: settings.atlas_size,
+            rule: settings.fusion,
+            reflectance: settings.reflectance,
+            storage_f16: settings.precision == Some(super::Precision::F16),
+        },
+    )
+}
+
+/// The replica pass: the fused estimate under the frame's lights, over the
+/// observation, so it reads what the other passes write.
+fn replica_pass(
+    ctx: &GpuContext,
+    camera: &Calibration,
+    lights: &lights::GpuLightExtractor,
+    shadows: &shadows::ShadowAtlas,
+    texturing: &texturing::InverseTexturing,
+    irradiance: &irradiance::Irradiance,
+    fusion: &fusion::Fusion,
+) -> replica::ReplicaPass {
+    replica::ReplicaPass::new(
+        ctx,
+        camera.width,
+        camera.height,
+        &replica::ReplicaInputs {
+            observation: &texturing.observation,
+            fused_mean: &fusion.mean,
+            fused_count: &fusion.count,
+            lights_uniform: &irradiance.lights_uniform,
+            frames_uniform: &irradiance.frames_uniform,
+            light_count: lights.count_buffer(),
+            shadow_params: &shadows.params_buffer,
+            shadow_depths: &shadows.depth_buffer,
+            cap_lut: &irradiance.cap_lut,
+            irradiance: &irradiance.irradiance,
+            observation_atlas: &texturing.atlas,
+        },
+    )
+}
+
 impl GpuReconstruction {
     pub fn new(
         ctx: GpuContext,
@@ -134,132 +278,83 @@ impl GpuReconstruction {
         camera: &Calibration,
     ) -> Result<Self, GpuError> {
         let model = check_settings(&settings)?;
-        if matches!(camera.model, CameraModel::OpenCvFisheye { .. }) {
-            return Err(GpuError::Unsupported(
-                "the GPU backend renders PINHOLE and OPENCV observation cameras; use --backend cpu for OPENCV_FISHEYE".into(),
-            ));
-        }
+        check_fits(&ctx, &settings, camera)?;
         let n = settings.atlas_size;
-        if n > ctx.limits.max_texture_dimension_2d {
-            return Err(GpuError::Unsupported(format!(
-                "--atlas-size {n} is over this adapter's texture limit"
-            )));
-        }
         let (centre, radius) = mesh.bounding_sphere();
-        let mut verts = Vec::with_capacity(mesh.triangles.len() * 3);
-        let mut face_normals = Vec::with_capacity(mesh.triangles.len() * 4);
-        for (t, tri) in mesh.triangles.iter().enumerate() {
-            for &i in tri {
-                let i = i as usize;
-                verts.push(Vertex {
-                    position: vec3_f32(mesh.positions[i] - centre),
-                    normal: vec3_f32(mesh.normals[i]),
-                    uv: [mesh.uvs[i].x as f32, mesh.uvs[i].y as f32],
-                });
-            }
-            let fnorm = mesh.face_normal(t).unwrap_or(DVec3::ZERO);
-            face_normals.extend_from_slice(&[fnorm.x as f32, fnorm.y as f32, fnorm.z as f32, 0.0]);
-        }
-        let vertices = ctx
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("mesh"),
-                contents: bytemuck::cast_slice(&verts),
-                // Storage too: inverse texturing tests whole triangles.
-                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::STORAGE,
-            });
-        let face_normals =
-            storage_buffer_init(&ctx, "face normals", bytemuck::cast_slice(&face_normals));
-        let vertex_count = verts.len() as u32;
+        let MeshBuffers {
+            vertices,
+            vertex_count,
+            face_normals,
+        } = MeshBuffers::upload(&ctx, mesh, centre);
         let geometry = geometry::build(&ctx, &vertices, vertex_count, n);
-        // Once per mesh (setup, not the frame loop): the layout's size.
-        let layout_texels = geometry
-            .read_facets(&ctx)?
-            .iter()
-            .filter(|&&f| f != 0)
-            .count();
-        // A CPU rasterizer runs the compute passes on the host's own cores,
-        // where their one-workgroup rounds cost more than the host's
-        // extractor (rhocap bench, paper configuration on lavapipe, 2
-        // cores: frames take 1.20–1.31× as long with them).
-        let light_extraction = settings
-            .light_extraction
-            .unwrap_or(if ctx.is_cpu_rasterizer() {
-                LightExtraction::Host
-            } else {
-                LightExtraction::Compute
-            });
+        let layout_texels = count_layout_texels(&ctx, &geometry)?;
+        let light_extraction = resolve_light_extraction(&ctx, &settings);
+        // The passes in frame order, each built over what the ones before
+        // it write.
         let lights = lights::GpuLightExtractor::new(&ctx);
         let max_lights = settings.lights.clamp(1, lights::MAX_LIGHTS) as u32;
         let shadows = shadows::ShadowAtlas::new(
             &ctx,
             lights.lights_buffer(),
             lights.count_buffer(),
-            max_lights,
-            settings.shadow_tile,
-            radius,
-            settings.pcf,
-            mesh.closure(),
+            &shadows::ShadowSettings {
+                max_lights,
+                tile_size: settings.shadow_tile,
+                radius,
+                pcf: settings.pcf,
+                closure: mesh.closure(),
+            },
         )?;
         let id = idbuffer::IdBuffer::new(&ctx, camera.width, camera.height);
         let texturing = texturing::InverseTexturing::new(
             &ctx,
-            camera.width,
-            camera.height,
-            n,
-            &id.ids,
-            &face_normals,
-            &vertices,
-            settings.mipmaps,
+            &texturing::TexturingInputs {
+                image_width: camera.width,
+                image_height: camera.height,
+                atlas_size: n,
+                mipmaps: settings.mipmaps,
+                ids: &id.ids,
+                face_normals: &face_normals,
+                vertices: &vertices,
+            },
         );
         let texel_list = texels::TexelList::new(&ctx, &texturing.atlas, n);
         let irradiance = irradiance::Irradiance::new(
             &ctx,
-            lights.lights_buffer(),
-            lights.count_buffer(),
-            &shadows.params_buffer,
-            &shadows.depth_buffer,
-            &geometry.position,
-            &geometry.normal,
-            &texturing.atlas,
-            &texel_list,
-            n,
-            settings.pcf,
-            max_lights,
-            // The shadow atlas's frame: radius with its 1 % margin.
-            &bvh::build(mesh, centre, radius * 1.01),
-            &crate::scene::unoccluded_cones(mesh),
-        );
-        let fusion = fusion::Fusion::new(
-            &ctx,
-            &texturing.atlas,
-            &irradiance.irradiance,
-            &irradiance.light_total,
-            &texel_list,
-            n,
-            settings.fusion,
-            &settings.reflectance,
-            settings.precision == Some(super::Precision::F16),
-        );
-        let replica = replica::ReplicaPass::new(
-            &ctx,
-            camera.width,
-            camera.height,
-            &replica::ReplicaInputs {
-                observation: &texturing.observation,
-                fused_mean: &fusion.mean,
-                fused_count: &fusion.count,
-                lights_uniform: &irradiance.lights_uniform,
-                frames_uniform: &irradiance.frames_uniform,
-                light_count: lights.count_buffer(),
-                shadow_params: &shadows.params_buffer,
-                shadow_depths: &shadows.depth_buffer,
-                cap_lut: &irradiance.cap_lut,
-                irradiance: &irradiance.irradiance,
-                observation_atlas: &texturing.atlas,
+            &irradiance::IrradianceInputs {
+                atlas: irradiance::AtlasInputs {
+                    size: n,
+                    position: &geometry.position,
+                    normal: &geometry.normal,
+                    observation: &texturing.atlas,
+                },
+                texel_list: &texel_list,
+                lights: irradiance::LightInputs {
+                    lights: lights.lights_buffer(),
+                    count: lights.count_buffer(),
+                    shadow_params: &shadows.params_buffer,
+                    shadow_depths: &shadows.depth_buffer,
+                    slots: max_lights,
+                    pcf: settings.pcf,
+                },
+                occluders: irradiance::Occluders {
+                    // The shadow atlas's frame: radius with its 1 % margin.
+                    bvh: &bvh::build(mesh, centre, radius * 1.01),
+                    cones: &crate::scene::unoccluded_cones(mesh),
+                },
             },
         );
-        Ok(Self {
+        let fusion = fusion_pass(&ctx, &settings, &texturing, &irradiance, &texel_list);
+        let replica = replica_pass(
+            &ctx,
+            camera,
+            &lights,
+            &shadows,
+            &texturing,
+            &irradiance,
+            &fusion,
+        );
+        let mut me = Self {
             ctx,
             settings,
             centre,
@@ -287,11 +382,9 @@ impl GpuReconstruction {
             systematic: crate::recon::uncertainty::SystematicLighting::new(mesh),
             last_environment: None,
             light_extraction,
-        })
-        .and_then(|mut me| {
-            me.prepare_model()?;
-            Ok(me)
-        })
+        };
+        me.prepare_model()?;
+        Ok(me)
     }
 
     /// Traces what the model needs and does not have yet.
@@ -302,10 +395,12 @@ impl GpuReconstruction {
                 &self.ctx,
                 &self.mesh,
                 self.settings.env_grid,
-                self.settings.atlas_size,
-                &self.geometry.position,
-                &self.geometry.normal,
-                &self.texturing.atlas,
+                &irradiance::AtlasInputs {
+                    size: self.settings.atlas_size,
+                    position: &self.geometry.position,
+                    normal: &self.geometry.normal,
+                    observation: &self.texturing.atlas,
+                },
                 &self.irradiance.irradiance,
             )?);
         }
@@ -417,26 +512,43 @@ impl GpuReconstruction {
     }
 }
 
-impl Reconstruction for GpuReconstruction {
-    fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
+/// The irradiance pass's mode for a lighting model. The environment
+/// model runs a pass of its own and falls under `ShadowMaps` here, so the
+/// callers test the model too.
+fn irradiance_mode(model: LightingModel) -> irradiance::Mode {
+    match model {
+        LightingModel::Sh9 => irradiance::Mode::Sh9,
+        LightingModel::SunSh9 => irradiance::Mode::SunSh9,
+        LightingModel::Lights => irradiance::Mode::Lights,
+        LightingModel::RayTraced => irradiance::Mode::RayTraced,
+        _ => irradiance::Mode::ShadowMaps,
+    }
+}
+
+/// The observation camera in a frame, relative to the mesh centre.
+struct FrameView {
+    camera_from_world: DMat4,
+    camera_position: DVec3,
+    /// Clip from mesh-centred world (the id buffer's and the replica's).
+    view_proj: DMat4,
+    /// The confidence's speed term from the previous frame's pose.
+    speed: f64,
+}
+
+impl GpuReconstruction {
+    /// The frame's light on the device: the lights fixed, extracted on the
+    /// host or in compute, the sun of sun + SH9 with its sky, SH9's
+    /// coefficients, or the environment's grid radiance. Returns the light
+    /// slots the shadow pass visits.
+    fn light_stage(
+        &mut self,
+        enc: &mut Option<wgpu::CommandEncoder>,
+        frame: &Frame<'_>,
+        mode: irradiance::Mode,
+    ) -> u32 {
         let s = self.settings.clone();
-        let mut enc = None;
         let fixed = self.fixed_lights.take();
         let model = self.model;
-        self.systematic.observe(
-            frame.environment,
-            crate::recon::adaptive::Rung {
-                model,
-                bounces: s.bounces,
-            },
-        );
-        let mode = match model {
-            LightingModel::Sh9 => irradiance::Mode::Sh9,
-            LightingModel::SunSh9 => irradiance::Mode::SunSh9,
-            LightingModel::Lights => irradiance::Mode::Lights,
-            LightingModel::RayTraced => irradiance::Mode::RayTraced,
-            _ => irradiance::Mode::ShadowMaps,
-        };
         // Sun + SH9: the sun is the one light (shadow-mapped), the sky
         // nine coefficients. A black map has no sun: no light at all.
         let sun = if mode == irradiance::Mode::SunSh9 {
@@ -454,7 +566,7 @@ impl Reconstruction for GpuReconstruction {
             mode == irradiance::Mode::ShadowMaps && model != LightingModel::Environment,
         ));
         self.stage(
-            &mut enc,
+            enc,
             |t| &mut t.lights,
             |me, e| match &fixed {
                 _ if model == LightingModel::Environment => {
@@ -505,17 +617,14 @@ impl Reconstruction for GpuReconstruction {
             _ => fixed.as_ref().map_or(s.lights, Vec::len) as u32,
         };
         self.fixed_lights = fixed;
+        n_lights
+    }
 
+    /// The frame's camera, and its pose kept for the next frame's speed.
+    fn frame_view(&mut self, frame: &Frame<'_>) -> FrameView {
         let world_from_camera_rel = DMat4::from_translation(-self.centre) * frame.world_from_camera;
         let camera_from_world = world_from_camera_rel.inverse();
-        let camera_position = world_from_camera_rel.w_axis.truncate();
-        let dist = camera_position.length();
         let view_proj = self.id_view_proj(frame.camera, &camera_from_world);
-        let cam = frame.camera;
-        let distortion = match cam.model {
-            CameraModel::OpenCv { k1, k2, p1, p2 } => [k1 as f32, k2 as f32, p1 as f32, p2 as f32],
-            _ => [0.0; 4],
-        };
         let speed = speed_term(
             self.previous_pose,
             frame.time_secs,
@@ -523,45 +632,73 @@ impl Reconstruction for GpuReconstruction {
             self.radius,
         );
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
-        let w = &s.confidence;
-
-        if model != LightingModel::Environment
-            && matches!(
-                mode,
-                irradiance::Mode::ShadowMaps | irradiance::Mode::SunSh9
-            )
-        {
-            self.stage(
-                &mut enc,
-                |t| &mut t.shadows,
-                |me, e| {
-                    me.shadows
-                        .encode(e, &me.vertices, me.vertex_count, n_lights)
-                },
-            );
+        FrameView {
+            camera_from_world,
+            camera_position: world_from_camera_rel.w_axis.truncate(),
+            view_proj,
+            speed,
         }
+    }
+
+    /// The observation's stages: upload and mips, id buffer, inverse
+    /// texturing and the list of observed texels. Returns the scale that
+    /// turns the uploaded values back into radiance.
+    fn observation_stages(
+        &mut self,
+        enc: &mut Option<wgpu::CommandEncoder>,
+        frame: &Frame<'_>,
+        view: &FrameView,
+    ) -> f32 {
         let mut radiance_scale = 1.0;
         self.stage(
-            &mut enc,
+            enc,
             |t| &mut t.upload,
             |me, e| radiance_scale = me.texturing.upload(&me.ctx, e, frame.observation),
         );
         self.stage(
-            &mut enc,
+            enc,
             |t| &mut t.id_buffer,
             |me, e| {
                 me.id.encode(
                     &me.ctx,
                     e,
-                    mat4_f32(&view_proj),
+                    mat4_f32(&view.view_proj),
                     &me.vertices,
                     me.vertex_count,
                 )
             },
         );
-        let uniform = texturing::FrameUniform {
-            camera_from_world: mat4_f32(&camera_from_world),
-            camera_position: vec3_f32(camera_position),
+        let uniform = self.frame_uniform(frame, view, radiance_scale);
+        self.stage(
+            enc,
+            |t| &mut t.texturing,
+            |me, e| {
+                me.texturing
+                    .encode(&me.ctx, e, &uniform, &me.vertices, me.vertex_count);
+                me.texel_list.encode(e);
+            },
+        );
+        radiance_scale
+    }
+
+    /// Inverse texturing's uniform: the camera, its depth range around the
+    /// mesh, the confidence's weights and the pixels sent.
+    fn frame_uniform(
+        &self,
+        frame: &Frame<'_>,
+        view: &FrameView,
+        radiance_scale: f32,
+    ) -> texturing::FrameUniform {
+        let cam = frame.camera;
+        let w = &self.settings.confidence;
+        let dist = view.camera_position.length();
+        let distortion = match cam.model {
+            CameraModel::OpenCv { k1, k2, p1, p2 } => [k1 as f32, k2 as f32, p1 as f32, p2 as f32],
+            _ => [0.0; 4],
+        };
+        texturing::FrameUniform {
+            camera_from_world: mat4_f32(&view.camera_from_world),
+            camera_position: vec3_f32(view.camera_position),
             near: (dist - self.radius).max(dist * 1e-6) as f32,
             intrinsics: [
                 cam.fl_x as f32,
@@ -572,7 +709,7 @@ impl Reconstruction for GpuReconstruction {
             distortion,
             image_size: [cam.width as f32, cam.height as f32],
             far: (dist + self.radius) as f32,
-            speed_term: speed as f32,
+            speed_term: view.speed as f32,
             weights: [
                 w.distance as f32,
                 w.angle as f32,
@@ -592,16 +729,40 @@ impl Reconstruction for GpuReconstruction {
                 ],
                 None => [0.0, 0.0, cam.width as f32, cam.height as f32],
             },
-        };
-        self.stage(
-            &mut enc,
-            |t| &mut t.texturing,
-            |me, e| {
-                me.texturing
-                    .encode(&me.ctx, e, &uniform, &me.vertices, me.vertex_count);
-                me.texel_list.encode(e);
+        }
+    }
+}
+
+impl Reconstruction for GpuReconstruction {
+    fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
+        let model = self.model;
+        self.systematic.observe(
+            frame.environment,
+            crate::recon::adaptive::Rung {
+                model,
+                bounces: self.settings.bounces,
             },
         );
+        let mode = irradiance_mode(model);
+        let mut enc = None;
+        let n_lights = self.light_stage(&mut enc, frame, mode);
+        let view = self.frame_view(frame);
+        if model != LightingModel::Environment
+            && matches!(
+                mode,
+                irradiance::Mode::ShadowMaps | irradiance::Mode::SunSh9
+            )
+        {
+            self.stage(
+                &mut enc,
+                |t| &mut t.shadows,
+                |me, e| {
+                    me.shadows
+                        .encode(e, &me.vertices, me.vertex_count, n_lights)
+                },
+            );
+        }
+        let radiance_scale = self.observation_stages(&mut enc, frame, &view);
         self.stage(
             &mut enc,
             |t| &mut t.irradiance,
@@ -618,8 +779,8 @@ impl Reconstruction for GpuReconstruction {
             |me, e| me.fusion.encode(e, &me.texel_list),
         );
         self.last_replica = Some(replica::ReplicaUniform {
-            view_proj: mat4_f32(&view_proj),
-            atlas_size: s.atlas_size,
+            view_proj: mat4_f32(&view.view_proj),
+            atlas_size: self.settings.atlas_size,
             radiance_scale,
             every_texel: u32::from(
                 model == LightingModel::Environment || mode == irradiance::Mode::Sh9,

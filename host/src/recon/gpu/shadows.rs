@@ -25,6 +25,21 @@ pub struct ShadowParams {
 
 const _: () = assert!(std::mem::size_of::<ShadowParams>() == 32);
 
+/// The shadow atlas's size and lookups.
+#[derive(Clone, Copy, Debug)]
+pub struct ShadowSettings {
+    /// Tiles: one per light slot.
+    pub max_lights: u32,
+    /// Texels per tile side.
+    pub tile_size: u32,
+    /// The mesh's bounding sphere (metres, at the mesh centre).
+    pub radius: f64,
+    /// Percentage-closer filtering of the lookups.
+    pub pcf: bool,
+    /// Which way a closed mesh's triangles face (back faces culled).
+    pub closure: Option<crate::scene::Closure>,
+}
+
 #[derive(Debug)]
 pub struct ShadowAtlas {
     pipeline: wgpu::RenderPipeline,
@@ -40,17 +55,21 @@ pub struct ShadowAtlas {
 
 impl ShadowAtlas {
     /// Room for `max_lights` tiles of `tile_size`², around a bounding
-    /// sphere of `radius` (metres) at the mesh centre.
+    /// sphere of `radius` (metres) at the mesh centre, for the `lights`
+    /// and `light_count` the extractor leaves.
     pub fn new(
         ctx: &GpuContext,
         lights: &wgpu::Buffer,
         light_count: &wgpu::Buffer,
-        max_lights: u32,
-        tile_size: u32,
-        radius: f64,
-        pcf: bool,
-        closure: Option<crate::scene::Closure>,
+        settings: &ShadowSettings,
     ) -> Result<Self, GpuError> {
+        let ShadowSettings {
+            max_lights,
+            tile_size,
+            radius,
+            pcf,
+            closure,
+        } = *settings;
         let tiles_x = (max_lights as f64).sqrt().ceil() as u32;
         let tiles_y = max_lights.div_ceil(tiles_x);
         let (w, h) = (tiles_x * tile_size, tiles_y * tile_size);

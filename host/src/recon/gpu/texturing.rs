@@ -39,38 +39,115 @@ const _: () = assert!(std::mem::size_of::<FrameUniform>() == 176);
 #[derive(Debug)]
 pub struct InverseTexturing {
     pipeline: wgpu::RenderPipeline,
-    mip_pipeline: wgpu::RenderPipeline,
     uniform: wgpu::Buffer,
     bind: wgpu::BindGroup,
-    mip_binds: Vec<wgpu::BindGroup>,
-    mip_views: Vec<wgpu::TextureView>,
+    mip_chain: MipChain,
     pub observation: wgpu::Texture,
     pub atlas: wgpu::Texture,
     atlas_view: wgpu::TextureView,
-    mips: u32,
+}
+
+/// What inverse texturing is sized for and reads.
+#[derive(Clone, Copy, Debug)]
+pub struct TexturingInputs<'a> {
+    /// The observation image's size in pixels.
+    pub image_width: u32,
+    pub image_height: u32,
+    /// Atlas texels per side.
+    pub atlas_size: u32,
+    /// Mip-map the observation.
+    pub mipmaps: bool,
+    /// The id buffer's facet ids (the tap test).
+    pub ids: &'a wgpu::Texture,
+    /// Per triangle its face normal, and the mesh's vertices (whole
+    /// triangles are tested).
+    pub face_normals: &'a wgpu::Buffer,
+    pub vertices: &'a wgpu::Buffer,
+}
+
+/// The observation's mip chain: level k is drawn from level k−1.
+#[derive(Debug)]
+struct MipChain {
+    pipeline: wgpu::RenderPipeline,
+    /// Per level from 1: the bind group over the level before it.
+    binds: Vec<wgpu::BindGroup>,
+    /// One view per level.
+    views: Vec<wgpu::TextureView>,
+}
+
+impl MipChain {
+    fn new(ctx: &GpuContext, observation: &wgpu::Texture) -> Self {
+        let mips = observation.mip_level_count();
+        let module = ctx.shader("mip", shaders::MIP);
+        let pipeline = render_pipeline(
+            ctx,
+            &PipelineSpec {
+                label: "observation mips",
+                module: &module,
+                vertex: "vs_fullscreen",
+                fragment: Some("fs_downsample"),
+                buffers: &[],
+                targets: &[target(OBSERVATION_FORMAT)],
+                depth: None,
+                cull: None,
+            },
+        );
+        let level_view = |level: u32| {
+            observation.create_view(&wgpu::TextureViewDescriptor {
+                base_mip_level: level,
+                mip_level_count: Some(1),
+                ..Default::default()
+            })
+        };
+        let views: Vec<_> = (0..mips).map(level_view).collect();
+        let sampler = ctx.device.create_sampler(&wgpu::SamplerDescriptor {
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            ..Default::default()
+        });
+        let binds = (1..mips)
+            .map(|k| {
+                bind_group(
+                    ctx,
+                    "mip",
+                    &pipeline.get_bind_group_layout(0),
+                    &[
+                        wgpu::BindingResource::TextureView(&views[k as usize - 1]),
+                        wgpu::BindingResource::Sampler(&sampler),
+                    ],
+                )
+            })
+            .collect();
+        Self {
+            pipeline,
+            binds,
+            views,
+        }
+    }
+
+    /// Records levels 1.. from level 0.
+    fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+        for k in 1..self.views.len() {
+            let mut pass = clearing_pass(enc, "mip", &[&self.views[k]], None);
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &self.binds[k - 1], &[]);
+            pass.draw(0..3, 0..1);
+        }
+    }
 }
 
 impl InverseTexturing {
-    pub fn new(
-        ctx: &GpuContext,
-        image_width: u32,
-        image_height: u32,
-        atlas_size: u32,
-        ids: &wgpu::Texture,
-        face_normals: &wgpu::Buffer,
-        vertices: &wgpu::Buffer,
-        mipmaps: bool,
-    ) -> Self {
-        let mips = if mipmaps {
-            32 - image_width.max(image_height).leading_zeros()
+    pub fn new(ctx: &GpuContext, inputs: &TexturingInputs<'_>) -> Self {
+        let mips = if inputs.mipmaps {
+            32 - inputs.image_width.max(inputs.image_height).leading_zeros()
         } else {
             1
         };
         let observation = texture(
             ctx,
             "observation",
-            image_width,
-            image_height,
+            inputs.image_width,
+            inputs.image_height,
             OBSERVATION_FORMAT,
             wgpu::TextureUsages::TEXTURE_BINDING
                 | wgpu::TextureUsages::COPY_DST
@@ -80,14 +157,34 @@ impl InverseTexturing {
         let atlas = texture(
             ctx,
             "observation atlas",
-            atlas_size,
-            atlas_size,
+            inputs.atlas_size,
+            inputs.atlas_size,
             ATLAS_FORMAT,
             wgpu::TextureUsages::RENDER_ATTACHMENT
                 | wgpu::TextureUsages::TEXTURE_BINDING
                 | wgpu::TextureUsages::COPY_SRC,
             1,
         );
+        let uniform = uniform_buffer(ctx, "frame", std::mem::size_of::<FrameUniform>() as u64);
+        let (pipeline, bind) = Self::texturing_pass(ctx, inputs, &uniform, &observation);
+        Self {
+            atlas_view: view(&atlas),
+            pipeline,
+            uniform,
+            bind,
+            mip_chain: MipChain::new(ctx, &observation),
+            observation,
+            atlas,
+        }
+    }
+
+    /// The triangles drawn at their UVs, sampling the observation.
+    fn texturing_pass(
+        ctx: &GpuContext,
+        inputs: &TexturingInputs<'_>,
+        uniform: &wgpu::Buffer,
+        observation: &wgpu::Texture,
+    ) -> (wgpu::RenderPipeline, wgpu::BindGroup) {
         let module = ctx.shader("texturing", shaders::TEXTURING);
         let pipeline = render_pipeline(
             ctx,
@@ -109,8 +206,7 @@ impl InverseTexturing {
             mipmap_filter: wgpu::MipmapFilterMode::Linear,
             ..Default::default()
         });
-        let uniform = uniform_buffer(ctx, "frame", std::mem::size_of::<FrameUniform>() as u64);
-        let obs_view = view(&observation);
+        let obs_view = view(observation);
         let bind = bind_group(
             ctx,
             "inverse texturing",
@@ -119,64 +215,12 @@ impl InverseTexturing {
                 uniform.as_entire_binding(),
                 wgpu::BindingResource::TextureView(&obs_view),
                 wgpu::BindingResource::Sampler(&sampler),
-                wgpu::BindingResource::TextureView(&view(ids)),
-                face_normals.as_entire_binding(),
-                vertices.as_entire_binding(),
+                wgpu::BindingResource::TextureView(&view(inputs.ids)),
+                inputs.face_normals.as_entire_binding(),
+                inputs.vertices.as_entire_binding(),
             ],
         );
-        // Mip chain: level k is drawn from level k−1.
-        let mip_module = ctx.shader("mip", shaders::MIP);
-        let mip_pipeline = render_pipeline(
-            ctx,
-            &PipelineSpec {
-                label: "observation mips",
-                module: &mip_module,
-                vertex: "vs_fullscreen",
-                fragment: Some("fs_downsample"),
-                buffers: &[],
-                targets: &[target(OBSERVATION_FORMAT)],
-                depth: None,
-                cull: None,
-            },
-        );
-        let level_view = |level: u32| {
-            observation.create_view(&wgpu::TextureViewDescriptor {
-                base_mip_level: level,
-                mip_level_count: Some(1),
-                ..Default::default()
-            })
-        };
-        let mip_views: Vec<_> = (0..mips).map(level_view).collect();
-        let mip_sampler = ctx.device.create_sampler(&wgpu::SamplerDescriptor {
-            mag_filter: wgpu::FilterMode::Linear,
-            min_filter: wgpu::FilterMode::Linear,
-            ..Default::default()
-        });
-        let mip_binds = (1..mips)
-            .map(|k| {
-                bind_group(
-                    ctx,
-                    "mip",
-                    &mip_pipeline.get_bind_group_layout(0),
-                    &[
-                        wgpu::BindingResource::TextureView(&mip_views[k as usize - 1]),
-                        wgpu::BindingResource::Sampler(&mip_sampler),
-                    ],
-                )
-            })
-            .collect();
-        Self {
-            atlas_view: view(&atlas),
-            pipeline,
-            mip_pipeline,
-            uniform,
-            bind,
-            mip_binds,
-            mip_views,
-            observation,
-            atlas,
-            mips,
-        }
+        (pipeline, bind)
     }
 
     /// Uploads the observation (scaled half floats) and records its mips.
@@ -189,12 +233,7 @@ impl InverseTexturing {
     ) -> f32 {
         let (rgba, exposure_scale) = observation_texels(image);
         super::resources::write_texture(ctx, &self.observation, 8, bytemuck::cast_slice(&rgba));
-        for k in 1..self.mips as usize {
-            let mut pass = clearing_pass(enc, "mip", &[&self.mip_views[k]], None);
-            pass.set_pipeline(&self.mip_pipeline);
-            pass.set_bind_group(0, &self.mip_binds[k - 1], &[]);
-            pass.draw(0..3, 0..1);
-        }
+        self.mip_chain.encode(enc);
         exposure_scale
     }
 
