@@ -4,11 +4,18 @@
 
 use crate::eval::{self, Metrics, Patch, PatchRow};
 use crate::image::RgbaImage;
-use crate::ingest::capture::{Capture, EnvCache};
+use crate::ingest::capture::{Capture, EnvCache, LoadedFrame};
+use crate::ingest::source::{FrameError, SourceFrame};
 pub use crate::ingest::source::{FrameSource, Rejection};
 use crate::lighting::Environment;
+pub use crate::output::report::{
+    EnvironmentMasking, LightingChoice, MASKED_FRACTION_WARNING, Report, StageMillis,
+};
+use crate::output::report::{Evaluation, RunSummary, Tally};
+use crate::recon::adaptive::{Controller, GpuKind};
 use crate::recon::{Atlases, Frame, FrameStats, Reconstruction, Settings, cpu::CpuReconstruction};
 use crate::scene::{GeometryAtlas, Mesh};
+use rhocap_shared::camera::Calibration;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -34,167 +41,6 @@ pub enum PipelineError {
     Eval(#[from] eval::EvalError),
     #[error(transparent)]
     Gpu(#[from] crate::recon::gpu::GpuError),
-}
-
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct StageMillis {
-    /// Reading and checking frame images.
-    pub ingest: f64,
-    /// Everything the backend does per frame (lights, inverse texturing,
-    /// irradiance with shadows, ratio, fusion).
-    pub reconstruct: f64,
-    /// Building the geometry atlas and BVH (once).
-    pub setup: f64,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Report {
-    pub format: String,
-    pub capture: String,
-    pub backend: Backend,
-    /// The GPU adapter used, for the GPU backend.
-    pub adapter: Option<String>,
-    pub settings: Settings,
-    pub frames_in_capture: usize,
-    pub frames_read: usize,
-    pub frames_rejected: Vec<Rejection>,
-    /// True when the run was stopped (Ctrl-C) before the last frame.
-    pub interrupted: bool,
-    pub layout_texels: usize,
-    pub estimated_texels: usize,
-    pub coverage: f64,
-    /// Milliseconds per stage, summed over frames.
-    pub total_millis: StageMillis,
-    /// Milliseconds per frame, mean over the frames processed.
-    pub mean_frame_millis: StageMillis,
-    pub texel_totals: FrameStats,
-    pub warnings: Vec<String>,
-    /// Present where the capture has ground truth.
-    pub error: Option<Metrics>,
-    /// Where the capture has ground truth: the share of texel channels whose
-    /// true error `uncertainty.exr`'s σ covers (1σ, 2σ, 3σ) and the
-    /// reliability diagram's bins.
-    #[serde(default)]
-    pub uncertainty_calibration: Option<eval::UncertaintyCalibration>,
-    /// The same for the statistical part alone
-    /// (`uncertainty_statistical.exr`).
-    #[serde(default)]
-    pub statistical_uncertainty_calibration: Option<eval::UncertaintyCalibration>,
-    /// Present where the capture describes chart patches.
-    pub patches: Option<Vec<PatchRow>>,
-    /// Adaptive lighting: each choice made, when and why.
-    #[serde(default)]
-    pub lighting_choices: Vec<LightingChoice>,
-    /// Present where the light camera did not see the whole sphere.
-    #[serde(default)]
-    pub environment_masked: Option<EnvironmentMasking>,
-}
-
-/// How much of the sphere the light camera did not see (its environment
-/// frames' masks, filled in at ingest: `lighting::mask`), over the frames
-/// read whose environment had masked texels.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EnvironmentMasking {
-    pub frames: usize,
-    /// Masked solid angle over 4π: the mean and the largest of them.
-    pub mean_fraction: f64,
-    pub max_fraction: f64,
-    pub max_frame: usize,
-    /// The largest share in latitude bands the camera saw none of, filled
-    /// by extrapolation (a fisheye's blind cap): a guess at the ground.
-    pub max_extrapolated_fraction: f64,
-}
-
-/// Above this masked share of the sphere the report warns: the filled-in
-/// light is then more guess than measurement. (A fisheye with a 95° half
-/// field misses 45.6 %, so a normal rig stays below.)
-pub const MASKED_FRACTION_WARNING: f64 = 0.5;
-
-/// One choice of the adaptive lighting model.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LightingChoice {
-    /// The frame from which on it applies.
-    pub frame: usize,
-    pub backend: Backend,
-    pub model: crate::recon::LightingModel,
-    pub bounces: u32,
-    pub predicted_error: f64,
-    pub tolerance: f64,
-    pub reason: String,
-    pub features: crate::recon::adaptive::SceneFeatures,
-    /// Every rung's predicted error, cheapest first.
-    pub predictions: Vec<crate::recon::adaptive::Prediction>,
-    /// Whether this decision changed the model (false: the light changed
-    /// or the estimate matured, and the model in use still fits).
-    pub switched: bool,
-    /// Why the choice was made again (first frame, light, estimate).
-    pub trigger: String,
-}
-
-/// What the adaptive choice keeps between frames.
-struct Adaptive {
-    probe: crate::recon::adaptive::SceneProbe,
-    candidates: Vec<(bool, crate::recon::adaptive::Candidate)>,
-    tolerance: f64,
-    signature: crate::recon::adaptive::LightSignature,
-    albedo: f64,
-    matured: bool,
-}
-
-/// Frames after which the estimate's mean albedo replaces the prior in the
-/// prediction (interreflection grows with albedo).
-const ADAPTIVE_MATURE_FRAMES: usize = 8;
-
-impl Adaptive {
-    fn decide(
-        &mut self,
-        env: &Environment,
-        settings: &Settings,
-        frame: usize,
-        only: Option<bool>,
-    ) -> Option<LightingChoice> {
-        use crate::recon::adaptive::{choose, unique_rungs};
-        let cands: Vec<_> = self
-            .candidates
-            .iter()
-            .filter(|(gpu, _)| only.is_none_or(|g| g == *gpu))
-            .copied()
-            .collect();
-        let analysis = self
-            .probe
-            .analyse(env, settings, self.albedo, &unique_rungs(&cands));
-        let plain: Vec<_> = cands.iter().map(|(_, c)| *c).collect();
-        let choice = choose(&analysis, &plain, self.tolerance)?;
-        let on_gpu = cands
-            .iter()
-            .filter(|(_, c)| c.rung == choice.rung)
-            .min_by(|a, b| a.1.cost.total_cmp(&b.1.cost))
-            .is_some_and(|(g, _)| *g);
-        self.signature = crate::recon::adaptive::LightSignature::of(env);
-        Some(LightingChoice {
-            frame,
-            backend: if on_gpu { Backend::Gpu } else { Backend::Cpu },
-            model: choice.rung.model,
-            bounces: choice.rung.bounces,
-            predicted_error: choice.predicted_error,
-            tolerance: choice.tolerance,
-            reason: choice.reason,
-            features: analysis.features,
-            predictions: analysis.predictions,
-            switched: true,
-            trigger: String::new(),
-        })
-    }
-}
-
-/// Mean luminance of the estimated texels (None before any).
-fn mean_albedo(atlas: &RgbaImage) -> Option<f64> {
-    let (mut sum, mut n) = (0.0, 0usize);
-    for p in atlas.pixels.iter().filter(|p| p[3] > 0.0) {
-        sum += crate::lighting::envmap::luminance([p[0] as f64, p[1] as f64, p[2] as f64]);
-        n += 1;
-    }
-    (n > 0).then(|| sum / n as f64)
 }
 
 /// Observes a run (progress bar, log lines). Called once per frame.
@@ -382,7 +228,7 @@ pub fn capture_source<'a>(
             entry.index,
             capture
                 .load_frame(entry, &mut cache)
-                .map_err(|e| e.to_string()),
+                .map_err(FrameError::from),
         )
     });
     Ok(FrameSource {
@@ -424,7 +270,10 @@ pub fn reconstruct_capture(
     )
 }
 
-/// The frame loop: any source, any backend.
+/// The frame loop: any source, any backend. Per frame: ingest (the next
+/// frame, or its rejection), the adaptive choice made again where the light
+/// or the estimate changed, the backend's estimate and fusion, progress and
+/// the snapshot; then the report.
 pub fn reconstruct(
     mesh: &Mesh,
     source: FrameSource<'_>,
@@ -439,90 +288,31 @@ pub fn reconstruct(
         world_from_environment,
         frames,
         expected,
-        mut rejected,
-        mut warnings,
+        rejected,
+        warnings,
         truth,
-        patches: patch_list,
+        patches,
     } = source;
     let mut settings = options.settings.clone();
-    settings.atlas_size = match (options.atlas_size, &truth) {
-        (Some(n), _) => n,
-        (None, Some(t)) if t.width == t.height => t.width,
-        (None, _) => 512,
-    };
-    if !(1..=8192).contains(&settings.atlas_size) {
-        return Err(PipelineError::AtlasSize(settings.atlas_size));
-    }
-    let mut frames = frames;
-    // Adaptive lighting: look at the first usable frame's light before the
-    // backend exists, since the choice may need the CPU's rungs.
-    let mut pending = Vec::new();
-    let mut requested = options.backend;
-    let mut adaptive = None;
-    let mut lighting_choices = Vec::new();
-    if let (Some(tolerance), None) = (settings.tolerance, settings.lighting) {
-        let first = loop {
-            match frames.next() {
-                Some((i, Ok(f))) => break Some((i, f)),
-                Some(bad) => pending.push(bad),
-                None => break None,
-            }
-        };
-        if let Some((i, f)) = first {
-            let env = Environment::new(f.environment.clone(), world_from_environment);
-            use crate::recon::adaptive::GpuKind;
-            let gpu = match requested {
-                Some(Backend::Cpu) => GpuKind::None,
-                _ => match crate::recon::gpu::GpuContext::new() {
-                    Ok(ctx) if ctx.is_cpu_rasterizer() => GpuKind::Software,
-                    Ok(_) => GpuKind::Hardware,
-                    Err(e) => {
-                        // make_backend reports it where the GPU was asked for.
-                        if requested.is_none() {
-                            tracing::warn!("{e}; using the CPU backend");
-                        }
-                        GpuKind::None
-                    }
-                },
-            };
-            let cpu_allowed = requested != Some(Backend::Gpu);
-            let mut a = Adaptive {
-                probe: crate::recon::adaptive::SceneProbe::new(mesh),
-                candidates: crate::recon::adaptive::candidates_for(gpu, cpu_allowed),
-                tolerance,
-                signature: crate::recon::adaptive::LightSignature::of(&env),
-                albedo: 0.5,
-                matured: false,
-            };
-            if let Some(mut choice) = a.decide(&env, &settings, f.index, None) {
-                choice.trigger = "first frame".into();
-                settings.lighting = Some(choice.model);
-                settings.bounces = choice.bounces;
-                requested = Some(choice.backend);
-                tracing::info!("lighting: {} ({})", choice.model, choice.reason);
-                lighting_choices.push(choice);
-            }
-            adaptive = Some(a);
-            pending.push((i, Ok(f)));
-        }
-    }
-    let mut frames = pending.into_iter().chain(frames);
-    let (mut backend, chosen, adapter) = make_backend(requested, mesh, &settings, &camera)?;
-    let setup_ms = t_setup.elapsed().as_secs_f64() * 1e3;
-    let frames_in_source = expected + rejected.len();
-    progress.start(expected);
-    let mut totals = FrameStats::default();
-    let mut millis = StageMillis {
-        setup: setup_ms,
+    settings.atlas_size = atlas_size(options.atlas_size, truth.as_ref())?;
+    let start = start_adaptive(mesh, frames, world_from_environment, &mut settings, options);
+    let (mut frames, mut adaptive) = (start.frames, start.controller);
+    let (mut backend, chosen, adapter) = make_backend(start.requested, mesh, &settings, &camera)?;
+    let frames_in_capture = expected + rejected.len();
+    let mut tally = Tally {
+        millis: StageMillis {
+            setup: t_setup.elapsed().as_secs_f64() * 1e3,
+            ..Default::default()
+        },
+        rejected,
+        lighting_choices: start.choices,
         ..Default::default()
     };
-    let mut read = 0usize;
-    let mut interrupted = false;
+    progress.start(expected);
     let mut done = 0usize;
-    let mut masking: Option<EnvironmentMasking> = None;
     loop {
         if stop.load(Ordering::Relaxed) {
-            interrupted = done < expected;
+            tally.interrupted = done < expected;
             break;
         }
         let t0 = Instant::now();
@@ -532,9 +322,10 @@ pub fn reconstruct(
         done += 1;
         let loaded = match loaded {
             Ok(f) => f,
-            Err(reason) => {
+            Err(e) => {
+                let reason = e.to_string();
                 progress.frame(done, index, Err(&reason));
-                rejected.push(Rejection {
+                tally.rejected.push(Rejection {
                     frame: index,
                     reason,
                 });
@@ -542,198 +333,217 @@ pub fn reconstruct(
             }
         };
         let t1 = Instant::now();
-        if loaded.environment_masked_fraction > 0.0 {
-            let f = loaded.environment_masked_fraction;
-            let m = masking.get_or_insert(EnvironmentMasking {
-                frames: 0,
-                mean_fraction: 0.0,
-                max_fraction: 0.0,
-                max_frame: loaded.index,
-                max_extrapolated_fraction: 0.0,
-            });
-            m.max_extrapolated_fraction = m
-                .max_extrapolated_fraction
-                .max(loaded.environment_extrapolated_fraction);
-            m.mean_fraction += (f - m.mean_fraction) / (m.frames + 1) as f64;
-            m.frames += 1;
-            if f > m.max_fraction {
-                (m.max_fraction, m.max_frame) = (f, loaded.index);
-            }
-        }
+        EnvironmentMasking::add(
+            &mut tally.masking,
+            loaded.index,
+            loaded.environment_masked_fraction,
+            loaded.environment_extrapolated_fraction,
+        );
         let environment = Environment::new(loaded.environment.clone(), world_from_environment);
-        let frame = Frame {
-            index: loaded.index,
-            time_secs: loaded.time_secs,
-            observation: &loaded.observation,
-            camera: &camera,
-            environment: &environment,
-            world_from_camera: loaded.world_from_camera,
-            observed_region: loaded.observed_region,
-        };
-        if let Some(a) = adaptive.as_mut() {
-            // Choose again when the light changes, and once the estimate's
-            // own albedo can replace the prior. Only this backend's rungs:
-            // the run does not move between backends.
-            let mature = !a.matured && read == ADAPTIVE_MATURE_FRAMES;
-            if mature {
-                a.matured = true;
-                if let Some(m) = mean_albedo(&backend.atlases().albedo) {
-                    a.albedo = m;
-                }
-            }
-            let changed =
-                crate::recon::adaptive::LightSignature::of(&environment).changed_from(&a.signature);
-            if (mature || changed)
-                && let Some(mut choice) = a.decide(
-                    &environment,
-                    &settings,
-                    frame.index,
-                    Some(chosen == Backend::Gpu),
-                )
-            {
-                choice.trigger = if changed {
-                    "the light changed".into()
-                } else {
-                    format!(
-                        "the estimate's mean albedo ({:.2}) replaces the prior",
-                        a.albedo
-                    )
-                };
-                let current = (backend.lighting(), settings.bounces);
-                choice.switched = (choice.model, choice.bounces) != current;
-                if choice.switched {
-                    match backend.set_lighting(choice.model, choice.bounces) {
-                        Ok(()) => {
-                            settings.lighting = Some(choice.model);
-                            settings.bounces = choice.bounces;
-                            tracing::info!(
-                                "frame {}: lighting now {} ({})",
-                                frame.index,
-                                choice.model,
-                                choice.reason
-                            );
-                        }
-                        Err(e) => {
-                            tracing::warn!("{e}");
-                            choice.switched = false;
-                        }
-                    }
-                }
-                lighting_choices.push(choice);
-            }
+        let frame = as_frame(&loaded, &camera, &environment);
+        if let Some(a) = adaptive.as_mut()
+            && let Some(d) = a.revisit(
+                &environment,
+                &mut settings,
+                frame.index,
+                tally.frames_read,
+                chosen == Backend::Gpu,
+                backend.as_mut(),
+            )
+        {
+            tally.lighting_choices.push(d.into());
         }
         let stats = backend.process(&frame);
         let t2 = Instant::now();
-        millis.ingest += (t1 - t0).as_secs_f64() * 1e3;
-        millis.reconstruct += (t2 - t1).as_secs_f64() * 1e3;
-        read += 1;
-        totals.observed += stats.observed;
-        totals.fused += stats.fused;
-        totals.withheld_low_irradiance += stats.withheld_low_irradiance;
-        totals.withheld_implausible += stats.withheld_implausible;
-        totals.clamped += stats.clamped;
-        totals.lights = totals.lights.max(stats.lights);
-        progress.timing((t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3);
+        let (ingest_ms, reconstruct_ms) = (millis(t1 - t0), millis(t2 - t1));
+        tally.fused(&stats, ingest_ms, reconstruct_ms);
+        progress.timing(ingest_ms, reconstruct_ms);
         progress.frame(done, index, Ok(&stats));
-        if progress.snapshot_due(read) {
-            let replica = if options.replica {
-                backend.replica()
-            } else {
-                None
-            };
-            progress.snapshot(&Snapshot {
-                frames_read: read,
-                frame: &frame,
-                stats: &stats,
-                lighting: backend.lighting(),
-                atlases: &backend.atlases(),
-                replica: replica.as_ref(),
-            });
+        if progress.snapshot_due(tally.frames_read) {
+            hand_snapshot(progress, backend.as_mut(), options, &tally, &frame, &stats);
         }
     }
     progress.finish();
-    if let Some(t) = backend.totals() {
-        totals = FrameStats {
-            lights: totals.lights,
-            ..t
-        };
-    }
+    tally.adopt_backend_totals(backend.totals());
     let atlases = backend.atlases();
-    let replica = if options.replica {
-        backend.replica()
-    } else {
-        None
+    let replica = options.replica.then(|| backend.replica()).flatten();
+    let evaluation = match &truth {
+        Some(t) => evaluate_run(mesh, &atlases, t, patches.as_deref())?,
+        None => Evaluation::default(),
     };
-    let layout_texels = backend.layout_texels();
-    let estimated_texels = atlases.albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
-    let (error, patches) = match &truth {
-        Some(t) => evaluate_against(mesh, &atlases.albedo, t, patch_list.as_deref())?,
-        None => (None, None),
-    };
-    let uncertainty_calibration = match &truth {
-        Some(t) => Some(calibration_against(
-            mesh,
-            &atlases.albedo,
-            &atlases.uncertainty,
-            t,
-        )?),
-        None => None,
-    };
-    let statistical_uncertainty_calibration = match &truth {
-        Some(t) => Some(calibration_against(
-            mesh,
-            &atlases.albedo,
-            &atlases.statistical_uncertainty,
-            t,
-        )?),
-        None => None,
-    };
-    if let Some(m) = &masking
-        && m.max_fraction > MASKED_FRACTION_WARNING
-    {
-        warnings.push(format!(
-            "frame {}: {:.0} % of the sphere was masked in its environment (filled from the nearest latitude bands); above {:.0} % the light is more guess than measurement",
-            m.max_frame,
-            m.max_fraction * 100.0,
-            MASKED_FRACTION_WARNING * 100.0
-        ));
-    }
-    let per = read.max(1) as f64;
-    let report = Report {
-        format: "rhocap-report/1".into(),
+    let report = Report::assemble(RunSummary {
         capture: name,
         backend: chosen,
         adapter,
         settings,
-        frames_in_capture: frames_in_source,
-        frames_read: read,
-        frames_rejected: rejected,
-        interrupted,
-        layout_texels,
-        estimated_texels,
-        coverage: if layout_texels > 0 {
-            estimated_texels as f64 / layout_texels as f64
-        } else {
-            0.0
-        },
-        mean_frame_millis: StageMillis {
-            ingest: millis.ingest / per,
-            reconstruct: millis.reconstruct / per,
-            setup: 0.0,
-        },
-        total_millis: millis,
-        texel_totals: totals,
+        frames_in_capture,
+        layout_texels: backend.layout_texels(),
         warnings,
-        error,
-        uncertainty_calibration,
-        statistical_uncertainty_calibration,
-        patches,
-        lighting_choices,
-        environment_masked: masking,
-    };
+        tally,
+        evaluation,
+        albedo: &atlases.albedo,
+    });
     Ok(Outcome {
         atlases,
         report,
         replica,
+    })
+}
+
+fn millis(d: std::time::Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// The atlas side: the one asked for, else the truth's (when square),
+/// else 512; within 1..=8192.
+fn atlas_size(requested: Option<u32>, truth: Option<&RgbaImage>) -> Result<u32, PipelineError> {
+    let size = match (requested, truth) {
+        (Some(n), _) => n,
+        (None, Some(t)) if t.width == t.height => t.width,
+        (None, _) => 512,
+    };
+    if !(1..=8192).contains(&size) {
+        return Err(PipelineError::AtlasSize(size));
+    }
+    Ok(size)
+}
+
+/// A loaded frame as the backends see it.
+fn as_frame<'a>(
+    loaded: &'a LoadedFrame,
+    camera: &'a Calibration,
+    environment: &'a Environment,
+) -> Frame<'a> {
+    Frame {
+        index: loaded.index,
+        time_secs: loaded.time_secs,
+        observation: &loaded.observation,
+        camera,
+        environment,
+        world_from_camera: loaded.world_from_camera,
+        observed_region: loaded.observed_region,
+    }
+}
+
+/// The frames of a source, in order.
+type Frames<'a> = Box<dyn Iterator<Item = SourceFrame> + 'a>;
+
+/// Where the adaptive choice leaves the run before the backend exists.
+struct AdaptiveStart<'a> {
+    /// The source's frames, those looked at first included.
+    frames: Frames<'a>,
+    /// The backend to make (the choice's, where it made one).
+    requested: Option<Backend>,
+    controller: Option<Controller>,
+    choices: Vec<LightingChoice>,
+}
+
+/// Adaptive lighting (a tolerance and no model asked for): looks at the
+/// first usable frame's light before the backend exists, since the choice
+/// may need the CPU's rungs. The frames read to find it are handed back.
+fn start_adaptive<'a>(
+    mesh: &Mesh,
+    mut frames: Frames<'a>,
+    world_from_environment: glam::DMat3,
+    settings: &mut Settings,
+    options: &RunOptions,
+) -> AdaptiveStart<'a> {
+    let requested = options.backend;
+    let (Some(tolerance), None) = (settings.tolerance, settings.lighting) else {
+        return AdaptiveStart {
+            frames,
+            requested,
+            controller: None,
+            choices: Vec::new(),
+        };
+    };
+    let mut looked_at = Vec::new();
+    let first = loop {
+        match frames.next() {
+            Some((i, Ok(f))) => break Some((i, f)),
+            Some(bad) => looked_at.push(bad),
+            None => break None,
+        }
+    };
+    let mut start = AdaptiveStart {
+        frames: Box::new(std::iter::empty()),
+        requested,
+        controller: None,
+        choices: Vec::new(),
+    };
+    if let Some((i, f)) = first {
+        let env = Environment::new(f.environment.clone(), world_from_environment);
+        let (controller, decision) = Controller::bootstrap(
+            mesh,
+            &env,
+            settings,
+            f.index,
+            gpu_kind(requested),
+            requested != Some(Backend::Gpu),
+            tolerance,
+        );
+        if let Some(d) = decision {
+            start.requested = Some(if d.on_gpu { Backend::Gpu } else { Backend::Cpu });
+            start.choices.push(d.into());
+        }
+        start.controller = Some(controller);
+        looked_at.push((i, Ok(f)));
+    }
+    start.frames = Box::new(looked_at.into_iter().chain(frames));
+    start
+}
+
+/// Which GPU the adaptive choice may count on for `requested`.
+fn gpu_kind(requested: Option<Backend>) -> GpuKind {
+    match requested {
+        Some(Backend::Cpu) => GpuKind::None,
+        _ => match crate::recon::gpu::GpuContext::new() {
+            Ok(ctx) if ctx.is_cpu_rasterizer() => GpuKind::Software,
+            Ok(_) => GpuKind::Hardware,
+            Err(e) => {
+                // make_backend reports it where the GPU was asked for.
+                if requested.is_none() {
+                    tracing::warn!("{e}; using the CPU backend");
+                }
+                GpuKind::None
+            }
+        },
+    }
+}
+
+/// Hands the state after a fused frame to `progress`.
+fn hand_snapshot(
+    progress: &mut dyn Progress,
+    backend: &mut dyn Reconstruction,
+    options: &RunOptions,
+    tally: &Tally,
+    frame: &Frame<'_>,
+    stats: &FrameStats,
+) {
+    let replica = options.replica.then(|| backend.replica()).flatten();
+    progress.snapshot(&Snapshot {
+        frames_read: tally.frames_read,
+        frame,
+        stats,
+        lighting: backend.lighting(),
+        atlases: &backend.atlases(),
+        replica: replica.as_ref(),
+    });
+}
+
+/// The error figures and the uncertainty's calibration against the truth.
+fn evaluate_run(
+    mesh: &Mesh,
+    atlases: &Atlases,
+    truth: &RgbaImage,
+    patches: Option<&[Patch]>,
+) -> Result<Evaluation, PipelineError> {
+    let (error, patches) = evaluate_against(mesh, &atlases.albedo, truth, patches)?;
+    let calibration = |sigma| calibration_against(mesh, &atlases.albedo, sigma, truth);
+    Ok(Evaluation {
+        error,
+        patches,
+        uncertainty_calibration: Some(calibration(&atlases.uncertainty)?),
+        statistical_uncertainty_calibration: Some(calibration(&atlases.statistical_uncertainty)?),
     })
 }

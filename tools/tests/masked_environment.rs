@@ -280,7 +280,7 @@ fn an_environment_masked_entirely_is_refused_naming_the_frames() {
     let warnings = source.warnings.clone();
     let mut reasons = Vec::new();
     for (i, f) in source.frames.by_ref() {
-        reasons.push((i, f.map(|_| ()).unwrap_err()));
+        reasons.push((i, f.map(|_| ()).unwrap_err().to_string()));
     }
     assert_eq!(reasons.len(), 2);
     for (i, reason) in reasons {

@@ -33,18 +33,115 @@
 //! capture time), and it is counted ([`Assembler::dropped`]).
 
 use super::capture::LoadedFrame;
+use super::source::FrameError;
 use crate::image::RgbImage;
 use crate::lighting::mask::{MaskError, MaskFill, fill_masked};
 use glam::{DMat4, DQuat};
 use rhocap_shared::camera::{Calibration, CameraError};
 use rhocap_shared::codes::PixelRegion;
 use rhocap_shared::pose::check_world_from_camera_rows;
-use rhocap_shared::wire::{CameraRole, EnvironmentFrameV1, Message, PixelsV1};
+use rhocap_shared::wire::{
+    CameraRole, EnvironmentFrameV1, FrameValidationError, Message, ObservationFrameV1, PixelsV1,
+};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 
 /// A frame for the pipeline: (index, the frame or why it is unusable).
-pub type AssembledFrame = (usize, Result<LoadedFrame, String>);
+pub type AssembledFrame = super::source::SourceFrame;
+
+/// A frame's size beyond the caps of [`crate::image`] ("W×H is more than …").
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{width}×{height} is {limit}")]
+pub struct TooLarge {
+    pub width: u32,
+    pub height: u32,
+    /// The caps, as [`crate::image::check_size`] states them.
+    pub limit: String,
+}
+
+/// Why a message's pixels are not an image (a protocol-1 observation or an
+/// environment frame).
+#[derive(Debug, thiserror::Error)]
+pub enum PixelsError {
+    #[error(transparent)]
+    Header(#[from] FrameValidationError),
+    #[error(transparent)]
+    TooLarge(#[from] TooLarge),
+    #[error("{width}×{height} is not a 2:1 lat-long map")]
+    NotLatLong { width: u32, height: u32 },
+    #[error(
+        "pixel ({col}, {row}) channel {channel} is {value}, not a finite non-negative radiance"
+    )]
+    NotRadiance {
+        col: usize,
+        row: usize,
+        channel: usize,
+        value: f32,
+    },
+}
+
+/// Why an observation did not become a frame; each names the frame (the
+/// stream is named by [`super::source::FrameError::Assembly`]).
+#[derive(Debug, thiserror::Error)]
+pub enum AssemblyError {
+    /// A protocol-1 observation's pixels.
+    #[error(transparent)]
+    Pixels(#[from] PixelsError),
+    #[error(
+        "frame {index}: observation {width}×{height} differs from the camera's {camera_width}×{camera_height}"
+    )]
+    SizeMismatch {
+        index: usize,
+        width: u32,
+        height: u32,
+        camera_width: u32,
+        camera_height: u32,
+    },
+    #[error("frame {index}: no observation camera calibration before it")]
+    NoCalibration { index: usize },
+    #[error("frame {index}: sensor codes before any sensor response")]
+    NoResponse { index: usize },
+    #[error("frame {index}: {source}")]
+    Codes {
+        index: usize,
+        #[source]
+        source: super::codes::CodesError,
+    },
+    #[error(
+        "frame {index}: its environment frame was dropped (more than {frames} \
+         environment frames or {} of them waited)",
+        bytes_text(*.bytes)
+    )]
+    EnvironmentDropped {
+        index: usize,
+        frames: usize,
+        bytes: usize,
+    },
+    #[error("frame {index}: no environment frame at or before it")]
+    NoEnvironment { index: usize },
+    /// Its environment frame was masked entirely.
+    #[error("frame {index}: its environment frame {environment}: {source}")]
+    EnvironmentMasked {
+        index: usize,
+        environment: u32,
+        #[source]
+        source: MaskError,
+    },
+    #[error("frame {index}: no pose around t = {micros} µs")]
+    NoPose { index: usize, micros: u64 },
+}
+
+impl AssemblyError {
+    fn size_mismatch(index: usize, (width, height): (u32, u32), camera: &Calibration) -> Self {
+        Self::SizeMismatch {
+            index,
+            width,
+            height,
+            camera_width: camera.width,
+            camera_height: camera.height,
+        }
+    }
+}
 
 /// Poses kept at most, in either mode: 2¹⁸ = 262 144, 2.4 h of poses at
 /// 30 fps (a 30-minute recording at 30 fps has 54 000), about 40 MB.
@@ -106,7 +203,7 @@ struct Timed<T> {
 /// sensor's (compressed) codes, which are smaller and decoded once its
 /// pose and the sensor response are known.
 enum PendingImage {
-    Radiance(Result<RgbImage, String>),
+    Radiance(Result<RgbImage, AssemblyError>),
     Codes(Box<rhocap_shared::wire::ObservationFrameV2>),
 }
 
@@ -133,9 +230,12 @@ fn pose_at(poses: &BTreeMap<u64, DMat4>, t: u64) -> Option<DMat4> {
 }
 
 /// A frame's size within the caps of [`crate::image`].
-pub(super) fn check_size(width: u32, height: u32) -> Result<(), String> {
-    crate::image::check_size(width as usize, height as usize)
-        .map_err(|e| format!("{width}×{height} is {e}"))
+pub(super) fn check_size(width: u32, height: u32) -> Result<(), TooLarge> {
+    crate::image::check_size(width as usize, height as usize).map_err(|limit| TooLarge {
+        width,
+        height,
+        limit,
+    })
 }
 
 /// The frame's radiance as an image; a value that is not a finite,
@@ -148,7 +248,7 @@ fn to_image(
     pixels: &PixelsV1,
     exposure_scale: f32,
     valid: impl Fn(usize) -> bool,
-) -> Result<RgbImage, String> {
+) -> Result<RgbImage, PixelsError> {
     let mut v = pixels.to_radiance(exposure_scale);
     for (i, x) in v.iter_mut().enumerate() {
         if !valid(i / 3) {
@@ -161,12 +261,12 @@ fn to_image(
         .find(|(_, x)| !(x.is_finite() && **x >= 0.0))
     {
         let px = i / 3;
-        return Err(format!(
-            "pixel ({}, {}) channel {} is {x}, not a finite non-negative radiance",
-            px % width as usize,
-            px / width as usize,
-            i % 3
-        ));
+        return Err(PixelsError::NotRadiance {
+            col: px % width as usize,
+            row: px / width as usize,
+            channel: i % 3,
+            value: *x,
+        });
     }
     Ok(RgbImage::from_fn(width, height, |c, r| {
         let i = ((r * width + c) * 3) as usize;
@@ -178,14 +278,14 @@ fn to_image(
 type EnvEntry = Result<(Arc<RgbImage>, MaskFill), (u32, MaskError)>;
 
 /// An environment frame's map with its mask applied.
-fn to_environment(e: &EnvironmentFrameV1) -> Result<EnvEntry, String> {
-    e.validate().map_err(|err| err.to_string())?;
+fn to_environment(e: &EnvironmentFrameV1) -> Result<EnvEntry, PixelsError> {
+    e.validate()?;
     check_size(e.width, e.height)?;
     if e.width != 2 * e.height {
-        return Err(format!(
-            "{}×{} is not a 2:1 lat-long map",
-            e.width, e.height
-        ));
+        return Err(PixelsError::NotLatLong {
+            width: e.width,
+            height: e.height,
+        });
     }
     let texel_valid = |i: usize| {
         e.valid_mask
@@ -397,22 +497,7 @@ impl Assembler {
                 )),
             },
             Message::ObservationFrameV1(o) => {
-                let camera = self.camera;
-                let img = o
-                    .validate()
-                    .map_err(|e| e.to_string())
-                    .and_then(|()| check_size(o.width, o.height))
-                    .and_then(|()| match camera {
-                        // Refused before its image is made.
-                        Some(c) if (o.width, o.height) != (c.width, c.height) => Err(format!(
-                            "frame {}: observation {}×{} differs from the camera's {}×{}",
-                            o.frame_index, o.width, o.height, c.width, c.height
-                        )),
-                        _ => Ok(()),
-                    })
-                    .and_then(|()| {
-                        to_image(o.width, o.height, &o.pixels, o.exposure_scale, |_| true)
-                    });
+                let img = self.observation_image(&o);
                 self.pending.push_back(Timed {
                     micros: o.capture_time_micros,
                     value: (o.frame_index, PendingImage::Radiance(img)),
@@ -449,6 +534,29 @@ impl Assembler {
             _ => {}
         }
         self.drain(false, out);
+    }
+
+    /// A protocol-1 observation's radiance, checked before it is made.
+    fn observation_image(&self, o: &ObservationFrameV1) -> Result<RgbImage, AssemblyError> {
+        o.validate().map_err(PixelsError::from)?;
+        check_size(o.width, o.height).map_err(PixelsError::from)?;
+        if let Some(c) = &self.camera
+            && (o.width, o.height) != (c.width, c.height)
+        {
+            // Refused before its image is made.
+            return Err(AssemblyError::size_mismatch(
+                o.frame_index as usize,
+                (o.width, o.height),
+                c,
+            ));
+        }
+        Ok(to_image(
+            o.width,
+            o.height,
+            &o.pixels,
+            o.exposure_scale,
+            |_| true,
+        )?)
     }
 
     fn insert_environment(&mut self, micros: u64, entry: EnvEntry) {
@@ -510,72 +618,9 @@ impl Assembler {
         let (index, img) = o.value;
         let index = index as usize;
         let t = o.micros;
-        let frame = (|| {
-            let (observation, observed_region) = match img {
-                PendingImage::Radiance(img) => (img?, None),
-                PendingImage::Codes(codes) => {
-                    // Its size against the camera before the image is made:
-                    // a few bytes of codes may declare a huge image.
-                    if let Some(c) = self.camera
-                        && (codes.width, codes.height) != (c.width, c.height)
-                    {
-                        return Err(format!(
-                            "frame {index}: observation {}×{} differs from the camera's {}×{}",
-                            codes.width, codes.height, c.width, c.height
-                        ));
-                    }
-                    self.camera.ok_or_else(|| {
-                        format!("frame {index}: no observation camera calibration before it")
-                    })?;
-                    let response = self.response.as_deref().ok_or_else(|| {
-                        format!("frame {index}: sensor codes before any sensor response")
-                    })?;
-                    let (img, region) = super::codes::decode(&codes, response)
-                        .map_err(|e| format!("frame {index}: {e}"))?;
-                    // The whole image needs no region: the default path.
-                    let whole = region == PixelRegion::whole(img.width, img.height);
-                    (img, (!whole).then_some(region))
-                }
-            };
-            let camera = self.camera.ok_or_else(|| {
-                format!("frame {index}: no observation camera calibration before it")
-            })?;
-            if (observation.width, observation.height) != (camera.width, camera.height) {
-                return Err(format!(
-                    "frame {index}: observation {}×{} differs from the camera's {}×{}",
-                    observation.width, observation.height, camera.width, camera.height
-                ));
-            }
-            let (environment, fill) = self
-                .envs
-                .range(..=(t, u64::MAX))
-                .next_back()
-                .map(|(_, e)| e.clone())
-                .ok_or_else(|| match self.env_dropped_since {
-                    Some(d) if d <= t => format!(
-                        "frame {index}: its environment frame was dropped (more than {} \
-                         environment frames or {} of them waited)",
-                        self.env_limits.frames,
-                        bytes_text(self.env_limits.bytes)
-                    ),
-                    _ => format!("frame {index}: no environment frame at or before it"),
-                })?
-                .map_err(|(j, err)| format!("frame {index}: its environment frame {j}: {err}"))?;
-            let world_from_camera = pose_at(&self.poses, t)
-                .ok_or_else(|| format!("frame {index}: no pose around t = {t} µs"))?;
-            Ok(LoadedFrame {
-                index,
-                time_secs: t as f64 * 1e-6,
-                observation,
-                environment,
-                environment_masked_fraction: fill.masked_fraction,
-                environment_extrapolated_fraction: fill.extrapolated_fraction,
-                world_from_camera,
-                observed_region,
-            })
-        })();
+        let frame = self.assemble(index, t, img);
         if self.whole_file {
-            return (index, frame.map_err(|e| format!("{}: {e}", self.name)));
+            return (index, frame.map_err(|e| self.named(e)));
         }
         // Frames come in time order: what is older than the pair around t
         // is needed no more (a live stream would otherwise grow forever).
@@ -587,7 +632,95 @@ impl Assembler {
         if let Some((&keep, _)) = self.poses.range(..=t).next_back() {
             self.poses = self.poses.split_off(&keep);
         }
-        (index, frame.map_err(|e| format!("{}: {e}", self.name)))
+        (index, frame.map_err(|e| self.named(e)))
+    }
+
+    fn named(&self, source: AssemblyError) -> FrameError {
+        FrameError::Assembly {
+            stream: self.name.clone(),
+            source,
+        }
+    }
+
+    /// Observation `index` at `t` µs with its environment frame and pose.
+    fn assemble(
+        &self,
+        index: usize,
+        t: u64,
+        img: PendingImage,
+    ) -> Result<LoadedFrame, AssemblyError> {
+        let (observation, observed_region) = match img {
+            PendingImage::Radiance(img) => (img?, None),
+            PendingImage::Codes(codes) => self.decode_codes(index, &codes)?,
+        };
+        let camera = self.camera.ok_or(AssemblyError::NoCalibration { index })?;
+        if (observation.width, observation.height) != (camera.width, camera.height) {
+            return Err(AssemblyError::size_mismatch(
+                index,
+                (observation.width, observation.height),
+                &camera,
+            ));
+        }
+        let (environment, fill) = self
+            .envs
+            .range(..=(t, u64::MAX))
+            .next_back()
+            .map(|(_, e)| e.clone())
+            .ok_or_else(|| match self.env_dropped_since {
+                Some(d) if d <= t => AssemblyError::EnvironmentDropped {
+                    index,
+                    frames: self.env_limits.frames,
+                    bytes: self.env_limits.bytes,
+                },
+                _ => AssemblyError::NoEnvironment { index },
+            })?
+            .map_err(|(environment, source)| AssemblyError::EnvironmentMasked {
+                index,
+                environment,
+                source,
+            })?;
+        let world_from_camera =
+            pose_at(&self.poses, t).ok_or(AssemblyError::NoPose { index, micros: t })?;
+        Ok(LoadedFrame {
+            index,
+            time_secs: t as f64 * 1e-6,
+            observation,
+            environment,
+            environment_masked_fraction: fill.masked_fraction,
+            environment_extrapolated_fraction: fill.extrapolated_fraction,
+            world_from_camera,
+            observed_region,
+        })
+    }
+
+    /// A frame of codes as radiance through the sensor response, and the
+    /// region it covers (None: the whole image).
+    fn decode_codes(
+        &self,
+        index: usize,
+        codes: &rhocap_shared::wire::ObservationFrameV2,
+    ) -> Result<(RgbImage, Option<PixelRegion>), AssemblyError> {
+        // Its size against the camera before the image is made: a few bytes
+        // of codes may declare a huge image.
+        if let Some(c) = &self.camera
+            && (codes.width, codes.height) != (c.width, c.height)
+        {
+            return Err(AssemblyError::size_mismatch(
+                index,
+                (codes.width, codes.height),
+                c,
+            ));
+        }
+        self.camera.ok_or(AssemblyError::NoCalibration { index })?;
+        let response = self
+            .response
+            .as_deref()
+            .ok_or(AssemblyError::NoResponse { index })?;
+        let (img, region) = super::codes::decode(codes, response)
+            .map_err(|source| AssemblyError::Codes { index, source })?;
+        // The whole image needs no region: the default path.
+        let whole = region == PixelRegion::whole(img.width, img.height);
+        Ok((img, (!whole).then_some(region)))
     }
 }
 
@@ -720,6 +853,7 @@ mod tests {
             by_index[&1]
                 .as_ref()
                 .unwrap_err()
+                .to_string()
                 .contains("before any sensor response"),
             "{:?}",
             by_index[&1]
@@ -730,7 +864,7 @@ mod tests {
         let f = by_index[&3].as_ref().unwrap();
         assert_eq!(f.observation.pixels, vec![[0.0; 3], [2.0; 3]]);
         assert_eq!(f.observed_region, Some(right));
-        let e = by_index[&4].as_ref().unwrap_err();
+        let e = by_index[&4].as_ref().unwrap_err().to_string();
         assert!(
             e.contains("frame 4") && e.contains("code 9 is beyond"),
             "{e}"
@@ -765,7 +899,7 @@ mod tests {
         // Before any calibration, environment or pose.
         a.push(obs(1, 10, 2), &mut out);
         a.finish(&mut out);
-        let e = out.pop().unwrap().1.unwrap_err();
+        let e = out.pop().unwrap().1.unwrap_err().to_string();
         assert!(
             e.starts_with("live:peer: frame 1: no observation camera calibration"),
             "{e}"
@@ -775,20 +909,28 @@ mod tests {
         }
         // Wrong size; then inconsistent pixel count; then no environment.
         a.push(obs(2, 0, 3), &mut out);
-        let e = out.pop().unwrap().1.unwrap_err();
+        let e = out.pop().unwrap().1.unwrap_err().to_string();
         assert!(e.contains("frame 2: observation 3×1 differs"), "{e}");
         let mut bad = obs(3, 0, 2);
         if let Message::ObservationFrameV1(o) = &mut bad {
             o.width = 1_000_000;
         }
         a.push(bad, &mut out);
-        assert!(out.pop().unwrap().1.unwrap_err().contains("pixel values"));
+        assert!(
+            out.pop()
+                .unwrap()
+                .1
+                .unwrap_err()
+                .to_string()
+                .contains("pixel values")
+        );
         a.push(obs(4, 0, 2), &mut out);
         assert!(
             out.pop()
                 .unwrap()
                 .1
                 .unwrap_err()
+                .to_string()
                 .contains("no environment frame")
         );
         // A bad environment frame is a warning, not a panic.

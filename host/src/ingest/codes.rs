@@ -18,8 +18,8 @@ use rhocap_shared::wire::{CodesV1, FrameValidationError, ObservationFrameV2};
 #[derive(Debug, thiserror::Error)]
 pub enum CodesError {
     /// Beyond the caps of [`crate::image`] ("W×H is more than …").
-    #[error("{0}")]
-    TooLarge(String),
+    #[error(transparent)]
+    TooLarge(#[from] super::assembler::TooLarge),
     #[error(transparent)]
     Header(#[from] FrameValidationError),
     #[error("the codes do not decompress: {0}")]
@@ -53,7 +53,7 @@ pub fn decode(
     frame: &ObservationFrameV2,
     radiance_per_code: &[f32],
 ) -> Result<(RgbImage, PixelRegion), CodesError> {
-    super::assembler::check_size(frame.width, frame.height).map_err(CodesError::TooLarge)?;
+    super::assembler::check_size(frame.width, frame.height)?;
     let n = frame.validate()?;
     let channels = frame.channels as usize;
     let region = frame.region;

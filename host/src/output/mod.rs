@@ -1,11 +1,12 @@
 //! Writing a reconstruction's results: `albedo.exr` (RGBA, the capture
 //! spec's output), `uncertainty.exr` (the total σ),
 //! `uncertainty_statistical.exr` (its statistical part alone),
-//! `confidence.exr` and `report.json`;
+//! `confidence.exr` and `report.json` (assembled in [`report`]);
 //! and, on request, the AR asset ([`gltf`]: a `.glb` with the mesh and the
 //! albedo texture, and the same texture as `albedo.png`).
 
 pub mod gltf;
+pub mod report;
 pub mod texture;
 
 use crate::image::ImageError;

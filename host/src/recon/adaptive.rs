@@ -19,7 +19,8 @@
 
 use super::cpu::irradiance::{irradiance as traced_irradiance, unshadowed};
 use super::cpu::shadowmap::ShadowMaps;
-use super::{LightingModel, Settings};
+use super::{LightingModel, Reconstruction, Settings};
+use crate::image::RgbaImage;
 use crate::lighting::sh::{Sh9, sh9_residual};
 use crate::lighting::transfer::{Interreflection, Transfer};
 use crate::lighting::{Environment, envmap::luminance, extract_lights, sun::split_sun};
@@ -641,6 +642,176 @@ impl LightSignature {
             sunny && self.sun_direction.dot(earlier.sun_direction) < 20f64.to_radians().cos();
         bands || (self.sun_fraction - earlier.sun_fraction).abs() > 0.2 || sun_moved
     }
+}
+
+/// Frames after which the estimate's mean albedo replaces the prior in the
+/// prediction (interreflection grows with albedo).
+pub const MATURE_FRAMES: usize = 8;
+
+/// One decision of the [`Controller`]: the choice, the analysis behind it,
+/// and on which backend its rung runs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    /// The frame from which on it applies.
+    pub frame: usize,
+    /// The chosen rung runs on the GPU backend (else the CPU's).
+    pub on_gpu: bool,
+    pub choice: Choice,
+    pub analysis: Analysis,
+    /// Whether this decision changed the model (false: the light changed
+    /// or the estimate matured, and the model in use still fits).
+    pub switched: bool,
+    /// Why the choice was made again (first frame, light, estimate).
+    pub trigger: String,
+}
+
+/// The adaptive lighting choice over a run: the first decision, made from
+/// the first usable frame's light before the backend exists
+/// ([`Self::bootstrap`]), and the decisions made again when the light
+/// changes or the estimate matures ([`Self::revisit`]).
+#[derive(Debug)]
+pub struct Controller {
+    probe: SceneProbe,
+    candidates: Vec<(bool, Candidate)>,
+    tolerance: f64,
+    signature: LightSignature,
+    albedo: f64,
+    matured: bool,
+}
+
+impl Controller {
+    /// Probes `mesh` and chooses among the rungs of the GPU (`gpu`) and,
+    /// where `cpu_allowed`, the CPU backend for the light of `env`; a
+    /// choice is written into `settings` (lighting model and bounces).
+    pub fn bootstrap(
+        mesh: &Mesh,
+        env: &Environment,
+        settings: &mut Settings,
+        frame: usize,
+        gpu: GpuKind,
+        cpu_allowed: bool,
+        tolerance: f64,
+    ) -> (Self, Option<Decision>) {
+        let mut controller = Self {
+            probe: SceneProbe::new(mesh),
+            candidates: candidates_for(gpu, cpu_allowed),
+            tolerance,
+            signature: LightSignature::of(env),
+            albedo: 0.5,
+            matured: false,
+        };
+        let decision = controller.decide(env, settings, frame, None).map(|mut d| {
+            d.trigger = "first frame".into();
+            settings.lighting = Some(d.choice.rung.model);
+            settings.bounces = d.choice.rung.bounces;
+            tracing::info!("lighting: {} ({})", d.choice.rung.model, d.choice.reason);
+            d
+        });
+        (controller, decision)
+    }
+
+    /// Before frame `frame` (after `frames_read` fused ones): chooses again
+    /// when the light changed, and once the estimate's own albedo can
+    /// replace the prior. Only the rungs of the backend in use (`on_gpu`):
+    /// the run does not move between backends. A new rung is set on
+    /// `backend` and in `settings`.
+    pub fn revisit(
+        &mut self,
+        env: &Environment,
+        settings: &mut Settings,
+        frame: usize,
+        frames_read: usize,
+        on_gpu: bool,
+        backend: &mut dyn Reconstruction,
+    ) -> Option<Decision> {
+        let mature = !self.matured && frames_read == MATURE_FRAMES;
+        if mature {
+            self.matured = true;
+            if let Some(m) = mean_albedo(&backend.atlases().albedo) {
+                self.albedo = m;
+            }
+        }
+        let changed = LightSignature::of(env).changed_from(&self.signature);
+        if !(mature || changed) {
+            return None;
+        }
+        let mut d = self.decide(env, settings, frame, Some(on_gpu))?;
+        d.trigger = if changed {
+            "the light changed".into()
+        } else {
+            format!(
+                "the estimate's mean albedo ({:.2}) replaces the prior",
+                self.albedo
+            )
+        };
+        let rung = d.choice.rung;
+        d.switched = (rung.model, rung.bounces) != (backend.lighting(), settings.bounces);
+        if d.switched {
+            match backend.set_lighting(rung.model, rung.bounces) {
+                Ok(()) => {
+                    settings.lighting = Some(rung.model);
+                    settings.bounces = rung.bounces;
+                    tracing::info!(
+                        "frame {frame}: lighting now {} ({})",
+                        rung.model,
+                        d.choice.reason
+                    );
+                }
+                Err(e) => {
+                    tracing::warn!("{e}");
+                    d.switched = false;
+                }
+            }
+        }
+        Some(d)
+    }
+
+    /// The choice among the candidates (those of one backend where `only`
+    /// says which: true the GPU's) under `env`; the light it was made
+    /// under becomes the one a change is measured from.
+    fn decide(
+        &mut self,
+        env: &Environment,
+        settings: &Settings,
+        frame: usize,
+        only: Option<bool>,
+    ) -> Option<Decision> {
+        let cands: Vec<_> = self
+            .candidates
+            .iter()
+            .filter(|(gpu, _)| only.is_none_or(|g| g == *gpu))
+            .copied()
+            .collect();
+        let analysis = self
+            .probe
+            .analyse(env, settings, self.albedo, &unique_rungs(&cands));
+        let plain: Vec<_> = cands.iter().map(|(_, c)| *c).collect();
+        let choice = choose(&analysis, &plain, self.tolerance)?;
+        let on_gpu = cands
+            .iter()
+            .filter(|(_, c)| c.rung == choice.rung)
+            .min_by(|a, b| a.1.cost.total_cmp(&b.1.cost))
+            .is_some_and(|(g, _)| *g);
+        self.signature = LightSignature::of(env);
+        Some(Decision {
+            frame,
+            on_gpu,
+            choice,
+            analysis,
+            switched: true,
+            trigger: String::new(),
+        })
+    }
+}
+
+/// Mean luminance of the estimated texels (None before any).
+fn mean_albedo(atlas: &RgbaImage) -> Option<f64> {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for p in atlas.pixels.iter().filter(|p| p[3] > 0.0) {
+        sum += luminance([p[0] as f64, p[1] as f64, p[2] as f64]);
+        n += 1;
+    }
+    (n > 0).then(|| sum / n as f64)
 }
 
 #[cfg(test)]

@@ -217,7 +217,7 @@ fn assembled(frames: &[AssembledFrame], camera: Option<Calibration>, x: &mut Exe
             }
             Err(reason) => {
                 x.add("frames rejected", 1);
-                x.feature("frame", reason);
+                x.feature("frame", &reason.to_string());
             }
         }
     }
@@ -449,7 +449,7 @@ impl Target for Recording {
                             }
                             Err(reason) => {
                                 x.add("frames rejected", 1);
-                                x.feature("frame", &reason.replace(&file, ""));
+                                x.feature("frame", &reason.to_string().replace(&file, ""));
                             }
                         }
                     }
@@ -874,7 +874,7 @@ impl CalibrationTarget {
             name: "fuzz".into(),
             camera,
             world_from_environment: DMat3::IDENTITY,
-            frames: Box::new(std::iter::once((0, Ok::<_, String>(frame)))),
+            frames: Box::new(std::iter::once((0, Ok(frame)))),
             expected: 1,
             rejected: Vec::new(),
             warnings: Vec::new(),
