@@ -16,18 +16,11 @@ use crate::recon::adaptive::{Controller, GpuKind};
 use crate::recon::{Atlases, Frame, FrameStats, Reconstruction, Settings, cpu::CpuReconstruction};
 use crate::scene::{GeometryAtlas, Mesh};
 use rhocap_shared::camera::Calibration;
-use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Backend {
-    /// The reference: exact ray-cast visibility, f64.
-    Cpu,
-    /// wgpu: id buffer, packed shadow maps, f32.
-    Gpu,
-}
+pub use crate::output::Outcome;
+pub use crate::recon::Backend;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -94,14 +87,6 @@ pub struct RunOptions {
     pub max_frames: Option<usize>,
     /// Render the virtual replica of the last frame.
     pub replica: bool,
-}
-
-#[derive(Debug)]
-pub struct Outcome {
-    pub atlases: Atlases,
-    pub report: Report,
-    /// The virtual replica of the last frame processed (HDR).
-    pub replica: Option<crate::image::RgbImage>,
 }
 
 /// The chart patches a capture describes (under `rhocap_synth.patches`).

@@ -342,21 +342,64 @@ fn unsafe_code_is_allowed_only_where_architecture_md_says() {
 /// pipeline through every entrance, so it may.
 #[test]
 fn imports_run_one_way_between_the_rooms() {
-    let rules: [(&str, &[&str], &[&str]); 7] = [
-        ("host/src/ingest", &["crate::pipeline"], &["entrances.rs"]),
+    // The layers of ARCHITECTURE.md's drawing: below the pipeline,
+    // nothing imports it, the command line or the window; the middle row
+    // (live → ingest; output → ingest, recon) has no cycle; the bottom
+    // (eval, scene, lighting, render, image) imports none of them.
+    const ABOVE: [&str; 3] = ["crate::pipeline", "crate::cli", "crate::view"];
+    const MIDDLE: [&str; 4] = [
+        "crate::recon",
+        "crate::ingest",
+        "crate::live",
+        "crate::output",
+    ];
+    let bottom: Vec<&str> = ABOVE.iter().chain(&MIDDLE).copied().collect();
+    let rules: [(&str, &[&str], &[&str]); 12] = [
+        (
+            "host/src/ingest",
+            &[ABOVE[0], ABOVE[1], ABOVE[2], "crate::live", "crate::output"],
+            &["entrances.rs"],
+        ),
+        (
+            "host/src/recon",
+            &[
+                ABOVE[0],
+                ABOVE[1],
+                ABOVE[2],
+                "crate::ingest",
+                "crate::live",
+                "crate::output",
+            ],
+            &[],
+        ),
+        (
+            "host/src/output",
+            &[ABOVE[0], ABOVE[1], ABOVE[2], "crate::live"],
+            &[],
+        ),
+        (
+            "host/src/live",
+            &[ABOVE[0], ABOVE[1], ABOVE[2], "crate::output"],
+            &[],
+        ),
+        ("host/src/eval", &bottom[..], &[]),
+        ("host/src/scene", &bottom[..], &[]),
+        ("host/src/lighting", &bottom[..], &[]),
+        ("host/src/render", &bottom[..], &[]),
+        ("host/src/image.rs", &bottom[..], &[]),
         ("host/src/recon/gpu", &["super::cpu", "recon::cpu"], &[]),
-        ("host/src/render", &["crate::recon"], &[]),
         // The window sees snapshots, never a backend or the command line.
         (
             "host/src/view",
             &["recon::cpu", "recon::gpu", "crate::cli", "crate::live"],
             &[],
         ),
-        // Nothing below the window knows it exists.
-        ("host/src/recon", &["crate::view"], &[]),
         // The application layer sits above the library, not inside it.
-        ("host/src/live", &["crate::cli"], &[]),
-        ("host/src/pipeline.rs", &["crate::cli", "crate::live"], &[]),
+        (
+            "host/src/pipeline.rs",
+            &["crate::cli", "crate::live", "crate::view"],
+            &[],
+        ),
     ];
     for (dir, needles, test_modules) in rules {
         let mut files = Vec::new();

@@ -10,8 +10,18 @@ pub mod report;
 pub mod texture;
 
 use crate::image::ImageError;
-use crate::pipeline::Outcome;
+use crate::recon::Atlases;
+use report::Report;
 use std::path::{Path, PathBuf};
+
+/// What a run gives: the atlases, its report and the replica.
+#[derive(Debug)]
+pub struct Outcome {
+    pub atlases: Atlases,
+    pub report: Report,
+    /// The virtual replica of the last frame processed (HDR).
+    pub replica: Option<crate::image::RgbImage>,
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum OutputError {

@@ -5,7 +5,7 @@
 use crate::eval::{Metrics, PatchRow, UncertaintyCalibration};
 use crate::image::RgbaImage;
 use crate::ingest::source::Rejection;
-use crate::pipeline::Backend;
+use crate::recon::Backend;
 use crate::recon::adaptive::{Decision, Prediction, SceneFeatures};
 use crate::recon::{FrameStats, LightingModel, Settings};
 use serde::{Deserialize, Serialize};

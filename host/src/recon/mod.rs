@@ -26,6 +26,16 @@ pub use confidence::ConfidenceWeights;
 pub use fusion::FusionRule;
 pub use reflectance::ReflectanceRules;
 
+/// Which backend reconstructs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// The reference: exact ray-cast visibility, f64.
+    Cpu,
+    /// wgpu: id buffer, packed shadow maps, f32.
+    Gpu,
+}
+
 /// Everything that changes what the reconstruction computes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Settings {
