@@ -808,7 +808,9 @@ fn take_over(
             c.warn(w);
             return Flow::Go;
         }
-        if !decoder.is_newest_connection(a.hello_seq) {
+        // Ordered only within a session id: an agent of protocol 2 or older
+        // has none, and a restarted one numbers from 0 again.
+        if a.hello.session_id.is_some() && !decoder.is_newest_connection(a.hello_seq) {
             c.connections_stale += 1;
             c.warn(format!(
                 "{peer}: closed: an older connection of this agent than the one it has since opened"
@@ -1073,7 +1075,10 @@ mod tests {
     fn next(rx: &std::sync::mpsc::Receiver<LinkEvent>) -> String {
         match rx.recv_timeout(Duration::from_secs(60)).unwrap() {
             LinkEvent::Message(e) => match e.message {
-                Message::HelloV2(h) => format!("hello {}", h.session_id.unwrap()),
+                Message::HelloV2(h) => match h.session_id {
+                    Some(id) => format!("hello {id}"),
+                    None => "hello none".into(),
+                },
                 Message::LinkStatsV1(s) => format!("stats {}", s.messages_sent),
                 Message::ByeV1 => "bye".into(),
                 m => format!("{m:?}"),
@@ -1187,6 +1192,30 @@ mod tests {
         );
         assert!(
             c.warnings.iter().any(|w| w.contains("older connection")),
+            "{c:?}"
+        );
+    }
+
+    #[test]
+    fn without_a_session_id_the_connection_admitted_last_takes_over() {
+        // An agent without a session id (protocol 2) numbers from 0 on a
+        // restart: its connections are not ordered, the last one wins.
+        let h = host(None);
+        let first = client(h.port, None, &[hello(None, "agent"), stats(1)]);
+        assert_eq!([next(&h.rx), next(&h.rx)], ["hello none", "stats 1"]);
+        let again = client(
+            h.port,
+            None,
+            &[hello(None, "agent"), stats(2), Message::ByeV1],
+        );
+        let got: Vec<String> = (0..4).map(|_| next(&h.rx)).collect();
+        assert_eq!(got, ["closed", "hello none", "stats 2", "bye"]);
+        drop((first, again));
+        h.thread.join().unwrap();
+        let c = h.counters.lock().unwrap().clone();
+        assert_eq!(
+            (c.connections, c.connections_replaced, c.connections_stale),
+            (2, 1, 0),
             "{c:?}"
         );
     }
