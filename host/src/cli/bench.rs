@@ -349,15 +349,7 @@ fn bench_cpu(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> f64 {
 /// Every CPU rung on its own reconstruction: the setup (the rung's
 /// precomputation), the first frame, the rest.
 fn bench_cpu_ladder(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> anyhow::Result<()> {
-    use crate::recon::LightingModel;
-    for model in [
-        LightingModel::Sh9,
-        LightingModel::SunSh9,
-        LightingModel::Lights,
-        LightingModel::ShadowMaps,
-        LightingModel::RayTraced,
-        LightingModel::Environment,
-    ] {
+    for model in crate::recon::LightingModel::LADDER {
         eprintln!("{}: CPU {} …", cfg.name, model.name());
         let t0 = Instant::now();
         let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
@@ -455,13 +447,11 @@ fn bench_gpu_ladder(
     out: &mut String,
 ) -> anyhow::Result<()> {
     use crate::recon::LightingModel;
-    for model in [
-        LightingModel::Sh9,
-        LightingModel::SunSh9,
-        LightingModel::Lights,
-        LightingModel::RayTraced,
-        LightingModel::Environment,
-    ] {
+    // The shadow-mapped rung is the one measured against.
+    let others = LightingModel::LADDER
+        .into_iter()
+        .filter(|m| *m != LightingModel::ShadowMaps);
+    for model in others {
         gpu.set_profiling(false);
         let t0 = Instant::now();
         gpu.set_lighting(model, 0)?;
