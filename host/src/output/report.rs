@@ -141,6 +141,10 @@ pub struct LightingChoice {
     pub switched: bool,
     /// Why the choice was made again (first frame, light, estimate).
     pub trigger: String,
+    /// The estimate's median σ without the lighting term, where a dearer
+    /// rung was weighed against the one in use (`adaptive::hold_within_floor`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uncertainty_floor: Option<f64>,
 }
 
 impl From<Decision> for LightingChoice {
@@ -157,6 +161,7 @@ impl From<Decision> for LightingChoice {
             predictions: d.analysis.predictions,
             switched: d.switched,
             trigger: d.trigger,
+            uncertainty_floor: d.uncertainty_floor,
         }
     }
 }

@@ -663,6 +663,49 @@ pub struct Decision {
     pub switched: bool,
     /// Why the choice was made again (first frame, light, estimate).
     pub trigger: String,
+    /// The estimate's uncertainty floor when a dearer rung was weighed
+    /// against the one in use ([`hold_within_floor`]).
+    pub uncertainty_floor: Option<f64>,
+}
+
+/// The default of `Settings::floor_share`: a dearer rung is not switched
+/// to while the rung in use is predicted under this share of the
+/// estimate's uncertainty floor. In quadrature its
+/// error adds at most √(1 + 0.5²) − 1 ≈ 12 % to the floor, less than a new
+/// setup and dearer frames are worth.
+pub const FLOOR_SHARE: f64 = 0.5;
+
+/// The rung in use, `current`, kept instead of the dearer `choice` when its
+/// predicted error is under `share` of `floor`, the estimate's
+/// median σ without the lighting term (noise and resolution, which no rung
+/// takes off): a better model would not show in the result. None when the
+/// current rung's error is not that small (or not predicted).
+///
+/// Only ever holds: the floor never makes the choice descend, since the
+/// frames fused under a cheaper rung keep its bias, and the floor falls as
+/// frames are fused, which would bring the dearer rung (and its setup)
+/// back.
+pub fn hold_within_floor(
+    analysis: &Analysis,
+    choice: &Choice,
+    current: Rung,
+    floor: f64,
+    share: f64,
+) -> Option<Choice> {
+    let error = analysis
+        .predictions
+        .iter()
+        .find(|p| p.rung == current)?
+        .error;
+    (floor.is_finite() && error <= share * floor).then(|| Choice {
+        rung: current,
+        predicted_error: error,
+        tolerance: choice.tolerance,
+        reason: format!(
+            "kept {current} (predicted {error:.3}): under {share} of the estimate's uncertainty floor {floor:.3} (median σ without the lighting term), so {} (predicted {:.3}) would not show; {}",
+            choice.rung, choice.predicted_error, choice.reason
+        ),
+    })
 }
 
 /// The adaptive lighting choice over a run: the first decision, made from
@@ -735,7 +778,22 @@ impl Controller {
         if !(mature || changed) {
             return None;
         }
+        let current = Rung {
+            model: backend.lighting(),
+            bounces: settings.bounces,
+        };
         let mut d = self.decide(env, settings, frame, Some(on_gpu))?;
+        if let (Some(dearer), Some(now)) =
+            (self.cost(on_gpu, d.choice.rung), self.cost(on_gpu, current))
+            && dearer > now
+        {
+            d.uncertainty_floor = backend.uncertainty_floor();
+            if let Some(kept) = d.uncertainty_floor.and_then(|f| {
+                hold_within_floor(&d.analysis, &d.choice, current, f, settings.floor_share)
+            }) {
+                d.choice = kept;
+            }
+        }
         d.trigger = if changed {
             "the light changed".into()
         } else {
@@ -764,6 +822,14 @@ impl Controller {
             }
         }
         Some(d)
+    }
+
+    /// The relative cost of `rung` on the GPU (`on_gpu`) or the CPU backend.
+    fn cost(&self, on_gpu: bool, rung: Rung) -> Option<f64> {
+        self.candidates
+            .iter()
+            .find(|(g, c)| *g == on_gpu && c.rung == rung)
+            .map(|(_, c)| c.cost)
     }
 
     /// The choice among the candidates (those of one backend where `only`
@@ -800,6 +866,7 @@ impl Controller {
             analysis,
             switched: true,
             trigger: String::new(),
+            uncertainty_floor: None,
         })
     }
 }
@@ -982,5 +1049,102 @@ mod tests {
         let sunny = LightSignature::of(&sky(Some(sun)));
         assert!(sunny.changed_from(&overcast));
         assert!(!LightSignature::of(&sky(None)).changed_from(&overcast));
+    }
+
+    /// A backend that fuses nothing: its lighting and uncertainty floor are
+    /// what the test sets.
+    struct Stub {
+        model: LightingModel,
+        bounces: u32,
+        floor: Option<f64>,
+        switches: usize,
+    }
+
+    impl Reconstruction for Stub {
+        fn process(&mut self, _: &super::super::Frame<'_>) -> super::super::FrameStats {
+            super::super::FrameStats::default()
+        }
+        fn atlases(&self) -> super::super::Atlases {
+            let mut albedo = RgbaImage::new(4, 4);
+            albedo.pixels.fill([0.6, 0.6, 0.6, 1.0]);
+            super::super::Atlases {
+                uncertainty: albedo.clone(),
+                statistical_uncertainty: albedo.clone(),
+                confidence: albedo.clone(),
+                albedo,
+            }
+        }
+        fn uncertainty_floor(&self) -> Option<f64> {
+            self.floor
+        }
+        fn layout_texels(&self) -> usize {
+            16
+        }
+        fn lighting(&self) -> LightingModel {
+            self.model
+        }
+        fn supports(&self, _: LightingModel) -> bool {
+            true
+        }
+        fn set_lighting(
+            &mut self,
+            model: LightingModel,
+            bounces: u32,
+        ) -> Result<(), super::super::Unsupported> {
+            (self.model, self.bounces, self.switches) = (model, bounces, self.switches + 1);
+            Ok(())
+        }
+    }
+
+    /// The concave, bright box under a sky needs visibility and bounces; a
+    /// run that uses SH9 climbs to them when its estimate is sharp, and
+    /// keeps SH9 while the estimate's own floor hides SH9's error.
+    fn revisit_sh9_on_the_box(floor: Option<f64>) -> (Decision, Stub) {
+        let mesh = open_box();
+        let env = sky(None);
+        let mut settings = Settings::default();
+        let (mut controller, _) =
+            Controller::bootstrap(&mesh, &env, &mut settings, 0, GpuKind::None, true, 0.01);
+        let mut stub = Stub {
+            model: LightingModel::Sh9,
+            bounces: 0,
+            floor,
+            switches: 0,
+        };
+        (settings.lighting, settings.bounces) = (Some(LightingModel::Sh9), 0);
+        let d = controller
+            .revisit(&env, &mut settings, 8, MATURE_FRAMES, false, &mut stub)
+            .expect("the matured estimate makes it choose again");
+        (d, stub)
+    }
+
+    #[test]
+    fn a_dearer_rung_waits_until_the_estimate_can_show_its_gain() {
+        let sh9 = Rung {
+            model: LightingModel::Sh9,
+            bounces: 0,
+        };
+        let (sharp, stub) = revisit_sh9_on_the_box(Some(1e-3));
+        assert!(sharp.switched && sharp.choice.rung.bounces > 0, "{sharp:?}");
+        assert_eq!(stub.switches, 1);
+        assert_eq!(sharp.uncertainty_floor, Some(1e-3));
+        let sh9_error = predicted(&sharp.analysis, LightingModel::Sh9, 0);
+        assert!(sh9_error > 0.01, "{:?}", sharp.analysis.predictions);
+
+        // A floor at which SH9's error is just under half of it holds SH9 …
+        let (noisy, stub) = revisit_sh9_on_the_box(Some(sh9_error / FLOOR_SHARE * 1.01));
+        assert!(!noisy.switched, "{noisy:?}");
+        assert_eq!((noisy.choice.rung, stub.switches), (sh9, 0));
+        assert!(
+            noisy.choice.reason.starts_with("kept sh9"),
+            "{}",
+            noisy.choice.reason
+        );
+        // … and just over it does not.
+        let (edge, _) = revisit_sh9_on_the_box(Some(sh9_error / FLOOR_SHARE * 0.99));
+        assert!(edge.switched, "{edge:?}");
+        // Before any texel is estimated there is no floor: the choice stands.
+        let (unknown, _) = revisit_sh9_on_the_box(None);
+        assert!(unknown.switched && unknown.uncertainty_floor.is_none());
     }
 }

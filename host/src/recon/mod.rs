@@ -78,6 +78,11 @@ pub struct Settings {
     /// many reflectance units of error (None: use `lighting` as given).
     #[serde(default)]
     pub tolerance: Option<f64>,
+    /// Adaptive lighting: a dearer rung is not switched to while the rung
+    /// in use is predicted under this share of the estimate's uncertainty
+    /// floor (`adaptive::hold_within_floor`; 0 never holds).
+    #[serde(default = "default_floor_share")]
+    pub floor_share: f64,
     /// GPU: where each frame's lights are extracted (None: on the host
     /// when the adapter is a CPU rasterizer, in compute passes otherwise).
     #[serde(default)]
@@ -101,6 +106,10 @@ pub enum LightExtraction {
 
 fn default_env_grid() -> u32 {
     64
+}
+
+fn default_floor_share() -> f64 {
+    adaptive::FLOOR_SHARE
 }
 
 /// The rungs of the lighting ladder, cheapest first.
@@ -225,6 +234,7 @@ impl Default for Settings {
             env_grid: default_env_grid(),
             precision: None,
             tolerance: None,
+            floor_share: default_floor_share(),
             light_extraction: None,
         }
     }
@@ -281,10 +291,37 @@ pub struct Atlases {
     pub confidence: RgbaImage,
 }
 
+impl Atlases {
+    /// The median over estimated texels of the channels' mean total σ
+    /// (None before any texel is estimated).
+    pub fn median_uncertainty(&self) -> Option<f64> {
+        let mut sigmas: Vec<f64> = self
+            .albedo
+            .pixels
+            .iter()
+            .zip(&self.uncertainty.pixels)
+            .filter(|(a, _)| a[3] > 0.0)
+            .map(|(_, u)| (u[0] as f64 + u[1] as f64 + u[2] as f64) / 3.0)
+            .filter(|s| s.is_finite())
+            .collect();
+        if sigmas.is_empty() {
+            return None;
+        }
+        let mid = sigmas.len() / 2;
+        let (_, m, _) = sigmas.select_nth_unstable_by(mid, f64::total_cmp);
+        Some(*m)
+    }
+}
+
 /// A reconstruction backend: fed frames in time order.
 pub trait Reconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats;
     fn atlases(&self) -> Atlases;
+    /// The estimate's uncertainty floor: the median σ without the lighting
+    /// term (the statistical part widened for few samples, and the
+    /// resolution term), what no lighting rung takes off. None before any
+    /// texel is estimated.
+    fn uncertainty_floor(&self) -> Option<f64>;
     /// Texels inside the UV layout (the denominator of coverage).
     fn layout_texels(&self) -> usize;
     /// Texel counts over all frames, where the backend keeps them itself

@@ -436,14 +436,13 @@ impl Reconstruction for CpuReconstruction {
     }
 
     fn atlases(&self) -> Atlases {
-        let mut atlases = atlases_from_accumulators(
-            self.settings.atlas_size,
-            self.settings.atlas_size,
-            &self.accumulators,
-            self.settings.fusion,
-        );
+        let mut atlases = self.atlases_without_lighting_term();
         self.systematic.add_to(&mut atlases, &self.settings);
         atlases
+    }
+
+    fn uncertainty_floor(&self) -> Option<f64> {
+        self.atlases_without_lighting_term().median_uncertainty()
     }
 
     fn layout_texels(&self) -> usize {
@@ -506,6 +505,17 @@ fn f16_exposure_scale(img: &crate::image::RgbImage) -> f64 {
 }
 
 impl CpuReconstruction {
+    /// The fused atlases with the statistical and resolution terms of the
+    /// uncertainty (the lighting term is added on top).
+    fn atlases_without_lighting_term(&self) -> Atlases {
+        atlases_from_accumulators(
+            self.settings.atlas_size,
+            self.settings.atlas_size,
+            &self.accumulators,
+            self.settings.fusion,
+        )
+    }
+
     /// Irradiance per atlas texel where it is needed: at the observed texels
     /// for direct light only; with bounces, the direct light everywhere
     /// (every texel reflects onto others) plus the light reflected from the

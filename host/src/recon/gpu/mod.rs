@@ -814,6 +814,19 @@ impl Reconstruction for GpuReconstruction {
         }
     }
 
+    fn uncertainty_floor(&self) -> Option<f64> {
+        let n = self.settings.atlas_size;
+        match self.fusion.read(&self.ctx) {
+            Ok(acc) => {
+                atlases_from_accumulators(n, n, &acc, self.settings.fusion).median_uncertainty()
+            }
+            Err(e) => {
+                tracing::error!("{e}");
+                None
+            }
+        }
+    }
+
     fn layout_texels(&self) -> usize {
         self.layout_texels
     }
