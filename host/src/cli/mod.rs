@@ -390,6 +390,12 @@ pub struct LightingArgs {
     /// error come on top, the same for every model).
     #[arg(long, default_value_t = 0.01)]
     pub tolerance: f64,
+    /// Automatic choice: keep the model in use rather than switch to a
+    /// dearer one while its predicted error is under this share of the
+    /// estimate's uncertainty floor (noise and resolution, which no model
+    /// takes off); 0 switches whenever the prediction says so.
+    #[arg(long, default_value_t = crate::recon::adaptive::FLOOR_SHARE)]
+    pub floor_share: f64,
     /// Bounces of light within the object (with --lighting; CPU backend).
     #[arg(long, requires = "lighting")]
     pub bounces: Option<u32>,
@@ -409,6 +415,10 @@ impl LightingArgs {
             "--tolerance must be a positive number of reflectance units"
         );
         anyhow::ensure!(
+            (0.0..=10.0).contains(&self.floor_share),
+            "--floor-share must be a number within 0..=10"
+        );
+        anyhow::ensure!(
             (4..=512).contains(&self.env_grid) && self.env_grid.is_multiple_of(2),
             "--env-grid must be an even number within 4..=512"
         );
@@ -419,6 +429,7 @@ impl LightingArgs {
         settings.lighting = self.lighting;
         settings.bounces = self.bounces.unwrap_or(0);
         settings.tolerance = self.lighting.is_none().then_some(self.tolerance);
+        settings.floor_share = self.floor_share;
         settings.env_grid = self.env_grid;
         settings.precision = self.precision;
         Ok(())
@@ -785,4 +796,36 @@ fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lighting flags as `reconstruct` takes them, applied to defaults.
+    fn lighting(flags: &[&str]) -> anyhow::Result<Settings> {
+        #[derive(Parser)]
+        struct Args {
+            #[command(flatten)]
+            lighting: LightingArgs,
+        }
+        let args = Args::try_parse_from(std::iter::once("rhocap").chain(flags.iter().copied()))?;
+        let mut settings = Settings::default();
+        args.lighting.apply(&mut settings)?;
+        Ok(settings)
+    }
+
+    #[test]
+    fn the_floor_share_reaches_the_settings_and_out_of_range_is_refused() {
+        assert_eq!(
+            lighting(&[]).unwrap().floor_share,
+            crate::recon::adaptive::FLOOR_SHARE
+        );
+        assert_eq!(lighting(&["--floor-share", "0"]).unwrap().floor_share, 0.0);
+        for bad in ["-1", "NaN", "11"] {
+            let flag = format!("--floor-share={bad}");
+            let e = lighting(&[&flag]).unwrap_err().to_string();
+            assert!(e.contains("--floor-share"), "{bad}: {e}");
+        }
+    }
 }
