@@ -6,9 +6,9 @@
 //! unpacked codes.
 //!
 //! An observation camera's codes go out as codes by default
-//! ([`WireFormat::Codes`], protocol 4): [`ObservationFrameV2`] with the
-//! codes of the region the object can project into, row-delta filtered and
-//! compressed with zstd; the host linearises them through the lineariser's
+//! ([`WireFormat::Codes`], protocol 4; planar since 5): [`ObservationFrameV2`]
+//! with the codes of the region the object can project into, in the planar
+//! form (row deltas, zigzag, byte planes) compressed with zstd; the host linearises them through the lineariser's
 //! own table, sent once as [`SensorResponseV1`]
 //! ([`FrameProcessor::sensor_response`]). The region needs the frame's pose,
 //! which marker tracking finds on the frame's marker map: so a frame is
@@ -21,7 +21,7 @@ use crate::reparam::LatLongTable;
 use crate::source::{CameraInfo, FrameExposure, FramePixels, RawFrame};
 use glam::{DMat4, DVec3};
 use rhocap_shared::camera::Calibration;
-use rhocap_shared::codes::{PixelRegion, codes_to_le_bytes, row_delta_encode};
+use rhocap_shared::codes::{PixelRegion, planar_encode};
 use rhocap_shared::wire::{
     CameraRole, CodesV1, EnvironmentFrameV1, Message, ObservationFrameV1, ObservationFrameV2,
     PixelsV1, SensorResponseV1, pack_mask,
@@ -74,8 +74,8 @@ impl Default for LightMapOptions {
 /// arrive as radiance (a replay) and light frames are not affected.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum WireFormat {
-    /// [`ObservationFrameV2`] (protocol 4): the region's codes, row-delta
-    /// filtered, zstd level [`CODES_ZSTD_LEVEL`]; radiance is the sensor
+    /// [`ObservationFrameV2`] (protocol 5): the region's codes in the
+    /// planar form, zstd level [`CODES_ZSTD_LEVEL`]; radiance is the sensor
     /// response's entry for the code, exactly.
     #[default]
     Codes,
@@ -94,8 +94,9 @@ impl std::str::FromStr for WireFormat {
     }
 }
 
-/// The zstd level of [`WireFormat::Codes`] (the bench's wire budget: level 1
-/// compresses noisy row deltas nearly as well as 3, at half the time).
+/// The zstd level of [`WireFormat::Codes`] (measured on the wire budget's
+/// noisy 1.3 MP frame: level 3 makes the planar form 1.3 % smaller than
+/// level 1 does, at over four times the time).
 pub const CODES_ZSTD_LEVEL: i32 = 1;
 
 /// The object's bounding sphere in the object (world) frame, metres.
@@ -246,8 +247,8 @@ pub fn projected_region(
     }
 }
 
-/// A region's codes, row-major, clamped to `top`, row-delta filtered, as
-/// little-endian bytes compressed with zstd.
+/// A region's codes, row-major, clamped to `top`, in the planar form (row
+/// deltas, zigzag, byte planes), compressed with zstd.
 pub fn encode_region_codes(
     codes: &[u16],
     width: u32,
@@ -262,8 +263,7 @@ pub fn encode_region_codes(
         let start = (row as usize * width as usize + region.x as usize) * ch;
         out.extend(codes[start..start + row_values].iter().map(|&c| c.min(top)));
     }
-    row_delta_encode(&mut out, row_values, ch);
-    let bytes = codes_to_le_bytes(&out);
+    let bytes = planar_encode(&mut out, row_values, ch);
     // A compression context per thread, made once: a fresh one costs a
     // quarter of a frame's compression (its tables are set up each time).
     thread_local! {
@@ -692,7 +692,7 @@ impl Processed {
             height: p.height,
             region,
             channels: p.channels as u8,
-            codes: CodesV1::RowDeltaZstd { bytes },
+            codes: CodesV1::PlanarZstd { bytes },
             radiance_scale: p.radiance_scale,
         }))
     }
@@ -1178,19 +1178,19 @@ mod tests {
         assert!(gray.pixels[0] < gray.pixels[1], "{gray:?}");
     }
 
-    /// What the host does with a frame of codes: decompress, undo the row
-    /// deltas, look each code up in the sensor response. RGB radiance of
-    /// the region, row-major (mono repeated into R, G, B), and the codes.
+    /// What the host does with a frame of codes: decompress, undo the
+    /// planar form, look each code up in the sensor response. RGB radiance
+    /// of the region, row-major (mono repeated into R, G, B), and the codes.
     fn decode_v2(f: &ObservationFrameV2, table: &[f32]) -> (Vec<f32>, Vec<u16>) {
         let n = f.validate().unwrap();
-        let CodesV1::RowDeltaZstd { bytes } = &f.codes else {
-            panic!("not row-delta zstd")
+        let CodesV1::PlanarZstd { bytes } = &f.codes else {
+            panic!("not planar zstd")
         };
         let raw = zstd::bulk::decompress(bytes, n * 2).unwrap();
-        let mut codes = rhocap_shared::codes::codes_from_le_bytes(&raw).unwrap();
-        assert_eq!(codes.len(), n);
         let ch = f.channels as usize;
-        rhocap_shared::codes::row_delta_decode(&mut codes, f.region.width as usize * ch, ch);
+        let codes =
+            rhocap_shared::codes::planar_decode(&raw, f.region.width as usize * ch, ch).unwrap();
+        assert_eq!(codes.len(), n);
         let rgb = codes
             .chunks_exact(ch)
             .flat_map(|p| {
@@ -1308,20 +1308,15 @@ mod tests {
                     }
                     let (rgb, codes) = decode_v2(f, &r.radiance_per_code);
                     // The reused context compresses as a one-shot call does.
-                    let CodesV1::RowDeltaZstd { bytes } = &f.codes else {
+                    let CodesV1::PlanarZstd { bytes } = &f.codes else {
                         unreachable!()
                     };
-                    let mut filtered = codes.clone();
-                    row_delta_encode(
-                        &mut filtered,
+                    let planar = planar_encode(
+                        &mut codes.clone(),
                         f.region.width as usize * ch as usize,
                         ch as usize,
                     );
-                    assert_eq!(
-                        bytes,
-                        &zstd::bulk::compress(&codes_to_le_bytes(&filtered), 1).unwrap(),
-                        "{what}"
-                    );
+                    assert_eq!(bytes, &zstd::bulk::compress(&planar, 1).unwrap(), "{what}");
                     let region = f.region;
                     let mut i = 0;
                     for row in region.y..region.y + region.height {

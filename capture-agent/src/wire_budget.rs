@@ -2,7 +2,7 @@
 //! frame would put on the wire, measured on a textured scene with sensor
 //! noise. A measurement only: nothing here changes what the agent streams.
 //! ("Today" is the half-float `ObservationFrameV1` path, `--wire f16`; the
-//! agent's default since protocol 4 is this table's "row-delta u16 codes +
+//! agent's default since protocol 5 is this table's "planar codes +
 //! zstd-1", inside the object's region: `process::WireFormat::Codes`, whose
 //! real messages `bench` measures beside this table.)
 //!
@@ -13,6 +13,7 @@
 use crate::process::FrameProcessor;
 use crate::source::RawFrame;
 use crate::source::pixel::PixelFormat;
+use rhocap_shared::codes::{planar_decode, planar_encode};
 use rhocap_shared::framing::{encode_envelope, encode_frame};
 use rhocap_shared::radiance::LogResponse;
 use rhocap_shared::wire::{CameraRole, Envelope, Message, PixelsV1};
@@ -420,6 +421,9 @@ struct CodeForms {
     packed: Vec<u8>,
     delta_ms: f64,
     delta: Vec<u8>,
+    /// The planar form the agent sends (`rhocap_shared::codes::planar_encode`).
+    planar_ms: f64,
+    planar: Vec<u8>,
 }
 
 fn code_forms(codes: &[u16], w: u32, reps: usize) -> Result<CodeForms, String> {
@@ -433,6 +437,10 @@ fn code_forms(codes: &[u16], w: u32, reps: usize) -> Result<CodeForms, String> {
     if undelta_rows(&delta_rows(codes, w as usize), w as usize) != codes {
         return Err("row deltas: round trip differs".into());
     }
+    let (planar_ms, planar) = time_ms(reps, || planar_encode(&mut codes.to_vec(), w as usize, 1));
+    if planar_decode(&planar, w as usize, 1).as_deref() != Some(codes) {
+        return Err("planar form: round trip differs".into());
+    }
     Ok(CodeForms {
         u16_ms,
         u16_bytes,
@@ -440,6 +448,8 @@ fn code_forms(codes: &[u16], w: u32, reps: usize) -> Result<CodeForms, String> {
         packed,
         delta_ms,
         delta,
+        planar_ms,
+        planar,
     })
 }
 
@@ -495,6 +505,13 @@ fn full_frame_rows(today: &TodayFrame, forms: &CodeForms, reps: usize) -> Result
         reps,
     )?);
     rows.extend(codec_rows(
+        "planar codes (deltas, zigzag, planes)",
+        &forms.planar,
+        header,
+        forms.planar_ms,
+        reps,
+    )?);
+    rows.extend(codec_rows(
         "RGB f16 (today's pixels)",
         &today.rgb_bytes,
         header,
@@ -537,6 +554,16 @@ fn roi_rows(codes: &[u16], w: u32, h: u32, header: usize, reps: usize) -> Result
         &roi_delta,
         roi_header,
         roi_delta_ms,
+        reps,
+    )?);
+    let (roi_planar_ms, roi_planar) = time_ms(reps, || {
+        planar_encode(&mut crop(codes, w, roi), roi.2 as usize, 1)
+    });
+    rows.extend(codec_rows(
+        &format!("ROI {:.0} % planar", ROI_FRACTION * 100.0),
+        &roi_planar,
+        roi_header,
+        roi_planar_ms,
         reps,
     )?);
     Ok(rows)

@@ -238,7 +238,7 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
     for f in &frames {
         let r = f.region;
         assert!(r.fits(640, 480) && r.pixels() < image, "{r:?}");
-        let rhocap_shared::wire::CodesV1::RowDeltaZstd { bytes } = &f.codes else {
+        let rhocap_shared::wire::CodesV1::PlanarZstd { bytes } = &f.codes else {
             panic!("frame {}: codes not compressed", f.frame_index)
         };
         assert!(

@@ -1,15 +1,16 @@
-//! Observation frames as sensor codes (protocol 4): the wire's compact form.
+//! Observation frames as sensor codes (protocol 4; the planar form 5): the wire's compact form.
 //!
 //! A 12-bit sensor's codes are a quarter of the RGB half floats they become,
 //! and differences between neighbouring codes compress far better than the
 //! codes or the floats (measured in `rhocap-agent bench`'s wire budget). So
 //! the agent sends, per frame, the codes of the region the object can
-//! project into, row-delta filtered and compressed; the sensor's response
+//! project into, row-delta filtered, zigzag-folded, split into byte planes
+//! and compressed ([`planar_encode`]); the sensor's response
 //! (radiance per code) travels once, in [`crate::wire::SensorResponseV1`];
 //! the host linearises.
 //!
 //! This module holds what both ends must agree on bit for bit: the region,
-//! the row-delta filter and its inverse, and the checks a received frame
+//! the filters and their inverses, and the checks a received frame
 //! passes before anything is allocated from it. Compression itself (zstd)
 //! lives in the agent and the host, which have `std`.
 
@@ -79,6 +80,53 @@ pub fn row_delta_decode(codes: &mut [u16], row_values: usize, channels: usize) {
     }
 }
 
+/// A wrapping difference read as signed and folded so that small ones of
+/// either sign are small values (0, −1, 1, −2 … → 0, 1, 2, 3 …): the high
+/// byte of a smooth image's differences is then mostly 0, not 0 or 255.
+pub fn zigzag(difference: u16) -> u16 {
+    let s = difference as i16;
+    ((s << 1) ^ (s >> 15)) as u16
+}
+
+/// Inverse of [`zigzag`].
+pub fn unzigzag(folded: u16) -> u16 {
+    (folded >> 1) ^ (folded & 1).wrapping_neg()
+}
+
+/// The planar form of `CodesV1::PlanarZstd` (protocol 5), before zstd:
+/// [`row_delta_encode`], then [`zigzag`], then every value's low byte
+/// followed by every value's high byte. On a noisy 12-bit frame zstd makes
+/// a fifth fewer bytes of it than of the interleaved row deltas, in a fifth
+/// of the time (`rhocap-agent bench`): the high bytes become long runs.
+/// `codes` is left row-delta filtered.
+pub fn planar_encode(codes: &mut [u16], row_values: usize, channels: usize) -> Vec<u8> {
+    row_delta_encode(codes, row_values, channels);
+    let n = codes.len();
+    let mut out = alloc::vec![0u8; 2 * n];
+    let (low, high) = out.split_at_mut(n);
+    for ((c, l), h) in codes.iter().zip(low).zip(high) {
+        let z = zigzag(*c);
+        *l = z as u8;
+        *h = (z >> 8) as u8;
+    }
+    out
+}
+
+/// Inverse of [`planar_encode`]; `None` for an odd length.
+pub fn planar_decode(bytes: &[u8], row_values: usize, channels: usize) -> Option<Vec<u16>> {
+    if !bytes.len().is_multiple_of(2) {
+        return None;
+    }
+    let (low, high) = bytes.split_at(bytes.len() / 2);
+    let mut codes: Vec<u16> = low
+        .iter()
+        .zip(high)
+        .map(|(&l, &h)| unzigzag(u16::from_le_bytes([l, h])))
+        .collect();
+    row_delta_decode(&mut codes, row_values, channels);
+    Some(codes)
+}
+
 /// Codes as little-endian bytes, as the wire's `CodesV1` carries them.
 pub fn codes_to_le_bytes(codes: &[u16]) -> Vec<u8> {
     codes.iter().flat_map(|c| c.to_le_bytes()).collect()
@@ -125,6 +173,39 @@ mod tests {
             row_delta_decode(&mut c, row_values, channels);
             assert_eq!(c, codes, "{row_values} {channels}");
         }
+    }
+
+    #[test]
+    fn the_planar_form_round_trips_and_folds_small_differences_to_small_values() {
+        for d in [0u16, 1, 2, 100, 0x7fff, 0x8000, u16::MAX, u16::MAX - 1] {
+            assert_eq!(unzigzag(zigzag(d)), d, "{d}");
+        }
+        assert_eq!(
+            [0u16, u16::MAX, 1, u16::MAX - 1, 2].map(zigzag),
+            [0, 1, 2, 3, 4],
+            "0, −1, 1, −2, 2"
+        );
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let codes: Vec<u16> = (0..3 * 7 * 5)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                state as u16
+            })
+            .collect();
+        for (row_values, channels) in [(7, 1), (21, 3), (1, 1), (105, 3)] {
+            let bytes = planar_encode(&mut codes.clone(), row_values, channels);
+            assert_eq!(bytes.len(), 2 * codes.len());
+            assert_eq!(
+                planar_decode(&bytes, row_values, channels),
+                Some(codes.clone())
+            );
+        }
+        // A smooth mono row: first code 1000, then steps of +1 and −1.
+        let bytes = planar_encode(&mut vec![1000, 1001, 1000, 1001], 4, 1);
+        assert_eq!(bytes, vec![0xd0, 2, 1, 2, 0x07, 0, 0, 0]);
+        assert_eq!(planar_decode(&bytes[1..], 4, 1), None);
     }
 
     #[test]

@@ -19,8 +19,8 @@ use crate::pose::mat4_from_rows;
 
 /// Version of the message set this build sends and understands. 2 added [`LinkStatsV1`],
 /// 3 [`HelloV2`] (the agent's session id), 4 [`SensorResponseV1`] and
-/// [`ObservationFrameV2`] (frames as sensor codes).
-pub const PROTOCOL_VERSION: u16 = 4;
+/// [`ObservationFrameV2`] (frames as sensor codes), 5 [`CodesV1::PlanarZstd`].
+pub const PROTOCOL_VERSION: u16 = 5;
 
 /// One message on the wire (or in a recording), with the sender's protocol version and a
 /// per-sender sequence number so the receiver can spot gaps.
@@ -240,6 +240,13 @@ pub enum CodesV1 {
     },
     /// The same codes after [`crate::codes::row_delta_encode`], compressed as one zstd frame.
     RowDeltaZstd {
+        #[serde(with = "u8_bytes")]
+        bytes: Vec<u8>,
+    },
+    /// Since protocol version 5: the same codes in the planar form of
+    /// [`crate::codes::planar_encode`] (row deltas, zigzag, low bytes then high bytes),
+    /// compressed as one zstd frame.
+    PlanarZstd {
         #[serde(with = "u8_bytes")]
         bytes: Vec<u8>,
     },
@@ -763,6 +770,14 @@ pub(crate) mod tests {
         );
         // An odd byte count is refused.
         assert!(postcard::from_bytes::<PixelsV1>(&[0, 3, 1, 2, 3]).is_err());
+        // The forms of codes: tag, length, bytes; the planar form is the third.
+        for (codes, tag) in [
+            (CodesV1::U16 { bytes: vec![7] }, 0u8),
+            (CodesV1::RowDeltaZstd { bytes: vec![7] }, 1),
+            (CodesV1::PlanarZstd { bytes: vec![7] }, 2),
+        ] {
+            assert_eq!(postcard::to_allocvec(&codes).unwrap(), [tag, 1, 7]);
+        }
     }
 
     #[test]

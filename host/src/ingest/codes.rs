@@ -11,7 +11,7 @@
 //! refused, naming the pixel.
 
 use crate::image::RgbImage;
-use rhocap_shared::codes::{PixelRegion, codes_from_le_bytes, row_delta_decode};
+use rhocap_shared::codes::{PixelRegion, codes_from_le_bytes, planar_decode, row_delta_decode};
 use rhocap_shared::wire::{CodesV1, FrameValidationError, ObservationFrameV2};
 
 /// Why a frame of codes cannot become an image; each names what is wrong.
@@ -57,26 +57,33 @@ pub fn decode(
     let n = frame.validate()?;
     let channels = frame.channels as usize;
     let region = frame.region;
-    let bytes = match &frame.codes {
-        CodesV1::U16 { bytes } => bytes.clone(),
+    // Never more than the region's codes: a frame that inflates beyond
+    // them is refused before it is held (a zstd bomb).
+    let inflate = |bytes: &[u8]| -> Result<Vec<u8>, CodesError> {
+        let out = zstd::bulk::decompress(bytes, n * 2).map_err(CodesError::Decompress)?;
+        if out.len() != n * 2 {
+            return Err(CodesError::Length {
+                found: out.len(),
+                expected: n * 2,
+                width: region.width,
+                height: region.height,
+                channels,
+            });
+        }
+        Ok(out)
+    };
+    let row_values = region.width as usize * channels;
+    let codes = match &frame.codes {
+        CodesV1::U16 { bytes } => codes_from_le_bytes(bytes).ok_or(CodesError::OddBytes)?,
         CodesV1::RowDeltaZstd { bytes } => {
-            let out = zstd::bulk::decompress(bytes, n * 2).map_err(CodesError::Decompress)?;
-            if out.len() != n * 2 {
-                return Err(CodesError::Length {
-                    found: out.len(),
-                    expected: n * 2,
-                    width: region.width,
-                    height: region.height,
-                    channels,
-                });
-            }
-            out
+            let mut codes = codes_from_le_bytes(&inflate(bytes)?).ok_or(CodesError::OddBytes)?;
+            row_delta_decode(&mut codes, row_values, channels);
+            codes
+        }
+        CodesV1::PlanarZstd { bytes } => {
+            planar_decode(&inflate(bytes)?, row_values, channels).ok_or(CodesError::OddBytes)?
         }
     };
-    let mut codes = codes_from_le_bytes(&bytes).ok_or(CodesError::OddBytes)?;
-    if matches!(frame.codes, CodesV1::RowDeltaZstd { .. }) {
-        row_delta_decode(&mut codes, region.width as usize * channels, channels);
-    }
     let scale = frame.radiance_scale;
     let mut img = RgbImage::new(frame.width, frame.height);
     for (i, px) in codes.chunks_exact(channels).enumerate() {
@@ -109,23 +116,33 @@ pub fn decode(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rhocap_shared::codes::{codes_to_le_bytes, row_delta_encode};
+    use rhocap_shared::codes::{codes_to_le_bytes, planar_encode, row_delta_encode};
 
-    fn frame(region: PixelRegion, channels: u8, codes: &[u16], zstd: bool) -> ObservationFrameV2 {
-        let bytes = if zstd {
-            let mut c = codes.to_vec();
-            row_delta_encode(
-                &mut c,
-                region.width as usize * channels as usize,
-                channels as usize,
-            );
-            CodesV1::RowDeltaZstd {
-                bytes: zstd::bulk::compress(&codes_to_le_bytes(&c), 1).unwrap(),
-            }
-        } else {
-            CodesV1::U16 {
+    /// How a test frame's codes travel (`CodesV1`'s variants).
+    #[derive(Clone, Copy, Debug)]
+    enum Form {
+        U16,
+        RowDelta,
+        Planar,
+    }
+    const FORMS: [Form; 3] = [Form::U16, Form::RowDelta, Form::Planar];
+
+    fn frame(region: PixelRegion, channels: u8, codes: &[u16], form: Form) -> ObservationFrameV2 {
+        let (row_values, ch) = (region.width as usize * channels as usize, channels as usize);
+        let mut c = codes.to_vec();
+        let bytes = match form {
+            Form::U16 => CodesV1::U16 {
                 bytes: codes_to_le_bytes(codes),
+            },
+            Form::RowDelta => {
+                row_delta_encode(&mut c, row_values, ch);
+                CodesV1::RowDeltaZstd {
+                    bytes: zstd::bulk::compress(&codes_to_le_bytes(&c), 1).unwrap(),
+                }
             }
+            Form::Planar => CodesV1::PlanarZstd {
+                bytes: zstd::bulk::compress(&planar_encode(&mut c, row_values, ch), 1).unwrap(),
+            },
         };
         ObservationFrameV2 {
             frame_index: 0,
@@ -149,9 +166,9 @@ mod tests {
             width: 2,
             height: 2,
         };
-        for zstd in [false, true] {
+        for form in FORMS {
             // Mono: one code a pixel, R = G = B.
-            let (img, r) = decode(&frame(region, 1, &[1, 2, 3, 7], zstd), &LUT).unwrap();
+            let (img, r) = decode(&frame(region, 1, &[1, 2, 3, 7], form), &LUT).unwrap();
             assert_eq!(r, region);
             assert_eq!(img.get(1, 1), [1.0; 3]);
             assert_eq!(img.get(2, 1), [2.0; 3]);
@@ -161,7 +178,7 @@ mod tests {
             assert_eq!(img.get(3, 2), [0.0; 3]);
             // RGB: three codes a pixel.
             let codes = [1, 2, 3, 4, 5, 6, 7, 6, 5, 4, 3, 2];
-            let (img, _) = decode(&frame(region, 3, &codes, zstd), &LUT).unwrap();
+            let (img, _) = decode(&frame(region, 3, &codes, form), &LUT).unwrap();
             assert_eq!(img.get(2, 1), [4.0, 5.0, 6.0]);
             assert_eq!(img.get(2, 2), [4.0, 3.0, 2.0]);
             assert_eq!(img.get(1, 2), [7.0, 6.0, 5.0]);
@@ -178,15 +195,20 @@ mod tests {
             height: 1,
         };
         let cases: Vec<(ObservationFrameV2, &str)> = vec![
-            (frame(outside, 1, &[0, 0], false), "outside the 4x3 image"),
-            (frame(whole, 2, &[0; 24], false), "2 channels"),
-            (frame(whole, 1, &[0; 11], false), "expected"),
-            (frame(whole, 1, &[0; 11], true), "decompress"),
-            (frame(whole, 1, &[8; 12], false), "code 8 is beyond"),
+            (
+                frame(outside, 1, &[0, 0], Form::U16),
+                "outside the 4x3 image",
+            ),
+            (frame(whole, 2, &[0; 24], Form::U16), "2 channels"),
+            (frame(whole, 1, &[0; 11], Form::U16), "expected"),
+            (frame(whole, 1, &[0; 11], Form::RowDelta), "decompress"),
+            (frame(whole, 1, &[0; 11], Form::Planar), "decompress"),
+            (frame(whole, 1, &[8; 12], Form::U16), "code 8 is beyond"),
+            (frame(whole, 1, &[8; 12], Form::Planar), "code 8 is beyond"),
             (
                 ObservationFrameV2 {
                     radiance_scale: f32::NAN,
-                    ..frame(whole, 1, &[0; 12], false)
+                    ..frame(whole, 1, &[0; 12], Form::U16)
                 },
                 "scale",
             ),
@@ -195,7 +217,16 @@ mod tests {
                     codes: CodesV1::RowDeltaZstd {
                         bytes: vec![1, 2, 3],
                     },
-                    ..frame(whole, 1, &[0; 12], true)
+                    ..frame(whole, 1, &[0; 12], Form::RowDelta)
+                },
+                "decompress",
+            ),
+            (
+                ObservationFrameV2 {
+                    codes: CodesV1::PlanarZstd {
+                        bytes: vec![1, 2, 3],
+                    },
+                    ..frame(whole, 1, &[0; 12], Form::Planar)
                 },
                 "decompress",
             ),
@@ -203,7 +234,7 @@ mod tests {
                 ObservationFrameV2 {
                     width: 100_000,
                     region: PixelRegion::whole(100_000, 3),
-                    ..frame(whole, 1, &[0; 12], false)
+                    ..frame(whole, 1, &[0; 12], Form::U16)
                 },
                 "100000",
             ),
@@ -220,15 +251,22 @@ mod tests {
         // codes, and the decoder stops at 24 bytes.
         let bomb = zstd::bulk::compress(&vec![0u8; 1 << 20], 19).unwrap();
         assert!(bomb.len() < 1000);
-        let f = ObservationFrameV2 {
-            codes: CodesV1::RowDeltaZstd { bytes: bomb },
-            ..frame(PixelRegion::whole(4, 3), 1, &[0; 12], true)
-        };
-        assert!(
-            decode(&f, &LUT)
-                .unwrap_err()
-                .to_string()
-                .contains("decompress")
-        );
+        for codes in [
+            CodesV1::RowDeltaZstd {
+                bytes: bomb.clone(),
+            },
+            CodesV1::PlanarZstd { bytes: bomb },
+        ] {
+            let f = ObservationFrameV2 {
+                codes,
+                ..frame(PixelRegion::whole(4, 3), 1, &[0; 12], Form::U16)
+            };
+            assert!(
+                decode(&f, &LUT)
+                    .unwrap_err()
+                    .to_string()
+                    .contains("decompress")
+            );
+        }
     }
 }

@@ -270,7 +270,7 @@ struct Session {
 /// that lie (random, cut, a stream that would expand far beyond its
 /// region), codes within the response's table or past it.
 fn observation_codes(g: &mut Gen, s: &Session) -> Message {
-    use rhocap_shared::codes::{PixelRegion, codes_to_le_bytes, row_delta_encode};
+    use rhocap_shared::codes::{PixelRegion, codes_to_le_bytes, planar_encode, row_delta_encode};
     let width = g.dimension(s.width);
     let height = g.dimension(s.height);
     let region = if g.sane() {
@@ -302,11 +302,12 @@ fn observation_codes(g: &mut Gen, s: &Session) -> Message {
         g.pick(&[255u16, u16::MAX])
     };
     let mut codes: Vec<u16> = (0..n).map(|_| g.int(0..=top)).collect();
-    let codes = match g.int(0u8..=5) {
-        0 | 1 => rhocap_shared::wire::CodesV1::U16 {
+    // Two thirds valid (as before the planar form), a third damaged.
+    let codes = match g.int(0u8..=11) {
+        0..=2 => rhocap_shared::wire::CodesV1::U16 {
             bytes: codes_to_le_bytes(&codes),
         },
-        2 | 3 => {
+        3..=5 => {
             row_delta_encode(
                 &mut codes,
                 region.width as usize * channels.max(1) as usize,
@@ -316,9 +317,24 @@ fn observation_codes(g: &mut Gen, s: &Session) -> Message {
                 bytes: zstd::bulk::compress(&codes_to_le_bytes(&codes), 1).unwrap_or_default(),
             }
         }
-        4 => rhocap_shared::wire::CodesV1::RowDeltaZstd { bytes: g.bytes(64) },
-        _ => rhocap_shared::wire::CodesV1::RowDeltaZstd {
+        8 => rhocap_shared::wire::CodesV1::RowDeltaZstd { bytes: g.bytes(64) },
+        9 => rhocap_shared::wire::CodesV1::RowDeltaZstd {
             // Zeros far beyond any region: a few bytes that would expand.
+            bytes: zstd::bulk::compress(&vec![0u8; 1 << 16], 3).unwrap_or_default(),
+        },
+        6 | 7 => {
+            let planar = planar_encode(
+                &mut codes,
+                region.width as usize * channels.max(1) as usize,
+                channels as usize,
+            );
+            rhocap_shared::wire::CodesV1::PlanarZstd {
+                bytes: zstd::bulk::compress(&planar, 1).unwrap_or_default(),
+            }
+        }
+        10 => rhocap_shared::wire::CodesV1::PlanarZstd { bytes: g.bytes(64) },
+        _ => rhocap_shared::wire::CodesV1::PlanarZstd {
+            // Zeros far beyond any region, as above.
             bytes: zstd::bulk::compress(&vec![0u8; 1 << 16], 3).unwrap_or_default(),
         },
     };
