@@ -10,7 +10,7 @@ use crate::pipeline::{self, Backend, FrameSource, Progress, RunOptions};
 use crate::recon::{Atlases, FrameStats};
 use anyhow::Context as _;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -222,34 +222,12 @@ fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
 pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
     let options = run_options(args)?;
     let mesh = crate::scene::Mesh::load_obj(&args.mesh)?;
-    let key = link_key(args)?;
-    let input = link_input(args, key.is_some())?;
-    let name = format!("live {}", input.describe());
-    // Tests and scripts read the port from this line.
-    eprintln!("rhocap live: listening on {}", input.describe());
-    let mut decoder = StreamDecoder::new(args.max_frame_mib.max(1) << 20);
-    if let Some(path) = &args.record {
-        decoder
-            .record_to(path)
-            .with_context(|| format!("{}: cannot record", path.display()))?;
-    }
-    let stop = super::stop_on_ctrl_c();
-    let counters = Arc::new(Mutex::new(LinkCounters::default()));
-    let (tx, rx) = std::sync::mpsc::sync_channel(link::CHANNEL_DEPTH);
-    {
-        let (counters, stop) = (counters.clone(), stop.clone());
-        std::thread::Builder::new()
-            .name("rhocap-link".into())
-            .spawn(move || link::receive(input, decoder, tx, counters, stop, key))?;
-    }
-    let mut frames = LiveFrames::new(
-        rx,
-        name.clone(),
-        stop.clone(),
-        args.idle_timeout_secs
-            .map(|s| Duration::from_secs_f64(s.max(0.0))),
-        counters.clone(),
-    );
+    let Link {
+        name,
+        stop,
+        counters,
+        mut frames,
+    } = open_link(args)?;
     let camera = observation_camera(&mut frames, &name, &counters)?;
     let source = FrameSource {
         name: name.clone(),
@@ -278,6 +256,87 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         &stop,
         Some(link_status(counters.clone())),
     )?;
+    let account = close_account(&stop, &counters, &mut outcome.report);
+    let (written, live_json) = write_results(&args.out, &outcome, &account.counters)?;
+    say_summary(args, &outcome.report, &account, &written, &live_json)?;
+    if let Some(glb) = &args.export {
+        super::export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
+    }
+    if let Some(view) = view {
+        let r = &outcome.report;
+        view.finish(
+            format!(
+                "{} frames, coverage {:.1} %; ended: {}",
+                r.frames_read,
+                r.coverage * 100.0,
+                account.counters.ended.as_deref().unwrap_or("?")
+            ),
+            &outcome,
+        )?;
+    }
+    Ok(())
+}
+
+/// The link as the run holds it: its receiving thread runs on its own and
+/// shares the stop flag and the counters.
+struct Link {
+    name: String,
+    stop: Arc<AtomicBool>,
+    counters: Arc<Mutex<LinkCounters>>,
+    frames: LiveFrames,
+}
+
+/// Opens the link (recording it if asked) and starts its receiving thread.
+fn open_link(args: &LiveArgs) -> anyhow::Result<Link> {
+    let key = link_key(args)?;
+    let input = link_input(args, key.is_some())?;
+    let name = format!("live {}", input.describe());
+    // Tests and scripts read the port from this line.
+    eprintln!("rhocap live: listening on {}", input.describe());
+    let mut decoder = StreamDecoder::new(args.max_frame_mib.max(1) << 20);
+    if let Some(path) = &args.record {
+        decoder
+            .record_to(path)
+            .with_context(|| format!("{}: cannot record", path.display()))?;
+    }
+    let stop = super::stop_on_ctrl_c();
+    let counters = Arc::new(Mutex::new(LinkCounters::default()));
+    let (tx, rx) = std::sync::mpsc::sync_channel(link::CHANNEL_DEPTH);
+    {
+        let (counters, stop) = (counters.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("rhocap-link".into())
+            .spawn(move || link::receive(input, decoder, tx, counters, stop, key))?;
+    }
+    let frames = LiveFrames::new(
+        rx,
+        name.clone(),
+        stop.clone(),
+        args.idle_timeout_secs
+            .map(|s| Duration::from_secs_f64(s.max(0.0))),
+        counters.clone(),
+    );
+    Ok(Link {
+        name,
+        stop,
+        counters,
+        frames,
+    })
+}
+
+/// The link's counters at the end, and its lines for the summary.
+struct LinkAccount {
+    counters: LinkCounters,
+    link_line: String,
+    agent_line: Option<String>,
+}
+
+/// Notes how the stream ended and folds the link's account into `report`.
+fn close_account(
+    stop: &AtomicBool,
+    counters: &Mutex<LinkCounters>,
+    report: &mut crate::pipeline::Report,
+) -> LinkAccount {
     let interrupted = stop.load(Ordering::Relaxed);
     if interrupted {
         // The pipeline sees Ctrl-C before it asks the link for more.
@@ -288,16 +347,40 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
             .get_or_insert_with(|| "stopped (Ctrl-C)".into());
     }
     let c = counters.lock().unwrap().clone();
-    outcome.report.interrupted = interrupted;
-    let (link_line, agent_line) = add_link_account(&mut outcome.report, &c);
-    let written = crate::output::write_outcome(&args.out, &outcome)?;
-    let live_json = args.out.join("live.json");
+    report.interrupted = interrupted;
+    let (link_line, agent_line) = add_link_account(report, &c);
+    LinkAccount {
+        counters: c,
+        link_line,
+        agent_line,
+    }
+}
+
+/// The outcome's files and, beside them, the link's counters (`live.json`).
+fn write_results(
+    out: &Path,
+    outcome: &pipeline::Outcome,
+    c: &LinkCounters,
+) -> anyhow::Result<(crate::output::Written, PathBuf)> {
+    let written = crate::output::write_outcome(out, outcome)?;
+    let live_json = out.join("live.json");
     std::fs::write(
         &live_json,
-        serde_json::to_string_pretty(&c).expect("counters serialise") + "\n",
+        serde_json::to_string_pretty(c).expect("counters serialise") + "\n",
     )
     .with_context(|| format!("{}: cannot write", live_json.display()))?;
-    let r = &outcome.report;
+    Ok((written, live_json))
+}
+
+/// The run's summary on stdout.
+fn say_summary(
+    args: &LiveArgs,
+    r: &crate::pipeline::Report,
+    account: &LinkAccount,
+    written: &crate::output::Written,
+    live_json: &Path,
+) -> anyhow::Result<()> {
+    let c = &account.counters;
     crate::say!(
         "{} backend: {} frames read, {} rejected; coverage {:.1}% ({} texels); ended: {}",
         match r.backend {
@@ -310,8 +393,8 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         r.estimated_texels,
         c.ended.as_deref().unwrap_or("?")
     );
-    crate::say!("{link_line}");
-    if let Some(a) = agent_line {
+    crate::say!("{}", account.link_line);
+    if let Some(a) = &account.agent_line {
         crate::say!("{a}");
     }
     if let Some(path) = &args.record {
@@ -327,20 +410,6 @@ pub fn run(args: &LiveArgs) -> anyhow::Result<()> {
         written.report.display(),
         live_json.display()
     );
-    if let Some(glb) = &args.export {
-        super::export_outcome(glb, &args.out, &mesh, &outcome.atlases, &args.texture)?;
-    }
-    if let Some(view) = view {
-        view.finish(
-            format!(
-                "{} frames, coverage {:.1} %; ended: {}",
-                r.frames_read,
-                r.coverage * 100.0,
-                c.ended.as_deref().unwrap_or("?")
-            ),
-            &outcome,
-        )?;
-    }
     Ok(())
 }
 

@@ -124,137 +124,153 @@ fn fusion_name(f: FusionRule) -> String {
 
 /// The grid of points for an atlas of `atlas` texels a side.
 pub fn grid(atlas: u32, gpu: bool, cpu: bool) -> Vec<Config> {
-    let base = Settings {
-        atlas_size: atlas,
-        ..Settings::default()
+    let mut g = Grid {
+        base: Settings {
+            atlas_size: atlas,
+            ..Settings::default()
+        },
+        gpu,
+        cpu,
+        out: Vec::new(),
     };
-    let mut out = Vec::new();
-    let mut push = |knob, backend, settings: Settings| {
+    g.lighting_models();
+    g.paper_knobs(atlas);
+    g.shadow_tiles();
+    g.precisions();
+    g.env_grids();
+    g.out
+}
+
+/// The grid's points as they are added, without the backends left out.
+struct Grid {
+    base: Settings,
+    gpu: bool,
+    cpu: bool,
+    out: Vec<Config>,
+}
+
+impl Grid {
+    fn push(&mut self, knob: &'static str, backend: Backend, settings: Settings) {
         let ok = match backend {
-            Backend::Gpu => gpu,
-            Backend::Cpu => cpu,
+            Backend::Gpu => self.gpu,
+            Backend::Cpu => self.cpu,
         };
         if ok {
-            out.push(Config {
+            self.out.push(Config {
                 knob,
                 backend,
                 settings,
             });
         }
-    };
-    for backend in [Backend::Gpu, Backend::Cpu] {
-        for m in LightingModel::LADDER {
-            push(
-                "model",
-                backend,
-                Settings {
-                    lighting: Some(m),
-                    ..base.clone()
-                },
-            );
+    }
+
+    /// The paper's model on each backend: shadow maps (GPU) and ray-traced
+    /// lights (CPU).
+    fn paper(&self, b: Backend) -> Settings {
+        Settings {
+            lighting: Some(match b {
+                Backend::Gpu => LightingModel::ShadowMaps,
+                Backend::Cpu => LightingModel::RayTraced,
+            }),
+            ..self.base.clone()
         }
-        for bounces in 1..=2 {
-            push(
-                "model",
-                backend,
-                Settings {
+    }
+
+    /// The lighting ladder, then the environment with interreflection.
+    fn lighting_models(&mut self) {
+        for backend in [Backend::Gpu, Backend::Cpu] {
+            for m in LightingModel::LADDER {
+                let settings = Settings {
+                    lighting: Some(m),
+                    ..self.base.clone()
+                };
+                self.push("model", backend, settings);
+            }
+            for bounces in 1..=2 {
+                let settings = Settings {
                     lighting: Some(LightingModel::Environment),
                     bounces,
-                    ..base.clone()
-                },
-            );
-        }
-    }
-    // The paper's model on each backend: shadow maps (GPU) and ray-traced
-    // lights (CPU), with one knob varied at a time.
-    let paper = |b: Backend| Settings {
-        lighting: Some(match b {
-            Backend::Gpu => LightingModel::ShadowMaps,
-            Backend::Cpu => LightingModel::RayTraced,
-        }),
-        ..base.clone()
-    };
-    for b in [Backend::Gpu, Backend::Cpu] {
-        for n in [4, 16, 256] {
-            push(
-                "lights",
-                b,
-                Settings {
-                    lights: n,
-                    ..paper(b)
-                },
-            );
-        }
-        for a in [atlas / 4, atlas / 2] {
-            if a >= 16 {
-                push(
-                    "atlas",
-                    b,
-                    Settings {
-                        atlas_size: a,
-                        ..paper(b)
-                    },
-                );
+                    ..self.base.clone()
+                };
+                self.push("model", backend, settings);
             }
         }
-        for lambda in [0.02, 0.1, 0.5] {
-            push(
-                "fusion",
-                b,
-                Settings {
+    }
+
+    /// The paper's model with one knob varied at a time: lights, a coarser
+    /// atlas, the fusion rule.
+    fn paper_knobs(&mut self, atlas: u32) {
+        for b in [Backend::Gpu, Backend::Cpu] {
+            for n in [4, 16, 256] {
+                let settings = Settings {
+                    lights: n,
+                    ..self.paper(b)
+                };
+                self.push("lights", b, settings);
+            }
+            for a in [atlas / 4, atlas / 2] {
+                if a >= 16 {
+                    let settings = Settings {
+                        atlas_size: a,
+                        ..self.paper(b)
+                    };
+                    self.push("atlas", b, settings);
+                }
+            }
+            for lambda in [0.02, 0.1, 0.5] {
+                let settings = Settings {
                     fusion: FusionRule::Exponential { lambda },
-                    ..paper(b)
-                },
-            );
+                    ..self.paper(b)
+                };
+                self.push("fusion", b, settings);
+            }
         }
     }
-    for (b, model) in [
-        (Backend::Gpu, LightingModel::ShadowMaps),
-        (Backend::Cpu, LightingModel::ShadowMaps),
-    ] {
-        for tile in [32, 64, 512] {
-            push(
-                "shadow tile",
-                b,
-                Settings {
+
+    fn shadow_tiles(&mut self) {
+        for (b, model) in [
+            (Backend::Gpu, LightingModel::ShadowMaps),
+            (Backend::Cpu, LightingModel::ShadowMaps),
+        ] {
+            for tile in [32, 64, 512] {
+                let settings = Settings {
                     lighting: Some(model),
                     shadow_tile: tile,
-                    ..base.clone()
-                },
-            );
+                    ..self.base.clone()
+                };
+                self.push("shadow tile", b, settings);
+            }
         }
     }
-    for p in [Precision::F16, Precision::F32] {
-        push(
-            "precision",
-            Backend::Cpu,
-            Settings {
+
+    /// Reduced precision where each backend has it.
+    fn precisions(&mut self) {
+        for p in [Precision::F16, Precision::F32] {
+            let settings = Settings {
                 precision: Some(p),
-                ..paper(Backend::Cpu)
-            },
-        );
-    }
-    push(
-        "precision",
-        Backend::Gpu,
-        Settings {
+                ..self.paper(Backend::Cpu)
+            };
+            self.push("precision", Backend::Cpu, settings);
+        }
+        let settings = Settings {
             precision: Some(Precision::F16),
-            ..paper(Backend::Gpu)
-        },
-    );
-    for g in [16, 32, 128] {
-        push(
-            "env grid",
-            Backend::Cpu,
-            Settings {
+            ..self.paper(Backend::Gpu)
+        };
+        self.push("precision", Backend::Gpu, settings);
+    }
+
+    /// The environment's grid (CPU only).
+    fn env_grids(&mut self) {
+        for g in [16, 32, 128] {
+            let settings = Settings {
                 lighting: Some(LightingModel::Environment),
                 bounces: 1,
                 env_grid: g,
-                ..base.clone()
-            },
-        );
+                ..self.base.clone()
+            };
+            self.push("env grid", Backend::Cpu, settings);
+        }
     }
-    out
 }
 
 /// One measured point.
@@ -480,90 +496,171 @@ fn escape(t: &str) -> String {
 /// capture's Pareto front joined and labelled. CPU points are circles, GPU
 /// points squares.
 pub fn svg(rows: &[Row]) -> String {
-    let (w, h) = (960.0, 640.0);
-    let (left, right, top, bottom) = (80.0, 220.0, 40.0, 60.0);
-    let finite = |v: f64| v.is_finite() && v > 0.0;
-    let xs: Vec<f64> = rows
-        .iter()
-        .map(|r| r.ms_per_frame)
-        .filter(|v| finite(*v))
-        .collect();
-    let ys: Vec<f64> = rows.iter().map(|r| r.mae).filter(|v| finite(*v)).collect();
-    let span = |v: &[f64]| {
-        let lo = v.iter().copied().fold(f64::INFINITY, f64::min).max(1e-6);
-        let hi = v.iter().copied().fold(0.0, f64::max).max(lo * 1.01);
-        (lo.log10().floor(), hi.log10().ceil())
-    };
-    let (x0, x1) = if xs.is_empty() { (0.0, 1.0) } else { span(&xs) };
-    let (y0, y1) = if ys.is_empty() {
-        (-3.0, 0.0)
-    } else {
-        span(&ys)
-    };
-    let px = |v: f64| left + (v.max(1e-9).log10() - x0) / (x1 - x0) * (w - left - right);
-    let py = |v: f64| h - bottom - (v.max(1e-9).log10() - y0) / (y1 - y0) * (h - top - bottom);
+    let axes = Axes::fit(rows);
+    let (w, h) = (axes.w, axes.h);
     let mut s = String::new();
     let _ = writeln!(
         s,
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="DejaVu Sans, sans-serif" font-size="12">"#
     );
     let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
-    // Decade grid and labels.
-    for e in (x0 as i32)..=(x1 as i32) {
-        let x = px(10f64.powi(e));
-        let _ = writeln!(
-            s,
-            r##"<line x1="{x:.1}" y1="{top}" x2="{x:.1}" y2="{:.1}" stroke="#ddd"/><text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"##,
-            h - bottom,
-            h - bottom + 18.0,
-            fmt_decade(e)
-        );
-    }
-    for e in (y0 as i32)..=(y1 as i32) {
-        let y = py(10f64.powi(e));
-        let _ = writeln!(
-            s,
-            r##"<line x1="{left}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#ddd"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
-            w - right,
-            left - 6.0,
-            y + 4.0,
-            fmt_decade(e)
-        );
-    }
-    let _ = writeln!(
-        s,
-        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="14">milliseconds per frame (log)</text>"#,
-        (left + w - right) / 2.0,
-        h - 15.0
-    );
-    let _ = writeln!(
-        s,
-        r#"<text x="20" y="{:.1}" text-anchor="middle" font-size="14" transform="rotate(-90 20 {:.1})">albedo MAE (log)</text>"#,
-        (top + h - bottom) / 2.0,
-        (top + h - bottom) / 2.0
-    );
-    let _ = writeln!(
-        s,
-        r#"<text x="{left}" y="24" font-size="16">Speed against accuracy: every setting, and each capture's Pareto front</text>"#
-    );
+    axes.draw_grid(&mut s);
+    axes.draw_titles(&mut s);
     let mut captures: Vec<&str> = rows.iter().map(|r| r.capture.as_str()).collect();
     captures.dedup();
     for (ci, cap) in captures.iter().enumerate() {
-        let colour = COLOURS[ci % COLOURS.len()];
         let mine: Vec<&Row> = rows.iter().filter(|r| r.capture == *cap).collect();
-        let mut front: Vec<&Row> = pareto_front(&mine).into_iter().map(|i| mine[i]).collect();
+        axes.draw_capture(&mut s, ci, cap, &mine);
+    }
+    axes.draw_backend_legend(&mut s, captures.len());
+    s.push_str("</svg>\n");
+    s
+}
+
+/// The page, its margins and the log-log axes, in whole decades that take
+/// in every finite point.
+#[derive(Clone, Copy, Debug)]
+struct Axes {
+    w: f64,
+    h: f64,
+    left: f64,
+    right: f64,
+    top: f64,
+    bottom: f64,
+    /// log10 of ms/frame at the left and right ends.
+    x0: f64,
+    x1: f64,
+    /// log10 of MAE at the bottom and top.
+    y0: f64,
+    y1: f64,
+}
+
+impl Axes {
+    fn fit(rows: &[Row]) -> Self {
+        let finite = |v: f64| v.is_finite() && v > 0.0;
+        let xs: Vec<f64> = rows
+            .iter()
+            .map(|r| r.ms_per_frame)
+            .filter(|v| finite(*v))
+            .collect();
+        let ys: Vec<f64> = rows.iter().map(|r| r.mae).filter(|v| finite(*v)).collect();
+        let span = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min).max(1e-6);
+            let hi = v.iter().copied().fold(0.0, f64::max).max(lo * 1.01);
+            (lo.log10().floor(), hi.log10().ceil())
+        };
+        let (x0, x1) = if xs.is_empty() { (0.0, 1.0) } else { span(&xs) };
+        let (y0, y1) = if ys.is_empty() {
+            (-3.0, 0.0)
+        } else {
+            span(&ys)
+        };
+        Self {
+            w: 960.0,
+            h: 640.0,
+            left: 80.0,
+            right: 220.0,
+            top: 40.0,
+            bottom: 60.0,
+            x0,
+            x1,
+            y0,
+            y1,
+        }
+    }
+
+    /// Where `ms` per frame lies across.
+    fn px(&self, ms: f64) -> f64 {
+        let Self { w, left, right, .. } = *self;
+        left + (ms.max(1e-9).log10() - self.x0) / (self.x1 - self.x0) * (w - left - right)
+    }
+
+    /// Where an MAE of `mae` lies down the page.
+    fn py(&self, mae: f64) -> f64 {
+        let Self { h, top, bottom, .. } = *self;
+        h - bottom - (mae.max(1e-9).log10() - self.y0) / (self.y1 - self.y0) * (h - top - bottom)
+    }
+
+    /// A line and a label at every decade of each axis.
+    fn draw_grid(&self, s: &mut String) {
+        let Self {
+            w,
+            h,
+            left,
+            right,
+            top,
+            bottom,
+            ..
+        } = *self;
+        for e in (self.x0 as i32)..=(self.x1 as i32) {
+            let x = self.px(10f64.powi(e));
+            let _ = writeln!(
+                s,
+                r##"<line x1="{x:.1}" y1="{top}" x2="{x:.1}" y2="{:.1}" stroke="#ddd"/><text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"##,
+                h - bottom,
+                h - bottom + 18.0,
+                fmt_decade(e)
+            );
+        }
+        for e in (self.y0 as i32)..=(self.y1 as i32) {
+            let y = self.py(10f64.powi(e));
+            let _ = writeln!(
+                s,
+                r##"<line x1="{left}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#ddd"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
+                w - right,
+                left - 6.0,
+                y + 4.0,
+                fmt_decade(e)
+            );
+        }
+    }
+
+    /// The axes' names and the plot's title.
+    fn draw_titles(&self, s: &mut String) {
+        let Self {
+            w,
+            h,
+            left,
+            right,
+            top,
+            bottom,
+            ..
+        } = *self;
+        let _ = writeln!(
+            s,
+            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="14">milliseconds per frame (log)</text>"#,
+            (left + w - right) / 2.0,
+            h - 15.0
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="20" y="{:.1}" text-anchor="middle" font-size="14" transform="rotate(-90 20 {:.1})">albedo MAE (log)</text>"#,
+            (top + h - bottom) / 2.0,
+            (top + h - bottom) / 2.0
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{left}" y="24" font-size="16">Speed against accuracy: every setting, and each capture's Pareto front</text>"#
+        );
+    }
+
+    /// The `ci`th capture's points (`mine`), its Pareto front joined and
+    /// labelled, and its entry in the legend.
+    fn draw_capture(&self, s: &mut String, ci: usize, cap: &str, mine: &[&Row]) {
+        let colour = COLOURS[ci % COLOURS.len()];
+        let mut front: Vec<&Row> = pareto_front(mine).into_iter().map(|i| mine[i]).collect();
         front.sort_by(|a, b| a.ms_per_frame.total_cmp(&b.ms_per_frame));
         let path: Vec<String> = front
             .iter()
-            .map(|r| format!("{:.1},{:.1}", px(r.ms_per_frame), py(r.mae)))
+            .map(|r| format!("{:.1},{:.1}", self.px(r.ms_per_frame), self.py(r.mae)))
             .collect();
         let _ = writeln!(
             s,
             r#"<polyline points="{}" fill="none" stroke="{colour}" stroke-width="2"/>"#,
             path.join(" ")
         );
-        for r in &mine {
-            let (x, y) = (px(r.ms_per_frame), py(r.mae));
+        for r in mine {
+            let (x, y) = (self.px(r.ms_per_frame), self.py(r.mae));
             match r.backend {
                 Backend::Cpu => {
                     let _ = writeln!(
@@ -585,13 +682,14 @@ pub fn svg(rows: &[Row]) -> String {
             let _ = writeln!(
                 s,
                 r#"<text x="{:.1}" y="{:.1}" font-size="10" fill="{colour}">{} {}</text>"#,
-                px(r.ms_per_frame) + 6.0,
-                py(r.mae) - 6.0,
+                self.px(r.ms_per_frame) + 6.0,
+                self.py(r.mae) - 6.0,
                 backend_name(r.backend),
                 escape(&r.label)
             );
         }
-        let ly = top + 20.0 + 20.0 * ci as f64;
+        let (w, right) = (self.w, self.right);
+        let ly = self.top + 20.0 + 20.0 * ci as f64;
         let _ = writeln!(
             s,
             r#"<rect x="{:.1}" y="{:.1}" width="12" height="12" fill="{colour}"/><text x="{:.1}" y="{:.1}">{}</text>"#,
@@ -602,21 +700,24 @@ pub fn svg(rows: &[Row]) -> String {
             escape(cap)
         );
     }
-    let ly = top + 30.0 + 20.0 * captures.len() as f64;
-    let _ = writeln!(
-        s,
-        r##"<circle cx="{:.1}" cy="{:.1}" r="4" fill="#555"/><text x="{:.1}" y="{:.1}">cpu</text><rect x="{:.1}" y="{:.1}" width="8" height="8" fill="#555"/><text x="{:.1}" y="{:.1}">gpu</text>"##,
-        w - right + 21.0,
-        ly - 4.0,
-        w - right + 32.0,
-        ly,
-        w - right + 17.0,
-        ly + 12.0,
-        w - right + 32.0,
-        ly + 20.0
-    );
-    s.push_str("</svg>\n");
-    s
+
+    /// The legend's key to the marks, below the `captures` entries.
+    fn draw_backend_legend(&self, s: &mut String, captures: usize) {
+        let (w, right) = (self.w, self.right);
+        let ly = self.top + 30.0 + 20.0 * captures as f64;
+        let _ = writeln!(
+            s,
+            r##"<circle cx="{:.1}" cy="{:.1}" r="4" fill="#555"/><text x="{:.1}" y="{:.1}">cpu</text><rect x="{:.1}" y="{:.1}" width="8" height="8" fill="#555"/><text x="{:.1}" y="{:.1}">gpu</text>"##,
+            w - right + 21.0,
+            ly - 4.0,
+            w - right + 32.0,
+            ly,
+            w - right + 17.0,
+            ly + 12.0,
+            w - right + 32.0,
+            ly + 20.0
+        );
+    }
 }
 
 fn fmt_decade(e: i32) -> String {

@@ -145,9 +145,7 @@ struct Bin {
 
 impl Bin {
     fn push(&mut self, data: &[u8], target: Option<u32>) -> usize {
-        while !self.bytes.len().is_multiple_of(4) {
-            self.bytes.push(0);
-        }
+        self.align();
         let mut view = json!({
             "buffer": 0,
             "byteOffset": self.bytes.len(),
@@ -159,6 +157,13 @@ impl Bin {
         self.bytes.extend_from_slice(data);
         self.views.push(view);
         self.views.len() - 1
+    }
+
+    /// Zero bytes up to the next multiple of 4.
+    fn align(&mut self) {
+        while !self.bytes.len().is_multiple_of(4) {
+            self.bytes.push(0);
+        }
     }
 }
 
@@ -202,16 +207,36 @@ pub fn glb_bytes(
         bytes: Vec::new(),
         views: Vec::new(),
     };
-    let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
-    let mut positions = Vec::with_capacity(mesh.positions.len() * 12);
-    for p in &mesh.positions {
-        let p = p.as_vec3().to_array();
-        for c in 0..3 {
-            lo[c] = lo[c].min(p[c]);
-            hi[c] = hi[c].max(p[c]);
-        }
-        positions.extend(p.iter().flat_map(|v| v.to_le_bytes()));
-    }
+    let mesh_views = push_mesh(&mut bin, mesh);
+    let image_views = push_images(&mut bin, atlases, base_colour);
+    bin.align();
+    let doc = document(&mesh_views, &image_views, atlases, options, &bin);
+    glb_from_parts(&doc, &bin.bytes)
+}
+
+/// Where the mesh's arrays lie in the binary chunk, with what their
+/// accessors state: counts, and the positions' bounds glTF requires.
+struct MeshViews {
+    positions: usize,
+    normals: usize,
+    uvs: usize,
+    indices: usize,
+    vertices: usize,
+    triangles: usize,
+    min: [f32; 3],
+    max: [f32; 3],
+}
+
+/// The buffer views of the three images.
+struct ImageViews {
+    albedo: usize,
+    uncertainty: usize,
+    coverage: usize,
+}
+
+/// Writes the vertex attributes and the indices, in accessor order.
+fn push_mesh(bin: &mut Bin, mesh: &Mesh) -> MeshViews {
+    let (positions, min, max) = position_bytes(mesh);
     // glTF asks for unit normals within 5e-4; f64 → f32 may drift, and a
     // zero normal (an isolated vertex) gets +y so the file stays valid.
     let normals: Vec<u8> = mesh
@@ -237,12 +262,36 @@ pub fn glb_bytes(
         .flatten()
         .flat_map(|i| i.to_le_bytes())
         .collect();
-    let vertices = mesh.positions.len();
-    let v_pos = bin.push(&positions, Some(ARRAY_BUFFER));
-    let v_nrm = bin.push(&normals, Some(ARRAY_BUFFER));
-    let v_uv = bin.push(&uvs, Some(ARRAY_BUFFER));
-    let v_idx = bin.push(&indices, Some(ELEMENT_ARRAY_BUFFER));
+    MeshViews {
+        positions: bin.push(&positions, Some(ARRAY_BUFFER)),
+        normals: bin.push(&normals, Some(ARRAY_BUFFER)),
+        uvs: bin.push(&uvs, Some(ARRAY_BUFFER)),
+        indices: bin.push(&indices, Some(ELEMENT_ARRAY_BUFFER)),
+        vertices: mesh.positions.len(),
+        triangles: mesh.triangles.len(),
+        min,
+        max,
+    }
+}
 
+/// The positions as little-endian f32, and their per-axis bounds.
+fn position_bytes(mesh: &Mesh) -> (Vec<u8>, [f32; 3], [f32; 3]) {
+    let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
+    let mut positions = Vec::with_capacity(mesh.positions.len() * 12);
+    for p in &mesh.positions {
+        let p = p.as_vec3().to_array();
+        for c in 0..3 {
+            lo[c] = lo[c].min(p[c]);
+            hi[c] = hi[c].max(p[c]);
+        }
+        positions.extend(p.iter().flat_map(|v| v.to_le_bytes()));
+    }
+    (positions, lo, hi)
+}
+
+/// Writes the base colour and the uncertainty and coverage images, encoded
+/// as [`UNCERTAINTY_ENCODING`] and [`COVERAGE_ENCODING`] say.
+fn push_images(bin: &mut Bin, atlases: &Atlases, base_colour: &[u8]) -> ImageViews {
     let (w, h) = (atlases.albedo.width, atlases.albedo.height);
     let sigma: Vec<f32> = atlases
         .uncertainty
@@ -266,15 +315,25 @@ pub fn glb_bytes(
             n.clamp(0.0, 255.0) / 255.0
         })
         .collect();
-    let v_base = bin.push(base_colour, None);
-    let v_sigma = bin.push(&texture::grey_png(w, h, &sigma, Depth::Sixteen), None);
-    let v_cover = bin.push(&texture::grey_png(w, h, &observations, Depth::Eight), None);
-    while !bin.bytes.len().is_multiple_of(4) {
-        bin.bytes.push(0);
+    ImageViews {
+        albedo: bin.push(base_colour, None),
+        uncertainty: bin.push(&texture::grey_png(w, h, &sigma, Depth::Sixteen), None),
+        coverage: bin.push(&texture::grey_png(w, h, &observations, Depth::Eight), None),
     }
+}
 
+/// The glTF JSON chunk: one node, mesh and material, the images, and the
+/// accessors over `bin`'s views.
+fn document(
+    mesh: &MeshViews,
+    images: &ImageViews,
+    atlases: &Atlases,
+    options: &ExportOptions,
+    bin: &Bin,
+) -> Value {
+    let (w, h) = (atlases.albedo.width, atlases.albedo.height);
     let estimated = atlases.albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
-    let doc = json!({
+    json!({
         "asset": {
             "version": "2.0",
             "generator": concat!("rhocap ", env!("CARGO_PKG_VERSION")),
@@ -318,22 +377,23 @@ pub fn glb_bytes(
             "wrapT": 33071,
         }],
         "images": [
-            { "name": "albedo", "bufferView": v_base, "mimeType": "image/png" },
-            { "name": "uncertainty", "bufferView": v_sigma, "mimeType": "image/png" },
-            { "name": "coverage", "bufferView": v_cover, "mimeType": "image/png" },
+            { "name": "albedo", "bufferView": images.albedo, "mimeType": "image/png" },
+            { "name": "uncertainty", "bufferView": images.uncertainty, "mimeType": "image/png" },
+            { "name": "coverage", "bufferView": images.coverage, "mimeType": "image/png" },
         ],
         "accessors": [
-            { "bufferView": v_pos, "componentType": FLOAT, "count": vertices, "type": "VEC3",
-              "min": lo, "max": hi },
-            { "bufferView": v_nrm, "componentType": FLOAT, "count": vertices, "type": "VEC3" },
-            { "bufferView": v_uv, "componentType": FLOAT, "count": vertices, "type": "VEC2" },
-            { "bufferView": v_idx, "componentType": UNSIGNED_INT,
-              "count": mesh.triangles.len() * 3, "type": "SCALAR" },
+            { "bufferView": mesh.positions, "componentType": FLOAT, "count": mesh.vertices,
+              "type": "VEC3", "min": mesh.min, "max": mesh.max },
+            { "bufferView": mesh.normals, "componentType": FLOAT, "count": mesh.vertices,
+              "type": "VEC3" },
+            { "bufferView": mesh.uvs, "componentType": FLOAT, "count": mesh.vertices,
+              "type": "VEC2" },
+            { "bufferView": mesh.indices, "componentType": UNSIGNED_INT,
+              "count": mesh.triangles * 3, "type": "SCALAR" },
         ],
         "bufferViews": bin.views,
         "buffers": [{ "byteLength": bin.bytes.len() }],
-    });
-    glb_from_parts(&doc, &bin.bytes)
+    })
 }
 
 /// A `.glb` of a JSON document and a binary chunk (4-byte aligned, as

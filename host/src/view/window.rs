@@ -57,16 +57,66 @@ struct Panels {
     /// Centre → current camera, and its distance.
     camera_direction: DVec3,
     camera_distance: f64,
-    composite: egui::TextureHandle,
-    atlas: egui::TextureHandle,
-    uncertainty: egui::TextureHandle,
-    coverage: egui::TextureHandle,
-    environment: egui::TextureHandle,
+    textures: Textures,
     lights: Vec<([f32; 2], f32)>,
     /// The next view's camera in the observation image (pixels of the
     /// composite), or the image-plane direction towards it.
     next_in_image: Option<NextInImage>,
     composite_size: [usize; 2],
+}
+
+/// One snapshot's pictures, before they become textures.
+struct Pictures {
+    composite: Picture,
+    albedo: Picture,
+    /// The albedo on the 3-D view (tinted where asked).
+    object: Picture,
+    uncertainty: Picture,
+    coverage: Picture,
+    environment: Picture,
+    /// The lights on the environment picture: where, and their share.
+    lights: Vec<([f32; 2], f32)>,
+}
+
+/// The panels' textures, replaced in place from one snapshot to the next.
+struct Textures {
+    composite: egui::TextureHandle,
+    atlas: egui::TextureHandle,
+    uncertainty: egui::TextureHandle,
+    coverage: egui::TextureHandle,
+    environment: egui::TextureHandle,
+}
+
+impl Textures {
+    fn upload(ctx: &egui::Context, old: Option<Textures>, p: &Pictures) -> Self {
+        let tex = |name: &str, p: &Picture, old: Option<egui::TextureHandle>| {
+            let img = egui::ColorImage::from_rgb([p.width as usize, p.height as usize], &p.rgb);
+            match old {
+                Some(mut t) => {
+                    t.set(img, egui::TextureOptions::NEAREST);
+                    t
+                }
+                None => ctx.load_texture(name, img, egui::TextureOptions::NEAREST),
+            }
+        };
+        let (c, a, u, cov, e) = match old {
+            Some(t) => (
+                Some(t.composite),
+                Some(t.atlas),
+                Some(t.uncertainty),
+                Some(t.coverage),
+                Some(t.environment),
+            ),
+            None => (None, None, None, None, None),
+        };
+        Self {
+            composite: tex("composite", &p.composite, c),
+            atlas: tex("atlas", &p.albedo, a),
+            uncertainty: tex("uncertainty", &p.uncertainty, u),
+            coverage: tex("coverage", &p.coverage, cov),
+            environment: tex("environment", &p.environment, e),
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -277,7 +327,45 @@ impl App {
         let eye = f.world_from_camera.transform_point3(DVec3::ZERO);
         let camera_direction = (eye - centre).normalize_or(DVec3::Z);
         let camera_distance = (eye - centre).length();
-        // The atlas-level numbers for the plots.
+        let point = self.atlas_point(f, &needs, counts);
+        self.points.push(point);
+        let pictures = self.pictures(f, &needs);
+        let next_in_image =
+            next.map(|n| next_in_image(f, centre + n.direction_world * camera_distance));
+        let old = self.panels.take().map(|p| p.textures);
+        self.panels = Some(Panels {
+            frames_read: f.frames_read,
+            index: f.index,
+            lighting: f.lighting.to_string(),
+            counts,
+            next,
+            camera_direction,
+            camera_distance,
+            composite_size: [
+                pictures.composite.width as usize,
+                pictures.composite.height as usize,
+            ],
+            textures: Textures::upload(ctx, old, &pictures),
+            lights: pictures.lights,
+            next_in_image,
+        });
+        if self.orbit.is_none() {
+            // First look: from the next view, where what is missing faces
+            // the operator (the composite already shows the camera's side).
+            let from = next.map_or(camera_direction, |n| n.direction_world);
+            self.orbit = Some(OrbitCamera::from_direction(from));
+        }
+        if let (Some(object), Some(r)) = (self.object.as_mut(), render) {
+            let p = &pictures.object;
+            object.set_albedo(r.device, r.queue, p.width, p.height, &p.rgba());
+        }
+        self.object_dirty = true;
+    }
+
+    /// The atlas-level numbers for the plots: coverage, mean σ over the
+    /// observed texels, and the MAE against the truth where there is one.
+    fn atlas_point(&self, f: &ViewFrame, needs: &[TexelNeed], counts: NeedCounts) -> AtlasPoint {
+        let (w, h) = (f.atlases.albedo.width, f.atlases.albedo.height);
         let (mut sigma_sum, mut estimated, mut err_sum, mut err_n) = (0.0, 0usize, 0.0, 0usize);
         let truth = self
             .truth
@@ -301,12 +389,17 @@ impl App {
                 }
             }
         }
-        self.points.push(AtlasPoint {
+        AtlasPoint {
             frames_read: f.frames_read,
             coverage: (counts.layout - counts.unobserved) as f64 / counts.layout.max(1) as f64,
             mean_sigma: sigma_sum / estimated.max(1) as f64,
             mae: (err_n > 0).then(|| err_sum / err_n as f64),
-        });
+        }
+    }
+
+    /// The snapshot's pictures, marked with what each texel still needs.
+    fn pictures(&self, f: &ViewFrame, needs: &[TexelNeed]) -> Pictures {
+        let atlas_size = (f.atlases.albedo.width, f.atlases.albedo.height);
         let image = f.replica.as_ref().unwrap_or(&f.observation);
         let composite = images::composite_picture(
             image,
@@ -314,104 +407,24 @@ impl App {
             f.world_from_camera,
             &self.mesh,
             &self.caster,
-            &needs,
-            (w, h),
+            needs,
+            atlas_size,
             self.options.composite_width,
         );
-        let next_in_image = next.map(|n| {
-            let target = centre + n.direction_world * camera_distance;
-            let in_camera = f.world_from_camera.inverse().transform_point3(target);
-            match f.camera.project(in_camera) {
-                Some(p)
-                    if in_camera.z < 0.0
-                        && p.x >= 0.0
-                        && p.y >= 0.0
-                        && p.x < f.camera.width as f64
-                        && p.y < f.camera.height as f64 =>
-                {
-                    NextInImage::Point([
-                        (p.x / f.camera.width as f64) as f32,
-                        (p.y / f.camera.height as f64) as f32,
-                    ])
-                }
-                _ => {
-                    // Camera axes: x right, y up; the image's y is down.
-                    let d = DVec2::new(in_camera.x, -in_camera.y).normalize_or(DVec2::X);
-                    NextInImage::Direction([d.x as f32, d.y as f32])
-                }
-            }
-        });
-        let albedo = images::albedo_picture(&f.atlases.albedo, &needs, false);
-        let object_picture = images::albedo_picture(&f.atlases.albedo, &needs, self.tint);
         let lights = crate::lighting::extract_lights(
             &f.environment,
             self.options.lights,
             self.options.extractor,
         );
-        let env = images::environment_picture(&f.environment, 512);
-        let marks = images::light_marks(&f.environment, &lights);
-        let tex = |name: &str, p: &Picture, old: Option<egui::TextureHandle>| {
-            let img = egui::ColorImage::from_rgb([p.width as usize, p.height as usize], &p.rgb);
-            match old {
-                Some(mut t) => {
-                    t.set(img, egui::TextureOptions::NEAREST);
-                    t
-                }
-                None => ctx.load_texture(name, img, egui::TextureOptions::NEAREST),
-            }
-        };
-        let old = self.panels.take();
-        let (c, a, u, cov, e) = match old {
-            Some(p) => (
-                Some(p.composite),
-                Some(p.atlas),
-                Some(p.uncertainty),
-                Some(p.coverage),
-                Some(p.environment),
-            ),
-            None => (None, None, None, None, None),
-        };
-        self.panels = Some(Panels {
-            frames_read: f.frames_read,
-            index: f.index,
-            lighting: f.lighting.to_string(),
-            counts,
-            next,
-            camera_direction,
-            camera_distance,
-            composite_size: [composite.width as usize, composite.height as usize],
-            composite: tex("composite", &composite, c),
-            atlas: tex("atlas", &albedo, a),
-            uncertainty: tex(
-                "uncertainty",
-                &images::uncertainty_picture(&f.atlases.uncertainty, &needs),
-                u,
-            ),
-            coverage: tex(
-                "coverage",
-                &images::coverage_picture(&f.atlases.confidence, &needs),
-                cov,
-            ),
-            environment: tex("environment", &env, e),
-            lights: marks,
-            next_in_image,
-        });
-        if self.orbit.is_none() {
-            // First look: from the next view, where what is missing faces
-            // the operator (the composite already shows the camera's side).
-            let from = next.map_or(camera_direction, |n| n.direction_world);
-            self.orbit = Some(OrbitCamera::from_direction(from));
+        Pictures {
+            composite,
+            albedo: images::albedo_picture(&f.atlases.albedo, needs, false),
+            object: images::albedo_picture(&f.atlases.albedo, needs, self.tint),
+            uncertainty: images::uncertainty_picture(&f.atlases.uncertainty, needs),
+            coverage: images::coverage_picture(&f.atlases.confidence, needs),
+            environment: images::environment_picture(&f.environment, 512),
+            lights: images::light_marks(&f.environment, &lights),
         }
-        if let (Some(object), Some(r)) = (self.object.as_mut(), render) {
-            object.set_albedo(
-                r.device,
-                r.queue,
-                object_picture.width,
-                object_picture.height,
-                &object_picture.rgba(),
-            );
-        }
-        self.object_dirty = true;
     }
 
     fn status(&mut self, ui: &mut egui::Ui) {
@@ -531,16 +544,56 @@ impl App {
             return;
         };
         let ppp = ui.ctx().pixels_per_point();
+        let (drawn, orbit_response) = self.draw_pictures(ui, p);
+        for (name, rect) in &drawn {
+            // Marks stay inside their panel.
+            let painter = ui.painter_at(*rect);
+            match *name {
+                "environment" => mark_lights(&painter, *rect, &p.lights),
+                "composite" => mark_next_in_composite(&painter, *rect, p.next_in_image),
+                "object" => self.mark_object(&painter, *rect, p),
+                _ => {}
+            }
+        }
+        for (name, rect) in drawn {
+            self.layout.insert(name, rect * ppp);
+        }
+        if let Some(resp) = orbit_response {
+            self.orbit_input(ui, &resp);
+        }
+        if self.object_dirty
+            && let (Some(object), Some(orbit), Some(r)) =
+                (self.object.as_ref(), self.orbit.as_ref(), render)
+        {
+            self.clip_from_local = object.render(
+                r.device,
+                r.queue,
+                orbit,
+                if self.shading { 1.0 } else { 0.0 },
+            );
+            self.object_dirty = false;
+            ui.ctx().request_repaint();
+        }
+    }
+
+    /// The six pictures in two rows; returns where each was drawn, and the
+    /// 3-D view's response for the orbit.
+    fn draw_pictures(
+        &self,
+        ui: &mut egui::Ui,
+        p: &Panels,
+    ) -> (Vec<(&'static str, egui::Rect)>, Option<egui::Response>) {
         let avail = ui.available_size();
         let cell = egui::vec2(avail.x / 3.0 - 8.0, avail.y / 2.0 - 8.0);
         let mut drawn: Vec<(&'static str, egui::Rect)> = Vec::new();
         let mut orbit_response = None;
         let composite_aspect = p.composite_size[0] as f32 / p.composite_size[1].max(1) as f32;
+        let textures = &p.textures;
         ui.horizontal(|ui| {
             let (r, _) = Self::picture(
                 ui,
                 "AR composite: replica over the observation, missing surface tinted",
-                p.composite.id(),
+                textures.composite.id(),
                 composite_aspect,
                 cell,
                 egui::Sense::hover(),
@@ -561,7 +614,7 @@ impl App {
             let (r, _) = Self::picture(
                 ui,
                 "environment and its lights",
-                p.environment.id(),
+                textures.environment.id(),
                 2.0,
                 cell,
                 egui::Sense::hover(),
@@ -570,13 +623,17 @@ impl App {
         });
         ui.horizontal(|ui| {
             for (name, title, t) in [
-                ("atlas", "albedo atlas", &p.atlas),
+                ("atlas", "albedo atlas", &textures.atlas),
                 (
                     "uncertainty",
                     "uncertainty σ (log, 1e-4 … 0.1)",
-                    &p.uncertainty,
+                    &textures.uncertainty,
                 ),
-                ("coverage", "coverage: observations per texel", &p.coverage),
+                (
+                    "coverage",
+                    "coverage: observations per texel",
+                    &textures.coverage,
+                ),
             ] {
                 let size = t.resolution();
                 let (r, _) = Self::picture(
@@ -590,95 +647,53 @@ impl App {
                 drawn.push((name, r));
             }
         });
-        let at = |rect: egui::Rect, uv: [f32; 2]| {
-            rect.min + egui::vec2(uv[0] * rect.width(), uv[1] * rect.height())
-        };
-        for (name, rect) in &drawn {
-            // Marks stay inside their panel.
-            let painter = ui.painter_at(*rect);
-            match *name {
-                "environment" => {
-                    for (uv, share) in &p.lights {
-                        painter.circle_stroke(
-                            at(*rect, *uv),
-                            2.0 + 8.0 * share.sqrt(),
-                            egui::Stroke::new(1.5, colour(images::LIGHT_MARKER)),
-                        );
-                    }
+        (drawn, orbit_response)
+    }
+
+    /// On the 3-D view: the current camera, and a ring where the next
+    /// view's axis leaves the object with an arrow to it.
+    fn mark_object(&self, painter: &egui::Painter, rect: egui::Rect, p: &Panels) {
+        let object = self.object.as_ref().expect("object view exists");
+        let (centre, radius) = (object.centre, object.radius);
+        let cam = centre + p.camera_direction * p.camera_distance.max(radius * 1.1);
+        if let Some(uv) = panel_point(self.clip_from_local, centre, cam) {
+            painter.circle_filled(at(rect, uv), 6.0, colour(MARK_CAMERA));
+        }
+        if let Some(n) = p.next {
+            // No arrow where the next view faces us.
+            let from = panel_point(self.clip_from_local, centre, centre);
+            let to = panel_point(
+                self.clip_from_local,
+                centre,
+                centre + n.direction_world * radius,
+            );
+            let stroke = egui::Stroke::new(3.0, colour(MARK_NEXT));
+            if let (Some(a), Some(b)) = (from, to) {
+                let (a, b) = (at(rect, a), at(rect, b));
+                painter.circle_stroke(b, 9.0, stroke);
+                if (b - a).length() > 20.0 {
+                    painter.arrow(a, (b - a) * 0.9, stroke);
                 }
-                "composite" => {
-                    let stroke = egui::Stroke::new(3.0, colour(MARK_NEXT));
-                    let c = rect.center();
-                    match p.next_in_image {
-                        Some(NextInImage::Point(uv)) => {
-                            let q = at(*rect, uv);
-                            painter.arrow(c, q - c, stroke);
-                        }
-                        Some(NextInImage::Direction(d)) => {
-                            let len = 0.35 * rect.width().min(rect.height());
-                            painter.arrow(c, egui::vec2(d[0], d[1]) * len, stroke);
-                        }
-                        None => {}
-                    }
-                }
-                "object" => {
-                    let object = self.object.as_ref().expect("object view exists");
-                    let (centre, radius) = (object.centre, object.radius);
-                    let cam = centre + p.camera_direction * p.camera_distance.max(radius * 1.1);
-                    if let Some(uv) = panel_point(self.clip_from_local, centre, cam) {
-                        painter.circle_filled(at(*rect, uv), 6.0, colour(MARK_CAMERA));
-                    }
-                    if let Some(n) = p.next {
-                        // A ring where the next view's axis leaves the
-                        // object, and an arrow to it unless it faces us.
-                        let from = panel_point(self.clip_from_local, centre, centre);
-                        let to = panel_point(
-                            self.clip_from_local,
-                            centre,
-                            centre + n.direction_world * radius,
-                        );
-                        let stroke = egui::Stroke::new(3.0, colour(MARK_NEXT));
-                        if let (Some(a), Some(b)) = (from, to) {
-                            let (a, b) = (at(*rect, a), at(*rect, b));
-                            painter.circle_stroke(b, 9.0, stroke);
-                            if (b - a).length() > 20.0 {
-                                painter.arrow(a, (b - a) * 0.9, stroke);
-                            }
-                        }
-                    }
-                }
-                _ => {}
             }
         }
-        for (name, rect) in drawn {
-            self.layout.insert(name, rect * ppp);
+    }
+
+    /// Drag orbits the 3-D view and scroll zooms it.
+    fn orbit_input(&mut self, ui: &egui::Ui, resp: &egui::Response) {
+        let Some(orbit) = self.orbit.as_mut() else {
+            return;
+        };
+        let d = resp.drag_delta();
+        if d != egui::Vec2::ZERO {
+            orbit.drag(d.x as f64, d.y as f64, resp.rect.width() as f64);
+            self.object_dirty = true;
         }
-        if let (Some(resp), Some(orbit)) = (orbit_response, self.orbit.as_mut()) {
-            let d = resp.drag_delta();
-            if d != egui::Vec2::ZERO {
-                orbit.drag(d.x as f64, d.y as f64, resp.rect.width() as f64);
+        if resp.hovered() {
+            let scroll = ui.ctx().input(|i| i.smooth_scroll_delta.y);
+            if scroll != 0.0 {
+                orbit.zoom(scroll as f64);
                 self.object_dirty = true;
             }
-            if resp.hovered() {
-                let scroll = ui.ctx().input(|i| i.smooth_scroll_delta.y);
-                if scroll != 0.0 {
-                    orbit.zoom(scroll as f64);
-                    self.object_dirty = true;
-                }
-            }
-        }
-        if self.object_dirty
-            && let (Some(object), Some(orbit), Some(r)) =
-                (self.object.as_ref(), self.orbit.as_ref(), render)
-        {
-            self.clip_from_local = object.render(
-                r.device,
-                r.queue,
-                orbit,
-                if self.shading { 1.0 } else { 0.0 },
-            );
-            self.object_dirty = false;
-            ui.ctx().request_repaint();
         }
     }
 
@@ -845,6 +860,64 @@ mod egui_wgpu_state {
     pub struct State<'a> {
         pub device: &'a eframe::wgpu::Device,
         pub queue: &'a eframe::wgpu::Queue,
+    }
+}
+
+/// `uv` in [0, 1]² of `rect` as a point on the screen.
+fn at(rect: egui::Rect, uv: [f32; 2]) -> egui::Pos2 {
+    rect.min + egui::vec2(uv[0] * rect.width(), uv[1] * rect.height())
+}
+
+/// On the environment: a ring per light, larger for a larger share.
+fn mark_lights(painter: &egui::Painter, rect: egui::Rect, lights: &[([f32; 2], f32)]) {
+    for (uv, share) in lights {
+        painter.circle_stroke(
+            at(rect, *uv),
+            2.0 + 8.0 * share.sqrt(),
+            egui::Stroke::new(1.5, colour(images::LIGHT_MARKER)),
+        );
+    }
+}
+
+/// On the composite: an arrow from the centre to the next view's camera,
+/// or towards it when it is outside the image.
+fn mark_next_in_composite(painter: &egui::Painter, rect: egui::Rect, next: Option<NextInImage>) {
+    let stroke = egui::Stroke::new(3.0, colour(MARK_NEXT));
+    let c = rect.center();
+    match next {
+        Some(NextInImage::Point(uv)) => {
+            let q = at(rect, uv);
+            painter.arrow(c, q - c, stroke);
+        }
+        Some(NextInImage::Direction(d)) => {
+            let len = 0.35 * rect.width().min(rect.height());
+            painter.arrow(c, egui::vec2(d[0], d[1]) * len, stroke);
+        }
+        None => {}
+    }
+}
+
+/// Where `target` (world) lies in the snapshot's observation image.
+fn next_in_image(f: &ViewFrame, target: DVec3) -> NextInImage {
+    let in_camera = f.world_from_camera.inverse().transform_point3(target);
+    match f.camera.project(in_camera) {
+        Some(p)
+            if in_camera.z < 0.0
+                && p.x >= 0.0
+                && p.y >= 0.0
+                && p.x < f.camera.width as f64
+                && p.y < f.camera.height as f64 =>
+        {
+            NextInImage::Point([
+                (p.x / f.camera.width as f64) as f32,
+                (p.y / f.camera.height as f64) as f32,
+            ])
+        }
+        _ => {
+            // Camera axes: x right, y up; the image's y is down.
+            let d = DVec2::new(in_camera.x, -in_camera.y).normalize_or(DVec2::X);
+            NextInImage::Direction([d.x as f32, d.y as f32])
+        }
     }
 }
 
