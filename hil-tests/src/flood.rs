@@ -104,120 +104,151 @@ impl Flood {
         );
         let counts = Arc::new(FloodCounts::default());
         let stop = Arc::new(AtomicBool::new(false));
-        let end = Instant::now() + o.duration;
-        let over = {
-            let stop = stop.clone();
-            move || stop.load(Ordering::SeqCst) || Instant::now() >= end
+        let attack = Attack {
+            address: o.address,
+            counts: counts.clone(),
+            stop: stop.clone(),
+            end: Instant::now() + o.duration,
+            pause: o.pause,
         };
         let mut threads = Vec::new();
-        // Silent clients, each slot reopened when the host drops it.
         for _ in 0..o.silent {
-            let (c, over, a) = (counts.clone(), over.clone(), o.address);
-            threads.push(std::thread::spawn(move || {
-                while !over() {
-                    let Ok(mut s) = TcpStream::connect(a) else {
-                        std::thread::sleep(Duration::from_millis(50));
-                        continue;
-                    };
-                    c.silent_opened.fetch_add(1, Ordering::SeqCst);
-                    while !over() {
-                        if wait_closed(&mut s, Instant::now() + Duration::from_millis(200)) {
-                            c.closed_by_host.fetch_add(1, Ordering::SeqCst);
-                            break;
-                        }
-                    }
-                }
-            }));
+            let a = attack.clone();
+            threads.push(std::thread::spawn(move || a.silent()));
         }
-        // Noise: random bytes, zeros among them (frame delimiters).
-        {
-            let (c, over, a, pause) = (counts.clone(), over.clone(), o.address, o.pause);
-            let mut x = o.seed | 1;
-            threads.push(std::thread::spawn(move || {
-                while !over() {
-                    if let Ok(mut s) = TcpStream::connect(a) {
-                        c.noise_connections.fetch_add(1, Ordering::SeqCst);
-                        let n = 1 + (xorshift(&mut x) % (64 << 10)) as usize;
-                        let bytes: Vec<u8> = (0..n)
-                            .map(|_| match xorshift(&mut x) % 16 {
-                                0 => 0,
-                                _ => (x >> 32) as u8,
-                            })
-                            .collect();
-                        if s.write_all(&bytes).is_ok() {
-                            c.noise_bytes.fetch_add(n as u64, Ordering::SeqCst);
-                        }
-                        if wait_closed(&mut s, Instant::now() + Duration::from_secs(6)) {
-                            c.closed_by_host.fetch_add(1, Ordering::SeqCst);
-                        }
-                    }
-                    std::thread::sleep(pause);
-                }
-            }));
-        }
-        // The right protocol, the wrong key.
-        {
-            let (c, over, a, pause) = (counts.clone(), over.clone(), o.address, o.pause);
-            threads.push(std::thread::spawn(move || {
-                while !over() {
-                    if let (Ok(mut s), Ok(key)) = (TcpStream::connect(a), LinkKey::generate())
-                        && let Ok((_, init)) = Initiator::start(&key)
-                    {
-                        c.wrong_key_handshakes.fetch_add(1, Ordering::SeqCst);
-                        let _ = s.write_all(&[0]).and_then(|()| s.write_all(&init));
-                        if wait_closed(&mut s, Instant::now() + Duration::from_secs(6)) {
-                            c.closed_by_host.fetch_add(1, Ordering::SeqCst);
-                        }
-                    }
-                    std::thread::sleep(pause);
-                }
-            }));
-        }
-        // Another agent's hello, counters and goodbye, in plaintext.
-        {
-            let (c, over, a, pause) = (counts.clone(), over.clone(), o.address, o.pause);
-            let mut x = o.seed.rotate_left(17) | 1;
-            threads.push(std::thread::spawn(move || {
-                while !over() {
-                    if let Ok(mut s) = TcpStream::connect(a) {
-                        c.stranger_hellos.fetch_add(1, Ordering::SeqCst);
-                        let mut bytes = vec![0u8];
-                        let seq = xorshift(&mut x) as u32;
-                        for (i, m) in [
-                            Message::HelloV2(HelloV2 {
-                                protocol_version: PROTOCOL_VERSION,
-                                agent_name: "stranger\u{1b}[2J".into(),
-                                capabilities: Default::default(),
-                                max_frame_bytes: 1 << 20,
-                                session_id: Some(xorshift(&mut x)),
-                            }),
-                            Message::LinkStatsV1(LinkStatsV1 {
-                                observation_frames_dropped: u64::MAX,
-                                ..Default::default()
-                            }),
-                            Message::ByeV1,
-                        ]
-                        .into_iter()
-                        .enumerate()
-                        {
-                            bytes.extend(encode_envelope(&Envelope::new(
-                                seq.wrapping_add(i as u32 * 1_000_000),
-                                m,
-                            )));
-                        }
-                        let _ = s.write_all(&bytes);
-                        if wait_closed(&mut s, Instant::now() + Duration::from_secs(6)) {
-                            c.closed_by_host.fetch_add(1, Ordering::SeqCst);
-                        }
-                    }
-                    std::thread::sleep(pause);
-                }
-            }));
-        }
+        let (a, seed) = (attack.clone(), o.seed | 1);
+        threads.push(std::thread::spawn(move || a.noise(seed)));
+        let a = attack.clone();
+        threads.push(std::thread::spawn(move || a.wrong_key()));
+        let (a, seed) = (attack, o.seed.rotate_left(17) | 1);
+        threads.push(std::thread::spawn(move || a.stranger(seed)));
         Self {
             counts,
             stop,
             threads,
         }
     }
+}
+
+/// What each attacker thread shares: where, what it tallies, when to stop.
+#[derive(Clone)]
+struct Attack {
+    address: SocketAddr,
+    counts: Arc<FloodCounts>,
+    stop: Arc<AtomicBool>,
+    end: Instant,
+    /// Between one connection and the next.
+    pause: Duration,
+}
+
+impl Attack {
+    fn over(&self) -> bool {
+        self.stop.load(Ordering::SeqCst) || Instant::now() >= self.end
+    }
+
+    /// Waits up to 6 s for the host to close `s`, and counts it if it does.
+    fn await_close(&self, s: &mut TcpStream) {
+        if wait_closed(s, Instant::now() + Duration::from_secs(6)) {
+            self.counts.closed_by_host.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+
+    /// A silent client: a connection held open without a byte, reopened
+    /// when the host drops it.
+    fn silent(&self) {
+        let c = &self.counts;
+        while !self.over() {
+            let Ok(mut s) = TcpStream::connect(self.address) else {
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
+            };
+            c.silent_opened.fetch_add(1, Ordering::SeqCst);
+            while !self.over() {
+                if wait_closed(&mut s, Instant::now() + Duration::from_millis(200)) {
+                    c.closed_by_host.fetch_add(1, Ordering::SeqCst);
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Noise: random bytes, zeros among them (frame delimiters).
+    fn noise(&self, mut x: u64) {
+        let c = &self.counts;
+        while !self.over() {
+            if let Ok(mut s) = TcpStream::connect(self.address) {
+                c.noise_connections.fetch_add(1, Ordering::SeqCst);
+                let n = 1 + (xorshift(&mut x) % (64 << 10)) as usize;
+                let bytes: Vec<u8> = (0..n)
+                    .map(|_| match xorshift(&mut x) % 16 {
+                        0 => 0,
+                        _ => (x >> 32) as u8,
+                    })
+                    .collect();
+                if s.write_all(&bytes).is_ok() {
+                    c.noise_bytes.fetch_add(n as u64, Ordering::SeqCst);
+                }
+                self.await_close(&mut s);
+            }
+            std::thread::sleep(self.pause);
+        }
+    }
+
+    /// The right protocol, the wrong key.
+    fn wrong_key(&self) {
+        while !self.over() {
+            if let (Ok(mut s), Ok(key)) = (TcpStream::connect(self.address), LinkKey::generate())
+                && let Ok((_, init)) = Initiator::start(&key)
+            {
+                self.counts
+                    .wrong_key_handshakes
+                    .fetch_add(1, Ordering::SeqCst);
+                let _ = s.write_all(&[0]).and_then(|()| s.write_all(&init));
+                self.await_close(&mut s);
+            }
+            std::thread::sleep(self.pause);
+        }
+    }
+
+    /// Another agent's hello, counters and goodbye, in plaintext.
+    fn stranger(&self, mut x: u64) {
+        while !self.over() {
+            if let Ok(mut s) = TcpStream::connect(self.address) {
+                self.counts.stranger_hellos.fetch_add(1, Ordering::SeqCst);
+                let _ = s.write_all(&stranger_messages(&mut x));
+                self.await_close(&mut s);
+            }
+            std::thread::sleep(self.pause);
+        }
+    }
+}
+
+/// A stranger's framed stream: a hello with a terminal escape in its name,
+/// impossible counters and a goodbye, at a random sequence number.
+fn stranger_messages(x: &mut u64) -> Vec<u8> {
+    let mut bytes = vec![0u8];
+    let seq = xorshift(x) as u32;
+    for (i, m) in [
+        Message::HelloV2(HelloV2 {
+            protocol_version: PROTOCOL_VERSION,
+            agent_name: "stranger\u{1b}[2J".into(),
+            capabilities: Default::default(),
+            max_frame_bytes: 1 << 20,
+            session_id: Some(xorshift(x)),
+        }),
+        Message::LinkStatsV1(LinkStatsV1 {
+            observation_frames_dropped: u64::MAX,
+            ..Default::default()
+        }),
+        Message::ByeV1,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        bytes.extend(encode_envelope(&Envelope::new(
+            seq.wrapping_add(i as u32 * 1_000_000),
+            m,
+        )));
+    }
+    bytes
 }

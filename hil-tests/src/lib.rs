@@ -490,112 +490,47 @@ impl PtyLine {
 
     pub fn start_faulty(faults: PtyFaults) -> Self {
         use serialport::SerialPort as _;
-        use std::io::Write as _;
-        use std::sync::atomic::Ordering;
-        let (mut agent_master, mut agent_slave, agent_pty_path) = agent_pty();
+        let (agent_master, agent_slave, agent_pty_path) = agent_pty();
         let (mut host_master, host_slave) = serialport::TTYPort::pair().expect("a pty");
         host_master
             .set_timeout(std::time::Duration::from_secs(30))
             .unwrap();
         // Unpluggable: the agent opens a link that is removed and remade.
-        let link_dir = faults.unplug_after_bytes.map(|_| {
-            static LINES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-            let d = std::env::temp_dir().join(format!(
-                "rhocap-pty-{}-{}",
-                std::process::id(),
-                LINES.fetch_add(1, Ordering::SeqCst)
-            ));
-            std::fs::create_dir_all(&d).expect("a temporary folder");
-            d
-        });
+        let link_dir = faults.unplug_after_bytes.map(|_| unplug_dir());
         let device = link_dir.as_ref().map(|d| d.join("ttyRHOCAP0"));
         if let Some(device) = &device {
             std::os::unix::fs::symlink(&agent_pty_path, device).expect("a link to the pty");
         }
         let damaged = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let unplugged = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let (count, unplugs) = (damaged.clone(), unplugged.clone());
         let mut damage = faults.damage_at.clone();
         damage.sort_unstable();
         let mut damage = damage.into_iter();
-        let mut next_damage = damage.next();
-        let mut unplug_at = faults.unplug_after_bytes;
-        let relay_device = device.clone();
         // The way back (host → agent), for the handshake of an encrypted
         // link: undamaged, unthrottled, to whichever agent end is plugged in.
         let agent_back = std::sync::Arc::new(std::sync::Mutex::new(agent_master.try_clone().ok()));
         {
             let agent_back = agent_back.clone();
-            let mut host_in = host_master
+            let host_in = host_master
                 .try_clone_native()
                 .expect("a copy of the pty master");
-            std::thread::spawn(move || {
-                let mut buf = vec![0u8; 4 << 10];
-                loop {
-                    let k = match relay_read(&mut host_in, &mut buf) {
-                        None => break,
-                        Some(0) => continue,
-                        Some(k) => k,
-                    };
-                    if let Some(a) = agent_back.lock().unwrap().as_mut() {
-                        let _ = a.write_all(&buf[..k]);
-                    }
-                }
-            });
+            std::thread::spawn(move || relay_back(host_in, &agent_back));
         }
-        std::thread::spawn(move || {
-            let mut buf = vec![0u8; 16 << 10];
-            let mut offset = 0usize;
-            let t0 = std::time::Instant::now();
-            loop {
-                if let Some(rate) = faults.bytes_per_sec {
-                    let due = std::time::Duration::from_secs_f64(offset as f64 / rate);
-                    if let Some(wait) = due.checked_sub(t0.elapsed()) {
-                        std::thread::sleep(wait);
-                    }
-                }
-                let want = match unplug_at {
-                    Some(at) => buf.len().min(at - offset).max(1),
-                    None => buf.len(),
-                };
-                let mut k = match relay_read(&mut agent_master, &mut buf[..want]) {
-                    None => break,
-                    Some(0) => continue,
-                    Some(k) => k,
-                };
-                if let Some(at) = unplug_at {
-                    k = k.min(at - offset);
-                }
-                // A damaged byte never becomes or replaces a frame delimiter
-                // (0x00), so each costs exactly the frame it is in.
-                for (j, b) in buf[..k].iter_mut().enumerate() {
-                    if next_damage.is_some_and(|d| offset + j >= d) && *b != 0 {
-                        *b = if *b == 0x55 { 0xaa } else { 0x55 };
-                        count.fetch_add(1, Ordering::SeqCst);
-                        next_damage = damage.next();
-                    }
-                }
-                offset += k;
-                if host_master.write_all(&buf[..k]).is_err() {
-                    break;
-                }
-                if unplug_at == Some(offset) {
-                    unplug_at = None;
-                    let device = relay_device.as_ref().expect("an unpluggable line");
-                    // Both ends closed: the agent's next write fails, and
-                    // what it had written but the relay not read is gone.
-                    let (master, slave, path) = agent_pty();
-                    *agent_back.lock().unwrap() = master.try_clone().ok();
-                    drop(std::mem::replace(&mut agent_master, master));
-                    drop(std::mem::replace(&mut agent_slave, slave));
-                    let _ = std::fs::remove_file(device);
-                    std::thread::sleep(faults.unplugged_for);
-                    std::os::unix::fs::symlink(&path, device).expect("a link to the new pty");
-                    unplugs.fetch_add(1, Ordering::SeqCst);
-                }
-            }
-            drop(agent_slave);
-        });
+        let relay = Relay {
+            agent_master,
+            agent_slave,
+            host_master,
+            agent_back,
+            next_damage: damage.next(),
+            damage,
+            unplug_at: faults.unplug_after_bytes,
+            bytes_per_sec: faults.bytes_per_sec,
+            unplugged_for: faults.unplugged_for,
+            device: device.clone(),
+            damaged: damaged.clone(),
+            unplugged: unplugged.clone(),
+        };
+        std::thread::spawn(move || relay.run());
         Self {
             agent_path: device
                 .map(|d| d.to_string_lossy().into_owned())
@@ -606,5 +541,127 @@ impl PtyLine {
             _host_slave: host_slave,
             link_dir,
         }
+    }
+}
+
+/// A fresh temporary folder for an unpluggable line's device link.
+fn unplug_dir() -> PathBuf {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    static LINES: AtomicUsize = AtomicUsize::new(0);
+    let d = std::env::temp_dir().join(format!(
+        "rhocap-pty-{}-{}",
+        std::process::id(),
+        LINES.fetch_add(1, Ordering::SeqCst)
+    ));
+    std::fs::create_dir_all(&d).expect("a temporary folder");
+    d
+}
+
+/// The agent's end as the way back writes to it: the master plugged in now
+/// (swapped on an unplug), if it could be copied.
+type AgentEnd = std::sync::Arc<std::sync::Mutex<Option<std::fs::File>>>;
+
+/// The way back (host → agent): every byte the host writes, as it is.
+fn relay_back(mut host_in: serialport::TTYPort, agent_back: &AgentEnd) {
+    use std::io::Write as _;
+    let mut buf = vec![0u8; 4 << 10];
+    loop {
+        let k = match relay_read(&mut host_in, &mut buf) {
+            None => break,
+            Some(0) => continue,
+            Some(k) => k,
+        };
+        if let Some(a) = agent_back.lock().unwrap().as_mut() {
+            let _ = a.write_all(&buf[..k]);
+        }
+    }
+}
+
+/// The way from the agent to the host, and the faults on it.
+struct Relay {
+    agent_master: std::fs::File,
+    agent_slave: serialport::TTYPort,
+    host_master: serialport::TTYPort,
+    agent_back: AgentEnd,
+    /// The stream offsets still to damage, in order, and the next of them.
+    damage: std::vec::IntoIter<usize>,
+    next_damage: Option<usize>,
+    unplug_at: Option<usize>,
+    bytes_per_sec: Option<f64>,
+    unplugged_for: std::time::Duration,
+    /// The agent's device link (an unpluggable line).
+    device: Option<PathBuf>,
+    damaged: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    unplugged: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Relay {
+    /// Carries the agent's bytes until either end closes.
+    fn run(mut self) {
+        use std::io::Write as _;
+        let mut buf = vec![0u8; 16 << 10];
+        let mut offset = 0usize;
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(rate) = self.bytes_per_sec {
+                let due = std::time::Duration::from_secs_f64(offset as f64 / rate);
+                if let Some(wait) = due.checked_sub(t0.elapsed()) {
+                    std::thread::sleep(wait);
+                }
+            }
+            let want = match self.unplug_at {
+                Some(at) => buf.len().min(at - offset).max(1),
+                None => buf.len(),
+            };
+            let mut k = match relay_read(&mut self.agent_master, &mut buf[..want]) {
+                None => break,
+                Some(0) => continue,
+                Some(k) => k,
+            };
+            if let Some(at) = self.unplug_at {
+                k = k.min(at - offset);
+            }
+            self.damage_bytes(&mut buf[..k], offset);
+            offset += k;
+            if self.host_master.write_all(&buf[..k]).is_err() {
+                break;
+            }
+            if self.unplug_at == Some(offset) {
+                self.unplug_at = None;
+                self.unplug();
+            }
+        }
+        drop(self.agent_slave);
+    }
+
+    /// Inverts the bytes due for damage in `bytes`, which start at stream
+    /// offset `offset`. A damaged byte never becomes or replaces a frame
+    /// delimiter (0x00), so each costs exactly the frame it is in.
+    fn damage_bytes(&mut self, bytes: &mut [u8], offset: usize) {
+        use std::sync::atomic::Ordering;
+        for (j, b) in bytes.iter_mut().enumerate() {
+            if self.next_damage.is_some_and(|d| offset + j >= d) && *b != 0 {
+                *b = if *b == 0x55 { 0xaa } else { 0x55 };
+                self.damaged.fetch_add(1, Ordering::SeqCst);
+                self.next_damage = self.damage.next();
+            }
+        }
+    }
+
+    /// Pulls the agent's end out and, after `unplugged_for`, plugs a new
+    /// PTY in at the same device path.
+    fn unplug(&mut self) {
+        use std::sync::atomic::Ordering;
+        let device = self.device.as_ref().expect("an unpluggable line");
+        // Both ends closed: the agent's next write fails, and what it had
+        // written but the relay not read is gone.
+        let (master, slave, path) = agent_pty();
+        *self.agent_back.lock().unwrap() = master.try_clone().ok();
+        drop(std::mem::replace(&mut self.agent_master, master));
+        drop(std::mem::replace(&mut self.agent_slave, slave));
+        let _ = std::fs::remove_file(device);
+        std::thread::sleep(self.unplugged_for);
+        std::os::unix::fs::symlink(&path, device).expect("a link to the new pty");
+        self.unplugged.fetch_add(1, Ordering::SeqCst);
     }
 }

@@ -3,8 +3,9 @@
 //! the CPU reference, and print the error tables.
 
 use crate::synth::{SceneKind, SynthOptions, data_dir, synthesize};
-use rhocap_host::eval::{format_metrics, format_patch_table};
-use rhocap_host::ingest::capture::read_capture;
+use rhocap_host::eval::{PatchRow, format_metrics, format_patch_table};
+use rhocap_host::ingest::capture::{Capture, read_capture};
+use rhocap_host::output::report::Report;
 use rhocap_host::pipeline::{Backend, Quiet, RunOptions, reconstruct_capture};
 use rhocap_host::recon::Settings;
 use std::path::PathBuf;
@@ -26,8 +27,28 @@ pub struct DemoArgs {
 const AUTO_TOLERANCE: f64 = 0.01;
 
 pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
+    let scenes = demo_scenes();
+    // The GPU backend joins where an adapter exists.
+    let (backends, adapter) = match rhocap_host::recon::gpu::GpuContext::new() {
+        Ok(ctx) => (vec![Backend::Cpu, Backend::Gpu], ctx.adapter_name()),
+        Err(e) => {
+            eprintln!("{e}");
+            (vec![Backend::Cpu], "no adapter".to_string())
+        }
+    };
+    let mut tables = Tables::default();
+    for (name, scene, envmap) in scenes {
+        run_scene(args, &name, scene, envmap, &backends, &mut tables)?;
+    }
+    print_tables(args, &adapter, &tables);
+    Ok(())
+}
+
+/// The scenes and their names: the convex and concave objects under their
+/// default maps, the checker under three lightings.
+fn demo_scenes() -> Vec<(String, SceneKind, Option<PathBuf>)> {
     let envmaps = data_dir().join("envmaps");
-    let runs: Vec<(String, SceneKind, Option<PathBuf>)> = vec![
+    vec![
         ("convex".into(), SceneKind::Convex, None),
         ("concave".into(), SceneKind::Concave, None),
         (
@@ -45,115 +66,146 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             SceneKind::Checker,
             Some(envmaps.join("pmndrs_lab.exr")),
         ),
-    ];
-    // The GPU backend joins where an adapter exists.
-    let (backends, adapter) = match rhocap_host::recon::gpu::GpuContext::new() {
-        Ok(ctx) => (vec![Backend::Cpu, Backend::Gpu], ctx.adapter_name()),
-        Err(e) => {
-            eprintln!("{e}");
-            (vec![Backend::Cpu], "no adapter".to_string())
-        }
+    ]
+}
+
+/// What the demo prints at the end, gathered over the scenes.
+#[derive(Default)]
+struct Tables {
+    /// An error line per reconstruction against ground truth.
+    lines: Vec<String>,
+    /// The CPU reference's patch rows per checker lighting.
+    patches: Vec<(String, Vec<PatchRow>)>,
+}
+
+/// Synthesizes one scene and reconstructs it with each backend and with
+/// the automatic model choice.
+fn run_scene(
+    args: &DemoArgs,
+    name: &str,
+    scene: SceneKind,
+    envmap: Option<PathBuf>,
+    backends: &[Backend],
+    tables: &mut Tables,
+) -> anyhow::Result<()> {
+    let capture_dir = args.out.join(name).join("capture");
+    eprintln!("{name}: synthesizing {} frames …", args.frames);
+    let opts = SynthOptions {
+        envmap,
+        atlas_size: args.atlas_size,
+        frames: args.frames,
+        ..SynthOptions::new(scene)
     };
-    let mut lines = Vec::new();
-    let mut tables = Vec::new();
-    for (name, scene, envmap) in runs {
-        let capture_dir = args.out.join(&name).join("capture");
-        eprintln!("{name}: synthesizing {} frames …", args.frames);
-        let opts = SynthOptions {
-            envmap,
-            atlas_size: args.atlas_size,
-            frames: args.frames,
-            ..SynthOptions::new(scene)
-        };
-        let s = synthesize(&opts, &capture_dir)?;
-        eprintln!(
-            "{name}: synthesized in {:.1} s; reconstructing …",
-            s.seconds
-        );
-        let capture = read_capture(&capture_dir)?;
-        // Each backend with the paper's model, then the automatic choice
-        // of lighting model (the command line's default).
-        let mut configs: Vec<(Option<Backend>, Settings)> = backends
-            .iter()
-            .map(|&b| (Some(b), Settings::default()))
-            .collect();
-        configs.push((
-            None,
-            Settings {
-                tolerance: Some(AUTO_TOLERANCE),
-                ..Settings::default()
-            },
-        ));
-        for (requested, settings) in configs {
-            let run = RunOptions {
-                backend: requested,
-                atlas_size: None,
-                settings,
-                max_frames: None,
-                replica: true,
-            };
-            let outcome = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false))?;
-            let backend = outcome.report.backend;
-            let tag = match (requested, backend) {
-                (None, _) => "auto",
-                (_, Backend::Cpu) => "cpu",
-                (_, Backend::Gpu) => "gpu",
-            };
-            rhocap_host::output::write_outcome(
-                &args.out.join(&name).join(format!("reconstruction-{tag}")),
-                &outcome,
-            )?;
-            let r = &outcome.report;
-            eprintln!(
-                "{name} ({tag}): {:.0} ms/frame",
-                r.mean_frame_millis.reconstruct
-            );
-            let label = match r.lighting_choices.last() {
-                Some(c) if tag == "auto" => format!(
-                    "{name} (auto: {} {}{})",
-                    match c.backend {
-                        Backend::Cpu => "cpu",
-                        Backend::Gpu => "gpu",
-                    },
-                    c.model,
-                    if c.bounces > 0 {
-                        format!(" + {} bounces", c.bounces)
-                    } else {
-                        String::new()
-                    }
-                ),
-                _ => format!("{name} ({tag})"),
-            };
-            if let Some(m) = &r.error {
-                lines.push(format!(
-                    "{}  {:6.1} ms/frame",
-                    format_metrics(&label, m),
-                    r.mean_frame_millis.reconstruct
-                ));
-            }
-            if let (Some(rows), "cpu") = (&r.patches, tag) {
-                tables.push((
-                    name.trim_start_matches("checker-").to_string(),
-                    rows.clone(),
-                ));
-            }
-        }
+    let s = synthesize(&opts, &capture_dir)?;
+    eprintln!(
+        "{name}: synthesized in {:.1} s; reconstructing …",
+        s.seconds
+    );
+    let capture = read_capture(&capture_dir)?;
+    // Each backend with the paper's model, then the automatic choice
+    // of lighting model (the command line's default).
+    let mut configs: Vec<(Option<Backend>, Settings)> = backends
+        .iter()
+        .map(|&b| (Some(b), Settings::default()))
+        .collect();
+    configs.push((
+        None,
+        Settings {
+            tolerance: Some(AUTO_TOLERANCE),
+            ..Settings::default()
+        },
+    ));
+    for (requested, settings) in configs {
+        reconstruct(args, name, &capture, requested, settings, tables)?;
     }
+    Ok(())
+}
+
+/// One reconstruction of a scene's capture: written beside it, timed on
+/// stderr, its errors added to the tables.
+fn reconstruct(
+    args: &DemoArgs,
+    name: &str,
+    capture: &Capture,
+    requested: Option<Backend>,
+    settings: Settings,
+    tables: &mut Tables,
+) -> anyhow::Result<()> {
+    let run = RunOptions {
+        backend: requested,
+        atlas_size: None,
+        settings,
+        max_frames: None,
+        replica: true,
+    };
+    let outcome = reconstruct_capture(capture, &run, &mut Quiet, &AtomicBool::new(false))?;
+    let tag = match (requested, outcome.report.backend) {
+        (None, _) => "auto",
+        (_, Backend::Cpu) => "cpu",
+        (_, Backend::Gpu) => "gpu",
+    };
+    rhocap_host::output::write_outcome(
+        &args.out.join(name).join(format!("reconstruction-{tag}")),
+        &outcome,
+    )?;
+    let r = &outcome.report;
+    eprintln!(
+        "{name} ({tag}): {:.0} ms/frame",
+        r.mean_frame_millis.reconstruct
+    );
+    let label = label(name, tag, r);
+    if let Some(m) = &r.error {
+        tables.lines.push(format!(
+            "{}  {:6.1} ms/frame",
+            format_metrics(&label, m),
+            r.mean_frame_millis.reconstruct
+        ));
+    }
+    if let (Some(rows), "cpu") = (&r.patches, tag) {
+        tables.patches.push((
+            name.trim_start_matches("checker-").to_string(),
+            rows.clone(),
+        ));
+    }
+    Ok(())
+}
+
+/// A row's name: the scene and backend, and for the automatic choice the
+/// model it settled on last.
+fn label(name: &str, tag: &str, r: &Report) -> String {
+    match r.lighting_choices.last() {
+        Some(c) if tag == "auto" => format!(
+            "{name} (auto: {} {}{})",
+            match c.backend {
+                Backend::Cpu => "cpu",
+                Backend::Gpu => "gpu",
+            },
+            c.model,
+            if c.bounces > 0 {
+                format!(" + {} bounces", c.bounces)
+            } else {
+                String::new()
+            }
+        ),
+        _ => format!("{name} ({tag})"),
+    }
+}
+
+fn print_tables(args: &DemoArgs, adapter: &str, tables: &Tables) {
     println!(
         "\nAlbedo error against ground truth ({} lights, {}² atlas; cpu = the reference, gpu = wgpu on {adapter}; auto = the lighting model chosen for the scene within {AUTO_TOLERANCE}):",
         Settings::default().lights,
         args.atlas_size
     );
-    for l in &lines {
+    for l in &tables.lines {
         println!("  {l}");
     }
-    if !tables.is_empty() {
+    if !tables.patches.is_empty() {
         println!("\nColour checker, truth and estimate per lighting (R G B, %):");
-        print!("{}", format_patch_table(&tables));
+        print!("{}", format_patch_table(&tables.patches));
     }
     println!(
         "\nOutputs: {}/<scene>/{{capture,reconstruction-cpu,reconstruction-gpu,reconstruction-auto}}/ (albedo.exr, uncertainty.exr, confidence.exr, replica.png, replica.exr, report.json)",
         args.out.display()
     );
-    Ok(())
 }

@@ -204,108 +204,25 @@ fn fuzz_target(name: TargetName, args: &FuzzArgs) -> Result<TargetReport, FuzzEr
     let names = target.counters();
     let salt = name as u64 + 1;
     let mut rng = SmallRng::seed_from_u64(args.seed ^ salt.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-    let mut corpus: Vec<Vec<u8>> = Vec::new();
-    let mut outcomes: HashSet<u64> = HashSet::new();
-    let mut totals = vec![0u64; names.len()];
-    let (mut accepted, mut panics) = (0u64, 0u64);
-    let mut crashes: Vec<(String, Crash)> = Vec::new();
+    let mut campaign = Campaign::new(names.len());
     let start = Instant::now();
     for iteration in 0..args.iterations {
-        let input = if corpus.is_empty() || rng.random_ratio(1, 2) {
-            let mut fresh = target.generate(&mut rng);
-            if rng.random_ratio(1, 4) {
-                target.mutate(&mut rng, &mut fresh, &[]);
-            }
-            fresh
-        } else {
-            let mut input = corpus[rng.random_range(0..corpus.len())].clone();
-            let other = &corpus[rng.random_range(0..corpus.len())];
-            target.mutate(&mut rng, &mut input, other);
-            input
-        };
+        let input = campaign.next_input(target.as_mut(), &mut rng);
         let mut x = Exec::new(names);
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| target.execute(&input, &mut x)));
         match result {
-            Ok(()) => {
-                accepted += u64::from(x.accepted);
-                for (t, c) in totals.iter_mut().zip(&x.counts) {
-                    *t += c;
-                }
-                let mut new = false;
-                for f in &x.features {
-                    if outcomes.len() < OUTCOMES_MAX && outcomes.insert(*f) {
-                        new = true;
-                    }
-                }
-                if new {
-                    if corpus.len() < CORPUS_MAX {
-                        corpus.push(input);
-                    } else {
-                        let i = rng.random_range(0..corpus.len());
-                        corpus[i] = input;
-                    }
-                }
-            }
-            Err(_) => {
-                panics += 1;
-                let message = LAST_PANIC
-                    .lock()
-                    .ok()
-                    .and_then(|mut m| m.take())
-                    .unwrap_or_else(|| "(no message)".to_owned());
-                let sig = signature(&message);
-                if let Some((_, c)) = crashes.iter_mut().find(|(s, _)| *s == sig) {
-                    c.count += 1;
-                    continue;
-                }
-                let file = match &args.crashes {
-                    None => None,
-                    Some(dir) => {
-                        let path = dir.join(format!(
-                            "{}-seed{}-iteration{iteration}.bin",
-                            name.name(),
-                            args.seed
-                        ));
-                        let io = |source| FuzzError::Io {
-                            path: path.clone(),
-                            source,
-                        };
-                        std::fs::create_dir_all(dir).map_err(io)?;
-                        std::fs::write(&path, &input).map_err(io)?;
-                        Some(path)
-                    }
-                };
-                let described = target.describe(&input);
-                eprintln!(
-                    "PANIC in target {} (seed {}, iteration {iteration}): {message}\n  input ({} bytes): {}{}{}{}",
-                    name.name(),
-                    args.seed,
-                    input.len(),
-                    hex(&input[..input.len().min(256)]),
-                    if input.len() > 256 { "…" } else { "" },
-                    if described.is_empty() {
-                        String::new()
-                    } else {
-                        format!("\n  = {described}")
-                    },
-                    file.as_ref()
-                        .map(|p| format!("\n  written to {}", p.display()))
-                        .unwrap_or_default(),
-                );
-                crashes.push((
-                    sig,
-                    Crash {
-                        message,
-                        first_iteration: iteration,
-                        count: 1,
-                        input_hex: hex(&input[..input.len().min(256)]),
-                        input_len: input.len(),
-                        file,
-                    },
-                ));
-            }
+            Ok(()) => campaign.record_run(&x, input, &mut rng),
+            Err(_) => campaign.record_panic(target.as_ref(), name, args, iteration, &input)?,
         }
     }
+    let Campaign {
+        corpus,
+        outcomes,
+        totals,
+        accepted,
+        panics,
+        crashes,
+    } = campaign;
     Ok(TargetReport {
         target: name.name().to_owned(),
         seed: args.seed,
@@ -325,6 +242,150 @@ fn fuzz_target(name: TargetName, args: &FuzzArgs) -> Result<TargetReport, FuzzEr
         note: target.note(),
         vm_hwm_mib: vm_hwm_mib(),
     })
+}
+
+/// One target's campaign so far: the corpus it mutates, the outcomes seen,
+/// the tallies and the distinct panics.
+struct Campaign {
+    corpus: Vec<Vec<u8>>,
+    outcomes: HashSet<u64>,
+    /// Per counter of the target, summed over the inputs that ran.
+    totals: Vec<u64>,
+    accepted: u64,
+    panics: u64,
+    /// By signature, in the order first seen.
+    crashes: Vec<(String, Crash)>,
+}
+
+impl Campaign {
+    fn new(counters: usize) -> Self {
+        Self {
+            corpus: Vec::new(),
+            outcomes: HashSet::new(),
+            totals: vec![0; counters],
+            accepted: 0,
+            panics: 0,
+            crashes: Vec::new(),
+        }
+    }
+
+    /// A fresh input (sometimes mutated) half the time, otherwise a corpus
+    /// entry mutated with another spliced in.
+    fn next_input(&self, target: &mut dyn Target, rng: &mut SmallRng) -> Vec<u8> {
+        let corpus = &self.corpus;
+        if corpus.is_empty() || rng.random_ratio(1, 2) {
+            let mut fresh = target.generate(rng);
+            if rng.random_ratio(1, 4) {
+                target.mutate(rng, &mut fresh, &[]);
+            }
+            fresh
+        } else {
+            let mut input = corpus[rng.random_range(0..corpus.len())].clone();
+            let other = &corpus[rng.random_range(0..corpus.len())];
+            target.mutate(rng, &mut input, other);
+            input
+        }
+    }
+
+    /// Tallies a run that did not panic; its input joins the corpus (or
+    /// replaces a random entry of a full one) when it reached a new outcome.
+    fn record_run(&mut self, x: &Exec, input: Vec<u8>, rng: &mut SmallRng) {
+        self.accepted += u64::from(x.accepted);
+        for (t, c) in self.totals.iter_mut().zip(&x.counts) {
+            *t += c;
+        }
+        let mut new = false;
+        for f in &x.features {
+            if self.outcomes.len() < OUTCOMES_MAX && self.outcomes.insert(*f) {
+                new = true;
+            }
+        }
+        if new {
+            if self.corpus.len() < CORPUS_MAX {
+                self.corpus.push(input);
+            } else {
+                let i = rng.random_range(0..self.corpus.len());
+                self.corpus[i] = input;
+            }
+        }
+    }
+
+    /// Counts a panic; the first of its signature is reported on stderr,
+    /// its input written under `--crashes`, and kept for the report.
+    fn record_panic(
+        &mut self,
+        target: &dyn Target,
+        name: TargetName,
+        args: &FuzzArgs,
+        iteration: u64,
+        input: &[u8],
+    ) -> Result<(), FuzzError> {
+        self.panics += 1;
+        let message = LAST_PANIC
+            .lock()
+            .ok()
+            .and_then(|mut m| m.take())
+            .unwrap_or_else(|| "(no message)".to_owned());
+        let sig = signature(&message);
+        if let Some((_, c)) = self.crashes.iter_mut().find(|(s, _)| *s == sig) {
+            c.count += 1;
+            return Ok(());
+        }
+        let file = match &args.crashes {
+            None => None,
+            Some(dir) => Some(write_crash_input(dir, name, args.seed, iteration, input)?),
+        };
+        let described = target.describe(input);
+        eprintln!(
+            "PANIC in target {} (seed {}, iteration {iteration}): {message}\n  input ({} bytes): {}{}{}{}",
+            name.name(),
+            args.seed,
+            input.len(),
+            hex(&input[..input.len().min(256)]),
+            if input.len() > 256 { "…" } else { "" },
+            if described.is_empty() {
+                String::new()
+            } else {
+                format!("\n  = {described}")
+            },
+            file.as_ref()
+                .map(|p| format!("\n  written to {}", p.display()))
+                .unwrap_or_default(),
+        );
+        self.crashes.push((
+            sig,
+            Crash {
+                message,
+                first_iteration: iteration,
+                count: 1,
+                input_hex: hex(&input[..input.len().min(256)]),
+                input_len: input.len(),
+                file,
+            },
+        ));
+        Ok(())
+    }
+}
+
+/// Writes a panicking input to `dir`, named so that it can be replayed.
+fn write_crash_input(
+    dir: &std::path::Path,
+    name: TargetName,
+    seed: u64,
+    iteration: u64,
+    input: &[u8],
+) -> Result<PathBuf, FuzzError> {
+    let path = dir.join(format!(
+        "{}-seed{seed}-iteration{iteration}.bin",
+        name.name()
+    ));
+    let io = |source| FuzzError::Io {
+        path: path.clone(),
+        source,
+    };
+    std::fs::create_dir_all(dir).map_err(io)?;
+    std::fs::write(&path, input).map_err(io)?;
+    Ok(path)
 }
 
 fn expand(targets: &[TargetName]) -> Vec<TargetName> {

@@ -9,13 +9,13 @@ pub mod render;
 pub mod scenes;
 pub mod transfer;
 
-use glam::{DMat3, DVec3};
+use glam::{DMat3, DMat4, DVec3};
 use rand::SeedableRng;
 use rhocap_agent::pose::layout::{MarkerLayout, MarkerPlacement, PrintedMarkers};
 use rhocap_host::image::{RgbImage, RgbaImage};
 use rhocap_host::ingest::capture::CaptureWriter;
 use rhocap_host::lighting::Environment;
-use rhocap_host::scene::{GeometryAtlas, RayCaster};
+use rhocap_host::scene::{GeometryAtlas, Mesh, RayCaster};
 use rhocap_shared::camera::Calibration;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -271,13 +271,252 @@ fn rotate_columns(img: &RgbImage, shift: u32) -> RgbImage {
 
 pub fn synthesize(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthError> {
     let start = std::time::Instant::now();
-    if opts.frames == 0 {
-        return Err(SynthError::NoFrames);
+    let scene = Scene::set_up(opts)?;
+    let camera = Calibration::pinhole(
+        opts.image_width,
+        opts.image_height,
+        opts.focal_px,
+        opts.focal_px,
+        opts.image_width as f64 / 2.0,
+        opts.image_height as f64 / 2.0,
+    );
+    let mut writer = CaptureWriter::create(out, "mesh.obj", &camera, DMat3::IDENTITY)?;
+    scene.object.mesh.write_obj(&out.join("mesh.obj"))?;
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(opts.seed);
+    for i in 0..opts.frames {
+        let frame = scene.render_frame(opts, &camera, i, &mut rng);
+        writer.add_frame(
+            i as f64 * opts.seconds_per_frame,
+            &frame.image,
+            Some(&frame.environment.image),
+            &frame.written_pose,
+        )?;
     }
-    if !(opts.env_width >= 8 && opts.env_width.is_multiple_of(2)) {
-        return Err(SynthError::EnvWidth(opts.env_width));
+    scene.write_extras(opts, out, &mut writer)?;
+    let capture = writer.finish()?;
+    Ok(SynthSummary {
+        capture,
+        frames: opts.frames,
+        covered_texels: scene.light.atlas.covered(),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The printed tags and what lights them.
+struct SceneMarkers {
+    layout: MarkerLayout,
+    printed: PrintedMarkers,
+    /// Every tag lies in one plane, lit by the whole sky above it (the
+    /// object's shadow on the tags is not modelled).
+    normal: DVec3,
+}
+
+impl SceneMarkers {
+    fn new(layout: MarkerLayout) -> Self {
+        let printed = PrintedMarkers::new(&layout);
+        let normal = layout.markers[0]
+            .world_from_marker()
+            .transform_vector3(DVec3::Z)
+            .normalize();
+        Self {
+            layout,
+            printed,
+            normal,
+        }
     }
-    let object = match opts.scene {
+}
+
+/// What each texel sees, traced once for the whole sequence: of the
+/// environment and, with interreflection, of the object itself.
+struct LightTransport {
+    caster: RayCaster,
+    atlas: GeometryAtlas,
+    transfer: transfer::Transfer,
+    covered: Vec<bool>,
+    bounce: Option<transfer::Interreflection>,
+}
+
+impl LightTransport {
+    fn trace(mesh: &Mesh, opts: &SynthOptions) -> Self {
+        let n = opts.atlas_size;
+        let caster = RayCaster::new(mesh);
+        let atlas = GeometryAtlas::build(mesh, n, n);
+        let transfer = transfer::Transfer::trace(&atlas, &caster, opts.env_width);
+        let covered = atlas.texels.iter().map(Option::is_some).collect();
+        let bounce = opts
+            .interreflection
+            .then(|| transfer::Interreflection::trace(&atlas, &caster, mesh, 32));
+        Self {
+            caster,
+            atlas,
+            transfer,
+            covered,
+            bounce,
+        }
+    }
+}
+
+/// One frame as rendered, with the environment it was lit by.
+struct Frame {
+    image: RgbImage,
+    environment: Environment,
+    /// The pose as written (jittered where asked).
+    written_pose: DMat4,
+}
+
+/// Everything set up once for the sequence, from which each frame renders.
+struct Scene {
+    object: scenes::SceneObject,
+    offset: DVec3,
+    markers: Option<SceneMarkers>,
+    env_path: PathBuf,
+    /// The environment at the sequence's start, `env_width` wide.
+    base_env: RgbImage,
+    light: LightTransport,
+    truth: RgbaImage,
+}
+
+impl Scene {
+    /// Checks the options and builds the scene, in the order the errors
+    /// are reported.
+    fn set_up(opts: &SynthOptions) -> Result<Self, SynthError> {
+        if opts.frames == 0 {
+            return Err(SynthError::NoFrames);
+        }
+        if !(opts.env_width >= 8 && opts.env_width.is_multiple_of(2)) {
+            return Err(SynthError::EnvWidth(opts.env_width));
+        }
+        let object = scene_object(opts.scene)?;
+        if !(opts.scale > 0.0 && opts.scale.is_finite()) {
+            return Err(SynthError::Scale(opts.scale));
+        }
+        let offset = DVec3::from_array(opts.offset_m);
+        let object = place(object, opts.scale, offset);
+        let markers = opts
+            .markers
+            .then(|| marker_layout(opts.scene, opts.scale, offset))
+            .transpose()?
+            .map(SceneMarkers::new);
+        let (env_path, base_env) = base_environment(opts)?;
+        let light = LightTransport::trace(&object.mesh, opts);
+        let truth = truth_albedo(&light.atlas, &object);
+        Ok(Self {
+            object,
+            offset,
+            markers,
+            env_path,
+            base_env,
+            light,
+            truth,
+        })
+    }
+
+    /// Frame `i`: the environment turned, the object lit and filmed, noise
+    /// and pose jitter drawn from `rng` (in that order).
+    fn render_frame(
+        &self,
+        opts: &SynthOptions,
+        camera: &Calibration,
+        i: u32,
+        rng: &mut rand::rngs::SmallRng,
+    ) -> Frame {
+        let t = i as f64 / opts.frames as f64;
+        let shift = ((opts.env_turns * t * opts.env_width as f64).round() as i64)
+            .rem_euclid(opts.env_width as i64) as u32;
+        let env_img = rotate_columns(&self.base_env, shift);
+        let (bright, irradiance) = self.irradiance(opts, &env_img);
+        let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
+        let markers = self.markers.as_ref().map(|m| {
+            let e = rhocap_host::lighting::sh::unshadowed_irradiance(
+                &environment,
+                &[m.normal],
+                opts.env_width,
+            )[0];
+            (&m.printed, e)
+        });
+        let (eye, target) = camera_eye(opts.scene, t);
+        let (eye, target) = (
+            eye * opts.scale + self.offset,
+            target * opts.scale + self.offset,
+        );
+        let pose = rhocap_shared::pose::world_from_camera_looking_at(eye, target);
+        let inputs = render::RenderInputs {
+            mesh: &self.object.mesh,
+            caster: &self.light.caster,
+            albedo: &self.object.albedo,
+            irradiance: &irradiance,
+            bright: &bright,
+            atlas_size: opts.atlas_size,
+            environment: &environment,
+            camera,
+            markers,
+        };
+        let mut image = render::render(&inputs, &pose);
+        if let Some(photons) = opts.shot_noise_photons {
+            render::add_shot_noise(&mut image, photons, rng);
+        }
+        let written_pose = if opts.pose_jitter_deg > 0.0 || opts.pose_jitter_m > 0.0 {
+            render::jitter_pose(&pose, opts.pose_jitter_deg, opts.pose_jitter_m, rng)
+        } else {
+            pose
+        };
+        Frame {
+            image,
+            environment,
+            written_pose,
+        }
+    }
+
+    /// The brightest directions of `env_img` (traced per pixel) and the
+    /// irradiance per texel from the rest, bounces included, dilated into
+    /// the atlas gutters.
+    fn irradiance(
+        &self,
+        opts: &SynthOptions,
+        env_img: &RgbImage,
+    ) -> (Vec<transfer::BrightDirection>, Vec<[f64; 3]>) {
+        let n = opts.atlas_size;
+        let transfer = &self.light.transfer;
+        let bright = transfer.bright_directions(env_img, 0.5, 32);
+        let mut e = transfer.irradiance(env_img, &bright, (n * n) as usize);
+        if let Some(bounce) = &self.light.bounce {
+            let direct = transfer.irradiance(env_img, &[], (n * n) as usize);
+            let total = bounced_irradiance(bounce, &direct, &self.truth, opts.bounces);
+            for ((e, t), d) in e.iter_mut().zip(&total).zip(&direct) {
+                for c in 0..3 {
+                    e[c] += t[c] - d[c];
+                }
+            }
+        }
+        transfer::dilate(&mut e, &self.light.covered, n, n, 4);
+        (bright, e)
+    }
+
+    /// The capture's files and extras beside the frames: the markers'
+    /// layout, the true albedo, the options, the map and the chart patches.
+    fn write_extras(
+        &self,
+        opts: &SynthOptions,
+        out: &Path,
+        writer: &mut CaptureWriter,
+    ) -> Result<(), SynthError> {
+        if let Some(markers) = &self.markers {
+            let path = out.join("markers.json");
+            std::fs::write(&path, serde_json::to_string_pretty(&markers.layout)?)
+                .map_err(|source| SynthError::Io { path, source })?;
+            writer.set_extra("markers", serde_json::json!("markers.json"));
+        }
+        writer.set_ground_truth_albedo(&self.truth)?;
+        writer.set_extra("options", serde_json::to_value(opts)?);
+        writer.set_extra("envmap", serde_json::json!(self.env_path));
+        writer.set_extra("patches", serde_json::to_value(&self.object.patches)?);
+        Ok(())
+    }
+}
+
+/// The scene's object, at the origin and unit size.
+fn scene_object(scene: SceneKind) -> Result<scenes::SceneObject, SynthError> {
+    Ok(match scene {
         SceneKind::Convex => scenes::convex_sphere(64),
         SceneKind::Concave => scenes::concave_pillars(),
         SceneKind::Checker => {
@@ -286,25 +525,12 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, Synth
                 std::fs::read_to_string(&path).map_err(|source| SynthError::Io { path, source })?;
             scenes::checker_board(&scenes::colorchecker(&csv)?)
         }
-    };
-    if !(opts.scale > 0.0 && opts.scale.is_finite()) {
-        return Err(SynthError::Scale(opts.scale));
-    }
-    let offset = DVec3::from_array(opts.offset_m);
-    let object = place(object, opts.scale, offset);
-    let layout = opts
-        .markers
-        .then(|| marker_layout(opts.scene, opts.scale, offset))
-        .transpose()?;
-    let printed = layout.as_ref().map(PrintedMarkers::new);
-    // Every tag lies in one plane, lit by the whole sky above it (the
-    // object's shadow on the tags is not modelled).
-    let marker_normal = layout.as_ref().map(|l| {
-        l.markers[0]
-            .world_from_marker()
-            .transform_vector3(DVec3::Z)
-            .normalize()
-    });
+    })
+}
+
+/// The environment map read, checked and downsampled to `env_width`, with
+/// the path it came from.
+fn base_environment(opts: &SynthOptions) -> Result<(PathBuf, RgbImage), SynthError> {
     let env_path = opts
         .envmap
         .clone()
@@ -320,118 +546,43 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, Synth
     }
     let base_env = Environment::new(Arc::new(source), DMat3::IDENTITY).downsampled(opts.env_width);
     let base = base_env.image.as_ref().clone();
+    Ok((env_path, base))
+}
 
-    let n = opts.atlas_size;
-    let mesh = &object.mesh;
-    let caster = RayCaster::new(mesh);
-    let atlas = GeometryAtlas::build(mesh, n, n);
-    let transfer = transfer::Transfer::trace(&atlas, &caster, opts.env_width);
-    let covered: Vec<bool> = atlas.texels.iter().map(Option::is_some).collect();
-    let bounce = opts
-        .interreflection
-        .then(|| transfer::Interreflection::trace(&atlas, &caster, mesh, 32));
-
-    let mut truth = RgbaImage::new(n, n);
+/// The true albedo per atlas texel (opaque where covered).
+fn truth_albedo(atlas: &GeometryAtlas, object: &scenes::SceneObject) -> RgbaImage {
+    let mut truth = RgbaImage::new(atlas.width, atlas.height);
     for (i, t) in atlas.texels.iter().enumerate() {
         if let Some(t) = t {
-            let uv = mesh.uv(t.triangle as usize, t.bary);
+            let uv = object.mesh.uv(t.triangle as usize, t.bary);
             let rho = (object.albedo)(t.position, uv);
             truth.pixels[i] = [rho[0] as f32, rho[1] as f32, rho[2] as f32, 1.0];
         }
     }
+    truth
+}
 
-    let camera = Calibration::pinhole(
-        opts.image_width,
-        opts.image_height,
-        opts.focal_px,
-        opts.focal_px,
-        opts.image_width as f64 / 2.0,
-        opts.image_height as f64 / 2.0,
-    );
-    let mut writer = CaptureWriter::create(out, "mesh.obj", &camera, DMat3::IDENTITY)?;
-    mesh.write_obj(&out.join("mesh.obj"))?;
-    let mut rng = rand::rngs::SmallRng::seed_from_u64(opts.seed);
-    for i in 0..opts.frames {
-        let t = i as f64 / opts.frames as f64;
-        let shift = ((opts.env_turns * t * opts.env_width as f64).round() as i64)
-            .rem_euclid(opts.env_width as i64) as u32;
-        let env_img = rotate_columns(&base, shift);
-        let bright = transfer.bright_directions(&env_img, 0.5, 32);
-        let mut e = transfer.irradiance(&env_img, &bright, (n * n) as usize);
-        if let Some(bounce) = &bounce {
-            // Bounces: what the texels see of the object reflects what
-            // reaches it, B = ρ·E/π, starting from the direct light.
-            let direct = transfer.irradiance(&env_img, &[], (n * n) as usize);
-            let mut total = direct.clone();
-            for _ in 0..opts.bounces {
-                let radiosity: Vec<[f64; 3]> = total
-                    .iter()
-                    .zip(&truth.pixels)
-                    .map(|(e, rho)| [0, 1, 2].map(|c| rho[c] as f64 * e[c] / std::f64::consts::PI))
-                    .collect();
-                let indirect = bounce.irradiance(&radiosity);
-                for ((t, d), i) in total.iter_mut().zip(&direct).zip(&indirect) {
-                    for c in 0..3 {
-                        t[c] = d[c] + i[c];
-                    }
-                }
-            }
-            for ((e, t), d) in e.iter_mut().zip(&total).zip(&direct) {
-                for c in 0..3 {
-                    e[c] += t[c] - d[c];
-                }
+/// Direct plus bounced irradiance: what the texels see of the object
+/// reflects what reaches it, B = ρ·E/π, starting from the direct light.
+fn bounced_irradiance(
+    bounce: &transfer::Interreflection,
+    direct: &[[f64; 3]],
+    truth: &RgbaImage,
+    bounces: u32,
+) -> Vec<[f64; 3]> {
+    let mut total = direct.to_vec();
+    for _ in 0..bounces {
+        let radiosity: Vec<[f64; 3]> = total
+            .iter()
+            .zip(&truth.pixels)
+            .map(|(e, rho)| [0, 1, 2].map(|c| rho[c] as f64 * e[c] / std::f64::consts::PI))
+            .collect();
+        let indirect = bounce.irradiance(&radiosity);
+        for ((t, d), i) in total.iter_mut().zip(direct).zip(&indirect) {
+            for c in 0..3 {
+                t[c] = d[c] + i[c];
             }
         }
-        transfer::dilate(&mut e, &covered, n, n, 4);
-        let environment = Environment::new(Arc::new(env_img), DMat3::IDENTITY);
-        let marker_irradiance = marker_normal.map(|n| {
-            rhocap_host::lighting::sh::unshadowed_irradiance(&environment, &[n], opts.env_width)[0]
-        });
-        let (eye, target) = camera_eye(opts.scene, t);
-        let (eye, target) = (eye * opts.scale + offset, target * opts.scale + offset);
-        let pose = rhocap_shared::pose::world_from_camera_looking_at(eye, target);
-        let inputs = render::RenderInputs {
-            mesh,
-            caster: &caster,
-            albedo: &object.albedo,
-            irradiance: &e,
-            bright: &bright,
-            atlas_size: n,
-            environment: &environment,
-            camera: &camera,
-            markers: printed.as_ref().zip(marker_irradiance),
-        };
-        let mut obs = render::render(&inputs, &pose);
-        if let Some(photons) = opts.shot_noise_photons {
-            render::add_shot_noise(&mut obs, photons, &mut rng);
-        }
-        let written_pose = if opts.pose_jitter_deg > 0.0 || opts.pose_jitter_m > 0.0 {
-            render::jitter_pose(&pose, opts.pose_jitter_deg, opts.pose_jitter_m, &mut rng)
-        } else {
-            pose
-        };
-        writer.add_frame(
-            i as f64 * opts.seconds_per_frame,
-            &obs,
-            Some(&environment.image),
-            &written_pose,
-        )?;
     }
-    if let Some(layout) = &layout {
-        let path = out.join("markers.json");
-        std::fs::write(&path, serde_json::to_string_pretty(layout)?)
-            .map_err(|source| SynthError::Io { path, source })?;
-        writer.set_extra("markers", serde_json::json!("markers.json"));
-    }
-    writer.set_ground_truth_albedo(&truth)?;
-    writer.set_extra("options", serde_json::to_value(opts)?);
-    writer.set_extra("envmap", serde_json::json!(env_path));
-    writer.set_extra("patches", serde_json::to_value(&object.patches)?);
-    let capture = writer.finish()?;
-    Ok(SynthSummary {
-        capture,
-        frames: opts.frames,
-        covered_texels: atlas.covered(),
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    total
 }
