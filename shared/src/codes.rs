@@ -203,7 +203,7 @@ mod tests {
             );
         }
         // A smooth mono row: first code 1000, then steps of +1 and −1.
-        let bytes = planar_encode(&mut vec![1000, 1001, 1000, 1001], 4, 1);
+        let bytes = planar_encode(&mut [1000, 1001, 1000, 1001], 4, 1);
         assert_eq!(bytes, vec![0xd0, 2, 1, 2, 0x07, 0, 0, 0]);
         assert_eq!(planar_decode(&bytes[1..], 4, 1), None);
     }

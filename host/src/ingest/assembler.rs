@@ -666,7 +666,7 @@ impl Assembler {
             .range(..=(t, u64::MAX))
             .next_back()
             .map(|(_, e)| e.clone())
-            .ok_or_else(|| match self.env_dropped_since {
+            .ok_or(match self.env_dropped_since {
                 Some(d) if d <= t => AssemblyError::EnvironmentDropped {
                     index,
                     frames: self.env_limits.frames,

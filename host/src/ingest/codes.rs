@@ -94,15 +94,14 @@ pub fn decode(
         let mut rgb = [0.0f32; 3];
         for c in 0..3 {
             let code = px[if channels == 1 { 0 } else { c }];
-            let l =
-                radiance_per_code
-                    .get(code as usize)
-                    .ok_or_else(|| CodesError::BeyondResponse {
-                        col,
-                        row,
-                        code,
-                        entries: radiance_per_code.len(),
-                    })?;
+            let l = radiance_per_code
+                .get(code as usize)
+                .ok_or(CodesError::BeyondResponse {
+                    col,
+                    row,
+                    code,
+                    entries: radiance_per_code.len(),
+                })?;
             rgb[c] = l * scale;
         }
         if !rgb.iter().all(|v| v.is_finite()) {

@@ -56,7 +56,7 @@ impl ViewFrame {
             observation: s.frame.observation.clone(),
             replica: s.replica.cloned(),
             environment: s.frame.environment.clone(),
-            camera: s.frame.camera.clone(),
+            camera: *s.frame.camera,
             world_from_camera: s.frame.world_from_camera,
         }
     }

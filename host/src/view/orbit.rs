@@ -4,7 +4,7 @@
 //! the picture or the camera changed.
 
 use crate::scene::Mesh;
-use glam::{DMat4, DVec3, Vec3};
+use glam::{DMat4, DVec3};
 
 pub const SHADER: &str = include_str!("shaders/object.wgsl");
 
@@ -342,7 +342,7 @@ impl ObjectView {
         let (clip_from_local, eye) = camera.clip_from_local(self.radius);
         let u = ViewUniform {
             clip_from_local: clip_from_local.as_mat4().to_cols_array_2d(),
-            eye_local: Vec3::from(eye.as_vec3()).extend(1.0).to_array(),
+            eye_local: eye.as_vec3().extend(1.0).to_array(),
             params: [shading, 0.0, 0.0, 0.0],
         };
         queue.write_buffer(&self.uniform, 0, bytemuck::bytes_of(&u));

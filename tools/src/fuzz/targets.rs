@@ -790,7 +790,7 @@ impl Target for CalibrationTarget {
         );
         round_trips(&cal, x);
         self.valid += 1;
-        if self.always_reconstruct || self.valid % self.recon_every == 0 {
+        if self.always_reconstruct || self.valid.is_multiple_of(self.recon_every) {
             self.reconstruct(&cal, pose, value, x);
         }
     }
