@@ -1,5 +1,7 @@
 //! Intrinsic calibration from images of a printed AprilTag board
-//! (`rhocap-agent calibrate intrinsics`).
+//! (`rhocap-agent calibrate intrinsics`), and the light camera's placement
+//! in the world from images of the world's markers
+//! (`rhocap-agent calibrate placement`, [`placement`]).
 //!
 //! - [`board`]: the board (a marker layout on the plane z = 0) and its
 //!   corners found in an image by the agent's own detector.
@@ -24,6 +26,7 @@ pub mod board;
 pub mod file;
 pub mod image;
 pub mod model;
+pub mod placement;
 pub mod refine;
 pub mod synthetic;
 pub mod zhang;

@@ -178,3 +178,28 @@ pub fn render_view(
         .map(|&l| (f64::from(l) / white * 230.0).round().clamp(0.0, 255.0) as u16)
         .collect()
 }
+
+/// Markers of `layout` as a camera of `calibration` sees them from
+/// `world_from_camera` (OpenGL axes), as [`render_view`] renders a board:
+/// 8-bit codes, paper white 230, background 100. The light camera's
+/// placement tests' images.
+pub fn render_markers(
+    calibration: &Calibration,
+    layout: &MarkerLayout,
+    world_from_camera: &DMat4,
+) -> Vec<u16> {
+    let printed = PrintedMarkers::new(layout);
+    let white = crate::pose::render::PAPER_WHITE;
+    let lum = crate::pose::render::render_luminance_with_rays(
+        &printed,
+        calibration.width,
+        calibration.height,
+        |px| calibration.unproject(px),
+        world_from_camera,
+        std::f64::consts::PI,
+        100.0 / 230.0 * white,
+    );
+    lum.iter()
+        .map(|&l| (f64::from(l) / white * 230.0).round().clamp(0.0, 255.0) as u16)
+        .collect()
+}

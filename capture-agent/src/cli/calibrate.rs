@@ -5,10 +5,13 @@
 use anyhow::Context as _;
 use clap::{Subcommand, ValueEnum};
 use rhocap_agent::calibrate::board::{Board, BoardDetector};
+use rhocap_agent::calibrate::file::read_calibration;
 use rhocap_agent::calibrate::file::{CalibrationFile, write_calibration_file};
 use rhocap_agent::calibrate::image::{pngs_in, read_gray_png};
+use rhocap_agent::calibrate::placement::place;
 use rhocap_agent::calibrate::{CalibrateOptions, LensModel, RECOMMENDED_VIEWS, calibrate};
 use rhocap_agent::pose::layout::MarkerLayout;
+use rhocap_agent::rig::edit::{light_entry, set_light_placement};
 use std::path::PathBuf;
 
 #[derive(Debug, Subcommand)]
@@ -17,6 +20,35 @@ pub enum CalibrateCommand {
     /// distortion) to 15–40 images of a printed AprilTag board, and write
     /// the calibration JSON that `stream --calibration` reads.
     Intrinsics(IntrinsicsArgs),
+    /// Find the light camera's rotation in the world (marker) frame from
+    /// images in which it sees the world's markers, and write it into the
+    /// rig file (`world_from_camera`) or print it.
+    Placement(PlacementArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PlacementArgs {
+    /// The rig file: its light camera's calibration and its `markers` are
+    /// used (unless given below), and the placement is written into it,
+    /// the rest of the file kept as it is.
+    #[arg(long, value_name = "RIG.toml")]
+    rig: Option<PathBuf>,
+    /// The light camera's calibration (from `calibrate intrinsics`).
+    #[arg(long, value_name = "CALIBRATION.json")]
+    calibration: Option<PathBuf>,
+    /// The world's marker layout (the `stream --markers` file).
+    #[arg(long, value_name = "MARKERS.json")]
+    layout: Option<PathBuf>,
+    /// Also write the report (JSON): the placement, per-image errors.
+    #[arg(long, value_name = "REPORT.json")]
+    report: Option<PathBuf>,
+    /// Every PNG in this folder (by name), after the images named one by one.
+    #[arg(long, value_name = "DIR")]
+    images: Option<PathBuf>,
+    /// The light camera's images: 8- or 16-bit grayscale PNG of its
+    /// calibration's size.
+    #[arg(value_name = "IMAGE")]
+    files: Vec<PathBuf>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -53,7 +85,106 @@ pub struct IntrinsicsArgs {
 pub fn run(command: CalibrateCommand) -> anyhow::Result<()> {
     match command {
         CalibrateCommand::Intrinsics(args) => intrinsics(args),
+        CalibrateCommand::Placement(args) => placement(args),
     }
+}
+
+fn placement(args: PlacementArgs) -> anyhow::Result<()> {
+    let entry = args.rig.as_deref().map(light_entry).transpose()?;
+    let rig_says = |what: &str| match &args.rig {
+        Some(r) => format!("{}'s light camera has no {what}", r.display()),
+        None => "no --rig".into(),
+    };
+    let calibration = args
+        .calibration
+        .clone()
+        .or_else(|| entry.as_ref().and_then(|e| e.calibration.clone()))
+        .with_context(|| format!("give --calibration ({})", rig_says("calibration")))?;
+    let layout = args
+        .layout
+        .clone()
+        .or_else(|| entry.as_ref().and_then(|e| e.markers.clone()))
+        .with_context(|| {
+            format!(
+                "give --layout ({})",
+                rig_says("markers").replace("light camera has no", "file has no")
+            )
+        })?;
+    let camera = read_calibration(&calibration)?;
+    camera
+        .validate()
+        .with_context(|| format!("{}: not a valid calibration", calibration.display()))?;
+    let layout_file = layout;
+    let layout = MarkerLayout::load(&layout_file)?;
+    let mut files = args.files.clone();
+    if let Some(dir) = &args.images {
+        files.extend(pngs_in(dir)?);
+    }
+    anyhow::ensure!(
+        !files.is_empty(),
+        "no images: name them (IMAGE...) or a folder of them (--images DIR)"
+    );
+    let images = files
+        .iter()
+        .map(|p| Ok((p.display().to_string(), read_gray_png(p)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let p = place(&camera, &layout, &images)?;
+    println!(
+        "light camera placed by {} markers of {} in {} images: RMS {:.3} px, max {:.3} px",
+        p.markers_used.len(),
+        layout_file.display(),
+        p.views.len(),
+        p.rms_px,
+        p.max_px
+    );
+    for v in &p.views {
+        let angle = v
+            .angle_from_joint_deg
+            .map_or("no pose of its own".into(), |a| {
+                format!("{a:.3}° from the joint rotation")
+            });
+        println!(
+            "  {}: {} markers, RMS {:.3} px, {angle}",
+            v.name, v.markers, v.rms_px
+        );
+    }
+    if !p.markers_dropped.is_empty() {
+        println!("  markers left out as outliers: {:?}", p.markers_dropped);
+    }
+    let [x, y, z] = p.position_m;
+    println!(
+        "  position in the world: ({x:.4}, {y:.4}, {z:.4}) m (not used: the light is at infinity)"
+    );
+    for w in &p.warnings {
+        eprintln!("rhocap-agent: warning: {w}");
+    }
+    if let Some(path) = &args.report {
+        let text = serde_json::to_string_pretty(&p).expect("plain data serialises") + "\n";
+        std::fs::write(path, text).with_context(|| format!("{}: cannot write", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    match &args.rig {
+        Some(rig) => {
+            set_light_placement(rig, p.world_from_camera())?;
+            println!(
+                "wrote world_from_camera into {} (cameras[{}])",
+                rig.display(),
+                entry.map_or(0, |e| e.index)
+            );
+        }
+        None => {
+            let rows: Vec<String> = p
+                .world_from_camera_rows
+                .iter()
+                .map(|r| format!("[{:.9}, {:.9}, {:.9}]", r[0], r[1], r[2]))
+                .collect();
+            println!(
+                "world_from_camera = [{}]",
+                rows.join(",\n                     ")
+            );
+        }
+    }
+    Ok(())
 }
 
 fn intrinsics(args: IntrinsicsArgs) -> anyhow::Result<()> {

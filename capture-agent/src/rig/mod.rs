@@ -10,6 +10,7 @@
 //! [`check`] then opens the devices.
 
 pub mod check;
+pub mod edit;
 
 use crate::calibrate::file::read_calibration;
 use crate::linearise::Response;
