@@ -13,6 +13,9 @@ pub mod confidence;
 pub mod cpu;
 pub mod fusion;
 pub mod gpu;
+
+/// For the window, which opens the Vulkan driver through eframe.
+pub use gpu::context::keep_driver_loaded;
 pub mod reflectance;
 pub mod uncertainty;
 

@@ -118,6 +118,8 @@ impl Viewer {
         let thread = std::thread::Builder::new()
             .name("rhocap-view".into())
             .spawn(move || {
+                // eframe destroys its instance when the window closes.
+                crate::recon::keep_driver_loaded();
                 let native = eframe::NativeOptions {
                     viewport: eframe::egui::ViewportBuilder::default()
                         .with_title(options.title.clone())

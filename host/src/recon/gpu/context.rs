@@ -41,6 +41,20 @@ impl fmt::Debug for GpuContext {
     }
 }
 
+/// Keeps the Vulkan driver loaded until the process ends. The loader
+/// unloads the driver when the last instance is destroyed, and lavapipe
+/// leaves an exit handler behind in it: `rhocap live --view` crashed at
+/// exit (SIGSEGV calling into the unmapped library, after every output was
+/// written) in 3 of 12 runs of the live window test, three at a time. One
+/// instance that is never destroyed keeps the library mapped.
+pub fn keep_driver_loaded() {
+    static KEPT: std::sync::Once = std::sync::Once::new();
+    KEPT.call_once(|| {
+        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        std::mem::forget(wgpu::Instance::new(desc));
+    });
+}
+
 impl GpuContext {
     pub fn new() -> Result<Self, GpuError> {
         Self::open(true)
@@ -57,6 +71,7 @@ impl GpuContext {
         if std::env::var_os("WGPU_BACKEND").is_none() {
             desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
         }
+        keep_driver_loaded();
         let instance = wgpu::Instance::new(desc);
         let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::HighPerformance,
