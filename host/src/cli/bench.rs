@@ -95,6 +95,113 @@ impl BenchConfig {
     }
 }
 
+/// One size of [`setup_growth`]'s table.
+struct SetupRow {
+    triangles: usize,
+    layout_texels: usize,
+    grid: u32,
+    /// The atlas's geometry and the ray caster's BVH.
+    scene_ms: f64,
+    /// The environment rung's visibility transfer.
+    transfer_ms: f64,
+    /// The bounces' texel-to-texel links (their grid is at most 32 wide).
+    links_ms: f64,
+}
+
+fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
+    use crate::lighting::transfer::{Interreflection, Transfer};
+    let mesh = shapes::shader_ball(triangles);
+    let t0 = Instant::now();
+    let geometry = crate::scene::GeometryAtlas::build(&mesh, atlas, atlas);
+    let caster = RayCaster::new(&mesh);
+    let scene_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    let transfer = Transfer::trace(&geometry, &caster, grid);
+    let transfer_ms = t1.elapsed().as_secs_f64() * 1e3;
+    drop(transfer);
+    // The grid the CPU backend gives the bounces (`prepare_model`).
+    let t2 = Instant::now();
+    let links = Interreflection::trace(&geometry, &caster, &mesh, grid.clamp(4, 32));
+    let links_ms = t2.elapsed().as_secs_f64() * 1e3;
+    drop(links);
+    SetupRow {
+        triangles: mesh.triangles.len(),
+        layout_texels: geometry.covered(),
+        grid,
+        scene_ms,
+        transfer_ms,
+        links_ms,
+    }
+}
+
+/// How the accurate rungs' precomputation grows on the CPU, one dimension
+/// varied at a time from 28k triangles, a 256² atlas and a 64-wide grid,
+/// then the 55k-triangle, 512² object: the shader ball (concave), each
+/// stage timed alone; with each dimension's growth exponent (t ∝ xᵏ
+/// between its smallest and largest size).
+pub fn setup_growth() -> String {
+    setup_growth_over(&SETUP_SIZES)
+}
+
+/// What [`setup_growth`] varies: (what, triangles, atlas side, grid width);
+/// the base first, then two sizes of each dimension, then the object.
+type SetupSizes = [(&'static str, usize, u32, u32); 8];
+
+const SETUP_SIZES: SetupSizes = [
+    ("base", 28_000, 256, 64),
+    ("triangles", 14_000, 256, 64),
+    ("triangles", 55_000, 256, 64),
+    ("texels", 28_000, 128, 64),
+    ("texels", 28_000, 512, 64),
+    ("grid", 28_000, 256, 32),
+    ("grid", 28_000, 256, 128),
+    ("object", 55_000, 512, 64),
+];
+
+fn setup_growth_over(sizes: &SetupSizes) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "setup growth, CPU ({} threads), shader ball: the environment rung's transfer and the bounces' links",
+        rayon::current_num_threads()
+    );
+    let _ = writeln!(
+        out,
+        "{:<10} {:>9} {:>13} {:>5} {:>14} {:>12} {:>10}",
+        "varied", "triangles", "layout texels", "grid", "atlas+BVH ms", "transfer ms", "links ms"
+    );
+    let mut rows = Vec::new();
+    for &(what, triangles, atlas, grid) in sizes {
+        eprintln!("setup growth: {triangles} triangles, {atlas}² atlas, grid {grid} …");
+        let r = setup_row(triangles, atlas, grid);
+        let _ = writeln!(
+            out,
+            "{what:<10} {:>9} {:>13} {:>5} {:>14.0} {:>12.0} {:>10.0}",
+            r.triangles, r.layout_texels, r.grid, r.scene_ms, r.transfer_ms, r.links_ms
+        );
+        rows.push(r);
+    }
+    let k = |a: &SetupRow,
+             b: &SetupRow,
+             x: &dyn Fn(&SetupRow) -> f64,
+             t: &dyn Fn(&SetupRow) -> f64| { (t(b) / t(a)).ln() / (x(b) / x(a)).ln() };
+    let transfer = |r: &SetupRow| r.transfer_ms;
+    let links = |r: &SetupRow| r.links_ms;
+    let directions = |r: &SetupRow| f64::from(r.grid * r.grid / 2);
+    let tris = |r: &SetupRow| r.triangles as f64;
+    let texels = |r: &SetupRow| r.layout_texels as f64;
+    let _ = writeln!(
+        out,
+        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}; layout texels transfer {:.2}, links {:.2}; grid directions transfer {:.2} (the links' grid is at most 32 wide: 32 to 128 leaves it at 32)",
+        k(&rows[1], &rows[2], &tris, &transfer),
+        k(&rows[1], &rows[2], &tris, &links),
+        k(&rows[3], &rows[4], &texels, &transfer),
+        k(&rows[3], &rows[4], &texels, &links),
+        k(&rows[5], &rows[6], &directions, &transfer),
+    );
+    out
+}
+
 /// A clear sky with a sun 30° high, turned by `angle` about +y.
 pub fn procedural_sky(width: u32, angle: f64) -> Environment {
     let h = width / 2;
@@ -546,5 +653,37 @@ mod tests {
             row(&format!("gpu {model} "));
         }
         assert!(table.contains("gpu/cpu time per frame: "), "{table}");
+    }
+
+    #[test]
+    fn the_setup_growth_table_has_every_size_and_finite_exponents() {
+        // The table's shape at small sizes (the real one takes minutes).
+        let sizes: SetupSizes = [
+            ("base", 600, 32, 8),
+            ("triangles", 300, 32, 8),
+            ("triangles", 1_200, 32, 8),
+            ("texels", 600, 16, 8),
+            ("texels", 600, 64, 8),
+            ("grid", 600, 32, 4),
+            ("grid", 600, 32, 16),
+            ("object", 1_200, 64, 8),
+        ];
+        let table = setup_growth_over(&sizes);
+        let rows: Vec<&str> = table.lines().skip(2).take(8).collect();
+        assert_eq!(rows.len(), 8, "{table}");
+        let texels =
+            |i: usize| -> usize { rows[i].split_whitespace().nth(2).unwrap().parse().unwrap() };
+        for (i, (what, ..)) in sizes.iter().enumerate() {
+            assert_eq!(rows[i].split_whitespace().next(), Some(*what), "{table}");
+            assert!(texels(i) > 0, "{table}");
+        }
+        // The layout's texels grow with the atlas: 16² < 32² < 64².
+        assert!(texels(3) < texels(0) && texels(0) < texels(4), "{table}");
+        let exponents = table.lines().last().unwrap();
+        assert!(exponents.starts_with("growth exponents"), "{table}");
+        assert!(
+            !exponents.contains("NaN") && !exponents.contains("inf"),
+            "{table}"
+        );
     }
 }

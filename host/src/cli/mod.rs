@@ -301,6 +301,10 @@ pub struct BenchArgs {
     /// lights, ray-traced, environment) with their setup.
     #[arg(long)]
     pub ladder: bool,
+    /// Instead: how the environment rung's and the bounces' precomputation
+    /// grow with triangles, texels and direction grid (CPU, 8 sizes).
+    #[arg(long)]
+    pub setup_growth: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -564,6 +568,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 written.svg.display(),
                 written.png.display()
             );
+            Ok(())
+        }
+        Command::Bench(args) if args.setup_growth => {
+            crate::say!("{}", bench::setup_growth().trim_end());
             Ok(())
         }
         Command::Bench(args) => {
