@@ -150,17 +150,21 @@ mod tests {
     use super::*;
     use alloc::vec;
 
-    #[test]
-    fn row_deltas_round_trip_for_any_codes_mono_and_rgb() {
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let codes: Vec<u16> = (0..3 * 7 * 5)
+    /// 105 codes of every bit pattern (xorshift from `seed`): 7 × 5 pixels of 3 channels.
+    fn any_codes(mut state: u64) -> Vec<u16> {
+        (0..3 * 7 * 5)
             .map(|_| {
                 state ^= state << 13;
                 state ^= state >> 7;
                 state ^= state << 17;
                 state as u16
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn row_deltas_round_trip_for_any_codes_mono_and_rgb() {
+        let codes = any_codes(0x2545_f491_4f6c_dd1d);
         for (row_values, channels) in [(7, 1), (21, 3), (1, 1), (105, 3)] {
             let mut c = codes.clone();
             row_delta_encode(&mut c, row_values, channels);
@@ -185,15 +189,7 @@ mod tests {
             [0, 1, 2, 3, 4],
             "0, −1, 1, −2, 2"
         );
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let codes: Vec<u16> = (0..3 * 7 * 5)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                state as u16
-            })
-            .collect();
+        let codes = any_codes(0x9e37_79b9_7f4a_7c15);
         for (row_values, channels) in [(7, 1), (21, 3), (1, 1), (105, 3)] {
             let bytes = planar_encode(&mut codes.clone(), row_values, channels);
             assert_eq!(bytes.len(), 2 * codes.len());

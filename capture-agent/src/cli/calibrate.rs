@@ -89,6 +89,22 @@ pub fn run(command: CalibrateCommand) -> anyhow::Result<()> {
     }
 }
 
+/// The images named one by one, then every PNG in `folder` (by name).
+fn image_files(
+    named: &[PathBuf],
+    folder: Option<&std::path::Path>,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let mut files = named.to_vec();
+    if let Some(dir) = folder {
+        files.extend(pngs_in(dir)?);
+    }
+    anyhow::ensure!(
+        !files.is_empty(),
+        "no images: name them (IMAGE...) or a folder of them (--images DIR)"
+    );
+    Ok(files)
+}
+
 fn placement(args: PlacementArgs) -> anyhow::Result<()> {
     let entry = args.rig.as_deref().map(light_entry).transpose()?;
     let rig_says = |what: &str| match &args.rig {
@@ -116,14 +132,7 @@ fn placement(args: PlacementArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: not a valid calibration", calibration.display()))?;
     let layout_file = layout;
     let layout = MarkerLayout::load(&layout_file)?;
-    let mut files = args.files.clone();
-    if let Some(dir) = &args.images {
-        files.extend(pngs_in(dir)?);
-    }
-    anyhow::ensure!(
-        !files.is_empty(),
-        "no images: name them (IMAGE...) or a folder of them (--images DIR)"
-    );
+    let files = image_files(&args.files, args.images.as_deref())?;
     let images = files
         .iter()
         .map(|p| Ok((p.display().to_string(), read_gray_png(p)?)))
@@ -191,14 +200,7 @@ fn intrinsics(args: IntrinsicsArgs) -> anyhow::Result<()> {
     let layout = MarkerLayout::load(&args.layout)?;
     let board = Board::from_layout(&layout)
         .with_context(|| format!("{}: not a calibration board", args.layout.display()))?;
-    let mut files = args.files.clone();
-    if let Some(dir) = &args.images {
-        files.extend(pngs_in(dir)?);
-    }
-    anyhow::ensure!(
-        !files.is_empty(),
-        "no images: name them (IMAGE...) or a folder of them (--images DIR)"
-    );
+    let files = image_files(&args.files, args.images.as_deref())?;
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8) as u8);
     let mut detector = BoardDetector::new(board, threads)?;
     let mut views = Vec::with_capacity(files.len());
