@@ -44,6 +44,10 @@ pub enum Response {
     Linear { bits: u8, black: u16, scale: f32 },
     /// The logarithmic sensor of [`LogResponse`].
     Log(LogResponse),
+    /// The radiance of every code as a recording states it (its
+    /// `SensorResponseV1`): a replayed camera whose frames are recorded
+    /// codes, which go out as recorded with this table beside them.
+    Recorded { radiance_per_code: Vec<f32> },
 }
 
 /// One frame of linear radiance with its range flags.
@@ -217,6 +221,18 @@ impl Lineariser {
                 r.validate()
                     .map_err(|e| LineariseError::Response(e.to_string()))?;
                 r.lookup_table()
+            }
+            Response::Recorded { radiance_per_code } => {
+                let n = radiance_per_code.len();
+                if !(2..=rhocap_shared::codes::MAX_RESPONSE_ENTRIES).contains(&n)
+                    || !radiance_per_code.iter().all(|v| v.is_finite() && *v >= 0.0)
+                {
+                    return Err(LineariseError::Response(format!(
+                        "recorded: {n} entries (2 to {} finite, non-negative radiances expected)",
+                        rhocap_shared::codes::MAX_RESPONSE_ENTRIES
+                    )));
+                }
+                radiance_per_code.clone()
             }
         };
         Ok(Self::from_lut(lut))
@@ -485,6 +501,27 @@ mod tests {
     }
 
     #[test]
+    fn a_recorded_table_is_the_lineariser_s_own_and_a_bad_one_is_refused() {
+        let table = vec![0.0, 0.5, 2.0, 7.5];
+        let recorded = |t: Vec<f32>| {
+            Lineariser::new(&Response::Recorded {
+                radiance_per_code: t,
+            })
+        };
+        let lin = recorded(table.clone()).unwrap();
+        assert_eq!((lin.table(), lin.max_code()), (&table[..], 3));
+        for bad in [
+            vec![1.0],
+            vec![0.0, f32::NAN],
+            vec![0.0, -1.0],
+            vec![0.0; 65537],
+        ] {
+            let e = recorded(bad).unwrap_err();
+            assert!(e.to_string().contains("recorded:"), "{e}");
+        }
+    }
+
+    #[test]
     fn responses_parse_from_the_command_line() {
         assert_eq!(
             "log:12:0.001:1e9".parse::<Response>().unwrap(),
@@ -605,6 +642,7 @@ mod tests {
             let bits = match response {
                 Response::Linear { bits, .. } => *bits,
                 Response::Log(r) => r.bits,
+                Response::Recorded { .. } => unreachable!("not among the cases"),
             };
             assert!(lin.monotone, "{response:?}");
             for channels in [1, 3] {

@@ -10,12 +10,14 @@
 //! with the codes of the region the object can project into, in the planar
 //! form (row deltas, zigzag, byte planes) compressed with zstd; the host linearises them through the lineariser's
 //! own table, sent once as [`SensorResponseV1`]
-//! ([`FrameProcessor::sensor_response`]). The region needs the frame's pose,
+//! ([`FrameProcessor::sensor_response`]). A replay's recorded frames of
+//! codes ([`FramePixels::Recorded`]) go out as they were recorded, with
+//! the recorded table as that response. The region needs the frame's pose,
 //! which marker tracking finds on the frame's marker map: so a frame is
 //! processed in two steps, [`FrameProcessor::process_frame`] (codes and
 //! marker map) and then [`Processed::into_message`] (with the pose).
 
-use crate::linearise::{LineariseError, Lineariser, encode_f16_scaled_fast};
+use crate::linearise::{LineariseError, Lineariser, Response, encode_f16_scaled_fast};
 use crate::pose::detect::Gray8;
 use crate::reparam::LatLongTable;
 use crate::source::{CameraInfo, FrameExposure, FramePixels, RawFrame};
@@ -285,6 +287,9 @@ struct CameraTables {
     lineariser: Option<Lineariser>,
     lat_long: Option<LatLongTable>,
     calibration: Option<Calibration>,
+    /// The response is a recording's table ([`Response::Recorded`]): the
+    /// camera's frames are recorded codes, whatever the wire format.
+    recorded: bool,
 }
 
 #[derive(Debug)]
@@ -343,6 +348,7 @@ impl FrameProcessor {
                 lineariser,
                 lat_long,
                 calibration: c.calibration.map(|c| c.calibration),
+                recorded: matches!(c.response, Some(Response::Recorded { .. })),
             });
         }
         Ok(Self {
@@ -354,15 +360,19 @@ impl FrameProcessor {
 
     /// What the host needs before this camera's frames of codes: the
     /// lineariser's table itself, when the camera's frames go out as codes
-    /// (an observation camera with a response, [`WireFormat::Codes`]).
+    /// (an observation camera with a response, [`WireFormat::Codes`]; or
+    /// with a recorded one, whose recorded codes go out whatever the wire
+    /// format).
     pub fn sensor_response(&self, role: CameraRole) -> Option<SensorResponseV1> {
         let c = self.cameras.iter().find(|c| c.role == role)?;
         let lineariser = c.lineariser.as_ref()?;
-        (role == CameraRole::Observation && self.wire == WireFormat::Codes && c.lat_long.is_none())
-            .then(|| SensorResponseV1 {
-                camera: role,
-                radiance_per_code: lineariser.table().to_vec(),
-            })
+        (role == CameraRole::Observation
+            && (self.wire == WireFormat::Codes || c.recorded)
+            && c.lat_long.is_none())
+        .then(|| SensorResponseV1 {
+            camera: role,
+            radiance_per_code: lineariser.table().to_vec(),
+        })
     }
 
     /// The frame as a wire message (the whole frame, no pose).
@@ -427,7 +437,32 @@ impl FrameProcessor {
                 };
                 self.process_codes(id, frame, k, marker_map)
             }
+            FramePixels::Recorded(recorded) => self.pass_recorded(id, recorded, k),
         }
+    }
+
+    /// A replay's recorded frame of codes, as recorded: its region stays
+    /// (the host observes nothing outside it) and its codes are not
+    /// decoded, so it has no marker map (the stream refuses markers for
+    /// such a camera). A stated exposure would go into its scale, as for
+    /// replayed radiance; without one the frame is bit for bit the same.
+    fn pass_recorded(
+        &self,
+        id: FrameId,
+        mut frame: ObservationFrameV2,
+        k: f32,
+    ) -> Result<Processed, ProcessError> {
+        // Without its response sent first the host could not decode it.
+        if id.role != CameraRole::Observation || self.sensor_response(id.role).is_none() {
+            return Err(id.mismatch(
+                "a recorded frame of codes needs the observation camera's recorded sensor response"
+                    .into(),
+            ));
+        }
+        if k != 1.0 {
+            frame.radiance_scale *= k;
+        }
+        Ok(id.processed(Body::Message(Message::ObservationFrameV2(frame)), None))
     }
 
     /// A frame of sensor codes: unpacked, then a light camera's lat-long
@@ -660,7 +695,8 @@ impl PendingCodes {
 impl Processed {
     /// The region an observation frame of codes will send under this pose
     /// (the frame's own from markers, or the latest); `None` for every
-    /// other frame (they go out whole).
+    /// other frame (they go out whole, or a recorded frame of codes with
+    /// its own region).
     pub fn region(&self, world_from_camera: Option<&DMat4>) -> Option<PixelRegion> {
         match &self.body {
             Body::Codes(p) => Some(p.region(world_from_camera)),

@@ -286,3 +286,114 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
         "offline {offline} vs live {mae}"
     );
 }
+
+/// A recording of the GenICam camera's codes, as `rhocap live --record`
+/// keeps a device stream (observation frames of codes, each only its
+/// region, and the sensor response), replayed by the plain agent into
+/// another `rhocap live`: every frame goes out as it was recorded, and the
+/// atlas is `rhocap reconstruct`'s of the same recording.
+#[test]
+fn a_recording_of_genicam_codes_replays_through_the_agent_as_recorded() {
+    let s = scene(6);
+    let calibration = write_calibration(&s);
+    let camera = Running::start_path(
+        &device_binary("rhocap-gige-scene"),
+        &[
+            s.rec.as_os_str(),
+            "--response".as_ref(),
+            RESPONSE.as_ref(),
+            "--fps".as_ref(),
+            "10".as_ref(),
+        ],
+    );
+    camera.wait_for_line("rhocap-gige-scene: serving 6 frames", WAIT);
+    let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
+    let mut host_args = live_args(&s, &out);
+    host_args.extend(["--record".into(), got.clone().into()]);
+    let (live, port) = start_live_tcp(&refs(&host_args));
+    // Regions from the recording's poses: the sphere around the mesh.
+    let mesh = rhocap_host::scene::Mesh::load_obj(&s.cap.join("mesh.obj")).unwrap();
+    let (centre, radius) = mesh.bounding_sphere();
+    let bounds = format!("{},{},{},{}", centre.x, centre.y, centre.z, radius);
+    let replay = format!("replay:{}", s.rec.display());
+    let agent = genicam_agent(
+        &calibration,
+        &replay,
+        &format!("127.0.0.1:{port}"),
+        &["--object-bounds", &bounds],
+    );
+    finish_ok(agent, "GenICam agent");
+    finish_ok(live, "rhocap live");
+    let (recorded, half_float_frames) = code_frames_in(&got);
+    assert!(
+        !recorded.is_empty() && half_float_frames == 0,
+        "{} frames of codes, {half_float_frames} of half floats",
+        recorded.len()
+    );
+    assert!(
+        recorded
+            .iter()
+            .all(|f| f.region.pixels() < (f.width * f.height) as usize),
+        "every frame is only its region"
+    );
+
+    // The recording replayed through the agent (default build) to a host
+    // that records what it receives.
+    let (out2, again) = (s.dir.join("replayed-live"), s.dir.join("again.rhorec"));
+    let mut host_args = live_args(&s, &out2);
+    host_args.extend(["--record".into(), again.clone().into()]);
+    let (live, port) = start_live_tcp(&refs(&host_args));
+    let source = format!("replay:{}", got.display());
+    let tcp = format!("127.0.0.1:{port}");
+    let agent_args: Vec<&OsStr> = ["stream", "--source", &source, "--tcp", &tcp]
+        .into_iter()
+        .chain(LOSSLESS)
+        .map(OsStr::new)
+        .collect();
+    let (_, agent_err) = finish_ok(
+        Running::start("rhocap-agent", &agent_args),
+        "replaying agent",
+    );
+    let n = recorded.len();
+    assert!(
+        agent_err.contains(&format!("observation frames: {n} captured, 0 dropped")),
+        "{agent_err}"
+    );
+    let (stdout, _) = finish_ok(live, "rhocap live (replayed)");
+    assert!(
+        stdout.contains(&format!("{n} frames read, 0 rejected")),
+        "{stdout}"
+    );
+    // Byte for byte what was recorded: codes, regions, scales.
+    let (resent, half_float_frames) = code_frames_in(&again);
+    assert_eq!(half_float_frames, 0);
+    assert!(
+        resent == recorded,
+        "the replayed frames differ from the recorded ones"
+    );
+
+    let offline = s.dir.join("offline");
+    rhocap_hil_tests::run(
+        "rhocap",
+        rhocap_hil_tests::args![
+            "reconstruct",
+            got,
+            "--mesh",
+            s.cap.join("mesh.obj"),
+            "--out",
+            offline,
+            "--backend",
+            "cpu",
+            "--atlas-size",
+            "64"
+        ],
+        true,
+    );
+    let d = albedo_difference(&out2, &offline);
+    let (mae, coverage) = accuracy(&out2, &s.cap);
+    eprintln!(
+        "replayed codes: mean |Δρ| {d:.3e} from the offline atlas; MAE {mae:.5}, coverage {coverage:.4}"
+    );
+    assert!(d < 1e-6, "mean |Δρ| {d} between replayed live and offline");
+    assert!(mae < MAX_MAE, "MAE {mae}");
+}

@@ -98,8 +98,9 @@ pub struct StreamArgs {
     lat_long_width: u32,
     /// How observation frames of sensor codes go out: codes (protocol 4:
     /// row-delta u16 codes + zstd, the sensor response sent once) or f16
-    /// (RGB half floats, protocol 1's frames). Replayed frames and light
-    /// frames go out as half floats either way.
+    /// (RGB half floats, protocol 1's frames). Light frames go out as half
+    /// floats either way, and replayed frames as recorded (a recording of
+    /// codes with its recorded response, region and compression).
     #[arg(long, value_enum, default_value_t = WireArg::Codes)]
     wire: WireArg,
     /// The object's bounding sphere in the object frame, metres: with a

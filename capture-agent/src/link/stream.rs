@@ -15,6 +15,7 @@
 
 use super::queue::{Popped, QueueLimits, SendQueue};
 use super::transport::{LinkWriter, Transport};
+use crate::linearise::Response;
 use crate::pose::detect::DetectError;
 use crate::pose::{PoseTracker, TrackOutcome, TrackerOptions, TrackerStats};
 use crate::process::{
@@ -105,6 +106,12 @@ pub enum StreamError {
         "marker tracking: {source_name}: needs the observation camera's calibration (--calibration)"
     )]
     MarkersNeedCalibration { source_name: String },
+    /// Markers were asked for, but the observation camera's frames are a
+    /// recording's codes, which go out undecoded.
+    #[error(
+        "marker tracking: {source_name}: its observation frames are recorded sensor codes, re-sent as recorded without being decoded, so no marker can be found in them; leave out --markers (the recording's own poses are replayed)"
+    )]
+    MarkersOnRecordedCodes { source_name: String },
     #[error("marker tracking")]
     Markers(#[source] DetectError),
 }
@@ -211,10 +218,18 @@ fn marker_tracking(
     let Some(o) = &options.markers else {
         return Ok(None);
     };
-    let camera = source
+    let observation = source
         .cameras()
         .iter()
-        .find(|c| c.role == CameraRole::Observation)
+        .find(|c| c.role == CameraRole::Observation);
+    if let Some(c) = observation
+        && matches!(c.response, Some(Response::Recorded { .. }))
+    {
+        return Err(StreamError::MarkersOnRecordedCodes {
+            source_name: source.name().to_owned(),
+        });
+    }
+    let camera = observation
         .and_then(|c| c.calibration)
         .ok_or_else(|| StreamError::MarkersNeedCalibration {
             source_name: source.name().to_owned(),
@@ -1178,5 +1193,96 @@ mod tests {
                 assert_eq!(f.region, rhocap_shared::codes::PixelRegion::whole(8, 6));
             }
         }
+    }
+
+    #[test]
+    fn a_replayed_recording_of_codes_goes_out_as_recorded_with_its_response_on_every_connection() {
+        use crate::source::replay::tests::{codes_recording, recorded_table};
+        use crate::source::replay::{Pace, ReplaySource};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("codes.rhorec");
+        let (file, sent) = codes_recording(6, true);
+        std::fs::write(&path, file).unwrap();
+        let open = || Box::new(ReplaySource::open(&path, Pace::AsFastAsPossible).unwrap());
+        // Neither the wire format nor the object's bounds touch a recorded
+        // frame: its codes and region go as they are.
+        let options = StreamOptions {
+            wire: WireFormat::F16,
+            region: Some(RegionOptions {
+                bounds: crate::process::ObjectBounds {
+                    centre: glam::DVec3::new(0.0, 0.0, -4.0),
+                    radius: 0.1,
+                },
+                margin_px: 0,
+            }),
+            limits: QueueLimits {
+                max_observation_frames: 16,
+                max_light_frames: 16,
+                max_small_messages: 1000,
+            },
+            stats_interval: Duration::from_secs(3600),
+            ..quick()
+        };
+        let mut t = MemoryTransport::default();
+        stream(open(), &mut t, &options, &AtomicBool::new(false)).unwrap();
+        let whole = t.with(|s| s.connections[0].len());
+        // Cut among the last frames: the response opens the second connection too.
+        let mut t = MemoryTransport::default();
+        t.with(|s| s.cut_after_bytes = Some(whole - 200));
+        let s = stream(open(), &mut t, &options, &AtomicBool::new(false)).unwrap();
+        assert_eq!(s.frames_failed, 0);
+        let conns = t.with(|s| s.connections.clone());
+        assert_eq!(conns.len(), 2, "one reconnect");
+        for conn in &conns {
+            let (envs, corrupt) = decode(conn);
+            assert_eq!(corrupt, 0);
+            let k = kinds(&envs);
+            // Then the latest light frame (after a reconnect) and the counters.
+            assert_eq!(k[..3], ["hello", "calibration", "response"], "{k:?}");
+            let Message::SensorResponseV1(r) = &envs[2].message else {
+                unreachable!()
+            };
+            assert_eq!(
+                (r.camera, &r.radiance_per_code),
+                (CameraRole::Observation, &recorded_table())
+            );
+            assert!(!k.contains(&"obs"), "{k:?}");
+        }
+        // Every recorded frame arrived, bytes unchanged.
+        let mut got: Vec<Vec<u8>> = conns
+            .iter()
+            .flat_map(|c| decode(c).0)
+            .filter_map(|e| match e.message {
+                Message::ObservationFrameV2(f) => Some(encode_envelope(&Envelope::new(
+                    0,
+                    Message::ObservationFrameV2(f),
+                ))),
+                _ => None,
+            })
+            .collect();
+        got.dedup();
+        let recorded: Vec<Vec<u8>> = sent
+            .into_iter()
+            .map(|f| encode_envelope(&Envelope::new(0, Message::ObservationFrameV2(f))))
+            .collect();
+        assert_eq!(got, recorded);
+
+        // Markers cannot be found in codes that are never decoded: refused
+        // up front, by the source's name.
+        let layout = crate::pose::layout::MarkerLayout {
+            family: "tag36h11".into(),
+            markers: Vec::new(),
+        };
+        let markers = StreamOptions {
+            markers: Some(crate::pose::TrackerOptions::new(layout)),
+            ..quick()
+        };
+        let mut t = MemoryTransport::default();
+        let e = stream(open(), &mut t, &markers, &AtomicBool::new(false)).unwrap_err();
+        assert!(
+            matches!(e, StreamError::MarkersOnRecordedCodes { .. })
+                && e.to_string().contains("codes.rhorec"),
+            "{e}"
+        );
     }
 }

@@ -210,6 +210,17 @@ fn check_replayed(camera: &RigCamera, frame: &RawFrame, f: &mut Findings<'_>) {
             format!("{size} (the recording's own calibration is sent)"),
         ),
     }
+    if let FramePixels::Recorded(o) = &frame.pixels {
+        f.ok(
+            "pixel format",
+            format!(
+                "sensor codes, {} channel(s) (replayed as recorded, with the recorded sensor response)",
+                o.channels
+            ),
+        );
+        f.ok("exposure", "recorded in the frame's radiance scale");
+        return;
+    }
     f.ok("pixel format", "radiance (replayed)");
     f.ok("exposure", "replayed radiance: nothing to fold in");
     if let FramePixels::Radiance {
@@ -258,7 +269,8 @@ fn check_device(rig: &Rig, camera: &RigCamera, frame: &RawFrame, f: &mut Finding
     let response_bits = match camera.response {
         Some(Response::Log(l)) => Some(l.bits),
         Some(Response::Linear { bits, .. }) => Some(bits),
-        None => None,
+        // A recording's table (a replay): checked in check_replayed.
+        Some(Response::Recorded { .. }) | None => None,
     };
     match (&camera.pixel_format, response_bits) {
         (_, Some(bits)) if bits != format.code_bits() => f.wrong(

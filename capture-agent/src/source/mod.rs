@@ -2,7 +2,8 @@
 //!
 //! A source knows its cameras (role, calibration, response model) up front
 //! and then yields timestamped items: raw frames in a camera's pixel format,
-//! or — replaying a recording — frames that are already radiance, and poses.
+//! or — replaying a recording — frames that are already radiance (or the
+//! recorded frames of codes, re-sent as they are), and poses.
 //! What happens to a frame next (linearisation, the light camera's lat-long
 //! map) is [`crate::process`]'s, the same for every source.
 //!
@@ -23,7 +24,7 @@ pub mod select;
 pub mod v4l2;
 
 use crate::linearise::Response;
-use rhocap_shared::wire::{CalibrationV1, CameraRole, PixelsV1, PoseV1};
+use rhocap_shared::wire::{CalibrationV1, CameraRole, ObservationFrameV2, PixelsV1, PoseV1};
 use std::path::PathBuf;
 
 /// One camera of a source.
@@ -34,7 +35,8 @@ pub struct CameraInfo {
     /// the host in the handshake. `None` where the host needs none (a
     /// replayed light camera, whose frames are lat-long already).
     pub calibration: Option<CalibrationV1>,
-    /// How codes become radiance; `None` when frames arrive as radiance.
+    /// How codes become radiance; `None` when frames arrive as radiance
+    /// (a replay of frames of codes: their recorded table).
     pub response: Option<Response>,
 }
 
@@ -155,6 +157,11 @@ pub enum FramePixels {
         exposure_scale: f32,
         valid_mask: Option<Vec<u8>>,
     },
+    /// An observation frame of sensor codes as a recording holds it (a
+    /// replay): it goes on the link unchanged, region and compression
+    /// included; the host decodes it through the camera's recorded
+    /// response ([`Response::Recorded`]), sent once per connection.
+    Recorded(ObservationFrameV2),
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -7,8 +7,19 @@
 //! not replayed (the agent sends its own); calibrations become the
 //! source's cameras. A file cut mid-frame is a camera that disappeared:
 //! everything before the cut is delivered first.
+//!
+//! Observation frames of sensor codes (`ObservationFrameV2`, protocol 4:
+//! a device stream as `rhocap live --record` or the agent's `--record`
+//! kept it) are re-sent as recorded ([`FramePixels::Recorded`]), and the
+//! observation camera's recorded `SensorResponseV1` becomes its response
+//! ([`Response::Recorded`]), sent once per connection as a device camera's
+//! is. That response must come before the recording's first frame (where
+//! both writers put it): the host needs it before any code. A recording
+//! that mixes frames of radiance and of codes replays each as recorded, in
+//! order: the host reads either kind in one session.
 
 use super::{CameraInfo, CameraSource, FramePixels, RawFrame, SourceError, SourceItem};
+use crate::linearise::Response;
 use rhocap_shared::recording::RecordingDecoder;
 use rhocap_shared::wire::{CameraRole, Message};
 use std::collections::VecDeque;
@@ -41,6 +52,14 @@ pub struct ReplaySource {
     origin: Option<(u64, Instant)>,
     frames: u64,
     corrupt_frames: u64,
+    /// The observation camera's recorded response (radiance per code).
+    response: Option<Vec<f32>>,
+    /// A frame has been decoded: a response first seen after one is too
+    /// late for the handshake.
+    frame_seen: bool,
+    /// Why the file is not replayed beyond what is pending: reported once
+    /// that is delivered (or by `open`, when it is found there).
+    refused: Option<SourceError>,
 }
 
 impl ReplaySource {
@@ -63,11 +82,17 @@ impl ReplaySource {
             origin: None,
             frames: 0,
             corrupt_frames: 0,
+            response: None,
+            frame_seen: false,
+            refused: None,
         };
         while !s.pending.iter().any(|i| matches!(i, SourceItem::Frame(_))) {
             if !s.read_chunk()? {
                 break;
             }
+        }
+        if let Some(e) = s.refused.take() {
+            return Err(e);
         }
         if !s
             .cameras
@@ -79,6 +104,16 @@ impl ReplaySource {
                 reason:
                     "the recording has no observation camera calibration before its first frame"
                         .into(),
+            });
+        }
+        if let Some(table) = &s.response
+            && let Some(c) = s
+                .cameras
+                .iter_mut()
+                .find(|c| c.role == CameraRole::Observation)
+        {
+            c.response = Some(Response::Recorded {
+                radiance_per_code: table.clone(),
             });
         }
         // Frames arrive as radiance; a replayed light camera sends lat-long maps.
@@ -131,77 +166,141 @@ impl ReplaySource {
             }
             return Ok(false);
         }
-        let (cameras, pending, corrupt) = (
+        let (cameras, pending, corrupt, response, frame_seen) = (
             &mut self.cameras,
             &mut self.pending,
             &mut self.corrupt_frames,
+            &mut self.response,
+            &mut self.frame_seen,
         );
-        let mut first_codes_frame = None;
+        // Why the recording cannot be replayed on; nothing after it is.
+        let mut refusal: Option<String> = None;
         decoder
-            .push(&buf[..n], |m| match m {
-                Ok(env) => match env.message {
+            .push(&buf[..n], |m| {
+                if refusal.is_some() {
+                    return;
+                }
+                let frame = |role, frame_index, capture_time_micros, width, height, pixels| {
+                    SourceItem::Frame(RawFrame {
+                        role,
+                        frame_index,
+                        capture_time_micros,
+                        exposure: None,
+                        width,
+                        height,
+                        pixels,
+                    })
+                };
+                let env = match m {
+                    Ok(env) => env,
+                    Err(_) => {
+                        *corrupt += 1;
+                        return;
+                    }
+                };
+                match env.message {
                     Message::CalibrationV1(c) => {
+                        // The camera's recorded response stays with it.
+                        let kept = cameras
+                            .iter()
+                            .find(|k| k.role == c.camera)
+                            .and_then(|k| k.response.clone());
                         cameras.retain(|k| k.role != c.camera);
                         cameras.push(CameraInfo {
                             role: c.camera,
                             calibration: Some(c),
-                            response: None,
+                            response: kept,
                         });
+                    }
+                    Message::SensorResponseV1(r) if r.camera == CameraRole::Observation => {
+                        match response.as_ref() {
+                            // Every connection's handshake repeats it.
+                            Some(known) if *known == r.radiance_per_code => {}
+                            Some(_) => {
+                                refusal = Some(format!(
+                                    "the observation camera's sensor response changes at message {} (a replay sends the first one, once per connection, so the frames after it would decode wrong)",
+                                    env.seq
+                                ))
+                            }
+                            None if !*frame_seen => match r.validate() {
+                                Ok(()) => *response = Some(r.radiance_per_code),
+                                Err(e) => {
+                                    refusal = Some(format!(
+                                        "the observation camera's sensor response (SensorResponseV1, message {}): {e}",
+                                        env.seq
+                                    ))
+                                }
+                            },
+                            // Too late for the handshake: a frame of codes
+                            // after it is refused below.
+                            None => {}
+                        }
                     }
                     Message::PoseV1(p) => pending.push_back(SourceItem::Pose(p)),
                     Message::EnvironmentFrameV1(e) => {
-                        pending.push_back(SourceItem::Frame(RawFrame {
-                            role: CameraRole::Light,
-                            frame_index: e.frame_index,
-                            capture_time_micros: e.capture_time_micros,
-                            exposure: None,
-                            width: e.width,
-                            height: e.height,
-                            pixels: FramePixels::Radiance {
+                        *frame_seen = true;
+                        pending.push_back(frame(
+                            CameraRole::Light,
+                            e.frame_index,
+                            e.capture_time_micros,
+                            e.width,
+                            e.height,
+                            FramePixels::Radiance {
                                 pixels: e.pixels,
                                 exposure_scale: e.exposure_scale,
                                 valid_mask: e.valid_mask,
                             },
-                        }))
+                        ))
                     }
                     Message::ObservationFrameV1(o) => {
-                        pending.push_back(SourceItem::Frame(RawFrame {
-                            role: CameraRole::Observation,
-                            frame_index: o.frame_index,
-                            capture_time_micros: o.capture_time_micros,
-                            exposure: None,
-                            width: o.width,
-                            height: o.height,
-                            pixels: FramePixels::Radiance {
+                        *frame_seen = true;
+                        pending.push_back(frame(
+                            CameraRole::Observation,
+                            o.frame_index,
+                            o.capture_time_micros,
+                            o.width,
+                            o.height,
+                            FramePixels::Radiance {
                                 pixels: o.pixels,
                                 exposure_scale: o.exposure_scale,
                                 valid_mask: None,
                             },
-                        }))
+                        ))
                     }
-                    // Frames of sensor codes need their sensor response and
-                    // a region: not re-sent by a replay (yet). Refused by
-                    // name below, not dropped in silence.
+                    // Sensor codes go as recorded, beside the recorded
+                    // response; without one the host could not decode
+                    // them: refused by name, not dropped in silence.
+                    Message::ObservationFrameV2(o) if response.is_some() => {
+                        *frame_seen = true;
+                        pending.push_back(frame(
+                            CameraRole::Observation,
+                            o.frame_index,
+                            o.capture_time_micros,
+                            o.width,
+                            o.height,
+                            FramePixels::Recorded(o),
+                        ))
+                    }
                     Message::ObservationFrameV2(o) => {
-                        first_codes_frame.get_or_insert(o.frame_index);
+                        refusal = Some(format!(
+                            "observation frame {} is sensor codes (protocol 4), but no sensor response (SensorResponseV1) of the observation camera comes before the recording's first frame, so the host could not decode it",
+                            o.frame_index
+                        ))
                     }
                     // Handshakes, goodbyes, stats and errors of the recorded
                     // session are not this session's.
                     _ => {}
-                },
-                Err(_) => *corrupt += 1,
+                }
             })
             .map_err(|e| SourceError::Format {
                 name: self.name.clone(),
                 reason: e.to_string(),
             })?;
-        if let Some(index) = first_codes_frame {
-            return Err(SourceError::Format {
+        if let Some(reason) = refusal {
+            self.decoder = None;
+            self.refused = Some(SourceError::Format {
                 name: self.name.clone(),
-                reason: format!(
-                    "observation frame {index} is sensor codes (protocol 4, a device stream recorded with --wire codes), which a replay cannot re-send; reconstruct the file on the host instead (rhocap reconstruct {} --mesh MESH.obj)",
-                    self.path.display()
-                ),
+                reason,
             });
         }
         Ok(true)
@@ -248,6 +347,9 @@ impl CameraSource for ReplaySource {
                 };
                 self.wait_for(t);
                 return Ok(Some(item));
+            }
+            if let Some(e) = self.refused.take() {
+                return Err(e);
             }
             if !self.read_chunk()? {
                 return Ok(None);
@@ -396,36 +498,301 @@ pub(crate) mod tests {
         assert!(e.to_string().contains("r.rhorec") && e.to_string().contains("calibration"));
     }
 
-    #[test]
-    fn a_recording_of_sensor_codes_is_refused_by_name_not_dropped() {
+    /// The recorded sensor response of [`codes_recording`]: 12-bit codes.
+    pub(crate) fn recorded_table() -> Vec<f32> {
+        (0..4096).map(|c| 1e-3 * 1.005f32.powi(c)).collect()
+    }
+
+    /// A recording as `rhocap live --record` keeps a device stream of
+    /// codes: the handshake's calibration and (when `response`) sensor
+    /// response, then per frame a pose, a light frame and an observation
+    /// frame of 12-bit codes (6×4, one channel, in the planar form with
+    /// zstd, a 4×3 region). Returns the file and the frames it holds.
+    pub(crate) fn codes_recording(
+        frames: u32,
+        response: bool,
+    ) -> (Vec<u8>, Vec<rhocap_shared::wire::ObservationFrameV2>) {
         use rhocap_shared::codes::PixelRegion;
-        use rhocap_shared::wire::{CodesV1, ObservationFrameV2};
+        use rhocap_shared::wire::{CodesV1, ObservationFrameV2, SensorResponseV1};
+        let (w, h) = (6u32, 4u32);
+        let mut file = recording_header().to_vec();
+        let mut seq = 0;
+        let mut put = |file: &mut Vec<u8>, m: Message| {
+            file.extend(encode_envelope(&Envelope::new(seq, m)));
+            seq += 1;
+        };
+        put(
+            &mut file,
+            Message::CalibrationV1(CalibrationV1 {
+                camera: CameraRole::Observation,
+                calibration: Calibration::pinhole(w, h, 6.0, 6.0, 3.0, 2.0),
+                world_from_camera_rows: None,
+            }),
+        );
+        if response {
+            put(
+                &mut file,
+                Message::SensorResponseV1(SensorResponseV1 {
+                    camera: CameraRole::Observation,
+                    radiance_per_code: recorded_table(),
+                }),
+            );
+        }
+        let mut sent = Vec::new();
+        for i in 0..frames {
+            let t = 1_000 + i as u64 * 10_000;
+            put(
+                &mut file,
+                Message::PoseV1(PoseV1 {
+                    capture_time_micros: t,
+                    world_from_camera_rows: rhocap_shared::pose::rows_from_mat4(
+                        &glam::DMat4::IDENTITY,
+                    ),
+                    reprojection_error_px: 0.0,
+                    markers_used: 0,
+                }),
+            );
+            put(
+                &mut file,
+                Message::EnvironmentFrameV1(EnvironmentFrameV1 {
+                    frame_index: i,
+                    capture_time_micros: t,
+                    width: 8,
+                    height: 4,
+                    pixels: PixelsV1::F16 {
+                        values: vec![half::f16::from_f32(0.5); 8 * 4 * 3],
+                    },
+                    exposure_scale: 1.0,
+                    valid_mask: None,
+                }),
+            );
+            let codes: Vec<u16> = (0..w * h)
+                .map(|k| ((k * 331 + i * 17) % 4096) as u16)
+                .collect();
+            let region = PixelRegion {
+                x: 1,
+                y: 1,
+                width: 4,
+                height: 3,
+            };
+            let bytes = crate::process::encode_region_codes(&codes, w, 1, region, 4095).unwrap();
+            let frame = ObservationFrameV2 {
+                frame_index: i,
+                capture_time_micros: t,
+                width: w,
+                height: h,
+                region,
+                channels: 1,
+                codes: CodesV1::PlanarZstd { bytes },
+                radiance_scale: 0.25 + i as f32,
+            };
+            put(&mut file, Message::ObservationFrameV2(frame.clone()));
+            sent.push(frame);
+        }
+        put(&mut file, Message::ByeV1);
+        (file, sent)
+    }
+
+    fn codes_frames(items: &[SourceItem]) -> Vec<&rhocap_shared::wire::ObservationFrameV2> {
+        items
+            .iter()
+            .filter_map(|i| match i {
+                SourceItem::Frame(RawFrame {
+                    pixels: FramePixels::Recorded(o),
+                    ..
+                }) => Some(o),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_recording_of_sensor_codes_replays_its_frames_as_recorded_with_its_response() {
+        use crate::process::{FrameProcessor, LightMapOptions, ProcessOptions};
+        use rhocap_shared::wire::SensorResponseV1;
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("codes.rhorec");
-        let mut file = recording(1, 10_000);
+        let (file, sent) = codes_recording(3, true);
+        std::fs::write(&path, file).unwrap();
+        let mut s = ReplaySource::open(&path, Pace::AsFastAsPossible).unwrap();
+        let observation = &s.cameras()[0];
+        assert_eq!(observation.role, CameraRole::Observation);
+        assert_eq!(
+            observation.response,
+            Some(Response::Recorded {
+                radiance_per_code: recorded_table()
+            })
+        );
+        let cameras = s.cameras().to_vec();
+        let (items, err) = drain(&mut s);
+        assert!(err.is_none(), "{err:?}");
+        // Poses and light frames as before, each frame of codes in its place.
+        assert_eq!(items.len(), 9);
+        assert!(matches!(&items[0], SourceItem::Pose(p) if p.capture_time_micros == 1_000));
+        assert_eq!(codes_frames(&items), sent.iter().collect::<Vec<_>>());
+        let SourceItem::Frame(f) = &items[2] else {
+            panic!("{:?}", items[2])
+        };
+        assert_eq!(
+            (
+                f.role,
+                f.frame_index,
+                f.capture_time_micros,
+                f.width,
+                f.height
+            ),
+            (CameraRole::Observation, 0, 1_000, 6, 4)
+        );
+        // Through the processor, whatever the wire format: the recorded
+        // message byte for byte, the recorded response offered beside it.
+        for options in [
+            ProcessOptions::default(),
+            ProcessOptions::f16(LightMapOptions::default()),
+        ] {
+            let p = FrameProcessor::new(&cameras, &options).unwrap();
+            assert_eq!(
+                p.sensor_response(CameraRole::Observation),
+                Some(SensorResponseV1 {
+                    camera: CameraRole::Observation,
+                    radiance_per_code: recorded_table(),
+                })
+            );
+            assert_eq!(p.sensor_response(CameraRole::Light), None);
+            let mut out = Vec::new();
+            for item in &items {
+                if let SourceItem::Frame(f) = item
+                    && f.role == CameraRole::Observation
+                {
+                    out.push(p.process(f.clone()).unwrap());
+                }
+            }
+            let wire = |m: &Message| encode_envelope(&Envelope::new(5, m.clone()));
+            let recorded: Vec<_> = sent
+                .iter()
+                .map(|f| wire(&Message::ObservationFrameV2(f.clone())))
+                .collect();
+            assert_eq!(out.iter().map(wire).collect::<Vec<_>>(), recorded);
+        }
+    }
+
+    #[test]
+    fn a_recording_mixing_radiance_and_codes_replays_each_as_recorded() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mixed.rhorec");
+        let (mut file, sent) = codes_recording(2, true);
         file.extend(encode_envelope(&Envelope::new(
-            99,
-            Message::ObservationFrameV2(ObservationFrameV2 {
-                frame_index: 7,
-                capture_time_micros: 20_000,
-                width: 4,
-                height: 2,
-                region: PixelRegion::whole(4, 2),
-                channels: 1,
-                codes: CodesV1::U16 { bytes: vec![0; 16] },
-                radiance_scale: 1.0,
+            90,
+            Message::ObservationFrameV1(ObservationFrameV1 {
+                frame_index: 2,
+                capture_time_micros: 30_000,
+                width: 6,
+                height: 4,
+                pixels: PixelsV1::F16 {
+                    values: vec![half::f16::from_f32(0.5); 6 * 4 * 3],
+                },
+                exposure_scale: 2.0,
             }),
         )));
         std::fs::write(&path, file).unwrap();
-        let e = match ReplaySource::open(&path, Pace::AsFastAsPossible) {
-            Err(e) => e,
-            Ok(mut s) => drain(&mut s).1.expect("the codes frame is refused"),
+        let mut s = ReplaySource::open(&path, Pace::AsFastAsPossible).unwrap();
+        let (items, err) = drain(&mut s);
+        assert!(err.is_none(), "{err:?}");
+        assert_eq!(codes_frames(&items), sent.iter().collect::<Vec<_>>());
+        let Some(SourceItem::Frame(last)) = items.last() else {
+            panic!("{items:?}")
         };
-        let text = e.to_string();
         assert!(
-            text.contains("codes.rhorec")
-                && text.contains("observation frame 7 is sensor codes")
-                && text.contains("rhocap reconstruct"),
+            last.frame_index == 2 && matches!(last.pixels, FramePixels::Radiance { .. }),
+            "{last:?}"
+        );
+    }
+
+    #[test]
+    fn a_recording_of_sensor_codes_without_its_response_is_refused_by_name() {
+        use rhocap_shared::wire::SensorResponseV1;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("codes.rhorec");
+        let refused = |file: Vec<u8>| -> String {
+            std::fs::write(&path, file).unwrap();
+            let e = match ReplaySource::open(&path, Pace::AsFastAsPossible) {
+                Err(e) => e,
+                Ok(mut s) => drain(&mut s).1.expect("the recording is refused"),
+            };
+            assert!(matches!(e, SourceError::Format { .. }), "{e:?}");
+            let text = e.to_string();
+            assert!(text.contains("codes.rhorec"), "{text}");
+            text
+        };
+        // No response at all.
+        let text = refused(codes_recording(2, false).0);
+        assert!(
+            text.contains("observation frame 0 is sensor codes")
+                && text.contains("no sensor response (SensorResponseV1)"),
+            "{text}"
+        );
+        let response = |table: Vec<f32>| {
+            Message::SensorResponseV1(SensorResponseV1 {
+                camera: CameraRole::Observation,
+                radiance_per_code: table,
+            })
+        };
+        let (_, frames) = codes_recording(1, true);
+        let codes_frame = Message::ObservationFrameV2(frames[0].clone());
+        // A response after the first frame came too late for the handshake.
+        let mut late = recording(1, 10_000);
+        for (i, m) in [response(recorded_table()), codes_frame.clone()]
+            .into_iter()
+            .enumerate()
+        {
+            late.extend(encode_envelope(&Envelope::new(50 + i as u32, m)));
+        }
+        let text = refused(late);
+        assert!(
+            text.contains("observation frame 0 is sensor codes"),
+            "{text}"
+        );
+        // Found beyond the first chunks: what comes before is replayed first.
+        let mut long = recording(400, 1_000);
+        assert!(long.len() > 2 << 16);
+        long.extend(encode_envelope(&Envelope::new(9_999, codes_frame.clone())));
+        std::fs::write(&path, long).unwrap();
+        let mut s = ReplaySource::open(&path, Pace::AsFastAsPossible).unwrap();
+        let (items, e) = drain(&mut s);
+        assert_eq!(items.len(), 3 * 400);
+        let text = e.expect("refused after its frames").to_string();
+        assert!(
+            text.contains("codes.rhorec") && text.contains("observation frame 0 is sensor codes"),
+            "{text}"
+        );
+        // A second, different response: the frames after it would decode wrong.
+        let (mut changed, _) = codes_recording(1, true);
+        let mut other = recorded_table();
+        other[7] *= 2.0;
+        changed.extend(encode_envelope(&Envelope::new(60, response(other))));
+        let text = refused(changed);
+        assert!(
+            text.contains("sensor response changes at message 60"),
+            "{text}"
+        );
+        // The same response again (a reconnect's handshake) is fine.
+        let (mut again, _) = codes_recording(1, true);
+        again.extend(encode_envelope(&Envelope::new(
+            60,
+            response(recorded_table()),
+        )));
+        std::fs::write(&path, again).unwrap();
+        let mut s = ReplaySource::open(&path, Pace::AsFastAsPossible).unwrap();
+        assert!(drain(&mut s).1.is_none());
+        // A response that is no table of radiance.
+        let mut bad = recording_header().to_vec();
+        let mut table = recorded_table();
+        table[3] = f32::NAN;
+        for (i, m) in [response(table), codes_frame].into_iter().enumerate() {
+            bad.extend(encode_envelope(&Envelope::new(i as u32, m)));
+        }
+        let text = refused(bad);
+        assert!(
+            text.contains("sensor response (SensorResponseV1, message 0)"),
             "{text}"
         );
     }

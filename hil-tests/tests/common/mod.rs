@@ -127,3 +127,28 @@ pub fn code_frames_in(recording: &Path) -> (Vec<rhocap_shared::wire::Observation
         .unwrap();
     (v2, v1)
 }
+
+/// Mean |Δρ| between two outputs' `albedo.exr`, over every texel's RGB (a
+/// texel neither estimates, NaN in both, counts as equal; in one only, as
+/// infinitely different).
+pub fn albedo_difference(a: &Path, b: &Path) -> f64 {
+    use rhocap_host::image::RgbaImage;
+    let read = |out: &Path| {
+        let path = out.join("albedo.exr");
+        RgbaImage::read_exr(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    };
+    let (a, b) = (read(a), read(b));
+    assert_eq!((a.width, a.height), (b.width, b.height), "atlas sizes");
+    let mut sum = 0.0;
+    for (p, q) in a.pixels.iter().zip(&b.pixels) {
+        for c in 0..3 {
+            let (x, y) = (p[c] as f64, q[c] as f64);
+            sum += match (x.is_nan(), y.is_nan()) {
+                (true, true) => 0.0,
+                (false, false) => (x - y).abs(),
+                _ => f64::INFINITY,
+            };
+        }
+    }
+    sum / (a.pixels.len() * 3) as f64
+}
