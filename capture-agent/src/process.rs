@@ -364,15 +364,20 @@ impl FrameProcessor {
     /// with a recorded one, whose recorded codes go out whatever the wire
     /// format).
     pub fn sensor_response(&self, role: CameraRole) -> Option<SensorResponseV1> {
-        let c = self.cameras.iter().find(|c| c.role == role)?;
-        let lineariser = c.lineariser.as_ref()?;
-        (role == CameraRole::Observation
-            && (self.wire == WireFormat::Codes || c.recorded)
-            && c.lat_long.is_none())
-        .then(|| SensorResponseV1 {
+        Some(SensorResponseV1 {
             camera: role,
-            radiance_per_code: lineariser.table().to_vec(),
+            radiance_per_code: self.response_to_send(role)?.table().to_vec(),
         })
+    }
+
+    /// The lineariser whose table [`Self::sensor_response`] sends, without
+    /// copying it (a recorded frame checks this on every frame).
+    fn response_to_send(&self, role: CameraRole) -> Option<&Lineariser> {
+        let c = self.cameras.iter().find(|c| c.role == role)?;
+        let sends = role == CameraRole::Observation
+            && (self.wire == WireFormat::Codes || c.recorded)
+            && c.lat_long.is_none();
+        c.lineariser.as_ref().filter(|_| sends)
     }
 
     /// The frame as a wire message (the whole frame, no pose).
@@ -453,7 +458,7 @@ impl FrameProcessor {
         k: f32,
     ) -> Result<Processed, ProcessError> {
         // Without its response sent first the host could not decode it.
-        if id.role != CameraRole::Observation || self.sensor_response(id.role).is_none() {
+        if id.role != CameraRole::Observation || self.response_to_send(id.role).is_none() {
             return Err(id.mismatch(
                 "a recorded frame of codes needs the observation camera's recorded sensor response"
                     .into(),
