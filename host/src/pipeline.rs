@@ -12,7 +12,9 @@ pub use crate::output::report::{
     EnvironmentMasking, LightingChoice, MASKED_FRACTION_WARNING, Report, StageMillis,
 };
 use crate::output::report::{Evaluation, RunSummary, Tally};
-use crate::recon::adaptive::{Controller, GpuKind};
+use crate::recon::adaptive::{Controller, GpuKind, Rung, interim_rung};
+use crate::recon::prepare::Setup;
+pub use crate::recon::prepare::SetupMode;
 use crate::recon::{Atlases, Frame, FrameStats, Reconstruction, Settings, cpu::CpuReconstruction};
 use crate::scene::{GeometryAtlas, Mesh};
 use rhocap_shared::camera::Calibration;
@@ -87,6 +89,9 @@ pub struct RunOptions {
     pub max_frames: Option<usize>,
     /// Render the virtual replica of the last frame.
     pub replica: bool,
+    /// When the accurate rungs' visibility is traced (before the first
+    /// frame, or in the background while a cheaper rung fuses).
+    pub setup: SetupMode,
 }
 
 /// The chart patches a capture describes (under `rhocap_synth.patches`).
@@ -196,6 +201,32 @@ pub fn make_backend(
     }
 }
 
+/// As [`make_backend`], but where `setup` traces the chosen rung in the
+/// background, the backend starts on `interim` (`setup.0`'s and `.1`)
+/// and the chosen rung is asked of `setup`.
+fn make_staged_backend(
+    requested: Option<Backend>,
+    mesh: &Mesh,
+    settings: &Settings,
+    camera: &Calibration,
+    (setup, interim): (&mut Setup, Rung),
+) -> Result<MadeBackend, PipelineError> {
+    let target = settings.lighting.map(|model| Rung {
+        model,
+        bounces: settings.bounces,
+    });
+    let Some(target) = target.filter(|t| setup.defers(*t)) else {
+        return make_backend(requested, mesh, settings, camera);
+    };
+    let mut first = settings.clone();
+    (first.lighting, first.bounces) = (Some(interim.model), interim.bounces);
+    let mut made = make_backend(requested, mesh, &first, camera)?;
+    if let Err(e) = setup.set_lighting(made.0.as_mut(), target, 0) {
+        tracing::warn!("{e}; staying with {interim}");
+    }
+    Ok(made)
+}
+
 /// A capture folder as a frame source (images are read frame by frame).
 pub fn capture_source<'a>(
     capture: &'a Capture,
@@ -282,7 +313,14 @@ pub fn reconstruct(
     settings.atlas_size = atlas_size(options.atlas_size, truth.as_ref())?;
     let start = start_adaptive(mesh, frames, world_from_environment, &mut settings, options);
     let (mut frames, mut adaptive) = (start.frames, start.controller);
-    let (mut backend, chosen, adapter) = make_backend(start.requested, mesh, &settings, &camera)?;
+    let mut setup = Setup::new(options.setup, mesh, settings.atlas_size);
+    let (mut backend, chosen, adapter) = make_staged_backend(
+        start.requested,
+        mesh,
+        &settings,
+        &camera,
+        (&mut setup, start.interim),
+    )?;
     let frames_in_capture = expected + rejected.len();
     let mut tally = Tally {
         millis: StageMillis {
@@ -326,6 +364,7 @@ pub fn reconstruct(
         );
         let environment = Environment::new(loaded.environment.clone(), world_from_environment);
         let frame = as_frame(&loaded, &camera, &environment);
+        setup.poll(backend.as_mut(), tally.frames_read);
         if let Some(a) = adaptive.as_mut()
             && let Some(d) = a.revisit(
                 &environment,
@@ -334,6 +373,7 @@ pub fn reconstruct(
                 tally.frames_read,
                 chosen == Backend::Gpu,
                 backend.as_mut(),
+                &mut setup,
             )
         {
             tally.lighting_choices.push(d.into());
@@ -342,6 +382,9 @@ pub fn reconstruct(
         let t2 = Instant::now();
         let (ingest_ms, reconstruct_ms) = (millis(t1 - t0), millis(t2 - t1));
         tally.fused(&stats, ingest_ms, reconstruct_ms);
+        if tally.first_fused_secs.is_none() && stats.fused > 0 {
+            tally.first_fused_secs = Some(t_setup.elapsed().as_secs_f64());
+        }
         progress.timing(ingest_ms, reconstruct_ms);
         progress.frame(done, index, Ok(&stats));
         if progress.snapshot_due(tally.frames_read) {
@@ -349,6 +392,7 @@ pub fn reconstruct(
         }
     }
     progress.finish();
+    tally.setups = std::mem::take(&mut setup.records);
     tally.adopt_backend_totals(backend.totals());
     let atlases = backend.atlases();
     let replica = options.replica.then(|| backend.replica()).flatten();
@@ -421,6 +465,8 @@ struct AdaptiveStart<'a> {
     requested: Option<Backend>,
     controller: Option<Controller>,
     choices: Vec<LightingChoice>,
+    /// The rung to fuse under while the chosen one is traced.
+    interim: Rung,
 }
 
 /// Adaptive lighting (a tolerance and no model asked for): looks at the
@@ -440,6 +486,7 @@ fn start_adaptive<'a>(
             requested,
             controller: None,
             choices: Vec::new(),
+            interim: interim_rung(None, 0.0),
         };
     };
     let mut looked_at = Vec::new();
@@ -455,6 +502,7 @@ fn start_adaptive<'a>(
         requested,
         controller: None,
         choices: Vec::new(),
+        interim: interim_rung(None, 0.0),
     };
     if let Some((i, f)) = first {
         let env = Environment::new(f.environment.clone(), world_from_environment);
@@ -469,6 +517,7 @@ fn start_adaptive<'a>(
         );
         if let Some(d) = decision {
             start.requested = Some(if d.on_gpu { Backend::Gpu } else { Backend::Cpu });
+            start.interim = interim_rung(Some(&d.analysis), tolerance);
             start.choices.push(d.into());
         }
         start.controller = Some(controller);

@@ -137,6 +137,7 @@ fn reconstruct(
         settings,
         max_frames: None,
         replica: true,
+        setup: Default::default(),
     };
     let outcome = reconstruct_capture(capture, &run, &mut Quiet, &AtomicBool::new(false))?;
     let tag = match (requested, outcome.report.backend) {

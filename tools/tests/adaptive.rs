@@ -41,6 +41,7 @@ fn run(opts: &SynthOptions) -> Outcome {
         settings: adaptive(),
         max_frames: None,
         replica: false,
+        setup: Default::default(),
     };
     reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap()
 }
@@ -159,6 +160,7 @@ fn run_source(mesh: &Mesh, source: FrameSource, settings: Settings) -> Outcome {
         settings,
         max_frames: None,
         replica: false,
+        setup: Default::default(),
     };
     reconstruct(mesh, source, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap()
 }

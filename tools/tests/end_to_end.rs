@@ -30,6 +30,7 @@ fn run(opts: &SynthOptions, settings: Settings) -> Outcome {
         settings,
         max_frames: None,
         replica: false,
+        setup: Default::default(),
     };
     reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap()
 }
@@ -267,6 +268,7 @@ fn a_recording_of_a_capture_reconstructs_like_the_capture() {
         settings: Settings::default(),
         max_frames: None,
         replica: false,
+        setup: Default::default(),
     };
     let mesh = Mesh::load_obj(&capture.mesh_path).unwrap();
     let direct = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap();

@@ -330,6 +330,7 @@ fn run(s: &Scene, backend: Backend, settings: Settings) -> rhocap_host::pipeline
         settings,
         max_frames: None,
         replica: true,
+        setup: Default::default(),
     };
     reconstruct_capture(&s.capture, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap()
 }
@@ -662,6 +663,7 @@ fn models_the_gpu_lacks_fall_back_to_the_cpu_with_a_reason() {
             settings,
             max_frames: Some(1),
             replica: false,
+            setup: Default::default(),
         };
         let out =
             reconstruct_capture(&s.capture, &opts, &mut Quiet, &AtomicBool::new(false)).unwrap();

@@ -122,6 +122,7 @@ impl Scene {
             settings: Settings::default(),
             max_frames: None,
             replica: false,
+            setup: Default::default(),
         };
         let outcome = reconstruct(
             &self.mesh,

@@ -52,6 +52,7 @@ fn every_rung(scene: SceneKind) {
             },
             max_frames: None,
             replica: false,
+            setup: Default::default(),
         };
         let o = reconstruct_capture(&capture, &run, &mut Quiet, &AtomicBool::new(false)).unwrap();
         let r = &o.report;

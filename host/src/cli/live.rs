@@ -213,7 +213,12 @@ fn write_new_key_file(path: &Path, key: &rhocap_shared::secure::LinkKey) -> anyh
 }
 
 fn run_options(args: &LiveArgs) -> anyhow::Result<RunOptions> {
-    args.recon.run_options(Some(args.atlas_size), None)
+    // Filming goes on while the accurate rungs are traced.
+    args.recon.run_options(
+        Some(args.atlas_size),
+        None,
+        crate::recon::prepare::SetupMode::Background,
+    )
 }
 
 /// Runs `rhocap live` to the end of the stream: open the link, wait for

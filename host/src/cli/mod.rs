@@ -378,6 +378,14 @@ pub struct ReconArgs {
     /// Do not render the virtual replica.
     #[arg(long)]
     pub no_replica: bool,
+    /// When the environment model's and the bounces' visibility is traced:
+    /// `wait` (before the first frame), `background` (while frames are
+    /// fused under SH9 or the sun + SH9, re-lit when it arrives) or
+    /// `by-frame:N` (background, handed over before frame N exactly: the
+    /// same result on every machine) [default: wait for reconstruct,
+    /// background for live].
+    #[arg(long)]
+    pub setup: Option<crate::recon::prepare::SetupMode>,
     #[command(flatten)]
     pub lighting: LightingArgs,
 }
@@ -452,10 +460,12 @@ pub struct EvalArgs {
 }
 
 impl ReconArgs {
+    /// The run's options; `setup` where `--setup` is not given.
     pub fn run_options(
         &self,
         atlas_size: Option<u32>,
         max_frames: Option<usize>,
+        setup: crate::recon::prepare::SetupMode,
     ) -> anyhow::Result<RunOptions> {
         anyhow::ensure!(self.lights >= 1, "--lights must be at least 1");
         anyhow::ensure!(
@@ -489,13 +499,19 @@ impl ReconArgs {
             settings,
             max_frames,
             replica: !self.no_replica,
+            setup: self.setup.unwrap_or(setup),
         })
     }
 }
 
 impl ReconstructArgs {
     pub fn run_options(&self) -> anyhow::Result<RunOptions> {
-        self.recon.run_options(self.atlas_size, self.max_frames)
+        // A recording replays the same every time: nothing is live.
+        self.recon.run_options(
+            self.atlas_size,
+            self.max_frames,
+            crate::recon::prepare::SetupMode::Wait,
+        )
     }
 }
 

@@ -56,6 +56,7 @@ fn options() -> RunOptions {
         },
         max_frames: None,
         replica: false,
+        setup: Default::default(),
     }
 }
 

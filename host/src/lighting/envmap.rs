@@ -75,3 +75,95 @@ impl Environment {
         Environment::new(Arc::new(out), self.world_from_environment)
     }
 }
+
+/// The running mean of a run's environment maps, an equal weight per
+/// frame: the light that frames fused so far were estimated under, for
+/// re-lighting their estimate in another model
+/// (`recon::cpu::CpuReconstruction::set_lighting`). A map of another size
+/// or placement starts the mean again from itself.
+#[derive(Clone, Debug, Default)]
+pub struct EnvironmentMean {
+    sum: Vec<[f64; 3]>,
+    width: u32,
+    height: u32,
+    world_from_environment: DMat3,
+    frames: usize,
+}
+
+impl EnvironmentMean {
+    pub fn add(&mut self, env: &Environment) {
+        let img = &env.image;
+        let same = self.frames > 0
+            && (img.width, img.height) == (self.width, self.height)
+            && env.world_from_environment == self.world_from_environment;
+        if !same {
+            *self = Self {
+                sum: vec![[0.0; 3]; img.pixels.len()],
+                width: img.width,
+                height: img.height,
+                world_from_environment: env.world_from_environment,
+                frames: 0,
+            };
+        }
+        for (s, p) in self.sum.iter_mut().zip(&img.pixels) {
+            for c in 0..3 {
+                // A non-finite texel would poison every later mean: it counts
+                // as no light.
+                if p[c].is_finite() {
+                    s[c] += p[c] as f64;
+                }
+            }
+        }
+        self.frames += 1;
+    }
+
+    /// Frames in the mean.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// The mean map (None before any frame).
+    pub fn mean(&self) -> Option<Environment> {
+        if self.frames == 0 {
+            return None;
+        }
+        let n = self.frames as f64;
+        let pixels = self.sum.iter().map(|s| s.map(|v| (v / n) as f32)).collect();
+        Some(Environment::new(
+            Arc::new(RgbImage {
+                width: self.width,
+                height: self.height,
+                pixels,
+            }),
+            self.world_from_environment,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn uniform(w: u32, v: f32) -> Environment {
+        let mut img = RgbImage::new(w, w / 2);
+        img.pixels
+            .iter_mut()
+            .for_each(|p| *p = [v, 2.0 * v, f32::NAN]);
+        Environment::new(Arc::new(img), DMat3::IDENTITY)
+    }
+
+    #[test]
+    fn the_mean_of_maps_is_per_texel_and_restarts_on_a_new_size() {
+        let mut m = EnvironmentMean::default();
+        assert!(m.mean().is_none());
+        m.add(&uniform(8, 1.0));
+        m.add(&uniform(8, 3.0));
+        let mean = m.mean().unwrap();
+        assert_eq!(m.frames(), 2);
+        // NaN texels count as no light: the blue channel stays 0.
+        assert_eq!(mean.image.get(3, 2), [2.0, 4.0, 0.0]);
+        m.add(&uniform(16, 5.0));
+        assert_eq!(m.frames(), 1);
+        assert_eq!(m.mean().unwrap().image.get(15, 7), [5.0, 10.0, 0.0]);
+    }
+}

@@ -8,5 +8,5 @@ pub mod sh;
 pub mod sun;
 pub mod transfer;
 
-pub use envmap::Environment;
+pub use envmap::{Environment, EnvironmentMean};
 pub use extract::{DirectionalLight, Extractor, extract_lights};

@@ -15,6 +15,7 @@ use crate::scene::{GeometryAtlas, RayCaster};
 use glam::DVec3;
 use rayon::prelude::*;
 use rhocap_shared::envmap;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(Debug)]
 pub struct Transfer {
@@ -38,6 +39,17 @@ impl Transfer {
         Self::trace_texels(atlas, caster, width, atlas.covered_indices())
     }
 
+    /// As [`Transfer::trace`], given up (None) once `stop` is set: a
+    /// background setup that the run no longer needs.
+    pub fn trace_until(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        width: u32,
+        stop: &AtomicBool,
+    ) -> Option<Self> {
+        Self::trace_texels_until(atlas, caster, width, atlas.covered_indices(), stop)
+    }
+
     /// As [`Transfer::trace`], for the covered texels `texels` (atlas
     /// indices) only: scene analysis traces a sample.
     pub fn trace_texels(
@@ -46,6 +58,17 @@ impl Transfer {
         width: u32,
         texels: Vec<u32>,
     ) -> Self {
+        Self::trace_texels_until(atlas, caster, width, texels, &AtomicBool::new(false))
+            .expect("never stopped")
+    }
+
+    fn trace_texels_until(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        width: u32,
+        texels: Vec<u32>,
+        stop: &AtomicBool,
+    ) -> Option<Self> {
         let height = width / 2;
         let mut directions = Vec::new();
         let mut solid_angles = Vec::new();
@@ -68,6 +91,9 @@ impl Transfer {
             .par_iter()
             .flat_map_iter(|t| {
                 let mut m = vec![0u64; words];
+                if stop.load(Ordering::Relaxed) {
+                    return m;
+                }
                 for (k, d) in directions.iter().enumerate() {
                     if t.normal.dot(*d) > 0.0 && caster.visible_towards(t.position, t.normal, *d) {
                         m[k / 64] |= 1 << (k % 64);
@@ -76,7 +102,10 @@ impl Transfer {
                 m
             })
             .collect();
-        Self {
+        if stop.load(Ordering::Relaxed) {
+            return None;
+        }
+        Some(Self {
             width,
             height,
             directions,
@@ -86,7 +115,7 @@ impl Transfer {
             normals: geo.iter().map(|t| t.normal).collect(),
             texels,
             rows,
-        }
+        })
     }
 
     /// The environment resampled onto this transfer's direction grid, in
@@ -268,6 +297,18 @@ impl Interreflection {
         mesh: &crate::scene::Mesh,
         grid_width: u32,
     ) -> Self {
+        Self::trace_until(atlas, caster, mesh, grid_width, &AtomicBool::new(false))
+            .expect("never stopped")
+    }
+
+    /// As [`Interreflection::trace`], given up (None) once `stop` is set.
+    pub fn trace_until(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        mesh: &crate::scene::Mesh,
+        grid_width: u32,
+        stop: &AtomicBool,
+    ) -> Option<Self> {
         let grid_height = grid_width / 2;
         let mut dirs = Vec::new();
         for row in 0..grid_height {
@@ -285,6 +326,9 @@ impl Interreflection {
             .map(|&i| {
                 let t = atlas.texels[i as usize].unwrap();
                 let mut out = Vec::new();
+                if stop.load(Ordering::Relaxed) {
+                    return out;
+                }
                 for &(d, omega) in &dirs {
                     let cos = t.normal.dot(d);
                     // Below the facet's own plane the facet itself is in the
@@ -317,6 +361,9 @@ impl Interreflection {
                 out
             })
             .collect();
+        if stop.load(Ordering::Relaxed) {
+            return None;
+        }
         let mut offsets = Vec::with_capacity(per.len() + 1);
         let mut entries = Vec::new();
         for p in per {
@@ -324,11 +371,11 @@ impl Interreflection {
             entries.extend(p);
         }
         offsets.push(entries.len() as u32);
-        Self {
+        Some(Self {
             offsets,
             entries,
             texels,
-        }
+        })
     }
 
     /// Per traced texel (in row order), where its entries start; one more

@@ -309,6 +309,7 @@ mod tests {
             },
             max_frames: None,
             replica: true,
+            setup: Default::default(),
         };
         let mesh = crate::scene::shapes::uv_sphere(8);
         let outcome = pipeline::reconstruct(

@@ -62,6 +62,14 @@ pub struct Report {
     /// Present where the light camera did not see the whole sphere.
     #[serde(default)]
     pub environment_masked: Option<EnvironmentMasking>,
+    /// Seconds from the start of the run (setup included) until a frame
+    /// was first fused.
+    #[serde(default)]
+    pub seconds_to_first_fused_frame: Option<f64>,
+    /// Each rung whose visibility was traced in the background
+    /// (`--setup`): what, how long, and when it took over.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub background_setups: Vec<crate::recon::prepare::SetupRecord>,
 }
 
 /// How much of the sphere the light camera did not see (its environment
@@ -177,6 +185,8 @@ pub struct Tally {
     pub totals: FrameStats,
     pub lighting_choices: Vec<LightingChoice>,
     pub masking: Option<EnvironmentMasking>,
+    pub first_fused_secs: Option<f64>,
+    pub setups: Vec<crate::recon::prepare::SetupRecord>,
 }
 
 impl Tally {
@@ -282,6 +292,8 @@ impl Report {
             patches: evaluation.patches,
             lighting_choices: tally.lighting_choices,
             environment_masked: tally.masking,
+            seconds_to_first_fused_frame: tally.first_fused_secs,
+            background_setups: tally.setups,
         }
     }
 }

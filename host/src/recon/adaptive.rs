@@ -19,6 +19,7 @@
 
 use super::cpu::irradiance::{irradiance as traced_irradiance, unshadowed};
 use super::cpu::shadowmap::ShadowMaps;
+use super::prepare::Setup;
 use super::{LightingModel, Reconstruction, Settings};
 use crate::image::RgbaImage;
 use crate::lighting::sh::{Sh9, sh9_residual};
@@ -530,6 +531,25 @@ pub fn choose(analysis: &Analysis, candidates: &[Candidate], tolerance: f64) -> 
     })
 }
 
+/// The rung frames are fused under while a dearer one's visibility is
+/// traced (`recon::prepare`): of SH9 and the sun + SH9, the cheaper one
+/// predicted within `tolerance`, else the more accurate; sun + SH9
+/// without an analysis (a sun's shadow is SH9's largest error). Both cost
+/// little per frame, which leaves the cores to the tracing.
+pub fn interim_rung(analysis: Option<&Analysis>, tolerance: f64) -> Rung {
+    let cands: Vec<Candidate> = [LightingModel::Sh9, LightingModel::SunSh9]
+        .into_iter()
+        .enumerate()
+        .map(|(k, model)| Candidate {
+            rung: Rung { model, bounces: 0 },
+            cost: k as f64,
+        })
+        .collect();
+    analysis
+        .and_then(|a| choose(a, &cands, tolerance))
+        .map_or(cands[1].rung, |c| c.rung)
+}
+
 /// Which GPU the GPU backend's rungs would run on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GpuKind {
@@ -757,7 +777,9 @@ impl Controller {
     /// when the light changed, and once the estimate's own albedo can
     /// replace the prior. Only the rungs of the backend in use (`on_gpu`):
     /// the run does not move between backends. A new rung is set on
-    /// `backend` and in `settings`.
+    /// `backend` through `setup` (which may trace it in the background
+    /// first) and in `settings`.
+    #[allow(clippy::too_many_arguments)]
     pub fn revisit(
         &mut self,
         env: &Environment,
@@ -766,6 +788,7 @@ impl Controller {
         frames_read: usize,
         on_gpu: bool,
         backend: &mut dyn Reconstruction,
+        setup: &mut Setup,
     ) -> Option<Decision> {
         let mature = !self.matured && frames_read == MATURE_FRAMES;
         if mature {
@@ -778,10 +801,11 @@ impl Controller {
         if !(mature || changed) {
             return None;
         }
-        let current = Rung {
+        // A rung being traced for counts as the one in use.
+        let current = setup.pending().unwrap_or(Rung {
             model: backend.lighting(),
             bounces: settings.bounces,
-        };
+        });
         let mut d = self.decide(env, settings, frame, Some(on_gpu))?;
         if let (Some(dearer), Some(now)) =
             (self.cost(on_gpu, d.choice.rung), self.cost(on_gpu, current))
@@ -803,9 +827,9 @@ impl Controller {
             )
         };
         let rung = d.choice.rung;
-        d.switched = (rung.model, rung.bounces) != (backend.lighting(), settings.bounces);
+        d.switched = rung != current;
         if d.switched {
-            match backend.set_lighting(rung.model, rung.bounces) {
+            match setup.set_lighting(backend, rung, frames_read) {
                 Ok(()) => {
                     settings.lighting = Some(rung.model);
                     settings.bounces = rung.bounces;
@@ -1113,7 +1137,15 @@ mod tests {
         };
         (settings.lighting, settings.bounces) = (Some(LightingModel::Sh9), 0);
         let d = controller
-            .revisit(&env, &mut settings, 8, MATURE_FRAMES, false, &mut stub)
+            .revisit(
+                &env,
+                &mut settings,
+                8,
+                MATURE_FRAMES,
+                false,
+                &mut stub,
+                &mut Setup::new(crate::recon::prepare::SetupMode::Wait, &mesh, 8),
+            )
             .expect("the matured estimate makes it choose again");
         (d, stub)
     }

@@ -13,6 +13,7 @@ pub mod confidence;
 pub mod cpu;
 pub mod fusion;
 pub mod gpu;
+pub mod prepare;
 
 /// For the window, which opens the Vulkan driver through eframe.
 pub use gpu::context::keep_driver_loaded;
@@ -346,8 +347,19 @@ pub trait Reconstruction {
     /// Whether this backend implements `model`.
     fn supports(&self, model: LightingModel) -> bool;
     /// Switches the lighting model and bounce count from the next frame on
-    /// (the adaptive choice calls this when the light changes).
+    /// (the adaptive choice calls this when the light changes), tracing
+    /// what the model needs and the backend does not hold (see
+    /// [`Self::needs`]). The estimate fused so far is re-lit into the new
+    /// model where the backend can (docs/lighting-models.md, "Background
+    /// setup").
     fn set_lighting(&mut self, model: LightingModel, bounces: u32) -> Result<(), Unsupported>;
+    /// What `set_lighting(model, bounces)` would trace first.
+    fn needs(&self, _model: LightingModel, _bounces: u32) -> prepare::Needs {
+        prepare::Needs::default()
+    }
+    /// Traced visibility from elsewhere (a background setup), kept for
+    /// `set_lighting`.
+    fn adopt(&mut self, _prepared: &prepare::Prepared) {}
 }
 
 /// A setting the backend does not implement.

@@ -890,6 +890,7 @@ impl CalibrationTarget {
             },
             max_frames: None,
             replica: false,
+            setup: Default::default(),
         };
         match reconstruct(
             &self.mesh,

@@ -7,7 +7,9 @@ pub mod irradiance;
 pub mod shadowmap;
 pub mod texturing;
 
+use super::adaptive::Rung;
 use super::fusion::{TexelAccumulator, atlases_from_accumulators};
+use super::prepare::{Needs, Prepared};
 use super::reflectance::Ratio;
 use super::{
     Atlases, Frame, FrameStats, LightingModel, Precision, Reconstruction, Settings, Unsupported,
@@ -15,10 +17,12 @@ use super::{
 };
 use crate::lighting::sh::Sh9;
 use crate::lighting::transfer::{Interreflection, Transfer};
-use crate::lighting::{DirectionalLight, Environment, extract_lights};
+use crate::lighting::{DirectionalLight, Environment, EnvironmentMean, extract_lights};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 use glam::{DMat4, DVec3};
 use rayon::prelude::*;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
 #[derive(Debug)]
 pub struct CpuReconstruction {
@@ -39,9 +43,12 @@ pub struct CpuReconstruction {
     model: LightingModel,
     bounces: u32,
     precision: Precision,
-    /// Visibility over the direction grid, traced when a model needs it.
-    transfer: Option<Transfer>,
-    interreflection: Option<Interreflection>,
+    /// Visibility over the direction grid, traced when a model needs it
+    /// (or adopted from a background setup).
+    transfer: Option<Arc<Transfer>>,
+    interreflection: Option<Arc<Interreflection>>,
+    /// The mean light of the frames fused so far, for re-lighting.
+    environment_mean: EnvironmentMean,
     /// Per facet, its unoccluded cone (the shadow-map model, as the GPU).
     cones: Option<Vec<crate::scene::UnoccludedCone>>,
     /// The lighting term of the uncertainty (sampled frames' light).
@@ -127,6 +134,7 @@ impl CpuReconstruction {
             transfer: None,
             interreflection: None,
             cones: None,
+            environment_mean: EnvironmentMean::default(),
             systematic,
         };
         me.prepare_model();
@@ -138,27 +146,28 @@ impl CpuReconstruction {
         if self.model == LightingModel::ShadowMaps && self.cones.is_none() {
             self.cones = Some(crate::scene::unoccluded_cones(&self.mesh));
         }
-        let needs_transfer = self.model == LightingModel::Environment;
-        if needs_transfer && self.transfer.is_none() {
-            self.transfer = Some(Transfer::trace(
-                &self.geometry,
-                &self.caster,
-                self.settings.env_grid.max(4),
-            ));
+        let needs = self.needs(self.model, self.bounces);
+        if needs.is_empty() {
+            return;
         }
-        if self.bounces > 0 && self.interreflection.is_none() {
-            self.interreflection = Some(Interreflection::trace(
-                &self.geometry,
-                &self.caster,
-                &self.mesh,
-                self.settings.env_grid.clamp(4, 32),
-            ));
-        }
+        let never = AtomicBool::new(false);
+        let size = self.settings.atlas_size;
+        let traced = Prepared::trace(&self.mesh, size, needs, &never).expect("never stopped");
+        self.adopt(&traced);
     }
 
     /// The frame's light in the current model's form, and the largest
     /// irradiance it can give (the reference for "E too small").
     fn frame_light(&self, env: &Environment) -> (FrameLight, [f64; 3], Vec<DirectionalLight>) {
+        self.frame_light_for(self.model, env)
+    }
+
+    /// As [`Self::frame_light`], in `model`'s form.
+    fn frame_light_for(
+        &self,
+        model: LightingModel,
+        env: &Environment,
+    ) -> (FrameLight, [f64; 3], Vec<DirectionalLight>) {
         let s = &self.settings;
         let lights = || match &self.fixed_lights {
             Some(l) => l.clone(),
@@ -173,7 +182,7 @@ impl CpuReconstruction {
             }
             t
         };
-        match self.model {
+        match model {
             LightingModel::Sh9 => {
                 let sh = Sh9::project(env);
                 // ∫L dΩ = L₀₀ / Y₀₀: the most any surface can receive.
@@ -332,6 +341,7 @@ impl Reconstruction for CpuReconstruction {
                 bounces: self.bounces,
             },
         );
+        self.environment_mean.add(frame.environment);
         let (light, max_irradiance, lights) = self.frame_light(frame.environment);
         let ctx = FrameContext::new(
             &frame.world_from_camera,
@@ -429,10 +439,45 @@ impl Reconstruction for CpuReconstruction {
     }
 
     fn set_lighting(&mut self, model: LightingModel, bounces: u32) -> Result<(), Unsupported> {
+        let from = Rung {
+            model: self.model,
+            bounces: self.bounces,
+        };
         self.model = model;
         self.bounces = bounces;
         self.prepare_model();
+        if from != (Rung { model, bounces }) {
+            let r = self.relight(from);
+            tracing::info!(
+                "re-lit {} fused texels from {from} into {}; {} withdrawn (too little light or an implausible ratio in the new model), {} kept as they were",
+                r.relit,
+                Rung { model, bounces },
+                r.withdrawn,
+                r.kept
+            );
+        }
         Ok(())
+    }
+
+    fn needs(&self, model: LightingModel, bounces: u32) -> Needs {
+        let g = self.settings.env_grid;
+        Needs {
+            transfer_grid: (model == LightingModel::Environment && self.transfer.is_none())
+                .then_some(g.max(4)),
+            links_grid: (bounces > 0 && self.interreflection.is_none()).then_some(g.clamp(4, 32)),
+        }
+    }
+
+    fn adopt(&mut self, prepared: &Prepared) {
+        if self.transfer.is_none()
+            && let Some(t) = prepared.transfer.as_ref()
+            && t.width == self.settings.env_grid.max(4)
+        {
+            self.transfer = Some(t.clone());
+        }
+        if self.interreflection.is_none() {
+            self.interreflection.clone_from(&prepared.interreflection);
+        }
     }
 
     fn atlases(&self) -> Atlases {
@@ -547,19 +592,7 @@ impl CpuReconstruction {
         // else this frame's own estimate; else the mean of what is known
         // (0.5 before anything is). A second pass refines this frame's own
         // estimates with the first pass's indirect light.
-        let mut known = [0.0; 3];
-        let mut n = 0usize;
-        for a in self.accumulators.iter().filter(|a| a.count > 0) {
-            for c in 0..3 {
-                known[c] += a.mean[c];
-            }
-            n += 1;
-        }
-        let prior = if n > 0 {
-            known.map(|v| v / n as f64)
-        } else {
-            [0.5; 3]
-        };
+        let prior = self.prior_albedo();
         let mut rho: Vec<[f64; 3]> = self
             .accumulators
             .iter()
@@ -587,20 +620,7 @@ impl CpuReconstruction {
         let passes = if young { 2 } else { 1 };
         let mut total = direct.clone();
         for pass in 0..passes {
-            total.clone_from(&direct);
-            for _ in 0..self.bounces {
-                let radiosity: Vec<[f64; 3]> = total
-                    .iter()
-                    .zip(&rho)
-                    .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
-                    .collect();
-                let indirect = ir.irradiance(&radiosity);
-                for ((t, d), i) in total.iter_mut().zip(&direct).zip(&indirect) {
-                    for c in 0..3 {
-                        t[c] = d[c] + i[c];
-                    }
-                }
-            }
+            total = bounce(ir, &direct, &rho, self.bounces);
             if pass + 1 < passes {
                 for ((r, (a, o)), e) in rho
                     .iter_mut()
@@ -621,4 +641,155 @@ impl CpuReconstruction {
         }
         total
     }
+
+    /// Re-lights another backend's fused estimate (`accumulators`, in
+    /// this atlas's layout) from rung `from` into the rung in use, under
+    /// `environment_mean`, as [`Reconstruction::set_lighting`] re-lights
+    /// this one's.
+    pub fn relight_accumulators(
+        &mut self,
+        accumulators: Vec<TexelAccumulator>,
+        environment_mean: &EnvironmentMean,
+        from: Rung,
+    ) -> Vec<TexelAccumulator> {
+        self.accumulators = accumulators;
+        self.environment_mean = environment_mean.clone();
+        if from.model == LightingModel::ShadowMaps && self.cones.is_none() {
+            self.cones = Some(crate::scene::unoccluded_cones(&self.mesh));
+        }
+        self.relight(from);
+        std::mem::take(&mut self.accumulators)
+    }
+
+    /// The mean of the fused estimate (0.5 before anything is fused): the
+    /// albedo of texels without an estimate, for the light they reflect.
+    fn prior_albedo(&self) -> [f64; 3] {
+        let mut known = [0.0; 3];
+        let mut n = 0usize;
+        for a in self.accumulators.iter().filter(|a| a.count > 0) {
+            for c in 0..3 {
+                known[c] += a.mean[c];
+            }
+            n += 1;
+        }
+        if n > 0 {
+            known.map(|v| v / n as f64)
+        } else {
+            [0.5; 3]
+        }
+    }
+
+    /// E under `light` with `bounces` of the light the fused estimate
+    /// reflects: at the fused texels, or with bounces at every texel.
+    fn irradiance_of_estimate(&self, light: &FrameLight, bounces: u32) -> Vec<[f64; 3]> {
+        let ir = self.interreflection.as_ref().filter(|_| bounces > 0);
+        let direct: Vec<[f64; 3]> = self
+            .geometry
+            .texels
+            .par_iter()
+            .zip(self.accumulators.par_iter())
+            .enumerate()
+            .map(|(i, (t, a))| match t {
+                Some(t) if a.count > 0 || ir.is_some() => self.direct(light, i, t),
+                _ => [0.0; 3],
+            })
+            .collect();
+        let Some(ir) = ir else { return direct };
+        let prior = self.prior_albedo();
+        let rho: Vec<[f64; 3]> = self
+            .accumulators
+            .iter()
+            .map(|a| if a.count > 0 { a.mean } else { prior })
+            .collect();
+        bounce(ir, &direct, &rho, bounces)
+    }
+
+    /// Re-lights the fused estimate from rung `from` into the current one,
+    /// under the mean light of the frames fused so far: each texel's ρ and
+    /// spread are scaled by E_from/E_to (and its square). While the light
+    /// is static this is exact: every fused ρ_t = πL_t/E_from scales by the
+    /// same factor, so their weighted mean and spread do. A texel the new
+    /// model gives too little light for a stable ratio, or a ratio above
+    /// its plausible limit, is withdrawn, as the new model would have
+    /// withheld its frames; one the old model
+    /// gives too little is kept as it was.
+    fn relight(&mut self, from: Rung) -> Relit {
+        let mut out = Relit::default();
+        let Some(env) = self.environment_mean.mean() else {
+            return out;
+        };
+        if self.accumulators.iter().all(|a| a.count == 0) {
+            return out;
+        }
+        let (light_from, max_from, _) = self.frame_light_for(from.model, &env);
+        let (light_to, max_to, _) = self.frame_light_for(self.model, &env);
+        let e_from = self.irradiance_of_estimate(&light_from, from.bounces);
+        let e_to = self.irradiance_of_estimate(&light_to, self.bounces);
+        let fraction = self.settings.reflectance.min_irradiance_fraction;
+        let lit = |e: f64, max: f64| e.is_finite() && e > (max * fraction).max(f64::MIN_POSITIVE);
+        let precision = self.precision;
+        for ((acc, ef), et) in self.accumulators.iter_mut().zip(&e_from).zip(&e_to) {
+            if acc.count == 0 {
+                continue;
+            }
+            // The new model withholds such a texel, for too little light or
+            // an implausible ratio: so does its estimate.
+            let reject = self.settings.reflectance.reject_above;
+            let implausible =
+                (0..3).any(|c| lit(ef[c], max_from[c]) && acc.mean[c] * ef[c] / et[c] > reject);
+            if implausible || !(0..3).all(|c| lit(et[c], max_to[c])) {
+                *acc = TexelAccumulator::default();
+                out.withdrawn += 1;
+                continue;
+            }
+            if !(0..3).all(|c| lit(ef[c], max_from[c])) {
+                out.kept += 1;
+                continue;
+            }
+            for c in 0..3 {
+                let k = ef[c] / et[c];
+                acc.mean[c] = (acc.mean[c] * k).clamp(0.0, 1.0);
+                acc.spread[c] *= k * k;
+            }
+            acc.round_to(precision);
+            out.relit += 1;
+        }
+        out
+    }
+}
+
+/// What a re-lighting did to the fused texels.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct Relit {
+    relit: usize,
+    /// Too little light in the new model, or a ratio it finds
+    /// implausible: withheld, as it would be.
+    withdrawn: usize,
+    /// Too little in the old one to scale from: kept as they were.
+    kept: usize,
+}
+
+/// `direct` plus `bounces` of the light reflected by albedo `rho`
+/// through the links `ir`.
+fn bounce(
+    ir: &Interreflection,
+    direct: &[[f64; 3]],
+    rho: &[[f64; 3]],
+    bounces: u32,
+) -> Vec<[f64; 3]> {
+    let mut total = direct.to_vec();
+    for _ in 0..bounces {
+        let radiosity: Vec<[f64; 3]> = total
+            .iter()
+            .zip(rho)
+            .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
+            .collect();
+        let indirect = ir.irradiance(&radiosity);
+        for ((t, d), i) in total.iter_mut().zip(direct).zip(&indirect) {
+            for c in 0..3 {
+                t[c] = d[c] + i[c];
+            }
+        }
+    }
+    total
 }

@@ -10,11 +10,11 @@ use super::resources::{
 use super::{GpuContext, GpuError, shaders};
 use crate::lighting::Environment;
 use crate::lighting::transfer::{Interreflection, Transfer};
-use crate::scene::{GeometryAtlas, Mesh, RayCaster};
+use std::sync::Arc;
 
 #[derive(Debug)]
 pub struct EnvironmentPass {
-    transfer: Transfer,
+    transfer: Arc<Transfer>,
     pipeline: wgpu::ComputePipeline,
     bind: wgpu::BindGroup,
     weights: wgpu::Buffer,
@@ -74,13 +74,12 @@ struct EnvParams {
 const _: () = assert!(std::mem::size_of::<EnvParams>() == 16);
 
 impl EnvironmentPass {
-    /// Traces the visibility of a `grid` of directions from every texel of
-    /// the atlas `textures` cover, whose E the pass writes into
-    /// `irradiance`.
+    /// Uploads `transfer`, the visibility of a grid of directions from
+    /// every texel of the atlas `textures` cover, whose E the pass writes
+    /// into `irradiance`.
     pub fn new(
         ctx: &GpuContext,
-        mesh: &Mesh,
-        grid: u32,
+        transfer: Arc<Transfer>,
         textures: &super::irradiance::AtlasInputs<'_>,
         irradiance: &wgpu::Buffer,
     ) -> Result<Self, GpuError> {
@@ -90,8 +89,6 @@ impl EnvironmentPass {
             view(textures.normal),
             view(textures.observation),
         );
-        let atlas = GeometryAtlas::build(mesh, size, size);
-        let transfer = Transfer::trace(&atlas, &RayCaster::new(mesh), grid.max(4));
         let mask_bytes = (transfer.mask_bytes() as u64).max(16);
         if mask_bytes > ctx.limits.max_storage_buffer_binding_size {
             return Err(GpuError::Unsupported(format!(
@@ -105,7 +102,7 @@ impl EnvironmentPass {
             .iter()
             .flat_map(|w| [*w as u32, (*w >> 32) as u32])
             .collect();
-        let rows: Vec<u32> = (0..atlas.texels.len())
+        let rows: Vec<u32> = (0..(size as usize * size as usize))
             .map(|i| transfer.row(i).map_or(u32::MAX, |r| r as u32))
             .collect();
         let directions: Vec<[f32; 4]> = transfer
@@ -187,8 +184,7 @@ impl EnvironmentPass {
     pub fn enable_bounces(
         &mut self,
         ctx: &GpuContext,
-        mesh: &Mesh,
-        grid: u32,
+        ir: &Interreflection,
         fused_mean: &wgpu::Buffer,
         fused_count: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
@@ -196,8 +192,6 @@ impl EnvironmentPass {
             return Ok(());
         }
         let n = self.size;
-        let atlas = GeometryAtlas::build(mesh, n, n);
-        let ir = Interreflection::trace(&atlas, &RayCaster::new(mesh), mesh, grid.clamp(4, 32));
         let entry_bytes = (ir.entries().len() as u64 * 8).max(16);
         if entry_bytes > ctx.limits.max_storage_buffer_binding_size {
             return Err(GpuError::Unsupported(format!(

@@ -160,6 +160,25 @@ impl Fusion {
             .collect())
     }
 
+    /// Replaces the fused estimate (a re-lit one, in `read`'s layout).
+    pub fn write(&self, ctx: &GpuContext, accumulators: &[TexelAccumulator]) {
+        let mean: Vec<[f32; 4]> = accumulators
+            .iter()
+            .map(|a| [a.mean[0], a.mean[1], a.mean[2], a.weight].map(|v| v as f32))
+            .collect();
+        let spread: Vec<[f32; 4]> = accumulators
+            .iter()
+            .map(|a| [a.spread[0], a.spread[1], a.spread[2], a.weight_squared].map(|v| v as f32))
+            .collect();
+        let count: Vec<u32> = accumulators.iter().map(|a| a.count).collect();
+        ctx.queue
+            .write_buffer(&self.mean, 0, bytemuck::cast_slice(&mean));
+        ctx.queue
+            .write_buffer(&self.spread, 0, bytemuck::cast_slice(&spread));
+        ctx.queue
+            .write_buffer(&self.count, 0, bytemuck::cast_slice(&count));
+    }
+
     /// Texel counts summed over every frame so far.
     pub fn read_stats(&self, ctx: &GpuContext) -> Result<FrameStats, GpuError> {
         let bytes = ctx.read_buffer(&self.stats, 32)?;

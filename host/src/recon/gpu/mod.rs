@@ -83,6 +83,13 @@ pub struct GpuReconstruction {
     model: LightingModel,
     /// The environment rung's traced visibility (built when first used).
     environment: Option<environment::EnvironmentPass>,
+    /// Traced visibility (adopted from a background setup, or traced here).
+    prepared: crate::recon::prepare::Prepared,
+    /// The mean light of the frames fused so far, for re-lighting.
+    environment_mean: crate::lighting::EnvironmentMean,
+    /// The CPU reference on the rung in use, which re-lights the fused
+    /// estimate at a switch (made at the first one).
+    relighter: Option<Box<crate::recon::cpu::CpuReconstruction>>,
     mesh: Mesh,
     /// The last frame's environment, and whether its lights and shadow maps
     /// are on the device (the replica needs them whatever the model).
@@ -378,6 +385,9 @@ impl GpuReconstruction {
             timings: StageTimings::default(),
             model,
             environment: None,
+            prepared: Default::default(),
+            environment_mean: Default::default(),
+            relighter: None,
             mesh: mesh.clone(),
             systematic: crate::recon::uncertainty::SystematicLighting::new(mesh),
             last_environment: None,
@@ -387,14 +397,57 @@ impl GpuReconstruction {
         Ok(me)
     }
 
+    /// Re-lights the fused estimate from rung `from` into the one in use,
+    /// as the CPU reference does (`CpuReconstruction::relight_accumulators`):
+    /// read back, scaled on the host, written back.
+    fn relight(&mut self, from: crate::recon::adaptive::Rung) -> Result<(), GpuError> {
+        if self.environment_mean.frames() == 0 {
+            return Ok(());
+        }
+        let to = crate::recon::adaptive::Rung {
+            model: self.model,
+            bounces: self.settings.bounces,
+        };
+        let relighter = self.relighter.get_or_insert_with(|| {
+            let settings = Settings {
+                lighting: Some(LightingModel::Sh9),
+                bounces: 0,
+                ..self.settings.clone()
+            };
+            Box::new(crate::recon::cpu::CpuReconstruction::new(
+                self.mesh.clone(),
+                settings,
+            ))
+        });
+        relighter.fixed_lights.clone_from(&self.fixed_lights);
+        relighter.adopt(&self.prepared);
+        relighter
+            .set_lighting(to.model, to.bounces)
+            .map_err(|e| GpuError::Unsupported(e.to_string()))?;
+        let fused = self.fusion.read(&self.ctx)?;
+        let relit = relighter.relight_accumulators(fused, &self.environment_mean, from);
+        self.fusion.write(&self.ctx, &relit);
+        Ok(())
+    }
+
     /// Traces what the model needs and does not have yet.
     fn prepare_model(&mut self) -> Result<(), GpuError> {
         let bounces = self.settings.bounces;
-        if self.model == LightingModel::Environment && self.environment.is_none() {
+        let needs = self.needs(self.model, bounces);
+        if !needs.is_empty() {
+            let never = std::sync::atomic::AtomicBool::new(false);
+            let size = self.settings.atlas_size;
+            let traced = crate::recon::prepare::Prepared::trace(&self.mesh, size, needs, &never)
+                .expect("never stopped");
+            self.adopt(&traced);
+        }
+        if self.model == LightingModel::Environment
+            && self.environment.is_none()
+            && let Some(transfer) = self.prepared.transfer.clone()
+        {
             self.environment = Some(environment::EnvironmentPass::new(
                 &self.ctx,
-                &self.mesh,
-                self.settings.env_grid,
+                transfer,
                 &irradiance::AtlasInputs {
                     size: self.settings.atlas_size,
                     position: &self.geometry.position,
@@ -406,14 +459,9 @@ impl GpuReconstruction {
         }
         if bounces > 0
             && let Some(env) = self.environment.as_mut()
+            && let Some(ir) = self.prepared.interreflection.as_deref()
         {
-            env.enable_bounces(
-                &self.ctx,
-                &self.mesh,
-                self.settings.env_grid,
-                &self.fusion.mean,
-                &self.fusion.count,
-            )?;
+            env.enable_bounces(&self.ctx, ir, &self.fusion.mean, &self.fusion.count)?;
         }
         Ok(())
     }
@@ -736,6 +784,7 @@ impl GpuReconstruction {
 impl Reconstruction for GpuReconstruction {
     fn process(&mut self, frame: &Frame<'_>) -> FrameStats {
         let model = self.model;
+        self.environment_mean.add(frame.environment);
         self.systematic.observe(
             frame.environment,
             crate::recon::adaptive::Rung {
@@ -863,7 +912,36 @@ impl Reconstruction for GpuReconstruction {
             (self.model, self.settings.bounces) = previous;
             return Err(unsupported(e.to_string()));
         }
+        if previous != (model, bounces)
+            && let Err(e) = self.relight(crate::recon::adaptive::Rung {
+                model: previous.0,
+                bounces: previous.1,
+            })
+        {
+            // The switch stands; the estimate keeps the old rung's bias.
+            tracing::warn!("re-lighting the fused estimate: {e}");
+        }
         Ok(())
+    }
+
+    fn needs(&self, model: LightingModel, bounces: u32) -> crate::recon::prepare::Needs {
+        let g = self.settings.env_grid;
+        let env = model == LightingModel::Environment;
+        crate::recon::prepare::Needs {
+            transfer_grid: (env && self.environment.is_none() && self.prepared.transfer.is_none())
+                .then_some(g.max(4)),
+            links_grid: (env && bounces > 0 && self.prepared.interreflection.is_none())
+                .then_some(g.clamp(4, 32)),
+        }
+    }
+
+    fn adopt(&mut self, prepared: &crate::recon::prepare::Prepared) {
+        if let Some(t) = &prepared.transfer
+            && t.width != self.settings.env_grid.max(4)
+        {
+            return;
+        }
+        self.prepared.merge(prepared);
     }
 
     fn replica(&mut self) -> Option<crate::image::RgbImage> {

@@ -1,0 +1,379 @@
+//! The visibility the accurate rungs trace once per object and atlas: the
+//! environment rung's transfer (a bit per texel and direction) and the
+//! bounces' texel-to-texel links. On a 55k-triangle object at 512² this is
+//! a minute or more, so a run can trace it on a background thread
+//! ([`Background`]) while frames are fused under a rung that needs none;
+//! the backend adopts it when it arrives (docs/lighting-models.md,
+//! "Background setup").
+
+use crate::lighting::transfer::{Interreflection, Transfer};
+use crate::scene::{GeometryAtlas, Mesh, RayCaster};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, TryRecvError, sync_channel};
+use std::time::Instant;
+
+use super::adaptive::Rung;
+use super::{LightingModel, Reconstruction, Unsupported};
+use serde::{Deserialize, Serialize};
+
+/// What a rung needs traced that a backend does not hold yet.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Needs {
+    /// The transfer's direction grid width, where it is needed.
+    pub transfer_grid: Option<u32>,
+    /// The links' direction grid width, where they are needed.
+    pub links_grid: Option<u32>,
+}
+
+impl Needs {
+    pub fn is_empty(&self) -> bool {
+        self.transfer_grid.is_none() && self.links_grid.is_none()
+    }
+
+    /// What the pieces are called, for the log and the report.
+    pub fn describe(&self) -> String {
+        let mut parts = Vec::new();
+        if let Some(g) = self.transfer_grid {
+            parts.push(format!("the environment's visibility ({g}-wide grid)"));
+        }
+        if let Some(g) = self.links_grid {
+            parts.push(format!("the bounces' links ({g}-wide grid)"));
+        }
+        parts.join(" and ")
+    }
+}
+
+/// Traced visibility, shared (it can be hundreds of MiB).
+#[derive(Clone, Debug, Default)]
+pub struct Prepared {
+    pub transfer: Option<Arc<Transfer>>,
+    pub interreflection: Option<Arc<Interreflection>>,
+}
+
+impl Prepared {
+    /// Traces `needs` for `mesh` over an `atlas_size`² atlas; None when
+    /// `stop` was set before it finished.
+    pub fn trace(mesh: &Mesh, atlas_size: u32, needs: Needs, stop: &AtomicBool) -> Option<Self> {
+        if needs.is_empty() {
+            return Some(Self::default());
+        }
+        let atlas = GeometryAtlas::build(mesh, atlas_size, atlas_size);
+        let caster = RayCaster::new(mesh);
+        let transfer = match needs.transfer_grid {
+            Some(g) => Some(Arc::new(Transfer::trace_until(&atlas, &caster, g, stop)?)),
+            None => None,
+        };
+        let interreflection = match needs.links_grid {
+            Some(g) => Some(Arc::new(Interreflection::trace_until(
+                &atlas, &caster, mesh, g, stop,
+            )?)),
+            None => None,
+        };
+        Some(Self {
+            transfer,
+            interreflection,
+        })
+    }
+
+    /// `other`'s pieces where this has none.
+    pub fn merge(&mut self, other: &Prepared) {
+        if self.transfer.is_none() {
+            self.transfer.clone_from(&other.transfer);
+        }
+        if self.interreflection.is_none() {
+            self.interreflection.clone_from(&other.interreflection);
+        }
+    }
+}
+
+/// A [`Prepared::trace`] running on its own thread. Dropping it stops the
+/// trace (the thread gives up at its next texel).
+#[derive(Debug)]
+pub struct Background {
+    pub needs: Needs,
+    receiver: Receiver<Option<Prepared>>,
+    stop: Arc<AtomicBool>,
+    started: Instant,
+    /// Once it has arrived (or failed): the seconds it took.
+    pub finished_secs: Option<f64>,
+}
+
+impl Background {
+    /// Starts tracing `needs` for `mesh` over an `atlas_size`² atlas.
+    pub fn start(mesh: &Mesh, atlas_size: u32, needs: Needs) -> std::io::Result<Self> {
+        let (sender, receiver) = sync_channel(1);
+        let stop = Arc::new(AtomicBool::new(false));
+        let (mesh, flag) = (mesh.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("rhocap-setup".into())
+            .spawn(move || {
+                let prepared = Prepared::trace(&mesh, atlas_size, needs, &flag);
+                // The run may have ended; then nobody is listening.
+                let _ = sender.send(prepared);
+            })?;
+        Ok(Self {
+            needs,
+            receiver,
+            stop,
+            started: Instant::now(),
+            finished_secs: None,
+        })
+    }
+
+    /// The traced visibility if it has arrived; never blocks.
+    pub fn try_take(&mut self) -> Option<Prepared> {
+        match self.receiver.try_recv() {
+            Ok(p) => self.arrived(p),
+            Err(TryRecvError::Empty) => None,
+            Err(TryRecvError::Disconnected) => self.arrived(None),
+        }
+    }
+
+    /// Waits for the traced visibility (None: the thread failed).
+    pub fn wait(&mut self) -> Option<Prepared> {
+        let p = self.receiver.recv().ok().flatten();
+        self.arrived(p)
+    }
+
+    fn arrived(&mut self, p: Option<Prepared>) -> Option<Prepared> {
+        if self.finished_secs.is_none() {
+            self.finished_secs = Some(self.started.elapsed().as_secs_f64());
+        }
+        p
+    }
+}
+
+impl Drop for Background {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// When the accurate rungs' tracing is done.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SetupMode {
+    /// Before the first frame: a recording replays the same every time.
+    #[default]
+    Wait,
+    /// On a background thread: frames are fused under an interim rung
+    /// until the tracing arrives, then the estimate is re-lit.
+    Background,
+    /// As `Background`, but handed over before this frame exactly, waited
+    /// for if it is not there yet (the same result on every machine:
+    /// tests and benchmarks).
+    ByFrame(usize),
+}
+
+impl std::str::FromStr for SetupMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "wait" => Ok(Self::Wait),
+            "background" => Ok(Self::Background),
+            _ => match s.strip_prefix("by-frame:").map(str::parse::<usize>) {
+                Some(Ok(n)) => Ok(Self::ByFrame(n)),
+                _ => Err(format!(
+                    "{s:?}: expected wait, background or by-frame:N (N a frame count)"
+                )),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for SetupMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Wait => f.write_str("wait"),
+            Self::Background => f.write_str("background"),
+            Self::ByFrame(n) => write!(f, "by-frame:{n}"),
+        }
+    }
+}
+
+/// What the report says of one background setup.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SetupRecord {
+    pub mode: SetupMode,
+    /// What was traced.
+    pub traced: String,
+    /// The rung it was traced for.
+    pub target: Rung,
+    /// The rung frames were fused under meanwhile.
+    pub interim: Rung,
+    /// Frames fused before it was asked for (the run's count).
+    pub requested_after_frames: usize,
+    /// Frames fused before the target rung took over (None: it never did).
+    pub adopted_after_frames: Option<usize>,
+    /// Seconds the tracing took, where it finished.
+    pub trace_secs: Option<f64>,
+    /// Why the target rung did not take over, where it did not.
+    pub error: Option<String>,
+}
+
+/// The run's setups: the rung switches that need tracing go through
+/// here, which traces in the background where the mode says so.
+#[derive(Debug)]
+pub struct Setup {
+    mode: SetupMode,
+    mesh: Mesh,
+    atlas_size: u32,
+    job: Option<(Background, Rung)>,
+    pub records: Vec<SetupRecord>,
+}
+
+impl Setup {
+    pub fn new(mode: SetupMode, mesh: &Mesh, atlas_size: u32) -> Self {
+        Self {
+            mode,
+            mesh: mesh.clone(),
+            atlas_size,
+            job: None,
+            records: Vec::new(),
+        }
+    }
+
+    /// Whether a backend should start on an interim rung instead of
+    /// `target`: only the environment rung and the bounces trace.
+    pub fn defers(&self, target: Rung) -> bool {
+        self.mode != SetupMode::Wait
+            && (target.model == LightingModel::Environment || target.bounces > 0)
+    }
+
+    /// The rung waiting for its tracing, if one is.
+    pub fn pending(&self) -> Option<Rung> {
+        self.job.as_ref().map(|(_, r)| *r)
+    }
+
+    /// Switches `backend` to `target`, or, where that needs tracing and the
+    /// mode is not `Wait`, starts tracing it and keeps the rung in use
+    /// (`frames_read`: frames fused so far).
+    pub fn set_lighting(
+        &mut self,
+        backend: &mut dyn Reconstruction,
+        target: Rung,
+        frames_read: usize,
+    ) -> Result<(), Unsupported> {
+        let needs = backend.needs(target.model, target.bounces);
+        if self.mode == SetupMode::Wait || needs.is_empty() {
+            self.job = None;
+            return backend.set_lighting(target.model, target.bounces);
+        }
+        if self.pending() == Some(target) {
+            return Ok(());
+        }
+        let job =
+            Background::start(&self.mesh, self.atlas_size, needs).map_err(|e| Unsupported {
+                backend: "background setup",
+                what: format!("a thread to trace on: {e}"),
+            })?;
+        tracing::info!(
+            "tracing {} for {target} in the background; frames are fused under {} meanwhile",
+            needs.describe(),
+            backend_rung(backend)
+        );
+        self.records.push(SetupRecord {
+            mode: self.mode,
+            traced: needs.describe(),
+            target,
+            interim: backend_rung(backend),
+            requested_after_frames: frames_read,
+            adopted_after_frames: None,
+            trace_secs: None,
+            error: None,
+        });
+        self.job = Some((job, target));
+        Ok(())
+    }
+
+    /// Before each frame: once the tracing has arrived (waited for where
+    /// the mode's frame is reached), hands it to `backend` and switches
+    /// to its rung, which re-lights the estimate. Returns the rung
+    /// switched to.
+    pub fn poll(&mut self, backend: &mut dyn Reconstruction, frames_read: usize) -> Option<Rung> {
+        let (job, target) = self.job.as_mut()?;
+        let target = *target;
+        let arrived = match self.mode {
+            SetupMode::ByFrame(n) if frames_read < n => return None,
+            SetupMode::ByFrame(_) => job.wait(),
+            _ => job.try_take(),
+        };
+        let finished = job.finished_secs?;
+        self.job = None;
+        let record = self.records.last_mut().expect("recorded when started");
+        record.trace_secs = Some(finished);
+        let result = match arrived {
+            Some(p) => {
+                backend.adopt(&p);
+                backend
+                    .set_lighting(target.model, target.bounces)
+                    .map_err(|e| e.to_string())
+            }
+            None => Err("the tracing thread failed".to_string()),
+        };
+        match result {
+            Ok(()) => {
+                record.adopted_after_frames = Some(frames_read);
+                tracing::info!(
+                    "after {frames_read} frames: {target} takes over ({:.1} s of tracing)",
+                    finished
+                );
+                Some(target)
+            }
+            Err(e) => {
+                tracing::warn!("{target} cannot take over: {e}");
+                record.error = Some(e);
+                None
+            }
+        }
+    }
+}
+
+/// The rung `backend` runs while another is traced for. A switch that
+/// traces always starts from a rung without bounces: a backend with
+/// bounces already holds every link, and the environment's visibility.
+fn backend_rung(backend: &dyn Reconstruction) -> Rung {
+    Rung {
+        model: backend.lighting(),
+        bounces: 0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_background_trace_equals_the_one_traced_in_place() {
+        let mesh = crate::scene::shapes::shader_ball(400);
+        let needs = Needs {
+            transfer_grid: Some(16),
+            links_grid: Some(8),
+        };
+        let mut job = Background::start(&mesh, 32, needs).unwrap();
+        let got = job.wait().expect("traced");
+        let here = Prepared::trace(&mesh, 32, needs, &AtomicBool::new(false)).unwrap();
+        let (a, b) = (got.transfer.unwrap(), here.transfer.unwrap());
+        assert_eq!(a.masks(), b.masks());
+        assert_eq!(a.texels(), b.texels());
+        let (a, b) = (got.interreflection.unwrap(), here.interreflection.unwrap());
+        assert_eq!(a.offsets(), b.offsets());
+        assert_eq!(a.entries(), b.entries());
+        assert!(job.finished_secs.is_some());
+    }
+
+    #[test]
+    fn a_stopped_trace_gives_nothing() {
+        let mesh = crate::scene::shapes::shader_ball(400);
+        let needs = Needs {
+            transfer_grid: Some(16),
+            links_grid: None,
+        };
+        assert!(Prepared::trace(&mesh, 32, needs, &AtomicBool::new(true)).is_none());
+        let none = Needs::default();
+        let p = Prepared::trace(&mesh, 32, none, &AtomicBool::new(true)).unwrap();
+        assert!(p.transfer.is_none() && p.interreflection.is_none());
+    }
+}
