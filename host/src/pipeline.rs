@@ -378,9 +378,27 @@ pub fn reconstruct(
         {
             tally.lighting_choices.push(d.into());
         }
+        let rung = Rung {
+            model: backend.lighting(),
+            bounces: backend.bounces(),
+        };
+        let t_process = Instant::now();
         let stats = backend.process(&frame);
         let t2 = Instant::now();
         let (ingest_ms, reconstruct_ms) = (millis(t1 - t0), millis(t2 - t1));
+        if let Some(a) = adaptive.as_mut()
+            && let Some(d) = a.timed(
+                (rung, chosen == Backend::Gpu, millis(t2 - t_process)),
+                &environment,
+                &mut settings,
+                frame.index,
+                tally.frames_read + 1,
+                backend.as_mut(),
+                &mut setup,
+            )
+        {
+            tally.lighting_choices.push(d.into());
+        }
         tally.fused(&stats, ingest_ms, reconstruct_ms);
         if tally.first_fused_secs.is_none() && stats.fused > 0 {
             tally.first_fused_secs = Some(t_setup.elapsed().as_secs_f64());
@@ -393,6 +411,9 @@ pub fn reconstruct(
     }
     progress.finish();
     tally.setups = std::mem::take(&mut setup.records);
+    tally.rung_costs = adaptive
+        .as_ref()
+        .map_or_else(Vec::new, |a| a.costs().to_vec());
     tally.adopt_backend_totals(backend.totals());
     let atlases = backend.atlases();
     let replica = options.replica.then(|| backend.replica()).flatten();

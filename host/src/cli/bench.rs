@@ -404,6 +404,7 @@ pub fn run(
             cpu_ms = Some(bench_cpu(cfg, &inp, &mut out));
             if ladder {
                 bench_cpu_ladder(cfg, &inp, &mut out)?;
+                bench_cpu_background(cfg, &inp, &mut out)?;
             }
         }
         if with_gpu {
@@ -482,6 +483,51 @@ fn bench_cpu_ladder(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> anyhow
             1e3 / m
         );
     }
+    Ok(())
+}
+
+/// The environment with two bounces under `--setup background`: frames
+/// fused under sun + SH9 until the tracing arrives, then re-lit. Times the
+/// first fused frame and the hand-over (frames go round `cfg`'s).
+fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> anyhow::Result<()> {
+    use crate::recon::LightingModel;
+    use crate::recon::adaptive::Rung;
+    use crate::recon::prepare::{Setup, SetupMode};
+    eprintln!("{}: CPU background setup …", cfg.name);
+    let t0 = Instant::now();
+    let interim = Settings {
+        lighting: Some(LightingModel::SunSh9),
+        ..settings(cfg)
+    };
+    let mut cpu = CpuReconstruction::new(inp.mesh.clone(), interim);
+    let mut setup = Setup::new(SetupMode::Background, &inp.mesh, cfg.atlas_size);
+    let target = Rung {
+        model: LightingModel::Environment,
+        bounces: 2,
+    };
+    setup.set_lighting(&mut cpu, target, 0)?;
+    let mut first = None;
+    let mut fused = 0usize;
+    while setup.pending().is_some() {
+        cpu.process(&frame(inp, fused));
+        fused += 1;
+        first.get_or_insert_with(|| t0.elapsed().as_secs_f64() * 1e3);
+        setup.poll(&mut cpu, fused);
+    }
+    let handed = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    cpu.process(&frame(inp, fused));
+    let after = t1.elapsed().as_secs_f64() * 1e3;
+    let trace = setup
+        .records
+        .first()
+        .and_then(|r| r.trace_secs)
+        .unwrap_or(f64::NAN);
+    let _ = writeln!(
+        out,
+        "  cpu background   first fused {:9.1} ms (sun-sh9); {target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing); its first frame {after:.1} ms",
+        first.unwrap_or(f64::NAN),
+    );
     Ok(())
 }
 
@@ -642,6 +688,14 @@ mod tests {
             );
             row(&format!("cpu {model} "));
         }
+        let background = table
+            .lines()
+            .find(|l| l.trim_start().starts_with("cpu background"))
+            .unwrap_or_else(|| panic!("no background row in\n{table}"));
+        assert!(
+            background.contains("environment + 2 bounces took over after"),
+            "{background}"
+        );
         let placed_default = if GpuContext::new().unwrap().is_cpu_rasterizer() {
             "on the host"
         } else {

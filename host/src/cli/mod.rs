@@ -408,6 +408,15 @@ pub struct LightingArgs {
     /// takes off); 0 switches whenever the prediction says so.
     #[arg(long, default_value_t = crate::recon::adaptive::FLOOR_SHARE)]
     pub floor_share: f64,
+    /// Automatic choice: milliseconds of reconstruction per frame a rung
+    /// may take; one measured over it on this machine (over its frames
+    /// after the first) is left for the most accurate one that is not.
+    #[arg(long, conflicts_with_all = ["lighting", "fps"])]
+    pub budget_ms: Option<f64>,
+    /// Automatic choice: frames per second to hold (a budget of 1000/N ms
+    /// of reconstruction per frame).
+    #[arg(long, conflicts_with = "lighting")]
+    pub fps: Option<f64>,
     /// Bounces of light within the object (with --lighting; CPU backend).
     #[arg(long, requires = "lighting")]
     pub bounces: Option<u32>,
@@ -442,6 +451,23 @@ impl LightingArgs {
         settings.bounces = self.bounces.unwrap_or(0);
         settings.tolerance = self.lighting.is_none().then_some(self.tolerance);
         settings.floor_share = self.floor_share;
+        settings.budget_millis = match (self.budget_ms, self.fps) {
+            (Some(ms), _) => {
+                anyhow::ensure!(
+                    ms > 0.0 && ms.is_finite(),
+                    "--budget-ms must be a positive number of milliseconds"
+                );
+                Some(ms)
+            }
+            (None, Some(fps)) => {
+                anyhow::ensure!(
+                    fps > 0.0 && fps.is_finite(),
+                    "--fps must be a positive number of frames per second"
+                );
+                Some(1e3 / fps)
+            }
+            (None, None) => None,
+        };
         settings.env_grid = self.env_grid;
         settings.precision = self.precision;
         Ok(())
@@ -850,6 +876,27 @@ mod tests {
             let flag = format!("--floor-share={bad}");
             let e = lighting(&[&flag]).unwrap_err().to_string();
             assert!(e.contains("--floor-share"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_frame_budget_comes_from_budget_ms_or_fps_and_needs_the_automatic_choice() {
+        assert_eq!(lighting(&[]).unwrap().budget_millis, None);
+        let ms = |flags: &[&str]| lighting(flags).unwrap().budget_millis.unwrap();
+        assert_eq!(ms(&["--budget-ms", "40"]), 40.0);
+        assert_eq!(ms(&["--fps", "10"]), 100.0);
+        for (flag, bad) in [("--fps", "0"), ("--budget-ms", "-3"), ("--fps", "inf")] {
+            let arg = format!("{flag}={bad}");
+            let e = lighting(&[&arg]).unwrap_err().to_string();
+            assert!(e.contains(flag), "{arg}: {e}");
+        }
+        for clash in [
+            &["--budget-ms", "40", "--lighting", "sh9"][..],
+            &["--fps", "10", "--lighting", "sh9"],
+            &["--fps", "10", "--budget-ms", "40"],
+        ] {
+            let e = lighting(clash).unwrap_err().to_string();
+            assert!(e.contains("cannot be used with"), "{clash:?}: {e}");
         }
     }
 }

@@ -70,6 +70,11 @@ pub struct Report {
     /// (`--setup`): what, how long, and when it took over.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub background_setups: Vec<crate::recon::prepare::SetupRecord>,
+    /// Adaptive lighting: what each rung run measured per frame
+    /// (reconstruction, after its first frame), beside the predictions in
+    /// `lighting_choices`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rung_millis: Vec<crate::recon::adaptive::RungCost>,
 }
 
 /// How much of the sphere the light camera did not see (its environment
@@ -187,6 +192,7 @@ pub struct Tally {
     pub masking: Option<EnvironmentMasking>,
     pub first_fused_secs: Option<f64>,
     pub setups: Vec<crate::recon::prepare::SetupRecord>,
+    pub rung_costs: Vec<crate::recon::adaptive::RungCost>,
 }
 
 impl Tally {
@@ -294,6 +300,7 @@ impl Report {
             environment_masked: tally.masking,
             seconds_to_first_fused_frame: tally.first_fused_secs,
             background_setups: tally.setups,
+            rung_millis: tally.rung_costs,
         }
     }
 }

@@ -740,6 +740,26 @@ pub struct Controller {
     signature: LightSignature,
     albedo: f64,
     matured: bool,
+    /// Settings::budget_millis: a rung measured over it is not chosen.
+    budget_millis: Option<f64>,
+    /// What each rung measured per frame on this machine, this run.
+    costs: Vec<RungCost>,
+    /// The rung the last timed frame ran (its first frame is not timed:
+    /// a switch's one-off work falls on it).
+    last_timed: Option<(bool, Rung)>,
+}
+
+/// Frames a rung is timed over before its cost can rule it out.
+pub const BUDGET_FRAMES: usize = 2;
+
+/// A rung's measured cost per frame (reconstruction only), over the frames
+/// it ran after the first.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RungCost {
+    pub on_gpu: bool,
+    pub rung: Rung,
+    pub frames: usize,
+    pub mean_millis: f64,
 }
 
 impl Controller {
@@ -762,6 +782,9 @@ impl Controller {
             signature: LightSignature::of(env),
             albedo: 0.5,
             matured: false,
+            budget_millis: settings.budget_millis,
+            costs: Vec::new(),
+            last_timed: None,
         };
         let decision = controller.decide(env, settings, frame, None).map(|mut d| {
             d.trigger = "first frame".into();
@@ -826,26 +849,109 @@ impl Controller {
                 self.albedo
             )
         };
+        Self::apply(&mut d, current, settings, frames_read, backend, setup);
+        Some(d)
+    }
+
+    /// Switches `backend` (through `setup`) and `settings` to `d`'s rung
+    /// where it is not `current`.
+    fn apply(
+        d: &mut Decision,
+        current: Rung,
+        settings: &mut Settings,
+        frames_read: usize,
+        backend: &mut dyn Reconstruction,
+        setup: &mut Setup,
+    ) {
         let rung = d.choice.rung;
         d.switched = rung != current;
-        if d.switched {
-            match setup.set_lighting(backend, rung, frames_read) {
-                Ok(()) => {
-                    settings.lighting = Some(rung.model);
-                    settings.bounces = rung.bounces;
-                    tracing::info!(
-                        "frame {frame}: lighting now {} ({})",
-                        rung.model,
-                        d.choice.reason
-                    );
-                }
-                Err(e) => {
-                    tracing::warn!("{e}");
-                    d.switched = false;
-                }
+        if !d.switched {
+            return;
+        }
+        match setup.set_lighting(backend, rung, frames_read) {
+            Ok(()) => {
+                settings.lighting = Some(rung.model);
+                settings.bounces = rung.bounces;
+                tracing::info!(
+                    "frame {}: lighting now {} ({})",
+                    d.frame,
+                    rung.model,
+                    d.choice.reason
+                );
+            }
+            Err(e) => {
+                tracing::warn!("{e}");
+                d.switched = false;
             }
         }
+    }
+
+    /// After a frame fused under `rung` (on the GPU backend where
+    /// `on_gpu`) took `millis` to reconstruct: with a budget, once the
+    /// rung has measured over it, chooses again among the rungs not
+    /// measured over it, and switches (re-lit, so nothing fused is lost).
+    #[allow(clippy::too_many_arguments)]
+    pub fn timed(
+        &mut self,
+        (rung, on_gpu, millis): (Rung, bool, f64),
+        env: &Environment,
+        settings: &mut Settings,
+        frame: usize,
+        frames_read: usize,
+        backend: &mut dyn Reconstruction,
+        setup: &mut Setup,
+    ) -> Option<Decision> {
+        let first = self.last_timed != Some((on_gpu, rung));
+        self.last_timed = Some((on_gpu, rung));
+        if first || !millis.is_finite() {
+            return None;
+        }
+        let cost = match self
+            .costs
+            .iter_mut()
+            .find(|c| c.on_gpu == on_gpu && c.rung == rung)
+        {
+            Some(c) => c,
+            None => {
+                self.costs.push(RungCost {
+                    on_gpu,
+                    rung,
+                    frames: 0,
+                    mean_millis: 0.0,
+                });
+                self.costs.last_mut().expect("pushed")
+            }
+        };
+        cost.frames += 1;
+        cost.mean_millis += (millis - cost.mean_millis) / cost.frames as f64;
+        let (measured, budget) = (cost.mean_millis, self.budget_millis?);
+        if !self.over_budget(on_gpu, rung) || setup.pending().is_some() {
+            return None;
+        }
+        let mut d = self.decide(env, settings, frame, Some(on_gpu))?;
+        d.trigger = format!(
+            "{rung} measured {measured:.1} ms per frame, over the budget of {budget:.1} ms"
+        );
+        Self::apply(&mut d, rung, settings, frames_read, backend, setup);
         Some(d)
+    }
+
+    /// What each rung measured per frame so far.
+    pub fn costs(&self) -> &[RungCost] {
+        &self.costs
+    }
+
+    /// Whether `rung` has measured over the budget (never without one).
+    fn over_budget(&self, on_gpu: bool, rung: Rung) -> bool {
+        let Some(budget) = self.budget_millis else {
+            return false;
+        };
+        self.costs.iter().any(|c| {
+            c.on_gpu == on_gpu
+                && c.rung == rung
+                && c.frames >= BUDGET_FRAMES
+                && c.mean_millis > budget
+        })
     }
 
     /// The relative cost of `rung` on the GPU (`on_gpu`) or the CPU backend.
@@ -866,12 +972,25 @@ impl Controller {
         frame: usize,
         only: Option<bool>,
     ) -> Option<Decision> {
-        let cands: Vec<_> = self
+        let mut cands: Vec<_> = self
             .candidates
             .iter()
             .filter(|(gpu, _)| only.is_none_or(|g| g == *gpu))
             .copied()
             .collect();
+        // Rungs measured over the budget are out; the cheapest stays when
+        // every one is (the budget cannot be met, the run goes on).
+        let within: Vec<_> = cands
+            .iter()
+            .filter(|(gpu, c)| !self.over_budget(*gpu, c.rung))
+            .copied()
+            .collect();
+        if within.is_empty() {
+            cands.sort_by(|a, b| a.1.cost.total_cmp(&b.1.cost));
+            cands.truncate(1);
+        } else {
+            cands = within;
+        }
         let analysis = self
             .probe
             .analyse(env, settings, self.albedo, &unique_rungs(&cands));
@@ -1107,6 +1226,9 @@ mod tests {
         fn lighting(&self) -> LightingModel {
             self.model
         }
+        fn bounces(&self) -> u32 {
+            self.bounces
+        }
         fn supports(&self, _: LightingModel) -> bool {
             true
         }
@@ -1178,5 +1300,80 @@ mod tests {
         // Before any texel is estimated there is no floor: the choice stands.
         let (unknown, _) = revisit_sh9_on_the_box(None);
         assert!(unknown.switched && unknown.uncertainty_floor.is_none());
+    }
+
+    /// With a budget, a rung measured over it (over its frames after the
+    /// first) is left for the choice among the others; without one, or
+    /// within it, nothing changes. The milliseconds are given, not timed.
+    #[test]
+    fn a_rung_measured_over_the_budget_is_left_for_one_within_it() {
+        let mesh = open_box();
+        let env = sky(None);
+        for budget in [None, Some(50.0)] {
+            let mut settings = Settings {
+                budget_millis: budget,
+                ..Settings::default()
+            };
+            let (mut c, first) =
+                Controller::bootstrap(&mesh, &env, &mut settings, 0, GpuKind::None, true, 0.01);
+            let dear = first.expect("a choice").choice.rung;
+            assert!(dear.bounces > 0, "the bright box wants bounces: {dear}");
+            let mut stub = Stub {
+                model: dear.model,
+                bounces: dear.bounces,
+                floor: None,
+                switches: 0,
+            };
+            let mut setup = Setup::new(crate::recon::prepare::SetupMode::Wait, &mesh, 8);
+            let mut timed = |rung, ms, n, stub: &mut Stub, settings: &mut Settings| {
+                c.timed(
+                    (rung, false, ms),
+                    &env,
+                    settings,
+                    n,
+                    n + 1,
+                    stub,
+                    &mut setup,
+                )
+            };
+            // The first frame is not timed, the next one is one of two.
+            for (n, ms) in [(0, 900.0), (1, 400.0)] {
+                assert!(timed(dear, ms, n, &mut stub, &mut settings).is_none());
+            }
+            let d = timed(dear, 450.0, 2, &mut stub, &mut settings);
+            let Some(budget) = budget else {
+                assert!(d.is_none(), "no budget, no decision: {d:?}");
+                continue;
+            };
+            let d = d.expect("two timed frames over the budget");
+            assert!(d.switched, "{d:?}");
+            assert_ne!(d.choice.rung, dear);
+            assert!(
+                d.trigger.contains(&format!(
+                    "measured 425.0 ms per frame, over the budget of {budget:.1} ms"
+                )),
+                "{}",
+                d.trigger
+            );
+            let now = d.choice.rung;
+            assert_eq!(
+                (stub.model, stub.bounces, stub.switches),
+                (now.model, now.bounces, 1)
+            );
+            assert_eq!(settings.lighting, Some(now.model));
+            // Within the budget it stays.
+            for n in 3..8 {
+                assert!(timed(now, 10.0, n, &mut stub, &mut settings).is_none());
+            }
+            let measured = |r: Rung| c.costs().iter().find(|x| x.rung == r).copied().unwrap();
+            assert_eq!(
+                (measured(dear).frames, measured(dear).mean_millis),
+                (2, 425.0)
+            );
+            assert_eq!(measured(now).frames, 4);
+            // A later choice leaves the rung over the budget out.
+            let again = c.decide(&env, &settings, 9, Some(false)).unwrap();
+            assert_ne!(again.choice.rung, dear);
+        }
     }
 }

@@ -87,6 +87,10 @@ pub struct Settings {
     /// floor (`adaptive::hold_within_floor`; 0 never holds).
     #[serde(default = "default_floor_share")]
     pub floor_share: f64,
+    /// Adaptive lighting: a rung measured over this many milliseconds of
+    /// reconstruction per frame is not chosen (None: no budget).
+    #[serde(default)]
+    pub budget_millis: Option<f64>,
     /// GPU: where each frame's lights are extracted (None: on the host
     /// when the adapter is a CPU rasterizer, in compute passes otherwise).
     #[serde(default)]
@@ -239,6 +243,7 @@ impl Default for Settings {
             precision: None,
             tolerance: None,
             floor_share: default_floor_share(),
+            budget_millis: None,
             light_extraction: None,
         }
     }
@@ -344,6 +349,10 @@ pub trait Reconstruction {
     fn sync(&mut self) {}
     /// The lighting model in use.
     fn lighting(&self) -> LightingModel;
+    /// The bounces in use.
+    fn bounces(&self) -> u32 {
+        0
+    }
     /// Whether this backend implements `model`.
     fn supports(&self, model: LightingModel) -> bool;
     /// Switches the lighting model and bounce count from the next frame on

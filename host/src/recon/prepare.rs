@@ -105,10 +105,21 @@ impl Background {
         let (sender, receiver) = sync_channel(1);
         let stop = Arc::new(AtomicBool::new(false));
         let (mesh, flag) = (mesh.clone(), stop.clone());
+        // A pool of its own: in the frames' pool the trace's many small
+        // tasks would be taken first and starve the frames (measured: the
+        // first frame waited for the whole trace). As many threads as
+        // cores: the OS shares them with the frames' pool, and the trace
+        // has them all while no frame is being fused.
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("rhocap-setup-{i}"))
+            .build()
+            .map_err(std::io::Error::other)?;
         std::thread::Builder::new()
             .name("rhocap-setup".into())
             .spawn(move || {
-                let prepared = Prepared::trace(&mesh, atlas_size, needs, &flag);
+                let prepared = pool.install(|| Prepared::trace(&mesh, atlas_size, needs, &flag));
                 // The run may have ended; then nobody is listening.
                 let _ = sender.send(prepared);
             })?;

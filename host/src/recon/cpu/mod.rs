@@ -434,6 +434,10 @@ impl Reconstruction for CpuReconstruction {
         self.model
     }
 
+    fn bounces(&self) -> u32 {
+        self.bounces
+    }
+
     fn supports(&self, _model: LightingModel) -> bool {
         true
     }

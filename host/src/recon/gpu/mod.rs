@@ -888,6 +888,10 @@ impl Reconstruction for GpuReconstruction {
         self.model
     }
 
+    fn bounces(&self) -> u32 {
+        self.settings.bounces
+    }
+
     fn supports(&self, model: LightingModel) -> bool {
         LightingModel::LADDER.contains(&model)
     }
