@@ -745,6 +745,89 @@ fn gpu_bounces_match_the_cpu_and_remove_the_floor() {
     }
 }
 
+/// Storage arrays over one binding are split into buffers (issue 11). A
+/// context that declares a binding limit a fifth of the smaller array
+/// splits the environment rung's visibility masks and the bounces' links
+/// into at least 3 chunks each; E after every frame and the albedo atlas
+/// are those of the one-buffer run.
+#[test]
+fn environment_and_bounces_split_over_bindings_give_the_same_irradiance() {
+    use rhocap_host::lighting::transfer::Interreflection;
+    use rhocap_host::recon::LightingModel::Environment;
+    use rhocap_host::scene::RayCaster;
+    let whole = gpu();
+    eprintln!(
+        "{}: max_storage_buffer_binding_size {} B, max_buffer_size {} B, max_storage_buffers_per_shader_stage {}",
+        whole.adapter_name(),
+        whole.limits.max_storage_buffer_binding_size,
+        whole.limits.max_buffer_size,
+        whole.limits.max_storage_buffers_per_shader_stage,
+    );
+    let s = scene(SceneKind::Concave, 3);
+    let grid = Settings::default().env_grid;
+    // What the passes upload: per traced texel grid² / 2 visibility bits in
+    // whole 64-bit words; the links 8 bytes each.
+    let atlas = GeometryAtlas::build(&s.mesh, 128, 128);
+    let row_bytes = (grid as u64 * grid as u64 / 2).div_ceil(64) * 8;
+    let mask_bytes = atlas.covered() as u64 * row_bytes;
+    let links = Interreflection::trace(&atlas, &RayCaster::new(&s.mesh), &s.mesh, grid.clamp(4, 32))
+        .entry_count() as u64;
+    let limit = (mask_bytes.min(links * 8) / 5).max(row_bytes);
+    let chunks = |bytes: u64, record: u64| bytes.div_ceil(limit / record * record);
+    eprintln!(
+        "binding limit {limit} B: masks {mask_bytes} B in {} chunks, {links} links in {}",
+        chunks(mask_bytes, row_bytes),
+        chunks(links * 8, 8)
+    );
+    assert!(chunks(mask_bytes, row_bytes) >= 3 && chunks(links * 8, 8) >= 3);
+    let mut split = whole.clone();
+    split.limits.max_storage_buffer_binding_size = limit;
+    for bounces in [0, 2] {
+        let settings = Settings {
+            lighting: Some(Environment),
+            bounces,
+            ..settings()
+        };
+        let mut a = reconstruction(whole.clone(), &s, settings.clone());
+        let mut b = reconstruction(split.clone(), &s, settings);
+        for i in 0..s.capture.frames.len() {
+            let (f, env, _) = load(&s, i);
+            let frame = frame_of(&s, i, &f, &env);
+            a.process(&frame);
+            b.process(&frame);
+            let (ea, eb) = (a.read_irradiance().unwrap(), b.read_irradiance().unwrap());
+            let peak = ea.iter().map(|e| e[1]).fold(0.0f32, f32::max);
+            assert!(peak > 0.0, "{bounces} bounces, frame {i}");
+            let lit = ea.iter().filter(|e| e[3] > 0.0).count();
+            assert!(
+                lit > 1000,
+                "{bounces} bounces, frame {i}: {lit} texels with E"
+            );
+            let worst = ea
+                .iter()
+                .zip(&eb)
+                .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
+                .fold(0.0f32, f32::max);
+            eprintln!("{bounces} bounces, frame {i}: max |ΔE| {worst:.1e} of peak {peak:.3}");
+            assert!(
+                worst <= 1e-6 * peak,
+                "{bounces} bounces, frame {i}: max |ΔE| {worst} of peak {peak}"
+            );
+        }
+        let (ra, rb) = (a.atlases().albedo, b.atlases().albedo);
+        let estimated = ra.pixels.iter().filter(|p| p[3] > 0.0).count();
+        assert!(estimated > 1000, "{bounces} bounces: {estimated} estimated");
+        let worst = ra
+            .pixels
+            .iter()
+            .zip(&rb.pixels)
+            .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
+            .fold(0.0f32, f32::max);
+        eprintln!("{bounces} bounces: max |Δρ| {worst:.1e}");
+        assert!(worst <= 1e-6, "{bounces} bounces: max |Δρ| {worst}");
+    }
+}
+
 /// A frame whose camera sent only part of the image (protocol 4's region):
 /// both backends observe nothing outside it, and a region of the whole
 /// image is no region at all.

@@ -2,10 +2,13 @@
 //! visibility traced once per texel and direction on the CPU (the object
 //! is rigid and the light distant, so the bits never change), uploaded as
 //! bit masks; per frame only the grid's radiance × solid angle goes up.
+//! The masks and the bounces' links are split into buffers that each fit
+//! one storage binding, a dispatch per buffer (issue 11): never refused
+//! for their size, the same E as one buffer.
 
 use super::resources::{
-    bind_group, compute_pipeline, compute_pipeline_with, storage_buffer, storage_buffer_init,
-    uniform_buffer, view,
+    Chunks, bind_group, chunked_storage, compute_pipeline, compute_pipeline_with,
+    max_storage_chunk, storage_buffer, storage_buffer_init, uniform_buffer, view,
 };
 use super::{GpuContext, GpuError, shaders};
 use crate::lighting::Environment;
@@ -16,7 +19,8 @@ use std::sync::Arc;
 pub struct EnvironmentPass {
     transfer: Arc<Transfer>,
     pipeline: wgpu::ComputePipeline,
-    bind: wgpu::BindGroup,
+    /// One per chunk of the masks.
+    binds: Vec<wgpu::BindGroup>,
     weights: wgpu::Buffer,
     size: u32,
     /// What the pass needs again to add bounces later.
@@ -30,9 +34,10 @@ struct Inputs {
     normal: wgpu::TextureView,
     observation: wgpu::TextureView,
     irradiance: wgpu::Buffer,
-    params: wgpu::Buffer,
     rows: wgpu::Buffer,
-    masks: wgpu::Buffer,
+    /// The masks, split where they are over one binding, each chunk with
+    /// its params (which traced rows it holds).
+    masks: Vec<(wgpu::Buffer, wgpu::Buffer)>,
     directions: wgpu::Buffer,
 }
 
@@ -41,12 +46,15 @@ struct Inputs {
 #[derive(Debug)]
 struct Bounces {
     all_pipeline: wgpu::ComputePipeline,
-    all_bind: wgpu::BindGroup,
+    /// One per chunk of the masks.
+    all_binds: Vec<wgpu::BindGroup>,
     direct: wgpu::Buffer,
     radiosity_pipeline: wgpu::ComputePipeline,
     radiosity_bind: wgpu::BindGroup,
     gather_pipeline: wgpu::ComputePipeline,
-    gather_bind: wgpu::BindGroup,
+    /// One per chunk of the entries, dispatched in order (each adds its
+    /// entries to what the one before left).
+    gather_binds: Vec<wgpu::BindGroup>,
 }
 
 #[repr(C)]
@@ -68,10 +76,24 @@ const PRIOR_ALBEDO: f32 = 0.5;
 struct EnvParams {
     directions: u32,
     words_per_texel: u32,
-    _pad: [u32; 2],
+    /// The traced rows this dispatch's chunk of the masks holds.
+    first_row: u32,
+    chunk_rows: u32,
 }
 
 const _: () = assert!(std::mem::size_of::<EnvParams>() == 16);
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct GatherParams {
+    width: u32,
+    height: u32,
+    /// The entries this dispatch's chunk holds.
+    first_entry: u32,
+    chunk_entries: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<GatherParams>() == 16);
 
 impl EnvironmentPass {
     /// Uploads `transfer`, the visibility of a grid of directions from
@@ -89,14 +111,6 @@ impl EnvironmentPass {
             view(textures.normal),
             view(textures.observation),
         );
-        let mask_bytes = (transfer.mask_bytes() as u64).max(16);
-        if mask_bytes > ctx.limits.max_storage_buffer_binding_size {
-            return Err(GpuError::Unsupported(format!(
-                "the environment model's visibility masks need {} MiB, over this adapter's {} MiB storage binding; use a smaller --env-grid or --atlas-size, or --backend cpu",
-                mask_bytes >> 20,
-                ctx.limits.max_storage_buffer_binding_size >> 20
-            )));
-        }
         let words: Vec<u32> = transfer
             .masks()
             .iter()
@@ -110,15 +124,8 @@ impl EnvironmentPass {
             .iter()
             .map(|d| [d.x as f32, d.y as f32, d.z as f32, 0.0])
             .collect();
-        let params = EnvParams {
-            directions: directions.len() as u32,
-            words_per_texel: (transfer.words_per_texel() * 2) as u32,
-            _pad: [0; 2],
-        };
-        let params_buffer = uniform_buffer(ctx, "environment params", 16);
-        ctx.queue
-            .write_buffer(&params_buffer, 0, bytemuck::bytes_of(&params));
-        let masks = storage_buffer_init(ctx, "environment masks", bytemuck::cast_slice(&words));
+        let words_per_texel = transfer.words_per_texel() * 2;
+        let masks = env_masks(ctx, &words, words_per_texel, directions.len())?;
         let rows = storage_buffer_init(ctx, "environment rows", bytemuck::cast_slice(&rows));
         let dirs = storage_buffer_init(
             ctx,
@@ -137,16 +144,15 @@ impl EnvironmentPass {
             normal: views.1,
             observation: views.2,
             irradiance: irradiance.clone(),
-            params: params_buffer,
             rows,
             masks,
             directions: dirs,
         };
-        let bind = Self::env_bind(ctx, &pipeline, &inputs, &weights, irradiance);
+        let binds = Self::env_binds(ctx, &pipeline, &inputs, &weights, irradiance);
         Ok(Self {
             transfer,
             pipeline,
-            bind,
+            binds,
             weights,
             size,
             inputs,
@@ -154,29 +160,36 @@ impl EnvironmentPass {
         })
     }
 
-    fn env_bind(
+    /// One bind group per chunk of the masks.
+    fn env_binds(
         ctx: &GpuContext,
         pipeline: &wgpu::ComputePipeline,
         i: &Inputs,
         weights: &wgpu::Buffer,
         out: &wgpu::Buffer,
-    ) -> wgpu::BindGroup {
-        bind_group(
-            ctx,
-            "irradiance (environment)",
-            &pipeline.get_bind_group_layout(0),
-            &[
-                wgpu::BindingResource::TextureView(&i.position),
-                wgpu::BindingResource::TextureView(&i.normal),
-                wgpu::BindingResource::TextureView(&i.observation),
-                out.as_entire_binding(),
-                i.params.as_entire_binding(),
-                i.rows.as_entire_binding(),
-                i.masks.as_entire_binding(),
-                i.directions.as_entire_binding(),
-                weights.as_entire_binding(),
-            ],
-        )
+    ) -> Vec<wgpu::BindGroup> {
+        let layout = pipeline.get_bind_group_layout(0);
+        i.masks
+            .iter()
+            .map(|(params, masks)| {
+                bind_group(
+                    ctx,
+                    "irradiance (environment)",
+                    &layout,
+                    &[
+                        wgpu::BindingResource::TextureView(&i.position),
+                        wgpu::BindingResource::TextureView(&i.normal),
+                        wgpu::BindingResource::TextureView(&i.observation),
+                        out.as_entire_binding(),
+                        params.as_entire_binding(),
+                        i.rows.as_entire_binding(),
+                        masks.as_entire_binding(),
+                        i.directions.as_entire_binding(),
+                        weights.as_entire_binding(),
+                    ],
+                )
+            })
+            .collect()
     }
 
     /// Sets up the bounce passes (once): which texel each texel sees, and
@@ -192,24 +205,14 @@ impl EnvironmentPass {
             return Ok(());
         }
         let n = self.size;
-        let entry_bytes = (ir.entries().len() as u64 * 8).max(16);
-        if entry_bytes > ctx.limits.max_storage_buffer_binding_size {
-            return Err(GpuError::Unsupported(format!(
-                "the bounces' {} MiB of texel-to-texel links are over this adapter's storage binding; use a smaller --atlas-size, or --backend cpu",
-                entry_bytes >> 20
-            )));
-        }
-        let mut entries: Vec<[u32; 2]> = ir
+        let entries: Vec<[u32; 2]> = ir
             .entries()
             .iter()
             .map(|(seen, w)| [*seen, w.to_bits()])
             .collect();
-        if entries.is_empty() {
-            entries.push([0, 0]);
-        }
         let offsets =
             storage_buffer_init(ctx, "bounce offsets", bytemuck::cast_slice(ir.offsets()));
-        let entries = storage_buffer_init(ctx, "bounce entries", bytemuck::cast_slice(&entries));
+        let entries = bounce_entries(ctx, n, &entries)?;
         let texels = n as u64 * n as u64;
         let direct = storage_buffer(ctx, "direct irradiance", texels * 16);
         let radiosity = storage_buffer(ctx, "radiosity", texels * 16);
@@ -221,9 +224,6 @@ impl EnvironmentPass {
             _pad: [0; 2],
         };
         ctx.queue.write_buffer(&params, 0, bytemuck::bytes_of(&p));
-        let gather_params = uniform_buffer(ctx, "gather params", 16);
-        ctx.queue
-            .write_buffer(&gather_params, 0, bytemuck::cast_slice(&[n, n, 0, 0]));
         let all_pipeline = compute_pipeline_with(
             ctx,
             "irradiance (environment, every texel)",
@@ -231,7 +231,7 @@ impl EnvironmentPass {
             "cs_environment",
             &[("ALL_TEXELS", 1.0)],
         );
-        let all_bind = Self::env_bind(ctx, &all_pipeline, &self.inputs, &self.weights, &direct);
+        let all_binds = Self::env_binds(ctx, &all_pipeline, &self.inputs, &self.weights, &direct);
         let radiosity_pipeline =
             compute_pipeline(ctx, "radiosity", shaders::BOUNCE, "cs_radiosity");
         let radiosity_bind = bind_group(
@@ -248,28 +248,34 @@ impl EnvironmentPass {
             ],
         );
         let gather_pipeline = compute_pipeline(ctx, "gather", shaders::GATHER, "cs_gather");
-        let gather_bind = bind_group(
-            ctx,
-            "gather",
-            &gather_pipeline.get_bind_group_layout(0),
-            &[
-                gather_params.as_entire_binding(),
-                self.inputs.rows.as_entire_binding(),
-                offsets.as_entire_binding(),
-                entries.as_entire_binding(),
-                radiosity.as_entire_binding(),
-                direct.as_entire_binding(),
-                self.inputs.irradiance.as_entire_binding(),
-            ],
-        );
+        let gather_layout = gather_pipeline.get_bind_group_layout(0);
+        let gather_binds = entries
+            .iter()
+            .map(|(params, entries)| {
+                bind_group(
+                    ctx,
+                    "gather",
+                    &gather_layout,
+                    &[
+                        params.as_entire_binding(),
+                        self.inputs.rows.as_entire_binding(),
+                        offsets.as_entire_binding(),
+                        entries.as_entire_binding(),
+                        radiosity.as_entire_binding(),
+                        direct.as_entire_binding(),
+                        self.inputs.irradiance.as_entire_binding(),
+                    ],
+                )
+            })
+            .collect();
         self.bounces = Some(Bounces {
             all_pipeline,
-            all_bind,
+            all_binds,
             direct,
             radiosity_pipeline,
             radiosity_bind,
             gather_pipeline,
-            gather_bind,
+            gather_binds,
         });
         Ok(())
     }
@@ -305,17 +311,110 @@ impl EnvironmentPass {
                 pass.set_bind_group(0, b, &[]);
                 pass.dispatch_workgroups(groups, groups, 1);
             };
+        // A chunk's dispatch writes the texels whose data it holds (the
+        // first also those with none); a gather chunk adds to the last's.
         match (&self.bounces, bounces) {
             (Some(b), n) if n > 0 => {
-                dispatch(enc, &b.all_pipeline, &b.all_bind);
+                for bind in &b.all_binds {
+                    dispatch(enc, &b.all_pipeline, bind);
+                }
                 let bytes = self.size as u64 * self.size as u64 * 16;
                 enc.copy_buffer_to_buffer(&b.direct, 0, &self.inputs.irradiance, 0, bytes);
                 for _ in 0..n {
                     dispatch(enc, &b.radiosity_pipeline, &b.radiosity_bind);
-                    dispatch(enc, &b.gather_pipeline, &b.gather_bind);
+                    for bind in &b.gather_binds {
+                        dispatch(enc, &b.gather_pipeline, bind);
+                    }
                 }
             }
-            _ => dispatch(enc, &self.pipeline, &self.bind),
+            _ => {
+                for bind in &self.binds {
+                    dispatch(enc, &self.pipeline, bind);
+                }
+            }
         }
     }
+}
+
+/// The visibility masks (`words_per_texel` 32-bit words per traced row) in
+/// chunks of whole rows that each fit one storage binding, each with its
+/// params.
+fn env_masks(
+    ctx: &GpuContext,
+    words: &[u32],
+    words_per_texel: usize,
+    directions: usize,
+) -> Result<Vec<(wgpu::Buffer, wgpu::Buffer)>, GpuError> {
+    let rows = words.len() / words_per_texel;
+    let chunks = chunked_storage(
+        ctx,
+        "environment masks",
+        bytemuck::cast_slice(words),
+        words_per_texel * 4,
+        max_storage_chunk(ctx),
+    )?;
+    Ok(with_params(
+        ctx,
+        "environment params",
+        chunks,
+        rows,
+        |first, count| EnvParams {
+            directions: directions as u32,
+            words_per_texel: words_per_texel as u32,
+            first_row: first,
+            chunk_rows: count,
+        },
+    ))
+}
+
+/// The bounces' entries in chunks that each fit one storage binding, each
+/// with its params.
+fn bounce_entries(
+    ctx: &GpuContext,
+    size: u32,
+    entries: &[[u32; 2]],
+) -> Result<Vec<(wgpu::Buffer, wgpu::Buffer)>, GpuError> {
+    let chunks = chunked_storage(
+        ctx,
+        "bounce entries",
+        bytemuck::cast_slice(entries),
+        8,
+        max_storage_chunk(ctx),
+    )?;
+    Ok(with_params(
+        ctx,
+        "gather params",
+        chunks,
+        entries.len(),
+        |first, count| GatherParams {
+            width: size,
+            height: size,
+            first_entry: first,
+            chunk_entries: count,
+        },
+    ))
+}
+
+/// Each chunk of `records` with its uniform, made from (the chunk's first
+/// record, how many it holds).
+fn with_params<P: bytemuck::Pod>(
+    ctx: &GpuContext,
+    label: &str,
+    chunks: Chunks,
+    records: usize,
+    params: impl Fn(u32, u32) -> P,
+) -> Vec<(wgpu::Buffer, wgpu::Buffer)> {
+    let spans: Vec<(u64, u64)> = (0..chunks.buffers.len())
+        .map(|c| chunks.span(c, records as u64))
+        .collect();
+    spans
+        .into_iter()
+        .zip(chunks.buffers)
+        .map(|((first, count), data)| {
+            let p = params(first as u32, count as u32);
+            let uniform = uniform_buffer(ctx, label, std::mem::size_of::<P>() as u64);
+            ctx.queue.write_buffer(&uniform, 0, bytemuck::bytes_of(&p));
+            (uniform, data)
+        })
+        .collect()
 }

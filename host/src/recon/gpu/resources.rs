@@ -1,6 +1,6 @@
 //! Small helpers for creating and filling GPU resources.
 
-use super::GpuContext;
+use super::{GpuContext, GpuError};
 use glam::{DMat4, DVec3};
 use wgpu::util::DeviceExt as _;
 
@@ -51,6 +51,64 @@ pub fn storage_buffer_init(ctx: &GpuContext, label: &str, data: &[u8]) -> wgpu::
                 | wgpu::BufferUsages::COPY_SRC
                 | wgpu::BufferUsages::COPY_DST,
         })
+}
+
+/// A storage array split into buffers that each fit one binding (and one
+/// buffer) of the adapter: a pass binds one chunk per dispatch.
+#[derive(Debug)]
+pub struct Chunks {
+    /// At least one buffer; every one but the last holds `per_chunk`
+    /// records.
+    pub buffers: Vec<wgpu::Buffer>,
+    /// Records per buffer.
+    pub per_chunk: u64,
+}
+
+impl Chunks {
+    /// The records chunk `c` holds: (index of its first, how many).
+    pub fn span(&self, c: usize, records: u64) -> (u64, u64) {
+        let first = c as u64 * self.per_chunk;
+        (first, self.per_chunk.min(records.saturating_sub(first)))
+    }
+}
+
+/// The most bytes one storage buffer bound whole may hold on this device.
+pub fn max_storage_chunk(ctx: &GpuContext) -> u64 {
+    ctx.limits
+        .max_storage_buffer_binding_size
+        .min(ctx.limits.max_buffer_size)
+}
+
+/// `data`, records of `record` bytes each, in as few buffers of at most
+/// `max_chunk` bytes as whole records allow (one 16-byte buffer of zeros
+/// where `data` is empty). Refused only where a single record is over
+/// `max_chunk`.
+pub fn chunked_storage(
+    ctx: &GpuContext,
+    label: &str,
+    data: &[u8],
+    record: usize,
+    max_chunk: u64,
+) -> Result<Chunks, GpuError> {
+    assert!(record > 0 && data.len().is_multiple_of(record), "{label}");
+    let per_chunk = max_chunk / record as u64;
+    if per_chunk == 0 {
+        return Err(GpuError::Unsupported(format!(
+            "{label}: one record is {record} bytes, over this adapter's {max_chunk}-byte storage binding"
+        )));
+    }
+    if data.is_empty() {
+        return Ok(Chunks {
+            buffers: vec![storage_buffer(ctx, label, 16)],
+            per_chunk,
+        });
+    }
+    let buffers = data
+        .chunks((per_chunk * record as u64).min(data.len() as u64) as usize)
+        .enumerate()
+        .map(|(c, bytes)| storage_buffer_init(ctx, &format!("{label} {c}"), bytes))
+        .collect();
+    Ok(Chunks { buffers, per_chunk })
 }
 
 pub fn uniform_buffer(ctx: &GpuContext, label: &str, size: u64) -> wgpu::Buffer {
@@ -305,4 +363,41 @@ pub fn clearing_pass<'e>(
         occlusion_query_set: None,
         multiview_mask: None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Records split into buffers of whole records within the limit, in
+    /// order, nothing lost; an empty array is one small buffer; a record
+    /// over the limit is refused naming both sizes.
+    #[test]
+    fn chunked_storage_splits_into_whole_records_within_the_limit() {
+        let ctx = GpuContext::new().expect("a GPU adapter (lavapipe in CI)");
+        let words: Vec<u32> = (0..999).collect();
+        let data: &[u8] = bytemuck::cast_slice(&words);
+        // 333 records of 12 bytes, 83 to a 1000-byte chunk: 4 full and 1.
+        let chunks = chunked_storage(&ctx, "test", data, 12, 1000).unwrap();
+        assert_eq!(chunks.per_chunk, 83);
+        assert_eq!(chunks.buffers.len(), 5);
+        let mut back = Vec::new();
+        for (c, b) in chunks.buffers.iter().enumerate() {
+            let (first, count) = chunks.span(c, 333);
+            assert_eq!(first, c as u64 * 83);
+            assert_eq!(b.size(), count * 12, "chunk {c}");
+            assert!(b.size() <= 1000);
+            back.extend(ctx.read_buffer(b, b.size()).unwrap());
+        }
+        assert_eq!(back, data);
+        assert_eq!(chunks.span(4, 333), (332, 1));
+        let one = chunked_storage(&ctx, "test", data, 12, 1 << 20).unwrap();
+        assert_eq!(one.buffers.len(), 1);
+        let empty = chunked_storage(&ctx, "test", &[], 8, 1000).unwrap();
+        assert_eq!(empty.buffers.len(), 1);
+        assert_eq!(empty.span(0, 0), (0, 0));
+        let err = chunked_storage(&ctx, "test", data, 12, 8).unwrap_err();
+        assert!(err.to_string().contains("12 bytes"), "{err}");
+        assert!(err.to_string().contains("8-byte"), "{err}");
+    }
 }

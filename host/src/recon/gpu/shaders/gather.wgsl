@@ -1,11 +1,15 @@
 // E = E_direct + Σ over the texels a texel sees of w · B (see bounce.wgsl).
-// entries: (atlas index seen, bitcast weight = cos θ · dΩ).
+// entries: (atlas index seen, bitcast weight = cos θ · dΩ). Entries over one
+// storage binding come in chunks, one dispatch each in order: the first
+// starts from the direct light, each later one adds its entries to what the
+// one before wrote (the same sums in the same order as one buffer).
 
 struct GatherParams {
     width: u32,
     height: u32,
-    _pad0: u32,
-    _pad1: u32,
+    // The entries this dispatch's chunk holds.
+    first_entry: u32,
+    chunk_entries: u32,
 };
 
 @group(0) @binding(0) var<uniform> params: GatherParams;
@@ -22,15 +26,26 @@ fn cs_gather(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let index = gid.y * params.width + gid.x;
+    let first = params.first_entry == 0u;
     let d = direct[index];
     let row = rows[index];
     if (row == 0xffffffffu) {
-        total_out[index] = d;
+        if (first) {
+            total_out[index] = d;
+        }
+        return;
+    }
+    let start = max(offsets[row], params.first_entry);
+    let end = min(offsets[row + 1u], params.first_entry + params.chunk_entries);
+    if (!first && start >= end) {
         return;
     }
     var e = d.xyz;
-    for (var k = offsets[row]; k < offsets[row + 1u]; k++) {
-        let entry = entries[k];
+    if (!first) {
+        e = total_out[index].xyz;
+    }
+    for (var k = start; k < end; k++) {
+        let entry = entries[k - params.first_entry];
         e += bitcast<f32>(entry.y) * radiosity[entry.x].xyz;
     }
     total_out[index] = vec4<f32>(e, d.w);

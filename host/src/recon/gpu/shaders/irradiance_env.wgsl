@@ -1,13 +1,17 @@
 // The environment rung: per observed texel, E = Σ_k V_k · L_k dΩ_k · max(0, n·ω_k)
 // over a direction grid, with the visibility bits V traced once on the CPU
 // (the object does not move) and the grid radiance × solid angle given per
-// frame. Two 32-bit words hold each 64-direction mask word.
+// frame. Two 32-bit words hold each 64-direction mask word. Masks over one
+// storage binding come in chunks of whole rows, one dispatch each: a
+// dispatch writes the texels whose rows its chunk holds, the first also
+// those with no row.
 
 struct EnvParams {
     directions: u32,
     words_per_texel: u32, // 32-bit words
-    _pad0: u32,
-    _pad1: u32,
+    // The traced rows this dispatch's chunk of the masks holds.
+    first_row: u32,
+    chunk_rows: u32,
 };
 
 @group(0) @binding(0) var geometry_position: texture_2d<f32>;
@@ -37,12 +41,17 @@ fn cs_environment(@builtin(global_invocation_id) gid: vec3<u32>) {
     let observed = textureLoad(observation_atlas, vec2<i32>(gid.xy), 0).w > 0.0;
     let row = rows[index];
     if (pos.w == 0.0 || !(observed || ALL_TEXELS) || row == 0xffffffffu) {
-        irradiance[index] = vec4<f32>(0.0);
+        if (params.first_row == 0u) {
+            irradiance[index] = vec4<f32>(0.0);
+        }
+        return;
+    }
+    if (row < params.first_row || row - params.first_row >= params.chunk_rows) {
         return;
     }
     let n = textureLoad(geometry_normal, vec2<i32>(gid.xy), 0).xyz;
     var e = vec3<f32>(0.0);
-    let base = row * params.words_per_texel;
+    let base = (row - params.first_row) * params.words_per_texel;
     for (var w = 0u; w < params.words_per_texel; w++) {
         var bits = masks[base + w];
         while (bits != 0u) {
