@@ -14,6 +14,7 @@ pub mod cpu;
 pub mod fusion;
 pub mod gpu;
 pub mod prepare;
+pub mod relight;
 
 /// For the window, which opens the Vulkan driver through eframe.
 pub use gpu::context::keep_driver_loaded;

@@ -89,7 +89,7 @@ pub struct GpuReconstruction {
     environment_mean: crate::lighting::EnvironmentMean,
     /// The CPU reference on the rung in use, which re-lights the fused
     /// estimate at a switch (made at the first one).
-    relighter: Option<Box<crate::recon::cpu::CpuReconstruction>>,
+    relighter: Option<crate::recon::relight::Relighter>,
     mesh: Mesh,
     /// The last frame's environment, and whether its lights and shadow maps
     /// are on the device (the replica needs them whatever the model).
@@ -398,8 +398,8 @@ impl GpuReconstruction {
     }
 
     /// Re-lights the fused estimate from rung `from` into the one in use,
-    /// as the CPU reference does (`CpuReconstruction::relight_accumulators`):
-    /// read back, scaled on the host, written back.
+    /// with the CPU reference's E (`recon::relight`): read back, scaled on
+    /// the host, written back.
     fn relight(&mut self, from: crate::recon::adaptive::Rung) -> Result<(), GpuError> {
         if self.environment_mean.frames() == 0 {
             return Ok(());
@@ -408,24 +408,19 @@ impl GpuReconstruction {
             model: self.model,
             bounces: self.settings.bounces,
         };
-        let relighter = self.relighter.get_or_insert_with(|| {
-            let settings = Settings {
-                lighting: Some(LightingModel::Sh9),
-                bounces: 0,
-                ..self.settings.clone()
-            };
-            Box::new(crate::recon::cpu::CpuReconstruction::new(
-                self.mesh.clone(),
-                settings,
-            ))
-        });
-        relighter.fixed_lights.clone_from(&self.fixed_lights);
-        relighter.adopt(&self.prepared);
-        relighter
-            .set_lighting(to.model, to.bounces)
-            .map_err(|e| GpuError::Unsupported(e.to_string()))?;
+        let (mesh, settings) = (&self.mesh, &self.settings);
+        let relighter = self
+            .relighter
+            .get_or_insert_with(|| crate::recon::relight::Relighter::new(mesh, settings));
         let fused = self.fusion.read(&self.ctx)?;
-        let relit = relighter.relight_accumulators(fused, &self.environment_mean, from);
+        let relit = relighter
+            .relight(
+                fused,
+                &self.environment_mean,
+                (from, to),
+                (&self.prepared, self.fixed_lights.as_deref()),
+            )
+            .map_err(|e| GpuError::Unsupported(e.to_string()))?;
         self.fusion.write(&self.ctx, &relit);
         Ok(())
     }
