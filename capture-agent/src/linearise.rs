@@ -18,6 +18,12 @@
 //! The logarithmic model (HDR video cameras such as the paper's) is the
 //! one of [`LogResponse`]: code c of an n-bit sensor reads
 //! L = L_min · (L_max / L_min)^(c / (2ⁿ − 1)).
+//!
+//! A sensor of any other response is a table of radiance per code
+//! ([`Response::Table`], `table:FILE`, [`table`]), as `rhocap-agent
+//! calibrate response --model curve` measures it.
+
+pub mod table;
 
 use half::f16;
 use half::slice::HalfFloatSliceExt;
@@ -48,6 +54,36 @@ pub enum Response {
     /// `SensorResponseV1`): a replayed camera whose frames are recorded
     /// codes, which go out as recorded with this table beside them.
     Recorded { radiance_per_code: Vec<f32> },
+    /// The radiance of every code as a table file states it (`table:FILE`,
+    /// [`table`]): 2ⁿ rows for an n-bit sensor.
+    Table {
+        file: std::path::PathBuf,
+        radiance_per_code: Vec<f32>,
+    },
+}
+
+impl Response {
+    /// The response of the table in `file` (`table:FILE`).
+    pub fn from_table_file(file: &std::path::Path) -> Result<Self, LineariseError> {
+        let radiance_per_code =
+            table::read_table(file).map_err(|e| LineariseError::Response(e.to_string()))?;
+        Ok(Response::Table {
+            file: file.to_owned(),
+            radiance_per_code,
+        })
+    }
+
+    /// The code bits the response is for.
+    pub fn bits(&self) -> Option<u8> {
+        match self {
+            Response::Linear { bits, .. } => Some(*bits),
+            Response::Log(r) => Some(r.bits),
+            Response::Table {
+                radiance_per_code, ..
+            } => table::table_bits(radiance_per_code.len()),
+            Response::Recorded { .. } => None,
+        }
+    }
 }
 
 /// One frame of linear radiance with its range flags.
@@ -234,6 +270,17 @@ impl Lineariser {
                 }
                 radiance_per_code.clone()
             }
+            Response::Table {
+                file,
+                radiance_per_code,
+            } => {
+                // What `table:FILE` read was checked there; a table built
+                // in code is checked here by the same rules.
+                table::check_values(radiance_per_code).map_err(|reason| {
+                    LineariseError::Response(format!("{}: {reason}", file.display()))
+                })?;
+                radiance_per_code.clone()
+            }
         };
         Ok(Self::from_lut(lut))
     }
@@ -392,12 +439,17 @@ pub fn unpack_mono12_packed(
 impl std::str::FromStr for Response {
     type Err = LineariseError;
 
-    /// `log:BITS:MIN:MAX` (radiance at code 0 and at the top code) or
-    /// `linear:BITS:BLACK:SCALE`, as on the agent's command line.
+    /// `log:BITS:MIN:MAX` (radiance at code 0 and at the top code),
+    /// `linear:BITS:BLACK:SCALE` or `table:FILE` (a path from the current
+    /// folder; the rig resolves it against the rig's), as on the agent's
+    /// command line.
     fn from_str(s: &str) -> Result<Self, LineariseError> {
+        if let Some(file) = s.strip_prefix("table:") {
+            return Response::from_table_file(std::path::Path::new(file));
+        }
         let bad = || {
             LineariseError::Response(format!(
-                "`{s}`: expected log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE"
+                "`{s}`: expected log:BITS:MIN:MAX, linear:BITS:BLACK:SCALE or table:FILE"
             ))
         };
         let parts: Vec<&str> = s.split(':').collect();
@@ -538,6 +590,33 @@ mod tests {
         for bad in ["log:12:1", "gamma:8:1:1", "log:12:5:1", "linear:x:0:1"] {
             assert!(bad.parse::<Response>().is_err(), "{bad}");
         }
+        // A table file, read where the path says.
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("t.csv");
+        let values: Vec<f32> = (0..256).map(|c| c as f32 * 0.5).collect();
+        table::write_table(&file, &values, "test").unwrap();
+        let r: Response = format!("table:{}", file.display()).parse().unwrap();
+        assert_eq!(
+            r,
+            Response::Table {
+                file: file.clone(),
+                radiance_per_code: values.clone()
+            }
+        );
+        assert_eq!(r.bits(), Some(8));
+        assert_eq!(Lineariser::new(&r).unwrap().table(), &values[..]);
+        let e = "table:/nonexistent/t.csv".parse::<Response>().unwrap_err();
+        assert!(
+            e.to_string().contains("/nonexistent/t.csv: cannot read"),
+            "{e}"
+        );
+        // Built in code, the same rules.
+        let bad = Response::Table {
+            file: file.clone(),
+            radiance_per_code: vec![0.0, 2.0, 1.0, 3.0],
+        };
+        let e = Lineariser::new(&bad).unwrap_err().to_string();
+        assert!(e.contains("t.csv: radiance of code 2 (1) is below"), "{e}");
     }
 
     #[test]
@@ -642,7 +721,9 @@ mod tests {
             let bits = match response {
                 Response::Linear { bits, .. } => *bits,
                 Response::Log(r) => r.bits,
-                Response::Recorded { .. } => unreachable!("not among the cases"),
+                Response::Recorded { .. } | Response::Table { .. } => {
+                    unreachable!("not among the cases")
+                }
             };
             assert!(lin.monotone, "{response:?}");
             for channels in [1, 3] {

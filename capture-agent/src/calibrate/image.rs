@@ -1,4 +1,6 @@
-//! Calibration images: 8- or 16-bit grayscale PNG files.
+//! Calibration images: 8- or 16-bit grayscale PNG files, as the detector's
+//! 8-bit grey ([`read_gray_png`]) or as the sensor's codes
+//! ([`read_codes_png`]).
 //!
 //! 8-bit images go to the detector as they are. 16-bit images (a linear
 //! sensor's codes, often 10 or 12 bits in 16) are stretched linearly
@@ -43,8 +45,21 @@ pub enum ImageError {
     EmptyFolder { path: PathBuf },
 }
 
-/// The image, as the detector's 8-bit grey.
-pub fn read_gray_png(path: &Path) -> Result<Gray8, ImageError> {
+/// A grayscale image's codes as the file holds them: 8-bit samples as
+/// 0–255, 16-bit ones as 0–65535 (a 12-bit sensor's codes in 16 bits are
+/// read as they were written, not shifted).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CodeImage {
+    pub width: u32,
+    pub height: u32,
+    /// 8 or 16.
+    pub bits: u8,
+    /// Row-major, row 0 at the top.
+    pub codes: Vec<u16>,
+}
+
+/// The image's codes (an exposure sweep's image for `calibrate response`).
+pub fn read_codes_png(path: &Path) -> Result<CodeImage, ImageError> {
     let file = std::fs::File::open(path).map_err(|error| ImageError::Read {
         path: path.to_owned(),
         error,
@@ -79,19 +94,33 @@ pub fn read_gray_png(path: &Path) -> Result<Gray8, ImageError> {
     let mut buf = vec![0; reader.output_buffer_size().unwrap_or(0)];
     let info = reader.next_frame(&mut buf).map_err(decode)?;
     buf.truncate(info.buffer_size());
-    let pixels = match depth {
-        png::BitDepth::Sixteen => {
-            let codes: Vec<u16> = buf
-                .chunks_exact(2)
+    let (bits, codes) = match depth {
+        png::BitDepth::Sixteen => (
+            16,
+            buf.chunks_exact(2)
                 .map(|b| u16::from_be_bytes([b[0], b[1]]))
-                .collect();
-            stretch16(&codes)
-        }
-        _ => buf,
+                .collect(),
+        ),
+        _ => (8, buf.iter().map(|&b| u16::from(b)).collect()),
     };
-    Ok(Gray8 {
+    Ok(CodeImage {
         width,
         height,
+        bits,
+        codes,
+    })
+}
+
+/// The image, as the detector's 8-bit grey.
+pub fn read_gray_png(path: &Path) -> Result<Gray8, ImageError> {
+    let image = read_codes_png(path)?;
+    let pixels = match image.bits {
+        16 => stretch16(&image.codes),
+        _ => image.codes.iter().map(|&c| c as u8).collect(),
+    };
+    Ok(Gray8 {
+        width: image.width,
+        height: image.height,
         pixels,
     })
 }
@@ -198,6 +227,11 @@ mod tests {
         assert_eq!(g.pixels[0], 0);
         assert_eq!(g.pixels[999], 255);
         assert!((g.pixels[500] as i32 - 128).abs() <= 2, "{}", g.pixels[500]);
+        // As codes: exactly what was written.
+        let c = read_codes_png(&p16).unwrap();
+        assert_eq!((c.width, c.height, c.bits), (100, 10, 16));
+        assert_eq!(c.codes, codes);
+        assert_eq!(read_codes_png(&p8).unwrap().codes, samples);
     }
 
     #[test]

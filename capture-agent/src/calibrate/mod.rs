@@ -1,7 +1,8 @@
 //! Intrinsic calibration from images of a printed AprilTag board
-//! (`rhocap-agent calibrate intrinsics`), and the light camera's placement
-//! in the world from images of the world's markers
-//! (`rhocap-agent calibrate placement`, [`placement`]).
+//! (`rhocap-agent calibrate intrinsics`), the light camera's placement in
+//! the world from images of the world's markers (`rhocap-agent calibrate
+//! placement`, [`placement`]), and a sensor's response from an exposure
+//! sweep (`rhocap-agent calibrate response`, [`response`]).
 //!
 //! - [`board`]: the board (a marker layout on the plane z = 0) and its
 //!   corners found in an image by the agent's own detector.
@@ -28,6 +29,7 @@ pub mod image;
 pub mod model;
 pub mod placement;
 pub mod refine;
+pub mod response;
 pub mod synthetic;
 pub mod zhang;
 

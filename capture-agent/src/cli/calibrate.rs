@@ -24,6 +24,11 @@ pub enum CalibrateCommand {
     /// images in which it sees the world's markers, and write it into the
     /// rig file (`world_from_camera`) or print it.
     Placement(PlacementArgs),
+    /// Measure a sensor's response from an exposure sweep of a static
+    /// scene (PNGs of its codes and their exposures): a linear sensor's
+    /// black level and linearity, any sensor's curve as a table, or a
+    /// check of a stated response; written into the rig's camera or printed.
+    Response(super::calibrate_response::ResponseArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -86,6 +91,7 @@ pub fn run(command: CalibrateCommand) -> anyhow::Result<()> {
     match command {
         CalibrateCommand::Intrinsics(args) => intrinsics(args),
         CalibrateCommand::Placement(args) => placement(args),
+        CalibrateCommand::Response(args) => super::calibrate_response::run(args),
     }
 }
 

@@ -7,11 +7,14 @@
 //! - `hello` writes the framed handshake to stdout so a link or a recording
 //!   can be checked byte for byte;
 //! - `calibrate intrinsics` fits a camera's intrinsics to images of a
-//!   printed AprilTag board;
+//!   printed AprilTag board, `calibrate placement` the light camera's
+//!   rotation, `calibrate response` a sensor's response to an exposure
+//!   sweep (`calibrate_response`);
 //! - `check` opens every camera of a rig file and says what is wrong.
 
 mod bench;
 mod calibrate;
+mod calibrate_response;
 mod check;
 mod hello;
 mod info;

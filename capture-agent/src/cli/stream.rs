@@ -90,7 +90,8 @@ pub struct StreamArgs {
     /// V4L2, aravis: the camera's calibration (JSON, rhocap_shared::camera::Calibration).
     #[arg(long, conflicts_with = "rig")]
     calibration: Option<PathBuf>,
-    /// V4L2, aravis: the sensor response, log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE.
+    /// V4L2, aravis: the sensor response, log:BITS:MIN:MAX, linear:BITS:BLACK:SCALE or
+    /// table:FILE (radiance per code, from `calibrate response --model curve`).
     #[arg(long, default_value = "linear:8:0:1", conflicts_with = "rig")]
     response: Response,
     /// Width of the light camera's lat-long map (height is half).

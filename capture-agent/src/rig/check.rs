@@ -266,12 +266,8 @@ fn check_device(rig: &Rig, camera: &RigCamera, frame: &RawFrame, f: &mut Finding
         f.ok("pixel format", "radiance");
         return;
     };
-    let response_bits = match camera.response {
-        Some(Response::Log(l)) => Some(l.bits),
-        Some(Response::Linear { bits, .. }) => Some(bits),
-        // A recording's table (a replay): checked in check_replayed.
-        Some(Response::Recorded { .. }) | None => None,
-    };
+    // A recording's table (a replay) has no bits: checked in check_replayed.
+    let response_bits = camera.response.as_ref().and_then(Response::bits);
     match (&camera.pixel_format, response_bits) {
         (_, Some(bits)) if bits != format.code_bits() => f.wrong(
             "pixel format",

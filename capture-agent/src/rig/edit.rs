@@ -1,6 +1,7 @@
-//! A measured placement written into a rig file (`rhocap-agent calibrate
-//! placement --rig`), keeping the rest of the file as the user wrote it:
-//! comments, order and spacing.
+//! A measured placement or response written into a rig file
+//! (`rhocap-agent calibrate placement --rig`, `calibrate response --rig`),
+//! keeping the rest of the file as the user wrote it: comments, order and
+//! spacing.
 //!
 //! A rig whose light camera has no placement yet does not load (a device
 //! light camera needs one), so the light camera's entry is read here from
@@ -62,6 +63,83 @@ fn light_index(path: &Path, doc: &DocumentMut) -> Result<usize, RigError> {
                 "no camera has role = \"light\": nothing to place",
             )
         })
+}
+
+/// The index of the `[[cameras]]` entry `camera` names: a role
+/// (`light`, `observation`) or its place in `cameras` (`0`, `1`, …).
+fn camera_index(path: &Path, doc: &DocumentMut, camera: &str) -> Result<usize, RigError> {
+    let cameras = doc
+        .get("cameras")
+        .and_then(Item::as_array_of_tables)
+        .ok_or_else(|| {
+            err(
+                path,
+                "cameras",
+                "missing: give one [[cameras]] table per camera",
+            )
+        })?;
+    if let Ok(i) = camera.parse::<usize>() {
+        return (i < cameras.len()).then_some(i).ok_or_else(|| {
+            err(
+                path,
+                "cameras",
+                format!("no cameras[{i}]: the rig has {} camera(s)", cameras.len()),
+            )
+        });
+    }
+    cameras
+        .iter()
+        .position(|t| t.get("role").and_then(Item::as_str) == Some(camera))
+        .ok_or_else(|| {
+            err(
+                path,
+                "cameras",
+                format!(
+                    "no camera has role = \"{camera}\" (name a camera by its role, light or \
+                     observation, or its index)"
+                ),
+            )
+        })
+}
+
+/// Sets the `response` of the camera `camera` names (a role or an index)
+/// to `response`, keeping the comment after the old value, and writes the
+/// rig when it then loads; the rig as loaded, or `None` when it did not
+/// load before either, for a reason other than this response (a light
+/// camera not placed yet: the response is written all the same), with
+/// that reason. A response the rig refuses leaves the file as it was.
+pub fn set_camera_response(
+    path: &Path,
+    camera: &str,
+    response: &str,
+) -> Result<(usize, Option<Rig>, Option<RigError>), RigError> {
+    let (before, mut doc) = read(path)?;
+    let index = camera_index(path, &doc, camera)?;
+    let entry = doc["cameras"]
+        .as_array_of_tables_mut()
+        .and_then(|c| c.get_mut(index))
+        .expect("found above");
+    let mut value = Value::from(response);
+    if let Some(old) = entry.get("response").and_then(Item::as_value) {
+        *value.decor_mut() = old.decor().clone();
+    }
+    entry.insert("response", Item::Value(value));
+    let text = doc.to_string();
+    let field = format!("cameras[{index}].response");
+    let (rig, still) = match Rig::parse(&text, path) {
+        Ok(rig) => (Some(rig), None),
+        Err(e) if e.field == field => return Err(e),
+        // Not loading before either, for the same reason: not ours.
+        Err(e) => match Rig::parse(&before, path) {
+            Err(old) if old.field == e.field && old.reason == e.reason => (None, Some(e)),
+            _ => return Err(e),
+        },
+    };
+    let tmp = path.with_extension("toml.partial");
+    std::fs::write(&tmp, &text)
+        .map_err(|e| err(path, "", format!("cannot write {}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| err(path, "", format!("cannot replace it: {e}")))?;
+    Ok((index, rig, still))
 }
 
 /// The light camera's entry of the rig at `path`.
@@ -171,6 +249,61 @@ fov_deg = 190
         );
         assert!(!text.contains("axis_angle"), "{text}");
         assert!(!dir.path().join("rig.toml.partial").exists());
+    }
+
+    #[test]
+    fn a_response_replaces_the_camera_s_own_and_keeps_its_comment() {
+        let (_dir, rig) = rig_dir("world_from_camera = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]");
+        let text = std::fs::read_to_string(&rig).unwrap().replace(
+            "\"log:12:0.001:1e9\"",
+            "\"log:12:0.001:1e9\"   # from the data sheet",
+        );
+        std::fs::write(&rig, &text).unwrap();
+        let (index, loaded, still) = set_camera_response(&rig, "light", "linear:12:64:1").unwrap();
+        assert_eq!((index, still.is_none()), (0, true));
+        assert_eq!(
+            loaded.unwrap().cameras[0].response,
+            Some(crate::linearise::Response::Linear {
+                bits: 12,
+                black: 64,
+                scale: 1.0
+            })
+        );
+        let after = std::fs::read_to_string(&rig).unwrap();
+        assert!(
+            after.contains("response = \"linear:12:64:1\"   # from the data sheet")
+                && after.contains("# The fisheye on the helmet."),
+            "{after}"
+        );
+        // A response the rig refuses: the file stays as it was.
+        let e = set_camera_response(&rig, "0", "linear:0:0:1")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cameras[0].response: sensor response"), "{e}");
+        assert_eq!(std::fs::read_to_string(&rig).unwrap(), after);
+        let e = set_camera_response(&rig, "observation", "linear:12:64:1")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no camera has role = \"observation\""), "{e}");
+        let e = set_camera_response(&rig, "3", "linear:12:64:1")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no cameras[3]: the rig has 1 camera(s)"), "{e}");
+        // Not placed yet: written, with the reason the rig does not load.
+        let (_dir, rig) = rig_dir("");
+        let (_, loaded, still) = set_camera_response(&rig, "light", "linear:12:64:1").unwrap();
+        assert!(loaded.is_none());
+        assert!(
+            still
+                .unwrap()
+                .to_string()
+                .contains("world_from_camera: missing")
+        );
+        assert!(
+            std::fs::read_to_string(&rig)
+                .unwrap()
+                .contains("linear:12:64:1")
+        );
     }
 
     #[test]

@@ -620,14 +620,18 @@ impl Reader<'_> {
         let response = self
             .opt_str(t, "response", &f("response"))?
             .map(|s| {
-                s.parse::<Response>()
-                    .map_err(|e| self.err(&f("response"), e.to_string()))
+                // A table's file is resolved against the rig's folder.
+                match s.strip_prefix("table:") {
+                    Some(file) => Response::from_table_file(&self.resolve(file)),
+                    None => s.parse::<Response>(),
+                }
+                .map_err(|e| self.err(&f("response"), e.to_string()))
             })
             .transpose()?;
         if !replay && response.is_none() {
             return Err(self.err(
                 &f("response"),
-                "missing: a device camera needs its sensor response (log:BITS:MIN:MAX or linear:BITS:BLACK:SCALE)",
+                "missing: a device camera needs its sensor response (log:BITS:MIN:MAX, linear:BITS:BLACK:SCALE or table:FILE; rhocap-agent calibrate response measures it)",
             ));
         }
         Ok(response)
