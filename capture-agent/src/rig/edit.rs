@@ -43,26 +43,7 @@ fn read(path: &Path) -> Result<(String, DocumentMut), RigError> {
 
 /// The index of the `[[cameras]]` entry whose role is "light".
 fn light_index(path: &Path, doc: &DocumentMut) -> Result<usize, RigError> {
-    let cameras = doc
-        .get("cameras")
-        .and_then(Item::as_array_of_tables)
-        .ok_or_else(|| {
-            err(
-                path,
-                "cameras",
-                "missing: give one [[cameras]] table per camera",
-            )
-        })?;
-    cameras
-        .iter()
-        .position(|t| t.get("role").and_then(Item::as_str) == Some("light"))
-        .ok_or_else(|| {
-            err(
-                path,
-                "cameras",
-                "no camera has role = \"light\": nothing to place",
-            )
-        })
+    camera_index(path, doc, "light")
 }
 
 /// The index of the `[[cameras]]` entry `camera` names: a role
@@ -317,7 +298,7 @@ fov_deg = 190
             .unwrap_err()
             .to_string();
         assert!(
-            e.ends_with("rig.toml: cameras: no camera has role = \"light\": nothing to place"),
+            e.contains("rig.toml: cameras: no camera has role = \"light\""),
             "{e}"
         );
         assert_eq!(std::fs::read_to_string(&rig).unwrap(), text, "untouched");

@@ -394,6 +394,26 @@ impl Interreflection {
         self.entries.len()
     }
 
+    /// `direct` plus `bounces` of the light reflected by albedo `rho`
+    /// (per atlas texel) through these links.
+    pub fn bounced(&self, direct: &[[f64; 3]], rho: &[[f64; 3]], bounces: u32) -> Vec<[f64; 3]> {
+        let mut total = direct.to_vec();
+        for _ in 0..bounces {
+            let radiosity: Vec<[f64; 3]> = total
+                .iter()
+                .zip(rho)
+                .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
+                .collect();
+            let indirect = self.irradiance(&radiosity);
+            for ((t, d), i) in total.iter_mut().zip(direct).zip(&indirect) {
+                for c in 0..3 {
+                    t[c] = d[c] + i[c];
+                }
+            }
+        }
+        total
+    }
+
     /// Indirect irradiance per atlas texel from the radiosity B = ρE/π of
     /// the texels each one sees.
     pub fn irradiance(&self, radiosity: &[[f64; 3]]) -> Vec<[f64; 3]> {

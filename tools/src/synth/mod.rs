@@ -570,19 +570,10 @@ fn bounced_irradiance(
     truth: &RgbaImage,
     bounces: u32,
 ) -> Vec<[f64; 3]> {
-    let mut total = direct.to_vec();
-    for _ in 0..bounces {
-        let radiosity: Vec<[f64; 3]> = total
-            .iter()
-            .zip(&truth.pixels)
-            .map(|(e, rho)| [0, 1, 2].map(|c| rho[c] as f64 * e[c] / std::f64::consts::PI))
-            .collect();
-        let indirect = bounce.irradiance(&radiosity);
-        for ((t, d), i) in total.iter_mut().zip(direct).zip(&indirect) {
-            for c in 0..3 {
-                t[c] = d[c] + i[c];
-            }
-        }
-    }
-    total
+    let rho: Vec<[f64; 3]> = truth
+        .pixels
+        .iter()
+        .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
+        .collect();
+    bounce.bounced(direct, &rho, bounces)
 }

@@ -624,7 +624,7 @@ impl CpuReconstruction {
         let passes = if young { 2 } else { 1 };
         let mut total = direct.clone();
         for pass in 0..passes {
-            total = bounce(ir, &direct, &rho, self.bounces);
+            total = ir.bounced(&direct, &rho, self.bounces);
             if pass + 1 < passes {
                 for ((r, (a, o)), e) in rho
                     .iter_mut()
@@ -705,7 +705,7 @@ impl CpuReconstruction {
             .iter()
             .map(|a| if a.count > 0 { a.mean } else { prior })
             .collect();
-        bounce(ir, &direct, &rho, bounces)
+        ir.bounced(&direct, &rho, bounces)
     }
 
     /// Re-lights the fused estimate from rung `from` into the current one,
@@ -771,29 +771,4 @@ struct Relit {
     withdrawn: usize,
     /// Too little in the old one to scale from: kept as they were.
     kept: usize,
-}
-
-/// `direct` plus `bounces` of the light reflected by albedo `rho`
-/// through the links `ir`.
-fn bounce(
-    ir: &Interreflection,
-    direct: &[[f64; 3]],
-    rho: &[[f64; 3]],
-    bounces: u32,
-) -> Vec<[f64; 3]> {
-    let mut total = direct.to_vec();
-    for _ in 0..bounces {
-        let radiosity: Vec<[f64; 3]> = total
-            .iter()
-            .zip(rho)
-            .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
-            .collect();
-        let indirect = ir.irradiance(&radiosity);
-        for ((t, d), i) in total.iter_mut().zip(direct).zip(&indirect) {
-            for c in 0..3 {
-                t[c] = d[c] + i[c];
-            }
-        }
-    }
-    total
 }
