@@ -515,9 +515,26 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         setup.poll(&mut cpu, fused);
     }
     let handed = t0.elapsed().as_secs_f64();
-    let t1 = Instant::now();
-    cpu.process(&frame(inp, fused));
-    let after = t1.elapsed().as_secs_f64() * 1e3;
+    // Then the accurate rung's frames, with the MAE against the frames'
+    // albedo after each (its evaluation left out of the times).
+    let mut series = vec![(handed, mae_against_half(&cpu))];
+    let mut spent = handed;
+    let mut after = f64::NAN;
+    for k in 0..cfg.frames.max(2) {
+        let t = Instant::now();
+        cpu.process(&frame(inp, fused + k));
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if k == 0 {
+            after = ms;
+        }
+        spent += ms / 1e3;
+        series.push((spent, mae_against_half(&cpu)));
+    }
+    let last = series.last().map_or(f64::NAN, |s| s.1);
+    let settled = series
+        .iter()
+        .find(|(_, m)| (m - last).abs() <= 0.005)
+        .map_or(f64::NAN, |s| s.0);
     let trace = setup
         .records
         .first()
@@ -525,10 +542,24 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         .unwrap_or(f64::NAN);
     let _ = writeln!(
         out,
-        "  cpu background   first fused {:9.1} ms (sun-sh9); {target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing); its first frame {after:.1} ms",
+        "  cpu background   first fused {:9.1} ms (sun-sh9); {target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing); its first frame {after:.1} ms; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
         first.unwrap_or(f64::NAN),
     );
     Ok(())
+}
+
+/// Mean |ρ − 0.5| over the estimated texel channels (the bench renders
+/// ρ = 0.5 everywhere).
+fn mae_against_half(cpu: &CpuReconstruction) -> f64 {
+    let albedo = cpu.atlases().albedo;
+    let (mut sum, mut n) = (0.0, 0usize);
+    for p in albedo.pixels.iter().filter(|p| p[3] > 0.0) {
+        for v in &p[..3] {
+            sum += (*v as f64 - 0.5).abs();
+            n += 1;
+        }
+    }
+    sum / n.max(1) as f64
 }
 
 /// The GPU's shadow-mapped rung, pipelined, with the lights extracted both
@@ -693,7 +724,8 @@ mod tests {
             .find(|l| l.trim_start().starts_with("cpu background"))
             .unwrap_or_else(|| panic!("no background row in\n{table}"));
         assert!(
-            background.contains("environment + 2 bounces took over after"),
+            background.contains("environment + 2 bounces took over after")
+                && background.contains("MAE within 0.005 of its final"),
             "{background}"
         );
         let placed_default = if GpuContext::new().unwrap().is_cpu_rasterizer() {
