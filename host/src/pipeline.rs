@@ -36,6 +36,18 @@ pub enum PipelineError {
     Eval(#[from] eval::EvalError),
     #[error(transparent)]
     Gpu(#[from] crate::recon::gpu::GpuError),
+    #[error(transparent)]
+    Radiometry(#[from] eval::radiometry::RadiometryError),
+    #[error(
+        "{0}/capture.json: no `rhocap_synth.patches`: the target's patches (name and uv_rect each) are needed to compare with the ColorChecker"
+    )]
+    NoPatches(String),
+    #[error("{capture}: no patch named `{name}` (it has: {have})")]
+    NoSuchPatch {
+        capture: String,
+        name: String,
+        have: String,
+    },
 }
 
 /// Observes a run (progress bar, log lines). Called once per frame.
@@ -98,6 +110,69 @@ pub struct RunOptions {
 pub fn capture_patches(capture: &Capture) -> Option<Vec<Patch>> {
     let patches: Vec<Patch> = serde_json::from_value(capture.extra.get("patches")?.clone()).ok()?;
     (!patches.is_empty()).then_some(patches)
+}
+
+/// The patches of a capture of `target` to compare, each with the target's
+/// known reflectance: the capture's own patches (those named in `only`,
+/// where it names any), or for a grey card without patches the whole atlas.
+pub fn target_patches(
+    capture: &Capture,
+    target: &eval::radiometry::Target,
+    only: &[String],
+) -> Result<Vec<Patch>, PipelineError> {
+    use eval::radiometry::{Target, chart_reflectance};
+    let dir = capture.dir.display().to_string();
+    let mut patches = match (capture_patches(capture), target) {
+        (Some(p), _) => p,
+        (None, Target::Grey { .. }) if only.is_empty() => vec![Patch {
+            name: "the whole atlas".into(),
+            uv_rect: [0.0, 0.0, 1.0, 1.0],
+            albedo: [0.0; 3],
+        }],
+        (None, _) => return Err(PipelineError::NoPatches(dir)),
+    };
+    if !only.is_empty() {
+        let have = patches
+            .iter()
+            .map(|p| format!("`{}`", p.name))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let named =
+            |p: &Patch, n: &str| p.name == n || p.name.split_once(' ').is_some_and(|(_, r)| r == n);
+        if let Some(n) = only.iter().find(|n| !patches.iter().any(|p| named(p, n))) {
+            return Err(PipelineError::NoSuchPatch {
+                capture: dir,
+                name: n.clone(),
+                have,
+            });
+        }
+        patches.retain(|p| only.iter().any(|n| named(p, n)));
+    }
+    for p in &mut patches {
+        p.albedo = match target {
+            Target::Colorchecker => chart_reflectance(&p.name)?,
+            Target::Grey { reflectance } => [*reflectance; 3],
+        };
+    }
+    Ok(patches)
+}
+
+/// The radiometric match from a capture of a target of known reflectance:
+/// the capture reconstructed under `options` (which must apply no gain),
+/// each patch's estimated ρ against the target's (`eval::radiometry::fit`).
+pub fn calibrate_gain(
+    capture: &Capture,
+    target: &eval::radiometry::Target,
+    only: &[String],
+    options: &RunOptions,
+    progress: &mut dyn Progress,
+    stop: &AtomicBool,
+) -> Result<(eval::radiometry::GainFile, Outcome), PipelineError> {
+    let patches = target_patches(capture, target, only)?;
+    let outcome = reconstruct_capture(capture, options, progress, stop)?;
+    let rows = eval::patch_table(&outcome.atlases.albedo, &patches);
+    let fit = eval::radiometry::fit(&rows, capture.dir.display().to_string(), target.clone())?;
+    Ok((fit, outcome))
 }
 
 /// Reads the ground truth albedo of a capture, when it has one.
@@ -343,7 +418,7 @@ pub fn reconstruct(
             break;
         };
         done += 1;
-        let loaded = match loaded {
+        let mut loaded = match loaded {
             Ok(f) => f,
             Err(e) => {
                 let reason = e.to_string();
@@ -355,6 +430,11 @@ pub fn reconstruct(
                 continue;
             }
         };
+        // The radiometric match, here so that both backends (and live runs)
+        // get the same matched observation.
+        if let Some(gain) = &settings.observation_gain {
+            gain.apply(&mut loaded.observation);
+        }
         let t1 = Instant::now();
         EnvironmentMasking::add(
             &mut tally.masking,

@@ -88,6 +88,11 @@ struct SynthArgs {
     /// to markers.json (concave and checker scenes), for `rhocap-agent stream --markers`.
     #[arg(long)]
     markers: bool,
+    /// The observation camera's gain against the light camera's: its images'
+    /// radiance is multiplied by this (a rig whose cameras are not
+    /// radiometrically matched; `rhocap calibrate-gain` measures it).
+    #[arg(long, default_value_t = 1.0)]
+    observation_gain: f64,
 }
 
 fn main() -> std::process::ExitCode {
@@ -115,6 +120,7 @@ fn main() -> std::process::ExitCode {
                 image_height: a.image_height,
                 focal_px: a.focal_px,
                 markers: a.markers,
+                observation_gain: a.observation_gain,
                 ..SynthOptions::new(a.scene)
             };
             synthesize(&opts, &a.out)

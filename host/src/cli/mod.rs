@@ -48,6 +48,37 @@ pub enum Command {
     /// Reconstruct a capture with the operator's window open (as
     /// `reconstruct --view`).
     View(ReconstructArgs),
+    /// The radiometric match: the gain between the two cameras, from a
+    /// capture of a target of known reflectance (the ColorChecker or a grey
+    /// card), written as a gain file for `--gain`.
+    CalibrateGain(CalibrateGainArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CalibrateGainArgs {
+    /// Capture folder of the target (its capture.json lists the patches).
+    pub capture: PathBuf,
+    /// The target filmed: `colorchecker` (the reflectances of
+    /// data/colorchecker.csv, by patch name) or `grey:RHO` (a grey card of
+    /// reflectance RHO: every patch, or the whole atlas where the capture
+    /// lists none).
+    #[arg(long)]
+    pub target: String,
+    /// Only these patches, by name as the capture lists them (repeat, or
+    /// separate with commas) [default: all].
+    #[arg(long = "patches", value_delimiter = ',')]
+    pub patches: Vec<String>,
+    /// The gain file to write (`rhocap-gain/1`).
+    #[arg(long, default_value = "gain.json")]
+    pub out: PathBuf,
+    /// Atlas width and height in texels [default: the ground truth's size, else 512].
+    #[arg(long)]
+    pub atlas_size: Option<u32>,
+    /// Process at most this many frames.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    #[command(flatten)]
+    pub recon: ReconArgs,
 }
 
 /// The operator's window (`--view` on `reconstruct` and `live`, and
@@ -349,6 +380,11 @@ pub struct ReconArgs {
     /// Reconstruction backend [default: gpu where an adapter exists, else cpu].
     #[arg(long, value_enum)]
     pub backend: Option<Backend>,
+    /// The radiometric match (`rhocap calibrate-gain`'s file): the
+    /// observations are divided by its gain, so ρ is absolute [default:
+    /// none, ρ relative].
+    #[arg(long, value_name = "FILE")]
+    pub gain: Option<PathBuf>,
     /// GPU: texels per side of each light's shadow map.
     #[arg(long, default_value_t = 128)]
     pub shadow_tile: u32,
@@ -519,6 +555,13 @@ impl ReconArgs {
         settings.mipmaps = self.mipmaps;
         settings.light_extraction = self.light_extraction;
         self.lighting.apply(&mut settings)?;
+        if let Some(path) = &self.gain {
+            let file = crate::eval::radiometry::GainFile::read(path)?;
+            settings.observation_gain = Some(crate::recon::ObservationGain {
+                gain: file.gain,
+                file: path.display().to_string(),
+            });
+        }
         Ok(RunOptions {
             backend: self.backend,
             atlas_size,
@@ -574,6 +617,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             reconstruct(&args)
         }
         Command::Eval(args) => eval(&args),
+        Command::CalibrateGain(args) => calibrate_gain(&args),
         Command::Live(args) => live::run(&args),
         Command::Export(args) => export(&args),
         Command::Record(args) => {
@@ -730,6 +774,71 @@ fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
             &outcome,
         )?;
     }
+    Ok(())
+}
+
+fn calibrate_gain(args: &CalibrateGainArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.recon.gain.is_none(),
+        "--gain: calibrate-gain measures the gain; leave --gain out"
+    );
+    let target: crate::eval::radiometry::Target = args.target.parse()?;
+    let capture = crate::ingest::capture::read_capture(&args.capture)?;
+    for r in &capture.rejected {
+        tracing::warn!("skipping frame {}: {}", r.index, r.reason);
+    }
+    let options = args.recon.run_options(
+        args.atlas_size,
+        args.max_frames,
+        crate::recon::prepare::SetupMode::Wait,
+    )?;
+    let stop = stop_on_ctrl_c();
+    let mut progress = progress::for_terminal();
+    let (fit, outcome) = pipeline::calibrate_gain(
+        &capture,
+        &target,
+        &args.patches,
+        &options,
+        progress.as_mut(),
+        &stop,
+    )?;
+    anyhow::ensure!(
+        !outcome.report.interrupted,
+        "interrupted after {} frames: no gain written",
+        outcome.report.frames_read
+    );
+    fit.write(&args.out)?;
+    for (c, name) in ["R", "G", "B"].iter().enumerate() {
+        crate::say!(
+            "{name}: gain {:.4} ± {:.4} ({} patches)",
+            fit.gain[c],
+            fit.spread[c],
+            fit.patches_used[c]
+        );
+    }
+    let worst = fit
+        .patches
+        .iter()
+        .filter_map(|p| {
+            Some((
+                p,
+                p.residual
+                    .iter()
+                    .flatten()
+                    .map(|r| r.abs())
+                    .reduce(f64::max)?,
+            ))
+        })
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((p, r)) = worst {
+        crate::say!("largest residual after the match: {r:.4} ({})", p.name);
+    }
+    if fit.spread.iter().zip(&fit.gain).any(|(s, g)| *s > 0.02 * g) {
+        tracing::warn!(
+            "the patches disagree by more than 2 % on the gain: check the patches' rectangles, highlights on the target and the lighting model (--lighting)"
+        );
+    }
+    crate::say!("wrote {}", args.out.display());
     Ok(())
 }
 

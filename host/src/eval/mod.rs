@@ -3,6 +3,7 @@
 //! table for colour charts (the paper's Table 1).
 
 pub mod calibration;
+pub mod radiometry;
 
 pub use calibration::{UncertaintyCalibration, format_calibration, reliability_svg};
 

@@ -79,7 +79,10 @@ fn outcome(result: Result<pipeline::Outcome, String>, tmp: &Path) -> String {
             for j in &r.frames_rejected {
                 s.push_str(&format!("\nrejected {}: {}", j.frame, j.reason));
             }
-            for w in &r.warnings {
+            // Every run without --gain notes that ρ is relative; what is
+            // compared here is what the entrances warn of.
+            let relative = crate::output::report::RELATIVE_RHO_WARNING;
+            for w in r.warnings.iter().filter(|w| *w != relative) {
                 s.push_str(&format!("\nwarning: {w}"));
             }
             s

@@ -75,6 +75,51 @@ pub struct Report {
     /// `lighting_choices`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rung_millis: Vec<crate::recon::adaptive::RungCost>,
+    /// Whether ρ is absolute (a radiometric match between the cameras was
+    /// applied) or relative. Reports from before it say nothing: relative.
+    #[serde(default)]
+    pub radiometry: Radiometry,
+}
+
+/// The unit of ρ in a report.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RhoScale {
+    /// A gain between the cameras was divided out: ρ is a reflectance.
+    Absolute,
+    /// No gain applied: ρ is right in its ratios between texels, and off
+    /// in its level by whatever gain there is between the cameras.
+    #[default]
+    Relative,
+}
+
+/// How ρ relates to reflectance: the radiometric match applied, if any.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Radiometry {
+    pub rho: RhoScale,
+    /// The gain divided out, per channel (R, G, B).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain: Option<[f64; 3]>,
+    /// The `rhocap-gain/1` file it came from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_file: Option<String>,
+}
+
+/// The report's warning when no gain was applied.
+pub const RELATIVE_RHO_WARNING: &str = "ρ is relative: no radiometric match between the cameras was applied (measure one with `rhocap calibrate-gain`, apply it with --gain FILE); a gain between them scales every ρ by the same factor";
+
+impl Radiometry {
+    /// What `settings` applied.
+    pub fn of(settings: &Settings) -> Self {
+        match &settings.observation_gain {
+            Some(g) => Self {
+                rho: RhoScale::Absolute,
+                gain: Some(g.gain),
+                gain_file: Some(g.file.clone()),
+            },
+            None => Self::default(),
+        }
+    }
 }
 
 /// How much of the sphere the light camera did not see (its environment
@@ -266,6 +311,10 @@ impl Report {
         } = run;
         let estimated_texels = albedo.pixels.iter().filter(|p| p[3] > 0.0).count();
         warnings.extend(tally.masking.as_ref().and_then(EnvironmentMasking::warning));
+        let radiometry = Radiometry::of(&settings);
+        if radiometry.rho == RhoScale::Relative {
+            warnings.push(RELATIVE_RHO_WARNING.to_owned());
+        }
         let per = tally.frames_read.max(1) as f64;
         Self {
             format: "rhocap-report/1".into(),
@@ -301,6 +350,7 @@ impl Report {
             seconds_to_first_fused_frame: tally.first_fused_secs,
             background_setups: tally.setups,
             rung_millis: tally.rung_costs,
+            radiometry,
         }
     }
 }

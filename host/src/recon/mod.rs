@@ -96,6 +96,36 @@ pub struct Settings {
     /// when the adapter is a CPU rasterizer, in compute passes otherwise).
     #[serde(default)]
     pub light_extraction: Option<LightExtraction>,
+    /// The radiometric match: the observation camera's gain against the
+    /// light camera's, per channel (`rhocap calibrate-gain`). The frame
+    /// loop divides every observation by it at ingest, before either
+    /// backend sees the frame, so ρ = πL/E comes out absolute (None: ρ is
+    /// relative, off by whatever gain the rig has).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observation_gain: Option<ObservationGain>,
+}
+
+/// The gain between the cameras (ρ estimated = gain × ρ true), and the
+/// file it was measured into.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObservationGain {
+    /// Per channel (R, G, B): positive and finite.
+    pub gain: [f64; 3],
+    /// Where it came from (a `rhocap-gain/1` file), for the report.
+    pub file: String,
+}
+
+impl ObservationGain {
+    /// Divides `observation`'s radiance by the gain, per channel: what the
+    /// observation camera would have read had it matched the light camera.
+    pub fn apply(&self, observation: &mut RgbImage) {
+        let inverse = self.gain.map(|g| (1.0 / g) as f32);
+        for p in &mut observation.pixels {
+            for c in 0..3 {
+                p[c] *= inverse[c];
+            }
+        }
+    }
 }
 
 /// Where the GPU backend extracts each frame's lights from the
@@ -246,6 +276,7 @@ impl Default for Settings {
             floor_share: default_floor_share(),
             budget_millis: None,
             light_extraction: None,
+            observation_gain: None,
         }
     }
 }

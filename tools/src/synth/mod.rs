@@ -75,6 +75,12 @@ pub struct SynthOptions {
     /// write their layout as `markers.json` (scenes that stand on a plane).
     #[serde(default)]
     pub markers: bool,
+    /// The observation camera's gain against the light camera's: every
+    /// observation image's radiance is multiplied by it (the environment
+    /// maps are not), as a rig whose cameras are not radiometrically
+    /// matched films them. 1: matched.
+    #[serde(default = "one")]
+    pub observation_gain: f64,
 }
 
 fn three() -> u32 {
@@ -107,6 +113,7 @@ impl SynthOptions {
             scale: 1.0,
             offset_m: [0.0; 3],
             markers: false,
+            observation_gain: 1.0,
         }
     }
 
@@ -174,6 +181,8 @@ pub enum SynthError {
     EnvWidth(u32),
     #[error("--scale must be positive (got {0})")]
     Scale(f64),
+    #[error("--observation-gain must be a positive number (got {0})")]
+    ObservationGain(f64),
     #[error(
         "{path}: a lat-long map with W = 2H and W a multiple of --env-width {env_width} is needed (got {width}×{height})"
     )]
@@ -390,6 +399,9 @@ impl Scene {
         if !(opts.scale > 0.0 && opts.scale.is_finite()) {
             return Err(SynthError::Scale(opts.scale));
         }
+        if !(opts.observation_gain > 0.0 && opts.observation_gain.is_finite()) {
+            return Err(SynthError::ObservationGain(opts.observation_gain));
+        }
         let offset = DVec3::from_array(opts.offset_m);
         let object = place(object, opts.scale, offset);
         let markers = opts
@@ -452,6 +464,12 @@ impl Scene {
             markers,
         };
         let mut image = render::render(&inputs, &pose);
+        if opts.observation_gain != 1.0 {
+            let g = opts.observation_gain as f32;
+            for p in &mut image.pixels {
+                *p = p.map(|v| v * g);
+            }
+        }
         if let Some(photons) = opts.shot_noise_photons {
             render::add_shot_noise(&mut image, photons, rng);
         }

@@ -1,0 +1,249 @@
+//! The radiometric match (issue 14) through the command line, in process:
+//! a rig whose observation camera reads 1.3× the light camera's radiance
+//! (`SynthOptions::observation_gain`) films the ColorChecker;
+//! `rhocap calibrate-gain` recovers the gain from it, and `--gain` on
+//! another scene filmed by the same rig brings its atlas back within the
+//! foundation's threshold. CPU backend, small atlases, few frames.
+
+use rhocap_host::cli::{Cli, run};
+use rhocap_tools::synth::{SceneKind, SynthOptions, synthesize};
+use std::path::{Path, PathBuf};
+
+const GAIN: f64 = 1.3;
+
+/// The same rig (the observation camera 1.3× the light camera) filming `scene`.
+fn film(scene: SceneKind, atlas_size: u32, frames: u32, dir: &Path) -> PathBuf {
+    let out = dir.join(format!("{scene:?}"));
+    let opts = SynthOptions {
+        atlas_size,
+        frames,
+        observation_gain: GAIN,
+        ..SynthOptions::new(scene)
+    };
+    synthesize(&opts, &out).unwrap();
+    out
+}
+
+/// `rhocap ARGS…` as the binary runs it.
+fn rhocap(args: &[&str]) -> anyhow::Result<()> {
+    use clap::Parser as _;
+    run(Cli::try_parse_from(
+        std::iter::once("rhocap").chain(args.iter().copied()),
+    )?)
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// The checker filmed by the mismatched rig, and the gain file measured from it.
+fn calibrated(dir: &Path) -> (PathBuf, serde_json::Value) {
+    let chart = film(SceneKind::Checker, 96, 8, dir);
+    let gain = dir.join("gain.json");
+    rhocap(&[
+        "calibrate-gain",
+        s(&chart),
+        "--target",
+        "colorchecker",
+        "--backend",
+        "cpu",
+        "--out",
+        s(&gain),
+    ])
+    .unwrap();
+    let file = json(&gain);
+    (gain, file)
+}
+
+#[test]
+fn the_gain_is_recovered_from_the_colour_checker_within_1_percent() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, file) = calibrated(dir.path());
+    assert_eq!(file["format"], "rhocap-gain/1");
+    assert_eq!(file["target"]["kind"], "colorchecker");
+    assert!(file["capture"].as_str().unwrap().ends_with("Checker"));
+    for c in 0..3 {
+        let g = file["gain"][c].as_f64().unwrap();
+        let used = file["patches_used"][c].as_u64().unwrap();
+        let spread = file["spread"][c].as_f64().unwrap();
+        eprintln!("channel {c}: gain {g:.4} ± {spread:.4}, {used} patches");
+        assert!((g / GAIN - 1.0).abs() < 0.01, "channel {c}: gain {g}");
+        // The white patch (0.9 × 1.3 is clamped) and the black one are left out.
+        assert!((15..24).contains(&used), "channel {c}: {used} patches");
+    }
+    let patches = file["patches"].as_array().unwrap();
+    assert_eq!(patches.len(), 24);
+    let white = patches
+        .iter()
+        .find(|p| p["name"] == "19 white 9.5 (.05 D)")
+        .unwrap();
+    assert!(
+        white["left_out"][0]
+            .as_str()
+            .unwrap()
+            .contains("near the clamp"),
+        "{white}"
+    );
+}
+
+#[test]
+fn a_grey_card_gives_the_gain_from_one_patch() {
+    let dir = tempfile::tempdir().unwrap();
+    let chart = film(SceneKind::Checker, 64, 4, dir.path());
+    // Neutral 5's green, taken as a grey card's reflectance.
+    let rho = rhocap_host::eval::radiometry::chart_reflectance("neutral 5 (.70 D)").unwrap()[1];
+    let gain = dir.path().join("grey.json");
+    rhocap(&[
+        "calibrate-gain",
+        s(&chart),
+        "--target",
+        &format!("grey:{rho}"),
+        "--patches",
+        "neutral 5 (.70 D)",
+        "--backend",
+        "cpu",
+        "--out",
+        s(&gain),
+    ])
+    .unwrap();
+    let file = json(&gain);
+    assert_eq!(file["patches"].as_array().unwrap().len(), 1);
+    let g = file["gain"][1].as_f64().unwrap();
+    eprintln!("grey card (ρ {rho}): green gain {g:.4}");
+    assert!((g / GAIN - 1.0).abs() < 0.01, "green gain {g}");
+}
+
+#[test]
+fn with_the_gain_applied_another_scene_meets_the_foundation_threshold() {
+    let dir = tempfile::tempdir().unwrap();
+    let (gain, _) = calibrated(dir.path());
+    // Another scene under another light (the sphere at dawn), same rig.
+    let sphere = film(SceneKind::Convex, 64, 8, dir.path());
+    let reconstruct = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "reconstruct",
+            s(&sphere),
+            "--out",
+            s(out),
+            "--backend",
+            "cpu",
+        ];
+        args.extend(extra);
+        rhocap(&args).unwrap();
+        json(&out.join("report.json"))
+    };
+    let relative = reconstruct(&dir.path().join("relative"), &[]);
+    let absolute = reconstruct(&dir.path().join("absolute"), &["--gain", s(&gain)]);
+    let mae = |r: &serde_json::Value| r["error"]["mae"].as_f64().unwrap();
+    eprintln!(
+        "sphere MAE without the gain {:.4}, with it {:.4}",
+        mae(&relative),
+        mae(&absolute)
+    );
+    // end_to_end.rs holds the sphere to 0.01.
+    assert!(
+        mae(&relative) > 0.05,
+        "MAE without the gain {}",
+        mae(&relative)
+    );
+    assert!(
+        mae(&absolute) <= 0.01,
+        "MAE with the gain {}",
+        mae(&absolute)
+    );
+    assert_eq!(relative["radiometry"]["rho"], "relative");
+    assert!(
+        relative["warnings"].to_string().contains("ρ is relative"),
+        "{}",
+        relative["warnings"]
+    );
+    assert_eq!(absolute["radiometry"]["rho"], "absolute");
+    assert_eq!(absolute["radiometry"]["gain_file"], s(&gain));
+    assert!(!absolute["warnings"].to_string().contains("ρ is relative"));
+}
+
+#[test]
+fn errors_name_the_capture_the_target_or_the_gain_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let sphere = dir.path().join("sphere");
+    let opts = SynthOptions {
+        atlas_size: 16,
+        frames: 1,
+        ..SynthOptions::new(SceneKind::Convex)
+    };
+    synthesize(&opts, &sphere).unwrap();
+    let err = |args: &[&str]| format!("{:#}", rhocap(args).unwrap_err());
+    let calibrate = |target: &str| {
+        err(&[
+            "calibrate-gain",
+            s(&sphere),
+            "--target",
+            target,
+            "--backend",
+            "cpu",
+            "--out",
+            s(&dir.path().join("never.json")),
+        ])
+    };
+    // A capture that lists no patches.
+    let e = calibrate("colorchecker");
+    assert!(
+        e.contains(&format!("{}/capture.json", s(&sphere))) && e.contains("rhocap_synth.patches"),
+        "{e}"
+    );
+    // A grey card's reflectance outside (0, 1].
+    for bad in ["grey:1.5", "grey:0", "grey:x"] {
+        let e = calibrate(bad);
+        assert!(e.contains(bad) && e.contains("(0, 1]"), "{bad}: {e}");
+    }
+    assert!(!dir.path().join("never.json").exists());
+    // Gain files that cannot be used: missing, not JSON of the format, a
+    // gain that is not positive.
+    let reconstruct = |gain: &Path| {
+        err(&[
+            "reconstruct",
+            s(&sphere),
+            "--out",
+            s(&dir.path().join("out")),
+            "--backend",
+            "cpu",
+            "--gain",
+            s(gain),
+        ])
+    };
+    let missing = dir.path().join("missing.json");
+    let e = reconstruct(&missing);
+    assert!(e.contains(s(&missing)) && e.contains("cannot read"), "{e}");
+    let no_gain = dir.path().join("no-gain.json");
+    std::fs::write(&no_gain, r#"{"format": "rhocap-gain/1", "capture": "c"}"#).unwrap();
+    let e = reconstruct(&no_gain);
+    assert!(e.contains(s(&no_gain)) && e.contains("`target`"), "{e}");
+    let negative = dir.path().join("negative.json");
+    std::fs::write(
+        &negative,
+        r#"{"format": "rhocap-gain/1", "capture": "c", "target": {"kind": "colorchecker"},
+            "method": "m", "gain": [1.0, -2.0, 1.0], "spread": [0, 0, 0],
+            "patches_used": [3, 3, 3], "patches": []}"#,
+    )
+    .unwrap();
+    let e = reconstruct(&negative);
+    assert!(
+        e.contains(s(&negative)) && e.contains("gain[1] = -2"),
+        "{e}"
+    );
+    // The synthesizer refuses a gain that is no gain.
+    let e = synthesize(
+        &SynthOptions {
+            observation_gain: 0.0,
+            ..opts
+        },
+        &dir.path().join("zero"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("--observation-gain"), "{e}");
+}
