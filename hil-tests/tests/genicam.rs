@@ -397,3 +397,128 @@ fn a_recording_of_genicam_codes_replays_through_the_agent_as_recorded() {
     assert!(d < 1e-6, "mean |Δρ| {d} between replayed live and offline");
     assert!(mae < MAX_MAE, "MAE {mae}");
 }
+
+/// The served exposures, µs (×2, ×0.5, ×2 of the scene's 1 s reference:
+/// more of them bright, so that a stream taken as one exposure is off).
+const EXPOSURES_MICROS: [u32; 3] = [2_000_000, 500_000, 2_000_000];
+
+/// The recording's observation capture times, in order.
+fn observation_times(rec: &std::path::Path) -> Vec<u64> {
+    let bytes = std::fs::read(rec).unwrap();
+    let mut decoder = rhocap_shared::recording::RecordingDecoder::new(256 << 20);
+    let mut times = Vec::new();
+    decoder
+        .push(&bytes, |m| {
+            if let Ok(env) = m
+                && let Message::ObservationFrameV1(o) = env.message
+            {
+                times.push(o.capture_time_micros);
+            }
+        })
+        .unwrap();
+    times
+}
+
+/// The scene served on auto-exposure, streamed by the agent (`extra`) to a
+/// recording host; (the agent's stderr, frames lost, the host's output
+/// folder, the host's recording).
+fn stream_auto_exposed(
+    s: &Scene,
+    calibration: &std::path::Path,
+    name: &str,
+    extra: &[&str],
+) -> (String, usize, std::path::PathBuf, std::path::PathBuf) {
+    let exposures = EXPOSURES_MICROS.map(|t| t.to_string()).join(",");
+    let camera = Running::start_path(
+        &device_binary("rhocap-gige-scene"),
+        &[
+            s.rec.as_os_str(),
+            "--response".as_ref(),
+            RESPONSE.as_ref(),
+            "--fps".as_ref(),
+            "10".as_ref(),
+            "--exposures-micros".as_ref(),
+            exposures.as_ref(),
+        ],
+    );
+    camera.wait_for_line("rhocap-gige-scene: serving 6 frames", WAIT);
+    let (out, got) = (s.dir.join(name), s.dir.join(format!("{name}.rhorec")));
+    let mut host_args = live_args(s, &out);
+    host_args.extend(["--record".into(), got.clone().into()]);
+    let (live, port) = start_live_tcp(&refs(&host_args));
+    let replay = format!("replay:{}", s.rec.display());
+    let agent = genicam_agent(calibration, &replay, &format!("127.0.0.1:{port}"), extra);
+    let (_, agent_err) = finish_ok(agent, "agent");
+    camera.wait_for_line("sent all 6 frames; filming the last one on", WAIT);
+    drop(camera);
+    let damaged =
+        agent_err.matches("arrived damaged").count() + agent_err.matches("never arrived").count();
+    assert!(damaged <= 1, "{agent_err}");
+    let got_frames = 6 - damaged;
+    assert!(
+        agent_err.contains(&format!(
+            "observation frames: {got_frames} captured, 0 dropped"
+        )),
+        "{agent_err}"
+    );
+    let (stdout, _) = finish_ok(live, "rhocap live");
+    assert!(
+        stdout.contains(&format!("{got_frames} frames read, 0 rejected")),
+        "{stdout}"
+    );
+    (agent_err, damaged, out, got)
+}
+
+/// An auto-exposure camera: every frame at its own exposure (×2, ×0.5, ×2
+/// of the scene's, its codes darker or brighter to match). The agent with
+/// `--exposure per-frame` reads `ExposureTime` after each frame and folds
+/// it into the frame's radiance scale: each scale is the one of the
+/// exposure the frame was taken at, and the atlas is the fixed-exposure
+/// test's. The same stream without it is far off: the exposure is used.
+#[test]
+fn a_genicam_camera_on_auto_exposure_streams_its_exposure_with_every_frame() {
+    let s = scene(6);
+    let calibration = write_calibration(&s);
+    let (_, damaged, out, got) =
+        stream_auto_exposed(&s, &calibration, "per-frame", &["--exposure", "per-frame"]);
+    // Every frame's scale is 1 / (its exposure in seconds), paired by
+    // capture time with the frame the scene served at that exposure.
+    let times = observation_times(&s.rec);
+    let (frames, _) = code_frames_in(&got);
+    assert_eq!(frames.len(), 6 - damaged);
+    for f in &frames {
+        let n = times
+            .iter()
+            .position(|&t| t == f.capture_time_micros)
+            .unwrap_or_else(|| panic!("frame at {} µs: not the scene's", f.capture_time_micros));
+        let want = 1e6 / EXPOSURES_MICROS[n % EXPOSURES_MICROS.len()] as f64;
+        assert!(
+            (f.radiance_scale as f64 / want - 1.0).abs() < 1e-6,
+            "scene frame {n}: radiance scale {} for exposure ×{}",
+            f.radiance_scale,
+            1.0 / want
+        );
+    }
+    let (mae, coverage) = accuracy(&out, &s.cap);
+    let offline = offline_mae(&s);
+
+    let (_, _, control, _) = stream_auto_exposed(&s, &calibration, "fixed", &[]);
+    let (control_mae, _) = accuracy(&control, &s.cap);
+    eprintln!(
+        "auto-exposed GenICam atlas: MAE {mae:.7}, coverage {coverage:.4}; offline {offline:.7}; without --exposure: MAE {control_mae:.5}"
+    );
+    assert!(
+        mae < MAX_MAE && coverage > 0.99,
+        "MAE {mae}, coverage {coverage}"
+    );
+    if damaged == 0 {
+        assert!(
+            (mae - offline).abs() < 1e-3,
+            "GenICam {mae} vs offline {offline}"
+        );
+    }
+    assert!(
+        control_mae > MAX_MAE && control_mae > 5.0 * mae,
+        "without the exposure: MAE {control_mae} (with it {mae})"
+    );
+}

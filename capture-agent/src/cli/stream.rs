@@ -11,7 +11,7 @@ use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
 use rhocap_agent::process::{LightMapOptions, ObjectBounds, RegionOptions, WireFormat};
 use rhocap_agent::rig::{LinkTo, Rig};
 use rhocap_agent::source::replay::{Pace, ReplaySource};
-use rhocap_agent::source::{CameraInfo, CameraSource, SourceSpec};
+use rhocap_agent::source::{CameraInfo, CameraSource, ExposureSetting, GainUnit, SourceSpec};
 use rhocap_shared::secure::LinkKey;
 use rhocap_shared::wire::{CalibrationV1, CameraRole};
 use std::path::{Path, PathBuf};
@@ -25,6 +25,15 @@ enum PaceArg {
     Timestamps,
     /// As fast as the agent can read.
     Max,
+}
+
+/// How a device's exposure is known (a rig's `exposure` mode).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum ExposureArg {
+    /// Read from the camera with every frame (GenICam `ExposureTime` and
+    /// `Gain` in dB, V4L2 `exposure_time_absolute` with gain 1) and folded
+    /// into the frame's radiance scale.
+    PerFrame,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -94,6 +103,11 @@ pub struct StreamArgs {
     /// table:FILE (radiance per code, from `calibrate response --model curve`).
     #[arg(long, default_value = "linear:8:0:1", conflicts_with = "rig")]
     response: Response,
+    /// V4L2, aravis: the exposure, as a rig's `exposure = { mode =
+    /// "per-frame" }` (docs/rig-file.md). Without it, radiance is the
+    /// response's alone.
+    #[arg(long, value_enum, conflicts_with = "rig")]
+    exposure: Option<ExposureArg>,
     /// Width of the light camera's lat-long map (height is half).
     #[arg(long, default_value_t = rhocap_agent::reparam::DEFAULT_WIDTH)]
     lat_long_width: u32,
@@ -199,6 +213,16 @@ fn pace(args: &StreamArgs) -> anyhow::Result<Pace> {
     })
 }
 
+/// `--exposure`, as the rig's defaults for its mode have it (GenICam
+/// `Gain` in dB as SFNC says, a V4L2 gain factor of 1).
+fn device_exposure(args: &StreamArgs) -> Option<ExposureSetting> {
+    args.exposure
+        .map(|ExposureArg::PerFrame| ExposureSetting::PerFrame {
+            gain_unit: GainUnit::Decibel,
+            gain: 1.0,
+        })
+}
+
 fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
     let mut sources = args
         .source
@@ -215,13 +239,13 @@ fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<d
     Ok(match spec {
         SourceSpec::Replay(path) => Box::new(ReplaySource::open(path, pace(args)?)?),
         SourceSpec::V4l2(path) => {
-            rhocap_agent::source::v4l2::open(path, device_camera(args)?, None)?
+            rhocap_agent::source::v4l2::open(path, device_camera(args)?, device_exposure(args))?
         }
         SourceSpec::Aravis(id) => rhocap_agent::source::genicam::open(
             id,
             device_camera(args)?,
             args.pixel_format.as_deref(),
-            None,
+            device_exposure(args),
         )?,
     })
 }

@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE]
-//!                   [--lost-packet-ratio R]
+//!                   [--lost-packet-ratio R] [--exposures-micros T1,T2,…]
 //! ```
 //!
 //! It hosts Aravis's `ArvGvFakeCamera` (GVCP control, GVSP streaming) with
@@ -32,6 +32,20 @@
 //! frames arrive empty. The GigE Vision fake instead sends the whole
 //! payload (Width·Height·bits/8) over GVSP whatever the callback set, and
 //! the receiving stream counts what arrives.
+//!
+//! With `--exposures-micros`, the camera runs on auto-exposure: frame n is
+//! taken at exposure T(n mod k) (the register behind `ExposureTimeAbs`,
+//! which Aravis reads as `ExposureTime`; `GainRaw` stays 0, i.e. 0 dB) and
+//! its radiance scaled by T / 1 s before it becomes codes, so a shorter
+//! exposure sends darker codes, and an agent that divides the codes'
+//! radiance by the exposure it reads (seconds × gain) gets the recording's
+//! radiance back. The exposure is written in the fill callback, before the
+//! frame's first packet leaves, and stays until the next frame is filled:
+//! an agent that reads `ExposureTime` after a frame has arrived and before
+//! the next one is filled (within one frame period, 100 ms at 10 fps)
+//! reads the exposure that frame was taken with. Without the option the
+//! exposure register is left alone and the codes are the radiance's.
+//! After the take the last frame is filmed on at its exposure.
 //!
 //! It prints one line on stderr when it listens (tests wait for
 //! `serving`), one when the take is over, and exits when stdin closes.
@@ -62,15 +76,37 @@ struct Args {
     serial: String,
     /// GVSP packets the fake drops on purpose (its `gvsp-lost-ratio`).
     lost_packet_ratio: f64,
+    /// Frame n's exposure, µs: the n mod k-th (auto-exposure).
+    exposures_micros: Vec<u32>,
+}
+
+/// The exposure at which a frame's codes are the recording's radiance
+/// (1 s: the agent's radiance scale 1 / (seconds × gain) is then 1).
+const REFERENCE_EXPOSURE_MICROS: f64 = 1e6;
+
+/// `T1,T2,…`: exposures in µs within the fake's `ExposureTimeAbs` range.
+fn parse_exposures(v: &str) -> Result<Vec<u32>, String> {
+    v.split(',')
+        .map(|t| {
+            t.trim()
+                .parse()
+                .ok()
+                .filter(|t| (10..=10_000_000).contains(t))
+                .ok_or(format!(
+                    "--exposures-micros {v}: expected µs from 10 to 10000000, comma-separated"
+                ))
+        })
+        .collect()
 }
 
 fn parse_args() -> Result<Args, String> {
-    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE] [--lost-packet-ratio R]";
+    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE] [--lost-packet-ratio R] [--exposures-micros T1,T2,…]";
     let mut recording = None;
     let mut response = None;
     let mut fps = 10.0;
     let mut serial = "RHOCAP-SCENE".to_owned();
     let mut lost_packet_ratio = 0.0;
+    let mut exposures_micros = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |name: &str| args.next().ok_or(format!("{name} needs a value; {usage}"));
@@ -110,6 +146,9 @@ fn parse_args() -> Result<Args, String> {
                     .filter(|r| (0.0..=1.0).contains(r))
                     .ok_or(format!("--lost-packet-ratio {v}: expected 0 to 1"))?;
             }
+            "--exposures-micros" => {
+                exposures_micros = parse_exposures(&value("--exposures-micros")?)?
+            }
             _ if !a.starts_with('-') && recording.is_none() => recording = Some(PathBuf::from(a)),
             _ => return Err(format!("unexpected argument {a}; {usage}")),
         }
@@ -120,18 +159,23 @@ fn parse_args() -> Result<Args, String> {
         fps,
         serial,
         lost_packet_ratio,
+        exposures_micros,
     })
 }
 
 /// One frame as the sensor would read it out.
 struct Frame {
     capture_time_micros: u64,
+    /// What the exposure register is set to before the frame is sent.
+    exposure_micros: Option<u32>,
     /// R, G, B codes a pixel, little-endian u16, row-major.
     bytes: Vec<u8>,
 }
 
 /// What the fill callback reads (shared with the fake camera's thread).
 struct Scene {
+    /// The camera whose exposure register each frame sets.
+    camera: *mut ffi::ArvFakeCamera,
     width: u32,
     height: u32,
     frames: Vec<Frame>,
@@ -141,8 +185,13 @@ struct Scene {
     warned: AtomicBool,
 }
 
-/// The recording's observation frames as 12-bit log codes.
-fn load(path: &PathBuf, response: &LogResponse) -> Result<(u32, u32, Vec<Frame>), String> {
+/// The recording's observation frames as 12-bit log codes, frame n taken
+/// at `exposures[n mod k]` (at the reference exposure when there are none).
+fn load(
+    path: &PathBuf,
+    response: &LogResponse,
+    exposures: &[u32],
+) -> Result<(u32, u32, Vec<Frame>), String> {
     let name = path.display();
     let mut file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
     let mut decoder = RecordingDecoder::new(256 << 20);
@@ -172,14 +221,19 @@ fn load(path: &PathBuf, response: &LogResponse) -> Result<(u32, u32, Vec<Frame>)
                     ));
                     return;
                 }
+                let exposure_micros =
+                    (!exposures.is_empty()).then(|| exposures[frames.len() % exposures.len()]);
+                let k =
+                    exposure_micros.map_or(1.0, |t| (t as f64 / REFERENCE_EXPOSURE_MICROS) as f32);
                 let bytes = o
                     .pixels
                     .to_radiance(o.exposure_scale)
                     .into_iter()
-                    .flat_map(|v| response.code_from_radiance(v).to_le_bytes())
+                    .flat_map(|v| response.code_from_radiance(v * k).to_le_bytes())
                     .collect();
                 frames.push(Frame {
                     capture_time_micros: o.capture_time_micros,
+                    exposure_micros,
                     bytes,
                 });
             })
@@ -230,6 +284,19 @@ unsafe extern "C" fn fill(
         }
         return;
     }
+    // The exposure this frame was taken at, readable from now until the
+    // next frame is filled (no packet of this one has left yet).
+    if let Some(t) = frame.exposure_micros {
+        // SAFETY: the camera outlives the callback (see `Scene`); a register
+        // write takes no lock the fill holds.
+        unsafe {
+            ffi::arv_fake_camera_write_register(
+                scene.camera,
+                ffi::ARV_FAKE_CAMERA_REGISTER_EXPOSURE_TIME_US as u32,
+                t,
+            )
+        };
+    }
     // SAFETY: the allocation holds the payload, w·h·6 bytes for RGB12,
     // and nothing else touches it during the fill.
     let out = unsafe {
@@ -268,7 +335,7 @@ fn extended_xml() -> Result<String, String> {
 
 fn run() -> Result<(), String> {
     let args = parse_args()?;
-    let (width, height, frames) = load(&args.recording, &args.response)?;
+    let (width, height, frames) = load(&args.recording, &args.response, &args.exposures_micros)?;
     // The fake does not report a failed bind: find out first.
     std::net::UdpSocket::bind(("127.0.0.1", GVCP_PORT)).map_err(|e| {
         format!(
@@ -301,7 +368,17 @@ fn run() -> Result<(), String> {
             ffi::ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
             (1e6 / args.fps).round() as u32,
         ),
-    ] {
+    ]
+    .into_iter()
+    .chain(
+        // Before the first frame: what the agent reads when it opens.
+        frames[0].exposure_micros.into_iter().flat_map(|t| {
+            [
+                (ffi::ARV_FAKE_CAMERA_REGISTER_EXPOSURE_TIME_US, t),
+                (ffi::ARV_FAKE_CAMERA_REGISTER_GAIN_RAW, 0),
+            ]
+        }),
+    ) {
         if !fake.write_register(register as u32, value) {
             return Err(format!("fake camera register {register:#x}: not writable"));
         }
@@ -322,6 +399,7 @@ fn run() -> Result<(), String> {
         (1e6 / args.fps) as u64
     };
     let scene: &'static Scene = Box::leak(Box::new(Scene {
+        camera: fake.as_ptr(),
         width,
         height,
         frames,
@@ -338,8 +416,12 @@ fn run() -> Result<(), String> {
             scene as *const Scene as *mut c_void,
         )
     };
+    let exposures = match &args.exposures_micros[..] {
+        [] => String::new(),
+        t => format!(", exposures {t:?} µs"),
+    };
     eprintln!(
-        "rhocap-gige-scene: serving {n} frames ({width}×{height} RGB12, log {}..{}) as GigE Vision camera {} on 127.0.0.1 at {} fps",
+        "rhocap-gige-scene: serving {n} frames ({width}×{height} RGB12, log {}..{}) as GigE Vision camera {} on 127.0.0.1 at {} fps{exposures}",
         args.response.min_radiance, args.response.max_radiance, args.serial, args.fps
     );
     // Until the test (or the shell) closes stdin.
