@@ -46,6 +46,25 @@ fn write_calibration(s: &Scene) -> std::path::PathBuf {
     path
 }
 
+/// `rhocap-gige-scene` serving the scene's `frames` recorded observations
+/// at `fps` through the log sensor (`extra`: more of its options), once it
+/// says it is serving.
+fn serve_scene(s: &Scene, frames: usize, fps: u32, extra: &[&str]) -> Running {
+    let fps = fps.to_string();
+    let args: Vec<&OsStr> = [s.rec.as_os_str()]
+        .into_iter()
+        .chain(
+            ["--response", RESPONSE, "--fps", &fps]
+                .into_iter()
+                .chain(extra.iter().copied())
+                .map(OsStr::new),
+        )
+        .collect();
+    let camera = Running::start_path(&device_binary("rhocap-gige-scene"), &args);
+    camera.wait_for_line(&format!("rhocap-gige-scene: serving {frames} frames"), WAIT);
+    camera
+}
+
 /// The agent built with Aravis: the GenICam camera on 127.0.0.1 as the
 /// observation camera (RGB12 through the log response), merged with the
 /// recording `replay`, streamed losslessly to `tcp`.
@@ -82,17 +101,7 @@ fn genicam_agent(
 fn a_genicam_camera_filming_the_scene_streams_through_the_agent_into_an_atlas() {
     let s = scene(6);
     let calibration = write_calibration(&s);
-    let camera = Running::start_path(
-        &device_binary("rhocap-gige-scene"),
-        &[
-            s.rec.as_os_str(),
-            "--response".as_ref(),
-            RESPONSE.as_ref(),
-            "--fps".as_ref(),
-            "10".as_ref(),
-        ],
-    );
-    camera.wait_for_line("rhocap-gige-scene: serving 6 frames", WAIT);
+    let camera = serve_scene(&s, 6, 10, &[]);
     let out = s.dir.join("live");
     let (live, port) = start_live_tcp(&refs(&live_args(&s, &out)));
     let replay = format!("replay:{}", s.rec.display());
@@ -167,17 +176,7 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
         ],
     );
     let calibration = write_calibration(&s);
-    let camera = Running::start_path(
-        &device_binary("rhocap-gige-scene"),
-        &[
-            s.rec.as_os_str(),
-            "--response".as_ref(),
-            RESPONSE.as_ref(),
-            "--fps".as_ref(),
-            "10".as_ref(),
-        ],
-    );
-    camera.wait_for_line(&format!("rhocap-gige-scene: serving {FRAMES} frames"), WAIT);
+    let _camera = serve_scene(&s, FRAMES, 10, &[]);
     let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
     let mut host_args = live_args(&s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);
@@ -296,17 +295,7 @@ fn a_genicam_camera_tracked_by_its_markers_needs_no_recorded_pose() {
 fn a_recording_of_genicam_codes_replays_through_the_agent_as_recorded() {
     let s = scene(6);
     let calibration = write_calibration(&s);
-    let camera = Running::start_path(
-        &device_binary("rhocap-gige-scene"),
-        &[
-            s.rec.as_os_str(),
-            "--response".as_ref(),
-            RESPONSE.as_ref(),
-            "--fps".as_ref(),
-            "10".as_ref(),
-        ],
-    );
-    camera.wait_for_line("rhocap-gige-scene: serving 6 frames", WAIT);
+    let _camera = serve_scene(&s, 6, 10, &[]);
     let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
     let mut host_args = live_args(&s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);
@@ -429,19 +418,9 @@ fn stream_auto_exposed(
     extra: &[&str],
 ) -> (String, usize, std::path::PathBuf, std::path::PathBuf) {
     let exposures = EXPOSURES_MICROS.map(|t| t.to_string()).join(",");
-    let camera = Running::start_path(
-        &device_binary("rhocap-gige-scene"),
-        &[
-            s.rec.as_os_str(),
-            "--response".as_ref(),
-            RESPONSE.as_ref(),
-            "--fps".as_ref(),
-            "10".as_ref(),
-            "--exposures-micros".as_ref(),
-            exposures.as_ref(),
-        ],
-    );
-    camera.wait_for_line("rhocap-gige-scene: serving 6 frames", WAIT);
+    // 4 fps: the agent reads each frame's exposure before the next frame
+    // replaces it, with 250 ms to spare on a loaded machine.
+    let camera = serve_scene(s, 6, 4, &["--exposures-micros", &exposures]);
     let (out, got) = (s.dir.join(name), s.dir.join(format!("{name}.rhorec")));
     let mut host_args = live_args(s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);

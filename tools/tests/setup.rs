@@ -115,7 +115,7 @@ fn an_estimate_re_lit_from_the_interim_rung_matches_one_fused_under_the_traced_r
 /// The GPU backend re-lights its fused estimate through the CPU
 /// reference (read back, scaled, written back).
 #[test]
-fn the_gpu_backend_re_lits_its_estimate_as_the_cpu_does() {
+fn the_gpu_backend_re_lights_its_estimate_as_the_cpu_does() {
     let dir = tempfile::tempdir().unwrap();
     let cap = capture(dir.path(), false);
     let env = LightingModel::Environment;

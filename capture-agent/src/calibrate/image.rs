@@ -12,6 +12,18 @@ use crate::pose::detect::Gray8;
 use rhocap_shared::camera::{MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE};
 use std::path::{Path, PathBuf};
 
+/// An image of a set whose size differs from the set's first image's.
+#[derive(Debug, thiserror::Error)]
+#[error("{image}: {width}×{height}, but {first} is {first_width}×{first_height}")]
+pub struct SizeMismatch {
+    pub image: String,
+    pub width: u32,
+    pub height: u32,
+    pub first: String,
+    pub first_width: u32,
+    pub first_height: u32,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {
     #[error("{path}: cannot read: {error}")]

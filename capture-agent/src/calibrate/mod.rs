@@ -35,6 +35,7 @@ pub mod zhang;
 
 use board::BoardView;
 use glam::{DVec2, DVec3};
+use image::SizeMismatch;
 pub use model::{Intrinsics, LensModel, ViewPose};
 use rhocap_shared::camera::{Calibration, CameraError};
 use serde::{Deserialize, Serialize};
@@ -169,15 +170,8 @@ fn list(skipped: &[SkippedImage]) -> String {
 pub enum CalibrateError {
     #[error("no images")]
     NoImages,
-    #[error("{image}: {width}×{height}, but {first} is {first_width}×{first_height}")]
-    SizeMismatch {
-        image: String,
-        width: u32,
-        height: u32,
-        first: String,
-        first_width: u32,
-        first_height: u32,
-    },
+    #[error(transparent)]
+    SizeMismatch(#[from] SizeMismatch),
     #[error(
         "{image}: {corners} corners of the board found ({markers} markers); a view needs at \
          least {min} (pass --skip-bad-views to leave such images out)"
@@ -258,14 +252,15 @@ fn common_size(views: &[BoardView]) -> Result<(u32, u32), CalibrateError> {
         .iter()
         .find(|v| (v.width, v.height) != (width, height))
     {
-        return Err(CalibrateError::SizeMismatch {
+        return Err(SizeMismatch {
             image: v.name.clone(),
             width: v.width,
             height: v.height,
             first: first.name.clone(),
             first_width: width,
             first_height: height,
-        });
+        }
+        .into());
     }
     Ok((width, height))
 }

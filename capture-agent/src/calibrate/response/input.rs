@@ -16,7 +16,7 @@
 //! own grid), which is more than any of the fits needs.
 
 use super::{Region, Sweep, SweepImage};
-use crate::calibrate::image::{ImageError, pngs_in, read_codes_png};
+use crate::calibrate::image::{ImageError, SizeMismatch, pngs_in, read_codes_png};
 use std::path::{Path, PathBuf};
 
 /// The list `--images DIR` reads.
@@ -44,15 +44,8 @@ pub enum InputError {
     },
     #[error(transparent)]
     Image(#[from] ImageError),
-    #[error("{image}: {width}×{height}, but {first} is {first_width}×{first_height}")]
-    SizeMismatch {
-        image: String,
-        width: u32,
-        height: u32,
-        first: String,
-        first_width: u32,
-        first_height: u32,
-    },
+    #[error(transparent)]
+    SizeMismatch(#[from] SizeMismatch),
     #[error(
         "{}: not in {}: give every image of the folder its exposure (or move it out)",
         image.display(),
@@ -175,14 +168,15 @@ pub fn read_sweep(entries: &[ExposureEntry], region: Option<Region>) -> Result<S
             (name.clone(), image.width, image.height, pixels)
         });
         if (image.width, image.height) != (*width, *height) {
-            return Err(InputError::SizeMismatch {
+            return Err(SizeMismatch {
                 image: name,
                 width: image.width,
                 height: image.height,
                 first: first_name.clone(),
                 first_width: *width,
                 first_height: *height,
-            });
+            }
+            .into());
         }
         if let Some(r) = region
             && (u64::from(r.x) + u64::from(r.width) > u64::from(*width)
