@@ -289,6 +289,28 @@ pub fn start_live_tcp(extra: &[&std::ffi::OsStr]) -> (Running, u16) {
     (live, port)
 }
 
+/// The messages of a recording (every one that decodes), in order.
+pub fn recorded_messages(path: &std::path::Path) -> Vec<rhocap_shared::wire::Message> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut messages = Vec::new();
+    let mut decoder = rhocap_shared::recording::RecordingDecoder::new(256 << 20);
+    decoder
+        .push(&bytes, |m| messages.extend(m.ok().map(|e| e.message)))
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    messages
+}
+
+/// Writes `messages` as a recording, numbered from 0.
+pub fn write_recording(path: &std::path::Path, messages: &[rhocap_shared::wire::Message]) {
+    let mut bytes = rhocap_shared::recording::recording_header().to_vec();
+    for (seq, m) in messages.iter().enumerate() {
+        bytes.extend(rhocap_shared::framing::encode_envelope(
+            &rhocap_shared::wire::Envelope::new(seq as u32, m.clone()),
+        ));
+    }
+    std::fs::write(path, bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+}
+
 /// What a [`TcpProxy`] does to the bytes it forwards (agent → host).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ProxyFaults {
@@ -298,6 +320,9 @@ pub struct ProxyFaults {
     /// [`TcpProxy::release_second`]: a test orders the host's two
     /// connections by an event of its choice, not by a race.
     pub hold_second: bool,
+    /// Forward at most this many bytes per second (a slow link: the
+    /// agent's writes wait, nothing is lost).
+    pub bytes_per_sec: Option<f64>,
 }
 
 /// A loopback TCP proxy between the agent and `rhocap live`, accepting
@@ -306,6 +331,8 @@ pub struct ProxyFaults {
 pub struct TcpProxy {
     pub port: u16,
     pub connections: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    /// Bytes forwarded to the host, all connections together.
+    pub carried: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     release: std::sync::mpsc::SyncSender<()>,
 }
 
@@ -317,6 +344,8 @@ impl TcpProxy {
         let port = listener.local_addr().unwrap().port();
         let connections = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let count = connections.clone();
+        let carried_total = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let total = carried_total.clone();
         let (release, released) = std::sync::mpsc::sync_channel::<()>(1);
         let mut released = Some(released);
         std::thread::spawn(move || {
@@ -348,9 +377,12 @@ impl TcpProxy {
                 } else {
                     None
                 };
+                let total = total.clone();
                 std::thread::spawn(move || {
-                    let mut buf = vec![0u8; 16 << 10];
+                    // Small reads keep a rate-limited link's pace even.
+                    let mut buf = vec![0u8; 4 << 10];
                     let mut carried = 0usize;
+                    let t0 = std::time::Instant::now();
                     let why = loop {
                         let want = match cut {
                             Some(c) => buf.len().min(c - carried),
@@ -361,10 +393,19 @@ impl TcpProxy {
                             Err(e) => break format!("reading the agent: {e}"),
                             Ok(k) => k,
                         };
+                        if let Some(rate) = faults.bytes_per_sec {
+                            // This chunk leaves when the rate has paid for it.
+                            let due =
+                                std::time::Duration::from_secs_f64((carried + k) as f64 / rate);
+                            if let Some(wait) = due.checked_sub(t0.elapsed()) {
+                                std::thread::sleep(wait);
+                            }
+                        }
                         if let Err(e) = to.write_all(&buf[..k]) {
                             break format!("writing to the host: {e}");
                         }
                         carried += k;
+                        total.fetch_add(k, Ordering::SeqCst);
                         if cut.is_some_and(|c| carried >= c) {
                             break "cut".to_string();
                         }
@@ -378,6 +419,7 @@ impl TcpProxy {
         Self {
             port,
             connections,
+            carried: carried_total,
             release,
         }
     }

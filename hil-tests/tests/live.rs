@@ -181,6 +181,7 @@ fn live_link_cut_mid_frame_then_the_agent_reconnects() {
         ProxyFaults {
             cut_first_after_bytes: Some(size / 4 + 1234),
             hold_second: true,
+            ..ProxyFaults::default()
         },
     );
     let ag = agent(

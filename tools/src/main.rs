@@ -93,6 +93,10 @@ struct SynthArgs {
     /// radiometrically matched; `rhocap calibrate-gain` measures it).
     #[arg(long, default_value_t = 1.0)]
     observation_gain: f64,
+    /// Frames per second of the camera path (the frames' capture times;
+    /// the path itself is the same at any rate).
+    #[arg(long, default_value_t = 5.0)]
+    fps: f64,
 }
 
 fn main() -> std::process::ExitCode {
@@ -101,6 +105,10 @@ fn main() -> std::process::ExitCode {
         Command::Synth(a) if a.offset_m.len() != 3 => {
             Err(anyhow::anyhow!("--offset-m takes three numbers: X,Y,Z"))
         }
+        Command::Synth(a) if !(a.fps.is_finite() && a.fps > 0.0) => Err(anyhow::anyhow!(
+            "--fps must be a positive number of frames per second (got {})",
+            a.fps
+        )),
         Command::Synth(a) => {
             let opts = SynthOptions {
                 envmap: a.envmap,
@@ -121,6 +129,7 @@ fn main() -> std::process::ExitCode {
                 focal_px: a.focal_px,
                 markers: a.markers,
                 observation_gain: a.observation_gain,
+                seconds_per_frame: 1.0 / a.fps,
                 ..SynthOptions::new(a.scene)
             };
             synthesize(&opts, &a.out)

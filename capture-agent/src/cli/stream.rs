@@ -11,6 +11,7 @@ use rhocap_agent::link::transport::{SerialTransport, TcpTransport, Transport};
 use rhocap_agent::process::{LightMapOptions, ObjectBounds, RegionOptions, WireFormat};
 use rhocap_agent::rig::{LinkTo, Rig};
 use rhocap_agent::source::replay::{Pace, ReplaySource};
+use rhocap_agent::source::sensor_sim::SimulatedSensor;
 use rhocap_agent::source::{CameraInfo, CameraSource, ExposureSetting, GainUnit, SourceSpec};
 use rhocap_shared::secure::LinkKey;
 use rhocap_shared::wire::{CalibrationV1, CameraRole};
@@ -126,8 +127,28 @@ pub struct StreamArgs {
     /// Pixels added on every side of the object's projected bounding box.
     #[arg(long, value_name = "N", default_value_t = rhocap_agent::process::DEFAULT_ROI_MARGIN_PX)]
     roi_margin_px: u32,
+    /// The link's rate budget, megabits per second of capture time: an
+    /// observation frame that would take the stream over it (beyond a
+    /// quarter second's burst) is dropped before it is sent, and counted. Light
+    /// frames, poses and calibrations always go. Without it, frames are
+    /// dropped only when the link falls behind (--queue-frames).
+    #[arg(long, value_name = "MBIT_PER_S")]
+    max_mbit: Option<f64>,
+    /// replay: film the recording's observation frames with a simulated
+    /// 12-bit linear RGB camera, auto-exposed per frame, so that they take
+    /// the device path (codes on the wire, --object-bounds regions, the
+    /// exposure in the radiance scale) as a GenICam RGB12 camera's would.
+    #[arg(long, value_enum, conflicts_with = "rig")]
+    simulate_sensor: Option<SensorArg>,
     #[command(flatten)]
     markers: MarkerArgs,
+}
+
+/// A simulated camera for `--simulate-sensor`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum SensorArg {
+    /// 12-bit linear RGB (GenICam RGB12).
+    Rgb12,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -213,6 +234,19 @@ fn pace(args: &StreamArgs) -> anyhow::Result<Pace> {
     })
 }
 
+/// `--max-mbit` in bits per second.
+fn max_bits_per_sec(max_mbit: Option<f64>) -> anyhow::Result<Option<f64>> {
+    max_mbit
+        .map(|m| {
+            anyhow::ensure!(
+                m.is_finite() && m > 0.0,
+                "--max-mbit must be a positive number of megabits per second (got {m})"
+            );
+            Ok(m * 1e6)
+        })
+        .transpose()
+}
+
 /// `--exposure`, as the rig's defaults for its mode have it (GenICam
 /// `Gain` in dB as SFNC says, a V4L2 gain factor of 1).
 fn device_exposure(args: &StreamArgs) -> Option<ExposureSetting> {
@@ -237,7 +271,13 @@ fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
 
 fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<dyn CameraSource>> {
     Ok(match spec {
-        SourceSpec::Replay(path) => Box::new(ReplaySource::open(path, pace(args)?)?),
+        SourceSpec::Replay(path) => {
+            let replay = Box::new(ReplaySource::open(path, pace(args)?)?);
+            match args.simulate_sensor {
+                Some(SensorArg::Rgb12) => Box::new(SimulatedSensor::new(replay)?),
+                None => replay,
+            }
+        }
         SourceSpec::V4l2(path) => {
             rhocap_agent::source::v4l2::open(path, device_camera(args)?, device_exposure(args))?
         }
@@ -371,6 +411,7 @@ pub fn run(args: StreamArgs) -> anyhow::Result<()> {
             margin_px: args.roi_margin_px,
         }),
         record: args.record.clone(),
+        max_bits_per_sec: max_bits_per_sec(args.max_mbit)?,
         retry_for: Duration::from_secs_f64(args.retry_secs.max(0.0)),
         markers,
         ..StreamOptions::default()

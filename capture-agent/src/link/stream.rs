@@ -13,6 +13,7 @@
 //! queue sheds load), and gives up only when the link stays down for
 //! `retry_for`.
 
+use super::budget::RateBudget;
 use super::queue::{Popped, QueueLimits, SendQueue};
 use super::transport::{LinkWriter, Transport};
 use crate::linearise::Response;
@@ -54,6 +55,10 @@ pub struct StreamOptions {
     pub region: Option<RegionOptions>,
     /// Also write every captured message (before any drop) to this recording.
     pub record: Option<PathBuf>,
+    /// The link's rate budget in bits per second of capture time
+    /// ([`RateBudget`]); `None`: frames are dropped only when the link
+    /// falls behind.
+    pub max_bits_per_sec: Option<f64>,
     /// Give up when the link stays down this long.
     pub retry_for: Duration,
     pub backoff_initial: Duration,
@@ -74,6 +79,7 @@ impl Default for StreamOptions {
             wire: WireFormat::default(),
             region: None,
             record: None,
+            max_bits_per_sec: None,
             retry_for: Duration::from_secs(60),
             backoff_initial: Duration::from_millis(50),
             backoff_max: Duration::from_secs(2),
@@ -120,6 +126,9 @@ pub enum StreamError {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct StreamSummary {
     pub stats: LinkStatsV1,
+    /// Of `stats.observation_frames_dropped`, those shed by the rate
+    /// budget, and the budget in Mbit/s; `None` without one.
+    pub over_budget: Option<(u64, f64)>,
     /// Most frames that waited in the queue at once (the memory bound).
     pub peak_queued_frames: usize,
     /// The source's error when the camera went away mid-stream.
@@ -136,8 +145,11 @@ impl StreamSummary {
     /// One line for stderr at the end.
     pub fn line(&self) -> String {
         let s = &self.stats;
+        let budget = self.over_budget.map_or(String::new(), |(shed, mbit)| {
+            format!(" ({shed} over the {mbit} Mbit/s budget)")
+        });
         format!(
-            "{} messages sent; observation frames: {} captured, {} dropped; light frames: {} captured, {} superseded; {} reconnects; at most {} frames queued",
+            "{} messages sent; observation frames: {} captured, {} dropped{budget}; light frames: {} captured, {} superseded; {} reconnects; at most {} frames queued",
             s.messages_sent,
             s.observation_frames_captured,
             s.observation_frames_dropped,
@@ -322,13 +334,17 @@ pub fn stream(
         // The sender only returns early when the link is given up: stop capture too.
         stop.store(true, Ordering::Relaxed);
         let outcome = capture.join().expect("the capture thread does not panic");
-        let (messages_sent, reconnects) = sent?;
+        let sent = sent?;
+        let queued = queue.stats();
         Ok(StreamSummary {
             stats: LinkStatsV1 {
-                messages_sent,
-                reconnects,
-                ..queue.stats()
+                messages_sent: sent.messages,
+                reconnects: sent.reconnects,
+                observation_frames_dropped: queued.observation_frames_dropped
+                    + sent.budget.as_ref().map_or(0, |b| b.shed),
+                ..queued
             },
+            over_budget: sent.budget.map(|b| (b.shed, b.mbit_per_sec())),
             peak_queued_frames: queue.peak_frames(),
             source_error: outcome.source_error,
             frames_failed: outcome.failed,
@@ -495,6 +511,15 @@ struct Link<'a> {
     /// A frame or pose whose write the link cut: sent again after the next
     /// handshake, so that a cut costs only what the link had already taken.
     interrupted: Option<Message>,
+    /// `--max-mbit`: what may go.
+    budget: Option<RateBudget>,
+}
+
+/// What [`send_loop`] did.
+struct Sent {
+    messages: u64,
+    reconnects: u32,
+    budget: Option<RateBudget>,
 }
 
 impl Link<'_> {
@@ -504,14 +529,30 @@ impl Link<'_> {
     /// message that was written and lost, not one that will come again.
     #[allow(clippy::result_large_err)]
     fn send(&mut self, message: Message) -> Result<Message, (Message, std::io::Error)> {
+        self.send_within_budget(message)
+            .map(|sent| sent.expect("only observation frames are shed"))
+    }
+
+    /// As [`Self::send`], but an observation frame the rate budget cannot
+    /// pay for is shed: `Ok(None)`, and no sequence number is used up.
+    #[allow(clippy::result_large_err)]
+    fn send_within_budget(
+        &mut self,
+        message: Message,
+    ) -> Result<Option<Message>, (Message, std::io::Error)> {
         let env = Envelope::new(self.seq, message);
         let bytes = encode_envelope(&env);
+        if let Some(b) = &mut self.budget
+            && !b.admit(&env.message, bytes.len())
+        {
+            return Ok(None);
+        }
         let w = self.writer.as_mut().expect("connected");
         match w.write_all(&bytes).and_then(|()| w.flush()) {
             Ok(()) => {
                 self.seq = self.seq.wrapping_add(1);
                 self.sent += 1;
-                Ok(env.message)
+                Ok(Some(env.message))
             }
             Err(e) => Err((env.message, e)),
         }
@@ -540,11 +581,14 @@ impl Link<'_> {
     }
 
     fn stats(&self, queue: &SendQueue) -> Message {
+        let queued = queue.stats();
         Message::LinkStatsV1(LinkStatsV1 {
             capture_time_micros: self.t0.elapsed().as_micros() as u64,
             messages_sent: self.sent,
             reconnects: self.reconnects,
-            ..queue.stats()
+            observation_frames_dropped: queued.observation_frames_dropped
+                + self.budget.as_ref().map_or(0, |b| b.shed),
+            ..queued
         })
     }
 
@@ -591,8 +635,9 @@ impl Link<'_> {
     /// the next connection with; one cut in flight is thereby sent again.
     fn send_queued(&mut self, m: Message) {
         let is_light = matches!(m, Message::EnvironmentFrameV1(_));
-        match self.send(m) {
-            Ok(m) => {
+        match self.send_within_budget(m) {
+            Ok(None) => {}
+            Ok(Some(m)) => {
                 if is_light {
                     self.last_light = Some(m);
                 }
@@ -609,14 +654,13 @@ impl Link<'_> {
     }
 }
 
-/// Sends until the queue is closed and drained. Returns (messages sent,
-/// reconnects).
+/// Sends until the queue is closed and drained.
 fn send_loop(
     transport: &mut dyn Transport,
     queue: &SendQueue,
     preamble: &[Message],
     options: &StreamOptions,
-) -> Result<(u64, u32), StreamError> {
+) -> Result<Sent, StreamError> {
     let mut link = Link {
         transport,
         writer: None,
@@ -629,6 +673,7 @@ fn send_loop(
         t0: Instant::now(),
         last_light: None,
         interrupted: None,
+        budget: options.max_bits_per_sec.map(RateBudget::new),
     };
     let mut backoff = options.backoff_initial;
     let mut last_stats = Instant::now();
@@ -660,7 +705,11 @@ fn send_loop(
             Popped::Empty => {}
             Popped::Closed => {
                 if link.send_all([link.stats(queue), Message::ByeV1]) {
-                    return Ok((link.sent, link.reconnects));
+                    return Ok(Sent {
+                        messages: link.sent,
+                        reconnects: link.reconnects,
+                        budget: link.budget,
+                    });
                 }
                 continue;
             }
@@ -926,6 +975,65 @@ mod tests {
                 assert_eq!(e.seq, i as u32, "cut at {cut}");
             }
         }
+    }
+
+    #[test]
+    fn the_rate_budget_sheds_observations_by_capture_time_and_counts_them() {
+        // 40 frame pairs 1 ms apart at 80 kbit/s: the 2500-byte burst
+        // holds some, and 39 ms of capture time add 390 bytes.
+        let options = StreamOptions {
+            limits: QueueLimits {
+                max_observation_frames: 64,
+                max_light_frames: 64,
+                max_small_messages: 1000,
+            },
+            max_bits_per_sec: Some(8e4),
+            // No periodic counters: their bytes would depend on the run's speed.
+            stats_interval: Duration::from_secs(3600),
+            ..quick()
+        };
+        let run = || {
+            let (source, _) = script(40);
+            let mut t = MemoryTransport::default();
+            let s = stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap();
+            (s, decode(&t.with(|s| s.connections[0].clone())).0)
+        };
+        let (s, envs) = run();
+        let sent: Vec<u32> = envs
+            .iter()
+            .filter_map(|e| match &e.message {
+                Message::ObservationFrameV1(o) => Some(o.frame_index),
+                _ => None,
+            })
+            .collect();
+        let (shed, mbit) = s.over_budget.unwrap();
+        assert!(!sent.is_empty() && shed > 0, "{sent:?}");
+        assert_eq!(sent.len() as u64 + shed, 40);
+        assert_eq!(s.stats.observation_frames_dropped, shed);
+        // The burst went first; every light frame went.
+        assert_eq!(sent, (0..sent.len() as u32).collect::<Vec<_>>());
+        let lights = kinds(&envs).iter().filter(|k| **k == "env").count();
+        assert_eq!(lights, 40);
+        // What was shed used up no sequence number: the host sees no loss.
+        for (i, e) in envs.iter().enumerate() {
+            assert_eq!(e.seq, i as u32);
+        }
+        // The counters the host receives include the shed frames.
+        let last_stats = envs.iter().rev().find_map(|e| match &e.message {
+            Message::LinkStatsV1(l) => Some(l.observation_frames_dropped),
+            _ => None,
+        });
+        assert_eq!(last_stats, Some(shed));
+        assert!(
+            s.line().contains(&format!(
+                "{shed} dropped ({shed} over the {mbit} Mbit/s budget)"
+            )),
+            "{}",
+            s.line()
+        );
+        // Capture time decides, not the run's speed: a second run sheds the same.
+        let (again, _) = run();
+        assert_eq!(again.over_budget, s.over_budget);
     }
 
     #[test]

@@ -13,6 +13,8 @@
 //!   its pixel formats are in [`pixel`], usable without a device.
 //! - [`genicam`]: a GenICam device through Aravis (feature `aravis`),
 //!   including Aravis's fake camera.
+//! - [`sensor_sim`]: a simulated 12-bit RGB camera filming a replay's
+//!   observation frames (the device path without a device).
 //! - [`merge`]: several sources as one (a device for one camera, a replay
 //!   for the other and the poses), in capture-time order.
 
@@ -21,6 +23,7 @@ pub mod merge;
 pub mod pixel;
 pub mod replay;
 pub mod select;
+pub mod sensor_sim;
 pub mod v4l2;
 
 use crate::linearise::Response;
