@@ -211,6 +211,32 @@ fn a_mesh_without_uvs_is_a_clear_error() {
 }
 
 #[test]
+fn synth_refuses_a_rate_or_a_colour_matrix_that_is_none_and_says_which() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cap");
+    for (flag, value, says) in [
+        ("--fps", "0", "--fps must be a positive number"),
+        ("--fps", "nan", "--fps must be a positive number"),
+        (
+            "--camera-colour-matrix",
+            "1,0,0,0,1",
+            "nine numbers, row by row (got 5)",
+        ),
+    ] {
+        let o = run(
+            "rhocap-tools",
+            args![
+                "synth", "--scene", "convex", "--out", out, "--frames", "1", flag, value
+            ],
+            false,
+        );
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{flag} {value}: {err}");
+        assert!(!out.join("capture.json").exists());
+    }
+}
+
+#[test]
 fn a_missing_capture_names_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let o = run(

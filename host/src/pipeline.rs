@@ -166,13 +166,50 @@ pub fn calibrate_gain(
     only: &[String],
     options: &RunOptions,
     progress: &mut dyn Progress,
+    colour_matrix: bool,
     stop: &AtomicBool,
 ) -> Result<(eval::radiometry::GainFile, Outcome), PipelineError> {
     let patches = target_patches(capture, target, only)?;
     let outcome = reconstruct_capture(capture, options, progress, stop)?;
     let rows = eval::patch_table(&outcome.atlases.albedo, &patches);
-    let fit = eval::radiometry::fit(&rows, capture.dir.display().to_string(), target.clone())?;
+    let name = capture.dir.display().to_string();
+    let fit = if colour_matrix {
+        let light = target_light_colour(capture, options.max_frames)?;
+        eval::radiometry::fit_with_colour_matrix(&rows, name, target.clone(), light)?
+    } else {
+        eval::radiometry::fit(&rows, name, target.clone())?
+    };
     Ok((fit, outcome))
+}
+
+/// The irradiance on the target's mean normal (its mesh's faces, area
+/// weighted), per channel as the light camera saw it, averaged over the
+/// frames read: the light's colour for the colour matrix's fit (SH9 of each
+/// environment; only the colour counts).
+fn target_light_colour(
+    capture: &Capture,
+    max_frames: Option<usize>,
+) -> Result<[f64; 3], PipelineError> {
+    let mesh = Mesh::load_obj(&capture.mesh_path)?;
+    let mut normal = glam::DVec3::ZERO;
+    for t in mesh.triangles.iter() {
+        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+        normal += (b - a).cross(c - a); // twice the area, along the normal
+    }
+    let normal = normal.normalize_or(glam::DVec3::Y);
+    let mut cache = EnvCache::default();
+    let mut sum = [0.0; 3];
+    for entry in capture.frames.iter().take(max_frames.unwrap_or(usize::MAX)) {
+        let Ok(f) = capture.load_frame(entry, &mut cache) else {
+            continue;
+        };
+        let env = Environment::new(f.environment, capture.world_from_environment);
+        let e = crate::lighting::sh::Sh9::project(&env).irradiance(normal);
+        for c in 0..3 {
+            sum[c] += e[c];
+        }
+    }
+    Ok(sum)
 }
 
 /// Reads the ground truth albedo of a capture, when it has one.
@@ -434,6 +471,7 @@ pub fn reconstruct(
         // get the same matched observation.
         if let Some(gain) = &settings.observation_gain {
             gain.apply(&mut loaded.observation);
+            gain.apply_to_environment(&mut loaded.environment);
         }
         let t1 = Instant::now();
         EnvironmentMasking::add(

@@ -97,6 +97,11 @@ struct SynthArgs {
     /// the path itself is the same at any rate).
     #[arg(long, default_value_t = 5.0)]
     fps: f64,
+    /// Both cameras see linear sRGB through this 3×3 mixing, nine numbers
+    /// row by row (R, G, B): what `rhocap calibrate-gain --colour-matrix`
+    /// measures.
+    #[arg(long, value_delimiter = ',', value_name = "M00,M01,…,M22")]
+    camera_colour_matrix: Option<Vec<f64>>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -104,6 +109,16 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Synth(a) if a.offset_m.len() != 3 => {
             Err(anyhow::anyhow!("--offset-m takes three numbers: X,Y,Z"))
+        }
+        Command::Synth(a)
+            if a.camera_colour_matrix
+                .as_ref()
+                .is_some_and(|m| m.len() != 9) =>
+        {
+            Err(anyhow::anyhow!(
+                "--camera-colour-matrix takes nine numbers, row by row (got {})",
+                a.camera_colour_matrix.map_or(0, |m| m.len())
+            ))
         }
         Command::Synth(a) if !(a.fps.is_finite() && a.fps > 0.0) => Err(anyhow::anyhow!(
             "--fps must be a positive number of frames per second (got {})",
@@ -130,6 +145,9 @@ fn main() -> std::process::ExitCode {
                 markers: a.markers,
                 observation_gain: a.observation_gain,
                 seconds_per_frame: 1.0 / a.fps,
+                camera_colour_matrix: a
+                    .camera_colour_matrix
+                    .map(|m| [[m[0], m[1], m[2]], [m[3], m[4], m[5]], [m[6], m[7], m[8]]]),
                 ..SynthOptions::new(a.scene)
             };
             synthesize(&opts, &a.out)

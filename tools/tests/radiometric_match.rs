@@ -166,6 +166,125 @@ fn with_the_gain_applied_another_scene_meets_the_foundation_threshold() {
     assert!(!absolute["warnings"].to_string().contains("ρ is relative"));
 }
 
+/// Both cameras of one model: each sees this mixing of linear sRGB (rows
+/// sum to 1, so grey stays grey), beside the 1.3× gain.
+const MIXING: [[f64; 3]; 3] = [[0.80, 0.15, 0.05], [0.10, 0.80, 0.10], [0.05, 0.15, 0.80]];
+
+#[test]
+fn a_colour_matrix_shared_by_both_cameras_undoes_their_mixing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mixed = |scene: SceneKind, atlas_size: u32, frames: u32| {
+        let out = dir.path().join(format!("{scene:?}-mixed"));
+        let opts = SynthOptions {
+            atlas_size,
+            frames,
+            observation_gain: GAIN,
+            camera_colour_matrix: Some(MIXING),
+            ..SynthOptions::new(scene)
+        };
+        synthesize(&opts, &out).unwrap();
+        out
+    };
+    let chart = mixed(SceneKind::Checker, 96, 8);
+    let calibrate = |name: &str, extra: &[&str]| {
+        let gain = dir.path().join(name);
+        let mut args = vec![
+            "calibrate-gain",
+            s(&chart),
+            "--target",
+            "colorchecker",
+            "--backend",
+            "cpu",
+            "--out",
+            s(&gain),
+        ];
+        args.extend(extra);
+        rhocap(&args).unwrap();
+        gain
+    };
+    let gain_alone = calibrate("gain.json", &[]);
+    let with_matrix = calibrate("matrix.json", &["--colour-matrix"]);
+    let file = json(&with_matrix);
+    assert_eq!(file["format"], "rhocap-gain/2");
+    let m = glam::DMat3::from_cols_array_2d(&MIXING).transpose();
+    let c: Vec<f64> = file["colour_matrix"]["camera_to_srgb"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    let c = glam::DMat3::from_cols_slice(&c).transpose();
+    // C · M is the identity to within what the reconstruction's error leaves.
+    let off = (c * m - glam::DMat3::IDENTITY)
+        .to_cols_array()
+        .iter()
+        .fold(0f64, |a, v| a.max(v.abs()));
+    let g: Vec<f64> = (0..3).map(|i| file["gain"][i].as_f64().unwrap()).collect();
+    eprintln!(
+        "C·M − I at most {off:.4}; gain {g:?}; chart RMS {:.4} → {:.4}",
+        file["colour_matrix"]["rms_before"], file["colour_matrix"]["rms_after"]
+    );
+    assert!(off < 0.01, "C·M − I at most {off}");
+    assert!(g.iter().all(|g| (g / GAIN - 1.0).abs() < 0.02), "{g:?}");
+    // Another scene under another light (the sphere at dawn), same rig.
+    let sphere = mixed(SceneKind::Convex, 64, 8);
+    let reconstruct = |name: &str, gain: &Path| {
+        let out = dir.path().join(name);
+        rhocap(&[
+            "reconstruct",
+            s(&sphere),
+            "--out",
+            s(&out),
+            "--backend",
+            "cpu",
+            "--gain",
+            s(gain),
+        ])
+        .unwrap();
+        json(&out.join("report.json"))
+    };
+    let alone = reconstruct("gain-alone", &gain_alone);
+    let matched = reconstruct("with-matrix", &with_matrix);
+    let mae = |r: &serde_json::Value| r["error"]["mae"].as_f64().unwrap();
+    eprintln!(
+        "sphere MAE with the gain alone {:.4}, with the colour matrix {:.4}",
+        mae(&alone),
+        mae(&matched)
+    );
+    assert!(
+        mae(&alone) > 0.02,
+        "MAE with the gain alone {}",
+        mae(&alone)
+    );
+    // end_to_end.rs holds the sphere to 0.01.
+    assert!(
+        mae(&matched) <= 0.01,
+        "MAE with the matrix {}",
+        mae(&matched)
+    );
+    assert_eq!(
+        matched["radiometry"]["camera_to_srgb"],
+        file["colour_matrix"]["camera_to_srgb"]
+    );
+    // A grey card cannot give colours.
+    let e = format!(
+        "{:#}",
+        rhocap(&[
+            "calibrate-gain",
+            s(&chart),
+            "--target",
+            "grey:0.2",
+            "--colour-matrix",
+            "--backend",
+            "cpu",
+            "--out",
+            s(&dir.path().join("never.json")),
+        ])
+        .unwrap_err()
+    );
+    assert!(e.contains("needs the ColorChecker"), "{e}");
+}
+
 #[test]
 fn errors_name_the_capture_the_target_or_the_gain_file() {
     let dir = tempfile::tempdir().unwrap();

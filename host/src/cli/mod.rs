@@ -68,9 +68,14 @@ pub struct CalibrateGainArgs {
     /// separate with commas) [default: all].
     #[arg(long = "patches", value_delimiter = ',')]
     pub patches: Vec<String>,
-    /// The gain file to write (`rhocap-gain/1`).
+    /// The gain file to write (`rhocap-gain/1`; with --colour-matrix,
+    /// `rhocap-gain/2`).
     #[arg(long, default_value = "gain.json")]
     pub out: PathBuf,
+    /// Also fit a 3×3 colour matrix to linear sRGB shared by both cameras
+    /// (the ColorChecker only), applied with the gain by --gain.
+    #[arg(long)]
+    pub colour_matrix: bool,
     /// Atlas width and height in texels [default: the ground truth's size, else 512].
     #[arg(long)]
     pub atlas_size: Option<u32>,
@@ -559,6 +564,7 @@ impl ReconArgs {
             let file = crate::eval::radiometry::GainFile::read(path)?;
             settings.observation_gain = Some(crate::recon::ObservationGain {
                 gain: file.gain,
+                camera_to_srgb: file.colour_matrix.map(|m| m.camera_to_srgb),
                 file: path.display().to_string(),
             });
         }
@@ -800,6 +806,7 @@ fn calibrate_gain(args: &CalibrateGainArgs) -> anyhow::Result<()> {
         &args.patches,
         &options,
         progress.as_mut(),
+        args.colour_matrix,
         &stop,
     )?;
     anyhow::ensure!(
@@ -831,7 +838,21 @@ fn calibrate_gain(args: &CalibrateGainArgs) -> anyhow::Result<()> {
         })
         .max_by(|a, b| a.1.total_cmp(&b.1));
     if let Some((p, r)) = worst {
-        crate::say!("largest residual after the match: {r:.4} ({})", p.name);
+        crate::say!("largest residual after the gain: {r:.4} ({})", p.name);
+    }
+    if let Some(m) = &fit.colour_matrix {
+        crate::say!(
+            "colour matrix (linear sRGB = C · camera RGB, both cameras), {} patches:",
+            m.patches_used
+        );
+        for row in &m.camera_to_srgb {
+            crate::say!("  {:8.4} {:8.4} {:8.4}", row[0], row[1], row[2]);
+        }
+        crate::say!(
+            "RMS against the chart: {:.4} with the gain alone, {:.4} with the matrix",
+            m.rms_before,
+            m.rms_after
+        );
     }
     if fit.spread.iter().zip(&fit.gain).any(|(s, g)| *s > 0.02 * g) {
         tracing::warn!(

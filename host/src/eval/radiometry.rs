@@ -15,6 +15,24 @@
 //! absolute error make the ratio unreliable), or where the estimate is
 //! above [`MAX_ESTIMATE`] (near 1, where the reconstruction clamps and
 //! withholds ρ, so the ratio is biased low).
+//!
+//! **The colour matrix** (`--colour-matrix`, a ColorChecker only): where
+//! both cameras see colours through the same mixing M of linear sRGB
+//! (camera RGB = M · sRGB, rows of M summing to 1 so a white-balanced
+//! camera reads grey as grey), a per-channel gain cannot undo the mixing.
+//! Lit by irradiance of sRGB colour e, the chart's estimates are
+//! ρ_est = diag(v) · M · diag(e) · ρ, v the gain's remaining error per
+//! channel over the light camera's colour of e. A least-squares fit of B
+//! in ρ_est ≈ B · ρ_known over the patches whose every channel is usable,
+//! and the light's colour as the light camera saw it (e_cam = M · e, the
+//! irradiance on the target's mean normal from its environment maps),
+//! give M by a fixed point: e = M⁻¹ · e_cam, M = B · diag(1/e) with its
+//! rows scaled to sum to 1. The file then holds the gain corrected by
+//! v ⊙ e_cam and C = M⁻¹, which the frame loop applies to both cameras'
+//! radiance at ingest (after the gain, for the observation camera): both
+//! are then linear sRGB, and ρ is exact for light of any colour. The fit
+//! takes one colour for the light over the whole target; what that leaves
+//! is the residual in the file.
 
 use super::PatchRow;
 use serde::{Deserialize, Serialize};
@@ -22,6 +40,14 @@ use std::path::{Path, PathBuf};
 
 /// The format tag of a gain file.
 pub const FORMAT: &str = "rhocap-gain/1";
+/// The format tag of a gain file with a colour matrix (a reader of
+/// `rhocap-gain/1` files would ignore the matrix, so it refuses these).
+pub const FORMAT_WITH_MATRIX: &str = "rhocap-gain/2";
+/// Patches (every channel usable) a colour matrix needs.
+pub const MIN_MATRIX_PATCHES: usize = 6;
+/// The chart's reflectances' normal matrix must be at least this well
+/// conditioned (smallest over largest eigenvalue) for a colour fit.
+pub const MIN_MATRIX_CONDITION: f64 = 1e-4;
 /// Known reflectances below this are too dark to take a ratio of.
 pub const MIN_KNOWN: f64 = 0.03;
 /// Estimates below this are too dark to take a ratio of.
@@ -90,8 +116,18 @@ pub enum RadiometryError {
         #[source]
         source: serde_json::Error,
     },
-    #[error("{path}: format: `{found}`, expected `{FORMAT}`")]
+    #[error("{path}: format: `{found}`, expected `{FORMAT}` or `{FORMAT_WITH_MATRIX}`")]
     Format { path: PathBuf, found: String },
+    #[error("{path}: `{format}` {says}")]
+    MatrixFormat {
+        path: PathBuf,
+        format: String,
+        says: &'static str,
+    },
+    #[error("{path}: colour_matrix.camera_to_srgb: {why}")]
+    Matrix { path: PathBuf, why: String },
+    #[error("the colour matrix: {0}")]
+    MatrixFit(String),
     #[error("{path}: gain[{channel}] = {value}: a gain must be a positive number")]
     Gain {
         path: PathBuf,
@@ -182,6 +218,27 @@ pub struct GainFile {
     /// Patches used per channel.
     pub patches_used: [usize; 3],
     pub patches: Vec<PatchResidual>,
+    /// The colour matrix shared by both cameras (`--colour-matrix`; then
+    /// the format is [`FORMAT_WITH_MATRIX`] and `gain` is the one to use
+    /// with it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub colour_matrix: Option<ColourMatrix>,
+}
+
+/// The colour matrix fitted beside the gain (see the module's text).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ColourMatrix {
+    /// C = M⁻¹, rows R, G, B: linear sRGB = C · camera RGB, applied to
+    /// both cameras' radiance.
+    pub camera_to_srgb: [[f64; 3]; 3],
+    /// The per-channel gain alone, before the matrix's correction of it.
+    pub gain_alone: [f64; 3],
+    /// Patches in the fit (every channel usable).
+    pub patches_used: usize,
+    /// RMS of C-corrected estimates against the known reflectances over
+    /// those patches, before and after the matrix, reflectance units.
+    pub rms_before: f64,
+    pub rms_after: f64,
 }
 
 /// Why a channel of a patch row is not used (None: it is).
@@ -278,7 +335,161 @@ pub fn fit(
         spread,
         patches_used: used,
         patches,
+        colour_matrix: None,
     })
+}
+
+/// `fit` and then the colour matrix over the patches whose every channel
+/// was usable; `gain` becomes the one to use with the matrix.
+pub fn fit_with_colour_matrix(
+    rows: &[PatchRow],
+    capture: String,
+    target: Target,
+    light_colour_camera: [f64; 3],
+) -> Result<GainFile, RadiometryError> {
+    use glam::{DMat3, DVec3};
+    if !matches!(target, Target::Colorchecker) {
+        return Err(RadiometryError::MatrixFit(
+            "needs the ColorChecker: a grey card has one colour, and a matrix needs several".into(),
+        ));
+    }
+    let mut file = fit(rows, capture, target)?;
+    // (known, estimate with the gain divided out) of every usable patch.
+    let pairs: Vec<([f64; 3], [f64; 3])> = file
+        .patches
+        .iter()
+        .filter(|p| p.ratio.iter().all(Option::is_some))
+        .filter_map(|p| Some((p.known, p.estimate?)))
+        .map(|(k, e)| (k, [0, 1, 2].map(|c| e[c] / file.gain[c])))
+        .collect();
+    if pairs.len() < MIN_MATRIX_PATCHES {
+        return Err(RadiometryError::MatrixFit(format!(
+            "{} patches have every channel usable, {MIN_MATRIX_PATCHES} needed",
+            pairs.len()
+        )));
+    }
+    let b = least_squares_matrix(&pairs)?;
+    let e_cam = DVec3::from(light_colour_camera);
+    if !(e_cam.min_element() > 0.0 && e_cam.is_finite()) {
+        return Err(RadiometryError::MatrixFit(format!(
+            "the light on the target has no colour to fit under: irradiance {e_cam}"
+        )));
+    }
+    let e_cam = e_cam / e_cam.element_sum() * 3.0;
+    // The fixed point: start from grey light.
+    let mut m = row_normalised(b)?;
+    for _ in 0..50 {
+        let e = m.inverse() * e_cam;
+        if e.min_element() <= 0.0 {
+            return Err(RadiometryError::MatrixFit(format!(
+                "the light's colour {e_cam} comes out as {e} in sRGB: not a light"
+            )));
+        }
+        let next = row_normalised(b * DMat3::from_diagonal(e.recip()))?;
+        let moved = (next - m)
+            .abs()
+            .to_cols_array()
+            .iter()
+            .fold(0f64, |a, v| a.max(*v));
+        m = next;
+        if moved < 1e-12 {
+            break;
+        }
+    }
+    if m.determinant().abs() < 1e-6 {
+        return Err(RadiometryError::MatrixFit(
+            "the fitted mixing is singular".into(),
+        ));
+    }
+    let c = m.inverse();
+    let e = c * e_cam;
+    let v = b * DMat3::from_diagonal(e.recip()) * DVec3::ONE;
+    let u = v * e_cam;
+    // What the frame loop makes of a patch: the observation divided by the
+    // corrected gain and both cameras mixed by C, then divided.
+    let corrected = |est: [f64; 3]| {
+        let observed = DVec3::from(est) * e_cam / u;
+        ((c * observed) / (c * e_cam)).to_array()
+    };
+    let rms = |f: &dyn Fn([f64; 3]) -> [f64; 3]| {
+        let sum: f64 = pairs
+            .iter()
+            .map(|(k, e)| {
+                let g = f(*e);
+                (0..3).map(|i| (g[i] - k[i]).powi(2)).sum::<f64>()
+            })
+            .sum();
+        (sum / (3 * pairs.len()) as f64).sqrt()
+    };
+    let gain_alone = file.gain;
+    file.gain = [0, 1, 2].map(|i| gain_alone[i] * u[i]);
+    file.format = FORMAT_WITH_MATRIX.to_owned();
+    file.method.push_str("; then a 3×3 colour matrix shared by both cameras, least squares over the patches with every channel usable (docs in eval::radiometry)");
+    let rows = c.transpose().to_cols_array_2d();
+    file.colour_matrix = Some(ColourMatrix {
+        camera_to_srgb: rows,
+        gain_alone,
+        patches_used: pairs.len(),
+        rms_before: rms(&|e| e),
+        rms_after: rms(&corrected),
+    });
+    Ok(file)
+}
+
+/// `a` with its rows scaled to sum to 1 (a white-balanced camera).
+fn row_normalised(a: glam::DMat3) -> Result<glam::DMat3, RadiometryError> {
+    let sums = a * glam::DVec3::ONE;
+    if sums.min_element() <= 0.0 {
+        return Err(RadiometryError::MatrixFit(format!(
+            "the fit maps grey to {sums}: not a camera's colour response"
+        )));
+    }
+    Ok(glam::DMat3::from_diagonal(sums.recip()) * a)
+}
+
+/// B minimising Σ ‖estimate − B · known‖² (each row its own 3×3 normal
+/// equations), refused where the known colours do not span RGB.
+fn least_squares_matrix(pairs: &[([f64; 3], [f64; 3])]) -> Result<glam::DMat3, RadiometryError> {
+    use glam::{DMat3, DVec3};
+    let mut ktk = DMat3::ZERO;
+    let mut kty = DMat3::ZERO; // column r: Σ k · estimate_r
+    for (k, e) in pairs {
+        let k = DVec3::from(*k);
+        ktk += DMat3::from_cols(k * k.x, k * k.y, k * k.z);
+        kty += DMat3::from_cols(k * e[0], k * e[1], k * e[2]);
+    }
+    let (lo, hi) = symmetric_eigen_bounds(&ktk);
+    if !(lo > MIN_MATRIX_CONDITION * hi) {
+        return Err(RadiometryError::MatrixFit(format!(
+            "the patches' colours do not span RGB (condition {:.1e}, {MIN_MATRIX_CONDITION:.0e} needed)",
+            lo / hi
+        )));
+    }
+    // Rows of B are the solutions; B's rows = (ktk⁻¹ · kty)ᵀ's rows.
+    Ok((ktk.inverse() * kty).transpose())
+}
+
+/// The smallest and largest eigenvalue of a symmetric positive
+/// semi-definite 3×3 matrix (its characteristic cubic, in closed form).
+fn symmetric_eigen_bounds(a: &glam::DMat3) -> (f64, f64) {
+    let m = a.to_cols_array_2d();
+    let p1 = m[0][1].powi(2) + m[0][2].powi(2) + m[1][2].powi(2);
+    let q = (m[0][0] + m[1][1] + m[2][2]) / 3.0;
+    if p1 == 0.0 {
+        let d = [m[0][0], m[1][1], m[2][2]];
+        return (
+            d.iter().copied().fold(f64::INFINITY, f64::min),
+            d.iter().copied().fold(0.0, f64::max),
+        );
+    }
+    let p2 = (m[0][0] - q).powi(2) + (m[1][1] - q).powi(2) + (m[2][2] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    let b = (*a - glam::DMat3::from_diagonal(glam::DVec3::splat(q))) * (1.0 / p);
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let largest = q + 2.0 * p * phi.cos();
+    let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    (smallest, largest)
 }
 
 impl GainFile {
@@ -292,11 +503,44 @@ impl GainFile {
             path: path.to_owned(),
             source,
         })?;
-        if file.format != FORMAT {
-            return Err(RadiometryError::Format {
-                path: path.to_owned(),
-                found: file.format,
-            });
+        match (file.format.as_str(), &file.colour_matrix) {
+            (FORMAT, None) | (FORMAT_WITH_MATRIX, Some(_)) => {}
+            (FORMAT, Some(_)) => {
+                return Err(RadiometryError::MatrixFormat {
+                    path: path.to_owned(),
+                    format: file.format,
+                    says: "has no colour matrix, but the file has one (a colour matrix is `rhocap-gain/2`)",
+                });
+            }
+            (FORMAT_WITH_MATRIX, None) => {
+                return Err(RadiometryError::MatrixFormat {
+                    path: path.to_owned(),
+                    format: file.format,
+                    says: "needs a colour_matrix, and the file has none",
+                });
+            }
+            _ => {
+                return Err(RadiometryError::Format {
+                    path: path.to_owned(),
+                    found: file.format,
+                });
+            }
+        }
+        if let Some(m) = &file.colour_matrix {
+            let c = glam::DMat3::from_cols_array_2d(&m.camera_to_srgb).transpose();
+            let why = if !m.camera_to_srgb.iter().flatten().all(|v| v.is_finite()) {
+                Some("every entry must be a finite number".to_owned())
+            } else if c.determinant().abs() < 1e-6 {
+                Some(format!("singular (determinant {:.2e})", c.determinant()))
+            } else {
+                None
+            };
+            if let Some(why) = why {
+                return Err(RadiometryError::Matrix {
+                    path: path.to_owned(),
+                    why,
+                });
+            }
         }
         for (channel, &value) in file.gain.iter().enumerate() {
             if !(value > 0.0 && value.is_finite()) {
@@ -366,6 +610,145 @@ mod tests {
         assert!(f.patches[7].left_out[0].contains("clamp"));
         assert!(f.patches[0].residual[0].unwrap().abs() < 1e-9);
         assert_eq!(f.patches[7].residual[0], None);
+    }
+
+    /// The chart as a rig of two cameras whose colours are `m` · sRGB
+    /// (rows summing to 1) and whose observation gain is `g` estimates it
+    /// under light of sRGB colour `e`: π·observation / irradiance, both as
+    /// the cameras see them.
+    fn lit_chart(m: glam::DMat3, g: [f64; 3], e: glam::DVec3) -> Vec<PatchRow> {
+        colorchecker()
+            .into_iter()
+            .map(|(name, known)| {
+                let observed = m * (e * glam::DVec3::from(known)) * glam::DVec3::from(g);
+                let rho = observed / (m * e);
+                row(&name, known, Some(rho.to_array()))
+            })
+            .collect()
+    }
+
+    fn mixed_chart(m: glam::DMat3, g: [f64; 3]) -> Vec<PatchRow> {
+        lit_chart(m, g, glam::DVec3::ONE)
+    }
+
+    const MIXING: [[f64; 3]; 3] = [[0.80, 0.15, 0.05], [0.10, 0.80, 0.10], [0.05, 0.15, 0.80]];
+
+    #[test]
+    fn the_colour_matrix_undoes_a_mixing_both_cameras_share() {
+        let m = glam::DMat3::from_cols_array_2d(&MIXING).transpose();
+        let g = [1.3, 1.25, 1.1];
+        let f = fit_with_colour_matrix(
+            &mixed_chart(m, g),
+            "c".into(),
+            Target::Colorchecker,
+            [1.0; 3],
+        )
+        .unwrap();
+        assert_eq!(f.format, FORMAT_WITH_MATRIX);
+        let cm = f.colour_matrix.as_ref().unwrap();
+        let c = glam::DMat3::from_cols_array_2d(&cm.camera_to_srgb).transpose();
+        // C is M⁻¹, the gain the rig's, whatever the median made of them.
+        assert!((c * m).abs_diff_eq(glam::DMat3::IDENTITY, 1e-9), "{c}");
+        for ch in 0..3 {
+            assert!((f.gain[ch] - g[ch]).abs() < 1e-9, "{:?}", f.gain);
+        }
+        assert!(cm.rms_after < 1e-9 && cm.rms_before > 0.01, "{cm:?}");
+        // The chart's black, white (clamped at 1.3) and cyan's dark red are out.
+        assert!((MIN_MATRIX_PATCHES..24).contains(&cm.patches_used));
+        // And the file reads back as it was written (to the last digit
+        // or so: serde_json's parse is not exact).
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("g.json");
+        f.write(&path).unwrap();
+        let back = GainFile::read(&path).unwrap();
+        let back_c = back.colour_matrix.unwrap().camera_to_srgb;
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * a.abs().max(1.0);
+        assert!(
+            back_c
+                .iter()
+                .flatten()
+                .zip(cm.camera_to_srgb.iter().flatten())
+                .all(|(a, b)| close(*a, *b))
+        );
+        assert!(back.gain.iter().zip(&f.gain).all(|(a, b)| close(*a, *b)));
+        // Under warm light (as the light camera sees it) the same rig gives
+        // the same matrix and gain: the light's colour is not the camera's.
+        let warm = glam::DVec3::new(1.4, 1.0, 0.6);
+        let f = fit_with_colour_matrix(
+            &lit_chart(m, g, warm),
+            "c".into(),
+            Target::Colorchecker,
+            (m * warm * 7.0).to_array(),
+        )
+        .unwrap();
+        let cm = f.colour_matrix.unwrap();
+        let c = glam::DMat3::from_cols_array_2d(&cm.camera_to_srgb).transpose();
+        assert!((c * m).abs_diff_eq(glam::DMat3::IDENTITY, 1e-6), "{c}");
+        assert!(
+            (0..3).all(|ch| (f.gain[ch] - g[ch]).abs() < 1e-6),
+            "{:?}",
+            f.gain
+        );
+        assert!(cm.rms_after < 1e-6, "{cm:?}");
+    }
+
+    #[test]
+    fn a_colour_matrix_is_refused_where_the_patches_cannot_give_one() {
+        let grey = fit_with_colour_matrix(
+            &[row("n", [0.2; 3], Some([0.26; 3]))],
+            "c".into(),
+            Target::Grey { reflectance: 0.2 },
+            [1.0; 3],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(grey.contains("needs the ColorChecker"), "{grey}");
+        // Only the neutrals: their colours do not span RGB.
+        let neutrals: Vec<PatchRow> = mixed_chart(glam::DMat3::IDENTITY, [1.0; 3])
+            .into_iter()
+            .filter(|r| r.name.contains("neutral") || r.name.contains("white"))
+            .chain((0..3).map(|i| row(&format!("grey{i}"), [0.3; 3], Some([0.3; 3]))))
+            .collect();
+        let e = fit_with_colour_matrix(&neutrals, "c".into(), Target::Colorchecker, [1.0; 3])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("do not span RGB"), "{e}");
+        let few = fit_with_colour_matrix(
+            &mixed_chart(glam::DMat3::IDENTITY, [1.0; 3])[..5],
+            "c".into(),
+            Target::Colorchecker,
+            [1.0; 3],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(few.contains("6 needed"), "{few}");
+    }
+
+    #[test]
+    fn a_gain_file_s_format_and_its_matrix_must_agree() {
+        let m = glam::DMat3::from_cols_array_2d(&MIXING).transpose();
+        let f = fit_with_colour_matrix(
+            &mixed_chart(m, [1.0; 3]),
+            "c".into(),
+            Target::Colorchecker,
+            [1.0; 3],
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let check = |edit: &dyn Fn(&mut GainFile), says: &str| {
+            let mut g = f.clone();
+            edit(&mut g);
+            let path = dir.path().join("g.json");
+            g.write(&path).unwrap();
+            let e = GainFile::read(&path).unwrap_err().to_string();
+            assert!(e.contains("g.json") && e.contains(says), "{e}");
+        };
+        check(&|g| g.format = FORMAT.into(), "has no colour matrix");
+        check(&|g| g.colour_matrix = None, "needs a colour_matrix");
+        check(
+            &|g| g.colour_matrix.as_mut().unwrap().camera_to_srgb = [[1.0; 3]; 3],
+            "singular",
+        );
     }
 
     #[test]

@@ -100,9 +100,13 @@ pub struct Radiometry {
     /// The gain divided out, per channel (R, G, B).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gain: Option<[f64; 3]>,
-    /// The `rhocap-gain/1` file it came from.
+    /// The `rhocap-gain` file it came from.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gain_file: Option<String>,
+    /// The colour matrix applied to both cameras (rows R, G, B; linear
+    /// sRGB = this · camera RGB), where the file has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_to_srgb: Option<[[f64; 3]; 3]>,
 }
 
 /// The report's warning when no gain was applied.
@@ -116,6 +120,7 @@ impl Radiometry {
                 rho: RhoScale::Absolute,
                 gain: Some(g.gain),
                 gain_file: Some(g.file.clone()),
+                camera_to_srgb: g.camera_to_srgb,
             },
             None => Self::default(),
         }

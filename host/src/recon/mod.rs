@@ -111,19 +111,46 @@ pub struct Settings {
 pub struct ObservationGain {
     /// Per channel (R, G, B): positive and finite.
     pub gain: [f64; 3],
-    /// Where it came from (a `rhocap-gain/1` file), for the report.
+    /// Linear sRGB = this · camera RGB (rows R, G, B), for both cameras'
+    /// radiance: the colour matrix of a `rhocap-gain/2` file
+    /// (`eval::radiometry`). `None`: the cameras' own colours.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_to_srgb: Option<[[f64; 3]; 3]>,
+    /// Where it came from (a `rhocap-gain` file), for the report.
     pub file: String,
 }
 
 impl ObservationGain {
-    /// Divides `observation`'s radiance by the gain, per channel: what the
-    /// observation camera would have read had it matched the light camera.
+    /// Divides `observation`'s radiance by the gain, per channel (what the
+    /// observation camera would have read had it matched the light
+    /// camera), then applies the colour matrix.
     pub fn apply(&self, observation: &mut RgbImage) {
         let inverse = self.gain.map(|g| (1.0 / g) as f32);
         for p in &mut observation.pixels {
             for c in 0..3 {
                 p[c] *= inverse[c];
             }
+        }
+        self.apply_colour_matrix(observation);
+    }
+
+    /// The colour matrix on the light camera's map (nothing without one).
+    pub fn apply_to_environment(&self, environment: &mut std::sync::Arc<RgbImage>) {
+        if self.camera_to_srgb.is_some() {
+            self.apply_colour_matrix(std::sync::Arc::make_mut(environment));
+        }
+    }
+
+    fn apply_colour_matrix(&self, image: &mut RgbImage) {
+        let Some(m) = self.camera_to_srgb else {
+            return;
+        };
+        let m = m.map(|row| row.map(|v| v as f32));
+        for p in &mut image.pixels {
+            let v = *p;
+            // A mixing can take a dark channel below 0 (noise, or a colour
+            // outside sRGB): radiance is not negative.
+            *p = m.map(|row| (row[0] * v[0] + row[1] * v[1] + row[2] * v[2]).max(0.0));
         }
     }
 }

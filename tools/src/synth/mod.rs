@@ -81,6 +81,12 @@ pub struct SynthOptions {
     /// matched films them. 1: matched.
     #[serde(default = "one")]
     pub observation_gain: f64,
+    /// Both cameras see colour through this mixing of linear sRGB (rows R,
+    /// G, B: camera RGB = M · sRGB), as two cameras of one model would:
+    /// applied to the observation images (before the gain) and to the
+    /// environment maps written. `None`: the cameras see linear sRGB.
+    #[serde(default)]
+    pub camera_colour_matrix: Option<[[f64; 3]; 3]>,
 }
 
 fn three() -> u32 {
@@ -114,6 +120,7 @@ impl SynthOptions {
             offset_m: [0.0; 3],
             markers: false,
             observation_gain: 1.0,
+            camera_colour_matrix: None,
         }
     }
 
@@ -132,6 +139,14 @@ pub struct SynthSummary {
     pub frames: u32,
     pub covered_texels: usize,
     pub seconds: f64,
+}
+
+/// A camera's colour mixing `m` (rows R, G, B) applied to every pixel.
+fn mix_colours(image: &mut RgbImage, m: &[[f64; 3]; 3]) {
+    for p in &mut image.pixels {
+        let v = p.map(f64::from);
+        *p = m.map(|row| (row[0] * v[0] + row[1] * v[1] + row[2] * v[2]) as f32);
+    }
 }
 
 /// Camera position at sequence time `t` ∈ [0, 1): an orbit whose elevation
@@ -294,10 +309,14 @@ pub fn synthesize(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, Synth
     let mut rng = rand::rngs::SmallRng::seed_from_u64(opts.seed);
     for i in 0..opts.frames {
         let frame = scene.render_frame(opts, &camera, i, &mut rng);
+        let mut environment = frame.environment.image.as_ref().clone();
+        if let Some(m) = &opts.camera_colour_matrix {
+            mix_colours(&mut environment, m);
+        }
         writer.add_frame(
             i as f64 * opts.seconds_per_frame,
             &frame.image,
-            Some(&frame.environment.image),
+            Some(&environment),
             &frame.written_pose,
         )?;
     }
@@ -464,6 +483,9 @@ impl Scene {
             markers,
         };
         let mut image = render::render(&inputs, &pose);
+        if let Some(m) = &opts.camera_colour_matrix {
+            mix_colours(&mut image, m);
+        }
         if opts.observation_gain != 1.0 {
             let g = opts.observation_gain as f32;
             for p in &mut image.pixels {
