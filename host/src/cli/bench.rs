@@ -106,6 +106,11 @@ struct SetupRow {
     transfer_ms: f64,
     /// The bounces' texel-to-texel links (their grid is at most 32 wide).
     links_ms: f64,
+    /// One frame's environment irradiance over every traced texel:
+    /// direction by direction over the masks' bits, and by runs.
+    frame_bits_ms: f64,
+    frame_runs_ms: f64,
+    runs_per_texel: f64,
 }
 
 fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
@@ -118,6 +123,8 @@ fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
     let t1 = Instant::now();
     let transfer = Transfer::trace(&geometry, &caster, grid);
     let transfer_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let (frame_bits_ms, frame_runs_ms) = frame_irradiance_ms(&transfer);
+    let runs_per_texel = transfer.mean_runs();
     drop(transfer);
     // The grid the CPU backend gives the bounces (`prepare_model`).
     let t2 = Instant::now();
@@ -131,7 +138,39 @@ fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
         scene_ms,
         transfer_ms,
         links_ms,
+        frame_bits_ms,
+        frame_runs_ms,
+        runs_per_texel,
     }
+}
+
+/// One frame's environment irradiance at every traced texel, both ways
+/// (the sky with a sun), in ms; the sums are checked to agree.
+fn frame_irradiance_ms(transfer: &crate::lighting::transfer::Transfer) -> (f64, f64) {
+    use rayon::prelude::*;
+    let env = procedural_sky(transfer.width, 0.3);
+    let t0 = Instant::now();
+    let light = transfer.grid_light(&transfer.grid_radiance(&env));
+    let rows = 0..transfer.texels().len();
+    let runs: Vec<[f64; 3]> = rows
+        .clone()
+        .into_par_iter()
+        .map(|r| transfer.texel_irradiance(r, &light))
+        .collect();
+    let runs_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    let light = transfer.grid_light(&transfer.grid_radiance(&env));
+    let bits: Vec<[f64; 3]> = rows
+        .into_par_iter()
+        .map(|r| transfer.texel_irradiance_by_bits(r, &light.weights))
+        .collect();
+    let bits_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let agree = runs
+        .iter()
+        .zip(&bits)
+        .all(|(a, b)| (0..3).all(|c| (a[c] - b[c]).abs() <= 1e-9 * b[c].abs().max(1.0)));
+    assert!(agree, "the runs' irradiance differs from the bits'");
+    (bits_ms, runs_ms)
 }
 
 /// How the accurate rungs' precomputation grows on the CPU, one dimension
@@ -167,8 +206,17 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
     );
     let _ = writeln!(
         out,
-        "{:<10} {:>9} {:>13} {:>5} {:>14} {:>12} {:>10}",
-        "varied", "triangles", "layout texels", "grid", "atlas+BVH ms", "transfer ms", "links ms"
+        "{:<10} {:>9} {:>13} {:>5} {:>14} {:>12} {:>10} {:>12} {:>12} {:>10}",
+        "varied",
+        "triangles",
+        "layout texels",
+        "grid",
+        "atlas+BVH ms",
+        "transfer ms",
+        "links ms",
+        "E bits ms",
+        "E runs ms",
+        "runs/texel"
     );
     let mut rows = Vec::new();
     for &(what, triangles, atlas, grid) in sizes {
@@ -176,8 +224,16 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
         let r = setup_row(triangles, atlas, grid);
         let _ = writeln!(
             out,
-            "{what:<10} {:>9} {:>13} {:>5} {:>14.0} {:>12.0} {:>10.0}",
-            r.triangles, r.layout_texels, r.grid, r.scene_ms, r.transfer_ms, r.links_ms
+            "{what:<10} {:>9} {:>13} {:>5} {:>14.0} {:>12.0} {:>10.0} {:>12.1} {:>12.1} {:>10.1}",
+            r.triangles,
+            r.layout_texels,
+            r.grid,
+            r.scene_ms,
+            r.transfer_ms,
+            r.links_ms,
+            r.frame_bits_ms,
+            r.frame_runs_ms,
+            r.runs_per_texel
         );
         rows.push(r);
     }

@@ -9,6 +9,14 @@
 //! map the capture contains, with no light model in between, so the
 //! reconstruction's lights-and-shadow-maps approximation is measured
 //! honestly against it.
+//!
+//! The per-frame sum is made short by two rewrites, both exact: cos =
+//! n·d, so E_c = n · Σ_visible d·w_c (one 3-vector sum per channel); and
+//! a texel's visible directions, in the grid's row-major order, are a few
+//! runs (each latitude row crosses the visible region in one or two), so
+//! with the frame's running sums P_k = Σ_{j<k} d_j·w_j ([`GridLight`])
+//! the sum is Σ over runs of P_end − P_start: tens of runs a texel
+//! instead of a thousand directions.
 
 use crate::image::RgbImage;
 use crate::scene::{GeometryAtlas, RayCaster};
@@ -30,6 +38,48 @@ pub struct Transfer {
     normals: Vec<DVec3>,
     /// Per atlas texel: its row in `texels`, u32::MAX where not traced.
     rows: Vec<u32>,
+    /// Per traced texel: its runs' start in `runs`, and one past the last
+    /// texel's end.
+    run_offsets: Vec<u32>,
+    /// Runs of visible directions, [start, end) in grid order.
+    runs: Vec<(u16, u16)>,
+}
+
+/// A frame's radiance × solid angle per grid direction, with the running
+/// sums the texels' runs are summed from.
+#[derive(Clone, Debug)]
+pub struct GridLight {
+    /// Per direction, per channel (what [`Transfer::weights`] gives).
+    pub weights: Vec<[f64; 3]>,
+    /// prefix[k][3c + a] = Σ_{j<k} d_j[a] · w_j[c]; one more than directions.
+    prefix: Vec<[f64; 9]>,
+}
+
+/// The runs of set bits of `mask` (bits past `directions` are never set).
+fn runs_of(mask: &[u64], out: &mut Vec<(u16, u16)>) {
+    let mut start: Option<usize> = None;
+    for (w, &word) in mask.iter().enumerate() {
+        // Whole words of one value are the common case: skip them.
+        match (word, start) {
+            (0, None) => continue,
+            (u64::MAX, Some(_)) => continue,
+            _ => {}
+        }
+        for b in 0..64 {
+            let k = w * 64 + b;
+            match (word >> b & 1 == 1, start) {
+                (true, None) => start = Some(k),
+                (false, Some(s)) => {
+                    out.push((s as u16, k as u16));
+                    start = None;
+                }
+                _ => {}
+            }
+        }
+    }
+    if let Some(s) = start {
+        out.push((s as u16, (mask.len() * 64) as u16));
+    }
 }
 
 impl Transfer {
@@ -105,6 +155,27 @@ impl Transfer {
         if stop.load(Ordering::Relaxed) {
             return None;
         }
+        // Run ends are u16: a grid of more directions is not traced.
+        assert!(
+            words * 64 <= usize::from(u16::MAX),
+            "a direction grid of {} is too fine",
+            directions.len()
+        );
+        let per_texel: Vec<Vec<(u16, u16)>> = masks
+            .par_chunks(words.max(1))
+            .map(|m| {
+                let mut r = Vec::new();
+                runs_of(m, &mut r);
+                r
+            })
+            .collect();
+        let mut run_offsets = Vec::with_capacity(per_texel.len() + 1);
+        let mut runs = Vec::new();
+        for r in per_texel {
+            run_offsets.push(runs.len() as u32);
+            runs.extend(r);
+        }
+        run_offsets.push(runs.len() as u32);
         Some(Self {
             width,
             height,
@@ -115,6 +186,8 @@ impl Transfer {
             normals: geo.iter().map(|t| t.normal).collect(),
             texels,
             rows,
+            run_offsets,
+            runs,
         })
     }
 
@@ -154,6 +227,29 @@ impl Transfer {
             .collect()
     }
 
+    /// The frame's [`GridLight`] for a grid radiance (see [`Self::weights`]).
+    pub fn grid_light(&self, grid: &RgbImage) -> GridLight {
+        let weights = self.weights(grid);
+        let mut prefix = Vec::with_capacity(weights.len() + 1);
+        let mut sum = [0.0; 9];
+        prefix.push(sum);
+        for (w, d) in weights.iter().zip(&self.directions) {
+            for c in 0..3 {
+                sum[3 * c] += d.x * w[c];
+                sum[3 * c + 1] += d.y * w[c];
+                sum[3 * c + 2] += d.z * w[c];
+            }
+            prefix.push(sum);
+        }
+        GridLight { weights, prefix }
+    }
+
+    /// Runs of visible directions per traced texel, on average (the
+    /// per-frame sum's length).
+    pub fn mean_runs(&self) -> f64 {
+        self.runs.len() as f64 / self.texels.len().max(1) as f64
+    }
+
     /// The row of atlas texel `index` (None: not traced).
     pub fn row(&self, index: usize) -> Option<usize> {
         self.rows
@@ -162,8 +258,24 @@ impl Transfer {
             .map(|&r| r as usize)
     }
 
-    /// Exact irradiance of traced row `row` for grid `weights`.
-    pub fn texel_irradiance(&self, row: usize, weights: &[[f64; 3]]) -> [f64; 3] {
+    /// Exact irradiance of traced row `row` for a frame's light: the sum
+    /// over the texel's runs (see the module's text).
+    pub fn texel_irradiance(&self, row: usize, light: &GridLight) -> [f64; 3] {
+        let runs = &self.runs[self.run_offsets[row] as usize..self.run_offsets[row + 1] as usize];
+        let mut v = [0.0; 9];
+        for &(start, end) in runs {
+            let (a, b) = (&light.prefix[start as usize], &light.prefix[end as usize]);
+            for i in 0..9 {
+                v[i] += b[i] - a[i];
+            }
+        }
+        let n = self.normals[row];
+        [0, 1, 2].map(|c| n.x * v[3 * c] + n.y * v[3 * c + 1] + n.z * v[3 * c + 2])
+    }
+
+    /// The same sum direction by direction over the mask's bits: the
+    /// reference the runs are tested and timed against.
+    pub fn texel_irradiance_by_bits(&self, row: usize, weights: &[[f64; 3]]) -> [f64; 3] {
         let mask = &self.masks[row * self.words_per_texel..(row + 1) * self.words_per_texel];
         let n = self.normals[row];
         let mut e = [0.0; 3];
@@ -256,16 +368,45 @@ impl Transfer {
         for b in exclude {
             env.pixels[b.index] = [0.0; 3];
         }
-        let weights = self.weights(&env);
+        let light = self.grid_light(&env);
         let per: Vec<[f64; 3]> = (0..self.texels.len())
             .into_par_iter()
-            .map(|i| self.texel_irradiance(i, &weights))
+            .map(|i| self.texel_irradiance(i, &light))
             .collect();
         let mut out = vec![[0.0; 3]; atlas_texels];
         for (i, &t) in self.texels.iter().enumerate() {
             out[t as usize] = per[i];
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check(bits: &[usize], words: usize, expect: &[(u16, u16)]) {
+        let mut mask = vec![0u64; words];
+        for &k in bits {
+            mask[k / 64] |= 1 << (k % 64);
+        }
+        let mut runs = Vec::new();
+        runs_of(&mask, &mut runs);
+        assert_eq!(runs, expect, "{bits:?}");
+    }
+
+    #[test]
+    fn runs_cover_the_set_bits_across_words_and_to_the_end() {
+        check(&[], 2, &[]);
+        check(&[0], 1, &[(0, 1)]);
+        check(&[3, 4, 5, 9], 1, &[(3, 6), (9, 10)]);
+        // Across a word boundary, and a whole word inside a run.
+        let long: Vec<usize> = (60..140).collect();
+        check(&long, 3, &[(60, 140)]);
+        // To the last bit of the last word.
+        check(&[126, 127], 2, &[(126, 128)]);
+        let all: Vec<usize> = (0..128).collect();
+        check(&all, 2, &[(0, 128)]);
     }
 }
 

@@ -305,7 +305,7 @@ impl SceneProbe {
     /// What every rung and the exact light need of `env`, once per analysis.
     fn light(&self, env: &Environment, settings: &Settings, albedo: f64, rungs: &[Rung]) -> Lit {
         let tr = &self.transfer;
-        let weights = tr.weights(&tr.grid_radiance(env));
+        let weights = tr.grid_light(&tr.grid_radiance(env));
         let n_atlas = self.atlas.texels.len();
         // Exact direct light at every probe texel, then three bounces.
         let mut direct = vec![[0.0; 3]; n_atlas];
@@ -346,7 +346,7 @@ impl SceneProbe {
                 )
             });
         let sun = split_sun(env);
-        let max_e: f64 = weights.iter().map(|w| luminance(*w)).sum();
+        let max_e: f64 = weights.weights.iter().map(|w| luminance(*w)).sum();
         Lit {
             sh: Sh9::project(env),
             sun_sky: sun.as_ref().map(|s| Sh9::project(&s.sky)),
@@ -354,7 +354,7 @@ impl SceneProbe {
             lights,
             maps,
             floor: max_e * settings.reflectance.min_irradiance_fraction,
-            weights,
+            weights: weights.weights,
             direct,
             one,
             two,

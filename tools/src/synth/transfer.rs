@@ -97,6 +97,37 @@ mod tests {
     }
 
     #[test]
+    fn the_runs_sum_to_the_direction_by_direction_irradiance() {
+        let pillars = scenes::concave_pillars();
+        let caster = RayCaster::new(&pillars.mesh);
+        let atlas = GeometryAtlas::build(&pillars.mesh, 48, 48);
+        let tr = Transfer::trace(&atlas, &caster, 64);
+        // A sky with a sun and colour that varies by direction.
+        let env = RgbImage::from_fn(64, 32, |c, r| {
+            let sun = if (c, r) == (40, 9) { 5e4 } else { 0.0 };
+            [
+                0.5 + c as f32 * 0.02 + sun,
+                1.0 + r as f32 * 0.05,
+                2.0 - c as f32 * 0.01,
+            ]
+        });
+        let light = tr.grid_light(&env);
+        let mut worst = 0f64;
+        for row in 0..tr.texels().len() {
+            let (runs, bits) = (
+                tr.texel_irradiance(row, &light),
+                tr.texel_irradiance_by_bits(row, &light.weights),
+            );
+            for c in 0..3 {
+                worst = worst.max((runs[c] - bits[c]).abs() / bits[c].max(1e-3));
+            }
+        }
+        assert!(worst < 1e-9, "worst relative difference {worst}");
+        // The pillars shadow the plate: more than the hemisphere's rows.
+        assert!(tr.mean_runs() > 10.0, "{} runs a texel", tr.mean_runs());
+    }
+
+    #[test]
     fn a_convex_object_sees_none_of_itself_and_pillars_see_the_plate() {
         let sphere = scenes::convex_sphere(24);
         let caster = RayCaster::new(&sphere.mesh);

@@ -67,7 +67,7 @@ enum FrameLight {
         shadows: Visibility,
     },
     Environment {
-        weights: Vec<[f64; 3]>,
+        weights: crate::lighting::transfer::GridLight,
     },
 }
 
@@ -208,9 +208,9 @@ impl CpuReconstruction {
             },
             LightingModel::Environment => {
                 let tr = self.transfer.as_ref().expect("prepared");
-                let weights = tr.weights(&tr.grid_radiance(env));
+                let weights = tr.grid_light(&tr.grid_radiance(env));
                 let mut max = [0.0; 3];
-                for w in &weights {
+                for w in &weights.weights {
                     for c in 0..3 {
                         max[c] += w[c];
                     }
