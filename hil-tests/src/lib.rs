@@ -2,6 +2,7 @@
 //! binaries built in this workspace's target folder, and the links between
 //! them (a faulty TCP proxy, a PTY pair standing in for a serial cable).
 
+pub mod fisheye;
 pub mod flood;
 
 use std::path::PathBuf;

@@ -418,9 +418,11 @@ fn stream_auto_exposed(
     extra: &[&str],
 ) -> (String, usize, std::path::PathBuf, std::path::PathBuf) {
     let exposures = EXPOSURES_MICROS.map(|t| t.to_string()).join(",");
-    // 4 fps: the agent reads each frame's exposure before the next frame
-    // replaces it, with 250 ms to spare on a loaded machine.
-    let camera = serve_scene(s, 6, 4, &["--exposures-micros", &exposures]);
+    // 2 fps: the agent reads each frame's exposure before the next frame
+    // replaces it, with 500 ms to spare on a loaded machine (at 4 fps a
+    // loaded run once read the next frame's; the fake camera cannot carry
+    // the exposure in chunk data, as a real one would).
+    let camera = serve_scene(s, 6, 2, &["--exposures-micros", &exposures]);
     let (out, got) = (s.dir.join(name), s.dir.join(format!("{name}.rhorec")));
     let mut host_args = live_args(s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);

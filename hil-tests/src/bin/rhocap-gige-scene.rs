@@ -1,26 +1,48 @@
-//! `rhocap-gige-scene`: a GigE Vision camera on 127.0.0.1 that films a
-//! recording's observation frames — the synthetic scene as a 12-bit
-//! logarithmic colour sensor would deliver it — for the GenICam HIL test.
+//! `rhocap-gige-scene`: a GigE Vision camera on loopback that films a
+//! recording — the synthetic scene as a 12-bit logarithmic colour sensor
+//! would deliver it — for the GenICam HIL tests: the observation camera
+//! (the recording's observation frames), or with `--light` the light
+//! camera (its environment frames, as a fisheye sees them).
 //!
 //! ```text
-//! rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE]
+//! rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S]
+//!                   [--address 127.0.0.1] [--timestamps scene|camera]
+//!                   [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F]
 //!                   [--lost-packet-ratio R] [--exposures-micros T1,T2,…]
 //! ```
 //!
 //! It hosts Aravis's `ArvGvFakeCamera` (GVCP control, GVSP streaming) with
 //! the stock fake XML extended by an `RGB12` pixel format, sets the
-//! sensor's Width, Height and PixelFormat registers to the recording's
-//! observation camera, and installs a fill-pattern callback that writes
-//! frame n of the recording into the n-th buffer the camera sends: each
-//! radiance as its code of the logarithmic response, and the frame's
-//! capture time as the buffer's timestamp, so the frames pair with the
-//! recording's poses and light frames by time (a camera on the scene's
+//! sensor's Width, Height and PixelFormat registers to the camera's frames,
+//! and installs a fill-pattern callback that writes frame n of the take
+//! into the n-th buffer the camera sends: each radiance as its code of the
+//! logarithmic response, and (`--timestamps scene`, the default) the
+//! frame's capture time as the buffer's timestamp, so the frames pair with
+//! the recording's poses and light frames by time (a camera on the scene's
 //! clock, as PTP puts a real one on the rig's). After the last frame it
 //! goes on filming the last one, stamped at the scene's frame spacing
 //! beyond its end, as a camera runs on after a take: a merged agent
 //! stream ends with the recording and never pairs these, and a last frame
 //! lost on the way does not leave the agent waiting for a camera that
-//! fell silent.
+//! fell silent. `--timestamps camera` leaves the fake's own stamp, the
+//! machine's real time when the frame is filled: two instances then share
+//! a clock as two PTP-synchronised cameras of one rig do, whatever the
+//! recording's times.
+//!
+//! With `--light`, the take is the recording's environment frames
+//! (lat-long maps in the world frame) as a light camera films them: one of
+//! that calibration (the JSON `rhocap-agent stream --calibration` reads),
+//! turned by `world_from_camera` (the rig file's axis and angle), its lens
+//! seeing `fov_deg` (`rhocap_hil_tests::fisheye`, the inverse of the
+//! agent's lat-long reparam; pixels beyond the lens's field are black).
+//!
+//! `--address` is the IPv4 address it serves on. Aravis's fake binds only
+//! to an address one of the machine's interfaces has (it looks the
+//! address up with getifaddrs), and loopback has 127.0.0.1 alone although
+//! Linux answers every 127/8 address on it; so for another loopback
+//! address this program answers the fake's getifaddrs with loopback's
+//! entries and that address added (`getifaddrs` below), and two instances
+//! (127.0.0.1 and 127.0.0.2) serve two cameras at once without root.
 //!
 //! Why a program of our own rather than `arv-fake-gv-camera-0.8`: the fill
 //! pattern can only be set in the process that hosts the fake camera.
@@ -51,29 +73,53 @@
 //! `serving`), one when the take is over, and exits when stdin closes.
 
 // The fill pattern has no safe binding in the aravis crate: the callback
-// and its registration go through aravis-sys, confined to this file.
+// and its registration go through aravis-sys, confined to this file; so
+// does the getifaddrs that shows the fake a loopback alias.
 #![allow(unsafe_code)]
 
 use aravis_sys as ffi;
+use glam::{DMat3, DVec3};
 use glib::object::ObjectType as _;
+use rhocap_hil_tests::fisheye::FisheyeView;
+use rhocap_shared::camera::Calibration;
 use rhocap_shared::radiance::LogResponse;
 use rhocap_shared::recording::RecordingDecoder;
 use rhocap_shared::wire::Message;
-use std::ffi::c_void;
+use std::ffi::{c_char, c_int, c_uint, c_void};
 use std::io::Read as _;
-use std::path::PathBuf;
+use std::net::Ipv4Addr;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// PFNC RGB12 (RGB12Packed in GigE Vision 1.x): 3 × 12 bits in 16, 48 bits a pixel.
 const PFNC_RGB12: u32 = 0x0230_001A;
-/// GigE Vision's control port, which the fake binds on 127.0.0.1.
+/// GigE Vision's control port, which the fake binds on its address.
 const GVCP_PORT: u16 = 3956;
+
+/// Whose clock stamps the frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Timestamps {
+    /// The recording's capture times (frames pair with a replay's).
+    Scene,
+    /// The fake's own: the machine's real time at each fill.
+    Camera,
+}
+
+/// `--light`: the light camera, its lens and where it points.
+struct LightCamera {
+    calibration: Calibration,
+    world_from_camera: DMat3,
+    fov_deg: f64,
+}
 
 struct Args {
     recording: PathBuf,
     response: LogResponse,
     fps: f64,
-    serial: String,
+    serial: Option<String>,
+    address: Ipv4Addr,
+    timestamps: Timestamps,
+    light: Option<LightCamera>,
     /// GVSP packets the fake drops on purpose (its `gvsp-lost-ratio`).
     lost_packet_ratio: f64,
     /// Frame n's exposure, µs: the n mod k-th (auto-exposure).
@@ -99,12 +145,51 @@ fn parse_exposures(v: &str) -> Result<Vec<u32>, String> {
         .collect()
 }
 
+/// `X,Y,Z,DEG` as the rig file's `world_from_camera_axis_angle`: a
+/// rotation about an axis of any length but zero.
+fn parse_axis_angle(v: &str) -> Result<DMat3, String> {
+    let bad = || {
+        format!("--world-from-camera-axis-angle {v}: expected X,Y,Z,DEGREES with a nonzero axis")
+    };
+    let n: Vec<f64> = v
+        .split(',')
+        .map(|x| x.trim().parse().ok().filter(|x: &f64| x.is_finite()))
+        .collect::<Option<_>>()
+        .ok_or_else(bad)?;
+    let [x, y, z, degrees] = n[..] else {
+        return Err(bad());
+    };
+    let axis = DVec3::new(x, y, z);
+    if axis.length() == 0.0 {
+        return Err(bad());
+    }
+    Ok(DMat3::from_axis_angle(
+        axis.normalize(),
+        degrees.to_radians(),
+    ))
+}
+
+/// The calibration JSON, as the agent's `read_calibration` reads it.
+fn read_calibration(path: &Path) -> Result<Calibration, String> {
+    let name = path.display();
+    let text = std::fs::read_to_string(path).map_err(|e| format!("--light {name}: {e}"))?;
+    let c: Calibration = serde_json::from_str(&text)
+        .map_err(|e| format!("--light {name}: not a calibration: {e}"))?;
+    c.validate().map_err(|e| format!("--light {name}: {e}"))?;
+    Ok(c)
+}
+
 fn parse_args() -> Result<Args, String> {
-    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial RHOCAP-SCENE] [--lost-packet-ratio R] [--exposures-micros T1,T2,…]";
+    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S] [--address 127.0.0.1] [--timestamps scene|camera] [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F] [--lost-packet-ratio R] [--exposures-micros T1,T2,…]";
     let mut recording = None;
     let mut response = None;
     let mut fps = 10.0;
-    let mut serial = "RHOCAP-SCENE".to_owned();
+    let mut serial = None;
+    let mut address = Ipv4Addr::LOCALHOST;
+    let mut timestamps = Timestamps::Scene;
+    let mut light_calibration = None;
+    let mut world_from_camera = None;
+    let mut fov_deg = None;
     let mut lost_packet_ratio = 0.0;
     let mut exposures_micros = Vec::new();
     let mut args = std::env::args().skip(1);
@@ -137,7 +222,36 @@ fn parse_args() -> Result<Args, String> {
                     .filter(|f: &f64| f.is_finite() && *f > 0.0)
                     .ok_or(format!("--fps {v}: expected frames per second above 0"))?;
             }
-            "--serial" => serial = value("--serial")?,
+            "--serial" => serial = Some(value("--serial")?),
+            "--address" => {
+                let v = value("--address")?;
+                address = v
+                    .parse()
+                    .map_err(|_| format!("--address {v}: expected an IPv4 address"))?;
+            }
+            "--timestamps" => {
+                timestamps = match value("--timestamps")?.as_str() {
+                    "scene" => Timestamps::Scene,
+                    "camera" => Timestamps::Camera,
+                    v => return Err(format!("--timestamps {v}: expected scene or camera")),
+                }
+            }
+            "--light" => light_calibration = Some(PathBuf::from(value("--light")?)),
+            "--world-from-camera-axis-angle" => {
+                world_from_camera =
+                    Some(parse_axis_angle(&value("--world-from-camera-axis-angle")?)?)
+            }
+            "--fov-deg" => {
+                let v = value("--fov-deg")?;
+                fov_deg = Some(
+                    v.parse()
+                        .ok()
+                        .filter(|f: &f64| *f > 0.0 && *f <= 360.0)
+                        .ok_or(format!(
+                            "--fov-deg {v}: the lens's whole field of view, above 0 and at most 360"
+                        ))?,
+                );
+            }
             "--lost-packet-ratio" => {
                 let v = value("--lost-packet-ratio")?;
                 lost_packet_ratio = v
@@ -153,11 +267,32 @@ fn parse_args() -> Result<Args, String> {
             _ => return Err(format!("unexpected argument {a}; {usage}")),
         }
     }
+    let light = match (light_calibration, world_from_camera, fov_deg) {
+        (Some(path), Some(world_from_camera), Some(fov_deg)) => Some(LightCamera {
+            calibration: read_calibration(&path)?,
+            world_from_camera,
+            fov_deg,
+        }),
+        (Some(_), _, _) => {
+            return Err(format!(
+                "--light needs --world-from-camera-axis-angle and --fov-deg (where the light camera points, and its lens); {usage}"
+            ));
+        }
+        (None, None, None) => None,
+        (None, _, _) => {
+            return Err(format!(
+                "--world-from-camera-axis-angle and --fov-deg are the light camera's: give --light too; {usage}"
+            ));
+        }
+    };
     Ok(Args {
         recording: recording.ok_or(usage.to_owned())?,
         response: response.ok_or(format!("--response is required; {usage}"))?,
         fps,
         serial,
+        address,
+        timestamps,
+        light,
         lost_packet_ratio,
         exposures_micros,
     })
@@ -179,24 +314,83 @@ struct Scene {
     width: u32,
     height: u32,
     frames: Vec<Frame>,
+    timestamps: Timestamps,
     /// Time between frames after the take (the scene's spacing).
     period_micros: u64,
     next: AtomicUsize,
     warned: AtomicBool,
 }
 
-/// The recording's observation frames as 12-bit log codes, frame n taken
-/// at `exposures[n mod k]` (at the reference exposure when there are none).
+/// One recorded image the camera films: an observation, or with `--light`
+/// an environment map.
+struct Recorded {
+    frame_index: u32,
+    capture_time_micros: u64,
+    width: u32,
+    height: u32,
+    /// Interleaved RGB radiance.
+    radiance: Vec<f32>,
+}
+
+/// The recorded image in `message` that this camera films, if any.
+fn recorded(message: Message, light: bool) -> Option<Result<Recorded, String>> {
+    let (r, pixels, exposure_scale, mask) = match message {
+        Message::ObservationFrameV1(o) if !light => {
+            if let Err(e) = o.validate() {
+                return Some(Err(format!("frame {}: {e}", o.frame_index)));
+            }
+            let r = (o.frame_index, o.capture_time_micros, o.width, o.height);
+            (r, o.pixels, o.exposure_scale, None)
+        }
+        Message::EnvironmentFrameV1(e) if light => {
+            if let Err(err) = e.validate() {
+                return Some(Err(format!("frame {}: {err}", e.frame_index)));
+            }
+            let r = (e.frame_index, e.capture_time_micros, e.width, e.height);
+            (r, e.pixels, e.exposure_scale, e.valid_mask)
+        }
+        _ => return None,
+    };
+    let (frame_index, capture_time_micros, width, height) = r;
+    let mut radiance = pixels.to_radiance(exposure_scale);
+    // What the recording's light camera did not see films as black.
+    if let Some(mask) = mask {
+        for (i, texel) in radiance.chunks_exact_mut(3).enumerate() {
+            if !rhocap_shared::wire::mask_bit(&mask, i) {
+                texel.fill(0.0);
+            }
+        }
+    }
+    Some(Ok(Recorded {
+        frame_index,
+        capture_time_micros,
+        width,
+        height,
+        radiance,
+    }))
+}
+
+/// The take: the recording's observation frames (or, with `light`, its
+/// environment frames through the lens) as 12-bit log codes, frame n taken
+/// at `exposures[n mod k]` (at the reference exposure when there are
+/// none); and the frames' size.
 fn load(
     path: &PathBuf,
     response: &LogResponse,
     exposures: &[u32],
+    light: Option<&LightCamera>,
 ) -> Result<(u32, u32, Vec<Frame>), String> {
     let name = path.display();
+    let what = if light.is_some() {
+        "environment"
+    } else {
+        "observation"
+    };
     let mut file = std::fs::File::open(path).map_err(|e| format!("{name}: {e}"))?;
     let mut decoder = RecordingDecoder::new(256 << 20);
     let mut frames = Vec::new();
     let mut size = None;
+    let mut view: Option<FisheyeView> = None;
     let mut problem = None;
     let mut buf = vec![0u8; 1 << 16];
     loop {
@@ -207,32 +401,45 @@ fn load(
         decoder
             .push(&buf[..n], |m| {
                 let Ok(env) = m else { return };
-                let Message::ObservationFrameV1(o) = env.message else {
-                    return;
+                let r = match recorded(env.message, light.is_some()) {
+                    None => return,
+                    Some(Err(e)) => {
+                        problem.get_or_insert(format!("{name}: {what} {e}"));
+                        return;
+                    }
+                    Some(Ok(r)) => r,
                 };
-                if let Err(e) = o.validate() {
-                    problem.get_or_insert(format!("{name}: observation {}: {e}", o.frame_index));
-                    return;
-                }
-                if *size.get_or_insert((o.width, o.height)) != (o.width, o.height) {
+                if *size.get_or_insert((r.width, r.height)) != (r.width, r.height) {
                     problem.get_or_insert(format!(
-                        "{name}: observation {} is {}×{}, the first was {:?}",
-                        o.frame_index, o.width, o.height, size
+                        "{name}: {what} frame {} is {}×{}, the first was {:?}",
+                        r.frame_index, r.width, r.height, size
                     ));
                     return;
                 }
+                let radiance = match light {
+                    None => r.radiance,
+                    Some(l) => view
+                        .get_or_insert_with(|| {
+                            FisheyeView::new(
+                                &l.calibration,
+                                l.world_from_camera,
+                                (l.fov_deg / 2.0).to_radians(),
+                                r.width,
+                                r.height,
+                            )
+                        })
+                        .render(&r.radiance),
+                };
                 let exposure_micros =
                     (!exposures.is_empty()).then(|| exposures[frames.len() % exposures.len()]);
                 let k =
                     exposure_micros.map_or(1.0, |t| (t as f64 / REFERENCE_EXPOSURE_MICROS) as f32);
-                let bytes = o
-                    .pixels
-                    .to_radiance(o.exposure_scale)
+                let bytes = radiance
                     .into_iter()
                     .flat_map(|v| response.code_from_radiance(v * k).to_le_bytes())
                     .collect();
                 frames.push(Frame {
-                    capture_time_micros: o.capture_time_micros,
+                    capture_time_micros: r.capture_time_micros,
                     exposure_micros,
                     bytes,
                 });
@@ -242,7 +449,11 @@ fn load(
     if let Some(p) = problem {
         return Err(p);
     }
-    let (width, height) = size.ok_or(format!("{name}: no observation frames"))?;
+    let (width, height) = match (light, size) {
+        (_, None) => return Err(format!("{name}: no {what} frames")),
+        (Some(l), Some(_)) => (l.calibration.width, l.calibration.height),
+        (None, Some(s)) => s,
+    };
     Ok((width, height, frames))
 }
 
@@ -306,10 +517,12 @@ unsafe extern "C" fn fill(
         )
     };
     out.copy_from_slice(&frame.bytes);
-    // The agent reads device time 0 as "no timestamp" (and takes the host's
-    // clock); 1 ns more keeps a scene's first frame at 0 µs.
-    // SAFETY: a valid buffer.
-    unsafe { ffi::arv_buffer_set_timestamp(buffer, capture_time_micros * 1000 + 1) };
+    if scene.timestamps == Timestamps::Scene {
+        // The agent reads device time 0 as "no timestamp" (and takes the
+        // host's clock); 1 ns more keeps a scene's first frame at 0 µs.
+        // SAFETY: a valid buffer.
+        unsafe { ffi::arv_buffer_set_timestamp(buffer, capture_time_micros * 1000 + 1) };
+    }
     if n == last {
         eprintln!(
             "rhocap-gige-scene: sent all {} frames; filming the last one on",
@@ -333,28 +546,150 @@ fn extended_xml() -> Result<String, String> {
     Ok(xml.replacen(anchor, &format!("{entry}{anchor}"), 1))
 }
 
+/// glibc's `struct ifaddrs`.
+#[repr(C)]
+struct IfAddrs {
+    next: *mut IfAddrs,
+    name: *const c_char,
+    flags: c_uint,
+    addr: *const SockAddrIn,
+    netmask: *const SockAddrIn,
+    /// `ifa_broadaddr` (a union with `ifa_dstaddr`).
+    broadaddr: *const SockAddrIn,
+    data: *mut c_void,
+}
+const _: () = assert!(std::mem::size_of::<IfAddrs>() == 7 * std::mem::size_of::<usize>());
+
+/// `struct sockaddr_in`, as large as a `struct sockaddr`.
+#[repr(C)]
+struct SockAddrIn {
+    family: u16,
+    port_be: u16,
+    addr: [u8; 4],
+    zero: [u8; 8],
+}
+const _: () = assert!(std::mem::size_of::<SockAddrIn>() == 16);
+
+const AF_INET: u16 = 2;
+/// IFF_UP | IFF_LOOPBACK | IFF_RUNNING.
+const LOOPBACK_FLAGS: c_uint = 0x1 | 0x8 | 0x40;
+
+unsafe extern "C" {
+    fn dlsym(handle: *mut c_void, symbol: *const c_char) -> *mut c_void;
+}
+
+/// The loopback alias the fake is to find among the interfaces: a leaked
+/// `IfAddrs` node (0 while there is none).
+static LOOPBACK_ALIAS: AtomicUsize = AtomicUsize::new(0);
+
+/// Makes getifaddrs list `address` on loopback (unless an interface has it).
+fn add_loopback_alias(address: Ipv4Addr) {
+    let sockaddr = |a: [u8; 4]| -> *const SockAddrIn {
+        Box::leak(Box::new(SockAddrIn {
+            family: AF_INET,
+            port_be: 0,
+            addr: a,
+            zero: [0; 8],
+        }))
+    };
+    let addr = sockaddr(address.octets());
+    let node = Box::leak(Box::new(IfAddrs {
+        next: std::ptr::null_mut(),
+        name: c"lo".as_ptr(),
+        flags: LOOPBACK_FLAGS,
+        addr,
+        netmask: sockaddr([255, 0, 0, 0]),
+        // Its own address: the fake then binds no subnet-discovery
+        // socket, which loopback has no broadcast address for.
+        broadaddr: addr,
+        data: std::ptr::null_mut(),
+    }));
+    LOOPBACK_ALIAS.store(node as *mut IfAddrs as usize, Ordering::SeqCst);
+}
+
+/// glibc's getifaddrs, with the loopback alias appended. It interposes on
+/// libc's for Aravis (an executable's symbols come first in the dynamic
+/// lookup); the alias node is static, so glibc's freeifaddrs, which frees
+/// the one block its getifaddrs allocated, never frees it.
+///
+/// # Safety
+/// As getifaddrs(3): `list` points to writable storage for a pointer.
+#[unsafe(no_mangle)]
+unsafe extern "C" fn getifaddrs(list: *mut *mut IfAddrs) -> c_int {
+    type GetIfAddrs = unsafe extern "C" fn(*mut *mut IfAddrs) -> c_int;
+    // glibc's RTLD_NEXT: the next object after this one in the lookup order.
+    let rtld_next = -1isize as *mut c_void;
+    // SAFETY: dlsym with a NUL-terminated name.
+    let real = unsafe { dlsym(rtld_next, c"getifaddrs".as_ptr()) };
+    if real.is_null() {
+        return -1;
+    }
+    // SAFETY: libc's getifaddrs has this signature.
+    let real: GetIfAddrs = unsafe { std::mem::transmute::<*mut c_void, GetIfAddrs>(real) };
+    // SAFETY: the caller's `list`, as getifaddrs(3) takes it.
+    let status = unsafe { real(list) };
+    let alias = LOOPBACK_ALIAS.load(Ordering::SeqCst) as *mut IfAddrs;
+    // SAFETY: on success `*list` is glibc's list, each node valid and
+    // ours to link on from until freeifaddrs; `alias` is leaked.
+    unsafe {
+        if status != 0 || alias.is_null() || (*list).is_null() {
+            return status;
+        }
+        let wanted = (*(*alias).addr).addr;
+        let mut node = *list;
+        loop {
+            let a = (*node).addr;
+            if !a.is_null() && (*a).family == AF_INET && (*a).addr == wanted {
+                return status;
+            }
+            if (*node).next.is_null() {
+                (*node).next = alias;
+                return status;
+            }
+            node = (*node).next;
+        }
+    }
+}
+
 fn run() -> Result<(), String> {
     let args = parse_args()?;
-    let (width, height, frames) = load(&args.recording, &args.response, &args.exposures_micros)?;
+    let light = args.light.as_ref();
+    let (width, height, frames) = load(
+        &args.recording,
+        &args.response,
+        &args.exposures_micros,
+        light,
+    )?;
+    let address = args.address;
     // The fake does not report a failed bind: find out first.
-    std::net::UdpSocket::bind(("127.0.0.1", GVCP_PORT)).map_err(|e| {
-        format!(
-            "127.0.0.1:{GVCP_PORT} (GigE Vision control) is taken, another fake camera runs? {e}"
-        )
+    std::net::UdpSocket::bind((address, GVCP_PORT)).map_err(|e| {
+        format!("{address}:{GVCP_PORT} (GigE Vision control): cannot bind, another fake camera runs there? {e}")
     })?;
+    if address.is_loopback() {
+        add_loopback_alias(address);
+    }
     let xml_path =
         std::env::temp_dir().join(format!("rhocap-gige-scene-{}.xml", std::process::id()));
     std::fs::write(&xml_path, extended_xml()?)
         .map_err(|e| format!("{}: {e}", xml_path.display()))?;
+    let serial = args.serial.clone().unwrap_or_else(|| {
+        match light {
+            Some(_) => "RHOCAP-LIGHT",
+            None => "RHOCAP-SCENE",
+        }
+        .to_owned()
+    });
     let gv = aravis::GvFakeCamera::new_full(
-        Some("127.0.0.1"),
-        Some(&args.serial),
+        Some(&address.to_string()),
+        Some(&serial),
         Some(&xml_path.to_string_lossy()),
     );
     // Read at construction: not needed any more.
     let _ = std::fs::remove_file(&xml_path);
     if !gv.is_running() {
-        return Err("Aravis's GigE Vision fake camera did not start on 127.0.0.1".into());
+        return Err(format!(
+            "Aravis's GigE Vision fake camera did not start on {address}"
+        ));
     }
     gv.set_gvsp_lost_ratio(args.lost_packet_ratio);
     let fake = gv
@@ -403,6 +738,7 @@ fn run() -> Result<(), String> {
         width,
         height,
         frames,
+        timestamps: args.timestamps,
         period_micros,
         next: AtomicUsize::new(0),
         warned: AtomicBool::new(false),
@@ -420,9 +756,20 @@ fn run() -> Result<(), String> {
         [] => String::new(),
         t => format!(", exposures {t:?} µs"),
     };
+    let what = match light {
+        Some(l) => format!(
+            "the environment through a {}° lens, light camera",
+            l.fov_deg
+        ),
+        None => "observation camera".to_owned(),
+    };
+    let clock = match args.timestamps {
+        Timestamps::Scene => "the scene's times",
+        Timestamps::Camera => "the machine's clock",
+    };
     eprintln!(
-        "rhocap-gige-scene: serving {n} frames ({width}×{height} RGB12, log {}..{}) as GigE Vision camera {} on 127.0.0.1 at {} fps{exposures}",
-        args.response.min_radiance, args.response.max_radiance, args.serial, args.fps
+        "rhocap-gige-scene: serving {n} frames ({width}×{height} RGB12, log {}..{}; {what}) as GigE Vision camera {serial} on {address} at {} fps, stamped with {clock}{exposures}",
+        args.response.min_radiance, args.response.max_radiance, args.fps
     );
     // Until the test (or the shell) closes stdin.
     let mut sink = Vec::new();
