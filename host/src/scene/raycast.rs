@@ -5,6 +5,8 @@
 //! relative precision as a 1 mm one at the origin. Offsets that step a ray
 //! off its surface are relative to the mesh size for the same reason.
 
+mod from_camera;
+
 use super::Mesh;
 use glam::{DVec3, Vec3A};
 use obvhs::{
@@ -105,20 +107,25 @@ impl RayCaster {
         }
         // The traversal reports the BVH's own primitive order.
         let triangle = indices[hit.primitive_id as usize];
-        let t = &self.tris[triangle as usize];
+        Some(self.hit(&ray, triangle, hit.t))
+    }
+
+    /// The hit of `ray` on `triangle` at `t`.
+    fn hit(&self, ray: &Ray, triangle: u32, t: f32) -> Hit {
+        let tri = &self.tris[triangle as usize];
         // Barycentrics in f64 from the hit point, robust for slivers.
-        let p = ray.origin + ray.direction * hit.t;
+        let p = ray.origin + ray.direction * t;
         let bary = barycentric(
-            t.v0.as_dvec3(),
-            t.v1.as_dvec3(),
-            t.v2.as_dvec3(),
+            tri.v0.as_dvec3(),
+            tri.v1.as_dvec3(),
+            tri.v2.as_dvec3(),
             DVec3::new(p.x as f64, p.y as f64, p.z as f64),
         );
-        Some(Hit {
+        Hit {
             triangle,
-            distance: hit.t as f64,
+            distance: t as f64,
             bary,
-        })
+        }
     }
 
     /// Whether anything blocks the segment `origin + t·direction`, t in (t_min, t_max).

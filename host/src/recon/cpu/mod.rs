@@ -53,6 +53,8 @@ pub struct CpuReconstruction {
     cones: Option<Vec<crate::scene::UnoccludedCone>>,
     /// The lighting term of the uncertainty (sampled frames' light).
     systematic: super::uncertainty::SystematicLighting,
+    /// The observation camera's pixel rays, for the depth image.
+    pixel_rays: texturing::PixelRays,
 }
 
 /// One frame's light, in the form the chosen model integrates.
@@ -125,6 +127,7 @@ impl CpuReconstruction {
             object_radius,
             accumulators: vec![TexelAccumulator::default(); texels],
             previous_pose: None,
+            pixel_rays: texturing::PixelRays::default(),
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
@@ -318,7 +321,7 @@ impl CpuReconstruction {
             frame.camera.width,
             frame.camera.height,
         );
-        let view = texturing::View::new(frame, &self.caster, &self.mesh);
+        let view = texturing::View::new(frame, &self.caster, &self.mesh, &self.pixel_rays);
         self.geometry
             .texels
             .par_iter()
@@ -354,7 +357,7 @@ impl Reconstruction for CpuReconstruction {
         );
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let t1 = std::time::Instant::now();
-        let view = texturing::View::new(frame, &self.caster, &self.mesh);
+        let view = texturing::View::new(frame, &self.caster, &self.mesh, &self.pixel_rays);
         let t2 = std::time::Instant::now();
         let precision = self.precision;
         // f16 observations carry the frame's power-of-two exposure scale,

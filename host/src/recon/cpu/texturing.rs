@@ -5,7 +5,8 @@
 //!
 //! Bilinear sampling reads four pixels; next to an occluding edge or a
 //! crease some of them show another surface. A per-frame id-and-depth image
-//! (one ray per pixel, the CPU counterpart of the paper's id buffer)
+//! (one ray per pixel, the CPU counterpart of the paper's id buffer, cast
+//! through image-plane bins: `RayCaster::closest_hits_from`)
 //! rejects texels whose four taps do not all lie on the texel's own smooth
 //! surface: at the texel's depth, on facets within a few degrees of its own.
 
@@ -14,8 +15,9 @@ use super::super::{
     confidence::{ConfidenceWeights, FrameContext},
 };
 use crate::scene::{Mesh, RayCaster, atlas::TexelGeometry};
-use glam::{DMat4, DVec2};
+use glam::{DMat4, DVec2, DVec3};
 use rayon::prelude::*;
+use rhocap_shared::camera::Calibration;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Observation {
@@ -45,28 +47,57 @@ const NO_FACET: u32 = u32::MAX;
 /// edge does not.
 const SAME_SURFACE_COSINE: f64 = 0.966; // 15°
 
-impl<'a> View<'a> {
-    pub fn new(frame: &'a Frame<'a>, caster: &'a RayCaster, mesh: &'a Mesh) -> Self {
-        let cam = frame.camera;
-        let origin = frame.world_from_camera.w_axis.truncate();
+/// Each pixel centre's unit ray in camera axes (None: the lens gives it
+/// none), made once per camera: unprojecting through the lens model every
+/// frame costs about as much as the binned cast itself.
+#[derive(Debug, Default)]
+pub struct PixelRays(std::sync::Mutex<Option<CameraRays>>);
+
+type CameraRays = (Calibration, std::sync::Arc<Vec<Option<DVec3>>>);
+
+impl PixelRays {
+    pub fn for_camera(&self, cam: &Calibration) -> std::sync::Arc<Vec<Option<DVec3>>> {
+        let mut kept = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((c, rays)) = &*kept
+            && c == cam
+        {
+            return rays.clone();
+        }
         let (w, h) = (cam.width, cam.height);
-        let depth = (0..w * h)
+        let rays: Vec<Option<DVec3>> = (0..w * h)
             .into_par_iter()
             .map(|i| {
                 let px = DVec2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-                let Some(dir_cam) = cam.unproject(px) else {
-                    return (f32::INFINITY, NO_FACET);
-                };
-                let dir = frame
-                    .world_from_camera
-                    .transform_vector3(dir_cam)
-                    .normalize();
-                caster
-                    .closest_hit(origin, dir, 0.0, f64::INFINITY)
-                    .map_or((f32::INFINITY, NO_FACET), |hit| {
-                        (hit.distance as f32, hit.triangle)
-                    })
+                cam.unproject(px).map(DVec3::normalize)
             })
+            .collect();
+        let rays = std::sync::Arc::new(rays);
+        *kept = Some((*cam, rays.clone()));
+        rays
+    }
+}
+
+impl<'a> View<'a> {
+    pub fn new(
+        frame: &'a Frame<'a>,
+        caster: &'a RayCaster,
+        mesh: &'a Mesh,
+        rays: &PixelRays,
+    ) -> Self {
+        let cam = frame.camera;
+        let origin = frame.world_from_camera.w_axis.truncate();
+        // Poses are rigid (checked at every entrance): their rotation part.
+        let rotation = glam::DMat3::from_quat(glam::DQuat::from_mat3(&glam::DMat3::from_mat4(
+            frame.world_from_camera,
+        )));
+        let directions = rays.for_camera(cam);
+        let depth = caster
+            .closest_hits_from(origin, rotation, &directions)
+            .into_iter()
+            .map(|h| h.unwrap_or((f32::INFINITY, NO_FACET)))
             .collect();
         Self {
             frame,

@@ -1,0 +1,327 @@
+//! Many rays from one point (a camera's pixels, every frame): the
+//! triangles are binned by where they project on the camera's image plane,
+//! so each ray tests only the few whose projection can hold it, with the
+//! same f32 intersection test the BVH uses. A 55k-triangle object at
+//! 1280×1024 then costs a few triangle tests a pixel instead of a BVH
+//! descent.
+//!
+//! A triangle wholly in front of the camera is hit by a ray only where the
+//! ray's point on the plane z = −1 lies in the triangle's projection, so
+//! binning by the projected bounding box (padded for rounding) loses no
+//! hit. Triangles reaching behind the camera cannot be projected: they are
+//! tested by every ray, and a frame with many of them (the camera inside
+//! the object) goes to the BVH, as do rays at or beyond 90° from the
+//! optical axis (a wide fisheye's edge), and bins that would hold too much.
+
+use super::RayCaster;
+use glam::{DMat3, DVec2, DVec3};
+use rayon::prelude::*;
+
+/// Rays per bin, about (bins of 4×4 pixels).
+const RAYS_PER_BIN: usize = 16;
+/// Triangles reaching behind the camera beyond which the frame uses the BVH.
+const MAX_STRADDLING: usize = 64;
+/// Bin entries per ray beyond which the frame uses the BVH.
+const MAX_ENTRIES_PER_RAY: usize = 64;
+/// A ray this close to perpendicular to the optical axis is not binned.
+const MIN_FORWARD: f64 = 1e-6;
+/// Padding of a projected bounding box, relative (the f32 test's rounding).
+const PAD: f64 = 1e-4;
+
+impl RayCaster {
+    /// The closest hit (t > 0) of each ray from `origin` along
+    /// `world_from_camera · direction` (camera axes: looking along −z;
+    /// unit directions; `None`: no ray), as (distance, triangle) of what
+    /// [`Self::closest_hit`] finds (up to which of two triangles at the
+    /// same distance is named).
+    pub fn closest_hits_from(
+        &self,
+        origin: DVec3,
+        world_from_camera: DMat3,
+        directions_camera: &[Option<DVec3>],
+    ) -> Vec<Option<(f32, u32)>> {
+        let by_bvh = |d: &Option<DVec3>| {
+            d.and_then(|d| self.closest_hit(origin, world_from_camera * d, 0.0, f64::INFINITY))
+                .map(|h| (h.distance as f32, h.triangle))
+        };
+        match Bins::build(self, origin, world_from_camera, directions_camera) {
+            Some(bins) => directions_camera
+                .par_iter()
+                .map(|d| match d {
+                    Some(d) if -d.z > MIN_FORWARD => {
+                        bins.closest(self, origin, world_from_camera, *d)
+                    }
+                    _ => by_bvh(d),
+                })
+                .collect(),
+            None => directions_camera.par_iter().map(by_bvh).collect(),
+        }
+    }
+}
+
+/// Where a camera-space direction meets the plane z = −1.
+fn on_image_plane(d: DVec3) -> DVec2 {
+    DVec2::new(d.x / -d.z, d.y / -d.z)
+}
+
+/// Triangles by image-plane cell, in compressed rows.
+struct Bins {
+    lo: DVec2,
+    cell: DVec2,
+    columns: usize,
+    rows: usize,
+    starts: Vec<u32>,
+    /// Each cell's triangles nearest first (by their nearest vertex's
+    /// depth), with that depth: no point of a triangle is nearer along any
+    /// unit ray, so a ray's search stops at the first that is farther than
+    /// its best hit.
+    triangles: Vec<u32>,
+    depths: Vec<f32>,
+    /// Tested by every ray.
+    straddling: Vec<u32>,
+}
+
+impl Bins {
+    fn build(
+        caster: &RayCaster,
+        origin: DVec3,
+        world_from_camera: DMat3,
+        directions: &[Option<DVec3>],
+    ) -> Option<Self> {
+        if caster.empty {
+            return None;
+        }
+        let (mut lo, mut hi) = (DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY));
+        let mut forward = 0usize;
+        for d in directions.iter().flatten() {
+            if -d.z > MIN_FORWARD {
+                let p = on_image_plane(*d);
+                lo = lo.min(p);
+                hi = hi.max(p);
+                forward += 1;
+            }
+        }
+        if forward == 0 {
+            return None;
+        }
+        let bins = (forward / RAYS_PER_BIN).max(1) as f64;
+        let extent = (hi - lo).max(DVec2::splat(1e-12));
+        let aspect = extent.x / extent.y;
+        let columns = (bins * aspect).sqrt().ceil().clamp(1.0, 4096.0) as usize;
+        let rows = (bins / aspect).sqrt().ceil().clamp(1.0, 4096.0) as usize;
+        let cell = extent / DVec2::new(columns as f64, rows as f64);
+        let camera_from_world = world_from_camera.transpose();
+        let eye = origin - caster.centre;
+        // Each triangle's cell range and nearest depth (None: behind the
+        // camera, reaching behind it, or off the rays' part of the plane).
+        let straddles = |v: &[DVec3; 3]| v.iter().any(|v| -v.z <= MIN_FORWARD);
+        let ranges: Vec<Option<([usize; 4], f32)>> = caster
+            .tris
+            .par_iter()
+            .map(|t| {
+                let v = [t.v0, t.v1, t.v2].map(|v| camera_from_world * (v.as_dvec3() - eye));
+                let depths = v.map(|v| -v.z);
+                if depths.iter().all(|z| *z <= 0.0) || straddles(&v) {
+                    return None;
+                }
+                let p = v.map(on_image_plane);
+                let (a, b) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
+                let pad = PAD
+                    * (b - a)
+                        .abs()
+                        .max_element()
+                        .max(a.abs().max_element())
+                        .max(1.0);
+                let (a, b) = (a - pad, b + pad);
+                if b.x < lo.x || b.y < lo.y || a.x > hi.x || a.y > hi.y {
+                    return None;
+                }
+                let index = |x: f64, n: usize, at: f64, size: f64| {
+                    (((x - at) / size).floor().max(0.0) as usize).min(n - 1)
+                };
+                let nearest = depths[0].min(depths[1]).min(depths[2]);
+                Some((
+                    [
+                        index(a.x, columns, lo.x, cell.x),
+                        index(b.x, columns, lo.x, cell.x),
+                        index(a.y, rows, lo.y, cell.y),
+                        index(b.y, rows, lo.y, cell.y),
+                    ],
+                    // Rounded down: the bound must not pass a real hit.
+                    (nearest * (1.0 - 1e-6)) as f32,
+                ))
+            })
+            .collect();
+        let straddling: Vec<u32> = caster
+            .tris
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| {
+                let v = [t.v0, t.v1, t.v2].map(|v| camera_from_world * (v.as_dvec3() - eye));
+                !v.iter().all(|v| -v.z <= 0.0) && straddles(&v)
+            })
+            .map(|(i, _)| i as u32)
+            .take(MAX_STRADDLING + 1)
+            .collect();
+        if straddling.len() > MAX_STRADDLING {
+            return None;
+        }
+        let mut counts = vec![0u32; columns * rows + 1];
+        let mut entries = 0usize;
+        for ([c0, c1, r0, r1], _) in ranges.iter().flatten() {
+            entries += (c1 - c0 + 1) * (r1 - r0 + 1);
+            if entries > MAX_ENTRIES_PER_RAY * forward {
+                return None;
+            }
+            for r in *r0..=*r1 {
+                for c in *c0..=*c1 {
+                    counts[r * columns + c + 1] += 1;
+                }
+            }
+        }
+        for k in 1..counts.len() {
+            counts[k] += counts[k - 1];
+        }
+        let mut fill = counts.clone();
+        let mut triangles = vec![0u32; entries];
+        let mut depths = vec![0f32; entries];
+        // Filled nearest first, so that every cell's list is in that order.
+        let mut order: Vec<(f32, u32)> = ranges
+            .iter()
+            .enumerate()
+            .filter_map(|(i, r)| r.map(|(_, d)| (d, i as u32)))
+            .collect();
+        order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        for (depth, i) in order {
+            let ([c0, c1, r0, r1], _) = ranges[i as usize].expect("listed");
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    let at = &mut fill[r * columns + c];
+                    triangles[*at as usize] = i;
+                    depths[*at as usize] = depth;
+                    *at += 1;
+                }
+            }
+        }
+        Some(Self {
+            lo,
+            cell,
+            columns,
+            rows,
+            starts: counts,
+            triangles,
+            depths,
+            straddling,
+        })
+    }
+
+    fn closest(
+        &self,
+        caster: &RayCaster,
+        origin: DVec3,
+        world_from_camera: DMat3,
+        d: DVec3,
+    ) -> Option<(f32, u32)> {
+        let p = (on_image_plane(d) - self.lo) / self.cell;
+        let c = (p.x.floor().max(0.0) as usize).min(self.columns - 1);
+        let r = (p.y.floor().max(0.0) as usize).min(self.rows - 1);
+        let k = r * self.columns + c;
+        let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
+        let ray = caster.ray(origin, world_from_camera * d, 0.0, f64::INFINITY);
+        let mut best = (f32::INFINITY, u32::MAX);
+        for &i in &self.straddling {
+            let t = caster.tris[i as usize].intersect(&ray);
+            if t < best.0 {
+                best = (t, i);
+            }
+        }
+        for (&i, &nearest) in self.triangles[cell.clone()].iter().zip(&self.depths[cell]) {
+            if nearest > best.0 {
+                break;
+            }
+            let t = caster.tris[i as usize].intersect(&ray);
+            if t < best.0 {
+                best = (t, i);
+            }
+        }
+        (best.1 != u32::MAX).then_some(best)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::shapes::shader_ball;
+
+    /// Every ray's hit through the bins against the BVH's own, from `eye`
+    /// (in bounding radii from the object's centre) looking at the centre,
+    /// over a fan of directions up to `half_angle` (radians) from the axis.
+    fn check(eye: DVec3, half_angle: f64, min_hit_share: f64) -> bool {
+        let mesh = shader_ball(6_000);
+        let caster = RayCaster::new(&mesh);
+        let (centre, radius) = mesh.bounding_sphere();
+        let eye = centre + eye * radius;
+        let forward = (centre - eye).normalize();
+        let right = forward.cross(DVec3::Y).normalize();
+        let up = right.cross(forward);
+        // Camera axes: x right, y up, looking along −z.
+        let world_from_camera = DMat3::from_cols(right, up, -forward);
+        let n = 120;
+        let directions: Vec<Option<DVec3>> = (0..n * n)
+            .map(|i| {
+                let (u, v) = (
+                    (i % n) as f64 / (n - 1) as f64,
+                    (i / n) as f64 / (n - 1) as f64,
+                );
+                let (a, b) = ((u * 2.0 - 1.0) * half_angle, (v * 2.0 - 1.0) * half_angle);
+                (i % 97 != 0)
+                    .then(|| DVec3::new(a.sin(), b.sin(), -(a.cos() * b.cos())).normalize())
+            })
+            .collect();
+        let binned = caster.closest_hits_from(eye, world_from_camera, &directions);
+        let (mut hits, mut other_triangle) = (0, 0);
+        for (d, got) in directions.iter().zip(&binned) {
+            let want =
+                d.and_then(|d| caster.closest_hit(eye, world_from_camera * d, 0.0, f64::INFINITY));
+            match (want, *got) {
+                (None, None) => {}
+                (Some(w), Some((distance, triangle))) => {
+                    hits += 1;
+                    // Ties at a shared edge may name either triangle.
+                    other_triangle += usize::from(w.triangle != triangle);
+                    assert!(
+                        (w.distance - f64::from(distance)).abs() <= 1e-5 * w.distance,
+                        "{w:?} vs {distance} on {triangle}"
+                    );
+                }
+                _ => panic!("{d:?}: BVH {want:?}, bins {got:?}"),
+            }
+        }
+        assert!(hits as f64 > min_hit_share * (n * n) as f64, "{hits} hits");
+        assert!(
+            other_triangle * 1000 <= hits,
+            "{other_triangle} of {hits} on another triangle"
+        );
+        // Whether the bins were used (or the BVH for the whole frame).
+        Bins::build(&caster, eye, world_from_camera, &directions).is_some()
+    }
+
+    #[test]
+    fn binned_rays_hit_what_the_bvh_hits() {
+        // Outside, a narrow and a wide view.
+        assert!(check(DVec3::new(0.5, 1.2, 3.0), 0.3, 0.5));
+        assert!(check(DVec3::new(0.5, 1.2, 3.0), 1.2, 0.02));
+    }
+
+    #[test]
+    fn from_inside_the_object_and_past_90_degrees_the_bvh_takes_over() {
+        // Inside the bowl: triangles reach behind the camera.
+        let binned = check(DVec3::new(0.0, 0.2, 0.3), 1.0, 0.5);
+        eprintln!(
+            "inside the bowl: {}",
+            if binned { "bins" } else { "the BVH" }
+        );
+        // A fisheye's edge: rays beyond 90° from the axis.
+        assert!(check(DVec3::new(0.5, 1.2, 3.0), 1.8, 0.01));
+    }
+}
