@@ -13,9 +13,7 @@
 mod common;
 
 use common::*;
-use rhocap_hil_tests::{
-    ProxyFaults, TcpProxy, args, recorded_messages, run, start_live_tcp, write_recording,
-};
+use rhocap_hil_tests::{ProxyFaults, TcpProxy, recorded_messages, start_live_tcp, write_recording};
 use rhocap_host::image::RgbaImage;
 use rhocap_shared::framing::encode_envelope;
 use rhocap_shared::wire::{Envelope, Message};
@@ -167,25 +165,6 @@ fn received(got: &Path) -> (Vec<(usize, u64)>, usize, u64) {
         }
     }
     (frames, total, last.saturating_sub(first))
-}
-
-fn reconstruct_offline(s: &Scene, rec: &Path, out: &Path) {
-    run(
-        "rhocap",
-        args![
-            "reconstruct",
-            rec,
-            "--mesh",
-            s.mesh,
-            "--out",
-            out,
-            "--backend",
-            "cpu",
-            "--atlas-size",
-            "64"
-        ],
-        true,
-    );
 }
 
 #[test]

@@ -38,11 +38,18 @@ pub fn json(path: &Path) -> serde_json::Value {
 
 pub fn offline_mae(s: &Scene) -> f64 {
     let out = s.dir.join("offline");
+    reconstruct_offline(s, &s.rec, &out);
+    accuracy(&out, &s.cap).0
+}
+
+/// `rhocap reconstruct` of recording `rec` of scene `s` into `out`, as
+/// `live_args` reconstructs live (CPU backend, 64² atlas).
+pub fn reconstruct_offline(s: &Scene, rec: &Path, out: &Path) {
     run(
         "rhocap",
         args![
             "reconstruct",
-            s.rec,
+            rec,
             "--mesh",
             s.cap.join("mesh.obj"),
             "--out",
@@ -54,7 +61,6 @@ pub fn offline_mae(s: &Scene) -> f64 {
         ],
         true,
     );
-    accuracy(&out, &s.cap).0
 }
 
 /// `rhocap live` arguments shared by every test (CPU backend: deterministic).
