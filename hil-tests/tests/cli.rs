@@ -237,6 +237,36 @@ fn synth_refuses_a_rate_or_a_colour_matrix_that_is_none_and_says_which() {
 }
 
 #[test]
+fn the_agent_refuses_a_rate_that_is_none_and_a_simulated_sensor_on_a_camera() {
+    for (extra, says) in [
+        (
+            &["--source", "replay:never.rhorec", "--max-mbit", "0"][..],
+            "--max-mbit must be a positive number",
+        ),
+        (
+            &["--source", "replay:never.rhorec", "--max-mbit", "nan"][..],
+            "--max-mbit must be a positive number",
+        ),
+        (
+            &[
+                "--source",
+                "v4l2:/dev/video63",
+                "--simulate-sensor",
+                "rgb12",
+            ][..],
+            "--simulate-sensor films a recording (replay:FILE); v4l2:/dev/video63 is a camera",
+        ),
+    ] {
+        let mut a: Vec<&str> = vec!["stream", "--tcp", "127.0.0.1:9"];
+        a.extend(extra);
+        let a: Vec<&std::ffi::OsStr> = a.iter().map(std::ffi::OsStr::new).collect();
+        let o = run("rhocap-agent", &a, false);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{extra:?}: {err}");
+    }
+}
+
+#[test]
 fn a_missing_capture_names_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let o = run(

@@ -270,6 +270,15 @@ fn open_source(args: &StreamArgs) -> anyhow::Result<Box<dyn CameraSource>> {
 }
 
 fn open_one_source(args: &StreamArgs, spec: &SourceSpec) -> anyhow::Result<Box<dyn CameraSource>> {
+    anyhow::ensure!(
+        args.simulate_sensor.is_none() || matches!(spec, SourceSpec::Replay(_)),
+        "--simulate-sensor films a recording (replay:FILE); {} is a camera already",
+        match spec {
+            SourceSpec::V4l2(p) => format!("v4l2:{}", p.display()),
+            SourceSpec::Aravis(id) => format!("aravis:{id}"),
+            SourceSpec::Replay(p) => format!("replay:{}", p.display()),
+        }
+    );
     Ok(match spec {
         SourceSpec::Replay(path) => {
             let replay = Box::new(ReplaySource::open(path, pace(args)?)?);
@@ -355,6 +364,8 @@ fn transport(args: &StreamArgs, rig: Option<&Rig>) -> anyhow::Result<Box<dyn Tra
 }
 
 pub fn run(args: StreamArgs) -> anyhow::Result<()> {
+    // Checked before anything is opened.
+    let max_bits_per_sec = max_bits_per_sec(args.max_mbit)?;
     let rig = args.rig.as_deref().map(Rig::load).transpose()?;
     let mut transport = transport(&args, rig.as_ref())?;
     // A bad layout fails before any camera is opened.
@@ -411,7 +422,7 @@ pub fn run(args: StreamArgs) -> anyhow::Result<()> {
             margin_px: args.roi_margin_px,
         }),
         record: args.record.clone(),
-        max_bits_per_sec: max_bits_per_sec(args.max_mbit)?,
+        max_bits_per_sec,
         retry_for: Duration::from_secs_f64(args.retry_secs.max(0.0)),
         markers,
         ..StreamOptions::default()
