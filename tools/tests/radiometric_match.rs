@@ -13,15 +13,61 @@ const GAIN: f64 = 1.3;
 
 /// The same rig (the observation camera 1.3× the light camera) filming `scene`.
 fn film(scene: SceneKind, atlas_size: u32, frames: u32, dir: &Path) -> PathBuf {
-    let out = dir.join(format!("{scene:?}"));
+    film_mixed(scene, atlas_size, frames, dir, None)
+}
+
+/// As [`film`], both cameras seeing colour through `mixing` where given.
+fn film_mixed(
+    scene: SceneKind,
+    atlas_size: u32,
+    frames: u32,
+    dir: &Path,
+    mixing: Option<[[f64; 3]; 3]>,
+) -> PathBuf {
+    let out = dir.join(format!(
+        "{scene:?}{}",
+        if mixing.is_some() { "-mixed" } else { "" }
+    ));
     let opts = SynthOptions {
         atlas_size,
         frames,
         observation_gain: GAIN,
+        camera_colour_matrix: mixing,
         ..SynthOptions::new(scene)
     };
     synthesize(&opts, &out).unwrap();
     out
+}
+
+/// `rhocap calibrate-gain CHART --target colorchecker` on the CPU into `gain`.
+fn calibrate(chart: &Path, gain: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "calibrate-gain",
+        s(chart),
+        "--target",
+        "colorchecker",
+        "--backend",
+        "cpu",
+        "--out",
+        s(gain),
+    ];
+    args.extend(extra);
+    rhocap(&args).unwrap();
+}
+
+/// `rhocap reconstruct CAPTURE` on the CPU into `out`; its report.
+fn reconstruct(capture: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "reconstruct",
+        s(capture),
+        "--out",
+        s(out),
+        "--backend",
+        "cpu",
+    ];
+    args.extend(extra);
+    rhocap(&args).unwrap();
+    json(&out.join("report.json"))
 }
 
 /// `rhocap ARGS…` as the binary runs it.
@@ -44,17 +90,7 @@ fn s(p: &Path) -> &str {
 fn calibrated(dir: &Path) -> (PathBuf, serde_json::Value) {
     let chart = film(SceneKind::Checker, 96, 8, dir);
     let gain = dir.join("gain.json");
-    rhocap(&[
-        "calibrate-gain",
-        s(&chart),
-        "--target",
-        "colorchecker",
-        "--backend",
-        "cpu",
-        "--out",
-        s(&gain),
-    ])
-    .unwrap();
+    calibrate(&chart, &gain, &[]);
     let file = json(&gain);
     (gain, file)
 }
@@ -123,21 +159,8 @@ fn with_the_gain_applied_another_scene_meets_the_foundation_threshold() {
     let (gain, _) = calibrated(dir.path());
     // Another scene under another light (the sphere at dawn), same rig.
     let sphere = film(SceneKind::Convex, 64, 8, dir.path());
-    let reconstruct = |out: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "reconstruct",
-            s(&sphere),
-            "--out",
-            s(out),
-            "--backend",
-            "cpu",
-        ];
-        args.extend(extra);
-        rhocap(&args).unwrap();
-        json(&out.join("report.json"))
-    };
-    let relative = reconstruct(&dir.path().join("relative"), &[]);
-    let absolute = reconstruct(&dir.path().join("absolute"), &["--gain", s(&gain)]);
+    let relative = reconstruct(&sphere, &dir.path().join("relative"), &[]);
+    let absolute = reconstruct(&sphere, &dir.path().join("absolute"), &["--gain", s(&gain)]);
     let mae = |r: &serde_json::Value| r["error"]["mae"].as_f64().unwrap();
     eprintln!(
         "sphere MAE without the gain {:.4}, with it {:.4}",
@@ -173,37 +196,10 @@ const MIXING: [[f64; 3]; 3] = [[0.80, 0.15, 0.05], [0.10, 0.80, 0.10], [0.05, 0.
 #[test]
 fn a_colour_matrix_shared_by_both_cameras_undoes_their_mixing() {
     let dir = tempfile::tempdir().unwrap();
-    let mixed = |scene: SceneKind, atlas_size: u32, frames: u32| {
-        let out = dir.path().join(format!("{scene:?}-mixed"));
-        let opts = SynthOptions {
-            atlas_size,
-            frames,
-            observation_gain: GAIN,
-            camera_colour_matrix: Some(MIXING),
-            ..SynthOptions::new(scene)
-        };
-        synthesize(&opts, &out).unwrap();
-        out
-    };
-    let chart = mixed(SceneKind::Checker, 96, 8);
-    let calibrate = |name: &str, extra: &[&str]| {
-        let gain = dir.path().join(name);
-        let mut args = vec![
-            "calibrate-gain",
-            s(&chart),
-            "--target",
-            "colorchecker",
-            "--backend",
-            "cpu",
-            "--out",
-            s(&gain),
-        ];
-        args.extend(extra);
-        rhocap(&args).unwrap();
-        gain
-    };
-    let gain_alone = calibrate("gain.json", &[]);
-    let with_matrix = calibrate("matrix.json", &["--colour-matrix"]);
+    let chart = film_mixed(SceneKind::Checker, 96, 8, dir.path(), Some(MIXING));
+    let (gain_alone, with_matrix) = (dir.path().join("gain.json"), dir.path().join("matrix.json"));
+    calibrate(&chart, &gain_alone, &[]);
+    calibrate(&chart, &with_matrix, &["--colour-matrix"]);
     let file = json(&with_matrix);
     assert_eq!(file["format"], "rhocap-gain/2");
     let m = glam::DMat3::from_cols_array_2d(&MIXING).transpose();
@@ -227,24 +223,17 @@ fn a_colour_matrix_shared_by_both_cameras_undoes_their_mixing() {
     assert!(off < 0.01, "C·M − I at most {off}");
     assert!(g.iter().all(|g| (g / GAIN - 1.0).abs() < 0.02), "{g:?}");
     // Another scene under another light (the sphere at dawn), same rig.
-    let sphere = mixed(SceneKind::Convex, 64, 8);
-    let reconstruct = |name: &str, gain: &Path| {
-        let out = dir.path().join(name);
-        rhocap(&[
-            "reconstruct",
-            s(&sphere),
-            "--out",
-            s(&out),
-            "--backend",
-            "cpu",
-            "--gain",
-            s(gain),
-        ])
-        .unwrap();
-        json(&out.join("report.json"))
-    };
-    let alone = reconstruct("gain-alone", &gain_alone);
-    let matched = reconstruct("with-matrix", &with_matrix);
+    let sphere = film_mixed(SceneKind::Convex, 64, 8, dir.path(), Some(MIXING));
+    let alone = reconstruct(
+        &sphere,
+        &dir.path().join("gain-alone"),
+        &["--gain", s(&gain_alone)],
+    );
+    let matched = reconstruct(
+        &sphere,
+        &dir.path().join("with-matrix"),
+        &["--gain", s(&with_matrix)],
+    );
     let mae = |r: &serde_json::Value| r["error"]["mae"].as_f64().unwrap();
     eprintln!(
         "sphere MAE with the gain alone {:.4}, with the colour matrix {:.4}",

@@ -615,8 +615,10 @@ impl Link<'_> {
         if !self.send_all(again) {
             return false;
         }
+        // An observation frame cut in flight is paid for again: the
+        // budget may shed it now.
         if let Some(m) = self.interrupted.take()
-            && let Err((m, e)) = self.send(m)
+            && let Err((m, e)) = self.send_within_budget(m)
         {
             self.interrupted = Some(m);
             self.lost(&e);
@@ -1034,6 +1036,54 @@ mod tests {
         // Capture time decides, not the run's speed: a second run sheds the same.
         let (again, _) = run();
         assert_eq!(again.over_budget, s.over_budget);
+    }
+
+    #[test]
+    fn a_cut_under_a_tight_budget_sheds_or_resends_each_frame_once() {
+        // A 2000-byte bucket: the preamble and a frame or two; a frame cut in
+        // flight then cannot pay again after the next handshake's preamble.
+        const RATE: f64 = 16e3;
+        let options = StreamOptions {
+            limits: QueueLimits {
+                max_observation_frames: 16,
+                max_light_frames: 16,
+                max_small_messages: 1000,
+            },
+            max_bits_per_sec: Some(RATE),
+            stats_interval: Duration::from_secs(3600),
+            ..quick()
+        };
+        let (source, _) = script(6);
+        let mut t = MemoryTransport::default();
+        stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap();
+        let whole = t.with(|s| s.connections[0].len());
+        let mut shed_on_resend = false;
+        for cut in (1..whole).step_by(7) {
+            let (source, _) = script(6);
+            let mut t = MemoryTransport::default();
+            t.with(|s| s.cut_after_bytes = Some(cut));
+            let s = stream(source, &mut t, &options, &AtomicBool::new(false)).unwrap();
+            let conns = t.with(|s| s.connections.clone());
+            let mut sent: Vec<u32> = conns
+                .iter()
+                .flat_map(|c| decode(c).0)
+                .filter_map(|e| match e.message {
+                    Message::ObservationFrameV1(o) => Some(o.frame_index),
+                    _ => None,
+                })
+                .collect();
+            let shed = s.over_budget.unwrap().0;
+            sent.sort_unstable();
+            sent.dedup();
+            // Every frame went once (whole) or was shed: none lost, none twice.
+            assert_eq!(
+                sent.len() as u64 + shed,
+                6,
+                "cut at {cut}: {sent:?}, {shed} shed"
+            );
+            shed_on_resend |= conns.len() > 1 && shed > 0;
+        }
+        assert!(shed_on_resend, "no cut made the budget shed");
     }
 
     #[test]

@@ -64,6 +64,16 @@ fn on_image_plane(d: DVec3) -> DVec2 {
     DVec2::new(d.x / -d.z, d.y / -d.z)
 }
 
+/// Where a triangle falls on the image plane.
+enum Placed {
+    /// Behind the camera, or off the rays' part of the plane.
+    Out,
+    /// Reaching behind the camera: tested by every ray.
+    Straddling,
+    /// Its cells (columns, then rows, inclusive) and nearest depth.
+    Cells([usize; 4], f32),
+}
+
 /// Triangles by image-plane cell, in compressed rows.
 struct Bins {
     lo: DVec2,
@@ -112,17 +122,18 @@ impl Bins {
         let cell = extent / DVec2::new(columns as f64, rows as f64);
         let camera_from_world = world_from_camera.transpose();
         let eye = origin - caster.centre;
-        // Each triangle's cell range and nearest depth (None: behind the
-        // camera, reaching behind it, or off the rays' part of the plane).
-        let straddles = |v: &[DVec3; 3]| v.iter().any(|v| -v.z <= MIN_FORWARD);
-        let ranges: Vec<Option<([usize; 4], f32)>> = caster
+        // Each triangle where it falls, in one pass.
+        let placed: Vec<Placed> = caster
             .tris
             .par_iter()
             .map(|t| {
                 let v = [t.v0, t.v1, t.v2].map(|v| camera_from_world * (v.as_dvec3() - eye));
                 let depths = v.map(|v| -v.z);
-                if depths.iter().all(|z| *z <= 0.0) || straddles(&v) {
-                    return None;
+                if depths.iter().all(|z| *z <= 0.0) {
+                    return Placed::Out;
+                }
+                if depths.iter().any(|z| *z <= MIN_FORWARD) {
+                    return Placed::Straddling;
                 }
                 let p = v.map(on_image_plane);
                 let (a, b) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
@@ -134,13 +145,13 @@ impl Bins {
                         .max(1.0);
                 let (a, b) = (a - pad, b + pad);
                 if b.x < lo.x || b.y < lo.y || a.x > hi.x || a.y > hi.y {
-                    return None;
+                    return Placed::Out;
                 }
                 let index = |x: f64, n: usize, at: f64, size: f64| {
                     (((x - at) / size).floor().max(0.0) as usize).min(n - 1)
                 };
                 let nearest = depths[0].min(depths[1]).min(depths[2]);
-                Some((
+                Placed::Cells(
                     [
                         index(a.x, columns, lo.x, cell.x),
                         index(b.x, columns, lo.x, cell.x),
@@ -149,23 +160,25 @@ impl Bins {
                     ],
                     // Rounded down: the bound must not pass a real hit.
                     (nearest * (1.0 - 1e-6)) as f32,
-                ))
+                )
             })
             .collect();
-        let straddling: Vec<u32> = caster
-            .tris
+        let straddling: Vec<u32> = placed
             .iter()
             .enumerate()
-            .filter(|(_, t)| {
-                let v = [t.v0, t.v1, t.v2].map(|v| camera_from_world * (v.as_dvec3() - eye));
-                !v.iter().all(|v| -v.z <= 0.0) && straddles(&v)
-            })
+            .filter(|(_, p)| matches!(p, Placed::Straddling))
             .map(|(i, _)| i as u32)
-            .take(MAX_STRADDLING + 1)
             .collect();
         if straddling.len() > MAX_STRADDLING {
             return None;
         }
+        let ranges: Vec<Option<([usize; 4], f32)>> = placed
+            .into_iter()
+            .map(|p| match p {
+                Placed::Cells(cells, depth) => Some((cells, depth)),
+                _ => None,
+            })
+            .collect();
         let mut counts = vec![0u32; columns * rows + 1];
         let mut entries = 0usize;
         for ([c0, c1, r0, r1], _) in ranges.iter().flatten() {
