@@ -225,6 +225,13 @@ mod device {
                 };
                 let status = buf.status();
                 let id = buf.frame_id();
+                if status == aravis::BufferStatus::Cleared {
+                    // Handed back unfilled (the stream starting or
+                    // stopping): no frame was in it, so none was damaged.
+                    tracing::debug!("{}: an unfilled buffer came back", self.name);
+                    o.stream.push_buffer(buf);
+                    continue;
+                }
                 self.note_gap(&mut last_id, status, id);
                 if status != aravis::BufferStatus::Success {
                     // A damaged frame (lost packets): said, then the next one.
