@@ -39,7 +39,7 @@ pub enum PipelineError {
     #[error(transparent)]
     Radiometry(#[from] eval::radiometry::RadiometryError),
     #[error(
-        "{0}/capture.json: no `rhocap_synth.patches`: the target's patches (name and uv_rect each) are needed to compare with the ColorChecker"
+        "{0}: no patches: the target's patches (name and uv_rect each) are needed to compare with the ColorChecker; a capture folder lists them in capture.json (`rhocap_synth.patches`), for a recording give --patch-layout FILE"
     )]
     NoPatches(String),
     #[error("{capture}: no patch named `{name}` (it has: {have})")]
@@ -112,24 +112,25 @@ pub fn capture_patches(capture: &Capture) -> Option<Vec<Patch>> {
     (!patches.is_empty()).then_some(patches)
 }
 
-/// The patches of a capture of `target` to compare, each with the target's
-/// known reflectance: the capture's own patches (those named in `only`,
-/// where it names any), or for a grey card without patches the whole atlas.
+/// The patches of `target` to compare, each with the target's known
+/// reflectance: `patches` (the source's own, or a patch layout file's;
+/// those named in `only`, where given), or, for a grey card with none, the
+/// whole atlas. `source` names where they came from in errors.
 pub fn target_patches(
-    capture: &Capture,
+    patches: Option<Vec<Patch>>,
+    source: &str,
     target: &eval::radiometry::Target,
     only: &[String],
 ) -> Result<Vec<Patch>, PipelineError> {
     use eval::radiometry::{Target, chart_reflectance};
-    let dir = capture.dir.display().to_string();
-    let mut patches = match (capture_patches(capture), target) {
+    let mut patches = match (patches, target) {
         (Some(p), _) => p,
         (None, Target::Grey { .. }) if only.is_empty() => vec![Patch {
             name: "the whole atlas".into(),
             uv_rect: [0.0, 0.0, 1.0, 1.0],
             albedo: [0.0; 3],
         }],
-        (None, _) => return Err(PipelineError::NoPatches(dir)),
+        (None, _) => return Err(PipelineError::NoPatches(source.to_owned())),
     };
     if !only.is_empty() {
         let have = patches
@@ -141,7 +142,7 @@ pub fn target_patches(
             |p: &Patch, n: &str| p.name == n || p.name.split_once(' ').is_some_and(|(_, r)| r == n);
         if let Some(n) = only.iter().find(|n| !patches.iter().any(|p| named(p, n))) {
             return Err(PipelineError::NoSuchPatch {
-                capture: dir,
+                capture: source.to_owned(),
                 name: n.clone(),
                 have,
             });
@@ -157,59 +158,73 @@ pub fn target_patches(
     Ok(patches)
 }
 
-/// The radiometric match from a capture of a target of known reflectance:
-/// the capture reconstructed under `options` (which must apply no gain),
-/// each patch's estimated ρ against the target's (`eval::radiometry::fit`).
+/// What `calibrate_gain` is asked for besides the frames.
+#[derive(Debug)]
+pub struct GainRequest<'a> {
+    pub target: &'a eval::radiometry::Target,
+    /// Only these patches, by name (empty: all).
+    pub only: &'a [String],
+    /// The target's patches from a layout file, in place of the source's.
+    pub layout: Option<Vec<Patch>>,
+    pub colour_matrix: bool,
+}
+
+/// Reconstructs a capture or recording of a target of known reflectance
+/// (`source`, of the target's `mesh`) and fits the gain between the two
+/// cameras from its patches (and, where asked, the colour matrix).
 pub fn calibrate_gain(
-    capture: &Capture,
-    target: &eval::radiometry::Target,
-    only: &[String],
+    mesh: &Mesh,
+    mut source: FrameSource<'_>,
+    request: GainRequest<'_>,
     options: &RunOptions,
     progress: &mut dyn Progress,
-    colour_matrix: bool,
     stop: &AtomicBool,
 ) -> Result<(eval::radiometry::GainFile, Outcome), PipelineError> {
-    let patches = target_patches(capture, target, only)?;
-    let outcome = reconstruct_capture(capture, options, progress, stop)?;
+    let name = source.name.clone();
+    let patches = target_patches(
+        request.layout.or(source.patches.take()),
+        &name,
+        request.target,
+        request.only,
+    )?;
+    // The light's colour for the colour matrix: the irradiance on the
+    // target's mean normal from each frame's environment as the frames go
+    // by (SH9 of each; only the colour counts).
+    let light = std::rc::Rc::new(std::cell::Cell::new([0.0f64; 3]));
+    if request.colour_matrix {
+        let normal = mean_normal(mesh);
+        let world_from_environment = source.world_from_environment;
+        let light = light.clone();
+        source.frames = Box::new(source.frames.inspect(move |(_, f)| {
+            if let Ok(f) = f {
+                let env = Environment::new(f.environment.clone(), world_from_environment);
+                let e = crate::lighting::sh::Sh9::project(&env).irradiance(normal);
+                let mut sum = light.get();
+                for c in 0..3 {
+                    sum[c] += e[c];
+                }
+                light.set(sum);
+            }
+        }));
+    }
+    let outcome = reconstruct(mesh, source, options, progress, stop)?;
     let rows = eval::patch_table(&outcome.atlases.albedo, &patches);
-    let name = capture.dir.display().to_string();
-    let fit = if colour_matrix {
-        let light = target_light_colour(capture, options.max_frames)?;
-        eval::radiometry::fit_with_colour_matrix(&rows, name, target.clone(), light)?
+    let fit = if request.colour_matrix {
+        eval::radiometry::fit_with_colour_matrix(&rows, name, request.target.clone(), light.get())?
     } else {
-        eval::radiometry::fit(&rows, name, target.clone())?
+        eval::radiometry::fit(&rows, name, request.target.clone())?
     };
     Ok((fit, outcome))
 }
 
-/// The irradiance on the target's mean normal (its mesh's faces, area
-/// weighted), per channel as the light camera saw it, averaged over the
-/// frames read: the light's colour for the colour matrix's fit (SH9 of each
-/// environment; only the colour counts).
-fn target_light_colour(
-    capture: &Capture,
-    max_frames: Option<usize>,
-) -> Result<[f64; 3], PipelineError> {
-    let mesh = Mesh::load_obj(&capture.mesh_path)?;
+/// The mesh's mean normal, area weighted.
+fn mean_normal(mesh: &Mesh) -> glam::DVec3 {
     let mut normal = glam::DVec3::ZERO;
     for t in mesh.triangles.iter() {
         let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
         normal += (b - a).cross(c - a); // twice the area, along the normal
     }
-    let normal = normal.normalize_or(glam::DVec3::Y);
-    let mut cache = EnvCache::default();
-    let mut sum = [0.0; 3];
-    for entry in capture.frames.iter().take(max_frames.unwrap_or(usize::MAX)) {
-        let Ok(f) = capture.load_frame(entry, &mut cache) else {
-            continue;
-        };
-        let env = Environment::new(f.environment, capture.world_from_environment);
-        let e = crate::lighting::sh::Sh9::project(&env).irradiance(normal);
-        for c in 0..3 {
-            sum[c] += e[c];
-        }
-    }
-    Ok(sum)
+    normal.normalize_or(glam::DVec3::Y)
 }
 
 /// Reads the ground truth albedo of a capture, when it has one.

@@ -126,6 +126,84 @@ fn the_gain_is_recovered_from_the_colour_checker_within_1_percent() {
     );
 }
 
+/// The chart filmed through a rig arrives as a recording, which has no
+/// capture.json: its mesh and the synthesizer's patches.json give the same
+/// gain as the capture folder (the recording's frames are the wire's half
+/// floats: within 0.1 %).
+#[test]
+fn a_recording_of_the_chart_with_its_patch_layout_gives_the_folder_s_gain() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, folder) = calibrated(dir.path());
+    let chart = dir.path().join("Checker");
+    let rec = dir.path().join("chart.rhorec");
+    rhocap(&["record", s(&chart), "--out", s(&rec)]).unwrap();
+    let gain = dir.path().join("from-recording.json");
+    let mesh = chart.join("mesh.obj");
+    let layout = chart.join("patches.json");
+    calibrate(
+        &rec,
+        &gain,
+        &["--mesh", s(&mesh), "--patch-layout", s(&layout)],
+    );
+    let file = json(&gain);
+    assert_eq!(file["capture"].as_str().unwrap(), s(&rec));
+    for c in 0..3 {
+        let (a, b) = (
+            file["gain"][c].as_f64().unwrap(),
+            folder["gain"][c].as_f64().unwrap(),
+        );
+        eprintln!("channel {c}: gain {a:.5} from the recording, {b:.5} from the folder");
+        assert!((a / b - 1.0).abs() < 1e-3, "channel {c}: {a} against {b}");
+        assert_eq!(file["patches_used"][c], folder["patches_used"][c]);
+    }
+
+    // What a recording needs, and a layout that cannot be used, named.
+    let err = |extra: &[&str]| {
+        let mut args = vec![
+            "calibrate-gain",
+            s(&rec),
+            "--target",
+            "colorchecker",
+            "--backend",
+            "cpu",
+            "--out",
+            "never.json",
+        ];
+        args.extend(extra);
+        format!("{:#}", rhocap(&args).unwrap_err())
+    };
+    let e = err(&["--patch-layout", s(&layout)]);
+    assert!(e.contains(s(&rec)) && e.contains("--mesh"), "{e}");
+    let e = err(&["--mesh", s(&mesh)]);
+    assert!(
+        e.contains(&format!("{}: no patches", s(&rec))) && e.contains("--patch-layout"),
+        "{e}"
+    );
+    let check_layout = |text: &str, says: &[&str]| {
+        let bad = dir.path().join("bad-patches.json");
+        std::fs::write(&bad, text).unwrap();
+        let e = err(&["--mesh", s(&mesh), "--patch-layout", s(&bad)]);
+        assert!(
+            e.contains(s(&bad)) && says.iter().all(|w| e.contains(w)),
+            "{text}: {e}"
+        );
+    };
+    check_layout(
+        r#"{"format": "rhocap-patches/1", "patches": [{"name": "01 dark skin", "uv_rect": [0.5, 0, 0.2, 1]}]}"#,
+        &["patches[0].uv_rect", "u0 < u1"],
+    );
+    check_layout(
+        r#"{"format": "rhocap-patches/1", "patches": [
+            {"name": "a", "uv_rect": [0, 0, 0.1, 0.1]}, {"name": "a", "uv_rect": [0.2, 0, 0.3, 0.1]}]}"#,
+        &["patches[1].name", "patches[0]"],
+    );
+    check_layout(
+        r#"{"format": "rhocap-patches/9", "patches": []}"#,
+        &["format", "rhocap-patches/1"],
+    );
+    check_layout(r#"{"patches": "#, &["not a rhocap-patches/1 patch layout"]);
+}
+
 #[test]
 fn a_grey_card_gives_the_gain_from_one_patch() {
     let dir = tempfile::tempdir().unwrap();
@@ -300,7 +378,9 @@ fn errors_name_the_capture_the_target_or_the_gain_file() {
     // A capture that lists no patches.
     let e = calibrate("colorchecker");
     assert!(
-        e.contains(&format!("{}/capture.json", s(&sphere))) && e.contains("rhocap_synth.patches"),
+        e.contains(&format!("{}: no patches", s(&sphere)))
+            && e.contains("rhocap_synth.patches")
+            && e.contains("--patch-layout"),
         "{e}"
     );
     // A grey card's reflectance outside (0, 1].

@@ -56,8 +56,18 @@ pub enum Command {
 
 #[derive(Debug, clap::Args)]
 pub struct CalibrateGainArgs {
-    /// Capture folder of the target (its capture.json lists the patches).
+    /// The target filmed: a capture folder (its capture.json lists the
+    /// patches), or a recording of the rig's stream (`rhocap live
+    /// --record`; give --mesh and --patch-layout).
     pub capture: PathBuf,
+    /// The target's mesh (OBJ), for a recording (a capture folder names its own).
+    #[arg(long)]
+    pub mesh: Option<PathBuf>,
+    /// Where the target's patches lie in its mesh's UV layout
+    /// (`rhocap-patches/1` JSON; `rhocap-tools synth` writes patches.json
+    /// for its chart) [default: the capture folder's own].
+    #[arg(long, value_name = "FILE")]
+    pub patch_layout: Option<PathBuf>,
     /// The target filmed: `colorchecker` (the reflectances of
     /// data/colorchecker.csv, by patch name) or `grey:RHO` (a grey card of
     /// reflectance RHO: every patch, or the whole atlas where the capture
@@ -691,33 +701,46 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
-    let options = args.run_options()?;
-    // A folder is a capture; a file is a recording of the agent's stream.
-    let capture;
-    let (mesh, source) = if args.capture.is_file() {
-        let mesh_path = args
-            .mesh
-            .as_ref()
-            .with_context(|| format!("{}: a recording needs --mesh OBJ", args.capture.display()))?;
+/// The frames of `input`: a folder is a capture (`mesh` in place of its
+/// own, where given; kept in `capture`, which the frames borrow), a file a
+/// recording of the agent's stream (`mesh` required). Warns of what the
+/// input's reader found wrong.
+fn open_input<'a>(
+    input: &std::path::Path,
+    mesh: Option<&std::path::Path>,
+    max_frames: Option<usize>,
+    capture: &'a mut Option<crate::ingest::capture::Capture>,
+) -> anyhow::Result<(crate::scene::Mesh, pipeline::FrameSource<'a>)> {
+    let (mesh, source) = if input.is_file() {
+        let mesh_path =
+            mesh.with_context(|| format!("{}: a recording needs --mesh OBJ", input.display()))?;
         (
             crate::scene::Mesh::load_obj(mesh_path)?,
-            crate::ingest::recording::recording_source(&args.capture, options.max_frames)?,
+            crate::ingest::recording::recording_source(input, max_frames)?,
         )
     } else {
-        capture = crate::ingest::capture::read_capture(&args.capture)?;
+        let capture = capture.insert(crate::ingest::capture::read_capture(input)?);
         for r in &capture.rejected {
             tracing::warn!("skipping frame {}: {}", r.index, r.reason);
         }
-        let mesh = crate::scene::Mesh::load_obj(args.mesh.as_ref().unwrap_or(&capture.mesh_path))?;
-        (
-            mesh,
-            pipeline::capture_source(&capture, options.max_frames)?,
-        )
+        let mesh = crate::scene::Mesh::load_obj(mesh.unwrap_or(&capture.mesh_path))?;
+        (mesh, pipeline::capture_source(capture, max_frames)?)
     };
     for w in &source.warnings {
         tracing::warn!("{w}");
     }
+    Ok((mesh, source))
+}
+
+fn reconstruct(args: &ReconstructArgs) -> anyhow::Result<()> {
+    let options = args.run_options()?;
+    let mut capture = None;
+    let (mesh, source) = open_input(
+        &args.capture,
+        args.mesh.as_deref(),
+        options.max_frames,
+        &mut capture,
+    )?;
     let stop = stop_on_ctrl_c();
     let mut progress = progress::for_terminal();
     let (outcome, view) = reconstruct_with_view(
@@ -789,24 +812,36 @@ fn calibrate_gain(args: &CalibrateGainArgs) -> anyhow::Result<()> {
         "--gain: calibrate-gain measures the gain; leave --gain out"
     );
     let target: crate::eval::radiometry::Target = args.target.parse()?;
-    let capture = crate::ingest::capture::read_capture(&args.capture)?;
-    for r in &capture.rejected {
-        tracing::warn!("skipping frame {}: {}", r.index, r.reason);
-    }
+    let layout = args
+        .patch_layout
+        .as_deref()
+        .map(crate::eval::radiometry::PatchLayout::read)
+        .transpose()?;
     let options = args.recon.run_options(
         args.atlas_size,
         args.max_frames,
         crate::recon::prepare::SetupMode::Wait,
     )?;
+    let mut capture = None;
+    let (mesh, source) = open_input(
+        &args.capture,
+        args.mesh.as_deref(),
+        options.max_frames,
+        &mut capture,
+    )?;
     let stop = stop_on_ctrl_c();
     let mut progress = progress::for_terminal();
     let (fit, outcome) = pipeline::calibrate_gain(
-        &capture,
-        &target,
-        &args.patches,
+        &mesh,
+        source,
+        pipeline::GainRequest {
+            target: &target,
+            only: &args.patches,
+            layout: layout.map(|l| l.patches()),
+            colour_matrix: args.colour_matrix,
+        },
         &options,
         progress.as_mut(),
-        args.colour_matrix,
         &stop,
     )?;
     anyhow::ensure!(

@@ -140,6 +140,139 @@ pub enum RadiometryError {
         #[source]
         source: std::io::Error,
     },
+    #[error("{path}: cannot read the patch layout: {source}")]
+    ReadLayout {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a {PATCH_LAYOUT_FORMAT} patch layout: {source}")]
+    ParseLayout {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: {field}: {why}")]
+    BadLayout {
+        path: PathBuf,
+        field: String,
+        why: String,
+    },
+}
+
+/// The format tag of a patch layout file.
+pub const PATCH_LAYOUT_FORMAT: &str = "rhocap-patches/1";
+
+/// Where a target's patches lie in its mesh's UV layout: what a capture
+/// folder's `capture.json` lists, as a file of its own for a target filmed
+/// through the rig (a recording has no capture.json). `rhocap-tools synth`
+/// writes one for its chart; for a printed chart, the rectangles of its
+/// patches in the UV layout its mesh was made with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatchLayout {
+    pub format: String,
+    pub patches: Vec<PatchRect>,
+}
+
+/// One patch: its name (for the ColorChecker, as in data/colorchecker.csv,
+/// optionally numbered: `01 dark skin`) and the rectangle averaged.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatchRect {
+    pub name: String,
+    /// [u0, v0, u1, v1], 0 ≤ u0 < u1 ≤ 1 and 0 ≤ v0 < v1 ≤ 1.
+    pub uv_rect: [f64; 4],
+}
+
+impl PatchLayout {
+    pub fn new(patches: &[super::Patch]) -> Self {
+        Self {
+            format: PATCH_LAYOUT_FORMAT.to_owned(),
+            patches: patches
+                .iter()
+                .map(|p| PatchRect {
+                    name: p.name.clone(),
+                    uv_rect: p.uv_rect,
+                })
+                .collect(),
+        }
+    }
+
+    /// Reads and checks a layout; every error names the file and field.
+    pub fn read(path: &Path) -> Result<Self, RadiometryError> {
+        let text = std::fs::read_to_string(path).map_err(|source| RadiometryError::ReadLayout {
+            path: path.to_owned(),
+            source,
+        })?;
+        let layout: Self =
+            serde_json::from_str(&text).map_err(|source| RadiometryError::ParseLayout {
+                path: path.to_owned(),
+                source,
+            })?;
+        layout
+            .validate()
+            .map_err(|(field, why)| RadiometryError::BadLayout {
+                path: path.to_owned(),
+                field,
+                why,
+            })?;
+        Ok(layout)
+    }
+
+    fn validate(&self) -> Result<(), (String, String)> {
+        if self.format != PATCH_LAYOUT_FORMAT {
+            return Err((
+                "format".into(),
+                format!("`{}`, expected `{PATCH_LAYOUT_FORMAT}`", self.format),
+            ));
+        }
+        if self.patches.is_empty() {
+            return Err(("patches".into(), "empty: a target has patches".into()));
+        }
+        for (i, p) in self.patches.iter().enumerate() {
+            let [u0, v0, u1, v1] = p.uv_rect;
+            let inside = |a: f64, b: f64| (0.0..=1.0).contains(&a) && (0.0..=1.0).contains(&b);
+            if !(inside(u0, u1) && inside(v0, v1) && u0 < u1 && v0 < v1) {
+                return Err((
+                    format!("patches[{i}].uv_rect"),
+                    format!(
+                        "{:?}: expected [u0, v0, u1, v1] with 0 ≤ u0 < u1 ≤ 1 and 0 ≤ v0 < v1 ≤ 1",
+                        p.uv_rect
+                    ),
+                ));
+            }
+            if p.name.trim().is_empty() {
+                return Err((format!("patches[{i}].name"), "empty".into()));
+            }
+            if let Some(j) = self.patches[..i].iter().position(|q| q.name == p.name) {
+                return Err((
+                    format!("patches[{i}].name"),
+                    format!("`{}` is also patches[{j}]'s", p.name),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The patches, their known reflectance still to be filled in.
+    pub fn patches(&self) -> Vec<super::Patch> {
+        self.patches
+            .iter()
+            .map(|p| super::Patch {
+                name: p.name.clone(),
+                uv_rect: p.uv_rect,
+                albedo: [0.0; 3],
+            })
+            .collect()
+    }
+
+    pub fn write(&self, path: &Path) -> std::io::Result<()> {
+        std::fs::write(
+            path,
+            serde_json::to_string_pretty(self).expect("a patch layout serialises") + "\n",
+        )
+    }
 }
 
 const CHANNELS: [&str; 3] = ["R", "G", "B"];

@@ -533,7 +533,8 @@ impl Scene {
     }
 
     /// The capture's files and extras beside the frames: the markers'
-    /// layout, the true albedo, the options, the map and the chart patches.
+    /// layout, the true albedo, the options, the map and the chart patches
+    /// (also as a patch layout file).
     fn write_extras(
         &self,
         opts: &SynthOptions,
@@ -550,6 +551,14 @@ impl Scene {
         writer.set_extra("options", serde_json::to_value(opts)?);
         writer.set_extra("envmap", serde_json::json!(self.env_path));
         writer.set_extra("patches", serde_json::to_value(&self.object.patches)?);
+        if !self.object.patches.is_empty() {
+            // The chart filmed through a rig becomes a recording, which has
+            // no capture.json: `calibrate-gain --patch-layout` reads this.
+            let path = out.join("patches.json");
+            rhocap_host::eval::radiometry::PatchLayout::new(&self.object.patches)
+                .write(&path)
+                .map_err(|source| SynthError::Io { path, source })?;
+        }
         Ok(())
     }
 }
