@@ -5,6 +5,7 @@
 use rhocap_agent::calibrate::board::{Board, BoardDetector, BoardView, grid_layout};
 use rhocap_agent::calibrate::file::{read_calibration, read_calibration_file};
 use rhocap_agent::calibrate::image::write_gray_png;
+use rhocap_agent::calibrate::rectified::calibrate_rectified;
 use rhocap_agent::calibrate::synthetic::{PoseSampler, board_poses, render_view};
 use rhocap_agent::calibrate::{
     CalibrateOptions, CalibrationResult, Intrinsics, LensModel, calibrate,
@@ -140,6 +141,41 @@ fn rendered_board_gives_a_fisheye_camera() {
     let r = calibrate(&views, &CalibrateOptions::new(LensModel::OpenCvFisheye)).unwrap();
     assert_eq!(r.report.views, 20);
     check(&truth, &r, 0.003, 0.5, 0.15);
+}
+
+/// The same views with their corners found again in rectified images
+/// (what `calibrate intrinsics` does after the first fit): the bias of
+/// the straight-line fits is gone. Measured: fl_x 249.964 (−0.014 %),
+/// fl_y 248.951 (−0.020 %), cx 317.998, cy 257.992, RMS 0.094 → 0.084 →
+/// 0.082 px over the two rounds.
+#[test]
+fn corners_found_again_in_rectified_images_take_the_fisheye_s_bias_off() {
+    let truth = fisheye_camera();
+    let images: Vec<Gray8> = rendered(&truth, &fisheye_sampler(), 20, 1)
+        .into_iter()
+        .map(|codes| Gray8 {
+            width: WIDTH,
+            height: HEIGHT,
+            pixels: codes.iter().map(|&c| c as u8).collect(),
+        })
+        .collect();
+    let mut detector = BoardDetector::new(Board::from_layout(&board()).unwrap(), 1).unwrap();
+    let views: Vec<BoardView> = images
+        .iter()
+        .enumerate()
+        .map(|(i, g)| detector.detect(&format!("view{i:02}.png"), g).unwrap())
+        .collect();
+    let options = CalibrateOptions::new(LensModel::OpenCvFisheye);
+    let first = calibrate(&views, &options).unwrap();
+    let first_rms = first.report.rms_reprojection_px;
+    let r = calibrate_rectified(&mut detector, &images, &views, first, &options).unwrap();
+    eprintln!(
+        "rectified rounds: RMS {first_rms:.4} → {:?}",
+        r.report.rectified_rounds_rms_px
+    );
+    assert!(!r.report.rectified_rounds_rms_px.is_empty());
+    assert_eq!(r.report.views, 20);
+    check(&truth, &r, 0.0005, 0.2, 0.1);
 }
 
 fn agent(args: &[&dyn AsRef<std::ffi::OsStr>]) -> std::process::Output {

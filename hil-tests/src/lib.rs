@@ -70,8 +70,8 @@ pub fn run(name: &str, args: &[&std::ffi::OsStr], expect_success: bool) -> Outpu
 }
 
 /// A synthetic capture and its recording, in a temporary folder:
-/// `rhocap-tools synth --scene checker --atlas-size 64` with `synth_args`
-/// added, then `rhocap record`.
+/// `rhocap-tools synth --scene checker --atlas-size 64` (or another
+/// scene) with `synth_args` added, then `rhocap record`.
 #[derive(Debug)]
 pub struct RecordedScene {
     _dir: tempfile::TempDir,
@@ -83,13 +83,18 @@ pub struct RecordedScene {
 
 impl RecordedScene {
     pub fn checker(frames: u32, synth_args: &[&str]) -> Self {
+        Self::new("checker", frames, synth_args)
+    }
+
+    /// As [`Self::checker`], of the synthesizer's `scene`.
+    pub fn new(scene: &str, frames: u32, synth_args: &[&str]) -> Self {
         let dir = tempfile::tempdir().expect("a temporary folder");
         let (cap, rec) = (dir.path().join("cap"), dir.path().join("s.rhorec"));
         let frames = frames.to_string();
         let mut a: Vec<&std::ffi::OsStr> = [
             "synth",
             "--scene",
-            "checker",
+            scene,
             "--atlas-size",
             "64",
             "--frames",

@@ -24,23 +24,22 @@
 
 mod common;
 
+use common::rig::{self, RESPONSE, RigRun, fused, stream_rig};
 use common::*;
 use glam::{DMat3, DVec3};
-use rhocap_hil_tests::{Running, device_binary, fisheye, start_live_tcp};
+use rhocap_hil_tests::{Running, device_binary, fisheye};
 use rhocap_shared::camera::{Calibration, CameraModel};
 use rhocap_shared::envmap;
 use rhocap_shared::wire::{CameraRole, EnvironmentFrameV1, Message};
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::Instant;
 
 /// Frames in the take (each camera's).
 const FRAMES: usize = 12;
 /// Both cameras' rate: low enough that a loaded 2-core machine keeps up
 /// with marker tracking and the CPU reconstruction.
 const FPS: &str = "5";
-/// The sensor of both cameras (as the GenICam tests').
-const RESPONSE: &str = "log:12:1e-3:1e9";
 /// The light camera's rotation in the world, as the rig file says it: its
 /// axis (−z) along the chart's normal, 30° from straight up towards +z.
 const LIGHT_AXIS_ANGLE: [f64; 4] = [1.0, 0.0, 0.0, 120.0];
@@ -100,27 +99,9 @@ fn write_json(path: &Path, calibration: &Calibration) {
     std::fs::write(path, serde_json::to_string(calibration).unwrap()).unwrap();
 }
 
-/// `rhocap-gige-scene` serving the take with the machine's clock on its
-/// timestamps (`extra`: address, role), once it says it is serving.
+/// `rhocap-gige-scene` serving the take (`extra`: address, role).
 fn serve(s: &Scene, extra: &[&OsStr]) -> Running {
-    let args: Vec<&OsStr> = [s.rec.as_os_str()]
-        .into_iter()
-        .chain(
-            [
-                "--response",
-                RESPONSE,
-                "--fps",
-                FPS,
-                "--timestamps",
-                "camera",
-            ]
-            .map(OsStr::new),
-        )
-        .chain(extra.iter().copied())
-        .collect();
-    let camera = Running::start_path(&device_binary("rhocap-gige-scene"), &args);
-    camera.wait_for_line(&format!("rhocap-gige-scene: serving {FRAMES} frames"), WAIT);
-    camera
+    rig::serve(&s.rec, FRAMES, FPS, extra)
 }
 
 /// The rig: the light camera first, so that it is grabbing before the
@@ -153,14 +134,6 @@ response = "{RESPONSE}"
     let path = dir.join("rig.toml");
     std::fs::write(&path, rig).unwrap();
     path
-}
-
-/// The frames `rhocap live` has fused so far, from its progress lines.
-fn fused(host_stderr: &str) -> usize {
-    host_stderr
-        .lines()
-        .filter(|l| l.starts_with("frame ") && !l.contains(" skipped: "))
-        .count()
 }
 
 /// Which lat-long texels the light camera sees: within half its field of
@@ -255,58 +228,13 @@ fn two_genicam_cameras_of_a_rig_file_stream_through_the_agent_into_an_atlas() {
     let (out, got) = (s.dir.join("live"), s.dir.join("got.rhorec"));
     let mut host_args = live_args(&s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);
-    let (live, port) = start_live_tcp(&refs(&host_args));
-    let started_micros = SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .unwrap()
-        .as_micros() as u64;
-    // Only the chart's region goes on the wire, under each tracked pose.
-    let mesh = rhocap_host::scene::Mesh::load_obj(&s.mesh).unwrap();
-    let (centre, radius) = mesh.bounding_sphere();
-    let bounds = format!("{},{},{},{}", centre.x, centre.y, centre.z, radius);
-    let tcp = format!("127.0.0.1:{port}");
-    let agent_args: Vec<&OsStr> = [
-        "stream",
-        "--rig",
-        rig.to_str().unwrap(),
-        "--tcp",
-        &tcp,
-        "--marker-decimate",
-        "1",
-        "--object-bounds",
-        &bounds,
-    ]
-    .into_iter()
-    .chain(LOSSLESS)
-    .map(OsStr::new)
-    .collect();
-    let agent = Running::start_path(&device_binary("rhocap-agent"), &agent_args);
-
-    // Two devices never end: once the host has fused a take's worth of
-    // frames (every frame of the take went before the ones filmed on
-    // after it, so each has been fused, rejected or lost), Ctrl-C.
-    let deadline = Instant::now() + WAIT;
-    while fused(&live.stderr()) < FRAMES {
-        assert!(
-            Instant::now() < deadline,
-            "the host fused {} frames within {WAIT:?}\nhost:\n{}\nagent:\n{}",
-            fused(&live.stderr()),
-            live.stderr(),
-            agent.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let interrupted = std::process::Command::new("kill")
-        .args(["-INT", &agent.child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(interrupted.success());
-    let (_, agent_err) = finish_ok(agent, "agent");
-    let (stdout, host_err) = finish_ok(live, "rhocap live");
-    let stopped_micros = SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .unwrap()
-        .as_micros() as u64;
+    let RigRun {
+        host_stdout: stdout,
+        host_err,
+        agent_err,
+        started_micros,
+        stopped_micros,
+    } = stream_rig(&rig, &s.mesh, &host_args, FRAMES);
 
     // Both cameras from their devices, nothing from a recording.
     assert!(

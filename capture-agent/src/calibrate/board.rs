@@ -82,6 +82,11 @@ impl Board {
         self.corners.len()
     }
 
+    /// Every marker's corners on the board plane.
+    pub fn all_corners(&self) -> Vec<DVec2> {
+        self.corners.values().flatten().copied().collect()
+    }
+
     /// The detections' corners that belong to the board. A tag of the
     /// board found twice in one image (a second print in view) cannot be
     /// told apart, so neither is used; nor is a tag with a corner within
@@ -158,8 +163,17 @@ impl BoardDetector {
     }
 
     pub fn detect(&mut self, name: &str, gray: &Gray8) -> Result<BoardView, DetectError> {
-        let detections = self.detector.detect(gray)?;
+        let detections = self.detect_markers(gray)?;
         Ok(self.board.view(name, gray.width, gray.height, &detections))
+    }
+
+    /// The tags in `gray`, board or not.
+    pub fn detect_markers(&mut self, gray: &Gray8) -> Result<Vec<MarkerDetection>, DetectError> {
+        self.detector.detect(gray)
+    }
+
+    pub fn board(&self) -> &Board {
+        &self.board
     }
 }
 

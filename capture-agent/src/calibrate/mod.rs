@@ -10,6 +10,9 @@
 //! - [`zhang`]: the closed-form start (Zhang's method for `OPENCV`, an
 //!   equidistant model for `OPENCV_FISHEYE`) and how well the views
 //!   constrain it.
+//! - [`rectified`]: the corners found again in each view resampled into a
+//!   pinhole camera under a first calibration (a fisheye bends the tags'
+//!   edges, which biases the detector's corners).
 //! - [`refine`]: Levenberg–Marquardt over the intrinsics, the distortion and
 //!   every view's pose, on pixel reprojection error.
 //! - [`file`]: the calibration JSON (`stream --calibration` reads it) with
@@ -28,6 +31,7 @@ pub mod file;
 pub mod image;
 pub mod model;
 pub mod placement;
+pub mod rectified;
 pub mod refine;
 pub mod response;
 pub mod synthetic;
@@ -144,6 +148,10 @@ pub struct CalibrationReport {
     pub standard_deviation: IntrinsicsDeviation,
     pub images: Vec<ImageReport>,
     pub skipped: Vec<SkippedImage>,
+    /// The RMS reprojection error after each round whose corners were found
+    /// again in rectified images ([`rectified`]), where it lowered it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rectified_rounds_rms_px: Vec<f64>,
 }
 
 /// The fit, its report, and each used view's pose.
@@ -504,6 +512,7 @@ pub fn calibrate(
             },
             images,
             skipped: usable.skipped,
+            rectified_rounds_rms_px: Vec::new(),
         },
         poses: refined.poses,
     })

@@ -60,6 +60,25 @@ impl Intrinsics {
         }
     }
 
+    /// The lens of a calibration (a pinhole as `OPENCV` without distortion).
+    pub fn of(calibration: &Calibration) -> Self {
+        let (model, distortion) = match calibration.model {
+            CameraModel::Pinhole => (LensModel::OpenCv, [0.0; 4]),
+            CameraModel::OpenCv { k1, k2, p1, p2 } => (LensModel::OpenCv, [k1, k2, p1, p2]),
+            CameraModel::OpenCvFisheye { k1, k2, k3, k4 } => {
+                (LensModel::OpenCvFisheye, [k1, k2, k3, k4])
+            }
+        };
+        Self {
+            model,
+            fx: calibration.fl_x,
+            fy: calibration.fl_y,
+            cx: calibration.cx,
+            cy: calibration.cy,
+            distortion,
+        }
+    }
+
     pub fn calibration(&self, width: u32, height: u32) -> Calibration {
         let [a, b, c, d] = self.distortion;
         Calibration {

@@ -9,6 +9,7 @@ use rhocap_agent::calibrate::file::read_calibration;
 use rhocap_agent::calibrate::file::{CalibrationFile, write_calibration_file};
 use rhocap_agent::calibrate::image::{pngs_in, read_gray_png};
 use rhocap_agent::calibrate::placement::place;
+use rhocap_agent::calibrate::rectified::calibrate_rectified;
 use rhocap_agent::calibrate::{CalibrateOptions, LensModel, RECOMMENDED_VIEWS, calibrate};
 use rhocap_agent::pose::layout::MarkerLayout;
 use rhocap_agent::rig::edit::{light_entry, set_light_placement};
@@ -210,10 +211,12 @@ fn intrinsics(args: IntrinsicsArgs) -> anyhow::Result<()> {
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8) as u8);
     let mut detector = BoardDetector::new(board, threads)?;
     let mut views = Vec::with_capacity(files.len());
+    let mut images = Vec::with_capacity(files.len());
     for path in &files {
         let gray = read_gray_png(path)?;
         let view = detector.detect(&path.display().to_string(), &gray)?;
         views.push(view);
+        images.push(gray);
     }
     let model = match args.model {
         ModelArg::Opencv => LensModel::OpenCv,
@@ -223,7 +226,9 @@ fn intrinsics(args: IntrinsicsArgs) -> anyhow::Result<()> {
         skip_bad_views: args.skip_bad_views,
         ..CalibrateOptions::new(model)
     };
-    let result = calibrate(&views, &options)?;
+    let first = calibrate(&views, &options)?;
+    let first_rms = first.report.rms_reprojection_px;
+    let result = calibrate_rectified(&mut detector, &images, &views, first, &options)?;
     let report = &result.report;
     let c = &result.calibration;
     let s = &report.standard_deviation;
@@ -236,6 +241,17 @@ fn intrinsics(args: IntrinsicsArgs) -> anyhow::Result<()> {
         "RMS reprojection {:.3} px over {} corners of {} views ({} iterations)",
         report.rms_reprojection_px, report.corners, report.views, report.iterations
     );
+    if !report.rectified_rounds_rms_px.is_empty() {
+        let rounds: Vec<String> = report
+            .rectified_rounds_rms_px
+            .iter()
+            .map(|r| format!("{r:.3}"))
+            .collect();
+        println!(
+            "corners found again in rectified images: RMS {first_rms:.3} → {} px",
+            rounds.join(" → ")
+        );
+    }
     for image in &report.images {
         println!(
             "  {}: {} markers, RMS {:.3} px, max {:.3} px",

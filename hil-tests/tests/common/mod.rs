@@ -4,6 +4,8 @@
 // Each test file uses a different part of it.
 #![allow(dead_code)]
 
+pub mod rig;
+
 use rhocap_hil_tests::{Running, args, run};
 use std::ffi::{OsStr, OsString};
 use std::path::Path;

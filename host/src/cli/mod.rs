@@ -50,7 +50,10 @@ pub enum Command {
     View(ReconstructArgs),
     /// The radiometric match: the gain between the two cameras, from a
     /// capture of a target of known reflectance (the ColorChecker or a grey
-    /// card), written as a gain file for `--gain`.
+    /// card), written as a gain file for `--gain`. Its lighting model is
+    /// `environment` unless --lighting or --fps says otherwise: on a flat
+    /// target every texel has the same normal, so a cheaper model's error
+    /// is the same on every patch and would pass for a gain.
     CalibrateGain(CalibrateGainArgs),
 }
 
@@ -817,11 +820,18 @@ fn calibrate_gain(args: &CalibrateGainArgs) -> anyhow::Result<()> {
         .as_deref()
         .map(crate::eval::radiometry::PatchLayout::read)
         .transpose()?;
-    let options = args.recon.run_options(
+    let mut options = args.recon.run_options(
         args.atlas_size,
         args.max_frames,
         crate::recon::prepare::SetupMode::Wait,
     )?;
+    if args.recon.lighting.lighting.is_none() && args.recon.lighting.fps.is_none() {
+        // The automatic choice takes SH9 for a flat chart (within 0.01 at
+        // albedo 0.5), and SH9's error, the same on every patch, came out
+        // as a gain 1.7 % low (12 frames under a static map; `environment`
+        // 0.01 %).
+        options.settings.lighting = Some(crate::recon::LightingModel::Environment);
+    }
     let mut capture = None;
     let (mesh, source) = open_input(
         &args.capture,
