@@ -390,6 +390,9 @@ fn a_recording_of_genicam_codes_replays_through_the_agent_as_recorded() {
 /// The served exposures, µs (×2, ×0.5, ×2 of the scene's 1 s reference:
 /// more of them bright, so that a stream taken as one exposure is off).
 const EXPOSURES_MICROS: [u32; 3] = [2_000_000, 500_000, 2_000_000];
+/// And gains, dB (×1.995, ×1, ×1.413), so that each frame's exposure times
+/// gain is its own.
+const GAINS_DB: [u32; 3] = [6, 0, 3];
 
 /// The recording's observation capture times, in order.
 fn observation_times(rec: &std::path::Path) -> Vec<u64> {
@@ -418,11 +421,17 @@ fn stream_auto_exposed(
     extra: &[&str],
 ) -> (String, usize, std::path::PathBuf, std::path::PathBuf) {
     let exposures = EXPOSURES_MICROS.map(|t| t.to_string()).join(",");
+    let gains = GAINS_DB.map(|g| g.to_string()).join(",");
     // 2 fps: the agent reads each frame's exposure before the next frame
     // replaces it, with 500 ms to spare on a loaded machine (at 4 fps a
     // loaded run once read the next frame's; the fake camera cannot carry
     // the exposure in chunk data, as a real one would).
-    let camera = serve_scene(s, 6, 2, &["--exposures-micros", &exposures]);
+    let camera = serve_scene(
+        s,
+        6,
+        2,
+        &["--exposures-micros", &exposures, "--gains-db", &gains],
+    );
     let (out, got) = (s.dir.join(name), s.dir.join(format!("{name}.rhorec")));
     let mut host_args = live_args(s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);
@@ -451,18 +460,18 @@ fn stream_auto_exposed(
 }
 
 /// An auto-exposure camera: every frame at its own exposure (×2, ×0.5, ×2
-/// of the scene's, its codes darker or brighter to match). The agent with
-/// `--exposure per-frame` reads `ExposureTime` after each frame and folds
-/// it into the frame's radiance scale: each scale is the one of the
-/// exposure the frame was taken at, and the atlas is the fixed-exposure
-/// test's. The same stream without it is far off: the exposure is used.
+/// of the scene's) and gain (6, 0, 3 dB), its codes darker or brighter to
+/// match. The agent with `--exposure per-frame` reads `ExposureTime` and
+/// `Gain` after each frame and folds them into the frame's radiance scale:
+/// each scale is the one of the exposure and gain the frame was taken at,
+/// and the atlas is the fixed-exposure test's. The same stream without it is far off: the exposure is used.
 #[test]
 fn a_genicam_camera_on_auto_exposure_streams_its_exposure_with_every_frame() {
     let s = scene(6);
     let calibration = write_calibration(&s);
     let (_, damaged, out, got) =
         stream_auto_exposed(&s, &calibration, "per-frame", &["--exposure", "per-frame"]);
-    // Every frame's scale is 1 / (its exposure in seconds), paired by
+    // Every frame's scale is 1 / (its exposure in seconds × gain), paired by
     // capture time with the frame the scene served at that exposure.
     let times = observation_times(&s.rec);
     let (frames, _) = code_frames_in(&got);
@@ -472,10 +481,11 @@ fn a_genicam_camera_on_auto_exposure_streams_its_exposure_with_every_frame() {
             .iter()
             .position(|&t| t == f.capture_time_micros)
             .unwrap_or_else(|| panic!("frame at {} µs: not the scene's", f.capture_time_micros));
-        let want = 1e6 / EXPOSURES_MICROS[n % EXPOSURES_MICROS.len()] as f64;
+        let gain = 10f64.powf(GAINS_DB[n % GAINS_DB.len()] as f64 / 20.0);
+        let want = 1e6 / (EXPOSURES_MICROS[n % EXPOSURES_MICROS.len()] as f64 * gain);
         assert!(
             (f.radiance_scale as f64 / want - 1.0).abs() < 1e-6,
-            "scene frame {n}: radiance scale {} for exposure ×{}",
+            "scene frame {n}: radiance scale {} for exposure × gain ×{}",
             f.radiance_scale,
             1.0 / want
         );

@@ -4,7 +4,8 @@
 //!
 //! - **The cameras**, two GigE Vision fakes (`rhocap-gige-scene`) on
 //!   loopback: the observation camera (640×480) on auto-exposure (each
-//!   frame at ×2, ×0.5 or ×2 of the reference exposure) and reading 1.3×
+//!   frame at ×2, ×0.5 or ×2 of the reference exposure, and 6, 0 or 3 dB
+//!   of gain) and reading 1.3×
 //!   the light camera's radiance; the light camera an 800×800 200°
 //!   `OPENCV_FISHEYE` with distortion, tilted 30° from straight up.
 //! - **Step 1, intrinsics:** 20 rendered images of an AprilTag board for
@@ -57,6 +58,7 @@ const LIGHT_FPS: &str = "5";
 /// The observation camera against the light camera.
 const GAIN: f64 = 1.3;
 const EXPOSURES_MICROS: &str = "2000000,500000,2000000";
+const GAINS_DB: &str = "6,0,3";
 /// Where the light camera points: its axis (−z) 30° from straight up.
 const LIGHT_AXIS_ANGLE: [f64; 4] = [1.0, 0.0, 0.0, 120.0];
 const LIGHT_FOV_DEG: f64 = 200.0;
@@ -248,7 +250,12 @@ fn film(s: &Scene, rig: &Path, light_lens_json: &Path, out: &Path, extra: &[&str
         &s.rec,
         FRAMES,
         OBSERVATION_FPS,
-        args!["--exposures-micros", EXPOSURES_MICROS],
+        args![
+            "--exposures-micros",
+            EXPOSURES_MICROS,
+            "--gains-db",
+            GAINS_DB
+        ],
     );
     let axis_angle = LIGHT_AXIS_ANGLE.map(|v| v.to_string()).join(",");
     let light = serve(

@@ -8,7 +8,7 @@
 //! rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S]
 //!                   [--address 127.0.0.1] [--timestamps scene|camera]
 //!                   [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F]
-//!                   [--lost-packet-ratio R] [--exposures-micros T1,T2,…]
+//!                   [--lost-packet-ratio R] [--exposures-micros T1,T2,…] [--gains-db G1,G2,…]
 //! ```
 //!
 //! It hosts Aravis's `ArvGvFakeCamera` (GVCP control, GVSP streaming) with
@@ -69,6 +69,11 @@
 //! exposure register is left alone and the codes are the radiance's.
 //! After the take the last frame is filmed on at its exposure.
 //!
+//! `--gains-db` does the same for the gain (with `--exposures-micros`):
+//! frame n at gain G(n mod k) dB, a whole number from 0 to 10 (the fake's
+//! `GainRaw` register, which Aravis reads as `Gain` when the camera has no
+//! float `Gain`), its radiance scaled by 10^(G/20) as well.
+//!
 //! It prints one line on stderr when it listens (tests wait for
 //! `serving`), one when the take is over, and exits when stdin closes.
 
@@ -124,6 +129,8 @@ struct Args {
     lost_packet_ratio: f64,
     /// Frame n's exposure, µs: the n mod k-th (auto-exposure).
     exposures_micros: Vec<u32>,
+    /// Frame n's gain, dB: the n mod k-th.
+    gains_db: Vec<u32>,
 }
 
 /// The exposure at which a frame's codes are the recording's radiance
@@ -140,6 +147,21 @@ fn parse_exposures(v: &str) -> Result<Vec<u32>, String> {
                 .filter(|t| (10..=10_000_000).contains(t))
                 .ok_or(format!(
                     "--exposures-micros {v}: expected µs from 10 to 10000000, comma-separated"
+                ))
+        })
+        .collect()
+}
+
+/// `G1,G2,…`: gains in dB, whole numbers within the fake's `GainRaw` range.
+fn parse_gains(v: &str) -> Result<Vec<u32>, String> {
+    v.split(',')
+        .map(|g| {
+            g.trim()
+                .parse()
+                .ok()
+                .filter(|g| *g <= 10)
+                .ok_or(format!(
+                    "--gains-db {v}: expected whole dB from 0 to 10 (the fake's GainRaw), comma-separated"
                 ))
         })
         .collect()
@@ -180,7 +202,7 @@ fn read_calibration(path: &Path) -> Result<Calibration, String> {
 }
 
 fn parse_args() -> Result<Args, String> {
-    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S] [--address 127.0.0.1] [--timestamps scene|camera] [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F] [--lost-packet-ratio R] [--exposures-micros T1,T2,…]";
+    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S] [--address 127.0.0.1] [--timestamps scene|camera] [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F] [--lost-packet-ratio R] [--exposures-micros T1,T2,… [--gains-db G1,G2,…]]";
     let mut recording = None;
     let mut response = None;
     let mut fps = 10.0;
@@ -192,6 +214,7 @@ fn parse_args() -> Result<Args, String> {
     let mut fov_deg = None;
     let mut lost_packet_ratio = 0.0;
     let mut exposures_micros = Vec::new();
+    let mut gains_db = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |name: &str| args.next().ok_or(format!("{name} needs a value; {usage}"));
@@ -263,6 +286,7 @@ fn parse_args() -> Result<Args, String> {
             "--exposures-micros" => {
                 exposures_micros = parse_exposures(&value("--exposures-micros")?)?
             }
+            "--gains-db" => gains_db = parse_gains(&value("--gains-db")?)?,
             _ if !a.starts_with('-') && recording.is_none() => recording = Some(PathBuf::from(a)),
             _ => return Err(format!("unexpected argument {a}; {usage}")),
         }
@@ -285,6 +309,11 @@ fn parse_args() -> Result<Args, String> {
             ));
         }
     };
+    if !gains_db.is_empty() && exposures_micros.is_empty() {
+        return Err(format!(
+            "--gains-db goes with --exposures-micros (an auto-exposure camera sets both); {usage}"
+        ));
+    }
     Ok(Args {
         recording: recording.ok_or(usage.to_owned())?,
         response: response.ok_or(format!("--response is required; {usage}"))?,
@@ -295,6 +324,7 @@ fn parse_args() -> Result<Args, String> {
         light,
         lost_packet_ratio,
         exposures_micros,
+        gains_db,
     })
 }
 
@@ -303,6 +333,8 @@ struct Frame {
     capture_time_micros: u64,
     /// What the exposure register is set to before the frame is sent.
     exposure_micros: Option<u32>,
+    /// And the gain register (`GainRaw`, dB).
+    gain_db: Option<u32>,
     /// R, G, B codes a pixel, little-endian u16, row-major.
     bytes: Vec<u8>,
 }
@@ -378,6 +410,7 @@ fn load(
     path: &PathBuf,
     response: &LogResponse,
     exposures: &[u32],
+    gains_db: &[u32],
     light: Option<&LightCamera>,
 ) -> Result<(u32, u32, Vec<Frame>), String> {
     let name = path.display();
@@ -432,8 +465,11 @@ fn load(
                 };
                 let exposure_micros =
                     (!exposures.is_empty()).then(|| exposures[frames.len() % exposures.len()]);
-                let k =
-                    exposure_micros.map_or(1.0, |t| (t as f64 / REFERENCE_EXPOSURE_MICROS) as f32);
+                let gain_db =
+                    (!gains_db.is_empty()).then(|| gains_db[frames.len() % gains_db.len()]);
+                let k = (exposure_micros.map_or(1.0, |t| t as f64 / REFERENCE_EXPOSURE_MICROS)
+                    * gain_db.map_or(1.0, |g| 10f64.powf(g as f64 / 20.0)))
+                    as f32;
                 let bytes = radiance
                     .into_iter()
                     .flat_map(|v| response.code_from_radiance(v * k).to_le_bytes())
@@ -441,6 +477,7 @@ fn load(
                 frames.push(Frame {
                     capture_time_micros: r.capture_time_micros,
                     exposure_micros,
+                    gain_db,
                     bytes,
                 });
             })
@@ -505,6 +542,16 @@ unsafe extern "C" fn fill(
                 scene.camera,
                 ffi::ARV_FAKE_CAMERA_REGISTER_EXPOSURE_TIME_US as u32,
                 t,
+            )
+        };
+    }
+    if let Some(g) = frame.gain_db {
+        // SAFETY: as for the exposure.
+        unsafe {
+            ffi::arv_fake_camera_write_register(
+                scene.camera,
+                ffi::ARV_FAKE_CAMERA_REGISTER_GAIN_RAW as u32,
+                g,
             )
         };
     }
@@ -658,6 +705,7 @@ fn run() -> Result<(), String> {
         &args.recording,
         &args.response,
         &args.exposures_micros,
+        &args.gains_db,
         light,
     )?;
     let address = args.address;
@@ -710,7 +758,10 @@ fn run() -> Result<(), String> {
         frames[0].exposure_micros.into_iter().flat_map(|t| {
             [
                 (ffi::ARV_FAKE_CAMERA_REGISTER_EXPOSURE_TIME_US, t),
-                (ffi::ARV_FAKE_CAMERA_REGISTER_GAIN_RAW, 0),
+                (
+                    ffi::ARV_FAKE_CAMERA_REGISTER_GAIN_RAW,
+                    frames[0].gain_db.unwrap_or(0),
+                ),
             ]
         }),
     ) {
@@ -752,9 +803,10 @@ fn run() -> Result<(), String> {
             scene as *const Scene as *mut c_void,
         )
     };
-    let exposures = match &args.exposures_micros[..] {
-        [] => String::new(),
-        t => format!(", exposures {t:?} µs"),
+    let exposures = match (&args.exposures_micros[..], &args.gains_db[..]) {
+        ([], _) => String::new(),
+        (t, []) => format!(", exposures {t:?} µs"),
+        (t, g) => format!(", exposures {t:?} µs, gains {g:?} dB"),
     };
     let what = match light {
         Some(l) => format!(
