@@ -53,6 +53,39 @@ fn open_device(
     )?))
 }
 
+/// Frames that never arrived between frame ids `last` and `id`. Ids count
+/// up; going back (GigE Vision 1's 16-bit ids wrapping, a restarted
+/// stream) is no loss, and neither is a jump of half the 16-bit range or
+/// more: no link loses 32768 frames while frames on both sides arrive, so
+/// such an id is a restart or a damaged one (an unfilled buffer's 0 once
+/// made a stream whose ids were near 65404 report 65403 frames lost).
+#[cfg_attr(not(feature = "aravis"), allow(dead_code))] // the grab loop's, tested either way
+fn frames_lost_between(last: Option<u64>, id: u64) -> u64 {
+    match last {
+        Some(last) if id > last + 1 && id - last - 1 < 1 << 15 => id - last - 1,
+        _ => 0,
+    }
+}
+
+#[cfg(test)]
+mod gap_tests {
+    #[test]
+    fn only_a_plausible_step_up_is_a_loss() {
+        use super::frames_lost_between as lost;
+        assert_eq!(lost(None, 7), 0);
+        assert_eq!(lost(Some(7), 8), 0);
+        assert_eq!(lost(Some(7), 10), 2);
+        // A wrap, a restart, the same id again.
+        assert_eq!(lost(Some(65_535), 1), 0);
+        assert_eq!(lost(Some(400), 3), 0);
+        assert_eq!(lost(Some(9), 9), 0);
+        // An id from nowhere.
+        assert_eq!(lost(Some(0), 65_404), 0);
+        assert_eq!(lost(Some(1), 1 + (1 << 15)), (1 << 15) - 1);
+        assert_eq!(lost(Some(0), 1 + (1 << 15)), 0);
+    }
+}
+
 #[cfg(all(test, not(feature = "aravis")))]
 mod tests {
     #[test]
@@ -272,21 +305,18 @@ mod device {
             let _ = o.camera.stop_acquisition();
         }
 
-        /// Frame ids count up; a frame that lost every packet leaves no
-        /// buffer, only a gap (a wrap of GigE Vision 1's 16-bit ids is not
-        /// one). A buffer the stream cleared was never filled: its id (0)
-        /// says nothing about a gap.
+        /// A frame that lost every packet leaves no buffer, only a gap in
+        /// the ids ([`frames_lost_between`]). A buffer the stream cleared
+        /// was never filled: its id (0) says nothing about a gap.
         fn note_gap(&self, last_id: &mut Option<u64>, status: aravis::BufferStatus, id: u64) {
             if status == aravis::BufferStatus::Cleared {
                 return;
             }
-            if let Some(last) = *last_id
-                && id > last + 1
-            {
+            let lost = super::frames_lost_between(*last_id, id);
+            if lost > 0 {
                 tracing::warn!(
-                    "{}: {} frames never arrived (before frame {id})",
+                    "{}: {lost} frames never arrived (before frame {id})",
                     self.name,
-                    id - last - 1
                 );
             }
             *last_id = Some(id);
