@@ -94,7 +94,7 @@ fn run_scene(
         envmap,
         atlas_size: args.atlas_size,
         frames: args.frames,
-        ..SynthOptions::new(scene)
+        ..SynthOptions::physical(scene)
     };
     let s = synthesize(&opts, &capture_dir)?;
     eprintln!(

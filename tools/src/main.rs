@@ -59,11 +59,17 @@ struct SynthArgs {
     pose_jitter_m: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Add interreflection between parts of the object.
+    /// Light bounces between parts of the object: on by default for the
+    /// concave scene (the only one whose object sees itself), as light
+    /// does; this turns it on for any scene.
     #[arg(long)]
     interreflection: bool,
+    /// Direct light only: render the object as if it reflected nothing
+    /// onto itself (for comparing direct-light models with their own truth).
+    #[arg(long, conflicts_with = "interreflection")]
+    no_interreflection: bool,
     /// Bounces of interreflection.
-    #[arg(long, default_value_t = 3, requires = "interreflection")]
+    #[arg(long, default_value_t = 3, conflicts_with = "no_interreflection")]
     bounces: u32,
     /// Scale the whole scene (object and camera path) by this factor.
     #[arg(long, default_value_t = 1.0)]
@@ -135,7 +141,8 @@ fn main() -> std::process::ExitCode {
                 pose_jitter_deg: a.pose_jitter_deg,
                 pose_jitter_m: a.pose_jitter_m,
                 seed: a.seed,
-                interreflection: a.interreflection,
+                interreflection: !a.no_interreflection
+                    && (a.interreflection || SynthOptions::physical(a.scene).interreflection),
                 bounces: a.bounces,
                 scale: a.scale,
                 offset_m: [a.offset_m[0], a.offset_m[1], a.offset_m[2]],

@@ -98,6 +98,19 @@ fn one() -> f64 {
 }
 
 impl SynthOptions {
+    /// As [`Self::new`], with light bouncing between the object's parts
+    /// where it can (the concave scene): what the command line and the
+    /// demo render, so that a model of the light that bounces is measured
+    /// against light that did.
+    pub fn physical(scene: SceneKind) -> Self {
+        Self {
+            interreflection: scene == SceneKind::Concave,
+            ..Self::new(scene)
+        }
+    }
+
+    /// Direct light only: the object reflects nothing onto itself (the
+    /// fixtures of tests that measure direct-light models).
     pub fn new(scene: SceneKind) -> Self {
         Self {
             scene,
