@@ -747,12 +747,12 @@ fn gpu_bounces_match_the_cpu_and_remove_the_floor() {
 
 /// Storage arrays over one binding are split into buffers (issue 11). A
 /// context that declares a binding limit a fifth of the smaller array
-/// splits the environment rung's visibility masks and the bounces' links
-/// into at least 3 chunks each; E after every frame and the albedo atlas
-/// are those of the one-buffer run.
+/// splits the environment rung's runs of visible directions and the
+/// bounces' links into at least 3 chunks each; E after every frame and the
+/// albedo atlas are those of the one-buffer run.
 #[test]
 fn environment_and_bounces_split_over_bindings_give_the_same_irradiance() {
-    use rhocap_host::lighting::transfer::Interreflection;
+    use rhocap_host::lighting::transfer::{Interreflection, Transfer};
     use rhocap_host::recon::LightingModel::Environment;
     use rhocap_host::scene::RayCaster;
     let whole = gpu();
@@ -765,21 +765,21 @@ fn environment_and_bounces_split_over_bindings_give_the_same_irradiance() {
     );
     let s = scene(SceneKind::Concave, 3);
     let grid = Settings::default().env_grid;
-    // What the passes upload: per traced texel grid² / 2 visibility bits in
-    // whole 64-bit words; the links 8 bytes each.
+    // What the passes upload: per traced texel its runs, 4 bytes each; the
+    // links 8 bytes each.
     let atlas = GeometryAtlas::build(&s.mesh, 128, 128);
-    let row_bytes = (grid as u64 * grid as u64 / 2).div_ceil(64) * 8;
-    let mask_bytes = atlas.covered() as u64 * row_bytes;
-    let links = Interreflection::trace(&atlas, &RayCaster::new(&s.mesh), &s.mesh, grid.clamp(4, 32))
-        .entry_count() as u64;
-    let limit = (mask_bytes.min(links * 8) / 5).max(row_bytes);
+    let caster = RayCaster::new(&s.mesh);
+    let run_bytes = Transfer::trace(&atlas, &caster, grid).runs().len() as u64 * 4;
+    let links =
+        Interreflection::trace(&atlas, &caster, &s.mesh, grid.clamp(4, 32)).entry_count() as u64;
+    let limit = (run_bytes.min(links * 8) / 5).max(4096);
     let chunks = |bytes: u64, record: u64| bytes.div_ceil(limit / record * record);
     eprintln!(
-        "binding limit {limit} B: masks {mask_bytes} B in {} chunks, {links} links in {}",
-        chunks(mask_bytes, row_bytes),
+        "binding limit {limit} B: runs {run_bytes} B in about {} chunks, {links} links in {}",
+        chunks(run_bytes, 4),
         chunks(links * 8, 8)
     );
-    assert!(chunks(mask_bytes, row_bytes) >= 3 && chunks(links * 8, 8) >= 3);
+    assert!(chunks(run_bytes, 4) >= 3 && chunks(links * 8, 8) >= 3);
     let mut split = whole.clone();
     split.limits.max_storage_buffer_binding_size = limit;
     for bounces in [0, 2] {

@@ -55,6 +55,14 @@ pub struct GridLight {
     prefix: Vec<[f64; 9]>,
 }
 
+impl GridLight {
+    /// The running sums: `[k][3c + a]` = Σ_{j<k} d_j[a] · w_j[c], one
+    /// more than the directions (what a texel's runs are differences of).
+    pub fn prefix(&self) -> &[[f64; 9]] {
+        &self.prefix
+    }
+}
+
 /// The runs of set bits of `mask` (bits past `directions` are never set).
 fn runs_of(mask: &[u64], out: &mut Vec<(u16, u16)>) {
     let mut start: Option<usize> = None;
@@ -312,6 +320,17 @@ impl Transfer {
     /// order; bit k of a texel's words: direction k is visible.
     pub fn masks(&self) -> &[u64] {
         &self.masks
+    }
+
+    /// Per traced texel, where its runs start in [`Self::runs`]; one more
+    /// than the texels (the last texel's end).
+    pub fn run_offsets(&self) -> &[u32] {
+        &self.run_offsets
+    }
+
+    /// Runs of visible directions, [start, end) in grid order.
+    pub fn runs(&self) -> &[(u16, u16)] {
+        &self.runs
     }
 
     /// Bytes held for the visibility masks (for the trade table).

@@ -1,10 +1,11 @@
 //! The environment rung on the GPU: the whole map on a direction grid with
 //! visibility traced once per texel and direction on the CPU (the object
 //! is rigid and the light distant, so the bits never change), uploaded as
-//! bit masks; per frame only the grid's radiance × solid angle goes up.
-//! The masks and the bounces' links are split into buffers that each fit
-//! one storage binding, a dispatch per buffer (issue 11): never refused
-//! for their size, the same E as one buffer.
+//! each texel's runs of visible directions; per frame only the grid's
+//! running sums of direction × radiance × solid angle go up (as two f32
+//! each, see the shader). The runs and the bounces' links are split into
+//! buffers that each fit one storage binding, a dispatch per buffer
+//! (issue 11): never refused for their size, the same E as one buffer.
 
 use super::resources::{
     Chunks, bind_group, chunked_storage, compute_pipeline, compute_pipeline_with,
@@ -19,9 +20,10 @@ use std::sync::Arc;
 pub struct EnvironmentPass {
     transfer: Arc<Transfer>,
     pipeline: wgpu::ComputePipeline,
-    /// One per chunk of the masks.
+    /// One per chunk of the runs.
     binds: Vec<wgpu::BindGroup>,
-    weights: wgpu::Buffer,
+    /// The frame's running sums (6 vec4 per direction and one more).
+    prefix: wgpu::Buffer,
     size: u32,
     /// What the pass needs again to add bounces later.
     inputs: Inputs,
@@ -35,10 +37,16 @@ struct Inputs {
     observation: wgpu::TextureView,
     irradiance: wgpu::Buffer,
     rows: wgpu::Buffer,
-    /// The masks, split where they are over one binding, each chunk with
-    /// its params (which traced rows it holds).
-    masks: Vec<(wgpu::Buffer, wgpu::Buffer)>,
-    directions: wgpu::Buffer,
+    /// The runs, split where they are over one binding: each chunk's
+    /// params (which traced rows it holds), row offsets and runs.
+    runs: Vec<RunChunk>,
+}
+
+#[derive(Debug)]
+struct RunChunk {
+    params: wgpu::Buffer,
+    offsets: wgpu::Buffer,
+    runs: wgpu::Buffer,
 }
 
 /// The bounce passes: direct light at every covered texel, radiosity,
@@ -46,7 +54,7 @@ struct Inputs {
 #[derive(Debug)]
 struct Bounces {
     all_pipeline: wgpu::ComputePipeline,
-    /// One per chunk of the masks.
+    /// One per chunk of the runs.
     all_binds: Vec<wgpu::BindGroup>,
     direct: wgpu::Buffer,
     radiosity_pipeline: wgpu::ComputePipeline,
@@ -75,10 +83,10 @@ const PRIOR_ALBEDO: f32 = 0.5;
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct EnvParams {
     directions: u32,
-    words_per_texel: u32,
-    /// The traced rows this dispatch's chunk of the masks holds.
+    /// The traced rows this dispatch's chunk holds.
     first_row: u32,
     chunk_rows: u32,
+    _pad: u32,
 }
 
 const _: () = assert!(std::mem::size_of::<EnvParams>() == 16);
@@ -111,28 +119,17 @@ impl EnvironmentPass {
             view(textures.normal),
             view(textures.observation),
         );
-        let words: Vec<u32> = transfer
-            .masks()
-            .iter()
-            .flat_map(|w| [*w as u32, (*w >> 32) as u32])
-            .collect();
         let rows: Vec<u32> = (0..(size as usize * size as usize))
             .map(|i| transfer.row(i).map_or(u32::MAX, |r| r as u32))
             .collect();
-        let directions: Vec<[f32; 4]> = transfer
-            .directions()
-            .iter()
-            .map(|d| [d.x as f32, d.y as f32, d.z as f32, 0.0])
-            .collect();
-        let words_per_texel = transfer.words_per_texel() * 2;
-        let masks = env_masks(ctx, &words, words_per_texel, directions.len())?;
+        let directions = transfer.directions().len();
+        let runs = run_chunks(ctx, &transfer, max_storage_chunk(ctx))?;
         let rows = storage_buffer_init(ctx, "environment rows", bytemuck::cast_slice(&rows));
-        let dirs = storage_buffer_init(
+        let prefix = storage_buffer(
             ctx,
-            "environment directions",
-            bytemuck::cast_slice(&directions),
+            "environment running sums",
+            (directions as u64 + 1) * PREFIX_VEC4S * 16,
         );
-        let weights = storage_buffer(ctx, "environment weights", directions.len() as u64 * 16);
         let pipeline = compute_pipeline(
             ctx,
             "irradiance (environment)",
@@ -145,33 +142,32 @@ impl EnvironmentPass {
             observation: views.2,
             irradiance: irradiance.clone(),
             rows,
-            masks,
-            directions: dirs,
+            runs,
         };
-        let binds = Self::env_binds(ctx, &pipeline, &inputs, &weights, irradiance);
+        let binds = Self::env_binds(ctx, &pipeline, &inputs, &prefix, irradiance);
         Ok(Self {
             transfer,
             pipeline,
             binds,
-            weights,
+            prefix,
             size,
             inputs,
             bounces: None,
         })
     }
 
-    /// One bind group per chunk of the masks.
+    /// One bind group per chunk of the runs.
     fn env_binds(
         ctx: &GpuContext,
         pipeline: &wgpu::ComputePipeline,
         i: &Inputs,
-        weights: &wgpu::Buffer,
+        prefix: &wgpu::Buffer,
         out: &wgpu::Buffer,
     ) -> Vec<wgpu::BindGroup> {
         let layout = pipeline.get_bind_group_layout(0);
-        i.masks
+        i.runs
             .iter()
-            .map(|(params, masks)| {
+            .map(|chunk| {
                 bind_group(
                     ctx,
                     "irradiance (environment)",
@@ -181,11 +177,11 @@ impl EnvironmentPass {
                         wgpu::BindingResource::TextureView(&i.normal),
                         wgpu::BindingResource::TextureView(&i.observation),
                         out.as_entire_binding(),
-                        params.as_entire_binding(),
+                        chunk.params.as_entire_binding(),
                         i.rows.as_entire_binding(),
-                        masks.as_entire_binding(),
-                        i.directions.as_entire_binding(),
-                        weights.as_entire_binding(),
+                        chunk.offsets.as_entire_binding(),
+                        chunk.runs.as_entire_binding(),
+                        prefix.as_entire_binding(),
                     ],
                 )
             })
@@ -231,7 +227,7 @@ impl EnvironmentPass {
             "cs_environment",
             &[("ALL_TEXELS", 1.0)],
         );
-        let all_binds = Self::env_binds(ctx, &all_pipeline, &self.inputs, &self.weights, &direct);
+        let all_binds = Self::env_binds(ctx, &all_pipeline, &self.inputs, &self.prefix, &direct);
         let radiosity_pipeline =
             compute_pipeline(ctx, "radiosity", shaders::BOUNCE, "cs_radiosity");
         let radiosity_bind = bind_group(
@@ -280,22 +276,23 @@ impl EnvironmentPass {
         Ok(())
     }
 
-    /// The frame's grid radiance × solid angle, and its sum as the frame's
-    /// largest possible irradiance.
+    /// The frame's running sums of direction × grid radiance × solid
+    /// angle, and the radiance × solid angle's sum as the frame's largest
+    /// possible irradiance.
     pub fn upload(&self, ctx: &GpuContext, env: &Environment, light_total: &wgpu::Buffer) {
-        let w = self.transfer.weights(&self.transfer.grid_radiance(env));
-        let mut total = [0f32; 4];
-        let data: Vec<[f32; 4]> = w
-            .iter()
-            .map(|v| {
-                for c in 0..3 {
-                    total[c] += v[c] as f32;
-                }
-                [v[0] as f32, v[1] as f32, v[2] as f32, 0.0]
-            })
-            .collect();
-        ctx.queue
-            .write_buffer(&self.weights, 0, bytemuck::cast_slice(&data));
+        let light = self.transfer.grid_light(&self.transfer.grid_radiance(env));
+        let mut total = [0f64; 3];
+        for w in &light.weights {
+            for c in 0..3 {
+                total[c] += w[c];
+            }
+        }
+        let total = [total[0] as f32, total[1] as f32, total[2] as f32, 0.0];
+        ctx.queue.write_buffer(
+            &self.prefix,
+            0,
+            bytemuck::cast_slice(&prefix_hi_lo(light.prefix())),
+        );
         ctx.queue
             .write_buffer(light_total, 0, bytemuck::cast_slice(&total));
     }
@@ -336,35 +333,107 @@ impl EnvironmentPass {
     }
 }
 
-/// The visibility masks (`words_per_texel` 32-bit words per traced row) in
-/// chunks of whole rows that each fit one storage binding, each with its
-/// params.
-fn env_masks(
+/// vec4s of running sums per direction: hi of R, G, B, then lo.
+const PREFIX_VEC4S: u64 = 6;
+
+/// Each running sum as hi = f32(P) and lo = f32(P − hi), per channel's
+/// three components (see the shader).
+fn prefix_hi_lo(prefix: &[[f64; 9]]) -> Vec<[f32; 4]> {
+    let mut out = Vec::with_capacity(prefix.len() * PREFIX_VEC4S as usize);
+    for p in prefix {
+        let hi = p.map(|v| v as f32);
+        let lo: Vec<f32> = p
+            .iter()
+            .zip(&hi)
+            .map(|(v, h)| (v - f64::from(*h)) as f32)
+            .collect();
+        for c in 0..3 {
+            out.push([hi[3 * c], hi[3 * c + 1], hi[3 * c + 2], 0.0]);
+        }
+        for c in 0..3 {
+            out.push([lo[3 * c], lo[3 * c + 1], lo[3 * c + 2], 0.0]);
+        }
+    }
+    out
+}
+
+/// The texels' runs in chunks of whole rows whose runs and row offsets
+/// each fit `max_chunk` bytes, each with its params. Refused only where
+/// one row's runs are over it (never: a row has at most half the grid's
+/// directions as runs, 4 bytes each).
+fn run_chunks(
     ctx: &GpuContext,
-    words: &[u32],
-    words_per_texel: usize,
-    directions: usize,
-) -> Result<Vec<(wgpu::Buffer, wgpu::Buffer)>, GpuError> {
-    let rows = words.len() / words_per_texel;
-    let chunks = chunked_storage(
-        ctx,
-        "environment masks",
-        bytemuck::cast_slice(words),
-        words_per_texel * 4,
-        max_storage_chunk(ctx),
-    )?;
-    Ok(with_params(
-        ctx,
-        "environment params",
-        chunks,
-        rows,
-        |first, count| EnvParams {
-            directions: directions as u32,
-            words_per_texel: words_per_texel as u32,
-            first_row: first,
-            chunk_rows: count,
-        },
-    ))
+    transfer: &Transfer,
+    max_chunk: u64,
+) -> Result<Vec<RunChunk>, GpuError> {
+    let offsets = transfer.run_offsets();
+    let runs = transfer.runs();
+    let rows = offsets.len().saturating_sub(1);
+    let mut chunks = Vec::new();
+    let mut first = 0;
+    while first < rows || chunks.is_empty() {
+        // As many rows as keep both the chunk's runs and its offsets under
+        // the limit.
+        let mut end = first;
+        while end < rows {
+            let run_bytes = u64::from(offsets[end + 1] - offsets[first]) * 4;
+            let offset_bytes = (end + 2 - first) as u64 * 4;
+            if run_bytes.max(offset_bytes) > max_chunk {
+                break;
+            }
+            end += 1;
+        }
+        if end == first && first < rows {
+            return Err(GpuError::Unsupported(format!(
+                "environment runs: one texel's {} runs are over this adapter's {max_chunk}-byte storage binding",
+                offsets[first + 1] - offsets[first]
+            )));
+        }
+        let base = offsets.get(first).copied().unwrap_or(0);
+        let local: Vec<u32> = offsets[first.min(offsets.len())..=end.min(rows)]
+            .iter()
+            .map(|o| o - base)
+            .chain(std::iter::repeat_n(0, usize::from(rows == 0)))
+            .collect();
+        let packed: Vec<u32> = runs[base as usize..offsets.get(end).copied().unwrap_or(0) as usize]
+            .iter()
+            .map(|&(s, e)| u32::from(s) | u32::from(e) << 16)
+            .collect();
+        let params = uniform_buffer(ctx, "environment params", 16);
+        let p = EnvParams {
+            directions: transfer.directions().len() as u32,
+            first_row: first as u32,
+            chunk_rows: (end - first) as u32,
+            _pad: 0,
+        };
+        ctx.queue.write_buffer(&params, 0, bytemuck::bytes_of(&p));
+        chunks.push(RunChunk {
+            params,
+            offsets: storage_buffer_init(
+                ctx,
+                "environment run offsets",
+                bytemuck::cast_slice(&non_empty(local)),
+            ),
+            runs: storage_buffer_init(
+                ctx,
+                "environment runs",
+                bytemuck::cast_slice(&non_empty(packed)),
+            ),
+        });
+        first = end;
+        if rows == 0 {
+            break;
+        }
+    }
+    Ok(chunks)
+}
+
+/// A storage binding may not be empty: one zero word where there is nothing.
+fn non_empty(mut v: Vec<u32>) -> Vec<u32> {
+    if v.is_empty() {
+        v.push(0);
+    }
+    v
 }
 
 /// The bounces' entries in chunks that each fit one storage binding, each
