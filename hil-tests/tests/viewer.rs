@@ -7,6 +7,10 @@
 //! (from the camera the window reports) against the written albedo.exr and
 //! the ground truth; the coverage panel growing; the guidance (unobserved
 //! surface, the next-view arrow); the lights on the environment; the plots.
+//! On both backends: with the GPU backend the window runs on the
+//! reconstruction's device and draws the albedo panels from the estimate
+//! there (report.json's `window_device` says which), with the CPU backend
+//! on a device of its own from CPU pictures.
 
 mod common;
 
@@ -92,6 +96,29 @@ fn encode(rho: f32) -> u8 {
 
 #[test]
 fn the_window_shows_the_run_converging_and_where_to_film_next() {
+    let report = window_over_a_sphere("cpu");
+    let device = report["window_device"].as_str().unwrap_or_default();
+    assert!(device.starts_with("own ("), "window_device: {device:?}");
+}
+
+/// The GPU backend's run with `--view-device shared`: the window on the
+/// reconstruction's own device,
+/// its albedo panels drawn there from the fused estimate (no readback),
+/// and the same pictures as the CPU path's.
+#[test]
+fn the_window_on_the_gpu_backends_device_shows_the_same() {
+    let report = window_over_a_sphere("gpu");
+    let device = report["window_device"].as_str().unwrap_or_default();
+    assert!(
+        device.starts_with("shared with the reconstruction ("),
+        "window_device: {device:?}"
+    );
+    assert_eq!(report["backend"], "gpu");
+}
+
+/// The viewer over a sphere filmed from a circling camera on `backend`,
+/// its screenshots checked; returns the run's report.json.
+fn window_over_a_sphere(backend: &str) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
     let (cap, out, shots) = (
         dir.path().join("cap"),
@@ -125,7 +152,10 @@ fn the_window_shows_the_run_converging_and_where_to_film_next() {
         .arg(&cap)
         .arg("--out")
         .arg(&out)
-        .args(["--backend", "cpu", "--lighting", "sh9"])
+        .args(["--backend", backend, "--lighting", "sh9"])
+        // Shared wherever the backend is the GPU (`auto` would keep a
+        // window of its own on lavapipe).
+        .args(["--view-device", "shared"])
         .args(["--uncertain-above", "0.05"])
         .arg("--screenshots")
         .arg(&shots)
@@ -140,6 +170,8 @@ fn the_window_shows_the_run_converging_and_where_to_film_next() {
         result.status
     );
     assert!(out.join("albedo.exr").exists(), "the run wrote its outputs");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
 
     let layout: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(shots.join("layout.json")).unwrap()).unwrap();
@@ -296,16 +328,43 @@ fn the_window_shows_the_run_converging_and_where_to_film_next() {
         "3-D panel against the truth: median {median}/255 over {} pixels",
         against_truth.len()
     );
-    if std::env::var_os("RHOCAP_WRITE_DOCS").is_some() {
+    {
+        // The atlas panel: each pixel's texel (nearest sampling) in the
+        // colour albedo.exr gives it, untinted.
+        let r = panel("atlas");
+        let [ax, ay, aw, ah] = r.exact;
+        let (mut checked, mut matching) = (0usize, 0usize);
+        for (x, y) in r.pixels() {
+            let tx = ((x as f64 + 0.5 - ax) / aw * albedo.width as f64).floor() as u32;
+            let ty = ((y as f64 + 0.5 - ay) / ah * albedo.height as f64).floor() as u32;
+            let a = albedo.pixels
+                [(ty.min(albedo.height - 1) * albedo.width + tx.min(albedo.width - 1)) as usize];
+            if a[3] == 0.0 {
+                continue;
+            }
+            checked += 1;
+            if max_diff(last.at(x, y), [encode(a[0]), encode(a[1]), encode(a[2])]) <= 2 {
+                matching += 1;
+            }
+        }
+        let share = matching as f64 / checked.max(1) as f64;
+        assert!(
+            checked > 20_000 && share > 0.95,
+            "atlas panel against albedo.exr: {:.1} % of {checked} pixels within 2/255",
+            share * 100.0
+        );
+    }
+    if backend == "cpu" && std::env::var_os("RHOCAP_WRITE_DOCS").is_some() {
         let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/images/viewer.png");
         std::fs::create_dir_all(docs.parent().unwrap()).unwrap();
         std::fs::copy(shots.join("last.png"), &docs).unwrap();
     }
     eprintln!(
-        "viewer: coverage panel {c0} → {c1} px; unobserved on the object {u0} → {u1} px; \
+        "viewer ({backend}): coverage panel {c0} → {c1} px; unobserved on the object {u0} → {u1} px; \
          3-D panel {:.1} % within 6/255 of albedo.exr, median {median}/255 from the truth",
         share * 100.0
     );
+    report
 }
 
 /// `rhocap live --view`: the window over the live link shows the link's

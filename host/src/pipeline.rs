@@ -79,6 +79,9 @@ pub struct Snapshot<'a> {
     pub atlases: &'a Atlases,
     /// The replica of this frame, where the run renders one.
     pub replica: Option<&'a crate::image::RgbImage>,
+    /// The same fused estimate on the backend's device (GPU backend), for
+    /// a window on that device to copy there.
+    pub fused_on_gpu: Option<crate::recon::FusedOnGpu>,
 }
 
 /// Progress that reports nothing (tests, library use).
@@ -300,14 +303,27 @@ pub fn make_backend(
     settings: &Settings,
     camera: &rhocap_shared::camera::Calibration,
 ) -> Result<MadeBackend, PipelineError> {
+    make_backend_on(requested, mesh, settings, camera, None)
+}
+
+/// As [`make_backend`], the GPU backend on `gpu` where given (a device
+/// made beforehand, which the window shares) instead of a new one.
+fn make_backend_on(
+    requested: Option<Backend>,
+    mesh: &Mesh,
+    settings: &Settings,
+    camera: &rhocap_shared::camera::Calibration,
+    gpu: Option<&crate::recon::gpu::GpuContext>,
+) -> Result<MadeBackend, PipelineError> {
     use crate::recon::gpu::{GpuContext, GpuReconstruction};
+    let context = || gpu.map_or_else(GpuContext::new, |c| Ok(c.clone()));
     let cpu = || {
         Box::new(CpuReconstruction::new(mesh.clone(), settings.clone())) as Box<dyn Reconstruction>
     };
     match requested {
         Some(Backend::Cpu) => Ok((cpu(), Backend::Cpu, None)),
         Some(Backend::Gpu) => {
-            let ctx = GpuContext::new()?;
+            let ctx = context()?;
             let name = ctx.adapter_name();
             Ok((
                 Box::new(GpuReconstruction::new(ctx, mesh, settings.clone(), camera)?),
@@ -315,7 +331,7 @@ pub fn make_backend(
                 Some(name),
             ))
         }
-        None => match GpuContext::new().and_then(|ctx| {
+        None => match context().and_then(|ctx| {
             let name = ctx.adapter_name();
             GpuReconstruction::new(ctx, mesh, settings.clone(), camera).map(|g| (g, name))
         }) {
@@ -337,17 +353,18 @@ fn make_staged_backend(
     settings: &Settings,
     camera: &Calibration,
     (setup, interim): (&mut Setup, Rung),
+    gpu: Option<&crate::recon::gpu::GpuContext>,
 ) -> Result<MadeBackend, PipelineError> {
     let target = settings.lighting.map(|model| Rung {
         model,
         bounces: settings.bounces,
     });
     let Some(target) = target.filter(|t| setup.defers(*t)) else {
-        return make_backend(requested, mesh, settings, camera);
+        return make_backend_on(requested, mesh, settings, camera, gpu);
     };
     let mut first = settings.clone();
     (first.lighting, first.bounces) = (Some(interim.model), interim.bounces);
-    let mut made = make_backend(requested, mesh, &first, camera)?;
+    let mut made = make_backend_on(requested, mesh, &first, camera, gpu)?;
     if let Err(e) = setup.set_lighting(made.0.as_mut(), target, 0) {
         tracing::warn!("{e}; staying with {interim}");
     }
@@ -424,6 +441,19 @@ pub fn reconstruct(
     progress: &mut dyn Progress,
     stop: &AtomicBool,
 ) -> Result<Outcome, PipelineError> {
+    reconstruct_on(mesh, source, options, None, progress, stop)
+}
+
+/// As [`reconstruct`], the GPU backend (where the run uses it) on `gpu`, a
+/// device made beforehand: the window of `--view` runs on it too.
+pub fn reconstruct_on(
+    mesh: &Mesh,
+    source: FrameSource<'_>,
+    options: &RunOptions,
+    gpu: Option<&crate::recon::gpu::GpuContext>,
+    progress: &mut dyn Progress,
+    stop: &AtomicBool,
+) -> Result<Outcome, PipelineError> {
     let t_setup = Instant::now();
     let FrameSource {
         name,
@@ -438,7 +468,14 @@ pub fn reconstruct(
     } = source;
     let mut settings = options.settings.clone();
     settings.atlas_size = atlas_size(options.atlas_size, truth.as_ref())?;
-    let start = start_adaptive(mesh, frames, world_from_environment, &mut settings, options);
+    let start = start_adaptive(
+        mesh,
+        frames,
+        world_from_environment,
+        &mut settings,
+        options,
+        gpu,
+    );
     let (mut frames, mut adaptive) = (start.frames, start.controller);
     let mut setup = Setup::new(options.setup, mesh, settings.atlas_size);
     let (mut backend, chosen, adapter) = make_staged_backend(
@@ -447,6 +484,7 @@ pub fn reconstruct(
         &settings,
         &camera,
         (&mut setup, start.interim),
+        gpu,
     )?;
     let frames_in_capture = expected + rejected.len();
     let mut tally = Tally {
@@ -632,6 +670,7 @@ fn start_adaptive<'a>(
     world_from_environment: glam::DMat3,
     settings: &mut Settings,
     options: &RunOptions,
+    gpu: Option<&crate::recon::gpu::GpuContext>,
 ) -> AdaptiveStart<'a> {
     let requested = options.backend;
     let (Some(tolerance), None) = (settings.tolerance, settings.lighting) else {
@@ -665,7 +704,7 @@ fn start_adaptive<'a>(
             &env,
             settings,
             f.index,
-            gpu_kind(requested),
+            gpu_kind(requested, gpu),
             requested != Some(Backend::Gpu),
             tolerance,
         );
@@ -682,10 +721,10 @@ fn start_adaptive<'a>(
 }
 
 /// Which GPU the adaptive choice may count on for `requested`.
-fn gpu_kind(requested: Option<Backend>) -> GpuKind {
+fn gpu_kind(requested: Option<Backend>, gpu: Option<&crate::recon::gpu::GpuContext>) -> GpuKind {
     match requested {
         Some(Backend::Cpu) => GpuKind::None,
-        _ => match crate::recon::gpu::GpuContext::new() {
+        _ => match gpu.map_or_else(crate::recon::gpu::GpuContext::new, |c| Ok(c.clone())) {
             Ok(ctx) if ctx.is_cpu_rasterizer() => GpuKind::Software,
             Ok(_) => GpuKind::Hardware,
             Err(e) => {
@@ -716,6 +755,7 @@ fn hand_snapshot(
         lighting: backend.lighting(),
         atlases: &backend.atlases(),
         replica: replica.as_ref(),
+        fused_on_gpu: backend.fused_on_gpu(),
     });
 }
 

@@ -116,6 +116,16 @@ pub struct ViewArgs {
     /// waits for the window at every frame.
     #[arg(long, value_name = "DIR")]
     pub screenshots: Option<PathBuf>,
+    /// Display updates per second (the window's snapshots of the atlases
+    /// and its repaints): each snapshot costs the frame loop a copy of the
+    /// atlases (on the GPU backend a readback too) and the window's drawing
+    /// shares the machine, so a faster display slows the reconstruction.
+    /// With --screenshots the window takes every frame.
+    #[arg(long, default_value_t = 4.0)]
+    pub view_fps: f64,
+    /// The window's wgpu device with the GPU backend.
+    #[arg(long, value_enum, default_value_t = ViewDevice::Auto)]
+    pub view_device: ViewDevice,
 }
 
 /// A window open over a run, after its frame loop.
@@ -148,6 +158,31 @@ impl ViewSession {
     }
 }
 
+/// Which wgpu device the window draws on (`--view-device`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ViewDevice {
+    /// The reconstruction's on a GPU; its own on a CPU rasterizer
+    /// (lavapipe), where one queue for both made the frame loop slower
+    /// (README, "Watching a run").
+    Auto,
+    /// The GPU backend's device: the atlas reaches the window by a
+    /// GPU-side copy.
+    Shared,
+    /// A device of its own; the atlas through the CPU snapshot.
+    Own,
+}
+
+/// The GPU backend's device, made before the window opens so that both run
+/// on it, where `choice` says so (never with the CPU backend). No adapter:
+/// `None`, and the backend's own attempt reports it.
+fn view_device(options: &RunOptions, choice: ViewDevice) -> Option<crate::recon::gpu::GpuContext> {
+    if options.backend == Some(Backend::Cpu) || choice == ViewDevice::Own {
+        return None;
+    }
+    let ctx = crate::recon::gpu::GpuContext::new().ok()?;
+    (choice == ViewDevice::Shared || !ctx.is_cpu_rasterizer()).then_some(ctx)
+}
+
 /// The frame loop, with the window when `view` asks for it.
 pub fn reconstruct_with_view(
     view: &ViewArgs,
@@ -169,7 +204,24 @@ pub fn reconstruct_with_view(
         view.uncertain_above > 0.0 && view.uncertain_above.is_finite(),
         "--uncertain-above must be a positive σ in reflectance units"
     );
-    let (mut feed, rx) = crate::view::feed::channel(progress, view.screenshots.is_some());
+    // With the GPU backend the window runs on the reconstruction's device,
+    // made here before the window opens and handed to both.
+    let gpu = view_device(options, view.view_device);
+    let shared = gpu.as_ref().map(|c| crate::view::SharedGpu {
+        instance: c.instance.clone(),
+        adapter: c.adapter.clone(),
+        device: c.device.clone(),
+        queue: c.queue.clone(),
+    });
+    anyhow::ensure!(
+        view.view_fps > 0.0 && view.view_fps.is_finite(),
+        "--view-fps must be a positive number of display updates per second"
+    );
+    let (mut feed, rx) = crate::view::feed::channel(
+        progress,
+        view.screenshots.is_some(),
+        shared.as_ref().map(crate::view::SharedGpu::feed_device),
+    );
     let finisher = feed.finisher();
     let viewer = crate::view::Viewer::open(
         crate::view::ViewerOptions {
@@ -179,14 +231,18 @@ pub fn reconstruct_with_view(
             lights: options.settings.lights,
             extractor: options.settings.extractor,
             link_status,
+            repaint_interval: std::time::Duration::from_secs_f64(1.0 / view.view_fps),
             ..Default::default()
         },
         Arc::new(mesh.clone()),
         source.truth.clone(),
         rx,
         stop.clone(),
+        shared,
     )?;
-    let outcome = pipeline::reconstruct(mesh, source, options, &mut feed, stop)?;
+    let mut outcome =
+        pipeline::reconstruct_on(mesh, source, options, gpu.as_ref(), &mut feed, stop)?;
+    outcome.report.window_device = Some(viewer.device(outcome.report.backend == Backend::Gpu));
     Ok((
         outcome,
         Some(ViewSession {
@@ -1038,6 +1094,35 @@ mod tests {
         let mut settings = Settings::default();
         args.lighting.apply(&mut settings)?;
         Ok(settings)
+    }
+
+    /// `--view-device auto` shares a hardware GPU and keeps a window of its
+    /// own on a CPU rasterizer; `shared` and `own` are obeyed; the CPU
+    /// backend never hands its window a device.
+    #[test]
+    fn the_window_s_device_follows_the_flag_and_the_adapter() {
+        let Ok(ctx) = crate::recon::gpu::GpuContext::new() else {
+            eprintln!("no GPU adapter: nothing to share");
+            return;
+        };
+        let options = |backend| RunOptions {
+            backend,
+            atlas_size: None,
+            settings: Settings::default(),
+            max_frames: None,
+            replica: false,
+            setup: crate::recon::prepare::SetupMode::Wait,
+        };
+        let gpu = options(Some(Backend::Gpu));
+        assert!(view_device(&gpu, ViewDevice::Shared).is_some());
+        assert!(view_device(&gpu, ViewDevice::Own).is_none());
+        assert_eq!(
+            view_device(&gpu, ViewDevice::Auto).is_some(),
+            !ctx.is_cpu_rasterizer(),
+            "{}",
+            ctx.adapter_name()
+        );
+        assert!(view_device(&options(Some(Backend::Cpu)), ViewDevice::Shared).is_none());
     }
 
     #[test]

@@ -79,6 +79,11 @@ pub struct Report {
     /// applied) or relative. Reports from before it say nothing: relative.
     #[serde(default)]
     pub radiometry: Radiometry,
+    /// With `--view`: the wgpu device the window ran on, "shared with the
+    /// reconstruction (adapter)" (the GPU backend's own device: the atlas
+    /// reaches the window by a GPU-side copy) or "own (adapter)".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window_device: Option<String>,
 }
 
 /// The unit of ρ in a report.
@@ -356,6 +361,7 @@ impl Report {
             background_setups: tally.setups,
             rung_millis: tally.rung_costs,
             radiometry,
+            window_device: None,
         }
     }
 }

@@ -428,6 +428,22 @@ pub trait Reconstruction {
     /// Traced visibility from elsewhere (a background setup), kept for
     /// `set_lighting`.
     fn adopt(&mut self, _prepared: &prepare::Prepared) {}
+    /// The fused estimate where it lives on a GPU (the window copies it
+    /// from there on the same device, never through the CPU).
+    fn fused_on_gpu(&self) -> Option<FusedOnGpu> {
+        None
+    }
+}
+
+/// A backend's fused estimate on its device: per texel (row-major, row 0
+/// at the top, as the atlases) `vec4<f32>`: the mean ρ (rgb) and the summed
+/// confidence; handles, cheap to clone, read by a GPU-side copy only.
+#[derive(Clone, Debug)]
+pub struct FusedOnGpu {
+    pub device: wgpu::Device,
+    pub mean: wgpu::Buffer,
+    pub width: u32,
+    pub height: u32,
 }
 
 /// A setting the backend does not implement.

@@ -2,11 +2,19 @@
 //! terminal's, passes every frame's numbers on, and copies out a snapshot
 //! only when the window has taken the previous one — the window drops
 //! display updates, never frames.
+//!
+//! On a device shared with the GPU backend, the snapshot also carries a
+//! GPU-side copy of the fused estimate (made here, on the frame loop's
+//! thread, when the window wants the snapshot: one copy command, never a
+//! wait), from which the window draws the albedo. The CPU atlases still
+//! come too: the guidance (unobserved, σ above the threshold), the σ and
+//! coverage panels and the plots need the total σ, whose resolution and
+//! lighting terms the host computes.
 
 use crate::image::RgbImage;
 use crate::lighting::Environment;
 use crate::pipeline::{Progress, Snapshot};
-use crate::recon::{Atlases, FrameStats, LightingModel};
+use crate::recon::{Atlases, FrameStats, FusedOnGpu, LightingModel};
 use glam::DMat4;
 use rhocap_shared::camera::Calibration;
 use std::sync::Arc;
@@ -42,10 +50,46 @@ pub struct ViewFrame {
     pub environment: Environment,
     pub camera: Calibration,
     pub world_from_camera: DMat4,
+    /// The fused estimate at this snapshot, copied on the shared device (a
+    /// buffer of its own per snapshot, so a later frame's copy never
+    /// overwrites what the window has yet to draw); `None` on the
+    /// window's own device or with the CPU backend.
+    pub fused_on_gpu: Option<FusedOnGpu>,
+}
+
+/// The device and queue the window shares with the reconstruction.
+#[derive(Clone, Debug)]
+pub struct SharedDevice {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+}
+
+impl SharedDevice {
+    /// A copy of `fused` into a new buffer, submitted (not waited for);
+    /// `None` when it lives on another device.
+    fn copy(&self, fused: &FusedOnGpu) -> Option<FusedOnGpu> {
+        if fused.device != self.device {
+            return None;
+        }
+        let size = fused.mean.size();
+        let mean = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("view fused mean"),
+            size,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&fused.mean, 0, &mean, 0, size);
+        self.queue.submit([enc.finish()]);
+        Some(FusedOnGpu {
+            mean,
+            ..fused.clone()
+        })
+    }
 }
 
 impl ViewFrame {
-    fn from_snapshot(s: &Snapshot<'_>) -> Self {
+    fn from_snapshot(s: &Snapshot<'_>, shared: Option<&SharedDevice>) -> Self {
         Self {
             frames_read: s.frames_read,
             index: s.frame.index,
@@ -58,6 +102,9 @@ impl ViewFrame {
             environment: s.frame.environment.clone(),
             camera: *s.frame.camera,
             world_from_camera: s.frame.world_from_camera,
+            fused_on_gpu: shared
+                .zip(s.fused_on_gpu.as_ref())
+                .and_then(|(d, f)| d.copy(f)),
         }
     }
 }
@@ -101,6 +148,7 @@ pub struct ViewFeed<'p> {
     view_due: bool,
     timing: (f64, f64),
     started: Instant,
+    shared: Option<SharedDevice>,
     /// Snapshots the window was not ready for (skipped, not queued).
     pub skipped_snapshots: usize,
 }
@@ -115,8 +163,13 @@ impl std::fmt::Debug for ViewFeed<'_> {
 }
 
 /// A feed and its receiver. `lockstep`: every fused frame is handed over,
-/// and the loop waits for the window to take it.
-pub fn channel(inner: &mut dyn Progress, lockstep: bool) -> (ViewFeed<'_>, ViewReceiver) {
+/// and the loop waits for the window to take it. `shared`: the window runs
+/// on this device, and snapshots carry a GPU-side copy of the estimate.
+pub fn channel(
+    inner: &mut dyn Progress,
+    lockstep: bool,
+    shared: Option<SharedDevice>,
+) -> (ViewFeed<'_>, ViewReceiver) {
     let (events, events_rx) = std::sync::mpsc::sync_channel(EVENT_QUEUE);
     // Lockstep hands each snapshot over in person (a rendezvous), so the
     // loop is never more than the frame in hand ahead of the window.
@@ -134,6 +187,7 @@ pub fn channel(inner: &mut dyn Progress, lockstep: bool) -> (ViewFeed<'_>, ViewR
             view_due: false,
             timing: (0.0, 0.0),
             started: Instant::now(),
+            shared,
             skipped_snapshots: 0,
         },
         ViewReceiver {
@@ -205,7 +259,7 @@ impl Progress for ViewFeed<'_> {
             return;
         }
         self.wanted.store(false, Ordering::Release);
-        let frame = Box::new(ViewFrame::from_snapshot(s));
+        let frame = Box::new(ViewFrame::from_snapshot(s, self.shared.as_ref()));
         if self.lockstep {
             // Err: the window is closed; the run goes on without it.
             let _ = self.snapshots.send(frame);
@@ -223,7 +277,7 @@ mod tests {
     #[test]
     fn a_window_that_is_not_ready_costs_no_snapshot() {
         let mut quiet = Quiet;
-        let (mut feed, rx) = channel(&mut quiet, false);
+        let (mut feed, rx) = channel(&mut quiet, false, None);
         // The first frame is wanted, the second is not until the window
         // asks again.
         assert!(feed.snapshot_due(1));
@@ -249,7 +303,7 @@ mod tests {
     #[test]
     fn lockstep_wants_every_frame() {
         let mut quiet = Quiet;
-        let (mut feed, rx) = channel(&mut quiet, true);
+        let (mut feed, rx) = channel(&mut quiet, true, None);
         rx.wanted.store(false, Ordering::Release);
         assert!(feed.snapshot_due(1) && feed.snapshot_due(2));
     }

@@ -9,7 +9,12 @@
 //! it has drawn the last, so a slow display drops display updates, never
 //! frames. `guidance` and `images` are plain functions of a snapshot; the
 //! 3-D panel is drawn by wgpu on the window's device (`orbit`).
+//!
+//! The window's device: with the GPU backend, the reconstruction's own
+//! ([`SharedGpu`]; the albedo panels are then drawn from a GPU-side copy of
+//! the fused estimate by `albedo`), else one eframe makes.
 
+pub mod albedo;
 pub mod feed;
 pub mod guidance;
 pub mod images;
@@ -45,6 +50,36 @@ pub struct ViewerOptions {
     pub extractor: Extractor,
     /// Counters to show (the live link's), asked at every repaint.
     pub link_status: Option<LinkStatus>,
+    /// How often the window asks for a snapshot and redraws: each snapshot
+    /// costs the frame loop an atlas readback, and the drawing shares the
+    /// machine with it.
+    pub repaint_interval: std::time::Duration,
+}
+
+/// The GPU backend's device, for the window to run on (eframe's
+/// `WgpuSetup::Existing`) instead of making its own.
+#[derive(Clone, Debug)]
+pub struct SharedGpu {
+    pub instance: wgpu::Instance,
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+}
+
+impl SharedGpu {
+    /// The feed's end: what the frame loop copies the estimate with.
+    pub fn feed_device(&self) -> feed::SharedDevice {
+        feed::SharedDevice {
+            device: self.device.clone(),
+            queue: self.queue.clone(),
+        }
+    }
+}
+
+/// "name (backend)" of an adapter.
+fn adapter_name(adapter: &wgpu::Adapter) -> String {
+    let info = adapter.get_info();
+    format!("{} ({:?})", info.name, info.backend)
 }
 
 /// Labelled values the window shows, asked for at every repaint.
@@ -71,6 +106,7 @@ impl Default for ViewerOptions {
             lights: 64,
             extractor: Extractor::Inversion,
             link_status: None,
+            repaint_interval: std::time::Duration::from_millis(250),
         }
     }
 }
@@ -96,17 +132,21 @@ pub enum ViewError {
 #[derive(Debug)]
 pub struct Viewer {
     thread: std::thread::JoinHandle<Result<(), ViewError>>,
+    device: String,
+    shared: bool,
 }
 
 impl Viewer {
     /// Opens the window for a run over `mesh` (with the capture's `truth`,
     /// where it has one) and waits until it is up. Closing it sets `stop`.
+    /// `gpu`: the device to run on (the GPU backend's), else its own.
     pub fn open(
         options: ViewerOptions,
         mesh: Arc<Mesh>,
         truth: Option<RgbaImage>,
         rx: feed::ViewReceiver,
         stop: Arc<AtomicBool>,
+        gpu: Option<SharedGpu>,
     ) -> Result<Self, ViewError> {
         if let Some(dir) = &options.screenshots {
             std::fs::create_dir_all(dir).map_err(|source| ViewError::Screenshots {
@@ -114,13 +154,15 @@ impl Viewer {
                 source,
             })?;
         }
-        let (up_tx, up_rx) = std::sync::mpsc::sync_channel::<Result<(), ViewError>>(1);
+        // Up: the adapter the window runs on.
+        let (up_tx, up_rx) = std::sync::mpsc::sync_channel::<Result<String, ViewError>>(1);
+        let shared = gpu.is_some();
         let thread = std::thread::Builder::new()
             .name("rhocap-view".into())
             .spawn(move || {
                 // eframe destroys its instance when the window closes.
                 crate::recon::keep_driver_loaded();
-                let native = eframe::NativeOptions {
+                let mut native = eframe::NativeOptions {
                     viewport: eframe::egui::ViewportBuilder::default()
                         .with_title(options.title.clone())
                         .with_inner_size(options.size),
@@ -137,14 +179,24 @@ impl Viewer {
                     })),
                     ..Default::default()
                 };
+                if let Some(g) = gpu {
+                    native.wgpu_options.wgpu_setup = eframe::egui_wgpu::WgpuSetup::Existing(
+                        eframe::egui_wgpu::WgpuSetupExisting {
+                            instance: g.instance,
+                            adapter: g.adapter,
+                            device: g.device,
+                            queue: g.queue,
+                        },
+                    );
+                }
                 let up = up_tx.clone();
                 let result = eframe::run_native(
                     "rhocap",
                     native,
                     Box::new(move |cc| {
-                        match window::App::new(cc, rx, stop, options, mesh, truth) {
+                        match window::App::new(cc, rx, stop, options, mesh, truth, shared) {
                             Ok(app) => {
-                                let _ = up.send(Ok(()));
+                                let _ = up.send(Ok(app.adapter_name.clone()));
                                 Ok(Box::new(app))
                             }
                             Err(e) => {
@@ -167,7 +219,11 @@ impl Viewer {
             })
             .map_err(|e| ViewError::Open(e.to_string()))?;
         match up_rx.recv() {
-            Ok(Ok(())) => Ok(Self { thread }),
+            Ok(Ok(adapter)) => Ok(Self {
+                thread,
+                device: adapter,
+                shared,
+            }),
             Ok(Err(e)) => {
                 let _ = thread.join();
                 Err(e)
@@ -179,9 +235,26 @@ impl Viewer {
         }
     }
 
+    /// Which device the window runs on, for the report: "shared with the
+    /// reconstruction (adapter)" where it runs on the GPU backend's
+    /// (`reconstructing_on_it`: the backend did run there), else "own
+    /// (adapter)".
+    pub fn device(&self, reconstructing_on_it: bool) -> String {
+        device_label(self.shared && reconstructing_on_it, &self.device)
+    }
+
     /// Waits for the window to be closed (by the person, or after the last
     /// screenshot).
     pub fn wait(self) -> Result<(), ViewError> {
         self.thread.join().unwrap_or(Err(ViewError::Vanished))
+    }
+}
+
+/// What the report and the status line say of the window's device.
+fn device_label(shared: bool, adapter: &str) -> String {
+    if shared {
+        format!("shared with the reconstruction ({adapter})")
+    } else {
+        format!("own ({adapter})")
     }
 }

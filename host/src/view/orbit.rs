@@ -1,7 +1,9 @@
 //! The orbit panel: the mesh with the current albedo, drawn by wgpu on the
-//! window's own device into an offscreen target that egui shows as an
-//! image. The albedo goes up once per snapshot; the pass runs only when
-//! the picture or the camera changed.
+//! window's device into an offscreen target that egui shows as an image.
+//! The albedo texture is written once per snapshot (uploaded from the CPU
+//! picture on the window's own device; by `albedo::AlbedoPass` on a device
+//! shared with the GPU backend); the pass runs only when the picture or the
+//! camera changed.
 
 use crate::scene::Mesh;
 use glam::{DMat4, DVec3};
@@ -272,25 +274,38 @@ impl ObjectView {
         height: u32,
         rgba: &[u8],
     ) {
+        let texture = self.albedo_texture(device, width, height);
+        queue.write_texture(
+            texture.as_image_copy(),
+            rgba,
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(width * 4),
+                rows_per_image: Some(height),
+            },
+            wgpu::Extent3d {
+                width,
+                height,
+                depth_or_array_layers: 1,
+            },
+        );
+    }
+
+    /// The albedo texture the object is drawn with (RGBA8, sRGB-encoded
+    /// values; a storage texture too, for `albedo::AlbedoPass`), made anew
+    /// when the size changes.
+    pub fn albedo_texture(
+        &mut self,
+        device: &wgpu::Device,
+        width: u32,
+        height: u32,
+    ) -> &wgpu::Texture {
         if self
             .albedo
             .as_ref()
             .is_none_or(|a| (a.1, a.2) != (width, height))
         {
-            let texture = device.create_texture(&wgpu::TextureDescriptor {
-                label: Some("view albedo"),
-                size: wgpu::Extent3d {
-                    width,
-                    height,
-                    depth_or_array_layers: 1,
-                },
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format: wgpu::TextureFormat::Rgba8Unorm,
-                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-                view_formats: &[],
-            });
+            let texture = super::albedo::panel_texture(device, "view albedo", width, height);
             self.bind_group = Some(device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("view object"),
                 layout: &self.pipeline.get_bind_group_layout(0),
@@ -313,21 +328,7 @@ impl ObjectView {
             }));
             self.albedo = Some((texture, width, height));
         }
-        let (texture, ..) = self.albedo.as_ref().expect("made above");
-        queue.write_texture(
-            texture.as_image_copy(),
-            rgba,
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(width * 4),
-                rows_per_image: Some(height),
-            },
-            wgpu::Extent3d {
-                width,
-                height,
-                depth_or_array_layers: 1,
-            },
-        );
+        &self.albedo.as_ref().expect("made above").0
     }
 
     /// Draws the object seen from `camera` into the target; returns the

@@ -1,7 +1,19 @@
 //! The window: egui through eframe on wgpu. It runs on a thread of its own
 //! (the frame loop keeps the main thread), takes a snapshot when it has
 //! drawn the last one, and makes its pictures itself.
+//!
+//! What reaches it how: on a device shared with the GPU backend, the
+//! albedo (the atlas panel and the 3-D panel's texture) by GPU: a copy of
+//! the fused estimate on the device, made into sRGB pictures by
+//! `albedo::AlbedoPass`. By CPU, through the snapshot: the atlases'
+//! uncertainty and coverage (the σ and coverage panels, the guidance's
+//! classes, which the albedo pass takes as one byte per texel, the next
+//! view, the plots and the MAE need the total σ, whose resolution and
+//! lighting terms the host computes), the observation, replica and
+//! environment. On its own device (the CPU backend) everything comes by
+//! CPU, as pictures uploaded per snapshot.
 
+use super::albedo::{self, AlbedoPass};
 use super::feed::{FrameRecord, ViewEvent, ViewFrame, ViewReceiver};
 use super::guidance::{self, NeedCounts, NextView, TexelNeed};
 use super::images::{
@@ -28,16 +40,6 @@ fn colour(c: [u8; 3]) -> egui::Color32 {
 /// texture upload and the 3-D pass are in the frame that is captured.
 const SETTLE_FRAMES: u32 = 3;
 
-/// The least time between two snapshots the window asks for: each costs
-/// the frame loop an atlas readback (and, for the total σ, the lighting
-/// term), so the window asks a few times a second, not at every repaint.
-const SNAPSHOT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(250);
-
-/// How often the window looks for news when nothing else wakes it: on a
-/// CPU rasterizer every repaint takes the frame loop's cores, and much
-/// faster than the snapshots come would draw the same pictures again.
-const REPAINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(200);
-
 /// A point of the plots that needs the atlases (taken at snapshots).
 #[derive(Clone, Copy, Debug)]
 struct AtlasPoint {
@@ -58,6 +60,9 @@ struct Panels {
     camera_direction: DVec3,
     camera_distance: f64,
     textures: Textures,
+    /// The atlas panel's texture (the albedo pass's, or the CPU picture's)
+    /// and its size.
+    atlas: (egui::TextureId, [usize; 2]),
     lights: Vec<([f32; 2], f32)>,
     /// The next view's camera in the observation image (pixels of the
     /// composite), or the image-plane direction towards it.
@@ -68,9 +73,10 @@ struct Panels {
 /// One snapshot's pictures, before they become textures.
 struct Pictures {
     composite: Picture,
-    albedo: Picture,
+    /// None where the albedo pass draws them on the GPU.
+    albedo: Option<Picture>,
     /// The albedo on the 3-D view (tinted where asked).
-    object: Picture,
+    object: Option<Picture>,
     uncertainty: Picture,
     coverage: Picture,
     environment: Picture,
@@ -81,7 +87,8 @@ struct Pictures {
 /// The panels' textures, replaced in place from one snapshot to the next.
 struct Textures {
     composite: egui::TextureHandle,
-    atlas: egui::TextureHandle,
+    /// None where the albedo pass draws the atlas on the GPU.
+    atlas: Option<egui::TextureHandle>,
     uncertainty: egui::TextureHandle,
     coverage: egui::TextureHandle,
     environment: egui::TextureHandle,
@@ -111,7 +118,10 @@ impl Textures {
         };
         Self {
             composite: tex("composite", &p.composite, c),
-            atlas: tex("atlas", &p.albedo, a),
+            atlas: match &p.albedo {
+                Some(albedo) => Some(tex("atlas", albedo, a.flatten())),
+                None => a.flatten(),
+            },
             uncertainty: tex("uncertainty", &p.uncertainty, u),
             coverage: tex("coverage", &p.coverage, cov),
             environment: tex("environment", &p.environment, e),
@@ -176,8 +186,19 @@ pub(super) struct App {
     status_lines: Vec<String>,
     failures: Vec<String>,
     /// When the window took its last snapshot; it asks for the next one
-    /// [`SNAPSHOT_INTERVAL`] later.
+    /// `options.repaint_interval` later (each snapshot costs the frame loop
+    /// an atlas readback and, for the total σ, the lighting term).
     taken_at: Option<std::time::Instant>,
+    /// The adapter the window runs on.
+    pub(super) adapter_name: String,
+    /// On the GPU backend's device: the albedo panels come from the
+    /// estimate on the device, drawn by this pass.
+    albedo_pass: Option<AlbedoPass>,
+    /// The albedo pass's atlas picture as an egui texture.
+    atlas_native: Option<egui::TextureId>,
+    /// Whether the snapshots come with the estimate on this device (false
+    /// once one came without: the run is not on the GPU backend).
+    reconstruction_on_device: bool,
 }
 
 impl App {
@@ -188,8 +209,10 @@ impl App {
         options: ViewerOptions,
         mesh: Arc<Mesh>,
         truth: Option<RgbaImage>,
+        shared: bool,
     ) -> Result<Self, ViewError> {
         let state = cc.wgpu_render_state.as_ref().ok_or(ViewError::NoWgpu)?;
+        let albedo_pass = shared.then(|| AlbedoPass::new(&state.device));
         let object = ObjectView::new(&state.device, &mesh);
         let object_texture = state.renderer.write().register_native_texture(
             &state.device,
@@ -228,6 +251,10 @@ impl App {
             status_lines: Vec::new(),
             failures: Vec::new(),
             taken_at: None,
+            adapter_name: super::adapter_name(&state.adapter),
+            albedo_pass,
+            atlas_native: None,
+            reconstruction_on_device: shared,
         })
     }
 
@@ -260,13 +287,16 @@ impl App {
         // of --screenshots hands over every frame regardless).
         if self
             .taken_at
-            .is_some_and(|t| t.elapsed() >= SNAPSHOT_INTERVAL)
+            .is_some_and(|t| t.elapsed() >= self.options.repaint_interval)
         {
             self.taken_at = None;
             self.rx.wanted.store(true, Ordering::Release);
         }
         match self.rx.snapshots.try_recv() {
             Ok(frame) => {
+                if frame.fused_on_gpu.is_none() {
+                    self.reconstruction_on_device = false;
+                }
                 self.show(ctx, render, &frame);
                 self.last_frame = Some(frame);
                 self.taken_at = Some(std::time::Instant::now());
@@ -286,6 +316,8 @@ impl App {
                     let mut f = (**last).clone();
                     f.frames_read = frames_read;
                     f.atlases = *atlases;
+                    // The backend is gone: these atlases come by CPU.
+                    f.fused_on_gpu = None;
                     self.show(ctx, render, &f);
                 }
                 // The run is over and its last state is shown.
@@ -329,10 +361,57 @@ impl App {
         let camera_distance = (eye - centre).length();
         let point = self.atlas_point(f, &needs, counts);
         self.points.push(point);
-        let pictures = self.pictures(f, &needs);
+        // On the shared device the albedo is drawn from the estimate there
+        // (or, for the final atlases, from the CPU's, written to it once).
+        let gpu_mean = match (&self.albedo_pass, render) {
+            (Some(_), Some(r)) => Some(
+                f.fused_on_gpu
+                    .as_ref()
+                    .filter(|g| (g.width, g.height) == (w, h))
+                    .map_or_else(
+                        || albedo::mean_from_albedo(r.device, &f.atlases.albedo),
+                        |g| g.mean.clone(),
+                    ),
+            ),
+            _ => None,
+        };
+        let pictures = self.pictures(f, &needs, gpu_mean.is_none());
+        if let (Some(mean), Some(r), Some(pass), Some(object)) = (
+            gpu_mean.as_ref(),
+            render,
+            self.albedo_pass.as_mut(),
+            self.object.as_mut(),
+        ) {
+            let target = object.albedo_texture(r.device, w, h);
+            if pass.draw(r.device, r.queue, mean, &needs, (w, h), self.tint, target) {
+                let view = pass
+                    .atlas
+                    .as_ref()
+                    .expect("drawn")
+                    .create_view(&Default::default());
+                let mut renderer = r.renderer.write();
+                let filter = eframe::wgpu::FilterMode::Nearest;
+                match self.atlas_native {
+                    Some(id) => {
+                        renderer.update_egui_texture_from_wgpu_texture(r.device, &view, filter, id)
+                    }
+                    None => {
+                        self.atlas_native =
+                            Some(renderer.register_native_texture(r.device, &view, filter));
+                    }
+                }
+            }
+        }
         let next_in_image =
             next.map(|n| next_in_image(f, centre + n.direction_world * camera_distance));
         let old = self.panels.take().map(|p| p.textures);
+        let textures = Textures::upload(ctx, old, &pictures);
+        let atlas = match (&gpu_mean, self.atlas_native, &textures.atlas) {
+            (Some(_), Some(id), _) => (id, [w as usize, h as usize]),
+            (_, _, Some(t)) => (t.id(), t.resolution()),
+            // No picture at all (cannot happen: one of the two is made).
+            _ => (egui::TextureId::default(), [1, 1]),
+        };
         self.panels = Some(Panels {
             frames_read: f.frames_read,
             index: f.index,
@@ -345,7 +424,8 @@ impl App {
                 pictures.composite.width as usize,
                 pictures.composite.height as usize,
             ],
-            textures: Textures::upload(ctx, old, &pictures),
+            textures,
+            atlas,
             lights: pictures.lights,
             next_in_image,
         });
@@ -355,8 +435,7 @@ impl App {
             let from = next.map_or(camera_direction, |n| n.direction_world);
             self.orbit = Some(OrbitCamera::from_direction(from));
         }
-        if let (Some(object), Some(r)) = (self.object.as_mut(), render) {
-            let p = &pictures.object;
+        if let (Some(object), Some(r), Some(p)) = (self.object.as_mut(), render, &pictures.object) {
             object.set_albedo(r.device, r.queue, p.width, p.height, &p.rgba());
         }
         self.object_dirty = true;
@@ -397,8 +476,9 @@ impl App {
         }
     }
 
-    /// The snapshot's pictures, marked with what each texel still needs.
-    fn pictures(&self, f: &ViewFrame, needs: &[TexelNeed]) -> Pictures {
+    /// The snapshot's pictures, marked with what each texel still needs
+    /// (the albedo's only with `albedo`: else the albedo pass draws them).
+    fn pictures(&self, f: &ViewFrame, needs: &[TexelNeed], albedo: bool) -> Pictures {
         let atlas_size = (f.atlases.albedo.width, f.atlases.albedo.height);
         let image = f.replica.as_ref().unwrap_or(&f.observation);
         let composite = images::composite_picture(
@@ -418,8 +498,8 @@ impl App {
         );
         Pictures {
             composite,
-            albedo: images::albedo_picture(&f.atlases.albedo, needs, false),
-            object: images::albedo_picture(&f.atlases.albedo, needs, self.tint),
+            albedo: albedo.then(|| images::albedo_picture(&f.atlases.albedo, needs, false)),
+            object: albedo.then(|| images::albedo_picture(&f.atlases.albedo, needs, self.tint)),
             uncertainty: images::uncertainty_picture(&f.atlases.uncertainty, needs),
             coverage: images::coverage_picture(&f.atlases.confidence, needs),
             environment: images::environment_picture(&f.environment, 512),
@@ -472,6 +552,13 @@ impl App {
             None if self.panels.is_some() => "next view: every texel observed and certain".into(),
             None => "waiting for the first frame".into(),
         };
+        hint += &format!(
+            " · window device: {}",
+            super::device_label(
+                self.albedo_pass.is_some() && self.reconstruction_on_device,
+                &self.adapter_name
+            )
+        );
         if let Some(s) = &self.finished {
             hint += &format!(" · finished: {s}");
         }
@@ -622,24 +709,23 @@ impl App {
             drawn.push(("environment", r));
         });
         ui.horizontal(|ui| {
-            for (name, title, t) in [
-                ("atlas", "albedo atlas", &textures.atlas),
+            for (name, title, (id, size)) in [
+                ("atlas", "albedo atlas", p.atlas),
                 (
                     "uncertainty",
                     "uncertainty σ (log, 1e-4 … 0.1)",
-                    &textures.uncertainty,
+                    (textures.uncertainty.id(), textures.uncertainty.resolution()),
                 ),
                 (
                     "coverage",
                     "coverage: observations per texel",
-                    &textures.coverage,
+                    (textures.coverage.id(), textures.coverage.resolution()),
                 ),
             ] {
-                let size = t.resolution();
                 let (r, _) = Self::picture(
                     ui,
                     title,
-                    t.id(),
+                    id,
                     size[0] as f32 / size[1].max(1) as f32,
                     cell,
                     egui::Sense::hover(),
@@ -860,6 +946,7 @@ mod egui_wgpu_state {
     pub struct State<'a> {
         pub device: &'a eframe::wgpu::Device,
         pub queue: &'a eframe::wgpu::Queue,
+        pub renderer: &'a std::sync::Arc<eframe::egui::mutex::RwLock<eframe::egui_wgpu::Renderer>>,
     }
 }
 
@@ -970,6 +1057,7 @@ impl eframe::App for App {
         let render = frame.wgpu_render_state().map(|r| egui_wgpu_state::State {
             device: &r.device,
             queue: &r.queue,
+            renderer: &r.renderer,
         });
         self.intake(&ctx, render.as_ref());
         egui::Panel::top("status").show(ui, |ui| self.status(ui));
@@ -989,6 +1077,6 @@ impl eframe::App for App {
             ctx.send_viewport_cmd(egui::ViewportCommand::Close);
         }
         // New frames arrive from another thread; look again soon.
-        ctx.request_repaint_after(REPAINT_INTERVAL);
+        ctx.request_repaint_after(self.options.repaint_interval);
     }
 }

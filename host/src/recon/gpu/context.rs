@@ -22,8 +22,13 @@ pub enum GpuError {
 }
 
 /// A device and queue with the adapter's description (clones share them).
+/// The instance and adapter are kept so that the operator's window can run
+/// on this same device (`--view`: the atlas reaches its textures by a
+/// GPU-side copy, never through the CPU).
 #[derive(Clone)]
 pub struct GpuContext {
+    pub instance: wgpu::Instance,
+    pub adapter: wgpu::Adapter,
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub adapter_info: wgpu::AdapterInfo,
@@ -123,6 +128,8 @@ impl GpuContext {
             tracing::error!("GPU: {}", error_chain(&e));
         }));
         Ok(Self {
+            instance,
+            adapter,
             device,
             queue,
             adapter_info,

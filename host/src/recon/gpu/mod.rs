@@ -875,6 +875,16 @@ impl Reconstruction for GpuReconstruction {
         self.layout_texels
     }
 
+    fn fused_on_gpu(&self) -> Option<super::FusedOnGpu> {
+        let n = self.settings.atlas_size;
+        Some(super::FusedOnGpu {
+            device: self.ctx.device.clone(),
+            mean: self.fusion.mean.clone(),
+            width: n,
+            height: n,
+        })
+    }
+
     fn sync(&mut self) {
         self.ctx.wait();
     }
