@@ -538,6 +538,34 @@ fn bench_cpu_ladder(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> anyhow
             m,
             1e3 / m
         );
+        if model == crate::recon::LightingModel::ShadowMaps {
+            // A light camera on a tripod under a still sky: every frame's
+            // lights are the first's, and their maps are kept (after one
+            // frame, untimed, that renders them).
+            let still = |i| Frame {
+                environment: &inp.frames[0].0,
+                ..frame(inp, i)
+            };
+            cpu.process(&still(0));
+            let before = cpu
+                .shadow_maps_reused
+                .load(std::sync::atomic::Ordering::Relaxed);
+            let t3 = Instant::now();
+            for i in 1..=rest {
+                cpu.process(&still(i));
+            }
+            let m = t3.elapsed().as_secs_f64() * 1e3 / rest as f64;
+            let kept = cpu
+                .shadow_maps_reused
+                .load(std::sync::atomic::Ordering::Relaxed)
+                - before;
+            let _ = writeln!(
+                out,
+                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({kept} of {} maps kept)",
+                1e3 / m,
+                rest * cfg.lights
+            );
+        }
     }
     Ok(())
 }

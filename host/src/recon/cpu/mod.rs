@@ -55,6 +55,11 @@ pub struct CpuReconstruction {
     systematic: super::uncertainty::SystematicLighting,
     /// The observation camera's pixel rays, for the depth image.
     pixel_rays: texturing::PixelRays,
+    /// The last frame's shadow maps: a light that has not moved keeps its
+    /// map ([`shadowmap::REUSE_TEXELS`]).
+    shadow_maps: std::sync::Mutex<Option<Arc<shadowmap::ShadowMaps>>>,
+    /// Shadow maps kept rather than rendered, over the run (the benchmark's).
+    pub shadow_maps_reused: std::sync::atomic::AtomicUsize,
 }
 
 /// One frame's light, in the form the chosen model integrates.
@@ -75,7 +80,7 @@ enum FrameLight {
 
 enum Visibility {
     None,
-    ShadowMaps(shadowmap::ShadowMaps),
+    ShadowMaps(Arc<shadowmap::ShadowMaps>),
     Rays,
 }
 
@@ -128,6 +133,8 @@ impl CpuReconstruction {
             accumulators: vec![TexelAccumulator::default(); texels],
             previous_pose: None,
             pixel_rays: texturing::PixelRays::default(),
+            shadow_maps: std::sync::Mutex::default(),
+            shadow_maps_reused: std::sync::atomic::AtomicUsize::new(0),
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
@@ -225,13 +232,23 @@ impl CpuReconstruction {
                 let shadows = match m {
                     LightingModel::Lights => Visibility::None,
                     LightingModel::ShadowMaps => {
-                        Visibility::ShadowMaps(shadowmap::ShadowMaps::render(
+                        let mut kept = self
+                            .shadow_maps
+                            .lock()
+                            .unwrap_or_else(std::sync::PoisonError::into_inner);
+                        let (maps, reused) = shadowmap::ShadowMaps::render_reusing(
+                            kept.as_deref(),
                             &self.mesh,
                             self.object_centre,
                             self.object_radius,
                             &lights,
                             s.shadow_tile,
-                        ))
+                        );
+                        self.shadow_maps_reused
+                            .fetch_add(reused, std::sync::atomic::Ordering::Relaxed);
+                        let maps = Arc::new(maps);
+                        *kept = Some(maps.clone());
+                        Visibility::ShadowMaps(maps)
                     }
                     _ => Visibility::Rays,
                 };

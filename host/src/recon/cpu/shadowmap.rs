@@ -8,6 +8,13 @@ use crate::lighting::DirectionalLight;
 use crate::scene::{Mesh, UnoccludedCone};
 use glam::DVec3;
 use rayon::prelude::*;
+use std::sync::Arc;
+
+/// A light's map is kept for the next frame while the light has turned by
+/// less than this share of a shadow texel at the bounding sphere's rim: a
+/// static environment (a light camera on a tripod, the usual rig) renders
+/// its maps once.
+pub const REUSE_TEXELS: f64 = 0.1;
 
 #[derive(Debug)]
 pub struct ShadowMaps {
@@ -17,7 +24,7 @@ pub struct ShadowMaps {
     normal_offset: f64,
     depth_bias: f64,
     /// Per light: its basis (u, v, towards the light) and depth map.
-    maps: Vec<([DVec3; 3], Vec<f32>)>,
+    maps: Vec<([DVec3; 3], Arc<Vec<f32>>)>,
 }
 
 /// The GPU's light basis (common.wgsl `light_basis`).
@@ -37,13 +44,46 @@ impl ShadowMaps {
         lights: &[DirectionalLight],
         tile: u32,
     ) -> Self {
+        Self::render_reusing(None, mesh, centre, radius, lights, tile).0
+    }
+
+    /// As [`Self::render`], keeping light j's map of `previous` where
+    /// light j has turned by less than [`REUSE_TEXELS`] of a texel since
+    /// (same mesh, sphere and tile); how many were kept.
+    pub fn render_reusing(
+        previous: Option<&ShadowMaps>,
+        mesh: &Mesh,
+        centre: DVec3,
+        radius: f64,
+        lights: &[DirectionalLight],
+        tile: u32,
+    ) -> (Self, usize) {
         // As the GPU: a 1 % margin, a 1.5-texel normal offset and a depth
         // bias of one depth step per texel row.
         let radius = radius * 1.01;
         let texel = 2.0 * radius / tile as f64;
+        // Turning by δ moves the rim by radius · δ, a texel is 2 radius / tile.
+        let min_cos = (REUSE_TEXELS * 2.0 / tile as f64).cos();
+        let previous =
+            previous.filter(|p| p.tile == tile && p.centre == centre && p.radius == radius);
+        let kept = |j: usize, l: &DirectionalLight| {
+            previous
+                .and_then(|p| p.maps.get(j))
+                .filter(|(b, _)| b[2].dot(l.direction_world) >= min_cos)
+                .cloned()
+        };
+        let reused = lights
+            .iter()
+            .enumerate()
+            .filter(|(j, l)| kept(*j, l).is_some())
+            .count();
         let maps = lights
             .par_iter()
-            .map(|l| {
+            .enumerate()
+            .map(|(j, l)| {
+                if let Some(map) = kept(j, l) {
+                    return map;
+                }
                 let b = basis(l.direction_world);
                 let mut depth = vec![f32::INFINITY; (tile * tile) as usize];
                 let t = tile as f64;
@@ -57,17 +97,20 @@ impl ShadowMaps {
                     let [a, bb, c] = tri.map(|i| project(mesh.positions[i as usize]));
                     rasterize(&mut depth, tile, a, bb, c);
                 }
-                (b, depth)
+                (b, Arc::new(depth))
             })
             .collect();
-        Self {
-            tile,
-            centre,
-            radius,
-            normal_offset: 1.5 * texel,
-            depth_bias: 1.0 / tile as f64,
-            maps,
-        }
+        (
+            Self {
+                tile,
+                centre,
+                radius,
+                normal_offset: 1.5 * texel,
+                depth_bias: 1.0 / tile as f64,
+                maps,
+            },
+            reused,
+        )
     }
 
     /// 1 where light `j` reaches point `p` with normal `n`, else 0.
@@ -141,9 +184,8 @@ mod tests {
     use super::*;
     use glam::DVec2;
 
-    #[test]
-    fn a_wall_shadows_the_floor_behind_it_and_not_in_front() {
-        // A floor (y = 0) and a wall (z = 0, 1 m high) standing on it.
+    /// A floor (y = 0) and a wall (z = 0, 1 m high) standing on it.
+    fn floor_and_wall() -> Mesh {
         let mut m = Mesh::default();
         let mut quad = |p: [DVec3; 4]| {
             let base = m.positions.len() as u32;
@@ -165,6 +207,12 @@ mod tests {
             DVec3::new(2.0, 1.0, 0.0),
             DVec3::new(-2.0, 1.0, 0.0),
         ]);
+        m
+    }
+
+    #[test]
+    fn a_wall_shadows_the_floor_behind_it_and_not_in_front() {
+        let m = floor_and_wall();
         let (centre, radius) = m.bounding_sphere();
         let light = DirectionalLight::point(DVec3::new(0.0, 1.0, 1.0).normalize(), [1.0; 3]);
         let maps = ShadowMaps::render(&m, centre, radius, &[light], 256);
@@ -178,5 +226,45 @@ mod tests {
             maps.visibility(0, DVec3::new(1.0, 0.0, -1.5), DVec3::Y),
             1.0
         );
+    }
+
+    /// The same lights again keep every map; a light turned by less than a
+    /// tenth of a texel keeps its own; one turned by a degree gets a new
+    /// map, the same as a fresh render's.
+    #[test]
+    fn maps_are_kept_while_their_light_stays_within_a_tenth_of_a_texel() {
+        let m = floor_and_wall();
+        let (centre, radius) = m.bounding_sphere();
+        let tile = 256;
+        let towards = |deg: f64| {
+            let a = deg.to_radians();
+            DirectionalLight::point(DVec3::new(0.0, a.cos(), a.sin()), [1.0; 3])
+        };
+        let lights = [towards(45.0), towards(60.0), towards(30.0)];
+        let first = ShadowMaps::render(&m, centre, radius, &lights, tile);
+        let (again, kept) =
+            ShadowMaps::render_reusing(Some(&first), &m, centre, radius, &lights, tile);
+        assert_eq!(kept, 3);
+        assert!(Arc::ptr_eq(&again.maps[0].1, &first.maps[0].1));
+        // A tenth of a texel is 0.2 / 256 rad = 0.045°.
+        let nudged = [towards(45.02), towards(61.0), towards(30.0)];
+        let (next, kept) =
+            ShadowMaps::render_reusing(Some(&again), &m, centre, radius, &nudged, tile);
+        assert_eq!(kept, 2);
+        assert!(Arc::ptr_eq(&next.maps[0].1, &first.maps[0].1));
+        let fresh = ShadowMaps::render(&m, centre, radius, &nudged, tile);
+        assert_eq!(next.maps[1].1, fresh.maps[1].1);
+        // The kept map still answers for the nudged light.
+        for z in [0.5, -0.5, -0.9, -1.1] {
+            let p = DVec3::new(0.3, 0.0, z);
+            assert_eq!(
+                next.visibility(0, p, DVec3::Y),
+                fresh.visibility(0, p, DVec3::Y),
+                "{z}"
+            );
+        }
+        // Another tile size keeps nothing.
+        let (_, kept) = ShadowMaps::render_reusing(Some(&next), &m, centre, radius, &nudged, 128);
+        assert_eq!(kept, 0);
     }
 }
