@@ -36,7 +36,7 @@
 
 mod common;
 
-use common::rig::{RESPONSE, RigRun, serve, stream_rig};
+use common::rig::{RigRun, serve, stream_rig};
 use common::*;
 use glam::{DMat3, DMat4, DQuat, DVec3};
 use rhocap_agent::calibrate::board::grid_layout;
@@ -218,27 +218,11 @@ fn shoot_placement_sheet(dir: &Path) -> PathBuf {
 /// calibrated lenses, the observation camera's exposure read per frame,
 /// the light camera's field but not yet where it points.
 fn rig_text(markers: &Path) -> String {
-    format!(
-        r#"format = "rhocap-rig/1"
-markers = "{markers}"
-
-[[cameras]]
-source = "aravis:127.0.0.2"
-role = "light"
-pixel_format = "RGB12"
-calibration = "light-camera.json"
-response = "{RESPONSE}"
-fov_deg = {LIGHT_FOV_DEG}
-
-[[cameras]]
-source = "aravis:127.0.0.1"
-role = "observation"
-pixel_format = "RGB12"
-calibration = "observation-camera.json"
-response = "{RESPONSE}"
-exposure = {{ mode = "per-frame", gain = 1.0 }}
-"#,
-        markers = markers.display()
+    common::rig::rig_text(
+        markers,
+        None,
+        LIGHT_FOV_DEG,
+        Some(r#"{ mode = "per-frame", gain = 1.0 }"#),
     )
 }
 

@@ -24,7 +24,7 @@
 
 mod common;
 
-use common::rig::{self, RESPONSE, RigRun, fused, stream_rig};
+use common::rig::{self, RigRun, fused, stream_rig};
 use common::*;
 use glam::{DMat3, DVec3};
 use rhocap_hil_tests::{Running, device_binary, fisheye};
@@ -104,35 +104,11 @@ fn serve(s: &Scene, extra: &[&OsStr]) -> Running {
     rig::serve(&s.rec, FRAMES, FPS, extra)
 }
 
-/// The rig: the light camera first, so that it is grabbing before the
-/// observation camera's first frame (an observation before any light
-/// frame has nothing to pair with).
+/// The rig, the light camera placed as the fake films it.
 fn write_rig(dir: &Path, markers: &Path) -> PathBuf {
-    let [x, y, z, degrees] = LIGHT_AXIS_ANGLE;
-    let rig = format!(
-        r#"format = "rhocap-rig/1"
-markers = "{markers}"
-
-[[cameras]]
-source = "aravis:127.0.0.2"
-role = "light"
-pixel_format = "RGB12"
-calibration = "light-camera.json"
-response = "{RESPONSE}"
-world_from_camera_axis_angle = [{x}, {y}, {z}, {degrees}]
-fov_deg = {LIGHT_FOV_DEG}
-
-[[cameras]]
-source = "aravis:127.0.0.1"
-role = "observation"
-pixel_format = "RGB12"
-calibration = "observation-camera.json"
-response = "{RESPONSE}"
-"#,
-        markers = markers.display()
-    );
     let path = dir.join("rig.toml");
-    std::fs::write(&path, rig).unwrap();
+    let text = rig::rig_text(markers, Some(LIGHT_AXIS_ANGLE), LIGHT_FOV_DEG, None);
+    std::fs::write(&path, text).unwrap();
     path
 }
 

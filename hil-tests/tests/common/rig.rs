@@ -12,6 +12,46 @@ use std::time::{Duration, Instant, SystemTime};
 /// The sensor of both cameras (as the GenICam tests').
 pub const RESPONSE: &str = "log:12:1e-3:1e9";
 
+/// The rig file of the two fakes: the light camera (127.0.0.2) first, so
+/// that it is grabbing before the observation camera's first frame (an
+/// observation before any light frame has nothing to pair with), RGB12
+/// and [`RESPONSE`] on both, calibrations `light-camera.json` and
+/// `observation-camera.json` beside it. `light_axis_angle`: the light
+/// camera's placement (None: not yet measured); `observation_exposure`:
+/// the observation camera's `exposure` value, if any.
+pub fn rig_text(
+    markers: &Path,
+    light_axis_angle: Option<[f64; 4]>,
+    light_fov_deg: f64,
+    observation_exposure: Option<&str>,
+) -> String {
+    let placement = light_axis_angle.map_or(String::new(), |[x, y, z, degrees]| {
+        format!("world_from_camera_axis_angle = [{x}, {y}, {z}, {degrees}]\n")
+    });
+    let exposure = observation_exposure.map_or(String::new(), |e| format!("exposure = {e}\n"));
+    format!(
+        r#"format = "rhocap-rig/1"
+markers = "{markers}"
+
+[[cameras]]
+source = "aravis:127.0.0.2"
+role = "light"
+pixel_format = "RGB12"
+calibration = "light-camera.json"
+response = "{RESPONSE}"
+{placement}fov_deg = {light_fov_deg}
+
+[[cameras]]
+source = "aravis:127.0.0.1"
+role = "observation"
+pixel_format = "RGB12"
+calibration = "observation-camera.json"
+response = "{RESPONSE}"
+{exposure}"#,
+        markers = markers.display()
+    )
+}
+
 /// `rhocap-gige-scene` serving the `frames` frames of recording `rec` at
 /// `fps` with the machine's clock on its timestamps (`extra`: address,
 /// role, exposures), once it says it is serving.

@@ -196,13 +196,7 @@ mod tests {
 
     #[test]
     fn the_albedo_shader_validates() {
-        let module = naga::front::wgsl::parse_str(SHADER).expect("albedo.wgsl parses");
-        naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::empty(),
-        )
-        .validate(&module)
-        .expect("albedo.wgsl validates");
+        crate::view::assert_wgsl_validates("albedo.wgsl", SHADER);
     }
 
     #[test]

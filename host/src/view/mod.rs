@@ -21,6 +21,20 @@ pub mod images;
 pub mod orbit;
 mod window;
 
+/// The window's WGSL passes parse and validate with naga, no device
+/// needed (each pass's test calls this).
+#[cfg(test)]
+fn assert_wgsl_validates(name: &str, source: &str) {
+    let module = naga::front::wgsl::parse_str(source)
+        .unwrap_or_else(|e| panic!("{name} does not parse: {e}"));
+    naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::empty(),
+    )
+    .validate(&module)
+    .unwrap_or_else(|e| panic!("{name} does not validate: {e:?}"));
+}
+
 use crate::image::RgbaImage;
 use crate::lighting::Extractor;
 use crate::scene::Mesh;

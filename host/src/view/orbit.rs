@@ -395,13 +395,7 @@ mod tests {
 
     #[test]
     fn the_object_shader_validates() {
-        let module = naga::front::wgsl::parse_str(SHADER).expect("object.wgsl parses");
-        naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::empty(),
-        )
-        .validate(&module)
-        .expect("object.wgsl validates");
+        crate::view::assert_wgsl_validates("object.wgsl", SHADER);
     }
 
     #[test]
