@@ -405,6 +405,24 @@ fn pipelined_millis(gpu: &mut GpuReconstruction, inp: &Inputs, frames: usize) ->
     t0.elapsed().as_secs_f64() * 1e3 / frames as f64
 }
 
+/// Which rungs the ladder times.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Ladder {
+    /// Every rung, and on the CPU the background setup's hand-over.
+    Whole,
+    /// These rungs only.
+    Only(Vec<crate::recon::LightingModel>),
+}
+
+impl Ladder {
+    fn has(&self, model: crate::recon::LightingModel) -> bool {
+        match self {
+            Ladder::Whole => true,
+            Ladder::Only(m) => m.contains(&model),
+        }
+    }
+}
+
 /// Runs the benchmark and returns the printed table.
 /// `ladder`: also time the GPU's other lighting rungs (SH9, sun + SH9,
 /// lights without shadows, ray-traced lights, the whole environment) on the
@@ -413,7 +431,7 @@ pub fn run(
     configs: &[BenchConfig],
     with_cpu: bool,
     with_gpu: bool,
-    ladder: bool,
+    ladder: Option<Ladder>,
 ) -> anyhow::Result<String> {
     let mut out = String::new();
     let gpu_ctx = if with_gpu {
@@ -458,9 +476,11 @@ pub fn run(
         let mut cpu_ms = None;
         if with_cpu {
             cpu_ms = Some(bench_cpu(cfg, &inp, &mut out));
-            if ladder {
-                bench_cpu_ladder(cfg, &inp, &mut out)?;
-                bench_cpu_background(cfg, &inp, &mut out)?;
+            if let Some(l) = &ladder {
+                bench_cpu_ladder(cfg, &inp, l, &mut out)?;
+                if *l == Ladder::Whole {
+                    bench_cpu_background(cfg, &inp, &mut out)?;
+                }
             }
         }
         if with_gpu {
@@ -478,8 +498,8 @@ pub fn run(
                     c / per
                 );
             }
-            if ladder {
-                bench_gpu_ladder(cfg, &inp, &mut gpu, per, &mut out)?;
+            if let Some(l) = &ladder {
+                bench_gpu_ladder(cfg, &inp, &mut gpu, per, l, &mut out)?;
             }
         }
     }
@@ -512,8 +532,16 @@ fn bench_cpu(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> f64 {
 
 /// Every CPU rung on its own reconstruction: the setup (the rung's
 /// precomputation), the first frame, the rest.
-fn bench_cpu_ladder(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> anyhow::Result<()> {
-    for model in crate::recon::LightingModel::LADDER {
+fn bench_cpu_ladder(
+    cfg: &BenchConfig,
+    inp: &Inputs,
+    ladder: &Ladder,
+    out: &mut String,
+) -> anyhow::Result<()> {
+    for model in crate::recon::LightingModel::LADDER
+        .into_iter()
+        .filter(|m| ladder.has(*m))
+    {
         eprintln!("{}: CPU {} …", cfg.name, model.name());
         let t0 = Instant::now();
         let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
@@ -712,13 +740,14 @@ fn bench_gpu_ladder(
     inp: &Inputs,
     gpu: &mut GpuReconstruction,
     shadow_mapped_ms: f64,
+    ladder: &Ladder,
     out: &mut String,
 ) -> anyhow::Result<()> {
     use crate::recon::LightingModel;
     // The shadow-mapped rung is the one measured against.
     let others = LightingModel::LADDER
         .into_iter()
-        .filter(|m| *m != LightingModel::ShadowMaps);
+        .filter(|m| *m != LightingModel::ShadowMaps && ladder.has(*m));
     for model in others {
         gpu.set_profiling(false);
         let t0 = Instant::now();
@@ -764,7 +793,7 @@ mod tests {
             frames: 3,
             cpu_frames: 1,
         };
-        let table = run(&[tiny], true, true, true).unwrap();
+        let table = run(&[tiny], true, true, Some(Ladder::Whole)).unwrap();
         eprintln!("{table}");
         assert!(table.starts_with("rhocap bench — GPU adapter: "), "{table}");
         assert!(table.contains(
@@ -823,6 +852,39 @@ mod tests {
             row(&format!("gpu {model} "));
         }
         assert!(table.contains("gpu/cpu time per frame: "), "{table}");
+    }
+
+    /// `--rungs`: the ladder's rows for the rungs named and no others.
+    #[test]
+    fn a_ladder_of_named_rungs_times_only_those() {
+        use crate::recon::LightingModel;
+        let tiny = BenchConfig {
+            name: "tiny",
+            shape: BenchShape::ShaderBall,
+            atlas_size: 32,
+            lights: 4,
+            shadow_tile: 16,
+            width: 48,
+            height: 36,
+            triangles: 100,
+            frames: 2,
+            cpu_frames: 2,
+        };
+        let only = Ladder::Only(vec![LightingModel::Sh9, LightingModel::ShadowMaps]);
+        let table = run(&[tiny], true, false, Some(only)).unwrap();
+        let rows: Vec<&str> = table
+            .lines()
+            .map(str::trim_start)
+            .filter(|l| l.starts_with("cpu "))
+            .collect();
+        assert_eq!(rows.len(), 4, "{table}");
+        assert!(rows[0].starts_with("cpu (2 frames)"), "{table}");
+        assert!(rows[1].starts_with("cpu sh9 "), "{table}");
+        assert!(rows[2].starts_with("cpu shadow-maps "), "{table}");
+        assert!(
+            rows[3].starts_with("cpu shadow-maps, still light"),
+            "{table}"
+        );
     }
 
     #[test]

@@ -406,6 +406,10 @@ pub struct BenchArgs {
     /// lights, ray-traced, environment) with their setup.
     #[arg(long)]
     pub ladder: bool,
+    /// The ladder over these rungs only (comma-separated; implies
+    /// `--ladder`, leaves out the background-setup row on the CPU).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub rungs: Vec<crate::recon::LightingModel>,
     /// Instead: how the environment rung's and the bounces' precomputation
     /// grow with triangles, texels and direction grid (CPU, 8 sizes).
     #[arg(long)]
@@ -753,7 +757,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 c.frames = args.frames.unwrap_or(c.frames).max(1);
                 c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
             }
-            let table = bench::run(&configs, !args.no_cpu, !args.no_gpu, args.ladder)?;
+            let ladder = (args.ladder || !args.rungs.is_empty()).then(|| {
+                if args.rungs.is_empty() {
+                    bench::Ladder::Whole
+                } else {
+                    bench::Ladder::Only(args.rungs.clone())
+                }
+            });
+            let table = bench::run(&configs, !args.no_cpu, !args.no_gpu, ladder)?;
             crate::say!("{}", table.trim_end());
             Ok(())
         }
