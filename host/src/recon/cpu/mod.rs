@@ -338,13 +338,22 @@ impl CpuReconstruction {
             frame.camera.width,
             frame.camera.height,
         );
-        let view = texturing::View::new(frame, &self.caster, &self.mesh, &self.pixel_rays);
+        let view = texturing::View::new(
+            frame,
+            &self.caster,
+            &self.mesh,
+            &self.pixel_rays,
+            &self.geometry.texels,
+            &ctx,
+            &self.settings.confidence,
+        );
         self.geometry
             .texels
             .par_iter()
-            .map(|t| {
+            .enumerate()
+            .map(|(i, t)| {
                 let t = t.as_ref()?;
-                let obs = view.observe(t, &ctx, &self.settings.confidence)?;
+                let obs = view.observe(i, t, &ctx)?;
                 Some((obs, irradiance::irradiance(&self.caster, t, lights)))
             })
             .collect()
@@ -374,7 +383,15 @@ impl Reconstruction for CpuReconstruction {
         );
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let t1 = std::time::Instant::now();
-        let view = texturing::View::new(frame, &self.caster, &self.mesh, &self.pixel_rays);
+        let view = texturing::View::new(
+            frame,
+            &self.caster,
+            &self.mesh,
+            &self.pixel_rays,
+            &self.geometry.texels,
+            &ctx,
+            &self.settings.confidence,
+        );
         let t2 = std::time::Instant::now();
         let precision = self.precision;
         // f16 observations carry the frame's power-of-two exposure scale,
@@ -386,8 +403,9 @@ impl Reconstruction for CpuReconstruction {
             .geometry
             .texels
             .par_iter()
-            .map(|t| {
-                let mut obs = view.observe(t.as_ref()?, &ctx, &self.settings.confidence)?;
+            .enumerate()
+            .map(|(i, t)| {
+                let mut obs = view.observe(i, t.as_ref()?, &ctx)?;
                 obs.radiance = obs.radiance.map(|l| match f16_scale {
                     Some(k) => half::f16::from_f64(l * k).to_f64() / k,
                     None => precision.arithmetic(l),

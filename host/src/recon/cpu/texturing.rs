@@ -1,7 +1,6 @@
 //! Inverse texturing on the CPU: each covered texel is projected into the
 //! observation image (exact perspective: the texel's own 3-D point is
-//! projected), checked for visibility by a ray cast from the texel to the
-//! camera, and sampled bilinearly.
+//! projected), checked for visibility, and sampled bilinearly.
 //!
 //! Bilinear sampling reads four pixels; next to an occluding edge or a
 //! crease some of them show another surface. A per-frame id-and-depth image
@@ -9,6 +8,8 @@
 //! through image-plane bins: `RayCaster::closest_hits_from`)
 //! rejects texels whose four taps do not all lie on the texel's own smooth
 //! surface: at the texel's depth, on facets within a few degrees of its own.
+//! Where a tap shows a facet that does not touch the texel's, a ray cast
+//! from the texel to the camera decides.
 
 use super::super::{
     Frame,
@@ -32,10 +33,20 @@ pub struct View<'a> {
     frame: &'a Frame<'a>,
     caster: &'a RayCaster,
     mesh: &'a Mesh,
-    camera_from_world: DMat4,
-    /// Per pixel centre: distance to the first surface (metres, infinity
-    /// where the ray misses) and that surface's facet.
+    /// Per pixel centre a texel samples: distance to the first surface
+    /// (metres, infinity where the ray misses) and that surface's facet.
+    /// Pixels no texel samples are never cast (and read as empty).
     depth: Vec<(f32, u32)>,
+    /// Per atlas texel: where it falls in the image and its confidence,
+    /// before visibility (None: outside the image, or confidence 0).
+    candidates: Vec<Option<Candidate>>,
+}
+
+/// A texel's projection, before the visibility test.
+#[derive(Clone, Copy, Debug)]
+struct Candidate {
+    pixel: DVec2,
+    confidence: f64,
 }
 
 /// The facet of a depth-image pixel whose ray met nothing (its depth is ∞).
@@ -80,81 +91,109 @@ impl PixelRays {
     }
 }
 
+/// The four bilinear taps of `pixel` (kept inside the image).
+fn taps(cam: &Calibration, pixel: DVec2) -> [(u32, u32); 4] {
+    let x0 = ((pixel.x - 0.5).floor() as u32).min(cam.width - 1);
+    let y0 = ((pixel.y - 0.5).floor() as u32).min(cam.height - 1);
+    [(0, 0), (1, 0), (0, 1), (1, 1)]
+        .map(|(dx, dy)| ((x0 + dx).min(cam.width - 1), (y0 + dy).min(cam.height - 1)))
+}
+
 impl<'a> View<'a> {
+    /// Projects every texel of `texels` (the atlas's) and casts the depth
+    /// image at the pixels their taps read: a texel facing away, outside
+    /// the image or of confidence 0 reads none, so a 55k-triangle object
+    /// filling part of a megapixel frame casts a fraction of its pixels.
     pub fn new(
         frame: &'a Frame<'a>,
         caster: &'a RayCaster,
         mesh: &'a Mesh,
         rays: &PixelRays,
+        texels: &[Option<TexelGeometry>],
+        ctx: &FrameContext,
+        weights: &ConfidenceWeights,
     ) -> Self {
         let cam = frame.camera;
+        let camera_from_world = frame.world_from_camera.inverse();
+        let candidates: Vec<Option<Candidate>> = texels
+            .par_iter()
+            .map(|t| candidate(frame, &camera_from_world, t.as_ref()?, ctx, weights))
+            .collect();
+        let pixels = (cam.width * cam.height) as usize;
+        let words = pixels.div_ceil(64);
+        let wanted = candidates
+            .par_iter()
+            // Not `flatten`: it would start a fold (a bitmap) per texel.
+            .filter_map(Option::as_ref)
+            .fold(
+                || vec![0u64; words],
+                |mut bits, c| {
+                    for (x, y) in taps(cam, c.pixel) {
+                        let i = (y * cam.width + x) as usize;
+                        bits[i / 64] |= 1 << (i % 64);
+                    }
+                    bits
+                },
+            )
+            .reduce(
+                || vec![0u64; words],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(a, b)| *a |= b);
+                    a
+                },
+            );
+        let wanted: Vec<usize> = wanted
+            .iter()
+            .enumerate()
+            .flat_map(|(w, &bits)| {
+                std::iter::successors((bits != 0).then_some(bits), |b| {
+                    let rest = b & (b - 1);
+                    (rest != 0).then_some(rest)
+                })
+                .map(move |b| w * 64 + b.trailing_zeros() as usize)
+            })
+            .collect();
         let origin = frame.world_from_camera.w_axis.truncate();
         // Poses are rigid (checked at every entrance): their rotation part.
         let rotation = glam::DMat3::from_quat(glam::DQuat::from_mat3(&glam::DMat3::from_mat4(
             frame.world_from_camera,
         )));
-        let directions = rays.for_camera(cam);
-        let depth = caster
-            .closest_hits_from(origin, rotation, &directions)
-            .into_iter()
-            .map(|h| h.unwrap_or((f32::INFINITY, NO_FACET)))
-            .collect();
+        let all = rays.for_camera(cam);
+        let directions: Vec<Option<DVec3>> = wanted.iter().map(|i| all[*i]).collect();
+        let mut depth = vec![(f32::INFINITY, NO_FACET); pixels];
+        for (i, hit) in wanted
+            .iter()
+            .zip(caster.closest_hits_from(origin, rotation, &directions))
+        {
+            depth[*i] = hit.unwrap_or((f32::INFINITY, NO_FACET));
+        }
         Self {
             frame,
             caster,
             mesh,
-            camera_from_world: frame.world_from_camera.inverse(),
             depth,
+            candidates,
         }
     }
 
+    /// Texel `index` of the atlas (`texel`, as given to [`Self::new`]).
     pub fn observe(
         &self,
+        index: usize,
         texel: &TexelGeometry,
         ctx: &FrameContext,
-        weights: &ConfidenceWeights,
     ) -> Option<Observation> {
+        let Candidate { pixel, confidence } = (*self.candidates.get(index)?)?;
         let cam = self.frame.camera;
-        let p_cam = self.camera_from_world.transform_point3(texel.position);
-        let pixel = cam.project(p_cam)?;
-        let (w, h) = (cam.width as f64, cam.height as f64);
-        // Keep all four bilinear taps inside the image.
-        if !(pixel.x >= 0.5 && pixel.y >= 0.5 && pixel.x <= w - 0.5 && pixel.y <= h - 0.5) {
-            return None;
-        }
-        // And inside the part of the image that was sent, where only part was.
-        if let Some(r) = self.frame.observed_region {
-            let (x0, y0) = (r.x as f64, r.y as f64);
-            let (x1, y1) = (x0 + r.width as f64, y0 + r.height as f64);
-            if !(pixel.x >= x0 + 0.5
-                && pixel.y >= y0 + 0.5
-                && pixel.x <= x1 - 0.5
-                && pixel.y <= y1 - 0.5)
-            {
-                return None;
-            }
-        }
-        let confidence = weights.evaluate(ctx, texel.position, texel.normal, pixel);
-        if !(confidence > 0.0) {
-            return None;
-        }
-        if !self
-            .caster
-            .visible_point(texel.position, texel.normal, ctx.camera_position)
-        {
-            return None;
-        }
         let distance = ctx.camera_position.distance(texel.position);
         let cos_view = texel
             .normal
             .dot((ctx.camera_position - texel.position) / distance);
         let footprint = distance / cam.fl_x.min(cam.fl_y);
         let tolerance = 0.01 * distance + 4.0 * footprint / cos_view.max(0.1);
-        let x0 = ((pixel.x - 0.5).floor() as u32).min(cam.width - 1);
-        let y0 = ((pixel.y - 0.5).floor() as u32).min(cam.height - 1);
-        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-            let x = (x0 + dx).min(cam.width - 1);
-            let y = (y0 + dy).min(cam.height - 1);
+        // Whether every tap shows the texel's own facet or one touching it.
+        let mut adjacent = true;
+        for (x, y) in taps(cam, pixel) {
             let (d, facet) = self.depth[(y * cam.width + x) as usize];
             // Checked on its own: with an unbounded tolerance (a footprint of
             // ∞ from a focal length of ~0) the depth test passes even for ∞.
@@ -164,6 +203,19 @@ impl<'a> View<'a> {
             if facet != texel.triangle && !self.same_surface(facet, texel.triangle) {
                 return None;
             }
+            adjacent &= facet == texel.triangle || self.touching(facet, texel.triangle);
+        }
+        // The sample is these four pixels: where each shows the texel's own
+        // facet or a neighbour at the texel's depth, the texel is what they
+        // show. Elsewhere (a tap on another facet of the same orientation:
+        // a parallel layer just in front could pass the depth test) the
+        // segment to the camera decides.
+        if !adjacent
+            && !self
+                .caster
+                .visible_point(texel.position, texel.normal, ctx.camera_position)
+        {
+            return None;
         }
         let radiance = self
             .frame
@@ -181,7 +233,49 @@ impl<'a> View<'a> {
     }
 }
 
+/// Where `texel` falls in `frame`'s image and its confidence: None outside
+/// the image (all four taps inside), outside the part that was sent, or
+/// at confidence 0 (facing away, among others).
+fn candidate(
+    frame: &Frame<'_>,
+    camera_from_world: &DMat4,
+    texel: &TexelGeometry,
+    ctx: &FrameContext,
+    weights: &ConfidenceWeights,
+) -> Option<Candidate> {
+    let cam = frame.camera;
+    let p_cam = camera_from_world.transform_point3(texel.position);
+    let pixel = cam.project(p_cam)?;
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    // Keep all four bilinear taps inside the image.
+    if !(pixel.x >= 0.5 && pixel.y >= 0.5 && pixel.x <= w - 0.5 && pixel.y <= h - 0.5) {
+        return None;
+    }
+    // And inside the part of the image that was sent, where only part was.
+    if let Some(r) = frame.observed_region {
+        let (x0, y0) = (r.x as f64, r.y as f64);
+        let (x1, y1) = (x0 + r.width as f64, y0 + r.height as f64);
+        if !(pixel.x >= x0 + 0.5
+            && pixel.y >= y0 + 0.5
+            && pixel.x <= x1 - 0.5
+            && pixel.y <= y1 - 0.5)
+        {
+            return None;
+        }
+    }
+    let confidence = weights.evaluate(ctx, texel.position, texel.normal, pixel);
+    (confidence > 0.0).then_some(Candidate { pixel, confidence })
+}
+
 impl View<'_> {
+    /// Whether facets `a` and `b` (both valid) share a corner point.
+    fn touching(&self, a: u32, b: u32) -> bool {
+        let m = self.mesh;
+        let corners = |t: u32| m.triangles[t as usize].map(|i| m.positions[i as usize]);
+        let (pa, pb) = (corners(a), corners(b));
+        pa.iter().any(|p| pb.contains(p))
+    }
+
     fn same_surface(&self, a: u32, b: u32) -> bool {
         let facets = self.mesh.triangles.len();
         if a as usize >= facets || b as usize >= facets {
