@@ -589,9 +589,11 @@ fn bench_cpu_ladder(
                 - before;
             let _ = writeln!(
                 out,
-                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({kept} of {} maps kept)",
+                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({kept} of {} maps kept; caster {} of {} triangles)",
                 1e3 / m,
-                rest * cfg.lights
+                rest * cfg.lights,
+                cpu.shadow_caster_triangles().unwrap_or(0),
+                inp.mesh.triangles.len()
             );
         }
     }

@@ -109,6 +109,8 @@ pub struct SceneProbe {
     radius: f64,
     /// Per facet (the shadow-map rung's lookups, as the backends do them).
     cones: Vec<crate::scene::UnoccludedCone>,
+    /// The shadow maps' simplified caster, by tile size (as the CPU's).
+    shadow_casters: std::sync::Mutex<Vec<(u32, std::sync::Arc<crate::scene::ShadowCaster>)>>,
 }
 
 /// Exact convexity: no vertex in front of any face's plane (beyond a
@@ -151,7 +153,26 @@ impl SceneProbe {
             centre,
             radius,
             cones: crate::scene::unoccluded_cones(mesh),
+            shadow_casters: std::sync::Mutex::default(),
         }
+    }
+
+    /// The caster the CPU's shadow maps of `tile`² draw (made once a size).
+    fn shadow_caster(&self, tile: u32) -> std::sync::Arc<crate::scene::ShadowCaster> {
+        let mut made = self
+            .shadow_casters
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((_, c)) = made.iter().find(|(t, _)| *t == tile) {
+            return c.clone();
+        }
+        let c = std::sync::Arc::new(crate::scene::ShadowCaster::for_shadow_maps(
+            &self.mesh,
+            self.radius,
+            tile,
+        ));
+        made.push((tile, c.clone()));
+        c
     }
 
     pub fn convex(&self) -> bool {
@@ -338,7 +359,7 @@ impl SceneProbe {
             .any(|r| r.model == LightingModel::ShadowMaps)
             .then(|| {
                 ShadowMaps::render(
-                    &self.mesh,
+                    &self.shadow_caster(settings.shadow_tile),
                     self.centre,
                     self.radius,
                     &lights,

@@ -2,12 +2,14 @@
 //! and the geometry atlas (world position and normal per atlas texel).
 
 pub mod atlas;
+pub mod caster;
 pub mod cones;
 pub mod mesh;
 pub mod raycast;
 pub mod shapes;
 
 pub use atlas::GeometryAtlas;
+pub use caster::ShadowCaster;
 pub use cones::{UnoccludedCone, unoccluded_cones};
 pub use mesh::{Closure, Mesh, MeshError};
 pub use raycast::{Hit, RayCaster};

@@ -51,6 +51,9 @@ pub struct CpuReconstruction {
     environment_mean: EnvironmentMean,
     /// Per facet, its unoccluded cone (the shadow-map model, as the GPU).
     cones: Option<Vec<crate::scene::UnoccludedCone>>,
+    /// What the shadow maps draw: the mesh simplified to a quarter texel
+    /// (made with the rung, or when another rung's re-lighting needs it).
+    shadow_caster: std::sync::OnceLock<crate::scene::ShadowCaster>,
     /// The lighting term of the uncertainty (sampled frames' light).
     systematic: super::uncertainty::SystematicLighting,
     /// The observation camera's pixel rays, for the depth image.
@@ -144,6 +147,7 @@ impl CpuReconstruction {
             transfer: None,
             interreflection: None,
             cones: None,
+            shadow_caster: std::sync::OnceLock::new(),
             environment_mean: EnvironmentMean::default(),
             systematic,
         };
@@ -155,6 +159,9 @@ impl CpuReconstruction {
     fn prepare_model(&mut self) {
         if self.model == LightingModel::ShadowMaps && self.cones.is_none() {
             self.cones = Some(crate::scene::unoccluded_cones(&self.mesh));
+        }
+        if self.model == LightingModel::ShadowMaps {
+            self.shadow_caster();
         }
         let needs = self.needs(self.model, self.bounces);
         if needs.is_empty() {
@@ -238,11 +245,12 @@ impl CpuReconstruction {
                             .unwrap_or_else(std::sync::PoisonError::into_inner);
                         let (maps, reused) = shadowmap::ShadowMaps::render_reusing(
                             kept.as_deref(),
-                            &self.mesh,
+                            self.shadow_caster(),
                             self.object_centre,
                             self.object_radius,
                             &lights,
                             s.shadow_tile,
+                            self.geometry.texels.len(),
                         );
                         self.shadow_maps_reused
                             .fetch_add(reused, std::sync::atomic::Ordering::Relaxed);
@@ -291,22 +299,26 @@ impl CpuReconstruction {
                 Visibility::Rays => irradiance::irradiance(&self.caster, t, lights),
                 Visibility::None => irradiance::unshadowed(t, lights),
                 Visibility::ShadowMaps(maps) => {
-                    let mut e = [0.0; 3];
-                    for (j, l) in lights.iter().enumerate() {
-                        let f = l.cosine_factor(t.normal.dot(l.direction_world));
-                        if f <= 0.0 {
-                            continue;
-                        }
-                        let cone = self.cones.as_ref().map(|c| &c[t.triangle as usize]);
-                        let v = maps.visibility_at_facet(j, l, cone, t.position, t.normal);
-                        for c in 0..3 {
-                            e[c] += l.irradiance[c] * f * v;
-                        }
-                    }
-                    e
+                    let cone = self.cones.as_ref().map(|c| &c[t.triangle as usize]);
+                    maps.irradiance_at_texel(index, lights, cone, t.position, t.normal)
                 }
             },
         }
+    }
+
+    /// The shadow maps' caster's triangles, once the shadow-map rung made it.
+    pub fn shadow_caster_triangles(&self) -> Option<usize> {
+        self.shadow_caster.get().map(|c| c.triangles.len())
+    }
+
+    fn shadow_caster(&self) -> &crate::scene::ShadowCaster {
+        self.shadow_caster.get_or_init(|| {
+            crate::scene::ShadowCaster::for_shadow_maps(
+                &self.mesh,
+                self.object_radius,
+                self.settings.shadow_tile,
+            )
+        })
     }
 
     pub fn geometry(&self) -> &GeometryAtlas {

@@ -3,18 +3,29 @@
 //! the mesh's bounding sphere), so that the shadow-map rung of the lighting
 //! ladder exists on both backends and its resolution error can be measured
 //! against ray-traced visibility on one backend.
+//!
+//! Two things keep a still sky cheap: a light's map is kept while the light
+//! turns by less than [`REUSE_TEXELS`], and each texel's lookup of a kept
+//! map is remembered ([`Lookups`]), so a frame under an unchanged sky only
+//! sums the lights a texel saw. The maps are drawn from a simplified
+//! caster ([`ShadowCaster::for_shadow_maps`]).
 
 use crate::lighting::DirectionalLight;
-use crate::scene::{Mesh, UnoccludedCone};
+use crate::scene::{ShadowCaster, UnoccludedCone};
 use glam::DVec3;
 use rayon::prelude::*;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// A light's map is kept for the next frame while the light has turned by
 /// less than this share of a shadow texel at the bounding sphere's rim: a
 /// static environment (a light camera on a tripod, the usual rig) renders
 /// its maps once.
 pub const REUSE_TEXELS: f64 = 0.1;
+
+/// The most memory the remembered lookups may take (two bits per texel and
+/// light); beyond it (a 2048² atlas under 256 lights) every frame looks up.
+const MAX_LOOKUP_BYTES: usize = 64 << 20;
 
 #[derive(Debug)]
 pub struct ShadowMaps {
@@ -25,7 +36,25 @@ pub struct ShadowMaps {
     depth_bias: f64,
     /// Per light: its basis (u, v, towards the light) and depth map.
     maps: Vec<([DVec3; 3], Arc<Vec<f32>>)>,
+    /// This set's remembered lookups, while it is the newest set that
+    /// holds them (a later set takes them over).
+    lookups: Option<(u64, Arc<Lookups>)>,
 }
+
+/// Per texel and light, the lookup's result while the light's map is kept:
+/// bit j of a texel's `known` words says light j's visibility there is
+/// known, bit j of its `lit` words what it is. Only the newest maps use
+/// them (`owner`): an older set's maps may differ.
+#[derive(Debug)]
+pub struct Lookups {
+    words: usize,
+    known: Vec<AtomicU64>,
+    lit: Vec<AtomicU64>,
+    owner: AtomicU64,
+}
+
+/// Each set of maps its own number, for [`Lookups::owner`].
+static GENERATION: AtomicU64 = AtomicU64::new(1);
 
 /// The GPU's light basis (common.wgsl `light_basis`).
 fn basis(w: DVec3) -> [DVec3; 3] {
@@ -36,27 +65,31 @@ fn basis(w: DVec3) -> [DVec3; 3] {
 
 impl ShadowMaps {
     /// Renders one depth map per light of `lights`, `tile` texels a side,
-    /// `mesh` bounded by the sphere (`centre`, `radius`).
+    /// of `caster` bounded by the sphere (`centre`, `radius`).
     pub fn render(
-        mesh: &Mesh,
+        caster: &ShadowCaster,
         centre: DVec3,
         radius: f64,
         lights: &[DirectionalLight],
         tile: u32,
     ) -> Self {
-        Self::render_reusing(None, mesh, centre, radius, lights, tile).0
+        Self::render_reusing(None, caster, centre, radius, lights, tile, 0).0
     }
 
     /// As [`Self::render`], keeping light j's map of `previous` where
     /// light j has turned by less than [`REUSE_TEXELS`] of a texel since
-    /// (same mesh, sphere and tile); how many were kept.
+    /// (same caster, sphere and tile); how many were kept. `texels`: how
+    /// many texels will look the maps up by index
+    /// ([`Self::visibility_at_texel`]); their lookups of kept maps carry
+    /// over from `previous`.
     pub fn render_reusing(
         previous: Option<&ShadowMaps>,
-        mesh: &Mesh,
+        caster: &ShadowCaster,
         centre: DVec3,
         radius: f64,
         lights: &[DirectionalLight],
         tile: u32,
+        texels: usize,
     ) -> (Self, usize) {
         // As the GPU: a 1 % margin, a 1.5-texel normal offset and a depth
         // bias of one depth step per texel row.
@@ -72,11 +105,12 @@ impl ShadowMaps {
                 .filter(|(b, _)| b[2].dot(l.direction_world) >= min_cos)
                 .cloned()
         };
-        let reused = lights
+        let keep: Vec<bool> = lights
             .iter()
             .enumerate()
-            .filter(|(j, l)| kept(*j, l).is_some())
-            .count();
+            .map(|(j, l)| kept(j, l).is_some())
+            .collect();
+        let reused = keep.iter().filter(|k| **k).count();
         let maps = lights
             .par_iter()
             .enumerate()
@@ -87,19 +121,30 @@ impl ShadowMaps {
                 let b = basis(l.direction_world);
                 let mut depth = vec![f32::INFINITY; (tile * tile) as usize];
                 let t = tile as f64;
-                let project = |p: DVec3| {
-                    let q = p - centre;
-                    let (x, y) = (q.dot(b[0]) / radius, q.dot(b[1]) / radius);
-                    let z = (radius - q.dot(b[2])) / (2.0 * radius);
-                    DVec3::new((x * 0.5 + 0.5) * t, (0.5 - y * 0.5) * t, z)
-                };
-                for tri in &mesh.triangles {
-                    let [a, bb, c] = tri.map(|i| project(mesh.positions[i as usize]));
+                let projected: Vec<DVec3> = caster
+                    .positions
+                    .iter()
+                    .map(|p| {
+                        let q = *p - centre;
+                        let (x, y) = (q.dot(b[0]) / radius, q.dot(b[1]) / radius);
+                        let z = (radius - q.dot(b[2])) / (2.0 * radius);
+                        DVec3::new((x * 0.5 + 0.5) * t, (0.5 - y * 0.5) * t, z)
+                    })
+                    .collect();
+                for tri in &caster.triangles {
+                    let [a, bb, c] = tri.map(|i| projected[i as usize]);
                     rasterize(&mut depth, tile, a, bb, c);
                 }
                 (b, Arc::new(depth))
             })
             .collect();
+        let generation = GENERATION.fetch_add(1, Ordering::Relaxed);
+        let lookups = Lookups::carried(
+            previous.and_then(|p| p.lookups.as_ref()),
+            &keep,
+            texels,
+            generation,
+        );
         (
             Self {
                 tile,
@@ -108,6 +153,7 @@ impl ShadowMaps {
                 normal_offset: 1.5 * texel,
                 depth_bias: 1.0 / tile as f64,
                 maps,
+                lookups: lookups.map(|l| (generation, l)),
             },
             reused,
         )
@@ -136,6 +182,71 @@ impl ShadowMaps {
         }
     }
 
+    /// This set's lookups and texel `texel`'s first word in them, while
+    /// this set owns them.
+    fn lookups_of(&self, texel: usize, lights: usize) -> Option<(&Lookups, usize)> {
+        let (g, l) = self.lookups.as_ref()?;
+        (l.owner.load(Ordering::Relaxed) == *g
+            && lights <= l.words * 64
+            && (texel + 1) * l.words <= l.known.len())
+        .then_some((l, texel * l.words))
+    }
+
+    /// E = Σ_j I_j · f_j(n·ω_j) · V_j at texel `texel` (an index below the
+    /// `texels` these maps were rendered for; point `p`, normal `n`, its
+    /// facet's `cone`) under `lights`, the lights the maps were rendered
+    /// for. V_j is [`Self::visibility_at_facet`]'s, remembered while light
+    /// j's map is kept; a light found dark costs no cosine factor.
+    pub fn irradiance_at_texel(
+        &self,
+        texel: usize,
+        lights: &[DirectionalLight],
+        cone: Option<&UnoccludedCone>,
+        p: DVec3,
+        n: DVec3,
+    ) -> [f64; 3] {
+        let lookups = self.lookups_of(texel, lights.len());
+        let mut e = [0.0; 3];
+        for (w, chunk) in lights.chunks(64).enumerate() {
+            // One texel is looked up by one thread at a time: relaxed order.
+            let slot = lookups.map(|(l, base)| (&l.known[base + w], &l.lit[base + w]));
+            let (mut known, mut lit) = slot.map_or((0, 0), |(k, v)| {
+                (k.load(Ordering::Relaxed), v.load(Ordering::Relaxed))
+            });
+            let was_known = known;
+            for (k, l) in chunk.iter().enumerate() {
+                let cos = n.dot(l.direction_world);
+                // Wholly below the horizon: `cosine_factor` is 0.
+                if cos <= 0.0 && cos * cos >= l.sin2_half_angle {
+                    continue;
+                }
+                let bit = 1u64 << k;
+                let lit_here = if known & bit != 0 {
+                    lit & bit != 0
+                } else {
+                    let v = self.visibility_at_facet(w * 64 + k, l, cone, p, n) > 0.0;
+                    known |= bit;
+                    lit = if v { lit | bit } else { lit & !bit };
+                    v
+                };
+                if !lit_here {
+                    continue;
+                }
+                let f = l.cosine_factor(cos);
+                for c in 0..3 {
+                    e[c] += l.irradiance[c] * f;
+                }
+            }
+            if let Some((k, v)) = slot
+                && known != was_known
+            {
+                v.store(lit, Ordering::Relaxed);
+                k.store(known, Ordering::Relaxed);
+            }
+        }
+        e
+    }
+
     pub fn visibility(&self, j: usize, p: DVec3, n: DVec3) -> f64 {
         let (b, depth) = &self.maps[j];
         let q = p + n * self.normal_offset - self.centre;
@@ -147,6 +258,53 @@ impl ShadowMaps {
         let row = (y.floor() as i64).clamp(0, self.tile as i64 - 1) as u32;
         let stored = depth[(row * self.tile + col) as usize] as f64;
         if z <= stored { 1.0 } else { 0.0 }
+    }
+}
+
+impl Lookups {
+    /// The lookups for a new set of maps of `keep.len()` lights over
+    /// `texels` texels: `previous`'s, where it matches, with the lights
+    /// not kept (`keep[j]` false) forgotten; else none known. None where
+    /// there is nothing to remember or it would take too much memory.
+    fn carried(
+        previous: Option<&(u64, Arc<Lookups>)>,
+        keep: &[bool],
+        texels: usize,
+        generation: u64,
+    ) -> Option<Arc<Lookups>> {
+        let words = keep.len().div_ceil(64);
+        let len = texels.checked_mul(words)?;
+        if len == 0 || len.checked_mul(16)? > MAX_LOOKUP_BYTES {
+            return None;
+        }
+        let mut forget = vec![u64::MAX; words];
+        for (j, k) in keep.iter().enumerate() {
+            if !k {
+                forget[j / 64] &= !(1u64 << (j % 64));
+            }
+        }
+        if let Some((g, l)) = previous
+            && l.words == words
+            && l.known.len() == len
+            && l.owner
+                .compare_exchange(*g, generation, Ordering::Relaxed, Ordering::Relaxed)
+                .is_ok()
+        {
+            if forget.iter().any(|w| *w != u64::MAX) {
+                l.known
+                    .par_iter()
+                    .enumerate()
+                    .for_each(|(i, k)| _ = k.fetch_and(forget[i % words], Ordering::Relaxed));
+            }
+            return Some(l.clone());
+        }
+        let zeros = || (0..len).map(|_| AtomicU64::new(0)).collect();
+        Some(Arc::new(Lookups {
+            words,
+            known: zeros(),
+            lit: zeros(),
+            owner: AtomicU64::new(generation),
+        }))
     }
 }
 
@@ -182,6 +340,7 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scene::Mesh;
     use glam::DVec2;
 
     /// A floor (y = 0) and a wall (z = 0, 1 m high) standing on it.
@@ -215,7 +374,7 @@ mod tests {
         let m = floor_and_wall();
         let (centre, radius) = m.bounding_sphere();
         let light = DirectionalLight::point(DVec3::new(0.0, 1.0, 1.0).normalize(), [1.0; 3]);
-        let maps = ShadowMaps::render(&m, centre, radius, &[light], 256);
+        let maps = ShadowMaps::render(&ShadowCaster::exact(&m), centre, radius, &[light], 256);
         // The shadow of a 1 m wall under a 45° light reaches z = −1.
         assert_eq!(maps.visibility(0, DVec3::new(0.0, 0.0, 0.5), DVec3::Y), 1.0);
         assert_eq!(
@@ -233,8 +392,9 @@ mod tests {
     /// map, the same as a fresh render's.
     #[test]
     fn maps_are_kept_while_their_light_stays_within_a_tenth_of_a_texel() {
-        let m = floor_and_wall();
-        let (centre, radius) = m.bounding_sphere();
+        let mesh = floor_and_wall();
+        let (centre, radius) = mesh.bounding_sphere();
+        let m = ShadowCaster::exact(&mesh);
         let tile = 256;
         let towards = |deg: f64| {
             let a = deg.to_radians();
@@ -243,13 +403,13 @@ mod tests {
         let lights = [towards(45.0), towards(60.0), towards(30.0)];
         let first = ShadowMaps::render(&m, centre, radius, &lights, tile);
         let (again, kept) =
-            ShadowMaps::render_reusing(Some(&first), &m, centre, radius, &lights, tile);
+            ShadowMaps::render_reusing(Some(&first), &m, centre, radius, &lights, tile, 0);
         assert_eq!(kept, 3);
         assert!(Arc::ptr_eq(&again.maps[0].1, &first.maps[0].1));
         // A tenth of a texel is 0.2 / 256 rad = 0.045°.
         let nudged = [towards(45.02), towards(61.0), towards(30.0)];
         let (next, kept) =
-            ShadowMaps::render_reusing(Some(&again), &m, centre, radius, &nudged, tile);
+            ShadowMaps::render_reusing(Some(&again), &m, centre, radius, &nudged, tile, 0);
         assert_eq!(kept, 2);
         assert!(Arc::ptr_eq(&next.maps[0].1, &first.maps[0].1));
         let fresh = ShadowMaps::render(&m, centre, radius, &nudged, tile);
@@ -264,7 +424,138 @@ mod tests {
             );
         }
         // Another tile size keeps nothing.
-        let (_, kept) = ShadowMaps::render_reusing(Some(&next), &m, centre, radius, &nudged, 128);
+        let (_, kept) =
+            ShadowMaps::render_reusing(Some(&next), &m, centre, radius, &nudged, 128, 0);
         assert_eq!(kept, 0);
+    }
+
+    /// A texel's remembered lookups answer as the maps do: kept for a kept
+    /// light, looked up again for a turned one (the floor point behind the
+    /// wall is lit from one side and dark from the other), and the texel's
+    /// irradiance equals the sum over the maps' own lookups.
+    #[test]
+    fn remembered_lookups_follow_the_maps_they_were_made_with() {
+        let mesh = floor_and_wall();
+        let (centre, radius) = mesh.bounding_sphere();
+        let m = ShadowCaster::exact(&mesh);
+        let towards = |deg: f64, i: f64| {
+            let a = deg.to_radians();
+            DirectionalLight::point(DVec3::new(0.0, a.cos(), a.sin()), [i; 3])
+        };
+        // Texel 0 behind the wall, texel 1 in front of it.
+        let points = [DVec3::new(0.2, 0.0, -0.5), DVec3::new(0.2, 0.0, 0.5)];
+        let check = |maps: &ShadowMaps, lights: &[DirectionalLight], lit: [[f64; 2]; 2]| {
+            for _ in 0..2 {
+                for (t, p) in points.iter().enumerate() {
+                    let e = maps.irradiance_at_texel(t, lights, None, *p, DVec3::Y)[0];
+                    let mut from_maps = 0.0;
+                    let mut expected = 0.0;
+                    for (j, l) in lights.iter().enumerate() {
+                        let f = l.cosine_factor(l.direction_world.y);
+                        from_maps += l.irradiance[0] * f * maps.visibility(j, *p, DVec3::Y);
+                        expected += l.irradiance[0] * f * lit[j][t];
+                    }
+                    assert!((e - from_maps).abs() < 1e-12, "texel {t}: {e} {from_maps}");
+                    assert!((e - expected).abs() < 1e-12, "texel {t}: {e} {expected}");
+                }
+            }
+        };
+        let lights = [towards(45.0, 1.0), towards(70.0, 2.0)];
+        let (first, _) = ShadowMaps::render_reusing(None, &m, centre, radius, &lights, 256, 2);
+        check(&first, &lights, [[0.0, 1.0], [0.0, 1.0]]);
+        let known = |maps: &ShadowMaps| {
+            let l = &maps.lookups.as_ref().unwrap().1;
+            l.known[0].load(Ordering::Relaxed)
+        };
+        assert_eq!(known(&first), 0b11);
+        // Light 1 swings to the wall's other side: texel 0 is now lit; and
+        // light 0 changes its intensity only, which needs no new lookup.
+        let turned = [towards(45.0, 3.0), towards(-70.0, 2.0)];
+        let (next, kept) =
+            ShadowMaps::render_reusing(Some(&first), &m, centre, radius, &turned, 256, 2);
+        assert_eq!(kept, 1);
+        assert_eq!(known(&next), 0b01, "the turned light is forgotten");
+        check(&next, &turned, [[0.0, 1.0], [1.0, 0.0]]);
+        // The older set no longer reads them (its light 1 differs): texel 0
+        // behind the wall stays dark to it.
+        let p = points[0];
+        assert_eq!(
+            first.irradiance_at_texel(0, &lights, None, p, DVec3::Y),
+            [0.0; 3]
+        );
+        // Another texel count starts afresh.
+        let (other, _) =
+            ShadowMaps::render_reusing(Some(&next), &m, centre, radius, &turned, 256, 3);
+        assert_eq!(known(&other), 0);
+    }
+
+    /// The simplified caster's shadow error, bounded against the maps' own:
+    /// on the 55k-triangle shader ball under 48 lights all round, the
+    /// share of (texel, light) pairs whose visibility the simplified
+    /// caster's maps decide otherwise than the whole mesh's, against the
+    /// share the whole mesh's maps decide otherwise than shadow rays (their
+    /// resolution error); and the irradiance it moves.
+    #[test]
+    fn the_simplified_caster_adds_a_small_share_of_the_maps_own_shadow_error() {
+        use crate::scene::{GeometryAtlas, RayCaster, shapes};
+        let mesh = shapes::shader_ball(55_000);
+        let (centre, radius) = mesh.bounding_sphere();
+        let tile = 128;
+        let exact = ShadowCaster::exact(&mesh);
+        let simple = ShadowCaster::for_shadow_maps(&mesh, radius, tile);
+        assert!(simple.triangles.len() * 4 < mesh.triangles.len());
+        // Fibonacci directions over the whole sphere.
+        let n = 48;
+        let lights: Vec<DirectionalLight> = (0..n)
+            .map(|i| {
+                let z = 1.0 - (2.0 * i as f64 + 1.0) / n as f64;
+                let phi = i as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                let r = (1.0 - z * z).sqrt();
+                DirectionalLight::point(DVec3::new(r * phi.cos(), z, r * phi.sin()), [1.0; 3])
+            })
+            .collect();
+        let maps_exact = ShadowMaps::render(&exact, centre, radius, &lights, tile);
+        let maps_simple = ShadowMaps::render(&simple, centre, radius, &lights, tile);
+        let rays = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 128, 128);
+        let (mut pairs, mut vs_rays, mut vs_exact) = (0usize, 0usize, 0usize);
+        let (mut e_exact, mut e_moved) = (0.0, 0.0);
+        for t in atlas.texels.iter().flatten() {
+            let (mut ex, mut si) = (0.0, 0.0);
+            for (j, l) in lights.iter().enumerate() {
+                let cos = t.normal.dot(l.direction_world);
+                if cos <= 0.05 {
+                    continue;
+                }
+                pairs += 1;
+                let x = maps_exact.visibility(j, t.position, t.normal);
+                let s = maps_simple.visibility(j, t.position, t.normal);
+                let r = rays.visible_towards(t.position, t.normal, l.direction_world);
+                vs_rays += ((x > 0.0) != r) as usize;
+                vs_exact += (x != s) as usize;
+                ex += cos * x;
+                si += cos * s;
+            }
+            e_exact += ex;
+            e_moved += (si - ex).abs();
+        }
+        let share = |k: usize| k as f64 / pairs as f64;
+        eprintln!(
+            "caster {} of {} triangles ({:.2} mm): maps against rays {:.4}, simplified against whole {:.4}, E moved {:.4}",
+            simple.triangles.len(),
+            mesh.triangles.len(),
+            simple.deviation_m * 1e3,
+            share(vs_rays),
+            share(vs_exact),
+            e_moved / e_exact
+        );
+        // Measured: 5107 of 55200 triangles; 0.0075 against rays, 0.0001
+        // added, E moved by 0.0001.
+        assert!(
+            share(vs_exact) < 0.1 * share(vs_rays),
+            "{vs_exact} {vs_rays} of {pairs}"
+        );
+        assert!(share(vs_exact) < 0.002, "{vs_exact} of {pairs}");
+        assert!(e_moved / e_exact < 0.001, "{e_moved} of {e_exact}");
     }
 }

@@ -63,6 +63,9 @@ pub struct GpuReconstruction {
     radius: f64,
     vertices: wgpu::Buffer,
     vertex_count: u32,
+    /// What the shadow maps draw: the CPU's simplified caster, as triangles.
+    shadow_vertices: wgpu::Buffer,
+    shadow_vertex_count: u32,
     pub geometry: geometry::GeometryTextures,
     layout_texels: usize,
     lights: lights::GpuLightExtractor,
@@ -139,6 +142,41 @@ struct MeshBuffers {
     vertices: wgpu::Buffer,
     vertex_count: u32,
     face_normals: wgpu::Buffer,
+}
+
+/// The shadow maps' caster ([`crate::scene::ShadowCaster::for_shadow_maps`])
+/// on the device, three vertices per triangle in the mesh's vertex layout
+/// (normal and uv unused), relative to `centre`.
+fn upload_shadow_caster(
+    ctx: &GpuContext,
+    caster: &crate::scene::ShadowCaster,
+    centre: DVec3,
+) -> (wgpu::Buffer, u32) {
+    let verts: Vec<Vertex> = caster
+        .triangles
+        .iter()
+        .flatten()
+        .map(|&i| Vertex {
+            position: vec3_f32(caster.positions[i as usize] - centre),
+            normal: [0.0; 3],
+            uv: [0.0; 2],
+        })
+        .collect();
+    let count = verts.len() as u32;
+    // A buffer is never empty (an empty mesh draws nothing from one vertex).
+    let contents = if verts.is_empty() {
+        vec![Vertex::default()]
+    } else {
+        verts
+    };
+    let buffer = ctx
+        .device
+        .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("shadow caster"),
+            contents: bytemuck::cast_slice(&contents),
+            usage: wgpu::BufferUsages::VERTEX,
+        });
+    (buffer, count)
 }
 
 impl MeshBuffers {
@@ -294,6 +332,11 @@ impl GpuReconstruction {
             face_normals,
         } = MeshBuffers::upload(&ctx, mesh, centre);
         let geometry = geometry::build(&ctx, &vertices, vertex_count, n);
+        let (shadow_vertices, shadow_vertex_count) = upload_shadow_caster(
+            &ctx,
+            &crate::scene::ShadowCaster::for_shadow_maps(mesh, radius, settings.shadow_tile),
+            centre,
+        );
         let layout_texels = count_layout_texels(&ctx, &geometry)?;
         let light_extraction = resolve_light_extraction(&ctx, &settings);
         // The passes in frame order, each built over what the ones before
@@ -368,6 +411,8 @@ impl GpuReconstruction {
             radius,
             vertices,
             vertex_count,
+            shadow_vertices,
+            shadow_vertex_count,
             geometry,
             layout_texels,
             lights,
@@ -802,7 +847,7 @@ impl Reconstruction for GpuReconstruction {
                 |t| &mut t.shadows,
                 |me, e| {
                     me.shadows
-                        .encode(e, &me.vertices, me.vertex_count, n_lights)
+                        .encode(e, &me.shadow_vertices, me.shadow_vertex_count, n_lights)
                 },
             );
         }
@@ -965,8 +1010,12 @@ impl Reconstruction for GpuReconstruction {
             self.lights
                 .encode(&self.ctx, &mut e, &env, s.lights, s.extractor);
             self.irradiance.encode_light_total(&mut e);
-            self.shadows
-                .encode(&mut e, &self.vertices, self.vertex_count, s.lights as u32);
+            self.shadows.encode(
+                &mut e,
+                &self.shadow_vertices,
+                self.shadow_vertex_count,
+                s.lights as u32,
+            );
             self.ctx.queue.submit([e.finish()]);
             self.last_environment = Some((env, true));
         }
