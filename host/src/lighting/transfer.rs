@@ -145,21 +145,61 @@ impl Transfer {
             .iter()
             .map(|&i| atlas.texels[i as usize].unwrap())
             .collect();
-        let masks: Vec<u64> = geo
-            .par_iter()
-            .flat_map_iter(|t| {
-                let mut m = vec![0u64; words];
-                if stop.load(Ordering::Relaxed) {
-                    return m;
-                }
-                for (k, d) in directions.iter().enumerate() {
-                    if t.normal.dot(*d) > 0.0 && caster.visible_towards(t.position, t.normal, *d) {
-                        m[k / 64] |= 1 << (k % 64);
+        let masks: Vec<u64> = if geo.len() * 8 >= caster.triangle_count() {
+            // Direction by direction through parallel-ray bins (the same
+            // answers as the BVH's, a few triangle tests a ray): a task per
+            // mask word, so each writes its own word of every texel.
+            let columns: Vec<Vec<u64>> = (0..words)
+                .into_par_iter()
+                .map(|w| {
+                    let mut column = vec![0u64; geo.len()];
+                    for k in w * 64..((w + 1) * 64).min(directions.len()) {
+                        if stop.load(Ordering::Relaxed) {
+                            break;
+                        }
+                        let d = directions[k];
+                        let bins = caster.parallel_bins(d);
+                        column.par_iter_mut().zip(&geo).for_each(|(m, t)| {
+                            let seen = t.normal.dot(d) > 0.0
+                                && match &bins {
+                                    Some(b) => b.visible_towards(caster, t.position, t.normal),
+                                    None => caster.visible_towards(t.position, t.normal, d),
+                                };
+                            if seen {
+                                *m |= 1 << (k % 64);
+                            }
+                        });
                     }
+                    column
+                })
+                .collect();
+            let mut masks = vec![0u64; geo.len() * words];
+            for (w, column) in columns.iter().enumerate() {
+                for (t, m) in column.iter().enumerate() {
+                    masks[t * words + w] = *m;
                 }
-                m
-            })
-            .collect();
+            }
+            masks
+        } else {
+            // A sample of texels (scene analysis): a BVH ray each costs
+            // less than binning the mesh for every direction.
+            geo.par_iter()
+                .flat_map_iter(|t| {
+                    let mut m = vec![0u64; words];
+                    if stop.load(Ordering::Relaxed) {
+                        return m;
+                    }
+                    for (k, d) in directions.iter().enumerate() {
+                        if t.normal.dot(*d) > 0.0
+                            && caster.visible_towards(t.position, t.normal, *d)
+                        {
+                            m[k / 64] |= 1 << (k % 64);
+                        }
+                    }
+                    m
+                })
+                .collect()
+        };
         if stop.load(Ordering::Relaxed) {
             return None;
         }

@@ -6,6 +6,9 @@
 //! off its surface are relative to the mesh size for the same reason.
 
 mod from_camera;
+mod parallel;
+
+pub use parallel::ParallelBins;
 
 use super::Mesh;
 use glam::{DVec3, Vec3A};
@@ -68,6 +71,11 @@ impl RayCaster {
             centre,
             epsilon: size * 1e-4,
         }
+    }
+
+    /// How many triangles the caster holds.
+    pub fn triangle_count(&self) -> usize {
+        self.tris.len()
     }
 
     fn ray(&self, origin: DVec3, direction: DVec3, t_min: f64, t_max: f64) -> Ray {
