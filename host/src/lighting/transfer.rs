@@ -521,46 +521,84 @@ impl Interreflection {
         }
         let texels = atlas.covered_indices();
         let (w, h) = (atlas.width, atlas.height);
-        let per: Vec<Vec<(u32, f32)>> = texels
-            .par_iter()
-            .map(|&i| {
-                let t = atlas.texels[i as usize].unwrap();
-                let mut out = Vec::new();
-                if stop.load(Ordering::Relaxed) {
-                    return out;
-                }
-                for &(d, omega) in &dirs {
-                    let cos = t.normal.dot(d);
-                    // Below the facet's own plane the facet itself is in the
-                    // way; it reflects nothing onto itself.
-                    let below_facet = mesh
-                        .face_normal(t.triangle as usize)
-                        .is_none_or(|f| f.dot(d) <= 0.0);
-                    if cos <= 0.0 || below_facet {
-                        continue;
-                    }
-                    let origin = t.position + t.normal * caster.epsilon;
-                    let Some(hit) = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY)
-                    else {
-                        continue;
-                    };
-                    let uv = mesh.uv(hit.triangle as usize, hit.bary);
-                    let c = rhocap_shared::atlas::texel_coords_from_uv(uv, w, h);
-                    let col = (c.x.floor().max(0.0) as u32).min(w - 1);
-                    let row = (c.y.floor().max(0.0) as u32).min(h - 1);
-                    let seen = row * w + col;
-                    // Only the front of a surface reflects; the backs of
-                    // single-sided walls are inside closed volumes.
-                    let front = mesh
-                        .face_normal(hit.triangle as usize)
-                        .is_some_and(|n| n.dot(d) < 0.0);
-                    if front && atlas.texels[seen as usize].is_some() {
-                        out.push((seen, (cos * omega) as f32));
-                    }
-                }
-                out
-            })
+        let geo: Vec<_> = texels
+            .iter()
+            .map(|&i| atlas.texels[i as usize].unwrap())
             .collect();
+        // What texel `t` sees along direction `d` (its hit), if anything.
+        let link = |t: &crate::scene::atlas::TexelGeometry,
+                    d: DVec3,
+                    omega: f64,
+                    hit: &dyn Fn(DVec3) -> Option<crate::scene::Hit>|
+         -> Option<(u32, f32)> {
+            let cos = t.normal.dot(d);
+            // Below the facet's own plane the facet itself is in the
+            // way; it reflects nothing onto itself.
+            let below_facet = mesh
+                .face_normal(t.triangle as usize)
+                .is_none_or(|f| f.dot(d) <= 0.0);
+            if cos <= 0.0 || below_facet {
+                return None;
+            }
+            let hit = hit(t.position + t.normal * caster.epsilon)?;
+            let uv = mesh.uv(hit.triangle as usize, hit.bary);
+            let c = rhocap_shared::atlas::texel_coords_from_uv(uv, w, h);
+            let col = (c.x.floor().max(0.0) as u32).min(w - 1);
+            let row = (c.y.floor().max(0.0) as u32).min(h - 1);
+            let seen = row * w + col;
+            // Only the front of a surface reflects; the backs of
+            // single-sided walls are inside closed volumes.
+            let front = mesh
+                .face_normal(hit.triangle as usize)
+                .is_some_and(|n| n.dot(d) < 0.0);
+            (front && atlas.texels[seen as usize].is_some()).then_some((seen, (cos * omega) as f32))
+        };
+        let per: Vec<Vec<(u32, f32)>> = if geo.len() * 8 >= caster.triangle_count() {
+            // Direction by direction through parallel-ray bins, a few
+            // directions at a time (each texel's links stay in direction
+            // order; the chunk bounds the memory).
+            let mut per = vec![Vec::new(); geo.len()];
+            for chunk in dirs.chunks(rayon::current_num_threads().max(1) * 2) {
+                if stop.load(Ordering::Relaxed) {
+                    return None;
+                }
+                let found: Vec<Vec<Option<(u32, f32)>>> = chunk
+                    .par_iter()
+                    .map(|&(d, omega)| {
+                        let bins = caster.parallel_bins(d);
+                        geo.par_iter()
+                            .map(|t| {
+                                link(t, d, omega, &|o| match &bins {
+                                    Some(b) => b.closest_hit(caster, o, caster.epsilon),
+                                    None => caster.closest_hit(o, d, caster.epsilon, f64::INFINITY),
+                                })
+                            })
+                            .collect()
+                    })
+                    .collect();
+                for column in found {
+                    for (out, l) in per.iter_mut().zip(column) {
+                        out.extend(l);
+                    }
+                }
+            }
+            per
+        } else {
+            geo.par_iter()
+                .map(|t| {
+                    if stop.load(Ordering::Relaxed) {
+                        return Vec::new();
+                    }
+                    dirs.iter()
+                        .filter_map(|&(d, omega)| {
+                            link(t, d, omega, &|o| {
+                                caster.closest_hit(o, d, caster.epsilon, f64::INFINITY)
+                            })
+                        })
+                        .collect()
+                })
+                .collect()
+        };
         if stop.load(Ordering::Relaxed) {
             return None;
         }

@@ -6,7 +6,7 @@
 //! projection is a point, so binning by the projected bounding box (padded
 //! for rounding) loses no hit.
 
-use super::RayCaster;
+use super::{Hit, RayCaster};
 use glam::DVec3;
 
 /// Triangle entries per triangle beyond which the direction uses the BVH
@@ -176,11 +176,79 @@ impl ParallelBins {
     }
 }
 
+impl ParallelBins {
+    /// [`RayCaster::closest_hit`] of the ray from `origin` along the bins'
+    /// direction, t in (t_min, ∞): the nearest of the triangles its cell
+    /// holds (up to which of two at the same distance is named).
+    pub fn closest_hit(&self, caster: &RayCaster, origin: DVec3, t_min: f64) -> Option<Hit> {
+        if caster.empty {
+            return None;
+        }
+        let ray = caster.ray(origin, self.direction, t_min, f64::INFINITY);
+        let o = ray.origin.as_dvec3();
+        let cx = (o.dot(self.u) - self.lo[0]) / self.cell;
+        let cy = (o.dot(self.v) - self.lo[1]) / self.cell;
+        if !(cx >= 0.0 && cy >= 0.0 && cx < self.columns as f64 && cy < self.rows as f64) {
+            return None;
+        }
+        let k = cy as usize * self.columns + cx as usize;
+        let z = o.dot(self.direction) - self.pad;
+        let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
+        let mut best = (f32::INFINITY, u32::MAX);
+        for (&i, &far) in self.triangles[cell.clone()].iter().zip(&self.far[cell]) {
+            if far >= z {
+                let t = caster.tris[i as usize].intersect(&ray);
+                if t < best.0 {
+                    best = (t, i);
+                }
+            }
+        }
+        (best.1 != u32::MAX).then(|| caster.hit(&ray, best.1, best.0))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::scene::shapes::shader_ball;
     use crate::scene::{GeometryAtlas, Mesh};
+
+    /// Every texel's closest hit along a direction through the bins
+    /// against the BVH's: the same distance, the same triangle but for ties
+    /// at shared edges (at most 1 in 1000).
+    #[test]
+    fn binned_parallel_closest_hits_are_the_bvh_s() {
+        let mesh = shader_ball(6_000);
+        let caster = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 64, 64);
+        let (mut hits, mut other) = (0usize, 0usize);
+        for i in 0..24 {
+            let z = 1.0 - (2.0 * i as f64 + 1.0) / 24.0;
+            let phi = i as f64 * 2.399_963;
+            let r = (1.0 - z * z).sqrt();
+            let d = DVec3::new(r * phi.cos(), z, r * phi.sin());
+            let bins = caster.parallel_bins(d).expect("binned");
+            for t in atlas.texels.iter().flatten() {
+                let origin = t.position + t.normal * caster.epsilon;
+                let want = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY);
+                let got = bins.closest_hit(&caster, origin, caster.epsilon);
+                match (want, got) {
+                    (None, None) => {}
+                    (Some(w), Some(g)) => {
+                        hits += 1;
+                        other += usize::from(w.triangle != g.triangle);
+                        assert!((w.distance - g.distance).abs() <= 1e-5 * w.distance.max(1e-3));
+                    }
+                    _ => panic!("{d} at {}: BVH {want:?}, bins {got:?}", t.position),
+                }
+            }
+        }
+        assert!(hits > 10_000, "{hits}");
+        assert!(
+            other * 1000 <= hits,
+            "{other} of {hits} on another triangle"
+        );
+    }
 
     /// Every texel's answer through the bins against the BVH's own, over
     /// directions all round (the grid's poles and axes among them) on the
