@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Installs what rhocap needs on a fresh Debian machine (idempotent): a C
-# compiler for -sys crates, the Vulkan loader and Mesa's lavapipe (a CPU
+# Installs what rhocap needs on a fresh Debian machine (idempotent): C and
+# C++ compilers for -sys crates, the Vulkan loader and Mesa's lavapipe (a CPU
 # Vulkan driver, so the GPU backend and its tests run without a GPU),
 # libclang for the agent's V4L2 bindings (feature `v4l`) and Aravis for its
 # GenICam source (feature `aravis`, tested on Aravis's fake camera by
@@ -11,6 +11,8 @@ set -euo pipefail
 
 need_apt=()
 command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
+# meshoptimizer (the shadow maps' simplified caster) is C++.
+command -v c++ >/dev/null 2>&1 || need_apt+=(g++)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] || [ -e /usr/share/vulkan/icd.d/lvp_icd.aarch64.json ] || need_apt+=(mesa-vulkan-drivers)
 ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || need_apt+=(libvulkan1)
