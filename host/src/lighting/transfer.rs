@@ -148,35 +148,40 @@ impl Transfer {
         let masks: Vec<u64> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins (the same
             // answers as the BVH's, a few triangle tests a ray): a task per
-            // mask word, so each writes its own word of every texel.
-            let columns: Vec<Vec<u64>> = (0..words)
-                .into_par_iter()
-                .map(|w| {
-                    let mut column = vec![0u64; geo.len()];
-                    for k in w * 64..((w + 1) * 64).min(directions.len()) {
-                        if stop.load(Ordering::Relaxed) {
-                            break;
-                        }
-                        let d = directions[k];
-                        let bins = caster.parallel_bins(d);
-                        column.par_iter_mut().zip(&geo).for_each(|(m, t)| {
-                            let seen = t.normal.dot(d) > 0.0
-                                && match &bins {
-                                    Some(b) => b.visible_towards(caster, t.position, t.normal),
-                                    None => caster.visible_towards(t.position, t.normal, d),
-                                };
-                            if seen {
-                                *m |= 1 << (k % 64);
-                            }
-                        });
-                    }
-                    column
-                })
-                .collect();
+            // mask word, so each writes its own word of every texel; as
+            // many words at a time as threads, so the words in flight
+            // beside the masks stay few.
             let mut masks = vec![0u64; geo.len() * words];
-            for (w, column) in columns.iter().enumerate() {
-                for (t, m) in column.iter().enumerate() {
-                    masks[t * words + w] = *m;
+            let word_indices: Vec<usize> = (0..words).collect();
+            for batch in word_indices.chunks(rayon::current_num_threads().max(1)) {
+                let columns: Vec<Vec<u64>> = batch
+                    .par_iter()
+                    .map(|&w| {
+                        let mut column = vec![0u64; geo.len()];
+                        for k in w * 64..((w + 1) * 64).min(directions.len()) {
+                            if stop.load(Ordering::Relaxed) {
+                                break;
+                            }
+                            let d = directions[k];
+                            let bins = caster.parallel_bins(d);
+                            column.par_iter_mut().zip(&geo).for_each(|(m, t)| {
+                                let seen = t.normal.dot(d) > 0.0
+                                    && match &bins {
+                                        Some(b) => b.visible_towards(caster, t.position, t.normal),
+                                        None => caster.visible_towards(t.position, t.normal, d),
+                                    };
+                                if seen {
+                                    *m |= 1 << (k % 64);
+                                }
+                            });
+                        }
+                        column
+                    })
+                    .collect();
+                for (&w, column) in batch.iter().zip(&columns) {
+                    for (t, m) in column.iter().enumerate() {
+                        masks[t * words + w] = *m;
+                    }
                 }
             }
             masks

@@ -17,6 +17,52 @@ use obvhs::{
     triangle::Triangle,
 };
 
+/// Triangles binned into a grid of `columns` × `rows` cells, in compressed
+/// rows: triangle i is listed in every cell of its inclusive range
+/// `ranges[i]` ([first column, last column, first row, last row]; None:
+/// in none), each cell's list in `order`'s order. Returns each cell's
+/// start (one more at the end) and the listed triangles; None where that
+/// would take more than `max_entries` entries.
+fn cell_lists(
+    columns: usize,
+    rows: usize,
+    ranges: &[Option<[usize; 4]>],
+    order: impl Iterator<Item = u32>,
+    max_entries: usize,
+) -> Option<(Vec<u32>, Vec<u32>)> {
+    let mut starts = vec![0u32; columns * rows + 1];
+    let mut entries = 0usize;
+    for [c0, c1, r0, r1] in ranges.iter().flatten() {
+        entries += (c1 - c0 + 1) * (r1 - r0 + 1);
+        if entries > max_entries {
+            return None;
+        }
+        for r in *r0..=*r1 {
+            for c in *c0..=*c1 {
+                starts[r * columns + c + 1] += 1;
+            }
+        }
+    }
+    for k in 1..starts.len() {
+        starts[k] += starts[k - 1];
+    }
+    let mut fill = starts.clone();
+    let mut listed = vec![0u32; entries];
+    for i in order {
+        let Some([c0, c1, r0, r1]) = ranges[i as usize] else {
+            continue;
+        };
+        for r in r0..=r1 {
+            for c in c0..=c1 {
+                let at = &mut fill[r * columns + c];
+                listed[*at as usize] = i;
+                *at += 1;
+            }
+        }
+    }
+    Some((starts, listed))
+}
+
 /// The closest intersection along a ray.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Hit {

@@ -306,6 +306,33 @@ impl CpuReconstruction {
         }
     }
 
+    /// `frame`'s confidence context (after the previous frame's pose).
+    fn frame_context(&self, frame: &Frame<'_>) -> FrameContext {
+        FrameContext::new(
+            &frame.world_from_camera,
+            self.previous_pose,
+            frame.time_secs,
+            self.object_centre,
+            self.object_radius,
+            frame.camera.width,
+            frame.camera.height,
+        )
+    }
+
+    /// `frame`'s view of the atlas's texels: projected, rated, and its
+    /// depth image cast where they read it.
+    fn view<'a>(&'a self, frame: &'a Frame<'a>, ctx: &FrameContext) -> texturing::View<'a> {
+        texturing::View::new(
+            frame,
+            &self.caster,
+            &self.mesh,
+            &self.pixel_rays,
+            &self.geometry.texels,
+            ctx,
+            &self.settings.confidence,
+        )
+    }
+
     /// The shadow maps' caster's triangles, once the shadow-map rung made it.
     pub fn shadow_caster_triangles(&self) -> Option<usize> {
         self.shadow_caster.get().map(|c| c.triangles.len())
@@ -341,24 +368,8 @@ impl CpuReconstruction {
         frame: &Frame<'_>,
         lights: &[DirectionalLight],
     ) -> Vec<Option<(texturing::Observation, [f64; 3])>> {
-        let ctx = FrameContext::new(
-            &frame.world_from_camera,
-            self.previous_pose,
-            frame.time_secs,
-            self.object_centre,
-            self.object_radius,
-            frame.camera.width,
-            frame.camera.height,
-        );
-        let view = texturing::View::new(
-            frame,
-            &self.caster,
-            &self.mesh,
-            &self.pixel_rays,
-            &self.geometry.texels,
-            &ctx,
-            &self.settings.confidence,
-        );
+        let ctx = self.frame_context(frame);
+        let view = self.view(frame, &ctx);
         self.geometry
             .texels
             .par_iter()
@@ -384,26 +395,10 @@ impl Reconstruction for CpuReconstruction {
         );
         self.environment_mean.add(frame.environment);
         let (light, max_irradiance, lights) = self.frame_light(frame.environment);
-        let ctx = FrameContext::new(
-            &frame.world_from_camera,
-            self.previous_pose,
-            frame.time_secs,
-            self.object_centre,
-            self.object_radius,
-            frame.camera.width,
-            frame.camera.height,
-        );
+        let ctx = self.frame_context(frame);
         self.previous_pose = Some((frame.time_secs, frame.world_from_camera));
         let t1 = std::time::Instant::now();
-        let view = texturing::View::new(
-            frame,
-            &self.caster,
-            &self.mesh,
-            &self.pixel_rays,
-            &self.geometry.texels,
-            &ctx,
-            &self.settings.confidence,
-        );
+        let view = self.view(frame, &ctx);
         let t2 = std::time::Instant::now();
         let precision = self.precision;
         // f16 observations carry the frame's power-of-two exposure scale,

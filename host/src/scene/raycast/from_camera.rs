@@ -179,25 +179,6 @@ impl Bins {
                 _ => None,
             })
             .collect();
-        let mut counts = vec![0u32; columns * rows + 1];
-        let mut entries = 0usize;
-        for ([c0, c1, r0, r1], _) in ranges.iter().flatten() {
-            entries += (c1 - c0 + 1) * (r1 - r0 + 1);
-            if entries > MAX_ENTRIES_PER_RAY * forward {
-                return None;
-            }
-            for r in *r0..=*r1 {
-                for c in *c0..=*c1 {
-                    counts[r * columns + c + 1] += 1;
-                }
-            }
-        }
-        for k in 1..counts.len() {
-            counts[k] += counts[k - 1];
-        }
-        let mut fill = counts.clone();
-        let mut triangles = vec![0u32; entries];
-        let mut depths = vec![0f32; entries];
         // Filled nearest first, so that every cell's list is in that order.
         let mut order: Vec<(f32, u32)> = ranges
             .iter()
@@ -205,17 +186,18 @@ impl Bins {
             .filter_map(|(i, r)| r.map(|(_, d)| (d, i as u32)))
             .collect();
         order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        for (depth, i) in order {
-            let ([c0, c1, r0, r1], _) = ranges[i as usize].expect("listed");
-            for r in r0..=r1 {
-                for c in c0..=c1 {
-                    let at = &mut fill[r * columns + c];
-                    triangles[*at as usize] = i;
-                    depths[*at as usize] = depth;
-                    *at += 1;
-                }
-            }
-        }
+        let cells: Vec<Option<[usize; 4]>> = ranges.iter().map(|r| r.map(|(c, _)| c)).collect();
+        let (counts, triangles) = super::cell_lists(
+            columns,
+            rows,
+            &cells,
+            order.iter().map(|(_, i)| *i),
+            MAX_ENTRIES_PER_RAY * forward,
+        )?;
+        let depths = triangles
+            .iter()
+            .map(|i| ranges[*i as usize].expect("listed").1)
+            .collect();
         Some(Self {
             lo,
             cell,

@@ -89,46 +89,25 @@ impl RayCaster {
         let index = |x: f64, at: f64, count: usize| {
             (((x - at) / cell).floor().max(0.0) as usize).min(count - 1)
         };
-        let ranges: Vec<[usize; 4]> = boxes
+        let ranges: Vec<Option<[usize; 4]>> = boxes
             .iter()
             .map(|(b, _)| {
-                [
+                Some([
                     index(b[0] - pad, lo[0], columns),
                     index(b[1] + pad, lo[0], columns),
                     index(b[2] - pad, lo[1], rows),
                     index(b[3] + pad, lo[1], rows),
-                ]
+                ])
             })
             .collect();
-        let mut counts = vec![0u32; columns * rows + 1];
-        let mut entries = 0usize;
-        for [c0, c1, r0, r1] in &ranges {
-            entries += (c1 - c0 + 1) * (r1 - r0 + 1);
-            if entries > MAX_ENTRIES_PER_TRIANGLE * self.tris.len() {
-                return None;
-            }
-            for r in *r0..=*r1 {
-                for c in *c0..=*c1 {
-                    counts[r * columns + c + 1] += 1;
-                }
-            }
-        }
-        for k in 1..counts.len() {
-            counts[k] += counts[k - 1];
-        }
-        let mut fill = counts.clone();
-        let mut triangles = vec![0u32; entries];
-        let mut far = vec![0f64; entries];
-        for (i, [c0, c1, r0, r1]) in ranges.iter().enumerate() {
-            for r in *r0..=*r1 {
-                for c in *c0..=*c1 {
-                    let at = &mut fill[r * columns + c];
-                    triangles[*at as usize] = i as u32;
-                    far[*at as usize] = boxes[i].1;
-                    *at += 1;
-                }
-            }
-        }
+        let (counts, triangles) = super::cell_lists(
+            columns,
+            rows,
+            &ranges,
+            0..ranges.len() as u32,
+            MAX_ENTRIES_PER_TRIANGLE * self.tris.len(),
+        )?;
+        let far = triangles.iter().map(|i| boxes[*i as usize].1).collect();
         Some(ParallelBins {
             direction,
             u,
