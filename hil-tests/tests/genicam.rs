@@ -413,25 +413,26 @@ fn observation_times(rec: &std::path::Path) -> Vec<u64> {
 
 /// The scene served on auto-exposure, streamed by the agent (`extra`) to a
 /// recording host; (the agent's stderr, frames lost, the host's output
-/// folder, the host's recording).
+/// folder, the host's recording). With `hold`, each frame is held until
+/// the agent has read the one before's exposure and gain.
 fn stream_auto_exposed(
     s: &Scene,
     calibration: &std::path::Path,
     name: &str,
+    hold: bool,
     extra: &[&str],
 ) -> (String, usize, std::path::PathBuf, std::path::PathBuf) {
     let exposures = EXPOSURES_MICROS.map(|t| t.to_string()).join(",");
     let gains = GAINS_DB.map(|g| g.to_string()).join(",");
-    // 2 fps: the agent reads each frame's exposure before the next frame
-    // replaces it, with 500 ms to spare on a loaded machine (at 4 fps a
-    // loaded run once read the next frame's; the fake camera cannot carry
-    // the exposure in chunk data, as a real one would).
-    let camera = serve_scene(
-        s,
-        6,
-        2,
-        &["--exposures-micros", &exposures, "--gains-db", &gains],
-    );
+    // The hold, not a slow frame rate, keeps each read with its frame: at
+    // 2 fps free-running, a loaded CI machine once read the next frame's
+    // exposure (the fake camera cannot carry it in chunk data, as a real
+    // one would).
+    let mut camera_args = vec!["--exposures-micros", &exposures, "--gains-db", &gains];
+    if hold {
+        camera_args.push("--hold-until-read");
+    }
+    let camera = serve_scene(s, 6, 5, &camera_args);
     let (out, got) = (s.dir.join(name), s.dir.join(format!("{name}.rhorec")));
     let mut host_args = live_args(s, &out);
     host_args.extend(["--record".into(), got.clone().into()]);
@@ -462,15 +463,22 @@ fn stream_auto_exposed(
 /// An auto-exposure camera: every frame at its own exposure (×2, ×0.5, ×2
 /// of the scene's) and gain (6, 0, 3 dB), its codes darker or brighter to
 /// match. The agent with `--exposure per-frame` reads `ExposureTime` and
-/// `Gain` after each frame and folds them into the frame's radiance scale:
+/// `Gain` after each frame (the camera holds the next frame until they are
+/// read, so no scheduling decides which frame's it reads) and folds them
+/// into the frame's radiance scale:
 /// each scale is the one of the exposure and gain the frame was taken at,
 /// and the atlas is the fixed-exposure test's. The same stream without it is far off: the exposure is used.
 #[test]
 fn a_genicam_camera_on_auto_exposure_streams_its_exposure_with_every_frame() {
     let s = scene(6);
     let calibration = write_calibration(&s);
-    let (_, damaged, out, got) =
-        stream_auto_exposed(&s, &calibration, "per-frame", &["--exposure", "per-frame"]);
+    let (_, damaged, out, got) = stream_auto_exposed(
+        &s,
+        &calibration,
+        "per-frame",
+        true,
+        &["--exposure", "per-frame"],
+    );
     // Every frame's scale is 1 / (its exposure in seconds × gain), paired by
     // capture time with the frame the scene served at that exposure.
     let times = observation_times(&s.rec);
@@ -493,7 +501,7 @@ fn a_genicam_camera_on_auto_exposure_streams_its_exposure_with_every_frame() {
     let (mae, coverage) = accuracy(&out, &s.cap);
     let offline = offline_mae(&s);
 
-    let (_, _, control, _) = stream_auto_exposed(&s, &calibration, "fixed", &[]);
+    let (_, _, control, _) = stream_auto_exposed(&s, &calibration, "fixed", false, &[]);
     let (control_mae, _) = accuracy(&control, &s.cap);
     eprintln!(
         "auto-exposed GenICam atlas: MAE {mae:.7}, coverage {coverage:.4}; offline {offline:.7}; without --exposure: MAE {control_mae:.5}"

@@ -9,6 +9,7 @@
 //!                   [--address 127.0.0.1] [--timestamps scene|camera]
 //!                   [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F]
 //!                   [--lost-packet-ratio R] [--exposures-micros T1,T2,…] [--gains-db G1,G2,…]
+//!                   [--hold-until-read]
 //! ```
 //!
 //! It hosts Aravis's `ArvGvFakeCamera` (GVCP control, GVSP streaming) with
@@ -74,6 +75,18 @@
 //! `GainRaw` register, which Aravis reads as `Gain` when the camera has no
 //! float `Gain`), its radiance scaled by 10^(G/20) as well.
 //!
+//! `--hold-until-read` (with `--exposures-micros`) takes the race out of
+//! that window: frame n+1 is filled only once the client has read frame
+//! n's exposure (and, with `--gains-db`, its gain) registers, as a camera
+//! whose auto-exposure steps no faster than its host reads it. Without
+//! it, a host descheduled for a frame period reads the next frame's
+//! exposure, which on a loaded 2-core machine happened at 2 fps. The hold
+//! puts the fake in software-trigger mode after each fill and fires the
+//! trigger from the register read (`arv_fake_camera_read_memory` below,
+//! interposed as `getifaddrs` is); a frame the client never got (lost
+//! packets) is followed anyway after [`HOLD_LIMIT_MICROS`], well within
+//! the agent's 3 s frame timeout. After the take it films on freely.
+//!
 //! It prints one line on stderr when it listens (tests wait for
 //! `serving`), one when the take is over, and exits when stdin closes.
 
@@ -94,7 +107,9 @@ use std::ffi::{c_char, c_int, c_uint, c_void};
 use std::io::Read as _;
 use std::net::Ipv4Addr;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU32, AtomicU64, AtomicUsize, Ordering};
+use std::time::Instant;
 
 /// PFNC RGB12 (RGB12Packed in GigE Vision 1.x): 3 × 12 bits in 16, 48 bits a pixel.
 const PFNC_RGB12: u32 = 0x0230_001A;
@@ -131,6 +146,8 @@ struct Args {
     exposures_micros: Vec<u32>,
     /// Frame n's gain, dB: the n mod k-th.
     gains_db: Vec<u32>,
+    /// The next frame waits for the client's read of this one's exposure.
+    hold_until_read: bool,
 }
 
 /// The exposure at which a frame's codes are the recording's radiance
@@ -202,7 +219,7 @@ fn read_calibration(path: &Path) -> Result<Calibration, String> {
 }
 
 fn parse_args() -> Result<Args, String> {
-    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S] [--address 127.0.0.1] [--timestamps scene|camera] [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F] [--lost-packet-ratio R] [--exposures-micros T1,T2,… [--gains-db G1,G2,…]]";
+    let usage = "usage: rhocap-gige-scene RECORDING --response log:12:MIN:MAX [--fps 10] [--serial S] [--address 127.0.0.1] [--timestamps scene|camera] [--light CALIBRATION.json --world-from-camera-axis-angle X,Y,Z,DEG --fov-deg F] [--lost-packet-ratio R] [--exposures-micros T1,T2,… [--gains-db G1,G2,…] [--hold-until-read]]";
     let mut recording = None;
     let mut response = None;
     let mut fps = 10.0;
@@ -215,6 +232,7 @@ fn parse_args() -> Result<Args, String> {
     let mut lost_packet_ratio = 0.0;
     let mut exposures_micros = Vec::new();
     let mut gains_db = Vec::new();
+    let mut hold_until_read = false;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |name: &str| args.next().ok_or(format!("{name} needs a value; {usage}"));
@@ -287,6 +305,7 @@ fn parse_args() -> Result<Args, String> {
                 exposures_micros = parse_exposures(&value("--exposures-micros")?)?
             }
             "--gains-db" => gains_db = parse_gains(&value("--gains-db")?)?,
+            "--hold-until-read" => hold_until_read = true,
             _ if !a.starts_with('-') && recording.is_none() => recording = Some(PathBuf::from(a)),
             _ => return Err(format!("unexpected argument {a}; {usage}")),
         }
@@ -314,6 +333,11 @@ fn parse_args() -> Result<Args, String> {
             "--gains-db goes with --exposures-micros (an auto-exposure camera sets both); {usage}"
         ));
     }
+    if hold_until_read && exposures_micros.is_empty() {
+        return Err(format!(
+            "--hold-until-read waits for reads of the exposure: give --exposures-micros too; {usage}"
+        ));
+    }
     Ok(Args {
         recording: recording.ok_or(usage.to_owned())?,
         response: response.ok_or(format!("--response is required; {usage}"))?,
@@ -325,6 +349,7 @@ fn parse_args() -> Result<Args, String> {
         lost_packet_ratio,
         exposures_micros,
         gains_db,
+        hold_until_read,
     })
 }
 
@@ -351,6 +376,8 @@ struct Scene {
     period_micros: u64,
     next: AtomicUsize,
     warned: AtomicBool,
+    /// `--hold-until-read`: each fill arms [`HOLD`].
+    hold_until_read: bool,
 }
 
 /// One recorded image the camera films: an observation, or with `--light`
@@ -555,6 +582,10 @@ unsafe extern "C" fn fill(
             )
         };
     }
+    if scene.hold_until_read {
+        // SAFETY: as for the exposure.
+        unsafe { hold_after_fill(scene.camera, n, n < last) };
+    }
     // SAFETY: the allocation holds the payload, w·h·6 bytes for RGB12,
     // and nothing else touches it during the fill.
     let out = unsafe {
@@ -698,6 +729,158 @@ unsafe extern "C" fn getifaddrs(list: *mut *mut IfAddrs) -> c_int {
     }
 }
 
+/// How long a held frame waits for the client's read before the next
+/// one goes anyway: a frame whose packets were lost is never read. Under
+/// the agent's 3 s frame timeout with a frame period to spare.
+const HOLD_LIMIT_MICROS: u64 = 2_000_000;
+/// [`Hold::seen`] bits: the exposure register was read, the gain's was.
+const READ_EXPOSURE: u32 = 1;
+const READ_GAIN: u32 = 2;
+
+/// `--hold-until-read`'s state. The fill callback and the interposed
+/// register read both run on the fake's one thread (it polls GVCP between
+/// frames); atomics only make the static shareable.
+struct Hold {
+    /// The held camera; null without the hold.
+    camera: AtomicPtr<ffi::ArvFakeCamera>,
+    /// Which reads release the next frame.
+    wanted: AtomicU32,
+    /// Which of them came since the held frame was filled.
+    seen: AtomicU32,
+    /// The held frame's index.
+    frame: AtomicUsize,
+    /// When it was filled, µs after [`hold_clock`]'s start + 1; 0 while
+    /// nothing is held.
+    filled_at: AtomicU64,
+}
+
+static HOLD: Hold = Hold {
+    camera: AtomicPtr::new(std::ptr::null_mut()),
+    wanted: AtomicU32::new(0),
+    seen: AtomicU32::new(0),
+    frame: AtomicUsize::new(0),
+    filled_at: AtomicU64::new(0),
+};
+
+/// µs since the first call, + 1 (0 is "not held").
+fn hold_clock() -> u64 {
+    static START: OnceLock<Instant> = OnceLock::new();
+    START.get_or_init(Instant::now).elapsed().as_micros() as u64 + 1
+}
+
+/// After frame `n` is filled: with `more` to come, the fake waits in
+/// software-trigger mode until the client reads this frame's registers
+/// ([`held_read`] fires the trigger); after the last, it runs free.
+///
+/// # Safety
+/// `camera` is the live fake camera, on its own thread.
+unsafe fn hold_after_fill(camera: *mut ffi::ArvFakeCamera, n: usize, more: bool) {
+    let write = |register: i32, value: u32| {
+        // SAFETY: the caller's camera.
+        unsafe { ffi::arv_fake_camera_write_register(camera, register as u32, value) };
+    };
+    if more {
+        HOLD.seen.store(0, Ordering::SeqCst);
+        HOLD.frame.store(n, Ordering::SeqCst);
+        HOLD.filled_at.store(hold_clock(), Ordering::SeqCst);
+        // TriggerSource 1 is Software (arv_fake_camera_is_in_software_trigger_mode).
+        write(ffi::ARV_FAKE_CAMERA_REGISTER_TRIGGER_SOURCE, 1);
+        write(ffi::ARV_FAKE_CAMERA_REGISTER_TRIGGER_MODE, 1);
+    } else {
+        HOLD.filled_at.store(0, Ordering::SeqCst);
+        write(ffi::ARV_FAKE_CAMERA_REGISTER_TRIGGER_MODE, 0);
+    }
+}
+
+/// A read of `size` bytes at `address` of `camera`'s memory: notes the
+/// held frame's exposure and gain reads, and fires the software trigger
+/// once all wanted came, or once the hold is over its limit. The fake's
+/// thread reads the control-privilege register at every frame tick, so
+/// the limit is looked at then too.
+fn held_read(camera: *mut ffi::ArvFakeCamera, address: u32, size: u32) {
+    if camera.is_null() || HOLD.camera.load(Ordering::SeqCst) != camera {
+        return;
+    }
+    let filled_at = HOLD.filled_at.load(Ordering::SeqCst);
+    if filled_at == 0 {
+        return;
+    }
+    let end = address as u64 + size as u64;
+    let covers = |register: i32| {
+        let r = register as u64;
+        (address as u64) < r + 4 && r < end
+    };
+    let mut bits = 0;
+    if covers(ffi::ARV_FAKE_CAMERA_REGISTER_EXPOSURE_TIME_US) {
+        bits |= READ_EXPOSURE;
+    }
+    if covers(ffi::ARV_FAKE_CAMERA_REGISTER_GAIN_RAW) {
+        bits |= READ_GAIN;
+    }
+    let wanted = HOLD.wanted.load(Ordering::SeqCst);
+    let seen = HOLD.seen.fetch_or(bits, Ordering::SeqCst) | bits;
+    let waited = hold_clock().saturating_sub(filled_at);
+    let read = seen & wanted == wanted;
+    if !read && waited < HOLD_LIMIT_MICROS {
+        return;
+    }
+    HOLD.filled_at.store(0, Ordering::SeqCst);
+    if !read {
+        eprintln!(
+            "rhocap-gige-scene: frame {}: not read within {} s (lost on the way?); the next one goes",
+            HOLD.frame.load(Ordering::SeqCst),
+            HOLD_LIMIT_MICROS / 1_000_000
+        );
+    }
+    // SAFETY: the held camera, which lives as long as the process; on
+    // the fake's thread, which takes the trigger at its next tick.
+    unsafe {
+        ffi::arv_fake_camera_write_register(
+            camera,
+            ffi::ARV_FAKE_CAMERA_REGISTER_TRIGGER_SOFTWARE as u32,
+            1,
+        )
+    };
+}
+
+/// Aravis's register read, with [`held_read`] after it. It interposes on
+/// libaravis's own (the fake's GVCP handler and `read_register` call it
+/// through the PLT), found with `RTLD_NEXT` as `getifaddrs` finds glibc's.
+///
+/// # Safety
+/// As `arv_fake_camera_read_memory`: `buffer` holds `size` bytes.
+#[unsafe(no_mangle)]
+unsafe extern "C" fn arv_fake_camera_read_memory(
+    camera: *mut ffi::ArvFakeCamera,
+    address: u32,
+    size: u32,
+    buffer: *mut c_void,
+) -> glib::ffi::gboolean {
+    type ReadMemory =
+        unsafe extern "C" fn(*mut ffi::ArvFakeCamera, u32, u32, *mut c_void) -> glib::ffi::gboolean;
+    static REAL: AtomicUsize = AtomicUsize::new(0);
+    let mut real = REAL.load(Ordering::SeqCst);
+    if real == 0 {
+        // SAFETY: dlsym with RTLD_NEXT and a NUL-terminated name.
+        real = unsafe {
+            dlsym(
+                -1isize as *mut c_void,
+                c"arv_fake_camera_read_memory".as_ptr(),
+            )
+        } as usize;
+        if real == 0 {
+            return glib::ffi::GFALSE;
+        }
+        REAL.store(real, Ordering::SeqCst);
+    }
+    // SAFETY: libaravis's function has this signature.
+    let real: ReadMemory = unsafe { std::mem::transmute::<usize, ReadMemory>(real) };
+    // SAFETY: the caller's arguments, as the function takes them.
+    let ok = unsafe { real(camera, address, size, buffer) };
+    held_read(camera, address, size);
+    ok
+}
+
 fn run() -> Result<(), String> {
     let args = parse_args()?;
     let light = args.light.as_ref();
@@ -793,7 +976,20 @@ fn run() -> Result<(), String> {
         period_micros,
         next: AtomicUsize::new(0),
         warned: AtomicBool::new(false),
+        hold_until_read: args.hold_until_read,
     }));
+    if args.hold_until_read {
+        let gain = if args.gains_db.is_empty() {
+            0
+        } else {
+            READ_GAIN
+        };
+        HOLD.wanted.store(READ_EXPOSURE | gain, Ordering::SeqCst);
+        HOLD.camera.store(fake.as_ptr(), Ordering::SeqCst);
+        // A held camera's frames come at the trigger ticks.
+        // SAFETY: the live fake camera.
+        unsafe { ffi::arv_fake_camera_set_trigger_frequency(fake.as_ptr(), args.fps) };
+    }
     // SAFETY: `fill` matches ArvFakeCameraFillPattern; `scene` is leaked
     // (the callback may run until the process exits).
     unsafe {
@@ -807,6 +1003,10 @@ fn run() -> Result<(), String> {
         ([], _) => String::new(),
         (t, []) => format!(", exposures {t:?} µs"),
         (t, g) => format!(", exposures {t:?} µs, gains {g:?} dB"),
+    } + if args.hold_until_read {
+        ", each frame held until its exposure is read"
+    } else {
+        ""
     };
     let what = match light {
         Some(l) => format!(
