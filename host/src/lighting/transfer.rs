@@ -152,6 +152,18 @@ impl Transfer {
             // many words at a time as threads, so the words in flight
             // beside the masks stay few.
             let mut masks = vec![0u64; geo.len() * words];
+            // The rays' lifted origins and normals, compact and in space
+            // order (cache-friendly cells; see `spatial_order`).
+            let order = crate::scene::raycast::spatial_order(
+                &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
+            );
+            let rays: Vec<(DVec3, DVec3)> = order
+                .iter()
+                .map(|&i| {
+                    let t = &geo[i as usize];
+                    (t.position + t.normal * caster.epsilon, t.normal)
+                })
+                .collect();
             let word_indices: Vec<usize> = (0..words).collect();
             for batch in word_indices.chunks(rayon::current_num_threads().max(1)) {
                 let columns: Vec<Vec<u64>> = batch
@@ -164,11 +176,13 @@ impl Transfer {
                             }
                             let d = directions[k];
                             let bins = caster.parallel_bins(d);
-                            column.par_iter_mut().zip(&geo).for_each(|(m, t)| {
-                                let seen = t.normal.dot(d) > 0.0
+                            column.par_iter_mut().zip(&rays).for_each(|(m, &(o, n))| {
+                                let seen = n.dot(d) > 0.0
                                     && match &bins {
-                                        Some(b) => b.visible_towards(caster, t.position, t.normal),
-                                        None => caster.visible_towards(t.position, t.normal, d),
+                                        Some(b) => b.visible_from(caster, o),
+                                        None => {
+                                            !caster.occluded(o, d, caster.epsilon, f64::INFINITY)
+                                        }
                                     };
                                 if seen {
                                     *m |= 1 << (k % 64);
@@ -179,8 +193,8 @@ impl Transfer {
                     })
                     .collect();
                 for (&w, column) in batch.iter().zip(&columns) {
-                    for (t, m) in column.iter().enumerate() {
-                        masks[t * words + w] = *m;
+                    for (&t, m) in order.iter().zip(column) {
+                        masks[t as usize * words + w] = *m;
                     }
                 }
             }
@@ -563,6 +577,9 @@ impl Interreflection {
             // directions at a time (each texel's links stay in direction
             // order; the chunk bounds the memory).
             let mut per = vec![Vec::new(); geo.len()];
+            let order = crate::scene::raycast::spatial_order(
+                &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
+            );
             for chunk in dirs.chunks(rayon::current_num_threads().max(1) * 2) {
                 if stop.load(Ordering::Relaxed) {
                     return None;
@@ -571,9 +588,10 @@ impl Interreflection {
                     .par_iter()
                     .map(|&(d, omega)| {
                         let bins = caster.parallel_bins(d);
-                        geo.par_iter()
-                            .map(|t| {
-                                link(t, d, omega, &|o| match &bins {
+                        order
+                            .par_iter()
+                            .map(|&i| {
+                                link(&geo[i as usize], d, omega, &|o| match &bins {
                                     Some(b) => b.closest_hit(caster, o, caster.epsilon),
                                     None => caster.closest_hit(o, d, caster.epsilon, f64::INFINITY),
                                 })
@@ -582,8 +600,8 @@ impl Interreflection {
                     })
                     .collect();
                 for column in found {
-                    for (out, l) in per.iter_mut().zip(column) {
-                        out.extend(l);
+                    for (&i, l) in order.iter().zip(column) {
+                        per[i as usize].extend(l);
                     }
                 }
             }

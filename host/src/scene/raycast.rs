@@ -8,7 +8,7 @@
 mod from_camera;
 mod parallel;
 
-pub use parallel::ParallelBins;
+pub use parallel::{ParallelBins, spatial_order};
 
 use super::Mesh;
 use glam::{DVec3, Vec3A};
@@ -63,6 +63,9 @@ fn cell_lists(
     Some((starts, listed))
 }
 
+/// [`RayCaster::epsilon`] as a share of the mesh's size.
+const EPSILON_OF_SIZE: f64 = 1e-4;
+
 /// The closest intersection along a ray.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Hit {
@@ -115,7 +118,7 @@ impl RayCaster {
             bvh,
             tris,
             centre,
-            epsilon: size * 1e-4,
+            epsilon: size * EPSILON_OF_SIZE,
         }
     }
 

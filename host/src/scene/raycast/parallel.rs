@@ -2,12 +2,23 @@
 //! visibility, texel by texel over a direction grid): the triangles are
 //! binned by their orthographic projection along the direction, so each ray
 //! tests only the few whose projection can hold it and that reach ahead of
-//! its origin, with the same f32 intersection test the BVH uses. A ray's
-//! projection is a point, so binning by the projected bounding box (padded
-//! for rounding) loses no hit.
+//! its origin. A ray's projection is a point, so binning by the projected
+//! bounding box (padded for rounding) loses no hit.
+//!
+//! Along one direction a ray test is a 2-D one: is the ray's point inside
+//! the triangle's projection, and is the triangle's depth there ahead of
+//! the origin. So each cell holds its triangles as [`Facet`]s, the
+//! projection's barycentric coefficients and the depth plane, copied in
+//! cell order and eight to a [`Block`] (one f32 lane each): a ray reads
+//! its cell's blocks in one run of memory and tests eight facets at once
+//! without a branch, where a 3-D test read each triangle from wherever it
+//! lies in the mesh and branched on every outcome. The answers are the
+//! 3-D test's but for points within f32 rounding of an edge or of the
+//! ray's start (the tests bound them).
 
 use super::{Hit, RayCaster};
 use glam::DVec3;
+use wide::{CmpGe, CmpGt, CmpLe, CmpLt, f32x8};
 
 /// Triangle entries per triangle beyond which the direction uses the BVH
 /// (a few huge triangles spanning many cells).
@@ -32,10 +43,137 @@ pub struct ParallelBins {
     columns: usize,
     rows: usize,
     pad: f64,
+    /// The caster's centre: the facets' coordinates are relative to it.
+    centre: DVec3,
     starts: Vec<u32>,
-    /// Each cell's triangles, with how far along the direction each reaches.
-    triangles: Vec<u32>,
-    far: Vec<f64>,
+    /// Each cell's facets, eight to a block; `starts` counts blocks.
+    blocks: Vec<Block>,
+}
+
+/// Lanes of a [`Block`].
+const LANES: usize = 8;
+
+/// Eight facets of a cell, field by field, one f32 lane each (the layout
+/// that vectorises); unused lanes reach nowhere (`far` −∞).
+#[derive(Clone, Copy, Debug)]
+struct Block {
+    x0: f32x8,
+    y0: f32x8,
+    a1: f32x8,
+    c1: f32x8,
+    a2: f32x8,
+    c2: f32x8,
+    z0: f32x8,
+    dz1: f32x8,
+    dz2: f32x8,
+    far: f32x8,
+    /// The facets' triangles (u32::MAX in unused lanes).
+    triangle: [u32; LANES],
+}
+
+impl Block {
+    /// Up to eight facets with their triangles.
+    fn new(facets: impl Iterator<Item = (Facet, u32)>) -> Self {
+        let mut f = [[0f32; LANES]; 10];
+        f[9] = [f32::NEG_INFINITY; LANES];
+        let mut triangle = [u32::MAX; LANES];
+        for (lane, (facet, i)) in facets.take(LANES).enumerate() {
+            let fields = [
+                facet.x0, facet.y0, facet.a1, facet.c1, facet.a2, facet.c2, facet.z0, facet.dz1,
+                facet.dz2, facet.far,
+            ];
+            for (k, v) in fields.into_iter().enumerate() {
+                f[k][lane] = v;
+            }
+            triangle[lane] = i;
+        }
+        let v = f.map(f32x8::from);
+        Self {
+            x0: v[0],
+            y0: v[1],
+            a1: v[2],
+            c1: v[3],
+            a2: v[4],
+            c2: v[5],
+            z0: v[6],
+            dz1: v[7],
+            dz2: v[8],
+            far: v[9],
+            triangle,
+        }
+    }
+
+    /// Per lane, the distance along the direction at which the ray from
+    /// (x, y, z) meets the facet beyond `t_min`, else +∞ (so is every
+    /// lane whose facet lies wholly behind `reach`).
+    #[inline(always)]
+    fn meet(&self, x: f32, y: f32, z: f32, reach: f32, t_min: f32) -> f32x8 {
+        let (dx, dy) = (f32x8::splat(x) - self.x0, f32x8::splat(y) - self.y0);
+        // Products and sums, not fused: the same bits on every target.
+        let b1 = self.a1 * dx + self.c1 * dy;
+        let b2 = self.a2 * dx + self.c2 * dy;
+        let d = self.z0 + b1 * self.dz1 + b2 * self.dz2 - f32x8::splat(z);
+        let zero = f32x8::ZERO;
+        let met = b1.cmp_ge(zero)
+            & b2.cmp_ge(zero)
+            & (b1 + b2).cmp_le(f32x8::ONE)
+            & d.cmp_gt(f32x8::splat(t_min))
+            & self.far.cmp_ge(f32x8::splat(reach));
+        met.blend(d, f32x8::splat(f32::INFINITY))
+    }
+}
+
+/// A triangle as rays along one direction see it, relative to the
+/// caster's centre: a point (x, y) of the plane across the direction is
+/// inside where b1 = a1·dx + c1·dy ≥ 0, b2 = a2·dx + c2·dy ≥ 0 and
+/// b1 + b2 ≤ 1 (dx, dy from vertex 0), at depth z0 + b1·dz1 + b2·dz2
+/// along the direction.
+#[derive(Clone, Copy, Debug)]
+struct Facet {
+    x0: f32,
+    y0: f32,
+    a1: f32,
+    c1: f32,
+    a2: f32,
+    c2: f32,
+    z0: f32,
+    dz1: f32,
+    dz2: f32,
+    /// How far along the direction it reaches (−∞: seen edge-on, never hit).
+    far: f32,
+}
+
+impl Facet {
+    /// The triangle whose vertices project to (x, y) with depths z, of an
+    /// object of `size`.
+    fn new(x: [f64; 3], y: [f64; 3], z: [f64; 3], size: f64) -> Self {
+        let (ex1, ey1, ex2, ey2) = (x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]);
+        let det = ex1 * ey2 - ex2 * ey1;
+        let facet = Self {
+            x0: x[0] as f32,
+            y0: y[0] as f32,
+            a1: (ey2 / det) as f32,
+            c1: (-ex2 / det) as f32,
+            a2: (-ey1 / det) as f32,
+            c2: (ex1 / det) as f32,
+            z0: z[0] as f32,
+            dz1: (z[1] - z[0]) as f32,
+            dz2: (z[2] - z[0]) as f32,
+            far: z[0].max(z[1]).max(z[2]) as f32,
+        };
+        // Edge-on (the 3-D test's parallel-ray rejection), or too thin
+        // for f32 coefficients: no ray along the direction meets it.
+        let finite = [facet.a1, facet.c1, facet.a2, facet.c2]
+            .iter()
+            .all(|c| c.is_finite());
+        if det.abs() <= 1e-12 * size * size || !finite {
+            return Self {
+                far: f32::NEG_INFINITY,
+                ..facet
+            };
+        }
+        facet
+    }
 }
 
 impl RayCaster {
@@ -48,9 +186,9 @@ impl RayCaster {
         let direction = direction + DVec3::ZERO;
         let u = direction.any_orthonormal_vector();
         let v = direction.cross(u);
-        // Projections of every triangle: its box on the plane, and its
-        // farthest reach along the direction.
-        let boxes: Vec<([f64; 4], f64)> = self
+        // Projections of every triangle: its box on the plane, and its facet.
+        let object = self.epsilon / super::EPSILON_OF_SIZE;
+        let (boxes, per_triangle): (Vec<[f64; 4]>, Vec<Facet>) = self
             .tris
             .iter()
             .map(|t| {
@@ -58,20 +196,18 @@ impl RayCaster {
                 let x = p.map(|p| p.dot(u));
                 let y = p.map(|p| p.dot(v));
                 let z = p.map(|p| p.dot(direction));
-                (
-                    [
-                        x[0].min(x[1]).min(x[2]),
-                        x[0].max(x[1]).max(x[2]),
-                        y[0].min(y[1]).min(y[2]),
-                        y[0].max(y[1]).max(y[2]),
-                    ],
-                    z[0].max(z[1]).max(z[2]),
-                )
+                let b = [
+                    x[0].min(x[1]).min(x[2]),
+                    x[0].max(x[1]).max(x[2]),
+                    y[0].min(y[1]).min(y[2]),
+                    y[0].max(y[1]).max(y[2]),
+                ];
+                (b, Facet::new(x, y, z, object))
             })
-            .collect();
+            .unzip();
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
-        for (b, _) in &boxes {
+        for b in &boxes {
             lo = [lo[0].min(b[0]), lo[1].min(b[2])];
             hi = [hi[0].max(b[1]), hi[1].max(b[3])];
         }
@@ -91,7 +227,7 @@ impl RayCaster {
         };
         let ranges: Vec<Option<[usize; 4]>> = boxes
             .iter()
-            .map(|(b, _)| {
+            .map(|b| {
                 Some([
                     index(b[0] - pad, lo[0], columns),
                     index(b[1] + pad, lo[0], columns),
@@ -107,7 +243,18 @@ impl RayCaster {
             0..ranges.len() as u32,
             MAX_ENTRIES_PER_TRIANGLE * self.tris.len(),
         )?;
-        let far = triangles.iter().map(|i| boxes[*i as usize].1).collect();
+        // Each cell's facets into whole blocks of their own.
+        let mut starts = Vec::with_capacity(counts.len());
+        let mut blocks = Vec::with_capacity(triangles.len() / LANES + counts.len());
+        starts.push(0);
+        for cell in counts.windows(2) {
+            for group in triangles[cell[0] as usize..cell[1] as usize].chunks(LANES) {
+                blocks.push(Block::new(
+                    group.iter().map(|&i| (per_triangle[i as usize], i)),
+                ));
+            }
+            starts.push(blocks.len() as u32);
+        }
         Some(ParallelBins {
             direction,
             u,
@@ -117,9 +264,9 @@ impl RayCaster {
             columns,
             rows,
             pad,
-            starts: counts,
-            triangles,
-            far,
+            centre: self.centre,
+            starts,
+            blocks,
         })
     }
 }
@@ -132,27 +279,72 @@ impl ParallelBins {
         if caster.empty {
             return true;
         }
-        let origin = point + normal * caster.epsilon;
-        let ray = caster.ray(origin, self.direction, caster.epsilon, f64::INFINITY);
-        // The ray as the test sees it (f32, relative to the mesh centre).
-        let o = ray.origin.as_dvec3();
+        self.visible_from(caster, point + normal * caster.epsilon)
+    }
+
+    /// As [`ParallelBins::visible_towards`], from the already lifted
+    /// `origin`.
+    pub fn visible_from(&self, caster: &RayCaster, origin: DVec3) -> bool {
+        if caster.empty {
+            return true;
+        }
+        let Some((k, [x, y, z])) = self.locate(origin) else {
+            // Outside every triangle's box: nothing to meet.
+            return true;
+        };
+        let (reach, t_min) = ((z as f64 - self.pad) as f32, caster.epsilon as f32);
+        let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
+        !self.blocks[cell]
+            .iter()
+            .any(|b| b.meet(x, y, z, reach, t_min).cmp_lt(f32::INFINITY).any())
+    }
+
+    /// The cell of the ray from `origin` and its origin in the bins'
+    /// frame (x, y across the direction, z along it; f32, relative to the
+    /// caster's centre); None outside every cell.
+    fn locate(&self, origin: DVec3) -> Option<(usize, [f32; 3])> {
+        let o = origin - self.centre;
         let (x, y) = (o.dot(self.u), o.dot(self.v));
         let cx = (x - self.lo[0]) / self.cell;
         let cy = (y - self.lo[1]) / self.cell;
         if !(cx >= 0.0 && cy >= 0.0 && cx < self.columns as f64 && cy < self.rows as f64) {
-            // Outside every triangle's box: nothing to meet.
-            return true;
+            return None;
         }
         let k = cy as usize * self.columns + cx as usize;
-        let z = o.dot(self.direction) - self.pad;
-        let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
-        for (&i, &far) in self.triangles[cell.clone()].iter().zip(&self.far[cell]) {
-            if far >= z && caster.tris[i as usize].intersect(&ray) < f32::INFINITY {
-                return false;
-            }
-        }
-        true
+        Some((k, [x as f32, y as f32, o.dot(self.direction) as f32]))
     }
+}
+
+/// Indices of `points` along a Morton curve over their bounding box:
+/// points near in space come near in the order, so the rays from them
+/// along any one direction fall into the same few cells, whose facets
+/// stay in cache (measured on the object's transfer: see
+/// `Transfer::trace`).
+pub fn spatial_order(points: &[DVec3]) -> Vec<u32> {
+    let (mut lo, mut hi) = (DVec3::INFINITY, DVec3::NEG_INFINITY);
+    for p in points {
+        lo = lo.min(*p);
+        hi = hi.max(*p);
+    }
+    let scale = 1023.0 / (hi - lo).max_element().max(f64::MIN_POSITIVE);
+    // Ten bits an axis, spread to every third bit.
+    let spread = |v: f64| {
+        let mut x = (v * scale).clamp(0.0, 1023.0) as u32;
+        x = (x | (x << 16)) & 0x0300_00ff;
+        x = (x | (x << 8)) & 0x0300_f00f;
+        x = (x | (x << 4)) & 0x030c_30c3;
+        (x | (x << 2)) & 0x0924_9249
+    };
+    let mut keyed: Vec<(u32, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let q = *p - lo;
+            (spread(q.x) | spread(q.y) << 1 | spread(q.z) << 2, i as u32)
+        })
+        .collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
 }
 
 impl ParallelBins {
@@ -163,25 +355,23 @@ impl ParallelBins {
         if caster.empty {
             return None;
         }
-        let ray = caster.ray(origin, self.direction, t_min, f64::INFINITY);
-        let o = ray.origin.as_dvec3();
-        let cx = (o.dot(self.u) - self.lo[0]) / self.cell;
-        let cy = (o.dot(self.v) - self.lo[1]) / self.cell;
-        if !(cx >= 0.0 && cy >= 0.0 && cx < self.columns as f64 && cy < self.rows as f64) {
-            return None;
-        }
-        let k = cy as usize * self.columns + cx as usize;
-        let z = o.dot(self.direction) - self.pad;
+        let (k, [x, y, z]) = self.locate(origin)?;
+        let (reach, t_min) = ((z as f64 - self.pad) as f32, t_min as f32);
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
         let mut best = (f32::INFINITY, u32::MAX);
-        for (&i, &far) in self.triangles[cell.clone()].iter().zip(&self.far[cell]) {
-            if far >= z {
-                let t = caster.tris[i as usize].intersect(&ray);
+        for b in &self.blocks[cell] {
+            for (t, &i) in b
+                .meet(x, y, z, reach, t_min)
+                .to_array()
+                .into_iter()
+                .zip(&b.triangle)
+            {
                 if t < best.0 {
                     best = (t, i);
                 }
             }
         }
+        let ray = caster.ray(origin, self.direction, t_min as f64, f64::INFINITY);
         (best.1 != u32::MAX).then(|| caster.hit(&ray, best.1, best.0))
     }
 }
@@ -193,14 +383,17 @@ mod tests {
     use crate::scene::{GeometryAtlas, Mesh};
 
     /// Every texel's closest hit along a direction through the bins
-    /// against the BVH's: the same distance, the same triangle but for ties
-    /// at shared edges (at most 1 in 1000).
+    /// against the BVH's: the same distance within f32 rounding, the same
+    /// triangle but for ties at shared edges (at most 1 in 1000), except
+    /// where a surface just past the ray's start is met by one test and
+    /// not the other (at most 1 in 1000).
     #[test]
     fn binned_parallel_closest_hits_are_the_bvh_s() {
         let mesh = shader_ball(6_000);
         let caster = RayCaster::new(&mesh);
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
         let (mut hits, mut other) = (0usize, 0usize);
+        let (mut worst, mut at_start) = (0f64, 0usize);
         for i in 0..24 {
             let z = 1.0 - (2.0 * i as f64 + 1.0) / 24.0;
             let phi = i as f64 * 2.399_963;
@@ -216,13 +409,35 @@ mod tests {
                     (Some(w), Some(g)) => {
                         hits += 1;
                         other += usize::from(w.triangle != g.triangle);
-                        assert!((w.distance - g.distance).abs() <= 1e-5 * w.distance.max(1e-3));
+                        let off = (w.distance - g.distance).abs();
+                        if off > 1e-4 {
+                            // Where a surface lies just past the ray's
+                            // start, f32 rounding decides whether it is
+                            // met: then one hit is at the start.
+                            let start = w.distance.min(g.distance);
+                            assert!(
+                                start < caster.epsilon * 1.001,
+                                "{d} at {}: BVH {w:?}, bins {g:?}",
+                                t.position
+                            );
+                            at_start += 1;
+                        } else {
+                            worst = worst.max(off);
+                        }
                     }
                     _ => panic!("{d} at {}: BVH {want:?}, bins {got:?}", t.position),
                 }
             }
         }
         assert!(hits > 10_000, "{hits}");
+        // Both tests round in f32; where a ray grazes a facet the depth
+        // is ill-conditioned in either. 1e-4 of the ball's unit radius is
+        // a hundredth of a 512² atlas's texel.
+        assert!(worst < 1e-4, "distances apart by up to {worst}");
+        assert!(
+            at_start * 1000 <= hits,
+            "{at_start} of {hits} decided at the start"
+        );
         assert!(
             other * 1000 <= hits,
             "{other} of {hits} on another triangle"
