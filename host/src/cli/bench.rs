@@ -649,14 +649,19 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         .iter()
         .find(|(_, m)| (m - last).abs() <= 0.005)
         .map_or(f64::NAN, |s| s.0);
-    let trace = setup
-        .records
-        .first()
-        .and_then(|r| r.trace_secs)
-        .unwrap_or(f64::NAN);
+    let record = setup.records.first();
+    let trace = record.and_then(|r| r.trace_secs).unwrap_or(f64::NAN);
+    let staged = record
+        .and_then(|r| r.staged.as_ref())
+        .map_or(String::new(), |s| {
+            format!(
+                "{} took over after {} frames ({:.1} s of tracing), then ",
+                s.rung, s.after_frames, s.trace_secs
+            )
+        });
     let _ = writeln!(
         out,
-        "  cpu background   first fused {:9.1} ms (sun-sh9); {target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing); its first frame {after:.1} ms; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
+        "  cpu background   first fused {:9.1} ms (sun-sh9); {staged}{target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing); its first frame {after:.1} ms; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
         first.unwrap_or(f64::NAN),
     );
     Ok(())
@@ -839,7 +844,8 @@ mod tests {
             .find(|l| l.trim_start().starts_with("cpu background"))
             .unwrap_or_else(|| panic!("no background row in\n{table}"));
         assert!(
-            background.contains("environment + 2 bounces took over after")
+            background.contains("environment took over after")
+                && background.contains("then environment + 2 bounces took over after")
                 && background.contains("MAE within 0.005 of its final"),
             "{background}"
         );

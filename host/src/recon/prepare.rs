@@ -4,7 +4,9 @@
 //! a minute or more, so a run can trace it on a background thread
 //! ([`Background`]) while frames are fused under a rung that needs none;
 //! the backend adopts it when it arrives (docs/lighting-models.md,
-//! "Background setup").
+//! "Background setup"). Where both are traced, the transfer is handed
+//! over as soon as it is done: the environment rung takes over then, and
+//! its bounces when their links follow.
 
 use crate::lighting::transfer::{Interreflection, Transfer};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
@@ -55,6 +57,18 @@ impl Prepared {
     /// Traces `needs` for `mesh` over an `atlas_size`² atlas; None when
     /// `stop` was set before it finished.
     pub fn trace(mesh: &Mesh, atlas_size: u32, needs: Needs, stop: &AtomicBool) -> Option<Self> {
+        Self::trace_in_stages(mesh, atlas_size, needs, stop, |_| {})
+    }
+
+    /// As [`Prepared::trace`], handing the transfer to `staged` as soon as
+    /// it is traced where the links are to follow.
+    fn trace_in_stages(
+        mesh: &Mesh,
+        atlas_size: u32,
+        needs: Needs,
+        stop: &AtomicBool,
+        staged: impl FnOnce(Prepared),
+    ) -> Option<Self> {
         if needs.is_empty() {
             return Some(Self::default());
         }
@@ -64,6 +78,12 @@ impl Prepared {
             Some(g) => Some(Arc::new(Transfer::trace_until(&atlas, &caster, g, stop)?)),
             None => None,
         };
+        if transfer.is_some() && needs.links_grid.is_some() {
+            staged(Self {
+                transfer: transfer.clone(),
+                interreflection: None,
+            });
+        }
         let interreflection = match needs.links_grid {
             Some(g) => Some(Arc::new(Interreflection::trace_until(
                 &atlas, &caster, mesh, g, stop,
@@ -87,14 +107,25 @@ impl Prepared {
     }
 }
 
+/// What a [`Background`] trace hands over: the transfer alone while the
+/// links are still being traced, then everything (None: it failed).
+#[derive(Debug)]
+pub enum Arrival {
+    Staged(Prepared),
+    Complete(Option<Prepared>),
+}
+
 /// A [`Prepared::trace`] running on its own thread. Dropping it stops the
 /// trace (the thread gives up at its next texel).
 #[derive(Debug)]
 pub struct Background {
     pub needs: Needs,
-    receiver: Receiver<Option<Prepared>>,
+    receiver: Receiver<Arrival>,
     stop: Arc<AtomicBool>,
     started: Instant,
+    /// Once the transfer was handed over ahead of the links: the seconds
+    /// it took.
+    pub staged_secs: Option<f64>,
     /// Once it has arrived (or failed): the seconds it took.
     pub finished_secs: Option<f64>,
 }
@@ -102,7 +133,8 @@ pub struct Background {
 impl Background {
     /// Starts tracing `needs` for `mesh` over an `atlas_size`² atlas.
     pub fn start(mesh: &Mesh, atlas_size: u32, needs: Needs) -> std::io::Result<Self> {
-        let (sender, receiver) = sync_channel(1);
+        // Room for both arrivals: the thread never waits on the run.
+        let (sender, receiver) = sync_channel(2);
         let stop = Arc::new(AtomicBool::new(false));
         let (mesh, flag) = (mesh.clone(), stop.clone());
         // A pool of its own: in the frames' pool the trace's many small
@@ -119,39 +151,57 @@ impl Background {
         std::thread::Builder::new()
             .name("rhocap-setup".into())
             .spawn(move || {
-                let prepared = pool.install(|| Prepared::trace(&mesh, atlas_size, needs, &flag));
+                let prepared = pool.install(|| {
+                    Prepared::trace_in_stages(&mesh, atlas_size, needs, &flag, |p| {
+                        let _ = sender.send(Arrival::Staged(p));
+                    })
+                });
                 // The run may have ended; then nobody is listening.
-                let _ = sender.send(prepared);
+                let _ = sender.send(Arrival::Complete(prepared));
             })?;
         Ok(Self {
             needs,
             receiver,
             stop,
             started: Instant::now(),
+            staged_secs: None,
             finished_secs: None,
         })
     }
 
-    /// The traced visibility if it has arrived; never blocks.
-    pub fn try_take(&mut self) -> Option<Prepared> {
+    /// The next arrival, one at a time and in order, if there is one;
+    /// never blocks.
+    pub fn try_next(&mut self) -> Option<Arrival> {
         match self.receiver.try_recv() {
-            Ok(p) => self.arrived(p),
+            Ok(a) => Some(self.arrived(a)),
             Err(TryRecvError::Empty) => None,
-            Err(TryRecvError::Disconnected) => self.arrived(None),
+            Err(TryRecvError::Disconnected) => Some(self.arrived(Arrival::Complete(None))),
         }
     }
 
-    /// Waits for the traced visibility (None: the thread failed).
+    /// Waits for the next arrival.
+    pub fn next(&mut self) -> Arrival {
+        let a = self.receiver.recv().unwrap_or(Arrival::Complete(None));
+        self.arrived(a)
+    }
+
+    /// Waits for the whole traced visibility, past a staged transfer
+    /// (None: the thread failed).
     pub fn wait(&mut self) -> Option<Prepared> {
-        let p = self.receiver.recv().ok().flatten();
-        self.arrived(p)
+        loop {
+            if let Arrival::Complete(p) = self.next() {
+                return p;
+            }
+        }
     }
 
-    fn arrived(&mut self, p: Option<Prepared>) -> Option<Prepared> {
-        if self.finished_secs.is_none() {
-            self.finished_secs = Some(self.started.elapsed().as_secs_f64());
+    fn arrived(&mut self, a: Arrival) -> Arrival {
+        let secs = Some(self.started.elapsed().as_secs_f64());
+        match a {
+            Arrival::Staged(_) => self.staged_secs = self.staged_secs.or(secs),
+            Arrival::Complete(_) => self.finished_secs = self.finished_secs.or(secs),
         }
-        p
+        a
     }
 }
 
@@ -218,10 +268,22 @@ pub struct SetupRecord {
     pub requested_after_frames: usize,
     /// Frames fused before the target rung took over (None: it never did).
     pub adopted_after_frames: Option<usize>,
+    /// Where the environment rung took over ahead of its bounces' links
+    /// (the transfer staged): frames fused before, and seconds of tracing.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub staged: Option<StagedRecord>,
     /// Seconds the tracing took, where it finished.
     pub trace_secs: Option<f64>,
     /// Why the target rung did not take over, where it did not.
     pub error: Option<String>,
+}
+
+/// The environment rung's early take-over while its bounces are traced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StagedRecord {
+    pub rung: Rung,
+    pub after_frames: usize,
+    pub trace_secs: f64,
 }
 
 /// The run's setups: the rung switches that need tracing go through
@@ -292,6 +354,7 @@ impl Setup {
             interim: backend_rung(backend),
             requested_after_frames: frames_read,
             adopted_after_frames: None,
+            staged: None,
             trace_secs: None,
             error: None,
         });
@@ -301,15 +364,20 @@ impl Setup {
 
     /// Before each frame: once the tracing has arrived (waited for where
     /// the mode's frame is reached), hands it to `backend` and switches
-    /// to its rung, which re-lights the estimate. Returns the rung
-    /// switched to.
+    /// to its rung, which re-lights the estimate. In the background
+    /// mode a transfer traced ahead of the bounces' links switches to the
+    /// environment rung without them first. Returns the rung switched to.
     pub fn poll(&mut self, backend: &mut dyn Reconstruction, frames_read: usize) -> Option<Rung> {
         let (job, target) = self.job.as_mut()?;
         let target = *target;
         let arrived = match self.mode {
             SetupMode::ByFrame(n) if frames_read < n => return None,
+            // Handed over at one frame, whole: the same on every machine.
             SetupMode::ByFrame(_) => job.wait(),
-            _ => job.try_take(),
+            _ => match job.try_next()? {
+                Arrival::Staged(p) => return self.adopt_staged(backend, &p, frames_read),
+                Arrival::Complete(p) => p,
+            },
         };
         let finished = job.finished_secs?;
         self.job = None;
@@ -339,6 +407,43 @@ impl Setup {
                 None
             }
         }
+    }
+}
+
+impl Setup {
+    /// The environment rung on a staged transfer, where the interim rung
+    /// is a cheaper one (the target's bounces follow with their links).
+    fn adopt_staged(
+        &mut self,
+        backend: &mut dyn Reconstruction,
+        staged: &Prepared,
+        frames_read: usize,
+    ) -> Option<Rung> {
+        let (job, target) = self.job.as_ref()?;
+        let rung = Rung {
+            model: target.model,
+            bounces: 0,
+        };
+        if target.model != LightingModel::Environment || backend_rung(backend) == rung {
+            return None;
+        }
+        backend.adopt(staged);
+        if let Err(e) = backend.set_lighting(rung.model, rung.bounces) {
+            tracing::warn!("{rung} cannot take over ahead of the bounces: {e}");
+            return None;
+        }
+        let trace_secs = job.staged_secs.unwrap_or(f64::NAN);
+        tracing::info!(
+            "after {frames_read} frames: {rung} takes over ({trace_secs:.1} s of tracing); {target} follows with its links"
+        );
+        if let Some(r) = self.records.last_mut() {
+            r.staged = Some(StagedRecord {
+                rung,
+                after_frames: frames_read,
+                trace_secs,
+            });
+        }
+        Some(rung)
     }
 }
 
@@ -373,6 +478,67 @@ mod tests {
         assert_eq!(a.offsets(), b.offsets());
         assert_eq!(a.entries(), b.entries());
         assert!(job.finished_secs.is_some());
+    }
+
+    /// With links to follow, the transfer arrives first, alone and equal
+    /// to the whole one; a background setup for environment + bounces
+    /// switches to the environment rung on it, then to the bounces.
+    #[test]
+    fn a_staged_transfer_hands_over_the_environment_before_its_bounces() {
+        use crate::recon::cpu::CpuReconstruction;
+        use crate::recon::{LightingModel, Settings};
+        let mesh = crate::scene::shapes::shader_ball(400);
+        let needs = Needs {
+            transfer_grid: Some(16),
+            links_grid: Some(8),
+        };
+        let mut job = Background::start(&mesh, 32, needs).unwrap();
+        let Arrival::Staged(first) = job.next() else {
+            panic!("the whole first")
+        };
+        assert!(first.interreflection.is_none() && job.staged_secs.is_some());
+        let Arrival::Complete(Some(all)) = job.next() else {
+            panic!("no whole trace")
+        };
+        let (a, b) = (first.transfer.unwrap(), all.transfer.unwrap());
+        assert!(Arc::ptr_eq(&a, &b));
+        assert!(all.interreflection.is_some() && job.finished_secs.is_some());
+
+        let settings = Settings {
+            lighting: Some(LightingModel::SunSh9),
+            atlas_size: 32,
+            env_grid: 16,
+            ..Settings::default()
+        };
+        let mut cpu = CpuReconstruction::new(mesh.clone(), settings);
+        let mut setup = Setup::new(SetupMode::Background, &mesh, 32);
+        let target = Rung {
+            model: LightingModel::Environment,
+            bounces: 2,
+        };
+        let backend: &mut dyn Reconstruction = &mut cpu;
+        setup.set_lighting(backend, target, 0).unwrap();
+        assert_eq!(setup.pending(), Some(target));
+        let mut switches = Vec::new();
+        while setup.pending().is_some() {
+            // One arrival a poll, in order, whenever they come.
+            switches.extend(setup.poll(backend, switches.len()));
+            std::thread::yield_now();
+        }
+        let environment = Rung {
+            model: LightingModel::Environment,
+            bounces: 0,
+        };
+        assert_eq!(switches, [environment, target]);
+        assert_eq!(
+            (backend.lighting(), backend.bounces()),
+            (LightingModel::Environment, 2)
+        );
+        let r = &setup.records[0];
+        let staged = r.staged.as_ref().expect("staged");
+        assert_eq!((staged.rung, staged.after_frames), (environment, 0));
+        assert_eq!(r.adopted_after_frames, Some(1));
+        assert!(staged.trace_secs <= r.trace_secs.unwrap());
     }
 
     #[test]
