@@ -149,13 +149,14 @@ impl Facet {
     fn new(x: [f64; 3], y: [f64; 3], z: [f64; 3], size: f64) -> Self {
         let (ex1, ey1, ex2, ey2) = (x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]);
         let det = ex1 * ey2 - ex2 * ey1;
+        let inv = 1.0 / det;
         let facet = Self {
             x0: x[0] as f32,
             y0: y[0] as f32,
-            a1: (ey2 / det) as f32,
-            c1: (-ex2 / det) as f32,
-            a2: (-ey1 / det) as f32,
-            c2: (ex1 / det) as f32,
+            a1: (ey2 * inv) as f32,
+            c1: (-ex2 * inv) as f32,
+            a2: (-ey1 * inv) as f32,
+            c2: (ex1 * inv) as f32,
             z0: z[0] as f32,
             dz1: (z[1] - z[0]) as f32,
             dz2: (z[2] - z[0]) as f32,
@@ -222,8 +223,9 @@ impl RayCaster {
             (((hi[0] - lo[0]) / cell).ceil() as usize).clamp(1, n),
             (((hi[1] - lo[1]) / cell).ceil() as usize).clamp(1, n),
         );
+        let per_cell = 1.0 / cell;
         let index = |x: f64, at: f64, count: usize| {
-            (((x - at) / cell).floor().max(0.0) as usize).min(count - 1)
+            (((x - at) * per_cell).floor().max(0.0) as usize).min(count - 1)
         };
         let ranges: Vec<Option<[usize; 4]>> = boxes
             .iter()
