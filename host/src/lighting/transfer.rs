@@ -544,6 +544,12 @@ impl Interreflection {
             .iter()
             .map(|&i| atlas.texels[i as usize].unwrap())
             .collect();
+        // Looked up for every hit: a byte a texel, not the atlas's 88.
+        let covered: Vec<bool> = atlas.texels.iter().map(Option::is_some).collect();
+        // Asked twice a (texel, direction): made once.
+        let faces: Vec<Option<DVec3>> = (0..mesh.triangles.len())
+            .map(|i| mesh.face_normal(i))
+            .collect();
         // What texel `t` sees along direction `d` (its hit), if anything.
         let link = |t: &crate::scene::atlas::TexelGeometry,
                     d: DVec3,
@@ -553,9 +559,7 @@ impl Interreflection {
             let cos = t.normal.dot(d);
             // Below the facet's own plane the facet itself is in the
             // way; it reflects nothing onto itself.
-            let below_facet = mesh
-                .face_normal(t.triangle as usize)
-                .is_none_or(|f| f.dot(d) <= 0.0);
+            let below_facet = faces[t.triangle as usize].is_none_or(|f| f.dot(d) <= 0.0);
             if cos <= 0.0 || below_facet {
                 return None;
             }
@@ -567,10 +571,8 @@ impl Interreflection {
             let seen = row * w + col;
             // Only the front of a surface reflects; the backs of
             // single-sided walls are inside closed volumes.
-            let front = mesh
-                .face_normal(hit.triangle as usize)
-                .is_some_and(|n| n.dot(d) < 0.0);
-            (front && atlas.texels[seen as usize].is_some()).then_some((seen, (cos * omega) as f32))
+            let front = faces[hit.triangle as usize].is_some_and(|n| n.dot(d) < 0.0);
+            (front && covered[seen as usize]).then_some((seen, (cos * omega) as f32))
         };
         let per: Vec<Vec<(u32, f32)>> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins, a few
@@ -580,6 +582,8 @@ impl Interreflection {
             let order = crate::scene::raycast::spatial_order(
                 &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
             );
+            // The texels themselves in that order, read front to back.
+            let ordered: Vec<_> = order.iter().map(|&i| geo[i as usize]).collect();
             for chunk in dirs.chunks(rayon::current_num_threads().max(1) * 2) {
                 if stop.load(Ordering::Relaxed) {
                     return None;
@@ -588,10 +592,10 @@ impl Interreflection {
                     .par_iter()
                     .map(|&(d, omega)| {
                         let bins = caster.parallel_bins(d);
-                        order
+                        ordered
                             .par_iter()
-                            .map(|&i| {
-                                link(&geo[i as usize], d, omega, &|o| match &bins {
+                            .map(|t| {
+                                link(t, d, omega, &|o| match &bins {
                                     Some(b) => b.closest_hit(caster, o, caster.epsilon),
                                     None => caster.closest_hit(o, d, caster.epsilon, f64::INFINITY),
                                 })
