@@ -180,7 +180,7 @@ impl Background {
     }
 
     /// Waits for the next arrival.
-    pub fn next(&mut self) -> Arrival {
+    pub fn wait_next(&mut self) -> Arrival {
         let a = self.receiver.recv().unwrap_or(Arrival::Complete(None));
         self.arrived(a)
     }
@@ -189,7 +189,7 @@ impl Background {
     /// (None: the thread failed).
     pub fn wait(&mut self) -> Option<Prepared> {
         loop {
-            if let Arrival::Complete(p) = self.next() {
+            if let Arrival::Complete(p) = self.wait_next() {
                 return p;
             }
         }
@@ -493,11 +493,11 @@ mod tests {
             links_grid: Some(8),
         };
         let mut job = Background::start(&mesh, 32, needs).unwrap();
-        let Arrival::Staged(first) = job.next() else {
+        let Arrival::Staged(first) = job.wait_next() else {
             panic!("the whole first")
         };
         assert!(first.interreflection.is_none() && job.staged_secs.is_some());
-        let Arrival::Complete(Some(all)) = job.next() else {
+        let Arrival::Complete(Some(all)) = job.wait_next() else {
             panic!("no whole trace")
         };
         let (a, b) = (first.transfer.unwrap(), all.transfer.unwrap());
