@@ -441,10 +441,21 @@ fn stream_auto_exposed(
     let agent = genicam_agent(calibration, &replay, &format!("127.0.0.1:{port}"), extra);
     let (_, agent_err) = finish_ok(agent, "agent");
     camera.wait_for_line("sent all 6 frames; filming the last one on", WAIT);
+    let camera_err = camera.stderr();
     drop(camera);
     let damaged =
         agent_err.matches("arrived damaged").count() + agent_err.matches("never arrived").count();
     assert!(damaged <= 1, "{agent_err}");
+    // Held, every frame went on the agent's reads, none on the timeout
+    // (which only a frame the agent never got may need).
+    assert_eq!(
+        camera_err.contains("each frame held until its exposure is read"),
+        hold,
+        "{camera_err}"
+    );
+    if hold && damaged == 0 {
+        assert!(!camera_err.contains("not read within"), "{camera_err}");
+    }
     let got_frames = 6 - damaged;
     assert!(
         agent_err.contains(&format!(

@@ -135,6 +135,7 @@ mod device {
         height: u32,
     }
 
+    /// The camera opened with its stream and buffers, not yet started.
     fn open_camera(
         name: &str,
         device: &str,
@@ -185,9 +186,6 @@ mod device {
         for _ in 0..4 {
             stream.push_buffer(aravis::Buffer::new_allocate(payload));
         }
-        camera
-            .start_acquisition()
-            .map_err(|e| err("start acquisition", e))?;
         Ok(Opened {
             camera,
             stream,
@@ -212,9 +210,10 @@ mod device {
         })
     }
 
-    /// Opens the camera and, with `per_frame`, reads its exposure once:
-    /// a camera that cannot report it is refused at open, not at the
-    /// first frame.
+    /// Opens the camera and, with `per_frame`, reads its exposure once,
+    /// then starts it: a camera that cannot report its exposure is
+    /// refused at open, not at the first frame, and the reading at open
+    /// never comes after a frame (where it would pass for that frame's).
     fn open_for_grab(
         name: &str,
         device: &str,
@@ -228,6 +227,12 @@ mod device {
             .map_err(|reason| SourceError::Exposure {
                 name: name.to_owned(),
                 reason,
+            })?;
+        o.camera
+            .start_acquisition()
+            .map_err(|e| SourceError::Open {
+                name: name.to_owned(),
+                reason: format!("start acquisition: {e}"),
             })?;
         Ok((o, first))
     }

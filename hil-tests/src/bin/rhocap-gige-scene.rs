@@ -83,9 +83,12 @@
 //! exposure, which on a loaded 2-core machine happened at 2 fps. The hold
 //! puts the fake in software-trigger mode after each fill and fires the
 //! trigger from the register read (`arv_fake_camera_read_memory` below,
-//! interposed as `getifaddrs` is); a frame the client never got (lost
-//! packets) is followed anyway after [`HOLD_LIMIT_MICROS`], well within
-//! the agent's 3 s frame timeout. After the take it films on freely.
+//! interposed as `getifaddrs` is; checked at start); a frame the client
+//! never got (lost packets) is followed anyway after
+//! [`HOLD_LIMIT_MICROS`], well within the agent's 3 s frame timeout at
+//! the tests' 5 fps. A client's reads before the first frame (the agent
+//! reads the exposure once before it starts acquisition) hold nothing.
+//! After the take it films on freely.
 //!
 //! It prints one line on stderr when it listens (tests wait for
 //! `serving`), one when the take is over, and exits when stdin closes.
@@ -843,6 +846,10 @@ fn held_read(camera: *mut ffi::ArvFakeCamera, address: u32, size: u32) {
     };
 }
 
+/// Calls into [`arv_fake_camera_read_memory`]: the hold checks at start
+/// that libaravis's own calls come here.
+static INTERPOSED_READS: AtomicUsize = AtomicUsize::new(0);
+
 /// Aravis's register read, with [`held_read`] after it. It interposes on
 /// libaravis's own (the fake's GVCP handler and `read_register` call it
 /// through the PLT), found with `RTLD_NEXT` as `getifaddrs` finds glibc's.
@@ -859,6 +866,7 @@ unsafe extern "C" fn arv_fake_camera_read_memory(
     type ReadMemory =
         unsafe extern "C" fn(*mut ffi::ArvFakeCamera, u32, u32, *mut c_void) -> glib::ffi::gboolean;
     static REAL: AtomicUsize = AtomicUsize::new(0);
+    INTERPOSED_READS.fetch_add(1, Ordering::SeqCst);
     let mut real = REAL.load(Ordering::SeqCst);
     if real == 0 {
         // SAFETY: dlsym with RTLD_NEXT and a NUL-terminated name.
@@ -979,6 +987,23 @@ fn run() -> Result<(), String> {
         hold_until_read: args.hold_until_read,
     }));
     if args.hold_until_read {
+        // libaravis's read_register calls read_memory through its PLT
+        // (the stock build): else the hold would never see a read.
+        let before = INTERPOSED_READS.load(Ordering::SeqCst);
+        let mut width_back = 0;
+        // SAFETY: the live fake camera and a valid out pointer.
+        unsafe {
+            ffi::arv_fake_camera_read_register(
+                fake.as_ptr(),
+                ffi::ARV_FAKE_CAMERA_REGISTER_WIDTH as u32,
+                &mut width_back,
+            )
+        };
+        if INTERPOSED_READS.load(Ordering::SeqCst) == before || width_back != width {
+            return Err(
+                "--hold-until-read: this libaravis reads its registers without arv_fake_camera_read_memory's symbol (built with -Bsymbolic?), so the client's reads cannot be seen".into(),
+            );
+        }
         let gain = if args.gains_db.is_empty() {
             0
         } else {

@@ -274,7 +274,8 @@ pub struct SetupRecord {
     pub staged: Option<StagedRecord>,
     /// Seconds the tracing took, where it finished.
     pub trace_secs: Option<f64>,
-    /// Why the target rung did not take over, where it did not.
+    /// Why the target rung did not take over, where it did not (after a
+    /// staged hand-over, the staged rung runs on).
     pub error: Option<String>,
 }
 
