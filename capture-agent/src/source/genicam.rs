@@ -117,14 +117,25 @@ mod device {
 
     /// How long a frame may take before the camera counts as gone.
     const FRAME_TIMEOUT_MICROS: u64 = 3_000_000;
+    /// The wait for a frame goes in slices this long, so that a stopped
+    /// source's thread ends (and releases the camera) within one.
+    const POLL_MICROS: u64 = 100_000;
 
     #[derive(Debug)]
     pub struct AravisSource {
         name: String,
         cameras: Vec<CameraInfo>,
-        rx: Receiver<Result<RawFrame, SourceError>>,
+        /// None once dropping (the grab thread's send then fails).
+        rx: Option<Receiver<Result<RawFrame, SourceError>>>,
         stop: Arc<AtomicBool>,
         frames: u64,
+        /// The grab thread, joined on drop: it owns the camera, and a
+        /// camera dropped there gives up its control channel; a process
+        /// that exits with the thread still running leaves the camera
+        /// controlled until its heartbeat times out, and the next program
+        /// to open it gets no frames (seen: `rhocap-agent check` right
+        /// after a stream).
+        grab: Option<std::thread::JoinHandle<()>>,
     }
 
     struct Opened {
@@ -253,13 +264,23 @@ mod device {
             let mut frames = 0u64;
             let mut failed_in_a_row = 0;
             let mut last_id: Option<u64> = None;
-            while !self.stop.load(Ordering::Relaxed) {
-                let Some(buf) = o.stream.timeout_pop_buffer(FRAME_TIMEOUT_MICROS) else {
-                    self.lost(
-                        frames,
-                        format!("no frame within {} s", FRAME_TIMEOUT_MICROS / 1_000_000),
-                    );
-                    break;
+            'frames: while !self.stop.load(Ordering::Relaxed) {
+                let mut waited = 0;
+                let buf = loop {
+                    if let Some(b) = o.stream.timeout_pop_buffer(POLL_MICROS) {
+                        break b;
+                    }
+                    waited += POLL_MICROS;
+                    if self.stop.load(Ordering::Relaxed) {
+                        break 'frames;
+                    }
+                    if waited >= FRAME_TIMEOUT_MICROS {
+                        self.lost(
+                            frames,
+                            format!("no frame within {} s", FRAME_TIMEOUT_MICROS / 1_000_000),
+                        );
+                        break 'frames;
+                    }
                 };
                 let status = buf.status();
                 let id = buf.frame_id();
@@ -392,7 +413,7 @@ mod device {
                 tx,
             };
             let (device, pixel_format) = (device.to_owned(), pixel_format.map(str::to_owned));
-            std::thread::Builder::new()
+            let grab = std::thread::Builder::new()
                 .name("rhocap-aravis".into())
                 .spawn(move || {
                     // The camera is opened on the thread that keeps it.
@@ -417,9 +438,10 @@ mod device {
             Ok(Self {
                 name,
                 cameras: vec![camera],
-                rx,
+                rx: Some(rx),
                 stop,
                 frames: 0,
+                grab: Some(grab),
             })
         }
     }
@@ -427,6 +449,12 @@ mod device {
     impl Drop for AravisSource {
         fn drop(&mut self) {
             self.stop.store(true, Ordering::Relaxed);
+            // The receiver first: a thread blocked handing a frame over
+            // is let go.
+            self.rx = None;
+            if let Some(grab) = self.grab.take() {
+                let _ = grab.join();
+            }
         }
     }
 
@@ -440,7 +468,10 @@ mod device {
         }
 
         fn next_item(&mut self) -> Result<Option<SourceItem>, SourceError> {
-            match self.rx.recv() {
+            let Some(rx) = &self.rx else {
+                return Ok(None);
+            };
+            match rx.recv() {
                 Ok(Ok(frame)) => {
                     self.frames += 1;
                     Ok(Some(SourceItem::Frame(frame)))
