@@ -462,13 +462,16 @@ fn backend_rung(backend: &dyn Reconstruction) -> Rung {
 mod tests {
     use super::*;
 
+    /// The transfer and the links, on small grids.
+    const BOTH: Needs = Needs {
+        transfer_grid: Some(16),
+        links_grid: Some(8),
+    };
+
     #[test]
     fn a_background_trace_equals_the_one_traced_in_place() {
         let mesh = crate::scene::shapes::shader_ball(400);
-        let needs = Needs {
-            transfer_grid: Some(16),
-            links_grid: Some(8),
-        };
+        let needs = BOTH;
         let mut job = Background::start(&mesh, 32, needs).unwrap();
         let got = job.wait().expect("traced");
         let here = Prepared::trace(&mesh, 32, needs, &AtomicBool::new(false)).unwrap();
@@ -489,10 +492,7 @@ mod tests {
         use crate::recon::cpu::CpuReconstruction;
         use crate::recon::{LightingModel, Settings};
         let mesh = crate::scene::shapes::shader_ball(400);
-        let needs = Needs {
-            transfer_grid: Some(16),
-            links_grid: Some(8),
-        };
+        let needs = BOTH;
         let mut job = Background::start(&mesh, 32, needs).unwrap();
         let Arrival::Staged(first) = job.wait_next() else {
             panic!("the whole first")

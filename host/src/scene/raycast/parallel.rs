@@ -24,9 +24,10 @@ use wide::{CmpGe, CmpGt, CmpLe, CmpLt, f32x8};
 /// (a few huge triangles spanning many cells).
 const MAX_ENTRIES_PER_TRIANGLE: usize = 32;
 /// Triangles per cell of the object's bounding square: fewer, larger cells
-/// cost more tests a ray and less binning a direction. Measured on the
-/// 55k-triangle shader ball (a 256² atlas over a 32-wide grid): 2 → 4.2 s,
-/// 4 → 3.2–3.6 s, 8 → 3.1 s, 16 → 2.8 s, 32 → 3.6 s.
+/// cost more tests a ray and less binning a direction. Measured with the
+/// facet blocks on the 55k-triangle shader ball (the environment rung's
+/// setup, 512² atlas, 64-wide grid): 4 → 29.2 s, 8 → 17.5 s, 12 → 17.0 s,
+/// 24 → 19.1 s, 48 → 21.9 s.
 const TRIANGLES_PER_CELL: f64 = 12.0;
 /// Padding of a projected bounding box and of the depth filter, relative
 /// to the object's size (the f32 test's rounding).
@@ -278,9 +279,6 @@ impl ParallelBins {
     /// the surface point `point` (normal `normal`) sees the direction
     /// unblocked, with the same lift, ray and intersection test.
     pub fn visible_towards(&self, caster: &RayCaster, point: DVec3, normal: DVec3) -> bool {
-        if caster.empty {
-            return true;
-        }
         self.visible_from(caster, point + normal * caster.epsilon)
     }
 
