@@ -157,11 +157,15 @@ impl Transfer {
             let order = crate::scene::raycast::spatial_order(
                 &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
             );
-            let rays: Vec<(DVec3, DVec3)> = order
+            // With the escape normal where the whole mesh is behind the
+            // texel's facet: its rays away from that plane are not traced.
+            let planes = caster.supporting_planes();
+            let rays: Vec<(DVec3, DVec3, Option<DVec3>)> = order
                 .iter()
                 .map(|&i| {
                     let t = &geo[i as usize];
-                    (t.position + t.normal * caster.epsilon, t.normal)
+                    let origin = t.position + t.normal * caster.epsilon;
+                    (origin, t.normal, planes.escape(t.triangle, origin))
                 })
                 .collect();
             let word_indices: Vec<usize> = (0..words).collect();
@@ -176,18 +180,25 @@ impl Transfer {
                             }
                             let d = directions[k];
                             let bins = caster.parallel_bins(d);
-                            column.par_iter_mut().zip(&rays).for_each(|(m, &(o, n))| {
-                                let seen = n.dot(d) > 0.0
-                                    && match &bins {
-                                        Some(b) => b.visible_from(caster, o),
-                                        None => {
-                                            !caster.occluded(o, d, caster.epsilon, f64::INFINITY)
-                                        }
-                                    };
-                                if seen {
-                                    *m |= 1 << (k % 64);
-                                }
-                            });
+                            column
+                                .par_iter_mut()
+                                .zip(&rays)
+                                .for_each(|(m, &(o, n, free))| {
+                                    let seen = n.dot(d) > 0.0
+                                        && (free.is_some_and(|f| f.dot(d) > 0.0)
+                                            || match &bins {
+                                                Some(b) => b.visible_from(caster, o),
+                                                None => !caster.occluded(
+                                                    o,
+                                                    d,
+                                                    caster.epsilon,
+                                                    f64::INFINITY,
+                                                ),
+                                            });
+                                    if seen {
+                                        *m |= 1 << (k % 64);
+                                    }
+                                });
                         }
                         column
                     })
@@ -551,7 +562,9 @@ impl Interreflection {
             .map(|i| mesh.face_normal(i))
             .collect();
         // What texel `t` sees along direction `d` (its hit), if anything.
+        // (`escape`: the texel's escape normal, see `SupportingPlanes`.)
         let link = |t: &crate::scene::atlas::TexelGeometry,
+                    escape: Option<DVec3>,
                     d: DVec3,
                     omega: f64,
                     hit: &dyn Fn(DVec3) -> Option<crate::scene::Hit>|
@@ -560,7 +573,7 @@ impl Interreflection {
             // Below the facet's own plane the facet itself is in the
             // way; it reflects nothing onto itself.
             let below_facet = faces[t.triangle as usize].is_none_or(|f| f.dot(d) <= 0.0);
-            if cos <= 0.0 || below_facet {
+            if cos <= 0.0 || below_facet || escape.is_some_and(|m| m.dot(d) > 0.0) {
                 return None;
             }
             let hit = hit(t.position + t.normal * caster.epsilon)?;
@@ -584,6 +597,13 @@ impl Interreflection {
             );
             // The texels themselves in that order, read front to back.
             let ordered: Vec<_> = order.iter().map(|&i| geo[i as usize]).collect();
+            // Rays away from a plane with the whole mesh behind it see
+            // nothing of the object: not traced.
+            let planes = caster.supporting_planes();
+            let escapes: Vec<Option<DVec3>> = ordered
+                .iter()
+                .map(|t| planes.escape(t.triangle, t.position + t.normal * caster.epsilon))
+                .collect();
             for chunk in dirs.chunks(rayon::current_num_threads().max(1) * 2) {
                 if stop.load(Ordering::Relaxed) {
                     return None;
@@ -594,8 +614,9 @@ impl Interreflection {
                         let bins = caster.parallel_bins(d);
                         ordered
                             .par_iter()
-                            .map(|t| {
-                                link(t, d, omega, &|o| match &bins {
+                            .zip(&escapes)
+                            .map(|(t, &escape)| {
+                                link(t, escape, d, omega, &|o| match &bins {
                                     Some(b) => b.closest_hit(caster, o, caster.epsilon),
                                     None => caster.closest_hit(o, d, caster.epsilon, f64::INFINITY),
                                 })
@@ -618,7 +639,7 @@ impl Interreflection {
                     }
                     dirs.iter()
                         .filter_map(|&(d, omega)| {
-                            link(t, d, omega, &|o| {
+                            link(t, None, d, omega, &|o| {
                                 caster.closest_hit(o, d, caster.epsilon, f64::INFINITY)
                             })
                         })

@@ -7,8 +7,10 @@
 
 mod from_camera;
 mod parallel;
+mod supporting;
 
 pub use parallel::{ParallelBins, spatial_order};
+pub use supporting::SupportingPlanes;
 
 use super::Mesh;
 use glam::{DVec3, Vec3A};
