@@ -19,6 +19,7 @@
 //! instead of a thousand directions.
 
 use crate::image::RgbImage;
+use crate::scene::raycast::Sense;
 use crate::scene::{GeometryAtlas, RayCaster};
 use glam::DVec3;
 use rayon::prelude::*;
@@ -90,6 +91,18 @@ fn runs_of(mask: &[u64], out: &mut Vec<(u16, u16)>) {
     }
 }
 
+/// What a texel sees along one direction, if anything: the texel seen
+/// and cos θ · dΩ.
+type Link = Option<(u32, f32)>;
+
+/// The direction of a `width` × `height` grid opposite direction `k`: the
+/// lat-long grid is symmetric (row r ↔ height − 1 − r, column c ↔ c +
+/// width/2; `width` is even).
+fn opposite(k: usize, width: usize, height: usize) -> usize {
+    let (row, col) = (k / width, k % width);
+    (height - 1 - row) * width + (col + width / 2) % width
+}
+
 impl Transfer {
     /// Traces visibility for every covered texel of `atlas` over a `width` ×
     /// `width/2` direction grid (world = environment coordinates).
@@ -147,10 +160,11 @@ impl Transfer {
             .collect();
         let masks: Vec<u64> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins (the same
-            // answers as the BVH's, a few triangle tests a ray): a task per
-            // mask word, so each writes its own word of every texel; as
-            // many words at a time as threads, so the words in flight
-            // beside the masks stay few.
+            // answers as the BVH's, a few triangle tests a ray). A task per
+            // mask word and the word of its opposite directions, so each
+            // writes its own words of every texel, and one set of bins
+            // serves a direction and its opposite; as many tasks at a time
+            // as threads, so the words in flight beside the masks stay few.
             let mut masks = vec![0u64; geo.len() * words];
             // The rays' lifted origins and normals, compact and in space
             // order (cache-friendly cells; see `spatial_order`).
@@ -168,44 +182,95 @@ impl Transfer {
                     (origin, t.normal, planes.escape(t.triangle, origin))
                 })
                 .collect();
-            let word_indices: Vec<usize> = (0..words).collect();
-            for batch in word_indices.chunks(rayon::current_num_threads().max(1)) {
-                let columns: Vec<Vec<u64>> = batch
+            let (w, h) = (width as usize, height as usize);
+            let tasks: Vec<Vec<usize>> = (0..words)
+                .filter_map(|word| {
+                    let partner = opposite(word * 64, w, h) / 64;
+                    match partner.cmp(&word) {
+                        std::cmp::Ordering::Less => None,
+                        std::cmp::Ordering::Equal => Some(vec![word]),
+                        std::cmp::Ordering::Greater => Some(vec![word, partner]),
+                    }
+                })
+                .collect();
+            // A word whose opposites lie in a word that pairs elsewhere
+            // (grids whose rows do not fill whole words) is a task of its
+            // own, its directions binned one by one.
+            let mut tasked = vec![false; words];
+            let mut tasks: Vec<Vec<usize>> = tasks
+                .into_iter()
+                .filter(|t| {
+                    let free = t.iter().all(|&x| !tasked[x]);
+                    if free {
+                        t.iter().for_each(|&x| tasked[x] = true);
+                    }
+                    free
+                })
+                .collect();
+            tasks.extend((0..words).filter(|&x| !tasked[x]).map(|x| vec![x]));
+            for batch in tasks.chunks(rayon::current_num_threads().max(1)) {
+                let columns: Vec<Vec<[u64; 2]>> = batch
                     .par_iter()
-                    .map(|&w| {
-                        let mut column = vec![0u64; geo.len()];
-                        for k in w * 64..((w + 1) * 64).min(directions.len()) {
+                    .map(|task| {
+                        let mut column = vec![[0u64; 2]; geo.len()];
+                        // Direction k's word within the task (0 or 1).
+                        let slot = |k: usize| task.iter().position(|&x| x == k / 64);
+                        let ks = task
+                            .iter()
+                            .flat_map(|&x| x * 64..((x + 1) * 64).min(directions.len()));
+                        let mut spent = None;
+                        for k in ks {
                             if stop.load(Ordering::Relaxed) {
                                 break;
                             }
-                            let d = directions[k];
-                            let bins = caster.parallel_bins(d);
+                            let back = opposite(k, w, h);
+                            let paired = back != k && slot(back).is_some();
+                            if paired && back < k {
+                                continue; // served with `back`
+                            }
+                            let bins = caster.parallel_bins_reusing(directions[k], spent.take());
+                            let mut served = vec![(k, Sense::Along)];
+                            if paired {
+                                served.push((back, Sense::Against));
+                            }
+                            let served: Vec<(DVec3, usize, u64, Sense)> = served
+                                .into_iter()
+                                .map(|(j, sense)| {
+                                    let at = slot(j).expect("in the task");
+                                    (directions[j], at, 1u64 << (j % 64), sense)
+                                })
+                                .collect();
                             column
                                 .par_iter_mut()
                                 .zip(&rays)
                                 .for_each(|(m, &(o, n, free))| {
-                                    let seen = n.dot(d) > 0.0
-                                        && (free.is_some_and(|f| f.dot(d) > 0.0)
-                                            || match &bins {
-                                                Some(b) => b.visible_from(caster, o),
-                                                None => !caster.occluded(
-                                                    o,
-                                                    d,
-                                                    caster.epsilon,
-                                                    f64::INFINITY,
-                                                ),
-                                            });
-                                    if seen {
-                                        *m |= 1 << (k % 64);
+                                    for &(d, at, bit, sense) in &served {
+                                        let seen = n.dot(d) > 0.0
+                                            && (free.is_some_and(|f| f.dot(d) > 0.0)
+                                                || match &bins {
+                                                    Some(b) => b.visible_from(caster, o, sense),
+                                                    None => !caster.occluded(
+                                                        o,
+                                                        d,
+                                                        caster.epsilon,
+                                                        f64::INFINITY,
+                                                    ),
+                                                });
+                                        if seen {
+                                            m[at] |= bit;
+                                        }
                                     }
                                 });
+                            spent = bins;
                         }
                         column
                     })
                     .collect();
-                for (&w, column) in batch.iter().zip(&columns) {
+                for (task, column) in batch.iter().zip(&columns) {
                     for (&t, m) in order.iter().zip(column) {
-                        masks[t as usize * words + w] = *m;
+                        for (i, &word) in task.iter().enumerate() {
+                            masks[t as usize * words + word] = m[i];
+                        }
                     }
                 }
             }
@@ -497,6 +562,59 @@ mod tests {
         let all: Vec<usize> = (0..128).collect();
         check(&all, 2, &[(0, 128)]);
     }
+
+    #[test]
+    fn opposite_directions_of_the_grid_are_opposite() {
+        for width in [4usize, 16, 20, 64, 128] {
+            let height = width / 2;
+            for k in 0..width * height {
+                let (a, b) = (k % width, k / width);
+                let back = opposite(k, width, height);
+                let d = envmap::texel_direction(a as u32, b as u32, width as u32, height as u32);
+                let e = envmap::texel_direction(
+                    (back % width) as u32,
+                    (back / width) as u32,
+                    width as u32,
+                    height as u32,
+                );
+                assert!((d + e).length() < 1e-12, "{width}: {k} ↔ {back}");
+                assert_eq!(opposite(back, width, height), k);
+            }
+        }
+    }
+
+    /// The transfer's masks (bins shared by opposite directions, rays let
+    /// go by supporting planes) against the BVH ray by ray, on grids whose
+    /// rows fill whole mask words and on one whose do not.
+    #[test]
+    fn the_traced_transfer_is_the_bvh_s_ray_by_ray() {
+        use crate::scene::shapes::shader_ball;
+        let mesh = shader_ball(3_000);
+        let caster = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 48, 48);
+        for width in [16u32, 20, 64] {
+            let transfer = Transfer::trace(&atlas, &caster, width);
+            let words = transfer.words_per_texel();
+            let (mut seen, mut hidden) = (0, 0);
+            for (row, &i) in transfer.texels().iter().enumerate() {
+                let t = atlas.texels[i as usize].unwrap();
+                for (k, &d) in transfer.directions().iter().enumerate() {
+                    let want =
+                        t.normal.dot(d) > 0.0 && caster.visible_towards(t.position, t.normal, d);
+                    let got = transfer.masks()[row * words + k / 64] >> (k % 64) & 1 == 1;
+                    assert_eq!(got, want, "grid {width}, texel {i}, direction {k} ({d})");
+                    seen += usize::from(want);
+                    hidden += usize::from(!want && t.normal.dot(d) > 0.0);
+                }
+            }
+            // The bins, not the BVH, traced them; both answers are common.
+            assert!(transfer.texels().len() * 8 >= caster.triangle_count());
+            assert!(
+                hidden * 20 > seen && seen > hidden,
+                "{seen} seen, {hidden} hidden"
+            );
+        }
+    }
 }
 
 /// An environment direction traced per pixel by the renderer.
@@ -589,8 +707,8 @@ impl Interreflection {
         };
         let per: Vec<Vec<(u32, f32)>> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins, a few
-            // directions at a time (each texel's links stay in direction
-            // order; the chunk bounds the memory).
+            // directions at a time (each texel's links in the order of the
+            // direction pairs; the chunk bounds the memory).
             let mut per = vec![Vec::new(); geo.len()];
             let order = crate::scene::raycast::spatial_order(
                 &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
@@ -600,33 +718,72 @@ impl Interreflection {
             // Rays away from a plane with the whole mesh behind it see
             // nothing of the object: not traced.
             let planes = caster.supporting_planes();
-            let escapes: Vec<Option<DVec3>> = ordered
-                .iter()
-                .map(|t| planes.escape(t.triangle, t.position + t.normal * caster.epsilon))
+            // The texels with a direction left to trace (the others link
+            // to nothing), with their escape normals, in that order.
+            let active: Vec<(u32, _, Option<DVec3>)> = order
+                .par_iter()
+                .zip(&ordered)
+                .filter_map(|(&i, t)| {
+                    let escape = planes.escape(t.triangle, t.position + t.normal * caster.epsilon);
+                    let face = faces[t.triangle as usize]?;
+                    dirs.iter()
+                        .any(|&(d, _)| {
+                            t.normal.dot(d) > 0.0
+                                && face.dot(d) > 0.0
+                                && !escape.is_some_and(|m| m.dot(d) > 0.0)
+                        })
+                        .then_some((i, *t, escape))
+                })
                 .collect();
-            for chunk in dirs.chunks(rayon::current_num_threads().max(1) * 2) {
+            // A direction and its opposite share one set of bins.
+            let (gw, gh) = (grid_width as usize, grid_height as usize);
+            let units: Vec<(usize, Option<usize>)> = (0..dirs.len())
+                .filter_map(|k| {
+                    let back = opposite(k, gw, gh);
+                    match back.cmp(&k) {
+                        std::cmp::Ordering::Less => None,
+                        std::cmp::Ordering::Equal => Some((k, None)),
+                        std::cmp::Ordering::Greater => Some((k, Some(back))),
+                    }
+                })
+                .collect();
+            // Spent bins, their buffers taken up by the next directions.
+            let pool = std::sync::Mutex::new(Vec::new());
+            for chunk in units.chunks(rayon::current_num_threads().max(1) * 2) {
                 if stop.load(Ordering::Relaxed) {
                     return None;
                 }
-                let found: Vec<Vec<Option<(u32, f32)>>> = chunk
+                let found: Vec<Vec<[Link; 2]>> = chunk
                     .par_iter()
-                    .map(|&(d, omega)| {
-                        let bins = caster.parallel_bins(d);
-                        ordered
-                            .par_iter()
-                            .zip(&escapes)
-                            .map(|(t, &escape)| {
-                                link(t, escape, d, omega, &|o| match &bins {
-                                    Some(b) => b.closest_hit(caster, o, caster.epsilon),
-                                    None => caster.closest_hit(o, d, caster.epsilon, f64::INFINITY),
-                                })
+                    .map(|&(k, back)| {
+                        let spent = pool.lock().ok().and_then(|mut p| p.pop());
+                        let bins = caster.parallel_bins_reusing(dirs[k].0, spent);
+                        let trace = |t, escape, j: usize, sense| {
+                            let (d, omega) = dirs[j];
+                            link(t, escape, d, omega, &|o| match &bins {
+                                Some(b) => b.closest_hit(caster, o, caster.epsilon, sense),
+                                None => caster.closest_hit(o, d, caster.epsilon, f64::INFINITY),
                             })
-                            .collect()
+                        };
+                        let column: Vec<_> = active
+                            .par_iter()
+                            .map(|(_, t, escape)| {
+                                let escape = *escape;
+                                [
+                                    trace(t, escape, k, Sense::Along),
+                                    back.and_then(|j| trace(t, escape, j, Sense::Against)),
+                                ]
+                            })
+                            .collect();
+                        if let (Some(b), Ok(mut p)) = (bins, pool.lock()) {
+                            p.push(b);
+                        }
+                        column
                     })
                     .collect();
                 for column in found {
-                    for (&i, l) in order.iter().zip(column) {
-                        per[i as usize].extend(l);
+                    for ((i, _, _), l) in active.iter().zip(column) {
+                        per[*i as usize].extend(l.into_iter().flatten());
                     }
                 }
             }

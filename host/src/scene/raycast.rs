@@ -9,7 +9,7 @@ mod from_camera;
 mod parallel;
 mod supporting;
 
-pub use parallel::{ParallelBins, spatial_order};
+pub use parallel::{ParallelBins, Sense, spatial_order};
 pub use supporting::SupportingPlanes;
 
 use super::Mesh;

@@ -49,13 +49,28 @@ pub struct ParallelBins {
     starts: Vec<u32>,
     /// Each cell's facets, eight to a block; `starts` counts blocks.
     blocks: Vec<Block>,
+    /// The build's own buffers, kept for the next direction's.
+    scratch: Scratch,
+}
+
+/// A build's buffers: every direction's bins need the same sizes, so a
+/// run of directions allocates (and the OS zeroes) them once.
+#[derive(Debug, Default)]
+struct Scratch {
+    boxes: Vec<[f64; 4]>,
+    facets: Vec<Facet>,
+    ranges: Vec<[u32; 4]>,
+    /// Per cell, its first entry in `listed` (one more at the end).
+    entry_starts: Vec<u32>,
+    cursor: Vec<u32>,
+    listed: Vec<u32>,
 }
 
 /// Lanes of a [`Block`].
 const LANES: usize = 8;
 
 /// Eight facets of a cell, field by field, one f32 lane each (the layout
-/// that vectorises); unused lanes reach nowhere (`far` −∞).
+/// that vectorises); unused lanes reach nowhere (`far` −∞, `near` +∞).
 #[derive(Clone, Copy, Debug)]
 struct Block {
     x0: f32x8,
@@ -68,60 +83,79 @@ struct Block {
     dz1: f32x8,
     dz2: f32x8,
     far: f32x8,
-    /// The facets' triangles (u32::MAX in unused lanes).
-    triangle: [u32; LANES],
+    near: f32x8,
+    /// The facets' triangles, as the bits of each lane (u32::MAX in
+    /// unused lanes): a closest hit selects them lane-wise with its t.
+    triangle: f32x8,
 }
 
 impl Block {
-    /// Up to eight facets with their triangles.
-    fn new(facets: impl Iterator<Item = (Facet, u32)>) -> Self {
-        let mut f = [[0f32; LANES]; 10];
-        f[9] = [f32::NEG_INFINITY; LANES];
-        let mut triangle = [u32::MAX; LANES];
-        for (lane, (facet, i)) in facets.take(LANES).enumerate() {
-            let fields = [
-                facet.x0, facet.y0, facet.a1, facet.c1, facet.a2, facet.c2, facet.z0, facet.dz1,
-                facet.dz2, facet.far,
-            ];
-            for (k, v) in fields.into_iter().enumerate() {
-                f[k][lane] = v;
-            }
-            triangle[lane] = i;
+    const EMPTY: Self = Self {
+        x0: f32x8::ZERO,
+        y0: f32x8::ZERO,
+        a1: f32x8::ZERO,
+        c1: f32x8::ZERO,
+        a2: f32x8::ZERO,
+        c2: f32x8::ZERO,
+        z0: f32x8::ZERO,
+        dz1: f32x8::ZERO,
+        dz2: f32x8::ZERO,
+        far: f32x8::new([f32::NEG_INFINITY; LANES]),
+        near: f32x8::new([f32::INFINITY; LANES]),
+        triangle: f32x8::new([f32::from_bits(u32::MAX); LANES]),
+    };
+
+    /// Puts triangle `i`'s facet into lane `lane`.
+    fn set(&mut self, lane: usize, facet: &Facet, i: u32) {
+        let fields = [
+            (&mut self.x0, facet.x0),
+            (&mut self.y0, facet.y0),
+            (&mut self.a1, facet.a1),
+            (&mut self.c1, facet.c1),
+            (&mut self.a2, facet.a2),
+            (&mut self.c2, facet.c2),
+            (&mut self.z0, facet.z0),
+            (&mut self.dz1, facet.dz1),
+            (&mut self.dz2, facet.dz2),
+            (&mut self.far, facet.far),
+            (&mut self.near, facet.near),
+        ];
+        for (field, v) in fields {
+            field.as_array_mut()[lane] = v;
         }
-        let v = f.map(f32x8::from);
-        Self {
-            x0: v[0],
-            y0: v[1],
-            a1: v[2],
-            c1: v[3],
-            a2: v[4],
-            c2: v[5],
-            z0: v[6],
-            dz1: v[7],
-            dz2: v[8],
-            far: v[9],
-            triangle,
-        }
+        self.triangle.as_array_mut()[lane] = f32::from_bits(i);
     }
 
-    /// Per lane, the distance along the direction at which the ray from
-    /// (x, y, z) meets the facet beyond `t_min`, else +∞ (so is every
-    /// lane whose facet lies wholly behind `reach`).
+    /// Per lane, the distance along the ray from (x, y, z) at which it
+    /// meets the facet beyond `t_min`, else +∞ (so is every lane whose
+    /// facet lies wholly behind the ray's start, `pad` included). The ray
+    /// goes along the bins' direction, or against it where `sense` is
+    /// [`Sense::Against`]: the same projection with the depths negated,
+    /// so one set of bins serves a direction and its opposite.
     #[inline(always)]
-    fn meet(&self, x: f32, y: f32, z: f32, reach: f32, t_min: f32) -> f32x8 {
+    fn meet(&self, [x, y, z]: [f32; 3], sense: Sense, pad: f32, t_min: f32) -> f32x8 {
         let (dx, dy) = (f32x8::splat(x) - self.x0, f32x8::splat(y) - self.y0);
         // Products and sums, not fused: the same bits on every target.
         let b1 = self.a1 * dx + self.c1 * dy;
         let b2 = self.a2 * dx + self.c2 * dy;
-        let d = self.z0 + b1 * self.dz1 + b2 * self.dz2 - f32x8::splat(z);
+        let depth = self.z0 + b1 * self.dz1 + b2 * self.dz2 - f32x8::splat(z);
         let zero = f32x8::ZERO;
-        let met = b1.cmp_ge(zero)
-            & b2.cmp_ge(zero)
-            & (b1 + b2).cmp_le(f32x8::ONE)
-            & d.cmp_gt(f32x8::splat(t_min))
-            & self.far.cmp_ge(f32x8::splat(reach));
+        let inside = b1.cmp_ge(zero) & b2.cmp_ge(zero) & (b1 + b2).cmp_le(f32x8::ONE);
+        let (d, ahead) = match sense {
+            Sense::Along => (depth, self.far.cmp_ge(f32x8::splat(z - pad))),
+            Sense::Against => (-depth, self.near.cmp_le(f32x8::splat(z + pad))),
+        };
+        let met = inside & d.cmp_gt(f32x8::splat(t_min)) & ahead;
         met.blend(d, f32x8::splat(f32::INFINITY))
     }
+}
+
+/// Which way a ray goes through [`ParallelBins`]: along their direction
+/// or against it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sense {
+    Along,
+    Against,
 }
 
 /// A triangle as rays along one direction see it, relative to the
@@ -142,6 +176,8 @@ struct Facet {
     dz2: f32,
     /// How far along the direction it reaches (−∞: seen edge-on, never hit).
     far: f32,
+    /// How far against it (+∞: seen edge-on).
+    near: f32,
 }
 
 impl Facet {
@@ -162,6 +198,7 @@ impl Facet {
             dz1: (z[1] - z[0]) as f32,
             dz2: (z[2] - z[0]) as f32,
             far: z[0].max(z[1]).max(z[2]) as f32,
+            near: z[0].min(z[1]).min(z[2]) as f32,
         };
         // Edge-on (the 3-D test's parallel-ray rejection), or too thin
         // for f32 coefficients: no ray along the direction meets it.
@@ -171,6 +208,7 @@ impl Facet {
         if det.abs() <= 1e-12 * size * size || !finite {
             return Self {
                 far: f32::NEG_INFINITY,
+                near: f32::INFINITY,
                 ..facet
             };
         }
@@ -179,37 +217,58 @@ impl Facet {
 }
 
 impl RayCaster {
-    /// Bins for rays along unit `direction`; None where binning would not
-    /// pay (no triangles, or too many entries): use the BVH.
+    /// Bins for rays along unit `direction` (and against it); None where
+    /// binning would not pay (no triangles, or too many entries): use the
+    /// BVH.
     pub fn parallel_bins(&self, direction: DVec3) -> Option<ParallelBins> {
+        self.parallel_bins_reusing(direction, None)
+    }
+
+    /// As [`RayCaster::parallel_bins`], in the buffers of `spent` (bins
+    /// no longer needed, of this caster): a run of directions allocates
+    /// them once.
+    pub fn parallel_bins_reusing(
+        &self,
+        direction: DVec3,
+        spent: Option<ParallelBins>,
+    ) -> Option<ParallelBins> {
         if self.empty {
             return None;
         }
+        let (mut starts, mut blocks, mut scratch) = spent
+            .map(|b| (b.starts, b.blocks, b.scratch))
+            .unwrap_or_default();
         let direction = direction + DVec3::ZERO;
         let u = direction.any_orthonormal_vector();
         let v = direction.cross(u);
         // Projections of every triangle: its box on the plane, and its facet.
         let object = self.epsilon / super::EPSILON_OF_SIZE;
-        let (boxes, per_triangle): (Vec<[f64; 4]>, Vec<Facet>) = self
-            .tris
-            .iter()
-            .map(|t| {
-                let p = [t.v0, t.v1, t.v2].map(|p| p.as_dvec3());
-                let x = p.map(|p| p.dot(u));
-                let y = p.map(|p| p.dot(v));
-                let z = p.map(|p| p.dot(direction));
-                let b = [
-                    x[0].min(x[1]).min(x[2]),
-                    x[0].max(x[1]).max(x[2]),
-                    y[0].min(y[1]).min(y[2]),
-                    y[0].max(y[1]).max(y[2]),
-                ];
-                (b, Facet::new(x, y, z, object))
-            })
-            .unzip();
+        let Scratch {
+            boxes,
+            facets,
+            ranges,
+            entry_starts,
+            cursor,
+            listed,
+        } = &mut scratch;
+        boxes.clear();
+        facets.clear();
+        for t in &self.tris {
+            let p = [t.v0, t.v1, t.v2].map(|p| p.as_dvec3());
+            let x = p.map(|p| p.dot(u));
+            let y = p.map(|p| p.dot(v));
+            let z = p.map(|p| p.dot(direction));
+            boxes.push([
+                x[0].min(x[1]).min(x[2]),
+                x[0].max(x[1]).max(x[2]),
+                y[0].min(y[1]).min(y[2]),
+                y[0].max(y[1]).max(y[2]),
+            ]);
+            facets.push(Facet::new(x, y, z, object));
+        }
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
-        for b in &boxes {
+        for b in boxes.iter() {
             lo = [lo[0].min(b[0]), lo[1].min(b[2])];
             hi = [hi[0].max(b[1]), hi[1].max(b[3])];
         }
@@ -225,38 +284,69 @@ impl RayCaster {
             (((hi[1] - lo[1]) / cell).ceil() as usize).clamp(1, n),
         );
         let per_cell = 1.0 / cell;
-        let index = |x: f64, at: f64, count: usize| {
-            (((x - at) * per_cell).floor().max(0.0) as usize).min(count - 1)
-        };
-        let ranges: Vec<Option<[usize; 4]>> = boxes
-            .iter()
-            .map(|b| {
-                Some([
-                    index(b[0] - pad, lo[0], columns),
-                    index(b[1] + pad, lo[0], columns),
-                    index(b[2] - pad, lo[1], rows),
-                    index(b[3] + pad, lo[1], rows),
-                ])
-            })
-            .collect();
-        let (counts, triangles) = super::cell_lists(
-            columns,
-            rows,
-            &ranges,
-            0..ranges.len() as u32,
-            MAX_ENTRIES_PER_TRIANGLE * self.tris.len(),
-        )?;
-        // Each cell's facets into whole blocks of their own.
-        let mut starts = Vec::with_capacity(counts.len());
-        let mut blocks = Vec::with_capacity(triangles.len() / LANES + counts.len());
-        starts.push(0);
-        for cell in counts.windows(2) {
-            for group in triangles[cell[0] as usize..cell[1] as usize].chunks(LANES) {
-                blocks.push(Block::new(
-                    group.iter().map(|&i| (per_triangle[i as usize], i)),
-                ));
+        // A cast truncates towards zero and saturates below: for x ≥ at
+        // the floor, for x < at the first cell, as the floor clamped was.
+        let index =
+            |x: f64, at: f64, count: usize| (((x - at) * per_cell) as usize).min(count - 1) as u32;
+        // Each triangle's cells, counted per cell (entry_starts[k + 1]).
+        let cells = columns * rows;
+        entry_starts.clear();
+        entry_starts.resize(cells + 1, 0);
+        let mut entries = 0usize;
+        ranges.clear();
+        for b in boxes.iter() {
+            let r = [
+                index(b[0] - pad, lo[0], columns),
+                index(b[1] + pad, lo[0], columns),
+                index(b[2] - pad, lo[1], rows),
+                index(b[3] + pad, lo[1], rows),
+            ];
+            for row in r[2]..=r[3] {
+                let at = row as usize * columns + 1;
+                for c in &mut entry_starts[at + r[0] as usize..=at + r[1] as usize] {
+                    *c += 1;
+                }
             }
-            starts.push(blocks.len() as u32);
+            entries += ((r[1] - r[0] + 1) * (r[3] - r[2] + 1)) as usize;
+            ranges.push(r);
+        }
+        if entries > MAX_ENTRIES_PER_TRIANGLE * self.tris.len() {
+            return None;
+        }
+        // Block starts from the counts, then entry starts.
+        starts.clear();
+        starts.push(0u32);
+        for k in 0..cells {
+            starts.push(starts[k] + entry_starts[k + 1].div_ceil(LANES as u32));
+            entry_starts[k + 1] += entry_starts[k];
+        }
+        // Each cell's triangles in triangle order (four bytes an entry, a
+        // scatter that stays in cache), then each cell's facets gathered
+        // into whole blocks of its own, written in order.
+        cursor.clear();
+        cursor.extend_from_slice(&entry_starts[..cells]);
+        listed.clear();
+        listed.resize(entries, 0);
+        for (i, r) in ranges.iter().enumerate() {
+            for row in r[2]..=r[3] {
+                let at = row as usize * columns;
+                for k in at + r[0] as usize..=at + r[1] as usize {
+                    listed[cursor[k] as usize] = i as u32;
+                    cursor[k] += 1;
+                }
+            }
+        }
+        blocks.clear();
+        blocks.reserve(starts[cells] as usize);
+        for k in 0..cells {
+            let cell = &listed[entry_starts[k] as usize..entry_starts[k + 1] as usize];
+            for group in cell.chunks(LANES) {
+                blocks.push(Block::EMPTY);
+                let block = blocks.last_mut().expect("just pushed");
+                for (lane, &i) in group.iter().enumerate() {
+                    block.set(lane, &facets[i as usize], i);
+                }
+            }
         }
         Some(ParallelBins {
             direction,
@@ -270,33 +360,49 @@ impl RayCaster {
             centre: self.centre,
             starts,
             blocks,
+            scratch,
         })
     }
 }
 
 impl ParallelBins {
-    /// [`RayCaster::visible_towards`] along the bins' direction: whether
-    /// the surface point `point` (normal `normal`) sees the direction
-    /// unblocked, with the same lift, ray and intersection test.
-    pub fn visible_towards(&self, caster: &RayCaster, point: DVec3, normal: DVec3) -> bool {
-        self.visible_from(caster, point + normal * caster.epsilon)
+    /// [`RayCaster::visible_towards`] along the bins' direction (or
+    /// against it): whether the surface point `point` (normal `normal`)
+    /// sees that way unblocked, with the same lift, ray and intersection
+    /// test.
+    pub fn visible_towards(
+        &self,
+        caster: &RayCaster,
+        point: DVec3,
+        normal: DVec3,
+        sense: Sense,
+    ) -> bool {
+        self.visible_from(caster, point + normal * caster.epsilon, sense)
     }
 
     /// As [`ParallelBins::visible_towards`], from the already lifted
     /// `origin`.
-    pub fn visible_from(&self, caster: &RayCaster, origin: DVec3) -> bool {
+    pub fn visible_from(&self, caster: &RayCaster, origin: DVec3, sense: Sense) -> bool {
         if caster.empty {
             return true;
         }
-        let Some((k, [x, y, z])) = self.locate(origin) else {
+        let Some((k, at)) = self.locate(origin) else {
             // Outside every triangle's box: nothing to meet.
             return true;
         };
-        let (reach, t_min) = ((z as f64 - self.pad) as f32, caster.epsilon as f32);
+        let (pad, t_min) = (self.pad as f32, caster.epsilon as f32);
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
         !self.blocks[cell]
             .iter()
-            .any(|b| b.meet(x, y, z, reach, t_min).cmp_lt(f32::INFINITY).any())
+            .any(|b| b.meet(at, sense, pad, t_min).cmp_lt(f32::INFINITY).any())
+    }
+
+    /// The bins' direction, or its opposite.
+    pub fn direction(&self, sense: Sense) -> DVec3 {
+        match sense {
+            Sense::Along => self.direction,
+            Sense::Against => -self.direction,
+        }
     }
 
     /// The cell of the ray from `origin` and its origin in the bins'
@@ -349,29 +455,39 @@ pub fn spatial_order(points: &[DVec3]) -> Vec<u32> {
 
 impl ParallelBins {
     /// [`RayCaster::closest_hit`] of the ray from `origin` along the bins'
-    /// direction, t in (t_min, ∞): the nearest of the triangles its cell
-    /// holds (up to which of two at the same distance is named).
-    pub fn closest_hit(&self, caster: &RayCaster, origin: DVec3, t_min: f64) -> Option<Hit> {
+    /// direction (or against it), t in (t_min, ∞): the nearest of the
+    /// triangles its cell holds (up to which of two at the same distance
+    /// is named).
+    pub fn closest_hit(
+        &self,
+        caster: &RayCaster,
+        origin: DVec3,
+        t_min: f64,
+        sense: Sense,
+    ) -> Option<Hit> {
         if caster.empty {
             return None;
         }
-        let (k, [x, y, z]) = self.locate(origin)?;
-        let (reach, t_min) = ((z as f64 - self.pad) as f32, t_min as f32);
+        let (k, at) = self.locate(origin)?;
+        let (pad, t_min) = (self.pad as f32, t_min as f32);
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
-        let mut best = (f32::INFINITY, u32::MAX);
+        // Each lane's nearest, then the nearest lane (a tie: the lower
+        // triangle).
+        let (mut t, mut triangle) = (f32x8::splat(f32::INFINITY), f32x8::ZERO);
         for b in &self.blocks[cell] {
-            for (t, &i) in b
-                .meet(x, y, z, reach, t_min)
-                .to_array()
-                .into_iter()
-                .zip(&b.triangle)
-            {
-                if t < best.0 {
-                    best = (t, i);
-                }
+            let met = b.meet(at, sense, pad, t_min);
+            let nearer = met.cmp_lt(t);
+            t = nearer.blend(met, t);
+            triangle = nearer.blend(b.triangle, triangle);
+        }
+        let mut best = (f32::INFINITY, u32::MAX);
+        for (t, i) in t.to_array().into_iter().zip(triangle.to_array()) {
+            let i = i.to_bits();
+            if t < best.0 || (t == best.0 && t < f32::INFINITY && i < best.1) {
+                best = (t, i);
             }
         }
-        let ray = caster.ray(origin, self.direction, t_min as f64, f64::INFINITY);
+        let ray = caster.ray(origin, self.direction(sense), t_min as f64, f64::INFINITY);
         (best.1 != u32::MAX).then(|| caster.hit(&ray, best.1, best.0))
     }
 }
@@ -400,10 +516,16 @@ mod tests {
             let r = (1.0 - z * z).sqrt();
             let d = DVec3::new(r * phi.cos(), z, r * phi.sin());
             let bins = caster.parallel_bins(d).expect("binned");
-            for t in atlas.texels.iter().flatten() {
+            for (t, sense) in atlas
+                .texels
+                .iter()
+                .flatten()
+                .flat_map(|t| [(t, Sense::Along), (t, Sense::Against)])
+            {
                 let origin = t.position + t.normal * caster.epsilon;
+                let d = bins.direction(sense);
                 let want = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY);
-                let got = bins.closest_hit(&caster, origin, caster.epsilon);
+                let got = bins.closest_hit(&caster, origin, caster.epsilon, sense);
                 match (want, got) {
                     (None, None) => {}
                     (Some(w), Some(g)) => {
@@ -471,12 +593,18 @@ mod tests {
         let (mut tested, mut blocked) = (0, 0);
         for d in dirs {
             let bins = caster.parallel_bins(d).expect("binned");
-            for t in atlas.texels.iter().flatten() {
+            for (t, sense) in atlas
+                .texels
+                .iter()
+                .flatten()
+                .flat_map(|t| [(t, Sense::Along), (t, Sense::Against)])
+            {
+                let d = bins.direction(sense);
                 if t.normal.dot(d) <= 0.0 {
                     continue;
                 }
                 let want = caster.visible_towards(t.position, t.normal, d);
-                let got = bins.visible_towards(&caster, t.position, t.normal);
+                let got = bins.visible_towards(&caster, t.position, t.normal, sense);
                 assert_eq!(got, want, "{d} at {}", t.position);
                 tested += 1;
                 blocked += usize::from(!want);
@@ -501,9 +629,12 @@ mod tests {
         let bins = c
             .parallel_bins(DVec3::Y)
             .expect("two triangles fill few cells");
-        assert!(!bins.visible_towards(&c, DVec3::new(0.1, -0.5, 0.2), DVec3::Y));
-        assert!(bins.visible_towards(&c, DVec3::new(0.1, 0.5, 0.2), DVec3::Y));
-        assert!(bins.visible_towards(&c, DVec3::new(3.0, -0.5, 0.2), DVec3::Y));
+        let along = |p, sense| bins.visible_towards(&c, p, DVec3::Y, sense);
+        assert!(!along(DVec3::new(0.1, -0.5, 0.2), Sense::Along));
+        assert!(along(DVec3::new(0.1, 0.5, 0.2), Sense::Along));
+        assert!(along(DVec3::new(3.0, -0.5, 0.2), Sense::Along));
+        assert!(!along(DVec3::new(0.1, 0.5, 0.2), Sense::Against));
+        assert!(along(DVec3::new(0.1, -0.5, 0.2), Sense::Against));
         assert!(
             RayCaster::new(&Mesh::default())
                 .parallel_bins(DVec3::Y)
