@@ -477,7 +477,8 @@ pub fn reconstruct_on(
         gpu,
     );
     let (mut frames, mut adaptive) = (start.frames, start.controller);
-    let mut setup = Setup::new(options.setup, mesh, settings.atlas_size);
+    let mut setup = Setup::new(options.setup, mesh, settings.atlas_size)
+        .with_interim_share(settings.interim_share);
     let (mut backend, chosen, adapter) = make_staged_backend(
         start.requested,
         mesh,
@@ -503,6 +504,8 @@ pub fn reconstruct_on(
             tally.interrupted = done < expected;
             break;
         }
+        // While tracing in the background, frames leave it its share.
+        setup.pace();
         let t0 = Instant::now();
         let Some((index, loaded)) = frames.next() else {
             break;
@@ -556,6 +559,7 @@ pub fn reconstruct_on(
         let t_process = Instant::now();
         let stats = backend.process(&frame);
         let t2 = Instant::now();
+        setup.fused_for((t2 - t_process).as_secs_f64());
         let (ingest_ms, reconstruct_ms) = (millis(t1 - t0), millis(t2 - t1));
         if let Some(a) = adaptive.as_mut()
             && let Some(d) = a.timed(

@@ -614,7 +614,9 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         ..settings(cfg)
     };
     let mut cpu = CpuReconstruction::new(inp.mesh.clone(), interim);
-    let mut setup = Setup::new(SetupMode::Background, &inp.mesh, cfg.atlas_size);
+    let interim_share = crate::recon::prepare::INTERIM_SHARE;
+    let mut setup = Setup::new(SetupMode::Background, &inp.mesh, cfg.atlas_size)
+        .with_interim_share(interim_share);
     let target = Rung {
         model: LightingModel::Environment,
         bounces: 2,
@@ -622,11 +624,17 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
     setup.set_lighting(&mut cpu, target, 0)?;
     let mut first = None;
     let mut fused = 0usize;
-    while setup.pending().is_some() {
+    loop {
+        setup.pace();
+        setup.poll(&mut cpu, fused);
+        if setup.pending().is_none() {
+            break;
+        }
+        let t = Instant::now();
         cpu.process(&frame(inp, fused));
+        setup.fused_for(t.elapsed().as_secs_f64());
         fused += 1;
         first.get_or_insert_with(|| t0.elapsed().as_secs_f64() * 1e3);
-        setup.poll(&mut cpu, fused);
     }
     let handed = t0.elapsed().as_secs_f64();
     // Then the accurate rung's frames, with the MAE against the frames'
@@ -651,6 +659,7 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         .map_or(f64::NAN, |s| s.0);
     let record = setup.records.first();
     let trace = record.and_then(|r| r.trace_secs).unwrap_or(f64::NAN);
+    let paused = record.map_or(f64::NAN, |r| r.paused_secs);
     let staged = record
         .and_then(|r| r.staged.as_ref())
         .map_or(String::new(), |s| {
@@ -661,8 +670,9 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         });
     let _ = writeln!(
         out,
-        "  cpu background   first fused {:9.1} ms (sun-sh9); {staged}{target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing); its first frame {after:.1} ms; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
+        "  cpu background   first fused {:9.1} ms (sun-sh9); {staged}{target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing; frames paced to {:.0} % of the time, {paused:.1} s waited); its first frame {after:.1} ms; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
         first.unwrap_or(f64::NAN),
+        interim_share * 100.0,
     );
     Ok(())
 }

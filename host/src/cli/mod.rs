@@ -537,6 +537,12 @@ pub struct LightingArgs {
     /// Direction grid width of the environment model and the bounces.
     #[arg(long, default_value_t = 64)]
     pub env_grid: u32,
+    /// Background setup: frames may take at most this share of the time
+    /// while the accurate model's visibility is traced (the rest is the
+    /// tracing's; frames wait, none is dropped here); 1 fuses every frame
+    /// at once.
+    #[arg(long, default_value_t = crate::recon::prepare::INTERIM_SHARE)]
+    pub interim_share: f64,
     /// Arithmetic and storage precision [default: f64 on the CPU, f32 on the GPU].
     #[arg(long, value_enum)]
     pub precision: Option<crate::recon::Precision>,
@@ -554,6 +560,10 @@ impl LightingArgs {
             "--floor-share must be a number within 0..=10"
         );
         anyhow::ensure!(
+            self.interim_share > 0.0 && self.interim_share <= 1.0,
+            "--interim-share must be a share within (0, 1]"
+        );
+        anyhow::ensure!(
             (4..=512).contains(&self.env_grid) && self.env_grid.is_multiple_of(2),
             "--env-grid must be an even number within 4..=512"
         );
@@ -565,6 +575,7 @@ impl LightingArgs {
         settings.bounces = self.bounces.unwrap_or(0);
         settings.tolerance = self.lighting.is_none().then_some(self.tolerance);
         settings.floor_share = self.floor_share;
+        settings.interim_share = self.interim_share;
         settings.budget_millis = match (self.budget_ms, self.fps) {
             (Some(ms), _) => {
                 anyhow::ensure!(
@@ -1147,6 +1158,23 @@ mod tests {
             let flag = format!("--floor-share={bad}");
             let e = lighting(&[&flag]).unwrap_err().to_string();
             assert!(e.contains("--floor-share"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_interim_share_reaches_the_settings_and_out_of_range_is_refused() {
+        assert_eq!(
+            lighting(&[]).unwrap().interim_share,
+            crate::recon::prepare::INTERIM_SHARE
+        );
+        assert_eq!(
+            lighting(&["--interim-share", "1"]).unwrap().interim_share,
+            1.0
+        );
+        for bad in ["0", "-0.5", "NaN", "1.5"] {
+            let flag = format!("--interim-share={bad}");
+            let e = lighting(&[&flag]).unwrap_err().to_string();
+            assert!(e.contains("--interim-share"), "{bad}: {e}");
         }
     }
 

@@ -88,6 +88,11 @@ pub struct Settings {
     /// floor (`adaptive::hold_within_floor`; 0 never holds).
     #[serde(default = "default_floor_share")]
     pub floor_share: f64,
+    /// Background setup: the share of the time frames may take while the
+    /// accurate rungs' visibility is traced (`prepare::Setup::pace`; 1:
+    /// every frame at once).
+    #[serde(default = "default_interim_share")]
+    pub interim_share: f64,
     /// Adaptive lighting: a rung measured over this many milliseconds of
     /// reconstruction per frame is not chosen (None: no budget).
     #[serde(default)]
@@ -176,6 +181,10 @@ fn default_env_grid() -> u32 {
 
 fn default_floor_share() -> f64 {
     adaptive::FLOOR_SHARE
+}
+
+fn default_interim_share() -> f64 {
+    prepare::INTERIM_SHARE
 }
 
 /// The rungs of the lighting ladder, cheapest first.
@@ -301,6 +310,7 @@ impl Default for Settings {
             precision: None,
             tolerance: None,
             floor_share: default_floor_share(),
+            interim_share: default_interim_share(),
             budget_millis: None,
             light_extraction: None,
             observation_gain: None,

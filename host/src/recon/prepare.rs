@@ -128,6 +128,8 @@ pub struct Background {
     pub staged_secs: Option<f64>,
     /// Once it has arrived (or failed): the seconds it took.
     pub finished_secs: Option<f64>,
+    /// An arrival [`Background::wait_for`] took in, for the next poll.
+    held: Option<Arrival>,
 }
 
 impl Background {
@@ -166,12 +168,16 @@ impl Background {
             started: Instant::now(),
             staged_secs: None,
             finished_secs: None,
+            held: None,
         })
     }
 
     /// The next arrival, one at a time and in order, if there is one;
     /// never blocks.
     pub fn try_next(&mut self) -> Option<Arrival> {
+        if let Some(a) = self.held.take() {
+            return Some(a);
+        }
         match self.receiver.try_recv() {
             Ok(a) => Some(self.arrived(a)),
             Err(TryRecvError::Empty) => None,
@@ -181,8 +187,31 @@ impl Background {
 
     /// Waits for the next arrival.
     pub fn wait_next(&mut self) -> Arrival {
+        if let Some(a) = self.held.take() {
+            return a;
+        }
         let a = self.receiver.recv().unwrap_or(Arrival::Complete(None));
         self.arrived(a)
+    }
+
+    /// Waits up to `timeout` for the next arrival, keeping it for the
+    /// next [`Background::try_next`]; returns at once if one is there.
+    pub fn wait_for(&mut self, timeout: std::time::Duration) {
+        if self.held.is_some() {
+            return;
+        }
+        match self.receiver.recv_timeout(timeout) {
+            Ok(a) => self.held = Some(self.arrived(a)),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                self.held = Some(self.arrived(Arrival::Complete(None)));
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+        }
+    }
+
+    /// Seconds since the tracing started.
+    pub fn elapsed_secs(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
     }
 
     /// Waits for the whole traced visibility, past a staged transfer
@@ -274,6 +303,10 @@ pub struct SetupRecord {
     pub staged: Option<StagedRecord>,
     /// Seconds the tracing took, where it finished.
     pub trace_secs: Option<f64>,
+    /// Seconds the frames waited meanwhile so that the interim rung took
+    /// at most its share of the time (`--interim-share`).
+    #[serde(default)]
+    pub paused_secs: f64,
     /// Why the target rung did not take over, where it did not (after a
     /// staged hand-over, the staged rung runs on).
     pub error: Option<String>,
@@ -296,7 +329,18 @@ pub struct Setup {
     atlas_size: u32,
     job: Option<(Background, Rung)>,
     pub records: Vec<SetupRecord>,
+    /// The share of the time the interim rung's frames may take while a
+    /// background trace runs (1: no pacing).
+    interim_share: f64,
+    /// Seconds the interim rung's frames took since the trace started.
+    interim_secs: f64,
 }
+
+/// The default of `--interim-share`: on two cores a frame under the
+/// interim rung takes both for ~60 ms, so unpaced frames halved the
+/// tracing's speed (measured on the object: the environment rung took
+/// over after 14.2 s of tracing against 8.3 s alone).
+pub const INTERIM_SHARE: f64 = 0.25;
 
 impl Setup {
     pub fn new(mode: SetupMode, mesh: &Mesh, atlas_size: u32) -> Self {
@@ -306,6 +350,45 @@ impl Setup {
             atlas_size,
             job: None,
             records: Vec::new(),
+            interim_share: INTERIM_SHARE,
+            interim_secs: 0.0,
+        }
+    }
+
+    /// `share` of the time (0 < share ≤ 1) for the interim rung's frames
+    /// while a background trace runs; the rest is the tracing's.
+    pub fn with_interim_share(mut self, share: f64) -> Self {
+        self.interim_share = share.clamp(f64::MIN_POSITIVE, 1.0);
+        self
+    }
+
+    /// Before a frame, while a background trace runs: waits until the
+    /// interim rung's frames have taken at most their share of the time
+    /// since the trace started, or the trace arrives (frames are not
+    /// dropped here: a recording waits, and a live link's bounded queue
+    /// does what it does for any slow host). `by-frame:N` never waits:
+    /// its hand-over is fixed by the frame count.
+    pub fn pace(&mut self) {
+        if self.mode != SetupMode::Background || self.interim_share >= 1.0 {
+            return;
+        }
+        let Some((job, _)) = self.job.as_mut() else {
+            return;
+        };
+        let due = self.interim_secs / self.interim_share - job.elapsed_secs();
+        if due > 0.0 {
+            let t = std::time::Instant::now();
+            job.wait_for(std::time::Duration::from_secs_f64(due));
+            if let Some(r) = self.records.last_mut() {
+                r.paused_secs += t.elapsed().as_secs_f64();
+            }
+        }
+    }
+
+    /// After a frame: the seconds it took, counted while a trace runs.
+    pub fn fused_for(&mut self, secs: f64) {
+        if self.job.is_some() {
+            self.interim_secs += secs;
         }
     }
 
@@ -357,8 +440,10 @@ impl Setup {
             adopted_after_frames: None,
             staged: None,
             trace_secs: None,
+            paused_secs: 0.0,
             error: None,
         });
+        self.interim_secs = 0.0;
         self.job = Some((job, target));
         Ok(())
     }
@@ -540,6 +625,57 @@ mod tests {
         assert_eq!((staged.rung, staged.after_frames), (environment, 0));
         assert_eq!(r.adopted_after_frames, Some(1));
         assert!(staged.trace_secs <= r.trace_secs.unwrap());
+    }
+
+    /// While a background trace runs, `pace` holds the next frame until
+    /// the frames fused meanwhile are within their share of the time, or
+    /// until the trace arrives, which the next poll then adopts;
+    /// `by-frame:N` and a share of 1 never hold a frame.
+    #[test]
+    fn frames_leave_a_background_trace_its_share_of_the_time() {
+        use crate::recon::cpu::CpuReconstruction;
+        use crate::recon::{LightingModel, Settings};
+        let mesh = crate::scene::shapes::shader_ball(400);
+        let settings = Settings {
+            lighting: Some(LightingModel::SunSh9),
+            atlas_size: 32,
+            env_grid: 16,
+            ..Settings::default()
+        };
+        let target = Rung {
+            model: LightingModel::Environment,
+            bounces: 0,
+        };
+        let start = |mode, share| {
+            let mut cpu = CpuReconstruction::new(mesh.clone(), settings.clone());
+            let mut setup = Setup::new(mode, &mesh, 32).with_interim_share(share);
+            setup.set_lighting(&mut cpu, target, 0).unwrap();
+            (cpu, setup)
+        };
+        // A frame's worth of debt: the wait lasts until the debt is paid
+        // or the trace is there.
+        let (mut cpu, mut setup) = start(SetupMode::Background, 0.5);
+        setup.fused_for(0.05);
+        setup.pace();
+        let (job, _) = setup.job.as_ref().expect("still pending");
+        assert!(job.held.is_some() || job.elapsed_secs() >= 0.1);
+        // A debt no trace outlasts: the wait ends when the trace arrives,
+        // and the next poll adopts it.
+        setup.fused_for(1e6);
+        setup.pace();
+        assert!(setup.job.as_ref().unwrap().0.held.is_some());
+        assert_eq!(setup.poll(&mut cpu, 1), Some(target));
+        let r = &setup.records[0];
+        assert!(r.paused_secs > 0.0 && r.paused_secs <= r.trace_secs.unwrap() + 1.0);
+        // Nothing to pace after the hand-over.
+        setup.fused_for(1e6);
+        setup.pace();
+        for (mode, share) in [(SetupMode::Background, 1.0), (SetupMode::ByFrame(3), 0.25)] {
+            let (_, mut setup) = start(mode, share);
+            setup.fused_for(1e6);
+            setup.pace();
+            assert_eq!(setup.records[0].paused_secs, 0.0, "{mode}");
+        }
     }
 
     #[test]
