@@ -49,6 +49,11 @@ pub struct ParallelBins {
     starts: Vec<u32>,
     /// Each cell's facets, eight to a block; `starts` counts blocks.
     blocks: Vec<Block>,
+    /// Per block, the farthest its facets reach along the direction and
+    /// against it: a ray skips a block wholly behind its start without
+    /// reading it (a block's facets are neighbours in the mesh, often
+    /// all behind).
+    reach: Vec<[f32; 2]>,
     /// The build's own buffers, kept for the next direction's.
     scratch: Scratch,
 }
@@ -150,6 +155,17 @@ impl Block {
     }
 }
 
+/// Whether a block of reach `r` (see [`ParallelBins`]) can hold a facet
+/// ahead of a ray's start at depth `z`: [`Block::meet`]'s own test, on
+/// the block's farthest facet, so a block it fails meets nothing.
+#[inline(always)]
+fn ahead(r: &[f32; 2], z: f32, sense: Sense, pad: f32) -> bool {
+    match sense {
+        Sense::Along => r[0] >= z - pad,
+        Sense::Against => r[1] <= z + pad,
+    }
+}
+
 /// Which way a ray goes through [`ParallelBins`]: along their direction
 /// or against it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -235,8 +251,8 @@ impl RayCaster {
         if self.empty {
             return None;
         }
-        let (mut starts, mut blocks, mut scratch) = spent
-            .map(|b| (b.starts, b.blocks, b.scratch))
+        let (mut starts, mut blocks, mut reach, mut scratch) = spent
+            .map(|b| (b.starts, b.blocks, b.reach, b.scratch))
             .unwrap_or_default();
         let direction = direction + DVec3::ZERO;
         let u = direction.any_orthonormal_vector();
@@ -338,14 +354,20 @@ impl RayCaster {
         }
         blocks.clear();
         blocks.reserve(starts[cells] as usize);
+        reach.clear();
+        reach.reserve(starts[cells] as usize);
         for k in 0..cells {
             let cell = &listed[entry_starts[k] as usize..entry_starts[k + 1] as usize];
             for group in cell.chunks(LANES) {
                 blocks.push(Block::EMPTY);
                 let block = blocks.last_mut().expect("just pushed");
+                let mut r = [f32::NEG_INFINITY, f32::INFINITY];
                 for (lane, &i) in group.iter().enumerate() {
-                    block.set(lane, &facets[i as usize], i);
+                    let f = &facets[i as usize];
+                    block.set(lane, f, i);
+                    r = [r[0].max(f.far), r[1].min(f.near)];
                 }
+                reach.push(r);
             }
         }
         Some(ParallelBins {
@@ -360,6 +382,7 @@ impl RayCaster {
             centre: self.centre,
             starts,
             blocks,
+            reach,
             scratch,
         })
     }
@@ -392,9 +415,13 @@ impl ParallelBins {
         };
         let (pad, t_min) = (self.pad as f32, caster.epsilon as f32);
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
-        !self.blocks[cell]
+        !self.blocks[cell.clone()]
             .iter()
-            .any(|b| b.meet(at, sense, pad, t_min).cmp_lt(f32::INFINITY).any())
+            .zip(&self.reach[cell])
+            .any(|(b, r)| {
+                ahead(r, at[2], sense, pad)
+                    && b.meet(at, sense, pad, t_min).cmp_lt(f32::INFINITY).any()
+            })
     }
 
     /// The bins' direction, or its opposite.
@@ -474,7 +501,10 @@ impl ParallelBins {
         // Each lane's nearest, then the nearest lane (a tie: the lower
         // triangle).
         let (mut t, mut triangle) = (f32x8::splat(f32::INFINITY), f32x8::ZERO);
-        for b in &self.blocks[cell] {
+        for (b, r) in self.blocks[cell.clone()].iter().zip(&self.reach[cell]) {
+            if !ahead(r, at[2], sense, pad) {
+                continue;
+            }
             let met = b.meet(at, sense, pad, t_min);
             let nearer = met.cmp_lt(t);
             t = nearer.blend(met, t);
