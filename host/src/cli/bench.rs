@@ -642,16 +642,21 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
     let mut series = vec![(handed, mae_against_half(&cpu))];
     let mut spent = handed;
     let mut after = f64::NAN;
+    // The frames after the first (which carries the switch's re-lighting).
+    let mut steady = Vec::new();
     for k in 0..cfg.frames.max(2) {
         let t = Instant::now();
         cpu.process(&frame(inp, fused + k));
         let ms = t.elapsed().as_secs_f64() * 1e3;
         if k == 0 {
             after = ms;
+        } else {
+            steady.push(ms);
         }
         spent += ms / 1e3;
         series.push((spent, mae_against_half(&cpu)));
     }
+    let steady_ms = steady.iter().sum::<f64>() / steady.len() as f64;
     let last = series.last().map_or(f64::NAN, |s| s.1);
     let settled = series
         .iter()
@@ -670,9 +675,10 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         });
     let _ = writeln!(
         out,
-        "  cpu background   first fused {:9.1} ms (sun-sh9); {staged}{target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing; frames paced to {:.0} % of the time, {paused:.1} s waited); its first frame {after:.1} ms; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
+        "  cpu background   first fused {:9.1} ms (sun-sh9); {staged}{target} took over after {fused} frames, {handed:.1} s ({trace:.1} s of tracing; frames paced to {:.0} % of the time, {paused:.1} s waited); its first frame {after:.1} ms, then {steady_ms:.1} ms = {:.2} fps; MAE within 0.005 of its final {last:.4} after {settled:.1} s",
         first.unwrap_or(f64::NAN),
         interim_share * 100.0,
+        1e3 / steady_ms,
     );
     Ok(())
 }
@@ -856,7 +862,8 @@ mod tests {
         assert!(
             background.contains("environment took over after")
                 && background.contains("then environment + 2 bounces took over after")
-                && background.contains("MAE within 0.005 of its final"),
+                && background.contains("MAE within 0.005 of its final")
+                && background.contains(" fps; MAE"),
             "{background}"
         );
         let placed_default = if GpuContext::new().unwrap().is_cpu_rasterizer() {

@@ -40,6 +40,9 @@ pub struct CpuReconstruction {
     pub timings: CpuStageTimings,
     /// What the replica of the last frame needs.
     last: Option<LastFrame>,
+    /// With bounces, the last frame's bounced light per atlas texel: it
+    /// seeds the albedo of texels seen for the first time.
+    last_indirect: Option<Vec<[f64; 3]>>,
     model: LightingModel,
     bounces: u32,
     precision: Precision,
@@ -141,6 +144,7 @@ impl CpuReconstruction {
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
+            last_indirect: None,
             model,
             bounces,
             precision,
@@ -420,7 +424,13 @@ impl Reconstruction for CpuReconstruction {
                 Some(obs)
             })
             .collect();
-        let irradiance = self.irradiance_atlas(&light, &observations, max_irradiance);
+        let (irradiance, indirect) = self.irradiance_atlas(
+            &light,
+            &observations,
+            max_irradiance,
+            self.last_indirect.as_deref(),
+        );
+        self.last_indirect = indirect;
         let s = &self.settings;
         let stats = self
             .accumulators
@@ -614,15 +624,19 @@ impl CpuReconstruction {
     /// for direct light only; with bounces, the direct light everywhere
     /// (every texel reflects onto others) plus the light reflected from the
     /// current albedo estimate, iterated `bounces` times.
+    ///
+    /// Returns the bounced part too (with bounces), which the next frame
+    /// takes as `previous_indirect`.
     fn irradiance_atlas(
         &self,
         light: &FrameLight,
         observations: &[Option<texturing::Observation>],
         max_irradiance: [f64; 3],
-    ) -> Vec<[f64; 3]> {
+        previous_indirect: Option<&[[f64; 3]]>,
+    ) -> (Vec<[f64; 3]>, Option<Vec<[f64; 3]>>) {
         let texels = &self.geometry.texels;
         let Some(ir) = self.interreflection.as_ref().filter(|_| self.bounces > 0) else {
-            return texels
+            let direct = texels
                 .par_iter()
                 .zip(observations.par_iter())
                 .enumerate()
@@ -631,6 +645,7 @@ impl CpuReconstruction {
                     _ => [0.0; 3],
                 })
                 .collect();
+            return (direct, None);
         };
         let direct: Vec<[f64; 3]> = texels
             .par_iter()
@@ -638,23 +653,32 @@ impl CpuReconstruction {
             .map(|(i, t)| t.as_ref().map_or([0.0; 3], |t| self.direct(light, i, t)))
             .collect();
         // The albedo that reflects: the fused estimate where there is one;
-        // else this frame's own estimate; else the mean of what is known
-        // (0.5 before anything is). A second pass refines this frame's own
-        // estimates with the first pass's indirect light.
+        // else this frame's own estimate, under the direct light and the
+        // last frame's bounced light; else the mean of what is known (0.5
+        // before anything is). Without a last frame's bounced light, a
+        // second pass refines this frame's own estimates with the first
+        // pass's: the light moves little from one frame to the next, and a
+        // pass over every link is most of the rung's frame (measured on
+        // the object: 229 ms a frame with two passes).
         let prior = self.prior_albedo();
         let mut rho: Vec<[f64; 3]> = self
             .accumulators
             .iter()
             .zip(observations)
             .zip(&direct)
-            .map(|((a, o), e)| {
+            .enumerate()
+            .map(|(i, ((a, o), e))| {
                 if a.count > 0 {
                     return a.mean;
                 }
+                let seed = match previous_indirect {
+                    Some(p) => [0, 1, 2].map(|c| e[c] + p[i][c]),
+                    None => *e,
+                };
                 match o.as_ref().map(|o| {
                     self.settings
                         .reflectance
-                        .ratio(o.radiance, *e, max_irradiance)
+                        .ratio(o.radiance, seed, max_irradiance)
                 }) {
                     Some(Ratio::Estimate { rho, .. }) => rho,
                     _ => prior,
@@ -666,7 +690,11 @@ impl CpuReconstruction {
             .iter()
             .zip(observations)
             .any(|(a, o)| a.count == 0 && o.is_some());
-        let passes = if young { 2 } else { 1 };
+        let passes = if young && previous_indirect.is_none() {
+            2
+        } else {
+            1
+        };
         let mut total = direct.clone();
         for pass in 0..passes {
             total = ir.bounced(&direct, &rho, self.bounces);
@@ -688,7 +716,12 @@ impl CpuReconstruction {
                 }
             }
         }
-        total
+        let indirect = total
+            .iter()
+            .zip(&direct)
+            .map(|(t, d)| [0, 1, 2].map(|c| t[c] - d[c]))
+            .collect();
+        (total, Some(indirect))
     }
 
     /// Re-lights another backend's fused estimate (`accumulators`, in
