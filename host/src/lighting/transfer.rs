@@ -861,6 +861,10 @@ impl Interreflection {
     /// the texels each one sees.
     pub fn irradiance(&self, radiosity: &[[f64; 3]]) -> Vec<[f64; 3]> {
         let mut out = vec![[0.0; 3]; radiosity.len()];
+        // Looked up at random, once a link: in f32 the radiosity takes half
+        // the cache (the sums stay f64; a texel's bounced light is a small
+        // part of its E, and f32 holds it to 10⁻⁷).
+        let radiosity: Vec<[f32; 3]> = radiosity.iter().map(|b| b.map(|v| v as f32)).collect();
         let per: Vec<[f64; 3]> = (0..self.texels.len())
             .into_par_iter()
             .map(|k| {
@@ -868,7 +872,7 @@ impl Interreflection {
                 for &(seen, weight) in
                     &self.entries[self.offsets[k] as usize..self.offsets[k + 1] as usize]
                 {
-                    let b = radiosity[seen as usize];
+                    let b = radiosity[seen as usize].map(f64::from);
                     for c in 0..3 {
                         e[c] += b[c] * weight as f64;
                     }
