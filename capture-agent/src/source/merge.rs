@@ -21,10 +21,17 @@
 
 use super::{CameraInfo, CameraSource, SourceError, SourceItem};
 use rhocap_shared::wire::CameraRole;
-use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::mpsc::{Receiver, Sender, channel, sync_channel};
+use std::time::{Duration, Instant};
 
 /// Sources whose first items are further apart than this are warned about.
 const CLOCK_OFFSET_WARNING_MICROS: u64 = 60_000_000;
+
+/// How long a dropped merge waits for its sources to close: a device
+/// gives up its control channel when its source is dropped, so the next
+/// program to open it gets frames (a source blocked past this is left to
+/// the process's exit, as before).
+const CLOSE_WAIT: Duration = Duration::from_secs(5);
 
 /// What a source's reader thread hands over.
 type Next = Result<Option<SourceItem>, SourceError>;
@@ -50,6 +57,53 @@ pub struct MergedSource {
     /// end (with the error, if that is how it ended).
     ending: Option<(Option<u64>, Option<SourceError>)>,
     clock_checked: bool,
+    /// The reader threads, and word from each once its source is closed.
+    readers: Vec<std::thread::JoinHandle<()>>,
+    closed: Receiver<()>,
+}
+
+/// A reader thread's work: `source`'s items of its `roles` (and poses,
+/// where `poses`) to `tx` until it ends or the merge is dropped; then the
+/// source is dropped, which closes its device.
+fn read(
+    mut source: Box<dyn CameraSource>,
+    roles: &[CameraRole],
+    poses: bool,
+    tx: &std::sync::mpsc::SyncSender<Next>,
+) {
+    loop {
+        let next = source.next_item();
+        let keep = match &next {
+            Ok(Some(SourceItem::Frame(f))) => roles.contains(&f.role),
+            Ok(Some(SourceItem::Pose(_))) => poses,
+            Ok(None) | Err(_) => true,
+        };
+        let last = !matches!(next, Ok(Some(_)));
+        // The merged source was dropped: stop reading.
+        if (keep && tx.send(next).is_err()) || last {
+            return;
+        }
+    }
+}
+
+impl Drop for MergedSource {
+    fn drop(&mut self) {
+        // The receivers first: a reader blocked handing an item over is
+        // let go, one reading lets go at its next item.
+        self.inputs.clear();
+        let deadline = Instant::now() + CLOSE_WAIT;
+        let mut open = self.readers.len();
+        while open > 0 {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if self.closed.recv_timeout(left).is_err() {
+                return;
+            }
+            open -= 1;
+        }
+        for reader in self.readers.drain(..) {
+            let _ = reader.join();
+        }
+    }
 }
 
 fn micros(item: &SourceItem) -> u64 {
@@ -112,33 +166,24 @@ impl MergedSource {
             owned.push((roles, poses));
         }
         let mut inputs = Vec::new();
-        for (mut source, (roles, poses)) in sources.into_iter().zip(owned) {
+        let mut readers = Vec::new();
+        let (closing, closed) = channel::<()>();
+        for (source, (roles, poses)) in sources.into_iter().zip(owned) {
             let (tx, rx) = sync_channel::<Next>(1);
             let source_name = source.name().to_owned();
-            std::thread::Builder::new()
+            let closing: Sender<()> = closing.clone();
+            let reader = std::thread::Builder::new()
                 .name("rhocap-merge".into())
                 .spawn(move || {
-                    loop {
-                        let next = source.next_item();
-                        let keep = match &next {
-                            Ok(Some(SourceItem::Frame(f))) => roles.contains(&f.role),
-                            Ok(Some(SourceItem::Pose(_))) => poses,
-                            Ok(None) | Err(_) => true,
-                        };
-                        let last = !matches!(next, Ok(Some(_)));
-                        // The merged source was dropped: stop reading.
-                        if keep && tx.send(next).is_err() {
-                            return;
-                        }
-                        if last {
-                            return;
-                        }
-                    }
+                    read(source, &roles, poses, &tx);
+                    // Closed (the device released): say so.
+                    let _ = closing.send(());
                 })
                 .map_err(|e| SourceError::Open {
                     name: source_name.clone(),
                     reason: format!("cannot start its reader thread: {e}"),
                 })?;
+            readers.push(reader);
             inputs.push(Input {
                 name: source_name,
                 rx,
@@ -154,6 +199,8 @@ impl MergedSource {
             inputs,
             ending: None,
             clock_checked: false,
+            readers,
+            closed,
         })
     }
 
@@ -439,6 +486,65 @@ mod tests {
         assert_eq!(items, [('p', 0, 0), ('l', 0, 0), ('o', 1, 0)]);
         let e = err.expect("the loss is passed on");
         assert!(e.to_string().contains("unplugged"), "{e}");
+    }
+
+    /// A device that films on until it is dropped, which it records.
+    struct Filming {
+        cameras: Vec<CameraInfo>,
+        frames: u32,
+        closed: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    }
+
+    impl CameraSource for Filming {
+        fn name(&self) -> &str {
+            "filming"
+        }
+        fn cameras(&self) -> &[CameraInfo] {
+            &self.cameras
+        }
+        fn next_item(&mut self) -> Next {
+            self.frames += 1;
+            frame(self.cameras[0].role, self.frames, u64::from(self.frames))
+        }
+    }
+
+    impl Drop for Filming {
+        fn drop(&mut self) {
+            self.closed.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+    }
+
+    /// Dropping the merge closes every source before it returns (a
+    /// device's control channel is released then, so a program run right
+    /// after can open it), including one its reader is blocked handing
+    /// an item over from.
+    #[test]
+    fn dropping_the_merge_closes_its_sources() {
+        let flags: Vec<_> = (0..2)
+            .map(|_| std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)))
+            .collect();
+        let sources: Vec<Box<dyn CameraSource>> = [CameraRole::Light, CameraRole::Observation]
+            .into_iter()
+            .zip(&flags)
+            .map(|(role, closed)| {
+                Box::new(Filming {
+                    cameras: vec![camera(role)],
+                    frames: 0,
+                    closed: closed.clone(),
+                }) as Box<dyn CameraSource>
+            })
+            .collect();
+        let mut merged = MergedSource::new(sources).unwrap();
+        for _ in 0..5 {
+            assert!(merged.next_item().unwrap().is_some());
+        }
+        drop(merged);
+        for (i, f) in flags.iter().enumerate() {
+            assert!(
+                f.load(std::sync::atomic::Ordering::SeqCst),
+                "source {i} still open"
+            );
+        }
     }
 
     #[test]
