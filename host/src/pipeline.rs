@@ -487,6 +487,10 @@ pub fn reconstruct_on(
         (&mut setup, start.interim),
         gpu,
     )?;
+    // Frames on a hardware GPU leave the CPU's cores to the tracing.
+    if !backend.computes_on_the_cpu() {
+        setup.set_interim_share(1.0);
+    }
     let frames_in_capture = expected + rejected.len();
     let mut tally = Tally {
         millis: StageMillis {
@@ -559,7 +563,8 @@ pub fn reconstruct_on(
         let t_process = Instant::now();
         let stats = backend.process(&frame);
         let t2 = Instant::now();
-        setup.fused_for((t2 - t_process).as_secs_f64());
+        // The frame's work past loading it: masking, a switch, fusion.
+        setup.fused_for((t2 - t1).as_secs_f64());
         let (ingest_ms, reconstruct_ms) = (millis(t1 - t0), millis(t2 - t1));
         if let Some(a) = adaptive.as_mut()
             && let Some(d) = a.timed(

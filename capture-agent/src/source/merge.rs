@@ -21,6 +21,8 @@
 
 use super::{CameraInfo, CameraSource, SourceError, SourceItem};
 use rhocap_shared::wire::CameraRole;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel, sync_channel};
 use std::time::{Duration, Instant};
 
@@ -60,6 +62,9 @@ pub struct MergedSource {
     /// The reader threads, and word from each once its source is closed.
     readers: Vec<std::thread::JoinHandle<()>>,
     closed: Receiver<()>,
+    /// Set when the merge is dropped: a reader whose items are filtered
+    /// out would never learn it from a failed send.
+    dropped: Arc<AtomicBool>,
 }
 
 /// A reader thread's work: `source`'s items of its `roles` (and poses,
@@ -70,9 +75,13 @@ fn read(
     roles: &[CameraRole],
     poses: bool,
     tx: &std::sync::mpsc::SyncSender<Next>,
+    dropped: &AtomicBool,
 ) {
     loop {
         let next = source.next_item();
+        if dropped.load(Ordering::SeqCst) {
+            return;
+        }
         let keep = match &next {
             Ok(Some(SourceItem::Frame(f))) => roles.contains(&f.role),
             Ok(Some(SourceItem::Pose(_))) => poses,
@@ -90,6 +99,7 @@ impl Drop for MergedSource {
     fn drop(&mut self) {
         // The receivers first: a reader blocked handing an item over is
         // let go, one reading lets go at its next item.
+        self.dropped.store(true, Ordering::SeqCst);
         self.inputs.clear();
         let deadline = Instant::now() + CLOSE_WAIT;
         let mut open = self.readers.len();
@@ -168,14 +178,16 @@ impl MergedSource {
         let mut inputs = Vec::new();
         let mut readers = Vec::new();
         let (closing, closed) = channel::<()>();
+        let dropped = Arc::new(AtomicBool::new(false));
         for (source, (roles, poses)) in sources.into_iter().zip(owned) {
             let (tx, rx) = sync_channel::<Next>(1);
             let source_name = source.name().to_owned();
             let closing: Sender<()> = closing.clone();
+            let stop = dropped.clone();
             let reader = std::thread::Builder::new()
                 .name("rhocap-merge".into())
                 .spawn(move || {
-                    read(source, &roles, poses, &tx);
+                    read(source, &roles, poses, &tx, &stop);
                     // Closed (the device released): say so.
                     let _ = closing.send(());
                 })
@@ -201,6 +213,7 @@ impl MergedSource {
             clock_checked: false,
             readers,
             closed,
+            dropped,
         })
     }
 
@@ -516,35 +529,41 @@ mod tests {
 
     /// Dropping the merge closes every source before it returns (a
     /// device's control channel is released then, so a program run right
-    /// after can open it), including one its reader is blocked handing
-    /// an item over from.
+    /// after can open it): one its reader is blocked handing an item over
+    /// from, and one whose items are all left out (its light camera's
+    /// role is the first source's), which never hands anything over.
     #[test]
     fn dropping_the_merge_closes_its_sources() {
-        let flags: Vec<_> = (0..2)
-            .map(|_| std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)))
-            .collect();
-        let sources: Vec<Box<dyn CameraSource>> = [CameraRole::Light, CameraRole::Observation]
-            .into_iter()
-            .zip(&flags)
-            .map(|(role, closed)| {
-                Box::new(Filming {
-                    cameras: vec![camera(role)],
-                    frames: 0,
-                    closed: closed.clone(),
-                }) as Box<dyn CameraSource>
-            })
-            .collect();
-        let mut merged = MergedSource::new(sources).unwrap();
-        for _ in 0..5 {
-            assert!(merged.next_item().unwrap().is_some());
-        }
-        drop(merged);
-        for (i, f) in flags.iter().enumerate() {
-            assert!(
-                f.load(std::sync::atomic::Ordering::SeqCst),
-                "source {i} still open"
-            );
-        }
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let check = |rigs: &[&[CameraRole]], read: usize| {
+            let flags: Vec<_> = rigs
+                .iter()
+                .map(|_| Arc::new(AtomicBool::new(false)))
+                .collect();
+            let sources: Vec<Box<dyn CameraSource>> = rigs
+                .iter()
+                .zip(&flags)
+                .map(|(roles, closed)| {
+                    Box::new(Filming {
+                        cameras: roles.iter().map(|&r| camera(r)).collect(),
+                        frames: 0,
+                        closed: closed.clone(),
+                    }) as Box<dyn CameraSource>
+                })
+                .collect();
+            let mut merged = MergedSource::new(sources).unwrap();
+            for _ in 0..read {
+                assert!(merged.next_item().unwrap().is_some());
+            }
+            drop(merged);
+            for (i, f) in flags.iter().enumerate() {
+                assert!(f.load(Ordering::SeqCst), "{rigs:?}: source {i} still open");
+            }
+        };
+        use CameraRole::{Light, Observation};
+        check(&[&[Light], &[Observation]], 5);
+        check(&[&[Light], &[Light, Observation]], 0);
     }
 
     #[test]

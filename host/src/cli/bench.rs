@@ -39,6 +39,8 @@ pub struct BenchConfig {
     pub triangles: usize,
     pub frames: usize,
     pub cpu_frames: usize,
+    /// The background row's `--interim-share`.
+    pub interim_share: f64,
 }
 
 impl BenchConfig {
@@ -56,6 +58,7 @@ impl BenchConfig {
             triangles: 100,
             frames: 20,
             cpu_frames: 5,
+            interim_share: crate::recon::prepare::INTERIM_SHARE,
         }
     }
 
@@ -72,6 +75,7 @@ impl BenchConfig {
             triangles: 100_000,
             frames: 5,
             cpu_frames: 1,
+            interim_share: crate::recon::prepare::INTERIM_SHARE,
         }
     }
 }
@@ -91,6 +95,7 @@ impl BenchConfig {
             triangles: 55_000,
             frames: 8,
             cpu_frames: 3,
+            interim_share: crate::recon::prepare::INTERIM_SHARE,
         }
     }
 }
@@ -614,7 +619,7 @@ fn bench_cpu_background(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> an
         ..settings(cfg)
     };
     let mut cpu = CpuReconstruction::new(inp.mesh.clone(), interim);
-    let interim_share = crate::recon::prepare::INTERIM_SHARE;
+    let interim_share = cfg.interim_share;
     let mut setup = Setup::new(SetupMode::Background, &inp.mesh, cfg.atlas_size)
         .with_interim_share(interim_share);
     let target = Rung {
@@ -815,6 +820,7 @@ mod tests {
             triangles: 100,
             frames: 3,
             cpu_frames: 1,
+            interim_share: crate::recon::prepare::INTERIM_SHARE,
         };
         let table = run(&[tiny], true, true, Some(Ladder::Whole)).unwrap();
         eprintln!("{table}");
@@ -894,6 +900,7 @@ mod tests {
             triangles: 100,
             frames: 2,
             cpu_frames: 2,
+            interim_share: crate::recon::prepare::INTERIM_SHARE,
         };
         let only = Ladder::Only(vec![LightingModel::Sh9, LightingModel::ShadowMaps]);
         let table = run(&[tiny], true, false, Some(only)).unwrap();

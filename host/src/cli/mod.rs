@@ -414,6 +414,10 @@ pub struct BenchArgs {
     /// grow with triangles, texels and direction grid (CPU, 8 sizes).
     #[arg(long)]
     pub setup_growth: bool,
+    /// The background row's pacing: frames take at most this share of the
+    /// time while the tracing runs (1: unpaced).
+    #[arg(long, default_value_t = crate::recon::prepare::INTERIM_SHARE)]
+    pub interim_share: f64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -764,9 +768,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                     bench::BenchConfig::object(),
                 ],
             };
+            anyhow::ensure!(
+                args.interim_share > 0.0 && args.interim_share <= 1.0,
+                "--interim-share must be a share within (0, 1]"
+            );
             for c in &mut configs {
                 c.frames = args.frames.unwrap_or(c.frames).max(1);
                 c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
+                c.interim_share = args.interim_share;
             }
             let ladder = (args.ladder || !args.rungs.is_empty()).then(|| {
                 if args.rungs.is_empty() {

@@ -97,8 +97,12 @@ type Link = Option<(u32, f32)>;
 
 /// The direction of a `width` × `height` grid opposite direction `k`: the
 /// lat-long grid is symmetric (row r ↔ height − 1 − r, column c ↔ c +
-/// width/2; `width` is even).
+/// width/2). An odd width has no opposite column: `k` itself, so nothing
+/// is paired.
 fn opposite(k: usize, width: usize, height: usize) -> usize {
+    if !width.is_multiple_of(2) {
+        return k;
+    }
     let (row, col) = (k / width, k % width);
     (height - 1 - row) * width + (col + width / 2) % width
 }
@@ -565,6 +569,7 @@ mod tests {
 
     #[test]
     fn opposite_directions_of_the_grid_are_opposite() {
+        assert_eq!(opposite(7, 5, 2), 7, "an odd width pairs nothing");
         for width in [4usize, 16, 20, 64, 128] {
             let height = width / 2;
             for k in 0..width * height {
@@ -707,8 +712,9 @@ impl Interreflection {
         };
         let per: Vec<Vec<(u32, f32)>> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins, a few
-            // directions at a time (each texel's links in the order of the
-            // direction pairs; the chunk bounds the memory).
+            // pairs of opposite directions at a time (each texel's links in
+            // the order of the pairs; the chunk bounds the memory: two
+            // directions' links a pair, for the texels left to trace).
             let mut per = vec![Vec::new(); geo.len()];
             let order = crate::scene::raycast::spatial_order(
                 &geo.iter().map(|t| t.position).collect::<Vec<_>>(),

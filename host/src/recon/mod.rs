@@ -407,6 +407,11 @@ pub trait Reconstruction {
     fn totals(&self) -> Option<FrameStats> {
         None
     }
+    /// Whether its frames are computed on the CPU's cores (the CPU
+    /// backend, a software rasterizer), which a background trace shares.
+    fn computes_on_the_cpu(&self) -> bool {
+        true
+    }
     /// The virtual replica of the last frame processed: the mesh with the
     /// estimated albedo under that frame's lights, with shadows, over the
     /// observation (HDR, the observation's scale).

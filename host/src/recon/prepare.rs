@@ -337,9 +337,10 @@ pub struct Setup {
 }
 
 /// The default of `--interim-share`: on two cores a frame under the
-/// interim rung takes both for ~60 ms, so unpaced frames halved the
-/// tracing's speed (measured on the object: the environment rung took
-/// over after 14.2 s of tracing against 8.3 s alone).
+/// interim rung takes both for ~60 ms, and unpaced frames came back to
+/// back, which left the tracing about half the machine (measured on the
+/// object: the environment rung took over after 14.2 s of tracing
+/// against 8.3 s alone).
 pub const INTERIM_SHARE: f64 = 0.25;
 
 impl Setup {
@@ -358,8 +359,13 @@ impl Setup {
     /// `share` of the time (0 < share ≤ 1) for the interim rung's frames
     /// while a background trace runs; the rest is the tracing's.
     pub fn with_interim_share(mut self, share: f64) -> Self {
-        self.interim_share = share.clamp(f64::MIN_POSITIVE, 1.0);
+        self.set_interim_share(share);
         self
+    }
+
+    /// As [`Setup::with_interim_share`], in place.
+    pub fn set_interim_share(&mut self, share: f64) {
+        self.interim_share = share.clamp(f64::MIN_POSITIVE, 1.0);
     }
 
     /// Before a frame, while a background trace runs: waits until the
@@ -378,7 +384,10 @@ impl Setup {
         let due = self.interim_secs / self.interim_share - job.elapsed_secs();
         if due > 0.0 {
             let t = std::time::Instant::now();
-            job.wait_for(std::time::Duration::from_secs_f64(due));
+            // A tiny share's wait overflows a Duration: then until the trace.
+            let wait =
+                std::time::Duration::try_from_secs_f64(due).unwrap_or(std::time::Duration::MAX);
+            job.wait_for(wait);
             if let Some(r) = self.records.last_mut() {
                 r.paused_secs += t.elapsed().as_secs_f64();
             }
@@ -668,8 +677,10 @@ mod tests {
         let r = &setup.records[0];
         assert!(r.paused_secs > 0.0 && r.paused_secs <= r.trace_secs.unwrap() + 1.0);
         // Nothing to pace after the hand-over.
+        let paused = setup.records[0].paused_secs;
         setup.fused_for(1e6);
         setup.pace();
+        assert_eq!(setup.records[0].paused_secs, paused);
         for (mode, share) in [(SetupMode::Background, 1.0), (SetupMode::ByFrame(3), 0.25)] {
             let (_, mut setup) = start(mode, share);
             setup.fused_for(1e6);

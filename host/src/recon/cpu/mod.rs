@@ -506,6 +506,8 @@ impl Reconstruction for CpuReconstruction {
         self.bounces = bounces;
         self.prepare_model();
         if from != (Rung { model, bounces }) {
+            // Another rung's bounced light seeds nothing of this one's.
+            self.last_indirect = None;
             let r = self.relight(from);
             tracing::info!(
                 "re-lit {} fused texels from {from} into {}; {} withdrawn (too little light or an implausible ratio in the new model), {} kept as they were",

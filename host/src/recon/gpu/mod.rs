@@ -920,6 +920,10 @@ impl Reconstruction for GpuReconstruction {
         self.layout_texels
     }
 
+    fn computes_on_the_cpu(&self) -> bool {
+        self.ctx.is_cpu_rasterizer()
+    }
+
     fn fused_on_gpu(&self) -> Option<super::FusedOnGpu> {
         let n = self.settings.atlas_size;
         Some(super::FusedOnGpu {

@@ -309,6 +309,7 @@ impl RayCaster {
         entry_starts.clear();
         entry_starts.resize(cells + 1, 0);
         let mut entries = 0usize;
+        let max_entries = MAX_ENTRIES_PER_TRIANGLE * self.tris.len();
         ranges.clear();
         for b in boxes.iter() {
             let r = [
@@ -317,17 +318,18 @@ impl RayCaster {
                 index(b[2] - pad, lo[1], rows),
                 index(b[3] + pad, lo[1], rows),
             ];
+            // Given up as soon as binning would not pay.
+            entries += ((r[1] - r[0] + 1) * (r[3] - r[2] + 1)) as usize;
+            if entries > max_entries {
+                return None;
+            }
             for row in r[2]..=r[3] {
                 let at = row as usize * columns + 1;
                 for c in &mut entry_starts[at + r[0] as usize..=at + r[1] as usize] {
                     *c += 1;
                 }
             }
-            entries += ((r[1] - r[0] + 1) * (r[3] - r[2] + 1)) as usize;
             ranges.push(r);
-        }
-        if entries > MAX_ENTRIES_PER_TRIANGLE * self.tris.len() {
-            return None;
         }
         // Block starts from the counts, then entry starts.
         starts.clear();
