@@ -542,11 +542,7 @@ mod tests {
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
         let (mut hits, mut other) = (0usize, 0usize);
         let (mut worst, mut at_start) = (0f64, 0usize);
-        for i in 0..24 {
-            let z = 1.0 - (2.0 * i as f64 + 1.0) / 24.0;
-            let phi = i as f64 * 2.399_963;
-            let r = (1.0 - z * z).sqrt();
-            let d = DVec3::new(r * phi.cos(), z, r * phi.sin());
+        for d in super::super::spiral_directions(24) {
             let bins = caster.parallel_bins(d).expect("binned");
             for (t, sense) in atlas
                 .texels
@@ -607,14 +603,7 @@ mod tests {
         let mesh = shader_ball(6_000);
         let caster = RayCaster::new(&mesh);
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
-        let mut dirs: Vec<DVec3> = (0..40)
-            .map(|i| {
-                let z = 1.0 - (2.0 * i as f64 + 1.0) / 40.0;
-                let phi = i as f64 * 2.399_963;
-                let r = (1.0 - z * z).sqrt();
-                DVec3::new(r * phi.cos(), z, r * phi.sin())
-            })
-            .collect();
+        let mut dirs = super::super::spiral_directions(40);
         dirs.extend([
             DVec3::X,
             DVec3::Y,

@@ -266,14 +266,7 @@ mod tests {
         let caster = RayCaster::new(&mesh);
         let planes = caster.supporting_planes();
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
-        let dirs: Vec<DVec3> = (0..64)
-            .map(|i| {
-                let z = 1.0 - (2.0 * i as f64 + 1.0) / 64.0;
-                let phi = i as f64 * 2.399_963;
-                let r = (1.0 - z * z).sqrt();
-                DVec3::new(r * phi.cos(), z, r * phi.sin())
-            })
-            .collect();
+        let dirs = super::super::spiral_directions(64);
         let (mut texels, mut escaping, mut rays) = (0, 0, 0);
         for t in atlas.texels.iter().flatten() {
             texels += 1;
