@@ -588,6 +588,122 @@ mod tests {
         }
     }
 
+    /// The orders of bounced light in one pass over the links: from the
+    /// last frame's orders they are the iterated orders' sums wherever the
+    /// light stood still, and order k + 1 is order k's of the frame before
+    /// where it moved; without usable last orders they are iterated; the
+    /// links' own sums (f64, link by link) agree with the f32 lanes.
+    #[test]
+    fn one_pass_gathers_each_order_from_the_last_frames_order_before() {
+        use crate::scene::shapes::shader_ball;
+        let mesh = shader_ball(3_000);
+        let caster = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 48, 48);
+        let ir = Interreflection::trace(&atlas, &caster, &mesh, 16);
+        let n = atlas.texels.len();
+        assert!(ir.entry_count() > 1000, "{} links", ir.entry_count());
+        let field = |k: usize| -> Vec<[f64; 3]> {
+            (0..n)
+                .map(|i| {
+                    let v = ((i * 7 + k * 13) % 11) as f64 + 0.5;
+                    [v, 2.0 * v, 0.1 * v + k as f64]
+                })
+                .collect()
+        };
+        let rho: Vec<[f64; 3]> = (0..n)
+            .map(|i| [0.2 + (i % 5) as f64 * 0.15, 0.5, 0.9])
+            .collect();
+        let close = |a: &[[f64; 3]], b: &[[f64; 3]], what: &str| {
+            let scale = b.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0, "{what}: nothing bounced");
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                for c in 0..3 {
+                    assert!(
+                        (x[c] - y[c]).abs() <= 1e-5 * scale,
+                        "{what}, texel {i}: {x:?} {y:?}"
+                    );
+                }
+            }
+        };
+        // The links' sums in f64, link by link.
+        let by_links = |radiosity: &[[f64; 3]]| -> Vec<[f64; 3]> {
+            let mut out = vec![[0.0; 3]; n];
+            for (k, &t) in ir.texels.iter().enumerate() {
+                for &(seen, w) in &ir.entries[ir.offsets[k] as usize..ir.offsets[k + 1] as usize] {
+                    for c in 0..3 {
+                        out[t as usize][c] += radiosity[seen as usize][c] * f64::from(w);
+                    }
+                }
+            }
+            out
+        };
+        let reflect = |e: &[[f64; 3]]| -> Vec<[f64; 3]> {
+            e.iter()
+                .zip(&rho)
+                .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
+                .collect()
+        };
+        let (before, now) = (field(0), field(1));
+        for bounces in [1u32, 2, 3, 6] {
+            let b = bounces as usize;
+            // Iterated: order k from order k − 1 of the same frame.
+            let (_, last) = ir.bounced_in_one_pass(&before, &rho, bounces, None);
+            let mut expect = vec![by_links(&reflect(&before))];
+            for k in 1..b {
+                expect.push(by_links(&reflect(&expect[k - 1])));
+            }
+            for k in 0..b {
+                close(
+                    &last[k],
+                    &expect[k],
+                    &format!("{bounces} bounces, iterated order {}", k + 1),
+                );
+            }
+            // The light stood still: the iterated total again, in one pass.
+            let (total, again) = ir.bounced_in_one_pass(&before, &rho, bounces, Some(last.clone()));
+            let iterated = ir.bounced(&before, &rho, bounces);
+            close(
+                &total,
+                &iterated,
+                &format!("{bounces} bounces, still light"),
+            );
+            for k in 0..b {
+                close(
+                    &again[k],
+                    &expect[k],
+                    &format!("{bounces} bounces, still order {}", k + 1),
+                );
+            }
+            // The light moved: order 1 from this frame's light, order k + 1
+            // from the last frame's order k.
+            let (total, moved) = ir.bounced_in_one_pass(&now, &rho, bounces, Some(last.clone()));
+            close(&moved[0], &by_links(&reflect(&now)), "order 1 after a move");
+            for k in 1..b {
+                close(
+                    &moved[k],
+                    &by_links(&reflect(&last[k - 1])),
+                    "a lagging order",
+                );
+            }
+            let sum: Vec<[f64; 3]> = (0..n)
+                .map(|i| [0, 1, 2].map(|c| now[i][c] + moved.iter().map(|o| o[i][c]).sum::<f64>()))
+                .collect();
+            close(&total, &sum, "the total is direct plus the orders");
+            // Last orders of another count or size are not used.
+            let (_, fresh) =
+                ir.bounced_in_one_pass(&now, &rho, bounces, Some(vec![vec![[9.0; 3]; n]; b + 1]));
+            close(&fresh[0], &by_links(&reflect(&now)), "another count");
+            if b > 1 {
+                close(
+                    &fresh[1],
+                    &by_links(&reflect(&fresh[0])),
+                    "another count, iterated",
+                );
+            }
+        }
+        assert_eq!(ir.bounced_in_one_pass(&now, &rho, 0, None).0, now);
+    }
+
     /// The transfer's masks (bins shared by opposite directions, rays let
     /// go by supporting planes) against the BVH ray by ray, on grids whose
     /// rows fill whole mask words and on one whose do not.
@@ -630,6 +746,10 @@ pub struct BrightDirection {
     /// Radiance × solid angle of its texel, per channel.
     pub radiance_solid_angle: [f64; 3],
 }
+
+/// Per order of bounced light (1, 2, … bounces), its irradiance per atlas
+/// texel ([`Interreflection::bounced_in_one_pass`]).
+pub type BounceOrders = Vec<Vec<[f64; 3]>>;
 
 /// One bounce of light between parts of the object: for every texel, the
 /// directions (on a coarse grid: indirect light is smooth) in which it
@@ -843,52 +963,143 @@ impl Interreflection {
         self.entries.len()
     }
 
-    /// `direct` plus `bounces` of the light reflected by albedo `rho`
-    /// (per atlas texel) through these links.
+    /// `direct` plus `bounces` orders of the light reflected by albedo
+    /// `rho` (per atlas texel) through these links: order k is
+    /// (K ρ/π)^k `direct`, a pass over the links each.
     pub fn bounced(&self, direct: &[[f64; 3]], rho: &[[f64; 3]], bounces: u32) -> Vec<[f64; 3]> {
-        let mut total = direct.to_vec();
-        for _ in 0..bounces {
-            let radiosity: Vec<[f64; 3]> = total
-                .iter()
-                .zip(rho)
-                .map(|(e, r)| [0, 1, 2].map(|c| r[c] * e[c] / std::f64::consts::PI))
-                .collect();
-            let indirect = self.irradiance(&radiosity);
-            for ((t, d), i) in total.iter_mut().zip(direct).zip(&indirect) {
-                for c in 0..3 {
-                    t[c] = d[c] + i[c];
+        self.bounced_in_one_pass(direct, rho, bounces, None).0
+    }
+
+    /// As [`Self::bounced`], in one pass over the links instead of
+    /// `bounces`: order 1 of the bounced light comes from `direct`, order
+    /// k > 1 from `last`'s order k − 1 (the last frame's). Returns the
+    /// total and this frame's orders 1..=`bounces` (in `last`'s buffers),
+    /// the next frame's `last`. Without a `last` of `bounces` orders the
+    /// size of `direct`, each order is a pass of its own from the order
+    /// before, as in [`Self::bounced`].
+    ///
+    /// Under a still light and albedo this is [`Self::bounced`]'s sum; under
+    /// a moving one order k lags k − 1 frames, and the orders past the
+    /// first are a small part of E. A pass over every link is most of an
+    /// accurate frame, and gathering every order on one read of the links
+    /// costs little more than one order (the object's 23.6 M links, two
+    /// orders: 16 ms in one pass, 25 ms each in two).
+    pub fn bounced_in_one_pass(
+        &self,
+        direct: &[[f64; 3]],
+        rho: &[[f64; 3]],
+        bounces: u32,
+        last: Option<BounceOrders>,
+    ) -> (Vec<[f64; 3]>, BounceOrders) {
+        let n = bounces as usize;
+        let radiosity = |e: [f64; 3], t: usize| {
+            [0, 1, 2].map(|c| (rho[t][c] * e[c] / std::f64::consts::PI) as f32)
+        };
+        let last = last.filter(|l| l.len() == n && l.iter().all(|o| o.len() == direct.len()));
+        let orders = match last {
+            Some(mut orders) if n > 0 => {
+                // Orders k..k+4 at a time from the orders before them, the
+                // highest first: each group reads orders the groups after
+                // it overwrite.
+                let starts: Vec<usize> = (0..n).step_by(4).collect();
+                for &first in starts.iter().rev() {
+                    let group = (n - first).min(4);
+                    let source = |j: usize, t: usize| match first + j {
+                        0 => direct[t],
+                        k => orders[k - 1][t],
+                    };
+                    let fill = |t: usize, p: &mut [f32]| {
+                        for j in 0..group {
+                            p[4 * j..4 * j + 3].copy_from_slice(&radiosity(source(j, t), t));
+                        }
+                    };
+                    let n_atlas = direct.len();
+                    let out = first..first + group;
+                    match group {
+                        1 => self.gather(&pack::<4>(n_atlas, fill), &mut orders[out]),
+                        2 => self.gather(&pack::<8>(n_atlas, fill), &mut orders[out]),
+                        3 => self.gather(&pack::<12>(n_atlas, fill), &mut orders[out]),
+                        _ => self.gather(&pack::<16>(n_atlas, fill), &mut orders[out]),
+                    }
                 }
+                orders
             }
-        }
-        total
+            _ => {
+                let mut orders: BounceOrders = Vec::with_capacity(n);
+                for _ in 0..n {
+                    let from = orders.last().map_or(direct, Vec::as_slice);
+                    let packed = pack::<4>(direct.len(), |t, p| {
+                        p[..3].copy_from_slice(&radiosity(from[t], t));
+                    });
+                    let mut order = vec![vec![[0.0; 3]; direct.len()]];
+                    self.gather(&packed, &mut order);
+                    orders.extend(order);
+                }
+                orders
+            }
+        };
+        let total = direct
+            .par_iter()
+            .enumerate()
+            .map(|(t, d)| [0, 1, 2].map(|c| d[c] + orders.iter().map(|o| o[t][c]).sum::<f64>()))
+            .collect();
+        (total, orders)
     }
 
     /// Indirect irradiance per atlas texel from the radiosity B = ρE/π of
     /// the texels each one sees.
     pub fn irradiance(&self, radiosity: &[[f64; 3]]) -> Vec<[f64; 3]> {
-        let mut out = vec![[0.0; 3]; radiosity.len()];
-        // Looked up at random, once a link: in f32 the radiosity takes half
-        // the cache (the sums stay f64; a texel's bounced light is a small
-        // part of its E, and f32 holds it to 10⁻⁷).
-        let radiosity: Vec<[f32; 3]> = radiosity.iter().map(|b| b.map(|v| v as f32)).collect();
-        let per: Vec<[f64; 3]> = (0..self.texels.len())
+        let packed = pack::<4>(radiosity.len(), |t, p| {
+            for c in 0..3 {
+                p[c] = radiosity[t][c] as f32;
+            }
+        });
+        let mut out = vec![vec![[0.0; 3]; radiosity.len()]];
+        self.gather(&packed, &mut out);
+        out.pop().expect("one irradiance")
+    }
+
+    /// The links' sums of [`pack`]'s radiosities into `out` (one per
+    /// radiosity, atlas-sized): each traced texel's, 0 elsewhere.
+    fn gather<const S: usize>(&self, packed: &[[f32; S]], out: &mut [Vec<[f64; 3]>]) {
+        let sums: Vec<[f32; S]> = (0..self.texels.len())
             .into_par_iter()
             .map(|k| {
-                let mut e = [0.0; 3];
+                let mut e = [0f32; S];
                 for &(seen, weight) in
                     &self.entries[self.offsets[k] as usize..self.offsets[k + 1] as usize]
                 {
-                    let b = radiosity[seen as usize].map(f64::from);
-                    for c in 0..3 {
-                        e[c] += b[c] * weight as f64;
+                    let b = &packed[seen as usize];
+                    for j in 0..S {
+                        e[j] += b[j] * weight;
                     }
                 }
                 e
             })
             .collect();
-        for (k, &t) in self.texels.iter().enumerate() {
-            out[t as usize] = per[k];
+        for (j, o) in out.iter_mut().enumerate() {
+            o.fill([0.0; 3]);
+            for (k, &t) in self.texels.iter().enumerate() {
+                o[t as usize] = [0, 1, 2].map(|c| f64::from(sums[k][4 * j + c]));
+            }
         }
-        out
     }
+}
+
+/// Per atlas texel (`n`), the lanes `fill` gives it: S / 4 radiosities
+/// side by side, four lanes each (RGB and a pad, so that a texel's lanes
+/// are whole SIMD words), for [`Interreflection::gather`].
+///
+/// They are looked up at random, once a link: in f32 they take half the
+/// cache, side by side one line holds them all, and the sums vectorise.
+/// f32 sums of a texel's ~100 positive terms hold its bounced light (a
+/// small part of its E) to ~10⁻⁶; in f64 the conversions made two orders
+/// cost 2.6× as much (the object's links: 42 ms against 16 ms).
+fn pack<const S: usize>(n: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<[f32; S]> {
+    let mut packed = vec![[0f32; S]; n];
+    packed
+        .par_iter_mut()
+        .enumerate()
+        .for_each(|(t, p)| fill(t, p));
+    packed
 }

@@ -16,7 +16,7 @@ use super::{
     confidence::FrameContext,
 };
 use crate::lighting::sh::Sh9;
-use crate::lighting::transfer::{Interreflection, Transfer};
+use crate::lighting::transfer::{BounceOrders, Interreflection, Transfer};
 use crate::lighting::{DirectionalLight, Environment, EnvironmentMean, extract_lights};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 use glam::{DMat4, DVec3};
@@ -40,9 +40,11 @@ pub struct CpuReconstruction {
     pub timings: CpuStageTimings,
     /// What the replica of the last frame needs.
     last: Option<LastFrame>,
-    /// With bounces, the last frame's bounced light per atlas texel: it
-    /// seeds the albedo of texels seen for the first time.
-    last_indirect: Option<Vec<[f64; 3]>>,
+    /// With bounces, the last frame's orders of bounced light per atlas
+    /// texel (1..=bounces): their sum seeds the albedo of texels seen for
+    /// the first time, and order k feeds this frame's order k + 1
+    /// ([`Interreflection::bounced_in_one_pass`]).
+    last_orders: Option<BounceOrders>,
     model: LightingModel,
     bounces: u32,
     precision: Precision,
@@ -144,7 +146,7 @@ impl CpuReconstruction {
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
-            last_indirect: None,
+            last_orders: None,
             model,
             bounces,
             precision,
@@ -424,13 +426,10 @@ impl Reconstruction for CpuReconstruction {
                 Some(obs)
             })
             .collect();
-        let (irradiance, indirect) = self.irradiance_atlas(
-            &light,
-            &observations,
-            max_irradiance,
-            self.last_indirect.as_deref(),
-        );
-        self.last_indirect = indirect;
+        let last_orders = self.last_orders.take();
+        let (irradiance, orders) =
+            self.irradiance_atlas(&light, &observations, max_irradiance, last_orders);
+        self.last_orders = orders;
         let s = &self.settings;
         let stats = self
             .accumulators
@@ -507,7 +506,7 @@ impl Reconstruction for CpuReconstruction {
         self.prepare_model();
         if from != (Rung { model, bounces }) {
             // Another rung's bounced light seeds nothing of this one's.
-            self.last_indirect = None;
+            self.last_orders = None;
             let r = self.relight(from);
             tracing::info!(
                 "re-lit {} fused texels from {from} into {}; {} withdrawn (too little light or an implausible ratio in the new model), {} kept as they were",
@@ -624,18 +623,19 @@ impl CpuReconstruction {
 
     /// Irradiance per atlas texel where it is needed: at the observed texels
     /// for direct light only; with bounces, the direct light everywhere
-    /// (every texel reflects onto others) plus the light reflected from the
-    /// current albedo estimate, iterated `bounces` times.
+    /// (every texel reflects onto others) plus `bounces` orders of the
+    /// light reflected from the current albedo estimate.
     ///
-    /// Returns the bounced part too (with bounces), which the next frame
-    /// takes as `previous_indirect`.
+    /// Returns the orders of bounced light too (with bounces), which the
+    /// next frame takes as `last_orders`: with them a frame reads the
+    /// links once ([`Interreflection::bounced_in_one_pass`]).
     fn irradiance_atlas(
         &self,
         light: &FrameLight,
         observations: &[Option<texturing::Observation>],
         max_irradiance: [f64; 3],
-        previous_indirect: Option<&[[f64; 3]]>,
-    ) -> (Vec<[f64; 3]>, Option<Vec<[f64; 3]>>) {
+        last_orders: Option<BounceOrders>,
+    ) -> (Vec<[f64; 3]>, Option<BounceOrders>) {
         let texels = &self.geometry.texels;
         let Some(ir) = self.interreflection.as_ref().filter(|_| self.bounces > 0) else {
             let direct = texels
@@ -654,6 +654,9 @@ impl CpuReconstruction {
             .enumerate()
             .map(|(i, t)| t.as_ref().map_or([0.0; 3], |t| self.direct(light, i, t)))
             .collect();
+        let last_orders = last_orders.filter(|o| {
+            o.len() == self.bounces as usize && o.iter().all(|k| k.len() == direct.len())
+        });
         // The albedo that reflects: the fused estimate where there is one;
         // else this frame's own estimate, under the direct light and the
         // last frame's bounced light; else the mean of what is known (0.5
@@ -673,8 +676,10 @@ impl CpuReconstruction {
                 if a.count > 0 {
                     return a.mean;
                 }
-                let seed = match previous_indirect {
-                    Some(p) => [0, 1, 2].map(|c| e[c] + p[i][c]),
+                let seed = match &last_orders {
+                    Some(orders) => {
+                        [0, 1, 2].map(|c| e[c] + orders.iter().map(|k| k[i][c]).sum::<f64>())
+                    }
                     None => *e,
                 };
                 match o.as_ref().map(|o| {
@@ -687,43 +692,32 @@ impl CpuReconstruction {
                 }
             })
             .collect();
-        let young = self
-            .accumulators
-            .iter()
-            .zip(observations)
-            .any(|(a, o)| a.count == 0 && o.is_some());
-        let passes = if young && previous_indirect.is_none() {
-            2
-        } else {
-            1
-        };
-        let mut total = direct.clone();
-        for pass in 0..passes {
-            total = ir.bounced(&direct, &rho, self.bounces);
-            if pass + 1 < passes {
-                for ((r, (a, o)), e) in rho
-                    .iter_mut()
-                    .zip(self.accumulators.iter().zip(observations))
-                    .zip(&total)
+        if last_orders.is_none()
+            && self
+                .accumulators
+                .iter()
+                .zip(observations)
+                .any(|(a, o)| a.count == 0 && o.is_some())
+        {
+            let total = ir.bounced(&direct, &rho, self.bounces);
+            for ((r, (a, o)), e) in rho
+                .iter_mut()
+                .zip(self.accumulators.iter().zip(observations))
+                .zip(&total)
+            {
+                if a.count == 0
+                    && let Some(o) = o
+                    && let Ratio::Estimate { rho: est, .. } =
+                        self.settings
+                            .reflectance
+                            .ratio(o.radiance, *e, max_irradiance)
                 {
-                    if a.count == 0
-                        && let Some(o) = o
-                        && let Ratio::Estimate { rho: est, .. } =
-                            self.settings
-                                .reflectance
-                                .ratio(o.radiance, *e, max_irradiance)
-                    {
-                        *r = est;
-                    }
+                    *r = est;
                 }
             }
         }
-        let indirect = total
-            .iter()
-            .zip(&direct)
-            .map(|(t, d)| [0, 1, 2].map(|c| t[c] - d[c]))
-            .collect();
-        (total, Some(indirect))
+        let (total, orders) = ir.bounced_in_one_pass(&direct, &rho, self.bounces, last_orders);
+        (total, Some(orders))
     }
 
     /// Re-lights another backend's fused estimate (`accumulators`, in
