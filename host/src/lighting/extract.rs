@@ -86,6 +86,63 @@ impl DirectionalLight {
     }
 }
 
+/// A light's [`DirectionalLight::cosine_factor`], tabulated where its cap
+/// crosses the horizon (|cos θ| < sin α: an acos and an atan each) and
+/// read by linear interpolation; exact elsewhere. A frame of the shadow-map
+/// rung asks it of every (texel, light) pair: with 64 lights, about a
+/// sixth of the pairs cross, and the two calls were a tenth of the frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CosineFactors {
+    sin2_half_angle: f64,
+    sin_half_angle: f64,
+    step: f64,
+    /// At cos θ = −sin α + i · step, i = 0..=[`Self::SAMPLES`]; empty for
+    /// a point light.
+    values: Vec<f64>,
+}
+
+impl CosineFactors {
+    /// Intervals across the horizon band: the interpolation error stays
+    /// below 10⁻⁴ sin α (a test sweeps half-angles of 0.5° to 60°), and 64
+    /// lights' tables take 66 kB.
+    pub const SAMPLES: usize = 128;
+
+    pub fn new(light: &DirectionalLight) -> Self {
+        let s2 = light.sin2_half_angle;
+        let sin_a = s2.max(0.0).sqrt();
+        let step = 2.0 * sin_a / Self::SAMPLES as f64;
+        let values = if s2 > 1e-12 {
+            (0..=Self::SAMPLES)
+                .map(|i| light.cosine_factor(-sin_a + i as f64 * step))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Self {
+            sin2_half_angle: s2,
+            sin_half_angle: sin_a,
+            step,
+            values,
+        }
+    }
+
+    /// Is this the table of a light with `light`'s cap?
+    pub fn serves(&self, light: &DirectionalLight) -> bool {
+        self.sin2_half_angle == light.sin2_half_angle
+    }
+
+    /// The cosine factor at `cos_theta`.
+    pub fn at(&self, cos_theta: f64) -> f64 {
+        if self.values.is_empty() || cos_theta * cos_theta >= self.sin2_half_angle {
+            return cos_theta.max(0.0);
+        }
+        let x = ((cos_theta + self.sin_half_angle) / self.step).max(0.0);
+        let i = (x as usize).min(Self::SAMPLES - 1);
+        let t = x - i as f64;
+        self.values[i] + (self.values[i + 1] - self.values[i]) * t
+    }
+}
+
 #[derive(
     Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]
@@ -456,6 +513,35 @@ fn median_index(sums: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The tabulated cosine factor against the exact one, swept across and
+    /// beyond the horizon band of caps from 0.5° to 60°, and a point light.
+    #[test]
+    fn tabulated_cosine_factors_are_within_a_ten_thousandth_of_the_cap() {
+        for deg in [0.0f64, 0.5, 2.0, 5.0, 10.0, 20.0, 45.0, 60.0] {
+            let sin_a = deg.to_radians().sin();
+            let light = DirectionalLight {
+                sin2_half_angle: sin_a * sin_a,
+                ..DirectionalLight::point(DVec3::Y, [1.0; 3])
+            };
+            let table = CosineFactors::new(&light);
+            assert!(table.serves(&light));
+            let mut worst = 0.0f64;
+            for k in 0..=20_000 {
+                let c = -1.0 + 2.0 * k as f64 / 20_000.0;
+                let err = (table.at(c) - light.cosine_factor(c)).abs();
+                worst = worst.max(err);
+                if c * c >= sin_a * sin_a {
+                    assert_eq!(table.at(c), light.cosine_factor(c), "{deg}°, cos {c}");
+                }
+            }
+            eprintln!("{deg}°: worst {worst:.2e} (sin α {sin_a:.3})");
+            assert!(
+                worst <= 1e-4 * sin_a.max(1e-12),
+                "{deg}°: {worst} against sin α {sin_a}"
+            );
+        }
+    }
     use crate::image::RgbImage;
     use glam::DMat3;
     use std::sync::Arc;

@@ -63,6 +63,11 @@ impl UnoccludedCone {
     /// sin² half-angle `sin2_half_angle` lie wholly inside the cone, with
     /// the margin? The same arithmetic as irradiance.wgsl's `cone_frees`.
     pub fn frees(&self, direction: DVec3, sin2_half_angle: f64) -> bool {
+        // An empty cone (every facet of a mesh over `MAX_FACETS`) frees
+        // nothing: no sine and cosine a (texel, light) pair.
+        if self.half_angle <= 0.0 {
+            return false;
+        }
         let (sin_t, cos_t) = self.half_angle.sin_cos();
         let sin_a = sin2_half_angle.max(0.0).sqrt();
         let cos_a = (1.0 - sin2_half_angle).max(0.0).sqrt();

@@ -11,6 +11,7 @@
 //! caster ([`ShadowCaster::for_shadow_maps`]).
 
 use crate::lighting::DirectionalLight;
+use crate::lighting::extract::CosineFactors;
 use crate::scene::{ShadowCaster, UnoccludedCone};
 use glam::DVec3;
 use rayon::prelude::*;
@@ -36,6 +37,8 @@ pub struct ShadowMaps {
     depth_bias: f64,
     /// Per light: its basis (u, v, towards the light) and depth map.
     maps: Vec<([DVec3; 3], Arc<Vec<f32>>)>,
+    /// Per light: its cosine factor, tabulated across the horizon.
+    factors: Vec<CosineFactors>,
     /// This set's remembered lookups, while it is the newest set that
     /// holds them (a later set takes them over).
     lookups: Option<(u64, Arc<Lookups>)>,
@@ -153,6 +156,7 @@ impl ShadowMaps {
                 normal_offset: 1.5 * texel,
                 depth_bias: 1.0 / tile as f64,
                 maps,
+                factors: lights.iter().map(CosineFactors::new).collect(),
                 lookups: lookups.map(|l| (generation, l)),
             },
             reused,
@@ -196,7 +200,8 @@ impl ShadowMaps {
     /// `texels` these maps were rendered for; point `p`, normal `n`, its
     /// facet's `cone`) under `lights`, the lights the maps were rendered
     /// for. V_j is [`Self::visibility_at_facet`]'s, remembered while light
-    /// j's map is kept; a light found dark costs no cosine factor.
+    /// j's map is kept; a light found dark costs no cosine factor, and a
+    /// lit one's comes from its table ([`CosineFactors`]).
     pub fn irradiance_at_texel(
         &self,
         texel: usize,
@@ -232,7 +237,10 @@ impl ShadowMaps {
                 if !lit_here {
                     continue;
                 }
-                let f = l.cosine_factor(cos);
+                let f = match self.factors.get(w * 64 + k) {
+                    Some(t) if t.serves(l) => t.at(cos),
+                    _ => l.cosine_factor(cos),
+                };
                 for c in 0..3 {
                     e[c] += l.irradiance[c] * f;
                 }
@@ -309,7 +317,10 @@ impl Lookups {
 }
 
 /// Minimum depth of triangle (a, b, c) (pixel x, y; depth z) at each pixel
-/// centre it covers. Orthographic: depth is affine in screen space.
+/// centre it covers (edges included). Orthographic: depth is affine in
+/// screen space. The edge functions and the depth are stepped along each
+/// row of the triangle's span, a few additions a pixel: the maps of a
+/// rotating sky are drawn every frame, 64 of them.
 fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
     if !(area.abs() > 1e-12) {
@@ -319,20 +330,43 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     let min_y = a.y.min(b.y).min(c.y).floor().max(0.0) as u32;
     let max_x = (a.x.max(b.x).max(c.x).ceil().min(tile as f64) as u32).min(tile);
     let max_y = (a.y.max(b.y).max(c.y).ceil().min(tile as f64) as u32).min(tile);
+    if min_x >= max_x || min_y >= max_y {
+        return;
+    }
+    // Barycentric weights as affine functions of the pixel centre:
+    // w = gx·x + gy·y + g0 (w0 of a, w1 of b; w2 = 1 − w0 − w1).
+    let inv = 1.0 / area;
+    let edge = |p: DVec3, q: DVec3| {
+        // ((p.x − x)(q.y − y) − (p.y − y)(q.x − x)) / area
+        let gx = (p.y - q.y) * inv;
+        let gy = (q.x - p.x) * inv;
+        let g0 = (p.x * q.y - p.y * q.x) * inv;
+        (gx, gy, g0)
+    };
+    let (ax, ay, a0) = edge(b, c);
+    let (bx, by, b0) = edge(c, a);
+    let (zx, zy, z0) = (
+        ax * a.z + bx * b.z - (ax + bx) * c.z,
+        ay * a.z + by * b.z - (ay + by) * c.z,
+        a0 * a.z + b0 * b.z + (1.0 - a0 - b0) * c.z,
+    );
     for py in min_y..max_y {
-        for px in min_x..max_x {
-            let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
-            let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) / area;
-            let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) / area;
-            let w2 = 1.0 - w0 - w1;
-            if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
-                continue;
+        let y = py as f64 + 0.5;
+        let x = min_x as f64 + 0.5;
+        let mut w0 = ax * x + ay * y + a0;
+        let mut w1 = bx * x + by * y + b0;
+        let mut z = zx * x + zy * y + z0;
+        let row = &mut depth[(py * tile) as usize..((py + 1) * tile) as usize];
+        for d in &mut row[min_x as usize..max_x as usize] {
+            if w0 >= 0.0 && w1 >= 0.0 && 1.0 - w0 - w1 >= 0.0 {
+                let zf = z as f32;
+                if zf < *d {
+                    *d = zf;
+                }
             }
-            let z = (w0 * a.z + w1 * b.z + w2 * c.z) as f32;
-            let d = &mut depth[(py * tile + px) as usize];
-            if z < *d {
-                *d = z;
-            }
+            w0 += ax;
+            w1 += bx;
+            z += zx;
         }
     }
 }
@@ -367,6 +401,82 @@ mod tests {
             DVec3::new(-2.0, 1.0, 0.0),
         ]);
         m
+    }
+
+    /// The stepped rasterizer against the weights evaluated afresh at each
+    /// pixel centre: the same pixels and depths (to f32), on triangles of
+    /// every size and winding, partly outside the tile, and degenerate.
+    #[test]
+    fn the_stepped_rasterizer_is_the_pixel_by_pixel_one() {
+        fn reference(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
+            let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+            if !(area.abs() > 1e-12) {
+                return;
+            }
+            for py in 0..tile {
+                for px in 0..tile {
+                    let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
+                    let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) / area;
+                    let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) / area;
+                    let w2 = 1.0 - w0 - w1;
+                    // Centres within rounding of an edge may go either way.
+                    if w0.min(w1).min(w2) < 1e-9 {
+                        continue;
+                    }
+                    let z = (w0 * a.z + w1 * b.z + w2 * c.z) as f32;
+                    let d = &mut depth[(py * tile + px) as usize];
+                    *d = d.min(z);
+                }
+            }
+        }
+        let tile = 40u32;
+        let mut seed = 12345u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut drawn, mut covered) = (0, 0);
+        for k in 0..400 {
+            let span = [0.5, 4.0, 20.0, 60.0][k % 4];
+            let centre = DVec3::new(next() * 50.0 - 5.0, next() * 50.0 - 5.0, 0.0);
+            let mut p =
+                || centre + DVec3::new((next() - 0.5) * span, (next() - 0.5) * span, next());
+            let (a, b, mut c) = (p(), p(), p());
+            if k % 50 == 0 {
+                c = a + (b - a) * 0.5; // degenerate: draws nothing
+            }
+            let mut got = vec![f32::INFINITY; (tile * tile) as usize];
+            let mut want = got.clone();
+            rasterize(&mut got, tile, a, b, c);
+            reference(&mut want, tile, a, b, c);
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                if w.is_finite() {
+                    assert!((g - w).abs() <= 1e-6, "triangle {k}, pixel {i}: {g} {w}");
+                    covered += 1;
+                } else if g.is_finite() {
+                    // Only a centre within rounding of an edge.
+                    let (x, y) = (
+                        (i as u32 % tile) as f64 + 0.5,
+                        (i as u32 / tile) as f64 + 0.5,
+                    );
+                    let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+                    let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) / area;
+                    let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) / area;
+                    let least = w0.min(w1).min(1.0 - w0 - w1);
+                    assert!(
+                        least > -1e-9 && least < 1e-9,
+                        "triangle {k}, pixel {i}: {least}"
+                    );
+                }
+            }
+            drawn += usize::from(got.iter().any(|d| d.is_finite()));
+        }
+        assert!(
+            drawn > 200 && covered > 10_000,
+            "{drawn} drawn, {covered} pixels"
+        );
     }
 
     #[test]
