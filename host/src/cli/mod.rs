@@ -418,6 +418,13 @@ pub struct BenchArgs {
     /// time while the tracing runs (1: unpaced).
     #[arg(long, default_value_t = crate::recon::prepare::INTERIM_SHARE)]
     pub interim_share: f64,
+    /// The configurations' object at about this many triangles instead
+    /// (your mesh's size: `--config object --triangles 1000000`).
+    #[arg(long)]
+    pub triangles: Option<usize>,
+    /// The configurations' atlas at this side instead (64 to 8192).
+    #[arg(long)]
+    pub atlas_size: Option<u32>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -755,28 +762,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(args) => {
-            let mut configs = match args.config {
-                BenchConfigArg::Paper => vec![bench::BenchConfig::paper()],
-                BenchConfigArg::Large => vec![bench::BenchConfig::large()],
-                BenchConfigArg::Both => {
-                    vec![bench::BenchConfig::paper(), bench::BenchConfig::large()]
-                }
-                BenchConfigArg::Object => vec![bench::BenchConfig::object()],
-                BenchConfigArg::All => vec![
-                    bench::BenchConfig::paper(),
-                    bench::BenchConfig::large(),
-                    bench::BenchConfig::object(),
-                ],
-            };
-            anyhow::ensure!(
-                args.interim_share > 0.0 && args.interim_share <= 1.0,
-                "--interim-share must be a share within (0, 1]"
-            );
-            for c in &mut configs {
-                c.frames = args.frames.unwrap_or(c.frames).max(1);
-                c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
-                c.interim_share = args.interim_share;
-            }
+            let configs = bench_configs(&args)?;
             let ladder = (args.ladder || !args.rungs.is_empty()).then(|| {
                 if args.rungs.is_empty() {
                     bench::Ladder::Whole
@@ -789,6 +775,48 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The configurations `rhocap bench` times: `--config`'s, with the flags'
+/// sizes and frame counts in place of their own.
+fn bench_configs(args: &BenchArgs) -> anyhow::Result<Vec<bench::BenchConfig>> {
+    let mut configs = match args.config {
+        BenchConfigArg::Paper => vec![bench::BenchConfig::paper()],
+        BenchConfigArg::Large => vec![bench::BenchConfig::large()],
+        BenchConfigArg::Both => {
+            vec![bench::BenchConfig::paper(), bench::BenchConfig::large()]
+        }
+        BenchConfigArg::Object => vec![bench::BenchConfig::object()],
+        BenchConfigArg::All => vec![
+            bench::BenchConfig::paper(),
+            bench::BenchConfig::large(),
+            bench::BenchConfig::object(),
+        ],
+    };
+    anyhow::ensure!(
+        args.interim_share > 0.0 && args.interim_share <= 1.0,
+        "--interim-share must be a share within (0, 1]"
+    );
+    if let Some(n) = args.triangles {
+        anyhow::ensure!(
+            (12..=20_000_000).contains(&n),
+            "--triangles must be within 12 to 20 000 000, not {n}"
+        );
+    }
+    if let Some(a) = args.atlas_size {
+        anyhow::ensure!(
+            (64..=8192).contains(&a),
+            "--atlas-size must be within 64 to 8192, not {a}"
+        );
+    }
+    for c in &mut configs {
+        c.triangles = args.triangles.unwrap_or(c.triangles);
+        c.atlas_size = args.atlas_size.unwrap_or(c.atlas_size);
+        c.frames = args.frames.unwrap_or(c.frames).max(1);
+        c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
+        c.interim_share = args.interim_share;
+    }
+    Ok(configs)
 }
 
 /// The frames of `input`: a folder is a capture (`mesh` in place of its
@@ -1167,6 +1195,44 @@ mod tests {
             let flag = format!("--floor-share={bad}");
             let e = lighting(&[&flag]).unwrap_err().to_string();
             assert!(e.contains("--floor-share"), "{bad}: {e}");
+        }
+    }
+
+    /// `rhocap bench --triangles N --atlas-size A` sizes every configuration
+    /// it times; out of range is refused with the flag's name.
+    #[test]
+    fn bench_sizes_come_from_the_flags_and_out_of_range_is_refused() {
+        let configs = |flags: &[&str]| {
+            let cli = Cli::try_parse_from(["rhocap", "bench"].iter().chain(flags).copied())?;
+            match cli.command {
+                Command::Bench(args) => bench_configs(&args),
+                other => anyhow::bail!("not bench: {other:?}"),
+            }
+        };
+        let object = configs(&["--config", "object"]).unwrap();
+        assert_eq!((object[0].triangles, object[0].atlas_size), (55_000, 512));
+        let big = configs(&[
+            "--config",
+            "all",
+            "--triangles",
+            "1000000",
+            "--atlas-size",
+            "2048",
+        ])
+        .unwrap();
+        assert_eq!(big.len(), 3);
+        assert!(
+            big.iter()
+                .all(|c| c.triangles == 1_000_000 && c.atlas_size == 2048)
+        );
+        for (flag, bad) in [
+            ("--triangles", "3"),
+            ("--atlas-size", "16"),
+            ("--atlas-size", "9000"),
+        ] {
+            let arg = format!("{flag}={bad}");
+            let e = configs(&[&arg]).unwrap_err().to_string();
+            assert!(e.contains(flag), "{arg}: {e}");
         }
     }
 
