@@ -664,7 +664,7 @@ impl CpuReconstruction {
         // second pass refines this frame's own estimates with the first
         // pass's: the light moves little from one frame to the next, and a
         // pass over every link is most of the rung's frame (measured on
-        // the object: 229 ms a frame with two passes).
+        // the object: 229 ms a frame with two rounds of passes).
         let prior = self.prior_albedo();
         let mut rho: Vec<[f64; 3]> = self
             .accumulators
@@ -692,6 +692,7 @@ impl CpuReconstruction {
                 }
             })
             .collect();
+        let mut last_orders = last_orders;
         if last_orders.is_none()
             && self
                 .accumulators
@@ -699,7 +700,10 @@ impl CpuReconstruction {
                 .zip(observations)
                 .any(|(a, o)| a.count == 0 && o.is_some())
         {
-            let total = ir.bounced(&direct, &rho, self.bounces);
+            // The refining pass's orders stand in for a last frame's: the
+            // second pass reads the links once.
+            let (total, orders) = ir.bounced_in_one_pass(&direct, &rho, self.bounces, None);
+            last_orders = Some(orders);
             for ((r, (a, o)), e) in rho
                 .iter_mut()
                 .zip(self.accumulators.iter().zip(observations))
