@@ -1,6 +1,7 @@
 //! Irradiance at a texel from directional lights, with ray-traced shadows.
 
 use crate::lighting::DirectionalLight;
+use crate::lighting::extract::CosineFactors;
 use crate::scene::{RayCaster, atlas::TexelGeometry};
 
 /// E = Σ_j I_j · max(0, n·ω_j) · V_j, per channel.
@@ -9,35 +10,72 @@ pub fn irradiance(
     texel: &TexelGeometry,
     lights: &[DirectionalLight],
 ) -> [f64; 3] {
-    let mut e = [0.0; 3];
-    for light in lights {
-        let cos = light.cosine_factor(texel.normal.dot(light.direction_world));
-        if cos <= 0.0 {
-            continue;
-        }
-        if !caster.visible_towards(
+    sum(texel, lights, exact, |l| {
+        caster.visible_towards(
             texel.position,
             texel.normal,
-            light.shadow_direction(texel.normal),
-        ) {
-            continue;
-        }
-        for c in 0..3 {
-            e[c] += light.irradiance[c] * cos;
-        }
-    }
-    e
+            l.shadow_direction(texel.normal),
+        )
+    })
+}
+
+/// As [`irradiance`], light j's cosine factor from `factors[j]` (its
+/// table, where it serves the light): a frame's every texel asks it.
+pub fn irradiance_tabulated(
+    caster: &RayCaster,
+    texel: &TexelGeometry,
+    lights: &[DirectionalLight],
+    factors: &[CosineFactors],
+) -> [f64; 3] {
+    sum(texel, lights, tabulated(factors), |l| {
+        caster.visible_towards(
+            texel.position,
+            texel.normal,
+            l.shadow_direction(texel.normal),
+        )
+    })
 }
 
 /// E = Σ_j I_j · max(0, n·ω_j): the lights with no visibility term.
 pub fn unshadowed(texel: &TexelGeometry, lights: &[DirectionalLight]) -> [f64; 3] {
+    sum(texel, lights, exact, |_| true)
+}
+
+/// As [`unshadowed`], with the cosine factors of `factors`.
+pub fn unshadowed_tabulated(
+    texel: &TexelGeometry,
+    lights: &[DirectionalLight],
+    factors: &[CosineFactors],
+) -> [f64; 3] {
+    sum(texel, lights, tabulated(factors), |_| true)
+}
+
+fn exact(_: usize, light: &DirectionalLight, cos: f64) -> f64 {
+    light.cosine_factor(cos)
+}
+
+fn tabulated(factors: &[CosineFactors]) -> impl Fn(usize, &DirectionalLight, f64) -> f64 + '_ {
+    move |j, light, cos| match factors.get(j) {
+        Some(t) if t.serves(light) => t.at(cos),
+        _ => light.cosine_factor(cos),
+    }
+}
+
+/// Σ_j I_j · f_j(n·ω_j) over the lights with a positive factor that `lit`.
+fn sum(
+    texel: &TexelGeometry,
+    lights: &[DirectionalLight],
+    factor: impl Fn(usize, &DirectionalLight, f64) -> f64,
+    lit: impl Fn(&DirectionalLight) -> bool,
+) -> [f64; 3] {
     let mut e = [0.0; 3];
-    for light in lights {
-        let cos = light.cosine_factor(texel.normal.dot(light.direction_world));
-        if cos > 0.0 {
-            for c in 0..3 {
-                e[c] += light.irradiance[c] * cos;
-            }
+    for (j, light) in lights.iter().enumerate() {
+        let f = factor(j, light, texel.normal.dot(light.direction_world));
+        if f <= 0.0 || !lit(light) {
+            continue;
+        }
+        for c in 0..3 {
+            e[c] += light.irradiance[c] * f;
         }
     }
     e

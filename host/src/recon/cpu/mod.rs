@@ -79,6 +79,8 @@ enum FrameLight {
     },
     Lights {
         lights: Vec<DirectionalLight>,
+        /// Their cosine factors, tabulated across the horizon.
+        factors: Vec<crate::lighting::extract::CosineFactors>,
         shadows: Visibility,
     },
     Environment {
@@ -269,6 +271,14 @@ impl CpuReconstruction {
                 let max = total(&lights);
                 (
                     FrameLight::Lights {
+                        // The shadow maps hold their own.
+                        factors: match shadows {
+                            Visibility::ShadowMaps(_) => Vec::new(),
+                            _ => lights
+                                .iter()
+                                .map(crate::lighting::extract::CosineFactors::new)
+                                .collect(),
+                        },
                         lights: lights.clone(),
                         shadows,
                     },
@@ -301,9 +311,15 @@ impl CpuReconstruction {
                 tr.row(index)
                     .map_or([0.0; 3], |r| tr.texel_irradiance(r, weights))
             }
-            FrameLight::Lights { lights, shadows } => match shadows {
-                Visibility::Rays => irradiance::irradiance(&self.caster, t, lights),
-                Visibility::None => irradiance::unshadowed(t, lights),
+            FrameLight::Lights {
+                lights,
+                factors,
+                shadows,
+            } => match shadows {
+                Visibility::Rays => {
+                    irradiance::irradiance_tabulated(&self.caster, t, lights, factors)
+                }
+                Visibility::None => irradiance::unshadowed_tabulated(t, lights, factors),
                 Visibility::ShadowMaps(maps) => {
                     let cone = self.cones.as_ref().map(|c| &c[t.triangle as usize]);
                     maps.irradiance_at_texel(index, lights, cone, t.position, t.normal)
