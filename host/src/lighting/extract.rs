@@ -91,35 +91,40 @@ impl DirectionalLight {
 /// read by linear interpolation; exact elsewhere. A frame of the shadow-map
 /// rung asks it of every (texel, light) pair: with 64 lights, about a
 /// sixth of the pairs cross, and the two calls were a tenth of the frame.
+/// The error is at most 10⁻⁴ sin α (relative, it is larger just above
+/// cos θ = −sin α, where the factor itself is ~0). Caps wider than 71.6°
+/// (sin² α > 0.9), whose factor bends too sharply near cos θ = ±1 for a
+/// table (128 intervals: 4.9·10⁻⁴ sin α off at 88°, 512: 1.2·10⁻⁴), keep
+/// the exact form.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CosineFactors {
-    sin2_half_angle: f64,
+    light: DirectionalLight,
     sin_half_angle: f64,
     step: f64,
-    /// At cos θ = −sin α + i · step, i = 0..=[`Self::SAMPLES`]; empty for
-    /// a point light.
+    /// At cos θ = −sin α + i · step, i = 0..=[`Self::INTERVALS`]; empty
+    /// for a point light and for a wide cap.
     values: Vec<f64>,
 }
 
 impl CosineFactors {
-    /// Intervals across the horizon band: the interpolation error stays
-    /// below 10⁻⁴ sin α (a test sweeps half-angles of 0.5° to 60°), and 64
-    /// lights' tables take 66 kB.
-    pub const SAMPLES: usize = 128;
+    /// Intervals across the horizon band: 64 lights' tables take 66 kB.
+    pub const INTERVALS: usize = 128;
+    /// sin² α above which a cap keeps the exact form.
+    pub const WIDEST_SIN2: f64 = 0.9;
 
     pub fn new(light: &DirectionalLight) -> Self {
         let s2 = light.sin2_half_angle;
         let sin_a = s2.max(0.0).sqrt();
-        let step = 2.0 * sin_a / Self::SAMPLES as f64;
-        let values = if s2 > 1e-12 {
-            (0..=Self::SAMPLES)
+        let step = 2.0 * sin_a / Self::INTERVALS as f64;
+        let values = if s2 > 1e-12 && s2 <= Self::WIDEST_SIN2 {
+            (0..=Self::INTERVALS)
                 .map(|i| light.cosine_factor(-sin_a + i as f64 * step))
                 .collect()
         } else {
             Vec::new()
         };
         Self {
-            sin2_half_angle: s2,
+            light: *light,
             sin_half_angle: sin_a,
             step,
             values,
@@ -128,16 +133,16 @@ impl CosineFactors {
 
     /// Is this the table of a light with `light`'s cap?
     pub fn serves(&self, light: &DirectionalLight) -> bool {
-        self.sin2_half_angle == light.sin2_half_angle
+        self.light.sin2_half_angle == light.sin2_half_angle
     }
 
     /// The cosine factor at `cos_theta`.
     pub fn at(&self, cos_theta: f64) -> f64 {
-        if self.values.is_empty() || cos_theta * cos_theta >= self.sin2_half_angle {
-            return cos_theta.max(0.0);
+        if self.values.is_empty() || cos_theta * cos_theta >= self.light.sin2_half_angle {
+            return self.light.cosine_factor(cos_theta);
         }
         let x = ((cos_theta + self.sin_half_angle) / self.step).max(0.0);
-        let i = (x as usize).min(Self::SAMPLES - 1);
+        let i = (x as usize).min(Self::INTERVALS - 1);
         let t = x - i as f64;
         self.values[i] + (self.values[i + 1] - self.values[i]) * t
     }
@@ -515,10 +520,13 @@ mod tests {
     use super::*;
 
     /// The tabulated cosine factor against the exact one, swept across and
-    /// beyond the horizon band of caps from 0.5° to 60°, and a point light.
+    /// beyond the horizon band of caps from 0.5° to 90°, and a point light.
     #[test]
     fn tabulated_cosine_factors_are_within_a_ten_thousandth_of_the_cap() {
-        for deg in [0.0f64, 0.5, 2.0, 5.0, 10.0, 20.0, 45.0, 60.0] {
+        for deg in [
+            0.0f64, 0.5, 2.0, 5.0, 10.0, 20.0, 45.0, 60.0, 68.0, 71.5, 72.0, 75.0, 80.0, 85.0,
+            88.0, 89.0, 90.0,
+        ] {
             let sin_a = deg.to_radians().sin();
             let light = DirectionalLight {
                 sin2_half_angle: sin_a * sin_a,

@@ -690,15 +690,15 @@ mod tests {
                 .collect();
             close(&total, &sum, "the total is direct plus the orders");
             // Last orders of another count or size are not used.
-            let (_, fresh) =
-                ir.bounced_in_one_pass(&now, &rho, bounces, Some(vec![vec![[9.0; 3]; n]; b + 1]));
-            close(&fresh[0], &by_links(&reflect(&now)), "another count");
-            if b > 1 {
-                close(
-                    &fresh[1],
-                    &by_links(&reflect(&fresh[0])),
-                    "another count, iterated",
-                );
+            for (what, wrong) in [
+                ("another count", vec![vec![[9.0; 3]; n]; b + 1]),
+                ("another size", vec![vec![[9.0; 3]; n - 1]; b]),
+            ] {
+                let (_, fresh) = ir.bounced_in_one_pass(&now, &rho, bounces, Some(wrong));
+                close(&fresh[0], &by_links(&reflect(&now)), what);
+                if b > 1 {
+                    close(&fresh[1], &by_links(&reflect(&fresh[0])), what);
+                }
             }
         }
         assert_eq!(ir.bounced_in_one_pass(&now, &rho, 0, None).0, now);
@@ -982,8 +982,10 @@ impl Interreflection {
     /// a moving one order k lags k − 1 frames, and the orders past the
     /// first are a small part of E. A pass over every link is most of an
     /// accurate frame, and gathering every order on one read of the links
-    /// costs little more than one order (the object's 23.6 M links, two
-    /// orders: 16 ms in one pass, 25 ms each in two).
+    /// costs little more than one order (two orders over the object's
+    /// 23.6 M links: 21–24 ms, against 52–58 ms in two f64 passes before).
+    /// It keeps `bounces` orders of the atlas (24 bytes a texel each) and
+    /// packs up to four at a time (16 bytes a texel each).
     pub fn bounced_in_one_pass(
         &self,
         direct: &[[f64; 3]],
@@ -1093,8 +1095,9 @@ impl Interreflection {
 /// They are looked up at random, once a link: in f32 they take half the
 /// cache, side by side one line holds them all, and the sums vectorise.
 /// f32 sums of a texel's ~100 positive terms hold its bounced light (a
-/// small part of its E) to ~10⁻⁶; in f64 the conversions made two orders
-/// cost 2.6× as much (the object's links: 42 ms against 16 ms).
+/// small part of its E) to ~10⁻⁶; in f64 the conversions made the gather
+/// of two orders cost 2.6× as much (the object's links, scratch timing:
+/// 42 ms against 16 ms).
 fn pack<const S: usize>(n: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<[f32; S]> {
     let mut packed = vec![[0f32; S]; n];
     packed

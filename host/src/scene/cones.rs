@@ -64,7 +64,7 @@ impl UnoccludedCone {
     /// the margin? The same arithmetic as irradiance.wgsl's `cone_frees`.
     pub fn frees(&self, direction: DVec3, sin2_half_angle: f64) -> bool {
         // An empty cone (every facet of a mesh over `MAX_FACETS`) frees
-        // nothing: no sine and cosine a (texel, light) pair.
+        // nothing: no sine and cosine per (texel, light) pair.
         if self.half_angle <= 0.0 {
             return false;
         }

@@ -333,29 +333,17 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     if min_x >= max_x || min_y >= max_y {
         return;
     }
-    // Barycentric weights as affine functions of the pixel centre:
-    // w = gx·x + gy·y + g0 (w0 of a, w1 of b; w2 = 1 − w0 − w1).
+    // Along a row the barycentric weights and the depth step by constants;
+    // each row starts from the weights evaluated at its first pixel centre,
+    // relative to the triangle (no large constant terms to cancel).
     let inv = 1.0 / area;
-    let edge = |p: DVec3, q: DVec3| {
-        // ((p.x − x)(q.y − y) − (p.y − y)(q.x − x)) / area
-        let gx = (p.y - q.y) * inv;
-        let gy = (q.x - p.x) * inv;
-        let g0 = (p.x * q.y - p.y * q.x) * inv;
-        (gx, gy, g0)
-    };
-    let (ax, ay, a0) = edge(b, c);
-    let (bx, by, b0) = edge(c, a);
-    let (zx, zy, z0) = (
-        ax * a.z + bx * b.z - (ax + bx) * c.z,
-        ay * a.z + by * b.z - (ay + by) * c.z,
-        a0 * a.z + b0 * b.z + (1.0 - a0 - b0) * c.z,
-    );
+    let (ax, bx) = ((b.y - c.y) * inv, (c.y - a.y) * inv);
+    let zx = ax * (a.z - c.z) + bx * (b.z - c.z);
     for py in min_y..max_y {
-        let y = py as f64 + 0.5;
-        let x = min_x as f64 + 0.5;
-        let mut w0 = ax * x + ay * y + a0;
-        let mut w1 = bx * x + by * y + b0;
-        let mut z = zx * x + zy * y + z0;
+        let (x, y) = (min_x as f64 + 0.5, py as f64 + 0.5);
+        let mut w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) * inv;
+        let mut w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) * inv;
+        let mut z = w0 * a.z + w1 * b.z + (1.0 - w0 - w1) * c.z;
         let row = &mut depth[(py * tile) as usize..((py + 1) * tile) as usize];
         for d in &mut row[min_x as usize..max_x as usize] {
             if w0 >= 0.0 && w1 >= 0.0 && 1.0 - w0 - w1 >= 0.0 {
@@ -413,8 +401,13 @@ mod tests {
             if !(area.abs() > 1e-12) {
                 return;
             }
-            for py in 0..tile {
-                for px in 0..tile {
+            // Every pixel centre near the triangle (beyond, no weight is ≥ 0).
+            let near = |lo: f64, hi: f64| {
+                (lo.floor() - 2.0).clamp(0.0, tile as f64) as u32
+                    ..(hi.ceil() + 2.0).clamp(0.0, tile as f64) as u32
+            };
+            for py in near(a.y.min(b.y).min(c.y), a.y.max(b.y).max(c.y)) {
+                for px in near(a.x.min(b.x).min(c.x), a.x.max(b.x).max(c.x)) {
                     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
                     let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) / area;
                     let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) / area;
@@ -429,7 +422,6 @@ mod tests {
                 }
             }
         }
-        let tile = 40u32;
         let mut seed = 12345u64;
         let mut next = || {
             seed = seed
@@ -438,9 +430,16 @@ mod tests {
             (seed >> 11) as f64 / (1u64 << 53) as f64
         };
         let (mut drawn, mut covered) = (0, 0);
-        for k in 0..400 {
+        for k in 0..600 {
+            // A 40² tile, and small triangles far from the origin of a
+            // 2048² one (large coordinates).
+            let (tile, lo) = if k < 400 {
+                (40u32, -5.0)
+            } else {
+                (2048, 2008.0)
+            };
             let span = [0.5, 4.0, 20.0, 60.0][k % 4];
-            let centre = DVec3::new(next() * 50.0 - 5.0, next() * 50.0 - 5.0, 0.0);
+            let centre = DVec3::new(lo + next() * 50.0, lo + next() * 50.0, 0.0);
             let mut p =
                 || centre + DVec3::new((next() - 0.5) * span, (next() - 0.5) * span, next());
             let (a, b, mut c) = (p(), p(), p());
