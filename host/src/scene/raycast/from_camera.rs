@@ -14,7 +14,7 @@
 //! optical axis (a wide fisheye's edge), and bins that would hold too much.
 
 use super::RayCaster;
-use glam::{DMat3, DVec2, DVec3};
+use glam::{DMat3, DVec2, DVec3, Vec3A};
 use rayon::prelude::*;
 
 /// Rays per bin, about (bins of 4×4 pixels).
@@ -48,9 +48,7 @@ impl RayCaster {
             Some(bins) => directions_camera
                 .par_iter()
                 .map(|d| match d {
-                    Some(d) if -d.z > MIN_FORWARD => {
-                        bins.closest(self, origin, world_from_camera, *d)
-                    }
+                    Some(d) if -d.z > MIN_FORWARD => bins.closest(world_from_camera, *d),
                     _ => by_bvh(d),
                 })
                 .collect(),
@@ -89,6 +87,57 @@ struct Bins {
     depths: Vec<f32>,
     /// Tested by every ray.
     straddling: Vec<u32>,
+    /// Every triangle as the rays from this origin meet it.
+    facets: Vec<Facet>,
+}
+
+/// A triangle's part of the BVH's ray test (Möller–Trumbore, as obvhs's
+/// `Triangle::intersect`) that does not depend on the ray, for rays from
+/// one origin o: with e1 = v0 − v1, e2 = v2 − v0, c = v0 − o and
+/// n = e1 × e2, a ray along d has det = n·d, u = (d × c)·e2 / det =
+/// d·(c × e2) / det, v = d·(c × e1) / det and t = n·c / det. Per ray that
+/// leaves three dot products and a division of the test's two cross
+/// products, four dot products and a division.
+#[derive(Clone, Copy, Debug)]
+struct Facet {
+    /// c × e2, c × e1 and n.
+    u: glam::Vec3,
+    v: glam::Vec3,
+    n: glam::Vec3,
+    /// n · c.
+    t: f32,
+}
+
+impl Facet {
+    fn new(tri: &obvhs::triangle::Triangle, origin: Vec3A) -> Self {
+        let e1 = tri.v0 - tri.v1;
+        let e2 = tri.v2 - tri.v0;
+        let n = e1.cross(e2);
+        let c = tri.v0 - origin;
+        Self {
+            u: c.cross(e2).into(),
+            v: c.cross(e1).into(),
+            n: n.into(),
+            t: n.dot(c),
+        }
+    }
+
+    /// The hit distance along unit `d` (t > 0), else ∞; edges as the
+    /// BVH's test takes them (a weight of −0 misses).
+    fn meet(&self, d: glam::Vec3) -> f32 {
+        let inv_det = 1.0 / self.n.dot(d);
+        let u = d.dot(self.u) * inv_det;
+        let v = d.dot(self.v) * inv_det;
+        let w = 1.0 - u - v;
+        let hit = u.to_bits() | v.to_bits() | w.to_bits();
+        if inv_det != 0.0 && hit & 0x8000_0000 == 0 {
+            let t = self.t * inv_det;
+            if t >= 0.0 {
+                return t;
+            }
+        }
+        f32::INFINITY
+    }
 }
 
 impl Bins {
@@ -122,6 +171,12 @@ impl Bins {
         let cell = extent / DVec2::new(columns as f64, rows as f64);
         let camera_from_world = world_from_camera.transpose();
         let eye = origin - caster.centre;
+        let eye_f32 = Vec3A::new(eye.x as f32, eye.y as f32, eye.z as f32);
+        let facets: Vec<Facet> = caster
+            .tris
+            .par_iter()
+            .map(|t| Facet::new(t, eye_f32))
+            .collect();
         // Each triangle where it falls, in one pass.
         let placed: Vec<Placed> = caster
             .tris
@@ -207,25 +262,22 @@ impl Bins {
             triangles,
             depths,
             straddling,
+            facets,
         })
     }
 
-    fn closest(
-        &self,
-        caster: &RayCaster,
-        origin: DVec3,
-        world_from_camera: DMat3,
-        d: DVec3,
-    ) -> Option<(f32, u32)> {
+    fn closest(&self, world_from_camera: DMat3, d: DVec3) -> Option<(f32, u32)> {
         let p = (on_image_plane(d) - self.lo) / self.cell;
         let c = (p.x.floor().max(0.0) as usize).min(self.columns - 1);
         let r = (p.y.floor().max(0.0) as usize).min(self.rows - 1);
         let k = r * self.columns + c;
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
-        let ray = caster.ray(origin, world_from_camera * d, 0.0, f64::INFINITY);
+        // The direction as the BVH's ray holds it (f32, −0 as +0).
+        let w = world_from_camera * d + DVec3::ZERO;
+        let d = glam::Vec3::new(w.x as f32, w.y as f32, w.z as f32);
         let mut best = (f32::INFINITY, u32::MAX);
         for &i in &self.straddling {
-            let t = caster.tris[i as usize].intersect(&ray);
+            let t = self.facets[i as usize].meet(d);
             if t < best.0 {
                 best = (t, i);
             }
@@ -234,7 +286,7 @@ impl Bins {
             if nearest > best.0 {
                 break;
             }
-            let t = caster.tris[i as usize].intersect(&ray);
+            let t = self.facets[i as usize].meet(d);
             if t < best.0 {
                 best = (t, i);
             }
