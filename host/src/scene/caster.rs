@@ -73,6 +73,12 @@ impl ShadowCaster {
         } else {
             (indices, 0.0)
         };
+        // Only the vertices the kept triangles use, in the order they are
+        // first used: the simplifier leaves the others in place, and every
+        // shadow map projects every vertex (28 238 for 5107 triangles of
+        // the shader ball, half a rotating sky's map time).
+        let mut indices = indices;
+        let welded = meshopt::optimize_vertex_fetch(&mut indices, &welded);
         Self {
             positions: welded
                 .iter()
@@ -104,6 +110,16 @@ mod tests {
         assert!(exact.positions.len() < mesh.positions.len());
         let simple = ShadowCaster::simplified(&mesh, 2e-3);
         assert!(simple.deviation_m <= 2e-3, "{}", simple.deviation_m);
+        // Every vertex is used, by both casters.
+        for caster in [&exact, &simple] {
+            let mut used = vec![false; caster.positions.len()];
+            caster
+                .triangles
+                .iter()
+                .flatten()
+                .for_each(|&i| used[i as usize] = true);
+            assert!(used.iter().all(|u| *u), "{} vertices", used.len());
+        }
         assert!(
             simple.triangles.len() * 5 < mesh.triangles.len(),
             "{} of {}",

@@ -326,10 +326,18 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     if !(area.abs() > 1e-12) {
         return;
     }
-    let min_x = a.x.min(b.x).min(c.x).floor().max(0.0) as u32;
-    let min_y = a.y.min(b.y).min(c.y).floor().max(0.0) as u32;
-    let max_x = (a.x.max(b.x).max(c.x).ceil().min(tile as f64) as u32).min(tile);
-    let max_y = (a.y.max(b.y).max(c.y).ceil().min(tile as f64) as u32).min(tile);
+    // Floor and ceiling of non-negative values by truncation: without
+    // SSE4.1 `floor` and `ceil` are library calls, four a triangle.
+    let floor = |v: f64| v.max(0.0) as u32;
+    let ceil = |v: f64| {
+        let v = v.clamp(0.0, tile as f64);
+        let t = v as u32;
+        (t + u32::from((t as f64) < v)).min(tile)
+    };
+    let min_x = floor(a.x.min(b.x).min(c.x));
+    let min_y = floor(a.y.min(b.y).min(c.y));
+    let max_x = ceil(a.x.max(b.x).max(c.x));
+    let max_y = ceil(a.y.max(b.y).max(c.y));
     if min_x >= max_x || min_y >= max_y {
         return;
     }
@@ -341,20 +349,20 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     let zx = ax * (a.z - c.z) + bx * (b.z - c.z);
     for py in min_y..max_y {
         let (x, y) = (min_x as f64 + 0.5, py as f64 + 0.5);
-        let mut w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) * inv;
-        let mut w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) * inv;
-        let mut z = w0 * a.z + w1 * b.z + (1.0 - w0 - w1) * c.z;
+        let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) * inv;
+        let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) * inv;
+        let z = w0 * a.z + w1 * b.z + (1.0 - w0 - w1) * c.z;
         let row = &mut depth[(py * tile) as usize..((py + 1) * tile) as usize];
-        for d in &mut row[min_x as usize..max_x as usize] {
-            if w0 >= 0.0 && w1 >= 0.0 && 1.0 - w0 - w1 >= 0.0 {
-                let zf = z as f32;
-                if zf < *d {
-                    *d = zf;
-                }
-            }
-            w0 += ax;
-            w1 += bx;
-            z += zx;
+        // Each pixel from the row's start, without a branch: no chain of
+        // additions from pixel to pixel, and a box's pixels in and out of
+        // the triangle cost no mispredictions.
+        for (k, d) in row[min_x as usize..max_x as usize].iter_mut().enumerate() {
+            let k = k as f64;
+            let (w0, w1) = (w0 + ax * k, w1 + bx * k);
+            let inside = (w0 >= 0.0) & (w1 >= 0.0) & (1.0 - w0 - w1 >= 0.0);
+            let zf = (z + zx * k) as f32;
+            let nearer = inside & (zf < *d);
+            *d = if nearer { zf } else { *d };
         }
     }
 }
