@@ -177,12 +177,27 @@ impl ShadowMaps {
         p: DVec3,
         n: DVec3,
     ) -> f64 {
-        if cone.is_some_and(|c| c.frees(light.direction_world, 0.0)) {
+        if self.lit_at_facet(j, light, cone, self.lifted(p, n)) {
             1.0
-        } else if cone.is_some_and(|c| c.darkens(light.direction_world, light.sin2_half_angle)) {
-            0.0
         } else {
-            self.visibility(j, p, n)
+            0.0
+        }
+    }
+
+    /// [`Self::visibility_at_facet`] of the lifted point `q`.
+    fn lit_at_facet(
+        &self,
+        j: usize,
+        light: &DirectionalLight,
+        cone: Option<&UnoccludedCone>,
+        q: DVec3,
+    ) -> bool {
+        if cone.is_some_and(|c| c.frees(light.direction_world, 0.0)) {
+            true
+        } else if cone.is_some_and(|c| c.darkens(light.direction_world, light.sin2_half_angle)) {
+            false
+        } else {
+            self.lit(j, q)
         }
     }
 
@@ -211,6 +226,7 @@ impl ShadowMaps {
         n: DVec3,
     ) -> [f64; 3] {
         let lookups = self.lookups_of(texel, lights.len());
+        let q = self.lifted(p, n);
         let mut e = [0.0; 3];
         for (w, chunk) in lights.chunks(64).enumerate() {
             // One texel is looked up by one thread at a time: relaxed order.
@@ -229,7 +245,7 @@ impl ShadowMaps {
                 let lit_here = if known & bit != 0 {
                     lit & bit != 0
                 } else {
-                    let v = self.visibility_at_facet(w * 64 + k, l, cone, p, n) > 0.0;
+                    let v = self.lit_at_facet(w * 64 + k, l, cone, q);
                     known |= bit;
                     lit = if v { lit | bit } else { lit & !bit };
                     v
@@ -256,16 +272,36 @@ impl ShadowMaps {
     }
 
     pub fn visibility(&self, j: usize, p: DVec3, n: DVec3) -> f64 {
+        if self.lit(j, self.lifted(p, n)) {
+            1.0
+        } else {
+            0.0
+        }
+    }
+
+    /// Point `p` with normal `n` lifted off its surface by the normal
+    /// offset, relative to the sphere's centre: what [`Self::lit`] takes,
+    /// made once a texel for all its lights.
+    fn lifted(&self, p: DVec3, n: DVec3) -> DVec3 {
+        p + n * self.normal_offset - self.centre
+    }
+
+    /// Whether light `j`'s map sees the lifted point `q`. The map's
+    /// coordinates by multiplications (x = q·u · t/2r + t/2, …) and its
+    /// cells by truncation: per (texel, light) pair under a moving sky.
+    fn lit(&self, j: usize, q: DVec3) -> bool {
         let (b, depth) = &self.maps[j];
-        let q = p + n * self.normal_offset - self.centre;
         let t = self.tile as f64;
-        let x = ((q.dot(b[0]) / self.radius) * 0.5 + 0.5) * t;
-        let y = (0.5 - (q.dot(b[1]) / self.radius) * 0.5) * t;
-        let z = (self.radius - q.dot(b[2])) / (2.0 * self.radius) - self.depth_bias;
-        let col = (x.floor() as i64).clamp(0, self.tile as i64 - 1) as u32;
-        let row = (y.floor() as i64).clamp(0, self.tile as i64 - 1) as u32;
-        let stored = depth[(row * self.tile + col) as usize] as f64;
-        if z <= stored { 1.0 } else { 0.0 }
+        let half_t = 0.5 * t;
+        let scale = half_t / self.radius;
+        let x = q.dot(b[0]) * scale + half_t;
+        let y = half_t - q.dot(b[1]) * scale;
+        let z = 0.5 - q.dot(b[2]) * (0.5 / self.radius) - self.depth_bias;
+        // Truncation is the floor of what the clamp keeps (and NaN → 0).
+        let last = self.tile - 1;
+        let col = (x.max(0.0) as u32).min(last);
+        let row = (y.max(0.0) as u32).min(last);
+        z <= depth[(row * self.tile + col) as usize] as f64
     }
 }
 
