@@ -20,6 +20,9 @@ pub struct ShadowCaster {
     /// The simplifier's bound on how far the caster's surface lies from
     /// the mesh's, metres (0 for the mesh itself).
     pub deviation_m: f64,
+    /// The caster's own [`Mesh::closure`]: where it is closed, a shadow map
+    /// needs only the faces towards the light.
+    pub closure: Option<super::Closure>,
 }
 
 impl ShadowCaster {
@@ -44,16 +47,27 @@ impl ShadowCaster {
                 positions: Vec::new(),
                 triangles: Vec::new(),
                 deviation_m: 0.0,
+                closure: None,
             };
         }
         let (lo, hi) = mesh.bounds();
         // Relative to the box centre in f32 (as the ray caster): the
         // simplifier works in f32.
         let centre = (lo + hi) * 0.5;
+        // Snapped to a billionth of the mesh's size first, as
+        // `Mesh::closure` welds: seams of generated meshes differ in the
+        // last bits, and near 0 those bits survive f32 (sin 2π is 2·10⁻¹⁶,
+        // not 0), which left a closed mesh's caster open along them.
+        let cell = (hi - lo).max_element().max(f64::MIN_POSITIVE) * 1e-9;
         let local: Vec<[f32; 3]> = mesh
             .positions
             .iter()
-            .map(|p| (*p - centre).as_vec3().to_array())
+            // (+0 so that −0 and 0, bytes apart, weld too.)
+            .map(|p| {
+                (((*p - centre) / cell).round() * cell + DVec3::ZERO)
+                    .as_vec3()
+                    .to_array()
+            })
             .collect();
         let indices: Vec<u32> = mesh.triangles.iter().flatten().copied().collect();
         let (count, remap) = meshopt::generate_vertex_remap(&local, Some(&indices));
@@ -79,16 +93,25 @@ impl ShadowCaster {
         // the shader ball, half a rotating sky's map time).
         let mut indices = indices;
         let welded = meshopt::optimize_vertex_fetch(&mut indices, &welded);
+        let positions: Vec<DVec3> = welded
+            .iter()
+            .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) + centre)
+            .collect();
+        let triangles: Vec<[u32; 3]> = indices
+            .chunks_exact(3)
+            .map(|t| [t[0], t[1], t[2]])
+            .collect();
+        let closure = Mesh {
+            positions: positions.clone(),
+            triangles: triangles.clone(),
+            ..Mesh::default()
+        }
+        .closure();
         Self {
-            positions: welded
-                .iter()
-                .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) + centre)
-                .collect(),
-            triangles: indices
-                .chunks_exact(3)
-                .map(|t| [t[0], t[1], t[2]])
-                .collect(),
+            positions,
+            triangles,
             deviation_m,
+            closure,
         }
     }
 }

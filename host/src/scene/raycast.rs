@@ -241,7 +241,7 @@ pub fn barycentric(a: DVec3, b: DVec3, c: DVec3, p: DVec3) -> DVec3 {
 /// `n` directions spread evenly over the sphere (a Fibonacci spiral):
 /// the tests' rays all round.
 #[cfg(test)]
-fn spiral_directions(n: usize) -> Vec<DVec3> {
+pub(crate) fn spiral_directions(n: usize) -> Vec<DVec3> {
     (0..n)
         .map(|i| {
             let z = 1.0 - (2.0 * i as f64 + 1.0) / n as f64;

@@ -134,7 +134,21 @@ impl ShadowMaps {
                         DVec3::new((x * 0.5 + 0.5) * t, (0.5 - y * 0.5) * t, z)
                     })
                     .collect();
+                // A closed caster's first surface along the light faces
+                // it (as the GPU's culling): the faces turned away are
+                // drawn over, never nearest; about half the triangles.
+                let towards = match caster.closure {
+                    Some(crate::scene::Closure::Outward) => 1.0,
+                    Some(crate::scene::Closure::Inward) => -1.0,
+                    None => 0.0,
+                };
                 for tri in &caster.triangles {
+                    if towards != 0.0 {
+                        let [p0, p1, p2] = tri.map(|i| caster.positions[i as usize]);
+                        if (p1 - p0).cross(p2 - p0).dot(b[2]) * towards < 0.0 {
+                            continue;
+                        }
+                    }
                     let [a, bb, c] = tri.map(|i| projected[i as usize]);
                     rasterize(&mut depth, tile, a, bb, c);
                 }
@@ -433,6 +447,62 @@ mod tests {
             DVec3::new(-2.0, 1.0, 0.0),
         ]);
         m
+    }
+
+    /// A closed caster's maps drawn from the faces towards the light only
+    /// are the maps of every face: two spheres, one shadowing the other,
+    /// under 24 lights all round, wound outwards and inwards. An open mesh
+    /// is not closed, so all its faces are drawn.
+    #[test]
+    fn a_closed_casters_maps_need_only_the_faces_towards_the_light() {
+        use crate::scene::{Closure, shapes};
+        let mut mesh = shapes::uv_sphere(48);
+        let mut other = mesh.clone();
+        for p in &mut other.positions {
+            *p = *p * 0.6 + DVec3::new(1.8, 0.3, 0.0);
+        }
+        mesh.append(&other);
+        let (centre, radius) = mesh.bounding_sphere();
+        let caster = ShadowCaster::for_shadow_maps(&mesh, radius, 128);
+        assert_eq!(caster.closure, Some(Closure::Outward));
+        let lights: Vec<DirectionalLight> = crate::scene::raycast::spiral_directions(24)
+            .into_iter()
+            .map(|d| DirectionalLight::point(d, [1.0; 3]))
+            .collect();
+        let every_face = ShadowCaster {
+            closure: None,
+            ..caster.clone()
+        };
+        let inward = ShadowCaster {
+            triangles: caster
+                .triangles
+                .iter()
+                .map(|[a, b, c]| [*a, *c, *b])
+                .collect(),
+            closure: Some(Closure::Inward),
+            ..caster.clone()
+        };
+        let want = ShadowMaps::render(&every_face, centre, radius, &lights, 128);
+        for (what, c) in [("outward", &caster), ("inward", &inward)] {
+            let got = ShadowMaps::render(c, centre, radius, &lights, 128);
+            let (mut differ, mut drawn) = (0, 0);
+            for (g, w) in got.maps.iter().zip(&want.maps) {
+                for (a, b) in g.1.iter().zip(w.1.iter()) {
+                    differ += usize::from(a != b);
+                    drawn += usize::from(b.is_finite());
+                }
+            }
+            assert!(drawn > 24 * 4000, "{what}: {drawn} pixels drawn");
+            assert_eq!(differ, 0, "{what}: {differ} of {drawn} pixels differ");
+        }
+        // Culling the wrong faces would change them: the test can fail.
+        let wrong = ShadowCaster {
+            closure: Some(Closure::Inward),
+            ..caster.clone()
+        };
+        let got = ShadowMaps::render(&wrong, centre, radius, &lights, 128);
+        assert!(got.maps.iter().zip(&want.maps).any(|(g, w)| g.1 != w.1));
+        assert_eq!(ShadowCaster::exact(&floor_and_wall()).closure, None);
     }
 
     /// The stepped rasterizer against the weights evaluated afresh at each
