@@ -332,11 +332,9 @@ impl GpuReconstruction {
             face_normals,
         } = MeshBuffers::upload(&ctx, mesh, centre);
         let geometry = geometry::build(&ctx, &vertices, vertex_count, n);
-        let (shadow_vertices, shadow_vertex_count) = upload_shadow_caster(
-            &ctx,
-            &crate::scene::ShadowCaster::for_shadow_maps(mesh, radius, settings.shadow_tile),
-            centre,
-        );
+        let caster =
+            crate::scene::ShadowCaster::for_shadow_maps(mesh, radius, settings.shadow_tile);
+        let (shadow_vertices, shadow_vertex_count) = upload_shadow_caster(&ctx, &caster, centre);
         let layout_texels = count_layout_texels(&ctx, &geometry)?;
         let light_extraction = resolve_light_extraction(&ctx, &settings);
         // The passes in frame order, each built over what the ones before
@@ -352,7 +350,8 @@ impl GpuReconstruction {
                 tile_size: settings.shadow_tile,
                 radius,
                 pcf: settings.pcf,
-                closure: mesh.closure(),
+                // The caster's, which is what the maps draw (as the CPU's).
+                closure: caster.closure,
             },
         )?;
         let id = idbuffer::IdBuffer::new(&ctx, camera.width, camera.height);
