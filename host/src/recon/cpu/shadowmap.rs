@@ -772,7 +772,7 @@ mod tests {
             share(vs_exact),
             e_moved / e_exact
         );
-        // Measured: 5107 of 55200 triangles; 0.0075 against rays, 0.0001
+        // Measured: 4324 of 55200 triangles; 0.0075 against rays, 0.0001
         // added, E moved by 0.0001.
         assert!(
             share(vs_exact) < 0.1 * share(vs_rays),
