@@ -1033,9 +1033,9 @@ impl Interreflection {
                     let packed = pack::<4>(direct.len(), |t, p| {
                         p[..3].copy_from_slice(&radiosity(from[t], t));
                     });
-                    let mut order = vec![vec![[0.0; 3]; direct.len()]];
-                    self.gather(&packed, &mut order);
-                    orders.extend(order);
+                    let mut order = vec![[0.0; 3]; direct.len()];
+                    self.gather(&packed, std::slice::from_mut(&mut order));
+                    orders.push(order);
                 }
                 orders
             }
@@ -1056,9 +1056,9 @@ impl Interreflection {
                 p[c] = radiosity[t][c] as f32;
             }
         });
-        let mut out = vec![vec![[0.0; 3]; radiosity.len()]];
-        self.gather(&packed, &mut out);
-        out.pop().expect("one irradiance")
+        let mut out = vec![[0.0; 3]; radiosity.len()];
+        self.gather(&packed, std::slice::from_mut(&mut out));
+        out
     }
 
     /// The links' sums of [`pack`]'s radiosities into `out` (one per

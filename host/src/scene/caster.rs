@@ -101,15 +101,15 @@ impl ShadowCaster {
             .chunks_exact(3)
             .map(|t| [t[0], t[1], t[2]])
             .collect();
-        let closure = Mesh {
-            positions: positions.clone(),
-            triangles: triangles.clone(),
-            ..Mesh::default()
-        }
-        .closure();
-        Self {
+        let surface = Mesh {
             positions,
             triangles,
+            ..Mesh::default()
+        };
+        let closure = surface.closure();
+        Self {
+            positions: surface.positions,
+            triangles: surface.triangles,
             deviation_m,
             closure,
         }

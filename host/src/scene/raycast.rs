@@ -238,20 +238,6 @@ pub fn barycentric(a: DVec3, b: DVec3, c: DVec3, p: DVec3) -> DVec3 {
     DVec3::new(1.0 - v - w, v, w)
 }
 
-/// `n` directions spread evenly over the sphere (a Fibonacci spiral):
-/// the tests' rays all round.
-#[cfg(test)]
-pub(crate) fn spiral_directions(n: usize) -> Vec<DVec3> {
-    (0..n)
-        .map(|i| {
-            let z = 1.0 - (2.0 * i as f64 + 1.0) / n as f64;
-            let phi = i as f64 * 2.399_963;
-            let r = (1.0 - z * z).sqrt();
-            DVec3::new(r * phi.cos(), z, r * phi.sin())
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

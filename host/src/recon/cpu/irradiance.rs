@@ -10,13 +10,7 @@ pub fn irradiance(
     texel: &TexelGeometry,
     lights: &[DirectionalLight],
 ) -> [f64; 3] {
-    sum(texel, lights, exact, |l| {
-        caster.visible_towards(
-            texel.position,
-            texel.normal,
-            l.shadow_direction(texel.normal),
-        )
-    })
+    shadowed(caster, texel, lights, exact)
 }
 
 /// As [`irradiance`], light j's cosine factor from `factors[j]` (its
@@ -27,7 +21,17 @@ pub fn irradiance_tabulated(
     lights: &[DirectionalLight],
     factors: &[CosineFactors],
 ) -> [f64; 3] {
-    sum(texel, lights, tabulated(factors), |l| {
+    shadowed(caster, texel, lights, tabulated(factors))
+}
+
+/// [`sum`] with a shadow ray towards each light that reaches the texel.
+fn shadowed(
+    caster: &RayCaster,
+    texel: &TexelGeometry,
+    lights: &[DirectionalLight],
+    factor: impl Fn(usize, &DirectionalLight, f64) -> f64,
+) -> [f64; 3] {
+    sum(texel, lights, factor, |l| {
         caster.visible_towards(
             texel.position,
             texel.normal,

@@ -114,6 +114,24 @@ impl ShadowMaps {
             .map(|(j, l)| kept(j, l).is_some())
             .collect();
         let reused = keep.iter().filter(|k| **k).count();
+        // A closed caster's first surface along the light faces it (as the
+        // GPU's culling): the faces turned away are drawn over, never
+        // nearest, about half the triangles. Per triangle, the normal of
+        // the side it faces out of the volume.
+        let facing: Option<Vec<DVec3>> = caster.closure.map(|closure| {
+            let side = match closure {
+                crate::scene::Closure::Outward => 1.0,
+                crate::scene::Closure::Inward => -1.0,
+            };
+            caster
+                .triangles
+                .iter()
+                .map(|t| {
+                    let [p0, p1, p2] = t.map(|i| caster.positions[i as usize]);
+                    (p1 - p0).cross(p2 - p0) * side
+                })
+                .collect()
+        });
         let maps = lights
             .par_iter()
             .enumerate()
@@ -134,20 +152,9 @@ impl ShadowMaps {
                         DVec3::new((x * 0.5 + 0.5) * t, (0.5 - y * 0.5) * t, z)
                     })
                     .collect();
-                // A closed caster's first surface along the light faces
-                // it (as the GPU's culling): the faces turned away are
-                // drawn over, never nearest; about half the triangles.
-                let towards = match caster.closure {
-                    Some(crate::scene::Closure::Outward) => 1.0,
-                    Some(crate::scene::Closure::Inward) => -1.0,
-                    None => 0.0,
-                };
-                for tri in &caster.triangles {
-                    if towards != 0.0 {
-                        let [p0, p1, p2] = tri.map(|i| caster.positions[i as usize]);
-                        if (p1 - p0).cross(p2 - p0).dot(b[2]) * towards < 0.0 {
-                            continue;
-                        }
+                for (k, tri) in caster.triangles.iter().enumerate() {
+                    if facing.as_ref().is_some_and(|f| f[k].dot(b[2]) < 0.0) {
+                        continue;
                     }
                     let [a, bb, c] = tri.map(|i| projected[i as usize]);
                     rasterize(&mut depth, tile, a, bb, c);
@@ -368,8 +375,8 @@ impl Lookups {
 
 /// Minimum depth of triangle (a, b, c) (pixel x, y; depth z) at each pixel
 /// centre it covers (edges included). Orthographic: depth is affine in
-/// screen space. The edge functions and the depth are stepped along each
-/// row of the triangle's span, a few additions a pixel: the maps of a
+/// screen space, so a pixel's weights and depth are its row start's plus
+/// a multiple of their step, a few multiply-adds a pixel: the maps of a
 /// rotating sky are drawn every frame, 64 of them.
 fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
@@ -465,7 +472,7 @@ mod tests {
         let (centre, radius) = mesh.bounding_sphere();
         let caster = ShadowCaster::for_shadow_maps(&mesh, radius, 128);
         assert_eq!(caster.closure, Some(Closure::Outward));
-        let lights: Vec<DirectionalLight> = crate::scene::raycast::spiral_directions(24)
+        let lights: Vec<DirectionalLight> = crate::lighting::sh::sphere_directions(24)
             .into_iter()
             .map(|d| DirectionalLight::point(d, [1.0; 3]))
             .collect();

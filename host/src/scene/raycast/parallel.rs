@@ -542,7 +542,7 @@ mod tests {
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
         let (mut hits, mut other) = (0usize, 0usize);
         let (mut worst, mut at_start) = (0f64, 0usize);
-        for d in super::super::spiral_directions(24) {
+        for d in crate::lighting::sh::sphere_directions(24) {
             let bins = caster.parallel_bins(d).expect("binned");
             for (t, sense) in atlas
                 .texels
@@ -603,7 +603,7 @@ mod tests {
         let mesh = shader_ball(6_000);
         let caster = RayCaster::new(&mesh);
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
-        let mut dirs = super::super::spiral_directions(40);
+        let mut dirs = crate::lighting::sh::sphere_directions(40);
         dirs.extend([
             DVec3::X,
             DVec3::Y,

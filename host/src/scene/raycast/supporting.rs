@@ -266,7 +266,7 @@ mod tests {
         let caster = RayCaster::new(&mesh);
         let planes = caster.supporting_planes();
         let atlas = GeometryAtlas::build(&mesh, 64, 64);
-        let dirs = super::super::spiral_directions(64);
+        let dirs = crate::lighting::sh::sphere_directions(64);
         let (mut texels, mut escaping, mut rays) = (0, 0, 0);
         for t in atlas.texels.iter().flatten() {
             texels += 1;
