@@ -377,6 +377,12 @@ struct LightTransport {
     bounce: Option<transfer::Interreflection>,
 }
 
+/// The truth's bounces on a direction grid twice as fine as the one the
+/// reconstruction links on (`transfer::links_grid`, at most 48): on the
+/// same grid the truth would share the links' sampling error, and a
+/// reconstruction would be rewarded for it.
+const TRUTH_LINKS_GRID: u32 = 96;
+
 impl LightTransport {
     fn trace(mesh: &Mesh, opts: &SynthOptions) -> Self {
         let n = opts.atlas_size;
@@ -386,7 +392,7 @@ impl LightTransport {
         let covered = atlas.texels.iter().map(Option::is_some).collect();
         let bounce = opts
             .interreflection
-            .then(|| transfer::Interreflection::trace(&atlas, &caster, mesh, 32));
+            .then(|| transfer::Interreflection::trace(&atlas, &caster, mesh, TRUTH_LINKS_GRID));
         Self {
             caster,
             atlas,
