@@ -770,8 +770,14 @@ fn environment_and_bounces_split_over_bindings_give_the_same_irradiance() {
     let atlas = GeometryAtlas::build(&s.mesh, 128, 128);
     let caster = RayCaster::new(&s.mesh);
     let run_bytes = Transfer::trace(&atlas, &caster, grid).runs().len() as u64 * 4;
-    let links =
-        Interreflection::trace(&atlas, &caster, &s.mesh, grid.clamp(4, 32)).entry_count() as u64;
+    let links = Interreflection::trace_in_blocks(
+        &atlas,
+        &caster,
+        &s.mesh,
+        rhocap_host::lighting::transfer::links_grid(grid),
+        rhocap_host::lighting::transfer::links_block(128),
+    )
+    .entry_count() as u64;
     let limit = (run_bytes.min(links * 8) / 5).max(4096);
     let chunks = |bytes: u64, record: u64| bytes.div_ceil(limit / record * record);
     eprintln!(

@@ -109,7 +109,8 @@ struct SetupRow {
     scene_ms: f64,
     /// The environment rung's visibility transfer.
     transfer_ms: f64,
-    /// The bounces' texel-to-texel links (their grid is at most 32 wide).
+    /// The bounces' texel-to-texel links (their grid is at most 48 wide,
+    /// gathered in blocks from 512²: `transfer::links_grid`, `links_block`).
     links_ms: f64,
     /// One frame's environment irradiance over every traced texel:
     /// direction by direction over the masks' bits, and by runs.
@@ -119,7 +120,7 @@ struct SetupRow {
 }
 
 fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
-    use crate::lighting::transfer::{Interreflection, Transfer};
+    use crate::lighting::transfer::{Interreflection, Transfer, links_block, links_grid};
     let mesh = shapes::shader_ball(triangles);
     let t0 = Instant::now();
     let geometry = crate::scene::GeometryAtlas::build(&mesh, atlas, atlas);
@@ -131,9 +132,16 @@ fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
     let (frame_bits_ms, frame_runs_ms) = frame_irradiance_ms(&transfer);
     let runs_per_texel = transfer.mean_runs();
     drop(transfer);
-    // The grid the CPU backend gives the bounces (`prepare_model`).
+    // The grid and gathering blocks the backends give the bounces
+    // (`CpuReconstruction::needs`, `Prepared::trace`).
     let t2 = Instant::now();
-    let links = Interreflection::trace(&geometry, &caster, &mesh, grid.clamp(4, 32));
+    let links = Interreflection::trace_in_blocks(
+        &geometry,
+        &caster,
+        &mesh,
+        links_grid(grid),
+        links_block(atlas),
+    );
     let links_ms = t2.elapsed().as_secs_f64() * 1e3;
     drop(links);
     SetupRow {
@@ -253,7 +261,7 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
     let texels = |r: &SetupRow| r.layout_texels as f64;
     let _ = writeln!(
         out,
-        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}; layout texels transfer {:.2}, links {:.2}; grid directions transfer {:.2} (the links' grid is at most 32 wide: 32 to 128 leaves it at 32)",
+        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}; layout texels transfer {:.2}, links {:.2}; grid directions transfer {:.2} (the links' grid is at most 48 wide: 32 to 128 takes it from 32 to 48)",
         k(&rows[1], &rows[2], &tris, &transfer),
         k(&rows[1], &rows[2], &tris, &links),
         k(&rows[3], &rows[4], &texels, &transfer),

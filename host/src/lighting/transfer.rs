@@ -588,6 +588,75 @@ mod tests {
         }
     }
 
+    /// Links gathered in blocks: the gathering texels are the block centres
+    /// (and the texels with no centre on their surface), each traced as
+    /// every texel is alone; every covered texel takes its gatherer's
+    /// sums, and only from a gatherer on its own surface, nearby.
+    #[test]
+    fn texels_gathered_in_blocks_take_their_block_centres_sums() {
+        use crate::scene::shapes::shader_ball;
+        let mesh = shader_ball(3_000);
+        let caster = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 64, 64);
+        let every = Interreflection::trace(&atlas, &caster, &mesh, 16);
+        let blocks = Interreflection::trace_in_blocks(&atlas, &caster, &mesh, 16, 2);
+        let covered = atlas.covered_indices();
+        assert_eq!(every.gathering_texels(), covered.len());
+        let (gathering, n) = (blocks.gathering_texels(), covered.len());
+        eprintln!("{gathering} of {n} texels gather");
+        assert!(gathering * 3 < n && gathering * 5 > n, "{gathering} of {n}");
+        // The atlas's median spacing along rows, for the reach.
+        let mut spacing: Vec<f64> = covered
+            .iter()
+            .filter_map(|&i| {
+                let a = atlas.texels[i as usize]?;
+                let b = atlas.texels.get(i as usize + 1)?.as_ref()?;
+                ((i + 1) % atlas.width != 0).then(|| a.position.distance(b.position))
+            })
+            .collect();
+        spacing.sort_by(f64::total_cmp);
+        let median = spacing[spacing.len() / 2];
+        let field: Vec<[f64; 3]> = (0..atlas.texels.len())
+            .map(|i| {
+                let v = ((i * 7) % 11) as f64 + 0.5;
+                [v, 2.0 * v, 0.1 * v]
+            })
+            .collect();
+        let (e_every, e_blocks) = (every.irradiance(&field), blocks.irradiance(&field));
+        let (mut copies, mut alone) = (0, 0);
+        for (i, t) in atlas.texels.iter().enumerate() {
+            let Some(t) = t else {
+                assert_eq!(blocks.rows()[i], u32::MAX);
+                assert_eq!(e_blocks[i], [0.0; 3]);
+                continue;
+            };
+            let g = blocks.texels[blocks.rows()[i] as usize];
+            let (x, y) = (i as u32 % atlas.width, i as u32 / atlas.width);
+            let centre = (y / 2 * 2 + 1) * atlas.width + x / 2 * 2 + 1;
+            if g as usize == i {
+                alone += usize::from(i as u32 != centre);
+            } else {
+                copies += 1;
+                assert_eq!(g, centre, "texel {i}");
+                let c = atlas.texels[g as usize].unwrap();
+                assert!(c.normal.dot(t.normal) >= 0.966, "texel {i}");
+                assert!(c.position.distance(t.position) <= 4.0 * median, "texel {i}");
+            }
+            // The gatherer's own sums, as every texel's trace has them.
+            assert_eq!(e_blocks[i], e_every[g as usize], "texel {i}");
+        }
+        eprintln!("{copies} take a centre's sums, {alone} off-centre gather alone");
+        assert!(copies > n / 2 && alone > 0, "{copies} {alone}");
+        // Each gatherer's links are what every texel's trace has for it.
+        fn own(ir: &Interreflection, r: usize) -> &[(u32, f32)] {
+            &ir.entries[ir.offsets[r] as usize..ir.offsets[r + 1] as usize]
+        }
+        for (k, &g) in blocks.texels.iter().enumerate() {
+            let row = every.rows()[g as usize] as usize;
+            assert_eq!(own(&blocks, k), own(&every, row), "gatherer {g}");
+        }
+    }
+
     /// The orders of bounced light in one pass over the links: from the
     /// last frame's orders they are the iterated orders' sums wherever the
     /// light stood still, and order k + 1 is order k's of the frame before
@@ -754,32 +823,150 @@ pub type BounceOrders = Vec<Vec<[f64; 3]>>;
 /// One bounce of light between parts of the object: for every texel, the
 /// directions (on a coarse grid: indirect light is smooth) in which it
 /// sees the object itself, and which texel it sees there.
+///
+/// Gathered in blocks ([`Interreflection::trace_in_blocks`]): the texel at
+/// the centre of each `block`² block of the atlas gathers for the block's
+/// texels on its own smooth surface, so the links (the tracing, and a
+/// frame's passes over them) are a `block`² share. Every texel is still a
+/// source: what the gathering texels see is the whole atlas.
 #[derive(Debug)]
 pub struct Interreflection {
-    /// Per covered texel (in the transfer's order): its entries' start.
+    /// Per gathering texel: its entries' start; one more at the end.
     offsets: Vec<u32>,
     /// (texel seen, cos θ · dΩ of the direction).
     entries: Vec<(u32, f32)>,
+    /// The gathering texels (atlas indices, in atlas order).
     texels: Vec<u32>,
+    /// Per atlas texel, the gathering texel (its index in `texels`) whose
+    /// sums it takes; `u32::MAX` outside the layout.
+    rows: Vec<u32>,
+}
+
+/// The bounces' gathering block side for an `atlas_side`² atlas
+/// ([`Interreflection::trace_in_blocks`]): from 512² a quarter of the
+/// texels gather, and the links take a finer direction grid for the
+/// tracing saved ([`links_grid`]). The direction grid's sampling, not the
+/// gathering texels, is most of the links' error: on the 55k-triangle
+/// shader ball at 512² under a sky (ρ = 0.8), against every texel's links
+/// on a 128-wide grid, the mean error in E was 0.0216 of E on a 32-wide
+/// grid (23.6 M links), 0.0237 on it in blocks of 2 (6.0 M), 0.0146 on a
+/// 48-wide grid in blocks of 2 (13.5 M). A coarser atlas's texels are
+/// larger, its blocks span more of the object, and its tracing is cheap.
+pub fn links_block(atlas_side: u32) -> u32 {
+    if atlas_side >= 512 { 2 } else { 1 }
+}
+
+/// The bounces' direction grid width for an environment grid `env_grid`
+/// wide (both backends): at most 48 (see [`links_block`]; indirect light
+/// is smooth).
+pub fn links_grid(env_grid: u32) -> u32 {
+    env_grid.clamp(4, 48)
+}
+
+/// A block's texel takes its gathering texel's sums only on one smooth
+/// surface: normals within 15° ...
+const BLOCK_SAME_SURFACE_COSINE: f64 = 0.966;
+/// ... and within this many block sides (in the atlas's median texel
+/// spacing) of it: a chart packed beside another in the atlas is not
+/// beside it on the object.
+const BLOCK_REACH: f64 = 2.0;
+
+/// The gathering texels of `atlas` in `block`² blocks, and per atlas
+/// texel the row (index among them) whose sums it takes (see
+/// [`Interreflection`]): each block's centre texel gathers for the
+/// block's texels on its surface; a texel with no such centre gathers for
+/// itself.
+fn gathering_texels(atlas: &GeometryAtlas, block: u32) -> (Vec<u32>, Vec<u32>) {
+    let (w, h) = (atlas.width, atlas.height);
+    let covered = atlas.covered_indices();
+    let mut gatherer: Vec<u32> = (0..atlas.texels.len() as u32).collect();
+    if block > 1 {
+        // The atlas's median spacing between neighbours along a row.
+        let mut spacing: Vec<f64> = covered
+            .iter()
+            .filter(|&&i| (i + 1) % w != 0)
+            .filter_map(|&i| {
+                let a = atlas.texels[i as usize]?;
+                let b = atlas.texels[i as usize + 1]?;
+                Some(a.position.distance(b.position))
+            })
+            .collect();
+        let reach = if spacing.is_empty() {
+            0.0
+        } else {
+            let mid = spacing.len() / 2;
+            let (_, m, _) = spacing.select_nth_unstable_by(mid, f64::total_cmp);
+            BLOCK_REACH * block as f64 * *m
+        };
+        for &i in &covered {
+            let (x, y) = (i % w, i / w);
+            let cx = ((x / block) * block + block / 2).min(w - 1);
+            let cy = ((y / block) * block + block / 2).min(h - 1);
+            let c = cy * w + cx;
+            let t = atlas.texels[i as usize].expect("covered");
+            if atlas.texels[c as usize].is_some_and(|g| {
+                g.normal.dot(t.normal) >= BLOCK_SAME_SURFACE_COSINE
+                    && g.position.distance(t.position) <= reach
+            }) {
+                gatherer[i as usize] = c;
+            }
+        }
+    }
+    let texels: Vec<u32> = covered
+        .iter()
+        .copied()
+        .filter(|&i| gatherer[i as usize] == i)
+        .collect();
+    let mut rows = vec![u32::MAX; atlas.texels.len()];
+    for (k, &i) in texels.iter().enumerate() {
+        rows[i as usize] = k as u32;
+    }
+    for &i in &covered {
+        rows[i as usize] = rows[gatherer[i as usize] as usize];
+    }
+    (texels, rows)
 }
 
 impl Interreflection {
+    /// Every covered texel's links over a `grid_width` × `grid_width/2`
+    /// direction grid.
     pub fn trace(
         atlas: &GeometryAtlas,
         caster: &RayCaster,
         mesh: &crate::scene::Mesh,
         grid_width: u32,
     ) -> Self {
-        Self::trace_until(atlas, caster, mesh, grid_width, &AtomicBool::new(false))
-            .expect("never stopped")
+        Self::trace_in_blocks(atlas, caster, mesh, grid_width, 1)
     }
 
-    /// As [`Interreflection::trace`], given up (None) once `stop` is set.
+    /// As [`Interreflection::trace`], gathered in `block`² blocks (see
+    /// [`Interreflection`]; 1: every texel gathers for itself).
+    pub fn trace_in_blocks(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        mesh: &crate::scene::Mesh,
+        grid_width: u32,
+        block: u32,
+    ) -> Self {
+        Self::trace_until(
+            atlas,
+            caster,
+            mesh,
+            grid_width,
+            block,
+            &AtomicBool::new(false),
+        )
+        .expect("never stopped")
+    }
+
+    /// As [`Interreflection::trace_in_blocks`], given up (None) once
+    /// `stop` is set.
     pub fn trace_until(
         atlas: &GeometryAtlas,
         caster: &RayCaster,
         mesh: &crate::scene::Mesh,
         grid_width: u32,
+        block: u32,
         stop: &AtomicBool,
     ) -> Option<Self> {
         let grid_height = grid_width / 2;
@@ -792,7 +979,7 @@ impl Interreflection {
                 ));
             }
         }
-        let texels = atlas.covered_indices();
+        let (texels, rows) = gathering_texels(atlas, block.max(1));
         let (w, h) = (atlas.width, atlas.height);
         let geo: Vec<_> = texels
             .iter()
@@ -944,11 +1131,23 @@ impl Interreflection {
             offsets,
             entries,
             texels,
+            rows,
         })
     }
 
-    /// Per traced texel (in row order), where its entries start; one more
-    /// at the end.
+    /// Per atlas texel, the gathering texel whose entries it sums (an
+    /// index into [`Self::offsets`]; `u32::MAX` outside the layout).
+    pub fn rows(&self) -> &[u32] {
+        &self.rows
+    }
+
+    /// How many texels gather (the rest take a gathering texel's sums).
+    pub fn gathering_texels(&self) -> usize {
+        self.texels.len()
+    }
+
+    /// Per gathering texel (in row order), where its entries start; one
+    /// more at the end.
     pub fn offsets(&self) -> &[u32] {
         &self.offsets
     }
@@ -1062,7 +1261,8 @@ impl Interreflection {
     }
 
     /// The links' sums of [`pack`]'s radiosities into `out` (one per
-    /// radiosity, atlas-sized): each traced texel's, 0 elsewhere.
+    /// radiosity, atlas-sized): each covered texel's gathering texel's, 0
+    /// elsewhere.
     fn gather<const S: usize>(&self, packed: &[[f32; S]], out: &mut [Vec<[f64; 3]>]) {
         let sums: Vec<[f32; S]> = (0..self.texels.len())
             .into_par_iter()
@@ -1080,10 +1280,12 @@ impl Interreflection {
             })
             .collect();
         for (j, o) in out.iter_mut().enumerate() {
-            o.fill([0.0; 3]);
-            for (k, &t) in self.texels.iter().enumerate() {
-                o[t as usize] = [0, 1, 2].map(|c| f64::from(sums[k][4 * j + c]));
-            }
+            o.par_iter_mut().zip(&self.rows).for_each(|(o, &k)| {
+                *o = match sums.get(k as usize) {
+                    Some(s) => [0, 1, 2].map(|c| f64::from(s[4 * j + c])),
+                    None => [0.0; 3],
+                };
+            });
         }
     }
 }

@@ -8,7 +8,7 @@
 //! over as soon as it is done: the environment rung takes over then, and
 //! its bounces when their links follow.
 
-use crate::lighting::transfer::{Interreflection, Transfer};
+use crate::lighting::transfer::{Interreflection, Transfer, links_block};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -86,7 +86,12 @@ impl Prepared {
         }
         let interreflection = match needs.links_grid {
             Some(g) => Some(Arc::new(Interreflection::trace_until(
-                &atlas, &caster, mesh, g, stop,
+                &atlas,
+                &caster,
+                mesh,
+                g,
+                links_block(atlas_size),
+                stop,
             )?)),
             None => None,
         };

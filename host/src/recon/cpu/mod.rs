@@ -540,7 +540,8 @@ impl Reconstruction for CpuReconstruction {
         Needs {
             transfer_grid: (model == LightingModel::Environment && self.transfer.is_none())
                 .then_some(g.max(4)),
-            links_grid: (bounces > 0 && self.interreflection.is_none()).then_some(g.clamp(4, 32)),
+            links_grid: (bounces > 0 && self.interreflection.is_none())
+                .then_some(crate::lighting::transfer::links_grid(g)),
         }
     }
 

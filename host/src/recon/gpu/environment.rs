@@ -208,6 +208,9 @@ impl EnvironmentPass {
             .collect();
         let offsets =
             storage_buffer_init(ctx, "bounce offsets", bytemuck::cast_slice(ir.offsets()));
+        // Per atlas texel, the gathering texel whose links it sums.
+        let gatherers =
+            storage_buffer_init(ctx, "bounce gatherers", bytemuck::cast_slice(ir.rows()));
         let entries = bounce_entries(ctx, n, &entries)?;
         let texels = n as u64 * n as u64;
         let direct = storage_buffer(ctx, "direct irradiance", texels * 16);
@@ -254,7 +257,7 @@ impl EnvironmentPass {
                     &gather_layout,
                     &[
                         params.as_entire_binding(),
-                        self.inputs.rows.as_entire_binding(),
+                        gatherers.as_entire_binding(),
                         offsets.as_entire_binding(),
                         entries.as_entire_binding(),
                         radiosity.as_entire_binding(),

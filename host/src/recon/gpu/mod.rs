@@ -988,7 +988,7 @@ impl Reconstruction for GpuReconstruction {
             transfer_grid: (env && self.environment.is_none() && self.prepared.transfer.is_none())
                 .then_some(g.max(4)),
             links_grid: (env && bounces > 0 && self.prepared.interreflection.is_none())
-                .then_some(g.clamp(4, 32)),
+                .then_some(crate::lighting::transfer::links_grid(g)),
         }
     }
 
