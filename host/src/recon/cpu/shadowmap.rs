@@ -779,8 +779,8 @@ mod tests {
             share(vs_exact),
             e_moved / e_exact
         );
-        // Measured: 4324 of 55200 triangles; 0.0075 against rays, 0.0001
-        // added, E moved by 0.0001.
+        // Measured: 2408 of 55200 triangles (8.7 mm); 0.0075 against
+        // rays, 0.0001 added, E moved by 0.0003.
         assert!(
             share(vs_exact) < 0.1 * share(vs_rays),
             "{vs_exact} {vs_rays} of {pairs}"
