@@ -784,20 +784,30 @@ fn bench_gpu_ladder(
     let others = LightingModel::LADDER
         .into_iter()
         .filter(|m| *m != LightingModel::ShadowMaps && ladder.has(*m));
-    for model in others {
+    // The environment also with the default two bounces (the automatic
+    // choice on a concave object): its links traced as well.
+    let rungs = others.map(|m| (m, 0)).chain(
+        ladder
+            .has(LightingModel::Environment)
+            .then_some((LightingModel::Environment, 2)),
+    );
+    for (model, bounces) in rungs {
         gpu.set_profiling(false);
         let t0 = Instant::now();
-        gpu.set_lighting(model, 0)?;
+        gpu.set_lighting(model, bounces)?;
         let setup = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
         gpu.process(&frame(inp, 0));
         gpu.context().wait();
         let first = t1.elapsed().as_secs_f64() * 1e3;
         let m = pipelined_millis(gpu, inp, cfg.frames);
+        let name = match bounces {
+            0 => model.name().to_string(),
+            b => format!("{} + {b} bounces", model.name()),
+        };
         let _ = writeln!(
             out,
-            "  gpu {:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time; setup {:.1} ms, first frame {:.1} ms)",
-            model.name(),
+            "  gpu {name:<12} total {:9.2} ms = {:7.2} fps (pipelined; {:.2}× the shadow-mapped time; setup {:.1} ms, first frame {:.1} ms)",
             m,
             1e3 / m,
             m / shadow_mapped_ms,
@@ -890,6 +900,7 @@ mod tests {
         for model in ["sh9", "sun-sh9", "lights", "ray-traced", "environment"] {
             row(&format!("gpu {model} "));
         }
+        row("gpu environment + 2 bounces ");
         assert!(table.contains("gpu/cpu time per frame: "), "{table}");
     }
 
