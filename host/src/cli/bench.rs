@@ -602,11 +602,12 @@ fn bench_cpu_ladder(
                 - before;
             let _ = writeln!(
                 out,
-                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({kept} of {} maps kept; caster {} of {} triangles)",
+                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({kept} of {} maps kept; caster {} of {} triangles, {} for dim lights' maps)",
                 1e3 / m,
                 rest * cfg.lights,
                 cpu.shadow_caster_triangles().unwrap_or(0),
-                inp.mesh.triangles.len()
+                inp.mesh.triangles.len(),
+                cpu.dim_shadow_caster_triangles().unwrap_or(0)
             );
         }
     }

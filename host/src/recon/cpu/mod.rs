@@ -59,6 +59,7 @@ pub struct CpuReconstruction {
     /// What the shadow maps draw: the mesh simplified to a quarter texel
     /// (made with the rung, or when another rung's re-lighting needs it).
     shadow_caster: std::sync::OnceLock<crate::scene::ShadowCaster>,
+    dim_shadow_caster: std::sync::OnceLock<crate::scene::ShadowCaster>,
     /// The lighting term of the uncertainty (sampled frames' light).
     systematic: super::uncertainty::SystematicLighting,
     /// The observation camera's pixel rays, for the depth image.
@@ -156,6 +157,7 @@ impl CpuReconstruction {
             interreflection: None,
             cones: None,
             shadow_caster: std::sync::OnceLock::new(),
+            dim_shadow_caster: std::sync::OnceLock::new(),
             environment_mean: EnvironmentMean::default(),
             systematic,
         };
@@ -170,6 +172,7 @@ impl CpuReconstruction {
         }
         if self.model == LightingModel::ShadowMaps {
             self.shadow_caster();
+            self.dim_shadow_caster();
         }
         let needs = self.needs(self.model, self.bounces);
         if needs.is_empty() {
@@ -254,6 +257,7 @@ impl CpuReconstruction {
                         let (maps, reused) = shadowmap::ShadowMaps::render_reusing(
                             kept.as_deref(),
                             self.shadow_caster(),
+                            Some(self.dim_shadow_caster()),
                             self.object_centre,
                             self.object_radius,
                             &lights,
@@ -360,12 +364,28 @@ impl CpuReconstruction {
         self.shadow_caster.get().map(|c| c.triangles.len())
     }
 
+    /// The dim lights' maps' caster's triangles, once made.
+    pub fn dim_shadow_caster_triangles(&self) -> Option<usize> {
+        self.dim_shadow_caster.get().map(|c| c.triangles.len())
+    }
+
     fn shadow_caster(&self) -> &crate::scene::ShadowCaster {
         self.shadow_caster.get_or_init(|| {
             crate::scene::ShadowCaster::for_shadow_maps(
                 &self.mesh,
                 self.object_radius,
                 self.settings.shadow_tile,
+            )
+        })
+    }
+
+    /// The caster of dim lights' coarser maps (`shadowmap::dim_tile`).
+    fn dim_shadow_caster(&self) -> &crate::scene::ShadowCaster {
+        self.dim_shadow_caster.get_or_init(|| {
+            crate::scene::ShadowCaster::for_shadow_maps(
+                &self.mesh,
+                self.object_radius,
+                shadowmap::dim_tile(self.settings.shadow_tile),
             )
         })
     }

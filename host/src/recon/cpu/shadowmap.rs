@@ -9,6 +9,14 @@
 //! map is remembered ([`Lookups`]), so a frame under an unchanged sky only
 //! sums the lights a texel saw. The maps are drawn from a simplified
 //! caster ([`ShadowCaster::for_shadow_maps`]).
+//!
+//! Under a moving sky every map is drawn every frame, and a map's cost is
+//! mostly its caster's triangles. A sky's lights are far from equal (a
+//! sun's few carry most of the light, the rest of the sky's many a
+//! fraction of a percent each), so the CPU draws a dim light's map
+//! ([`DIM_SHARE`]) at half the tile from a caster simplified for that
+//! tile ([`ShadowMaps::render_reusing`]'s `dim_caster`); the GPU, whose
+//! maps cost little, draws every map at the full tile.
 
 use crate::lighting::DirectionalLight;
 use crate::lighting::extract::CosineFactors;
@@ -28,15 +36,41 @@ pub const REUSE_TEXELS: f64 = 0.1;
 /// light); beyond it (a 2048² atlas under 256 lights) every frame looks up.
 const MAX_LOOKUP_BYTES: usize = 64 << 20;
 
+/// A light whose irradiance (summed over channels) is below this share of
+/// the frame's mean light's is dim: its map is drawn at [`dim_tile`]. Under
+/// the bench's sky with a sun, 6 of 64 lights carry 93 % of the light; the
+/// other 58 carry 0.15 % each, a tenth of the mean.
+pub const DIM_SHARE: f64 = 0.25;
+
+/// A dim light's map side for full maps of side `tile`: half, at least 16
+/// texels (never more than `tile`). On the 55k-triangle shader ball at
+/// 128² under the bench's sky, 64 maps took 7.2 ms instead of 14.6 (a
+/// quarter: 4.8 ms), and moved E by 0.15 % (a quarter: 0.33 %) where the
+/// full maps are 2.5 % off shadow rays.
+pub fn dim_tile(tile: u32) -> u32 {
+    (tile / 2).max(16).min(tile)
+}
+
+/// One light's depth map and how it is looked up.
+#[derive(Clone, Debug)]
+struct Map {
+    /// u, v, towards the light.
+    basis: [DVec3; 3],
+    depth: Arc<Vec<f32>>,
+    tile: u32,
+    /// As the GPU's: 1.5 of this map's texels along the normal, and one
+    /// depth step per texel row.
+    normal_offset: f64,
+    depth_bias: f64,
+}
+
 #[derive(Debug)]
 pub struct ShadowMaps {
     tile: u32,
     centre: DVec3,
     radius: f64,
-    normal_offset: f64,
-    depth_bias: f64,
-    /// Per light: its basis (u, v, towards the light) and depth map.
-    maps: Vec<([DVec3; 3], Arc<Vec<f32>>)>,
+    /// Per light, its map.
+    maps: Vec<Map>,
     /// Per light: its cosine factor, tabulated across the horizon.
     factors: Vec<CosineFactors>,
     /// This set's remembered lookups, while it is the newest set that
@@ -76,36 +110,46 @@ impl ShadowMaps {
         lights: &[DirectionalLight],
         tile: u32,
     ) -> Self {
-        Self::render_reusing(None, caster, centre, radius, lights, tile, 0).0
+        Self::render_reusing(None, caster, None, centre, radius, lights, tile, 0).0
     }
 
     /// As [`Self::render`], keeping light j's map of `previous` where
-    /// light j has turned by less than [`REUSE_TEXELS`] of a texel since
-    /// (same caster, sphere and tile); how many were kept. `texels`: how
-    /// many texels will look the maps up by index
-    /// ([`Self::visibility_at_texel`]); their lookups of kept maps carry
+    /// light j has turned by less than [`REUSE_TEXELS`] of its map's texel
+    /// since (same caster, sphere and tile, and the same map side); how
+    /// many were kept. With a `dim_caster` (simplified for [`dim_tile`]),
+    /// a dim light's map ([`DIM_SHARE`]) is drawn from it at that side.
+    /// `texels`: how many texels will look the maps up by index
+    /// ([`Self::irradiance_at_texel`]); their lookups of kept maps carry
     /// over from `previous`.
+    #[allow(clippy::too_many_arguments)]
     pub fn render_reusing(
         previous: Option<&ShadowMaps>,
         caster: &ShadowCaster,
+        dim_caster: Option<&ShadowCaster>,
         centre: DVec3,
         radius: f64,
         lights: &[DirectionalLight],
         tile: u32,
         texels: usize,
     ) -> (Self, usize) {
-        // As the GPU: a 1 % margin, a 1.5-texel normal offset and a depth
-        // bias of one depth step per texel row.
+        // As the GPU: a 1 % margin.
         let radius = radius * 1.01;
-        let texel = 2.0 * radius / tile as f64;
-        // Turning by δ moves the rim by radius · δ, a texel is 2 radius / tile.
-        let min_cos = (REUSE_TEXELS * 2.0 / tile as f64).cos();
+        let power = |l: &DirectionalLight| l.irradiance.iter().sum::<f64>();
+        let mean = lights.iter().map(power).sum::<f64>() / lights.len().max(1) as f64;
+        // A light's map side and caster, and whether it is dim.
+        let side = |l: &DirectionalLight| match dim_caster {
+            Some(c) if power(l) < DIM_SHARE * mean => (dim_tile(tile), c, true),
+            _ => (tile, caster, false),
+        };
         let previous =
             previous.filter(|p| p.tile == tile && p.centre == centre && p.radius == radius);
         let kept = |j: usize, l: &DirectionalLight| {
+            let t = side(l).0;
+            // Turning by δ moves the rim by radius · δ, a texel is 2 radius / t.
+            let min_cos = (REUSE_TEXELS * 2.0 / t as f64).cos();
             previous
                 .and_then(|p| p.maps.get(j))
-                .filter(|(b, _)| b[2].dot(l.direction_world) >= min_cos)
+                .filter(|m| m.tile == t && m.basis[2].dot(l.direction_world) >= min_cos)
                 .cloned()
         };
         let keep: Vec<bool> = lights
@@ -118,20 +162,23 @@ impl ShadowMaps {
         // GPU's culling): the faces turned away are drawn over, never
         // nearest, about half the triangles. Per triangle, the normal of
         // the side it faces out of the volume.
-        let facing: Option<Vec<DVec3>> = caster.closure.map(|closure| {
-            let side = match closure {
-                crate::scene::Closure::Outward => 1.0,
-                crate::scene::Closure::Inward => -1.0,
-            };
-            caster
-                .triangles
-                .iter()
-                .map(|t| {
-                    let [p0, p1, p2] = t.map(|i| caster.positions[i as usize]);
-                    (p1 - p0).cross(p2 - p0) * side
-                })
-                .collect()
-        });
+        let facing = |c: &ShadowCaster| -> Option<Vec<DVec3>> {
+            c.closure.map(|closure| {
+                let side = match closure {
+                    crate::scene::Closure::Outward => 1.0,
+                    crate::scene::Closure::Inward => -1.0,
+                };
+                c.triangles
+                    .iter()
+                    .map(|t| {
+                        let [p0, p1, p2] = t.map(|i| c.positions[i as usize]);
+                        (p1 - p0).cross(p2 - p0) * side
+                    })
+                    .collect()
+            })
+        };
+        let facing_full = facing(caster);
+        let facing_dim = dim_caster.and_then(facing);
         let maps = lights
             .par_iter()
             .enumerate()
@@ -139,6 +186,8 @@ impl ShadowMaps {
                 if let Some(map) = kept(j, l) {
                     return map;
                 }
+                let (tile, caster, dim) = side(l);
+                let facing = if dim { &facing_dim } else { &facing_full }.as_ref();
                 let b = basis(l.direction_world);
                 let mut depth = vec![f32::INFINITY; (tile * tile) as usize];
                 let t = tile as f64;
@@ -153,13 +202,19 @@ impl ShadowMaps {
                     })
                     .collect();
                 for (k, tri) in caster.triangles.iter().enumerate() {
-                    if facing.as_ref().is_some_and(|f| f[k].dot(b[2]) < 0.0) {
+                    if facing.is_some_and(|f| f[k].dot(b[2]) < 0.0) {
                         continue;
                     }
                     let [a, bb, c] = tri.map(|i| projected[i as usize]);
                     rasterize(&mut depth, tile, a, bb, c);
                 }
-                (b, Arc::new(depth))
+                Map {
+                    basis: b,
+                    depth: Arc::new(depth),
+                    tile,
+                    normal_offset: 1.5 * 2.0 * radius / t,
+                    depth_bias: 1.0 / t,
+                }
             })
             .collect();
         let generation = GENERATION.fetch_add(1, Ordering::Relaxed);
@@ -174,8 +229,6 @@ impl ShadowMaps {
                 tile,
                 centre,
                 radius,
-                normal_offset: 1.5 * texel,
-                depth_bias: 1.0 / tile as f64,
                 maps,
                 factors: lights.iter().map(CosineFactors::new).collect(),
                 lookups: lookups.map(|l| (generation, l)),
@@ -198,27 +251,29 @@ impl ShadowMaps {
         p: DVec3,
         n: DVec3,
     ) -> f64 {
-        if self.lit_at_facet(j, light, cone, self.lifted(p, n)) {
+        if self.lit_at_facet(j, light, cone, p - self.centre, n) {
             1.0
         } else {
             0.0
         }
     }
 
-    /// [`Self::visibility_at_facet`] of the lifted point `q`.
+    /// [`Self::visibility_at_facet`] of the point `q` relative to the
+    /// sphere's centre.
     fn lit_at_facet(
         &self,
         j: usize,
         light: &DirectionalLight,
         cone: Option<&UnoccludedCone>,
         q: DVec3,
+        n: DVec3,
     ) -> bool {
         if cone.is_some_and(|c| c.frees(light.direction_world, 0.0)) {
             true
         } else if cone.is_some_and(|c| c.darkens(light.direction_world, light.sin2_half_angle)) {
             false
         } else {
-            self.lit(j, q)
+            self.lit(j, q, n)
         }
     }
 
@@ -247,7 +302,7 @@ impl ShadowMaps {
         n: DVec3,
     ) -> [f64; 3] {
         let lookups = self.lookups_of(texel, lights.len());
-        let q = self.lifted(p, n);
+        let q = p - self.centre;
         let mut e = [0.0; 3];
         for (w, chunk) in lights.chunks(64).enumerate() {
             // One texel is looked up by one thread at a time: relaxed order.
@@ -266,7 +321,7 @@ impl ShadowMaps {
                 let lit_here = if known & bit != 0 {
                     lit & bit != 0
                 } else {
-                    let v = self.lit_at_facet(w * 64 + k, l, cone, q);
+                    let v = self.lit_at_facet(w * 64 + k, l, cone, q, n);
                     known |= bit;
                     lit = if v { lit | bit } else { lit & !bit };
                     v
@@ -293,36 +348,38 @@ impl ShadowMaps {
     }
 
     pub fn visibility(&self, j: usize, p: DVec3, n: DVec3) -> f64 {
-        if self.lit(j, self.lifted(p, n)) {
+        if self.lit(j, p - self.centre, n) {
             1.0
         } else {
             0.0
         }
     }
 
-    /// Point `p` with normal `n` lifted off its surface by the normal
-    /// offset, relative to the sphere's centre: what [`Self::lit`] takes,
-    /// made once a texel for all its lights.
-    fn lifted(&self, p: DVec3, n: DVec3) -> DVec3 {
-        p + n * self.normal_offset - self.centre
+    /// The side of light `j`'s map (the full tile, or [`dim_tile`]).
+    pub fn map_tile(&self, j: usize) -> Option<u32> {
+        self.maps.get(j).map(|m| m.tile)
     }
 
-    /// Whether light `j`'s map sees the lifted point `q`. The map's
-    /// coordinates by multiplications (x = q·u · t/2r + t/2, …) and its
-    /// cells by truncation: per (texel, light) pair under a moving sky.
-    fn lit(&self, j: usize, q: DVec3) -> bool {
-        let (b, depth) = &self.maps[j];
-        let t = self.tile as f64;
+    /// Whether light `j`'s map sees the point `q` (relative to the sphere's
+    /// centre) with normal `n`, lifted off its surface by the map's normal
+    /// offset. The map's coordinates by multiplications (x = q·u · t/2r +
+    /// t/2, …) and its cells by truncation: per (texel, light) pair under
+    /// a moving sky.
+    fn lit(&self, j: usize, q: DVec3, n: DVec3) -> bool {
+        let m = &self.maps[j];
+        let (b, depth) = (&m.basis, &m.depth);
+        let q = q + n * m.normal_offset;
+        let t = m.tile as f64;
         let half_t = 0.5 * t;
         let scale = half_t / self.radius;
         let x = q.dot(b[0]) * scale + half_t;
         let y = half_t - q.dot(b[1]) * scale;
-        let z = 0.5 - q.dot(b[2]) * (0.5 / self.radius) - self.depth_bias;
+        let z = 0.5 - q.dot(b[2]) * (0.5 / self.radius) - m.depth_bias;
         // Truncation is the floor of what the clamp keeps (and NaN → 0).
-        let last = self.tile - 1;
+        let last = m.tile - 1;
         let col = (x.max(0.0) as u32).min(last);
         let row = (y.max(0.0) as u32).min(last);
-        z <= depth[(row * self.tile + col) as usize] as f64
+        z <= depth[(row * m.tile + col) as usize] as f64
     }
 }
 
@@ -494,7 +551,7 @@ mod tests {
             let got = ShadowMaps::render(c, centre, radius, &lights, 128);
             let (mut differ, mut drawn) = (0, 0);
             for (g, w) in got.maps.iter().zip(&want.maps) {
-                for (a, b) in g.1.iter().zip(w.1.iter()) {
+                for (a, b) in g.depth.iter().zip(w.depth.iter()) {
                     differ += usize::from(a != b);
                     drawn += usize::from(b.is_finite());
                 }
@@ -508,7 +565,12 @@ mod tests {
             ..caster.clone()
         };
         let got = ShadowMaps::render(&wrong, centre, radius, &lights, 128);
-        assert!(got.maps.iter().zip(&want.maps).any(|(g, w)| g.1 != w.1));
+        assert!(
+            got.maps
+                .iter()
+                .zip(&want.maps)
+                .any(|(g, w)| g.depth != w.depth)
+        );
         assert_eq!(ShadowCaster::exact(&floor_and_wall()).closure, None);
     }
 
@@ -633,17 +695,17 @@ mod tests {
         let lights = [towards(45.0), towards(60.0), towards(30.0)];
         let first = ShadowMaps::render(&m, centre, radius, &lights, tile);
         let (again, kept) =
-            ShadowMaps::render_reusing(Some(&first), &m, centre, radius, &lights, tile, 0);
+            ShadowMaps::render_reusing(Some(&first), &m, None, centre, radius, &lights, tile, 0);
         assert_eq!(kept, 3);
-        assert!(Arc::ptr_eq(&again.maps[0].1, &first.maps[0].1));
+        assert!(Arc::ptr_eq(&again.maps[0].depth, &first.maps[0].depth));
         // A tenth of a texel is 0.2 / 256 rad = 0.045°.
         let nudged = [towards(45.02), towards(61.0), towards(30.0)];
         let (next, kept) =
-            ShadowMaps::render_reusing(Some(&again), &m, centre, radius, &nudged, tile, 0);
+            ShadowMaps::render_reusing(Some(&again), &m, None, centre, radius, &nudged, tile, 0);
         assert_eq!(kept, 2);
-        assert!(Arc::ptr_eq(&next.maps[0].1, &first.maps[0].1));
+        assert!(Arc::ptr_eq(&next.maps[0].depth, &first.maps[0].depth));
         let fresh = ShadowMaps::render(&m, centre, radius, &nudged, tile);
-        assert_eq!(next.maps[1].1, fresh.maps[1].1);
+        assert_eq!(next.maps[1].depth, fresh.maps[1].depth);
         // The kept map still answers for the nudged light.
         for z in [0.5, -0.5, -0.9, -1.1] {
             let p = DVec3::new(0.3, 0.0, z);
@@ -655,7 +717,7 @@ mod tests {
         }
         // Another tile size keeps nothing.
         let (_, kept) =
-            ShadowMaps::render_reusing(Some(&next), &m, centre, radius, &nudged, 128, 0);
+            ShadowMaps::render_reusing(Some(&next), &m, None, centre, radius, &nudged, 128, 0);
         assert_eq!(kept, 0);
     }
 
@@ -691,7 +753,8 @@ mod tests {
             }
         };
         let lights = [towards(45.0, 1.0), towards(70.0, 2.0)];
-        let (first, _) = ShadowMaps::render_reusing(None, &m, centre, radius, &lights, 256, 2);
+        let (first, _) =
+            ShadowMaps::render_reusing(None, &m, None, centre, radius, &lights, 256, 2);
         check(&first, &lights, [[0.0, 1.0], [0.0, 1.0]]);
         let known = |maps: &ShadowMaps| {
             let l = &maps.lookups.as_ref().unwrap().1;
@@ -702,7 +765,7 @@ mod tests {
         // light 0 changes its intensity only, which needs no new lookup.
         let turned = [towards(45.0, 3.0), towards(-70.0, 2.0)];
         let (next, kept) =
-            ShadowMaps::render_reusing(Some(&first), &m, centre, radius, &turned, 256, 2);
+            ShadowMaps::render_reusing(Some(&first), &m, None, centre, radius, &turned, 256, 2);
         assert_eq!(kept, 1);
         assert_eq!(known(&next), 0b01, "the turned light is forgotten");
         check(&next, &turned, [[0.0, 1.0], [1.0, 0.0]]);
@@ -715,8 +778,75 @@ mod tests {
         );
         // Another texel count starts afresh.
         let (other, _) =
-            ShadowMaps::render_reusing(Some(&next), &m, centre, radius, &turned, 256, 3);
+            ShadowMaps::render_reusing(Some(&next), &m, None, centre, radius, &turned, 256, 3);
         assert_eq!(known(&other), 0);
+    }
+
+    /// Dim lights' coarser maps: under the bench's sky with a sun, most
+    /// lights are dim and get a half-tile map of their own caster, the
+    /// sun's get full ones; the irradiance the coarser maps move is a small
+    /// share of E and of the full maps' own error against shadow rays.
+    #[test]
+    fn dim_lights_coarser_maps_move_a_small_share_of_the_irradiance() {
+        use crate::lighting::extract::{Extractor, extract_lights};
+        use crate::scene::{GeometryAtlas, RayCaster, shapes};
+        let mesh = shapes::shader_ball(55_000);
+        let (centre, radius) = mesh.bounding_sphere();
+        let tile = 128;
+        let full = ShadowCaster::for_shadow_maps(&mesh, radius, tile);
+        let dim = ShadowCaster::for_shadow_maps(&mesh, radius, dim_tile(tile));
+        assert!(dim.triangles.len() < full.triangles.len());
+        let env = crate::cli::bench::procedural_sky(256, 0.3);
+        let lights = extract_lights(&env, 64, Extractor::Inversion);
+        let uniform = ShadowMaps::render(&full, centre, radius, &lights, tile);
+        let (mixed, _) =
+            ShadowMaps::render_reusing(None, &full, Some(&dim), centre, radius, &lights, tile, 0);
+        let power = |l: &DirectionalLight| l.irradiance.iter().sum::<f64>();
+        let mean = lights.iter().map(power).sum::<f64>() / lights.len() as f64;
+        let mut dims = 0;
+        for (j, l) in lights.iter().enumerate() {
+            let want = if power(l) < DIM_SHARE * mean {
+                dims += 1;
+                dim_tile(tile)
+            } else {
+                tile
+            };
+            assert_eq!(mixed.map_tile(j), Some(want), "light {j}");
+            assert_eq!(uniform.map_tile(j), Some(tile), "light {j}");
+        }
+        assert!(dims >= lights.len() / 2, "{dims} dim lights");
+        let rays = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 128, 128);
+        let (mut total, mut moved, mut maps_error) = (0.0, 0.0, 0.0);
+        for t in atlas.texels.iter().flatten() {
+            let (mut u, mut m, mut r) = (0.0, 0.0, 0.0);
+            for (j, l) in lights.iter().enumerate() {
+                let f = l.cosine_factor(t.normal.dot(l.direction_world)) * l.irradiance[1];
+                if f <= 0.0 {
+                    continue;
+                }
+                u += f * uniform.visibility(j, t.position, t.normal);
+                m += f * mixed.visibility(j, t.position, t.normal);
+                if rays.visible_towards(t.position, t.normal, l.direction_world) {
+                    r += f;
+                }
+            }
+            total += u;
+            moved += (m - u).abs();
+            maps_error += (u - r).abs();
+        }
+        eprintln!(
+            "{dims} of {} lights dim ({} of {} caster triangles): E moved {:.5}, the full maps against rays {:.5}",
+            lights.len(),
+            dim.triangles.len(),
+            full.triangles.len(),
+            moved / total,
+            maps_error / total
+        );
+        // Measured: 58 of 64 dim, 1474 of 2408 triangles, E moved 0.0015,
+        // the full maps 0.0246 off rays.
+        assert!(moved / total < 0.002, "{moved} of {total}");
+        assert!(moved < 0.1 * maps_error, "{moved} against {maps_error}");
     }
 
     /// The simplified caster's shadow error, bounded against the maps' own:
