@@ -1,8 +1,9 @@
 //! Shadow maps on the CPU: the same orthographic depth maps, biases and
 //! lookup as the GPU's packed shadow atlas (one `tile`² map per light over
-//! the mesh's bounding sphere), so that the shadow-map rung of the lighting
-//! ladder exists on both backends and its resolution error can be measured
-//! against ray-traced visibility on one backend.
+//! the mesh's bounding sphere; dim lights' at half the tile, below), so
+//! that the shadow-map rung of the lighting ladder exists on both backends
+//! and its resolution error can be measured against ray-traced visibility
+//! on one backend.
 //!
 //! Two things keep a still sky cheap: a light's map is kept while the light
 //! turns by less than [`REUSE_TEXELS`], and each texel's lookup of a kept
