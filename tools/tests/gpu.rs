@@ -745,6 +745,81 @@ fn gpu_bounces_match_the_cpu_and_remove_the_floor() {
     }
 }
 
+/// Bounces gathered in blocks (as both backends trace them from a 512²
+/// atlas), on the GPU, where many texels take one gathering row's sums: E
+/// after every frame and the albedo are those of the same links with every
+/// texel its own row, and the albedo is the CPU's with the same links
+/// within the bound of `gpu_bounces_match_the_cpu_and_remove_the_floor`.
+#[test]
+fn gpu_bounces_gathered_in_blocks_take_their_rows_sums() {
+    use rhocap_host::lighting::transfer::{Interreflection, Transfer, links_grid};
+    use rhocap_host::recon::LightingModel::{Environment, Sh9};
+    use rhocap_host::recon::prepare::Prepared;
+    use rhocap_host::scene::RayCaster;
+    use std::sync::Arc;
+    let s = scene(SceneKind::Concave, 3);
+    let settings = Settings {
+        lighting: Some(Sh9),
+        ..settings()
+    };
+    let n = settings.atlas_size;
+    let atlas = GeometryAtlas::build(&s.mesh, n, n);
+    let caster = RayCaster::new(&s.mesh);
+    let transfer = Arc::new(Transfer::trace(&atlas, &caster, settings.env_grid));
+    let grid = links_grid(settings.env_grid);
+    let blocks = Interreflection::trace_in_blocks(&atlas, &caster, &s.mesh, grid, 2);
+    let (gathering, covered) = (blocks.gathering_texels(), atlas.covered());
+    eprintln!("{gathering} of {covered} texels gather");
+    assert!(gathering * 2 < covered, "{gathering} of {covered}");
+    let expanded = blocks.expanded();
+    assert_eq!(expanded.gathering_texels(), covered);
+    let with = |ir: Interreflection| Prepared {
+        transfer: Some(transfer.clone()),
+        interreflection: Some(Arc::new(ir)),
+    };
+    let (in_blocks, every) = (with(blocks), with(expanded));
+    let mut a = reconstruction(gpu(), &s, settings.clone());
+    let mut b = reconstruction(gpu(), &s, settings.clone());
+    let mut c = CpuReconstruction::new(s.mesh.clone(), settings);
+    a.adopt(&in_blocks);
+    b.adopt(&every);
+    c.adopt(&in_blocks);
+    a.set_lighting(Environment, 2).unwrap();
+    b.set_lighting(Environment, 2).unwrap();
+    c.set_lighting(Environment, 2).unwrap();
+    for i in 0..s.capture.frames.len() {
+        let (f, env, _) = load(&s, i);
+        let frame = frame_of(&s, i, &f, &env);
+        a.process(&frame);
+        b.process(&frame);
+        c.process(&frame);
+        let (ea, eb) = (a.read_irradiance().unwrap(), b.read_irradiance().unwrap());
+        let peak = ea.iter().map(|e| e[1]).fold(0.0f32, f32::max);
+        assert!(peak > 0.0, "frame {i}");
+        let worst = ea
+            .iter()
+            .zip(&eb)
+            .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
+            .fold(0.0f32, f32::max);
+        eprintln!("frame {i}: max |ΔE| {worst:.1e} of peak {peak:.3}");
+        assert!(
+            worst <= 1e-6 * peak,
+            "frame {i}: max |ΔE| {worst} of peak {peak}"
+        );
+    }
+    let (ra, rb, rc) = (a.atlases().albedo, b.atlases().albedo, c.atlases().albedo);
+    let worst = ra
+        .pixels
+        .iter()
+        .zip(&rb.pixels)
+        .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
+        .fold(0.0f32, f32::max);
+    let d = mean_abs_difference(&ra, &rc);
+    eprintln!("blocks against every texel's rows: max |Δρ| {worst:.1e}; gpu−cpu mean |Δρ| {d:.4}");
+    assert!(worst <= 1e-6, "max |Δρ| {worst}");
+    assert!(d <= 0.01, "gpu−cpu mean |Δρ| {d}");
+}
+
 /// Storage arrays over one binding are split into buffers (issue 11). A
 /// context that declares a binding limit a fifth of the smaller array
 /// splits the environment rung's runs of visible directions and the

@@ -1146,6 +1146,34 @@ impl Interreflection {
         self.texels.len()
     }
 
+    /// The same links with every covered texel gathering for itself (its
+    /// gatherer's entries copied): the same sums, without what the blocks
+    /// save; for checking a pass that shares rows against one that does not.
+    pub fn expanded(&self) -> Self {
+        let mut offsets = vec![0u32];
+        let mut entries = Vec::new();
+        let mut texels = Vec::new();
+        let mut rows = vec![u32::MAX; self.rows.len()];
+        for (i, &r) in self.rows.iter().enumerate() {
+            if r == u32::MAX {
+                continue;
+            }
+            let r = r as usize;
+            entries.extend_from_slice(
+                &self.entries[self.offsets[r] as usize..self.offsets[r + 1] as usize],
+            );
+            offsets.push(entries.len() as u32);
+            rows[i] = texels.len() as u32;
+            texels.push(i as u32);
+        }
+        Self {
+            offsets,
+            entries,
+            texels,
+            rows,
+        }
+    }
+
     /// Per gathering texel (in row order), where its entries start; one
     /// more at the end.
     pub fn offsets(&self) -> &[u32] {

@@ -61,8 +61,13 @@ struct Bounces {
     radiosity_bind: wgpu::BindGroup,
     gather_pipeline: wgpu::ComputePipeline,
     /// One per chunk of the entries, dispatched in order (each adds its
-    /// entries to what the one before left).
+    /// entries to what the one before left), over the gathering rows.
     gather_binds: Vec<wgpu::BindGroup>,
+    /// The grid of workgroups that covers the rows.
+    gather_groups: (u32, u32),
+    /// Direct light plus each texel's gathering row's sums.
+    spread_pipeline: wgpu::ComputePipeline,
+    spread_bind: wgpu::BindGroup,
 }
 
 #[repr(C)]
@@ -94,14 +99,18 @@ const _: () = assert!(std::mem::size_of::<EnvParams>() == 16);
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct GatherParams {
+    /// The atlas side (spread), the width of the grid of rows (gather).
     width: u32,
     height: u32,
     /// The entries this dispatch's chunk holds.
     first_entry: u32,
     chunk_entries: u32,
+    /// How many gathering rows there are.
+    rows: u32,
+    _pad: [u32; 3],
 }
 
-const _: () = assert!(std::mem::size_of::<GatherParams>() == 16);
+const _: () = assert!(std::mem::size_of::<GatherParams>() == 32);
 
 impl EnvironmentPass {
     /// Uploads `transfer`, the visibility of a grid of directions from
@@ -208,10 +217,14 @@ impl EnvironmentPass {
             .collect();
         let offsets =
             storage_buffer_init(ctx, "bounce offsets", bytemuck::cast_slice(ir.offsets()));
-        // Per atlas texel, the gathering texel whose links it sums.
+        // Per atlas texel, the gathering texel whose sums it takes.
         let gatherers =
             storage_buffer_init(ctx, "bounce gatherers", bytemuck::cast_slice(ir.rows()));
-        let entries = bounce_entries(ctx, n, &entries)?;
+        let rows = ir.gathering_texels() as u32;
+        // The rows as a grid n wide (at most the atlas's texels).
+        let gather_height = rows.div_ceil(n).max(1);
+        let gathered = storage_buffer(ctx, "gathered", u64::from(rows.max(1)) * 16);
+        let entries = bounce_entries(ctx, n, rows, &entries)?;
         let texels = n as u64 * n as u64;
         let direct = storage_buffer(ctx, "direct irradiance", texels * 16);
         let radiosity = storage_buffer(ctx, "radiosity", texels * 16);
@@ -257,16 +270,38 @@ impl EnvironmentPass {
                     &gather_layout,
                     &[
                         params.as_entire_binding(),
-                        gatherers.as_entire_binding(),
                         offsets.as_entire_binding(),
                         entries.as_entire_binding(),
                         radiosity.as_entire_binding(),
-                        direct.as_entire_binding(),
-                        self.inputs.irradiance.as_entire_binding(),
+                        gathered.as_entire_binding(),
                     ],
                 )
             })
             .collect();
+        let spread_params = uniform_buffer(ctx, "spread params", 32);
+        let sp = GatherParams {
+            width: n,
+            height: n,
+            first_entry: 0,
+            chunk_entries: 0,
+            rows,
+            _pad: [0; 3],
+        };
+        ctx.queue
+            .write_buffer(&spread_params, 0, bytemuck::bytes_of(&sp));
+        let spread_pipeline = compute_pipeline(ctx, "spread", shaders::SPREAD, "cs_spread");
+        let spread_bind = bind_group(
+            ctx,
+            "spread",
+            &spread_pipeline.get_bind_group_layout(0),
+            &[
+                spread_params.as_entire_binding(),
+                gatherers.as_entire_binding(),
+                gathered.as_entire_binding(),
+                direct.as_entire_binding(),
+                self.inputs.irradiance.as_entire_binding(),
+            ],
+        );
         self.bounces = Some(Bounces {
             all_pipeline,
             all_binds,
@@ -275,6 +310,9 @@ impl EnvironmentPass {
             radiosity_bind,
             gather_pipeline,
             gather_binds,
+            gather_groups: (n.div_ceil(8), gather_height.div_ceil(8)),
+            spread_pipeline,
+            spread_bind,
         });
         Ok(())
     }
@@ -323,8 +361,12 @@ impl EnvironmentPass {
                 for _ in 0..n {
                     dispatch(enc, &b.radiosity_pipeline, &b.radiosity_bind);
                     for bind in &b.gather_binds {
-                        dispatch(enc, &b.gather_pipeline, bind);
+                        let mut pass = enc.begin_compute_pass(&Default::default());
+                        pass.set_pipeline(&b.gather_pipeline);
+                        pass.set_bind_group(0, bind, &[]);
+                        pass.dispatch_workgroups(b.gather_groups.0, b.gather_groups.1, 1);
                     }
+                    dispatch(enc, &b.spread_pipeline, &b.spread_bind);
                 }
             }
             _ => {
@@ -444,6 +486,7 @@ fn non_empty(mut v: Vec<u32>) -> Vec<u32> {
 fn bounce_entries(
     ctx: &GpuContext,
     size: u32,
+    rows: u32,
     entries: &[[u32; 2]],
 ) -> Result<Vec<(wgpu::Buffer, wgpu::Buffer)>, GpuError> {
     let chunks = chunked_storage(
@@ -460,9 +503,11 @@ fn bounce_entries(
         entries.len(),
         |first, count| GatherParams {
             width: size,
-            height: size,
+            height: rows.div_ceil(size).max(1),
             first_entry: first,
             chunk_entries: count,
+            rows,
+            _pad: [0; 3],
         },
     ))
 }

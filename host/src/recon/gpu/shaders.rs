@@ -37,6 +37,7 @@ pub const IRRADIANCE_SH9: &str = wgsl!("sh9.wgsl", "irradiance_sh9.wgsl");
 pub const IRRADIANCE_ENV: &str = wgsl!("irradiance_env.wgsl");
 pub const BOUNCE: &str = wgsl!("bounce.wgsl");
 pub const GATHER: &str = wgsl!("gather.wgsl");
+pub const SPREAD: &str = wgsl!("spread.wgsl");
 pub const LIGHT_TOTAL: &str = wgsl!("common.wgsl", "light_total.wgsl");
 pub const FUSION: &str = wgsl!("texel_list.wgsl", "fusion.wgsl");
 pub const FUSION_SUBGROUPS: &str = wgsl!("texel_list.wgsl", "fusion.wgsl", "fusion_subgroups.wgsl");
@@ -57,6 +58,7 @@ pub const ALL: &[(&str, &str)] = &[
     ("irradiance_env", IRRADIANCE_ENV),
     ("bounce", BOUNCE),
     ("gather", GATHER),
+    ("spread", SPREAD),
     ("light_total", LIGHT_TOTAL),
     ("fusion", FUSION),
     ("fusion_subgroups", FUSION_SUBGROUPS),

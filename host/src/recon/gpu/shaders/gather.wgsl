@@ -1,52 +1,53 @@
 // E = E_direct + Σ over the texels a texel sees of w · B (see bounce.wgsl).
-// entries: (atlas index seen, bitcast weight = cos θ · dΩ). Entries over one
-// storage binding come in chunks, one dispatch each in order: the first
-// starts from the direct light, each later one adds its entries to what the
-// one before wrote (the same sums in the same order as one buffer).
+// entries: (atlas index seen, bitcast weight = cos θ · dΩ), grouped by
+// gathering texel (a block's centre gathers for the block's texels on its
+// surface, so many texels share a row's sums). cs_gather sums each row's
+// entries into gathered[row]; entries over one storage binding come in
+// chunks, one dispatch each in order: the first starts from 0, each later
+// one adds its entries to what the one before wrote (the same sums in the
+// same order as one buffer). spread.wgsl then gives each texel its direct
+// light plus its row's sums.
 
 struct GatherParams {
+    // The width of the grid of rows the dispatch covers (row = gid.y ·
+    // width + gid.x; spread.wgsl: the atlas side).
     width: u32,
     height: u32,
     // The entries this dispatch's chunk holds.
     first_entry: u32,
     chunk_entries: u32,
+    // How many gathering rows there are.
+    rows: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 };
 
 @group(0) @binding(0) var<uniform> params: GatherParams;
-@group(0) @binding(1) var<storage, read> rows: array<u32>;
-@group(0) @binding(2) var<storage, read> offsets: array<u32>;
-@group(0) @binding(3) var<storage, read> entries: array<vec2<u32>>;
-@group(0) @binding(4) var<storage, read> radiosity: array<vec4<f32>>;
-@group(0) @binding(5) var<storage, read> direct: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read_write> total_out: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> offsets: array<u32>;
+@group(0) @binding(2) var<storage, read> entries: array<vec2<u32>>;
+@group(0) @binding(3) var<storage, read> radiosity: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> gathered: array<vec4<f32>>;
 
 @compute @workgroup_size(8, 8)
 fn cs_gather(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= params.width || gid.y >= params.height) {
+    let row = gid.y * params.width + gid.x;
+    if (gid.x >= params.width || row >= params.rows) {
         return;
     }
-    let index = gid.y * params.width + gid.x;
     let first = params.first_entry == 0u;
-    let d = direct[index];
-    let row = rows[index];
-    if (row == 0xffffffffu) {
-        if (first) {
-            total_out[index] = d;
-        }
-        return;
-    }
     let start = max(offsets[row], params.first_entry);
     let end = min(offsets[row + 1u], params.first_entry + params.chunk_entries);
     if (!first && start >= end) {
         return;
     }
-    var e = d.xyz;
+    var e = vec3<f32>(0.0);
     if (!first) {
-        e = total_out[index].xyz;
+        e = gathered[row].xyz;
     }
     for (var k = start; k < end; k++) {
         let entry = entries[k - params.first_entry];
         e += bitcast<f32>(entry.y) * radiosity[entry.x].xyz;
     }
-    total_out[index] = vec4<f32>(e, d.w);
+    gathered[row] = vec4<f32>(e, 0.0);
 }
