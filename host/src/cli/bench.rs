@@ -261,7 +261,7 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
     let texels = |r: &SetupRow| r.layout_texels as f64;
     let _ = writeln!(
         out,
-        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}; layout texels transfer {:.2}, links {:.2}; grid directions transfer {:.2} (the links' grid is at most 48 wide: 32 to 128 takes it from 32 to 48)",
+        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}; layout texels transfer {:.2}, links {:.2}; grid directions transfer {:.2} (the links' grid is at most 48 wide: 32 to 128 takes it from 32 to 48; the links gather in 2×2 blocks from 512², which the texels exponent includes)",
         k(&rows[1], &rows[2], &tris, &transfer),
         k(&rows[1], &rows[2], &tris, &links),
         k(&rows[3], &rows[4], &texels, &transfer),
@@ -901,6 +901,7 @@ mod tests {
         for model in ["sh9", "sun-sh9", "lights", "ray-traced", "environment"] {
             row(&format!("gpu {model} "));
         }
+        row("gpu environment  total");
         row("gpu environment + 2 bounces ");
         assert!(table.contains("gpu/cpu time per frame: "), "{table}");
     }

@@ -591,70 +591,86 @@ mod tests {
     /// Links gathered in blocks: the gathering texels are the block centres
     /// (and the texels with no centre on their surface), each traced as
     /// every texel is alone; every covered texel takes its gatherer's
-    /// sums, and only from a gatherer on its own surface, nearby.
+    /// sums, only from a gatherer on its own surface, nearby, and gathers
+    /// alone only where its centre is not such a gatherer. Even and odd
+    /// atlas sides (the last blocks clamped to the edge), blocks of 2 and 3.
     #[test]
     fn texels_gathered_in_blocks_take_their_block_centres_sums() {
         use crate::scene::shapes::shader_ball;
         let mesh = shader_ball(3_000);
         let caster = RayCaster::new(&mesh);
-        let atlas = GeometryAtlas::build(&mesh, 64, 64);
-        let every = Interreflection::trace(&atlas, &caster, &mesh, 16);
-        let blocks = Interreflection::trace_in_blocks(&atlas, &caster, &mesh, 16, 2);
-        let covered = atlas.covered_indices();
-        assert_eq!(every.gathering_texels(), covered.len());
-        let (gathering, n) = (blocks.gathering_texels(), covered.len());
-        eprintln!("{gathering} of {n} texels gather");
-        assert!(gathering * 3 < n && gathering * 5 > n, "{gathering} of {n}");
-        // The atlas's median spacing along rows, for the reach.
-        let mut spacing: Vec<f64> = covered
-            .iter()
-            .filter_map(|&i| {
-                let a = atlas.texels[i as usize]?;
-                let b = atlas.texels.get(i as usize + 1)?.as_ref()?;
-                ((i + 1) % atlas.width != 0).then(|| a.position.distance(b.position))
-            })
-            .collect();
-        spacing.sort_by(f64::total_cmp);
-        let median = spacing[spacing.len() / 2];
-        let field: Vec<[f64; 3]> = (0..atlas.texels.len())
-            .map(|i| {
-                let v = ((i * 7) % 11) as f64 + 0.5;
-                [v, 2.0 * v, 0.1 * v]
-            })
-            .collect();
-        let (e_every, e_blocks) = (every.irradiance(&field), blocks.irradiance(&field));
-        let (mut copies, mut alone) = (0, 0);
-        for (i, t) in atlas.texels.iter().enumerate() {
-            let Some(t) = t else {
-                assert_eq!(blocks.rows()[i], u32::MAX);
-                assert_eq!(e_blocks[i], [0.0; 3]);
-                continue;
-            };
-            let g = blocks.texels[blocks.rows()[i] as usize];
-            let (x, y) = (i as u32 % atlas.width, i as u32 / atlas.width);
-            let centre = (y / 2 * 2 + 1) * atlas.width + x / 2 * 2 + 1;
-            if g as usize == i {
-                alone += usize::from(i as u32 != centre);
-            } else {
-                copies += 1;
-                assert_eq!(g, centre, "texel {i}");
-                let c = atlas.texels[g as usize].unwrap();
-                assert!(c.normal.dot(t.normal) >= 0.966, "texel {i}");
-                assert!(c.position.distance(t.position) <= 4.0 * median, "texel {i}");
+        let check = |side: u32, block: u32| {
+            let atlas = GeometryAtlas::build(&mesh, side, side);
+            let every = Interreflection::trace(&atlas, &caster, &mesh, 16);
+            let blocks = Interreflection::trace_in_blocks(&atlas, &caster, &mesh, 16, block);
+            let covered = atlas.covered_indices();
+            assert_eq!(every.gathering_texels(), covered.len());
+            let (gathering, n) = (blocks.gathering_texels(), covered.len());
+            let what = format!("{side}², blocks of {block}");
+            // The atlas's median spacing along rows, for the reach.
+            let mut spacing: Vec<f64> = covered
+                .iter()
+                .filter_map(|&i| {
+                    let a = atlas.texels[i as usize]?;
+                    let b = atlas.texels.get(i as usize + 1)?.as_ref()?;
+                    ((i + 1) % side != 0).then(|| a.position.distance(b.position))
+                })
+                .collect();
+            spacing.sort_by(f64::total_cmp);
+            let reach = BLOCK_REACH * block as f64 * spacing[spacing.len() / 2];
+            let field: Vec<[f64; 3]> = (0..atlas.texels.len())
+                .map(|i| {
+                    let v = ((i * 7) % 11) as f64 + 0.5;
+                    [v, 2.0 * v, 0.1 * v]
+                })
+                .collect();
+            let (e_every, e_blocks) = (every.irradiance(&field), blocks.irradiance(&field));
+            let (mut copies, mut alone) = (0, 0);
+            for (i, t) in atlas.texels.iter().enumerate() {
+                let Some(t) = t else {
+                    assert_eq!(blocks.rows()[i], u32::MAX, "{what}");
+                    assert_eq!(e_blocks[i], [0.0; 3], "{what}");
+                    continue;
+                };
+                let g = blocks.texels[blocks.rows()[i] as usize];
+                let (x, y) = (i as u32 % side, i as u32 / side);
+                let at = |v: u32| (v / block * block + block / 2).min(side - 1);
+                let centre = at(y) * side + at(x);
+                let c = atlas.texels[centre as usize];
+                let serves = c.is_some_and(|c| {
+                    c.normal.dot(t.normal) >= BLOCK_SAME_SURFACE_COSINE
+                        && c.position.distance(t.position) <= reach
+                });
+                if g as usize == i {
+                    // Alone only where the centre could not serve it.
+                    alone += usize::from(i as u32 != centre);
+                    assert!(i as u32 == centre || !serves, "{what}, texel {i}");
+                } else {
+                    copies += 1;
+                    assert_eq!(g, centre, "{what}, texel {i}");
+                    assert!(serves, "{what}, texel {i}");
+                }
+                // The gatherer's own sums, as every texel's trace has them.
+                assert_eq!(e_blocks[i], e_every[g as usize], "{what}, texel {i}");
             }
-            // The gatherer's own sums, as every texel's trace has them.
-            assert_eq!(e_blocks[i], e_every[g as usize], "texel {i}");
-        }
-        eprintln!("{copies} take a centre's sums, {alone} off-centre gather alone");
-        assert!(copies > n / 2 && alone > 0, "{copies} {alone}");
-        // Each gatherer's links are what every texel's trace has for it.
-        fn own(ir: &Interreflection, r: usize) -> &[(u32, f32)] {
-            &ir.entries[ir.offsets[r] as usize..ir.offsets[r + 1] as usize]
-        }
-        for (k, &g) in blocks.texels.iter().enumerate() {
-            let row = every.rows()[g as usize] as usize;
-            assert_eq!(own(&blocks, k), own(&every, row), "gatherer {g}");
-        }
+            eprintln!(
+                "{what}: {gathering} of {n} texels gather; {copies} take a centre's sums, {alone} off-centre gather alone"
+            );
+            let share = (gathering * (block * block) as usize) as f64 / n as f64;
+            assert!(share > 0.75 && share < 1.6, "{what}: {gathering} of {n}");
+            assert!(copies > n / 2 && alone > 0, "{what}: {copies} {alone}");
+            // Each gatherer's links are what every texel's trace has for it.
+            fn own(ir: &Interreflection, r: usize) -> &[(u32, f32)] {
+                &ir.entries[ir.offsets[r] as usize..ir.offsets[r + 1] as usize]
+            }
+            for (k, &g) in blocks.texels.iter().enumerate() {
+                let row = every.rows()[g as usize] as usize;
+                assert_eq!(own(&blocks, k), own(&every, row), "{what}, gatherer {g}");
+            }
+        };
+        check(64, 2);
+        check(63, 2);
+        check(63, 3);
     }
 
     /// The orders of bounced light in one pass over the links: from the
@@ -1308,6 +1324,7 @@ impl Interreflection {
             })
             .collect();
         for (j, o) in out.iter_mut().enumerate() {
+            debug_assert_eq!(o.len(), self.rows.len(), "an atlas of another size");
             o.par_iter_mut().zip(&self.rows).for_each(|(o, &k)| {
                 *o = match sums.get(k as usize) {
                     Some(s) => [0, 1, 2].map(|c| f64::from(s[4 * j + c])),

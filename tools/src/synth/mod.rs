@@ -377,10 +377,11 @@ struct LightTransport {
     bounce: Option<transfer::Interreflection>,
 }
 
-/// The truth's bounces on a direction grid twice as fine as the one the
-/// reconstruction links on (`transfer::links_grid`, at most 48): on the
-/// same grid the truth would share the links' sampling error, and a
-/// reconstruction would be rewarded for it.
+/// The truth's bounces on a direction grid twice as wide (four times the
+/// directions) as the widest the reconstruction links on
+/// (`transfer::links_grid`, at most 48): on the same grid the truth would
+/// share the links' sampling error, and a reconstruction would be
+/// rewarded for it.
 const TRUTH_LINKS_GRID: u32 = 96;
 
 impl LightTransport {

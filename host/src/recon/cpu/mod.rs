@@ -56,9 +56,10 @@ pub struct CpuReconstruction {
     environment_mean: EnvironmentMean,
     /// Per facet, its unoccluded cone (the shadow-map model, as the GPU).
     cones: Option<Vec<crate::scene::UnoccludedCone>>,
-    /// What the shadow maps draw: the mesh simplified to a quarter texel
+    /// What the shadow maps draw: the mesh simplified to half a texel
     /// (made with the rung, or when another rung's re-lighting needs it).
     shadow_caster: std::sync::OnceLock<crate::scene::ShadowCaster>,
+    /// What dim lights' maps draw: simplified for their side.
     dim_shadow_caster: std::sync::OnceLock<crate::scene::ShadowCaster>,
     /// The lighting term of the uncertainty (sampled frames' light).
     systematic: super::uncertainty::SystematicLighting,
@@ -172,7 +173,10 @@ impl CpuReconstruction {
         }
         if self.model == LightingModel::ShadowMaps {
             self.shadow_caster();
-            self.dim_shadow_caster();
+            let tile = self.settings.shadow_tile;
+            if shadowmap::dim_tile(tile) < tile {
+                self.dim_shadow_caster();
+            }
         }
         let needs = self.needs(self.model, self.bounces);
         if needs.is_empty() {
@@ -257,7 +261,9 @@ impl CpuReconstruction {
                         let (maps, reused) = shadowmap::ShadowMaps::render_reusing(
                             kept.as_deref(),
                             self.shadow_caster(),
-                            Some(self.dim_shadow_caster()),
+                            // (None where a dim map would be as large.)
+                            (shadowmap::dim_tile(s.shadow_tile) < s.shadow_tile)
+                                .then(|| self.dim_shadow_caster()),
                             self.object_centre,
                             self.object_radius,
                             &lights,

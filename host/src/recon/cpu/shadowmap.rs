@@ -40,7 +40,7 @@ const MAX_LOOKUP_BYTES: usize = 64 << 20;
 /// A light whose irradiance (summed over channels) is below this share of
 /// the frame's mean light's is dim: its map is drawn at [`dim_tile`]. Under
 /// the bench's sky with a sun, 6 of 64 lights carry 93 % of the light; the
-/// other 58 carry 0.15 % each, a tenth of the mean.
+/// other 58 at most 0.15 % each, a tenth of the mean.
 pub const DIM_SHARE: f64 = 0.25;
 
 /// A dim light's map side for full maps of side `tile`: half, at least 16
@@ -720,6 +720,52 @@ mod tests {
         let (_, kept) =
             ShadowMaps::render_reusing(Some(&next), &m, None, centre, radius, &nudged, 128, 0);
         assert_eq!(kept, 0);
+    }
+
+    /// A dim light's map is drawn at [`dim_tile`] from the dim caster, kept
+    /// while the light turns by less than a tenth of *its* texel, and
+    /// redrawn at the full tile (its remembered lookups forgotten) once the
+    /// light brightens past [`DIM_SHARE`] of the mean.
+    #[test]
+    fn a_dim_lights_map_is_kept_at_its_own_side_and_redrawn_when_it_brightens() {
+        let mesh = floor_and_wall();
+        let (centre, radius) = mesh.bounding_sphere();
+        let (full, dim) = (ShadowCaster::exact(&mesh), ShadowCaster::exact(&mesh));
+        let tile = 256;
+        let towards = |deg: f64, power: f64| {
+            let a = deg.to_radians();
+            DirectionalLight::point(DVec3::new(0.0, a.cos(), a.sin()), [power; 3])
+        };
+        // Light 1 is dim (0.1 against a mean of 3.4).
+        let lights = [towards(45.0, 10.0), towards(60.0, 0.1), towards(-30.0, 0.1)];
+        let render = |prev: Option<&ShadowMaps>, l: &[DirectionalLight]| {
+            ShadowMaps::render_reusing(prev, &full, Some(&dim), centre, radius, l, tile, 1)
+        };
+        let (first, _) = render(None, &lights);
+        assert_eq!(first.map_tile(0), Some(tile));
+        assert_eq!(first.map_tile(1), Some(dim_tile(tile)));
+        // The floor point behind the wall, as light 1 sees it (remembered).
+        let (p, n) = (DVec3::new(0.3, 0.0, -0.5), DVec3::Y);
+        let e = first.irradiance_at_texel(0, &lights, None, p, n);
+        // Turned by 0.06° (0.2 / 256 rad is 0.045°, a tenth of a full
+        // texel; a tenth of a dim one is 0.09°): light 1's map is kept.
+        let nudged = [lights[0], towards(60.06, 0.1), lights[2]];
+        let (next, kept) = render(Some(&first), &nudged);
+        assert_eq!(kept, 3);
+        assert!(Arc::ptr_eq(&next.maps[1].depth, &first.maps[1].depth));
+        assert_eq!(next.irradiance_at_texel(0, &nudged, None, p, n), e);
+        // Brightened: light 1 is no longer dim and gets a full map.
+        let bright = [lights[0], towards(60.06, 10.0), lights[2]];
+        let (last, kept) = render(Some(&next), &bright);
+        assert_eq!(kept, 2);
+        assert_eq!(last.map_tile(1), Some(tile));
+        let fresh =
+            ShadowMaps::render_reusing(None, &full, Some(&dim), centre, radius, &bright, tile, 0).0;
+        assert_eq!(last.maps[1].depth, fresh.maps[1].depth);
+        assert_eq!(
+            last.irradiance_at_texel(0, &bright, None, p, n),
+            fresh.irradiance_at_texel(0, &bright, None, p, n)
+        );
     }
 
     /// A texel's remembered lookups answer as the maps do: kept for a kept
