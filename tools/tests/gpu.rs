@@ -65,6 +65,15 @@ fn load(s: &Scene, i: usize) -> (LoadedFrame, Environment, Vec<DirectionalLight>
     (f, env, lights)
 }
 
+/// The largest difference of any channel between two RGBA atlases.
+fn max_abs_difference(a: &[[f32; 4]], b: &[[f32; 4]]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
+        .fold(0.0f32, f32::max)
+}
+
 /// The GPU backend for the scene's mesh and camera.
 fn reconstruction(ctx: GpuContext, s: &Scene, settings: Settings) -> GpuReconstruction {
     GpuReconstruction::new(ctx, &s.mesh, settings, &s.capture.observation_camera).unwrap()
@@ -796,11 +805,7 @@ fn gpu_bounces_gathered_in_blocks_take_their_rows_sums() {
         let (ea, eb) = (a.read_irradiance().unwrap(), b.read_irradiance().unwrap());
         let peak = ea.iter().map(|e| e[1]).fold(0.0f32, f32::max);
         assert!(peak > 0.0, "frame {i}");
-        let worst = ea
-            .iter()
-            .zip(&eb)
-            .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
-            .fold(0.0f32, f32::max);
+        let worst = max_abs_difference(&ea, &eb);
         eprintln!("frame {i}: max |ΔE| {worst:.1e} of peak {peak:.3}");
         assert!(
             worst <= 1e-6 * peak,
@@ -808,12 +813,7 @@ fn gpu_bounces_gathered_in_blocks_take_their_rows_sums() {
         );
     }
     let (ra, rb, rc) = (a.atlases().albedo, b.atlases().albedo, c.atlases().albedo);
-    let worst = ra
-        .pixels
-        .iter()
-        .zip(&rb.pixels)
-        .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
-        .fold(0.0f32, f32::max);
+    let worst = max_abs_difference(&ra.pixels, &rb.pixels);
     let d = mean_abs_difference(&ra, &rc);
     eprintln!("blocks against every texel's rows: max |Δρ| {worst:.1e}; gpu−cpu mean |Δρ| {d:.4}");
     assert!(worst <= 1e-6, "max |Δρ| {worst}");
@@ -884,11 +884,7 @@ fn environment_and_bounces_split_over_bindings_give_the_same_irradiance() {
                 lit > 1000,
                 "{bounces} bounces, frame {i}: {lit} texels with E"
             );
-            let worst = ea
-                .iter()
-                .zip(&eb)
-                .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
-                .fold(0.0f32, f32::max);
+            let worst = max_abs_difference(&ea, &eb);
             eprintln!("{bounces} bounces, frame {i}: max |ΔE| {worst:.1e} of peak {peak:.3}");
             assert!(
                 worst <= 1e-6 * peak,
@@ -898,12 +894,7 @@ fn environment_and_bounces_split_over_bindings_give_the_same_irradiance() {
         let (ra, rb) = (a.atlases().albedo, b.atlases().albedo);
         let estimated = ra.pixels.iter().filter(|p| p[3] > 0.0).count();
         assert!(estimated > 1000, "{bounces} bounces: {estimated} estimated");
-        let worst = ra
-            .pixels
-            .iter()
-            .zip(&rb.pixels)
-            .flat_map(|(x, y)| (0..4).map(move |c| (x[c] - y[c]).abs()))
-            .fold(0.0f32, f32::max);
+        let worst = max_abs_difference(&ra.pixels, &rb.pixels);
         eprintln!("{bounces} bounces: max |Δρ| {worst:.1e}");
         assert!(worst <= 1e-6, "{bounces} bounces: max |Δρ| {worst}");
     }

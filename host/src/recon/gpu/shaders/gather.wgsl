@@ -6,22 +6,7 @@
 // chunks, one dispatch each in order: the first starts from 0, each later
 // one adds its entries to what the one before wrote (the same sums in the
 // same order as one buffer). spread.wgsl then gives each texel its direct
-// light plus its row's sums.
-
-struct GatherParams {
-    // The width of the grid of rows the dispatch covers (row = gid.y ·
-    // width + gid.x; spread.wgsl: the atlas side).
-    width: u32,
-    height: u32,
-    // The entries this dispatch's chunk holds.
-    first_entry: u32,
-    chunk_entries: u32,
-    // How many gathering rows there are.
-    rows: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-};
+// light plus its row's sums. GatherParams: gather_params.wgsl.
 
 @group(0) @binding(0) var<uniform> params: GatherParams;
 @group(0) @binding(1) var<storage, read> offsets: array<u32>;

@@ -1,17 +1,6 @@
 // Each atlas texel's E: its direct light plus the bounced light its
 // gathering texel's row summed (gather.wgsl); direct light alone outside
-// the links (no row).
-
-struct GatherParams {
-    width: u32,
-    height: u32,
-    first_entry: u32,
-    chunk_entries: u32,
-    rows: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-};
+// the links (no row). GatherParams: gather_params.wgsl.
 
 @group(0) @binding(0) var<uniform> params: GatherParams;
 @group(0) @binding(1) var<storage, read> gatherers: array<u32>;
