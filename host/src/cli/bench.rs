@@ -596,15 +596,23 @@ fn bench_cpu_ladder(
                 cpu.process(&still(i));
             }
             let m = t3.elapsed().as_secs_f64() * 1e3 / rest as f64;
+            // The same views again: every texel was seen under these
+            // lights, and keeps its E (`kept::KeptIrradiance`).
+            let t4 = Instant::now();
+            for i in 1..=rest {
+                cpu.process(&still(i));
+            }
+            let again = t4.elapsed().as_secs_f64() * 1e3 / rest as f64;
             let kept = cpu
                 .shadow_maps_reused
                 .load(std::sync::atomic::Ordering::Relaxed)
                 - before;
             let _ = writeln!(
                 out,
-                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({kept} of {} maps kept; caster {} of {} triangles, {} for dim lights' maps)",
+                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps; views seen before: {again:8.1} ms = {:7.2} fps ({kept} of {} maps kept; caster {} of {} triangles, {} for dim lights' maps)",
                 1e3 / m,
-                rest * cfg.lights,
+                1e3 / again,
+                2 * rest * cfg.lights,
                 cpu.shadow_caster_triangles().unwrap_or(0),
                 inp.mesh.triangles.len(),
                 cpu.dim_shadow_caster_triangles().unwrap_or(0)

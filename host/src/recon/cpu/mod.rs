@@ -4,6 +4,7 @@
 //! speed/accuracy trade and the oracle the GPU backend is tested against.
 
 pub mod irradiance;
+pub mod kept;
 pub mod shadowmap;
 pub mod texturing;
 
@@ -65,11 +66,15 @@ pub struct CpuReconstruction {
     systematic: super::uncertainty::SystematicLighting,
     /// The observation camera's pixel rays, for the depth image.
     pixel_rays: texturing::PixelRays,
+    /// The last frame's depth image, drawn over by the next.
+    depth_image: std::sync::Mutex<texturing::DepthImage>,
     /// The last frame's shadow maps: a light that has not moved keeps its
     /// map ([`shadowmap::REUSE_TEXELS`]).
     shadow_maps: std::sync::Mutex<Option<Arc<shadowmap::ShadowMaps>>>,
     /// Shadow maps kept rather than rendered, over the run (the benchmark's).
     pub shadow_maps_reused: std::sync::atomic::AtomicUsize,
+    /// Direct E per texel while the lights stay the same (N lights' rungs).
+    kept_irradiance: Option<kept::KeptIrradiance>,
 }
 
 /// One frame's light, in the form the chosen model integrates.
@@ -145,8 +150,10 @@ impl CpuReconstruction {
             accumulators: vec![TexelAccumulator::default(); texels],
             previous_pose: None,
             pixel_rays: texturing::PixelRays::default(),
+            depth_image: std::sync::Mutex::default(),
             shadow_maps: std::sync::Mutex::default(),
             shadow_maps_reused: std::sync::atomic::AtomicUsize::new(0),
+            kept_irradiance: None,
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
@@ -362,6 +369,12 @@ impl CpuReconstruction {
             &self.geometry.texels,
             ctx,
             &self.settings.confidence,
+            std::mem::take(
+                &mut *self
+                    .depth_image
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner),
+            ),
         )
     }
 
@@ -418,7 +431,8 @@ impl CpuReconstruction {
     ) -> Vec<Option<(texturing::Observation, [f64; 3])>> {
         let ctx = self.frame_context(frame);
         let view = self.view(frame, &ctx);
-        self.geometry
+        let terms = self
+            .geometry
             .texels
             .par_iter()
             .enumerate()
@@ -427,7 +441,12 @@ impl CpuReconstruction {
                 let obs = view.observe(i, t, &ctx)?;
                 Some((obs, irradiance::irradiance(&self.caster, t, lights)))
             })
-            .collect()
+            .collect();
+        *self
+            .depth_image
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = view.into_depth();
+        terms
     }
 }
 
@@ -468,9 +487,34 @@ impl Reconstruction for CpuReconstruction {
                 Some(obs)
             })
             .collect();
+        *self
+            .depth_image
+            .get_mut()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = view.into_depth();
         let last_orders = self.last_orders.take();
-        let (irradiance, orders) =
-            self.irradiance_atlas(&light, &observations, max_irradiance, last_orders);
+        let mut kept = match &light {
+            FrameLight::Lights {
+                lights, shadows, ..
+            } => Some(kept::KeptIrradiance::renew(
+                self.kept_irradiance.take(),
+                self.model,
+                lights,
+                match shadows {
+                    Visibility::ShadowMaps(m) => Some(m),
+                    _ => None,
+                },
+                self.geometry.texels.len(),
+            )),
+            _ => None,
+        };
+        let (irradiance, orders) = self.irradiance_atlas(
+            &light,
+            &observations,
+            max_irradiance,
+            last_orders,
+            kept.as_mut(),
+        );
+        self.kept_irradiance = kept;
         self.last_orders = orders;
         let s = &self.settings;
         let stats = self
@@ -513,12 +557,25 @@ impl Reconstruction for CpuReconstruction {
         self.timings.texels += ms(t2, t3);
         self.timings.frames += 1;
         let n_lights = lights.len();
+        // Into the last frame's image where it is as large: a megapixel
+        // frame's 16 MB are copied, not faulted in again.
+        let observation = match self.last.take() {
+            Some(LastFrame {
+                mut observation, ..
+            }) => {
+                observation.width = frame.observation.width;
+                observation.height = frame.observation.height;
+                observation.pixels.clone_from(&frame.observation.pixels);
+                observation
+            }
+            None => frame.observation.clone(),
+        };
         self.last = Some(LastFrame {
             light,
             irradiance,
             camera: *frame.camera,
             world_from_camera: frame.world_from_camera,
-            observation: frame.observation.clone(),
+            observation,
         });
         FrameStats {
             lights: n_lights,
@@ -672,31 +729,45 @@ impl CpuReconstruction {
     /// Returns the orders of bounced light too (with bounces), which the
     /// next frame takes as `last_orders`: with them a frame reads the
     /// links once ([`Interreflection::bounced_in_one_pass`]).
+    ///
+    /// `kept`: the direct E of the frames before under the same lights
+    /// (taken where it is known, and added to where it is computed).
     fn irradiance_atlas(
         &self,
         light: &FrameLight,
         observations: &[Option<texturing::Observation>],
         max_irradiance: [f64; 3],
         last_orders: Option<BounceOrders>,
+        kept: Option<&mut kept::KeptIrradiance>,
     ) -> (Vec<[f64; 3]>, Option<BounceOrders>) {
         let texels = &self.geometry.texels;
-        let Some(ir) = self.interreflection.as_ref().filter(|_| self.bounces > 0) else {
-            let direct = texels
-                .par_iter()
-                .zip(observations.par_iter())
+        let bounced = self.interreflection.as_ref().filter(|_| self.bounces > 0);
+        // Direct E at covered texel i, where it is needed: with bounces at
+        // every texel, else where the frame observed one.
+        let wanted = |i: usize| bounced.is_some() || observations[i].is_some();
+        let direct: Vec<[f64; 3]> = match kept {
+            Some(kept) => kept
+                .slots()
+                .par_iter_mut()
+                .zip(texels.par_iter())
                 .enumerate()
-                .map(|(i, (t, o))| match (t, o) {
-                    (Some(t), Some(_)) => self.direct(light, i, t),
+                .map(|(i, (slot, t))| match t {
+                    Some(t) if wanted(i) => *slot.get_or_insert_with(|| self.direct(light, i, t)),
                     _ => [0.0; 3],
                 })
-                .collect();
+                .collect(),
+            None => texels
+                .par_iter()
+                .enumerate()
+                .map(|(i, t)| match t {
+                    Some(t) if wanted(i) => self.direct(light, i, t),
+                    _ => [0.0; 3],
+                })
+                .collect(),
+        };
+        let Some(ir) = bounced else {
             return (direct, None);
         };
-        let direct: Vec<[f64; 3]> = texels
-            .par_iter()
-            .enumerate()
-            .map(|(i, t)| t.as_ref().map_or([0.0; 3], |t| self.direct(light, i, t)))
-            .collect();
         let last_orders = last_orders.filter(|o| {
             o.len() == self.bounces as usize && o.iter().all(|k| k.len() == direct.len())
         });
@@ -839,6 +910,8 @@ impl CpuReconstruction {
     /// withheld its frames; one the old model
     /// gives too little is kept as it was.
     fn relight(&mut self, from: Rung) -> Relit {
+        // The mean light's maps replace the frames' (`frame_light_for`).
+        self.kept_irradiance = None;
         let mut out = Relit::default();
         let Some(env) = self.environment_mean.mean() else {
             return out;

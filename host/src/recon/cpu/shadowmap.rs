@@ -77,6 +77,8 @@ pub struct ShadowMaps {
     /// This set's remembered lookups, while it is the newest set that
     /// holds them (a later set takes them over).
     lookups: Option<(u64, Arc<Lookups>)>,
+    /// Whether every map is the previous set's.
+    all_kept: bool,
 }
 
 /// Per texel and light, the lookup's result while the light's map is kept:
@@ -233,6 +235,7 @@ impl ShadowMaps {
                 maps,
                 factors: lights.iter().map(CosineFactors::new).collect(),
                 lookups: lookups.map(|l| (generation, l)),
+                all_kept: reused == lights.len(),
             },
             reused,
         )
@@ -346,6 +349,12 @@ impl ShadowMaps {
             }
         }
         e
+    }
+
+    /// Whether every light's map was kept from the previous set
+    /// ([`Self::render_reusing`]).
+    pub fn all_kept(&self) -> bool {
+        self.all_kept
     }
 
     pub fn visibility(&self, j: usize, p: DVec3, n: DVec3) -> f64 {

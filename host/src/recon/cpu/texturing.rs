@@ -36,7 +36,7 @@ pub struct View<'a> {
     /// Per pixel centre a texel samples: distance to the first surface
     /// (metres, infinity where the ray misses) and that surface's facet.
     /// Pixels no texel samples are never cast (and read as empty).
-    depth: Vec<(f32, u32)>,
+    depth: DepthImage,
     /// Per atlas texel: where it falls in the image and its confidence,
     /// before visibility (None: outside the image, or confidence 0).
     candidates: Vec<Option<Candidate>>,
@@ -52,6 +52,34 @@ struct Candidate {
 /// The facet of a depth-image pixel whose ray met nothing (its depth is ∞).
 /// It is never a facet index: a tap on it is never the texel's surface.
 const NO_FACET: u32 = u32::MAX;
+
+/// A pixel no ray was cast for, or whose ray met nothing.
+const EMPTY: (f32, u32) = (f32::INFINITY, NO_FACET);
+
+/// A frame's depth image, kept for the next frame ([`View::into_depth`]):
+/// a megapixel's 10 MB are allocated once, and a frame clears only the
+/// pixels the last one cast, instead of faulting in fresh pages.
+#[derive(Debug, Default)]
+pub struct DepthImage {
+    pixels: Vec<(f32, u32)>,
+    /// The pixels cast (the others are [`EMPTY`]).
+    cast: Vec<usize>,
+}
+
+impl DepthImage {
+    /// Every pixel of a `pixels`-pixel image empty.
+    fn cleared(mut self, pixels: usize) -> Self {
+        if self.pixels.len() == pixels {
+            for &i in &self.cast {
+                self.pixels[i] = EMPTY;
+            }
+        } else {
+            self.pixels = vec![EMPTY; pixels];
+        }
+        self.cast.clear();
+        self
+    }
+}
 
 /// Facets whose normals differ by less than this (cosine) count as one
 /// smooth surface for the tap test: a tessellated sphere passes, a box
@@ -104,6 +132,8 @@ impl<'a> View<'a> {
     /// image at the pixels their taps read: a texel facing away, outside
     /// the image or of confidence 0 reads none, so a 55k-triangle object
     /// filling part of a megapixel frame casts a fraction of its pixels.
+    /// `depth`: the last frame's depth image, to be drawn over.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         frame: &'a Frame<'a>,
         caster: &'a RayCaster,
@@ -112,6 +142,7 @@ impl<'a> View<'a> {
         texels: &[Option<TexelGeometry>],
         ctx: &FrameContext,
         weights: &ConfidenceWeights,
+        depth: DepthImage,
     ) -> Self {
         let cam = frame.camera;
         let camera_from_world = frame.world_from_camera.inverse();
@@ -160,13 +191,14 @@ impl<'a> View<'a> {
         )));
         let all = rays.for_camera(cam);
         let directions: Vec<Option<DVec3>> = wanted.iter().map(|i| all[*i]).collect();
-        let mut depth = vec![(f32::INFINITY, NO_FACET); pixels];
+        let mut depth = depth.cleared(pixels);
         for (i, hit) in wanted
             .iter()
             .zip(caster.closest_hits_from(origin, rotation, &directions))
         {
-            depth[*i] = hit.unwrap_or((f32::INFINITY, NO_FACET));
+            depth.pixels[*i] = hit.unwrap_or(EMPTY);
         }
+        depth.cast = wanted;
         Self {
             frame,
             caster,
@@ -194,7 +226,7 @@ impl<'a> View<'a> {
         // Whether every tap shows the texel's own facet or one touching it.
         let mut adjacent = true;
         for (x, y) in taps(cam, pixel) {
-            let (d, facet) = self.depth[(y * cam.width + x) as usize];
+            let (d, facet) = self.depth.pixels[(y * cam.width + x) as usize];
             // Checked on its own: with an unbounded tolerance (a footprint of
             // ∞ from a focal length of ~0) the depth test passes even for ∞.
             if facet == NO_FACET || !((d as f64 - distance).abs() <= tolerance) {
@@ -268,6 +300,11 @@ fn candidate(
 }
 
 impl View<'_> {
+    /// The depth image, for the next frame's view.
+    pub fn into_depth(self) -> DepthImage {
+        self.depth
+    }
+
     /// Whether facets `a` and `b` (both valid) share a corner point.
     fn touching(&self, a: u32, b: u32) -> bool {
         let m = self.mesh;
@@ -300,6 +337,68 @@ mod tests {
     use glam::{DMat3, DVec3};
     use rhocap_shared::camera::Calibration;
     use std::sync::Arc;
+
+    /// A depth image drawn over the last frame's (only the pixels that
+    /// frame cast are cleared) observes what a fresh one does: frames from
+    /// four sides, then a smaller camera (the image is made anew).
+    #[test]
+    fn a_kept_depth_image_observes_what_a_fresh_one_does() {
+        let mesh = crate::scene::shapes::shader_ball(3_000);
+        let settings = Settings {
+            atlas_size: 64,
+            lights: 4,
+            ..Settings::default()
+        };
+        let kept = CpuReconstruction::new(mesh.clone(), settings.clone());
+        let environment = Environment::new(
+            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
+            DMat3::IDENTITY,
+        );
+        let lights = [crate::lighting::DirectionalLight::point(DVec3::Y, [1.0; 3])];
+        let cameras = [
+            Calibration::pinhole(200, 160, 180.0, 180.0, 100.0, 80.0),
+            Calibration::pinhole(120, 100, 110.0, 110.0, 60.0, 50.0),
+        ];
+        for (k, camera) in [0, 0, 0, 0, 1].into_iter().enumerate() {
+            let camera = &cameras[camera];
+            let observation = RgbImage::from_fn(camera.width, camera.height, |c, r| {
+                [0.1 + 0.001 * (c + r) as f32; 3]
+            });
+            let a = k as f64 * std::f64::consts::FRAC_PI_2;
+            let frame = Frame {
+                index: k,
+                time_secs: 0.0,
+                observation: &observation,
+                camera,
+                environment: &environment,
+                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
+                    DVec3::new(a.cos(), 0.6, a.sin()) * 3.0,
+                    DVec3::ZERO,
+                ),
+                observed_region: None,
+            };
+            let fresh = CpuReconstruction::new(mesh.clone(), settings.clone());
+            let (got, want) = (
+                kept.frame_terms(&frame, &lights),
+                fresh.frame_terms(&frame, &lights),
+            );
+            assert!(
+                got.iter().flatten().count() > 50,
+                "frame {k} observes little"
+            );
+            assert!(got == want, "frame {k}");
+            // What this frame did not cast reads as empty.
+            let depth = kept.depth_image.lock().expect("not poisoned");
+            let cast: std::collections::HashSet<usize> = depth.cast.iter().copied().collect();
+            assert_eq!(depth.pixels.len(), (camera.width * camera.height) as usize);
+            for (i, p) in depth.pixels.iter().enumerate() {
+                assert!(
+                    cast.contains(&i) || *p == super::EMPTY,
+                    "frame {k}: pixel {i}"
+                );
+            }
+        }
+    }
 
     /// Focal lengths no entrance accepts any more (a tester's: 0 and
     /// subnormals) make the pixel footprint ∞, so the depth test passes for

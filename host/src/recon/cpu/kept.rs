@@ -1,0 +1,162 @@
+//! Direct irradiance kept per texel while the frames' lights stay the
+//! same. A light camera on a tripod under a static sky, or lights given
+//! once, give the same lights frame after frame, and with them the same
+//! shadows: rays are deterministic, and shadow maps are kept while their
+//! lights do not turn ([`super::shadowmap::REUSE_TEXELS`]). A texel seen
+//! again then takes the E it had instead of a shadow test per light (on
+//! the 55k-triangle object, 64 lookups or rays per texel).
+//!
+//! The lights must be equal, not close: a kept E is the E this frame
+//! would compute, bit for bit. A sky that changes at all (a moving sun,
+//! a light camera's noise) starts a new set.
+
+use super::shadowmap::ShadowMaps;
+use crate::lighting::DirectionalLight;
+use crate::recon::LightingModel;
+
+/// One set of lights' direct E, per atlas texel where a frame computed it.
+#[derive(Debug)]
+pub struct KeptIrradiance {
+    model: LightingModel,
+    lights: Vec<DirectionalLight>,
+    irradiance: Vec<Option<[f64; 3]>>,
+}
+
+impl KeptIrradiance {
+    /// The set for `lights` under `model` over `texels` atlas texels:
+    /// `kept` where it holds E for the same, else an empty one. `maps`:
+    /// the frame's shadow maps, where the model has them; a set of maps
+    /// that is not wholly the last frame's (a light turned, or the maps
+    /// were drawn for another light in between) starts a new set.
+    pub fn renew(
+        kept: Option<Self>,
+        model: LightingModel,
+        lights: &[DirectionalLight],
+        maps: Option<&ShadowMaps>,
+        texels: usize,
+    ) -> Self {
+        match kept {
+            Some(k)
+                if k.model == model
+                    && k.lights == lights
+                    && k.irradiance.len() == texels
+                    && maps.is_none_or(ShadowMaps::all_kept) =>
+            {
+                k
+            }
+            _ => Self {
+                model,
+                lights: lights.to_vec(),
+                irradiance: vec![None; texels],
+            },
+        }
+    }
+
+    /// Per texel, its kept E (to be computed where `None`).
+    pub fn slots(&mut self) -> &mut [Option<[f64; 3]>] {
+        &mut self.irradiance
+    }
+
+    /// How many texels have a kept E.
+    pub fn known(&self) -> usize {
+        self.irradiance.iter().filter(|e| e.is_some()).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::cli::bench::procedural_sky;
+    use crate::image::RgbImage;
+    use crate::lighting::Environment;
+    use crate::recon::cpu::CpuReconstruction;
+    use crate::recon::{Frame, LightingModel, Reconstruction, Settings};
+    use glam::DVec3;
+    use rhocap_shared::camera::Calibration;
+
+    /// The frames' direct E where the frame computed one, and how many
+    /// texels the kept set held before each frame.
+    fn run(
+        cpu: &mut CpuReconstruction,
+        frames: &[(Environment, f64)],
+    ) -> (Vec<Vec<[f64; 3]>>, Vec<usize>) {
+        let camera = Calibration::pinhole(160, 128, 150.0, 150.0, 80.0, 64.0);
+        let observation = RgbImage::from_fn(160, 128, |_, _| [0.1; 3]);
+        let (mut e, mut known) = (Vec::new(), Vec::new());
+        for (i, (environment, azimuth)) in frames.iter().enumerate() {
+            known.push(cpu.kept_irradiance.as_ref().map_or(0, |k| k.known()));
+            let eye = DVec3::new(azimuth.cos(), 0.5, -azimuth.sin()) * 3.0;
+            cpu.process(&Frame {
+                index: i,
+                time_secs: i as f64 / 30.0,
+                observation: &observation,
+                camera: &camera,
+                environment,
+                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
+                    eye,
+                    DVec3::ZERO,
+                ),
+                observed_region: None,
+            });
+            e.push(cpu.last.as_ref().expect("a frame").irradiance.clone());
+        }
+        (e, known)
+    }
+
+    /// Under lights that stay the same, a texel seen again takes the E it
+    /// had, and that E is the one the frame computes afresh, bit for bit
+    /// (a reconstruction that sees only this frame); a light that turns
+    /// starts a new set. For each N-lights rung: no shadows, shadow maps,
+    /// shadow rays.
+    fn check(model: LightingModel) {
+        let mesh = crate::scene::shapes::shader_ball(3_000);
+        let settings = Settings {
+            atlas_size: 64,
+            lights: 16,
+            shadow_tile: 64,
+            lighting: Some(model),
+            ..Settings::default()
+        };
+        let still = procedural_sky(64, 0.3);
+        // Turned by 10°: every light moves.
+        let turned = procedural_sky(64, 0.3 + 10f64.to_radians());
+        let azimuths = [0.0, 0.4, 0.8];
+        let mut frames: Vec<_> = azimuths.iter().map(|a| (still.clone(), *a)).collect();
+        frames.push((turned.clone(), 1.2));
+        let mut cpu = CpuReconstruction::new(mesh.clone(), settings.clone());
+        let (e, known) = run(&mut cpu, &frames);
+        // Frame k's E, computed by a reconstruction that sees it alone.
+        for (k, frame) in frames.iter().enumerate() {
+            let mut fresh = CpuReconstruction::new(mesh.clone(), settings.clone());
+            let (alone, _) = run(&mut fresh, std::slice::from_ref(frame));
+            assert!(
+                e[k] == alone[0],
+                "{model:?}: frame {k}'s E differs from its own"
+            );
+        }
+        let computed = |e: &[[f64; 3]]| e.iter().filter(|e| **e != [0.0; 3]).count();
+        // Frames 1 and 2 find what the frames before them computed (the
+        // camera turns by 23° a frame: they share texels).
+        assert_eq!(known[1], computed(&e[0]), "{model:?}");
+        assert!(known[2] > known[1], "{model:?}: {known:?}");
+        let shared = e[1]
+            .iter()
+            .zip(&e[0])
+            .filter(|(a, b)| **a != [0.0; 3] && **b != [0.0; 3])
+            .count();
+        assert!(shared > 0, "{model:?}: frames 0 and 1 share no texel");
+        // The turned sky: a new set, holding only the last frame's.
+        let k = cpu.kept_irradiance.as_ref().expect("kept");
+        assert_eq!(k.known(), computed(&e[3]), "{model:?}");
+    }
+
+    #[test]
+    fn a_texel_seen_again_under_the_same_lights_keeps_the_e_it_would_compute() {
+        for model in [
+            LightingModel::Lights,
+            LightingModel::ShadowMaps,
+            LightingModel::RayTraced,
+        ] {
+            check(model);
+        }
+    }
+}
