@@ -13,13 +13,35 @@
 use super::shadowmap::ShadowMaps;
 use crate::lighting::DirectionalLight;
 use crate::recon::LightingModel;
+use rayon::prelude::*;
 
 /// One set of lights' direct E, per atlas texel where a frame computed it.
 #[derive(Debug)]
 pub struct KeptIrradiance {
     model: LightingModel,
     lights: Vec<DirectionalLight>,
-    irradiance: Vec<Option<[f64; 3]>>,
+    /// Per texel, E and the set it was computed for: a new set only
+    /// counts on, so that a moving sky does not clear (or fault in) a
+    /// megabyte-sized table every frame.
+    irradiance: Vec<([f64; 3], u32)>,
+    set: u32,
+}
+
+/// A texel's slot in the kept set: its E, where the set holds one.
+#[derive(Debug)]
+pub struct Slot<'a> {
+    entry: &'a mut ([f64; 3], u32),
+    set: u32,
+}
+
+impl Slot<'_> {
+    /// The kept E, or `compute`'s (then kept).
+    pub fn get_or_insert_with(self, compute: impl FnOnce() -> [f64; 3]) -> [f64; 3] {
+        if self.entry.1 != self.set {
+            *self.entry = (compute(), self.set);
+        }
+        self.entry.0
+    }
 }
 
 impl KeptIrradiance {
@@ -44,22 +66,34 @@ impl KeptIrradiance {
             {
                 k
             }
+            // Another set in the same table.
+            Some(mut k) if k.irradiance.len() == texels && k.set < u32::MAX => {
+                k.model = model;
+                k.lights = lights.to_vec();
+                k.set += 1;
+                k
+            }
+            // Set 0 is no set's: every slot starts empty.
             _ => Self {
                 model,
                 lights: lights.to_vec(),
-                irradiance: vec![None; texels],
+                irradiance: vec![([0.0; 3], 0); texels],
+                set: 1,
             },
         }
     }
 
-    /// Per texel, its kept E (to be computed where `None`).
-    pub fn slots(&mut self) -> &mut [Option<[f64; 3]>] {
-        &mut self.irradiance
+    /// Per texel, its slot.
+    pub fn slots(&mut self) -> impl IndexedParallelIterator<Item = Slot<'_>> {
+        let set = self.set;
+        self.irradiance
+            .par_iter_mut()
+            .map(move |entry| Slot { entry, set })
     }
 
     /// How many texels have a kept E.
     pub fn known(&self) -> usize {
-        self.irradiance.iter().filter(|e| e.is_some()).count()
+        self.irradiance.iter().filter(|e| e.1 == self.set).count()
     }
 }
 

@@ -748,11 +748,10 @@ impl CpuReconstruction {
         let direct: Vec<[f64; 3]> = match kept {
             Some(kept) => kept
                 .slots()
-                .par_iter_mut()
                 .zip(texels.par_iter())
                 .enumerate()
                 .map(|(i, (slot, t))| match t {
-                    Some(t) if wanted(i) => *slot.get_or_insert_with(|| self.direct(light, i, t)),
+                    Some(t) if wanted(i) => slot.get_or_insert_with(|| self.direct(light, i, t)),
                     _ => [0.0; 3],
                 })
                 .collect(),
