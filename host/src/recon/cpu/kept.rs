@@ -11,7 +11,8 @@
 //! a light camera's noise) starts a new set.
 
 use super::shadowmap::ShadowMaps;
-use crate::lighting::DirectionalLight;
+use crate::lighting::extract::Extractor;
+use crate::lighting::{DirectionalLight, Environment};
 use crate::recon::LightingModel;
 use rayon::prelude::*;
 
@@ -94,6 +95,59 @@ impl KeptIrradiance {
     /// How many texels have a kept E.
     pub fn known(&self) -> usize {
         self.irradiance.iter().filter(|e| e.1 == self.set).count()
+    }
+}
+
+/// The lights last extracted, and what they were extracted from: an
+/// environment image equal to the last one (the same frame file, a still
+/// sky given once) gives the same lights without extracting them again
+/// (on the object's bench, a few milliseconds of a 30 ms frame). Equal
+/// means bit for bit, as for the kept E: a light camera's noise extracts
+/// afresh.
+#[derive(Debug, Default)]
+pub struct KeptLights {
+    last: std::sync::Mutex<Option<Extracted>>,
+}
+
+/// Lights and what they were extracted from.
+#[derive(Debug)]
+struct Extracted {
+    env: Environment,
+    count: usize,
+    extractor: Extractor,
+    lights: Vec<DirectionalLight>,
+}
+
+impl KeptLights {
+    /// `count` lights of `env` by `extractor`: the kept ones where they
+    /// came from the same, else `extract`'s (then kept).
+    pub fn get_or_extract(
+        &self,
+        env: &Environment,
+        count: usize,
+        extractor: Extractor,
+        extract: impl FnOnce() -> Vec<DirectionalLight>,
+    ) -> Vec<DirectionalLight> {
+        let mut last = self
+            .last
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(e) = last.as_ref()
+            && e.count == count
+            && e.extractor == extractor
+            && e.env.world_from_environment == env.world_from_environment
+            && (std::sync::Arc::ptr_eq(&e.env.image, &env.image) || e.env.image == env.image)
+        {
+            return e.lights.clone();
+        }
+        let lights = extract();
+        *last = Some(Extracted {
+            env: env.clone(),
+            count,
+            extractor,
+            lights: lights.clone(),
+        });
+        lights
     }
 }
 
@@ -181,6 +235,51 @@ mod tests {
         // The turned sky: a new set, holding only the last frame's.
         let k = cpu.kept_irradiance.as_ref().expect("kept");
         assert_eq!(k.known(), computed(&e[3]), "{model:?}");
+    }
+
+    /// The same image (even read again into another allocation) keeps
+    /// its lights; a changed pixel, a turned light camera or another
+    /// count extracts afresh, and gets what extraction gives.
+    #[test]
+    fn lights_are_extracted_again_only_for_another_environment() {
+        use super::KeptLights;
+        use crate::lighting::extract::{Extractor, extract_lights};
+        use std::sync::Arc;
+        let sky = procedural_sky(64, 0.3);
+        let kept = KeptLights::default();
+        let calls = std::cell::Cell::new(0);
+        let get = |env: &Environment, count| {
+            kept.get_or_extract(env, count, Extractor::Inversion, || {
+                calls.set(calls.get() + 1);
+                extract_lights(env, count, Extractor::Inversion)
+            })
+        };
+        let first = get(&sky, 16);
+        let copy = Environment::new(Arc::new((*sky.image).clone()), sky.world_from_environment);
+        assert_eq!(get(&copy, 16), first);
+        assert_eq!(get(&sky, 16), first);
+        assert_eq!(calls.get(), 1);
+        let mut image = (*sky.image).clone();
+        let brightest = (0..image.pixels.len())
+            .max_by(|a, b| image.pixels[*a][0].total_cmp(&image.pixels[*b][0]))
+            .expect("pixels");
+        image.pixels[brightest][0] *= 2.0;
+        let brighter = Environment::new(Arc::new(image), sky.world_from_environment);
+        let lights = get(&brighter, 16);
+        assert_eq!(calls.get(), 2);
+        assert_eq!(lights, extract_lights(&brighter, 16, Extractor::Inversion));
+        assert_ne!(lights, first);
+        let turned = Environment::new(
+            sky.image.clone(),
+            glam::DMat3::from_rotation_y(0.1) * sky.world_from_environment,
+        );
+        assert_eq!(
+            get(&turned, 16),
+            extract_lights(&turned, 16, Extractor::Inversion)
+        );
+        assert_eq!(calls.get(), 3);
+        assert_eq!(get(&turned, 8).len(), 8);
+        assert_eq!(calls.get(), 4);
     }
 
     #[test]

@@ -71,6 +71,8 @@ pub struct CpuReconstruction {
     /// The last frame's shadow maps: a light that has not moved keeps its
     /// map ([`shadowmap::REUSE_TEXELS`]).
     shadow_maps: std::sync::Mutex<Option<Arc<shadowmap::ShadowMaps>>>,
+    /// The last frame's extracted lights, for an unchanged environment.
+    extracted_lights: kept::KeptLights,
     /// Shadow maps kept rather than rendered, over the run (the benchmark's).
     pub shadow_maps_reused: std::sync::atomic::AtomicUsize,
     /// Direct E per texel while the lights stay the same (N lights' rungs).
@@ -154,6 +156,7 @@ impl CpuReconstruction {
             shadow_maps: std::sync::Mutex::default(),
             shadow_maps_reused: std::sync::atomic::AtomicUsize::new(0),
             kept_irradiance: None,
+            extracted_lights: kept::KeptLights::default(),
             fixed_lights: None,
             timings: CpuStageTimings::default(),
             last: None,
@@ -210,7 +213,11 @@ impl CpuReconstruction {
         let s = &self.settings;
         let lights = || match &self.fixed_lights {
             Some(l) => l.clone(),
-            None => extract_lights(env, s.lights, s.extractor),
+            None => self
+                .extracted_lights
+                .get_or_extract(env, s.lights, s.extractor, || {
+                    extract_lights(env, s.lights, s.extractor)
+                }),
         };
         let total = |lights: &[DirectionalLight]| {
             let mut t = [0.0f64; 3];
