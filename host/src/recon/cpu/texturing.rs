@@ -275,6 +275,11 @@ fn candidate(
     ctx: &FrameContext,
     weights: &ConfidenceWeights,
 ) -> Option<Candidate> {
+    // Facing away: confidence 0, known before the projection (about half
+    // of a closed object's texels).
+    if !(texel.normal.dot(ctx.camera_position - texel.position) > 0.0) {
+        return None;
+    }
     let cam = frame.camera;
     let p_cam = camera_from_world.transform_point3(texel.position);
     let pixel = cam.project(p_cam)?;
