@@ -8,7 +8,7 @@
 
 use crate::image::RgbImage;
 use crate::lighting::{Environment, Extractor, extract_lights};
-use crate::recon::cpu::CpuReconstruction;
+use crate::recon::cpu::{CpuReconstruction, CpuStageTimings};
 use crate::recon::gpu::{GpuContext, GpuReconstruction};
 use crate::recon::{Frame, LightExtraction, Reconstruction, Settings};
 use crate::scene::{Mesh, RayCaster, shapes};
@@ -543,6 +543,17 @@ fn bench_cpu(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> f64 {
     per
 }
 
+/// The CPU's stages per frame between two readings of its timings.
+fn stage_split(before: &CpuStageTimings, after: &CpuStageTimings) -> String {
+    let n = (after.frames - before.frames).max(1) as f64;
+    format!(
+        "lights and maps {:.1}, view {:.1}, texels {:.1} ms",
+        (after.lights - before.lights) / n,
+        (after.id_buffer - before.id_buffer) / n,
+        (after.texels - before.texels) / n
+    )
+}
+
 /// Every CPU rung on its own reconstruction: the setup (the rung's
 /// precomputation), the first frame, the rest.
 fn bench_cpu_ladder(
@@ -564,14 +575,16 @@ fn bench_cpu_ladder(
         cpu.process(&frame(inp, 0));
         let first = t1.elapsed().as_secs_f64() * 1e3;
         let rest = cfg.cpu_frames.max(2) - 1;
+        let before = cpu.timings.clone();
         let t2 = Instant::now();
         for i in 1..=rest {
             cpu.process(&frame(inp, i));
         }
         let m = t2.elapsed().as_secs_f64() * 1e3 / rest as f64;
+        let stages = stage_split(&before, &cpu.timings);
         let _ = writeln!(
             out,
-            "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps",
+            "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps  ({stages})",
             model.name(),
             setup,
             first,
@@ -591,25 +604,29 @@ fn bench_cpu_ladder(
             let before = cpu
                 .shadow_maps_reused
                 .load(std::sync::atomic::Ordering::Relaxed);
+            let stages_before = cpu.timings.clone();
             let t3 = Instant::now();
             for i in 1..=rest {
                 cpu.process(&still(i));
             }
             let m = t3.elapsed().as_secs_f64() * 1e3 / rest as f64;
+            let stages = stage_split(&stages_before, &cpu.timings);
             // The same views again: every texel was seen under these
             // lights, and keeps its E (`kept::KeptIrradiance`).
+            let stages_before = cpu.timings.clone();
             let t4 = Instant::now();
             for i in 1..=rest {
                 cpu.process(&still(i));
             }
             let again = t4.elapsed().as_secs_f64() * 1e3 / rest as f64;
+            let stages_again = stage_split(&stages_before, &cpu.timings);
             let kept = cpu
                 .shadow_maps_reused
                 .load(std::sync::atomic::Ordering::Relaxed)
                 - before;
             let _ = writeln!(
                 out,
-                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps; views seen before: {again:8.1} ms = {:7.2} fps ({kept} of {} maps kept; caster {} of {} triangles, {} for dim lights' maps)",
+                "  cpu shadow-maps, still light: {m:8.1} ms = {:7.2} fps ({stages}); views seen before: {again:8.1} ms = {:7.2} fps ({stages_again}); {kept} of {} maps kept; caster {} of {} triangles, {} for dim lights' maps",
                 1e3 / m,
                 1e3 / again,
                 2 * rest * cfg.lights,
@@ -946,6 +963,22 @@ mod tests {
             rows[3].starts_with("cpu shadow-maps, still light"),
             "{table}"
         );
+        // Each rung's row splits its frame into the CPU's stages.
+        for row in &rows[1..] {
+            let stages = row
+                .split("lights and maps ")
+                .nth(1)
+                .unwrap_or_else(|| panic!("no stages in {row:?}"));
+            let ms: Vec<f64> = ["", "view ", "texels "]
+                .iter()
+                .map(|name| {
+                    let at = stages.find(name).expect("a stage") + name.len();
+                    let v = stages[at..].split([',', ' ']).next().unwrap_or("");
+                    v.parse().unwrap_or_else(|_| panic!("{name:?} in {row:?}"))
+                })
+                .collect();
+            assert!(ms.iter().all(|v: &f64| v.is_finite() && *v >= 0.0), "{row}");
+        }
     }
 
     #[test]
