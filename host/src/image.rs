@@ -101,8 +101,9 @@ impl RgbImage {
     pub fn sample_bilinear(&self, x: f64, y: f64) -> [f32; 3] {
         let fx = (x - 0.5).clamp(0.0, self.width as f64 - 1.0);
         let fy = (y - 0.5).clamp(0.0, self.height as f64 - 1.0);
-        let x0 = fx.floor() as u32;
-        let y0 = fy.floor() as u32;
+        // Non-negative: the cast is the floor (without baseline x86-64's
+        // call of libm's floor).
+        let (x0, y0) = (fx as u32, fy as u32);
         let x1 = (x0 + 1).min(self.width - 1);
         let y1 = (y0 + 1).min(self.height - 1);
         let tx = (fx - x0 as f64) as f32;
@@ -128,8 +129,7 @@ impl RgbImage {
     pub fn sample_bilinear_valid(&self, x: f64, y: f64) -> Option<[f32; 3]> {
         let fx = (x - 0.5).clamp(0.0, self.width as f64 - 1.0);
         let fy = (y - 0.5).clamp(0.0, self.height as f64 - 1.0);
-        let x0 = fx.floor() as u32;
-        let y0 = fy.floor() as u32;
+        let (x0, y0) = (fx as u32, fy as u32);
         for (c, r) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
             let p = self.get(c.min(self.width - 1), r.min(self.height - 1));
             if !p.iter().all(|v| v.is_finite() && *v >= 0.0) {

@@ -121,8 +121,10 @@ impl PixelRays {
 
 /// The four bilinear taps of `pixel` (kept inside the image).
 fn taps(cam: &Calibration, pixel: DVec2) -> [(u32, u32); 4] {
-    let x0 = ((pixel.x - 0.5).floor() as u32).min(cam.width - 1);
-    let y0 = ((pixel.y - 0.5).floor() as u32).min(cam.height - 1);
+    // A float-to-int cast saturates (below 0 and NaN to 0) and truncates,
+    // so it is the floor here, without a call of libm's floor.
+    let x0 = ((pixel.x - 0.5) as u32).min(cam.width - 1);
+    let y0 = ((pixel.y - 0.5) as u32).min(cam.height - 1);
     [(0, 0), (1, 0), (0, 1), (1, 1)]
         .map(|(dx, dy)| ((x0 + dx).min(cam.width - 1), (y0 + dy).min(cam.height - 1)))
 }
@@ -152,8 +154,15 @@ impl<'a> View<'a> {
             .collect();
         let pixels = (cam.width * cam.height) as usize;
         let words = pixels.div_ceil(64);
+        // A bitmap per thread, not per rayon split: each is a megapixel's
+        // 160 kB to clear and merge.
+        let per_thread = candidates
+            .len()
+            .div_ceil(rayon::current_num_threads())
+            .max(1);
         let wanted = candidates
             .par_iter()
+            .with_min_len(per_thread)
             // Not `flatten`: it would start a fold (a bitmap) per texel.
             .filter_map(Option::as_ref)
             .fold(
@@ -190,7 +199,7 @@ impl<'a> View<'a> {
             frame.world_from_camera,
         )));
         let all = rays.for_camera(cam);
-        let directions: Vec<Option<DVec3>> = wanted.iter().map(|i| all[*i]).collect();
+        let directions: Vec<Option<DVec3>> = wanted.par_iter().map(|i| all[*i]).collect();
         let mut depth = depth.cleared(pixels);
         for (i, hit) in wanted
             .iter()

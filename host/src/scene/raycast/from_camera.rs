@@ -203,7 +203,8 @@ impl Bins {
                     return Placed::Out;
                 }
                 let index = |x: f64, n: usize, at: f64, size: f64| {
-                    (((x - at) / size).floor().max(0.0) as usize).min(n - 1)
+                    // The saturating cast is the floor clamped at 0.
+                    (((x - at) / size) as usize).min(n - 1)
                 };
                 let nearest = depths[0].min(depths[1]).min(depths[2]);
                 Placed::Cells(
@@ -268,8 +269,9 @@ impl Bins {
 
     fn closest(&self, world_from_camera: DMat3, d: DVec3) -> Option<(f32, u32)> {
         let p = (on_image_plane(d) - self.lo) / self.cell;
-        let c = (p.x.floor().max(0.0) as usize).min(self.columns - 1);
-        let r = (p.y.floor().max(0.0) as usize).min(self.rows - 1);
+        // The saturating cast is the floor clamped at 0 (NaN: 0).
+        let c = (p.x as usize).min(self.columns - 1);
+        let r = (p.y as usize).min(self.rows - 1);
         let k = r * self.columns + c;
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
         // The direction as the BVH's ray holds it (f32, −0 as +0).
