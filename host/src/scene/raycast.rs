@@ -29,39 +29,75 @@ fn cell_lists(
     columns: usize,
     rows: usize,
     ranges: &[Option<[usize; 4]>],
-    order: impl Iterator<Item = u32>,
+    order: &[u32],
     max_entries: usize,
 ) -> Option<(Vec<u32>, Vec<u32>)> {
-    let mut starts = vec![0u32; columns * rows + 1];
-    let mut entries = 0usize;
-    for [c0, c1, r0, r1] in ranges.iter().flatten() {
-        entries += (c1 - c0 + 1) * (r1 - r0 + 1);
-        if entries > max_entries {
-            return None;
-        }
-        for r in *r0..=*r1 {
-            for c in *c0..=*c1 {
-                starts[r * columns + c + 1] += 1;
-            }
-        }
+    use rayon::prelude::*;
+    let entries: usize = ranges
+        .par_iter()
+        .flatten()
+        .map(|[c0, c1, r0, r1]| (c1 - c0 + 1) * (r1 - r0 + 1))
+        .sum();
+    if entries > max_entries {
+        return None;
     }
+    // Bands of rows, one per thread: each counts and fills only its own
+    // cells (and so its own stretch of the list), in `order`'s order.
+    let band_rows = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
+    let bands = rows.div_ceil(band_rows);
+    let band = |b: usize| b * band_rows..((b + 1) * band_rows).min(rows);
+    // A range's rows within `rows`, if any.
+    let clip = |r0: usize, r1: usize, rows: &std::ops::Range<usize>| {
+        let (a, b) = (r0.max(rows.start), (r1 + 1).min(rows.end));
+        (a < b).then_some(a..b)
+    };
+    let mut starts = vec![0u32; columns * rows + 1];
+    starts[1..]
+        .par_chunks_mut(band_rows * columns)
+        .enumerate()
+        .for_each(|(b, counts)| {
+            let rows = band(b);
+            for [c0, c1, r0, r1] in ranges.iter().flatten() {
+                for r in clip(*r0, *r1, &rows).into_iter().flatten() {
+                    for c in *c0..=*c1 {
+                        counts[(r - rows.start) * columns + c] += 1;
+                    }
+                }
+            }
+        });
     for k in 1..starts.len() {
         starts[k] += starts[k - 1];
     }
-    let mut fill = starts.clone();
     let mut listed = vec![0u32; entries];
-    for i in order {
-        let Some([c0, c1, r0, r1]) = ranges[i as usize] else {
-            continue;
-        };
-        for r in r0..=r1 {
-            for c in c0..=c1 {
-                let at = &mut fill[r * columns + c];
-                listed[*at as usize] = i;
-                *at += 1;
+    let mut parts = Vec::with_capacity(bands);
+    let mut rest = listed.as_mut_slice();
+    for b in 0..bands {
+        let rows = band(b);
+        let len = (starts[rows.end * columns] - starts[rows.start * columns]) as usize;
+        let (part, tail) = rest.split_at_mut(len);
+        parts.push((rows, part));
+        rest = tail;
+    }
+    parts.into_par_iter().for_each(|(rows, part)| {
+        let first = rows.start * columns;
+        let base = starts[first];
+        let mut fill: Vec<u32> = starts[first..rows.end * columns]
+            .iter()
+            .map(|s| s - base)
+            .collect();
+        for &i in order {
+            let Some([c0, c1, r0, r1]) = ranges[i as usize] else {
+                continue;
+            };
+            for r in clip(r0, r1, &rows).into_iter().flatten() {
+                for c in c0..=c1 {
+                    let at = &mut fill[(r - rows.start) * columns + c];
+                    part[*at as usize] = i;
+                    *at += 1;
+                }
             }
         }
-    }
+    });
     Some((starts, listed))
 }
 
@@ -241,6 +277,69 @@ pub fn barycentric(a: DVec3, b: DVec3, c: DVec3, p: DVec3) -> DVec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The cells' lists in bands of rows, against one pass over every
+    /// triangle in order: the same starts and lists for 1 to 5 bands,
+    /// rows that do not divide into them, triangles in no cell, and None
+    /// past the entries' bound.
+    #[test]
+    fn cells_listed_in_bands_match_one_pass() {
+        let (columns, rows) = (7, 11);
+        let mut seed = 12345u64;
+        let mut next = |n: usize| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize % n
+        };
+        let ranges: Vec<Option<[usize; 4]>> = (0..300)
+            .map(|i| {
+                (i % 9 != 0).then(|| {
+                    let (c0, r0) = (next(columns), next(rows));
+                    [
+                        c0,
+                        (c0 + next(3)).min(columns - 1),
+                        r0,
+                        (r0 + next(4)).min(rows - 1),
+                    ]
+                })
+            })
+            .collect();
+        let mut order: Vec<u32> = (0..300).collect();
+        order.reverse();
+        order.swap(3, 200);
+        // One pass: each cell's list in `order`'s order.
+        let mut lists = vec![Vec::new(); columns * rows];
+        for &i in &order {
+            if let Some([c0, c1, r0, r1]) = ranges[i as usize] {
+                for r in r0..=r1 {
+                    for c in c0..=c1 {
+                        lists[r * columns + c].push(i);
+                    }
+                }
+            }
+        }
+        let mut starts = vec![0u32];
+        for l in &lists {
+            starts.push(starts.last().unwrap() + l.len() as u32);
+        }
+        let listed: Vec<u32> = lists.concat();
+        for threads in 1..=5 {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let got = pool.install(|| cell_lists(columns, rows, &ranges, &order, usize::MAX));
+            assert_eq!(
+                got,
+                Some((starts.clone(), listed.clone())),
+                "{threads} threads"
+            );
+            let over =
+                pool.install(|| cell_lists(columns, rows, &ranges, &order, listed.len() - 1));
+            assert_eq!(over, None, "{threads} threads");
+        }
+    }
     use glam::DVec2;
 
     fn quad(z: f64, scale: f64, offset: DVec3) -> Mesh {

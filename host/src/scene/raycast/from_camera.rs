@@ -236,20 +236,18 @@ impl Bins {
             })
             .collect();
         // Filled nearest first, so that every cell's list is in that order.
-        let mut order: Vec<(f32, u32)> = ranges
+        // The depths are positive (in front of the camera), so their bits
+        // sort as they do: one key of depth and index sorts as integers.
+        let mut order: Vec<u64> = ranges
             .iter()
             .enumerate()
-            .filter_map(|(i, r)| r.map(|(_, d)| (d, i as u32)))
+            .filter_map(|(i, r)| r.map(|(_, d)| (u64::from(d.max(0.0).to_bits()) << 32) | i as u64))
             .collect();
-        order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        order.sort_unstable();
+        let order: Vec<u32> = order.iter().map(|k| *k as u32).collect();
         let cells: Vec<Option<[usize; 4]>> = ranges.iter().map(|r| r.map(|(c, _)| c)).collect();
-        let (counts, triangles) = super::cell_lists(
-            columns,
-            rows,
-            &cells,
-            order.iter().map(|(_, i)| *i),
-            MAX_ENTRIES_PER_RAY * forward,
-        )?;
+        let (counts, triangles) =
+            super::cell_lists(columns, rows, &cells, &order, MAX_ENTRIES_PER_RAY * forward)?;
         let depths = triangles
             .iter()
             .map(|i| ranges[*i as usize].expect("listed").1)
