@@ -80,9 +80,9 @@ struct Bins {
     rows: usize,
     starts: Vec<u32>,
     /// Each cell's triangles nearest first (by their nearest vertex's
-    /// depth), with that depth: no point of a triangle is nearer along any
-    /// unit ray, so a ray's search stops at the first that is farther than
-    /// its best hit.
+    /// depth), with that depth: no point of a triangle lies at a smaller
+    /// depth, so a ray's search stops at the first whose depth exceeds its
+    /// best hit's (the hit's distance times the ray's cosine to the axis).
     triangles: Vec<u32>,
     depths: Vec<f32>,
     /// Tested by every ray.
@@ -265,7 +265,8 @@ impl Bins {
         })
     }
 
-    fn closest(&self, world_from_camera: DMat3, d: DVec3) -> Option<(f32, u32)> {
+    fn closest(&self, world_from_camera: DMat3, d_camera: DVec3) -> Option<(f32, u32)> {
+        let d = d_camera;
         let p = (on_image_plane(d) - self.lo) / self.cell;
         // The saturating cast is the floor clamped at 0 (NaN: 0).
         let c = (p.x as usize).min(self.columns - 1);
@@ -275,6 +276,10 @@ impl Bins {
         // The direction as the BVH's ray holds it (f32, −0 as +0).
         let w = world_from_camera * d + DVec3::ZERO;
         let d = glam::Vec3::new(w.x as f32, w.y as f32, w.z as f32);
+        // A point at distance t along the ray lies at depth t·cos, with
+        // cos = −d.z: no point of a triangle whose nearest depth exceeds
+        // best·cos is nearer than the best hit.
+        let cos = (-d_camera.z) as f32;
         let mut best = (f32::INFINITY, u32::MAX);
         for &i in &self.straddling {
             let t = self.facets[i as usize].meet(d);
@@ -283,7 +288,7 @@ impl Bins {
             }
         }
         for (&i, &nearest) in self.triangles[cell.clone()].iter().zip(&self.depths[cell]) {
-            if nearest > best.0 {
+            if nearest > best.0 * cos {
                 break;
             }
             let t = self.facets[i as usize].meet(d);
