@@ -543,6 +543,21 @@ fn bench_cpu(cfg: &BenchConfig, inp: &Inputs, out: &mut String) -> f64 {
     per
 }
 
+/// Frames 1 to `rest` through `cpu`: ms per frame, and its stages.
+fn timed_frames<'a>(
+    cpu: &mut CpuReconstruction,
+    rest: usize,
+    frame: impl Fn(usize) -> Frame<'a>,
+) -> (f64, String) {
+    let before = cpu.timings.clone();
+    let t = Instant::now();
+    for i in 1..=rest {
+        cpu.process(&frame(i));
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / rest as f64;
+    (ms, stage_split(&before, &cpu.timings))
+}
+
 /// The CPU's stages per frame between two readings of its timings.
 fn stage_split(before: &CpuStageTimings, after: &CpuStageTimings) -> String {
     let n = (after.frames - before.frames).max(1) as f64;
@@ -575,13 +590,7 @@ fn bench_cpu_ladder(
         cpu.process(&frame(inp, 0));
         let first = t1.elapsed().as_secs_f64() * 1e3;
         let rest = cfg.cpu_frames.max(2) - 1;
-        let before = cpu.timings.clone();
-        let t2 = Instant::now();
-        for i in 1..=rest {
-            cpu.process(&frame(inp, i));
-        }
-        let m = t2.elapsed().as_secs_f64() * 1e3 / rest as f64;
-        let stages = stage_split(&before, &cpu.timings);
+        let (m, stages) = timed_frames(&mut cpu, rest, |i| frame(inp, i));
         let _ = writeln!(
             out,
             "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps  ({stages})",
@@ -604,22 +613,10 @@ fn bench_cpu_ladder(
             let before = cpu
                 .shadow_maps_reused
                 .load(std::sync::atomic::Ordering::Relaxed);
-            let stages_before = cpu.timings.clone();
-            let t3 = Instant::now();
-            for i in 1..=rest {
-                cpu.process(&still(i));
-            }
-            let m = t3.elapsed().as_secs_f64() * 1e3 / rest as f64;
-            let stages = stage_split(&stages_before, &cpu.timings);
+            let (m, stages) = timed_frames(&mut cpu, rest, still);
             // The same views again: every texel was seen under these
             // lights, and keeps its E (`kept::KeptIrradiance`).
-            let stages_before = cpu.timings.clone();
-            let t4 = Instant::now();
-            for i in 1..=rest {
-                cpu.process(&still(i));
-            }
-            let again = t4.elapsed().as_secs_f64() * 1e3 / rest as f64;
-            let stages_again = stage_split(&stages_before, &cpu.timings);
+            let (again, stages_again) = timed_frames(&mut cpu, rest, still);
             let kept = cpu
                 .shadow_maps_reused
                 .load(std::sync::atomic::Ordering::Relaxed)
