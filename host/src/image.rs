@@ -99,6 +99,23 @@ impl RgbImage {
     /// Bilinear sample at continuous pixel coordinates (pixel centres at
     /// i + 0.5), clamped to the border.
     pub fn sample_bilinear(&self, x: f64, y: f64) -> [f32; 3] {
+        let (taps, tx, ty) = self.bilinear_taps(x, y);
+        Self::blend(taps, tx, ty)
+    }
+
+    /// As [`RgbImage::sample_bilinear`], or None where any of the four taps
+    /// is NaN, infinite or negative (a bad pixel must not leak into its
+    /// neighbours' samples).
+    pub fn sample_bilinear_valid(&self, x: f64, y: f64) -> Option<[f32; 3]> {
+        let (taps, tx, ty) = self.bilinear_taps(x, y);
+        taps.iter()
+            .all(|p| p.iter().all(|v| v.is_finite() && *v >= 0.0))
+            .then(|| Self::blend(taps, tx, ty))
+    }
+
+    /// The four pixels a bilinear sample at (x, y) reads (top left, top
+    /// right, bottom left, bottom right) and its weights along x and y.
+    fn bilinear_taps(&self, x: f64, y: f64) -> ([[f32; 3]; 4], f32, f32) {
         let fx = (x - 0.5).clamp(0.0, self.width as f64 - 1.0);
         let fy = (y - 0.5).clamp(0.0, self.height as f64 - 1.0);
         // Non-negative: the cast is the floor (without baseline x86-64's
@@ -108,12 +125,19 @@ impl RgbImage {
         let y1 = (y0 + 1).min(self.height - 1);
         let tx = (fx - x0 as f64) as f32;
         let ty = (fy - y0 as f64) as f32;
-        let (a, b, c, d) = (
-            self.get(x0, y0),
-            self.get(x1, y0),
-            self.get(x0, y1),
-            self.get(x1, y1),
-        );
+        (
+            [
+                self.get(x0, y0),
+                self.get(x1, y0),
+                self.get(x0, y1),
+                self.get(x1, y1),
+            ],
+            tx,
+            ty,
+        )
+    }
+
+    fn blend([a, b, c, d]: [[f32; 3]; 4], tx: f32, ty: f32) -> [f32; 3] {
         let mut out = [0.0; 3];
         for k in 0..3 {
             let top = a[k] + (b[k] - a[k]) * tx;
@@ -121,22 +145,6 @@ impl RgbImage {
             out[k] = top + (bottom - top) * ty;
         }
         out
-    }
-
-    /// As [`RgbImage::sample_bilinear`], or None where any of the four taps
-    /// is NaN, infinite or negative (a bad pixel must not leak into its
-    /// neighbours' samples).
-    pub fn sample_bilinear_valid(&self, x: f64, y: f64) -> Option<[f32; 3]> {
-        let fx = (x - 0.5).clamp(0.0, self.width as f64 - 1.0);
-        let fy = (y - 0.5).clamp(0.0, self.height as f64 - 1.0);
-        let (x0, y0) = (fx as u32, fy as u32);
-        for (c, r) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
-            let p = self.get(c.min(self.width - 1), r.min(self.height - 1));
-            if !p.iter().all(|v| v.is_finite() && *v >= 0.0) {
-                return None;
-            }
-        }
-        Some(self.sample_bilinear(x, y))
     }
 
     /// First pixel that is NaN, infinite or negative, as (col, row, value).
@@ -299,6 +307,38 @@ impl RgbaImage {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    /// A valid sample is the plain bilinear one, bit for bit; a sample
+    /// that reads a NaN, infinite or negative pixel (at the border too,
+    /// where taps clamp) is None, and its neighbours' samples are not.
+    #[test]
+    fn a_bad_pixel_spoils_only_the_samples_that_read_it() {
+        for bad in [f32::NAN, f32::INFINITY, -1e-3] {
+            let img = RgbImage::from_fn(5, 4, |c, r| {
+                if (c, r) == (4, 1) {
+                    [0.5, bad, 0.5]
+                } else {
+                    [c as f32 + 0.25 * r as f32, 1.0, 2.0]
+                }
+            });
+            for (x, y, reads_bad) in [
+                (1.2, 1.7, false),
+                (4.3, 1.6, true),
+                (4.9, 1.5, true),
+                (3.7, 2.4, true),
+                (3.4, 2.6, false),
+                (4.7, 3.9, false),
+                (0.0, 0.0, false),
+            ] {
+                let got = img.sample_bilinear_valid(x, y);
+                if reads_bad {
+                    assert_eq!(got, None, "({x}, {y}) under {bad}");
+                } else {
+                    assert_eq!(got, Some(img.sample_bilinear(x, y)), "({x}, {y})");
+                }
+            }
+        }
+    }
 
     #[test]
     fn exr_round_trip_keeps_f32_values_and_layout() {
