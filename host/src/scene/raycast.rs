@@ -22,14 +22,13 @@ use obvhs::{
 /// Triangles binned into a grid of `columns` × `rows` cells, in compressed
 /// rows: triangle i is listed in every cell of its inclusive range
 /// `ranges[i]` ([first column, last column, first row, last row]; None:
-/// in none), each cell's list in `order`'s order. Returns each cell's
-/// start (one more at the end) and the listed triangles; None where that
-/// would take more than `max_entries` entries.
+/// in none), each cell's list ascending. Returns each cell's start (one
+/// more at the end) and the listed triangles; None where that would take
+/// more than `max_entries` entries.
 fn cell_lists(
     columns: usize,
     rows: usize,
     ranges: &[Option<[usize; 4]>],
-    order: &[u32],
     max_entries: usize,
 ) -> Option<(Vec<u32>, Vec<u32>)> {
     use rayon::prelude::*;
@@ -42,7 +41,7 @@ fn cell_lists(
         return None;
     }
     // Bands of rows, one per thread: each counts and fills only its own
-    // cells (and so its own stretch of the list), in `order`'s order.
+    // cells (and so its own stretch of the list), in the ranges' order.
     let band_rows = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
     let bands = rows.div_ceil(band_rows);
     let band = |b: usize| b * band_rows..((b + 1) * band_rows).min(rows);
@@ -85,14 +84,14 @@ fn cell_lists(
             .iter()
             .map(|s| s - base)
             .collect();
-        for &i in order {
-            let Some([c0, c1, r0, r1]) = ranges[i as usize] else {
+        for (i, range) in ranges.iter().enumerate() {
+            let Some([c0, c1, r0, r1]) = *range else {
                 continue;
             };
             for r in clip(r0, r1, &rows).into_iter().flatten() {
                 for c in c0..=c1 {
                     let at = &mut fill[(r - rows.start) * columns + c];
-                    part[*at as usize] = i;
+                    part[*at as usize] = i as u32;
                     *at += 1;
                 }
             }
@@ -119,6 +118,10 @@ pub struct Hit {
 pub struct RayCaster {
     bvh: CwBvh,
     tris: Vec<Triangle>,
+    /// The mesh's vertices as `tris` holds them, and each triangle's: a
+    /// camera's binning projects each vertex once, not once per triangle.
+    points: Vec<Vec3A>,
+    corners: Vec<[u32; 3]>,
     centre: DVec3,
     /// Offset used to leave a surface, metres (a fraction of the mesh size).
     pub epsilon: f64,
@@ -134,11 +137,12 @@ impl RayCaster {
             let q = p - centre;
             Vec3A::new(q.x as f32, q.y as f32, q.z as f32)
         };
+        let points: Vec<Vec3A> = mesh.positions.iter().map(|p| to_local(*p)).collect();
         let tris: Vec<Triangle> = mesh
             .triangles
             .iter()
             .map(|t| {
-                let [a, b, c] = t.map(|i| to_local(mesh.positions[i as usize]));
+                let [a, b, c] = t.map(|i| points[i as usize]);
                 Triangle {
                     v0: a,
                     v1: b,
@@ -155,6 +159,8 @@ impl RayCaster {
             empty: tris.is_empty(),
             bvh,
             tris,
+            points,
+            corners: mesh.triangles.clone(),
             centre,
             epsilon: size * EPSILON_OF_SIZE,
         }
@@ -305,16 +311,13 @@ mod tests {
                 })
             })
             .collect();
-        let mut order: Vec<u32> = (0..300).collect();
-        order.reverse();
-        order.swap(3, 200);
-        // One pass: each cell's list in `order`'s order.
+        // One pass: each cell's list in the ranges' order.
         let mut lists = vec![Vec::new(); columns * rows];
-        for &i in &order {
-            if let Some([c0, c1, r0, r1]) = ranges[i as usize] {
+        for (i, range) in ranges.iter().enumerate() {
+            if let Some([c0, c1, r0, r1]) = *range {
                 for r in r0..=r1 {
                     for c in c0..=c1 {
-                        lists[r * columns + c].push(i);
+                        lists[r * columns + c].push(i as u32);
                     }
                 }
             }
@@ -329,14 +332,13 @@ mod tests {
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            let got = pool.install(|| cell_lists(columns, rows, &ranges, &order, usize::MAX));
+            let got = pool.install(|| cell_lists(columns, rows, &ranges, usize::MAX));
             assert_eq!(
                 got,
                 Some((starts.clone(), listed.clone())),
                 "{threads} threads"
             );
-            let over =
-                pool.install(|| cell_lists(columns, rows, &ranges, &order, listed.len() - 1));
+            let over = pool.install(|| cell_lists(columns, rows, &ranges, listed.len() - 1));
             assert_eq!(over, None, "{threads} threads");
         }
     }

@@ -66,6 +66,8 @@ pub struct CpuReconstruction {
     systematic: super::uncertainty::SystematicLighting,
     /// The observation camera's pixel rays, for the depth image.
     pixel_rays: texturing::PixelRays,
+    /// The mesh's facets as the depth image's tap test asks of them.
+    facets: texturing::FacetTable,
     /// The last frame's depth image, drawn over by the next.
     depth_image: std::sync::Mutex<texturing::DepthImage>,
     /// The last frame's shadow maps: a light that has not moved keeps its
@@ -138,6 +140,7 @@ impl CpuReconstruction {
         let (model, bounces) = (settings_model(&settings), settings.bounces);
         let precision = settings.precision.unwrap_or(Precision::F64);
         let caster = RayCaster::new(&mesh);
+        let facets = texturing::FacetTable::new(&mesh);
         let geometry = GeometryAtlas::build(&mesh, settings.atlas_size, settings.atlas_size);
         let (object_centre, object_radius) = mesh.bounding_sphere();
         let texels = geometry.texels.len();
@@ -152,6 +155,7 @@ impl CpuReconstruction {
             accumulators: vec![TexelAccumulator::default(); texels],
             previous_pose: None,
             pixel_rays: texturing::PixelRays::default(),
+            facets,
             depth_image: std::sync::Mutex::default(),
             shadow_maps: std::sync::Mutex::default(),
             shadow_maps_reused: std::sync::atomic::AtomicUsize::new(0),
@@ -371,7 +375,7 @@ impl CpuReconstruction {
         texturing::View::new(
             frame,
             &self.caster,
-            &self.mesh,
+            &self.facets,
             &self.pixel_rays,
             &self.geometry.texels,
             ctx,

@@ -19,6 +19,7 @@ use crate::scene::{Mesh, RayCaster, atlas::TexelGeometry};
 use glam::{DMat4, DVec2, DVec3};
 use rayon::prelude::*;
 use rhocap_shared::camera::Calibration;
+use std::collections::HashMap;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Observation {
@@ -32,7 +33,7 @@ pub struct Observation {
 pub struct View<'a> {
     frame: &'a Frame<'a>,
     caster: &'a RayCaster,
-    mesh: &'a Mesh,
+    facets: &'a FacetTable,
     /// Per pixel centre a texel samples: distance to the first surface
     /// (metres, infinity where the ray misses) and that surface's facet.
     /// Pixels no texel samples are never cast (and read as empty).
@@ -64,6 +65,9 @@ pub struct DepthImage {
     pixels: Vec<(f32, u32)>,
     /// The pixels cast (the others are [`EMPTY`]).
     cast: Vec<usize>,
+    /// The texels' projections, kept likewise (8 MB at 512²): every
+    /// entry is written anew each frame.
+    candidates: Vec<Option<Candidate>>,
 }
 
 impl DepthImage {
@@ -85,6 +89,79 @@ impl DepthImage {
 /// smooth surface for the tap test: a tessellated sphere passes, a box
 /// edge does not.
 const SAME_SURFACE_COSINE: f64 = 0.966; // 15°
+
+/// What the tap test asks of each facet, made once per mesh: its unit
+/// normal (None: degenerate) and its corners as point ids, equal where
+/// the positions are (`==`, as at a UV seam's split vertices), so that a
+/// tap on a neighbour costs no normal and no position compared.
+#[derive(Debug, Default)]
+pub struct FacetTable {
+    normals: Vec<Option<DVec3>>,
+    corners: Vec<[u32; 3]>,
+}
+
+/// The point id of a corner with a NaN coordinate: it touches nothing.
+const NO_POINT: u32 = u32::MAX;
+
+impl FacetTable {
+    pub fn new(mesh: &Mesh) -> Self {
+        let mut ids: HashMap<[u64; 3], u32> = HashMap::new();
+        let mut next = 0u32;
+        let points: Vec<u32> = mesh
+            .positions
+            .iter()
+            .map(|p| {
+                let mut fresh = || {
+                    next += 1;
+                    next - 1
+                };
+                if p.is_nan() {
+                    // NaN equals nothing, itself included.
+                    return NO_POINT;
+                }
+                // −0 and +0 are equal: + 0.0 makes every zero +0.
+                let key = (*p + DVec3::ZERO).to_array().map(f64::to_bits);
+                match ids.get(&key) {
+                    Some(id) => *id,
+                    None => {
+                        let id = fresh();
+                        ids.insert(key, id);
+                        id
+                    }
+                }
+            })
+            .collect();
+        Self {
+            normals: (0..mesh.triangles.len())
+                .into_par_iter()
+                .map(|t| mesh.face_normal(t))
+                .collect(),
+            corners: mesh
+                .triangles
+                .iter()
+                .map(|t| t.map(|i| points[i as usize]))
+                .collect(),
+        }
+    }
+
+    /// Whether facets `a` and `b` (both valid) share a corner point.
+    fn touching(&self, a: u32, b: u32) -> bool {
+        let (pa, pb) = (self.corners[a as usize], self.corners[b as usize]);
+        pa.iter().any(|p| *p != NO_POINT && pb.contains(p))
+    }
+
+    /// Whether facets `a` and `b` are one smooth surface (false for an
+    /// index past the mesh's facets).
+    fn same_surface(&self, a: u32, b: u32) -> bool {
+        match (
+            self.normals.get(a as usize).copied().flatten(),
+            self.normals.get(b as usize).copied().flatten(),
+        ) {
+            (Some(na), Some(nb)) => na.dot(nb) >= SAME_SURFACE_COSINE,
+            _ => false,
+        }
+    }
+}
 
 /// Each pixel centre's unit ray in camera axes (None: the lens gives it
 /// none), made once per camera: unprojecting through the lens model every
@@ -139,38 +216,42 @@ impl<'a> View<'a> {
     pub fn new(
         frame: &'a Frame<'a>,
         caster: &'a RayCaster,
-        mesh: &'a Mesh,
+        facets: &'a FacetTable,
         rays: &PixelRays,
         texels: &[Option<TexelGeometry>],
         ctx: &FrameContext,
         weights: &ConfidenceWeights,
-        depth: DepthImage,
+        mut depth: DepthImage,
     ) -> Self {
         let cam = frame.camera;
         let camera_from_world = frame.world_from_camera.inverse();
-        let candidates: Vec<Option<Candidate>> = texels
-            .par_iter()
-            .map(|t| candidate(frame, &camera_from_world, t.as_ref()?, ctx, weights))
-            .collect();
         let pixels = (cam.width * cam.height) as usize;
         let words = pixels.div_ceil(64);
-        // A bitmap per thread, not per rayon split: each is a megapixel's
-        // 160 kB to clear and merge.
-        let per_thread = candidates
+        let mut candidates = std::mem::take(&mut depth.candidates);
+        candidates.resize(texels.len(), None);
+        // Projected, and their taps marked, in one pass: a few pieces per
+        // thread (rayon balances them), each with a bitmap (a megapixel's
+        // 160 kB to clear and merge) for the pieces that thread takes.
+        let piece = texels
             .len()
-            .div_ceil(rayon::current_num_threads())
+            .div_ceil(4 * rayon::current_num_threads())
             .max(1);
         let wanted = candidates
-            .par_iter()
-            .with_min_len(per_thread)
-            // Not `flatten`: it would start a fold (a bitmap) per texel.
-            .filter_map(Option::as_ref)
+            .par_chunks_mut(piece)
+            .zip(texels.par_chunks(piece))
             .fold(
                 || vec![0u64; words],
-                |mut bits, c| {
-                    for (x, y) in taps(cam, c.pixel) {
-                        let i = (y * cam.width + x) as usize;
-                        bits[i / 64] |= 1 << (i % 64);
+                |mut bits, (out, texels)| {
+                    for (out, t) in out.iter_mut().zip(texels) {
+                        *out = t
+                            .as_ref()
+                            .and_then(|t| candidate(frame, &camera_from_world, t, ctx, weights));
+                        if let Some(c) = out {
+                            for (x, y) in taps(cam, c.pixel) {
+                                let i = (y * cam.width + x) as usize;
+                                bits[i / 64] |= 1 << (i % 64);
+                            }
+                        }
                     }
                     bits
                 },
@@ -199,19 +280,16 @@ impl<'a> View<'a> {
             frame.world_from_camera,
         )));
         let all = rays.for_camera(cam);
-        let directions: Vec<Option<DVec3>> = wanted.par_iter().map(|i| all[*i]).collect();
+        let hits = caster.closest_hits_from(origin, rotation, &all, &wanted);
         let mut depth = depth.cleared(pixels);
-        for (i, hit) in wanted
-            .iter()
-            .zip(caster.closest_hits_from(origin, rotation, &directions))
-        {
+        for (i, hit) in wanted.iter().zip(hits) {
             depth.pixels[*i] = hit.unwrap_or(EMPTY);
         }
         depth.cast = wanted;
         Self {
             frame,
             caster,
-            mesh,
+            facets,
             depth,
             candidates,
         }
@@ -241,10 +319,10 @@ impl<'a> View<'a> {
             if facet == NO_FACET || !((d as f64 - distance).abs() <= tolerance) {
                 return None;
             }
-            if facet != texel.triangle && !self.same_surface(facet, texel.triangle) {
+            if facet != texel.triangle && !self.facets.same_surface(facet, texel.triangle) {
                 return None;
             }
-            adjacent &= facet == texel.triangle || self.touching(facet, texel.triangle);
+            adjacent &= facet == texel.triangle || self.facets.touching(facet, texel.triangle);
         }
         // The sample is these four pixels: where each shows the texel's own
         // facet or a neighbour at the texel's depth, the texel is what they
@@ -314,31 +392,12 @@ fn candidate(
 }
 
 impl View<'_> {
-    /// The depth image, for the next frame's view.
+    /// The depth image (and the projections' buffer), for the next
+    /// frame's view.
     pub fn into_depth(self) -> DepthImage {
-        self.depth
-    }
-
-    /// Whether facets `a` and `b` (both valid) share a corner point.
-    fn touching(&self, a: u32, b: u32) -> bool {
-        let m = self.mesh;
-        let corners = |t: u32| m.triangles[t as usize].map(|i| m.positions[i as usize]);
-        let (pa, pb) = (corners(a), corners(b));
-        pa.iter().any(|p| pb.contains(p))
-    }
-
-    fn same_surface(&self, a: u32, b: u32) -> bool {
-        let facets = self.mesh.triangles.len();
-        if a as usize >= facets || b as usize >= facets {
-            return false;
-        }
-        match (
-            self.mesh.face_normal(a as usize),
-            self.mesh.face_normal(b as usize),
-        ) {
-            (Some(na), Some(nb)) => na.dot(nb) >= SAME_SURFACE_COSINE,
-            _ => false,
-        }
+        let mut depth = self.depth;
+        depth.candidates = self.candidates;
+        depth
     }
 }
 
@@ -412,6 +471,62 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The facet table's answers against the mesh's own: corners compared
+    /// as positions (a seam's split vertices, −0 against +0, NaN against
+    /// itself) and normals from `Mesh::face_normal` (a degenerate facet is
+    /// no surface), over every pair of a shader ball's nearby facets.
+    #[test]
+    fn the_facet_table_answers_as_the_mesh_does() {
+        let mut mesh = crate::scene::shapes::shader_ball(2_000);
+        let n = mesh.positions.len() as u32;
+        // A facet with a −0 corner where another has +0, a degenerate one
+        // and one with a NaN corner (no entrance lets one in).
+        mesh.positions.extend([
+            DVec3::new(0.0, 5.0, 5.0),
+            DVec3::new(-0.0, 5.0, 5.0),
+            DVec3::new(1.0, 5.0, 5.0),
+            DVec3::new(0.0, 6.0, 5.0),
+            DVec3::new(f64::NAN, 5.0, 5.0),
+            DVec3::new(0.0, 4.0, 5.0),
+            DVec3::new(-1.0, 5.0, 5.0),
+        ]);
+        mesh.triangles.extend([
+            [n, n + 2, n + 3],
+            // Only the −0 corner in common with the one before.
+            [n + 1, n + 5, n + 6],
+            [n, n, n + 2],
+            [n + 4, n + 2, n + 3],
+            [n + 4, n + 4, n + 4],
+        ]);
+        let (m, t) = (mesh.triangles.len(), super::FacetTable::new(&mesh));
+        let corners = |f: usize| mesh.triangles[f].map(|i| mesh.positions[i as usize]);
+        let (mut touching, mut smooth) = (0, 0);
+        // Every facet against its index neighbours and the added ones.
+        for a in 0..m {
+            for b in (a.saturating_sub(40)..(a + 40).min(m)).chain([m - 1, m - 3]) {
+                let want = corners(a).iter().any(|p| corners(b).contains(p));
+                assert_eq!(t.touching(a as u32, b as u32), want, "touching {a}, {b}");
+                let want = match (mesh.face_normal(a), mesh.face_normal(b)) {
+                    (Some(na), Some(nb)) => na.dot(nb) >= super::SAME_SURFACE_COSINE,
+                    _ => false,
+                };
+                assert_eq!(
+                    t.same_surface(a as u32, b as u32),
+                    want,
+                    "same surface {a}, {b}"
+                );
+                smooth += usize::from(want);
+                touching += usize::from(t.touching(a as u32, b as u32));
+            }
+        }
+        assert!(touching > m && smooth > m, "{touching} {smooth}");
+        // The −0 and +0 corners are one point; the NaN corner is none.
+        assert!(t.touching(m as u32 - 5, m as u32 - 4));
+        assert!(!t.touching(m as u32 - 1, m as u32 - 1));
+        assert!(!t.same_surface(m as u32 - 3, m as u32 - 3));
+        assert!(!t.same_surface(0, m as u32));
     }
 
     /// Focal lengths no entrance accepts any more (a tester's: 0 and

@@ -29,30 +29,32 @@ const MIN_FORWARD: f64 = 1e-6;
 const PAD: f64 = 1e-4;
 
 impl RayCaster {
-    /// The closest hit (t > 0) of each ray from `origin` along
-    /// `world_from_camera · direction` (camera axes: looking along −z;
-    /// unit directions; `None`: no ray), as (distance, triangle) of what
-    /// [`Self::closest_hit`] finds (up to which of two triangles at the
-    /// same distance is named).
+    /// The closest hit (t > 0) of each ray `directions_camera[i]`, `i` in
+    /// `picked`, from `origin` along `world_from_camera · direction`
+    /// (camera axes: looking along −z; unit directions; `None`: no ray),
+    /// as (distance, triangle) of what [`Self::closest_hit`] finds (up to
+    /// which of two triangles at the same distance is named). Picked by
+    /// index, so that a camera's ray table is read in place.
     pub fn closest_hits_from(
         &self,
         origin: DVec3,
         world_from_camera: DMat3,
         directions_camera: &[Option<DVec3>],
+        picked: &[usize],
     ) -> Vec<Option<(f32, u32)>> {
-        let by_bvh = |d: &Option<DVec3>| {
+        let by_bvh = |d: Option<DVec3>| {
             d.and_then(|d| self.closest_hit(origin, world_from_camera * d, 0.0, f64::INFINITY))
                 .map(|h| (h.distance as f32, h.triangle))
         };
-        match Bins::build(self, origin, world_from_camera, directions_camera) {
-            Some(bins) => directions_camera
-                .par_iter()
+        let rays = picked.par_iter().map(|i| directions_camera[*i]);
+        match Bins::build(self, origin, world_from_camera, rays.clone()) {
+            Some(bins) => rays
                 .map(|d| match d {
-                    Some(d) if -d.z > MIN_FORWARD => bins.closest(world_from_camera, *d),
+                    Some(d) if -d.z > MIN_FORWARD => bins.closest(world_from_camera, d),
                     _ => by_bvh(d),
                 })
                 .collect(),
-            None => directions_camera.par_iter().map(by_bvh).collect(),
+            None => rays.map(by_bvh).collect(),
         }
     }
 }
@@ -79,16 +81,16 @@ struct Bins {
     columns: usize,
     rows: usize,
     starts: Vec<u32>,
-    /// Each cell's triangles nearest first (by their nearest vertex's
-    /// depth), with that depth: no point of a triangle lies at a smaller
-    /// depth, so a ray's search stops at the first whose depth exceeds its
-    /// best hit's (the hit's distance times the ray's cosine to the axis).
-    triangles: Vec<u32>,
-    depths: Vec<f32>,
-    /// Tested by every ray.
-    straddling: Vec<u32>,
-    /// Every triangle as the rays from this origin meet it.
+    /// Each cell's triangles as places in `facets`, ascending: nearest
+    /// first.
+    listed: Vec<u32>,
+    /// The binned triangles nearest first (by their nearest vertex's
+    /// depth, then index): no point of a triangle lies at a smaller depth,
+    /// so a ray's search stops at the first whose depth exceeds its best
+    /// hit's (the hit's distance times the ray's cosine to the axis).
     facets: Vec<Facet>,
+    /// Tested by every ray, in index order.
+    straddling: Vec<Facet>,
 }
 
 /// A triangle's part of the BVH's ray test (Möller–Trumbore, as obvhs's
@@ -106,10 +108,14 @@ struct Facet {
     n: glam::Vec3,
     /// n · c.
     t: f32,
+    /// Which triangle, and the depth of its nearest vertex: held with the
+    /// test so that a ray's search reads one place per triangle.
+    triangle: u32,
+    nearest: f32,
 }
 
 impl Facet {
-    fn new(tri: &obvhs::triangle::Triangle, origin: Vec3A) -> Self {
+    fn new(tri: &obvhs::triangle::Triangle, origin: Vec3A, triangle: u32, nearest: f32) -> Self {
         let e1 = tri.v0 - tri.v1;
         let e2 = tri.v2 - tri.v0;
         let n = e1.cross(e2);
@@ -119,6 +125,8 @@ impl Facet {
             v: c.cross(e1).into(),
             n: n.into(),
             t: n.dot(c),
+            triangle,
+            nearest,
         }
     }
 
@@ -145,21 +153,27 @@ impl Bins {
         caster: &RayCaster,
         origin: DVec3,
         world_from_camera: DMat3,
-        directions: &[Option<DVec3>],
+        directions: impl ParallelIterator<Item = Option<DVec3>>,
     ) -> Option<Self> {
         if caster.empty {
             return None;
         }
-        let (mut lo, mut hi) = (DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY));
-        let mut forward = 0usize;
-        for d in directions.iter().flatten() {
-            if -d.z > MIN_FORWARD {
-                let p = on_image_plane(*d);
-                lo = lo.min(p);
-                hi = hi.max(p);
-                forward += 1;
-            }
-        }
+        let none = || {
+            (
+                DVec2::splat(f64::INFINITY),
+                DVec2::splat(f64::NEG_INFINITY),
+                0,
+            )
+        };
+        let (lo, hi, forward) = directions
+            .fold(none, |(lo, hi, n), d| match d {
+                Some(d) if -d.z > MIN_FORWARD => {
+                    let p = on_image_plane(d);
+                    (lo.min(p), hi.max(p), n + 1)
+                }
+                _ => (lo, hi, n),
+            })
+            .reduce(none, |a, b| (a.0.min(b.0), a.1.max(b.1), a.2 + b.2));
         if forward == 0 {
             return None;
         }
@@ -172,25 +186,29 @@ impl Bins {
         let camera_from_world = world_from_camera.transpose();
         let eye = origin - caster.centre;
         let eye_f32 = Vec3A::new(eye.x as f32, eye.y as f32, eye.z as f32);
-        let facets: Vec<Facet> = caster
-            .tris
+        // Each vertex's depth and point on the image plane, once.
+        let projected: Vec<(f64, DVec2)> = caster
+            .points
             .par_iter()
-            .map(|t| Facet::new(t, eye_f32))
+            .map(|v| {
+                let v = camera_from_world * (v.as_dvec3() - eye);
+                (-v.z, on_image_plane(v))
+            })
             .collect();
         // Each triangle where it falls, in one pass.
         let placed: Vec<Placed> = caster
-            .tris
+            .corners
             .par_iter()
-            .map(|t| {
-                let v = [t.v0, t.v1, t.v2].map(|v| camera_from_world * (v.as_dvec3() - eye));
-                let depths = v.map(|v| -v.z);
+            .map(|corners| {
+                let v = corners.map(|i| projected[i as usize]);
+                let depths = v.map(|v| v.0);
                 if depths.iter().all(|z| *z <= 0.0) {
                     return Placed::Out;
                 }
                 if depths.iter().any(|z| *z <= MIN_FORWARD) {
                     return Placed::Straddling;
                 }
-                let p = v.map(on_image_plane);
+                let p = v.map(|v| v.1);
                 let (a, b) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
                 let pad = PAD
                     * (b - a)
@@ -219,49 +237,50 @@ impl Bins {
                 )
             })
             .collect();
-        let straddling: Vec<u32> = placed
+        let facet =
+            |i: usize, nearest: f32| Facet::new(&caster.tris[i], eye_f32, i as u32, nearest);
+        let straddling: Vec<Facet> = placed
             .iter()
             .enumerate()
             .filter(|(_, p)| matches!(p, Placed::Straddling))
-            .map(|(i, _)| i as u32)
+            .map(|(i, _)| facet(i, 0.0))
             .collect();
         if straddling.len() > MAX_STRADDLING {
             return None;
         }
-        let ranges: Vec<Option<([usize; 4], f32)>> = placed
-            .into_iter()
-            .map(|p| match p {
-                Placed::Cells(cells, depth) => Some((cells, depth)),
+        // Nearest first. The depths are positive (in front of the camera),
+        // so their bits sort as they do: one key of depth and index sorts
+        // as integers.
+        let mut order: Vec<u64> = placed
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, p)| match p {
+                Placed::Cells(_, d) => Some((u64::from(d.max(0.0).to_bits()) << 32) | i as u64),
                 _ => None,
             })
             .collect();
-        // Filled nearest first, so that every cell's list is in that order.
-        // The depths are positive (in front of the camera), so their bits
-        // sort as they do: one key of depth and index sorts as integers.
-        let mut order: Vec<u64> = ranges
-            .iter()
-            .enumerate()
-            .filter_map(|(i, r)| r.map(|(_, d)| (u64::from(d.max(0.0).to_bits()) << 32) | i as u64))
-            .collect();
-        order.sort_unstable();
-        let order: Vec<u32> = order.iter().map(|k| *k as u32).collect();
-        let cells: Vec<Option<[usize; 4]>> = ranges.iter().map(|r| r.map(|(c, _)| c)).collect();
-        let (counts, triangles) =
-            super::cell_lists(columns, rows, &cells, &order, MAX_ENTRIES_PER_RAY * forward)?;
-        let depths = triangles
-            .iter()
-            .map(|i| ranges[*i as usize].expect("listed").1)
-            .collect();
+        order.par_sort_unstable();
+        let (ranges, facets): (Vec<Option<[usize; 4]>>, Vec<Facet>) = order
+            .par_iter()
+            .map(|k| {
+                let i = *k as u32 as usize;
+                let Placed::Cells(cells, nearest) = placed[i] else {
+                    unreachable!("only binned triangles are ordered")
+                };
+                (Some(cells), facet(i, nearest))
+            })
+            .unzip();
+        let (starts, listed) =
+            super::cell_lists(columns, rows, &ranges, MAX_ENTRIES_PER_RAY * forward)?;
         Some(Self {
             lo,
             cell,
             columns,
             rows,
-            starts: counts,
-            triangles,
-            depths,
-            straddling,
+            starts,
+            listed,
             facets,
+            straddling,
         })
     }
 
@@ -281,19 +300,20 @@ impl Bins {
         // best·cos is nearer than the best hit.
         let cos = (-d_camera.z) as f32;
         let mut best = (f32::INFINITY, u32::MAX);
-        for &i in &self.straddling {
-            let t = self.facets[i as usize].meet(d);
+        for f in &self.straddling {
+            let t = f.meet(d);
             if t < best.0 {
-                best = (t, i);
+                best = (t, f.triangle);
             }
         }
-        for (&i, &nearest) in self.triangles[cell.clone()].iter().zip(&self.depths[cell]) {
-            if nearest > best.0 * cos {
+        for &at in &self.listed[cell] {
+            let f = &self.facets[at as usize];
+            if f.nearest > best.0 * cos {
                 break;
             }
-            let t = self.facets[i as usize].meet(d);
+            let t = f.meet(d);
             if t < best.0 {
-                best = (t, i);
+                best = (t, f.triangle);
             }
         }
         (best.1 != u32::MAX).then_some(best)
@@ -330,7 +350,8 @@ mod tests {
                     .then(|| DVec3::new(a.sin(), b.sin(), -(a.cos() * b.cos())).normalize())
             })
             .collect();
-        let binned = caster.closest_hits_from(eye, world_from_camera, &directions);
+        let all: Vec<usize> = (0..directions.len()).collect();
+        let binned = caster.closest_hits_from(eye, world_from_camera, &directions, &all);
         let (mut hits, mut other_triangle) = (0, 0);
         for (d, got) in directions.iter().zip(&binned) {
             let want =
@@ -355,7 +376,13 @@ mod tests {
             "{other_triangle} of {hits} on another triangle"
         );
         // Whether the bins were used (or the BVH for the whole frame).
-        Bins::build(&caster, eye, world_from_camera, &directions).is_some()
+        Bins::build(
+            &caster,
+            eye,
+            world_from_camera,
+            directions.par_iter().copied(),
+        )
+        .is_some()
     }
 
     #[test]
