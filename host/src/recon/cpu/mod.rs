@@ -569,17 +569,21 @@ impl Reconstruction for CpuReconstruction {
         self.timings.frames += 1;
         let n_lights = lights.len();
         // Into the last frame's image where it is as large: a megapixel
-        // frame's 16 MB are copied, not faulted in again.
+        // frame's 16 MB are copied (by every thread), not faulted in again.
         let observation = match self.last.take() {
             Some(LastFrame {
                 mut observation, ..
-            }) => {
+            }) if observation.pixels.len() == frame.observation.pixels.len() => {
                 observation.width = frame.observation.width;
                 observation.height = frame.observation.height;
-                observation.pixels.clone_from(&frame.observation.pixels);
+                observation
+                    .pixels
+                    .par_chunks_mut(1 << 16)
+                    .zip(frame.observation.pixels.par_chunks(1 << 16))
+                    .for_each(|(to, from)| to.copy_from_slice(from));
                 observation
             }
-            None => frame.observation.clone(),
+            _ => frame.observation.clone(),
         };
         self.last = Some(LastFrame {
             light,

@@ -74,15 +74,34 @@ impl DepthImage {
     /// Every pixel of a `pixels`-pixel image empty.
     fn cleared(mut self, pixels: usize) -> Self {
         if self.pixels.len() == pixels {
-            for &i in &self.cast {
-                self.pixels[i] = EMPTY;
-            }
+            scatter_ascending(&mut self.pixels, &self.cast, |_| EMPTY);
         } else {
             self.pixels = vec![EMPTY; pixels];
         }
         self.cast.clear();
         self
     }
+}
+
+/// `pixels[at[k]] = value(k)` for every k, `at` ascending, by every thread:
+/// each takes a stretch of `at` and the stretch of `pixels` it writes.
+fn scatter_ascending<T: Send>(pixels: &mut [T], at: &[usize], value: impl Fn(usize) -> T + Sync) {
+    const STRETCH: usize = 1 << 14;
+    let mut parts = Vec::with_capacity(at.len().div_ceil(STRETCH));
+    let (mut rest, mut from) = (pixels, 0);
+    for (s, stretch) in at.chunks(STRETCH).enumerate() {
+        let end = stretch[stretch.len() - 1] + 1;
+        let (part, tail) = std::mem::take(&mut rest).split_at_mut(end - from);
+        parts.push((s * STRETCH, from, stretch, part));
+        (rest, from) = (tail, end);
+    }
+    parts
+        .into_par_iter()
+        .for_each(|(first, from, stretch, part)| {
+            for (k, i) in stretch.iter().enumerate() {
+                part[i - from] = value(first + k);
+            }
+        });
 }
 
 /// Facets whose normals differ by less than this (cosine) count as one
@@ -264,9 +283,9 @@ impl<'a> View<'a> {
                 },
             );
         let wanted: Vec<usize> = wanted
-            .iter()
+            .par_iter()
             .enumerate()
-            .flat_map(|(w, &bits)| {
+            .flat_map_iter(|(w, &bits)| {
                 std::iter::successors((bits != 0).then_some(bits), |b| {
                     let rest = b & (b - 1);
                     (rest != 0).then_some(rest)
@@ -282,9 +301,7 @@ impl<'a> View<'a> {
         let all = rays.for_camera(cam);
         let hits = caster.closest_hits_from(origin, rotation, &all, &wanted);
         let mut depth = depth.cleared(pixels);
-        for (i, hit) in wanted.iter().zip(hits) {
-            depth.pixels[*i] = hit.unwrap_or(EMPTY);
-        }
+        scatter_ascending(&mut depth.pixels, &wanted, |k| hits[k].unwrap_or(EMPTY));
         depth.cast = wanted;
         Self {
             frame,
@@ -471,6 +488,31 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Writes at ascending places by stretches, against one loop: none,
+    /// one, and many stretches (the last one short), on 1 to 3 threads.
+    #[test]
+    fn an_ascending_scatter_writes_what_one_loop_does() {
+        for (len, every) in [(10, 3), (1_000, 1_000), (200_000, 4), (200_000, 1)] {
+            let at: Vec<usize> = (0..len).filter(|i| i % every == every / 2).collect();
+            let mut want = vec![u64::MAX; len];
+            for (k, i) in at.iter().enumerate() {
+                want[*i] = k as u64 * 7;
+            }
+            for threads in 1..=3 {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("a pool");
+                let mut got = vec![u64::MAX; len];
+                pool.install(|| super::scatter_ascending(&mut got, &at, |k| k as u64 * 7));
+                assert!(got == want, "{len} every {every}, {threads} threads");
+            }
+        }
+        let mut none = vec![1u8; 4];
+        super::scatter_ascending(&mut none, &[], |_| 0);
+        assert_eq!(none, [1; 4]);
     }
 
     /// The facet table's answers against the mesh's own: corners compared
