@@ -36,12 +36,15 @@ pub struct Slot<'a> {
 }
 
 impl Slot<'_> {
-    /// The kept E, or `compute`'s (then kept).
-    pub fn get_or_insert_with(self, compute: impl FnOnce() -> [f64; 3]) -> [f64; 3] {
-        if self.entry.1 != self.set {
-            *self.entry = (compute(), self.set);
-        }
-        self.entry.0
+    /// The kept E, where the set holds one.
+    pub fn kept(&self) -> Option<[f64; 3]> {
+        (self.entry.1 == self.set).then_some(self.entry.0)
+    }
+
+    /// Keeps `e` in the set; returns it.
+    pub fn keep(self, e: [f64; 3]) -> [f64; 3] {
+        *self.entry = (e, self.set);
+        e
     }
 }
 

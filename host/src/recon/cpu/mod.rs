@@ -317,6 +317,37 @@ impl CpuReconstruction {
         }
     }
 
+    /// [`Self::direct`] at each of `texels` (index, geometry): under
+    /// shadow maps light by light over all of them
+    /// ([`shadowmap::ShadowMaps::irradiance_at_texels`]), else texel by texel.
+    fn direct_many(
+        &self,
+        light: &FrameLight,
+        texels: &[(usize, &crate::scene::atlas::TexelGeometry)],
+    ) -> Vec<[f64; 3]> {
+        if let FrameLight::Lights {
+            lights,
+            shadows: Visibility::ShadowMaps(maps),
+            ..
+        } = light
+        {
+            let at: Vec<shadowmap::TexelAt<'_>> = texels
+                .iter()
+                .map(|(texel, t)| shadowmap::TexelAt {
+                    texel: *texel,
+                    cone: self.cones.as_ref().map(|c| &c[t.triangle as usize]),
+                    p: t.position,
+                    n: t.normal,
+                })
+                .collect();
+            return maps.irradiance_at_texels(&at, lights);
+        }
+        texels
+            .iter()
+            .map(|(i, t)| self.direct(light, *i, t))
+            .collect()
+    }
+
     /// Direct irradiance at covered texel `index` under `light`.
     fn direct(
         &self,
@@ -760,22 +791,55 @@ impl CpuReconstruction {
         // Direct E at covered texel i, where it is needed: with bounces at
         // every texel, else where the frame observed one.
         let wanted = |i: usize| bounced.is_some() || observations[i].is_some();
+        // In batches of texels, so that the shadow maps are read light by
+        // light over a batch (`direct_many`).
+        const BATCH: usize = 256;
         let direct: Vec<[f64; 3]> = match kept {
             Some(kept) => kept
                 .slots()
                 .zip(texels.par_iter())
                 .enumerate()
-                .map(|(i, (slot, t))| match t {
-                    Some(t) if wanted(i) => slot.get_or_insert_with(|| self.direct(light, i, t)),
-                    _ => [0.0; 3],
+                .chunks(BATCH)
+                .flat_map_iter(|batch| {
+                    let mut e = vec![[0.0; 3]; batch.len()];
+                    let mut fresh = Vec::new();
+                    for (at, (i, (slot, t))) in batch.into_iter().enumerate() {
+                        if let Some(t) = t
+                            && wanted(i)
+                        {
+                            match slot.kept() {
+                                Some(kept) => e[at] = kept,
+                                None => fresh.push((at, slot, (i, t))),
+                            }
+                        }
+                    }
+                    let texels: Vec<_> = fresh.iter().map(|(_, _, t)| *t).collect();
+                    for ((at, slot, _), v) in
+                        fresh.into_iter().zip(self.direct_many(light, &texels))
+                    {
+                        e[at] = slot.keep(v);
+                    }
+                    e
                 })
                 .collect(),
             None => texels
-                .par_iter()
+                .par_chunks(BATCH)
                 .enumerate()
-                .map(|(i, t)| match t {
-                    Some(t) if wanted(i) => self.direct(light, i, t),
-                    _ => [0.0; 3],
+                .flat_map_iter(|(b, batch)| {
+                    let first = b * BATCH;
+                    let mut e = vec![[0.0; 3]; batch.len()];
+                    let fresh: Vec<_> = batch
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(k, t)| {
+                            let t = t.as_ref().filter(|_| wanted(first + k))?;
+                            Some((first + k, t))
+                        })
+                        .collect();
+                    for ((i, _), v) in fresh.iter().zip(self.direct_many(light, &fresh)) {
+                        e[i - first] = v;
+                    }
+                    e
                 })
                 .collect(),
         };

@@ -103,6 +103,17 @@ fn basis(w: DVec3) -> [DVec3; 3] {
     [u, w.cross(u), w]
 }
 
+/// A texel as [`ShadowMaps::irradiance_at_texels`] takes it: its index
+/// (below the `texels` the maps were rendered for), its facet's cone, its
+/// point and its unit normal.
+#[derive(Clone, Copy, Debug)]
+pub struct TexelAt<'a> {
+    pub texel: usize,
+    pub cone: Option<&'a UnoccludedCone>,
+    pub p: DVec3,
+    pub n: DVec3,
+}
+
 impl ShadowMaps {
     /// Renders one depth map per light of `lights`, `tile` texels a side,
     /// of `caster` bounded by the sphere (`centre`, `radius`).
@@ -305,47 +316,74 @@ impl ShadowMaps {
         p: DVec3,
         n: DVec3,
     ) -> [f64; 3] {
-        let lookups = self.lookups_of(texel, lights.len());
-        let q = p - self.centre;
-        let mut e = [0.0; 3];
+        self.irradiance_at_texels(&[TexelAt { texel, cone, p, n }], lights)[0]
+    }
+
+    /// [`Self::irradiance_at_texel`] for each of `texels` (distinct), the
+    /// same sums in the same order, light by light over all of them: one
+    /// light's map then stays in cache while every texel reads it, where
+    /// texel by texel the reads of 64 maps mostly missed it (a quarter of
+    /// this function's time under a moving sky was that one load).
+    pub fn irradiance_at_texels(
+        &self,
+        texels: &[TexelAt<'_>],
+        lights: &[DirectionalLight],
+    ) -> Vec<[f64; 3]> {
+        let mut e = vec![[0.0; 3]; texels.len()];
+        let q: Vec<DVec3> = texels.iter().map(|t| t.p - self.centre).collect();
+        let lookups: Vec<Option<(&Lookups, usize)>> = texels
+            .iter()
+            .map(|t| self.lookups_of(t.texel, lights.len()))
+            .collect();
+        let (mut known, mut lit) = (vec![0u64; texels.len()], vec![0u64; texels.len()]);
         for (w, chunk) in lights.chunks(64).enumerate() {
             // One texel is looked up by one thread at a time: relaxed order.
-            let slot = lookups.map(|(l, base)| (&l.known[base + w], &l.lit[base + w]));
-            let (mut known, mut lit) = slot.map_or((0, 0), |(k, v)| {
-                (k.load(Ordering::Relaxed), v.load(Ordering::Relaxed))
-            });
-            let was_known = known;
+            for (i, l) in lookups.iter().enumerate() {
+                (known[i], lit[i]) = l.map_or((0, 0), |(l, base)| {
+                    (
+                        l.known[base + w].load(Ordering::Relaxed),
+                        l.lit[base + w].load(Ordering::Relaxed),
+                    )
+                });
+            }
+            let was_known = known.clone();
             for (k, l) in chunk.iter().enumerate() {
-                let cos = n.dot(l.direction_world);
-                // Wholly below the horizon: `cosine_factor` is 0.
-                if cos <= 0.0 && cos * cos >= l.sin2_half_angle {
-                    continue;
-                }
+                let j = w * 64 + k;
                 let bit = 1u64 << k;
-                let lit_here = if known & bit != 0 {
-                    lit & bit != 0
-                } else {
-                    let v = self.lit_at_facet(w * 64 + k, l, cone, q, n);
-                    known |= bit;
-                    lit = if v { lit | bit } else { lit & !bit };
-                    v
-                };
-                if !lit_here {
-                    continue;
-                }
-                let f = match self.factors.get(w * 64 + k) {
-                    Some(t) if t.serves(l) => t.at(cos),
-                    _ => l.cosine_factor(cos),
-                };
-                for c in 0..3 {
-                    e[c] += l.irradiance[c] * f;
+                let table = self.factors.get(j).filter(|t| t.serves(l));
+                for (i, t) in texels.iter().enumerate() {
+                    let cos = t.n.dot(l.direction_world);
+                    // Wholly below the horizon: `cosine_factor` is 0.
+                    if cos <= 0.0 && cos * cos >= l.sin2_half_angle {
+                        continue;
+                    }
+                    let lit_here = if known[i] & bit != 0 {
+                        lit[i] & bit != 0
+                    } else {
+                        let v = self.lit_at_facet(j, l, t.cone, q[i], t.n);
+                        known[i] |= bit;
+                        lit[i] = if v { lit[i] | bit } else { lit[i] & !bit };
+                        v
+                    };
+                    if !lit_here {
+                        continue;
+                    }
+                    let f = match table {
+                        Some(table) => table.at(cos),
+                        None => l.cosine_factor(cos),
+                    };
+                    for c in 0..3 {
+                        e[i][c] += l.irradiance[c] * f;
+                    }
                 }
             }
-            if let Some((k, v)) = slot
-                && known != was_known
-            {
-                v.store(lit, Ordering::Relaxed);
-                k.store(known, Ordering::Relaxed);
+            for (i, l) in lookups.iter().enumerate() {
+                if let Some((l, base)) = l
+                    && known[i] != was_known[i]
+                {
+                    l.lit[base + w].store(lit[i], Ordering::Relaxed);
+                    l.known[base + w].store(known[i], Ordering::Relaxed);
+                }
             }
         }
         e
@@ -775,6 +813,72 @@ mod tests {
             last.irradiance_at_texel(0, &bright, None, p, n),
             fresh.irradiance_at_texel(0, &bright, None, p, n)
         );
+    }
+
+    /// Texels taken in a batch, light by light, get what each gets alone,
+    /// bit for bit: over two words of lights (70), with the lookups
+    /// remembered by the first pass and read by the second, on the floor
+    /// behind and before the wall and on the wall itself.
+    #[test]
+    fn a_batch_of_texels_sums_what_each_texel_alone_does() {
+        let mesh = floor_and_wall();
+        let (centre, radius) = mesh.bounding_sphere();
+        let m = ShadowCaster::exact(&mesh);
+        let lights: Vec<DirectionalLight> = (0..70)
+            .map(|j| {
+                let (a, b) = (j as f64 * 2.4, 0.2 + 1.3 * (j % 7) as f64 / 7.0);
+                let d = DVec3::new(a.cos() * b.cos(), b.sin(), a.sin() * b.cos());
+                DirectionalLight::point(d, [1.0 + j as f64, 2.0, 0.5])
+            })
+            .collect();
+        let texels: Vec<(DVec3, DVec3)> = (0..60)
+            .map(|i| {
+                let (u, v) = ((i % 10) as f64 / 9.0 - 0.5, (i / 10) as f64 / 5.0 - 0.5);
+                if i % 3 == 0 {
+                    (DVec3::new(u * 0.8, 0.1 + v.abs() * 0.4, 0.02), DVec3::Z)
+                } else {
+                    (DVec3::new(u * 0.8, 0.0, v * 1.6), DVec3::Y)
+                }
+            })
+            .collect();
+        let render = || {
+            ShadowMaps::render_reusing(None, &m, None, centre, radius, &lights, 128, texels.len()).0
+        };
+        let (batched, alone) = (render(), render());
+        let at: Vec<TexelAt<'_>> = texels
+            .iter()
+            .enumerate()
+            .map(|(texel, (p, n))| TexelAt {
+                texel,
+                cone: None,
+                p: *p,
+                n: *n,
+            })
+            .collect();
+        let want: Vec<[f64; 3]> = texels
+            .iter()
+            .enumerate()
+            .map(|(t, (p, n))| alone.irradiance_at_texel(t, &lights, None, *p, *n))
+            .collect();
+        // Pairs of texel and light above the horizon, in shadow and not.
+        let (mut shadowed, mut lit) = (0, 0);
+        for (p, n) in &texels {
+            for (j, l) in lights.iter().enumerate() {
+                if n.dot(l.direction_world) > 0.0 {
+                    let v = alone.visibility(j, *p, *n);
+                    (shadowed, lit) =
+                        (shadowed + usize::from(v == 0.0), lit + usize::from(v > 0.0));
+                }
+            }
+        }
+        assert!(
+            shadowed > 100 && lit > 100,
+            "{shadowed} shadowed, {lit} lit"
+        );
+        assert!(batched.irradiance_at_texels(&at, &lights) == want);
+        // Remembered now: the same again.
+        assert!(batched.irradiance_at_texels(&at, &lights) == want);
+        assert!(batched.irradiance_at_texels(&at[7..9], &lights) == want[7..9]);
     }
 
     /// A texel's remembered lookups answer as the maps do: kept for a kept
