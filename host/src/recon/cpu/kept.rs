@@ -28,23 +28,24 @@ pub struct KeptIrradiance {
     set: u32,
 }
 
-/// A texel's slot in the kept set: its E, where the set holds one.
+/// A run of texels' slots in the kept set: their E, where the set holds
+/// one.
 #[derive(Debug)]
-pub struct Slot<'a> {
-    entry: &'a mut ([f64; 3], u32),
+pub struct Slots<'a> {
+    entries: &'a mut [([f64; 3], u32)],
     set: u32,
 }
 
-impl Slot<'_> {
-    /// The kept E, where the set holds one.
-    pub fn kept(&self) -> Option<[f64; 3]> {
-        (self.entry.1 == self.set).then_some(self.entry.0)
+impl Slots<'_> {
+    /// The kept E of the run's texel `k`, where the set holds one.
+    pub fn kept(&self, k: usize) -> Option<[f64; 3]> {
+        let (e, set) = self.entries[k];
+        (set == self.set).then_some(e)
     }
 
-    /// Keeps `e` in the set; returns it.
-    pub fn keep(self, e: [f64; 3]) -> [f64; 3] {
-        *self.entry = (e, self.set);
-        e
+    /// Keeps `e` as the run's texel `k`'s.
+    pub fn keep(&mut self, k: usize, e: [f64; 3]) {
+        self.entries[k] = (e, self.set);
     }
 }
 
@@ -87,12 +88,12 @@ impl KeptIrradiance {
         }
     }
 
-    /// Per texel, its slot.
-    pub fn slots(&mut self) -> impl IndexedParallelIterator<Item = Slot<'_>> {
+    /// The texels' slots in runs of `run` (the last one shorter).
+    pub fn runs(&mut self, run: usize) -> impl IndexedParallelIterator<Item = Slots<'_>> {
         let set = self.set;
         self.irradiance
-            .par_iter_mut()
-            .map(move |entry| Slot { entry, set })
+            .par_chunks_mut(run)
+            .map(move |entries| Slots { entries, set })
     }
 
     /// How many texels have a kept E.

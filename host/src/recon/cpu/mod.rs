@@ -325,6 +325,9 @@ impl CpuReconstruction {
         light: &FrameLight,
         texels: &[(usize, &crate::scene::atlas::TexelGeometry)],
     ) -> Vec<[f64; 3]> {
+        if texels.is_empty() {
+            return Vec::new();
+        }
         if let FrameLight::Lights {
             lights,
             shadows: Visibility::ShadowMaps(maps),
@@ -796,28 +799,26 @@ impl CpuReconstruction {
         const BATCH: usize = 256;
         let direct: Vec<[f64; 3]> = match kept {
             Some(kept) => kept
-                .slots()
-                .zip(texels.par_iter())
+                .runs(BATCH)
+                .zip(texels.par_chunks(BATCH))
                 .enumerate()
-                .chunks(BATCH)
-                .flat_map_iter(|batch| {
+                .flat_map_iter(|(b, (mut slots, batch))| {
+                    let first = b * BATCH;
                     let mut e = vec![[0.0; 3]; batch.len()];
                     let mut fresh = Vec::new();
-                    for (at, (i, (slot, t))) in batch.into_iter().enumerate() {
+                    for (k, t) in batch.iter().enumerate() {
                         if let Some(t) = t
-                            && wanted(i)
+                            && wanted(first + k)
                         {
-                            match slot.kept() {
-                                Some(kept) => e[at] = kept,
-                                None => fresh.push((at, slot, (i, t))),
+                            match slots.kept(k) {
+                                Some(kept) => e[k] = kept,
+                                None => fresh.push((first + k, t)),
                             }
                         }
                     }
-                    let texels: Vec<_> = fresh.iter().map(|(_, _, t)| *t).collect();
-                    for ((at, slot, _), v) in
-                        fresh.into_iter().zip(self.direct_many(light, &texels))
-                    {
-                        e[at] = slot.keep(v);
+                    for ((i, _), v) in fresh.iter().zip(self.direct_many(light, &fresh)) {
+                        slots.keep(i - first, v);
+                        e[i - first] = v;
                     }
                     e
                 })
