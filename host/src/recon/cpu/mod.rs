@@ -317,6 +317,55 @@ impl CpuReconstruction {
         }
     }
 
+    /// Direct E at each atlas texel `i` where `wanted(i)` (zero
+    /// elsewhere), in batches of texels, so that shadow maps are read light
+    /// by light over a batch ([`Self::direct_many`]). `kept`: the E kept
+    /// for these lights, taken where it holds one and filled where not.
+    fn direct_atlas(
+        &self,
+        light: &FrameLight,
+        wanted: impl Fn(usize) -> bool + Sync,
+        kept: Option<&mut kept::KeptIrradiance>,
+    ) -> Vec<[f64; 3]> {
+        const BATCH: usize = 256;
+        let texels = &self.geometry.texels;
+        let batch_e = |first: usize,
+                       batch: &[Option<crate::scene::atlas::TexelGeometry>],
+                       mut slots: Option<kept::Slots<'_>>| {
+            let mut e = vec![[0.0; 3]; batch.len()];
+            let mut fresh = Vec::new();
+            for (k, t) in batch.iter().enumerate() {
+                let Some(t) = t.as_ref().filter(|_| wanted(first + k)) else {
+                    continue;
+                };
+                match slots.as_ref().and_then(|s| s.kept(k)) {
+                    Some(kept) => e[k] = kept,
+                    None => fresh.push((first + k, t)),
+                }
+            }
+            for ((i, _), v) in fresh.iter().zip(self.direct_many(light, &fresh)) {
+                if let Some(slots) = slots.as_mut() {
+                    slots.keep(i - first, v);
+                }
+                e[i - first] = v;
+            }
+            e
+        };
+        match kept {
+            Some(kept) => kept
+                .runs(BATCH)
+                .zip(texels.par_chunks(BATCH))
+                .enumerate()
+                .flat_map_iter(|(b, (slots, batch))| batch_e(b * BATCH, batch, Some(slots)))
+                .collect(),
+            None => texels
+                .par_chunks(BATCH)
+                .enumerate()
+                .flat_map_iter(|(b, batch)| batch_e(b * BATCH, batch, None))
+                .collect(),
+        }
+    }
+
     /// [`Self::direct`] at each of `texels` (index, geometry): under
     /// shadow maps light by light over all of them
     /// ([`shadowmap::ShadowMaps::irradiance_at_texels`]), else texel by texel.
@@ -789,61 +838,11 @@ impl CpuReconstruction {
         last_orders: Option<BounceOrders>,
         kept: Option<&mut kept::KeptIrradiance>,
     ) -> (Vec<[f64; 3]>, Option<BounceOrders>) {
-        let texels = &self.geometry.texels;
         let bounced = self.interreflection.as_ref().filter(|_| self.bounces > 0);
         // Direct E at covered texel i, where it is needed: with bounces at
         // every texel, else where the frame observed one.
         let wanted = |i: usize| bounced.is_some() || observations[i].is_some();
-        // In batches of texels, so that the shadow maps are read light by
-        // light over a batch (`direct_many`).
-        const BATCH: usize = 256;
-        let direct: Vec<[f64; 3]> = match kept {
-            Some(kept) => kept
-                .runs(BATCH)
-                .zip(texels.par_chunks(BATCH))
-                .enumerate()
-                .flat_map_iter(|(b, (mut slots, batch))| {
-                    let first = b * BATCH;
-                    let mut e = vec![[0.0; 3]; batch.len()];
-                    let mut fresh = Vec::new();
-                    for (k, t) in batch.iter().enumerate() {
-                        if let Some(t) = t
-                            && wanted(first + k)
-                        {
-                            match slots.kept(k) {
-                                Some(kept) => e[k] = kept,
-                                None => fresh.push((first + k, t)),
-                            }
-                        }
-                    }
-                    for ((i, _), v) in fresh.iter().zip(self.direct_many(light, &fresh)) {
-                        slots.keep(i - first, v);
-                        e[i - first] = v;
-                    }
-                    e
-                })
-                .collect(),
-            None => texels
-                .par_chunks(BATCH)
-                .enumerate()
-                .flat_map_iter(|(b, batch)| {
-                    let first = b * BATCH;
-                    let mut e = vec![[0.0; 3]; batch.len()];
-                    let fresh: Vec<_> = batch
-                        .iter()
-                        .enumerate()
-                        .filter_map(|(k, t)| {
-                            let t = t.as_ref().filter(|_| wanted(first + k))?;
-                            Some((first + k, t))
-                        })
-                        .collect();
-                    for ((i, _), v) in fresh.iter().zip(self.direct_many(light, &fresh)) {
-                        e[i - first] = v;
-                    }
-                    e
-                })
-                .collect(),
-        };
+        let direct = self.direct_atlas(light, wanted, kept);
         let Some(ir) = bounced else {
             return (direct, None);
         };
@@ -958,17 +957,11 @@ impl CpuReconstruction {
     /// reflects: at the fused texels, or with bounces at every texel.
     fn irradiance_of_estimate(&self, light: &FrameLight, bounces: u32) -> Vec<[f64; 3]> {
         let ir = self.interreflection.as_ref().filter(|_| bounces > 0);
-        let direct: Vec<[f64; 3]> = self
-            .geometry
-            .texels
-            .par_iter()
-            .zip(self.accumulators.par_iter())
-            .enumerate()
-            .map(|(i, (t, a))| match t {
-                Some(t) if a.count > 0 || ir.is_some() => self.direct(light, i, t),
-                _ => [0.0; 3],
-            })
-            .collect();
+        let direct = self.direct_atlas(
+            light,
+            |i| self.accumulators[i].count > 0 || ir.is_some(),
+            None,
+        );
         let Some(ir) = ir else { return direct };
         let prior = self.prior_albedo();
         let rho: Vec<[f64; 3]> = self

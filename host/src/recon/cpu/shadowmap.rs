@@ -114,6 +114,17 @@ pub struct TexelAt<'a> {
     pub n: DVec3,
 }
 
+/// A texel's part of [`ShadowMaps::irradiance_at_texels`]: its point from
+/// the sphere's centre, its lookups, and the current word of lights' known
+/// and lit bits (and the known ones on entry).
+struct Pending<'a> {
+    q: DVec3,
+    lookups: Option<(&'a Lookups, usize)>,
+    known: u64,
+    lit: u64,
+    was_known: u64,
+}
+
 impl ShadowMaps {
     /// Renders one depth map per light of `lights`, `tile` texels a side,
     /// of `caster` bounded by the sphere (`centre`, `radius`).
@@ -330,39 +341,43 @@ impl ShadowMaps {
         lights: &[DirectionalLight],
     ) -> Vec<[f64; 3]> {
         let mut e = vec![[0.0; 3]; texels.len()];
-        let q: Vec<DVec3> = texels.iter().map(|t| t.p - self.centre).collect();
-        let lookups: Vec<Option<(&Lookups, usize)>> = texels
+        let mut state: Vec<Pending<'_>> = texels
             .iter()
-            .map(|t| self.lookups_of(t.texel, lights.len()))
+            .map(|t| Pending {
+                q: t.p - self.centre,
+                lookups: self.lookups_of(t.texel, lights.len()),
+                known: 0,
+                lit: 0,
+                was_known: 0,
+            })
             .collect();
-        let (mut known, mut lit) = (vec![0u64; texels.len()], vec![0u64; texels.len()]);
         for (w, chunk) in lights.chunks(64).enumerate() {
             // One texel is looked up by one thread at a time: relaxed order.
-            for (i, l) in lookups.iter().enumerate() {
-                (known[i], lit[i]) = l.map_or((0, 0), |(l, base)| {
+            for s in &mut state {
+                (s.known, s.lit) = s.lookups.map_or((0, 0), |(l, base)| {
                     (
                         l.known[base + w].load(Ordering::Relaxed),
                         l.lit[base + w].load(Ordering::Relaxed),
                     )
                 });
+                s.was_known = s.known;
             }
-            let was_known = known.clone();
             for (k, l) in chunk.iter().enumerate() {
                 let j = w * 64 + k;
                 let bit = 1u64 << k;
                 let table = self.factors.get(j).filter(|t| t.serves(l));
-                for (i, t) in texels.iter().enumerate() {
+                for ((t, s), e) in texels.iter().zip(&mut state).zip(&mut e) {
                     let cos = t.n.dot(l.direction_world);
                     // Wholly below the horizon: `cosine_factor` is 0.
                     if cos <= 0.0 && cos * cos >= l.sin2_half_angle {
                         continue;
                     }
-                    let lit_here = if known[i] & bit != 0 {
-                        lit[i] & bit != 0
+                    let lit_here = if s.known & bit != 0 {
+                        s.lit & bit != 0
                     } else {
-                        let v = self.lit_at_facet(j, l, t.cone, q[i], t.n);
-                        known[i] |= bit;
-                        lit[i] = if v { lit[i] | bit } else { lit[i] & !bit };
+                        let v = self.lit_at_facet(j, l, t.cone, s.q, t.n);
+                        s.known |= bit;
+                        s.lit = if v { s.lit | bit } else { s.lit & !bit };
                         v
                     };
                     if !lit_here {
@@ -373,16 +388,16 @@ impl ShadowMaps {
                         None => l.cosine_factor(cos),
                     };
                     for c in 0..3 {
-                        e[i][c] += l.irradiance[c] * f;
+                        e[c] += l.irradiance[c] * f;
                     }
                 }
             }
-            for (i, l) in lookups.iter().enumerate() {
-                if let Some((l, base)) = l
-                    && known[i] != was_known[i]
+            for s in &state {
+                if let Some((l, base)) = s.lookups
+                    && s.known != s.was_known
                 {
-                    l.lit[base + w].store(lit[i], Ordering::Relaxed);
-                    l.known[base + w].store(known[i], Ordering::Relaxed);
+                    l.lit[base + w].store(s.lit, Ordering::Relaxed);
+                    l.known[base + w].store(s.known, Ordering::Relaxed);
                 }
             }
         }
