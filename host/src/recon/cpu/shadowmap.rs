@@ -11,7 +11,8 @@
 //! sums the lights a texel saw. The maps are drawn from a simplified
 //! caster ([`ShadowCaster::for_shadow_maps`]).
 //!
-//! Under a moving sky every map is drawn every frame, and a map's cost is
+//! Under a moving sky every map is drawn every frame, its texels look
+//! them up eight at a time in f32 lanes, and a map's cost is
 //! mostly its caster's triangles. A sky's lights are far from equal (a
 //! sun's few carry most of the light, the rest of the sky's many a
 //! fraction of a percent each), so the CPU draws a dim light's map
@@ -22,10 +23,11 @@
 use crate::lighting::DirectionalLight;
 use crate::lighting::extract::CosineFactors;
 use crate::scene::{ShadowCaster, UnoccludedCone};
-use glam::DVec3;
+use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use wide::{CmpGe, CmpLe, CmpLt, f32x8};
 
 /// A light's map is kept for the next frame while the light has turned by
 /// less than this share of a shadow texel at the bounding sphere's rim: a
@@ -59,10 +61,125 @@ struct Map {
     basis: [DVec3; 3],
     depth: Arc<Vec<f32>>,
     tile: u32,
-    /// As the GPU's: 1.5 of this map's texels along the normal, and one
-    /// depth step per texel row.
-    normal_offset: f64,
-    depth_bias: f64,
+    lookup: Lookup,
+}
+
+/// How a point finds its cell and depth in a map, in f32 as the GPU's
+/// lookup (irradiance.wgsl): a point q relative to the sphere's centre in
+/// its radii, with unit normal n, lifted to p = q + n · `offset`, lies at
+/// column p·`u` + t/2, row t/2 − p·`v` and depth `far` − p·`w`. Straight
+/// f32 arithmetic a batch of texels runs through four lanes at a time
+/// (per (texel, light) pair under a moving sky).
+#[derive(Clone, Copy, Debug)]
+struct Lookup {
+    /// The basis u and v times half the tile, w times a half.
+    u: Vec3,
+    v: Vec3,
+    w: Vec3,
+    half_tile: f32,
+    /// The last column and row, as f32.
+    last: f32,
+    tile: u32,
+    /// A half less the depth bias (as the GPU's, one depth step per texel
+    /// row).
+    far: f32,
+    /// As the GPU's: 1.5 of this map's texels along the normal, in radii.
+    offset: f32,
+}
+
+impl Lookup {
+    fn new(basis: &[DVec3; 3], tile: u32) -> Self {
+        let t = tile as f64;
+        Self {
+            u: (basis[0] * (0.5 * t)).as_vec3(),
+            v: (basis[1] * (0.5 * t)).as_vec3(),
+            w: (basis[2] * 0.5).as_vec3(),
+            half_tile: (0.5 * t) as f32,
+            last: (tile - 1) as f32,
+            tile,
+            far: (0.5 - 1.0 / t) as f32,
+            offset: (1.5 * 2.0 / t) as f32,
+        }
+    }
+
+    /// The cell (row-major) and depth of point `q` with normal `n`.
+    fn cell(&self, q: Vec3, n: Vec3) -> (u32, f32) {
+        self.cell_of([q.x, q.y, q.z], [n.x, n.y, n.z])
+    }
+
+    /// The clamp keeps NaN at 0 (f32::max ignores it), and truncation is
+    /// the floor of what it keeps.
+    #[inline(always)]
+    fn cell_of(&self, q: [f32; 3], n: [f32; 3]) -> (u32, f32) {
+        let o = self.offset;
+        let p = [q[0] + n[0] * o, q[1] + n[1] * o, q[2] + n[2] * o];
+        let dot = |a: Vec3| p[0] * a.x + p[1] * a.y + p[2] * a.z;
+        let x = (dot(self.u) + self.half_tile).max(0.0).min(self.last);
+        let y = (self.half_tile - dot(self.v)).max(0.0).min(self.last);
+        let z = self.far - dot(self.w);
+        (y as u32 * self.tile + x as u32, z)
+    }
+}
+
+impl Lookup {
+    /// [`Self::cell`] of eight points at once (x, y, z of the points and
+    /// of their normals): the same f32 operations lane by lane.
+    fn cells8(&self, q: &[f32x8; 3], n: &[f32x8; 3]) -> ([i32; 8], [f32; 8]) {
+        let o = f32x8::splat(self.offset);
+        let p = [q[0] + n[0] * o, q[1] + n[1] * o, q[2] + n[2] * o];
+        let dot = |a: Vec3| p[0] * a.x + p[1] * a.y + p[2] * a.z;
+        let (half, zero, last) = (
+            f32x8::splat(self.half_tile),
+            f32x8::ZERO,
+            f32x8::splat(self.last),
+        );
+        // max and min as f32's: NaN gives the other operand.
+        let x = (dot(self.u) + half).max(zero).min(last);
+        let y = (half - dot(self.v)).max(zero).min(last);
+        let z = f32x8::splat(self.far) - dot(self.w);
+        // In range after the clamp: truncation without saturation.
+        let cell = y.fast_trunc_int() * self.tile as i32 + x.fast_trunc_int();
+        (cell.to_array(), z.to_array())
+    }
+}
+
+/// A light as a batch of texels sums it, in f32 as the GPU: its
+/// direction, its cap's sin² half-angle and its irradiance.
+struct LightF32 {
+    d: Vec3,
+    sin2: f32,
+    irradiance: [f32; 3],
+}
+
+impl LightF32 {
+    fn new(l: &DirectionalLight) -> Self {
+        Self {
+            d: l.direction_world.as_vec3(),
+            sin2: l.sin2_half_angle as f32,
+            irradiance: l.irradiance.map(|v| v as f32),
+        }
+    }
+
+    /// Wholly below the horizon at cosine `cos` (its factor is 0).
+    #[inline(always)]
+    fn below(&self, cos: f32) -> bool {
+        cos <= 0.0 && cos * cos >= self.sin2
+    }
+}
+
+/// The cosine factor at `cos` of light `l` (f32 `f`, its table): max(cos,
+/// 0) where the cap is wholly above or below the horizon, else the
+/// table's (or the exact form's).
+#[inline(always)]
+fn factor(l: &DirectionalLight, f: &LightF32, table: Option<&CosineFactors>, cos: f32) -> f32 {
+    if cos * cos >= f.sin2 {
+        cos.max(0.0)
+    } else {
+        (match table {
+            Some(t) => t.at(cos as f64),
+            None => l.cosine_factor(cos as f64),
+        }) as f32
+    }
 }
 
 #[derive(Debug)]
@@ -114,11 +231,10 @@ pub struct TexelAt<'a> {
     pub n: DVec3,
 }
 
-/// A texel's part of [`ShadowMaps::irradiance_at_texels`]: its point from
-/// the sphere's centre, its lookups, and the current word of lights' known
-/// and lit bits (and the known ones on entry).
+/// A texel's part of [`ShadowMaps::irradiance_at_texels`]: its lookups,
+/// and the current word of lights' known and lit bits (and the known ones
+/// on entry).
 struct Pending<'a> {
-    q: DVec3,
     lookups: Option<(&'a Lookups, usize)>,
     known: u64,
     lit: u64,
@@ -234,21 +350,27 @@ impl ShadowMaps {
                     rasterize(&mut depth, tile, a, bb, c);
                 }
                 Map {
+                    lookup: Lookup::new(&b, tile),
                     basis: b,
                     depth: Arc::new(depth),
                     tile,
-                    normal_offset: 1.5 * 2.0 * radius / t,
-                    depth_bias: 1.0 / t,
                 }
             })
             .collect();
         let generation = GENERATION.fetch_add(1, Ordering::Relaxed);
-        let lookups = Lookups::carried(
-            previous.and_then(|p| p.lookups.as_ref()),
-            &keep,
-            texels,
-            generation,
-        );
+        // A set that keeps none of the last one's maps (a moving sky) is
+        // unlikely to be kept itself: it remembers nothing, and its texels
+        // are summed eight at once ([`Self::irradiance_in_lanes`]).
+        let lookups = (previous.is_none() || reused > 0)
+            .then(|| {
+                Lookups::carried(
+                    previous.and_then(|p| p.lookups.as_ref()),
+                    &keep,
+                    texels,
+                    generation,
+                )
+            })
+            .flatten();
         (
             Self {
                 tile,
@@ -277,30 +399,33 @@ impl ShadowMaps {
         p: DVec3,
         n: DVec3,
     ) -> f64 {
-        if self.lit_at_facet(j, light, cone, p - self.centre, n) {
+        if self.lit_at_facet(j, light, cone, self.in_radii(p), n) {
             1.0
         } else {
             0.0
         }
     }
 
-    /// [`Self::visibility_at_facet`] of the point `q` relative to the
-    /// sphere's centre.
+    /// [`Self::visibility_at_facet`] of the point `q` (in the maps' frame,
+    /// [`Self::in_radii`]) with unit normal `n`.
     fn lit_at_facet(
         &self,
         j: usize,
         light: &DirectionalLight,
         cone: Option<&UnoccludedCone>,
-        q: DVec3,
+        q: Vec3,
         n: DVec3,
     ) -> bool {
-        if cone.is_some_and(|c| c.frees(light.direction_world, 0.0)) {
-            true
-        } else if cone.is_some_and(|c| c.darkens(light.direction_world, light.sin2_half_angle)) {
-            false
-        } else {
-            self.lit(j, q, n)
+        match decided_by_cone(light, cone) {
+            Some(lit) => lit,
+            None => self.lit(j, q, n.as_vec3()),
         }
+    }
+
+    /// A point relative to the sphere's centre, in its radii, f32: as the
+    /// maps' [`Lookup`] takes it.
+    fn in_radii(&self, p: DVec3) -> Vec3 {
+        ((p - self.centre) / self.radius).as_vec3()
     }
 
     /// This set's lookups and texel `texel`'s first word in them, while
@@ -318,7 +443,9 @@ impl ShadowMaps {
     /// facet's `cone`) under `lights`, the lights the maps were rendered
     /// for. V_j is [`Self::visibility_at_facet`]'s, remembered while light
     /// j's map is kept; a light found dark costs no cosine factor, and a
-    /// lit one's comes from its table ([`CosineFactors`]).
+    /// lit one's comes from its table ([`CosineFactors`]). The lookup and
+    /// the sum are in f32, as the GPU's (7 digits, where the maps
+    /// themselves are a few percent off shadow rays).
     pub fn irradiance_at_texel(
         &self,
         texel: usize,
@@ -334,17 +461,32 @@ impl ShadowMaps {
     /// same sums in the same order, light by light over all of them: one
     /// light's map then stays in cache while every texel reads it, where
     /// texel by texel the reads of 64 maps mostly missed it (a quarter of
-    /// this function's time under a moving sky was that one load).
+    /// this function's time under a moving sky was that one load). Where
+    /// nothing is remembered (a moving sky), eight texels at once.
     pub fn irradiance_at_texels(
         &self,
         texels: &[TexelAt<'_>],
         lights: &[DirectionalLight],
     ) -> Vec<[f64; 3]> {
-        let mut e = vec![[0.0; 3]; texels.len()];
+        let lights32: Vec<LightF32> = lights.iter().map(LightF32::new).collect();
+        // Only a facet's non-empty cone can decide a light (a mesh over
+        // `MAX_FACETS` has none).
+        let coned = |c: &UnoccludedCone| c.half_angle > 0.0 || c.inside_below;
+        let remembered = |t: &TexelAt<'_>| self.lookups_of(t.texel, lights.len()).is_some();
+        if !texels
+            .iter()
+            .any(|t| t.cone.is_some_and(coned) || remembered(t))
+        {
+            return self.irradiance_in_lanes(texels, lights, &lights32);
+        }
+        let points: Vec<(Vec3, Vec3)> = texels
+            .iter()
+            .map(|t| (self.in_radii(t.p), t.n.as_vec3()))
+            .collect();
+        let mut e = vec![[0f32; 3]; texels.len()];
         let mut state: Vec<Pending<'_>> = texels
             .iter()
             .map(|t| Pending {
-                q: t.p - self.centre,
                 lookups: self.lookups_of(t.texel, lights.len()),
                 known: 0,
                 lit: 0,
@@ -364,31 +506,35 @@ impl ShadowMaps {
             }
             for (k, l) in chunk.iter().enumerate() {
                 let j = w * 64 + k;
-                let bit = 1u64 << k;
+                let (l32, bit) = (&lights32[j], 1u64 << k);
                 let table = self.factors.get(j).filter(|t| t.serves(l));
-                for ((t, s), e) in texels.iter().zip(&mut state).zip(&mut e) {
-                    let cos = t.n.dot(l.direction_world);
-                    // Wholly below the horizon: `cosine_factor` is 0.
-                    if cos <= 0.0 && cos * cos >= l.sin2_half_angle {
+                let map = &self.maps[j];
+                for (((t, s), e), (q, n)) in texels.iter().zip(&mut state).zip(&mut e).zip(&points)
+                {
+                    let cos = n.x * l32.d.x + n.y * l32.d.y + n.z * l32.d.z;
+                    if l32.below(cos) {
                         continue;
                     }
                     let lit_here = if s.known & bit != 0 {
                         s.lit & bit != 0
                     } else {
-                        let v = self.lit_at_facet(j, l, t.cone, s.q, t.n);
+                        let v = t
+                            .cone
+                            .filter(|c| coned(c))
+                            .and_then(|c| decided_by_cone(l, Some(c)))
+                            .unwrap_or_else(|| {
+                                let (cell, z) = map.lookup.cell(*q, *n);
+                                z <= map.depth[cell as usize]
+                            });
                         s.known |= bit;
-                        s.lit = if v { s.lit | bit } else { s.lit & !bit };
+                        s.lit = (s.lit & !bit) | (u64::from(v) << k);
                         v
                     };
-                    if !lit_here {
-                        continue;
-                    }
-                    let f = match table {
-                        Some(table) => table.at(cos),
-                        None => l.cosine_factor(cos),
-                    };
-                    for c in 0..3 {
-                        e[c] += l.irradiance[c] * f;
+                    if lit_here {
+                        let f = factor(l, l32, table, cos);
+                        for c in 0..3 {
+                            e[c] += l32.irradiance[c] * f;
+                        }
                     }
                 }
             }
@@ -401,7 +547,89 @@ impl ShadowMaps {
                 }
             }
         }
-        e
+        e.into_iter().map(|e| e.map(f64::from)).collect()
+    }
+
+    /// [`Self::irradiance_at_texels`] where no texel has a remembered
+    /// lookup or a cone that decides: eight texels at once, every lane
+    /// through the same f32 operations as one texel alone, so the sums are
+    /// the same bit for bit. A lane below the horizon or in shadow adds
+    /// 0.
+    fn irradiance_in_lanes(
+        &self,
+        texels: &[TexelAt<'_>],
+        lights: &[DirectionalLight],
+        lights32: &[LightF32],
+    ) -> Vec<[f64; 3]> {
+        let groups = texels.len().div_ceil(8);
+        // Per group of eight: the points' and normals' x, y, z lanes, and
+        // which lanes hold a texel.
+        let mut q = vec![[f32x8::ZERO; 3]; groups];
+        let mut n = vec![[f32x8::ZERO; 3]; groups];
+        let mut filled = vec![f32x8::ZERO; groups];
+        for (g, chunk) in texels.chunks(8).enumerate() {
+            let mut lanes = [[0f32; 8]; 7];
+            for (k, t) in chunk.iter().enumerate() {
+                let (p, m) = (self.in_radii(t.p), t.n.as_vec3());
+                for (lane, v) in lanes.iter_mut().zip([p.x, p.y, p.z, m.x, m.y, m.z, 1.0]) {
+                    lane[k] = v;
+                }
+            }
+            q[g] = [0, 1, 2].map(|a| f32x8::from(lanes[a]));
+            n[g] = [3, 4, 5].map(|a| f32x8::from(lanes[a]));
+            filled[g] = f32x8::from(lanes[6]).cmp_ge(f32x8::ONE);
+        }
+        let mut e = vec![[f32x8::ZERO; 3]; groups];
+        for (j, (l, l32)) in lights.iter().zip(lights32).enumerate() {
+            let table = self.factors.get(j).filter(|t| t.serves(l));
+            let map = &self.maps[j];
+            let [dx, dy, dz] = [l32.d.x, l32.d.y, l32.d.z].map(f32x8::splat);
+            let sin2 = f32x8::splat(l32.sin2);
+            let irradiance = l32.irradiance.map(f32x8::splat);
+            for g in 0..groups {
+                let [nx, ny, nz] = n[g];
+                let cos = nx * dx + ny * dy + nz * dz;
+                let cos2 = cos * cos;
+                let below = cos.cmp_le(f32x8::ZERO) & cos2.cmp_ge(sin2);
+                let active = filled[g] & !below;
+                let mask = active.move_mask();
+                if mask == 0 {
+                    continue;
+                }
+                let (cells, z) = map.lookup.cells8(&q[g], &n[g]);
+                let mut lit = [0f32; 8];
+                for k in 0..8 {
+                    // A lane without a texel or below the horizon still
+                    // has a cell in range (clamped): read, then masked.
+                    lit[k] = if z[k] <= map.depth[cells[k] as usize] {
+                        1.0
+                    } else {
+                        0.0
+                    };
+                }
+                let mut f = cos.max(f32x8::ZERO);
+                // Lanes whose cap crosses the horizon: the table's factor.
+                let band = (cos2.cmp_lt(sin2) & active).move_mask();
+                if band != 0 {
+                    let (mut fs, cs) = (f.to_array(), cos.to_array());
+                    for k in 0..8 {
+                        if band & (1 << k) != 0 {
+                            fs[k] = factor(l, l32, table, cs[k]);
+                        }
+                    }
+                    f = f32x8::from(fs);
+                }
+                let w = active.blend(f * f32x8::from(lit), f32x8::ZERO);
+                for c in 0..3 {
+                    e[g][c] += irradiance[c] * w;
+                }
+            }
+        }
+        texels
+            .iter()
+            .enumerate()
+            .map(|(i, _)| [0, 1, 2].map(|c| f64::from(e[i / 8][c].to_array()[i % 8])))
+            .collect()
     }
 
     /// Whether every light's map was kept from the previous set
@@ -411,7 +639,7 @@ impl ShadowMaps {
     }
 
     pub fn visibility(&self, j: usize, p: DVec3, n: DVec3) -> f64 {
-        if self.lit(j, p - self.centre, n) {
+        if self.lit(j, self.in_radii(p), n.as_vec3()) {
             1.0
         } else {
             0.0
@@ -423,26 +651,28 @@ impl ShadowMaps {
         self.maps.get(j).map(|m| m.tile)
     }
 
-    /// Whether light `j`'s map sees the point `q` (relative to the sphere's
-    /// centre) with normal `n`, lifted off its surface by the map's normal
-    /// offset. The map's coordinates by multiplications (x = q·u · t/2r +
-    /// t/2, …) and its cells by truncation: per (texel, light) pair under
-    /// a moving sky.
-    fn lit(&self, j: usize, q: DVec3, n: DVec3) -> bool {
+    /// Whether light `j`'s map sees the point `q` (in the maps' frame,
+    /// [`Self::in_radii`]) with unit normal `n`, lifted off its surface by
+    /// the map's normal offset ([`Lookup::cell`]).
+    fn lit(&self, j: usize, q: Vec3, n: Vec3) -> bool {
         let m = &self.maps[j];
-        let (b, depth) = (&m.basis, &m.depth);
-        let q = q + n * m.normal_offset;
-        let t = m.tile as f64;
-        let half_t = 0.5 * t;
-        let scale = half_t / self.radius;
-        let x = q.dot(b[0]) * scale + half_t;
-        let y = half_t - q.dot(b[1]) * scale;
-        let z = 0.5 - q.dot(b[2]) * (0.5 / self.radius) - m.depth_bias;
-        // Truncation is the floor of what the clamp keeps (and NaN → 0).
-        let last = m.tile - 1;
-        let col = (x.max(0.0) as u32).min(last);
-        let row = (y.max(0.0) as u32).min(last);
-        z <= depth[(row * m.tile + col) as usize] as f64
+        let (cell, z) = m.lookup.cell(q, n);
+        z <= m.depth[cell as usize]
+    }
+}
+
+/// Where the facet's unoccluded cone decides light `light`'s visibility
+/// from a facet of normal `n`: lit where the light's centre (the direction
+/// the map is taken along) lies inside it, dark where the cap lies wholly
+/// below the facet into a closed mesh; None where the map must.
+fn decided_by_cone(light: &DirectionalLight, cone: Option<&UnoccludedCone>) -> Option<bool> {
+    let c = cone?;
+    if c.frees(light.direction_world, 0.0) {
+        Some(true)
+    } else if c.darkens(light.direction_world, light.sin2_half_angle) {
+        Some(false)
+    } else {
+        None
     }
 }
 
@@ -831,9 +1061,12 @@ mod tests {
     }
 
     /// Texels taken in a batch, light by light, get what each gets alone,
-    /// bit for bit: over two words of lights (70), with the lookups
-    /// remembered by the first pass and read by the second, on the floor
-    /// behind and before the wall and on the wall itself.
+    /// bit for bit: over two words of lights (70, every other one a cap,
+    /// some crossing a texel's horizon), with the lookups remembered by the
+    /// first pass and read by the second, on the floor behind and before
+    /// the wall and on the wall itself; and so do maps that remember
+    /// nothing, whose batches go eight texels at once (60 texels, and runs
+    /// that are not a multiple of eight).
     #[test]
     fn a_batch_of_texels_sums_what_each_texel_alone_does() {
         let mesh = floor_and_wall();
@@ -843,7 +1076,11 @@ mod tests {
             .map(|j| {
                 let (a, b) = (j as f64 * 2.4, 0.2 + 1.3 * (j % 7) as f64 / 7.0);
                 let d = DVec3::new(a.cos() * b.cos(), b.sin(), a.sin() * b.cos());
-                DirectionalLight::point(d, [1.0 + j as f64, 2.0, 0.5])
+                let mut l = DirectionalLight::point(d, [1.0 + j as f64, 2.0, 0.5]);
+                if j % 2 == 1 {
+                    l.sin2_half_angle = 0.02 + 0.3 * (j % 5) as f64 / 5.0;
+                }
+                l
             })
             .collect();
         let texels: Vec<(DVec3, DVec3)> = (0..60)
@@ -894,6 +1131,21 @@ mod tests {
         // Remembered now: the same again.
         assert!(batched.irradiance_at_texels(&at, &lights) == want);
         assert!(batched.irradiance_at_texels(&at[7..9], &lights) == want[7..9]);
+        // Caps across a texel's horizon: the lanes take the table's factor.
+        let crossing = texels
+            .iter()
+            .flat_map(|(_, n)| lights.iter().map(move |l| n.dot(l.direction_world)))
+            .zip(lights.iter().cycle())
+            .filter(|(cos, l)| cos * cos < l.sin2_half_angle)
+            .count();
+        assert!(crossing > 20, "{crossing} pairs across the horizon");
+        let forgetful =
+            ShadowMaps::render_reusing(None, &m, None, centre, radius, &lights, 128, 0).0;
+        assert!(forgetful.lookups.is_none());
+        assert!(forgetful.irradiance_at_texels(&at, &lights) == want);
+        for run in [1..2, 3..16, 5..60] {
+            assert!(forgetful.irradiance_at_texels(&at[run.clone()], &lights) == want[run]);
+        }
     }
 
     /// A texel's remembered lookups answer as the maps do: kept for a kept
@@ -922,8 +1174,15 @@ mod tests {
                         from_maps += l.irradiance[0] * f * maps.visibility(j, *p, DVec3::Y);
                         expected += l.irradiance[0] * f * lit[j][t];
                     }
-                    assert!((e - from_maps).abs() < 1e-12, "texel {t}: {e} {from_maps}");
-                    assert!((e - expected).abs() < 1e-12, "texel {t}: {e} {expected}");
+                    // The sums are f32's, as the GPU's.
+                    assert!(
+                        (e - from_maps).abs() <= 1e-6 * from_maps,
+                        "texel {t}: {e} {from_maps}"
+                    );
+                    assert!(
+                        (e - expected).abs() <= 1e-6 * expected,
+                        "texel {t}: {e} {expected}"
+                    );
                 }
             }
         };
