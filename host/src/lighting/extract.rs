@@ -148,6 +148,50 @@ impl CosineFactors {
     }
 }
 
+/// [`CosineFactors`] in f32, for sums in f32 lanes (the CPU's shadow
+/// maps): the same table, interpolated in f32; across the band of a cap
+/// the table does not hold (a point, a wide cap), the exact form.
+#[derive(Clone, Debug)]
+pub struct CosineFactorsF32 {
+    light: DirectionalLight,
+    sin2: f32,
+    sin_half_angle: f32,
+    inv_step: f32,
+    values: Vec<f32>,
+}
+
+impl CosineFactorsF32 {
+    pub fn new(table: &CosineFactors) -> Self {
+        Self {
+            light: table.light,
+            sin2: table.light.sin2_half_angle as f32,
+            sin_half_angle: table.sin_half_angle as f32,
+            inv_step: (1.0 / table.step) as f32,
+            values: table.values.iter().map(|v| *v as f32).collect(),
+        }
+    }
+
+    /// Is this the table of a light with `light`'s cap?
+    pub fn serves(&self, light: &DirectionalLight) -> bool {
+        self.light.sin2_half_angle == light.sin2_half_angle
+    }
+
+    /// The cosine factor at `cos_theta`: max(cos θ, 0) outside the band.
+    #[inline(always)]
+    pub fn at(&self, cos_theta: f32) -> f32 {
+        if cos_theta * cos_theta >= self.sin2 {
+            return cos_theta.max(0.0);
+        }
+        if self.values.is_empty() {
+            return self.light.cosine_factor(cos_theta as f64) as f32;
+        }
+        let x = ((cos_theta + self.sin_half_angle) * self.inv_step).max(0.0);
+        let i = (x as usize).min(CosineFactors::INTERVALS - 1);
+        let t = x - i as f32;
+        self.values[i] + (self.values[i + 1] - self.values[i]) * t
+    }
+}
+
 #[derive(
     Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]
@@ -544,6 +588,18 @@ mod tests {
                 }
             }
             eprintln!("{deg}°: worst {worst:.2e} (sin α {sin_a:.3})");
+            // In f32: the same within f32's rounding of the band's values.
+            let table32 = CosineFactorsF32::new(&table);
+            for k in 0..=20_000 {
+                let c = -1.0 + 2.0 * k as f32 / 20_000.0;
+                let want = light.cosine_factor(c as f64);
+                let err = (table32.at(c) as f64 - want).abs();
+                assert!(
+                    err <= 1e-4 * sin_a.max(1e-12) + 1e-6,
+                    "{deg}°, cos {c}: f32 {} against {want}",
+                    table32.at(c)
+                );
+            }
             assert!(
                 worst <= 1e-4 * sin_a.max(1e-12),
                 "{deg}°: {worst} against sin α {sin_a}"

@@ -21,7 +21,7 @@
 //! maps cost little, draws every map at the full tile.
 
 use crate::lighting::DirectionalLight;
-use crate::lighting::extract::CosineFactors;
+use crate::lighting::extract::{CosineFactors, CosineFactorsF32};
 use crate::scene::{ShadowCaster, UnoccludedCone};
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
@@ -167,18 +167,18 @@ impl LightF32 {
     }
 }
 
-/// The cosine factor at `cos` of light `l` (f32 `f`, its table): max(cos,
-/// 0) where the cap is wholly above or below the horizon, else the
-/// table's (or the exact form's).
+/// The cosine factor at `cos` of light `l` (f32 `f`, its f32 table):
+/// max(cos, 0) where the cap is wholly above or below the horizon, else
+/// the table's (or the exact form's).
 #[inline(always)]
-fn factor(l: &DirectionalLight, f: &LightF32, table: Option<&CosineFactors>, cos: f32) -> f32 {
+fn factor(l: &DirectionalLight, f: &LightF32, table: Option<&CosineFactorsF32>, cos: f32) -> f32 {
     if cos * cos >= f.sin2 {
         cos.max(0.0)
     } else {
-        (match table {
-            Some(t) => t.at(cos as f64),
-            None => l.cosine_factor(cos as f64),
-        }) as f32
+        match table {
+            Some(t) => t.at(cos),
+            None => l.cosine_factor(cos as f64) as f32,
+        }
     }
 }
 
@@ -189,8 +189,9 @@ pub struct ShadowMaps {
     radius: f64,
     /// Per light, its map.
     maps: Vec<Map>,
-    /// Per light: its cosine factor, tabulated across the horizon.
-    factors: Vec<CosineFactors>,
+    /// Per light: its cosine factor, tabulated across the horizon (in
+    /// f32, as the sums take it).
+    factors: Vec<CosineFactorsF32>,
     /// This set's remembered lookups, while it is the newest set that
     /// holds them (a later set takes them over).
     lookups: Option<(u64, Arc<Lookups>)>,
@@ -377,7 +378,10 @@ impl ShadowMaps {
                 centre,
                 radius,
                 maps,
-                factors: lights.iter().map(CosineFactors::new).collect(),
+                factors: lights
+                    .iter()
+                    .map(|l| CosineFactorsF32::new(&CosineFactors::new(l)))
+                    .collect(),
                 lookups: lookups.map(|l| (generation, l)),
                 all_kept: reused == lights.len(),
             },
@@ -763,8 +767,10 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
         // Each pixel from the row's start, without a branch: no chain of
         // additions from pixel to pixel, and a box's pixels in and out of
         // the triangle cost no mispredictions.
-        for (k, d) in row[min_x as usize..max_x as usize].iter_mut().enumerate() {
-            let k = k as f64;
+        // The step count as i32: an unsigned 64-bit one converts to f64
+        // by a library-like sequence (a sixth of this loop's time).
+        for (d, k) in row[min_x as usize..max_x as usize].iter_mut().zip(0i32..) {
+            let k = f64::from(k);
             let (w0, w1) = (w0 + ax * k, w1 + bx * k);
             let inside = (w0 >= 0.0) & (w1 >= 0.0) & (1.0 - w0 - w1 >= 0.0);
             let zf = (z + zx * k) as f32;
