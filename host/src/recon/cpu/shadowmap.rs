@@ -875,7 +875,8 @@ mod tests {
 
     /// The stepped rasterizer against the weights evaluated afresh at each
     /// pixel centre: the same pixels and depths (to f32), on triangles of
-    /// every size and winding, partly outside the tile, and degenerate.
+    /// every size and winding, partly outside the tile, degenerate, and
+    /// with vertices on pixel centres (edges through them, along rows).
     #[test]
     fn the_stepped_rasterizer_is_the_pixel_by_pixel_one() {
         fn reference(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
@@ -925,8 +926,14 @@ mod tests {
             let mut p =
                 || centre + DVec3::new((next() - 0.5) * span, (next() - 0.5) * span, next());
             let (a, b, mut c) = (p(), p(), p());
+            let (mut a, mut b) = (a, b);
             if k % 50 == 0 {
                 c = a + (b - a) * 0.5; // degenerate: draws nothing
+            } else if k % 5 == 3 {
+                // On pixel centres: edges through centres, along rows.
+                for v in [&mut a, &mut b, &mut c] {
+                    (v.x, v.y) = ((v.x * 2.0).floor() * 0.5 + 0.5, v.y.floor() + 0.5);
+                }
             }
             let mut got = vec![f32::INFINITY; (tile * tile) as usize];
             let mut want = got.clone();
