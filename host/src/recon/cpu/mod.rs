@@ -329,10 +329,11 @@ impl CpuReconstruction {
     ) -> Vec<[f64; 3]> {
         const BATCH: usize = 256;
         let texels = &self.geometry.texels;
+        // Each batch writes its part of the atlas in place.
         let batch_e = |first: usize,
                        batch: &[Option<crate::scene::atlas::TexelGeometry>],
-                       mut slots: Option<kept::Slots<'_>>| {
-            let mut e = vec![[0.0; 3]; batch.len()];
+                       mut slots: Option<kept::Slots<'_>>,
+                       e: &mut [[f64; 3]]| {
             let mut fresh = Vec::new();
             for (k, t) in batch.iter().enumerate() {
                 let Some(t) = t.as_ref().filter(|_| wanted(first + k)) else {
@@ -349,21 +350,19 @@ impl CpuReconstruction {
                 }
                 e[i - first] = v;
             }
-            e
         };
+        let mut e = vec![[0.0; 3]; texels.len()];
+        let batches = e.par_chunks_mut(BATCH).zip(texels.par_chunks(BATCH));
         match kept {
-            Some(kept) => kept
-                .runs(BATCH)
-                .zip(texels.par_chunks(BATCH))
+            Some(kept) => batches
+                .zip(kept.runs(BATCH))
                 .enumerate()
-                .flat_map_iter(|(b, (slots, batch))| batch_e(b * BATCH, batch, Some(slots)))
-                .collect(),
-            None => texels
-                .par_chunks(BATCH)
+                .for_each(|(b, ((e, batch), slots))| batch_e(b * BATCH, batch, Some(slots), e)),
+            None => batches
                 .enumerate()
-                .flat_map_iter(|(b, batch)| batch_e(b * BATCH, batch, None))
-                .collect(),
+                .for_each(|(b, (e, batch))| batch_e(b * BATCH, batch, None, e)),
         }
+        e
     }
 
     /// [`Self::direct`] at each of `texels` (index, geometry): under
