@@ -22,6 +22,7 @@
 
 use crate::lighting::DirectionalLight;
 use crate::lighting::extract::{CosineFactors, CosineFactorsF32};
+use crate::scene::cones::COS_MARGIN;
 use crate::scene::{ShadowCaster, UnoccludedCone};
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
@@ -149,14 +150,19 @@ struct LightF32 {
     d: Vec3,
     sin2: f32,
     irradiance: [f32; 3],
+    /// A cone's normal at most this cosine to `d` has the cap wholly
+    /// below its facet ([`UnoccludedCone::darkens`]).
+    dark_at: f32,
 }
 
 impl LightF32 {
     fn new(l: &DirectionalLight) -> Self {
+        let sin_a = l.sin2_half_angle.max(0.0).sqrt();
         Self {
             d: l.direction_world.as_vec3(),
             sin2: l.sin2_half_angle as f32,
             irradiance: l.irradiance.map(|v| v as f32),
+            dark_at: (-sin_a - COS_MARGIN) as f32,
         }
     }
 
@@ -164,6 +170,48 @@ impl LightF32 {
     #[inline(always)]
     fn below(&self, cos: f32) -> bool {
         cos <= 0.0 && cos * cos >= self.sin2
+    }
+}
+
+/// A facet's unoccluded cone as the sums test it, in f32 as the GPU's
+/// `cone_frees`: a light whose centre is at least `free_at` in cosine from
+/// the facet's normal is lit ([`UnoccludedCone::frees`], the light's
+/// centre being the direction its map is taken along), one at most its
+/// `dark_at` is dark where the mesh's inside lies below the facet
+/// ([`UnoccludedCone::darkens`]); the margin is a thousandth in cosine, far
+/// over f32's rounding.
+#[derive(Clone, Copy, Debug)]
+struct ConeF32 {
+    normal: Vec3,
+    free_at: f32,
+    inside_below: bool,
+}
+
+impl ConeF32 {
+    /// None for a cone that decides nothing (an empty one, not closed).
+    fn new(c: &UnoccludedCone) -> Option<Self> {
+        (c.half_angle > 0.0 || c.inside_below).then(|| Self {
+            normal: c.normal.as_vec3(),
+            free_at: if c.half_angle > 0.0 {
+                (c.half_angle.cos() + COS_MARGIN) as f32
+            } else {
+                f32::INFINITY
+            },
+            inside_below: c.inside_below,
+        })
+    }
+
+    /// Lit or dark where the cone decides light `l`, else None.
+    #[inline(always)]
+    fn decides(&self, l: &LightF32) -> Option<bool> {
+        let cos = self.normal.x * l.d.x + self.normal.y * l.d.y + self.normal.z * l.d.z;
+        if cos >= self.free_at {
+            Some(true)
+        } else if self.inside_below && cos <= l.dark_at {
+            Some(false)
+        } else {
+            None
+        }
     }
 }
 
@@ -420,7 +468,10 @@ impl ShadowMaps {
         q: Vec3,
         n: DVec3,
     ) -> bool {
-        match decided_by_cone(light, cone) {
+        match cone
+            .and_then(ConeF32::new)
+            .and_then(|c| c.decides(&LightF32::new(light)))
+        {
             Some(lit) => lit,
             None => self.lit(j, q, n.as_vec3()),
         }
@@ -475,13 +526,15 @@ impl ShadowMaps {
         let lights32: Vec<LightF32> = lights.iter().map(LightF32::new).collect();
         // Only a facet's non-empty cone can decide a light (a mesh over
         // `MAX_FACETS` has none).
-        let coned = |c: &UnoccludedCone| c.half_angle > 0.0 || c.inside_below;
-        let remembered = |t: &TexelAt<'_>| self.lookups_of(t.texel, lights.len()).is_some();
+        let cones: Vec<Option<ConeF32>> = texels
+            .iter()
+            .map(|t| t.cone.and_then(ConeF32::new))
+            .collect();
         if !texels
             .iter()
-            .any(|t| t.cone.is_some_and(coned) || remembered(t))
+            .any(|t| self.lookups_of(t.texel, lights.len()).is_some())
         {
-            return self.irradiance_in_lanes(texels, lights, &lights32);
+            return self.irradiance_in_lanes(texels, &cones, lights, &lights32);
         }
         let points: Vec<(Vec3, Vec3)> = texels
             .iter()
@@ -513,7 +566,8 @@ impl ShadowMaps {
                 let (l32, bit) = (&lights32[j], 1u64 << k);
                 let table = self.factors.get(j).filter(|t| t.serves(l));
                 let map = &self.maps[j];
-                for (((t, s), e), (q, n)) in texels.iter().zip(&mut state).zip(&mut e).zip(&points)
+                for (((cone, s), e), (q, n)) in
+                    cones.iter().zip(&mut state).zip(&mut e).zip(&points)
                 {
                     let cos = n.x * l32.d.x + n.y * l32.d.y + n.z * l32.d.z;
                     if l32.below(cos) {
@@ -522,14 +576,10 @@ impl ShadowMaps {
                     let lit_here = if s.known & bit != 0 {
                         s.lit & bit != 0
                     } else {
-                        let v = t
-                            .cone
-                            .filter(|c| coned(c))
-                            .and_then(|c| decided_by_cone(l, Some(c)))
-                            .unwrap_or_else(|| {
-                                let (cell, z) = map.lookup.cell(*q, *n);
-                                z <= map.depth[cell as usize]
-                            });
+                        let v = cone.and_then(|c| c.decides(l32)).unwrap_or_else(|| {
+                            let (cell, z) = map.lookup.cell(*q, *n);
+                            z <= map.depth[cell as usize]
+                        });
                         s.known |= bit;
                         s.lit = (s.lit & !bit) | (u64::from(v) << k);
                         v
@@ -555,13 +605,14 @@ impl ShadowMaps {
     }
 
     /// [`Self::irradiance_at_texels`] where no texel has a remembered
-    /// lookup or a cone that decides: eight texels at once, every lane
-    /// through the same f32 operations as one texel alone, so the sums are
-    /// the same bit for bit. A lane below the horizon or in shadow adds
-    /// 0.
+    /// lookup: eight texels at once (with their facets' `cones`), every
+    /// lane through the same f32 operations as one texel alone, so the
+    /// sums are the same bit for bit. A lane below the horizon or in
+    /// shadow adds 0.
     fn irradiance_in_lanes(
         &self,
         texels: &[TexelAt<'_>],
+        cones: &[Option<ConeF32>],
         lights: &[DirectionalLight],
         lights32: &[LightF32],
     ) -> Vec<[f64; 3]> {
@@ -571,17 +622,36 @@ impl ShadowMaps {
         let mut q = vec![[f32x8::ZERO; 3]; groups];
         let mut n = vec![[f32x8::ZERO; 3]; groups];
         let mut filled = vec![f32x8::ZERO; groups];
-        for (g, chunk) in texels.chunks(8).enumerate() {
+        // The cones' normals, where they free a light and whether they
+        // darken one (a lane without a cone: never, and never).
+        let any_cone = cones.iter().any(Option::is_some);
+        let mut cone_lanes = vec![([f32x8::ZERO; 3], f32x8::ZERO, f32x8::ZERO); groups];
+        for (g, (chunk, cones)) in texels.chunks(8).zip(cones.chunks(8)).enumerate() {
             let mut lanes = [[0f32; 8]; 7];
-            for (k, t) in chunk.iter().enumerate() {
+            let mut cone = [[0f32; 8]; 5];
+            for (k, (t, c)) in chunk.iter().zip(cones).enumerate() {
                 let (p, m) = (self.in_radii(t.p), t.n.as_vec3());
                 for (lane, v) in lanes.iter_mut().zip([p.x, p.y, p.z, m.x, m.y, m.z, 1.0]) {
+                    lane[k] = v;
+                }
+                let (normal, free_at, below) = c.map_or((Vec3::ZERO, f32::INFINITY, 0.0), |c| {
+                    (c.normal, c.free_at, f32::from(u8::from(c.inside_below)))
+                });
+                for (lane, v) in cone
+                    .iter_mut()
+                    .zip([normal.x, normal.y, normal.z, free_at, below])
+                {
                     lane[k] = v;
                 }
             }
             q[g] = [0, 1, 2].map(|a| f32x8::from(lanes[a]));
             n[g] = [3, 4, 5].map(|a| f32x8::from(lanes[a]));
             filled[g] = f32x8::from(lanes[6]).cmp_ge(f32x8::ONE);
+            cone_lanes[g] = (
+                [0, 1, 2].map(|a| f32x8::from(cone[a])),
+                f32x8::from(cone[3]),
+                f32x8::from(cone[4]).cmp_ge(f32x8::ONE),
+            );
         }
         let mut e = vec![[f32x8::ZERO; 3]; groups];
         for (j, (l, l32)) in lights.iter().zip(lights32).enumerate() {
@@ -611,6 +681,16 @@ impl ShadowMaps {
                         0.0
                     };
                 }
+                let mut lit = f32x8::from(lit);
+                if any_cone {
+                    // Lit where the cone frees the light, else dark where
+                    // it darkens it, else the map's.
+                    let ([cx, cy, cz], free_at, inside_below) = cone_lanes[g];
+                    let cone_cos = cx * dx + cy * dy + cz * dz;
+                    let frees = cone_cos.cmp_ge(free_at);
+                    let darkens = inside_below & cone_cos.cmp_le(f32x8::splat(l32.dark_at));
+                    lit = frees.blend(f32x8::ONE, darkens.blend(f32x8::ZERO, lit));
+                }
                 let mut f = cos.max(f32x8::ZERO);
                 // Lanes whose cap crosses the horizon: the table's factor.
                 let band = (cos2.cmp_lt(sin2) & active).move_mask();
@@ -623,7 +703,7 @@ impl ShadowMaps {
                     }
                     f = f32x8::from(fs);
                 }
-                let w = active.blend(f * f32x8::from(lit), f32x8::ZERO);
+                let w = active.blend(f * lit, f32x8::ZERO);
                 for c in 0..3 {
                     e[g][c] += irradiance[c] * w;
                 }
@@ -662,21 +742,6 @@ impl ShadowMaps {
         let m = &self.maps[j];
         let (cell, z) = m.lookup.cell(q, n);
         z <= m.depth[cell as usize]
-    }
-}
-
-/// Where the facet's unoccluded cone decides light `light`'s visibility
-/// from a facet of normal `n`: lit where the light's centre (the direction
-/// the map is taken along) lies inside it, dark where the cap lies wholly
-/// below the facet into a closed mesh; None where the map must.
-fn decided_by_cone(light: &DirectionalLight, cone: Option<&UnoccludedCone>) -> Option<bool> {
-    let c = cone?;
-    if c.frees(light.direction_world, 0.0) {
-        Some(true)
-    } else if c.darkens(light.direction_world, light.sin2_half_angle) {
-        Some(false)
-    } else {
-        None
     }
 }
 
@@ -1077,9 +1142,10 @@ mod tests {
     /// bit for bit: over two words of lights (70, every other one a cap,
     /// some crossing a texel's horizon), with the lookups remembered by the
     /// first pass and read by the second, on the floor behind and before
-    /// the wall and on the wall itself; and so do maps that remember
-    /// nothing, whose batches go eight texels at once (60 texels, and runs
-    /// that are not a multiple of eight).
+    /// the wall and on the wall itself, with and without their facets'
+    /// cones; and so do maps that remember nothing, whose batches go eight
+    /// texels at once (60 texels, and runs that are not a multiple of
+    /// eight).
     #[test]
     fn a_batch_of_texels_sums_what_each_texel_alone_does() {
         let mesh = floor_and_wall();
@@ -1110,21 +1176,59 @@ mod tests {
             ShadowMaps::render_reusing(None, &m, None, centre, radius, &lights, 128, texels.len()).0
         };
         let (batched, alone) = (render(), render());
-        let at: Vec<TexelAt<'_>> = texels
+        // Cones: none, the mesh's own (empty: the wall stands on the
+        // floor), and two that darken the lights below their facet (the
+        // mesh is open: made up, as a closed mesh's facets would have
+        // them), one of them freeing those within 0.6 rad of the normal.
+        let mesh_cones = crate::scene::unoccluded_cones(&mesh);
+        let made_up = |n: DVec3, half_angle: f64| UnoccludedCone {
+            normal: n,
+            half_angle,
+            inside_below: true,
+        };
+        let cones: Vec<Option<UnoccludedCone>> = texels
             .iter()
             .enumerate()
-            .map(|(texel, (p, n))| TexelAt {
+            .map(|(i, (_, n))| match i % 4 {
+                0 => None,
+                1 => Some(mesh_cones[if *n == DVec3::Y { 0 } else { 2 }]),
+                2 => Some(made_up(*n, 0.6)),
+                _ => Some(made_up(*n, 0.0)),
+            })
+            .collect();
+        let at: Vec<TexelAt<'_>> = texels
+            .iter()
+            .zip(&cones)
+            .enumerate()
+            .map(|(texel, ((p, n), cone))| TexelAt {
                 texel,
-                cone: None,
+                cone: cone.as_ref(),
                 p: *p,
                 n: *n,
             })
             .collect();
-        let want: Vec<[f64; 3]> = texels
+        let want: Vec<[f64; 3]> = at
             .iter()
-            .enumerate()
-            .map(|(t, (p, n))| alone.irradiance_at_texel(t, &lights, None, *p, *n))
+            .map(|t| alone.irradiance_at_texel(t.texel, &lights, t.cone, t.p, t.n))
             .collect();
+        // The cones decide some (texel, light) pairs both ways.
+        let (mut freed, mut darkened) = (0, 0);
+        for (t, c) in texels.iter().zip(&cones) {
+            for (j, l) in lights.iter().enumerate() {
+                let by_cone = alone.visibility_at_facet(j, l, c.as_ref(), t.0, t.1);
+                if c.is_some_and(|c| c.frees(l.direction_world, 0.0)) {
+                    assert_eq!(by_cone, 1.0);
+                    freed += 1;
+                } else if c.is_some_and(|c| c.darkens(l.direction_world, l.sin2_half_angle)) {
+                    assert_eq!(by_cone, 0.0);
+                    darkened += 1;
+                }
+            }
+        }
+        assert!(
+            freed > 100 && darkened > 100,
+            "{freed} freed, {darkened} darkened"
+        );
         // Pairs of texel and light above the horizon, in shadow and not.
         let (mut shadowed, mut lit) = (0, 0);
         for (p, n) in &texels {
