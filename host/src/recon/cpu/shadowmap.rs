@@ -793,10 +793,11 @@ impl Lookups {
 }
 
 /// Minimum depth of triangle (a, b, c) (pixel x, y; depth z) at each pixel
-/// centre it covers (edges included). Orthographic: depth is affine in
-/// screen space, so a pixel's weights and depth are its row start's plus
-/// a multiple of their step, a few multiply-adds a pixel: the maps of a
-/// rotating sky are drawn every frame, 64 of them.
+/// centre it covers (edges included, up to f32's rounding). Orthographic:
+/// depth is affine in screen space, so a pixel's weights and depth are its
+/// row start's plus a multiple of their step, a few multiply-adds a pixel,
+/// eight pixels at once: the maps of a rotating sky are drawn every frame,
+/// 64 of them.
 fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
     if !(area.abs() > 1e-12) {
@@ -823,24 +824,55 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
     let inv = 1.0 / area;
     let (ax, bx) = ((b.y - c.y) * inv, (c.y - a.y) * inv);
     let zx = ax * (a.z - c.z) + bx * (b.z - c.z);
+    // The steps in f32 lanes, eight pixels at a time: the weights and
+    // depth of a row's start in f64, relative to the triangle, then f32
+    // from there (a row is at most a tile long, so the f32 steps are off
+    // by a few 10⁻⁷ of a weight, as the GPU's rasterizer is).
+    let lane = f32x8::from([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]);
+    let (ax8, bx8, zx8) = (
+        f32x8::splat(ax as f32),
+        f32x8::splat(bx as f32),
+        f32x8::splat(zx as f32),
+    );
+    let n = (max_x - min_x) as usize;
     for py in min_y..max_y {
         let (x, y) = (min_x as f64 + 0.5, py as f64 + 0.5);
         let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) * inv;
         let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) * inv;
         let z = w0 * a.z + w1 * b.z + (1.0 - w0 - w1) * c.z;
-        let row = &mut depth[(py * tile) as usize..((py + 1) * tile) as usize];
-        // Each pixel from the row's start, without a branch: no chain of
-        // additions from pixel to pixel, and a box's pixels in and out of
-        // the triangle cost no mispredictions.
-        // The step count as i32: an unsigned 64-bit one converts to f64
-        // by a library-like sequence (a sixth of this loop's time).
-        for (d, k) in row[min_x as usize..max_x as usize].iter_mut().zip(0i32..) {
-            let k = f64::from(k);
-            let (w0, w1) = (w0 + ax * k, w1 + bx * k);
-            let inside = (w0 >= 0.0) & (w1 >= 0.0) & (1.0 - w0 - w1 >= 0.0);
-            let zf = (z + zx * k) as f32;
-            let nearer = inside & (zf < *d);
-            *d = if nearer { zf } else { *d };
+        let (w0, w1, z) = (
+            f32x8::splat(w0 as f32),
+            f32x8::splat(w1 as f32),
+            f32x8::splat(z as f32),
+        );
+        let row = &mut depth[(py * tile + min_x) as usize..((py + 1) * tile) as usize];
+        // Without a branch per pixel: a box's pixels in and out of the
+        // triangle cost no mispredictions. The last group may reach past
+        // the box (masked) but not past the tile's row.
+        let mut k = 0;
+        while k < n {
+            let kf = f32x8::splat(k as f32) + lane;
+            let (u, v) = (w0 + ax8 * kf, w1 + bx8 * kf);
+            let inside = u.cmp_ge(f32x8::ZERO)
+                & v.cmp_ge(f32x8::ZERO)
+                & (f32x8::ONE - u - v).cmp_ge(f32x8::ZERO)
+                & kf.cmp_lt(f32x8::splat(n as f32));
+            let zf = z + zx8 * kf;
+            let nearer = |old: f32x8| (inside & zf.cmp_lt(old)).blend(zf, old);
+            match row.get_mut(k..k + 8) {
+                Some(group) => {
+                    let group: &mut [f32; 8] = group.try_into().expect("eight");
+                    *group = nearer(f32x8::from(*group)).to_array();
+                }
+                None => {
+                    // The tile's last pixels.
+                    let end = row.len();
+                    let mut old = [f32::INFINITY; 8];
+                    old[..end - k].copy_from_slice(&row[k..end]);
+                    row[k..end].copy_from_slice(&nearer(f32x8::from(old)).to_array()[..end - k]);
+                }
+            }
+            k += 8;
         }
     }
 }
@@ -939,7 +971,8 @@ mod tests {
     }
 
     /// The stepped rasterizer against the weights evaluated afresh at each
-    /// pixel centre: the same pixels and depths (to f32), on triangles of
+    /// pixel centre: the same pixels (but for centres within f32's
+    /// rounding of an edge) and depths (to f32), on triangles of
     /// every size and winding, partly outside the tile, degenerate, and
     /// with vertices on pixel centres (edges through them, along rows).
     #[test]
@@ -960,8 +993,9 @@ mod tests {
                     let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) / area;
                     let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) / area;
                     let w2 = 1.0 - w0 - w1;
-                    // Centres within rounding of an edge may go either way.
-                    if w0.min(w1).min(w2) < 1e-9 {
+                    // Centres within rounding of an edge may go either way
+                    // (the steps are f32's).
+                    if w0.min(w1).min(w2) < 1e-6 {
                         continue;
                     }
                     let z = (w0 * a.z + w1 * b.z + w2 * c.z) as f32;
@@ -1019,7 +1053,7 @@ mod tests {
                     let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) / area;
                     let least = w0.min(w1).min(1.0 - w0 - w1);
                     assert!(
-                        least > -1e-9 && least < 1e-9,
+                        least > -1e-6 && least < 1e-6,
                         "triangle {k}, pixel {i}: {least}"
                     );
                 }
