@@ -709,10 +709,12 @@ impl ShadowMaps {
                 }
             }
         }
-        texels
-            .iter()
-            .enumerate()
-            .map(|(i, _)| [0, 1, 2].map(|c| f64::from(e[i / 8][c].to_array()[i % 8])))
+        e.iter()
+            .flat_map(|group| {
+                let [r, g, b] = group.map(f32x8::to_array);
+                (0..8).map(move |k| [r[k], g[k], b[k]].map(f64::from))
+            })
+            .take(texels.len())
             .collect()
     }
 
