@@ -69,8 +69,8 @@ struct Map {
 /// lookup (irradiance.wgsl): a point q relative to the sphere's centre in
 /// its radii, with unit normal n, lifted to p = q + n · `offset`, lies at
 /// column p·`u` + t/2, row t/2 − p·`v` and depth `far` − p·`w`. Straight
-/// f32 arithmetic a batch of texels runs through four lanes at a time
-/// (per (texel, light) pair under a moving sky).
+/// f32 arithmetic, which a batch of texels runs eight lanes at a time
+/// ([`Self::cells8`], per (texel, light) pair under a moving sky).
 #[derive(Clone, Copy, Debug)]
 struct Lookup {
     /// The basis u and v times half the tile, w times a half.
@@ -103,26 +103,20 @@ impl Lookup {
         }
     }
 
-    /// The cell (row-major) and depth of point `q` with normal `n`.
-    fn cell(&self, q: Vec3, n: Vec3) -> (u32, f32) {
-        self.cell_of([q.x, q.y, q.z], [n.x, n.y, n.z])
-    }
-
-    /// The clamp keeps NaN at 0 (f32::max ignores it), and truncation is
-    /// the floor of what it keeps.
+    /// The cell (row-major) and depth of point `q` with normal `n`. The
+    /// clamp keeps NaN at 0 (f32::max ignores it), and truncation is the
+    /// floor of what it keeps.
     #[inline(always)]
-    fn cell_of(&self, q: [f32; 3], n: [f32; 3]) -> (u32, f32) {
+    fn cell(&self, q: Vec3, n: Vec3) -> (u32, f32) {
         let o = self.offset;
-        let p = [q[0] + n[0] * o, q[1] + n[1] * o, q[2] + n[2] * o];
+        let p = [q.x + n.x * o, q.y + n.y * o, q.z + n.z * o];
         let dot = |a: Vec3| p[0] * a.x + p[1] * a.y + p[2] * a.z;
         let x = (dot(self.u) + self.half_tile).max(0.0).min(self.last);
         let y = (self.half_tile - dot(self.v)).max(0.0).min(self.last);
         let z = self.far - dot(self.w);
         (y as u32 * self.tile + x as u32, z)
     }
-}
 
-impl Lookup {
     /// [`Self::cell`] of eight points at once (x, y, z of the points and
     /// of their normals): the same f32 operations lane by lane.
     fn cells8(&self, q: &[f32x8; 3], n: &[f32x8; 3]) -> ([i32; 8], [f32; 8]) {
@@ -215,12 +209,13 @@ impl ConeF32 {
     }
 }
 
-/// The cosine factor at `cos` of light `l` (f32 `f`, its f32 table):
-/// max(cos, 0) where the cap is wholly above or below the horizon, else
-/// the table's (or the exact form's).
+/// The cosine factor at `cos` of light `l` (in f32 `l32`, its f32
+/// table): max(cos, 0) where the cap is wholly above or below the horizon
+/// (by the f32 test, as the lanes take it), else the table's (or the
+/// exact form's).
 #[inline(always)]
-fn factor(l: &DirectionalLight, f: &LightF32, table: Option<&CosineFactorsF32>, cos: f32) -> f32 {
-    if cos * cos >= f.sin2 {
+fn factor(l: &DirectionalLight, l32: &LightF32, table: Option<&CosineFactorsF32>, cos: f32) -> f32 {
+    if cos * cos >= l32.sin2 {
         cos.max(0.0)
     } else {
         match table {
@@ -426,9 +421,18 @@ impl ShadowMaps {
                 centre,
                 radius,
                 maps,
+                // A table depends on the light's cap alone: the last set's
+                // where the cap is the same (a still sky's every frame).
                 factors: lights
                     .iter()
-                    .map(|l| CosineFactorsF32::new(&CosineFactors::new(l)))
+                    .enumerate()
+                    .map(|(j, l)| {
+                        previous
+                            .and_then(|p| p.factors.get(j))
+                            .filter(|t| t.serves(l))
+                            .cloned()
+                            .unwrap_or_else(|| CosineFactorsF32::new(&CosineFactors::new(l)))
+                    })
                     .collect(),
                 lookups: lookups.map(|l| (generation, l)),
                 all_kept: reused == lights.len(),
@@ -451,30 +455,31 @@ impl ShadowMaps {
         p: DVec3,
         n: DVec3,
     ) -> f64 {
-        if self.lit_at_facet(j, light, cone, self.in_radii(p), n) {
-            1.0
-        } else {
-            0.0
-        }
+        let cone = cone.and_then(ConeF32::new);
+        let lit = self.lit_at_facet(
+            j,
+            cone.as_ref(),
+            &LightF32::new(light),
+            self.in_radii(p),
+            n.as_vec3(),
+        );
+        if lit { 1.0 } else { 0.0 }
     }
 
     /// [`Self::visibility_at_facet`] of the point `q` (in the maps' frame,
-    /// [`Self::in_radii`]) with unit normal `n`.
+    /// [`Self::in_radii`]) with unit normal `n` under light `j` (`l`):
+    /// the cone's where it decides, else the map's.
+    #[inline(always)]
     fn lit_at_facet(
         &self,
         j: usize,
-        light: &DirectionalLight,
-        cone: Option<&UnoccludedCone>,
+        cone: Option<&ConeF32>,
+        l: &LightF32,
         q: Vec3,
-        n: DVec3,
+        n: Vec3,
     ) -> bool {
-        match cone
-            .and_then(ConeF32::new)
-            .and_then(|c| c.decides(&LightF32::new(light)))
-        {
-            Some(lit) => lit,
-            None => self.lit(j, q, n.as_vec3()),
-        }
+        cone.and_then(|c| c.decides(l))
+            .unwrap_or_else(|| self.lit(j, q, n))
     }
 
     /// A point relative to the sphere's centre, in its radii, f32: as the
@@ -565,7 +570,6 @@ impl ShadowMaps {
                 let j = w * 64 + k;
                 let (l32, bit) = (&lights32[j], 1u64 << k);
                 let table = self.factors.get(j).filter(|t| t.serves(l));
-                let map = &self.maps[j];
                 for (((cone, s), e), (q, n)) in
                     cones.iter().zip(&mut state).zip(&mut e).zip(&points)
                 {
@@ -576,10 +580,7 @@ impl ShadowMaps {
                     let lit_here = if s.known & bit != 0 {
                         s.lit & bit != 0
                     } else {
-                        let v = cone.and_then(|c| c.decides(l32)).unwrap_or_else(|| {
-                            let (cell, z) = map.lookup.cell(*q, *n);
-                            z <= map.depth[cell as usize]
-                        });
+                        let v = self.lit_at_facet(j, cone.as_ref(), l32, *q, *n);
                         s.known |= bit;
                         s.lit = (s.lit & !bit) | (u64::from(v) << k);
                         v
