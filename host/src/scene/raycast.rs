@@ -7,9 +7,11 @@
 
 mod from_camera;
 mod parallel;
+mod pinhole;
 mod supporting;
 
 pub use parallel::{ParallelBins, Sense, spatial_order};
+pub use pinhole::{PixelRect, drawn_distance};
 pub use supporting::SupportingPlanes;
 
 use super::Mesh;

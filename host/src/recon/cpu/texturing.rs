@@ -4,8 +4,9 @@
 //!
 //! Bilinear sampling reads four pixels; next to an occluding edge or a
 //! crease some of them show another surface. A per-frame id-and-depth image
-//! (one ray per pixel, the CPU counterpart of the paper's id buffer, cast
-//! through image-plane bins: `RayCaster::closest_hits_from`)
+//! (the CPU counterpart of the paper's id buffer: drawn for a pinhole
+//! camera, `RayCaster::draw_pinhole`; else one ray per pixel cast through
+//! image-plane bins, `RayCaster::closest_hits_from`)
 //! rejects texels whose four taps do not all lie on the texel's own smooth
 //! surface: at the texel's depth, on facets within a few degrees of its own.
 //! Where a tap shows a facet that does not touch the texel's, a ray cast
@@ -15,7 +16,7 @@ use super::super::{
     Frame,
     confidence::{ConfidenceWeights, FrameContext},
 };
-use crate::scene::{Mesh, RayCaster, atlas::TexelGeometry};
+use crate::scene::{Mesh, PixelRect, RayCaster, atlas::TexelGeometry};
 use glam::{DMat4, DVec2, DVec3};
 use rayon::prelude::*;
 use rhocap_shared::camera::Calibration;
@@ -34,9 +35,8 @@ pub struct View<'a> {
     frame: &'a Frame<'a>,
     caster: &'a RayCaster,
     facets: &'a FacetTable,
-    /// Per pixel centre a texel samples: distance to the first surface
-    /// (metres, infinity where the ray misses) and that surface's facet.
-    /// Pixels no texel samples are never cast (and read as empty).
+    /// What each pixel centre a texel samples shows: drawn (a pinhole)
+    /// or cast (one ray per such pixel; the others read as empty).
     depth: DepthImage,
     /// Per atlas texel: where it falls in the image and its confidence,
     /// before visibility (None: outside the image, or confidence 0).
@@ -54,32 +54,90 @@ struct Candidate {
 /// It is never a facet index: a tap on it is never the texel's surface.
 const NO_FACET: u32 = u32::MAX;
 
-/// A pixel no ray was cast for, or whose ray met nothing.
+/// A pixel no ray was cast for or nothing was drawn in, or whose ray met
+/// nothing: its depth and facet.
 const EMPTY: (f32, u32) = (f32::INFINITY, NO_FACET);
 
 /// A frame's depth image, kept for the next frame ([`View::into_depth`]):
 /// a megapixel's 10 MB are allocated once, and a frame clears only the
-/// pixels the last one cast, instead of faulting in fresh pages.
+/// pixels the last one cast or drew, instead of faulting in fresh pages.
 #[derive(Debug, Default)]
 pub struct DepthImage {
-    pixels: Vec<(f32, u32)>,
-    /// The pixels cast (the others are [`EMPTY`]).
+    /// Per pixel: where cast, the distance (metres) along its ray to the
+    /// first surface; where drawn, that surface's −1/depth (m⁻¹,
+    /// [`RayCaster::draw_pinhole`]); ∞ where nothing is seen.
+    depth: Vec<f32>,
+    /// That surface's facet, or [`NO_FACET`].
+    facets: Vec<u32>,
+    /// The pixels cast, or the rect drawn (the others are [`EMPTY`]).
     cast: Vec<usize>,
+    drawn: Option<PixelRect>,
+    width: usize,
     /// The texels' projections, kept likewise (8 MB at 512²): every
     /// entry is written anew each frame.
     candidates: Vec<Option<Candidate>>,
 }
 
 impl DepthImage {
-    /// Every pixel of a `pixels`-pixel image empty.
-    fn cleared(mut self, pixels: usize) -> Self {
-        if self.pixels.len() == pixels {
-            scatter_ascending(&mut self.pixels, &self.cast, |_| EMPTY);
+    /// Every pixel of a `width`-wide, `pixels`-pixel image empty.
+    fn cleared(mut self, width: usize, pixels: usize) -> Self {
+        if self.depth.len() == pixels && self.width == width {
+            scatter_ascending(&mut self.depth, &self.cast, |_| EMPTY.0);
+            scatter_ascending(&mut self.facets, &self.cast, |_| EMPTY.1);
+            if let Some(PixelRect { x0, y0, x1, y1 }) = self.drawn {
+                let (x0, x1) = (x0 as usize, x1 as usize);
+                let rows = y0 as usize * width..y1 as usize * width;
+                self.depth[rows.clone()]
+                    .par_chunks_mut(width)
+                    .zip(self.facets[rows].par_chunks_mut(width))
+                    .for_each(|(depth, facets)| {
+                        depth[x0..x1].fill(EMPTY.0);
+                        facets[x0..x1].fill(EMPTY.1);
+                    });
+            }
         } else {
-            self.pixels = vec![EMPTY; pixels];
+            self.depth = vec![EMPTY.0; pixels];
+            self.facets = vec![EMPTY.1; pixels];
         }
         self.cast.clear();
+        self.drawn = None;
+        self.width = width;
         self
+    }
+
+    /// The facet pixel (x, y) shows if its surface lies within `tolerance`
+    /// of `distance` (metres along the pixel's ray), else None (another
+    /// distance, or nothing). A drawn pixel is compared without a square
+    /// root: |ℓ·z − d| ≤ t with ℓ the ray's length per unit depth and z the
+    /// depth is ℓ²z² within [max(d − t, 0)², (d + t)²], z² = 1/key².
+    fn facet_at(
+        &self,
+        cam: &Calibration,
+        x: u32,
+        y: u32,
+        distance: f64,
+        tolerance: f64,
+    ) -> Option<u32> {
+        let i = (y * cam.width + x) as usize;
+        let facet = self.facets[i];
+        // Checked on its own: with an unbounded tolerance (a footprint of
+        // ∞ from a focal length of ~0) the depth test passes even for ∞.
+        if facet == NO_FACET {
+            return None;
+        }
+        let depth = f64::from(self.depth[i]);
+        let near = match self.drawn {
+            Some(_) => {
+                let xd = (f64::from(x) + 0.5 - cam.cx) / cam.fl_x;
+                let yd = (f64::from(y) + 0.5 - cam.cy) / cam.fl_y;
+                let length2 = 1.0 + xd * xd + yd * yd;
+                let (lo, hi) = ((distance - tolerance).max(0.0), distance + tolerance);
+                let key2 = depth * depth;
+                length2 >= lo * lo * key2 && length2 <= hi * hi * key2
+            }
+            None => (depth - distance).abs() <= tolerance,
+        };
+        near.then_some(facet)
     }
 }
 
@@ -225,12 +283,56 @@ fn taps(cam: &Calibration, pixel: DVec2) -> [(u32, u32); 4] {
         .map(|(dx, dy)| ((x0 + dx).min(cam.width - 1), (y0 + dy).min(cam.height - 1)))
 }
 
+/// The pixels the candidates' taps read, ascending: a few pieces per
+/// thread (rayon balances them), each with a bitmap (a megapixel's 160 kB
+/// to clear and merge) for the pieces that thread takes.
+fn tapped_pixels(cam: &Calibration, candidates: &[Option<Candidate>]) -> Vec<usize> {
+    let words = ((cam.width * cam.height) as usize).div_ceil(64);
+    let piece = candidates
+        .len()
+        .div_ceil(4 * rayon::current_num_threads())
+        .max(1);
+    let wanted = candidates
+        .par_chunks(piece)
+        .fold(
+            || vec![0u64; words],
+            |mut bits, candidates| {
+                for c in candidates.iter().flatten() {
+                    for (x, y) in taps(cam, c.pixel) {
+                        let i = (y * cam.width + x) as usize;
+                        bits[i / 64] |= 1 << (i % 64);
+                    }
+                }
+                bits
+            },
+        )
+        .reduce(
+            || vec![0u64; words],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(a, b)| *a |= b);
+                a
+            },
+        );
+    wanted
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(w, &bits)| {
+            std::iter::successors((bits != 0).then_some(bits), |b| {
+                let rest = b & (b - 1);
+                (rest != 0).then_some(rest)
+            })
+            .map(move |b| w * 64 + b.trailing_zeros() as usize)
+        })
+        .collect()
+}
+
 impl<'a> View<'a> {
-    /// Projects every texel of `texels` (the atlas's) and casts the depth
-    /// image at the pixels their taps read: a texel facing away, outside
-    /// the image or of confidence 0 reads none, so a 55k-triangle object
-    /// filling part of a megapixel frame casts a fraction of its pixels.
-    /// `depth`: the last frame's depth image, to be drawn over.
+    /// Projects every texel of `texels` (the atlas's) and makes the depth
+    /// image: a pinhole's is drawn; other lenses' is cast at the pixels
+    /// the texels' taps read (a texel facing away, outside the image or of
+    /// confidence 0 reads none, so a 55k-triangle object filling part of a
+    /// megapixel frame casts a fraction of its pixels). `depth`: the last
+    /// frame's depth image, to be drawn over.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         frame: &'a Frame<'a>,
@@ -245,64 +347,53 @@ impl<'a> View<'a> {
         let cam = frame.camera;
         let camera_from_world = frame.world_from_camera.inverse();
         let pixels = (cam.width * cam.height) as usize;
-        let words = pixels.div_ceil(64);
         let mut candidates = std::mem::take(&mut depth.candidates);
         candidates.resize(texels.len(), None);
-        // Projected, and their taps marked, in one pass: a few pieces per
-        // thread (rayon balances them), each with a bitmap (a megapixel's
-        // 160 kB to clear and merge) for the pieces that thread takes.
-        let piece = texels
-            .len()
-            .div_ceil(4 * rayon::current_num_threads())
-            .max(1);
-        let wanted = candidates
-            .par_chunks_mut(piece)
-            .zip(texels.par_chunks(piece))
-            .fold(
-                || vec![0u64; words],
-                |mut bits, (out, texels)| {
-                    for (out, t) in out.iter_mut().zip(texels) {
-                        *out = t
-                            .as_ref()
-                            .and_then(|t| candidate(frame, &camera_from_world, t, ctx, weights));
-                        if let Some(c) = out {
-                            for (x, y) in taps(cam, c.pixel) {
-                                let i = (y * cam.width + x) as usize;
-                                bits[i / 64] |= 1 << (i % 64);
-                            }
-                        }
-                    }
-                    bits
-                },
-            )
-            .reduce(
-                || vec![0u64; words],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(a, b)| *a |= b);
-                    a
-                },
-            );
-        let wanted: Vec<usize> = wanted
-            .par_iter()
-            .enumerate()
-            .flat_map_iter(|(w, &bits)| {
-                std::iter::successors((bits != 0).then_some(bits), |b| {
-                    let rest = b & (b - 1);
-                    (rest != 0).then_some(rest)
-                })
-                .map(move |b| w * 64 + b.trailing_zeros() as usize)
-            })
-            .collect();
+        candidates
+            .par_iter_mut()
+            .zip(texels.par_iter())
+            .with_min_len(1024)
+            .for_each(|(out, t)| {
+                *out = t
+                    .as_ref()
+                    .and_then(|t| candidate(frame, &camera_from_world, t, ctx, weights));
+            });
         let origin = frame.world_from_camera.w_axis.truncate();
         // Poses are rigid (checked at every entrance): their rotation part.
         let rotation = glam::DMat3::from_quat(glam::DQuat::from_mat3(&glam::DMat3::from_mat4(
             frame.world_from_camera,
         )));
-        let all = rays.for_camera(cam);
-        let hits = caster.closest_hits_from(origin, rotation, &all, &wanted);
-        let mut depth = depth.cleared(pixels);
-        scatter_ascending(&mut depth.pixels, &wanted, |k| hits[k].unwrap_or(EMPTY));
-        depth.cast = wanted;
+        let mut depth = depth.cleared(cam.width as usize, pixels);
+        // A pinhole's image is drawn; other lenses (and a camera at the
+        // object's surface) cast a ray for each pixel a texel's taps read.
+        let within = frame
+            .observed_region
+            .map_or(PixelRect::image(cam.width, cam.height), |r| PixelRect {
+                x0: r.x,
+                y0: r.y,
+                x1: r.x.saturating_add(r.width),
+                y1: r.y.saturating_add(r.height),
+            });
+        let drawn = caster.draw_pinhole(
+            origin,
+            rotation,
+            cam,
+            within,
+            &mut depth.depth,
+            &mut depth.facets,
+        );
+        match drawn {
+            Some(drawn) => depth.drawn = Some(drawn),
+            None => {
+                let wanted = tapped_pixels(cam, &candidates);
+                let all = rays.for_camera(cam);
+                let hits = caster.closest_hits_from(origin, rotation, &all, &wanted);
+                let hit = |k: usize| hits[k].unwrap_or(EMPTY);
+                scatter_ascending(&mut depth.depth, &wanted, |k| hit(k).0);
+                scatter_ascending(&mut depth.facets, &wanted, |k| hit(k).1);
+                depth.cast = wanted;
+            }
+        }
         Self {
             frame,
             caster,
@@ -330,12 +421,7 @@ impl<'a> View<'a> {
         // Whether every tap shows the texel's own facet or one touching it.
         let mut adjacent = true;
         for (x, y) in taps(cam, pixel) {
-            let (d, facet) = self.depth.pixels[(y * cam.width + x) as usize];
-            // Checked on its own: with an unbounded tolerance (a footprint of
-            // ∞ from a focal length of ~0) the depth test passes even for ∞.
-            if facet == NO_FACET || !((d as f64 - distance).abs() <= tolerance) {
-                return None;
-            }
+            let facet = self.depth.facet_at(cam, x, y, distance, tolerance)?;
             if facet != texel.triangle && !self.facets.same_surface(facet, texel.triangle) {
                 return None;
             }
@@ -425,7 +511,7 @@ mod tests {
     use crate::recon::cpu::CpuReconstruction;
     use crate::recon::{Frame, Reconstruction, Settings};
     use glam::{DMat3, DVec3};
-    use rhocap_shared::camera::Calibration;
+    use rhocap_shared::camera::{Calibration, CameraModel};
     use std::sync::Arc;
 
     /// A depth image drawn over the last frame's (only the pixels that
@@ -445,11 +531,25 @@ mod tests {
             DMat3::IDENTITY,
         );
         let lights = [crate::lighting::DirectionalLight::point(DVec3::Y, [1.0; 3])];
+        let pinhole = Calibration::pinhole(200, 160, 180.0, 180.0, 100.0, 80.0);
+        // The same camera as a lens without distortion: its pixels are
+        // cast, not drawn.
+        let lens = Calibration {
+            model: CameraModel::OpenCv {
+                k1: 0.0,
+                k2: 0.0,
+                p1: 0.0,
+                p2: 0.0,
+            },
+            ..pinhole
+        };
         let cameras = [
-            Calibration::pinhole(200, 160, 180.0, 180.0, 100.0, 80.0),
+            pinhole,
+            lens,
             Calibration::pinhole(120, 100, 110.0, 110.0, 60.0, 50.0),
         ];
-        for (k, camera) in [0, 0, 0, 0, 1].into_iter().enumerate() {
+        // Drawn over drawn, cast over drawn and back, then a smaller image.
+        for (k, camera) in [0, 0, 1, 0, 1, 1, 2].into_iter().enumerate() {
             let camera = &cameras[camera];
             let observation = RgbImage::from_fn(camera.width, camera.height, |c, r| {
                 [0.1 + 0.001 * (c + r) as f32; 3]
@@ -477,16 +577,160 @@ mod tests {
                 "frame {k} observes little"
             );
             assert!(got == want, "frame {k}");
-            // What this frame did not cast reads as empty.
+            // What this frame did not cast or draw reads as empty.
             let depth = kept.depth_image.lock().expect("not poisoned");
             let cast: std::collections::HashSet<usize> = depth.cast.iter().copied().collect();
-            assert_eq!(depth.pixels.len(), (camera.width * camera.height) as usize);
-            for (i, p) in depth.pixels.iter().enumerate() {
+            let drawn = |i: usize| {
+                depth.drawn.is_some_and(|r| {
+                    let (x, y) = ((i % depth.width) as u32, (i / depth.width) as u32);
+                    (r.x0..r.x1).contains(&x) && (r.y0..r.y1).contains(&y)
+                })
+            };
+            assert_eq!(
+                (depth.drawn.is_some(), cast.is_empty()),
+                (
+                    camera.model == CameraModel::Pinhole,
+                    camera.model == CameraModel::Pinhole
+                ),
+                "frame {k}: a pinhole's pixels are drawn, a lens's cast"
+            );
+            assert_eq!(depth.depth.len(), (camera.width * camera.height) as usize);
+            for i in 0..depth.depth.len() {
                 assert!(
-                    cast.contains(&i) || *p == super::EMPTY,
+                    cast.contains(&i)
+                        || drawn(i)
+                        || (depth.depth[i], depth.facets[i]) == super::EMPTY,
                     "frame {k}: pixel {i}"
                 );
             }
+        }
+    }
+
+    /// A drawn pixel's depth test (squared, without a root) answers as the
+    /// test of the distance along its ray does: pixels across an
+    /// off-centre camera, near and far surfaces, distances either side of
+    /// the tolerance, and tolerances of 0, ∞ and NaN.
+    #[test]
+    fn a_drawn_pixels_depth_test_answers_as_its_distance_does() {
+        use super::{DepthImage, NO_FACET};
+        use crate::scene::{PixelRect, drawn_distance};
+        let cam = Calibration::pinhole(40, 30, 35.0, 38.0, 12.0, 19.0);
+        let pixels = 40 * 30;
+        let image = |drawn: bool, depth: Vec<f32>| DepthImage {
+            depth,
+            facets: (0..pixels as u32)
+                .map(|i| if i % 11 == 0 { NO_FACET } else { i })
+                .collect(),
+            cast: Vec::new(),
+            drawn: drawn.then(|| PixelRect::image(40, 30)),
+            width: 40,
+            candidates: Vec::new(),
+        };
+        let (mut checked, mut near) = (0, 0);
+        for z in [0.3f32, 2.0, 50.0] {
+            let drawn = image(true, vec![-1.0 / z; pixels]);
+            let d = |x: u32, y: u32| drawn_distance(&cam, x, y, -1.0 / z);
+            let cast = image(
+                false,
+                (0..pixels as u32)
+                    .map(|i| d(i % 40, i / 40) as f32)
+                    .collect(),
+            );
+            for (x, y) in [(0, 0), (39, 0), (0, 29), (39, 29), (12, 19), (25, 7)] {
+                let d = d(x, y);
+                for relative in [-0.2, -0.011, -0.009, 0.0, 0.009, 0.011, 0.2] {
+                    for tolerance in [0.01 * d, 0.0, f64::INFINITY, f64::NAN] {
+                        let distance = d * (1.0 + relative);
+                        let want = cast.facet_at(&cam, x, y, distance, tolerance);
+                        let got = drawn.facet_at(&cam, x, y, distance, tolerance);
+                        // At the tolerance's edge, rounding decides.
+                        let edge = ((distance - d).abs() - tolerance).abs() <= 1e-5 * d;
+                        if !edge {
+                            assert_eq!(got, want, "({x}, {y}) at {z} m: {distance} ± {tolerance}");
+                            checked += 1;
+                            near += usize::from(want.is_some());
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            checked > 450 && near > 100 && checked - near > 200,
+            "{near} of {checked}"
+        );
+    }
+
+    /// A pinhole's drawn image observes what rays cast through the same
+    /// camera (as a lens without distortion) observe, up to texels whose
+    /// taps lie on an edge: the same texels, radiances and confidences.
+    #[test]
+    fn a_drawn_image_observes_what_cast_rays_do() {
+        let mesh = crate::scene::shapes::shader_ball(6_000);
+        let settings = Settings {
+            atlas_size: 128,
+            lights: 4,
+            ..Settings::default()
+        };
+        let environment = Environment::new(
+            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
+            DMat3::IDENTITY,
+        );
+        let lights = [crate::lighting::DirectionalLight::point(DVec3::Y, [1.0; 3])];
+        let pinhole = Calibration::pinhole(320, 256, 300.0, 310.0, 150.0, 130.0);
+        let lens = Calibration {
+            model: CameraModel::OpenCv {
+                k1: 0.0,
+                k2: 0.0,
+                p1: 0.0,
+                p2: 0.0,
+            },
+            ..pinhole
+        };
+        let observation = RgbImage::from_fn(320, 256, |c, r| [0.1 + 0.001 * (c + r) as f32; 3]);
+        for (k, eye) in [
+            DVec3::new(0.5, 1.2, 3.0),
+            DVec3::new(-2.0, 0.3, 1.5),
+            DVec3::new(0.2, -2.5, -1.0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let frame = |camera| Frame {
+                index: k,
+                time_secs: 0.0,
+                observation: &observation,
+                camera,
+                environment: &environment,
+                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
+                    eye,
+                    DVec3::ZERO,
+                ),
+                observed_region: None,
+            };
+            let rec = CpuReconstruction::new(mesh.clone(), settings.clone());
+            let drawn = rec.frame_terms(&frame(&pinhole), &lights);
+            let cast = rec.frame_terms(&frame(&lens), &lights);
+            let (mut both, mut one) = (0, 0);
+            for (d, c) in drawn.iter().zip(&cast) {
+                match (d, c) {
+                    (Some(d), Some(c)) => {
+                        both += 1;
+                        assert!((d.0.pixel - c.0.pixel).length() < 1e-9, "{d:?} vs {c:?}");
+                        assert!((d.0.confidence - c.0.confidence).abs() < 1e-9);
+                        for (a, b) in d.0.radiance.iter().zip(c.0.radiance) {
+                            assert!((a - b).abs() < 1e-6, "{d:?} vs {c:?}");
+                        }
+                    }
+                    (None, None) => {}
+                    _ => one += 1,
+                }
+            }
+            eprintln!("view {k}: {both} both, {one} one");
+            assert!(both > 1_000, "view {k}: {both} observed");
+            assert!(
+                one * 200 <= both,
+                "view {k}: {one} of {both} observed by one only"
+            );
         }
     }
 
