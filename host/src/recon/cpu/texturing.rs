@@ -110,9 +110,12 @@ impl DepthImage {
     /// distance, or nothing). A drawn pixel is compared without a square
     /// root: |ℓ·z − d| ≤ t with ℓ the ray's length per unit depth and z the
     /// depth is ℓ²z² within [max(d − t, 0)², (d + t)²], z² = 1/key².
+    /// `inverse_focal`: 1 / `cam`'s focal lengths.
+    #[inline]
     fn facet_at(
         &self,
         cam: &Calibration,
+        inverse_focal: DVec2,
         x: u32,
         y: u32,
         distance: f64,
@@ -128,8 +131,8 @@ impl DepthImage {
         let depth = f64::from(self.depth[i]);
         let near = match self.drawn {
             Some(_) => {
-                let xd = (f64::from(x) + 0.5 - cam.cx) / cam.fl_x;
-                let yd = (f64::from(y) + 0.5 - cam.cy) / cam.fl_y;
+                let xd = (f64::from(x) + 0.5 - cam.cx) * inverse_focal.x;
+                let yd = (f64::from(y) + 0.5 - cam.cy) * inverse_focal.y;
                 let length2 = 1.0 + xd * xd + yd * yd;
                 let (lo, hi) = ((distance - tolerance).max(0.0), distance + tolerance);
                 let key2 = depth * depth;
@@ -420,8 +423,11 @@ impl<'a> View<'a> {
         let tolerance = 0.01 * distance + 4.0 * footprint / cos_view.max(0.1);
         // Whether every tap shows the texel's own facet or one touching it.
         let mut adjacent = true;
+        let inverse_focal = DVec2::new(1.0 / cam.fl_x, 1.0 / cam.fl_y);
         for (x, y) in taps(cam, pixel) {
-            let facet = self.depth.facet_at(cam, x, y, distance, tolerance)?;
+            let facet = self
+                .depth
+                .facet_at(cam, inverse_focal, x, y, distance, tolerance)?;
             if facet != texel.triangle && !self.facets.same_surface(facet, texel.triangle) {
                 return None;
             }
@@ -641,8 +647,9 @@ mod tests {
                 for relative in [-0.2, -0.011, -0.009, 0.0, 0.009, 0.011, 0.2] {
                     for tolerance in [0.01 * d, 0.0, f64::INFINITY, f64::NAN] {
                         let distance = d * (1.0 + relative);
-                        let want = cast.facet_at(&cam, x, y, distance, tolerance);
-                        let got = drawn.facet_at(&cam, x, y, distance, tolerance);
+                        let inverse_focal = glam::DVec2::new(1.0 / cam.fl_x, 1.0 / cam.fl_y);
+                        let want = cast.facet_at(&cam, inverse_focal, x, y, distance, tolerance);
+                        let got = drawn.facet_at(&cam, inverse_focal, x, y, distance, tolerance);
                         // At the tolerance's edge, rounding decides.
                         let edge = ((distance - d).abs() - tolerance).abs() <= 1e-5 * d;
                         if !edge {

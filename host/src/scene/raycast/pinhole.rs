@@ -18,7 +18,7 @@ use wide::{CmpGe, CmpLt, f32x8, i32x8};
 
 /// Rows of the image drawn by one task: a triangle of a 55k-triangle
 /// object at 1280×1024 spans a few rows, so few are drawn in two bands.
-const BAND_ROWS: usize = 16;
+const BAND_ROWS: usize = 32;
 
 /// Pixels `x0..x1` × `y0..y1`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
