@@ -41,6 +41,9 @@ pub struct View<'a> {
     /// Per atlas texel: where it falls in the image and its confidence,
     /// before visibility (None: outside the image, or confidence 0).
     candidates: Vec<Option<Candidate>>,
+    /// 1 / the camera's focal lengths (pixels⁻¹), for the drawn pixels'
+    /// rays.
+    inverse_focal: DVec2,
 }
 
 /// A texel's projection, before the visibility test.
@@ -403,6 +406,7 @@ impl<'a> View<'a> {
             facets,
             depth,
             candidates,
+            inverse_focal: DVec2::new(1.0 / cam.fl_x, 1.0 / cam.fl_y),
         }
     }
 
@@ -423,11 +427,10 @@ impl<'a> View<'a> {
         let tolerance = 0.01 * distance + 4.0 * footprint / cos_view.max(0.1);
         // Whether every tap shows the texel's own facet or one touching it.
         let mut adjacent = true;
-        let inverse_focal = DVec2::new(1.0 / cam.fl_x, 1.0 / cam.fl_y);
         for (x, y) in taps(cam, pixel) {
             let facet = self
                 .depth
-                .facet_at(cam, inverse_focal, x, y, distance, tolerance)?;
+                .facet_at(cam, self.inverse_focal, x, y, distance, tolerance)?;
             if facet != texel.triangle && !self.facets.same_surface(facet, texel.triangle) {
                 return None;
             }
