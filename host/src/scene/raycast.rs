@@ -282,6 +282,23 @@ pub fn barycentric(a: DVec3, b: DVec3, c: DVec3, p: DVec3) -> DVec3 {
     DVec3::new(1.0 - v - w, v, w)
 }
 
+/// A camera at `eye` (in bounding radii from `mesh`'s centre) looking at
+/// the centre, rolled by `roll` radians: its position and axes (x right,
+/// y up, looking along −z).
+#[cfg(test)]
+fn camera_looking_at_centre(mesh: &Mesh, eye: DVec3, roll: f64) -> (DVec3, glam::DMat3) {
+    let (centre, radius) = mesh.bounding_sphere();
+    let eye = centre + eye * radius;
+    let forward = (centre - eye).normalize();
+    let right = forward.cross(DVec3::Y).normalize();
+    let up = right.cross(forward);
+    let (right, up) = (
+        right * roll.cos() + up * roll.sin(),
+        up * roll.cos() - right * roll.sin(),
+    );
+    (eye, glam::DMat3::from_cols(right, up, -forward))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

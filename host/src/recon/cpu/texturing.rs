@@ -523,27 +523,18 @@ mod tests {
     use rhocap_shared::camera::{Calibration, CameraModel};
     use std::sync::Arc;
 
-    /// A depth image drawn over the last frame's (only the pixels that
-    /// frame cast are cleared) observes what a fresh one does: frames from
-    /// four sides, then a smaller camera (the image is made anew).
-    #[test]
-    fn a_kept_depth_image_observes_what_a_fresh_one_does() {
-        let mesh = crate::scene::shapes::shader_ball(3_000);
-        let settings = Settings {
-            atlas_size: 64,
-            lights: 4,
-            ..Settings::default()
-        };
-        let kept = CpuReconstruction::new(mesh.clone(), settings.clone());
-        let environment = Environment::new(
+    /// A uniform sky of radiance 1.
+    fn white_sky() -> Environment {
+        Environment::new(
             Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
             DMat3::IDENTITY,
-        );
-        let lights = [crate::lighting::DirectionalLight::point(DVec3::Y, [1.0; 3])];
-        let pinhole = Calibration::pinhole(200, 160, 180.0, 180.0, 100.0, 80.0);
-        // The same camera as a lens without distortion: its pixels are
-        // cast, not drawn.
-        let lens = Calibration {
+        )
+    }
+
+    /// `pinhole` as a lens model without distortion: the same rays, but
+    /// its pixels are cast, not drawn.
+    fn undistorted_lens(pinhole: Calibration) -> Calibration {
+        Calibration {
             model: CameraModel::OpenCv {
                 k1: 0.0,
                 k2: 0.0,
@@ -551,7 +542,32 @@ mod tests {
                 p2: 0.0,
             },
             ..pinhole
+        }
+    }
+
+    /// A shader ball of about `triangles` triangles and four lights on a
+    /// `atlas_size`² atlas.
+    fn ball(triangles: usize, atlas_size: u32) -> (crate::scene::Mesh, Settings) {
+        let settings = Settings {
+            atlas_size,
+            lights: 4,
+            ..Settings::default()
         };
+        (crate::scene::shapes::shader_ball(triangles), settings)
+    }
+
+    /// A depth image drawn over the last frame's (only the pixels that
+    /// frame cast or drew are cleared) observes what a fresh one does:
+    /// frames from four sides, drawn and cast in turn, then a smaller
+    /// camera (the image is made anew).
+    #[test]
+    fn a_kept_depth_image_observes_what_a_fresh_one_does() {
+        let (mesh, settings) = ball(3_000, 64);
+        let kept = CpuReconstruction::new(mesh.clone(), settings.clone());
+        let environment = white_sky();
+        let lights = [crate::lighting::DirectionalLight::point(DVec3::Y, [1.0; 3])];
+        let pinhole = Calibration::pinhole(200, 160, 180.0, 180.0, 100.0, 80.0);
+        let lens = undistorted_lens(pinhole);
         let cameras = [
             pinhole,
             lens,
@@ -675,27 +691,11 @@ mod tests {
     /// taps lie on an edge: the same texels, radiances and confidences.
     #[test]
     fn a_drawn_image_observes_what_cast_rays_do() {
-        let mesh = crate::scene::shapes::shader_ball(6_000);
-        let settings = Settings {
-            atlas_size: 128,
-            lights: 4,
-            ..Settings::default()
-        };
-        let environment = Environment::new(
-            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
-            DMat3::IDENTITY,
-        );
+        let (mesh, settings) = ball(6_000, 128);
+        let environment = white_sky();
         let lights = [crate::lighting::DirectionalLight::point(DVec3::Y, [1.0; 3])];
         let pinhole = Calibration::pinhole(320, 256, 300.0, 310.0, 150.0, 130.0);
-        let lens = Calibration {
-            model: CameraModel::OpenCv {
-                k1: 0.0,
-                k2: 0.0,
-                p1: 0.0,
-                p2: 0.0,
-            },
-            ..pinhole
-        };
+        let lens = undistorted_lens(pinhole);
         let observation = RgbImage::from_fn(320, 256, |c, r| [0.1 + 0.001 * (c + r) as f32; 3]);
         for (k, eye) in [
             DVec3::new(0.5, 1.2, 3.0),
@@ -840,10 +840,7 @@ mod tests {
                 ..Settings::default()
             },
         );
-        let environment = Environment::new(
-            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
-            DMat3::IDENTITY,
-        );
+        let environment = white_sky();
         let observation = RgbImage::from_fn(16, 16, |_, _| [0.5; 3]);
         for fl in [0.0, 1e-320, 5e-324] {
             let camera = Calibration::pinhole(16, 16, fl, fl, 8.0, 8.0);

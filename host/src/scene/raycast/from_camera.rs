@@ -331,13 +331,7 @@ mod tests {
     fn check(eye: DVec3, half_angle: f64, min_hit_share: f64) -> bool {
         let mesh = shader_ball(6_000);
         let caster = RayCaster::new(&mesh);
-        let (centre, radius) = mesh.bounding_sphere();
-        let eye = centre + eye * radius;
-        let forward = (centre - eye).normalize();
-        let right = forward.cross(DVec3::Y).normalize();
-        let up = right.cross(forward);
-        // Camera axes: x right, y up, looking along −z.
-        let world_from_camera = DMat3::from_cols(right, up, -forward);
+        let (eye, world_from_camera) = super::super::camera_looking_at_centre(&mesh, eye, 0.0);
         let n = 120;
         let directions: Vec<Option<DVec3>> = (0..n * n)
             .map(|i| {

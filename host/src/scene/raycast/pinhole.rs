@@ -325,17 +325,7 @@ mod tests {
     fn check(eye: DVec3, roll: f64, cam: &Calibration, within: PixelRect) -> Option<f64> {
         let mesh = shader_ball(6_000);
         let caster = RayCaster::new(&mesh);
-        let (centre, radius) = mesh.bounding_sphere();
-        let eye = centre + eye * radius;
-        let forward = (centre - eye).normalize();
-        let right = forward.cross(DVec3::Y).normalize();
-        let up = right.cross(forward);
-        let (right, up) = (
-            right * roll.cos() + up * roll.sin(),
-            up * roll.cos() - right * roll.sin(),
-        );
-        // Camera axes: x right, y up, looking along −z.
-        let world_from_camera = DMat3::from_cols(right, up, -forward);
+        let (eye, world_from_camera) = super::super::camera_looking_at_centre(&mesh, eye, roll);
         let (w, h) = (cam.width as usize, cam.height as usize);
         let (mut keys, mut ids) = (vec![f32::INFINITY; w * h], vec![u32::MAX; w * h]);
         let drawn = caster.draw_pinhole(eye, world_from_camera, cam, within, &mut keys, &mut ids);
