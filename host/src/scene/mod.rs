@@ -12,4 +12,4 @@ pub use atlas::GeometryAtlas;
 pub use caster::ShadowCaster;
 pub use cones::{UnoccludedCone, unoccluded_cones};
 pub use mesh::{Closure, Mesh, MeshError};
-pub use raycast::{Hit, PixelRect, RayCaster, drawn_distance};
+pub use raycast::{Hit, PixelRect, RayCaster, drawn_distance, ray_length2};

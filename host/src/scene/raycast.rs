@@ -11,7 +11,7 @@ mod pinhole;
 mod supporting;
 
 pub use parallel::{ParallelBins, Sense, spatial_order};
-pub use pinhole::{PixelRect, drawn_distance};
+pub use pinhole::{PixelRect, drawn_distance, ray_length2};
 pub use supporting::SupportingPlanes;
 
 use super::Mesh;

@@ -16,7 +16,7 @@ use super::super::{
     Frame,
     confidence::{ConfidenceWeights, FrameContext},
 };
-use crate::scene::{Mesh, PixelRect, RayCaster, atlas::TexelGeometry};
+use crate::scene::{Mesh, PixelRect, RayCaster, atlas::TexelGeometry, ray_length2};
 use glam::{DMat4, DVec2, DVec3};
 use rayon::prelude::*;
 use rhocap_shared::camera::Calibration;
@@ -134,9 +134,7 @@ impl DepthImage {
         let depth = f64::from(self.depth[i]);
         let near = match self.drawn {
             Some(_) => {
-                let xd = (f64::from(x) + 0.5 - cam.cx) * inverse_focal.x;
-                let yd = (f64::from(y) + 0.5 - cam.cy) * inverse_focal.y;
-                let length2 = 1.0 + xd * xd + yd * yd;
+                let length2 = ray_length2(cam, inverse_focal, x, y);
                 let (lo, hi) = ((distance - tolerance).max(0.0), distance + tolerance);
                 let key2 = depth * depth;
                 length2 >= lo * lo * key2 && length2 <= hi * hi * key2

@@ -192,9 +192,17 @@ impl RayCaster {
 /// The distance along pixel (x, y)'s unit ray of the surface whose key
 /// [`RayCaster::draw_pinhole`] wrote (−1/depth).
 pub fn drawn_distance(cam: &Calibration, x: u32, y: u32, key: f32) -> f64 {
-    let xd = (f64::from(x) + 0.5 - cam.cx) / cam.fl_x;
-    let yd = (f64::from(y) + 0.5 - cam.cy) / cam.fl_y;
-    (1.0 + xd * xd + yd * yd).sqrt() / -f64::from(key)
+    let inverse_focal = glam::DVec2::new(1.0 / cam.fl_x, 1.0 / cam.fl_y);
+    ray_length2(cam, inverse_focal, x, y).sqrt() / -f64::from(key)
+}
+
+/// The square of pixel (x, y)'s ray length per unit depth, |(xd, yd, 1)|²
+/// (`inverse_focal`: 1 / `cam`'s focal lengths).
+#[inline]
+pub fn ray_length2(cam: &Calibration, inverse_focal: glam::DVec2, x: u32, y: u32) -> f64 {
+    let xd = (f64::from(x) + 0.5 - cam.cx) * inverse_focal.x;
+    let yd = (f64::from(y) + 0.5 - cam.cy) * inverse_focal.y;
+    1.0 + xd * xd + yd * yd
 }
 
 /// The pixels of `within` whose centres a triangle's box may hold.
