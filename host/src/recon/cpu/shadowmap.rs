@@ -798,7 +798,8 @@ impl Lookups {
 /// Minimum depth of triangle (a, b, c) (pixel x, y; depth z) at each pixel
 /// centre it covers (edges included, up to f32's rounding). Orthographic:
 /// depth is affine in screen space, so a pixel's weights and depth are its
-/// row start's plus a multiple of their step, a few multiply-adds a pixel,
+/// row start's plus a multiple of their step (a row's start: the row
+/// above's plus a step down), a few multiply-adds a pixel,
 /// eight pixels at once: the maps of a rotating sky are drawn every frame,
 /// 64 of them.
 fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
@@ -822,8 +823,8 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
         return;
     }
     // Along a row the barycentric weights and the depth step by constants;
-    // each row starts from the weights evaluated at its first pixel centre,
-    // relative to the triangle (no large constant terms to cancel).
+    // the first row starts from the weights evaluated at its first pixel
+    // centre, relative to the triangle (no large constant terms to cancel).
     let inv = 1.0 / area;
     let (ax, bx) = ((b.y - c.y) * inv, (c.y - a.y) * inv);
     let zx = ax * (a.z - c.z) + bx * (b.z - c.z);
@@ -838,11 +839,19 @@ fn rasterize(depth: &mut [f32], tile: u32, a: DVec3, b: DVec3, c: DVec3) {
         f32x8::splat(zx as f32),
     );
     let n = (max_x - min_x) as usize;
+    // The first row's start, then a step down per row (f64: a 2048-row
+    // tile's steps stay within 10⁻¹² of a weight): the rows of a map's
+    // small triangles cost their f64 setup more than their pixels.
+    let (x, y) = (min_x as f64 + 0.5, min_y as f64 + 0.5);
+    let mut w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) * inv;
+    let mut w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) * inv;
+    let (ay, by) = ((c.x - b.x) * inv, (a.x - c.x) * inv);
+    let zy = ay * (a.z - c.z) + by * (b.z - c.z);
+    let mut z = w0 * a.z + w1 * b.z + (1.0 - w0 - w1) * c.z;
     for py in min_y..max_y {
-        let (x, y) = (min_x as f64 + 0.5, py as f64 + 0.5);
-        let w0 = ((b.x - x) * (c.y - y) - (b.y - y) * (c.x - x)) * inv;
-        let w1 = ((c.x - x) * (a.y - y) - (c.y - y) * (a.x - x)) * inv;
-        let z = w0 * a.z + w1 * b.z + (1.0 - w0 - w1) * c.z;
+        if py > min_y {
+            (w0, w1, z) = (w0 + ay, w1 + by, z + zy);
+        }
         let (w0, w1, z) = (
             f32x8::splat(w0 as f32),
             f32x8::splat(w1 as f32),
