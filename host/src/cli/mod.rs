@@ -425,6 +425,10 @@ pub struct BenchArgs {
     /// The configurations' atlas at this side instead (64 to 8192).
     #[arg(long)]
     pub atlas_size: Option<u32>,
+    /// The observation camera's frames at WIDTHxHEIGHT pixels instead, the
+    /// same field of view (your camera's size: `--frame-size 256x256`).
+    #[arg(long, value_name = "WIDTHxHEIGHT")]
+    pub frame_size: Option<String>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -809,9 +813,27 @@ fn bench_configs(args: &BenchArgs) -> anyhow::Result<Vec<bench::BenchConfig>> {
             "--atlas-size must be within 64 to 8192, not {a}"
         );
     }
+    let frame_size = args
+        .frame_size
+        .as_deref()
+        .map(|f| {
+            let size = f
+                .split_once(['x', 'X'])
+                .and_then(|(w, h)| {
+                    Some((w.trim().parse::<u32>().ok()?, h.trim().parse::<u32>().ok()?))
+                })
+                .filter(|&(w, h)| (16..=8192).contains(&w) && (16..=8192).contains(&h));
+            size.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--frame-size must be WIDTHxHEIGHT, each within 16 to 8192 pixels, not {f:?}"
+                )
+            })
+        })
+        .transpose()?;
     for c in &mut configs {
         c.triangles = args.triangles.unwrap_or(c.triangles);
         c.atlas_size = args.atlas_size.unwrap_or(c.atlas_size);
+        (c.width, c.height) = frame_size.unwrap_or((c.width, c.height));
         c.frames = args.frames.unwrap_or(c.frames).max(1);
         c.cpu_frames = args.cpu_frames.unwrap_or(c.cpu_frames).max(1);
         c.interim_share = args.interim_share;
@@ -1198,8 +1220,9 @@ mod tests {
         }
     }
 
-    /// `rhocap bench --triangles N --atlas-size A` sizes every configuration
-    /// it times; out of range is refused with the flag's name.
+    /// `rhocap bench --triangles N --atlas-size A --frame-size WxH` sizes
+    /// every configuration it times; out of range is refused with the
+    /// flag's name.
     #[test]
     fn bench_sizes_come_from_the_flags_and_out_of_range_is_refused() {
         let configs = |flags: &[&str]| {
@@ -1225,10 +1248,19 @@ mod tests {
             big.iter()
                 .all(|c| c.triangles == 1_000_000 && c.atlas_size == 2048)
         );
+        let object = &configs(&["--config", "object"]).unwrap()[0];
+        assert_eq!((object.width, object.height), (1280, 1024));
+        let small = configs(&["--config", "all", "--frame-size", "256x240"]).unwrap();
+        assert!(small.iter().all(|c| (c.width, c.height) == (256, 240)));
         for (flag, bad) in [
             ("--triangles", "3"),
             ("--atlas-size", "16"),
             ("--atlas-size", "9000"),
+            ("--frame-size", "256"),
+            ("--frame-size", "256x"),
+            ("--frame-size", "8x256"),
+            ("--frame-size", "256x9000"),
+            ("--frame-size", "-1x256"),
         ] {
             let arg = format!("{flag}={bad}");
             let e = configs(&[&arg]).unwrap_err().to_string();
