@@ -821,6 +821,74 @@ mod tests {
             );
         }
     }
+
+    /// The links traced through parallel-ray bins (directions paired with
+    /// their opposites, rays let go by supporting planes, each chunk's
+    /// columns appended texel by texel) against the BVH's closest hit ray
+    /// by ray: every gathering texel links to what it sees, with its
+    /// weight, and to nothing else.
+    #[test]
+    fn the_traced_links_are_the_bvh_s_ray_by_ray() {
+        use crate::scene::shapes::shader_ball;
+        let mesh = shader_ball(3_000);
+        let caster = RayCaster::new(&mesh);
+        let (side, width) = (48u32, 16u32);
+        let atlas = GeometryAtlas::build(&mesh, side, side);
+        let links = Interreflection::trace(&atlas, &caster, &mesh, width);
+        // The bins, not the BVH, traced them.
+        assert!(links.gathering_texels() * 8 >= caster.triangle_count());
+        let height = width / 2;
+        let (mut total, mut differ) = (0usize, 0usize);
+        for (row, &i) in links.texels.iter().enumerate() {
+            let t = atlas.texels[i as usize].unwrap();
+            let face = mesh.face_normal(t.triangle as usize).unwrap();
+            let mut want = Vec::new();
+            for r in 0..height {
+                for c in 0..width {
+                    let d = envmap::texel_direction(c, r, width, height);
+                    let omega = envmap::texel_solid_angle(r, width, height);
+                    let cos = t.normal.dot(d);
+                    if cos <= 0.0 || face.dot(d) <= 0.0 {
+                        continue;
+                    }
+                    let origin = t.position + t.normal * caster.epsilon;
+                    let Some(hit) = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY)
+                    else {
+                        continue;
+                    };
+                    let front = mesh
+                        .face_normal(hit.triangle as usize)
+                        .is_some_and(|n| n.dot(d) < 0.0);
+                    let uv = mesh.uv(hit.triangle as usize, hit.bary);
+                    let at = rhocap_shared::atlas::texel_coords_from_uv(uv, side, side);
+                    let (x, y) = (
+                        (at.x.floor().max(0.0) as u32).min(side - 1),
+                        (at.y.floor().max(0.0) as u32).min(side - 1),
+                    );
+                    let seen = y * side + x;
+                    if front && atlas.texels[seen as usize].is_some() {
+                        want.push((seen, ((cos * omega) as f32).to_bits()));
+                    }
+                }
+            }
+            let range = links.offsets[row] as usize..links.offsets[row + 1] as usize;
+            let mut got: Vec<(u32, u32)> = links.entries[range]
+                .iter()
+                .map(|&(seen, w)| (seen, w.to_bits()))
+                .collect();
+            want.sort_unstable();
+            got.sort_unstable();
+            // A ray through a shared edge may meet either triangle.
+            differ += want.len().abs_diff(got.len())
+                + want
+                    .iter()
+                    .filter(|l| got.binary_search(l).is_err())
+                    .count();
+            total += want.len();
+        }
+        assert!(total > 10_000, "{total} links");
+        assert!(differ * 1000 <= total, "{differ} of {total} links differ");
+    }
 }
 
 /// An environment direction traced per pixel by the renderer.
@@ -1038,7 +1106,6 @@ impl Interreflection {
             // pairs of opposite directions at a time (each texel's links in
             // the order of the pairs; the chunk bounds the memory: two
             // directions' links a pair, for the texels left to trace).
-            let mut per = vec![Vec::new(); geo.len()];
             let order = crate::scene::raycast::spatial_order(
                 &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
             );
@@ -1076,6 +1143,9 @@ impl Interreflection {
                     }
                 })
                 .collect();
+            // Each active texel's links, in `active`'s order: every
+            // thread appends a chunk's columns to its own texels.
+            let mut links: Vec<Vec<(u32, f32)>> = vec![Vec::new(); active.len()];
             // Spent bins, their buffers taken up by the next directions.
             let pool = std::sync::Mutex::new(Vec::new());
             for chunk in units.chunks(rayon::current_num_threads().max(1) * 2) {
@@ -1110,11 +1180,15 @@ impl Interreflection {
                         column
                     })
                     .collect();
-                for column in found {
-                    for ((i, _, _), l) in active.iter().zip(column) {
-                        per[*i as usize].extend(l.into_iter().flatten());
+                links.par_iter_mut().enumerate().for_each(|(a, l)| {
+                    for column in &found {
+                        l.extend(column[a].iter().flatten());
                     }
-                }
+                });
+            }
+            let mut per = vec![Vec::new(); geo.len()];
+            for ((i, _, _), l) in active.iter().zip(links) {
+                per[*i as usize] = l;
             }
             per
         } else {
