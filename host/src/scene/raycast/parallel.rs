@@ -40,7 +40,10 @@ pub struct ParallelBins {
     u: DVec3,
     v: DVec3,
     lo: [f64; 2],
-    cell: f64,
+    /// 1 / a cell's side: a ray's cell is found as the triangles' boxes
+    /// were binned, by a product (a query's two divisions were a few per
+    /// cent of it).
+    per_cell: f64,
     columns: usize,
     rows: usize,
     pad: f64,
@@ -377,7 +380,7 @@ impl RayCaster {
             u,
             v,
             lo,
-            cell,
+            per_cell,
             columns,
             rows,
             pad,
@@ -440,8 +443,8 @@ impl ParallelBins {
     fn locate(&self, origin: DVec3) -> Option<(usize, [f32; 3])> {
         let o = origin - self.centre;
         let (x, y) = (o.dot(self.u), o.dot(self.v));
-        let cx = (x - self.lo[0]) / self.cell;
-        let cy = (y - self.lo[1]) / self.cell;
+        let cx = (x - self.lo[0]) * self.per_cell;
+        let cy = (y - self.lo[1]) * self.per_cell;
         if !(cx >= 0.0 && cy >= 0.0 && cx < self.columns as f64 && cy < self.rows as f64) {
             return None;
         }
