@@ -109,9 +109,14 @@ struct SetupRow {
     scene_ms: f64,
     /// The environment rung's visibility transfer.
     transfer_ms: f64,
-    /// The bounces' texel-to-texel links (their grid is at most 48 wide,
-    /// gathered in blocks from 512²: `transfer::links_grid`, `links_block`).
+    /// The bounces' texel-to-texel links alone (a grid's quincunx at most
+    /// 64 wide, gathered in blocks from 512²: `transfer::links_grid`,
+    /// `links_block`).
     links_ms: f64,
+    /// Both traced together where the links' grid is the transfer's
+    /// (`Transfer::trace_with_links_until`, what a background setup of
+    /// environment + bounces traces); NaN where it is not.
+    together_ms: f64,
     /// One frame's environment irradiance over every traced texel:
     /// direction by direction over the masks' bits, and by runs.
     frame_bits_ms: f64,
@@ -144,6 +149,23 @@ fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
     );
     let links_ms = t2.elapsed().as_secs_f64() * 1e3;
     drop(links);
+    let together_ms = if links_grid(grid).width == grid {
+        let t3 = Instant::now();
+        let never = std::sync::atomic::AtomicBool::new(false);
+        let both = Transfer::trace_with_links_until(
+            &geometry,
+            &caster,
+            &mesh,
+            links_grid(grid),
+            links_block(atlas),
+            &never,
+        );
+        let ms = t3.elapsed().as_secs_f64() * 1e3;
+        drop(both);
+        ms
+    } else {
+        f64::NAN
+    };
     SetupRow {
         triangles: mesh.triangles.len(),
         layout_texels: geometry.covered(),
@@ -151,6 +173,7 @@ fn setup_row(triangles: usize, atlas: u32, grid: u32) -> SetupRow {
         scene_ms,
         transfer_ms,
         links_ms,
+        together_ms,
         frame_bits_ms,
         frame_runs_ms,
         runs_per_texel,
@@ -219,7 +242,7 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
     );
     let _ = writeln!(
         out,
-        "{:<10} {:>9} {:>13} {:>5} {:>14} {:>12} {:>10} {:>12} {:>12} {:>10}",
+        "{:<10} {:>9} {:>13} {:>5} {:>14} {:>12} {:>10} {:>12} {:>12} {:>12} {:>10}",
         "varied",
         "triangles",
         "layout texels",
@@ -227,6 +250,7 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
         "atlas+BVH ms",
         "transfer ms",
         "links ms",
+        "together ms",
         "E bits ms",
         "E runs ms",
         "runs/texel"
@@ -237,13 +261,14 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
         let r = setup_row(triangles, atlas, grid);
         let _ = writeln!(
             out,
-            "{what:<10} {:>9} {:>13} {:>5} {:>14.0} {:>12.0} {:>10.0} {:>12.1} {:>12.1} {:>10.1}",
+            "{what:<10} {:>9} {:>13} {:>5} {:>14.0} {:>12.0} {:>10.0} {:>12.0} {:>12.1} {:>12.1} {:>10.1}",
             r.triangles,
             r.layout_texels,
             r.grid,
             r.scene_ms,
             r.transfer_ms,
             r.links_ms,
+            r.together_ms,
             r.frame_bits_ms,
             r.frame_runs_ms,
             r.runs_per_texel
@@ -256,16 +281,19 @@ fn setup_growth_over(sizes: &SetupSizes) -> String {
              t: &dyn Fn(&SetupRow) -> f64| { (t(b) / t(a)).ln() / (x(b) / x(a)).ln() };
     let transfer = |r: &SetupRow| r.transfer_ms;
     let links = |r: &SetupRow| r.links_ms;
+    let together = |r: &SetupRow| r.together_ms;
     let directions = |r: &SetupRow| f64::from(r.grid * r.grid / 2);
     let tris = |r: &SetupRow| r.triangles as f64;
     let texels = |r: &SetupRow| r.layout_texels as f64;
     let _ = writeln!(
         out,
-        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}; layout texels transfer {:.2}, links {:.2}; grid directions transfer {:.2} (the links' grid is at most 48 wide: 32 to 128 takes it from 32 to 48; the links gather in 2×2 blocks from 512², which the texels exponent includes)",
+        "growth exponents (t ∝ xᵏ): triangles transfer {:.2}, links {:.2}, together {:.2}; layout texels transfer {:.2}, links {:.2}, together {:.2}; grid directions transfer {:.2} (the links take the grid's quincunx, at most 64 wide, and gather in 3×3 blocks from 512², which the texels exponent includes; together: on one grid, through the same bins, not at 128)",
         k(&rows[1], &rows[2], &tris, &transfer),
         k(&rows[1], &rows[2], &tris, &links),
+        k(&rows[1], &rows[2], &tris, &together),
         k(&rows[3], &rows[4], &texels, &transfer),
         k(&rows[3], &rows[4], &texels, &links),
+        k(&rows[3], &rows[4], &texels, &together),
         k(&rows[5], &rows[6], &directions, &transfer),
     );
     out
@@ -906,9 +934,10 @@ mod tests {
             .lines()
             .find(|l| l.trim_start().starts_with("cpu background"))
             .unwrap_or_else(|| panic!("no background row in\n{table}"));
+        // Traced together on one grid: the whole rung takes over at once.
         assert!(
-            background.contains("environment took over after")
-                && background.contains("then environment + 2 bounces took over after")
+            !background.contains("environment took over after")
+                && background.contains("); environment + 2 bounces took over after")
                 && background.contains("MAE within 0.005 of its final")
                 && background.contains(" fps; MAE"),
             "{background}"

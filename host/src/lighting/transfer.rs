@@ -91,6 +91,14 @@ fn runs_of(mask: &[u64], out: &mut Vec<(u16, u16)>) {
     }
 }
 
+/// The links a transfer traces with its visibility
+/// ([`Transfer::trace_with_links_until`]).
+struct Linking<'a> {
+    mesh: &'a crate::scene::Mesh,
+    grid: LinksGrid,
+    block: u32,
+}
+
 /// What a texel sees along one direction, if anything: the texel seen
 /// and cos θ · dΩ.
 type Link = Option<(u32, f32)>;
@@ -144,6 +152,49 @@ impl Transfer {
         texels: Vec<u32>,
         stop: &AtomicBool,
     ) -> Option<Self> {
+        Some(Self::trace_texels_linking(atlas, caster, width, texels, None, stop)?.0)
+    }
+
+    /// As [`Transfer::trace_until`], with the bounces' links over `grid`
+    /// (of this grid's width: its directions are the transfer's) gathered
+    /// in `block`² blocks, traced through the same bins: a gathering
+    /// texel's closest hit along a link's direction is also its
+    /// visibility there, and no bins are built for the links alone. The
+    /// links are [`Interreflection::trace_until`]'s, each texel's in
+    /// another order.
+    pub fn trace_with_links_until(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        mesh: &crate::scene::Mesh,
+        grid: LinksGrid,
+        block: u32,
+        stop: &AtomicBool,
+    ) -> Option<(Self, Interreflection)> {
+        let linking = Linking { mesh, grid, block };
+        let (transfer, links) = Self::trace_texels_linking(
+            atlas,
+            caster,
+            grid.width,
+            atlas.covered_indices(),
+            Some(linking),
+            stop,
+        )?;
+        let links = match links {
+            Some(l) => l,
+            // Too few texels for bins: the BVH's rays, one trace each.
+            None => Interreflection::trace_until(atlas, caster, mesh, grid, block, stop)?,
+        };
+        Some((transfer, links))
+    }
+
+    fn trace_texels_linking(
+        atlas: &GeometryAtlas,
+        caster: &RayCaster,
+        width: u32,
+        texels: Vec<u32>,
+        linking: Option<Linking>,
+        stop: &AtomicBool,
+    ) -> Option<(Self, Option<Interreflection>)> {
         let height = width / 2;
         let mut directions = Vec::new();
         let mut solid_angles = Vec::new();
@@ -162,6 +213,7 @@ impl Transfer {
             .iter()
             .map(|&i| atlas.texels[i as usize].unwrap())
             .collect();
+        let mut links = None;
         let masks: Vec<u64> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins (the same
             // answers as the BVH's, a few triangle tests a ray). A task per
@@ -171,10 +223,31 @@ impl Transfer {
             // as threads, so the words in flight beside the masks stay few.
             let mut masks = vec![0u64; geo.len() * words];
             // The rays' lifted origins and normals, compact and in space
-            // order (cache-friendly cells; see `spatial_order`).
+            // order (cache-friendly cells; see `spatial_order`): where
+            // linking, the gathering texels' first.
             let order = crate::scene::raycast::spatial_order(
                 &geo.iter().map(|t| t.position).collect::<Vec<_>>(),
             );
+            let gathering = linking
+                .as_ref()
+                .map(|l| gathering_texels(atlas, l.block.max(1)));
+            let gathers = |r: u32| {
+                gathering.as_ref().is_some_and(|(_, g_rows)| {
+                    let i = texels[r as usize] as usize;
+                    g_rows[i] != u32::MAX && {
+                        let (g_texels, _) = gathering.as_ref().expect("linking");
+                        g_texels[g_rows[i] as usize] as usize == i
+                    }
+                })
+            };
+            let (mut order, rest): (Vec<u32>, Vec<u32>) =
+                order.into_iter().partition(|&r| gathers(r));
+            let linked = order.len();
+            order.extend(rest);
+            let linker = linking.as_ref().map(|l| Linker::new(atlas, l.mesh));
+            // Per gathering ray: its texel, and its links so far.
+            let link_geo: Vec<_> = order[..linked].iter().map(|&r| geo[r as usize]).collect();
+            let mut found: Vec<Vec<(u32, f32)>> = vec![Vec::new(); linked];
             // With the escape normal where the whole mesh is behind the
             // texel's facet: its rays away from that plane are not traced.
             let planes = caster.supporting_planes();
@@ -212,11 +285,21 @@ impl Transfer {
                 })
                 .collect();
             tasks.extend((0..words).filter(|&x| !tasked[x]).map(|x| vec![x]));
+            // A link's direction: one of each pair of opposites in a
+            // quincunx, so each set of bins serves one.
+            let link_weight = |j: usize| {
+                let grid = linking.as_ref()?.grid;
+                grid.direction(j).map(|(_, omega)| omega)
+            };
             for batch in tasks.chunks(rayon::current_num_threads().max(1)) {
-                let columns: Vec<Vec<[u64; 2]>> = batch
+                // Per task: its words of every ray, and per link direction
+                // (in the order traced) the texel each gathering ray sees.
+                type Traced = (Vec<[u64; 2]>, Vec<(usize, Vec<u32>)>);
+                let columns: Vec<Traced> = batch
                     .par_iter()
                     .map(|task| {
                         let mut column = vec![[0u64; 2]; geo.len()];
+                        let mut link_columns = Vec::new();
                         // Direction k's word within the task (0 or 1).
                         let slot = |k: usize| task.iter().position(|&x| x == k / 64);
                         let ks = task
@@ -237,46 +320,109 @@ impl Transfer {
                             if paired {
                                 served.push((back, Sense::Against));
                             }
-                            let served: Vec<(DVec3, usize, u64, Sense)> = served
+                            let served: Vec<(DVec3, usize, u64, Sense, bool)> = served
                                 .into_iter()
                                 .map(|(j, sense)| {
                                     let at = slot(j).expect("in the task");
-                                    (directions[j], at, 1u64 << (j % 64), sense)
+                                    let link = link_weight(j).is_some();
+                                    (directions[j], at, 1u64 << (j % 64), sense, link)
                                 })
                                 .collect();
-                            column
-                                .par_iter_mut()
-                                .zip(&rays)
-                                .for_each(|(m, &(o, n, free))| {
-                                    for &(d, at, bit, sense) in &served {
-                                        let seen = n.dot(d) > 0.0
-                                            && (free.is_some_and(|f| f.dot(d) > 0.0)
-                                                || match &bins {
-                                                    Some(b) => b.visible_from(caster, o, sense),
-                                                    None => !caster.occluded(
+                            let visible = |o: DVec3, d: DVec3, sense| match &bins {
+                                Some(b) => b.visible_from(caster, o, sense),
+                                None => !caster.occluded(o, d, caster.epsilon, f64::INFINITY),
+                            };
+                            // A ray's bits, and where it gathers, what it
+                            // sees along each served link direction.
+                            let trace = |m: &mut [u64; 2],
+                                         &(o, n, free): &(DVec3, DVec3, Option<DVec3>),
+                                         mut gathers: Option<(
+                                &crate::scene::atlas::TexelGeometry,
+                                &mut [u32; 2],
+                            )>| {
+                                for (s, &(d, at, bit, sense, link)) in served.iter().enumerate() {
+                                    if n.dot(d) <= 0.0 {
+                                        continue;
+                                    }
+                                    let seen = free.is_some_and(|f| f.dot(d) > 0.0)
+                                        || match (&mut gathers, &linker) {
+                                            (Some((t, seen)), Some(linker))
+                                                if link && linker.traced(t, free, d) =>
+                                            {
+                                                let hit = match &bins {
+                                                    Some(b) => b.closest_hit(
+                                                        caster,
+                                                        o,
+                                                        caster.epsilon,
+                                                        sense,
+                                                    ),
+                                                    None => caster.closest_hit(
                                                         o,
                                                         d,
                                                         caster.epsilon,
                                                         f64::INFINITY,
                                                     ),
-                                                });
-                                        if seen {
-                                            m[at] |= bit;
-                                        }
+                                                };
+                                                if let Some(hit) = hit {
+                                                    seen[s] =
+                                                        linker.seen(hit, d).unwrap_or(u32::MAX);
+                                                }
+                                                hit.is_none()
+                                            }
+                                            _ => visible(o, d, sense),
+                                        };
+                                    if seen {
+                                        m[at] |= bit;
                                     }
-                                });
+                                }
+                            };
+                            let mut seen = vec![[u32::MAX; 2]; linked];
+                            let (head, tail) = column.split_at_mut(linked);
+                            head.par_iter_mut()
+                                .zip(&rays[..linked])
+                                .zip(&link_geo)
+                                .zip(&mut seen)
+                                .for_each(|(((m, ray), t), l)| trace(m, ray, Some((t, l))));
+                            tail.par_iter_mut()
+                                .zip(&rays[linked..])
+                                .for_each(|(m, ray)| trace(m, ray, None));
+                            for (s, &(.., link)) in served.iter().enumerate() {
+                                if link && linked > 0 {
+                                    let j = if s == 0 { k } else { back };
+                                    link_columns.push((j, seen.iter().map(|l| l[s]).collect()));
+                                }
+                            }
                             spent = bins;
                         }
-                        column
+                        (column, link_columns)
                     })
                     .collect();
-                for (task, column) in batch.iter().zip(&columns) {
+                for (task, (column, _)) in batch.iter().zip(&columns) {
                     for (&t, m) in order.iter().zip(column) {
                         for (i, &word) in task.iter().enumerate() {
                             masks[t as usize * words + word] = m[i];
                         }
                     }
                 }
+                // Every thread appends the batch's links to its own rays.
+                found.par_iter_mut().enumerate().for_each(|(a, l)| {
+                    let normal = link_geo[a].normal;
+                    for (_, link_columns) in &columns {
+                        for (j, seen) in link_columns {
+                            if seen[a] != u32::MAX {
+                                let omega = link_weight(*j).expect("a link's direction");
+                                l.push((seen[a], (normal.dot(directions[*j]) * omega) as f32));
+                            }
+                        }
+                    }
+                });
+            }
+            if let Some((g_texels, g_rows)) = gathering {
+                let mut per = vec![Vec::new(); g_texels.len()];
+                for (&r, l) in order.iter().zip(found) {
+                    per[g_rows[texels[r as usize] as usize] as usize] = l;
+                }
+                links = Some(Interreflection::from_links(per, g_texels, g_rows));
             }
             masks
         } else {
@@ -323,7 +469,7 @@ impl Transfer {
             runs.extend(r);
         }
         run_offsets.push(runs.len() as u32);
-        Some(Self {
+        let transfer = Self {
             width,
             height,
             directions,
@@ -335,7 +481,8 @@ impl Transfer {
             rows,
             run_offsets,
             runs,
-        })
+        };
+        Some((transfer, links))
     }
 
     /// The environment resampled onto this transfer's direction grid, in
@@ -602,7 +749,13 @@ mod tests {
         let check = |side: u32, block: u32| {
             let atlas = GeometryAtlas::build(&mesh, side, side);
             let every = Interreflection::trace(&atlas, &caster, &mesh, 16);
-            let blocks = Interreflection::trace_in_blocks(&atlas, &caster, &mesh, 16, block);
+            let blocks = Interreflection::trace_in_blocks(
+                &atlas,
+                &caster,
+                &mesh,
+                LinksGrid::every(16),
+                block,
+            );
             let covered = atlas.covered_indices();
             assert_eq!(every.gathering_texels(), covered.len());
             let (gathering, n) = (blocks.gathering_texels(), covered.len());
@@ -826,7 +979,8 @@ mod tests {
     /// their opposites, rays let go by supporting planes, each chunk's
     /// columns appended texel by texel) against the BVH's closest hit ray
     /// by ray: every gathering texel links to what it sees, with its
-    /// weight, and to nothing else.
+    /// weight, and to nothing else; over a whole grid, over its quincunx
+    /// (each direction alone), and traced with the transfer.
     #[test]
     fn the_traced_links_are_the_bvh_s_ray_by_ray() {
         use crate::scene::shapes::shader_ball;
@@ -834,41 +988,67 @@ mod tests {
         let caster = RayCaster::new(&mesh);
         let (side, width) = (48u32, 16u32);
         let atlas = GeometryAtlas::build(&mesh, side, side);
-        let links = Interreflection::trace(&atlas, &caster, &mesh, width);
+        let quincunx = LinksGrid {
+            width,
+            quincunx: true,
+        };
+        let never = AtomicBool::new(false);
+        let (_, with_transfer) =
+            Transfer::trace_with_links_until(&atlas, &caster, &mesh, quincunx, 1, &never).unwrap();
+        for (grid, links) in [
+            (
+                LinksGrid::every(width),
+                Interreflection::trace(&atlas, &caster, &mesh, width),
+            ),
+            (
+                quincunx,
+                Interreflection::trace_in_blocks(&atlas, &caster, &mesh, quincunx, 1),
+            ),
+            (quincunx, with_transfer),
+        ] {
+            check_links_against_the_bvh(&mesh, &caster, &atlas, grid, &links);
+        }
+    }
+
+    fn check_links_against_the_bvh(
+        mesh: &crate::scene::Mesh,
+        caster: &RayCaster,
+        atlas: &GeometryAtlas,
+        grid: LinksGrid,
+        links: &Interreflection,
+    ) {
+        let side = atlas.width;
         // The bins, not the BVH, traced them.
         assert!(links.gathering_texels() * 8 >= caster.triangle_count());
-        let height = width / 2;
         let (mut total, mut differ) = (0usize, 0usize);
         for (row, &i) in links.texels.iter().enumerate() {
             let t = atlas.texels[i as usize].unwrap();
             let face = mesh.face_normal(t.triangle as usize).unwrap();
             let mut want = Vec::new();
-            for r in 0..height {
-                for c in 0..width {
-                    let d = envmap::texel_direction(c, r, width, height);
-                    let omega = envmap::texel_solid_angle(r, width, height);
-                    let cos = t.normal.dot(d);
-                    if cos <= 0.0 || face.dot(d) <= 0.0 {
-                        continue;
-                    }
-                    let origin = t.position + t.normal * caster.epsilon;
-                    let Some(hit) = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY)
-                    else {
-                        continue;
-                    };
-                    let front = mesh
-                        .face_normal(hit.triangle as usize)
-                        .is_some_and(|n| n.dot(d) < 0.0);
-                    let uv = mesh.uv(hit.triangle as usize, hit.bary);
-                    let at = rhocap_shared::atlas::texel_coords_from_uv(uv, side, side);
-                    let (x, y) = (
-                        (at.x.floor().max(0.0) as u32).min(side - 1),
-                        (at.y.floor().max(0.0) as u32).min(side - 1),
-                    );
-                    let seen = y * side + x;
-                    if front && atlas.texels[seen as usize].is_some() {
-                        want.push((seen, ((cos * omega) as f32).to_bits()));
-                    }
+            for k in 0..(grid.width * grid.width / 2) as usize {
+                let Some((d, omega)) = grid.direction(k) else {
+                    continue;
+                };
+                let cos = t.normal.dot(d);
+                if cos <= 0.0 || face.dot(d) <= 0.0 {
+                    continue;
+                }
+                let origin = t.position + t.normal * caster.epsilon;
+                let Some(hit) = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY) else {
+                    continue;
+                };
+                let front = mesh
+                    .face_normal(hit.triangle as usize)
+                    .is_some_and(|n| n.dot(d) < 0.0);
+                let uv = mesh.uv(hit.triangle as usize, hit.bary);
+                let at = rhocap_shared::atlas::texel_coords_from_uv(uv, side, side);
+                let (x, y) = (
+                    (at.x.floor().max(0.0) as u32).min(side - 1),
+                    (at.y.floor().max(0.0) as u32).min(side - 1),
+                );
+                let seen = y * side + x;
+                if front && atlas.texels[seen as usize].is_some() {
+                    want.push((seen, ((cos * omega) as f32).to_bits()));
                 }
             }
             let range = links.offsets[row] as usize..links.offsets[row + 1] as usize;
@@ -886,8 +1066,59 @@ mod tests {
                     .count();
             total += want.len();
         }
-        assert!(total > 10_000, "{total} links");
-        assert!(differ * 1000 <= total, "{differ} of {total} links differ");
+        let grid = format!("{grid}");
+        assert!(total > 5_000, "{grid}: {total} links");
+        assert!(
+            differ * 1000 <= total,
+            "{grid}: {differ} of {total} links differ"
+        );
+        eprintln!("{grid}: {differ} of {total} links differ");
+    }
+
+    /// Traced together, the transfer and the links are what each traces
+    /// alone: the same masks and runs, and every gathering texel the same
+    /// links (in another order), in blocks and not, on grids whose rows
+    /// fill whole mask words and on one whose do not.
+    #[test]
+    fn traced_together_the_transfer_and_links_are_each_traced_alone() {
+        use crate::scene::shapes::shader_ball;
+        let mesh = shader_ball(3_000);
+        let caster = RayCaster::new(&mesh);
+        let atlas = GeometryAtlas::build(&mesh, 48, 48);
+        let never = AtomicBool::new(false);
+        for (width, block) in [(16u32, 1u32), (16, 3), (20, 2), (64, 2)] {
+            let grid = links_grid(width);
+            assert!(grid.quincunx && grid.width == width);
+            let what = format!("{grid}, blocks of {block}");
+            let (transfer, links) =
+                Transfer::trace_with_links_until(&atlas, &caster, &mesh, grid, block, &never)
+                    .unwrap();
+            let alone = Transfer::trace(&atlas, &caster, width);
+            assert_eq!(transfer.masks(), alone.masks(), "{what}");
+            assert_eq!(transfer.runs(), alone.runs(), "{what}");
+            assert_eq!(transfer.run_offsets(), alone.run_offsets(), "{what}");
+            let want = Interreflection::trace_in_blocks(&atlas, &caster, &mesh, grid, block);
+            assert_eq!(links.texels, want.texels, "{what}");
+            assert_eq!(links.rows, want.rows, "{what}");
+            assert_eq!(links.entry_count(), want.entry_count(), "{what}");
+            assert!(
+                links.entry_count() > 1000,
+                "{what}: {}",
+                links.entry_count()
+            );
+            for r in 0..links.texels.len() {
+                let sorted = |ir: &Interreflection| {
+                    let mut e: Vec<(u32, u32)> = ir.entries
+                        [ir.offsets[r] as usize..ir.offsets[r + 1] as usize]
+                        .iter()
+                        .map(|&(t, w)| (t, w.to_bits()))
+                        .collect();
+                    e.sort_unstable();
+                    e
+                };
+                assert_eq!(sorted(&links), sorted(&want), "{what}, gathering texel {r}");
+            }
+        }
     }
 }
 
@@ -926,25 +1157,82 @@ pub struct Interreflection {
     rows: Vec<u32>,
 }
 
-/// The bounces' gathering block side for an `atlas_side`² atlas
-/// ([`Interreflection::trace_in_blocks`]): from 512² a quarter of the
-/// texels gather, and the links take a finer direction grid for the
-/// tracing saved ([`links_grid`]). The direction grid's sampling, not the
-/// gathering texels, is most of the links' error: on the 55k-triangle
-/// shader ball at 512² under a sky (ρ = 0.8), against every texel's links
-/// on a 128-wide grid, the mean error in E was 0.0216 of E on a 32-wide
-/// grid (23.6 M links), 0.0237 on it in blocks of 2 (6.0 M), 0.0146 on a
-/// 48-wide grid in blocks of 2 (13.5 M). A coarser atlas's texels are
-/// larger, its blocks span more of the object, and its tracing is cheap.
-pub fn links_block(atlas_side: u32) -> u32 {
-    if atlas_side >= 512 { 2 } else { 1 }
+/// The directions a texel's links are traced in: a `width` × `width/2`
+/// lat-long grid, every direction of it or its quincunx (the directions
+/// whose row + column is even, each weighted with its own cell and its
+/// row neighbour's, the same solid angle in all).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LinksGrid {
+    pub width: u32,
+    pub quincunx: bool,
 }
 
-/// The bounces' direction grid width for an environment grid `env_grid`
-/// wide (both backends): at most 48 (see [`links_block`]; indirect light
-/// is smooth).
-pub fn links_grid(env_grid: u32) -> u32 {
-    env_grid.clamp(4, 48)
+impl LinksGrid {
+    /// Every direction of a `width`-wide grid.
+    pub fn every(width: u32) -> Self {
+        Self {
+            width,
+            quincunx: false,
+        }
+    }
+
+    /// Direction `k` of the grid, its weight (its solid angle, or two
+    /// cells' in a quincunx), None where the quincunx leaves it out.
+    fn direction(&self, k: usize) -> Option<(DVec3, f64)> {
+        let (w, h) = (self.width, self.width / 2);
+        let (row, col) = ((k / w as usize) as u32, (k % w as usize) as u32);
+        let cells = if !self.quincunx {
+            1.0
+        } else if (row + col).is_multiple_of(2) {
+            2.0
+        } else {
+            return None;
+        };
+        Some((
+            envmap::texel_direction(col, row, w, h),
+            cells * envmap::texel_solid_angle(row, w, h),
+        ))
+    }
+}
+
+impl std::fmt::Display for LinksGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (w, h) = (self.width, self.width / 2);
+        match self.quincunx {
+            false => write!(f, "{w}×{h} grid"),
+            true => write!(f, "{w}×{h} grid's quincunx"),
+        }
+    }
+}
+
+/// The bounces' gathering block side for an `atlas_side`² atlas
+/// ([`Interreflection::trace_in_blocks`]): from 512² a ninth of the
+/// texels gather. The direction grid's sampling, more than the gathering
+/// texels, is the links' error. Measured on the 55k-triangle shader ball
+/// at 512² under a sky (ρ = 0.8, one bounce), against every texel's links
+/// on the 128-wide grid (377 M links), as the mean of |ΔE| / E per texel
+/// and its 95th percentile: the 48-wide grid in blocks of 2 (13.5 M
+/// links, used before) 0.0028 and 0.0156; the 64-wide grid's quincunx in
+/// blocks of 2 (12.0 M) 0.0026 and 0.0143, in blocks of 3 (5.5 M) 0.0029
+/// and 0.0162, every texel alone (47.1 M) 0.0017 and 0.0091. A coarser
+/// atlas's texels are larger, its blocks span more of the object, and
+/// its tracing is cheap.
+pub fn links_block(atlas_side: u32) -> u32 {
+    if atlas_side >= 512 { 3 } else { 1 }
+}
+
+/// The bounces' directions for an environment grid `env_grid` wide (both
+/// backends): that grid's quincunx, at most 64 wide (see [`links_block`];
+/// indirect light is smooth). On the environment's own grid the links are
+/// traced with its visibility, through the same bins
+/// ([`Transfer::trace_with_links_until`]).
+pub fn links_grid(env_grid: u32) -> LinksGrid {
+    let width = env_grid.clamp(4, 64);
+    LinksGrid {
+        width,
+        // An odd row has no quincunx of equal weights.
+        quincunx: width.is_multiple_of(2),
+    }
 }
 
 /// A block's texel takes its gathering texel's sums only on one smooth
@@ -1011,6 +1299,61 @@ fn gathering_texels(atlas: &GeometryAtlas, block: u32) -> (Vec<u32>, Vec<u32>) {
     (texels, rows)
 }
 
+/// What a link needs of the mesh and atlas: which rays a texel traces,
+/// and which texel a hit is.
+struct Linker<'a> {
+    mesh: &'a crate::scene::Mesh,
+    /// Looked up for every hit: a byte a texel, not the atlas's 88.
+    covered: Vec<bool>,
+    /// Asked twice a (texel, direction): made once.
+    faces: Vec<Option<DVec3>>,
+    width: u32,
+    height: u32,
+}
+
+impl<'a> Linker<'a> {
+    fn new(atlas: &GeometryAtlas, mesh: &'a crate::scene::Mesh) -> Self {
+        Self {
+            mesh,
+            covered: atlas.texels.iter().map(Option::is_some).collect(),
+            faces: (0..mesh.triangles.len())
+                .map(|i| mesh.face_normal(i))
+                .collect(),
+            width: atlas.width,
+            height: atlas.height,
+        }
+    }
+
+    /// Whether texel `t` (escape normal `escape`, see `SupportingPlanes`)
+    /// traces a link along `d`: above its own facet (below it the facet
+    /// itself is in the way, and reflects nothing onto itself), and not
+    /// away from a plane with the whole mesh behind it.
+    fn traced(
+        &self,
+        t: &crate::scene::atlas::TexelGeometry,
+        escape: Option<DVec3>,
+        d: DVec3,
+    ) -> bool {
+        t.normal.dot(d) > 0.0
+            && self.faces[t.triangle as usize].is_some_and(|f| f.dot(d) > 0.0)
+            && !escape.is_some_and(|m| m.dot(d) > 0.0)
+    }
+
+    /// The texel a ray along `d` sees at `hit`: only the front of a
+    /// surface reflects (the backs of single-sided walls are inside
+    /// closed volumes), and only a covered texel.
+    fn seen(&self, hit: crate::scene::Hit, d: DVec3) -> Option<u32> {
+        let (w, h) = (self.width, self.height);
+        let uv = self.mesh.uv(hit.triangle as usize, hit.bary);
+        let c = rhocap_shared::atlas::texel_coords_from_uv(uv, w, h);
+        let col = (c.x.floor().max(0.0) as u32).min(w - 1);
+        let row = (c.y.floor().max(0.0) as u32).min(h - 1);
+        let seen = row * w + col;
+        let front = self.faces[hit.triangle as usize].is_some_and(|n| n.dot(d) < 0.0);
+        (front && self.covered[seen as usize]).then_some(seen)
+    }
+}
+
 impl Interreflection {
     /// Every covered texel's links over a `grid_width` × `grid_width/2`
     /// direction grid.
@@ -1020,27 +1363,20 @@ impl Interreflection {
         mesh: &crate::scene::Mesh,
         grid_width: u32,
     ) -> Self {
-        Self::trace_in_blocks(atlas, caster, mesh, grid_width, 1)
+        Self::trace_in_blocks(atlas, caster, mesh, LinksGrid::every(grid_width), 1)
     }
 
-    /// As [`Interreflection::trace`], gathered in `block`² blocks (see
-    /// [`Interreflection`]; 1: every texel gathers for itself).
+    /// As [`Interreflection::trace`], over `grid`, gathered in `block`²
+    /// blocks (see [`Interreflection`]; 1: every texel gathers for itself).
     pub fn trace_in_blocks(
         atlas: &GeometryAtlas,
         caster: &RayCaster,
         mesh: &crate::scene::Mesh,
-        grid_width: u32,
+        grid: LinksGrid,
         block: u32,
     ) -> Self {
-        Self::trace_until(
-            atlas,
-            caster,
-            mesh,
-            grid_width,
-            block,
-            &AtomicBool::new(false),
-        )
-        .expect("never stopped")
+        Self::trace_until(atlas, caster, mesh, grid, block, &AtomicBool::new(false))
+            .expect("never stopped")
     }
 
     /// As [`Interreflection::trace_in_blocks`], given up (None) once
@@ -1049,32 +1385,21 @@ impl Interreflection {
         atlas: &GeometryAtlas,
         caster: &RayCaster,
         mesh: &crate::scene::Mesh,
-        grid_width: u32,
+        grid: LinksGrid,
         block: u32,
         stop: &AtomicBool,
     ) -> Option<Self> {
-        let grid_height = grid_width / 2;
-        let mut dirs = Vec::new();
-        for row in 0..grid_height {
-            for col in 0..grid_width {
-                dirs.push((
-                    envmap::texel_direction(col, row, grid_width, grid_height),
-                    envmap::texel_solid_angle(row, grid_width, grid_height),
-                ));
-            }
-        }
+        let (grid_width, grid_height) = (grid.width, grid.width / 2);
+        // The whole grid, weight 0 where the quincunx leaves a direction out.
+        let dirs: Vec<(DVec3, f64)> = (0..(grid_width * grid_height) as usize)
+            .map(|k| grid.direction(k).unwrap_or((DVec3::Z, 0.0)))
+            .collect();
         let (texels, rows) = gathering_texels(atlas, block.max(1));
-        let (w, h) = (atlas.width, atlas.height);
         let geo: Vec<_> = texels
             .iter()
             .map(|&i| atlas.texels[i as usize].unwrap())
             .collect();
-        // Looked up for every hit: a byte a texel, not the atlas's 88.
-        let covered: Vec<bool> = atlas.texels.iter().map(Option::is_some).collect();
-        // Asked twice a (texel, direction): made once.
-        let faces: Vec<Option<DVec3>> = (0..mesh.triangles.len())
-            .map(|i| mesh.face_normal(i))
-            .collect();
+        let linker = Linker::new(atlas, mesh);
         // What texel `t` sees along direction `d` (its hit), if anything.
         // (`escape`: the texel's escape normal, see `SupportingPlanes`.)
         let link = |t: &crate::scene::atlas::TexelGeometry,
@@ -1083,23 +1408,11 @@ impl Interreflection {
                     omega: f64,
                     hit: &dyn Fn(DVec3) -> Option<crate::scene::Hit>|
          -> Option<(u32, f32)> {
-            let cos = t.normal.dot(d);
-            // Below the facet's own plane the facet itself is in the
-            // way; it reflects nothing onto itself.
-            let below_facet = faces[t.triangle as usize].is_none_or(|f| f.dot(d) <= 0.0);
-            if cos <= 0.0 || below_facet || escape.is_some_and(|m| m.dot(d) > 0.0) {
+            if omega == 0.0 || !linker.traced(t, escape, d) {
                 return None;
             }
-            let hit = hit(t.position + t.normal * caster.epsilon)?;
-            let uv = mesh.uv(hit.triangle as usize, hit.bary);
-            let c = rhocap_shared::atlas::texel_coords_from_uv(uv, w, h);
-            let col = (c.x.floor().max(0.0) as u32).min(w - 1);
-            let row = (c.y.floor().max(0.0) as u32).min(h - 1);
-            let seen = row * w + col;
-            // Only the front of a surface reflects; the backs of
-            // single-sided walls are inside closed volumes.
-            let front = faces[hit.triangle as usize].is_some_and(|n| n.dot(d) < 0.0);
-            (front && covered[seen as usize]).then_some((seen, (cos * omega) as f32))
+            let seen = linker.seen(hit(t.position + t.normal * caster.epsilon)?, d)?;
+            Some((seen, (t.normal.dot(d) * omega) as f32))
         };
         let per: Vec<Vec<(u32, f32)>> = if geo.len() * 8 >= caster.triangle_count() {
             // Direction by direction through parallel-ray bins, a few
@@ -1121,21 +1434,21 @@ impl Interreflection {
                 .zip(&ordered)
                 .filter_map(|(&i, t)| {
                     let escape = planes.escape(t.triangle, t.position + t.normal * caster.epsilon);
-                    let face = faces[t.triangle as usize]?;
                     dirs.iter()
-                        .any(|&(d, _)| {
-                            t.normal.dot(d) > 0.0
-                                && face.dot(d) > 0.0
-                                && !escape.is_some_and(|m| m.dot(d) > 0.0)
-                        })
+                        .any(|&(d, omega)| omega > 0.0 && linker.traced(t, escape, d))
                         .then_some((i, *t, escape))
                 })
                 .collect();
-            // A direction and its opposite share one set of bins.
+            // A direction and its opposite share one set of bins (in a
+            // quincunx the opposite is left out: a direction alone).
             let (gw, gh) = (grid_width as usize, grid_height as usize);
             let units: Vec<(usize, Option<usize>)> = (0..dirs.len())
+                .filter(|&k| dirs[k].1 > 0.0)
                 .filter_map(|k| {
                     let back = opposite(k, gw, gh);
+                    if dirs[back].1 == 0.0 {
+                        return Some((k, None));
+                    }
                     match back.cmp(&k) {
                         std::cmp::Ordering::Less => None,
                         std::cmp::Ordering::Equal => Some((k, None)),
@@ -1210,19 +1523,25 @@ impl Interreflection {
         if stop.load(Ordering::Relaxed) {
             return None;
         }
+        Some(Self::from_links(per, texels, rows))
+    }
+
+    /// The links `per` gathering texel (`texels`, with the atlas's `rows`
+    /// of [`gathering_texels`]) in one array.
+    fn from_links(per: Vec<Vec<(u32, f32)>>, texels: Vec<u32>, rows: Vec<u32>) -> Self {
         let mut offsets = Vec::with_capacity(per.len() + 1);
-        let mut entries = Vec::new();
+        let mut entries = Vec::with_capacity(per.iter().map(Vec::len).sum());
         for p in per {
             offsets.push(entries.len() as u32);
             entries.extend(p);
         }
         offsets.push(entries.len() as u32);
-        Some(Self {
+        Self {
             offsets,
             entries,
             texels,
             rows,
-        })
+        }
     }
 
     /// Per atlas texel, the gathering texel whose entries it sums (an

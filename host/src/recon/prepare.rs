@@ -4,11 +4,12 @@
 //! a minute or more, so a run can trace it on a background thread
 //! ([`Background`]) while frames are fused under a rung that needs none;
 //! the backend adopts it when it arrives (docs/lighting-models.md,
-//! "Background setup"). Where both are traced, the transfer is handed
-//! over as soon as it is done: the environment rung takes over then, and
-//! its bounces when their links follow.
+//! "Background setup"). Where both are traced on one grid, they are
+//! traced together, through the same bins; on two grids the transfer is
+//! handed over as soon as it is done: the environment rung takes over
+//! then, and its bounces when their links follow.
 
-use crate::lighting::transfer::{Interreflection, Transfer, links_block};
+use crate::lighting::transfer::{Interreflection, LinksGrid, Transfer, links_block};
 use crate::scene::{GeometryAtlas, Mesh, RayCaster};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,8 +25,8 @@ use serde::{Deserialize, Serialize};
 pub struct Needs {
     /// The transfer's direction grid width, where it is needed.
     pub transfer_grid: Option<u32>,
-    /// The links' direction grid width, where they are needed.
-    pub links_grid: Option<u32>,
+    /// The links' directions, where they are needed.
+    pub links_grid: Option<LinksGrid>,
 }
 
 impl Needs {
@@ -40,7 +41,7 @@ impl Needs {
             parts.push(format!("the environment's visibility ({g}-wide grid)"));
         }
         if let Some(g) = self.links_grid {
-            parts.push(format!("the bounces' links ({g}-wide grid)"));
+            parts.push(format!("the bounces' links ({g})"));
         }
         parts.join(" and ")
     }
@@ -61,7 +62,7 @@ impl Prepared {
     }
 
     /// As [`Prepared::trace`], handing the transfer to `staged` as soon as
-    /// it is traced where the links are to follow.
+    /// it is traced where the links are to follow (on another grid).
     fn trace_in_stages(
         mesh: &Mesh,
         atlas_size: u32,
@@ -74,6 +75,17 @@ impl Prepared {
         }
         let atlas = GeometryAtlas::build(mesh, atlas_size, atlas_size);
         let caster = RayCaster::new(mesh);
+        if let (Some(g), Some(links)) = (needs.transfer_grid, needs.links_grid)
+            && links.width == g
+        {
+            let block = links_block(atlas_size);
+            let (transfer, interreflection) =
+                Transfer::trace_with_links_until(&atlas, &caster, mesh, links, block, stop)?;
+            return Some(Self {
+                transfer: Some(Arc::new(transfer)),
+                interreflection: Some(Arc::new(interreflection)),
+            });
+        }
         let transfer = match needs.transfer_grid {
             Some(g) => Some(Arc::new(Transfer::trace_until(&atlas, &caster, g, stop)?)),
             None => None,
@@ -561,35 +573,47 @@ fn backend_rung(backend: &dyn Reconstruction) -> Rung {
 mod tests {
     use super::*;
 
-    /// The transfer and the links, on small grids.
+    /// The transfer and the links on one grid (traced together).
+    const BOTH_ON_ONE_GRID: Needs = Needs {
+        transfer_grid: Some(16),
+        links_grid: Some(LinksGrid {
+            width: 16,
+            quincunx: true,
+        }),
+    };
+
+    /// The transfer and the links, on two small grids.
     const BOTH: Needs = Needs {
         transfer_grid: Some(16),
-        links_grid: Some(8),
+        links_grid: Some(LinksGrid {
+            width: 8,
+            quincunx: true,
+        }),
     };
 
     #[test]
     fn a_background_trace_equals_the_one_traced_in_place() {
         let mesh = crate::scene::shapes::shader_ball(400);
-        let needs = BOTH;
-        let mut job = Background::start(&mesh, 32, needs).unwrap();
-        let got = job.wait().expect("traced");
-        let here = Prepared::trace(&mesh, 32, needs, &AtomicBool::new(false)).unwrap();
-        let (a, b) = (got.transfer.unwrap(), here.transfer.unwrap());
-        assert_eq!(a.masks(), b.masks());
-        assert_eq!(a.texels(), b.texels());
-        let (a, b) = (got.interreflection.unwrap(), here.interreflection.unwrap());
-        assert_eq!(a.offsets(), b.offsets());
-        assert_eq!(a.entries(), b.entries());
-        assert!(job.finished_secs.is_some());
+        for needs in [BOTH, BOTH_ON_ONE_GRID] {
+            let mut job = Background::start(&mesh, 32, needs).unwrap();
+            let got = job.wait().expect("traced");
+            let here = Prepared::trace(&mesh, 32, needs, &AtomicBool::new(false)).unwrap();
+            let (a, b) = (got.transfer.unwrap(), here.transfer.unwrap());
+            assert_eq!(a.masks(), b.masks());
+            assert_eq!(a.texels(), b.texels());
+            let (a, b) = (got.interreflection.unwrap(), here.interreflection.unwrap());
+            assert_eq!(a.offsets(), b.offsets());
+            assert_eq!(a.entries(), b.entries());
+            assert!(job.finished_secs.is_some());
+        }
     }
 
-    /// With links to follow, the transfer arrives first, alone and equal
-    /// to the whole one; a background setup for environment + bounces
-    /// switches to the environment rung on it, then to the bounces.
+    /// With links to follow on another grid, the transfer arrives first,
+    /// alone and equal to the whole one; a background setup for
+    /// environment + bounces switches to the environment rung on it, then
+    /// to the bounces.
     #[test]
     fn a_staged_transfer_hands_over_the_environment_before_its_bounces() {
-        use crate::recon::cpu::CpuReconstruction;
-        use crate::recon::{LightingModel, Settings};
         let mesh = crate::scene::shapes::shader_ball(400);
         let needs = BOTH;
         let mut job = Background::start(&mesh, 32, needs).unwrap();
@@ -604,41 +628,81 @@ mod tests {
         assert!(Arc::ptr_eq(&a, &b));
         assert!(all.interreflection.is_some() && job.finished_secs.is_some());
 
-        let settings = Settings {
-            lighting: Some(LightingModel::SunSh9),
-            atlas_size: 32,
-            env_grid: 16,
-            ..Settings::default()
-        };
-        let mut cpu = CpuReconstruction::new(mesh.clone(), settings);
-        let mut setup = Setup::new(SetupMode::Background, &mesh, 32);
-        let target = Rung {
-            model: LightingModel::Environment,
-            bounces: 2,
-        };
-        let backend: &mut dyn Reconstruction = &mut cpu;
-        setup.set_lighting(backend, target, 0).unwrap();
-        assert_eq!(setup.pending(), Some(target));
-        let mut switches = Vec::new();
-        while setup.pending().is_some() {
-            // One arrival a poll, in order, whenever they come.
-            switches.extend(setup.poll(backend, switches.len()));
-            std::thread::yield_now();
-        }
+        // On an environment grid wider than the links' widest (64), they
+        // are traced apart: the transfer is staged.
+        let (switches, setup, backend) = background_switches(&mesh, 128);
         let environment = Rung {
             model: LightingModel::Environment,
             bounces: 0,
         };
+        let target = Rung {
+            bounces: 2,
+            ..environment
+        };
         assert_eq!(switches, [environment, target]);
-        assert_eq!(
-            (backend.lighting(), backend.bounces()),
-            (LightingModel::Environment, 2)
-        );
+        assert_eq!((backend.lighting(), backend.bounces()), (target.model, 2));
         let r = &setup.records[0];
         let staged = r.staged.as_ref().expect("staged");
         assert_eq!((staged.rung, staged.after_frames), (environment, 0));
         assert_eq!(r.adopted_after_frames, Some(1));
         assert!(staged.trace_secs <= r.trace_secs.unwrap());
+    }
+
+    /// On one grid the transfer and the links are traced together and
+    /// arrive together: a background setup for environment + bounces
+    /// switches to it at once, with nothing staged.
+    #[test]
+    fn on_one_grid_the_transfer_and_links_arrive_together() {
+        let mesh = crate::scene::shapes::shader_ball(400);
+        let mut job = Background::start(&mesh, 32, BOTH_ON_ONE_GRID).unwrap();
+        let Arrival::Complete(Some(all)) = job.wait_next() else {
+            panic!("staged, or no whole trace")
+        };
+        assert!(all.transfer.is_some() && all.interreflection.is_some());
+        assert!(job.staged_secs.is_none());
+        let (switches, setup, backend) = background_switches(&mesh, 16);
+        let target = Rung {
+            model: LightingModel::Environment,
+            bounces: 2,
+        };
+        assert_eq!(switches, [target]);
+        assert_eq!((backend.lighting(), backend.bounces()), (target.model, 2));
+        let r = &setup.records[0];
+        assert!(r.staged.is_none());
+        assert_eq!(r.adopted_after_frames, Some(0));
+    }
+
+    /// A CPU backend on sun + SH9 set to environment + 2 bounces with a
+    /// background setup on an `env_grid`-wide grid, polled until the setup
+    /// has arrived: the rungs it switched to, in order.
+    fn background_switches(
+        mesh: &crate::scene::Mesh,
+        env_grid: u32,
+    ) -> (Vec<Rung>, Setup, Box<dyn Reconstruction>) {
+        use crate::recon::Settings;
+        use crate::recon::cpu::CpuReconstruction;
+        let settings = Settings {
+            lighting: Some(LightingModel::SunSh9),
+            atlas_size: 32,
+            env_grid,
+            ..Settings::default()
+        };
+        let mut backend: Box<dyn Reconstruction> =
+            Box::new(CpuReconstruction::new(mesh.clone(), settings));
+        let mut setup = Setup::new(SetupMode::Background, mesh, 32);
+        let target = Rung {
+            model: LightingModel::Environment,
+            bounces: 2,
+        };
+        setup.set_lighting(backend.as_mut(), target, 0).unwrap();
+        assert_eq!(setup.pending(), Some(target));
+        let mut switches = Vec::new();
+        while setup.pending().is_some() {
+            // One arrival a poll, in order, whenever they come.
+            switches.extend(setup.poll(backend.as_mut(), switches.len()));
+            std::thread::yield_now();
+        }
+        (switches, setup, backend)
     }
 
     /// While a background trace runs, `pace` holds the next frame until

@@ -377,11 +377,11 @@ struct LightTransport {
     bounce: Option<transfer::Interreflection>,
 }
 
-/// The truth's bounces on a direction grid twice as wide (four times the
-/// directions) as the widest the reconstruction links on
-/// (`transfer::links_grid`, at most 48): on the same grid the truth would
-/// share the links' sampling error, and a reconstruction would be
-/// rewarded for it.
+/// The truth's bounces on every direction of a 96-wide grid, 4.5 times
+/// the directions the reconstruction links on at most
+/// (`transfer::links_grid`: a 64-wide grid's quincunx, 1024): on the same
+/// directions the truth would share the links' sampling error, and a
+/// reconstruction would be rewarded for it.
 const TRUTH_LINKS_GRID: u32 = 96;
 
 impl LightTransport {
