@@ -231,13 +231,12 @@ impl Transfer {
             let gathering = linking
                 .as_ref()
                 .map(|l| gathering_texels(atlas, l.block.max(1)));
+            // Whether transfer row `r` is a gathering texel (its own gatherer).
             let gathers = |r: u32| {
-                gathering.as_ref().is_some_and(|(_, g_rows)| {
-                    let i = texels[r as usize] as usize;
-                    g_rows[i] != u32::MAX && {
-                        let (g_texels, _) = gathering.as_ref().expect("linking");
-                        g_texels[g_rows[i] as usize] as usize == i
-                    }
+                gathering.as_ref().is_some_and(|(g_texels, g_rows)| {
+                    let i = texels[r as usize];
+                    let g = g_rows[i as usize];
+                    g != u32::MAX && g_texels[g as usize] == i
                 })
             };
             let (mut order, rest): (Vec<u32>, Vec<u32>) =
