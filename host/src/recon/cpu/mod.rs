@@ -857,9 +857,11 @@ impl CpuReconstruction {
         // pass over every link is most of the rung's frame (measured on
         // the object: 229 ms a frame with two rounds of passes).
         let prior = self.prior_albedo();
+        // Every texel's, on every thread (4.7 ms a frame on the object on
+        // one thread).
         let mut rho: Vec<[f64; 3]> = self
             .accumulators
-            .iter()
+            .par_iter()
             .zip(observations)
             .zip(&direct)
             .enumerate()
