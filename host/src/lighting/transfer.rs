@@ -91,6 +91,10 @@ fn runs_of(mask: &[u64], out: &mut Vec<(u16, u16)>) {
     }
 }
 
+/// What the tasks of one batch of a transfer's trace may hold beside its
+/// masks (see `Transfer::trace_texels_linking`).
+const BATCH_BYTES: usize = 512 << 20;
+
 /// The links a transfer traces with its visibility
 /// ([`Transfer::trace_with_links_until`]).
 struct Linking<'a> {
@@ -160,8 +164,10 @@ impl Transfer {
     /// in `block`² blocks, traced through the same bins: a gathering
     /// texel's closest hit along a link's direction is also its
     /// visibility there, and no bins are built for the links alone. The
-    /// links are [`Interreflection::trace_until`]'s, each texel's in
-    /// another order.
+    /// links are [`Interreflection::trace_until`]'s (each texel's in
+    /// another order) where that too traces through bins; where it takes
+    /// the BVH (fewer than one gathering texel in 8 triangles) they may
+    /// differ at ties on shared edges, as the two do.
     pub fn trace_with_links_until(
         atlas: &GeometryAtlas,
         caster: &RayCaster,
@@ -220,7 +226,8 @@ impl Transfer {
             // mask word and the word of its opposite directions, so each
             // writes its own words of every texel, and one set of bins
             // serves a direction and its opposite; as many tasks at a time
-            // as threads, so the words in flight beside the masks stay few.
+            // as threads within a budget (below), so the words in flight
+            // beside the masks stay few.
             let mut masks = vec![0u64; geo.len() * words];
             // The rays' lifted origins and normals, compact and in space
             // order (cache-friendly cells; see `spatial_order`): where
@@ -286,11 +293,32 @@ impl Transfer {
             tasks.extend((0..words).filter(|&x| !tasked[x]).map(|x| vec![x]));
             // A link's direction: one of each pair of opposites in a
             // quincunx, so each set of bins serves one.
-            let link_weight = |j: usize| {
-                let grid = linking.as_ref()?.grid;
-                grid.direction(j).map(|(_, omega)| omega)
-            };
-            for batch in tasks.chunks(rayon::current_num_threads().max(1)) {
+            let link_weights: Vec<Option<f64>> = (0..directions.len())
+                .map(|j| {
+                    let grid = linking.as_ref()?.grid;
+                    grid.direction(j).map(|(_, omega)| omega)
+                })
+                .collect();
+            let link_weight = |j: usize| link_weights[j];
+            // As many tasks at a time as threads, within a budget for what
+            // they hold until the batch is written: each its words of every
+            // ray and a column of texels seen per link direction (at 2048²,
+            // 64 MB and 116 MB a task; a task's rays run on every thread).
+            let per_task = tasks
+                .iter()
+                .map(|t| {
+                    let links = t
+                        .iter()
+                        .flat_map(|&x| x * 64..((x + 1) * 64).min(directions.len()))
+                        .filter(|&j| link_weight(j).is_some())
+                        .count();
+                    geo.len() * 16 + linked * 4 * links
+                })
+                .max()
+                .unwrap_or(1);
+            let at_once =
+                (BATCH_BYTES / per_task.max(1)).clamp(1, rayon::current_num_threads().max(1));
+            for batch in tasks.chunks(at_once) {
                 // Per task: its words of every ray, and per link direction
                 // (in the order traced) the texel each gathering ray sees.
                 type Traced = (Vec<[u64; 2]>, Vec<(usize, Vec<u32>)>);
@@ -1085,9 +1113,17 @@ mod tests {
         let caster = RayCaster::new(&mesh);
         let atlas = GeometryAtlas::build(&mesh, 48, 48);
         let never = AtomicBool::new(false);
-        for (width, block) in [(16u32, 1u32), (16, 3), (20, 2), (64, 2)] {
-            let grid = links_grid(width);
-            assert!(grid.quincunx && grid.width == width);
+        // Quincunxes, and whole grids: two links a set of bins, and on an
+        // odd width none paired.
+        for (grid, block) in [
+            (links_grid(16), 1u32),
+            (links_grid(16), 3),
+            (links_grid(20), 2),
+            (links_grid(64), 2),
+            (LinksGrid::every(16), 2),
+            (links_grid(15), 1),
+        ] {
+            let width = grid.width;
             let what = format!("{grid}, blocks of {block}");
             let (transfer, links) =
                 Transfer::trace_with_links_until(&atlas, &caster, &mesh, grid, block, &never)

@@ -766,6 +766,8 @@ mod tests {
             links_grid: None,
         };
         assert!(Prepared::trace(&mesh, 32, needs, &AtomicBool::new(true)).is_none());
+        let stopped = Prepared::trace(&mesh, 32, BOTH_ON_ONE_GRID, &AtomicBool::new(true));
+        assert!(stopped.is_none());
         let none = Needs::default();
         let p = Prepared::trace(&mesh, 32, none, &AtomicBool::new(true)).unwrap();
         assert!(p.transfer.is_none() && p.interreflection.is_none());
