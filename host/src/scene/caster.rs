@@ -11,9 +11,10 @@ use meshopt::SimplifyOptions;
 /// How far (in shadow texels) the shadow maps' caster's surface may lie
 /// from the mesh's: well inside the lookup's 1.5-texel normal offset, so it
 /// adds no self-shadowing, and below what a texel resolves. Half a texel
-/// rather than a quarter halves the shader ball's caster (4324 → 2408
-/// triangles) for 0.0003 of E moved instead of 0.0001, and a rotating
-/// sky's frame, whose maps are all drawn, took 54 ms instead of 60.
+/// rather than a quarter halves the (closed) shader ball's caster (3818 →
+/// 1878 triangles) for 0.0011 of E moved instead of 0.0006 (the 128² maps'
+/// own error: 0.0048 of texel-light pairs against shadow rays), and a
+/// rotating sky's maps, all drawn every frame, took 6.2 ms instead of 8.5.
 pub const CASTER_DEVIATION_TEXELS: f64 = 0.5;
 
 #[derive(Clone, Debug, PartialEq)]

@@ -133,7 +133,9 @@ pub fn shader_ball(triangles: usize) -> Mesh {
         uv((0.51, 0.0), (1.0, 0.45)),
         true,
     );
-    // The rim: a ring at the cut between the two shells, facing up-out.
+    // The rim: the cone at the cut between the two shells. It faces up
+    // and in, towards the opening (−∂n/∂θ), wound so that the bowl is one
+    // closed surface (`Mesh::closure`).
     let base = mesh.positions.len() as u32;
     for r in 0..=1u32 {
         let radius = if r == 0 { outer } else { inner };
@@ -141,13 +143,14 @@ pub fn shader_ball(triangles: usize) -> Mesh {
             let u = i as f64 / s as f64;
             let phi = std::f64::consts::TAU * u;
             let d = DVec3::new(cut.sin() * phi.cos(), cut.cos(), -cut.sin() * phi.sin());
+            let up_in = DVec3::new(-cut.cos() * phi.cos(), cut.sin(), cut.cos() * phi.sin());
             mesh.positions.push(d * radius);
-            mesh.normals.push(d);
+            mesh.normals.push(up_in);
             mesh.uvs
                 .push(DVec2::new(0.51 + 0.49 * u, 0.47 + 0.04 * (1.0 - r as f64)));
         }
     }
-    push_grid(&mut mesh, base, s, 1, false);
+    push_grid(&mut mesh, base, s, 1, true);
     sphere_band(
         &mut mesh,
         0.45,
@@ -195,6 +198,23 @@ mod tests {
             down.is_some_and(|h| (h.distance - 0.35).abs() < 0.01),
             "{down:?}"
         );
+    }
+
+    #[test]
+    fn the_shader_ball_is_closed_and_its_normals_face_as_its_faces() {
+        for triangles in [500, 55_000] {
+            let m = shader_ball(triangles);
+            assert_eq!(m.closure(), Some(crate::scene::Closure::Outward));
+            // Each corner's normal within 30° of its face's (the rim's
+            // once lay in the rim's own plane).
+            for (t, tri) in m.triangles.iter().enumerate() {
+                let face = m.face_normal(t).expect("no degenerate face");
+                for &i in tri {
+                    let cos = m.normals[i as usize].dot(face);
+                    assert!(cos > 0.866, "triangle {t}, corner {i}: cos {cos}");
+                }
+            }
+        }
     }
 
     #[test]
