@@ -11,6 +11,7 @@
 //! unit ray is the ray's length per unit depth over it.
 
 use super::RayCaster;
+use crate::scene::Closure;
 use glam::{DMat3, DVec3};
 use rayon::prelude::*;
 use rhocap_shared::camera::{Calibration, CameraModel};
@@ -81,12 +82,20 @@ impl RayCaster {
     /// None, with nothing written, where `cam` is not a pinhole or a
     /// triangle reaches the camera's plane (nearer than [`Self::epsilon`]
     /// but not wholly behind it): it cannot be projected, and rays decide.
+    ///
+    /// `closure`: the mesh's own [`crate::scene::Mesh::closure`]. A closed
+    /// mesh seen from outside draws only its faces towards the camera:
+    /// the first surface a ray from outside meets faces it, so the others
+    /// are never nearest (half the triangles, and their pixels, of a
+    /// closed object).
+    #[allow(clippy::too_many_arguments)]
     pub fn draw_pinhole(
         &self,
         origin: DVec3,
         world_from_camera: DMat3,
         cam: &Calibration,
         within: PixelRect,
+        closure: Option<Closure>,
         keys: &mut [f32],
         ids: &mut [u32],
     ) -> Option<PixelRect> {
@@ -105,6 +114,15 @@ impl RayCaster {
             return Some(PixelRect::default());
         }
         let camera_from_world = world_from_camera.transpose();
+        // Drawn, a face towards the camera turns clockwise in the image
+        // (y down) where the mesh's faces turn counter-clockwise seen from
+        // the side they face (`Closure::Outward`). The camera is outside:
+        // a closed surface around it reaches its plane, and such a view is
+        // left to rays (below).
+        let towards_camera = closure.map(|c| match c {
+            Closure::Outward => -1.0,
+            Closure::Inward => 1.0,
+        });
         let eye = origin - self.centre;
         let near = self.epsilon;
         // Each vertex's depth and place in the image, once.
@@ -136,7 +154,13 @@ impl RayCaster {
                 if !v.iter().all(|(z, _)| *z > near) {
                     return Err(());
                 }
-                Ok(pixel_box(v.map(|v| v.1), within))
+                let v = v.map(|v| v.1);
+                if let Some(sign) = towards_camera
+                    && !(signed_area(v) * sign > 0.0)
+                {
+                    return Ok(None);
+                }
+                Ok(pixel_box(v, within))
             })
             .collect::<Result<_, ()>>()
             .ok()?;
@@ -187,6 +211,11 @@ impl RayCaster {
                 .reduce(PixelRect::default, PixelRect::union),
         )
     }
+}
+
+/// Twice the signed area of a drawn triangle (pixels², y down).
+fn signed_area([a, b, c]: [Projected; 3]) -> f64 {
+    (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x)
 }
 
 /// The distance along pixel (x, y)'s unit ray of the surface whose key
@@ -240,7 +269,7 @@ struct Band<'a> {
 /// Triangle `v` (index `triangle`) drawn over rows `clip.y0..y1` and
 /// columns `clip.x0..x1` of `band`.
 fn draw(band: Band<'_>, clip: PixelRect, [a, b, c]: [Projected; 3], triangle: u32) {
-    let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+    let area = signed_area([a, b, c]);
     if !(area.abs() > 1e-12) || clip.is_empty() {
         return;
     }
@@ -330,13 +359,65 @@ mod tests {
     /// object's centre) looking at the centre (rolled by `roll` radians).
     /// Returns the share of pixels with a hit, or None where nothing was
     /// drawn.
+    ///
+    /// The (closed) mesh is drawn twice: every face, and only those towards
+    /// the camera; each is checked, and they differ at no more than one
+    /// pixel in a thousand hit (which of two triangles at a shared edge).
     fn check(eye: DVec3, roll: f64, cam: &Calibration, within: PixelRect) -> Option<f64> {
         let mesh = shader_ball(6_000);
+        let closure = mesh.closure();
+        assert_eq!(closure, Some(Closure::Outward));
         let caster = RayCaster::new(&mesh);
         let (eye, world_from_camera) = super::super::camera_looking_at_centre(&mesh, eye, roll);
+        let whole = check_drawn(&caster, eye, world_from_camera, cam, within, None);
+        let culled = check_drawn(&caster, eye, world_from_camera, cam, within, closure);
+        match (whole, culled) {
+            (None, None) => None,
+            (Some((share, keys, ids)), Some((culled_share, culled_keys, culled_ids))) => {
+                let differ = (keys.iter().zip(&ids))
+                    .zip(culled_keys.iter().zip(&culled_ids))
+                    .filter(|(a, b)| a != b)
+                    .count();
+                let hit = ids.iter().filter(|t| **t != u32::MAX).count();
+                assert!(
+                    differ * 1000 <= hit,
+                    "{differ} of {hit} pixels differ culled"
+                );
+                assert!(
+                    (share - culled_share).abs() <= 1e-3,
+                    "{share} vs {culled_share}"
+                );
+                Some(share)
+            }
+            (whole, culled) => panic!(
+                "drawn whole: {}, culled: {}",
+                whole.is_some(),
+                culled.is_some()
+            ),
+        }
+    }
+
+    /// [`check`]'s draw with `closure` and its checks against the BVH: the
+    /// share of pixels hit, the keys and the ids.
+    fn check_drawn(
+        caster: &RayCaster,
+        eye: DVec3,
+        world_from_camera: DMat3,
+        cam: &Calibration,
+        within: PixelRect,
+        closure: Option<Closure>,
+    ) -> Option<(f64, Vec<f32>, Vec<u32>)> {
         let (w, h) = (cam.width as usize, cam.height as usize);
         let (mut keys, mut ids) = (vec![f32::INFINITY; w * h], vec![u32::MAX; w * h]);
-        let drawn = caster.draw_pinhole(eye, world_from_camera, cam, within, &mut keys, &mut ids);
+        let drawn = caster.draw_pinhole(
+            eye,
+            world_from_camera,
+            cam,
+            within,
+            closure,
+            &mut keys,
+            &mut ids,
+        );
         let Some(drawn) = drawn else {
             assert!(
                 keys.iter().all(|k| *k == f32::INFINITY) && ids.iter().all(|t| *t == u32::MAX),
@@ -396,7 +477,7 @@ mod tests {
             other_triangle * 1000 <= hits && edge_misses * 10_000 <= hits,
             "{other_triangle} on another triangle and {edge_misses} missed of {hits}"
         );
-        Some(hits as f64 / pixels_within as f64)
+        Some((hits as f64 / pixels_within as f64, keys, ids))
     }
 
     fn camera(width: u32, height: u32, fl: f64) -> Calibration {
@@ -464,8 +545,56 @@ mod tests {
         let (mut keys, mut ids) = (vec![f32::INFINITY; 64 * 48], vec![u32::MAX; 64 * 48]);
         let away = DMat3::from_cols(-DVec3::X, DVec3::Y, -DVec3::Z);
         let eye = DVec3::new(0.0, 0.0, 5.0);
-        let drawn = caster.draw_pinhole(eye, away, &cam, all, &mut keys, &mut ids);
+        let drawn = caster.draw_pinhole(eye, away, &cam, all, mesh.closure(), &mut keys, &mut ids);
         assert_eq!(drawn, Some(PixelRect::default()));
         assert!(ids.iter().all(|t| *t == u32::MAX));
+    }
+
+    #[test]
+    fn culling_draws_the_faces_towards_the_camera_and_no_others() {
+        // Named the wrong way round, the closure culls the faces towards
+        // the camera: what is left is the far side, farther at nearly
+        // every pixel, so the culling sees which faces are which.
+        let mesh = shader_ball(6_000);
+        let caster = RayCaster::new(&mesh);
+        let cam = camera(160, 120, 150.0);
+        let all = PixelRect::image(160, 120);
+        let (eye, world_from_camera) =
+            super::super::camera_looking_at_centre(&mesh, DVec3::new(0.5, 1.2, 3.0), 0.0);
+        let draw = |closure| {
+            let (mut keys, mut ids) = (vec![f32::INFINITY; 160 * 120], vec![u32::MAX; 160 * 120]);
+            let drawn = caster.draw_pinhole(
+                eye,
+                world_from_camera,
+                &cam,
+                all,
+                closure,
+                &mut keys,
+                &mut ids,
+            );
+            assert!(drawn.is_some());
+            (keys, ids)
+        };
+        let (near, _) = draw(Some(Closure::Outward));
+        let (far, far_ids) = draw(Some(Closure::Inward));
+        let hit = near.iter().filter(|k| k.is_finite()).count();
+        // Keys are −1/depth: farther is larger.
+        let farther = near
+            .iter()
+            .zip(&far)
+            .filter(|(n, f)| n.is_finite() && f > n)
+            .count();
+        assert!(farther * 100 >= hit * 99, "{farther} of {hit} farther");
+        // And the far side's faces turn away from the camera.
+        for t in far_ids.iter().filter(|t| **t != u32::MAX) {
+            let normal = mesh
+                .face_normal(*t as usize)
+                .expect("drawn faces have area");
+            let corner = mesh.positions[mesh.triangles[*t as usize][0] as usize];
+            assert!(
+                normal.dot(corner - eye) > 0.0,
+                "triangle {t} faces the camera"
+            );
+        }
     }
 }
