@@ -280,25 +280,57 @@ impl Mesh {
     /// only those faces). `None` for anything else (open or non-manifold
     /// edges, mixed or zero volumes).
     pub fn closure(&self) -> Option<Closure> {
-        use std::collections::HashMap;
+        use rayon::prelude::*;
         let (centre, radius) = self.bounding_sphere();
         // Positions a billionth of the mesh's size apart are one (seams of
         // generated meshes differ in the last bits); rounding puts exact
-        // values such as 0 at a cell's centre, not at its edge.
+        // values such as 0 at a cell's centre, not at its edge. Sorted,
+        // not hashed: a million triangles' welding and edges in parallel.
         let cell = radius.max(f64::MIN_POSITIVE) * 1e-9;
-        let mut welded: HashMap<[i64; 3], u32> = HashMap::new();
-        let ids: Vec<u32> = self
+        let mut keyed: Vec<([i64; 3], u32)> = self
             .positions
-            .iter()
-            .map(|p| {
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
                 let d = (*p - centre) / cell;
-                let key = [d.x, d.y, d.z].map(|v| v.round() as i64);
-                let next = welded.len() as u32;
-                *welded.entry(key).or_insert(next)
+                ([d.x, d.y, d.z].map(|v| v.round() as i64), i as u32)
             })
             .collect();
-        let mut edges: HashMap<(u32, u32), u32> = HashMap::new();
-        let mut parent: Vec<u32> = (0..welded.len() as u32).collect();
+        keyed.par_sort_unstable();
+        let mut ids = vec![0u32; self.positions.len()];
+        let mut welded = 0u32;
+        for (k, (key, i)) in keyed.iter().enumerate() {
+            if k > 0 && keyed[k - 1].0 != *key {
+                welded += 1;
+            }
+            ids[*i as usize] = welded;
+        }
+        let welded = if keyed.is_empty() { 0 } else { welded + 1 };
+        let corners = |tri: &[u32; 3]| tri.map(|i| ids[i as usize]);
+        let kept = |[a, b, c]: &[u32; 3]| a != b && b != c && c != a;
+        // Each edge as (lower, higher) point and its direction: a closed,
+        // consistently wound surface uses each exactly once each way, so
+        // sorted they pair up as (edge, 0), (edge, 1).
+        let mut edges: Vec<u64> = self
+            .triangles
+            .par_iter()
+            .map(corners)
+            .filter(kept)
+            .flat_map_iter(|[a, b, c]| {
+                [(a, b), (b, c), (c, a)].map(|(u, v)| {
+                    ((u64::from(u.min(v)) << 32 | u64::from(u.max(v))) << 1) | u64::from(u > v)
+                })
+            })
+            .collect();
+        edges.par_sort_unstable();
+        if edges.is_empty()
+            || !edges
+                .par_chunks(2)
+                .all(|e| e.len() == 2 && e[0] & 1 == 0 && e[1] == e[0] + 1)
+        {
+            return None;
+        }
+        let mut parent: Vec<u32> = (0..welded).collect();
         fn root(parent: &mut [u32], mut i: u32) -> u32 {
             while parent[i as usize] != i {
                 parent[i as usize] = parent[parent[i as usize] as usize];
@@ -306,34 +338,35 @@ impl Mesh {
             }
             i
         }
-        let mut kept = Vec::new();
-        for (t, tri) in self.triangles.iter().enumerate() {
-            let [a, b, c] = tri.map(|i| ids[i as usize]);
-            if a == b || b == c || c == a {
+        for pair in edges.chunks_exact(2) {
+            let (u, v) = (
+                (pair[0] >> 33) as u32,
+                ((pair[0] >> 1) & 0xffff_ffff) as u32,
+            );
+            let (ru, rv) = (root(&mut parent, u), root(&mut parent, v));
+            parent[ru as usize] = rv;
+        }
+        // Each part's signed volume, summed in triangle order.
+        let mut volumes = vec![0f64; welded as usize];
+        let mut has_volume = vec![false; welded as usize];
+        for tri in &self.triangles {
+            let c = corners(tri);
+            if !kept(&c) {
                 continue;
             }
-            for (u, v) in [(a, b), (b, c), (c, a)] {
-                *edges.entry((u, v)).or_default() += 1;
-                let (ru, rv) = (root(&mut parent, u), root(&mut parent, v));
-                parent[ru as usize] = rv;
-            }
-            kept.push((t, a));
+            let r = root(&mut parent, c[0]) as usize;
+            let [p, q, w] = tri.map(|i| self.positions[i as usize] - centre);
+            volumes[r] += p.dot(q.cross(w)) / 6.0;
+            has_volume[r] = true;
         }
-        if edges.is_empty()
-            || edges
-                .iter()
-                .any(|(&(u, v), &n)| n != 1 || edges.get(&(v, u)) != Some(&1))
-        {
-            return None;
-        }
-        let mut volumes: HashMap<u32, f64> = HashMap::new();
-        for (t, a) in kept {
-            let [p, q, r] = self.triangles[t].map(|i| self.positions[i as usize] - centre);
-            *volumes.entry(root(&mut parent, a)).or_default() += p.dot(q.cross(r)) / 6.0;
-        }
-        if volumes.values().all(|&v| v > 0.0) {
+        let parts = || {
+            (0..welded as usize)
+                .filter(|&r| has_volume[r])
+                .map(|r| volumes[r])
+        };
+        if parts().all(|v| v > 0.0) {
             Some(Closure::Outward)
-        } else if volumes.values().all(|&v| v < 0.0) {
+        } else if parts().all(|v| v < 0.0) {
             Some(Closure::Inward)
         } else {
             None
@@ -383,6 +416,10 @@ mod tests {
         }
         two.append(&other);
         assert_eq!(two.closure(), Some(Closure::Outward));
+        // The same surface twice over: each edge used twice each way.
+        let mut doubled = sphere.clone();
+        doubled.append(&sphere);
+        assert_eq!(doubled.closure(), None);
         // A degenerate triangle changes nothing.
         let mut degenerate = sphere.clone();
         degenerate.triangles.push([0, 0, 1]);
