@@ -503,6 +503,9 @@ pub fn reconstruct_on(
     };
     progress.start(expected);
     let mut done = 0usize;
+    // The last processed frame's image, for the replica over it (moved
+    // here, never copied).
+    let mut last_observation = None;
     loop {
         if stop.load(Ordering::Relaxed) {
             tally.interrupted = done < expected;
@@ -588,6 +591,7 @@ pub fn reconstruct_on(
         if progress.snapshot_due(tally.frames_read) {
             hand_snapshot(progress, backend.as_mut(), options, &tally, &frame, &stats);
         }
+        last_observation = Some(loaded.observation);
     }
     progress.finish();
     tally.setups = std::mem::take(&mut setup.records);
@@ -596,7 +600,9 @@ pub fn reconstruct_on(
         .map_or_else(Vec::new, |a| a.costs().to_vec());
     tally.adopt_backend_totals(backend.totals());
     let atlases = backend.atlases();
-    let replica = options.replica.then(|| backend.replica()).flatten();
+    let replica = last_observation
+        .filter(|_| options.replica)
+        .and_then(|o| backend.replica(&o));
     let evaluation = match &truth {
         Some(t) => evaluate_run(mesh, &atlases, t, patches.as_deref())?,
         None => Evaluation::default(),
@@ -756,7 +762,10 @@ fn hand_snapshot(
     frame: &Frame<'_>,
     stats: &FrameStats,
 ) {
-    let replica = options.replica.then(|| backend.replica()).flatten();
+    let replica = options
+        .replica
+        .then(|| backend.replica(frame.observation))
+        .flatten();
     progress.snapshot(&Snapshot {
         frames_read: tally.frames_read,
         frame,

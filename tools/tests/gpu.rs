@@ -428,7 +428,10 @@ fn replica_matches_the_cpu_rendering_and_the_golden_image() {
         cpu.process(&frame);
         g.process(&frame);
     }
-    let (gi, ci) = (g.replica().unwrap(), cpu.replica().unwrap());
+    let last = &load(&s, 5).0.observation;
+    let (gi, ci) = (g.replica(last).unwrap(), cpu.replica(last).unwrap());
+    let smaller = rhocap_host::image::RgbImage::from_fn(8, 8, |_, _| [0.1; 3]);
+    assert!(g.replica(&smaller).is_none(), "an image of another size");
     assert!(
         gi.pixels
             .iter()
@@ -525,7 +528,10 @@ fn every_rung_renders_a_replica_close_to_the_observation() {
                 for (i, (f, env, _)) in frames.iter().enumerate() {
                     r.process(&frame_of(&s, i, f, env));
                 }
-                images.push(r.replica().expect("a replica after a frame"));
+                images.push(
+                    r.replica(&observation.observation)
+                        .expect("a replica after a frame"),
+                );
             }
             let [cpu, gpu] = [&images[0], &images[1]];
             let (cpu_err, pixels) =

@@ -413,9 +413,12 @@ pub trait Reconstruction {
         true
     }
     /// The virtual replica of the last frame processed: the mesh with the
-    /// estimated albedo under that frame's lights, with shadows, over the
-    /// observation (HDR, the observation's scale).
-    fn replica(&mut self) -> Option<RgbImage> {
+    /// estimated albedo under that frame's lights, with shadows, over
+    /// `observation`, that frame's image (HDR, its scale). The caller
+    /// holds the image: a backend keeps no copy of every frame's (16 MB a
+    /// megapixel frame). None before a frame, or for an image of another
+    /// size than the frame's camera.
+    fn replica(&mut self, _observation: &RgbImage) -> Option<RgbImage> {
         None
     }
     /// Waits until the frames given so far are done (benchmarks time with

@@ -112,7 +112,6 @@ struct LastFrame {
     irradiance: Vec<[f64; 3]>,
     camera: rhocap_shared::camera::Calibration,
     world_from_camera: DMat4,
-    observation: crate::image::RgbImage,
 }
 
 impl std::fmt::Debug for LastFrame {
@@ -650,29 +649,11 @@ impl Reconstruction for CpuReconstruction {
         self.timings.texels += ms(t2, t3);
         self.timings.frames += 1;
         let n_lights = lights.len();
-        // Into the last frame's image where it is as large: a megapixel
-        // frame's 16 MB are copied (by every thread), not faulted in again.
-        let observation = match self.last.take() {
-            Some(LastFrame {
-                mut observation, ..
-            }) if observation.pixels.len() == frame.observation.pixels.len() => {
-                observation.width = frame.observation.width;
-                observation.height = frame.observation.height;
-                observation
-                    .pixels
-                    .par_chunks_mut(1 << 16)
-                    .zip(frame.observation.pixels.par_chunks(1 << 16))
-                    .for_each(|(to, from)| to.copy_from_slice(from));
-                observation
-            }
-            _ => frame.observation.clone(),
-        };
         self.last = Some(LastFrame {
             light,
             irradiance,
             camera: *frame.camera,
             world_from_camera: frame.world_from_camera,
-            observation,
         });
         FrameStats {
             lights: n_lights,
@@ -751,7 +732,7 @@ impl Reconstruction for CpuReconstruction {
         self.geometry.covered()
     }
 
-    fn replica(&mut self) -> Option<crate::image::RgbImage> {
+    fn replica(&mut self, observation: &crate::image::RgbImage) -> Option<crate::image::RgbImage> {
         // The albedo alone: the uncertainty's lighting term is not needed.
         let albedo = atlases_from_accumulators(
             self.settings.atlas_size,
@@ -762,6 +743,9 @@ impl Reconstruction for CpuReconstruction {
         .albedo;
         let this = &*self;
         let last = this.last.as_ref()?;
+        if (observation.width, observation.height) != (last.camera.width, last.camera.height) {
+            return None;
+        }
         let width = this.geometry.width;
         // The frame's own E where it computed one (its observed texels, or
         // every texel with bounces); elsewhere the same model at the texel.
@@ -780,7 +764,7 @@ impl Reconstruction for CpuReconstruction {
             &albedo,
             &last.camera,
             &last.world_from_camera,
-            &last.observation,
+            observation,
             irradiance_at,
         ))
     }
@@ -1038,4 +1022,53 @@ struct Relit {
     withdrawn: usize,
     /// Too little in the old one to scale from: kept as they were.
     kept: usize,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::image::RgbImage;
+    use crate::recon::Frame;
+    use rhocap_shared::camera::Calibration;
+
+    /// The replica is drawn over the image its caller hands in, the last
+    /// frame's: off the object it is that image. None before a frame, and
+    /// for an image of another size than the frame's camera.
+    #[test]
+    fn the_replica_is_drawn_over_the_callers_image_of_the_last_frame() {
+        let settings = Settings {
+            atlas_size: 32,
+            lights: 4,
+            ..Settings::default()
+        };
+        let mut cpu = CpuReconstruction::new(crate::scene::shapes::uv_sphere(24), settings);
+        let camera = Calibration::pinhole(64, 48, 60.0, 60.0, 32.0, 24.0);
+        let observation = RgbImage::from_fn(64, 48, |c, r| [0.1 + 0.001 * (c + 2 * r) as f32; 3]);
+        assert!(cpu.replica(&observation).is_none(), "no frame yet");
+        let environment = Environment::new(
+            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
+            glam::DMat3::IDENTITY,
+        );
+        let stats = cpu.process(&Frame {
+            index: 0,
+            time_secs: 0.0,
+            observation: &observation,
+            camera: &camera,
+            environment: &environment,
+            world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
+                DVec3::new(0.0, 0.5, 4.0),
+                DVec3::ZERO,
+            ),
+            observed_region: None,
+        });
+        assert!(stats.fused > 0, "{stats:?}");
+        let replica = cpu.replica(&observation).expect("a frame was processed");
+        assert_eq!((replica.width, replica.height), (64, 48));
+        for (c, r) in [(0, 0), (63, 0), (0, 47), (63, 47)] {
+            assert_eq!(replica.get(c, r), observation.get(c, r), "({c}, {r})");
+        }
+        assert_ne!(replica.get(32, 24), observation.get(32, 24), "the object");
+        let smaller = RgbImage::from_fn(32, 24, |_, _| [0.1; 3]);
+        assert!(cpu.replica(&smaller).is_none(), "another size");
+    }
 }

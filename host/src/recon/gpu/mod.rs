@@ -1001,8 +1001,14 @@ impl Reconstruction for GpuReconstruction {
         self.prepared.merge(prepared);
     }
 
-    fn replica(&mut self) -> Option<crate::image::RgbImage> {
+    fn replica(&mut self, observation: &crate::image::RgbImage) -> Option<crate::image::RgbImage> {
         let u = self.last_replica?;
+        // The frame's image is on the device already: only its size is
+        // the caller's.
+        let on_device = &self.texturing.observation;
+        if (observation.width, observation.height) != (on_device.width(), on_device.height()) {
+            return None;
+        }
         // The replica is lit by the rung's own E where it has one; visible
         // texels it has none for fall back to the lights with shadows,
         // which models without them leave to do here.
