@@ -414,10 +414,12 @@ pub trait Reconstruction {
     }
     /// The virtual replica of the last frame processed: the mesh with the
     /// estimated albedo under that frame's lights, with shadows, over
-    /// `observation`, that frame's image (HDR, its scale). The caller
-    /// holds the image: a backend keeps no copy of every frame's (16 MB a
-    /// megapixel frame). None before a frame, or for an image of another
-    /// size than the frame's camera.
+    /// that frame's image (HDR, its scale). `observation` must be that
+    /// image: the caller holds it, so that a backend keeps no copy of
+    /// every frame's (16 MB a megapixel frame); a backend that has the
+    /// frame's image already (the GPU's, on its device) draws over its
+    /// own. None before a frame, or for an image of another size than the
+    /// frame's camera.
     fn replica(&mut self, _observation: &RgbImage) -> Option<RgbImage> {
         None
     }

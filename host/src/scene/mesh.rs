@@ -306,6 +306,10 @@ impl Mesh {
             ids[*i as usize] = welded;
         }
         let welded = if keyed.is_empty() { 0 } else { welded + 1 };
+        // An edge's key holds two point ids of 31 bits.
+        if welded > 1 << 31 {
+            return None;
+        }
         let corners = |tri: &[u32; 3]| tri.map(|i| ids[i as usize]);
         let kept = |[a, b, c]: &[u32; 3]| a != b && b != c && c != a;
         // Each edge as (lower, higher) point and its direction: a closed,

@@ -87,7 +87,10 @@ impl RayCaster {
     /// mesh seen from outside draws only its faces towards the camera:
     /// the first surface a ray from outside meets faces it, so the others
     /// are never nearest (half the triangles, and their pixels, of a
-    /// closed object).
+    /// closed object). That holds for a surface that does not pass
+    /// through itself, which `closure` does not check: where a closed
+    /// mesh folds through itself, a pixel may show the surface behind
+    /// the fold (as its shadow maps do).
     #[allow(clippy::too_many_arguments)]
     pub fn draw_pinhole(
         &self,
@@ -578,11 +581,15 @@ mod tests {
         let (near, _) = draw(Some(Closure::Outward));
         let (far, far_ids) = draw(Some(Closure::Inward));
         let hit = near.iter().filter(|k| k.is_finite()).count();
-        // Keys are −1/depth: farther is larger.
-        let farther = near
-            .iter()
-            .zip(&far)
-            .filter(|(n, f)| n.is_finite() && f > n)
+        // The far side covers the same outline (culling it all would not
+        // pass), and keys are −1/depth: farther is larger.
+        let far_hit = far.iter().filter(|k| k.is_finite()).count();
+        assert!(
+            far_hit * 100 >= hit * 99,
+            "{far_hit} of {hit} hit from behind"
+        );
+        let farther = (near.iter().zip(&far))
+            .filter(|(n, f)| n.is_finite() && f.is_finite() && f > n)
             .count();
         assert!(farther * 100 >= hit * 99, "{farther} of {hit} farther");
         // And the far side's faces turn away from the camera.
