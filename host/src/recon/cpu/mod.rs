@@ -1026,9 +1026,9 @@ struct Relit {
 
 #[cfg(test)]
 mod tests {
+    use super::texturing::tests::frame_from;
     use super::*;
     use crate::image::RgbImage;
-    use crate::recon::Frame;
     use rhocap_shared::camera::Calibration;
 
     /// The replica is drawn over the image its caller hands in, the last
@@ -1049,18 +1049,8 @@ mod tests {
             Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
             glam::DMat3::IDENTITY,
         );
-        let stats = cpu.process(&Frame {
-            index: 0,
-            time_secs: 0.0,
-            observation: &observation,
-            camera: &camera,
-            environment: &environment,
-            world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
-                DVec3::new(0.0, 0.5, 4.0),
-                DVec3::ZERO,
-            ),
-            observed_region: None,
-        });
+        let eye = DVec3::new(0.0, 0.5, 4.0);
+        let stats = cpu.process(&frame_from(0, &observation, &camera, &environment, eye));
         assert!(stats.fused > 0, "{stats:?}");
         let replica = cpu.replica(&observation).expect("a frame was processed");
         assert_eq!((replica.width, replica.height), (64, 48));

@@ -517,7 +517,7 @@ impl View<'_> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use crate::image::RgbImage;
     use crate::lighting::Environment;
     use crate::recon::cpu::CpuReconstruction;
@@ -527,6 +527,26 @@ mod tests {
     use std::sync::Arc;
 
     /// A uniform sky of radiance 1.
+    /// Frame `index`: `observation` through `camera` from `eye`, looking
+    /// at the origin, under `environment`.
+    pub(in crate::recon::cpu) fn frame_from<'a>(
+        index: usize,
+        observation: &'a RgbImage,
+        camera: &'a Calibration,
+        environment: &'a Environment,
+        eye: DVec3,
+    ) -> Frame<'a> {
+        Frame {
+            index,
+            time_secs: 0.0,
+            observation,
+            camera,
+            environment,
+            world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(eye, DVec3::ZERO),
+            observed_region: None,
+        }
+    }
+
     fn white_sky() -> Environment {
         Environment::new(
             Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
@@ -583,18 +603,8 @@ mod tests {
                 [0.1 + 0.001 * (c + r) as f32; 3]
             });
             let a = k as f64 * std::f64::consts::FRAC_PI_2;
-            let frame = Frame {
-                index: k,
-                time_secs: 0.0,
-                observation: &observation,
-                camera,
-                environment: &environment,
-                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
-                    DVec3::new(a.cos(), 0.6, a.sin()) * 3.0,
-                    DVec3::ZERO,
-                ),
-                observed_region: None,
-            };
+            let eye = DVec3::new(a.cos(), 0.6, a.sin()) * 3.0;
+            let frame = frame_from(k, &observation, camera, &environment, eye);
             let fresh = CpuReconstruction::new(mesh.clone(), settings.clone());
             let (got, want) = (
                 kept.frame_terms(&frame, &lights),
@@ -708,18 +718,7 @@ mod tests {
         .into_iter()
         .enumerate()
         {
-            let frame = |camera| Frame {
-                index: k,
-                time_secs: 0.0,
-                observation: &observation,
-                camera,
-                environment: &environment,
-                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
-                    eye,
-                    DVec3::ZERO,
-                ),
-                observed_region: None,
-            };
+            let frame = |camera| frame_from(k, &observation, camera, &environment, eye);
             let rec = CpuReconstruction::new(mesh.clone(), settings.clone());
             let drawn = rec.frame_terms(&frame(&pinhole), &lights);
             let cast = rec.frame_terms(&frame(&lens), &lights);
@@ -847,18 +846,8 @@ mod tests {
         let observation = RgbImage::from_fn(16, 16, |_, _| [0.5; 3]);
         for fl in [0.0, 1e-320, 5e-324] {
             let camera = Calibration::pinhole(16, 16, fl, fl, 8.0, 8.0);
-            let stats = cpu.process(&Frame {
-                index: 0,
-                time_secs: 0.0,
-                observation: &observation,
-                camera: &camera,
-                environment: &environment,
-                world_from_camera: rhocap_shared::pose::world_from_camera_looking_at(
-                    DVec3::new(0.0, 0.0, 3.0),
-                    DVec3::ZERO,
-                ),
-                observed_region: None,
-            });
+            let eye = DVec3::new(0.0, 0.0, 3.0);
+            let stats = cpu.process(&frame_from(0, &observation, &camera, &environment, eye));
             assert_eq!(stats.fused, 0, "fl = {fl:e}: {stats:?}");
         }
     }
