@@ -733,19 +733,19 @@ impl Reconstruction for CpuReconstruction {
     }
 
     fn replica(&mut self, observation: &crate::image::RgbImage) -> Option<crate::image::RgbImage> {
-        // The albedo alone: the uncertainty's lighting term is not needed.
-        let albedo = atlases_from_accumulators(
-            self.settings.atlas_size,
-            self.settings.atlas_size,
-            &self.accumulators,
-            self.settings.fusion,
-        )
-        .albedo;
         let this = &*self;
         let last = this.last.as_ref()?;
         if (observation.width, observation.height) != (last.camera.width, last.camera.height) {
             return None;
         }
+        // The albedo alone: the uncertainty's lighting term is not needed.
+        let albedo = atlases_from_accumulators(
+            this.settings.atlas_size,
+            this.settings.atlas_size,
+            &this.accumulators,
+            this.settings.fusion,
+        )
+        .albedo;
         let width = this.geometry.width;
         // The frame's own E where it computed one (its observed texels, or
         // every texel with bounces); elsewhere the same model at the texel.
@@ -1026,7 +1026,7 @@ struct Relit {
 
 #[cfg(test)]
 mod tests {
-    use super::texturing::tests::frame_from;
+    use super::texturing::tests::{frame_from, white_sky};
     use super::*;
     use crate::image::RgbImage;
     use rhocap_shared::camera::Calibration;
@@ -1045,10 +1045,7 @@ mod tests {
         let camera = Calibration::pinhole(64, 48, 60.0, 60.0, 32.0, 24.0);
         let observation = RgbImage::from_fn(64, 48, |c, r| [0.1 + 0.001 * (c + 2 * r) as f32; 3]);
         assert!(cpu.replica(&observation).is_none(), "no frame yet");
-        let environment = Environment::new(
-            Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
-            glam::DMat3::IDENTITY,
-        );
+        let environment = white_sky();
         let eye = DVec3::new(0.0, 0.5, 4.0);
         let stats = cpu.process(&frame_from(0, &observation, &camera, &environment, eye));
         assert!(stats.fused > 0, "{stats:?}");

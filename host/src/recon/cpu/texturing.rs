@@ -547,7 +547,7 @@ pub(super) mod tests {
         }
     }
 
-    fn white_sky() -> Environment {
+    pub(in crate::recon::cpu) fn white_sky() -> Environment {
         Environment::new(
             Arc::new(RgbImage::from_fn(8, 4, |_, _| [1.0; 3])),
             DMat3::IDENTITY,
