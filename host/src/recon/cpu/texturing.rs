@@ -38,9 +38,13 @@ pub struct View<'a> {
     /// What each pixel centre a texel samples shows: drawn (a pinhole)
     /// or cast (one ray per such pixel; the others read as empty).
     depth: DepthImage,
-    /// Per atlas texel: where it falls in the image and its confidence,
-    /// before visibility (None: outside the image, or confidence 0).
+    /// Where the image was cast: per atlas texel, where it falls in the
+    /// image and its confidence, before visibility (None: outside the
+    /// image, or confidence 0). Where drawn: empty, and each texel is
+    /// projected as it is observed, in the same pass.
     candidates: Vec<Option<Candidate>>,
+    camera_from_world: DMat4,
+    weights: ConfidenceWeights,
     /// 1 / the camera's focal lengths (pixels⁻¹), for the drawn pixels'
     /// rays.
     inverse_focal: DVec2,
@@ -76,8 +80,8 @@ pub struct DepthImage {
     cast: Vec<usize>,
     drawn: Option<PixelRect>,
     width: usize,
-    /// The texels' projections, kept likewise (8 MB at 512²): every
-    /// entry is written anew each frame.
+    /// The texels' projections where cast, kept likewise (8 MB at 512²):
+    /// every entry is written anew each cast frame.
     candidates: Vec<Option<Candidate>>,
 }
 
@@ -335,12 +339,13 @@ fn tapped_pixels(cam: &Calibration, candidates: &[Option<Candidate>]) -> Vec<usi
 }
 
 impl<'a> View<'a> {
-    /// Projects every texel of `texels` (the atlas's) and makes the depth
-    /// image: a pinhole's is drawn; other lenses' is cast at the pixels
-    /// the texels' taps read (a texel facing away, outside the image or of
-    /// confidence 0 reads none, so a 55k-triangle object filling part of a
-    /// megapixel frame casts a fraction of its pixels). `depth`: the last
-    /// frame's depth image, to be drawn over.
+    /// Makes the depth image: a pinhole's is drawn, and each texel is
+    /// projected as it is observed (one pass over the atlas, not two);
+    /// other lenses' is cast at the pixels the taps of `texels` (the
+    /// atlas's) read, projected first (a texel facing away, outside the
+    /// image or of confidence 0 reads none, so a 55k-triangle object
+    /// filling part of a megapixel frame casts a fraction of its pixels).
+    /// `depth`: the last frame's depth image, to be drawn over.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         frame: &'a Frame<'a>,
@@ -356,16 +361,6 @@ impl<'a> View<'a> {
         let camera_from_world = frame.world_from_camera.inverse();
         let pixels = (cam.width * cam.height) as usize;
         let mut candidates = std::mem::take(&mut depth.candidates);
-        candidates.resize(texels.len(), None);
-        candidates
-            .par_iter_mut()
-            .zip(texels.par_iter())
-            .with_min_len(1024)
-            .for_each(|(out, t)| {
-                *out = t
-                    .as_ref()
-                    .and_then(|t| candidate(frame, &camera_from_world, t, ctx, weights));
-            });
         let origin = frame.world_from_camera.w_axis.truncate();
         // Poses are rigid (checked at every entrance): their rotation part.
         let rotation = glam::DMat3::from_quat(glam::DQuat::from_mat3(&glam::DMat3::from_mat4(
@@ -392,8 +387,21 @@ impl<'a> View<'a> {
             &mut depth.facets,
         );
         match drawn {
-            Some(drawn) => depth.drawn = Some(drawn),
+            Some(drawn) => {
+                depth.drawn = Some(drawn);
+                candidates.clear();
+            }
             None => {
+                candidates.resize(texels.len(), None);
+                candidates
+                    .par_iter_mut()
+                    .zip(texels.par_iter())
+                    .with_min_len(1024)
+                    .for_each(|(out, t)| {
+                        *out = t
+                            .as_ref()
+                            .and_then(|t| candidate(frame, &camera_from_world, t, ctx, weights));
+                    });
                 let wanted = tapped_pixels(cam, &candidates);
                 let all = rays.for_camera(cam);
                 let hits = caster.closest_hits_from(origin, rotation, &all, &wanted);
@@ -409,6 +417,8 @@ impl<'a> View<'a> {
             facets,
             depth,
             candidates,
+            camera_from_world,
+            weights: *weights,
             inverse_focal: DVec2::new(1.0 / cam.fl_x, 1.0 / cam.fl_y),
         }
     }
@@ -420,7 +430,19 @@ impl<'a> View<'a> {
         texel: &TexelGeometry,
         ctx: &FrameContext,
     ) -> Option<Observation> {
-        let Candidate { pixel, confidence } = (*self.candidates.get(index)?)?;
+        // A drawn image needs no projections first: each texel is projected
+        // here, and rated only once it is seen (about a third of those in
+        // the image, on a concave object).
+        let (pixel, confidence) = match self.depth.drawn {
+            Some(_) => (
+                projection(self.frame, &self.camera_from_world, texel, ctx)?,
+                None,
+            ),
+            None => {
+                let c = (*self.candidates.get(index)?)?;
+                (c.pixel, Some(c.confidence))
+            }
+        };
         let cam = self.frame.camera;
         let distance = ctx.camera_position.distance(texel.position);
         let cos_view = texel
@@ -451,6 +473,18 @@ impl<'a> View<'a> {
         {
             return None;
         }
+        let confidence = match confidence {
+            Some(c) => c,
+            None => {
+                let c = self
+                    .weights
+                    .evaluate(ctx, texel.position, texel.normal, pixel);
+                if !(c > 0.0) {
+                    return None;
+                }
+                c
+            }
+        };
         let radiance = self
             .frame
             .observation
@@ -477,6 +511,19 @@ fn candidate(
     ctx: &FrameContext,
     weights: &ConfidenceWeights,
 ) -> Option<Candidate> {
+    let pixel = projection(frame, camera_from_world, texel, ctx)?;
+    let confidence = weights.evaluate(ctx, texel.position, texel.normal, pixel);
+    (confidence > 0.0).then_some(Candidate { pixel, confidence })
+}
+
+/// Where `texel` falls in `frame`'s image: None facing away, outside the
+/// image (all four taps inside) or outside the part that was sent.
+fn projection(
+    frame: &Frame<'_>,
+    camera_from_world: &DMat4,
+    texel: &TexelGeometry,
+    ctx: &FrameContext,
+) -> Option<DVec2> {
     // Facing away: confidence 0, known before the projection (about half
     // of a closed object's texels).
     if !(texel.normal.dot(ctx.camera_position - texel.position) > 0.0) {
@@ -502,8 +549,7 @@ fn candidate(
             return None;
         }
     }
-    let confidence = weights.evaluate(ctx, texel.position, texel.normal, pixel);
-    (confidence > 0.0).then_some(Candidate { pixel, confidence })
+    Some(pixel)
 }
 
 impl View<'_> {
