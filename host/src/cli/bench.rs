@@ -598,21 +598,30 @@ fn stage_split(before: &CpuStageTimings, after: &CpuStageTimings) -> String {
 }
 
 /// Every CPU rung on its own reconstruction: the setup (the rung's
-/// precomputation), the first frame, the rest.
+/// precomputation), the first frame, the rest. With the environment, also
+/// the default accurate rung, environment + 2 bounces, set up in front of
+/// the frames (its setup is what the background row waits for).
 fn bench_cpu_ladder(
     cfg: &BenchConfig,
     inp: &Inputs,
     ladder: &Ladder,
     out: &mut String,
 ) -> anyhow::Result<()> {
-    for model in crate::recon::LightingModel::LADDER
+    use crate::recon::{LightingModel, adaptive::Rung};
+    let rungs = LightingModel::LADDER
         .into_iter()
         .filter(|m| ladder.has(*m))
-    {
-        eprintln!("{}: CPU {} …", cfg.name, model.name());
+        .map(|model| Rung { model, bounces: 0 })
+        .chain(ladder.has(LightingModel::Environment).then_some(Rung {
+            model: LightingModel::Environment,
+            bounces: 2,
+        }));
+    for rung in rungs {
+        let Rung { model, bounces } = rung;
+        eprintln!("{}: CPU {rung} …", cfg.name);
         let t0 = Instant::now();
         let mut cpu = CpuReconstruction::new(inp.mesh.clone(), settings(cfg));
-        cpu.set_lighting(model, 0)?;
+        cpu.set_lighting(model, bounces)?;
         let setup = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
         cpu.process(&frame(inp, 0));
@@ -622,14 +631,14 @@ fn bench_cpu_ladder(
         let _ = writeln!(
             out,
             "  cpu {:<12} setup {:9.1} ms  first frame {:8.1} ms  (first fused {:9.1} ms)  then {:8.1} ms = {:7.2} fps  ({stages})",
-            model.name(),
+            rung.to_string(),
             setup,
             first,
             setup + first,
             m,
             1e3 / m
         );
-        if model == crate::recon::LightingModel::ShadowMaps {
+        if model == LightingModel::ShadowMaps {
             // A light camera on a tripod under a still sky: every frame's
             // lights are the first's, and their maps are kept (after one
             // frame, untimed, that renders them).
@@ -919,6 +928,7 @@ mod tests {
             "shadow-maps",
             "ray-traced",
             "environment",
+            "environment + 2 bounces",
         ] {
             let line = table
                 .lines()
