@@ -14,7 +14,7 @@ pub use parallel::{ParallelBins, Sense, spatial_order};
 pub use pinhole::{PixelRect, drawn_distance, ray_length2};
 pub use supporting::SupportingPlanes;
 
-use super::Mesh;
+use super::{Closure, Mesh};
 use glam::{DVec3, Vec3A};
 use obvhs::{
     BvhBuildParams, cwbvh::CwBvh, cwbvh::builder::build_cwbvh_from_tris, ray::Ray, ray::RayHit,
@@ -124,6 +124,9 @@ pub struct RayCaster {
     /// camera's binning projects each vertex once, not once per triangle.
     points: Vec<Vec3A>,
     corners: Vec<[u32; 3]>,
+    /// The mesh's own [`Mesh::closure`]: parallel-ray bins of a closed
+    /// mesh hold each ray only the faces towards its origin.
+    closure: Option<Closure>,
     centre: DVec3,
     /// Offset used to leave a surface, metres (a fraction of the mesh size).
     pub epsilon: f64,
@@ -163,6 +166,7 @@ impl RayCaster {
             tris,
             points,
             corners: mesh.triangles.clone(),
+            closure: mesh.closure(),
             centre,
             epsilon: size * EPSILON_OF_SIZE,
         }

@@ -15,8 +15,18 @@
 //! lies in the mesh and branched on every outcome. The answers are the
 //! 3-D test's but for points within f32 rounding of an edge or of the
 //! ray's start (the tests bound them).
+//!
+//! A closed mesh ([`crate::scene::Mesh::closure`]) is binned in two sets
+//! of cells: the faces that look against the direction, the first that a
+//! ray along it from outside can meet, and those that look along it, for
+//! the rays against it. A ray then reads only its set, half the blocks,
+//! and its answers are the whole mesh's for every origin outside the
+//! solid (a ray into the surface starts inside it and is never asked), on
+//! a surface that does not pass through itself (which the closure does
+//! not check; the pinhole draw culls on the same terms).
 
 use super::{Hit, RayCaster};
+use crate::scene::Closure;
 use glam::DVec3;
 use wide::{CmpGe, CmpGt, CmpLe, CmpLt, f32x8};
 
@@ -27,8 +37,13 @@ const MAX_ENTRIES_PER_TRIANGLE: usize = 32;
 /// cost more tests a ray and less binning a direction. Measured with the
 /// facet blocks on the 55k-triangle shader ball (the environment rung's
 /// setup, 512² atlas, 64-wide grid): 4 → 29.2 s, 8 → 17.5 s, 12 → 17.0 s,
-/// 24 → 19.1 s, 48 → 21.9 s.
-const TRIANGLES_PER_CELL: f64 = 12.0;
+/// 24 → 19.1 s, 48 → 21.9 s. With a closed mesh's two sets a cell holds
+/// half as many blocks for each ray, so larger cells pay: one thread,
+/// 8 directions, the build / every texel's visibility / its closest hits
+/// per direction and its opposite: 12 → 5.2 / 11.3 / 18.0 ms,
+/// 24 → 4.5 / 11.5 / 18.7 ms, 36 → 4.1 / 12.0 / 19.9 ms,
+/// 48 → 4.0 / 12.5 / 20.6 ms.
+const TRIANGLES_PER_CELL: f64 = 24.0;
 /// Padding of a projected bounding box and of the depth filter, relative
 /// to the object's size (the f32 test's rounding).
 const PAD: f64 = 1e-4;
@@ -46,6 +61,12 @@ pub struct ParallelBins {
     per_cell: f64,
     columns: usize,
     rows: usize,
+    /// Where the cells of the rays against the direction start: a closed
+    /// mesh's faces are binned in two sets, those facing against the
+    /// direction (the first a ray along it can meet from outside) from 0,
+    /// those facing along it from `against`; an open mesh's all from 0,
+    /// and `against` is 0.
+    against: usize,
     pad: f64,
     /// The caster's centre: the facets' coordinates are relative to it.
     centre: DVec3,
@@ -65,9 +86,12 @@ pub struct ParallelBins {
 /// run of directions allocates (and the OS zeroes) them once.
 #[derive(Debug, Default)]
 struct Scratch {
+    /// Each vertex across the direction and along it.
+    projected: Vec<[f64; 3]>,
     boxes: Vec<[f64; 4]>,
     facets: Vec<Facet>,
-    ranges: Vec<[u32; 4]>,
+    /// Per triangle, its cells' columns and rows, and its set's first cell.
+    ranges: Vec<([u32; 4], u32)>,
     /// Per cell, its first entry in `listed` (one more at the end).
     entry_starts: Vec<u32>,
     cursor: Vec<u32>,
@@ -197,6 +221,9 @@ struct Facet {
     far: f32,
     /// How far against it (+∞: seen edge-on).
     near: f32,
+    /// The projection's signed area (the face's side towards the
+    /// direction; only its sign is read).
+    signed_area: f32,
 }
 
 impl Facet {
@@ -218,6 +245,7 @@ impl Facet {
             dz2: (z[2] - z[0]) as f32,
             far: z[0].max(z[1]).max(z[2]) as f32,
             near: z[0].min(z[1]).min(z[2]) as f32,
+            signed_area: det as f32,
         };
         // Edge-on (the 3-D test's parallel-ray rejection), or too thin
         // for f32 coefficients: no ray along the direction meets it.
@@ -263,6 +291,7 @@ impl RayCaster {
         // Projections of every triangle: its box on the plane, and its facet.
         let object = self.epsilon / super::EPSILON_OF_SIZE;
         let Scratch {
+            projected,
             boxes,
             facets,
             ranges,
@@ -270,13 +299,17 @@ impl RayCaster {
             cursor,
             listed,
         } = &mut scratch;
+        // Each vertex once: a vertex serves about six triangles.
+        projected.clear();
+        projected.extend(self.points.iter().map(|p| {
+            let p = p.as_dvec3();
+            [p.dot(u), p.dot(v), p.dot(direction)]
+        }));
         boxes.clear();
         facets.clear();
-        for t in &self.tris {
-            let p = [t.v0, t.v1, t.v2].map(|p| p.as_dvec3());
-            let x = p.map(|p| p.dot(u));
-            let y = p.map(|p| p.dot(v));
-            let z = p.map(|p| p.dot(direction));
+        for corners in &self.corners {
+            let [a, b, c] = corners.map(|i| projected[i as usize]);
+            let (x, y, z) = ([a[0], b[0], c[0]], [a[1], b[1], c[1]], [a[2], b[2], c[2]]);
             boxes.push([
                 x[0].min(x[1]).min(x[2]),
                 x[0].max(x[1]).max(x[2]),
@@ -285,6 +318,15 @@ impl RayCaster {
             ]);
             facets.push(Facet::new(x, y, z, object));
         }
+        // The projection's signed area is the face normal's component along
+        // the direction (u × v = direction): negative, a counter-clockwise
+        // face looks against the direction. Along a ray from outside a
+        // closed mesh, the first face met looks towards the ray's origin.
+        let along_looks = match self.closure {
+            Some(Closure::Outward) => Some(-1.0),
+            Some(Closure::Inward) => Some(1.0),
+            None => None,
+        };
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
         for b in boxes.iter() {
@@ -309,12 +351,23 @@ impl RayCaster {
             |x: f64, at: f64, count: usize| (((x - at) * per_cell) as usize).min(count - 1) as u32;
         // Each triangle's cells, counted per cell (entry_starts[k + 1]).
         let cells = columns * rows;
+        let against = if along_looks.is_some() { cells } else { 0 };
+        let sets = cells + against;
         entry_starts.clear();
-        entry_starts.resize(cells + 1, 0);
+        entry_starts.resize(sets + 1, 0);
         let mut entries = 0usize;
         let max_entries = MAX_ENTRIES_PER_TRIANGLE * self.tris.len();
         ranges.clear();
-        for b in boxes.iter() {
+        for (b, f) in boxes.iter().zip(facets.iter()) {
+            // Seen edge-on, a facet meets no ray: not binned.
+            if f.far == f32::NEG_INFINITY {
+                ranges.push(([1, 0, 1, 0], 0));
+                continue;
+            }
+            let base = match along_looks {
+                Some(sign) if f.signed_area * sign < 0.0 => against as u32,
+                _ => 0,
+            };
             let r = [
                 index(b[0] - pad, lo[0], columns),
                 index(b[1] + pad, lo[0], columns),
@@ -327,17 +380,17 @@ impl RayCaster {
                 return None;
             }
             for row in r[2]..=r[3] {
-                let at = row as usize * columns + 1;
+                let at = base as usize + row as usize * columns + 1;
                 for c in &mut entry_starts[at + r[0] as usize..=at + r[1] as usize] {
                     *c += 1;
                 }
             }
-            ranges.push(r);
+            ranges.push((r, base));
         }
         // Block starts from the counts, then entry starts.
         starts.clear();
         starts.push(0u32);
-        for k in 0..cells {
+        for k in 0..sets {
             starts.push(starts[k] + entry_starts[k + 1].div_ceil(LANES as u32));
             entry_starts[k + 1] += entry_starts[k];
         }
@@ -345,12 +398,12 @@ impl RayCaster {
         // scatter that stays in cache), then each cell's facets gathered
         // into whole blocks of its own, written in order.
         cursor.clear();
-        cursor.extend_from_slice(&entry_starts[..cells]);
+        cursor.extend_from_slice(&entry_starts[..sets]);
         listed.clear();
         listed.resize(entries, 0);
-        for (i, r) in ranges.iter().enumerate() {
+        for (i, (r, base)) in ranges.iter().enumerate() {
             for row in r[2]..=r[3] {
-                let at = row as usize * columns;
+                let at = *base as usize + row as usize * columns;
                 for k in at + r[0] as usize..=at + r[1] as usize {
                     listed[cursor[k] as usize] = i as u32;
                     cursor[k] += 1;
@@ -358,10 +411,10 @@ impl RayCaster {
             }
         }
         blocks.clear();
-        blocks.reserve(starts[cells] as usize);
+        blocks.reserve(starts[sets] as usize);
         reach.clear();
-        reach.reserve(starts[cells] as usize);
-        for k in 0..cells {
+        reach.reserve(starts[sets] as usize);
+        for k in 0..sets {
             let cell = &listed[entry_starts[k] as usize..entry_starts[k + 1] as usize];
             for group in cell.chunks(LANES) {
                 blocks.push(Block::EMPTY);
@@ -383,6 +436,7 @@ impl RayCaster {
             per_cell,
             columns,
             rows,
+            against,
             pad,
             centre: self.centre,
             starts,
@@ -419,6 +473,7 @@ impl ParallelBins {
             return true;
         };
         let (pad, t_min) = (self.pad as f32, caster.epsilon as f32);
+        let k = self.set(k, sense);
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
         !self.blocks[cell.clone()]
             .iter()
@@ -427,6 +482,14 @@ impl ParallelBins {
                 ahead(r, at[2], sense, pad)
                     && b.meet(at, sense, pad, t_min).cmp_lt(f32::INFINITY).any()
             })
+    }
+
+    /// Cell `k` of the set of faces a ray going `sense` can meet first.
+    fn set(&self, k: usize, sense: Sense) -> usize {
+        match sense {
+            Sense::Along => k,
+            Sense::Against => self.against + k,
+        }
     }
 
     /// The bins' direction, or its opposite.
@@ -502,6 +565,7 @@ impl ParallelBins {
         }
         let (k, at) = self.locate(origin)?;
         let (pad, t_min) = (self.pad as f32, t_min as f32);
+        let k = self.set(k, sense);
         let cell = self.starts[k] as usize..self.starts[k + 1] as usize;
         // Each lane's nearest, then the nearest lane (a tie: the lower
         // triangle).
@@ -533,16 +597,31 @@ mod tests {
     use crate::scene::shapes::shader_ball;
     use crate::scene::{GeometryAtlas, Mesh};
 
-    /// Every texel's closest hit along a direction through the bins
-    /// against the BVH's: the same distance within f32 rounding, the same
-    /// triangle but for ties at shared edges (at most 1 in 1000), except
-    /// where a surface just past the ray's start is met by one test and
-    /// not the other (at most 1 in 1000).
+    /// The shader ball, closed (its bins hold each ray the faces towards
+    /// it) and with one triangle taken out (open: every face).
+    fn closed_and_open_balls() -> [(Mesh, &'static str); 2] {
+        let closed = shader_ball(6_000);
+        let mut open = closed.clone();
+        open.triangles.swap_remove(0);
+        assert!(closed.closure().is_some() && open.closure().is_none());
+        [(closed, "closed"), (open, "open")]
+    }
+
+    /// Every texel's closest hit along a direction away from its surface
+    /// through the bins against the BVH's: the same distance within f32
+    /// rounding, the same triangle but for ties at shared edges (at most 1
+    /// in 1000), except where a surface just past the ray's start is met
+    /// by one test and not the other (at most 1 in 1000).
     #[test]
     fn binned_parallel_closest_hits_are_the_bvh_s() {
-        let mesh = shader_ball(6_000);
-        let caster = RayCaster::new(&mesh);
-        let atlas = GeometryAtlas::build(&mesh, 64, 64);
+        for (mesh, what) in closed_and_open_balls() {
+            check_closest_hits(&mesh, what);
+        }
+    }
+
+    fn check_closest_hits(mesh: &Mesh, what: &str) {
+        let caster = RayCaster::new(mesh);
+        let atlas = GeometryAtlas::build(mesh, 64, 64);
         let (mut hits, mut other) = (0usize, 0usize);
         let (mut worst, mut at_start) = (0f64, 0usize);
         for d in crate::lighting::sh::sphere_directions(24) {
@@ -555,6 +634,10 @@ mod tests {
             {
                 let origin = t.position + t.normal * caster.epsilon;
                 let d = bins.direction(sense);
+                // Into the surface, a ray starts inside a closed mesh.
+                if t.normal.dot(d) <= 0.0 {
+                    continue;
+                }
                 let want = caster.closest_hit(origin, d, caster.epsilon, f64::INFINITY);
                 let got = bins.closest_hit(&caster, origin, caster.epsilon, sense);
                 match (want, got) {
@@ -570,7 +653,7 @@ mod tests {
                             let start = w.distance.min(g.distance);
                             assert!(
                                 start < caster.epsilon * 1.001,
-                                "{d} at {}: BVH {w:?}, bins {g:?}",
+                                "{what}: {d} at {}: BVH {w:?}, bins {g:?}",
                                 t.position
                             );
                             at_start += 1;
@@ -578,66 +661,37 @@ mod tests {
                             worst = worst.max(off);
                         }
                     }
-                    _ => panic!("{d} at {}: BVH {want:?}, bins {got:?}", t.position),
+                    _ => panic!("{what}: {d} at {}: BVH {want:?}, bins {got:?}", t.position),
                 }
             }
         }
-        assert!(hits > 10_000, "{hits}");
+        assert!(hits > 10_000, "{what}: {hits}");
         // Both tests round in f32; where a ray grazes a facet the depth
         // is ill-conditioned in either. 1e-4 of the ball's unit radius is
         // a hundredth of a 512² atlas's texel.
-        assert!(worst < 1e-4, "distances apart by up to {worst}");
+        assert!(worst < 1e-4, "{what}: distances apart by up to {worst}");
         assert!(
             at_start * 1000 <= hits,
-            "{at_start} of {hits} decided at the start"
+            "{what}: {at_start} of {hits} decided at the start"
         );
         assert!(
             other * 1000 <= hits,
-            "{other} of {hits} on another triangle"
+            "{what}: {other} of {hits} on another triangle"
         );
     }
 
     /// Every texel's answer through the bins against the BVH's own, over
     /// directions all round (the grid's poles and axes among them) on the
-    /// concave shader ball, and on a mesh of two huge triangles (the BVH's
-    /// fallback) and an empty one.
+    /// concave shader ball, closed and open, and on a mesh of two huge
+    /// triangles (the BVH's fallback) and an empty one. A ray reads about
+    /// half the blocks of the closed ball's bins that it reads of the
+    /// open one's.
     #[test]
     fn binned_parallel_rays_see_what_the_bvh_sees() {
-        let mesh = shader_ball(6_000);
-        let caster = RayCaster::new(&mesh);
-        let atlas = GeometryAtlas::build(&mesh, 64, 64);
-        let mut dirs = crate::lighting::sh::sphere_directions(40);
-        dirs.extend([
-            DVec3::X,
-            DVec3::Y,
-            DVec3::Z,
-            -DVec3::Y,
-            DVec3::new(-0.0, 1.0, 0.0),
-        ]);
-        let (mut tested, mut blocked) = (0, 0);
-        for d in dirs {
-            let bins = caster.parallel_bins(d).expect("binned");
-            for (t, sense) in atlas
-                .texels
-                .iter()
-                .flatten()
-                .flat_map(|t| [(t, Sense::Along), (t, Sense::Against)])
-            {
-                let d = bins.direction(sense);
-                if t.normal.dot(d) <= 0.0 {
-                    continue;
-                }
-                let want = caster.visible_towards(t.position, t.normal, d);
-                let got = bins.visible_towards(&caster, t.position, t.normal, sense);
-                assert_eq!(got, want, "{d} at {}", t.position);
-                tested += 1;
-                blocked += usize::from(!want);
-            }
-        }
-        // The bowl shadows itself: both answers are well represented.
+        let [closed, open] = closed_and_open_balls().map(|(m, what)| check_visible(&m, what));
         assert!(
-            blocked * 10 > tested && blocked * 10 < tested * 9,
-            "{blocked} of {tested}"
+            closed * 10 < open * 6 && closed * 10 > open * 4,
+            "blocks read: closed {closed}, open {open}"
         );
         let big = Mesh {
             positions: vec![
@@ -664,5 +718,51 @@ mod tests {
                 .parallel_bins(DVec3::Y)
                 .is_none()
         );
+    }
+
+    /// [`binned_parallel_rays_see_what_the_bvh_sees`] on `mesh`: the
+    /// blocks the rays' cells hold.
+    fn check_visible(mesh: &Mesh, what: &str) -> u32 {
+        let caster = RayCaster::new(mesh);
+        let atlas = GeometryAtlas::build(mesh, 64, 64);
+        let mut dirs = crate::lighting::sh::sphere_directions(40);
+        dirs.extend([
+            DVec3::X,
+            DVec3::Y,
+            DVec3::Z,
+            -DVec3::Y,
+            DVec3::new(-0.0, 1.0, 0.0),
+        ]);
+        let (mut tested, mut blocked, mut read) = (0, 0, 0);
+        for d in dirs {
+            let bins = caster.parallel_bins(d).expect("binned");
+            for (t, sense) in atlas
+                .texels
+                .iter()
+                .flatten()
+                .flat_map(|t| [(t, Sense::Along), (t, Sense::Against)])
+            {
+                let d = bins.direction(sense);
+                if t.normal.dot(d) <= 0.0 {
+                    continue;
+                }
+                let want = caster.visible_towards(t.position, t.normal, d);
+                let got = bins.visible_towards(&caster, t.position, t.normal, sense);
+                assert_eq!(got, want, "{what}: {d} at {}", t.position);
+                tested += 1;
+                blocked += usize::from(!want);
+                let origin = t.position + t.normal * caster.epsilon;
+                if let Some((k, _)) = bins.locate(origin) {
+                    let k = bins.set(k, sense);
+                    read += bins.starts[k + 1] - bins.starts[k];
+                }
+            }
+        }
+        // The bowl shadows itself: both answers are well represented.
+        assert!(
+            blocked * 10 > tested && blocked * 10 < tested * 9,
+            "{what}: {blocked} of {tested}"
+        );
+        read
     }
 }
