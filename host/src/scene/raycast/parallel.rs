@@ -503,6 +503,10 @@ impl ParallelBins {
     /// The cell of the ray from `origin` and its origin in the bins'
     /// frame (x, y across the direction, z along it; f32, relative to the
     /// caster's centre); None outside every cell.
+    // Inlined: the cell's search follows at once. Called, it cost every
+    // texel's visibility 11.2–11.3 → 9.9 ms a direction and its opposite
+    // (one thread, 8 directions, the object).
+    #[inline(always)]
     fn locate(&self, origin: DVec3) -> Option<(usize, [f32; 3])> {
         let o = origin - self.centre;
         let (x, y) = (o.dot(self.u), o.dot(self.v));
