@@ -172,6 +172,11 @@ impl RayCaster {
         }
     }
 
+    /// The mesh's own [`Mesh::closure`], found once with the caster.
+    pub fn closure(&self) -> Option<Closure> {
+        self.closure
+    }
+
     /// How many triangles the caster holds.
     pub fn triangle_count(&self) -> usize {
         self.tris.len()

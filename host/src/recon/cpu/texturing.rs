@@ -183,9 +183,6 @@ const SAME_SURFACE_COSINE: f64 = 0.966; // 15°
 pub struct FacetTable {
     normals: Vec<Option<DVec3>>,
     corners: Vec<[u32; 3]>,
-    /// The mesh's [`Mesh::closure`]: a closed mesh's depth image draws
-    /// only the faces towards the camera.
-    pub closure: Option<crate::scene::Closure>,
 }
 
 /// The point id of a corner with a NaN coordinate: it touches nothing.
@@ -220,7 +217,6 @@ impl FacetTable {
             })
             .collect();
         Self {
-            closure: mesh.closure(),
             normals: (0..mesh.triangles.len())
                 .into_par_iter()
                 .map(|t| mesh.face_normal(t))
@@ -382,7 +378,9 @@ impl<'a> View<'a> {
             rotation,
             cam,
             within,
-            facets.closure,
+            // A closed mesh's depth image draws only the faces towards
+            // the camera.
+            caster.closure(),
             &mut depth.depth,
             &mut depth.facets,
         );
